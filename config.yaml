@@ -1,0 +1,120 @@
+# Testbed configuration: every hardware, camera, body, estimator, sweep and IPC parameter.
+# Units are SI (m, rad, s) unless the field's name says otherwise (_deg, _px, _hz, ...).
+# `testbed config check` validates this file; every tool reads it, so derived outputs
+# (landmark map, diagram, CAD) cannot drift from what runs.
+
+camera:
+  # Camera Module 3 (standard lens), 1536x864 sensor mode, 66 deg horizontal FOV.
+  # Placeholder intrinsics until `testbed calibrate solve` writes measured ones.
+  width_px: 1536
+  height_px: 864
+  fx_px: 1182.61
+  fy_px: 1182.61
+  cx_px: 767.5              # pixel (0, 0) is the centre of the top-left pixel
+  cy_px: 431.5
+  distortion: { k1: 0.012, k2: -0.03, p1: 0.0005, p2: -0.0003, k3: 0.0 }   # OpenCV model
+  hfov_deg: 66.0            # reference only; must agree with fx_px within 1 deg
+
+body:
+  semi_axes_m: [0.070, 0.055, 0.045]   # body x (toward the camera at turntable 0), y, z (up)
+  marker_dictionary: DICT_4X4_50
+  marker_size_m: 0.012      # black square, border included
+  quiet_zone_cells: 1       # white margin in marker cells; OpenCV 4.6 needs at least 1
+  placement:
+    count: 35               # 35 markers x 4 corners = 140 landmarks
+    seed: 11
+    min_separation_m: 0.024 # pad centres; pads are 16 mm, so at least 22.6 mm
+    density_bias: 0.6       # markers crowd the -y side: feature density is uneven on purpose
+    bald_patch:             # no markers here: the interesting failure is a bald patch in view
+      direction: [0.8, 0.6, 0.0]      # unit vector, body frame
+      half_angle_deg: 30
+
+stage:
+  rail:                     # leadscrew; linear quantities in m, m/s, m/s^2
+    driver: tmc2209
+    steps_per_rev: 200
+    microsteps: 16
+    unit_per_rev: 0.008     # lead: 8 mm per revolution -> 2.5 um per microstep
+    travel: 0.60
+    max_speed: 0.02
+    acceleration: 0.05
+    homing: { seek_speed: 0.01, slow_speed: 0.0005, backoff: 0.003, timeout_s: 90, max_travel: 0.65 }
+    approach: { direction: positive, overshoot: 0.002 }
+    pins: { step: 17, dir: 27, enable: 22, limit: 5 }
+  turntable:                # angular quantities in rad, rad/s, rad/s^2
+    driver: tmc2209
+    steps_per_rev: 200
+    microsteps: 16
+    unit_per_rev: 1.2566370614359172    # 2 pi / 5: a 5:1 reduction
+    travel: 6.283185307179586
+    max_speed: 0.5
+    acceleration: 1.0
+    homing: { seek_speed: 0.2, slow_speed: 0.01, backoff: 0.05, timeout_s: 60, max_travel: 6.5 }
+    approach: { direction: positive, overshoot: 0.02 }
+    pins: { step: 23, dir: 24, enable: 25, limit: 6 }
+  geometry:                 # measure on the assembled rig (calibration step 2)
+    rail_axis: [1.0, 0.0, 0.0]        # rig frame, from the body toward the camera
+    rail_zero_m: 0.65                 # optical centre's stand-off when the rail is homed
+    mount_offset_m: [0.0, 0.0, 0.0]   # optical centre off the rail line (calipers: ~0.5 mm)
+    mount_rotation_deg: [0.0, 0.0, 0.0]
+    up_axis: [0.0, 0.0, 1.0]
+    turntable_axis: [0.0, 0.0, 1.0]
+    turntable_pivot_m: [0.0, 0.0, 0.0]
+  settle_s: 0.3
+
+light:
+  arm_angle_deg: 40         # protractor: azimuth of the light from the rail axis, about up
+  elevation_deg: 30
+  distance_m: 0.5
+  pwm_frequency_hz: 25000   # far above the rolling shutter's line rate: no banding
+  pwm_pin: 18
+
+estimator:
+  sigma_pixel: 0.7          # measure it with `testbed calibrate noise`
+  process_noise:
+    accel_psd: 1.0e-9       # m^2/s^3, constant-velocity model
+    attitude_psd: 1.0e-10   # rad^2/s, attitude random walk
+    feed_forward_fraction: 0.02   # 1-sigma error of a fed-forward stage move, per unit of move
+  iterations: { max: 10, tol_position_m: 1.0e-7, tol_attitude_rad: 1.0e-7 }
+  gate: { enabled: true, probability: 0.999 }
+  starvation:
+    enabled: true
+    min_accepted: 4
+    gate_growth: 2.0
+    max_gate_factor: 1000.0
+    covariance_inflation: 4.0
+  covariance_floor: { position_m: 2.0e-5, attitude_deg: 0.002 }
+  initial:
+    source: config          # config: offset from the first station's nominal pose; pnp: first frame
+    position_offset_m: [0.066, -0.066, 0.066]          # 114 mm
+    attitude_offset_axis: [0.57735, -0.57735, 0.57735]
+    attitude_offset_deg: 10
+    sigma_position_m: 0.10
+    sigma_velocity_mps: 0.01
+    sigma_attitude_deg: 10
+  stage_feed_forward: true  # propagate through the commanded stage move between stations
+
+run:
+  mode: aruco               # aruco | natural
+  stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]   # stand-off, visited far to near
+  turntable_deg: [0]
+  light_levels: [1.0]
+  frames_per_station: 20
+  frame_interval_s: 0.1
+  steady_state_after: 10    # updates; the summary's "steady state" starts here
+  converged_position_m: 0.005
+
+simulator:
+  pixel_noise_px: 0.7
+  dropout: 0.05
+  outlier_fraction: 0.0     # fraction of reported landmarks carrying another's pixel
+  seed: 1
+  max_incidence_deg: 75
+  edge_margin_px: 4
+
+ipc:
+  domain: testbed
+  frame_buffers: 4
+  observation_buffers: 16
+  estimate_buffers: 64
+  max_observations: 256

@@ -1,0 +1,256 @@
+//! The tri-axial ellipsoid and its flat marker pads.
+//!
+//! Each ArUco marker sits on a small flat square pad tangent to the ellipsoid at its placement
+//! point, so its four corners have exact body-frame positions (a marker printed on the curved
+//! surface itself would not be square, and its corners would have no exact position). The
+//! ellipsoid is convex, so a tangent pad lies outside it everywhere but at its centre.
+
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::BodyConfig;
+
+/// Sample budget per marker for the placement; a layout that cannot be found within it is an
+/// error (the separation or the patch leaves no room), never a silently shorter map.
+const PLACEMENT_TRIES_PER_MARKER: usize = 20_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BodyError {
+    #[error("body.placement: only {placed} of {wanted} markers fit with min_separation_m = {separation} m outside the bald patch; reduce count or separation")]
+    Placement { placed: usize, wanted: usize, separation: f64 },
+    #[error("body.marker_dictionary: unknown dictionary {0:?}")]
+    Dictionary(String),
+}
+
+/// Markers in an OpenCV predefined dictionary, or `None` if the name is not one.
+pub fn dictionary_size(name: &str) -> Option<usize> {
+    dictionary_spec(name).map(|(_, n)| n)
+}
+
+/// Data bits per side of a dictionary's markers (4 for DICT_4X4_*).
+pub fn dictionary_bits(name: &str) -> Option<u32> {
+    dictionary_spec(name).map(|(b, _)| b)
+}
+
+fn dictionary_spec(name: &str) -> Option<(u32, usize)> {
+    if name == "DICT_ARUCO_ORIGINAL" {
+        return Some((5, 1024));
+    }
+    let rest = name.strip_prefix("DICT_")?;
+    let (grid, count) = rest.split_once('_')?;
+    let bits = match grid {
+        "4X4" => 4,
+        "5X5" => 5,
+        "6X6" => 6,
+        "7X7" => 7,
+        _ => return None,
+    };
+    let count = match count {
+        "50" => 50,
+        "100" => 100,
+        "250" => 250,
+        "1000" => 1000,
+        _ => return None,
+    };
+    Some((bits, count))
+}
+
+/// Side of a pad: the marker (data bits plus a one-cell black border) and its white quiet zone.
+pub fn pad_side(b: &BodyConfig) -> f64 {
+    let bits = dictionary_bits(&b.marker_dictionary).unwrap_or(4) as f64;
+    let cell = b.marker_size_m / (bits + 2.0);
+    b.marker_size_m + 2.0 * b.quiet_zone_cells as f64 * cell
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ellipsoid {
+    pub semi_axes: Vector3<f64>,
+}
+
+impl Ellipsoid {
+    pub fn new(semi_axes: Vector3<f64>) -> Self {
+        Self { semi_axes }
+    }
+
+    /// The surface point in direction `d` from the centre.
+    pub fn point_toward(&self, d: &Vector3<f64>) -> Vector3<f64> {
+        let s = d.component_div(&self.semi_axes);
+        d / s.norm()
+    }
+
+    /// Outward unit normal at a surface point: the gradient of (x/a)^2 + (y/b)^2 + (z/c)^2.
+    pub fn normal(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        let a2 = self.semi_axes.component_mul(&self.semi_axes);
+        x.component_div(&a2).normalize()
+    }
+
+    /// Implicit function: < 1 inside, 1 on the surface, > 1 outside.
+    pub fn level(&self, x: &Vector3<f64>) -> f64 {
+        x.component_div(&self.semi_axes).norm_squared()
+    }
+
+    /// Nearest ray parameter `t > 0` at which `origin + t dir` enters the ellipsoid.
+    /// Scaling by the semi-axes maps the ellipsoid to the unit sphere, where the
+    /// intersection is a quadratic in `t`.
+    pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<f64> {
+        let o = origin.component_div(&self.semi_axes);
+        let d = dir.component_div(&self.semi_axes);
+        let a = d.norm_squared();
+        let b = o.dot(&d);
+        let c = o.norm_squared() - 1.0;
+        let disc = b * b - a * c;
+        if disc < 0.0 {
+            return None;
+        }
+        let sq = disc.sqrt();
+        let t0 = (-b - sq) / a;
+        let t1 = (-b + sq) / a;
+        if t0 > 0.0 {
+            Some(t0)
+        } else if t1 > 0.0 {
+            Some(t1)
+        } else {
+            None
+        }
+    }
+}
+
+/// A flat square pad carrying one marker. `u` and `v` are the marker image's x (right) and y
+/// (down) directions as seen looking at the pad against its normal, so `u x v = -normal`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pad {
+    pub marker_id: u32,
+    pub center: Vector3<f64>,
+    pub normal: Vector3<f64>,
+    pub u: Vector3<f64>,
+    pub v: Vector3<f64>,
+    /// Side of the black marker square (m).
+    pub marker_side: f64,
+    /// Side of the whole pad, quiet zone included (m).
+    pub pad_side: f64,
+}
+
+impl Pad {
+    /// Marker corners in OpenCV's order: top-left, top-right, bottom-right, bottom-left.
+    pub fn corners(&self) -> [Vector3<f64>; 4] {
+        let h = self.marker_side / 2.0;
+        [
+            self.center - h * self.u - h * self.v,
+            self.center + h * self.u - h * self.v,
+            self.center + h * self.u + h * self.v,
+            self.center - h * self.u + h * self.v,
+        ]
+    }
+
+    /// Pad-plane coordinates (along u, along v) of a point on the plane, origin at the centre.
+    pub fn local(&self, x: &Vector3<f64>) -> (f64, f64) {
+        let d = x - self.center;
+        (d.dot(&self.u), d.dot(&self.v))
+    }
+
+    /// Ray parameter of the hit on the pad's front face, if the ray hits inside the pad.
+    pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<f64> {
+        let denom = dir.dot(&self.normal);
+        if denom >= 0.0 {
+            return None; // parallel, or hitting the back face
+        }
+        let t = (self.center - origin).dot(&self.normal) / denom;
+        if t <= 0.0 {
+            return None;
+        }
+        let (a, b) = self.local(&(origin + t * dir));
+        let h = self.pad_side / 2.0;
+        (a.abs() <= h && b.abs() <= h).then_some(t)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Body {
+    pub ellipsoid: Ellipsoid,
+    pub pads: Vec<Pad>,
+}
+
+impl Body {
+    /// The body from config: ellipsoid and a deterministic pad layout (same config, same
+    /// layout, so the map, the renderer and the CAD agree).
+    ///
+    /// Layout: directions drawn uniformly on the sphere and mapped to the surface, accepted
+    /// with a weight that falls from 1 on the -y side to `1 - density_bias` on the +y side,
+    /// rejected inside the bald patch or nearer than `min_separation_m` to a placed pad.
+    pub fn from_config(b: &BodyConfig) -> Result<Body, BodyError> {
+        dictionary_bits(&b.marker_dictionary).ok_or_else(|| BodyError::Dictionary(b.marker_dictionary.clone()))?;
+        let ellipsoid = Ellipsoid::new(Vector3::from(b.semi_axes_m));
+        let p = &b.placement;
+        let patch_dir = Vector3::from(p.bald_patch.direction).normalize();
+        let patch_cos = p.bald_patch.half_angle_deg.to_radians().cos();
+        let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
+        let wanted = p.count as usize;
+        let mut centers: Vec<Vector3<f64>> = Vec::with_capacity(wanted);
+        for _ in 0..wanted * PLACEMENT_TRIES_PER_MARKER {
+            if centers.len() == wanted {
+                break;
+            }
+            let d = random_unit(&mut rng);
+            let weight = 1.0 - p.density_bias * (1.0 + d.y) / 2.0;
+            if rng.random::<f64>() > weight {
+                continue;
+            }
+            let x = ellipsoid.point_toward(&d);
+            if x.normalize().dot(&patch_dir) > patch_cos {
+                continue;
+            }
+            if centers.iter().any(|c| (c - x).norm() < p.min_separation_m) {
+                continue;
+            }
+            centers.push(x);
+        }
+        if centers.len() < wanted {
+            return Err(BodyError::Placement { placed: centers.len(), wanted, separation: p.min_separation_m });
+        }
+        let side = pad_side(b);
+        let pads = centers
+            .into_iter()
+            .enumerate()
+            .map(|(i, c)| {
+                let n = ellipsoid.normal(&c);
+                // Marker "up" (-v) follows body +z so markers read upright from the side; near
+                // the poles, where that is ill-defined, it follows body +x instead.
+                let up_ref = if n.z.abs() > 0.9 { Vector3::x() } else { Vector3::z() };
+                let up = (up_ref - up_ref.dot(&n) * n).normalize();
+                let v = -up;
+                let u = n.cross(&v);
+                Pad { marker_id: i as u32, center: c, normal: n, u, v, marker_side: b.marker_size_m, pad_side: side }
+            })
+            .collect();
+        Ok(Body { ellipsoid, pads })
+    }
+
+    /// The first surface hit along a ray: ellipsoid or pad, whichever is nearer.
+    pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<(f64, Hit)> {
+        let mut best = self.ellipsoid.intersect(origin, dir).map(|t| (t, Hit::Surface));
+        for (i, pad) in self.pads.iter().enumerate() {
+            if let Some(t) = pad.intersect(origin, dir) {
+                if best.is_none_or(|(tb, _)| t < tb) {
+                    best = Some((t, Hit::Pad(i)));
+                }
+            }
+        }
+        best
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Hit {
+    Surface,
+    /// Index into `Body::pads`.
+    Pad(usize),
+}
+
+fn random_unit(rng: &mut impl Rng) -> Vector3<f64> {
+    // Uniform on the sphere: z uniform in [-1, 1], azimuth uniform (Archimedes).
+    let z: f64 = rng.random_range(-1.0..1.0);
+    let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let r = (1.0 - z * z).sqrt();
+    Vector3::new(r * phi.cos(), r * phi.sin(), z)
+}

@@ -1,0 +1,639 @@
+//! `config.yaml`: one typed struct, parsed once and validated once.
+//!
+//! Every error names the file, the YAML path of the offending field, its value and why it is
+//! rejected, before any process starts or any pin moves. Unknown keys are errors (a typo must
+//! not silently fall back to a default).
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub camera: CameraConfig,
+    pub body: BodyConfig,
+    pub stage: StageConfig,
+    pub light: LightConfig,
+    pub estimator: EstimatorConfig,
+    pub run: RunConfig,
+    pub simulator: SimulatorConfig,
+    pub ipc: IpcConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub fx_px: f64,
+    pub fy_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+    pub distortion: DistortionConfig,
+    /// For reference only (fx sets the field of view); checked against fx within 1 degree.
+    pub hfov_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DistortionConfig {
+    pub k1: f64,
+    pub k2: f64,
+    pub p1: f64,
+    pub p2: f64,
+    pub k3: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BodyConfig {
+    /// Ellipsoid semi-axes along body x, y, z (m). Body z is the turntable axis.
+    pub semi_axes_m: [f64; 3],
+    /// OpenCV predefined dictionary name, e.g. DICT_4X4_50.
+    pub marker_dictionary: String,
+    /// Side of the black marker square (m), border included, quiet zone excluded.
+    pub marker_size_m: f64,
+    /// White margin around each marker, in marker cells (OpenCV 4.6 needs at least 1).
+    pub quiet_zone_cells: u32,
+    pub placement: PlacementConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PlacementConfig {
+    pub count: u32,
+    pub seed: u64,
+    /// Minimum distance between pad centres (m); pads must not overlap.
+    pub min_separation_m: f64,
+    /// 0 places markers uniformly over the surface; toward 1 they crowd the -y side, so
+    /// feature density is deliberately uneven.
+    pub density_bias: f64,
+    pub bald_patch: BaldPatchConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BaldPatchConfig {
+    /// Direction from the body centre to the patch centre (body frame, any length).
+    pub direction: [f64; 3],
+    /// Angular radius of the patch about that direction.
+    pub half_angle_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StageConfig {
+    pub rail: AxisConfig,
+    pub turntable: AxisConfig,
+    pub geometry: StageGeometry,
+    /// Time after the last step before the stage reports settled.
+    pub settle_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Driver {
+    A4988,
+    Drv8825,
+    Tmc2209,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Direction {
+    Positive,
+    Negative,
+}
+
+/// One stepper axis. Linear axes (the rail) use metres; the turntable uses the same fields in
+/// radians of table rotation (`unit_per_rev` is the table rotation per motor revolution).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AxisConfig {
+    pub driver: Driver,
+    pub steps_per_rev: u32,
+    pub microsteps: u32,
+    /// Rail: lead of the screw (or belt travel) per motor revolution (m). Turntable: table
+    /// rotation per motor revolution (rad), i.e. 2 pi / gear ratio.
+    pub unit_per_rev: f64,
+    /// Soft limits: positions in [0, travel] from the home switch.
+    pub travel: f64,
+    pub max_speed: f64,
+    pub acceleration: f64,
+    pub homing: HomingConfig,
+    pub approach: ApproachConfig,
+    pub pins: AxisPins,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct HomingConfig {
+    pub seek_speed: f64,
+    pub slow_speed: f64,
+    pub backoff: f64,
+    pub timeout_s: f64,
+    pub max_travel: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ApproachConfig {
+    /// Every position is reached moving in this direction (backlash taken up the same way).
+    pub direction: Direction,
+    pub overshoot: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AxisPins {
+    pub step: u8,
+    pub dir: u8,
+    pub enable: u8,
+    pub limit: u8,
+}
+
+/// Where the camera sits relative to the body; see `rig.rs` for the derivation that uses it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StageGeometry {
+    /// Unit vector (rig frame) from the body toward the camera along the rail.
+    pub rail_axis: [f64; 3],
+    /// Stand-off of the optical centre along `rail_axis` when the rail is homed (m).
+    pub rail_zero_m: f64,
+    /// Optical centre's offset from the rail line through the body origin (rig frame, m).
+    pub mount_offset_m: [f64; 3],
+    /// Small rotation of the camera from its nominal mounting (rotation vector, degrees).
+    pub mount_rotation_deg: [f64; 3],
+    /// Rig "up": the camera's image rows run down along -up.
+    pub up_axis: [f64; 3],
+    /// Turntable rotation axis (rig frame) and a point on it (m).
+    pub turntable_axis: [f64; 3],
+    pub turntable_pivot_m: [f64; 3],
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LightConfig {
+    /// Protractor angle of the arm: azimuth of the light from the rail axis about up.
+    pub arm_angle_deg: f64,
+    /// Elevation of the light above the horizontal plane through the body centre.
+    pub elevation_deg: f64,
+    /// Distance from the body centre to the LED panel (m).
+    pub distance_m: f64,
+    pub pwm_frequency_hz: f64,
+    pub pwm_pin: u8,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorConfig {
+    /// 1-sigma pixel noise per axis. Measure it (`calibrate noise`); a guess makes the
+    /// reported covariance meaningless.
+    pub sigma_pixel: f64,
+    pub process_noise: ProcessNoiseConfig,
+    pub iterations: IterationConfig,
+    pub gate: GateConfig,
+    pub starvation: StarvationConfig,
+    pub covariance_floor: CovarianceFloorConfig,
+    pub initial: InitialConfig,
+    /// Feed the commanded stage motion between stations forward into the propagation.
+    pub stage_feed_forward: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessNoiseConfig {
+    /// White-acceleration power spectral density of the constant-velocity model (m^2/s^3).
+    pub accel_psd: f64,
+    /// Attitude random-walk power spectral density (rad^2/s).
+    pub attitude_psd: f64,
+    /// 1-sigma error of a fed-forward stage move, as a fraction of its size.
+    pub feed_forward_fraction: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct IterationConfig {
+    pub max: u32,
+    /// The iterated update stops when a step moves less than both of these.
+    pub tol_position_m: f64,
+    pub tol_attitude_rad: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GateConfig {
+    /// Per-landmark chi-square gate (2 dof) as the probability an inlier passes.
+    pub probability: f64,
+    pub enabled: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StarvationConfig {
+    pub enabled: bool,
+    /// An update accepting fewer landmarks than this counts as empty (3 points fix a pose).
+    pub min_accepted: u32,
+    /// Gate threshold multiplier per consecutive empty update, and its cap.
+    pub gate_growth: f64,
+    pub max_gate_factor: f64,
+    /// Covariance multiplier per consecutive empty update.
+    pub covariance_inflation: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CovarianceFloorConfig {
+    /// Smallest 1-sigma the filter may report: what the hardware can resolve.
+    pub position_m: f64,
+    pub attitude_deg: f64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum InitialSource {
+    /// The stage's nominal pose at the first station, offset as below.
+    Config,
+    /// A PnP solution on the first frame (image pipeline).
+    Pnp,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct InitialConfig {
+    pub source: InitialSource,
+    /// Error of the initial guess against the first station's nominal pose.
+    pub position_offset_m: [f64; 3],
+    pub attitude_offset_axis: [f64; 3],
+    pub attitude_offset_deg: f64,
+    pub sigma_position_m: f64,
+    pub sigma_velocity_mps: f64,
+    pub sigma_attitude_deg: f64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    Aruco,
+    Natural,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub mode: Mode,
+    /// Stand-off distances of the stations (m), visited in this order.
+    pub stations_m: Vec<f64>,
+    pub turntable_deg: Vec<f64>,
+    /// LED duty cycles in [0, 1].
+    pub light_levels: Vec<f64>,
+    pub frames_per_station: u32,
+    pub frame_interval_s: f64,
+    /// Updates after which the summary calls the filter converged (its "steady state").
+    pub steady_state_after: u32,
+    /// Position error (m) under which an update counts as converged.
+    pub converged_position_m: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SimulatorConfig {
+    pub pixel_noise_px: f64,
+    /// Probability that a visible landmark is not reported.
+    pub dropout: f64,
+    /// Fraction of reported landmarks carrying another landmark's pixel (mis-association).
+    pub outlier_fraction: f64,
+    pub seed: u64,
+    /// Landmarks seen more obliquely than this are not reported.
+    pub max_incidence_deg: f64,
+    /// Landmarks closer than this to an image edge are not reported (px).
+    pub edge_margin_px: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct IpcConfig {
+    /// Services live under testbed/<domain>/; two pipelines with different domains never meet.
+    pub domain: String,
+    pub frame_buffers: u32,
+    pub observation_buffers: u32,
+    pub estimate_buffers: u32,
+    /// Capacity of one ObservationBatch.
+    pub max_observations: u32,
+}
+
+/// One rejected field.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Problem {
+    pub path: String,
+    pub value: String,
+    pub reason: String,
+}
+
+impl fmt::Display for Problem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} = {}: {}", self.path, self.value, self.reason)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: cannot read: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    #[error("{file}: {path}: {message}")]
+    Parse { file: PathBuf, path: String, message: String },
+    #[error("{file}: invalid configuration:\n{}", problems.iter().map(|p| format!("  {p}")).collect::<Vec<_>>().join("\n"))]
+    Invalid { file: PathBuf, problems: Vec<Problem> },
+}
+
+impl ConfigError {
+    pub fn problems(&self) -> &[Problem] {
+        match self {
+            ConfigError::Invalid { problems, .. } => problems,
+            _ => &[],
+        }
+    }
+}
+
+impl Config {
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Io { file: path.to_owned(), source })?;
+        Config::parse(&text, path)
+    }
+
+    /// Parse and validate; `file` only names the source in errors.
+    pub fn parse(text: &str, file: &Path) -> Result<Config, ConfigError> {
+        let de = serde_yaml_ng::Deserializer::from_str(text);
+        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            ConfigError::Parse {
+                file: file.to_owned(),
+                path: if path == "." { "(document)".into() } else { path },
+                message: e.into_inner().to_string(),
+            }
+        })?;
+        let problems = config.problems();
+        if problems.is_empty() {
+            Ok(config)
+        } else {
+            Err(ConfigError::Invalid { file: file.to_owned(), problems })
+        }
+    }
+
+    pub fn to_yaml(&self) -> String {
+        serde_yaml_ng::to_string(self).unwrap_or_default()
+    }
+
+    /// Every semantic problem in the file (empty when valid).
+    pub fn problems(&self) -> Vec<Problem> {
+        let mut v = Validator::default();
+        self.check(&mut v);
+        v.problems
+    }
+
+    fn check(&self, v: &mut Validator) {
+        let c = &self.camera;
+        v.range("camera.width_px", c.width_px as f64, 16.0, 16384.0);
+        v.range("camera.height_px", c.height_px as f64, 16.0, 16384.0);
+        v.positive("camera.fx_px", c.fx_px);
+        v.positive("camera.fy_px", c.fy_px);
+        v.range("camera.cx_px", c.cx_px, 0.0, c.width_px as f64);
+        v.range("camera.cy_px", c.cy_px, 0.0, c.height_px as f64);
+        let d = &c.distortion;
+        for (name, k) in [("k1", d.k1), ("k2", d.k2), ("p1", d.p1), ("p2", d.p2), ("k3", d.k3)] {
+            v.range(&format!("camera.distortion.{name}"), k, -2.0, 2.0);
+        }
+        if c.fx_px > 0.0 {
+            let hfov = 2.0 * (c.width_px as f64 / 2.0 / c.fx_px).atan().to_degrees();
+            if (hfov - c.hfov_deg).abs() > 1.0 || !c.hfov_deg.is_finite() {
+                v.push("camera.hfov_deg", c.hfov_deg, &format!("fx_px and width_px give {hfov:.2} deg; update one of them"));
+            }
+        }
+
+        let b = &self.body;
+        for (i, a) in b.semi_axes_m.iter().enumerate() {
+            v.range(&format!("body.semi_axes_m[{i}]"), *a, 0.005, 1.0);
+        }
+        if crate::body::dictionary_size(&b.marker_dictionary).is_none() {
+            v.push("body.marker_dictionary", &b.marker_dictionary, "not an OpenCV predefined dictionary (e.g. DICT_4X4_50)");
+        }
+        v.range("body.marker_size_m", b.marker_size_m, 0.002, 0.2);
+        v.range("body.quiet_zone_cells", b.quiet_zone_cells as f64, 1.0, 8.0);
+        let p = &b.placement;
+        v.range("body.placement.count", p.count as f64, 1.0, 1024.0);
+        if let Some(n) = crate::body::dictionary_size(&b.marker_dictionary) {
+            if p.count as usize > n {
+                v.push("body.placement.count", p.count, &format!("{} holds only {n} markers", b.marker_dictionary));
+            }
+        }
+        let pad = crate::body::pad_side(b);
+        if p.min_separation_m < pad * std::f64::consts::SQRT_2 {
+            v.push("body.placement.min_separation_m", p.min_separation_m,
+                &format!("pads of {:.1} mm (marker plus quiet zone) would overlap: need at least {:.4} m", pad * 1e3, pad * std::f64::consts::SQRT_2));
+        }
+        v.range("body.placement.density_bias", p.density_bias, 0.0, 0.95);
+        v.unit_vector("body.placement.bald_patch.direction", p.bald_patch.direction);
+        v.range("body.placement.bald_patch.half_angle_deg", p.bald_patch.half_angle_deg, 0.0, 90.0);
+
+        let s = &self.stage;
+        check_axis(v, "stage.rail", &s.rail);
+        check_axis(v, "stage.turntable", &s.turntable);
+        v.nonnegative("stage.settle_s", s.settle_s);
+        let g = &s.geometry;
+        v.unit_vector("stage.geometry.rail_axis", g.rail_axis);
+        v.unit_vector("stage.geometry.up_axis", g.up_axis);
+        v.unit_vector("stage.geometry.turntable_axis", g.turntable_axis);
+        v.positive("stage.geometry.rail_zero_m", g.rail_zero_m);
+        let dot: f64 = g.rail_axis.iter().zip(&g.up_axis).map(|(a, b)| a * b).sum();
+        if dot.abs() > 0.99 * norm3(g.rail_axis) * norm3(g.up_axis) {
+            v.push("stage.geometry.up_axis", format!("{:?}", g.up_axis), "parallel to rail_axis: the camera's roll is undefined");
+        }
+        for (i, r) in g.mount_rotation_deg.iter().enumerate() {
+            v.range(&format!("stage.geometry.mount_rotation_deg[{i}]"), *r, -30.0, 30.0);
+        }
+
+        // GPIO: BCM 0..=27, every pin used once.
+        let mut pins: BTreeMap<u8, Vec<String>> = BTreeMap::new();
+        for (axis, a) in [("rail", &s.rail), ("turntable", &s.turntable)] {
+            for (name, pin) in [("step", a.pins.step), ("dir", a.pins.dir), ("enable", a.pins.enable), ("limit", a.pins.limit)] {
+                pins.entry(pin).or_default().push(format!("stage.{axis}.pins.{name}"));
+            }
+        }
+        pins.entry(self.light.pwm_pin).or_default().push("light.pwm_pin".into());
+        for (pin, users) in &pins {
+            if *pin > 27 {
+                for u in users {
+                    v.push(u, pin, "not a BCM GPIO of the 40-pin header (0..=27)");
+                }
+            }
+            if users.len() > 1 {
+                v.push(&users[1], pin, &format!("GPIO {pin} is already used by {}", users[0]));
+            }
+        }
+        if ![12u8, 13, 18, 19].contains(&self.light.pwm_pin) {
+            v.push("light.pwm_pin", self.light.pwm_pin, "no hardware PWM on this pin (use 12, 13, 18 or 19)");
+        }
+
+        let l = &self.light;
+        v.range("light.arm_angle_deg", l.arm_angle_deg, -180.0, 180.0);
+        v.range("light.elevation_deg", l.elevation_deg, -89.0, 89.0);
+        v.positive("light.distance_m", l.distance_m);
+        v.range("light.pwm_frequency_hz", l.pwm_frequency_hz, 50.0, 1.0e6);
+
+        let e = &self.estimator;
+        v.positive("estimator.sigma_pixel", e.sigma_pixel);
+        v.nonnegative("estimator.process_noise.accel_psd", e.process_noise.accel_psd);
+        v.nonnegative("estimator.process_noise.attitude_psd", e.process_noise.attitude_psd);
+        v.range("estimator.process_noise.feed_forward_fraction", e.process_noise.feed_forward_fraction, 0.0, 1.0);
+        v.range("estimator.iterations.max", e.iterations.max as f64, 1.0, 100.0);
+        v.positive("estimator.iterations.tol_position_m", e.iterations.tol_position_m);
+        v.positive("estimator.iterations.tol_attitude_rad", e.iterations.tol_attitude_rad);
+        if !(e.gate.probability > 0.5 && e.gate.probability < 1.0) {
+            v.push("estimator.gate.probability", e.gate.probability, "must lie in (0.5, 1)");
+        }
+        let st = &e.starvation;
+        v.range("estimator.starvation.min_accepted", st.min_accepted as f64, 3.0, 1000.0);
+        v.range("estimator.starvation.gate_growth", st.gate_growth, 1.0, 100.0);
+        v.range("estimator.starvation.max_gate_factor", st.max_gate_factor, 1.0, 1.0e6);
+        v.range("estimator.starvation.covariance_inflation", st.covariance_inflation, 1.0, 100.0);
+        v.positive("estimator.covariance_floor.position_m", e.covariance_floor.position_m);
+        v.positive("estimator.covariance_floor.attitude_deg", e.covariance_floor.attitude_deg);
+        let i = &e.initial;
+        v.positive("estimator.initial.sigma_position_m", i.sigma_position_m);
+        v.positive("estimator.initial.sigma_velocity_mps", i.sigma_velocity_mps);
+        v.positive("estimator.initial.sigma_attitude_deg", i.sigma_attitude_deg);
+        v.range("estimator.initial.attitude_offset_deg", i.attitude_offset_deg, -90.0, 90.0);
+        if i.attitude_offset_deg != 0.0 {
+            v.unit_vector("estimator.initial.attitude_offset_axis", i.attitude_offset_axis);
+        }
+
+        let r = &self.run;
+        if r.stations_m.is_empty() {
+            v.push("run.stations_m", "[]", "at least one station is needed");
+        }
+        let travel = s.rail.travel;
+        for (k, d) in r.stations_m.iter().enumerate() {
+            let rail = g.rail_zero_m - d;
+            if !(0.0..=travel).contains(&rail) || !d.is_finite() {
+                v.push(&format!("run.stations_m[{k}]"), d, &format!(
+                    "rail position {rail:.4} m is outside the travel [0, {travel}] (stand-off range {:.3}..{:.3} m)",
+                    g.rail_zero_m - travel, g.rail_zero_m));
+            } else if *d <= b.semi_axes_m.iter().cloned().fold(0.0, f64::max) {
+                v.push(&format!("run.stations_m[{k}]"), d, "the camera would be inside the body");
+            }
+        }
+        if r.turntable_deg.is_empty() {
+            v.push("run.turntable_deg", "[]", "at least one angle is needed");
+        }
+        let tt_travel = s.turntable.travel.to_degrees();
+        for (k, a) in r.turntable_deg.iter().enumerate() {
+            if !(0.0..=tt_travel).contains(a) {
+                v.push(&format!("run.turntable_deg[{k}]"), a, &format!("outside the turntable travel [0, {tt_travel:.1}] deg"));
+            }
+        }
+        if r.light_levels.is_empty() {
+            v.push("run.light_levels", "[]", "at least one level is needed");
+        }
+        for (k, l) in r.light_levels.iter().enumerate() {
+            v.range(&format!("run.light_levels[{k}]"), *l, 0.0, 1.0);
+        }
+        v.range("run.frames_per_station", r.frames_per_station as f64, 1.0, 100000.0);
+        v.positive("run.frame_interval_s", r.frame_interval_s);
+        v.positive("run.converged_position_m", r.converged_position_m);
+
+        let sim = &self.simulator;
+        v.nonnegative("simulator.pixel_noise_px", sim.pixel_noise_px);
+        v.range("simulator.dropout", sim.dropout, 0.0, 0.99);
+        v.range("simulator.outlier_fraction", sim.outlier_fraction, 0.0, 0.5);
+        v.range("simulator.max_incidence_deg", sim.max_incidence_deg, 1.0, 89.0);
+        v.nonnegative("simulator.edge_margin_px", sim.edge_margin_px);
+
+        let ipc = &self.ipc;
+        if ipc.domain.is_empty() || !ipc.domain.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-') {
+            v.push("ipc.domain", &ipc.domain, "use letters, digits, '_' or '-' (it becomes part of a service name)");
+        }
+        v.range("ipc.frame_buffers", ipc.frame_buffers as f64, 1.0, 64.0);
+        v.range("ipc.observation_buffers", ipc.observation_buffers as f64, 1.0, 1024.0);
+        v.range("ipc.estimate_buffers", ipc.estimate_buffers as f64, 1.0, 4096.0);
+        let landmarks = b.placement.count as f64 * 4.0;
+        if (ipc.max_observations as f64) < landmarks {
+            v.push("ipc.max_observations", ipc.max_observations, &format!("smaller than the {landmarks} landmarks of the map: a batch could be truncated"));
+        }
+    }
+}
+
+fn check_axis(v: &mut Validator, at: &str, a: &AxisConfig) {
+    v.range(&format!("{at}.steps_per_rev"), a.steps_per_rev as f64, 1.0, 100000.0);
+    if ![1, 2, 4, 8, 16, 32, 64, 128, 256].contains(&a.microsteps) {
+        v.push(&format!("{at}.microsteps"), a.microsteps, "must be a power of two from 1 to 256");
+    }
+    let max_micro = match a.driver {
+        Driver::A4988 => 16,
+        Driver::Drv8825 => 32,
+        Driver::Tmc2209 => 256,
+    };
+    if a.microsteps > max_micro {
+        v.push(&format!("{at}.microsteps"), a.microsteps, &format!("the {:?} driver supports at most {max_micro}", a.driver));
+    }
+    v.positive(&format!("{at}.unit_per_rev"), a.unit_per_rev);
+    v.positive(&format!("{at}.travel"), a.travel);
+    v.positive(&format!("{at}.max_speed"), a.max_speed);
+    v.positive(&format!("{at}.acceleration"), a.acceleration);
+    let h = &a.homing;
+    v.positive(&format!("{at}.homing.seek_speed"), h.seek_speed);
+    v.positive(&format!("{at}.homing.slow_speed"), h.slow_speed);
+    if h.slow_speed >= h.seek_speed {
+        v.push(&format!("{at}.homing.slow_speed"), h.slow_speed, "must be slower than seek_speed (two-speed homing)");
+    }
+    if h.seek_speed > a.max_speed {
+        v.push(&format!("{at}.homing.seek_speed"), h.seek_speed, "faster than max_speed");
+    }
+    v.positive(&format!("{at}.homing.backoff"), h.backoff);
+    v.positive(&format!("{at}.homing.timeout_s"), h.timeout_s);
+    if h.max_travel < a.travel {
+        v.push(&format!("{at}.homing.max_travel"), h.max_travel, "shorter than the travel: homing could give up before reaching the switch");
+    }
+    v.nonnegative(&format!("{at}.approach.overshoot"), a.approach.overshoot);
+}
+
+fn norm3(a: [f64; 3]) -> f64 {
+    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
+}
+
+#[derive(Default)]
+struct Validator {
+    problems: Vec<Problem>,
+}
+
+impl Validator {
+    fn push(&mut self, path: &str, value: impl fmt::Display, reason: &str) {
+        self.problems.push(Problem { path: path.into(), value: value.to_string(), reason: reason.into() });
+    }
+    fn positive(&mut self, path: &str, x: f64) {
+        if !(x > 0.0 && x.is_finite()) {
+            self.push(path, x, "must be positive and finite");
+        }
+    }
+    fn nonnegative(&mut self, path: &str, x: f64) {
+        if !(x >= 0.0 && x.is_finite()) {
+            self.push(path, x, "must be zero or positive and finite");
+        }
+    }
+    fn range(&mut self, path: &str, x: f64, lo: f64, hi: f64) {
+        if !(x >= lo && x <= hi) {
+            self.push(path, x, &format!("must lie in [{lo}, {hi}]"));
+        }
+    }
+    fn unit_vector(&mut self, path: &str, a: [f64; 3]) {
+        let n = norm3(a);
+        if !(n > 1e-9 && n.is_finite()) {
+            self.push(path, format!("{a:?}"), "must be a non-zero direction");
+        } else if (n - 1.0).abs() > 1e-3 {
+            self.push(path, format!("{a:?}"), &format!("must be a unit vector (its norm is {n:.4})"));
+        }
+    }
+}

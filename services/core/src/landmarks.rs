@@ -1,0 +1,190 @@
+//! The landmark map: body-frame positions and normals of every landmark, and the visibility
+//! test. On the fiducial path a landmark is a marker corner, id = marker_id * 4 + corner.
+
+use std::path::Path;
+
+use nalgebra::{Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::body::{Body, Ellipsoid};
+use crate::camera::Camera;
+use crate::geometry::Pose;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Landmark {
+    pub id: u32,
+    pub marker_id: u32,
+    pub corner: u8,
+    pub position: Vector3<f64>,
+    pub normal: Vector3<f64>,
+}
+
+/// One row of `landmark_map.csv`.
+#[derive(Debug, Serialize, Deserialize)]
+struct Row {
+    id: u32,
+    marker_id: u32,
+    corner: u8,
+    x_m: f64,
+    y_m: f64,
+    z_m: f64,
+    nx: f64,
+    ny: f64,
+    nz: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum MapError {
+    #[error("{file}: {source}")]
+    Csv { file: String, source: csv::Error },
+    #[error("{file}: line {line}: landmark id {id} is not marker_id * 4 + corner ({marker_id} * 4 + {corner})")]
+    Id { file: String, line: u64, id: u32, marker_id: u32, corner: u8 },
+    #[error("{file}: landmark id {0} appears twice", file = .1)]
+    Duplicate(u32, String),
+}
+
+/// Why a landmark is not visible from a pose (kept apart so "occluded" and "missed" differ).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Visibility {
+    Visible,
+    /// Faces away, or is seen more obliquely than the limit.
+    BackFacing,
+    Behind,
+    OutOfImage,
+    /// The body is in the way.
+    Occluded,
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LandmarkMap {
+    landmarks: Vec<Landmark>,
+    /// id -> index into `landmarks`.
+    index: Vec<Option<usize>>,
+}
+
+impl LandmarkMap {
+    pub fn new(landmarks: Vec<Landmark>) -> Result<Self, MapError> {
+        let max = landmarks.iter().map(|l| l.id as usize + 1).max().unwrap_or(0);
+        let mut index = vec![None; max];
+        for (i, l) in landmarks.iter().enumerate() {
+            if index[l.id as usize].replace(i).is_some() {
+                return Err(MapError::Duplicate(l.id, "(map)".into()));
+            }
+        }
+        Ok(Self { landmarks, index })
+    }
+
+    /// Every marker corner of the body.
+    pub fn from_body(body: &Body) -> Self {
+        let landmarks = body
+            .pads
+            .iter()
+            .flat_map(|pad| {
+                pad.corners().into_iter().enumerate().map(move |(c, x)| Landmark {
+                    id: pad.marker_id * 4 + c as u32,
+                    marker_id: pad.marker_id,
+                    corner: c as u8,
+                    position: x,
+                    normal: pad.normal,
+                })
+            })
+            .collect();
+        // Ids are unique by construction (one pad per marker id).
+        Self::new(landmarks).unwrap_or_default()
+    }
+
+    pub fn len(&self) -> usize {
+        self.landmarks.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.landmarks.is_empty()
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = &Landmark> {
+        self.landmarks.iter()
+    }
+
+    pub fn get(&self, id: u32) -> Option<&Landmark> {
+        self.index.get(id as usize).copied().flatten().map(|i| &self.landmarks[i])
+    }
+
+    pub fn write_csv(&self, path: &Path) -> Result<(), MapError> {
+        let file = path.display().to_string();
+        let err = |source| MapError::Csv { file: file.clone(), source };
+        let mut w = csv::Writer::from_path(path).map_err(err)?;
+        for l in &self.landmarks {
+            w.serialize(Row {
+                id: l.id,
+                marker_id: l.marker_id,
+                corner: l.corner,
+                x_m: l.position.x,
+                y_m: l.position.y,
+                z_m: l.position.z,
+                nx: l.normal.x,
+                ny: l.normal.y,
+                nz: l.normal.z,
+            })
+            .map_err(err)?;
+        }
+        w.flush().map_err(|e| err(e.into()))?;
+        Ok(())
+    }
+
+    pub fn read_csv(path: &Path) -> Result<Self, MapError> {
+        let file = path.display().to_string();
+        let mut r = csv::Reader::from_path(path).map_err(|source| MapError::Csv { file: file.clone(), source })?;
+        let mut landmarks = Vec::new();
+        for (k, row) in r.deserialize::<Row>().enumerate() {
+            let row = row.map_err(|source| MapError::Csv { file: file.clone(), source })?;
+            if row.id != row.marker_id * 4 + row.corner as u32 || row.corner > 3 {
+                return Err(MapError::Id { file, line: k as u64 + 2, id: row.id, marker_id: row.marker_id, corner: row.corner });
+            }
+            landmarks.push(Landmark {
+                id: row.id,
+                marker_id: row.marker_id,
+                corner: row.corner,
+                position: Vector3::new(row.x_m, row.y_m, row.z_m),
+                normal: Vector3::new(row.nx, row.ny, row.nz),
+            });
+        }
+        Self::new(landmarks).map_err(|e| match e {
+            MapError::Duplicate(id, _) => MapError::Duplicate(id, file),
+            e => e,
+        })
+    }
+}
+
+/// The visibility test: the landmark faces the camera within `max_incidence_rad`, projects
+/// inside the image `margin_px` in from the edges, and the ellipsoid does not hide it.
+pub fn visibility(
+    camera: &Camera,
+    ellipsoid: &Ellipsoid,
+    pose: &Pose,
+    l: &Landmark,
+    max_incidence_rad: f64,
+    margin_px: f64,
+) -> (Visibility, Option<Vector2<f64>>) {
+    let to_cam = pose.p - l.position;
+    let dist = to_cam.norm();
+    if l.normal.dot(&to_cam) <= max_incidence_rad.cos() * dist {
+        return (Visibility::BackFacing, None);
+    }
+    let x = pose.to_camera(&l.position);
+    let Some(pixel) = camera.project(&x) else {
+        return (Visibility::Behind, None);
+    };
+    if !camera.in_image(&pixel, margin_px) {
+        return (Visibility::OutOfImage, Some(pixel));
+    }
+    // A pad corner that faces the camera cannot be hidden by the convex ellipsoid (it lies on
+    // a tangent plane), but a surface landmark near the limb can: test the ray. The 1e-6 m
+    // slack keeps a point on the surface from hiding itself.
+    let dir = -to_cam / dist;
+    if let Some(t) = ellipsoid.intersect(&pose.p, &dir) {
+        if t < dist - 1e-6 {
+            return (Visibility::Occluded, Some(pixel));
+        }
+    }
+    (Visibility::Visible, Some(pixel))
+}

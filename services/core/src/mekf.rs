@@ -1,0 +1,475 @@
+//! Multiplicative EKF for the camera's pose relative to the body.
+//!
+//! Nominal state: position `p` and velocity `v` of the camera in the body frame, attitude `q`
+//! (body -> camera). Error state `[dp, dv, dtheta]` (9), with `q_true = q * exp(dtheta)`.
+//! Constant-velocity propagation, attitude as a random walk (there is no gyro on the carriage).
+//!
+//! The update departs from the textbook EKF in three ways, each documented where it lives:
+//! the iterated update ([`Mekf::update`]), per-landmark chi-square gating ([`Mekf::linearize`])
+//! and starvation recovery ([`Mekf::starve`]).
+
+use nalgebra::{Cholesky, Matrix3, SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
+
+use crate::camera::Camera;
+use crate::config::EstimatorConfig;
+use crate::geometry::{exp_map, local_error, right_jacobian, Pose};
+use crate::rig::BodyMotion;
+
+pub type Mat9 = SMatrix<f64, 9, 9>;
+pub type Vec9 = SVector<f64, 9>;
+type Mat6 = SMatrix<f64, 6, 6>;
+type Vec6 = SVector<f64, 6>;
+
+/// Error-state block offsets.
+pub const P: usize = 0;
+pub const V: usize = 3;
+pub const TH: usize = 6;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct MekfParams {
+    pub sigma_pixel: f64,
+    pub accel_psd: f64,
+    pub attitude_psd: f64,
+    pub feed_forward_fraction: f64,
+    pub max_iterations: u32,
+    pub tol_position_m: f64,
+    pub tol_attitude_rad: f64,
+    pub gate_enabled: bool,
+    /// Squared Mahalanobis threshold of the per-landmark gate (2 dof).
+    pub gate_chi2: f64,
+    pub starvation_enabled: bool,
+    pub min_accepted: u32,
+    pub gate_growth: f64,
+    pub max_gate_factor: f64,
+    pub covariance_inflation: f64,
+    pub floor_position_m: f64,
+    pub floor_attitude_rad: f64,
+}
+
+impl MekfParams {
+    pub fn from_config(e: &EstimatorConfig) -> Self {
+        MekfParams {
+            sigma_pixel: e.sigma_pixel,
+            accel_psd: e.process_noise.accel_psd,
+            attitude_psd: e.process_noise.attitude_psd,
+            feed_forward_fraction: e.process_noise.feed_forward_fraction,
+            max_iterations: e.iterations.max,
+            tol_position_m: e.iterations.tol_position_m,
+            tol_attitude_rad: e.iterations.tol_attitude_rad,
+            gate_enabled: e.gate.enabled,
+            gate_chi2: chi2_2dof_quantile(e.gate.probability),
+            starvation_enabled: e.starvation.enabled,
+            min_accepted: e.starvation.min_accepted,
+            gate_growth: e.starvation.gate_growth,
+            max_gate_factor: e.starvation.max_gate_factor,
+            covariance_inflation: e.starvation.covariance_inflation,
+            floor_position_m: e.covariance_floor.position_m,
+            floor_attitude_rad: e.covariance_floor.attitude_deg.to_radians(),
+        }
+    }
+}
+
+/// Quantile of the chi-square distribution with 2 degrees of freedom. Its CDF is
+/// `1 - exp(-x / 2)`, so the quantile is closed-form.
+pub fn chi2_2dof_quantile(p: f64) -> f64 {
+    -2.0 * (1.0 - p).ln()
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct State {
+    pub p: Vector3<f64>,
+    pub v: Vector3<f64>,
+    pub q: UnitQuaternion<f64>,
+}
+
+impl State {
+    pub fn pose(&self) -> Pose {
+        Pose::new(self.p, self.q)
+    }
+
+    /// `self [+] d`: the nominal state moved by an error-state vector.
+    fn boxplus(&self, d: &Vec9) -> State {
+        State {
+            p: self.p + d.fixed_rows::<3>(P),
+            v: self.v + d.fixed_rows::<3>(V),
+            q: self.q * exp_map(&d.fixed_rows::<3>(TH).into_owned()),
+        }
+    }
+
+    /// `self [-] other`: the error-state vector `d` with `other [+] d = self`.
+    fn boxminus(&self, other: &State) -> Vec9 {
+        let mut d = Vec9::zeros();
+        d.fixed_rows_mut::<3>(P).copy_from(&(self.p - other.p));
+        d.fixed_rows_mut::<3>(V).copy_from(&(self.v - other.v));
+        d.fixed_rows_mut::<3>(TH).copy_from(&local_error(&other.q, &self.q));
+        d
+    }
+}
+
+/// One landmark observation: its body-frame position (from the map) and the measured pixel.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    pub landmark: Vector3<f64>,
+    pub pixel: Vector2<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct UpdateReport {
+    pub n_obs: u32,
+    pub n_accepted: u32,
+    pub n_gated: u32,
+    /// Normalized innovation squared of the accepted landmarks, and its degrees of freedom.
+    pub nis: f64,
+    pub nis_dof: u32,
+    /// RMS per pixel axis of the accepted post-fit residuals.
+    pub residual_rms_px: f64,
+    /// Gauss-Newton steps taken.
+    pub iterations: u32,
+    /// Consecutive empty updates, this one included (0 after a good update).
+    pub starvation: u32,
+    /// The gate threshold this update used (grows while starved).
+    pub gate_chi2: f64,
+}
+
+impl UpdateReport {
+    pub fn accepted(&self) -> bool {
+        self.starvation == 0
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Mekf {
+    pub params: MekfParams,
+    pub camera: Camera,
+    x: State,
+    cov: Mat9,
+    starvation: u32,
+}
+
+/// The normal equations of one Gauss-Newton step, in the 6 observed dimensions [dp, dtheta]
+/// for the measurement terms (velocity does not enter a pixel).
+struct Linearization {
+    /// Measurement information `sum H^T R^-1 H` over the accepted landmarks.
+    info: Mat6,
+    /// `sum H^T R^-1 r` (post-fit residual `r = z - h(x_i)`).
+    grad: Vec6,
+    /// `sum H^T R^-1 nu` and `sum nu^T R^-1 nu` for the linearized prior innovation
+    /// `nu = r + H e` (`e = x_i [-] x_prior`), which the NIS needs.
+    nu_grad: Vec6,
+    nu_sq: f64,
+    r_sq: f64,
+    accepted: u32,
+    gated: u32,
+}
+
+/// The Gauss-Newton system at one iterate.
+struct System {
+    /// `x_i [-] x_prior`.
+    e: Vec9,
+    /// The prior covariance carried into the iterate's tangent space, and its inverse.
+    pt: Mat9,
+    pt_inv: Mat9,
+    /// Cholesky factor of `A = P~^-1 + H^T R^-1 H`.
+    chol: Cholesky<f64, nalgebra::Const<9>>,
+    lin: Linearization,
+}
+
+impl System {
+    /// The step `d` solving `A d = H^T R^-1 r - P~^-1 e`.
+    fn step(&self) -> Vec9 {
+        self.chol.solve(&(embed_vec(&self.lin.grad) - self.pt_inv * self.e))
+    }
+}
+
+impl Mekf {
+    pub fn new(params: MekfParams, camera: Camera, x: State, cov: Mat9) -> Self {
+        Mekf { params, camera, x, cov, starvation: 0 }
+    }
+
+    /// Diagonal initial covariance from 1-sigma values.
+    pub fn initial_covariance(sigma_p: f64, sigma_v: f64, sigma_theta: f64) -> Mat9 {
+        let mut d = Vec9::zeros();
+        d.fixed_rows_mut::<3>(P).fill(sigma_p * sigma_p);
+        d.fixed_rows_mut::<3>(V).fill(sigma_v * sigma_v);
+        d.fixed_rows_mut::<3>(TH).fill(sigma_theta * sigma_theta);
+        Mat9::from_diagonal(&d)
+    }
+
+    pub fn state(&self) -> &State {
+        &self.x
+    }
+
+    pub fn covariance(&self) -> &Mat9 {
+        &self.cov
+    }
+
+    /// Replace the covariance (tests force a collapse with it).
+    pub fn set_covariance(&mut self, cov: Mat9) {
+        self.cov = cov;
+    }
+
+    pub fn starvation(&self) -> u32 {
+        self.starvation
+    }
+
+    /// 1-sigma of each error-state component.
+    pub fn sigmas(&self) -> Vec9 {
+        self.cov.diagonal().map(|x| x.max(0.0).sqrt())
+    }
+
+    /// Propagate by `dt` under the constant-velocity model, optionally with a commanded stage
+    /// motion (feed-forward) applied over the interval.
+    ///
+    /// Process noise: white acceleration of PSD `qa` gives the classic
+    /// `[[dt^3/3, dt^2/2], [dt^2/2, dt]] qa` on (p, v); the attitude random walk adds
+    /// `q_theta dt`. A fed-forward move `p' = D^T p + b, q' = q D` rotates every error block by
+    /// `D^T` (for the attitude because the error is on the body side:
+    /// `q exp(dth) D = (q D) exp(D^T dth)`) and adds an error proportional to its size.
+    pub fn propagate(&mut self, dt: f64, motion: Option<&BodyMotion>) {
+        let mut f = Mat9::identity();
+        f.fixed_view_mut::<3, 3>(P, V).copy_from(&(Matrix3::identity() * dt));
+        self.x.p += self.x.v * dt;
+        let mut q = Mat9::zeros();
+        let qa = self.params.accel_psd;
+        let i3 = Matrix3::identity();
+        q.fixed_view_mut::<3, 3>(P, P).copy_from(&(i3 * (qa * dt.powi(3) / 3.0)));
+        q.fixed_view_mut::<3, 3>(P, V).copy_from(&(i3 * (qa * dt * dt / 2.0)));
+        q.fixed_view_mut::<3, 3>(V, P).copy_from(&(i3 * (qa * dt * dt / 2.0)));
+        q.fixed_view_mut::<3, 3>(V, V).copy_from(&(i3 * (qa * dt)));
+        q.fixed_view_mut::<3, 3>(TH, TH).copy_from(&(i3 * (self.params.attitude_psd * dt)));
+        self.cov = f * self.cov * f.transpose() + q;
+
+        if let Some(m) = motion {
+            let before = self.x.pose();
+            let after = m.apply(&before);
+            let dt_r = m.rotation.inverse().to_rotation_matrix().into_inner();
+            let mut g = Mat9::zeros();
+            for k in [P, V, TH] {
+                g.fixed_view_mut::<3, 3>(k, k).copy_from(&dt_r);
+            }
+            self.x.p = after.p;
+            self.x.v = dt_r * self.x.v;
+            self.x.q = after.q;
+            let frac = self.params.feed_forward_fraction;
+            let sp = frac * (after.p - before.p).norm();
+            let sth = frac * m.rotation.angle();
+            let mut qm = Mat9::zeros();
+            qm.fixed_view_mut::<3, 3>(P, P).copy_from(&(i3 * sp * sp));
+            qm.fixed_view_mut::<3, 3>(TH, TH).copy_from(&(i3 * sth * sth));
+            self.cov = g * self.cov * g.transpose() + qm;
+        }
+        symmetrize(&mut self.cov);
+    }
+
+    /// The gate threshold in force: widened by `gate_growth` per consecutive empty update.
+    fn gate_threshold(&self) -> f64 {
+        let p = &self.params;
+        if !p.starvation_enabled {
+            return p.gate_chi2;
+        }
+        p.gate_chi2 * p.gate_growth.powi(self.starvation as i32).min(p.max_gate_factor)
+    }
+
+    /// Iterated update: Gauss-Newton on the EKF's own cost
+    /// `J(x) = |x [-] x_prior|^2_{P^-1} + sum |z - h(x)|^2_{R^-1}`.
+    ///
+    /// Departure 1, why it iterates: one linearization about a pose ten degrees off has
+    /// residuals of hundreds of pixels, and the single EKF step overshoots. Relinearizing
+    /// until the step is below tolerance removes the need for a good initial guess (from
+    /// 114 mm / 10 deg to millimetres in one update).
+    ///
+    /// Each step is solved in information form, which costs 9 x 9 algebra whatever the number
+    /// of landmarks: with `e = x_i [-] x_prior` and the prior carried into the iterate's tangent
+    /// space, `P~ = J P J^T` (`J = diag(I, I, Jr(e_theta))`; this is the MEKF's attitude reset,
+    /// done exactly), the step solves `(P~^-1 + H^T R^-1 H) d = H^T R^-1 r - P~^-1 e`.
+    pub fn update(&mut self, measurements: &[Measurement]) -> UpdateReport {
+        let prior = self.x;
+        let gate = self.gate_threshold();
+        let mut x = prior;
+        let mut iterations = 0;
+        let mut step_was_small = false;
+        loop {
+            let Some(system) = self.normal_equations(&x, &prior, measurements, gate) else {
+                return self.starve(measurements.len(), gate, iterations);
+            };
+            // The covariance, NIS and residuals are those of the final linearization, at the
+            // estimate that is reported.
+            if step_was_small || iterations >= self.params.max_iterations {
+                return self.finish(x, &system, measurements.len(), gate, iterations);
+            }
+            let d = system.step();
+            x = x.boxplus(&d);
+            iterations += 1;
+            step_was_small = d.fixed_rows::<3>(P).norm() < self.params.tol_position_m
+                && d.fixed_rows::<3>(TH).norm() < self.params.tol_attitude_rad;
+        }
+    }
+
+    /// The Gauss-Newton system at iterate `x`; `None` when the update is empty (too few
+    /// landmarks pass the gate) or numerically degenerate.
+    fn normal_equations(&self, x: &State, prior: &State, ms: &[Measurement], gate: f64) -> Option<System> {
+        let e = x.boxminus(prior);
+        let mut jt = Mat9::identity();
+        jt.fixed_view_mut::<3, 3>(TH, TH).copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
+        let pt = sym(jt * self.cov * jt.transpose());
+        let pt_inv = Cholesky::new(pt)?.inverse();
+        let lin = self.linearize(x, &e, &pt, ms, gate);
+        if lin.accepted < self.params.min_accepted {
+            return None;
+        }
+        let chol = Cholesky::new(pt_inv + embed(&lin.info))?;
+        Some(System { e, pt, pt_inv, chol, lin })
+    }
+
+    /// Accumulate the normal equations at iterate `x`.
+    ///
+    /// Departure 2, the chi-square gate: each landmark's linearized prior innovation `nu` is
+    /// tested against its own innovation covariance `S = H P~ H^T + R` (2 dof). One
+    /// mis-associated landmark, ungated, drags the pose by centimetres while the covariance
+    /// stays tight: confidently wrong, the worst failure for anything downstream.
+    fn linearize(&self, x: &State, e: &Vec9, pt: &Mat9, ms: &[Measurement], gate: f64) -> Linearization {
+        let sigma2 = self.params.sigma_pixel * self.params.sigma_pixel;
+        let r_bc = x.q.to_rotation_matrix().into_inner();
+        // The observed 6 x 6 block of P~ (dp, dtheta) and the matching part of e.
+        let pt6 = reduce(pt);
+        let e6 = Vec6::new(e[P], e[P + 1], e[P + 2], e[TH], e[TH + 1], e[TH + 2]);
+        let mut lin = Linearization {
+            info: Mat6::zeros(),
+            grad: Vec6::zeros(),
+            nu_grad: Vec6::zeros(),
+            nu_sq: 0.0,
+            r_sq: 0.0,
+            accepted: 0,
+            gated: 0,
+        };
+        for m in ms {
+            let Some(obs) = self.camera.observe_with(&r_bc, &x.p, &m.landmark) else {
+                lin.gated += 1;
+                continue;
+            };
+            let mut h = SMatrix::<f64, 2, 6>::zeros();
+            h.fixed_view_mut::<2, 3>(0, 0).copy_from(&obs.h.fixed_view::<2, 3>(0, P));
+            h.fixed_view_mut::<2, 3>(0, 3).copy_from(&obs.h.fixed_view::<2, 3>(0, TH));
+            let r = m.pixel - obs.pixel;
+            let nu = r + h * e6;
+            if self.params.gate_enabled {
+                let s = h * pt6 * h.transpose() + nalgebra::Matrix2::identity() * sigma2;
+                let d2 = s.try_inverse().map(|si| (nu.transpose() * si * nu)[0]).unwrap_or(f64::INFINITY);
+                if d2 > gate {
+                    lin.gated += 1;
+                    continue;
+                }
+            }
+            let ht = h.transpose() / sigma2;
+            lin.info += ht * h;
+            lin.grad += ht * r;
+            lin.nu_grad += ht * nu;
+            lin.nu_sq += nu.norm_squared() / sigma2;
+            lin.r_sq += r.norm_squared();
+            lin.accepted += 1;
+        }
+        lin
+    }
+
+    /// Commit the update at the final iterate `x`.
+    ///
+    /// Joseph form without the 2m x 2m innovation covariance: with `A = P~^-1 + Lambda`
+    /// (`Lambda = H^T R^-1 H`), the gain satisfies `K H = A^-1 Lambda` and
+    /// `K R K^T = A^-1 Lambda A^-1`, so `P+ = (I - KH) P~ (I - KH)^T + K R K^T` is 9 x 9 algebra.
+    /// NIS by the matrix inversion lemma: `nu^T S^-1 nu = nu^T R^-1 nu - b^T A^-1 b`, `b = H^T R^-1 nu`.
+    fn finish(&mut self, x: State, system: &System, n_obs: usize, gate: f64, iterations: u32) -> UpdateReport {
+        let lin = &system.lin;
+        let info9 = embed(&lin.info);
+        let a_inv = system.chol.inverse();
+        let i_kh = Mat9::identity() - a_inv * info9;
+        let mut cov = i_kh * system.pt * i_kh.transpose() + a_inv * info9 * a_inv;
+        symmetrize(&mut cov);
+        self.apply_floor(&mut cov);
+        let b = embed_vec(&lin.nu_grad);
+        let nis = lin.nu_sq - (b.transpose() * a_inv * b)[0];
+        self.x = x;
+        self.cov = cov;
+        self.starvation = 0;
+        UpdateReport {
+            n_obs: n_obs as u32,
+            n_accepted: lin.accepted,
+            n_gated: lin.gated,
+            nis,
+            nis_dof: 2 * lin.accepted,
+            residual_rms_px: (lin.r_sq / (2.0 * lin.accepted as f64)).sqrt(),
+            iterations,
+            starvation: 0,
+            gate_chi2: gate,
+        }
+    }
+
+    /// Departure 3, starvation recovery: an update that accepts (almost) nothing leaves the
+    /// state alone, counts itself, inflates the covariance and (through `gate_threshold`)
+    /// widens the next gate. Without it, a covariance collapsed by large batches (80+
+    /// landmarks) plus any model mismatch makes every residual look like an outlier; the gate
+    /// then accepts nothing, nothing ever widens it, and the filter dead-reckons for good.
+    /// The covariance floor ([`Mekf::apply_floor`]) is the other half of the cure.
+    fn starve(&mut self, n_obs: usize, gate: f64, iterations: u32) -> UpdateReport {
+        self.starvation += 1;
+        if self.params.starvation_enabled {
+            self.cov *= self.params.covariance_inflation;
+        }
+        UpdateReport {
+            n_obs: n_obs as u32,
+            n_gated: n_obs as u32,
+            iterations,
+            starvation: self.starvation,
+            gate_chi2: gate,
+            ..Default::default()
+        }
+    }
+
+    /// Keep each position and attitude variance above what the hardware can resolve (step
+    /// size, homing repeatability, pixel quantization). Adding to the diagonal keeps `P`
+    /// positive definite.
+    fn apply_floor(&self, cov: &mut Mat9) {
+        let fp = self.params.floor_position_m.powi(2);
+        let fth = self.params.floor_attitude_rad.powi(2);
+        for i in 0..3 {
+            cov[(P + i, P + i)] = cov[(P + i, P + i)].max(fp);
+            cov[(TH + i, TH + i)] = cov[(TH + i, TH + i)].max(fth);
+        }
+    }
+}
+
+fn symmetrize(m: &mut Mat9) {
+    *m = (*m + m.transpose()) * 0.5;
+}
+
+fn sym(m: Mat9) -> Mat9 {
+    (m + m.transpose()) * 0.5
+}
+
+/// The (dp, dtheta) block of a 9 x 9 matrix.
+fn reduce(m: &Mat9) -> Mat6 {
+    let mut r = Mat6::zeros();
+    for (i, &a) in [0, 1, 2, 6, 7, 8].iter().enumerate() {
+        for (j, &b) in [0, 1, 2, 6, 7, 8].iter().enumerate() {
+            r[(i, j)] = m[(a, b)];
+        }
+    }
+    r
+}
+
+/// A (dp, dtheta) matrix placed into the 9 x 9 error state (zero velocity rows and columns).
+fn embed(m: &Mat6) -> Mat9 {
+    let mut r = Mat9::zeros();
+    for (i, &a) in [0, 1, 2, 6, 7, 8].iter().enumerate() {
+        for (j, &b) in [0, 1, 2, 6, 7, 8].iter().enumerate() {
+            r[(a, b)] = m[(i, j)];
+        }
+    }
+    r
+}
+
+fn embed_vec(v: &Vec6) -> Vec9 {
+    let mut r = Vec9::zeros();
+    r.fixed_rows_mut::<3>(P).copy_from(&v.fixed_rows::<3>(0));
+    r.fixed_rows_mut::<3>(TH).copy_from(&v.fixed_rows::<3>(3));
+    r
+}
