@@ -16,17 +16,18 @@ camera:
   hfov_deg: 66.0            # reference only; must agree with fx_px within 1 deg
 
 body:
-  semi_axes_m: [0.070, 0.055, 0.045]   # body x (toward the camera at turntable 0), y, z (up)
+  semi_axes_m: [0.080, 0.065, 0.050]   # body x (toward the camera at turntable 0), y, z (up)
   marker_dictionary: DICT_4X4_50
-  marker_size_m: 0.012      # black square, border included
+  marker_size_m: 0.011      # black square, border included
   quiet_zone_cells: 1       # white margin in marker cells; OpenCV 4.6 needs at least 1
   placement:
     count: 35               # 35 markers x 4 corners = 140 landmarks
-    seed: 11
-    min_separation_m: 0.024 # pad centres; pads are 16 mm, so at least 22.6 mm
-    density_bias: 0.6       # markers crowd the -y side: feature density is uneven on purpose
+    seed: 2
+    min_separation_m: 0.021 # pad centres; pads are 14.7 mm, so at least 20.7 mm
+    density_bias: 0.9       # feature density is uneven on purpose: markers crowd toward
+    dense_direction: [1.0, 0.0, 0.0]  # this side (the camera's at turntable 0)
     bald_patch:             # no markers here: the interesting failure is a bald patch in view
-      direction: [0.8, 0.6, 0.0]      # unit vector, body frame
+      direction: [-0.6, 0.8, 0.0]     # unit vector, body frame; faces the camera at turntable 233 deg
       half_angle_deg: 30
 
 stage:

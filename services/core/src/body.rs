@@ -176,13 +176,14 @@ impl Body {
     /// layout, so the map, the renderer and the CAD agree).
     ///
     /// Layout: directions drawn uniformly on the sphere and mapped to the surface, accepted
-    /// with a weight that falls from 1 on the -y side to `1 - density_bias` on the +y side,
+    /// with a weight that falls from 1 toward `dense_direction` to `1 - density_bias` opposite,
     /// rejected inside the bald patch or nearer than `min_separation_m` to a placed pad.
     pub fn from_config(b: &BodyConfig) -> Result<Body, BodyError> {
         dictionary_bits(&b.marker_dictionary).ok_or_else(|| BodyError::Dictionary(b.marker_dictionary.clone()))?;
         let ellipsoid = Ellipsoid::new(Vector3::from(b.semi_axes_m));
         let p = &b.placement;
         let patch_dir = Vector3::from(p.bald_patch.direction).normalize();
+        let dense = Vector3::from(p.dense_direction).normalize();
         let patch_cos = p.bald_patch.half_angle_deg.to_radians().cos();
         let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
         let wanted = p.count as usize;
@@ -192,7 +193,7 @@ impl Body {
                 break;
             }
             let d = random_unit(&mut rng);
-            let weight = 1.0 - p.density_bias * (1.0 + d.y) / 2.0;
+            let weight = 1.0 - p.density_bias * (1.0 - d.dot(&dense)) / 2.0;
             if rng.random::<f64>() > weight {
                 continue;
             }

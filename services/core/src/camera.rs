@@ -171,3 +171,133 @@ pub struct Observed {
     /// Depth of the landmark along the optical axis (m).
     pub depth: f64,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::exp_map;
+    use nalgebra::UnitQuaternion;
+    use proptest::prelude::*;
+
+    /// A camera with strong distortion, so a wrong distortion derivative cannot hide.
+    fn camera() -> Camera {
+        let mut c = Camera {
+            width: 1536,
+            height: 864,
+            fx: 1182.6,
+            fy: 1179.3,
+            cx: 770.2,
+            cy: 428.9,
+            dist: Distortion { k1: -0.12, k2: 0.08, p1: 0.002, p2: -0.0015, k3: -0.02 },
+            max_normalized_radius: f64::INFINITY,
+        };
+        c.max_normalized_radius = 1.0;
+        c
+    }
+
+    fn vec3(max: f64) -> impl Strategy<Value = Vector3<f64>> {
+        (-max..max, -max..max, -max..max).prop_map(|(x, y, z)| Vector3::new(x, y, z))
+    }
+
+    /// A pose whose camera sees the landmark in front of it: camera 0.2..0.7 m out along a
+    /// random direction, looking roughly at the origin, plus a random tilt.
+    fn pose_and_landmark() -> impl Strategy<Value = (Pose, Vector3<f64>)> {
+        (vec3(1.0), 0.2..0.7f64, vec3(0.3), vec3(0.05)).prop_filter_map("degenerate", |(dir, range, tilt, l)| {
+            if dir.norm() < 0.1 {
+                return None;
+            }
+            let p = dir.normalize() * range;
+            let look = UnitQuaternion::rotation_between(&(-p).normalize(), &Vector3::z())?;
+            let q = exp_map(&tilt) * look;
+            let pose = Pose::new(p, q);
+            (pose.to_camera(&l).z > 0.05).then_some((pose, l))
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(500))]
+
+        #[test]
+        fn pixel_jacobians_match_central_differences((pose, l) in pose_and_landmark()) {
+            let cam = camera();
+            let Some(obs) = cam.observe(&pose, &l) else { return Ok(()); };
+            let h = 1e-7;
+            let pixel = |pose: &Pose, l: &Vector3<f64>| cam.observe(pose, l).map(|o| o.pixel);
+            for i in 0..3 {
+                let mut e = Vector3::zeros();
+                e[i] = h;
+                // d / d dp: perturb the position additively.
+                let (Some(a), Some(b)) = (pixel(&Pose::new(pose.p + e, pose.q), &l), pixel(&Pose::new(pose.p - e, pose.q), &l)) else { return Ok(()); };
+                let num = (a - b) / (2.0 * h);
+                prop_assert!((num - obs.h.fixed_view::<2, 1>(0, i)).norm() < 1e-4 * (1.0 + num.norm()), "dp[{i}]: {num} vs {}", obs.h.column(i));
+                // d / d dtheta: right-multiplied attitude error, q * exp(dtheta).
+                let (Some(a), Some(b)) = (pixel(&Pose::new(pose.p, pose.q * exp_map(&e)), &l), pixel(&Pose::new(pose.p, pose.q * exp_map(&-e)), &l)) else { return Ok(()); };
+                let num = (a - b) / (2.0 * h);
+                prop_assert!((num - obs.h.fixed_view::<2, 1>(0, 6 + i)).norm() < 1e-4 * (1.0 + num.norm()), "dtheta[{i}]: {num} vs {}", obs.h.column(6 + i));
+                // d / d landmark.
+                let (Some(a), Some(b)) = (pixel(&pose, &(l + e)), pixel(&pose, &(l - e))) else { return Ok(()); };
+                let num = (a - b) / (2.0 * h);
+                prop_assert!((num - obs.d_dl.column(i)).norm() < 1e-4 * (1.0 + num.norm()), "dl[{i}]: {num} vs {}", obs.d_dl.column(i));
+            }
+            // Velocity does not enter a pixel.
+            prop_assert!(obs.h.fixed_view::<2, 3>(0, 3).norm() == 0.0);
+        }
+
+        #[test]
+        fn distortion_jacobian_matches_central_differences(x in -0.6..0.6f64, y in -0.4..0.4f64) {
+            let cam = camera();
+            let n = Vector2::new(x, y);
+            let (_, j) = cam.distort(&n);
+            let h = 1e-7;
+            for i in 0..2 {
+                let mut e = Vector2::zeros();
+                e[i] = h;
+                let num = (cam.distort(&(n + e)).0 - cam.distort(&(n - e)).0) / (2.0 * h);
+                prop_assert!((num - j.column(i)).norm() < 1e-6);
+            }
+        }
+
+        #[test]
+        fn undistort_inverts_projection(x in -0.6..0.6f64, y in -0.35..0.35f64, z in 0.1..2.0f64) {
+            let cam = camera();
+            let p = Vector3::new(x * z, y * z, z);
+            let pixel = cam.project(&p).unwrap();
+            let n = cam.undistort(&pixel).unwrap();
+            prop_assert!((n - Vector2::new(x, y)).norm() < 1e-10);
+            let ray = cam.ray(&pixel).unwrap();
+            prop_assert!((ray - p.normalize()).norm() < 1e-10);
+        }
+    }
+
+    #[test]
+    fn principal_point_and_axes_follow_opencv() {
+        let cam = camera();
+        // On the optical axis: the principal point, whatever the distortion.
+        assert!((cam.project(&Vector3::new(0.0, 0.0, 1.0)).unwrap() - Vector2::new(cam.cx, cam.cy)).norm() < 1e-12);
+        // x right, y down.
+        let right = cam.project(&Vector3::new(0.1, 0.0, 1.0)).unwrap();
+        let down = cam.project(&Vector3::new(0.0, 0.1, 1.0)).unwrap();
+        assert!(right.x > cam.cx && (right.y - cam.cy).abs() < 1.0);
+        assert!(down.y > cam.cy);
+        assert!(cam.project(&Vector3::new(0.0, 0.0, -1.0)).is_none());
+    }
+
+    #[test]
+    fn valid_field_reaches_the_image_corners() {
+        let mut cam = camera();
+        cam.max_normalized_radius = f64::INFINITY;
+        let cfg = crate::config::CameraConfig {
+            width_px: cam.width,
+            height_px: cam.height,
+            fx_px: cam.fx,
+            fy_px: cam.fy,
+            cx_px: cam.cx,
+            cy_px: cam.cy,
+            distortion: crate::config::DistortionConfig { k1: cam.dist.k1, k2: cam.dist.k2, p1: cam.dist.p1, p2: cam.dist.p2, k3: cam.dist.k3 },
+            hfov_deg: 66.0,
+        };
+        let cam = Camera::from_config(&cfg);
+        let corner = cam.ray(&Vector2::new(-0.5, -0.5)).unwrap();
+        assert!(cam.project(&corner).is_some(), "the corner ray must stay projectable");
+    }
+}

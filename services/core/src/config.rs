@@ -68,9 +68,10 @@ pub struct PlacementConfig {
     pub seed: u64,
     /// Minimum distance between pad centres (m); pads must not overlap.
     pub min_separation_m: f64,
-    /// 0 places markers uniformly over the surface; toward 1 they crowd the -y side, so
-    /// feature density is deliberately uneven.
+    /// 0 places markers uniformly over the surface; toward 1 they crowd the side that
+    /// `dense_direction` points to, so feature density is deliberately uneven.
     pub density_bias: f64,
+    pub dense_direction: [f64; 3],
     pub bald_patch: BaldPatchConfig,
 }
 
@@ -436,6 +437,7 @@ impl Config {
                 &format!("pads of {:.1} mm (marker plus quiet zone) would overlap: need at least {:.4} m", pad * 1e3, pad * std::f64::consts::SQRT_2));
         }
         v.range("body.placement.density_bias", p.density_bias, 0.0, 0.95);
+        v.unit_vector("body.placement.dense_direction", p.dense_direction);
         v.unit_vector("body.placement.bald_patch.direction", p.bald_patch.direction);
         v.range("body.placement.bald_patch.half_angle_deg", p.bald_patch.half_angle_deg, 0.0, 90.0);
 

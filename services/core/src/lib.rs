@@ -8,6 +8,7 @@ pub mod config;
 pub mod geometry;
 pub mod landmarks;
 pub mod mekf;
+pub mod record;
 pub mod rig;
 
 pub use config::Config;

@@ -1,0 +1,87 @@
+//! `testbed`: the command a person runs. Each subcommand's `--help` explains it.
+
+mod run_dir;
+mod simulate;
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use testbed_core::body::Body;
+use testbed_core::landmarks::LandmarkMap;
+use testbed_core::Config;
+
+#[derive(Parser)]
+#[command(name = "testbed", version, about = "Hardware-in-the-loop testbed for optical relative navigation around a small-body analog",
+    long_about = "Hardware-in-the-loop testbed for optical relative navigation: a camera on a linear rail approaches a \
+3D-printed tri-axial ellipsoid, detects landmarks on it, estimates its pose with a multiplicative EKF and \
+characterizes the estimate against ground truth from the stage.\n\nEvery subcommand reads config.yaml (or --config).")]
+struct Cli {
+    /// The configuration file (validated before anything runs).
+    #[arg(long, global = true, default_value = "config.yaml")]
+    config: PathBuf,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the sweep from `run:` in config and write a run directory.
+    ///
+    /// With --simulate --direct the direct landmark simulator (no images) feeds the MEKF in
+    /// process. The run directory gets run.csv (estimate and truth every frame), the config
+    /// used, manifest.json and summary.json / summary.md. With --monte-carlo N it repeats the
+    /// sweep N times with independent noise and initial errors drawn from the initial
+    /// covariance, and reports ANEES and NIS against their chi-square bounds.
+    Run(simulate::RunArgs),
+    /// Write the landmark map (id = marker_id * 4 + corner, position, normal) derived from the
+    /// body in config.
+    Landmarks {
+        #[arg(long, default_value = "data/landmark_map.csv")]
+        out: PathBuf,
+    },
+    /// Config tools.
+    Config {
+        #[command(subcommand)]
+        command: ConfigCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConfigCommand {
+    /// Validate the configuration and print every problem with its YAML path.
+    Check,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let config = Config::load(&cli.config)?;
+    match cli.command {
+        Command::Run(args) => simulate::run(&cli.config, &config, &args),
+        Command::Landmarks { out } => {
+            let body = Body::from_config(&config.body)?;
+            let map = LandmarkMap::from_body(&body);
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            }
+            map.write_csv(&out)?;
+            println!("{}: {} landmarks on {} markers", out.display(), map.len(), body.pads.len());
+            Ok(())
+        }
+        Command::Config { command: ConfigCommand::Check } => {
+            println!("{}: valid", cli.config.display());
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,9 @@
+//! What a run exists to produce: the characterization of the estimate against truth.
+//! Everything here is computed from `run.csv` rows alone, so any figure can be reproduced
+//! from the CSV.
+
+pub mod chi2;
+pub mod errors;
+pub mod monte_carlo;
+pub mod read;
+pub mod summary;

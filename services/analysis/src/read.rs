@@ -1,0 +1,80 @@
+//! Reading `run.csv` with errors a person can act on: which file, which line, which column.
+//! A truncated last row (a run killed mid-write) is reported and skipped; the rest is analysed.
+
+use std::path::Path;
+
+use testbed_core::record::RunRow;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    #[error("{file}: cannot read: {source}")]
+    Io { file: String, source: std::io::Error },
+    #[error("{file}: empty file (no header)")]
+    Empty { file: String },
+    #[error("{file}: no data rows after the header")]
+    NoRows { file: String },
+    #[error("{file}: missing columns: {}", columns.join(", "))]
+    MissingColumns { file: String, columns: Vec<String> },
+    #[error("{file}: line {line}: {message}")]
+    Row { file: String, line: u64, message: String },
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct RunData {
+    pub rows: Vec<RunRow>,
+    /// Problems that did not stop the analysis (a truncated last row).
+    pub warnings: Vec<String>,
+}
+
+/// The columns a `RunRow` needs, in order.
+pub fn columns() -> Vec<String> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    // A default row serializes to the header plus one record; keep the header.
+    let _ = w.serialize(RunRow::default());
+    let bytes = w.into_inner().unwrap_or_default();
+    let text = String::from_utf8_lossy(&bytes);
+    text.lines().next().unwrap_or("").split(',').map(str::to_owned).collect()
+}
+
+pub fn read_run_csv(path: &Path) -> Result<RunData, ReadError> {
+    let file = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|source| ReadError::Io { file: file.clone(), source })?;
+    if bytes.iter().all(u8::is_ascii_whitespace) {
+        return Err(ReadError::Empty { file });
+    }
+    let mut r = csv::ReaderBuilder::new().flexible(true).from_reader(bytes.as_slice());
+    let headers = r.headers().map_err(|e| ReadError::Row { file: file.clone(), line: 1, message: e.to_string() })?.clone();
+    let missing: Vec<String> = columns().into_iter().filter(|c| !headers.iter().any(|h| h == c)).collect();
+    if !missing.is_empty() {
+        return Err(ReadError::MissingColumns { file, columns: missing });
+    }
+    let records: Vec<_> = r.records().collect();
+    let mut data = RunData::default();
+    let last = records.len().saturating_sub(1);
+    for (k, rec) in records.into_iter().enumerate() {
+        let line = k as u64 + 2;
+        let rec = rec.map_err(|e| ReadError::Row { file: file.clone(), line, message: e.to_string() })?;
+        if rec.len() < headers.len() && k == last {
+            data.warnings.push(format!("{file}: line {line}: truncated row ({} of {} fields), skipped", rec.len(), headers.len()));
+            continue;
+        }
+        let row: RunRow = rec.deserialize(Some(&headers)).map_err(|e| ReadError::Row { file: file.clone(), line, message: describe(&e, &headers) })?;
+        data.rows.push(row);
+    }
+    if data.rows.is_empty() {
+        return Err(ReadError::NoRows { file });
+    }
+    Ok(data)
+}
+
+/// A csv deserialize error with the column named instead of its index.
+fn describe(e: &csv::Error, headers: &csv::StringRecord) -> String {
+    if let csv::ErrorKind::Deserialize { err, .. } = e.kind() {
+        if let Some(field) = err.field() {
+            let name = headers.get(field as usize).unwrap_or("?");
+            return format!("column {name}: {}", err.kind());
+        }
+        return err.kind().to_string();
+    }
+    e.to_string()
+}

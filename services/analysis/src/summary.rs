@@ -1,0 +1,230 @@
+//! The run summary: steady-state errors, convergence, residuals against the assumed pixel
+//! noise, 3-sigma containment, NEES and NIS with their chi-square bounds, and a per-station
+//! table. Computed from rows alone.
+
+use serde::Serialize;
+use testbed_core::record::RunRow;
+
+use crate::chi2;
+use crate::errors::RowError;
+
+/// What the summary needs beyond the rows (all from the run's copy of config.yaml).
+#[derive(Debug, Clone, Copy)]
+pub struct SummaryParams {
+    /// Updates excluded from the steady state (the convergence transient).
+    pub steady_state_after: u32,
+    pub converged_position_m: f64,
+    pub sigma_pixel: f64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: f64,
+    pub n: usize,
+}
+
+impl MeanStd {
+    /// Mean and sample standard deviation (n - 1).
+    pub fn of(xs: impl IntoIterator<Item = f64>) -> Self {
+        let xs: Vec<f64> = xs.into_iter().collect();
+        let n = xs.len();
+        let mean = xs.iter().sum::<f64>() / n as f64;
+        let var = if n > 1 { xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { f64::NAN };
+        MeanStd { mean, std: var.sqrt(), n }
+    }
+}
+
+/// A time-averaged consistency statistic with its 95% chi-square interval.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct Bounded {
+    pub mean: f64,
+    pub lower: f64,
+    pub upper: f64,
+    pub inside: bool,
+}
+
+impl Bounded {
+    fn new(mean: f64, (lower, upper): (f64, f64)) -> Self {
+        Bounded { mean, lower, upper, inside: mean >= lower && mean <= upper }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct FirstUpdate {
+    pub position_error_mm: f64,
+    pub attitude_error_deg: f64,
+    pub iterations: u32,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StationSummary {
+    pub station: u32,
+    pub range_m: f64,
+    pub turntable_deg: f64,
+    pub light_level: f64,
+    pub frames: usize,
+    /// Steady-state updates at this station.
+    pub updates: usize,
+    pub position_error_mm: MeanStd,
+    pub attitude_error_deg: MeanStd,
+    /// Mean reported 1-sigma along the camera-to-body axis components (mm): sqrt(trace/3).
+    pub position_sigma_mm: f64,
+    pub accepted_mean: f64,
+    pub gated_mean: f64,
+    pub nis_per_dof: f64,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Summary {
+    pub frames: usize,
+    pub starved_frames: usize,
+    pub steady_state_after: u32,
+    pub steady_state_updates: usize,
+    pub position_error_mm: MeanStd,
+    pub attitude_error_deg: MeanStd,
+    pub first_update: Option<FirstUpdate>,
+    /// Updates until the position error stays below `converged_position_m` for good.
+    pub updates_to_converge: Option<usize>,
+    pub converged_position_mm: f64,
+    /// Pooled RMS per pixel axis of the post-fit residuals, and the sigma the filter assumed.
+    pub residual_rms_px: f64,
+    pub sigma_pixel_assumed: f64,
+    /// Fraction of steady-state updates with every one of the 6 pose components inside 3 sigma,
+    /// and the fraction per component (px, py, pz, thx, thy, thz).
+    pub inside_3sigma: f64,
+    pub inside_3sigma_per_axis: [f64; 6],
+    /// Mean NEES (3 dof each) and NIS per degree of freedom over the steady state. The
+    /// intervals assume independent samples; successive frames are correlated, so read them as
+    /// indicative for one run (the Monte Carlo ANEES is the real test).
+    pub nees_position: Bounded,
+    pub nees_attitude: Bounded,
+    pub nis_per_dof: Bounded,
+    pub stations: Vec<StationSummary>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SummaryError {
+    #[error("no steady-state updates: {frames} frames, the first {after} excluded, {starved} starved")]
+    NoSteadyState { frames: usize, after: u32, starved: usize },
+}
+
+pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryError> {
+    let errs: Vec<RowError> = rows.iter().map(RowError::of).collect();
+    let steady: Vec<usize> = (0..rows.len()).filter(|&i| i >= p.steady_state_after as usize && rows[i].updated()).collect();
+    let starved = rows.iter().filter(|r| !r.updated()).count();
+    if steady.is_empty() {
+        return Err(SummaryError::NoSteadyState { frames: rows.len(), after: p.steady_state_after, starved });
+    }
+    let mm = |i: &usize| errs[*i].position.norm() * 1e3;
+    let deg = |i: &usize| errs[*i].attitude.norm().to_degrees();
+
+    let first_update = rows.iter().position(RunRow::updated).map(|i| FirstUpdate {
+        position_error_mm: mm(&i),
+        attitude_error_deg: deg(&i),
+        iterations: rows[i].iterations,
+    });
+    // The last update above the threshold; convergence is the update after it.
+    let updates: Vec<usize> = (0..rows.len()).filter(|&i| rows[i].updated()).collect();
+    let updates_to_converge = match updates.iter().rposition(|i| errs[*i].position.norm() >= p.converged_position_m) {
+        None => Some(1).filter(|_| !updates.is_empty()),
+        Some(k) if k + 1 < updates.len() => Some(k + 2),
+        Some(_) => None,
+    };
+
+    let (sq, n): (f64, f64) = steady.iter().fold((0.0, 0.0), |(s, n), &i| {
+        let m = rows[i].n_accepted as f64;
+        (s + rows[i].residual_rms_px.powi(2) * m, n + m)
+    });
+    let inside: Vec<[bool; 6]> = steady.iter().map(|&i| errs[i].inside_3sigma(&rows[i])).collect();
+    let frac = |f: &dyn Fn(&[bool; 6]) -> bool| inside.iter().filter(|b| f(b)).count() as f64 / inside.len() as f64;
+    let per_axis: [f64; 6] = std::array::from_fn(|k| frac(&|b: &[bool; 6]| b[k]));
+
+    let n_steady = steady.len() as f64;
+    let nees_p = steady.iter().map(|&i| errs[i].nees_position).sum::<f64>() / n_steady;
+    let nees_th = steady.iter().map(|&i| errs[i].nees_attitude).sum::<f64>() / n_steady;
+    let nis_sum: f64 = steady.iter().map(|&i| rows[i].nis).sum();
+    let dof_sum: f64 = steady.iter().map(|&i| rows[i].nis_dof as f64).sum();
+
+    Ok(Summary {
+        frames: rows.len(),
+        starved_frames: starved,
+        steady_state_after: p.steady_state_after,
+        steady_state_updates: steady.len(),
+        position_error_mm: MeanStd::of(steady.iter().map(mm)),
+        attitude_error_deg: MeanStd::of(steady.iter().map(deg)),
+        first_update,
+        updates_to_converge,
+        converged_position_mm: p.converged_position_m * 1e3,
+        residual_rms_px: (sq / n).sqrt(),
+        sigma_pixel_assumed: p.sigma_pixel,
+        inside_3sigma: frac(&|b: &[bool; 6]| b.iter().all(|&x| x)),
+        inside_3sigma_per_axis: per_axis,
+        nees_position: Bounded::new(nees_p, chi2::interval(3.0 * n_steady, 0.95, n_steady)),
+        nees_attitude: Bounded::new(nees_th, chi2::interval(3.0 * n_steady, 0.95, n_steady)),
+        nis_per_dof: Bounded::new(nis_sum / dof_sum, chi2::interval(dof_sum, 0.95, dof_sum)),
+        stations: stations(rows, &errs, &steady),
+    })
+}
+
+fn stations(rows: &[RunRow], errs: &[RowError], steady: &[usize]) -> Vec<StationSummary> {
+    let mut ids: Vec<u32> = rows.iter().map(|r| r.station).collect();
+    ids.dedup();
+    ids.sort_unstable();
+    ids.dedup();
+    ids.into_iter()
+        .map(|s| {
+            let all: Vec<&RunRow> = rows.iter().filter(|r| r.station == s).collect();
+            let st: Vec<usize> = steady.iter().copied().filter(|&i| rows[i].station == s).collect();
+            let mean = |f: &dyn Fn(usize) -> f64| st.iter().map(|&i| f(i)).sum::<f64>() / st.len() as f64;
+            let dof: f64 = st.iter().map(|&i| rows[i].nis_dof as f64).sum();
+            StationSummary {
+                station: s,
+                range_m: all[0].range_m,
+                turntable_deg: all[0].turntable_deg,
+                light_level: all[0].light_level,
+                frames: all.len(),
+                updates: st.len(),
+                position_error_mm: MeanStd::of(st.iter().map(|&i| errs[i].position.norm() * 1e3)),
+                attitude_error_deg: MeanStd::of(st.iter().map(|&i| errs[i].attitude.norm().to_degrees())),
+                position_sigma_mm: mean(&|i| ((rows[i].cov_p_xx + rows[i].cov_p_yy + rows[i].cov_p_zz) / 3.0).sqrt() * 1e3),
+                accepted_mean: mean(&|i| rows[i].n_accepted as f64),
+                gated_mean: mean(&|i| rows[i].n_gated as f64),
+                nis_per_dof: st.iter().map(|&i| rows[i].nis).sum::<f64>() / dof,
+            }
+        })
+        .collect()
+}
+
+impl Summary {
+    /// summary.md: the headline table and the per-station table.
+    pub fn to_markdown(&self) -> String {
+        let mut s = String::new();
+        let f = |x: f64, d: usize| if x.is_finite() { format!("{x:.d$}") } else { "n/a".into() };
+        s.push_str("| figure | value |\n|---|---|\n");
+        s.push_str(&format!("| steady-state position error | {} +/- {} mm ({} updates after the first {}) |\n",
+            f(self.position_error_mm.mean, 3), f(self.position_error_mm.std, 3), self.steady_state_updates, self.steady_state_after));
+        s.push_str(&format!("| steady-state attitude error | {} +/- {} deg |\n", f(self.attitude_error_deg.mean, 4), f(self.attitude_error_deg.std, 4)));
+        if let Some(fu) = &self.first_update {
+            s.push_str(&format!("| error after the first update | {} mm, {} deg ({} iterations) |\n",
+                f(fu.position_error_mm, 2), f(fu.attitude_error_deg, 3), fu.iterations));
+        }
+        let conv = self.updates_to_converge.map_or("never".to_string(), |n| n.to_string());
+        s.push_str(&format!("| updates to converge (< {} mm for good) | {conv} |\n", f(self.converged_position_mm, 1)));
+        s.push_str(&format!("| residual RMS against assumed sigma | {} px against {} px |\n", f(self.residual_rms_px, 3), f(self.sigma_pixel_assumed, 3)));
+        s.push_str(&format!("| updates with all 6 components inside 3 sigma | {}% |\n", f(100.0 * self.inside_3sigma, 1)));
+        for (name, b) in [("mean NEES, position (3 dof)", &self.nees_position), ("mean NEES, attitude (3 dof)", &self.nees_attitude), ("mean NIS per dof", &self.nis_per_dof)] {
+            s.push_str(&format!("| {name} | {} in [{}, {}]: {} |\n", f(b.mean, 3), f(b.lower, 3), f(b.upper, 3), if b.inside { "inside" } else { "outside" }));
+        }
+        s.push_str(&format!("| frames, starved | {}, {} |\n\n", self.frames, self.starved_frames));
+        s.push_str("| station | range (m) | turntable (deg) | light | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof |\n");
+        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
+        for st in &self.stations {
+            s.push_str(&format!("| {} | {:.3} | {:.1} | {:.2} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} |\n",
+                st.station, st.range_m, st.turntable_deg, st.light_level, st.updates,
+                f(st.position_error_mm.mean, 3), f(st.position_error_mm.std, 3), f(st.attitude_error_deg.mean, 4),
+                f(st.position_sigma_mm, 3), st.accepted_mean, st.gated_mean, f(st.nis_per_dof, 2)));
+        }
+        s
+    }
+}

@@ -1,0 +1,251 @@
+//! One row of `run.csv`: estimate and truth side by side, never only the derived error
+//! (when a run looks wrong you need to know whether the estimate moved or the truth did).
+//!
+//! Positions are in metres in the body frame, quaternions Hamilton (w, x, y, z) body ->
+//! camera, sigmas are the 1-sigma of each error-state component, and `cov_p_*` / `cov_th_*`
+//! the upper triangles of the position and attitude covariance blocks (NEES needs them).
+//! Stamps are CLOCK_MONOTONIC nanoseconds; 0 where the stage did not run (no detector on the
+//! direct path).
+
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::Pose;
+use crate::mekf::{Mat9, UpdateReport, Vec9, P, TH};
+
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Stamps {
+    pub t_captured_ns: u64,
+    pub t_published_ns: u64,
+    pub t_detect_in_ns: u64,
+    pub t_detect_out_ns: u64,
+    pub t_estimate_in_ns: u64,
+    pub t_estimate_out_ns: u64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunRow {
+    pub frame_seq: u64,
+    pub station: u32,
+    /// Run time of the frame (s), on the sweep's clock.
+    pub t_s: f64,
+    pub range_m: f64,
+    pub rail_m: f64,
+    pub turntable_deg: f64,
+    pub light_level: f64,
+    pub true_px: f64,
+    pub true_py: f64,
+    pub true_pz: f64,
+    pub true_qw: f64,
+    pub true_qx: f64,
+    pub true_qy: f64,
+    pub true_qz: f64,
+    pub est_px: f64,
+    pub est_py: f64,
+    pub est_pz: f64,
+    pub est_qw: f64,
+    pub est_qx: f64,
+    pub est_qy: f64,
+    pub est_qz: f64,
+    pub sig_px: f64,
+    pub sig_py: f64,
+    pub sig_pz: f64,
+    pub sig_vx: f64,
+    pub sig_vy: f64,
+    pub sig_vz: f64,
+    pub sig_thx: f64,
+    pub sig_thy: f64,
+    pub sig_thz: f64,
+    pub cov_p_xx: f64,
+    pub cov_p_xy: f64,
+    pub cov_p_xz: f64,
+    pub cov_p_yy: f64,
+    pub cov_p_yz: f64,
+    pub cov_p_zz: f64,
+    pub cov_th_xx: f64,
+    pub cov_th_xy: f64,
+    pub cov_th_xz: f64,
+    pub cov_th_yy: f64,
+    pub cov_th_yz: f64,
+    pub cov_th_zz: f64,
+    pub nis: f64,
+    pub nis_dof: u32,
+    pub n_obs: u32,
+    pub n_accepted: u32,
+    pub n_gated: u32,
+    pub residual_rms_px: f64,
+    pub iterations: u32,
+    pub starvation: u32,
+    // Stamps inline: the csv crate cannot serialize a flattened struct.
+    pub t_captured_ns: u64,
+    pub t_published_ns: u64,
+    pub t_detect_in_ns: u64,
+    pub t_detect_out_ns: u64,
+    pub t_estimate_in_ns: u64,
+    pub t_estimate_out_ns: u64,
+}
+
+/// Where a row was taken: the sweep's bookkeeping for one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameContext {
+    pub frame_seq: u64,
+    pub station: u32,
+    pub t_s: f64,
+    pub range_m: f64,
+    pub rail_m: f64,
+    pub turntable_deg: f64,
+    pub light_level: f64,
+}
+
+impl RunRow {
+    pub fn new(ctx: &FrameContext, truth: &Pose, est: &Pose, cov: &Mat9, report: &UpdateReport, stamps: Stamps) -> Self {
+        let s: Vec9 = cov.diagonal().map(|x| x.max(0.0).sqrt());
+        let c = |i: usize, j: usize| cov[(i, j)];
+        let (tq, eq) = (truth.q.quaternion(), est.q.quaternion());
+        RunRow {
+            frame_seq: ctx.frame_seq,
+            station: ctx.station,
+            t_s: ctx.t_s,
+            range_m: ctx.range_m,
+            rail_m: ctx.rail_m,
+            turntable_deg: ctx.turntable_deg,
+            light_level: ctx.light_level,
+            true_px: truth.p.x,
+            true_py: truth.p.y,
+            true_pz: truth.p.z,
+            true_qw: tq.w,
+            true_qx: tq.i,
+            true_qy: tq.j,
+            true_qz: tq.k,
+            est_px: est.p.x,
+            est_py: est.p.y,
+            est_pz: est.p.z,
+            est_qw: eq.w,
+            est_qx: eq.i,
+            est_qy: eq.j,
+            est_qz: eq.k,
+            sig_px: s[0],
+            sig_py: s[1],
+            sig_pz: s[2],
+            sig_vx: s[3],
+            sig_vy: s[4],
+            sig_vz: s[5],
+            sig_thx: s[6],
+            sig_thy: s[7],
+            sig_thz: s[8],
+            cov_p_xx: c(P, P),
+            cov_p_xy: c(P, P + 1),
+            cov_p_xz: c(P, P + 2),
+            cov_p_yy: c(P + 1, P + 1),
+            cov_p_yz: c(P + 1, P + 2),
+            cov_p_zz: c(P + 2, P + 2),
+            cov_th_xx: c(TH, TH),
+            cov_th_xy: c(TH, TH + 1),
+            cov_th_xz: c(TH, TH + 2),
+            cov_th_yy: c(TH + 1, TH + 1),
+            cov_th_yz: c(TH + 1, TH + 2),
+            cov_th_zz: c(TH + 2, TH + 2),
+            nis: report.nis,
+            nis_dof: report.nis_dof,
+            n_obs: report.n_obs,
+            n_accepted: report.n_accepted,
+            n_gated: report.n_gated,
+            residual_rms_px: report.residual_rms_px,
+            iterations: report.iterations,
+            starvation: report.starvation,
+            t_captured_ns: stamps.t_captured_ns,
+            t_published_ns: stamps.t_published_ns,
+            t_detect_in_ns: stamps.t_detect_in_ns,
+            t_detect_out_ns: stamps.t_detect_out_ns,
+            t_estimate_in_ns: stamps.t_estimate_in_ns,
+            t_estimate_out_ns: stamps.t_estimate_out_ns,
+        }
+    }
+
+    pub fn stamps(&self) -> Stamps {
+        Stamps {
+            t_captured_ns: self.t_captured_ns,
+            t_published_ns: self.t_published_ns,
+            t_detect_in_ns: self.t_detect_in_ns,
+            t_detect_out_ns: self.t_detect_out_ns,
+            t_estimate_in_ns: self.t_estimate_in_ns,
+            t_estimate_out_ns: self.t_estimate_out_ns,
+        }
+    }
+
+    pub fn truth(&self) -> Pose {
+        pose(self.true_px, self.true_py, self.true_pz, self.true_qw, self.true_qx, self.true_qy, self.true_qz)
+    }
+
+    pub fn estimate(&self) -> Pose {
+        pose(self.est_px, self.est_py, self.est_pz, self.est_qw, self.est_qx, self.est_qy, self.est_qz)
+    }
+
+    pub fn cov_position(&self) -> Matrix3<f64> {
+        sym3(self.cov_p_xx, self.cov_p_xy, self.cov_p_xz, self.cov_p_yy, self.cov_p_yz, self.cov_p_zz)
+    }
+
+    pub fn cov_attitude(&self) -> Matrix3<f64> {
+        sym3(self.cov_th_xx, self.cov_th_xy, self.cov_th_xz, self.cov_th_yy, self.cov_th_yz, self.cov_th_zz)
+    }
+
+    /// Whether the filter updated on this frame (it did not while starved).
+    pub fn updated(&self) -> bool {
+        self.starvation == 0
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pose(px: f64, py: f64, pz: f64, qw: f64, qx: f64, qy: f64, qz: f64) -> Pose {
+    Pose::new(Vector3::new(px, py, pz), UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)))
+}
+
+fn sym3(xx: f64, xy: f64, xz: f64, yy: f64, yz: f64, zz: f64) -> Matrix3<f64> {
+    Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz)
+}
+
+/// CLOCK_MONOTONIC in nanoseconds: the clock every stamp uses, system-wide, so any process can
+/// difference another's stamps.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes into the timespec we own; CLOCK_MONOTONIC always exists on
+    // Linux, so the call cannot fail.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("{0}: already exists; a run's CSV is never overwritten")]
+    Exists(String),
+    #[error("{file}: {source}")]
+    Io { file: String, source: std::io::Error },
+    #[error("{file}: {source}")]
+    Csv { file: String, source: csv::Error },
+}
+
+/// Writes `run.csv`, one flushed row at a time, so a crash loses nothing already written.
+/// Refuses to open an existing file.
+pub struct RunWriter {
+    file: String,
+    w: csv::Writer<std::fs::File>,
+}
+
+impl RunWriter {
+    pub fn create(path: &std::path::Path) -> Result<Self, RecordError> {
+        let file = path.display().to_string();
+        let f = std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(|source| {
+            if source.kind() == std::io::ErrorKind::AlreadyExists {
+                RecordError::Exists(file.clone())
+            } else {
+                RecordError::Io { file: file.clone(), source }
+            }
+        })?;
+        Ok(RunWriter { file, w: csv::Writer::from_writer(f) })
+    }
+
+    pub fn write(&mut self, row: &RunRow) -> Result<(), RecordError> {
+        self.w.serialize(row).map_err(|source| RecordError::Csv { file: self.file.clone(), source })?;
+        self.w.flush().map_err(|source| RecordError::Io { file: self.file.clone(), source })
+    }
+}

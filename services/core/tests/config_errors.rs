@@ -1,0 +1,158 @@
+//! Malformed configuration files: each must be rejected with the YAML path of the field, and
+//! the reason, before anything starts.
+
+use std::path::Path;
+use testbed_core::config::ConfigError;
+use testbed_core::Config;
+
+fn shipped() -> String {
+    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap()
+}
+
+/// Replace exactly one occurrence of `from` in the shipped config, parse, and return the error.
+fn broken(from: &str, to: &str) -> ConfigError {
+    let text = shipped();
+    assert_eq!(text.matches(from).count(), 1, "the edit {from:?} must match exactly once");
+    match Config::parse(&text.replacen(from, to, 1), Path::new("broken.yaml")) {
+        Ok(_) => panic!("accepted a config with {from:?} -> {to:?}"),
+        Err(e) => e,
+    }
+}
+
+/// The error names the file, the path and a reason containing `why`.
+fn assert_rejects(from: &str, to: &str, path: &str, why: &str) {
+    let e = broken(from, to);
+    let msg = e.to_string();
+    assert!(msg.starts_with("broken.yaml"), "no file name in: {msg}");
+    assert!(msg.contains(path), "expected path {path:?} in: {msg}");
+    assert!(msg.contains(why), "expected {why:?} in: {msg}");
+}
+
+#[test]
+fn yaml_syntax_error_reports_line() {
+    assert_rejects("  width_px: 1536\n", "  width_px: [1536\n", "camera", "line");
+}
+
+#[test]
+fn unknown_key_is_an_error_not_a_default() {
+    assert_rejects("  sigma_pixel: 0.7 ", "  sigma_pixle: 0.7 ", "estimator", "unknown field `sigma_pixle`");
+}
+
+#[test]
+fn wrong_type() {
+    assert_rejects("  fx_px: 1182.61", "  fx_px: wide", "camera.fx_px", "invalid type");
+}
+
+#[test]
+fn missing_field() {
+    assert_rejects("  settle_s: 0.3\n", "\n", "stage", "missing field `settle_s`");
+}
+
+#[test]
+fn negative_pixel_noise() {
+    assert_rejects("  sigma_pixel: 0.7 ", "  sigma_pixel: -0.7 ", "estimator.sigma_pixel = -0.7", "positive");
+}
+
+#[test]
+fn negative_simulator_noise() {
+    assert_rejects("  pixel_noise_px: 0.7", "  pixel_noise_px: -1", "simulator.pixel_noise_px = -1", "positive");
+}
+
+#[test]
+fn duplicate_gpio_pin() {
+    assert_rejects("step: 23,", "step: 17,", "stage.turntable.pins.step = 17", "already used by stage.rail.pins.step");
+}
+
+#[test]
+fn pin_outside_header() {
+    assert_rejects("limit: 6 }", "limit: 40 }", "stage.turntable.pins.limit = 40", "0..=27");
+}
+
+#[test]
+fn pwm_on_a_pin_without_hardware_pwm() {
+    assert_rejects("  pwm_pin: 18", "  pwm_pin: 4", "light.pwm_pin = 4", "no hardware PWM");
+}
+
+#[test]
+fn station_outside_rail_travel() {
+    assert_rejects("stations_m: [0.6, 0.5,", "stations_m: [0.9, 0.5,", "run.stations_m[0] = 0.9", "outside the travel");
+}
+
+#[test]
+fn station_inside_the_body() {
+    // 0.06 m is within travel (rail 0.59 m) but inside the 0.07 m semi-axis.
+    assert_rejects("0.3, 0.2]", "0.3, 0.06]", "run.stations_m[4] = 0.06", "inside the body");
+}
+
+#[test]
+fn probability_out_of_range() {
+    assert_rejects("probability: 0.999", "probability: 1.5", "estimator.gate.probability = 1.5", "(0.5, 1)");
+}
+
+#[test]
+fn rail_axis_not_unit() {
+    assert_rejects("rail_axis: [1.0, 0.0, 0.0]", "rail_axis: [2.0, 0.0, 0.0]", "stage.geometry.rail_axis", "unit vector");
+}
+
+#[test]
+fn hfov_disagrees_with_focal_length() {
+    assert_rejects("  hfov_deg: 66.0", "  hfov_deg: 75.0", "camera.hfov_deg = 75", "fx_px and width_px give 66.00 deg");
+}
+
+#[test]
+fn slow_homing_not_slower_than_seek() {
+    assert_rejects("slow_speed: 0.0005", "slow_speed: 0.02", "stage.rail.homing.slow_speed = 0.02", "slower than seek_speed");
+}
+
+#[test]
+fn microsteps_beyond_driver() {
+    let text = shipped().replacen("driver: tmc2209", "driver: a4988", 1).replacen("microsteps: 16", "microsteps: 32", 1);
+    let e = Config::parse(&text, Path::new("broken.yaml")).unwrap_err();
+    assert!(e.to_string().contains("stage.rail.microsteps = 32: the A4988 driver supports at most 16"), "{e}");
+}
+
+#[test]
+fn unknown_enum_variant() {
+    assert_rejects("driver: tmc2209\n    steps_per_rev: 200\n    microsteps: 16\n    unit_per_rev: 0.008",
+        "driver: l298n\n    steps_per_rev: 200\n    microsteps: 16\n    unit_per_rev: 0.008", "stage.rail.driver", "unknown variant `l298n`");
+}
+
+#[test]
+fn unknown_marker_dictionary() {
+    assert_rejects("DICT_4X4_50", "DICT_9X9_50", "body.marker_dictionary = DICT_9X9_50", "not an OpenCV predefined dictionary");
+}
+
+#[test]
+fn overlapping_marker_pads() {
+    assert_rejects("min_separation_m: 0.024", "min_separation_m: 0.010", "body.placement.min_separation_m = 0.01", "would overlap");
+}
+
+#[test]
+fn batch_too_small_for_the_map() {
+    assert_rejects("max_observations: 256", "max_observations: 100", "ipc.max_observations = 100", "truncated");
+}
+
+#[test]
+fn domain_unfit_for_a_service_name() {
+    assert_rejects("domain: testbed", "domain: \"my pipeline/1\"", "ipc.domain = my pipeline/1", "service name");
+}
+
+#[test]
+fn empty_file() {
+    let e = Config::parse("", Path::new("empty.yaml")).unwrap_err();
+    assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
+}
+
+#[test]
+fn every_problem_is_reported_not_just_the_first() {
+    let text = shipped().replacen("  sigma_pixel: 0.7 ", "  sigma_pixel: 0 ", 1).replacen("step: 23,", "step: 17,", 1);
+    let e = Config::parse(&text, Path::new("broken.yaml")).unwrap_err();
+    let paths: Vec<_> = e.problems().iter().map(|p| p.path.as_str()).collect();
+    assert!(paths.contains(&"estimator.sigma_pixel") && paths.contains(&"stage.turntable.pins.step"), "{paths:?}");
+}
+
+#[test]
+fn missing_file_names_the_file() {
+    let e = Config::load(Path::new("/nonexistent/testbed.yaml")).unwrap_err();
+    assert!(e.to_string().starts_with("/nonexistent/testbed.yaml: cannot read"), "{e}");
+}

@@ -1,0 +1,138 @@
+//! The direct simulated sweep, in process: the stage visits every station, the direct
+//! simulator reports landmarks at rest, the MEKF updates, and every frame becomes a `RunRow`.
+
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use testbed_core::body::{Body, BodyError};
+use testbed_core::camera::Camera;
+use testbed_core::config::Config;
+use testbed_core::geometry::{axis_angle, exp_map, Pose};
+use testbed_core::landmarks::LandmarkMap;
+use testbed_core::mekf::{Measurement, Mekf, MekfParams, State};
+use testbed_core::record::{monotonic_ns, FrameContext, RunRow, Stamps};
+use testbed_core::rig::BodyMotion;
+
+use crate::direct::{DirectSimulator, SimObservation};
+use crate::sweep::{stations, Station};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error(transparent)]
+    Body(#[from] BodyError),
+    #[error("simulator.pixel_noise_px: {0}")]
+    Noise(#[from] rand_distr::NormalError),
+    #[error("run.stations_m: the sweep has no station")]
+    NoStations,
+}
+
+/// How the filter's initial guess is made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InitialGuess {
+    /// The configured offset from the first station's nominal pose (114 mm / 10 deg by default).
+    Config,
+    /// An error drawn from the initial covariance, as a Monte Carlo consistency test needs.
+    Sampled,
+}
+
+#[derive(Debug, Clone)]
+pub struct DirectRunOptions {
+    pub seed: u64,
+    pub initial: InitialGuess,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct DirectRun {
+    pub rows: Vec<RunRow>,
+    /// Reported observations, and how many of them carried another landmark's pixel.
+    pub observations: u64,
+    pub mis_associated: u64,
+}
+
+/// The filter's initial state and covariance for a sweep starting at `first`.
+pub fn initial_state(config: &Config, first: &Pose, guess: InitialGuess, rng: &mut ChaCha8Rng) -> (State, testbed_core::mekf::Mat9) {
+    let i = &config.estimator.initial;
+    let cov = Mekf::initial_covariance(i.sigma_position_m, i.sigma_velocity_mps, i.sigma_attitude_deg.to_radians());
+    let state = match guess {
+        InitialGuess::Config => State {
+            p: first.p + Vector3::from(i.position_offset_m),
+            v: Vector3::zeros(),
+            q: first.q * axis_angle(&Vector3::from(i.attitude_offset_axis), i.attitude_offset_deg.to_radians()),
+        },
+        InitialGuess::Sampled => {
+            let mut n = || -> f64 { StandardNormal.sample(rng) };
+            let dp = Vector3::new(n(), n(), n()) * i.sigma_position_m;
+            let dv = Vector3::new(n(), n(), n()) * i.sigma_velocity_mps;
+            let dth = Vector3::new(n(), n(), n()) * i.sigma_attitude_deg.to_radians();
+            State { p: first.p + dp, v: dv, q: first.q * exp_map(&dth) }
+        }
+    };
+    (state, cov)
+}
+
+/// Run the sweep. `on_row` sees every row as it is made (progress display).
+pub fn run_direct(config: &Config, opts: &DirectRunOptions, mut on_row: impl FnMut(&RunRow)) -> Result<DirectRun, SimError> {
+    let body = Body::from_config(&config.body)?;
+    let map = LandmarkMap::from_body(&body);
+    let camera = Camera::from_config(&config.camera);
+    let schedule: Vec<Station> = stations(config);
+    let first = schedule.first().ok_or(SimError::NoStations)?;
+    // Separate streams for the initial error and the pixel noise, so changing one does not
+    // reshuffle the other.
+    let mut init_rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x1a17_1a15);
+    let (state, cov) = initial_state(config, &first.pose, opts.initial, &mut init_rng);
+    let mut mekf = Mekf::new(MekfParams::from_config(&config.estimator), camera.clone(), state, cov);
+    let mut sim = DirectSimulator::new(camera, body.ellipsoid.clone(), map.clone(), &config.simulator, opts.seed)?;
+
+    let mut run = DirectRun::default();
+    let mut obs: Vec<SimObservation> = Vec::new();
+    let mut ms: Vec<Measurement> = Vec::new();
+    let mut t = 0.0;
+    let mut prev: Option<&Station> = None;
+    let interval = config.run.frame_interval_s;
+    for st in &schedule {
+        for k in 0..config.run.frames_per_station {
+            if let Some(p) = prev {
+                let (dt, motion) = if k == 0 {
+                    let ff = config.estimator.stage_feed_forward.then(|| BodyMotion::between(&p.pose, &st.pose));
+                    (st.move_s, ff)
+                } else {
+                    (interval, None)
+                };
+                t += dt;
+                mekf.propagate(dt, motion.as_ref());
+            }
+            prev = Some(st);
+            let t_captured_ns = monotonic_ns();
+            sim.observe(&st.pose, &mut obs);
+            ms.clear();
+            ms.extend(obs.iter().filter_map(|o| map.get(o.id).map(|l| Measurement { landmark: l.position, pixel: o.pixel })));
+            run.observations += obs.len() as u64;
+            run.mis_associated += obs.iter().filter(|o| o.id != o.true_id).count() as u64;
+            let t_estimate_in_ns = monotonic_ns();
+            let report = mekf.update(&ms);
+            let stamps = Stamps {
+                t_captured_ns,
+                t_published_ns: t_captured_ns,
+                t_estimate_in_ns,
+                t_estimate_out_ns: monotonic_ns(),
+                ..Stamps::default()
+            };
+            let ctx = FrameContext {
+                frame_seq: run.rows.len() as u64,
+                station: st.index,
+                t_s: t,
+                range_m: st.standoff_m,
+                rail_m: st.rail_m,
+                turntable_deg: st.turntable_rad.to_degrees(),
+                light_level: st.light_level,
+            };
+            let row = RunRow::new(&ctx, &st.pose, &mekf.state().pose(), mekf.covariance(), &report, stamps);
+            on_row(&row);
+            run.rows.push(row);
+        }
+    }
+    Ok(run)
+}
