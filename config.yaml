@@ -81,9 +81,9 @@ estimator:
   starvation:
     enabled: true
     min_accepted: 4
-    gate_growth: 2.0
+    gate_growth: 1.5
     max_gate_factor: 1000.0
-    covariance_inflation: 4.0
+    covariance_inflation: 10.0
   covariance_floor: { position_m: 2.0e-5, attitude_deg: 0.002 }
   initial:
     source: config          # config: offset from the first station's nominal pose; pnp: first frame

@@ -144,6 +144,17 @@ pub struct Mekf {
     x: State,
     cov: Mat9,
     starvation: u32,
+    /// Scratch: which measurements the posterior gate dropped in this update.
+    excluded: Vec<bool>,
+}
+
+/// Refits after the posterior gate drops landmarks, at most this many times per update.
+const GATE_ROUNDS: u32 = 3;
+
+/// `y^T (H C H^T + sigma2 I)^-1 y` for a 2-vector.
+fn mahalanobis2(y: &Vector2<f64>, h: &SMatrix<f64, 2, 6>, c: &Mat6, sigma2: f64) -> f64 {
+    let s = h * c * h.transpose() + nalgebra::Matrix2::identity() * sigma2;
+    s.try_inverse().map_or(f64::INFINITY, |si| (y.transpose() * si * y)[0])
 }
 
 /// The normal equations of one Gauss-Newton step, in the 6 observed dimensions [dp, dtheta]
@@ -183,7 +194,7 @@ impl System {
 
 impl Mekf {
     pub fn new(params: MekfParams, camera: Camera, x: State, cov: Mat9) -> Self {
-        Mekf { params, camera, x, cov, starvation: 0 }
+        Mekf { params, camera, x, cov, starvation: 0, excluded: Vec::new() }
     }
 
     /// Diagonal initial covariance from 1-sigma values.
@@ -282,38 +293,65 @@ impl Mekf {
     /// of landmarks: with `e = x_i [-] x_prior` and the prior carried into the iterate's tangent
     /// space, `P~ = J P J^T` (`J = diag(I, I, Jr(e_theta))`; this is the MEKF's attitude reset,
     /// done exactly), the step solves `(P~^-1 + H^T R^-1 H) d = H^T R^-1 r - P~^-1 e`.
+    ///
+    /// Gating happens in two places (departure 2, see [`Mekf::linearize`] and
+    /// [`Mekf::exclude_outliers`]); after the posterior gate drops a landmark the fit is
+    /// iterated again without it, at most `GATE_ROUNDS` times.
     pub fn update(&mut self, measurements: &[Measurement]) -> UpdateReport {
         let prior = self.x;
         let gate = self.gate_threshold();
+        let mut excluded = std::mem::take(&mut self.excluded);
+        excluded.clear();
+        excluded.resize(measurements.len(), false);
         let mut x = prior;
         let mut iterations = 0;
-        let mut step_was_small = false;
-        loop {
-            let Some(system) = self.normal_equations(&x, &prior, measurements, gate) else {
-                return self.starve(measurements.len(), gate, iterations);
+        let mut round = 0;
+        let result = loop {
+            let Some((x_fit, system, steps)) = self.gauss_newton(x, &prior, measurements, gate, &excluded) else {
+                break None;
             };
-            // The covariance, NIS and residuals are those of the final linearization, at the
-            // estimate that is reported.
-            if step_was_small || iterations >= self.params.max_iterations {
-                return self.finish(x, &system, measurements.len(), gate, iterations);
+            x = x_fit;
+            iterations += steps;
+            round += 1;
+            if !self.params.gate_enabled || round > GATE_ROUNDS || !self.exclude_outliers(&x, &system, measurements, gate, &mut excluded) {
+                break Some(system);
+            }
+        };
+        self.excluded = excluded;
+        match result {
+            Some(system) => self.finish(x, &system, measurements.len(), gate, iterations),
+            None => self.starve(measurements.len(), gate, iterations),
+        }
+    }
+
+    /// Gauss-Newton from `x` until the step is below tolerance (or the iteration cap); returns
+    /// the final iterate, the system linearized there (so the covariance, NIS and residuals
+    /// all belong to the reported estimate) and the steps taken.
+    fn gauss_newton(&self, mut x: State, prior: &State, ms: &[Measurement], gate: f64, excluded: &[bool]) -> Option<(State, System, u32)> {
+        let mut steps = 0;
+        let mut small = false;
+        loop {
+            let system = self.normal_equations(&x, prior, ms, gate, excluded)?;
+            if small || steps >= self.params.max_iterations {
+                return Some((x, system, steps));
             }
             let d = system.step();
             x = x.boxplus(&d);
-            iterations += 1;
-            step_was_small = d.fixed_rows::<3>(P).norm() < self.params.tol_position_m
+            steps += 1;
+            small = d.fixed_rows::<3>(P).norm() < self.params.tol_position_m
                 && d.fixed_rows::<3>(TH).norm() < self.params.tol_attitude_rad;
         }
     }
 
     /// The Gauss-Newton system at iterate `x`; `None` when the update is empty (too few
     /// landmarks pass the gate) or numerically degenerate.
-    fn normal_equations(&self, x: &State, prior: &State, ms: &[Measurement], gate: f64) -> Option<System> {
+    fn normal_equations(&self, x: &State, prior: &State, ms: &[Measurement], gate: f64, excluded: &[bool]) -> Option<System> {
         let e = x.boxminus(prior);
         let mut jt = Mat9::identity();
         jt.fixed_view_mut::<3, 3>(TH, TH).copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
         let pt = sym(jt * self.cov * jt.transpose());
         let pt_inv = Cholesky::new(pt)?.inverse();
-        let lin = self.linearize(x, &e, &pt, ms, gate);
+        let lin = self.linearize(x, &e, &pt, ms, gate, excluded);
         if lin.accepted < self.params.min_accepted {
             return None;
         }
@@ -323,11 +361,12 @@ impl Mekf {
 
     /// Accumulate the normal equations at iterate `x`.
     ///
-    /// Departure 2, the chi-square gate: each landmark's linearized prior innovation `nu` is
-    /// tested against its own innovation covariance `S = H P~ H^T + R` (2 dof). One
-    /// mis-associated landmark, ungated, drags the pose by centimetres while the covariance
-    /// stays tight: confidently wrong, the worst failure for anything downstream.
-    fn linearize(&self, x: &State, e: &Vec9, pt: &Mat9, ms: &[Measurement], gate: f64) -> Linearization {
+    /// Departure 2, the chi-square gate (2 dof per landmark), first half: each landmark's
+    /// linearized prior innovation `nu = r + H e` is tested against its innovation covariance
+    /// `S = H P~ H^T + R`. One mis-associated landmark, ungated, drags the pose by
+    /// centimetres while the covariance stays tight: confidently wrong, the worst failure for
+    /// anything downstream.
+    fn linearize(&self, x: &State, e: &Vec9, pt: &Mat9, ms: &[Measurement], gate: f64, excluded: &[bool]) -> Linearization {
         let sigma2 = self.params.sigma_pixel * self.params.sigma_pixel;
         let r_bc = x.q.to_rotation_matrix().into_inner();
         // The observed 6 x 6 block of P~ (dp, dtheta) and the matching part of e.
@@ -342,23 +381,15 @@ impl Mekf {
             accepted: 0,
             gated: 0,
         };
-        for m in ms {
-            let Some(obs) = self.camera.observe_with(&r_bc, &x.p, &m.landmark) else {
+        for (m, &skip) in ms.iter().zip(excluded) {
+            let Some((r, h)) = (!skip).then(|| self.residual(&r_bc, &x.p, m)).flatten() else {
                 lin.gated += 1;
                 continue;
             };
-            let mut h = SMatrix::<f64, 2, 6>::zeros();
-            h.fixed_view_mut::<2, 3>(0, 0).copy_from(&obs.h.fixed_view::<2, 3>(0, P));
-            h.fixed_view_mut::<2, 3>(0, 3).copy_from(&obs.h.fixed_view::<2, 3>(0, TH));
-            let r = m.pixel - obs.pixel;
             let nu = r + h * e6;
-            if self.params.gate_enabled {
-                let s = h * pt6 * h.transpose() + nalgebra::Matrix2::identity() * sigma2;
-                let d2 = s.try_inverse().map(|si| (nu.transpose() * si * nu)[0]).unwrap_or(f64::INFINITY);
-                if d2 > gate {
-                    lin.gated += 1;
-                    continue;
-                }
+            if self.params.gate_enabled && mahalanobis2(&nu, &h, &pt6, sigma2) > gate {
+                lin.gated += 1;
+                continue;
             }
             let ht = h.transpose() / sigma2;
             lin.info += ht * h;
@@ -369,6 +400,40 @@ impl Mekf {
             lin.accepted += 1;
         }
         lin
+    }
+
+    /// Residual `z - h(x)` and its Jacobian in the observed (dp, dtheta) dimensions; `None`
+    /// if the landmark does not project from `x`.
+    fn residual(&self, r_bc: &Matrix3<f64>, p: &Vector3<f64>, m: &Measurement) -> Option<(Vector2<f64>, SMatrix<f64, 2, 6>)> {
+        let obs = self.camera.observe_with(r_bc, p, &m.landmark)?;
+        let mut h = SMatrix::<f64, 2, 6>::zeros();
+        h.fixed_view_mut::<2, 3>(0, 0).copy_from(&obs.h.fixed_view::<2, 3>(0, P));
+        h.fixed_view_mut::<2, 3>(0, 3).copy_from(&obs.h.fixed_view::<2, 3>(0, TH));
+        Some((m.pixel - obs.pixel, h))
+    }
+
+    /// Departure 2, second half, the posterior gate: the residual of every landmark at the
+    /// converged fit is tested against `H P+ H^T + R`. When the prior is wide (the first
+    /// update, 114 mm off) an outlier's innovation is indistinguishable from an inlier's, so
+    /// it passes the first gate; against the sharpened fit it stands out. Returns whether any
+    /// landmark was newly excluded (the fit is then redone without it).
+    fn exclude_outliers(&self, x: &State, system: &System, ms: &[Measurement], gate: f64, excluded: &mut [bool]) -> bool {
+        let sigma2 = self.params.sigma_pixel * self.params.sigma_pixel;
+        let p6 = reduce(&system.chol.inverse());
+        let r_bc = x.q.to_rotation_matrix().into_inner();
+        let mut any = false;
+        for (m, skip) in ms.iter().zip(excluded.iter_mut()) {
+            if *skip {
+                continue;
+            }
+            if let Some((r, h)) = self.residual(&r_bc, &x.p, m) {
+                if mahalanobis2(&r, &h, &p6, sigma2) > gate {
+                    *skip = true;
+                    any = true;
+                }
+            }
+        }
+        any
     }
 
     /// Commit the update at the final iterate `x`.
@@ -472,4 +537,190 @@ fn embed_vec(v: &Vec6) -> Vec9 {
     r.fixed_rows_mut::<3>(P).copy_from(&v.fixed_rows::<3>(0));
     r.fixed_rows_mut::<3>(TH).copy_from(&v.fixed_rows::<3>(3));
     r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Distortion;
+    use crate::geometry::{axis_angle, exp_map};
+    use nalgebra::{DMatrix, DVector};
+
+    fn camera() -> Camera {
+        Camera {
+            width: 1536,
+            height: 864,
+            fx: 1182.6,
+            fy: 1182.6,
+            cx: 767.5,
+            cy: 431.5,
+            dist: Distortion { k1: 0.012, k2: -0.03, p1: 0.0005, p2: -0.0003, k3: 0.0 },
+            max_normalized_radius: 1.0,
+        }
+    }
+
+    fn params() -> MekfParams {
+        MekfParams {
+            sigma_pixel: 0.7,
+            accel_psd: 1e-9,
+            attitude_psd: 1e-10,
+            feed_forward_fraction: 0.0,
+            max_iterations: 10,
+            tol_position_m: 1e-9,
+            tol_attitude_rad: 1e-9,
+            gate_enabled: false,
+            gate_chi2: chi2_2dof_quantile(0.999),
+            starvation_enabled: true,
+            min_accepted: 4,
+            gate_growth: 2.0,
+            max_gate_factor: 1000.0,
+            covariance_inflation: 4.0,
+            floor_position_m: 1e-9,
+            floor_attitude_rad: 1e-9,
+        }
+    }
+
+    /// Landmarks on the camera-facing cap of a 5 cm sphere; the camera 0.4 m out on +x.
+    fn scene() -> (Pose, Vec<Vector3<f64>>) {
+        let truth = Pose::new(
+            Vector3::new(0.4, 0.01, -0.005),
+            axis_angle(&Vector3::new(0.1, 0.2, 1.0), 0.03) * UnitQuaternion::rotation_between(&-Vector3::x(), &Vector3::z()).unwrap(),
+        );
+        let mut ls = vec![];
+        for i in 0..8 {
+            for j in 0..5 {
+                let az = -0.9 + 1.8 * i as f64 / 7.0;
+                let el = -0.6 + 1.2 * j as f64 / 4.0;
+                ls.push(0.05 * Vector3::new(az.cos() * el.cos(), az.sin() * el.cos(), el.sin()));
+            }
+        }
+        (truth, ls)
+    }
+
+    fn measure(cam: &Camera, truth: &Pose, ls: &[Vector3<f64>]) -> Vec<Measurement> {
+        // Deterministic "noise" of about half a pixel.
+        ls.iter()
+            .enumerate()
+            .map(|(k, l)| Measurement {
+                landmark: *l,
+                pixel: cam.project(&truth.to_camera(l)).unwrap() + Vector2::new((k as f64 * 1.7).sin() * 0.5, (k as f64 * 2.3).cos() * 0.5),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn joseph_covariance_and_nis_equal_the_textbook_kalman_form() {
+        // Explicit stacked form at the final iterate: S = H P~ H^T + R (80 x 80),
+        // P+ = P~ - P~ H^T S^-1 H P~, NIS = nu^T S^-1 nu with nu = r + H e.
+        let cam = camera();
+        let (truth, ls) = scene();
+        let ms = measure(&cam, &truth, &ls);
+        let prior = State { p: truth.p + Vector3::new(0.01, -0.008, 0.006), v: Vector3::new(0.001, 0.0, 0.0), q: truth.q * exp_map(&Vector3::new(0.02, -0.01, 0.015)) };
+        let mut cov = Mekf::initial_covariance(0.02, 0.01, 0.05);
+        cov[(0, 3)] = 1e-5; // a position-velocity correlation, so velocity is corrected too
+        cov[(3, 0)] = 1e-5;
+        let mut f = Mekf::new(params(), cam.clone(), prior, cov);
+        let report = f.update(&ms);
+        let post = *f.state();
+
+        let e = post.boxminus(&prior);
+        let mut jt = Mat9::identity();
+        jt.fixed_view_mut::<3, 3>(TH, TH).copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
+        let pt = DMatrix::from_column_slice(9, 9, (jt * cov * jt.transpose()).as_slice());
+        let m = ms.len();
+        let mut h = DMatrix::zeros(2 * m, 9);
+        let mut nu = DVector::zeros(2 * m);
+        for (k, meas) in ms.iter().enumerate() {
+            let o = cam.observe(&post.pose(), &meas.landmark).unwrap();
+            let r = meas.pixel - o.pixel + o.h * e;
+            h.view_mut((2 * k, 0), (2, 9)).copy_from(&o.h);
+            nu[2 * k] = r.x;
+            nu[2 * k + 1] = r.y;
+        }
+        let s = &h * &pt * h.transpose() + DMatrix::identity(2 * m, 2 * m) * 0.49;
+        let s_inv = s.try_inverse().unwrap();
+        let p_post = &pt - &pt * h.transpose() * &s_inv * &h * &pt;
+        let nis = (nu.transpose() * &s_inv * &nu)[0];
+        let got = DMatrix::from_column_slice(9, 9, f.covariance().as_slice());
+        let rel = (&got - &p_post).norm() / p_post.norm();
+        assert!(rel < 1e-9, "covariance differs from the Kalman form by {rel:e}");
+        assert!((report.nis - nis).abs() < 1e-6 * nis.max(1.0), "NIS {} vs {nis}", report.nis);
+        assert_eq!(report.nis_dof as usize, 2 * m);
+        // A prior 14 mm off needs more than one step, and converges well before the cap.
+        assert!(report.iterations >= 2 && report.iterations < 10, "{} iterations", report.iterations);
+    }
+
+    #[test]
+    fn iterated_update_converges_where_a_single_linearization_overshoots() {
+        let cam = camera();
+        let (truth, ls) = scene();
+        let ms = measure(&cam, &truth, &ls);
+        // 114 mm and 10 degrees off.
+        let prior = State {
+            p: truth.p + Vector3::new(0.066, -0.066, 0.066),
+            v: Vector3::zeros(),
+            q: truth.q * axis_angle(&Vector3::new(1.0, -1.0, 1.0), 10f64.to_radians()),
+        };
+        let cov = Mekf::initial_covariance(0.1, 0.01, 10f64.to_radians());
+        let error = |f: &Mekf| ((f.state().p - truth.p).norm(), f.state().q.angle_to(&truth.q));
+
+        let mut iterated = Mekf::new(params(), cam.clone(), prior, cov);
+        iterated.update(&ms);
+        let (ep, eq) = error(&iterated);
+        assert!(ep < 0.002 && eq < 0.2f64.to_radians(), "iterated: {:.2} mm, {:.3} deg", ep * 1e3, eq.to_degrees());
+
+        let mut single = Mekf::new(MekfParams { max_iterations: 1, ..params() }, cam, prior, cov);
+        single.update(&ms);
+        let (sp, _) = error(&single);
+        assert!(sp > 10.0 * ep && sp > 0.005, "one linearization should be far off: {:.2} mm", sp * 1e3);
+    }
+
+    #[test]
+    fn propagation_grows_covariance_as_the_constant_velocity_model_says() {
+        let cam = camera();
+        let (truth, _) = scene();
+        let x = State { p: truth.p, v: Vector3::new(0.01, 0.0, 0.0), q: truth.q };
+        let mut f = Mekf::new(MekfParams { accel_psd: 1e-4, ..params() }, cam, x, Mat9::zeros());
+        f.propagate(2.0, None);
+        // p moves with v; var(p) = qa dt^3 / 3, var(v) = qa dt, cov(p, v) = qa dt^2 / 2.
+        assert!((f.state().p - (truth.p + Vector3::new(0.02, 0.0, 0.0))).norm() < 1e-15);
+        let c = f.covariance();
+        assert!((c[(0, 0)] - 1e-4 * 8.0 / 3.0).abs() < 1e-15);
+        assert!((c[(3, 3)] - 1e-4 * 2.0).abs() < 1e-15);
+        assert!((c[(0, 3)] - 1e-4 * 2.0).abs() < 1e-15);
+        assert!((c[(6, 6)] - 1e-10 * 2.0).abs() < 1e-20);
+    }
+
+    #[test]
+    fn fed_forward_motion_moves_the_estimate_and_rotates_its_error() {
+        let cam = camera();
+        let (truth, _) = scene();
+        let mut cov = Mat9::zeros();
+        cov[(TH, TH)] = 1e-4; // attitude uncertainty about body x only
+        let mut f = Mekf::new(params(), cam, State { p: truth.p, v: Vector3::zeros(), q: truth.q }, cov);
+        let turn = axis_angle(&Vector3::z(), std::f64::consts::FRAC_PI_2);
+        let to = Pose::new(turn.inverse() * truth.p, truth.q * turn);
+        f.propagate(0.0, Some(&BodyMotion::between(&truth, &to)));
+        assert!((f.state().p - to.p).norm() < 1e-12 && f.state().q.angle_to(&to.q) < 1e-12);
+        // q exp(dth) D = (q D) exp(D^T dth): for a +90 deg turn about z an error about body x
+        // becomes one about D^T x = -y, so the variance moves to the y entry.
+        let c = f.covariance();
+        assert!((c[(TH + 1, TH + 1)] - 1e-4).abs() < 1e-12 && c[(TH, TH)].abs() < 1e-12, "{}", c.fixed_view::<3, 3>(TH, TH));
+    }
+
+    #[test]
+    fn floor_keeps_the_reported_uncertainty_above_resolution() {
+        let cam = camera();
+        let (truth, ls) = scene();
+        let ms = measure(&cam, &truth, &ls);
+        let p = MekfParams { floor_position_m: 1e-3, floor_attitude_rad: 1e-3, ..params() };
+        let mut f = Mekf::new(p, cam, State { p: truth.p, v: Vector3::zeros(), q: truth.q }, Mekf::initial_covariance(1e-2, 1e-2, 1e-2));
+        for _ in 0..20 {
+            f.update(&ms);
+        }
+        let s = f.sigmas();
+        for i in [0, 1, 2, 6, 7, 8] {
+            assert!(s[i] >= 1e-3 - 1e-12, "sigma[{i}] = {}", s[i]);
+        }
+    }
 }

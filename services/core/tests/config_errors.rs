@@ -124,7 +124,7 @@ fn unknown_marker_dictionary() {
 
 #[test]
 fn overlapping_marker_pads() {
-    assert_rejects("min_separation_m: 0.024", "min_separation_m: 0.010", "body.placement.min_separation_m = 0.01", "would overlap");
+    assert_rejects("min_separation_m: 0.021", "min_separation_m: 0.010", "body.placement.min_separation_m = 0.01", "would overlap");
 }
 
 #[test]

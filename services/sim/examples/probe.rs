@@ -1,12 +1,16 @@
 use std::path::Path;
-use testbed_core::geometry::angle_between;
 use testbed_sim::direct_run::*;
 fn main() {
-    let config = testbed_core::Config::load(Path::new("config.yaml")).unwrap();
-    let run = run_direct(&config, &DirectRunOptions { seed: 1, initial: InitialGuess::Config }, |_| {}).unwrap();
-    for r in run.rows.iter().step_by(5).chain(run.rows.iter().take(3)) {
-        let (e, t) = (r.estimate(), r.truth());
-        println!("{:3} st{} perr {:8.4} mm att {:7.4} deg sig {:.4} mm nis {:.1}/{} acc {} gated {} rms {:.3} it {} starv {}",
-          r.frame_seq, r.station, (e.p - t.p).norm()*1e3, angle_between(&e.q, &t.q).to_degrees(), r.sig_pz*1e3, r.nis, r.nis_dof, r.n_accepted, r.n_gated, r.residual_rms_px, r.iterations, r.starvation);
+    let args: Vec<String> = std::env::args().collect();
+    let mut config = testbed_core::Config::load(Path::new("config.yaml")).unwrap();
+    config.estimator.process_noise.feed_forward_fraction = args[1].parse().unwrap();
+    config.run.frames_per_station = args[2].parse().unwrap();
+    let mut m = vec![];
+    for seed in 1..=20 {
+        let run = run_direct(&config, &DirectRunOptions { seed, initial: InitialGuess::Config }, |_| {}).unwrap();
+        let s = testbed_analysis::summary::summarize(&run.rows, &testbed_analysis::summary::SummaryParams{steady_state_after:10, converged_position_m:0.005, sigma_pixel:0.7}).unwrap();
+        m.push((s.position_error_mm.mean, s.attitude_error_deg.mean, s.nees_position.mean));
     }
+    let n = m.len() as f64;
+    println!("ff {} frames {}: pos {:.3} max {:.3} att {:.4} nees {:.2}", args[1], args[2], m.iter().map(|x| x.0).sum::<f64>()/n, m.iter().map(|x| x.0).fold(0.0, f64::max), m.iter().map(|x| x.1).sum::<f64>()/n, m.iter().map(|x| x.2).sum::<f64>()/n);
 }
