@@ -232,7 +232,9 @@ impl Body {
         let mut best = self.ellipsoid.intersect(origin, dir).map(|t| (t, Hit::Surface));
         for (i, pad) in self.pads.iter().enumerate() {
             if let Some(t) = pad.intersect(origin, dir) {
-                if best.is_none_or(|(tb, _)| t < tb) {
+                // A pad touches the ellipsoid at its centre: there the two hits coincide, and
+                // the pad must win the tie (1 um of slack), or its centre would flicker.
+                if best.is_none_or(|(tb, hit)| t < tb || (hit == Hit::Surface && t < tb + 1e-6)) {
                     best = Some((t, Hit::Pad(i)));
                 }
             }
@@ -254,4 +256,104 @@ fn random_unit(rng: &mut impl Rng) -> Vector3<f64> {
     let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
     let r = (1.0 - z * z).sqrt();
     Vector3::new(r * phi.cos(), r * phi.sin(), z)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{BaldPatchConfig, PlacementConfig};
+
+    fn config() -> BodyConfig {
+        BodyConfig {
+            semi_axes_m: [0.08, 0.065, 0.05],
+            marker_dictionary: "DICT_4X4_50".into(),
+            marker_size_m: 0.011,
+            quiet_zone_cells: 1,
+            placement: PlacementConfig {
+                count: 35,
+                seed: 2,
+                min_separation_m: 0.021,
+                density_bias: 0.9,
+                dense_direction: [1.0, 0.0, 0.0],
+                bald_patch: BaldPatchConfig { direction: [-0.6, 0.8, 0.0], half_angle_deg: 30.0 },
+            },
+        }
+    }
+
+    #[test]
+    fn pads_are_tangent_squares_with_opencv_corner_order() {
+        let body = Body::from_config(&config()).unwrap();
+        assert_eq!(body.pads.len(), 35);
+        for pad in &body.pads {
+            // Centre on the surface, normal the ellipsoid's, (u, v, normal) orthonormal with
+            // u x v = -normal (the marker seen from the front is right-handed image x, y).
+            assert!((body.ellipsoid.level(&pad.center) - 1.0).abs() < 1e-9);
+            assert!((pad.normal - body.ellipsoid.normal(&pad.center)).norm() < 1e-12);
+            assert!(pad.u.dot(&pad.normal).abs() < 1e-12 && pad.v.dot(&pad.normal).abs() < 1e-12);
+            assert!((pad.u.cross(&pad.v) + pad.normal).norm() < 1e-12);
+            let c = pad.corners();
+            let side = pad.marker_side;
+            for k in 0..4 {
+                assert!(((c[k] - c[(k + 1) % 4]).norm() - side).abs() < 1e-12);
+                // Every corner floats on the tangent plane outside the convex ellipsoid.
+                assert!(body.ellipsoid.level(&c[k]) > 1.0);
+            }
+            // Top-left -> top-right runs along +u, top-right -> bottom-right along +v.
+            assert!(((c[1] - c[0]).normalize() - pad.u).norm() < 1e-12);
+            assert!(((c[2] - c[1]).normalize() - pad.v).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn layout_respects_separation_bald_patch_and_density() {
+        let cfg = config();
+        let body = Body::from_config(&cfg).unwrap();
+        let patch = Vector3::from(cfg.placement.bald_patch.direction).normalize();
+        let patch_cos = cfg.placement.bald_patch.half_angle_deg.to_radians().cos();
+        for (i, a) in body.pads.iter().enumerate() {
+            assert!(a.center.normalize().dot(&patch) <= patch_cos, "pad {i} inside the bald patch");
+            for b in &body.pads[i + 1..] {
+                assert!((a.center - b.center).norm() >= cfg.placement.min_separation_m);
+            }
+        }
+        let front = body.pads.iter().filter(|p| p.normal.x > 0.0).count();
+        assert!(front > 2 * (body.pads.len() - front), "the dense side must hold most markers: {front} of 35");
+        // Deterministic: the same config gives the same body.
+        assert_eq!(Body::from_config(&cfg).unwrap(), body);
+    }
+
+    #[test]
+    fn impossible_layout_is_an_error_not_a_shorter_map() {
+        let mut cfg = config();
+        cfg.placement.count = 50;
+        cfg.placement.min_separation_m = 0.05;
+        assert!(matches!(Body::from_config(&cfg), Err(BodyError::Placement { wanted: 50, .. })));
+    }
+
+    #[test]
+    fn ray_hits_the_nearest_surface() {
+        let body = Body::from_config(&config()).unwrap();
+        let e = &body.ellipsoid;
+        // Along +x from outside: enters at x = a.
+        let t = e.intersect(&Vector3::new(1.0, 0.0, 0.0), &-Vector3::x()).unwrap();
+        assert!((t - (1.0 - 0.08)).abs() < 1e-12);
+        assert!(e.intersect(&Vector3::new(1.0, 0.2, 0.0), &-Vector3::x()).is_none());
+        // A ray at a pad's centre along its normal hits the pad, not the ellipsoid behind it.
+        for (i, pad) in body.pads.iter().enumerate() {
+            let origin = pad.center + 0.3 * pad.normal;
+            let (t, hit) = body.intersect(&origin, &-pad.normal).unwrap();
+            assert_eq!(hit, Hit::Pad(i));
+            assert!((t - 0.3).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn dictionary_names() {
+        assert_eq!(dictionary_size("DICT_4X4_50"), Some(50));
+        assert_eq!(dictionary_bits("DICT_6X6_250"), Some(6));
+        assert_eq!(dictionary_size("DICT_ARUCO_ORIGINAL"), Some(1024));
+        assert_eq!(dictionary_size("DICT_4X4_51"), None);
+        // 4x4 data + 1-cell border = 6 cells of 11/6 mm, plus a 1-cell quiet zone each side.
+        assert!((pad_side(&config()) - 0.011 * 8.0 / 6.0).abs() < 1e-12);
+    }
 }

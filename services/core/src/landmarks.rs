@@ -44,7 +44,7 @@ pub enum MapError {
 }
 
 /// Why a landmark is not visible from a pose (kept apart so "occluded" and "missed" differ).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Visibility {
     Visible,
     /// Faces away, or is seen more obliquely than the limit.
@@ -187,4 +187,83 @@ pub fn visibility(
         }
     }
     (Visibility::Visible, Some(pixel))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::rig::Rig;
+
+    fn setup() -> (Config, Body, LandmarkMap, Camera) {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml");
+        let config = Config::load(&path).unwrap();
+        let body = Body::from_config(&config.body).unwrap();
+        let map = LandmarkMap::from_body(&body);
+        let camera = Camera::from_config(&config.camera);
+        (config, body, map, camera)
+    }
+
+    #[test]
+    fn ids_follow_marker_times_four_plus_corner_and_round_trip_through_csv() {
+        let (_, body, map, _) = setup();
+        assert_eq!(map.len(), 4 * body.pads.len());
+        for l in map.iter() {
+            assert_eq!(l.id, l.marker_id * 4 + l.corner as u32);
+            assert_eq!(map.get(l.id).unwrap(), l);
+            assert_eq!(l.position, body.pads[l.marker_id as usize].corners()[l.corner as usize]);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("map.csv");
+        map.write_csv(&path).unwrap();
+        let back = LandmarkMap::read_csv(&path).unwrap();
+        for (a, b) in map.iter().zip(back.iter()) {
+            assert_eq!((a.id, a.marker_id, a.corner), (b.id, b.marker_id, b.corner));
+            assert!((a.position - b.position).norm() < 1e-15 && (a.normal - b.normal).norm() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn a_map_with_a_wrong_id_is_rejected_with_its_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("map.csv");
+        std::fs::write(&path, "id,marker_id,corner,x_m,y_m,z_m,nx,ny,nz\n0,0,0,0,0,0,1,0,0\n5,1,2,0,0,0,1,0,0\n").unwrap();
+        let e = LandmarkMap::read_csv(&path).unwrap_err().to_string();
+        assert!(e.contains("line 3") && e.contains("landmark id 5"), "{e}");
+    }
+
+    #[test]
+    fn visibility_separates_back_facing_out_of_image_and_visible() {
+        let (config, _, map, camera) = setup();
+        let rig = Rig::from_config(&config.stage.geometry);
+        let e = crate::body::Ellipsoid::new(Vector3::from(config.body.semi_axes_m));
+        let pose = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
+        let mut counts = std::collections::HashMap::new();
+        for l in map.iter() {
+            let (v, _) = visibility(&camera, &e, &pose, l, 75f64.to_radians(), 0.0);
+            *counts.entry(v).or_insert(0) += 1;
+            // Back-facing exactly when the normal points away from the camera (beyond 75 deg).
+            let cos = l.normal.dot(&(pose.p - l.position).normalize());
+            assert_eq!(v == Visibility::BackFacing, cos <= 75f64.to_radians().cos());
+        }
+        assert!(counts[&Visibility::Visible] >= 40, "{counts:?}");
+        assert!(counts[&Visibility::BackFacing] >= 40, "{counts:?}");
+        // Closer in, the same landmarks are seen more obliquely: fewer pass.
+        let near = rig.camera_pose(rig.rail_for_standoff(0.2), 0.0);
+        let near_visible = map.iter().filter(|l| visibility(&camera, &e, &near, l, 75f64.to_radians(), 0.0).0 == Visibility::Visible).count();
+        assert!(near_visible < counts[&Visibility::Visible], "{near_visible}");
+    }
+
+    #[test]
+    fn a_surface_point_behind_the_limb_is_occluded() {
+        let e = crate::body::Ellipsoid::new(Vector3::new(0.08, 0.065, 0.05));
+        let (_, _, _, camera) = setup();
+        // Camera at +x looking at the origin: rows of R are camera x, y, z in the body frame.
+        let r = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0);
+        let pose = Pose::new(Vector3::new(0.4, 0.0, 0.0), nalgebra::UnitQuaternion::from_matrix(&r));
+        // A point on the far side with its normal (artificially) toward the camera.
+        let l = Landmark { id: 0, marker_id: 0, corner: 0, position: Vector3::new(-0.08, 0.0, 0.0), normal: Vector3::x() };
+        assert_eq!(visibility(&camera, &e, &pose, &l, 1.5, 0.0).0, Visibility::Occluded);
+    }
+
 }
