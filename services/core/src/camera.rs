@@ -151,12 +151,11 @@ impl Camera {
         let pose_p = p;
         let x = r * (l - pose_p);
         let (pixel, jx) = self.project_with_jacobian(&x)?;
-        let d_dp = -(jx * r);
-        let d_dtheta = -(jx * r * skew(&(l - pose_p)));
+        let d_dl = jx * r;
         let mut h = PixelJacobian::zeros();
-        h.fixed_view_mut::<2, 3>(0, 0).copy_from(&d_dp);
-        h.fixed_view_mut::<2, 3>(0, 6).copy_from(&d_dtheta);
-        Some(Observed { pixel, h, d_dl: jx * r, depth: x.z })
+        h.fixed_view_mut::<2, 3>(0, 0).copy_from(&-d_dl);
+        h.fixed_view_mut::<2, 3>(0, 6).copy_from(&-(d_dl * skew(&(l - pose_p))));
+        Some(Observed { pixel, h, d_dl, depth: x.z })
     }
 }
 

@@ -1,0 +1,19 @@
+# The two commands of the README. Both install what they need first (scripts/setup.sh).
+.PHONY: setup demo test bench
+
+# Run directories are never overwritten: each demo gets a fresh, timestamped one.
+RUN := data/runs/direct-$(shell date -u +%Y%m%dT%H%M%SZ)
+
+setup:
+	@scripts/setup.sh
+
+demo: setup
+	cargo build --release -p testbed
+	./target/release/testbed run --simulate --direct --out $(RUN)
+	./target/release/testbed run --simulate --direct --monte-carlo 50 --out $(RUN)-monte-carlo
+
+test: setup
+	cargo test --workspace --locked
+
+bench: setup
+	cargo bench -p testbed-core --bench mekf_update

@@ -1,0 +1,133 @@
+//! The `testbed` binary as a person runs it.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn testbed(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_testbed")).current_dir(repo()).args(args).output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn direct_run_writes_a_complete_run_directory_whose_summary_the_csv_reproduces() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let o = testbed(&["run", "--simulate", "--direct", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for f in ["run.csv", "config.yaml", "manifest.json", "summary.json", "summary.md"] {
+        assert!(out.join(f).is_file(), "missing {f}");
+    }
+    // The config copy is verbatim.
+    assert_eq!(std::fs::read(out.join("config.yaml")).unwrap(), std::fs::read(repo().join("config.yaml")).unwrap());
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["status"], "ok");
+    assert!(manifest["ended"].is_string());
+
+    // One row per frame: 5 stations x 20 frames in the shipped config.
+    let data = testbed_analysis::read::read_run_csv(&out.join("run.csv")).unwrap();
+    assert_eq!(data.rows.len(), 100);
+    assert!(data.rows.iter().all(|r| r.true_qw != 0.0 && r.est_qw != 0.0));
+    let config = testbed_core::Config::load(&out.join("config.yaml")).unwrap();
+    let again = testbed_analysis::summary::summarize(&data.rows, &testbed_analysis::summary::SummaryParams {
+        steady_state_after: config.run.steady_state_after,
+        converged_position_m: config.run.converged_position_m,
+        sigma_pixel: config.estimator.sigma_pixel,
+    })
+    .unwrap();
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_close(&json, &serde_json::to_value(&again).unwrap(), "summary");
+}
+
+/// JSON equality with numbers compared to 1e-12 relative: the binary and this test are built
+/// with different optimization levels, and `powi` may round differently between them.
+fn assert_close(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
+    use serde_json::Value::*;
+    match (a, b) {
+        (Number(x), Number(y)) => {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!((x - y).abs() <= 1e-12 * x.abs().max(y.abs()), "{at}: {x} vs {y}");
+        }
+        (Object(x), Object(y)) => {
+            assert_eq!(x.keys().collect::<Vec<_>>(), y.keys().collect::<Vec<_>>(), "{at}");
+            for (k, v) in x {
+                assert_close(v, &y[k], &format!("{at}.{k}"));
+            }
+        }
+        (Array(x), Array(y)) => {
+            assert_eq!(x.len(), y.len(), "{at}");
+            for (i, (v, w)) in x.iter().zip(y).enumerate() {
+                assert_close(v, w, &format!("{at}[{i}]"));
+            }
+        }
+        _ => assert_eq!(a, b, "{at}"),
+    }
+}
+
+#[test]
+fn an_existing_run_directory_is_never_overwritten() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    std::fs::create_dir(&out).unwrap();
+    std::fs::write(out.join("run.csv"), "precious").unwrap();
+    let o = testbed(&["run", "--simulate", "--direct", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("already exists; a run directory is never overwritten"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(out.join("run.csv")).unwrap(), "precious");
+}
+
+#[test]
+fn an_invalid_config_is_rejected_with_its_path_before_anything_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("bad.yaml");
+    let text = std::fs::read_to_string(repo().join("config.yaml")).unwrap().replacen("  sigma_pixel: 0.7 ", "  sigma_pixel: -0.7 ", 1);
+    std::fs::write(&cfg, text).unwrap();
+    let out = tmp.path().join("run");
+    let o = testbed(&["--config", cfg.to_str().unwrap(), "run", "--simulate", "--direct", "--out", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(e.contains("bad.yaml") && e.contains("estimator.sigma_pixel = -0.7: must be positive"), "{e}");
+    assert!(!out.exists(), "nothing may be created for an invalid config");
+    let o = testbed(&["--config", cfg.to_str().unwrap(), "config", "check"]);
+    assert_eq!(o.status.code(), Some(1));
+}
+
+#[test]
+fn landmarks_writes_the_map_from_config() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("map.csv");
+    let o = testbed(&["landmarks", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let map = testbed_core::landmarks::LandmarkMap::read_csv(&out).unwrap();
+    assert_eq!(map.len(), 140);
+}
+
+#[test]
+fn the_unbuilt_pipelines_say_so() {
+    let o = testbed(&["run", "--simulate", "--out", "/tmp/never-created-by-testbed"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("rendered-image pipeline is not built yet"), "{}", stderr(&o));
+}
+
+#[test]
+fn monte_carlo_reports_anees_with_bounds() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("mc");
+    let o = testbed(&["run", "--simulate", "--direct", "--monte-carlo", "10", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("monte_carlo.json")).unwrap()).unwrap();
+    assert_eq!(r["runs"], 10);
+    for k in ["anees_position", "anees_attitude", "anis"] {
+        let (m, lo, hi) = (r[k]["mean"].as_f64().unwrap(), r[k]["lower"].as_f64().unwrap(), r[k]["upper"].as_f64().unwrap());
+        assert!(lo < hi && m.is_finite(), "{k}: {m} [{lo}, {hi}]");
+    }
+    // chi2(30) / 10 at 95%: [1.67, 4.70].
+    assert!((r["anees_position"]["lower"].as_f64().unwrap() - 1.679).abs() < 0.01);
+    assert_eq!(std::fs::read_dir(out.join("runs")).unwrap().count(), 10);
+}
