@@ -112,6 +112,31 @@ simulator:
   seed: 1
   max_incidence_deg: 75
   edge_margin_px: 4
+  render:                   # the simulated camera (scene renderer)
+    exposure_dn: 200        # white surface facing a level-1 light at light.distance_m
+    gain: 1.0
+    ambient: 0.02           # fill light: a fraction of the key light
+    full_well_e: 6000       # electrons at 255 DN: shot noise
+    read_noise_dn: 1.5
+    specular: 0.0           # 0: matte print; > 0: highlights that move with the camera
+    shininess: 40
+    defocus_sigma_px: 0.0
+    supersample: 1          # rays per pixel side; 3 or 4 for sub-pixel-accurate edges
+    texture_px: 2048        # surface albedo map, longitude texels
+    surface_seed: 5
+    crater_count: 400
+    boulder_count: 800
+    post_in_view: false     # a light-arm post in frame (clutter)
+
+detector:                   # OpenCV 4.6 ArUco (contrib)
+  aruco3: true
+  refine_win_size: 4        # cornerSubPix half-window (px)
+  refine_max_iterations: 50
+  refine_min_accuracy: 0.01
+  adaptive_thresh_win_min: 3
+  adaptive_thresh_win_max: 33
+  adaptive_thresh_win_step: 10
+  min_marker_perimeter_rate: 0.02
 
 ipc:
   domain: testbed

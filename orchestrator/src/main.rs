@@ -1,5 +1,6 @@
 //! `testbed`: the command a person runs. Each subcommand's `--help` explains it.
 
+mod render_cmd;
 mod run_dir;
 mod simulate;
 
@@ -35,6 +36,9 @@ enum Command {
     /// sweep N times with independent noise and initial errors drawn from the initial
     /// covariance, and reports ANEES and NIS against their chi-square bounds.
     Run(simulate::RunArgs),
+    /// Render one simulated camera frame as a PNG (for a person to look at), with the
+    /// projected landmark positions beside it as CSV.
+    Render(render_cmd::RenderArgs),
     /// Write the landmark map (id = marker_id * 4 + corner, position, normal) derived from the
     /// body in config.
     Landmarks {
@@ -69,6 +73,7 @@ fn run(cli: Cli) -> Result<()> {
     let config = Config::load(&cli.config)?;
     match cli.command {
         Command::Run(args) => simulate::run(&cli.config, &config, &args),
+        Command::Render(args) => render_cmd::run(&config, &args),
         Command::Landmarks { out } => {
             let body = Body::from_config(&config.body)?;
             let map = LandmarkMap::from_body(&body);

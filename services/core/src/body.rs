@@ -63,6 +63,15 @@ pub fn pad_side(b: &BodyConfig) -> f64 {
     b.marker_size_m + 2.0 * b.quiet_zone_cells as f64 * cell
 }
 
+/// A marker's bit pattern, border included: `side` x `side` cells, row-major from the top row
+/// of the marker image, `true` for white. Built from the OpenCV dictionary by the vision
+/// crate, so the renderer and CAD stay free of OpenCV.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MarkerBitmap {
+    pub side: usize,
+    pub cells: Vec<bool>,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ellipsoid {
     pub semi_axes: Vector3<f64>,

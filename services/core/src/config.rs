@@ -20,7 +20,25 @@ pub struct Config {
     pub estimator: EstimatorConfig,
     pub run: RunConfig,
     pub simulator: SimulatorConfig,
+    pub detector: DetectorConfig,
     pub ipc: IpcConfig,
+}
+
+/// OpenCV ArUco detector parameters (cv::aruco::DetectorParameters in 4.6).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DetectorConfig {
+    /// ArUco3 detection: faster candidate search, tuned for markers that are not tiny.
+    pub aruco3: bool,
+    /// Sub-pixel corner refinement (cornerSubPix) window half-size, iterations, accuracy (px).
+    pub refine_win_size: i32,
+    pub refine_max_iterations: i32,
+    pub refine_min_accuracy: f64,
+    pub adaptive_thresh_win_min: i32,
+    pub adaptive_thresh_win_max: i32,
+    pub adaptive_thresh_win_step: i32,
+    /// Smallest marker perimeter, as a fraction of the image's larger side.
+    pub min_marker_perimeter_rate: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -312,6 +330,35 @@ pub struct SimulatorConfig {
     pub max_incidence_deg: f64,
     /// Landmarks closer than this to an image edge are not reported (px).
     pub edge_margin_px: f64,
+    pub render: RenderConfig,
+}
+
+/// The simulated camera's image formation (the scene renderer).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RenderConfig {
+    /// DN of a white (albedo 1) surface facing a level-1 light at `light.distance_m`, gain 1.
+    pub exposure_dn: f64,
+    pub gain: f64,
+    /// Fill light, as a fraction of the key light.
+    pub ambient: f64,
+    /// Electrons at 255 DN (gain 1): sets the shot noise.
+    pub full_well_e: f64,
+    pub read_noise_dn: f64,
+    /// Blinn-Phong weight (0: a matte print) and exponent: highlights that move with the camera.
+    pub specular: f64,
+    pub shininess: f64,
+    /// Gaussian defocus blur (px); 0 is in focus.
+    pub defocus_sigma_px: f64,
+    /// Rays per pixel side (1: one ray through the pixel centre).
+    pub supersample: u32,
+    /// Width (longitude texels) of the surface albedo map; its height is half.
+    pub texture_px: u32,
+    pub surface_seed: u64,
+    pub crater_count: u32,
+    pub boulder_count: u32,
+    /// A post of the light arm in view: the high-contrast static clutter a tracker locks onto.
+    pub post_in_view: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -553,6 +600,30 @@ impl Config {
         v.range("simulator.outlier_fraction", sim.outlier_fraction, 0.0, 0.5);
         v.range("simulator.max_incidence_deg", sim.max_incidence_deg, 1.0, 89.0);
         v.nonnegative("simulator.edge_margin_px", sim.edge_margin_px);
+        let rc = &sim.render;
+        v.range("simulator.render.exposure_dn", rc.exposure_dn, 1.0, 10000.0);
+        v.range("simulator.render.gain", rc.gain, 0.1, 64.0);
+        v.range("simulator.render.ambient", rc.ambient, 0.0, 1.0);
+        v.positive("simulator.render.full_well_e", rc.full_well_e);
+        v.nonnegative("simulator.render.read_noise_dn", rc.read_noise_dn);
+        v.nonnegative("simulator.render.specular", rc.specular);
+        v.range("simulator.render.shininess", rc.shininess, 1.0, 10000.0);
+        v.range("simulator.render.defocus_sigma_px", rc.defocus_sigma_px, 0.0, 20.0);
+        v.range("simulator.render.supersample", rc.supersample as f64, 1.0, 8.0);
+        v.range("simulator.render.texture_px", rc.texture_px as f64, 64.0, 16384.0);
+        v.range("simulator.render.crater_count", rc.crater_count as f64, 0.0, 100000.0);
+        v.range("simulator.render.boulder_count", rc.boulder_count as f64, 0.0, 100000.0);
+
+        let d = &self.detector;
+        v.range("detector.refine_win_size", d.refine_win_size as f64, 1.0, 31.0);
+        v.range("detector.refine_max_iterations", d.refine_max_iterations as f64, 1.0, 1000.0);
+        v.positive("detector.refine_min_accuracy", d.refine_min_accuracy);
+        v.range("detector.adaptive_thresh_win_min", d.adaptive_thresh_win_min as f64, 3.0, 255.0);
+        if d.adaptive_thresh_win_max < d.adaptive_thresh_win_min {
+            v.push("detector.adaptive_thresh_win_max", d.adaptive_thresh_win_max, "smaller than adaptive_thresh_win_min");
+        }
+        v.range("detector.adaptive_thresh_win_step", d.adaptive_thresh_win_step as f64, 1.0, 255.0);
+        v.range("detector.min_marker_perimeter_rate", d.min_marker_perimeter_rate, 0.001, 4.0);
 
         let ipc = &self.ipc;
         if ipc.domain.is_empty() || !ipc.domain.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-') {

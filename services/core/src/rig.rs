@@ -17,7 +17,7 @@
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
-use crate::config::StageGeometry;
+use crate::config::{LightConfig, StageGeometry};
 use crate::geometry::{axis_angle, exp_map, Pose};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -29,6 +29,8 @@ pub struct Rig {
     r_cam_rig: UnitQuaternion<f64>,
     turntable_axis: Vector3<f64>,
     pivot: Vector3<f64>,
+    /// Rig up, orthogonalized against the rail axis.
+    up: Vector3<f64>,
 }
 
 impl Rig {
@@ -47,6 +49,7 @@ impl Rig {
             r_cam_rig: mount * UnitQuaternion::from_rotation_matrix(&r0),
             turntable_axis: Vector3::from(g.turntable_axis).normalize(),
             pivot: Vector3::from(g.turntable_pivot_m),
+            up: -y_c,
         }
     }
 
@@ -70,6 +73,24 @@ impl Rig {
     /// Rig -> camera rotation (steps 2 and the mount rotation).
     pub fn camera_rotation_rig(&self) -> UnitQuaternion<f64> {
         self.r_cam_rig
+    }
+
+    /// Position of the LED panel in the body frame at a turntable angle.
+    ///
+    /// The arm is fixed to the rig: azimuth `arm_angle_deg` from the rail axis about up,
+    /// elevation above the horizontal plane through the pivot, at `distance_m`. Step 3 inverted
+    /// carries it into the body frame: `x_body = o + R_k(theta)^T (x_rig - o)`.
+    pub fn light_position_body(&self, light: &LightConfig, turntable_rad: f64) -> Vector3<f64> {
+        let (az, el) = (light.arm_angle_deg.to_radians(), light.elevation_deg.to_radians());
+        let up = self.up;
+        let side = up.cross(&self.rail_axis).normalize();
+        let dir = el.cos() * (az.cos() * self.rail_axis + az.sin() * side) + el.sin() * up;
+        self.rig_to_body(&(self.pivot + light.distance_m * dir), turntable_rad)
+    }
+
+    /// Rig -> body transform at a turntable angle (step 3 inverted).
+    pub fn rig_to_body(&self, x_rig: &Vector3<f64>, turntable_rad: f64) -> Vector3<f64> {
+        self.pivot + axis_angle(&self.turntable_axis, turntable_rad).inverse() * (x_rig - self.pivot)
     }
 
     /// Body -> rig transform at a turntable angle (step 3), for independent checks.
@@ -102,7 +123,7 @@ impl BodyMotion {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::StageGeometry;
+    use crate::config::{LightConfig, StageGeometry};
 
     fn geometry() -> StageGeometry {
         StageGeometry {
@@ -145,6 +166,24 @@ mod tests {
         // Turning the table by +90 deg about +z carries body -y to the camera side.
         let pose = rig.camera_pose(rig.rail_for_standoff(0.4), std::f64::consts::FRAC_PI_2);
         assert!((pose.p - Vector3::new(0.0, -0.4, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn light_arm_angle_is_measured_from_the_rail_about_up() {
+        let mut g = geometry();
+        g.turntable_pivot_m = [0.0; 3];
+        let rig = Rig::from_config(&g);
+        let light = LightConfig { arm_angle_deg: 90.0, elevation_deg: 0.0, distance_m: 0.5, pwm_frequency_hz: 1e3, pwm_pin: 18 };
+        // Rail +x, up +z: 90 deg about up is +y.
+        assert!((rig.light_position_body(&light, 0.0) - Vector3::new(0.0, 0.5, 0.0)).norm() < 1e-12);
+        // Zero azimuth, 90 deg elevation: straight above.
+        let above = LightConfig { arm_angle_deg: 0.0, elevation_deg: 90.0, ..light.clone() };
+        assert!((rig.light_position_body(&above, 1.0) - Vector3::new(0.0, 0.0, 0.5)).norm() < 1e-12);
+        // The light stays in the rig while the body turns: +90 deg of table carries a light on
+        // the rail axis (+x) to body -y.
+        let front = LightConfig { arm_angle_deg: 0.0, ..light };
+        let turned = rig.light_position_body(&front, std::f64::consts::FRAC_PI_2);
+        assert!((turned - Vector3::new(0.0, -0.5, 0.0)).norm() < 1e-12, "{turned}");
     }
 
     #[test]

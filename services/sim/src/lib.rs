@@ -4,4 +4,6 @@
 
 pub mod direct;
 pub mod direct_run;
+pub mod render;
+pub mod scene;
 pub mod sweep;

@@ -1,0 +1,334 @@
+//! The scene renderer: real 8-bit images of the body, ray-cast per pixel, so the real
+//! detectors run on them exactly as on the rig.
+//!
+//! Per pixel: the undistorted camera ray (from the ray table) is carried into the body frame
+//! and intersected with the ellipsoid and the marker pads (analytic, nearest hit). The hit is
+//! shaded Lambertian under the LED panel (inverse-square falloff, terminator, ambient fill,
+//! optional Blinn-Phong specular), the matte black backdrop takes what misses. Then exposure,
+//! gain, optional defocus blur, shot and read noise, and 8-bit quantization, written straight
+//! into the caller's buffer (the loaned shared-memory sample in the pipeline). Nothing is
+//! allocated per frame; everything is a pure function of (scene, seed, frame).
+
+pub mod albedo;
+pub mod noise;
+pub mod rays;
+
+use std::mem::MaybeUninit;
+
+use nalgebra::{Matrix3, Vector2, Vector3};
+use rayon::prelude::*;
+
+use testbed_core::body::{Body, Hit, MarkerBitmap, Pad};
+use testbed_core::camera::Camera;
+use testbed_core::config::{BodyConfig, RenderConfig};
+use testbed_core::geometry::Pose;
+
+use albedo::AlbedoMap;
+use rays::{RayError, RayTable};
+
+/// Albedo of the marker print and of the backdrop.
+const WHITE: f32 = 0.9;
+const BLACK: f32 = 0.04;
+const BACKDROP: f32 = 0.01;
+/// The clutter post: a vertical cylinder in the body frame at turntable 0 (m), bright paint.
+const POST_RADIUS: f64 = 0.006;
+const POST_ALBEDO: f32 = 0.8;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error(transparent)]
+    Rays(#[from] RayError),
+    #[error("{got} marker bitmaps for {want} pads")]
+    Markers { got: usize, want: usize },
+    #[error("output buffer holds {got} bytes, the frame needs {want} ({width} x {height} Mono8)")]
+    Buffer { got: usize, want: usize, width: usize, height: usize },
+}
+
+/// What changes from frame to frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Scene {
+    /// Camera pose in the body frame (the turntable angle is part of it).
+    pub pose: Pose,
+    /// LED panel position in the body frame and its PWM level in [0, 1].
+    pub light_body: Vector3<f64>,
+    pub light_level: f64,
+    /// Post position in the body frame (it stands in the rig, so it turns with the table
+    /// relative to the body), used when `post_in_view` is set.
+    pub post_body: Vector3<f64>,
+    pub seed: u64,
+    pub frame: u64,
+}
+
+pub struct Renderer {
+    camera: Camera,
+    rays: RayTable,
+    body: Body,
+    markers: Vec<MarkerBitmap>,
+    albedo: AlbedoMap,
+    params: RenderConfig,
+    /// Light distance at which a level-1 light gives `exposure_dn` on a white facing surface.
+    light_ref_m: f64,
+    /// Linear radiance (DN before noise), and a second plane for the separable blur.
+    radiance: Vec<f32>,
+    blurred: Vec<f32>,
+    /// Per frame: image-space bounding boxes of the pads that face the camera.
+    boxes: Vec<PadBox>,
+}
+
+#[derive(Clone, Copy)]
+struct PadBox {
+    pad: usize,
+    x0: f64,
+    x1: f64,
+    y0: f64,
+    y1: f64,
+}
+
+impl PadBox {
+    const EMPTY: PadBox = PadBox { pad: 0, x0: 0.0, x1: -1.0, y0: 0.0, y1: -1.0 };
+}
+
+/// Pads a row can list on the stack (the rest of a crowded row falls back to all pads).
+const ROW_PADS: usize = 64;
+
+impl Renderer {
+    pub fn new(camera: &Camera, body: &Body, body_config: &BodyConfig, markers: Vec<MarkerBitmap>, params: &RenderConfig, light_ref_m: f64) -> Result<Self, RenderError> {
+        if markers.len() != body.pads.len() {
+            return Err(RenderError::Markers { got: markers.len(), want: body.pads.len() });
+        }
+        let rays = RayTable::new(camera)?;
+        let n = rays.width() * rays.height();
+        Ok(Renderer {
+            camera: camera.clone(),
+            rays,
+            body: body.clone(),
+            markers,
+            albedo: AlbedoMap::new(body_config, params),
+            params: params.clone(),
+            light_ref_m,
+            radiance: vec![0.0; n],
+            blurred: vec![0.0; n],
+            boxes: Vec::with_capacity(body.pads.len()),
+        })
+    }
+
+    pub fn width(&self) -> usize {
+        self.rays.width()
+    }
+
+    pub fn height(&self) -> usize {
+        self.rays.height()
+    }
+
+    /// Render one Mono8 frame into `out` (width x height bytes, row-major).
+    pub fn render(&mut self, scene: &Scene, out: &mut [MaybeUninit<u8>]) -> Result<(), RenderError> {
+        let (w, h) = (self.width(), self.height());
+        if out.len() != w * h {
+            return Err(RenderError::Buffer { got: out.len(), want: w * h, width: w, height: h });
+        }
+        self.cull(&scene.pose);
+        let shade = Shader {
+            r_cb: scene.pose.q.to_rotation_matrix().into_inner().transpose(),
+            scene,
+            body: &self.body,
+            markers: &self.markers,
+            albedo: &self.albedo,
+            params: &self.params,
+            light_ref_m: self.light_ref_m,
+            gain: (self.params.exposure_dn * self.params.gain) as f32,
+        };
+        let (rays, boxes, ss) = (&self.rays, &self.boxes, self.params.supersample.max(1) as usize);
+        self.radiance.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let yc = y as f64;
+            // The pads whose box spans this row, on the stack; all of them if too many.
+            let mut local = [PadBox::EMPTY; ROW_PADS];
+            let mut n = 0;
+            for b in boxes.iter().filter(|b| b.y0 <= yc + 0.5 && b.y1 >= yc - 0.5) {
+                if n < ROW_PADS {
+                    local[n] = *b;
+                }
+                n += 1;
+            }
+            let row_boxes: &[PadBox] = if n <= ROW_PADS { &local[..n] } else { boxes };
+            for (x, v) in row.iter_mut().enumerate() {
+                let xc = x as f64;
+                let mut sum = 0.0f32;
+                for sy in 0..ss {
+                    for sx in 0..ss {
+                        let (fx, fy) = ((sx as f32 + 0.5) / ss as f32, (sy as f32 + 0.5) / ss as f32);
+                        let ray = rays.ray(x, y, fx, fy);
+                        sum += shade.radiance(&ray, row_boxes.iter().filter(|b| b.x0 <= xc + 0.5 && b.x1 >= xc - 0.5).map(|b| b.pad));
+                    }
+                }
+                *v = sum / (ss * ss) as f32;
+            }
+        });
+        let sigma = self.params.defocus_sigma_px as f32;
+        if sigma > 0.0 {
+            gaussian_blur(&mut self.radiance, &mut self.blurred, w, sigma);
+        }
+        let src = &self.radiance;
+        let shot = (255.0 * self.params.gain / self.params.full_well_e) as f32;
+        let read2 = (self.params.read_noise_dn * self.params.read_noise_dn) as f32;
+        let key = noise::splitmix64(scene.seed) ^ noise::splitmix64(scene.frame.wrapping_add(0x5eed));
+        out.par_chunks_mut(w).zip(src.par_chunks(w)).enumerate().for_each(|(y, (o, s))| {
+            for (x, (o, &signal)) in o.iter_mut().zip(s).enumerate() {
+                // Shot noise (Poisson in electrons, Gaussian at these counts) plus read noise.
+                let sd = (signal.max(0.0) * shot + read2).sqrt();
+                let k = key ^ ((y * w + x) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                let v = signal + sd * noise::normal(k);
+                *o = MaybeUninit::new(v.round().clamp(0.0, 255.0) as u8);
+            }
+        });
+        Ok(())
+    }
+
+    /// Image-space bounding boxes of the pads facing the camera (a 2 px margin covers the
+    /// supersamples and the distortion's curvature between corners).
+    fn cull(&mut self, pose: &Pose) {
+        self.boxes.clear();
+        let full = PadBox { pad: 0, x0: -1.0, x1: self.width() as f64, y0: -1.0, y1: self.height() as f64 };
+        for (i, pad) in self.body.pads.iter().enumerate() {
+            if pad.normal.dot(&(pose.p - pad.center)) <= 0.0 {
+                continue;
+            }
+            let h = pad.pad_side / 2.0;
+            let corners = [(-h, -h), (h, -h), (h, h), (-h, h)].map(|(a, b)| pad.center + a * pad.u + b * pad.v);
+            let pixels: Vec<Option<Vector2<f64>>> = corners.iter().map(|c| self.camera.project(&pose.to_camera(c))).collect();
+            let b = if pixels.iter().all(Option::is_some) {
+                let p: Vec<Vector2<f64>> = pixels.into_iter().flatten().collect();
+                let fold = |f: fn(f64, f64) -> f64, init: f64, k: usize| p.iter().map(|v| v[k]).fold(init, f);
+                PadBox { pad: i, x0: fold(f64::min, f64::INFINITY, 0) - 2.0, x1: fold(f64::max, f64::NEG_INFINITY, 0) + 2.0,
+                    y0: fold(f64::min, f64::INFINITY, 1) - 2.0, y1: fold(f64::max, f64::NEG_INFINITY, 1) + 2.0 }
+            } else {
+                // Partly outside the model's field: test it everywhere rather than miss it.
+                PadBox { pad: i, ..full }
+            };
+            self.boxes.push(b);
+        }
+    }
+}
+
+/// View an initialized byte buffer as the renderer's output type (for tools that render into
+/// an ordinary `Vec<u8>`; the pipeline hands over a loaned sample instead).
+pub fn as_uninit(bytes: &mut [u8]) -> &mut [MaybeUninit<u8>] {
+    // SAFETY: MaybeUninit<u8> has the layout of u8, and the renderer only writes initialized
+    // bytes through it, so the slice stays initialized.
+    unsafe { &mut *(bytes as *mut [u8] as *mut [MaybeUninit<u8>]) }
+}
+
+struct Shader<'a> {
+    /// Camera -> body rotation, R(q)^T.
+    r_cb: Matrix3<f64>,
+    scene: &'a Scene,
+    body: &'a Body,
+    markers: &'a [MarkerBitmap],
+    albedo: &'a AlbedoMap,
+    params: &'a RenderConfig,
+    light_ref_m: f64,
+    gain: f32,
+}
+
+impl Shader<'_> {
+    /// Radiance (DN before noise) along one camera ray, testing only the listed pads.
+    fn radiance(&self, ray_cam: &Vector3<f64>, pads: impl Iterator<Item = usize>) -> f32 {
+        let o = self.scene.pose.p;
+        let d = self.r_cb * ray_cam;
+        let mut best: Option<(f64, Hit)> = self.body.ellipsoid.intersect(&o, &d).map(|t| (t, Hit::Surface));
+        for i in pads {
+            if let Some(t) = self.body.pads[i].intersect(&o, &d) {
+                // Pads win the tie at their tangent point (see Body::intersect).
+                if best.is_none_or(|(tb, hit)| t < tb || (hit == Hit::Surface && t < tb + 1e-6)) {
+                    best = Some((t, Hit::Pad(i)));
+                }
+            }
+        }
+        if self.params.post_in_view {
+            if let Some(t) = post_hit(&o, &d, &self.scene.post_body) {
+                if best.is_none_or(|(tb, _)| t < tb) {
+                    let x = o + t * d;
+                    let n = Vector3::new(x.x - self.scene.post_body.x, x.y - self.scene.post_body.y, 0.0).normalize();
+                    return self.shade(&x, &n, &d, POST_ALBEDO);
+                }
+            }
+        }
+        match best {
+            None => self.gain * BACKDROP * (self.params.ambient as f32 + self.scene.light_level as f32 * 0.5),
+            Some((t, Hit::Surface)) => {
+                let x = o + t * d;
+                self.shade(&x, &self.body.ellipsoid.normal(&x), &d, self.albedo.sample(&x))
+            }
+            Some((t, Hit::Pad(i))) => {
+                let x = o + t * d;
+                let pad = &self.body.pads[i];
+                self.shade(&x, &pad.normal, &d, marker_albedo(pad, &self.markers[i], &x))
+            }
+        }
+    }
+
+    /// Lambertian with inverse-square falloff, ambient fill and optional Blinn-Phong.
+    fn shade(&self, x: &Vector3<f64>, n: &Vector3<f64>, view_dir: &Vector3<f64>, albedo: f32) -> f32 {
+        let to_light = self.scene.light_body - x;
+        let dist = to_light.norm();
+        let l = to_light / dist;
+        let falloff = (self.light_ref_m / dist).powi(2);
+        let cos = n.dot(&l).max(0.0);
+        let key = self.scene.light_level * falloff;
+        let mut r = albedo as f64 * (self.params.ambient + key * cos);
+        if self.params.specular > 0.0 && cos > 0.0 {
+            let half = (l - view_dir).normalize();
+            r += self.params.specular * key * n.dot(&half).max(0.0).powf(self.params.shininess);
+        }
+        self.gain * r as f32
+    }
+}
+
+/// Albedo on a pad: the marker's cells inside `marker_side`, white quiet zone around them.
+fn marker_albedo(pad: &Pad, m: &MarkerBitmap, x: &Vector3<f64>) -> f32 {
+    let (a, b) = pad.local(x);
+    let h = pad.marker_side / 2.0;
+    if a.abs() >= h || b.abs() >= h {
+        return WHITE;
+    }
+    let cell = pad.marker_side / m.side as f64;
+    let col = (((a + h) / cell) as usize).min(m.side - 1);
+    let row = (((b + h) / cell) as usize).min(m.side - 1);
+    if m.cells[row * m.side + col] { WHITE } else { BLACK }
+}
+
+/// Nearest hit of a ray with a vertical (body z) cylinder through `c`.
+fn post_hit(o: &Vector3<f64>, d: &Vector3<f64>, c: &Vector3<f64>) -> Option<f64> {
+    let (ox, oy) = (o.x - c.x, o.y - c.y);
+    let a = d.x * d.x + d.y * d.y;
+    let b = ox * d.x + oy * d.y;
+    let cc = ox * ox + oy * oy - POST_RADIUS * POST_RADIUS;
+    let disc = b * b - a * cc;
+    if a < 1e-12 || disc < 0.0 {
+        return None;
+    }
+    let t = (-b - disc.sqrt()) / a;
+    (t > 0.0).then_some(t)
+}
+
+/// Separable Gaussian blur of `img` in place, using `tmp` as the intermediate plane.
+fn gaussian_blur(img: &mut [f32], tmp: &mut [f32], w: usize, sigma: f32) {
+    let r = (3.0 * sigma).ceil() as isize;
+    let mut k = [0.0f32; 128];
+    let r = r.min(63);
+    let norm: f32 = (-r..=r).map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp()).sum();
+    for i in -r..=r {
+        k[(i + r) as usize] = (-(i * i) as f32 / (2.0 * sigma * sigma)).exp() / norm;
+    }
+    let h = img.len() / w;
+    tmp.par_chunks_mut(w).zip(img.par_chunks(w)).for_each(|(o, s)| {
+        for (x, v) in o.iter_mut().enumerate() {
+            *v = (-r..=r).map(|i| k[(i + r) as usize] * s[(x as isize + i).clamp(0, w as isize - 1) as usize]).sum();
+        }
+    });
+    let tmp = &*tmp;
+    img.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
+        for (x, v) in o.iter_mut().enumerate() {
+            *v = (-r..=r).map(|i| k[(i + r) as usize] * tmp[(y as isize + i).clamp(0, h as isize - 1) as usize * w + x]).sum();
+        }
+    });
+}

@@ -1,0 +1,18 @@
+//! Detection over borrowed frames: the pixels stay where they are (shared memory in the
+//! pipeline) and OpenCV sees them through a Mat header.
+
+pub mod aruco;
+pub mod frame;
+pub mod markers;
+
+#[derive(Debug, thiserror::Error)]
+pub enum VisionError {
+    #[error("OpenCV: {0}")]
+    OpenCv(#[from] opencv::Error),
+    #[error("unknown marker dictionary {0:?}")]
+    Dictionary(String),
+    #[error("frame of {got} bytes is not {width} x {height} Mono8")]
+    FrameSize { got: usize, width: usize, height: usize },
+    #[error("the Mat does not borrow the frame: data at {mat:#x}, frame at {frame:#x}")]
+    Copied { mat: usize, frame: usize },
+}
