@@ -129,8 +129,9 @@ simulator:
     post_in_view: false     # a light-arm post in frame (clutter)
 
 detector:                   # OpenCV 4.6 ArUco (contrib)
-  aruco3: true
-  refine_win_size: 4        # cornerSubPix half-window (px)
+  aruco3: false             # 4.6 skips the sub-pixel refinement under ArUco3: corners come out integer
+  refine_win_cells: 0.5     # cornerSubPix half-window, in marker cells as imaged
+  refine_win_max_px: 8
   refine_max_iterations: 50
   refine_min_accuracy: 0.01
   adaptive_thresh_win_min: 3

@@ -30,8 +30,11 @@ pub struct Config {
 pub struct DetectorConfig {
     /// ArUco3 detection: faster candidate search, tuned for markers that are not tiny.
     pub aruco3: bool,
-    /// Sub-pixel corner refinement (cornerSubPix) window half-size, iterations, accuracy (px).
-    pub refine_win_size: i32,
+    /// Sub-pixel corner refinement (cornerSubPix): window half-size as a fraction of the
+    /// marker's cell size in the image (under 1, or the window reaches the next edge), its cap
+    /// in pixels, iterations and accuracy (px).
+    pub refine_win_cells: f64,
+    pub refine_win_max_px: i32,
     pub refine_max_iterations: i32,
     pub refine_min_accuracy: f64,
     pub adaptive_thresh_win_min: i32,
@@ -615,7 +618,8 @@ impl Config {
         v.range("simulator.render.boulder_count", rc.boulder_count as f64, 0.0, 100000.0);
 
         let d = &self.detector;
-        v.range("detector.refine_win_size", d.refine_win_size as f64, 1.0, 31.0);
+        v.range("detector.refine_win_cells", d.refine_win_cells, 0.05, 0.9);
+        v.range("detector.refine_win_max_px", d.refine_win_max_px as f64, 1.0, 31.0);
         v.range("detector.refine_max_iterations", d.refine_max_iterations as f64, 1.0, 1000.0);
         v.positive("detector.refine_min_accuracy", d.refine_min_accuracy);
         v.range("detector.adaptive_thresh_win_min", d.adaptive_thresh_win_min as f64, 3.0, 255.0);

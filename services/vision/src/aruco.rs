@@ -2,9 +2,11 @@
 
 use nalgebra::Vector2;
 use opencv::aruco;
-use opencv::core::{Mat, Point2f, Ptr, Vector};
+use opencv::core::{Point2f, Ptr, Size, TermCriteria, TermCriteria_Type, ToInputArray, Vector};
+use opencv::imgproc;
 use opencv::prelude::*;
 
+use testbed_core::body::dictionary_bits;
 use testbed_core::config::DetectorConfig;
 
 use crate::markers::dictionary;
@@ -22,26 +24,47 @@ pub struct DetectedMarker {
 pub struct ArucoDetector {
     dictionary: Ptr<aruco::Dictionary>,
     params: Ptr<aruco::DetectorParameters>,
+    /// Cells across a marker, border included.
+    cells: f64,
+    win_cells: f64,
+    win_max_px: i32,
+    criteria: TermCriteria,
+    quad: Vector<Point2f>,
     corners: Vector<Vector<Point2f>>,
     ids: Vector<i32>,
     rejected: Vector<Vector<Point2f>>,
 }
 
 impl ArucoDetector {
+    /// Sub-pixel refinement is done here rather than by OpenCV: 4.6 takes one fixed window
+    /// for every marker, and a window that reaches the next edge (the quiet zone's, or a data
+    /// cell's, one cell away) drags the corner by pixels at far stations while a small one is
+    /// needlessly noisy at near ones. The window here scales with each marker's cell size
+    /// (what OpenCV 4.7 later added as a relative window size). Half a cell measured best on
+    /// rendered frames from 0.2 to 0.6 m (BENCHMARKS.md). ArUco3 is off by default: in 4.6
+    /// it returns integer corners.
     pub fn new(dictionary_name: &str, c: &DetectorConfig) -> Result<Self, VisionError> {
         let mut params = aruco::DetectorParameters::create()?;
         params.set_use_aruco3_detection(c.aruco3);
-        params.set_corner_refinement_method(aruco::CORNER_REFINE_SUBPIX);
-        params.set_corner_refinement_win_size(c.refine_win_size);
-        params.set_corner_refinement_max_iterations(c.refine_max_iterations);
-        params.set_corner_refinement_min_accuracy(c.refine_min_accuracy);
+        params.set_corner_refinement_method(aruco::CORNER_REFINE_NONE);
         params.set_adaptive_thresh_win_size_min(c.adaptive_thresh_win_min);
         params.set_adaptive_thresh_win_size_max(c.adaptive_thresh_win_max);
         params.set_adaptive_thresh_win_size_step(c.adaptive_thresh_win_step);
         params.set_min_marker_perimeter_rate(c.min_marker_perimeter_rate);
+        let bits = dictionary_bits(dictionary_name).ok_or_else(|| VisionError::Dictionary(dictionary_name.into()))?;
+        let criteria = TermCriteria::new(
+            TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
+            c.refine_max_iterations,
+            c.refine_min_accuracy,
+        )?;
         Ok(ArucoDetector {
             dictionary: dictionary(dictionary_name)?,
             params,
+            cells: bits as f64 + 2.0,
+            win_cells: c.refine_win_cells,
+            win_max_px: c.refine_win_max_px,
+            criteria,
+            quad: Vector::new(),
             corners: Vector::new(),
             ids: Vector::new(),
             rejected: Vector::new(),
@@ -49,14 +72,27 @@ impl ArucoDetector {
     }
 
     /// Detect markers in a Mono8 image (typically a borrowed frame, see `frame::borrow_mono8`).
-    pub fn detect(&mut self, image: &Mat, out: &mut Vec<DetectedMarker>) -> Result<(), VisionError> {
+    pub fn detect(&mut self, image: &impl ToInputArray, out: &mut Vec<DetectedMarker>) -> Result<(), VisionError> {
         out.clear();
         aruco::detect_markers(image, &self.dictionary, &mut self.corners, &mut self.ids, &self.params, &mut self.rejected)?;
         for (quad, id) in self.corners.iter().zip(self.ids.iter()) {
             if quad.len() != 4 || id < 0 {
                 continue;
             }
-            let c = |k: usize| quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
+            let side = (0..4)
+                .map(|k| -> Result<f64, VisionError> {
+                    let (a, b) = (quad.get(k)?, quad.get((k + 1) % 4)?);
+                    Ok(((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt() as f64)
+                })
+                .sum::<Result<f64, VisionError>>()?
+                / 4.0;
+            let win = ((self.win_cells * side / self.cells).round() as i32).clamp(2, self.win_max_px);
+            self.quad.clear();
+            for p in quad.iter() {
+                self.quad.push(p);
+            }
+            imgproc::corner_sub_pix(image, &mut self.quad, Size::new(win, win), Size::new(-1, -1), self.criteria)?;
+            let c = |k: usize| self.quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
             out.push(DetectedMarker { id: id as u32, corners: [c(0)?, c(1)?, c(2)?, c(3)?] });
         }
         Ok(())

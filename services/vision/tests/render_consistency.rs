@@ -1,0 +1,119 @@
+//! The test that ties renderer, camera model and landmark map together: marker corners
+//! detected by OpenCV on rendered frames (distortion on) lie where the landmark map, projected
+//! through the camera model, says they are. Any convention error (pixel centre, corner order,
+//! distortion sign, frame handedness) fails it.
+
+use std::path::Path;
+
+use testbed_core::body::Body;
+use testbed_core::camera::Camera;
+use testbed_core::landmarks::{visibility, LandmarkMap, Visibility};
+use testbed_core::rig::Rig;
+use testbed_core::Config;
+use testbed_sim::render::as_uninit;
+use testbed_sim::scene;
+use testbed_vision::aruco::{ArucoDetector, DetectedMarker};
+use testbed_vision::frame::borrow_mono8;
+use testbed_vision::markers::marker_bitmaps;
+
+fn config() -> Config {
+    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap()
+}
+
+struct Setup {
+    config: Config,
+    body: Body,
+    map: LandmarkMap,
+    camera: Camera,
+    rig: Rig,
+    renderer: testbed_sim::render::Renderer,
+    detector: ArucoDetector,
+}
+
+fn setup(edit: impl FnOnce(&mut Config)) -> Setup {
+    let mut config = config();
+    edit(&mut config);
+    let body = Body::from_config(&config.body).unwrap();
+    let markers = marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap();
+    let renderer = scene::renderer(&config, &body, markers).unwrap();
+    let detector = ArucoDetector::new(&config.body.marker_dictionary, &config.detector).unwrap();
+    Setup {
+        map: LandmarkMap::from_body(&body),
+        camera: Camera::from_config(&config.camera),
+        rig: Rig::from_config(&config.stage.geometry),
+        body,
+        renderer,
+        detector,
+        config,
+    }
+}
+
+impl Setup {
+    fn frame(&mut self, standoff: f64, tt_deg: f64, level: f64, seed: u64) -> (Vec<u8>, testbed_sim::render::Scene) {
+        let rail = self.rig.rail_for_standoff(standoff);
+        let sc = scene::scene(&self.config, rail, tt_deg.to_radians(), level, seed, 0);
+        let mut px = vec![0u8; self.renderer.width() * self.renderer.height()];
+        self.renderer.render(&sc, as_uninit(&mut px)).unwrap();
+        (px, sc)
+    }
+
+    fn detect(&mut self, px: &[u8]) -> Vec<DetectedMarker> {
+        let mat = borrow_mono8(px, self.renderer.width(), self.renderer.height()).unwrap();
+        let mut out = Vec::new();
+        self.detector.detect(&mat, &mut out).unwrap();
+        out
+    }
+}
+
+/// Markers whose four corners all face the camera within `deg` of face-on, inside the image,
+/// on a pad the light reaches at least as strongly as cos(70 deg): the ones a detector must find.
+fn in_clear_view(s: &Setup, sc: &testbed_sim::render::Scene, deg: f64) -> Vec<u32> {
+    s.body
+        .pads
+        .iter()
+        .filter(|p| p.normal.dot(&(sc.light_body - p.center).normalize()) > 70f64.to_radians().cos())
+        .map(|p| p.marker_id)
+        .filter(|&m| (0..4).all(|k| visibility(&s.camera, &s.body.ellipsoid, &sc.pose, s.map.get(m * 4 + k).unwrap(), deg.to_radians(), 5.0).0 == Visibility::Visible))
+        .collect()
+}
+
+#[test]
+fn detected_corners_match_the_projected_landmark_map() {
+    // Supersampled edges: the test is of geometry, not of aliasing.
+    let mut s = setup(|c| {
+        c.simulator.render.supersample = 4;
+    });
+    let (mut sq, mut n, mut worst) = (0.0, 0, 0.0f64);
+    let (mut oblique_sq, mut oblique_n) = (0.0, 0);
+    for standoff in [0.2, 0.4, 0.6] {
+        for tt in [0.0, 25.0, 330.0] {
+            let (px, sc) = s.frame(standoff, tt, 1.0, 3);
+            let found = s.detect(&px);
+            let clear = in_clear_view(&s, &sc, 60.0);
+            for d in &found {
+                assert!((d.id as usize) < s.body.pads.len(), "decoded an id that is not on the body: {}", d.id);
+                for (k, c) in d.corners.iter().enumerate() {
+                    let l = s.map.get(d.id * 4 + k as u32).unwrap();
+                    let want = s.camera.project(&sc.pose.to_camera(&l.position)).unwrap();
+                    let e = (c - want).norm_squared();
+                    if clear.contains(&d.id) {
+                        sq += e;
+                        n += 1;
+                        worst = worst.max(e.sqrt());
+                    } else {
+                        oblique_sq += e;
+                        oblique_n += 1;
+                    }
+                }
+            }
+            // Nearly every marker in clear view is found.
+            let hit = clear.iter().filter(|m| found.iter().any(|d| d.id == **m)).count();
+            assert!(hit * 10 >= clear.len() * 8, "{standoff} m, {tt} deg: found {hit} of {} markers in clear view", clear.len());
+        }
+    }
+    let rms = (sq / n as f64).sqrt();
+    eprintln!("corner RMS within 60 deg of face-on: {rms:.3} px over {n} corners (worst {worst:.2} px); beyond: {:.3} px over {oblique_n}", (oblique_sq / oblique_n.max(1) as f64).sqrt());
+    assert!(n > 100, "too few corners ({n}) for the statistic");
+    assert!(rms < 0.3, "corner RMS {rms:.3} px");
+    assert!(worst < 1.5, "worst corner {worst:.2} px");
+}
