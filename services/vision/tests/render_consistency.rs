@@ -117,3 +117,29 @@ fn detected_corners_match_the_projected_landmark_map() {
     assert!(rms < 0.3, "corner RMS {rms:.3} px");
     assert!(worst < 1.5, "worst corner {worst:.2} px");
 }
+
+#[test]
+fn with_the_light_behind_the_body_no_marker_is_detected() {
+    let mut front = setup(|c| c.light.arm_angle_deg = 20.0);
+    let (px, _) = front.frame(0.4, 0.0, 1.0, 1);
+    let lit = front.detect(&px).len();
+    assert!(lit >= 6, "front-lit: {lit} markers");
+    // The arm on the backdrop side, behind the body: the camera sees the unlit face, ambient
+    // fill only.
+    let mut back = setup(|c| c.light.arm_angle_deg = 180.0);
+    let (px, _) = back.frame(0.4, 0.0, 1.0, 1);
+    assert_eq!(back.detect(&px).len(), 0);
+    // And with the LED off.
+    let (px, _) = front.frame(0.4, 0.0, 0.0, 1);
+    assert_eq!(front.detect(&px).len(), 0);
+}
+
+#[test]
+fn the_detector_reads_the_frame_in_place() {
+    let mut s = setup(|_| {});
+    let (px, _) = s.frame(0.4, 0.0, 1.0, 1);
+    let mat = borrow_mono8(&px, s.renderer.width(), s.renderer.height()).unwrap();
+    use opencv::prelude::MatTraitConst;
+    assert_eq!(mat.data(), px.as_ptr(), "the Mat must borrow the frame, not copy it");
+    assert!(borrow_mono8(&px[1..], s.renderer.width(), s.renderer.height()).is_err());
+}
