@@ -75,11 +75,14 @@ pub struct MarkerBitmap {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ellipsoid {
     pub semi_axes: Vector3<f64>,
+    /// 1 / semi_axes: the renderer intersects a million rays a frame, and a multiply is
+    /// several times cheaper than a divide.
+    inv: Vector3<f64>,
 }
 
 impl Ellipsoid {
     pub fn new(semi_axes: Vector3<f64>) -> Self {
-        Self { semi_axes }
+        Self { semi_axes, inv: semi_axes.map(|a| 1.0 / a) }
     }
 
     /// The surface point in direction `d` from the centre.
@@ -103,8 +106,8 @@ impl Ellipsoid {
     /// Scaling by the semi-axes maps the ellipsoid to the unit sphere, where the
     /// intersection is a quadratic in `t`.
     pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<f64> {
-        let o = origin.component_div(&self.semi_axes);
-        let d = dir.component_div(&self.semi_axes);
+        let o = origin.component_mul(&self.inv);
+        let d = dir.component_mul(&self.inv);
         let a = d.norm_squared();
         let b = o.dot(&d);
         let c = o.norm_squared() - 1.0;

@@ -32,7 +32,7 @@ struct Feature {
 }
 
 pub struct AlbedoMap {
-    semi_axes: Vector3<f64>,
+    inv_semi_axes: Vector3<f64>,
     width: usize,
     height: usize,
     texels: Vec<f32>,
@@ -101,14 +101,16 @@ impl AlbedoMap {
                 *t = a.clamp(0.02, 1.0) as f32;
             }
         });
-        AlbedoMap { semi_axes, width, height, texels }
+        AlbedoMap { inv_semi_axes: semi_axes.map(|a| 1.0 / a), width, height, texels }
     }
 
     /// Albedo at a body-frame surface point, bilinear in longitude and latitude.
     pub fn sample(&self, x: &Vector3<f64>) -> f32 {
-        let s = x.component_div(&self.semi_axes).normalize();
-        let lon = s.y.atan2(s.x);
-        let lat = s.z.clamp(-1.0, 1.0).asin();
+        let s = x.component_mul(&self.inv_semi_axes);
+        // Per-pixel trigonometry dominated the frame; a 1e-5 rad approximation is far below
+        // a texel (3e-3 rad at 2048).
+        let lon = fast_atan2(s.y, s.x);
+        let lat = fast_atan2(s.z, (s.x * s.x + s.y * s.y).sqrt());
         let u = (lon + std::f64::consts::PI) / std::f64::consts::TAU * self.width as f64 - 0.5;
         let v = (std::f64::consts::FRAC_PI_2 - lat) / std::f64::consts::PI * self.height as f64 - 0.5;
         let (u0, v0) = (u.floor(), v.floor());
@@ -122,6 +124,26 @@ impl AlbedoMap {
         let bottom = t(r1, c0) + (t(r1, c1) - t(r1, c0)) * fu;
         top + (bottom - top) * fv
     }
+}
+
+/// atan2 to about 1e-5 rad: octant reduction and a degree-9 odd minimax polynomial for
+/// atan on [0, 1].
+fn fast_atan2(y: f64, x: f64) -> f64 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let (num, den, swap) = if ay > ax { (ax, ay, true) } else { (ay, ax, false) };
+    if den == 0.0 {
+        return 0.0;
+    }
+    let t = num / den;
+    let t2 = t * t;
+    let mut r = t * (0.999_866_0 + t2 * (-0.330_299_5 + t2 * (0.180_141_0 + t2 * (-0.085_133_0 + t2 * 0.020_835_1))));
+    if swap {
+        r = std::f64::consts::FRAC_PI_2 - r;
+    }
+    if x < 0.0 {
+        r = std::f64::consts::PI - r;
+    }
+    if y < 0.0 { -r } else { r }
 }
 
 /// Dark floor, bright raised rim.
@@ -159,4 +181,20 @@ fn value_noise(p: &Vector3<f64>, seed: u64) -> f64 {
     let x01 = lerp(lattice(i, j, k + 1), lattice(i + 1, j, k + 1), fx);
     let x11 = lerp(lattice(i, j + 1, k + 1), lattice(i + 1, j + 1, k + 1), fx);
     lerp(lerp(x00, x10, fy), lerp(x01, x11, fy), fz)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn fast_atan2_is_accurate_everywhere() {
+        let mut worst = 0.0f64;
+        for i in 0..3600 {
+            let a = (i as f64 / 10.0 - 180.0).to_radians();
+            for r in [1e-3, 1.0, 250.0] {
+                let (y, x) = (r * a.sin(), r * a.cos());
+                worst = worst.max((super::fast_atan2(y, x) - y.atan2(x)).abs());
+            }
+        }
+        assert!(worst < 2e-5, "{worst}");
+    }
 }

@@ -71,8 +71,10 @@ pub struct Renderer {
     /// Linear radiance (DN before noise), and a second plane for the separable blur.
     radiance: Vec<f32>,
     blurred: Vec<f32>,
-    /// Per frame: image-space bounding boxes of the pads that face the camera.
+    /// Per frame: image-space bounding boxes of the pads that face the camera, and of the
+    /// whole body (pixels outside it see only the backdrop and the post).
     boxes: Vec<PadBox>,
+    body_box: PadBox,
 }
 
 #[derive(Clone, Copy)]
@@ -109,6 +111,7 @@ impl Renderer {
             radiance: vec![0.0; n],
             blurred: vec![0.0; n],
             boxes: Vec::with_capacity(body.pads.len()),
+            body_box: PadBox::EMPTY,
         })
     }
 
@@ -136,10 +139,19 @@ impl Renderer {
             params: &self.params,
             light_ref_m: self.light_ref_m,
             gain: (self.params.exposure_dn * self.params.gain) as f32,
+            inv_axes2: self.body.ellipsoid.semi_axes.map(|a| 1.0 / (a * a)),
         };
         let (rays, boxes, ss) = (&self.rays, &self.boxes, self.params.supersample.max(1) as usize);
+        let body_box = self.body_box;
+        let post = self.params.post_in_view;
+        let backdrop = shade.backdrop();
         self.radiance.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
             let yc = y as f64;
+            let row_has_body = body_box.y0 <= yc + 0.5 && body_box.y1 >= yc - 0.5;
+            if !row_has_body && !post {
+                row.fill(backdrop);
+                return;
+            }
             // The pads whose box spans this row, on the stack; all of them if too many.
             let mut local = [PadBox::EMPTY; ROW_PADS];
             let mut n = 0;
@@ -152,6 +164,10 @@ impl Renderer {
             let row_boxes: &[PadBox] = if n <= ROW_PADS { &local[..n] } else { boxes };
             for (x, v) in row.iter_mut().enumerate() {
                 let xc = x as f64;
+                if !post && !(row_has_body && body_box.x0 <= xc + 0.5 && body_box.x1 >= xc - 0.5) {
+                    *v = backdrop;
+                    continue;
+                }
                 let mut sum = 0.0f32;
                 for sy in 0..ss {
                     for sx in 0..ss {
@@ -188,6 +204,11 @@ impl Renderer {
     fn cull(&mut self, pose: &Pose) {
         self.boxes.clear();
         let full = PadBox { pad: 0, x0: -1.0, x1: self.width() as f64, y0: -1.0, y1: self.height() as f64 };
+        // The body's box: the silhouette of a sphere around it, bounded through the ray table's
+        // field (a point outside the model's field could fold back, so such poses get the full
+        // image). The sphere's radius covers the ellipsoid and the pads floating above it.
+        let radius = self.body.ellipsoid.semi_axes.max() + self.body.pads.iter().map(|p| p.pad_side).fold(0.0, f64::max);
+        self.body_box = self.sphere_box(pose, radius).unwrap_or(full);
         for (i, pad) in self.body.pads.iter().enumerate() {
             if pad.normal.dot(&(pose.p - pad.center)) <= 0.0 {
                 continue;
@@ -217,6 +238,40 @@ pub fn as_uninit(bytes: &mut [u8]) -> &mut [MaybeUninit<u8>] {
     unsafe { &mut *(bytes as *mut [u8] as *mut [MaybeUninit<u8>]) }
 }
 
+impl Renderer {
+    /// Image box of a sphere of `radius` about the body origin: its silhouette is a cone of
+    /// half-angle asin(r / d) about the line of sight; the box of that cone's 8 extreme rays,
+    /// projected, plus a 2 px margin. `None` when the cone reaches behind the camera or out of
+    /// the model's field.
+    fn sphere_box(&self, pose: &Pose, radius: f64) -> Option<PadBox> {
+        let c = pose.to_camera(&Vector3::zeros());
+        let d = c.norm();
+        if d <= radius * 1.01 {
+            return None;
+        }
+        let axis = c / d;
+        let half = (radius / d).asin() * 1.02;
+        let e1 = axis.cross(&if axis.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() }).normalize();
+        let e2 = axis.cross(&e1);
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for k in 0..16 {
+            let phi = k as f64 * std::f64::consts::TAU / 16.0;
+            // Rays at the cone's edge; 16 of them, widened by 1/cos(pi/16) to bound the circle.
+            let off = (half.tan() / (std::f64::consts::PI / 16.0).cos()) * (phi.cos() * e1 + phi.sin() * e2);
+            let ray = axis + off;
+            if ray.z <= 0.0 {
+                return None;
+            }
+            let p = self.camera.project(&ray)?;
+            x0 = x0.min(p.x);
+            x1 = x1.max(p.x);
+            y0 = y0.min(p.y);
+            y1 = y1.max(p.y);
+        }
+        Some(PadBox { pad: 0, x0: x0 - 2.0, x1: x1 + 2.0, y0: y0 - 2.0, y1: y1 + 2.0 })
+    }
+}
+
 struct Shader<'a> {
     /// Camera -> body rotation, R(q)^T.
     r_cb: Matrix3<f64>,
@@ -227,6 +282,8 @@ struct Shader<'a> {
     params: &'a RenderConfig,
     light_ref_m: f64,
     gain: f32,
+    /// 1 / semi_axes^2: the ellipsoid's normal is the gradient x / a^2.
+    inv_axes2: Vector3<f64>,
 }
 
 impl Shader<'_> {
@@ -253,10 +310,11 @@ impl Shader<'_> {
             }
         }
         match best {
-            None => self.gain * BACKDROP * (self.params.ambient as f32 + self.scene.light_level as f32 * 0.5),
+            None => self.backdrop(),
             Some((t, Hit::Surface)) => {
                 let x = o + t * d;
-                self.shade(&x, &self.body.ellipsoid.normal(&x), &d, self.albedo.sample(&x))
+                let n = x.component_mul(&self.inv_axes2).normalize();
+                self.shade(&x, &n, &d, self.albedo.sample(&x))
             }
             Some((t, Hit::Pad(i))) => {
                 let x = o + t * d;
@@ -264,6 +322,11 @@ impl Shader<'_> {
                 self.shade(&x, &pad.normal, &d, marker_albedo(pad, &self.markers[i], &x))
             }
         }
+    }
+
+    /// The matte black backdrop, lit diffusely.
+    fn backdrop(&self) -> f32 {
+        self.gain * BACKDROP * (self.params.ambient as f32 + self.scene.light_level as f32 * 0.5)
     }
 
     /// Lambertian with inverse-square falloff, ambient fill and optional Blinn-Phong.
