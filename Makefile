@@ -10,10 +10,13 @@ setup:
 demo: setup
 	cargo build --release -p testbed
 	./target/release/testbed run --simulate --direct --out $(RUN)
+	./target/release/testbed analyze $(RUN)/run.csv --out $(RUN)
 	./target/release/testbed run --simulate --direct --monte-carlo 50 --out $(RUN)-monte-carlo
+	./target/release/testbed diagram --out $(RUN)/rig.svg
 
 test: setup
 	cargo test --workspace --locked
 
 bench: setup
 	cargo bench -p testbed-core --bench mekf_update
+	cargo bench -p testbed-sim --bench render_frame

@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Install what the testbed needs on Debian 12 (or Raspberry Pi OS bookworm), idempotently:
-# system packages from apt (OpenCV 4.6 with contrib and clang for the vision crates, a C
-# toolchain and pkg-config), then the Rust crates through cargo. Safe to run again.
+# system packages from apt (OpenCV 4.6 with contrib and clang for the vision crate, a C
+# toolchain and pkg-config, DejaVu fonts for the figures' text), then the Rust crates through
+# cargo. Safe to run again.
 set -euo pipefail
 
-packages=(build-essential pkg-config git clang libclang-dev libopencv-dev libopencv-contrib-dev)
+packages=(build-essential pkg-config git clang libclang-dev libopencv-dev libopencv-contrib-dev fonts-dejavu-core)
 
 missing=()
 for p in "${packages[@]}"; do

@@ -1,5 +1,7 @@
 //! `testbed`: the command a person runs. Each subcommand's `--help` explains it.
 
+mod analyze_cmd;
+mod diagram;
 mod render_cmd;
 mod run_dir;
 mod simulate;
@@ -36,6 +38,18 @@ enum Command {
     /// sweep N times with independent noise and initial errors drawn from the initial
     /// covariance, and reports ANEES and NIS against their chi-square bounds.
     Run(simulate::RunArgs),
+    /// Characterize a run from its CSV alone: summary.json / summary.md and four figures (PNG
+    /// and SVG): errors inside the 3-sigma envelope, error against stand-off, residuals and
+    /// landmark counts, NEES and NIS against their chi-square bounds. A truncated last row is
+    /// reported and skipped; anything else malformed is an error naming line and column.
+    Analyze(analyze_cmd::AnalyzeArgs),
+    /// Export a run's estimate and truth trajectories (TUM format, as evo reads it).
+    Export(analyze_cmd::ExportArgs),
+    /// Draw the rig (side elevation and plan view) from config.yaml as SVG.
+    Diagram {
+        #[arg(long, default_value = "Images/rig.svg")]
+        out: PathBuf,
+    },
     /// Render one simulated camera frame as a PNG (for a person to look at), with the
     /// projected landmark positions beside it as CSV.
     Render(render_cmd::RenderArgs),
@@ -74,6 +88,13 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Run(args) => simulate::run(&cli.config, &config, &args),
         Command::Render(args) => render_cmd::run(&config, &args),
+        Command::Analyze(args) => analyze_cmd::analyze(&config, &args),
+        Command::Export(args) => analyze_cmd::export(&args),
+        Command::Diagram { out } => {
+            diagram::write(&config, &out)?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
         Command::Landmarks { out } => {
             let body = Body::from_config(&config.body)?;
             let map = LandmarkMap::from_body(&body);

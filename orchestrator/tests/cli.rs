@@ -131,3 +131,43 @@ fn monte_carlo_reports_anees_with_bounds() {
     assert!((r["anees_position"]["lower"].as_f64().unwrap() - 1.679).abs() < 0.01);
     assert_eq!(std::fs::read_dir(out.join("runs")).unwrap().count(), 10);
 }
+
+#[test]
+fn analyze_export_and_diagram_work_from_the_run_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    assert!(testbed(&["run", "--simulate", "--direct", "--out", run.to_str().unwrap()]).status.success());
+    let figs = tmp.path().join("figs");
+    let o = testbed(&["analyze", run.join("run.csv").to_str().unwrap(), "--out", figs.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for name in ["errors", "standoff", "residuals", "consistency"] {
+        for ext in ["png", "svg"] {
+            let f = figs.join(format!("{name}.{ext}"));
+            assert!(std::fs::metadata(&f).map(|m| m.len() > 10_000).unwrap_or(false), "{} missing or tiny", f.display());
+        }
+    }
+    assert!(figs.join("summary.json").is_file() && figs.join("summary.md").is_file());
+
+    let o = testbed(&["export", "--tum", run.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let tum = std::fs::read_to_string(run.join("estimate.tum")).unwrap();
+    let lines: Vec<&str> = tum.lines().filter(|l| !l.starts_with('#')).collect();
+    assert_eq!(lines.len(), 100);
+    assert_eq!(lines[0].split_whitespace().count(), 8);
+
+    let svg = tmp.path().join("rig.svg");
+    let o = testbed(&["diagram", "--out", svg.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.contains("rail: 600 mm travel") && text.contains("66 deg HFOV"), "the diagram must be drawn from config");
+}
+
+#[test]
+fn analyze_rejects_a_broken_csv_with_its_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let csv = tmp.path().join("run.csv");
+    std::fs::write(&csv, "frame_seq,station\n1,2\n").unwrap();
+    let o = testbed(&["analyze", csv.to_str().unwrap(), "--out", tmp.path().join("o").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("missing columns"), "{}", stderr(&o));
+}

@@ -4,6 +4,7 @@
 
 pub mod chi2;
 pub mod errors;
+pub mod figures;
 pub mod monte_carlo;
 pub mod read;
 pub mod summary;

@@ -1,0 +1,95 @@
+//! `testbed analyze` and `testbed export --tum`: everything from run.csv.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use testbed_analysis::figures::write_figures;
+use testbed_analysis::read::read_run_csv;
+use testbed_analysis::summary::{summarize, SummaryParams};
+use testbed_core::record::RunRow;
+use testbed_core::Config;
+
+#[derive(Args)]
+pub struct AnalyzeArgs {
+    /// The run's CSV (RUN_DIR/run.csv).
+    csv: PathBuf,
+    /// Where the figures and summary go (created if needed; derived files are rewritten).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct ExportArgs {
+    /// Write estimate.tum and truth.tum (timestamp tx ty tz qx qy qz qw) into the run directory.
+    #[arg(long)]
+    tum: bool,
+    /// The run directory holding run.csv.
+    run_dir: PathBuf,
+}
+
+/// The run's own config (its copy beside the CSV) if there is one, else the one given.
+fn run_config(csv: &Path, fallback: &Config) -> Result<Config> {
+    let copy = csv.parent().unwrap_or(Path::new(".")).join("config.yaml");
+    if copy.is_file() {
+        Ok(Config::load(&copy)?)
+    } else {
+        Ok(fallback.clone())
+    }
+}
+
+pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
+    let data = read_run_csv(&args.csv)?;
+    for w in &data.warnings {
+        eprintln!("warning: {w}");
+    }
+    let config = run_config(&args.csv, config)?;
+    let summary = summarize(
+        &data.rows,
+        &SummaryParams {
+            steady_state_after: config.run.steady_state_after,
+            converged_position_m: config.run.converged_position_m,
+            sigma_pixel: config.estimator.sigma_pixel,
+        },
+    )
+    .with_context(|| args.csv.display().to_string())?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::write(args.out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
+    let md = format!("# Run summary: {}\n\n{}", args.csv.display(), summary.to_markdown());
+    std::fs::write(args.out.join("summary.md"), &md)?;
+    let files = write_figures(&data.rows, &summary, config.estimator.sigma_pixel, &args.out)?;
+    println!("{md}");
+    for f in files {
+        println!("wrote {}", f.display());
+    }
+    Ok(())
+}
+
+/// TUM trajectory format: `timestamp tx ty tz qx qy qz qw`, the pose of the camera in the
+/// world frame (here the body frame): the camera's position `p` and the camera-to-body
+/// rotation, which is `q^-1` since `q` maps body to camera.
+pub fn export(args: &ExportArgs) -> Result<()> {
+    if !args.tum {
+        anyhow::bail!("choose a format: --tum");
+    }
+    let data = read_run_csv(&args.run_dir.join("run.csv"))?;
+    for w in &data.warnings {
+        eprintln!("warning: {w}");
+    }
+    for (name, pose) in [("estimate.tum", RunRow::estimate as fn(&RunRow) -> _), ("truth.tum", RunRow::truth)] {
+        let path = args.run_dir.join(name);
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&path).with_context(|| format!("writing {}", path.display()))?);
+        writeln!(f, "# timestamp tx ty tz qx qy qz qw  (camera in the body frame; m, s)")?;
+        for r in &data.rows {
+            let p = pose(r);
+            let q = p.q.inverse();
+            let q = q.quaternion();
+            writeln!(f, "{:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}", r.t_s, p.p.x, p.p.y, p.p.z, q.i, q.j, q.k, q.w)?;
+        }
+        f.flush()?;
+        println!("wrote {} ({} poses)", path.display(), data.rows.len());
+    }
+    Ok(())
+}
