@@ -15,7 +15,7 @@ pub mod rays;
 
 use std::mem::MaybeUninit;
 
-use nalgebra::{Matrix3, Vector2, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use testbed_core::body::{Body, Hit, MarkerBitmap, Pad};
@@ -215,12 +215,12 @@ impl Renderer {
             }
             let h = pad.pad_side / 2.0;
             let corners = [(-h, -h), (h, -h), (h, h), (-h, h)].map(|(a, b)| pad.center + a * pad.u + b * pad.v);
-            let pixels: Vec<Option<Vector2<f64>>> = corners.iter().map(|c| self.camera.project(&pose.to_camera(c))).collect();
-            let b = if pixels.iter().all(Option::is_some) {
-                let p: Vec<Vector2<f64>> = pixels.into_iter().flatten().collect();
-                let fold = |f: fn(f64, f64) -> f64, init: f64, k: usize| p.iter().map(|v| v[k]).fold(init, f);
-                PadBox { pad: i, x0: fold(f64::min, f64::INFINITY, 0) - 2.0, x1: fold(f64::max, f64::NEG_INFINITY, 0) + 2.0,
-                    y0: fold(f64::min, f64::INFINITY, 1) - 2.0, y1: fold(f64::max, f64::NEG_INFINITY, 1) + 2.0 }
+            let pixels = corners.map(|c| self.camera.project(&pose.to_camera(&c)));
+            let b = if let [Some(a), Some(b), Some(c), Some(d)] = pixels {
+                let (xs, ys) = ([a.x, b.x, c.x, d.x], [a.y, b.y, c.y, d.y]);
+                let lo = |v: [f64; 4]| v.into_iter().fold(f64::INFINITY, f64::min);
+                let hi = |v: [f64; 4]| v.into_iter().fold(f64::NEG_INFINITY, f64::max);
+                PadBox { pad: i, x0: lo(xs) - 2.0, x1: hi(xs) + 2.0, y0: lo(ys) - 2.0, y1: hi(ys) + 2.0 }
             } else {
                 // Partly outside the model's field: test it everywhere rather than miss it.
                 PadBox { pad: i, ..full }
