@@ -1,0 +1,251 @@
+//! The wire between the pipeline's processes: `#[repr(C)]`, `ZeroCopySend` messages that live
+//! in iceoryx2 shared memory, and the service names. No logic: layouts are pinned by the tests
+//! below (size, alignment, field offsets), so a change that would silently break a running
+//! peer of another build fails here first.
+//!
+//! Conventions are DESIGN.md's: SI units, positions in the body frame, quaternions Hamilton
+//! (w, x, y, z) body -> camera, stamps CLOCK_MONOTONIC nanoseconds (system-wide, so any
+//! subscriber can compute per-stage latency from one message).
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Capacity of one observation batch (validated against the map size in config).
+pub const MAX_OBSERVATIONS: usize = 256;
+
+/// CLOCK_MONOTONIC nanoseconds at each stage a frame passes; 0 where a stage did not run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::Stamps")]
+pub struct Stamps {
+    pub captured_ns: u64,
+    pub published_ns: u64,
+    pub detect_in_ns: u64,
+    pub detect_out_ns: u64,
+    pub estimate_in_ns: u64,
+    pub estimate_out_ns: u64,
+}
+
+/// A pose on the wire: position (m) and Hamilton quaternion (w, x, y, z).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::WirePose")]
+pub struct WirePose {
+    pub p: [f64; 3],
+    pub q: [f64; 4],
+}
+
+/// The user header of a frame on `frames` (the payload is the Mono8 pixels, row-major).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::FrameHeader")]
+pub struct FrameHeader {
+    pub seq: u64,
+    pub station: u32,
+    pub width: u32,
+    pub height: u32,
+    /// 1 when the stage reported settled at capture (frames are taken at rest).
+    pub settled: u32,
+    pub stamps: Stamps,
+    /// The stage's ground truth at capture, carried so every downstream row has it.
+    pub truth: WirePose,
+    pub rail_m: f64,
+    pub turntable_rad: f64,
+    pub light_level: f64,
+}
+
+/// One detected landmark: id (marker_id * 4 + corner on the fiducial path) and pixel.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::Observation")]
+pub struct Observation {
+    pub id: u32,
+    /// Detector confidence in [0, 1] (1 for fiducials).
+    pub quality: f32,
+    pub u: f64,
+    pub v: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::ObservationBatch")]
+pub struct ObservationBatch {
+    pub header: FrameHeader,
+    pub count: u32,
+    /// Landmarks the detector found but could not fit (count > capacity): never silently lost.
+    pub dropped: u32,
+    pub obs: [Observation; MAX_OBSERVATIONS],
+}
+
+impl Default for ObservationBatch {
+    fn default() -> Self {
+        ObservationBatch { header: FrameHeader::default(), count: 0, dropped: 0, obs: [Observation::default(); MAX_OBSERVATIONS] }
+    }
+}
+
+impl ObservationBatch {
+    pub fn observations(&self) -> &[Observation] {
+        &self.obs[..(self.count as usize).min(MAX_OBSERVATIONS)]
+    }
+}
+
+/// The filter's output for one frame.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::PoseEstimate")]
+pub struct PoseEstimate {
+    pub header: FrameHeader,
+    pub estimate: WirePose,
+    pub velocity: [f64; 3],
+    /// The 9 x 9 error-state covariance [dp, dv, dtheta], row-major.
+    pub covariance: [f64; 81],
+    pub nis: f64,
+    pub residual_rms_px: f64,
+    pub nis_dof: u32,
+    pub n_obs: u32,
+    pub n_accepted: u32,
+    pub n_gated: u32,
+    pub iterations: u32,
+    /// Consecutive empty updates (0 after a good one).
+    pub starvation: u32,
+}
+
+impl Default for PoseEstimate {
+    fn default() -> Self {
+        PoseEstimate {
+            header: FrameHeader::default(),
+            estimate: WirePose::default(),
+            velocity: [0.0; 3],
+            covariance: [0.0; 81],
+            nis: 0.0,
+            residual_rms_px: 0.0,
+            nis_dof: 0,
+            n_obs: 0,
+            n_accepted: 0,
+            n_gated: 0,
+            iterations: 0,
+            starvation: 0,
+        }
+    }
+}
+
+/// Published by the stage daemon (history 1: a late subscriber gets the current state).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::StageState")]
+pub struct StageState {
+    pub station: u32,
+    pub settled: u32,
+    pub homed: u32,
+    pub enabled: u32,
+    pub rail_m: f64,
+    pub turntable_rad: f64,
+    pub light_level: f64,
+    pub truth: WirePose,
+    pub stamp_ns: u64,
+}
+
+/// `stage/command` request. `kind` is one of the `STAGE_*` constants.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::StageCommand")]
+pub struct StageCommand {
+    pub kind: u32,
+    pub station: u32,
+    pub rail_m: f64,
+    pub turntable_rad: f64,
+    pub light_level: f64,
+}
+
+pub const STAGE_HOME: u32 = 1;
+/// Move rail and turntable, set the light, and report settled after the settle time.
+pub const STAGE_GOTO: u32 = 2;
+pub const STAGE_DISABLE: u32 = 3;
+
+/// `capture/command` request: take `frames` frames at `station` (the stage is at rest there).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::CaptureCommand")]
+pub struct CaptureCommand {
+    pub station: u32,
+    pub frames: u32,
+}
+
+/// The reply to either command: `ok` 1 or 0, and an error code (see `REPLY_*`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::Reply")]
+pub struct Reply {
+    pub ok: u32,
+    pub code: u32,
+    /// Frames published (capture) or the station reached (stage).
+    pub value: u64,
+}
+
+pub const REPLY_OK: u32 = 0;
+pub const REPLY_OUT_OF_TRAVEL: u32 = 1;
+pub const REPLY_NOT_HOMED: u32 = 2;
+pub const REPLY_FAILED: u32 = 3;
+
+/// The service names of one pipeline: everything lives under `testbed/<domain>/`, so two
+/// pipelines (or two tests) with different domains never share a service.
+pub mod names {
+    pub fn service(domain: &str, name: &str) -> String {
+        format!("testbed/{domain}/{name}")
+    }
+    pub const FRAMES: &str = "frames";
+    pub const OBSERVATIONS: &str = "observations";
+    pub const ESTIMATES: &str = "estimates";
+    pub const STAGE_STATE: &str = "stage/state";
+    pub const STAGE_COMMAND: &str = "stage/command";
+    pub const CAPTURE_COMMAND: &str = "capture/command";
+}
+
+#[cfg(test)]
+mod layout {
+    use super::*;
+    use core::mem::{align_of, offset_of, size_of};
+
+    #[test]
+    fn stamps_and_pose() {
+        assert_eq!((size_of::<Stamps>(), align_of::<Stamps>()), (48, 8));
+        assert_eq!(offset_of!(Stamps, estimate_out_ns), 40);
+        assert_eq!((size_of::<WirePose>(), align_of::<WirePose>()), (56, 8));
+        assert_eq!(offset_of!(WirePose, q), 24);
+    }
+
+    #[test]
+    fn frame_header() {
+        assert_eq!((size_of::<FrameHeader>(), align_of::<FrameHeader>()), (152, 8));
+        assert_eq!(offset_of!(FrameHeader, station), 8);
+        assert_eq!(offset_of!(FrameHeader, settled), 20);
+        assert_eq!(offset_of!(FrameHeader, stamps), 24);
+        assert_eq!(offset_of!(FrameHeader, truth), 72);
+        assert_eq!(offset_of!(FrameHeader, rail_m), 128);
+        assert_eq!(offset_of!(FrameHeader, light_level), 144);
+    }
+
+    #[test]
+    fn observations() {
+        assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (24, 8));
+        assert_eq!(offset_of!(Observation, u), 8);
+        assert_eq!(offset_of!(ObservationBatch, count), 152);
+        assert_eq!(offset_of!(ObservationBatch, obs), 160);
+        assert_eq!(size_of::<ObservationBatch>(), 160 + 24 * MAX_OBSERVATIONS);
+    }
+
+    #[test]
+    fn estimate_stage_and_commands() {
+        assert_eq!(offset_of!(PoseEstimate, estimate), 152);
+        assert_eq!(offset_of!(PoseEstimate, covariance), 232);
+        assert_eq!(offset_of!(PoseEstimate, nis), 880);
+        assert_eq!(size_of::<PoseEstimate>(), 920);
+        assert_eq!((size_of::<StageState>(), offset_of!(StageState, truth), offset_of!(StageState, stamp_ns)), (104, 40, 96));
+        assert_eq!((size_of::<StageCommand>(), offset_of!(StageCommand, rail_m)), (32, 8));
+        assert_eq!((size_of::<CaptureCommand>(), size_of::<Reply>()), (8, 16));
+    }
+
+    #[test]
+    fn service_names_live_under_the_domain() {
+        assert_eq!(names::service("t42", names::STAGE_STATE), "testbed/t42/stage/state");
+    }
+}
