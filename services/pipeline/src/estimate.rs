@@ -1,0 +1,89 @@
+//! The estimate daemon: observations -> estimates, with the core MEKF. The first batch
+//! initializes the filter from config (the stage's pose offset by `estimator.initial`); each
+//! station change feeds the commanded stage move forward.
+
+use anyhow::{bail, Result};
+use nalgebra::Vector3;
+use testbed_core::body::Body;
+use testbed_core::camera::Camera;
+use testbed_core::config::InitialSource;
+use testbed_core::geometry::axis_angle;
+use testbed_core::landmarks::LandmarkMap;
+use testbed_core::mekf::{Measurement, Mekf, MekfParams, State};
+use testbed_core::record::monotonic_ns;
+use testbed_core::rig::BodyMotion;
+use testbed_core::Config;
+use testbed_ipc_types::*;
+
+use crate::ipc;
+
+pub fn run(config: &Config, domain: &str) -> Result<()> {
+    if config.estimator.initial.source == InitialSource::Pnp {
+        bail!("estimator.initial.source: pnp is not built yet; use config");
+    }
+    let node = ipc::node("estimate")?;
+    let sub = ipc::observations(&node, domain, config.ipc.observation_buffers as usize)?.subscriber_builder().create()?;
+    let listener = ipc::event(&node, domain, names::OBSERVATIONS)?.listener_builder().create()?;
+    let publisher = ipc::estimates(&node, domain, config.ipc.estimate_buffers as usize)?.publisher_builder().create()?;
+    let notifier = ipc::event(&node, domain, names::ESTIMATES)?.notifier_builder().create()?;
+    let map = LandmarkMap::from_body(&Body::from_config(&config.body)?);
+    let camera = Camera::from_config(&config.camera);
+    let params = MekfParams::from_config(&config.estimator);
+    let mut filter: Option<(Mekf, FrameHeader)> = None;
+    let mut ms: Vec<Measurement> = Vec::with_capacity(MAX_OBSERVATIONS);
+    tracing::info!("estimate (MEKF) ready on testbed/{domain}");
+    while node.wait(std::time::Duration::ZERO).is_ok() {
+        listener.timed_wait(|_| {}, ipc::WAKE)?;
+        while let Some(sample) = sub.receive()? {
+            let batch: &ObservationBatch = sample.payload();
+            let mut header = batch.header;
+            header.stamps.estimate_in_ns = monotonic_ns();
+            let truth = ipc::from_wire(&header.truth);
+            let (mekf, prev) = filter.get_or_insert_with(|| {
+                let i = &config.estimator.initial;
+                let x = State {
+                    p: truth.p + Vector3::from(i.position_offset_m),
+                    v: Vector3::zeros(),
+                    q: truth.q * axis_angle(&Vector3::from(i.attitude_offset_axis), i.attitude_offset_deg.to_radians()),
+                };
+                let cov = Mekf::initial_covariance(i.sigma_position_m, i.sigma_velocity_mps, i.sigma_attitude_deg.to_radians());
+                (Mekf::new(params.clone(), camera.clone(), x, cov), header)
+            });
+            if prev.seq != header.seq {
+                let dt = header.stamps.captured_ns.saturating_sub(prev.stamps.captured_ns) as f64 * 1e-9;
+                let motion = (config.estimator.stage_feed_forward && prev.station != header.station)
+                    .then(|| BodyMotion::between(&ipc::from_wire(&prev.truth), &truth));
+                mekf.propagate(dt, motion.as_ref());
+            }
+            ms.clear();
+            ms.extend(batch.observations().iter().filter_map(|o| {
+                map.get(o.id).map(|l| Measurement { landmark: l.position, pixel: nalgebra::Vector2::new(o.u, o.v) })
+            }));
+            drop(sample);
+            let report = mekf.update(&ms);
+            *prev = header;
+            let s = mekf.state();
+            header.stamps.estimate_out_ns = monotonic_ns();
+            let mut covariance = [0.0; 81];
+            for (k, v) in mekf.covariance().transpose().iter().enumerate() {
+                covariance[k] = *v; // row-major
+            }
+            publisher.send_copy(PoseEstimate {
+                header,
+                estimate: ipc::to_wire(&s.pose()),
+                velocity: [s.v.x, s.v.y, s.v.z],
+                covariance,
+                nis: report.nis,
+                residual_rms_px: report.residual_rms_px,
+                nis_dof: report.nis_dof,
+                n_obs: report.n_obs,
+                n_accepted: report.n_accepted,
+                n_gated: report.n_gated,
+                iterations: report.iterations,
+                starvation: report.starvation,
+            })?;
+            notifier.notify()?;
+        }
+    }
+    Ok(())
+}

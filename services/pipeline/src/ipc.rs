@@ -1,0 +1,113 @@
+//! Opening the pipeline's services with one set of settings, so whoever comes first (the
+//! supervisor, or a daemon started by hand) creates them as every other participant expects.
+
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+use testbed_ipc_types::{names, CaptureCommand, FrameHeader, ObservationBatch, PoseEstimate, Reply, StageCommand, StageState};
+
+pub type Svc = ipc::Service;
+pub type Frames = publish_subscribe::PortFactory<Svc, [u8], FrameHeader>;
+pub type PubSub<T> = publish_subscribe::PortFactory<Svc, T, ()>;
+pub type Event = event::PortFactory<Svc>;
+pub type Commands<Req> = request_response::PortFactory<Svc, Req, (), Reply, ()>;
+
+/// How long a consumer blocks on its listener before checking for shutdown.
+pub const WAKE: Duration = Duration::from_millis(100);
+/// Cadence of the command servers.
+pub const COMMAND_POLL: Duration = Duration::from_millis(2);
+/// Subscribers a data service admits: the pipeline's consumer, the logger, the supervisor and
+/// tools attached by hand (profiler, recorder, a second logger).
+const MAX_SUBSCRIBERS: usize = 8;
+
+pub fn node(name: &str) -> Result<Node<Svc>> {
+    NodeBuilder::new()
+        .name(&NodeName::new(name).context("node name")?)
+        .create::<Svc>()
+        .context("creating the iceoryx2 node")
+}
+
+fn service_name(domain: &str, name: &str) -> Result<ServiceName> {
+    ServiceName::new(&names::service(domain, name)).with_context(|| format!("service name for domain {domain:?}"))
+}
+
+/// `frames`: Mono8 slices with a FrameHeader. Subscribers hold few buffers: a frame is big
+/// and a late detector should drop to the newest, not queue a backlog.
+pub fn frames(node: &Node<Svc>, domain: &str, buffers: usize) -> Result<Frames> {
+    node.service_builder(&service_name(domain, names::FRAMES)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>()
+        .max_publishers(1)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_buffer_size(buffers)
+        .history_size(0)
+        .subscriber_max_borrowed_samples(2)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .context("opening testbed/<domain>/frames")
+}
+
+fn pubsub<T: std::fmt::Debug + ZeroCopySend>(node: &Node<Svc>, domain: &str, name: &str, buffers: usize, history: usize) -> Result<PubSub<T>> {
+    node.service_builder(&service_name(domain, name)?)
+        .publish_subscribe::<T>()
+        .max_publishers(2)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_buffer_size(buffers)
+        .history_size(history)
+        .subscriber_max_borrowed_samples(2)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .with_context(|| format!("opening testbed/<domain>/{name}"))
+}
+
+pub fn observations(node: &Node<Svc>, domain: &str, buffers: usize) -> Result<PubSub<ObservationBatch>> {
+    pubsub(node, domain, names::OBSERVATIONS, buffers, 0)
+}
+
+/// Estimates are never dropped: a full subscriber buffer blocks the publisher briefly
+/// (safe overflow off), so the logger writes every row.
+pub fn estimates(node: &Node<Svc>, domain: &str, buffers: usize) -> Result<PubSub<PoseEstimate>> {
+    pubsub(node, domain, names::ESTIMATES, buffers, 0)
+}
+
+/// History 1: a late subscriber (capture, logger) gets the current stage state at once.
+pub fn stage_state(node: &Node<Svc>, domain: &str) -> Result<PubSub<StageState>> {
+    pubsub(node, domain, names::STAGE_STATE, 4, 1)
+}
+
+/// The event service that accompanies a data service of the same name.
+pub fn event(node: &Node<Svc>, domain: &str, name: &str) -> Result<Event> {
+    node.service_builder(&service_name(domain, name)?)
+        .event()
+        .open_or_create()
+        .with_context(|| format!("opening the event testbed/<domain>/{name}"))
+}
+
+pub fn stage_commands(node: &Node<Svc>, domain: &str) -> Result<Commands<StageCommand>> {
+    node.service_builder(&service_name(domain, names::STAGE_COMMAND)?)
+        .request_response::<StageCommand, Reply>()
+        .open_or_create()
+        .context("opening testbed/<domain>/stage/command")
+}
+
+pub fn capture_commands(node: &Node<Svc>, domain: &str) -> Result<Commands<CaptureCommand>> {
+    node.service_builder(&service_name(domain, names::CAPTURE_COMMAND)?)
+        .request_response::<CaptureCommand, Reply>()
+        .open_or_create()
+        .context("opening testbed/<domain>/capture/command")
+}
+
+/// A pose to the wire and back.
+pub fn to_wire(p: &testbed_core::geometry::Pose) -> testbed_ipc_types::WirePose {
+    let q = p.q.quaternion();
+    testbed_ipc_types::WirePose { p: [p.p.x, p.p.y, p.p.z], q: [q.w, q.i, q.j, q.k] }
+}
+
+pub fn from_wire(w: &testbed_ipc_types::WirePose) -> testbed_core::geometry::Pose {
+    testbed_core::geometry::Pose::new(
+        nalgebra::Vector3::from(w.p),
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w.q[0], w.q[1], w.q[2], w.q[3])),
+    )
+}

@@ -1,0 +1,76 @@
+//! The CSV logger: one flushed `run.csv` row per estimate (estimate and truth side by side).
+//! It can attach to a pipeline that is already running; it never overwrites a file.
+
+use std::path::Path;
+
+use anyhow::Result;
+use testbed_core::mekf::{Mat9, UpdateReport};
+use testbed_core::record::{FrameContext, RunRow, RunWriter, Stamps as RowStamps};
+use testbed_core::Config;
+use testbed_ipc_types::*;
+
+use crate::ipc;
+
+/// The run.csv row for an estimate: `range_m` is the stand-off along the rail.
+pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
+    let h = &e.header;
+    let ctx = FrameContext {
+        frame_seq: h.seq,
+        station: h.station,
+        t_s: h.stamps.captured_ns.saturating_sub(t0_ns) as f64 * 1e-9,
+        range_m: config.stage.geometry.rail_zero_m - h.rail_m,
+        rail_m: h.rail_m,
+        turntable_deg: h.turntable_rad.to_degrees(),
+        light_level: h.light_level,
+    };
+    let cov = Mat9::from_row_slice(&e.covariance);
+    let report = UpdateReport {
+        n_obs: e.n_obs,
+        n_accepted: e.n_accepted,
+        n_gated: e.n_gated,
+        nis: e.nis,
+        nis_dof: e.nis_dof,
+        residual_rms_px: e.residual_rms_px,
+        iterations: e.iterations,
+        starvation: e.starvation,
+        gate_chi2: 0.0,
+    };
+    let s = &h.stamps;
+    let stamps = RowStamps {
+        t_captured_ns: s.captured_ns,
+        t_published_ns: s.published_ns,
+        t_detect_in_ns: s.detect_in_ns,
+        t_detect_out_ns: s.detect_out_ns,
+        t_estimate_in_ns: s.estimate_in_ns,
+        t_estimate_out_ns: s.estimate_out_ns,
+    };
+    RunRow::new(&ctx, &ipc::from_wire(&h.truth), &ipc::from_wire(&e.estimate), &cov, &report, stamps)
+}
+
+pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
+    let mut writer = RunWriter::create(out)?;
+    let node = ipc::node("logger")?;
+    let sub = ipc::estimates(&node, domain, config.ipc.estimate_buffers as usize)?.subscriber_builder().create()?;
+    let listener = ipc::event(&node, domain, names::ESTIMATES)?.listener_builder().create()?;
+    let mut t0 = None;
+    let mut rows = 0u64;
+    tracing::info!("logger attached to testbed/{domain}, writing {}", out.display());
+    loop {
+        let running = node.wait(std::time::Duration::ZERO).is_ok();
+        if running {
+            listener.timed_wait(|_| {}, ipc::WAKE)?;
+        }
+        // Drain on every wake, and once more on shutdown: nothing received is lost.
+        while let Some(sample) = sub.receive()? {
+            let e: &PoseEstimate = sample.payload();
+            let t0_ns = *t0.get_or_insert(e.header.stamps.captured_ns);
+            writer.write(&row(config, e, t0_ns))?;
+            rows += 1;
+        }
+        if !running {
+            break;
+        }
+    }
+    tracing::info!("logger wrote {rows} rows");
+    Ok(())
+}
