@@ -5,6 +5,7 @@ mod diagram;
 mod render_cmd;
 mod run_dir;
 mod simulate;
+mod supervisor;
 
 use std::path::PathBuf;
 
@@ -59,10 +60,57 @@ enum Command {
         #[arg(long, default_value = "data/landmark_map.csv")]
         out: PathBuf,
     },
+    /// Run one pipeline daemon (the supervisor starts these; a person can too).
+    Daemon {
+        #[command(subcommand)]
+        daemon: DaemonCommand,
+    },
+    /// Attach a CSV logger to a running pipeline: one flushed row per estimate from now on.
+    Log {
+        #[arg(long)]
+        domain: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Config tools.
     Config {
         #[command(subcommand)]
         command: ConfigCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum DaemonCommand {
+    /// The simulated stage: serves stage/command, publishes stage/state.
+    Stage {
+        #[arg(long)]
+        domain: String,
+        #[arg(long, default_value_t = 1.0)]
+        time_scale: f64,
+    },
+    /// The capture daemon, sim source: renders frames into shared memory on capture/command.
+    Capture {
+        #[arg(long)]
+        domain: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// The detect daemon: frames -> observations (ArUco over the borrowed frame).
+    Detect {
+        #[arg(long)]
+        domain: String,
+    },
+    /// The estimate daemon: observations -> estimates (MEKF).
+    Estimate {
+        #[arg(long)]
+        domain: String,
+    },
+    /// The CSV logger: estimates -> run.csv.
+    Logger {
+        #[arg(long)]
+        domain: String,
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -73,6 +121,8 @@ enum ConfigCommand {
 }
 
 fn main() {
+    // iceoryx2 warns on every start that it runs without a config file; that is intended.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
@@ -105,6 +155,14 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}: {} landmarks on {} markers", out.display(), map.len(), body.pads.len());
             Ok(())
         }
+        Command::Daemon { daemon } => match daemon {
+            DaemonCommand::Stage { domain, time_scale } => testbed_pipeline::stage::run(&config, &domain, time_scale),
+            DaemonCommand::Capture { domain, seed } => testbed_pipeline::capture::run(&config, &domain, seed),
+            DaemonCommand::Detect { domain } => testbed_pipeline::detect::run(&config, &domain),
+            DaemonCommand::Estimate { domain } => testbed_pipeline::estimate::run(&config, &domain),
+            DaemonCommand::Logger { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),
+        },
+        Command::Log { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),
         Command::Config { command: ConfigCommand::Check } => {
             println!("{}: valid", cli.config.display());
             Ok(())

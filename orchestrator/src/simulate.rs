@@ -22,7 +22,9 @@ pub struct RunArgs {
     /// Use the simulated stage and camera instead of the rig.
     #[arg(long)]
     simulate: bool,
-    /// Feed the estimator from the direct landmark simulator (no images, no detector).
+    /// Feed the estimator from the direct landmark simulator (no images, no detector, no
+    /// IPC). Without it, the pipeline runs as processes over iceoryx2: simulated stage,
+    /// rendered capture, ArUco detect, MEKF estimate and the CSV logger.
     #[arg(long)]
     direct: bool,
     /// The run directory to create; it must not exist.
@@ -35,16 +37,28 @@ pub struct RunArgs {
     /// Seed of the simulator's noise (default: simulator.seed from config).
     #[arg(long)]
     seed: Option<u64>,
+    /// The pipeline's domain (its services live under testbed/<domain>/); default
+    /// ipc.domain plus the process id, so concurrent runs never meet.
+    #[arg(long)]
+    domain: Option<String>,
+    /// Run the simulated stage's moves and settling this much faster than real time.
+    #[arg(long, default_value_t = 1.0)]
+    time_scale: f64,
 }
 
 pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
     if !args.simulate {
         bail!("the rig pipeline is not built yet: use --simulate --direct");
     }
-    if !args.direct {
-        bail!("the rendered-image pipeline is not built yet: use --simulate --direct (the direct landmark simulator)");
-    }
     let seed = args.seed.unwrap_or(config.simulator.seed);
+    if !args.direct {
+        if args.monte_carlo.is_some() {
+            bail!("--monte-carlo: only with --direct");
+        }
+        let domain = args.domain.clone().unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
+        let opts = crate::supervisor::PipelineOptions { domain, time_scale: args.time_scale, seed };
+        return crate::supervisor::run(config_path, config, &args.out, &opts);
+    }
     match args.monte_carlo {
         Some(0) => bail!("--monte-carlo: needs at least 1 run"),
         Some(n) => monte_carlo(config_path, config, &args.out, seed, n),
@@ -52,7 +66,7 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
     }
 }
 
-fn summary_params(config: &Config) -> SummaryParams {
+pub fn summary_params(config: &Config) -> SummaryParams {
     SummaryParams {
         steady_state_after: config.run.steady_state_after,
         converged_position_m: config.run.converged_position_m,

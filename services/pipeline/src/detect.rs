@@ -22,8 +22,7 @@ pub fn run(config: &Config, domain: &str) -> Result<()> {
     let markers = config.body.placement.count;
     let mut found = Vec::new();
     tracing::info!("detect (aruco) ready on testbed/{domain}");
-    while node.wait(std::time::Duration::ZERO).is_ok() {
-        listener.timed_wait(|_| {}, ipc::WAKE)?;
+    while ipc::wake(&node, &listener)? {
         while let Some(sample) = frames.receive()? {
             let mut header = *sample.user_header();
             header.stamps.detect_in_ns = monotonic_ns();

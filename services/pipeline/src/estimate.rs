@@ -32,8 +32,7 @@ pub fn run(config: &Config, domain: &str) -> Result<()> {
     let mut filter: Option<(Mekf, FrameHeader)> = None;
     let mut ms: Vec<Measurement> = Vec::with_capacity(MAX_OBSERVATIONS);
     tracing::info!("estimate (MEKF) ready on testbed/{domain}");
-    while node.wait(std::time::Duration::ZERO).is_ok() {
-        listener.timed_wait(|_| {}, ipc::WAKE)?;
+    while ipc::wake(&node, &listener)? {
         while let Some(sample) = sub.receive()? {
             let batch: &ObservationBatch = sample.payload();
             let mut header = batch.header;

@@ -22,6 +22,18 @@ pub const COMMAND_POLL: Duration = Duration::from_millis(2);
 /// tools attached by hand (profiler, recorder, a second logger).
 const MAX_SUBSCRIBERS: usize = 8;
 
+/// Block on `listener` until an event or `WAKE`; `false` once a termination signal
+/// (SIGINT, SIGTERM) has arrived, which is how a daemon is asked to stop. The wait itself
+/// reports the signal as an error, so the node's flag decides which it was.
+pub fn wake(node: &Node<Svc>, listener: &iceoryx2::port::listener::Listener<Svc>) -> Result<bool> {
+    let waited = listener.timed_wait(|_| {}, WAKE);
+    let running = node.wait(Duration::ZERO).is_ok();
+    match waited {
+        Err(e) if running => Err(anyhow::anyhow!("waiting for events: {e:?}")),
+        _ => Ok(running),
+    }
+}
+
 pub fn node(name: &str) -> Result<Node<Svc>> {
     NodeBuilder::new()
         .name(&NodeName::new(name).context("node name")?)

@@ -56,10 +56,7 @@ pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
     let mut rows = 0u64;
     tracing::info!("logger attached to testbed/{domain}, writing {}", out.display());
     loop {
-        let running = node.wait(std::time::Duration::ZERO).is_ok();
-        if running {
-            listener.timed_wait(|_| {}, ipc::WAKE)?;
-        }
+        let running = ipc::wake(&node, &listener)?;
         // Drain on every wake, and once more on shutdown: nothing received is lost.
         while let Some(sample) = sub.receive()? {
             let e: &PoseEstimate = sample.payload();

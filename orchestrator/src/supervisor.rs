@@ -1,0 +1,263 @@
+//! The supervisor: creates the services of a domain, launches the daemons as child processes
+//! (`testbed daemon <name>`, the same commands a person runs by hand), waits until each is
+//! connected, runs the sweep from `run:`, and writes the run directory. A daemon that dies is
+//! reported with its exit status and the tail of its log, and the run is marked failed
+//! instead of hanging; Ctrl-C or SIGTERM disables the stage and stops the children.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use iceoryx2::prelude::*;
+
+use testbed_core::Config;
+use testbed_ipc_types::*;
+use testbed_pipeline::ipc;
+use testbed_sim::sweep::stations;
+
+use crate::run_dir::RunDir;
+
+/// How long the daemons get to connect, and how long a station may take beyond its expected
+/// frames (a timeout is recorded in the manifest, not hidden).
+const READY_TIMEOUT: Duration = Duration::from_secs(60);
+const STATION_SLACK: Duration = Duration::from_secs(30);
+
+pub struct PipelineOptions {
+    pub domain: String,
+    /// Simulated stage moves and settling run this much faster than real time.
+    pub time_scale: f64,
+    pub seed: u64,
+}
+
+struct Daemon {
+    name: &'static str,
+    child: Child,
+    log: PathBuf,
+}
+
+impl Daemon {
+    fn spawn(name: &'static str, config: &Path, args: &[String], logs: &Path) -> Result<Daemon> {
+        let log = logs.join(format!("{name}.log"));
+        let out = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        let child = Command::new(std::env::current_exe()?)
+            .arg("--config")
+            .arg(config)
+            .arg("daemon")
+            .arg(name)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(out.try_clone()?)
+            .stderr(out)
+            .spawn()
+            .with_context(|| format!("starting the {name} daemon"))?;
+        Ok(Daemon { name, child, log })
+    }
+
+    /// `Err` with the exit status and the tail of the log if the daemon has exited.
+    fn check(&mut self) -> Result<()> {
+        if let Some(status) = self.child.try_wait()? {
+            let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+            let tail: Vec<&str> = text.lines().rev().take(12).collect();
+            let tail: Vec<&str> = tail.into_iter().rev().collect();
+            bail!("the {} daemon exited ({status}); last lines of {}:\n{}", self.name, self.log.display(), tail.join("\n"));
+        }
+        Ok(())
+    }
+
+    fn stop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_some() {
+            return;
+        }
+        // SAFETY: kill(2) on our own child's pid; at worst the pid is already reaped.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            if self.child.try_wait().ok().flatten().is_some() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+struct Children(Vec<Daemon>);
+
+impl Children {
+    fn check(&mut self) -> Result<()> {
+        self.0.iter_mut().try_for_each(Daemon::check)
+    }
+}
+
+impl Drop for Children {
+    /// Stop in reverse order: the logger (started first) drains last.
+    fn drop(&mut self) {
+        for d in self.0.iter_mut().rev() {
+            d.stop();
+        }
+    }
+}
+
+pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptions) -> Result<()> {
+    let mut dir = RunDir::create(out, config_path)?;
+    let result = sweep(config, &dir, opts).and_then(|received| summarize(config, &dir, received));
+    if let Err(e) = &result {
+        dir.fail(format!("{e:#}"));
+    }
+    dir.finish()?;
+    result
+}
+
+/// Check that the logger wrote every estimate, then the summary and the figures.
+fn summarize(config: &Config, dir: &RunDir, received: u64) -> Result<()> {
+    let csv = dir.path.join("run.csv");
+    let data = testbed_analysis::read::read_run_csv(&csv)?;
+    if data.rows.len() as u64 != received {
+        bail!("run.csv has {} rows but the supervisor saw {received} estimates: rows were lost", data.rows.len());
+    }
+    let summary = testbed_analysis::summary::summarize(&data.rows, &crate::simulate::summary_params(config))?;
+    dir.write_json("summary.json", &summary)?;
+    let md = format!("# Rendered-image sweep ({:?})\n\n{}", config.run.mode, summary.to_markdown());
+    dir.write_text("summary.md", &md)?;
+    testbed_analysis::figures::write_figures(&data.rows, &summary, config.estimator.sigma_pixel, &dir.path)?;
+    println!("{md}\nwrote {}", dir.path.display());
+    Ok(())
+}
+
+/// Launch, sweep, stop; returns the number of estimates received.
+fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
+    let d = &opts.domain;
+    let node = ipc::node("supervisor")?;
+    // The supervisor creates every service first, with the settings it owns.
+    let frames = ipc::frames(&node, d, config.ipc.frame_buffers as usize)?;
+    let observations = ipc::observations(&node, d, config.ipc.observation_buffers as usize)?;
+    let estimates = ipc::estimates(&node, d, config.ipc.estimate_buffers as usize)?;
+    let stage_svc = ipc::stage_commands(&node, d)?;
+    let capture_svc = ipc::capture_commands(&node, d)?;
+    for name in [names::FRAMES, names::OBSERVATIONS, names::ESTIMATES, names::STAGE_STATE] {
+        ipc::event(&node, d, name)?;
+    }
+    ipc::stage_state(&node, d)?;
+    let est_sub = estimates.subscriber_builder().create()?;
+    let est_listener = ipc::event(&node, d, names::ESTIMATES)?.listener_builder().create()?;
+
+    let logs = dir.path.join("logs");
+    std::fs::create_dir(&logs)?;
+    let config_copy = dir.path.join("config.yaml");
+    let domain = vec!["--domain".to_string(), d.clone()];
+    let with = |extra: &[String]| [domain.clone(), extra.to_vec()].concat();
+    let csv = dir.path.join("run.csv").display().to_string();
+    let mut children = Children(vec![]);
+    children.0.push(Daemon::spawn("logger", &config_copy, &with(&["--out".into(), csv]), &logs)?);
+    children.0.push(Daemon::spawn("stage", &config_copy, &with(&["--time-scale".into(), opts.time_scale.to_string()]), &logs)?);
+    children.0.push(Daemon::spawn("estimate", &config_copy, &with(&[]), &logs)?);
+    children.0.push(Daemon::spawn("detect", &config_copy, &with(&[]), &logs)?);
+    children.0.push(Daemon::spawn("capture", &config_copy, &with(&["--seed".into(), opts.seed.to_string()]), &logs)?);
+
+    // Ready when every port is connected: detect and capture on frames, estimate on
+    // observations, the logger and us on estimates, one server per command service.
+    let started = Instant::now();
+    loop {
+        children.check()?;
+        let ready = frames.dynamic_config().number_of_publishers() == 1
+            && frames.dynamic_config().number_of_subscribers() >= 1
+            && observations.dynamic_config().number_of_publishers() == 1
+            && observations.dynamic_config().number_of_subscribers() >= 1
+            && estimates.dynamic_config().number_of_publishers() == 1
+            && estimates.dynamic_config().number_of_subscribers() >= 2
+            && stage_svc.dynamic_config().number_of_servers() == 1
+            && capture_svc.dynamic_config().number_of_servers() == 1;
+        if ready {
+            break;
+        }
+        if started.elapsed() > READY_TIMEOUT {
+            bail!("the daemons did not connect within {READY_TIMEOUT:?}; see {}", logs.display());
+        }
+        node.wait(Duration::from_millis(20)).map_err(|_| anyhow!("interrupted while starting"))?;
+    }
+    tracing::info!("pipeline ready on testbed/{d} after {:.1} s", started.elapsed().as_secs_f64());
+
+    let stage = stage_svc.client_builder().create()?;
+    let capture = capture_svc.client_builder().create()?;
+    let call_stage = |cmd: StageCommand, timeout: Duration, children: &mut Children| -> Result<Reply> {
+        let pending = stage.send_copy(cmd)?;
+        wait_reply(&node, || pending.receive().map(|r| r.map(|r| *r.payload())).map_err(|e| anyhow!("{e:?}")), timeout, children, "stage")
+    };
+
+    let schedule = stations(config);
+    let n = config.run.frames_per_station;
+    let bar = ProgressBar::new(schedule.len() as u64 * n as u64);
+    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    let mut received = 0u64;
+    let outcome = (|| -> Result<()> {
+        let home = call_stage(StageCommand { kind: STAGE_HOME, ..Default::default() }, Duration::from_secs(120), &mut children)?;
+        if home.ok != 1 {
+            bail!("homing failed (code {})", home.code);
+        }
+        for st in &schedule {
+            let cmd = StageCommand { kind: STAGE_GOTO, station: st.index, rail_m: st.rail_m, turntable_rad: st.turntable_rad, light_level: st.light_level };
+            let r = call_stage(cmd, Duration::from_secs_f64(st.move_s * opts.time_scale) + STATION_SLACK, &mut children)?;
+            if r.ok != 1 {
+                bail!("station {}: the stage refused the move (code {})", st.index, r.code);
+            }
+            let pending = capture.send_copy(CaptureCommand { station: st.index, frames: n })?;
+            let deadline = Instant::now() + Duration::from_secs_f64(n as f64 * config.run.frame_interval_s) + STATION_SLACK;
+            let mut got = 0;
+            let mut captured = None;
+            while got < n {
+                children.check()?;
+                if Instant::now() > deadline {
+                    bail!("station {}: {got} of {n} estimates before the timeout", st.index);
+                }
+                est_listener.timed_wait(|_| {}, Duration::from_millis(50))?;
+                while let Some(e) = est_sub.receive()? {
+                    let e: &PoseEstimate = e.payload();
+                    received += 1;
+                    if e.header.station == st.index {
+                        got += 1;
+                        bar.inc(1);
+                        let err = (ipc::from_wire(&e.estimate).p - ipc::from_wire(&e.header.truth).p).norm() * 1e3;
+                        bar.set_message(format!("station {} at {:.2} m, {} landmarks, position error {err:.3} mm", st.index, st.standoff_m, e.n_accepted));
+                    }
+                }
+                if captured.is_none() {
+                    captured = pending.receive()?.map(|r| *r.payload());
+                    if let Some(Reply { ok: 0, code, .. }) = captured {
+                        bail!("station {}: capture failed (code {code})", st.index);
+                    }
+                }
+                node.wait(Duration::ZERO).map_err(|_| anyhow!("interrupted"))?;
+            }
+        }
+        Ok(())
+    })();
+    bar.finish_and_clear();
+    // Whatever happened: drivers off, light off, then the children stop (logger last).
+    let _ = call_stage(StageCommand { kind: STAGE_DISABLE, ..Default::default() }, Duration::from_secs(5), &mut children);
+    drop(children);
+    // Estimates still in our buffer count too (the logger has them as well).
+    while let Some(_e) = est_sub.receive()? {
+        received += 1;
+    }
+    outcome?;
+    Ok(received)
+}
+
+/// Wait for a reply while watching the children and the signals.
+fn wait_reply(node: &Node<ipc::Svc>, mut poll: impl FnMut() -> Result<Option<Reply>>, timeout: Duration, children: &mut Children, what: &str) -> Result<Reply> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(r) = poll()? {
+            return Ok(r);
+        }
+        children.check()?;
+        if Instant::now() > deadline {
+            bail!("no reply from the {what} daemon within {timeout:?}");
+        }
+        node.wait(ipc::COMMAND_POLL).map_err(|_| anyhow!("interrupted"))?;
+    }
+}
