@@ -1,0 +1,136 @@
+//! The pipeline as processes over real iceoryx2 shared memory, each test in its own domain.
+
+use std::path::Path;
+use std::process::Command;
+
+fn short_config(dir: &Path, stations: &str, frames: u32) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml")).unwrap();
+    let text = text
+        .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", &format!("stations_m: {stations}"), 1)
+        .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
+        .replacen("steady_state_after: 10 ", "steady_state_after: 2 ", 1);
+    let path = dir.join("config.yaml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn a_short_rendered_sweep_through_the_processes_logs_every_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.25]", 4);
+    let out = tmp.path().join("run");
+    let domain = format!("test-sweep-{}", std::process::id());
+    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--out", out.to_str().unwrap(), "--domain", &domain, "--time-scale", "0.02"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let data = testbed_analysis::read::read_run_csv(&out.join("run.csv")).unwrap();
+    // Exactly one row per captured frame, estimate and truth present, the stamps chain full.
+    assert_eq!(data.rows.len(), 8);
+    let seqs: Vec<u64> = data.rows.iter().map(|r| r.frame_seq).collect();
+    assert_eq!(seqs, (0..8).collect::<Vec<_>>());
+    for r in &data.rows {
+        assert!(r.true_qw != 0.0 && r.est_qw != 0.0);
+        assert!(r.n_accepted >= 8, "frame {}: {} landmarks", r.frame_seq, r.n_accepted);
+        let s = r.stamps();
+        assert!(s.t_captured_ns < s.t_published_ns && s.t_published_ns <= s.t_detect_in_ns && s.t_detect_in_ns < s.t_detect_out_ns
+            && s.t_detect_out_ns <= s.t_estimate_in_ns && s.t_estimate_in_ns < s.t_estimate_out_ns, "stamps out of order: {s:?}");
+    }
+    let last = data.rows.last().unwrap();
+    let err = (last.estimate().p - last.truth().p).norm();
+    assert!(err < 0.002, "position error at the last station {:.3} mm", err * 1e3);
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["status"], "ok", "{manifest}");
+    assert!(out.join("errors.png").is_file() && out.join("summary.json").is_file());
+}
+
+fn pids_of(pattern: &str) -> Vec<i32> {
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<i32>().ok())
+        .filter(|pid| {
+            std::fs::read(format!("/proc/{pid}/cmdline"))
+                .map(|c| String::from_utf8_lossy(&c).replace('\0', " ").contains(pattern))
+                .unwrap_or(false)
+        })
+        .collect()
+}
+
+fn spawn_run(config: &Path, out: &Path, domain: &str) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_testbed"))
+        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--out", out.to_str().unwrap(), "--domain", domain, "--time-scale", "0.02"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn a_killed_daemon_fails_the_run_with_a_clear_message() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.3, 0.25]", 40);
+    let out = tmp.path().join("run");
+    let domain = format!("test-kill-{}", std::process::id());
+    let run = spawn_run(&config, &out, &domain);
+    // Wait until frames flow, then kill the detector.
+    let csv = out.join("run.csv");
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&csv).map(|t| t.lines().count()).unwrap_or(0) < 3 {
+        assert!(start.elapsed().as_secs() < 60, "the pipeline never produced estimates");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let pids = pids_of(&format!("daemon detect --domain {domain}"));
+    assert_eq!(pids.len(), 1, "{pids:?}");
+    unsafe { libc::kill(pids[0], libc::SIGKILL) };
+    let killed = std::time::Instant::now();
+    let o = run.wait_with_output().unwrap();
+    assert!(killed.elapsed().as_secs() < 10, "the supervisor took {:?} to notice", killed.elapsed());
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("the detect daemon exited") && e.contains("signal: 9"), "{e}");
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["status"], "failed");
+    // The other daemons were stopped.
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    assert!(pids_of(&format!("--domain {domain}")).is_empty(), "daemons left running");
+}
+
+#[test]
+fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_gets_every_later_row() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.3]", 12);
+    let (out_a, out_b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let (da, db) = (format!("test-a-{}", std::process::id()), format!("test-b-{}", std::process::id()));
+    let a = spawn_run(&config, &out_a, &da);
+    let b = spawn_run(&config, &out_b, &db);
+    // Attach a second logger to pipeline A once it is running.
+    let csv_a = out_a.join("run.csv");
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&csv_a).map(|t| t.lines().count()).unwrap_or(0) < 4 {
+        assert!(start.elapsed().as_secs() < 60);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let late = tmp.path().join("late.csv");
+    let mut logger = Command::new(env!("CARGO_BIN_EXE_testbed"))
+        .args(["--config", config.to_str().unwrap(), "log", "--domain", &da, "--out", late.to_str().unwrap()])
+        .spawn()
+        .unwrap();
+    let (oa, ob) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
+    assert!(oa.status.success(), "{}", String::from_utf8_lossy(&oa.stderr));
+    assert!(ob.status.success(), "{}", String::from_utf8_lossy(&ob.stderr));
+    unsafe { libc::kill(logger.id() as i32, libc::SIGTERM) };
+    assert!(logger.wait().unwrap().success());
+    let rows = |p: &Path| testbed_analysis::read::read_run_csv(p).unwrap().rows;
+    // Each pipeline logged exactly its own 24 frames.
+    assert_eq!(rows(&csv_a).len(), 24);
+    assert_eq!(rows(&out_b.join("run.csv")).len(), 24);
+    // The late logger has every row from its attachment on: a non-empty suffix of A's.
+    let (all, tail) = (rows(&csv_a), rows(&late));
+    assert!(!tail.is_empty() && tail.len() < all.len(), "late logger got {} of {}", tail.len(), all.len());
+    let offset = all.len() - tail.len();
+    for (x, y) in all[offset..].iter().zip(&tail) {
+        assert_eq!(x.frame_seq, y.frame_seq);
+        assert_eq!(x.est_px, y.est_px);
+    }
+}
