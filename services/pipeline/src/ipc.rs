@@ -35,6 +35,8 @@ pub fn wake(node: &Node<Svc>, listener: &iceoryx2::port::listener::Listener<Svc>
 }
 
 pub fn node(name: &str) -> Result<Node<Svc>> {
+    // iceoryx2 warns at every start that it runs without a config file; that is intended.
+    set_log_level(LogLevel::Error);
     NodeBuilder::new()
         .name(&NodeName::new(name).context("node name")?)
         .create::<Svc>()
