@@ -101,6 +101,52 @@ pub struct Summary {
     pub nees_attitude: Bounded,
     pub nis_per_dof: Bounded,
     pub stations: Vec<StationSummary>,
+    /// Per-stage latency from the stamps, when the run went through the pipeline.
+    pub latency: Option<Latency>,
+}
+
+/// Latency percentiles (ms) from the CLOCK_MONOTONIC stamps every row carries.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Latency {
+    pub frames: usize,
+    /// Capture to estimate out.
+    pub end_to_end_ms: Percentiles,
+    pub detect_ms: Percentiles,
+    pub estimate_ms: Percentiles,
+    /// Everything else: transport and queueing between the stages (capture is stamped when
+    /// the frame is complete).
+    pub other_ms: Percentiles,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct Percentiles {
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+impl Percentiles {
+    /// Nearest-rank percentiles (no interpolation: every value reported was observed).
+    fn of(mut xs: Vec<f64>) -> Self {
+        xs.sort_by(f64::total_cmp);
+        let rank = |p: f64| xs[(((p * xs.len() as f64).ceil() as usize).max(1) - 1).min(xs.len() - 1)];
+        Percentiles { p50: rank(0.5), p99: rank(0.99), max: xs[xs.len() - 1] }
+    }
+}
+
+fn latency(rows: &[RunRow]) -> Option<Latency> {
+    let piped: Vec<&RunRow> = rows.iter().filter(|r| r.t_detect_out_ns > r.t_detect_in_ns && r.t_estimate_out_ns > r.t_captured_ns).collect();
+    if piped.is_empty() {
+        return None;
+    }
+    let ms = |f: &dyn Fn(&RunRow) -> u64| Percentiles::of(piped.iter().map(|r| f(r) as f64 * 1e-6).collect());
+    Some(Latency {
+        frames: piped.len(),
+        end_to_end_ms: ms(&|r| r.t_estimate_out_ns - r.t_captured_ns),
+        detect_ms: ms(&|r| r.t_detect_out_ns - r.t_detect_in_ns),
+        estimate_ms: ms(&|r| r.t_estimate_out_ns - r.t_estimate_in_ns),
+        other_ms: ms(&|r| (r.t_estimate_out_ns - r.t_captured_ns) - (r.t_detect_out_ns - r.t_detect_in_ns) - (r.t_estimate_out_ns - r.t_estimate_in_ns)),
+    })
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -164,6 +210,7 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
         nees_attitude: Bounded::new(nees_th, chi2::interval(3.0 * n_steady, 0.95, n_steady)),
         nis_per_dof: Bounded::new(nis_sum / dof_sum, chi2::interval(dof_sum, 0.95, dof_sum)),
         stations: stations(rows, &errs, &steady),
+        latency: latency(rows),
     })
 }
 
@@ -224,6 +271,12 @@ impl Summary {
                 st.station, st.range_m, st.turntable_deg, st.light_level, st.updates,
                 f(st.position_error_mm.mean, 3), f(st.position_error_mm.std, 3), f(st.attitude_error_deg.mean, 4),
                 f(st.position_sigma_mm, 3), st.accepted_mean, st.gated_mean, f(st.nis_per_dof, 2)));
+        }
+        if let Some(l) = &self.latency {
+            s.push_str(&format!("\n| latency over {} frames (ms) | p50 | p99 | max |\n|---|---|---|---|\n", l.frames));
+            for (name, p) in [("capture to estimate", &l.end_to_end_ms), ("detect", &l.detect_ms), ("estimate", &l.estimate_ms), ("everything else (transport, queues)", &l.other_ms)] {
+                s.push_str(&format!("| {name} | {:.2} | {:.2} | {:.2} |\n", p.p50, p.p99, p.max));
+            }
         }
         s
     }

@@ -47,11 +47,12 @@ pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
             for _ in 0..cmd.frames {
                 let started = std::time::Instant::now();
                 let mut sample = publisher.loan_slice_uninit(w * h)?;
-                let captured_ns = monotonic_ns();
                 let sc = scene::scene(config, st.rail_m, st.turntable_rad, st.light_level, seed, seq);
                 // The renderer writes every byte of the loaned sample: no frame buffer exists
-                // outside shared memory.
+                // outside shared memory. The frame counts as captured when it is complete,
+                // as a camera's is at the end of readout.
                 renderer.render(&sc, sample.payload_mut())?;
+                let captured_ns = monotonic_ns();
                 *sample.user_header_mut() = FrameHeader {
                     seq,
                     station: cmd.station,
