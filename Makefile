@@ -2,13 +2,14 @@
 .PHONY: setup demo test bench
 
 # Run directories are never overwritten: each demo gets a fresh, timestamped one.
-RUN := data/runs/direct-$(shell date -u +%Y%m%dT%H%M%SZ)
+RUN := data/runs/$(shell date -u +%Y%m%dT%H%M%SZ)
 
 setup:
 	@scripts/setup.sh
 
 demo: setup
 	cargo build --release -p testbed
+	./target/release/testbed run --simulate --mode aruco --time-scale 0.05 --out $(RUN)-pipeline
 	./target/release/testbed run --simulate --direct --out $(RUN)
 	./target/release/testbed analyze $(RUN)/run.csv --out $(RUN)
 	./target/release/testbed run --simulate --direct --monte-carlo 50 --out $(RUN)-monte-carlo

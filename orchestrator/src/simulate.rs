@@ -41,6 +41,9 @@ pub struct RunArgs {
     /// ipc.domain plus the process id, so concurrent runs never meet.
     #[arg(long)]
     domain: Option<String>,
+    /// Detection mode (only aruco is built; it must match run.mode in config).
+    #[arg(long)]
+    mode: Option<String>,
     /// Run the simulated stage's moves and settling this much faster than real time.
     #[arg(long, default_value_t = 1.0)]
     time_scale: f64,
@@ -48,9 +51,14 @@ pub struct RunArgs {
 
 pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
     if !args.simulate {
-        bail!("the rig pipeline is not built yet: use --simulate --direct");
+        bail!("the rig pipeline is not built yet (camera and stage hardware backends): use --simulate");
     }
     let seed = args.seed.unwrap_or(config.simulator.seed);
+    match args.mode.as_deref() {
+        None | Some("aruco") if config.run.mode == testbed_core::config::Mode::Aruco => {}
+        Some("natural") | None => bail!("natural-feature mode (--mode natural or run.mode: natural) is not built yet"),
+        Some(m) => bail!("--mode {m}: use aruco (it must match run.mode in config)"),
+    }
     if !args.direct {
         if args.monte_carlo.is_some() {
             bail!("--monte-carlo: only with --direct");

@@ -109,10 +109,15 @@ fn landmarks_writes_the_map_from_config() {
 }
 
 #[test]
-fn the_unbuilt_pipelines_say_so() {
-    let o = testbed(&["run", "--simulate", "--out", "/tmp/never-created-by-testbed"]);
+fn the_unbuilt_paths_say_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("never");
+    let o = testbed(&["run", "--simulate", "--mode", "natural", "--out", out.to_str().unwrap()]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("rendered-image pipeline is not built yet"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("natural-feature mode"), "{}", stderr(&o));
+    let o = testbed(&["run", "--out", out.to_str().unwrap()]);
+    assert!(stderr(&o).contains("the rig pipeline is not built yet"), "{}", stderr(&o));
+    assert!(!out.exists());
 }
 
 #[test]
