@@ -121,7 +121,8 @@ simulator:
     specular: 0.0           # 0: matte print; > 0: highlights that move with the camera
     shininess: 40
     defocus_sigma_px: 0.0
-    supersample: 1          # rays per pixel side; 3 or 4 for sub-pixel-accurate edges
+    supersample: 3          # rays per pixel side: a sensor integrates over its pixels; one
+                            # ray per pixel aliases marker edges into a range bias
     texture_px: 2048        # surface albedo map, longitude texels
     surface_seed: 5
     crater_count: 400
@@ -132,6 +133,7 @@ detector:                   # OpenCV 4.6 ArUco (contrib)
   aruco3: false             # 4.6 skips the sub-pixel refinement under ArUco3: corners come out integer
   refine_win_cells: 0.5     # cornerSubPix half-window, in marker cells as imaged
   refine_win_max_px: 8
+  edge_refinement: true     # then intersect sub-pixel edge lines: no inward corner bias
   refine_max_iterations: 50
   refine_min_accuracy: 0.01
   adaptive_thresh_win_min: 3

@@ -35,6 +35,9 @@ pub struct DetectorConfig {
     /// in pixels, iterations and accuracy (px).
     pub refine_win_cells: f64,
     pub refine_win_max_px: i32,
+    /// Then refine corners as intersections of sub-pixel edge lines (removes cornerSubPix's
+    /// inward bias at convex corners).
+    pub edge_refinement: bool,
     pub refine_max_iterations: i32,
     pub refine_min_accuracy: f64,
     pub adaptive_thresh_win_min: i32,

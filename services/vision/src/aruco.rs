@@ -9,6 +9,7 @@ use opencv::prelude::*;
 use testbed_core::body::dictionary_bits;
 use testbed_core::config::DetectorConfig;
 
+use crate::edges::{self, Gray};
 use crate::markers::dictionary;
 use crate::VisionError;
 
@@ -29,6 +30,7 @@ pub struct ArucoDetector {
     win_cells: f64,
     win_max_px: i32,
     criteria: TermCriteria,
+    edge_refinement: bool,
     quad: Vector<Point2f>,
     corners: Vector<Vector<Point2f>>,
     ids: Vector<i32>,
@@ -64,6 +66,7 @@ impl ArucoDetector {
             win_cells: c.refine_win_cells,
             win_max_px: c.refine_win_max_px,
             criteria,
+            edge_refinement: c.edge_refinement,
             quad: Vector::new(),
             corners: Vector::new(),
             ids: Vector::new(),
@@ -72,7 +75,11 @@ impl ArucoDetector {
     }
 
     /// Detect markers in a Mono8 image (typically a borrowed frame, see `frame::borrow_mono8`).
-    pub fn detect(&mut self, image: &impl ToInputArray, out: &mut Vec<DetectedMarker>) -> Result<(), VisionError> {
+    ///
+    /// Corners: cornerSubPix first (robust from the contour's pixel corners), then the
+    /// edge-line intersection of `edges` (unbiased), when every edge of the marker fits.
+    pub fn detect(&mut self, image: &(impl ToInputArray + MatTraitConst), out: &mut Vec<DetectedMarker>) -> Result<(), VisionError> {
+        let gray = Gray { bytes: image.data_bytes()?, width: image.cols() as usize, height: image.rows() as usize };
         out.clear();
         aruco::detect_markers(image, &self.dictionary, &mut self.corners, &mut self.ids, &self.params, &mut self.rejected)?;
         for (quad, id) in self.corners.iter().zip(self.ids.iter()) {
@@ -93,7 +100,9 @@ impl ArucoDetector {
             }
             imgproc::corner_sub_pix(image, &mut self.quad, Size::new(win, win), Size::new(-1, -1), self.criteria)?;
             let c = |k: usize| self.quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
-            out.push(DetectedMarker { id: id as u32, corners: [c(0)?, c(1)?, c(2)?, c(3)?] });
+            let corners = [c(0)?, c(1)?, c(2)?, c(3)?];
+            let corners = if self.edge_refinement { edges::refine(&gray, &corners, side / self.cells).unwrap_or(corners) } else { corners };
+            out.push(DetectedMarker { id: id as u32, corners });
         }
         Ok(())
     }
