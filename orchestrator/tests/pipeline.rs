@@ -8,7 +8,11 @@ fn short_config(dir: &Path, stations: &str, frames: u32) -> std::path::PathBuf {
     let text = text
         .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", &format!("stations_m: {stations}"), 1)
         .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
-        .replacen("steady_state_after: 10 ", "steady_state_after: 2 ", 1);
+        .replacen("steady_state_after: 10 ", "steady_state_after: 2 ", 1)
+        // One ray per pixel: these tests are of the plumbing, and several pipelines share the
+        // two cores while they run.
+        .replacen("    supersample: 3 ", "    supersample: 1 ", 1);
+    assert!(text.contains("    supersample: 1 "), "the shipped config changed shape");
     let path = dir.join("config.yaml");
     std::fs::write(&path, text).unwrap();
     path
@@ -77,7 +81,7 @@ fn a_killed_daemon_fails_the_run_with_a_clear_message() {
     let csv = out.join("run.csv");
     let start = std::time::Instant::now();
     while std::fs::read_to_string(&csv).map(|t| t.lines().count()).unwrap_or(0) < 3 {
-        assert!(start.elapsed().as_secs() < 60, "the pipeline never produced estimates");
+        assert!(start.elapsed().as_secs() < 120, "the pipeline never produced estimates");
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     let pids = pids_of(&format!("daemon detect --domain {domain}"));
@@ -108,7 +112,7 @@ fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_
     let csv_a = out_a.join("run.csv");
     let start = std::time::Instant::now();
     while std::fs::read_to_string(&csv_a).map(|t| t.lines().count()).unwrap_or(0) < 4 {
-        assert!(start.elapsed().as_secs() < 60);
+        assert!(start.elapsed().as_secs() < 120, "pipeline A never produced estimates");
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     let late = tmp.path().join("late.csv");
