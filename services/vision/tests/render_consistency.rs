@@ -114,8 +114,8 @@ fn detected_corners_match_the_projected_landmark_map() {
     let rms = (sq / n as f64).sqrt();
     eprintln!("corner RMS within 60 deg of face-on: {rms:.3} px over {n} corners (worst {worst:.2} px); beyond: {:.3} px over {oblique_n}", (oblique_sq / oblique_n.max(1) as f64).sqrt());
     assert!(n > 100, "too few corners ({n}) for the statistic");
-    assert!(rms < 0.3, "corner RMS {rms:.3} px");
-    assert!(worst < 1.5, "worst corner {worst:.2} px");
+    assert!(rms < 0.2, "corner RMS {rms:.3} px (target 0.3)");
+    assert!(worst < 0.6, "worst corner {worst:.2} px");
 }
 
 #[test]
