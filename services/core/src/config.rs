@@ -438,10 +438,6 @@ impl Config {
         }
     }
 
-    pub fn to_yaml(&self) -> String {
-        serde_yaml_ng::to_string(self).unwrap_or_default()
-    }
-
     /// Every semantic problem in the file (empty when valid).
     pub fn problems(&self) -> Vec<Problem> {
         let mut v = Validator::default();

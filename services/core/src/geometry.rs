@@ -143,14 +143,4 @@ impl Pose {
         self.q * (x_body - self.p)
     }
 
-    /// The camera's optical axis (+z of the camera) in the body frame.
-    pub fn boresight(&self) -> Vector3<f64> {
-        self.q.inverse() * Vector3::z()
-    }
-
-    /// Position error (m) and attitude error (rad) of `self` against `truth`, as the
-    /// error state defines them: `p - p_true` and `dtheta` with `q_true = q * exp(dtheta)`.
-    pub fn error_to(&self, truth: &Pose) -> (Vector3<f64>, Vector3<f64>) {
-        (self.p - truth.p, local_error(&self.q, &truth.q))
-    }
 }

@@ -214,15 +214,6 @@ impl Mekf {
         &self.cov
     }
 
-    /// Replace the covariance (tests force a collapse with it).
-    pub fn set_covariance(&mut self, cov: Mat9) {
-        self.cov = cov;
-    }
-
-    pub fn starvation(&self) -> u32 {
-        self.starvation
-    }
-
     /// 1-sigma of each error-state component.
     pub fn sigmas(&self) -> Vec9 {
         self.cov.diagonal().map(|x| x.max(0.0).sqrt())
