@@ -164,7 +164,8 @@ impl Renderer {
             let row_boxes: &[PadBox] = if n <= ROW_PADS { &local[..n] } else { boxes };
             for (x, v) in row.iter_mut().enumerate() {
                 let xc = x as f64;
-                if !post && !(row_has_body && body_box.x0 <= xc + 0.5 && body_box.x1 >= xc - 0.5) {
+                let in_body_box = row_has_body && body_box.x0 <= xc + 0.5 && body_box.x1 >= xc - 0.5;
+                if !post && !in_body_box {
                     *v = backdrop;
                     continue;
                 }
