@@ -177,7 +177,7 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
         if started.elapsed() > READY_TIMEOUT {
             bail!("the daemons did not connect within {READY_TIMEOUT:?}; see {}", logs.display());
         }
-        node.wait(Duration::from_millis(20)).map_err(|_| anyhow!("interrupted while starting"))?;
+        node.wait(Duration::from_millis(20)).map_err(|_| anyhow!("interrupted (SIGINT or SIGTERM) while starting"))?;
     }
     tracing::info!("pipeline ready on testbed/{d} after {:.1} s", started.elapsed().as_secs_f64());
 
@@ -213,7 +213,9 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                 if Instant::now() > deadline {
                     bail!("station {}: {got} of {n} estimates before the timeout", st.index);
                 }
-                est_listener.timed_wait(|_| {}, Duration::from_millis(50))?;
+                if !ipc::wake(&node, &est_listener)? {
+                    bail!("interrupted (SIGINT or SIGTERM): the stage is disabled and the daemons stopped");
+                }
                 while let Some(e) = est_sub.receive()? {
                     let e: &PoseEstimate = e.payload();
                     received += 1;
@@ -230,7 +232,6 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                         bail!("station {}: capture failed (code {code})", st.index);
                     }
                 }
-                node.wait(Duration::ZERO).map_err(|_| anyhow!("interrupted"))?;
             }
         }
         Ok(())
@@ -258,6 +259,6 @@ fn wait_reply(node: &Node<ipc::Svc>, mut poll: impl FnMut() -> Result<Option<Rep
         if Instant::now() > deadline {
             bail!("no reply from the {what} daemon within {timeout:?}");
         }
-        node.wait(ipc::COMMAND_POLL).map_err(|_| anyhow!("interrupted"))?;
+        node.wait(ipc::COMMAND_POLL).map_err(|_| anyhow!("interrupted (SIGINT or SIGTERM) while waiting for the {what} daemon"))?;
     }
 }

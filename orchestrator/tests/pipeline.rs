@@ -61,6 +61,16 @@ fn pids_of(pattern: &str) -> Vec<i32> {
         .collect()
 }
 
+/// A child that cannot outlive a failed test (it would hold the test's output open).
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 fn spawn_run(config: &Path, out: &Path, domain: &str) -> std::process::Child {
     Command::new(env!("CARGO_BIN_EXE_testbed"))
         .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--out", out.to_str().unwrap(), "--domain", domain, "--time-scale", "0.02"])
@@ -116,15 +126,15 @@ fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     let late = tmp.path().join("late.csv");
-    let mut logger = Command::new(env!("CARGO_BIN_EXE_testbed"))
+    let mut logger = KillOnDrop(Command::new(env!("CARGO_BIN_EXE_testbed"))
         .args(["--config", config.to_str().unwrap(), "log", "--domain", &da, "--out", late.to_str().unwrap()])
         .spawn()
-        .unwrap();
+        .unwrap());
     let (oa, ob) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
     assert!(oa.status.success(), "{}", String::from_utf8_lossy(&oa.stderr));
     assert!(ob.status.success(), "{}", String::from_utf8_lossy(&ob.stderr));
-    unsafe { libc::kill(logger.id() as i32, libc::SIGTERM) };
-    assert!(logger.wait().unwrap().success());
+    unsafe { libc::kill(logger.0.id() as i32, libc::SIGTERM) };
+    assert!(logger.0.wait().unwrap().success());
     let rows = |p: &Path| testbed_analysis::read::read_run_csv(p).unwrap().rows;
     // Each pipeline logged exactly its own 24 frames.
     assert_eq!(rows(&csv_a).len(), 24);
@@ -137,4 +147,31 @@ fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_
         assert_eq!(x.frame_seq, y.frame_seq);
         assert_eq!(x.est_px, y.est_px);
     }
+}
+
+#[test]
+fn sigint_disables_the_stage_stops_the_children_and_marks_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.3, 0.25]", 40);
+    let out = tmp.path().join("run");
+    let domain = format!("test-sigint-{}", std::process::id());
+    let run = spawn_run(&config, &out, &domain);
+    let csv = out.join("run.csv");
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&csv).map(|t| t.lines().count()).unwrap_or(0) < 3 {
+        assert!(start.elapsed().as_secs() < 120, "the pipeline never produced estimates");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
+    let o = run.wait_with_output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("interrupted"), "{}", String::from_utf8_lossy(&o.stderr));
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["status"], "failed");
+    assert!(std::fs::read_to_string(out.join("logs/stage.log")).unwrap().contains("stage disabled"));
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    assert!(pids_of(&format!("--domain {domain}")).is_empty(), "daemons left running");
+    // What was logged is complete rows only.
+    let data = testbed_analysis::read::read_run_csv(&csv).unwrap();
+    assert!(data.warnings.is_empty() && !data.rows.is_empty());
 }

@@ -15,6 +15,9 @@ use testbed_vision::markers::marker_bitmaps;
 
 use crate::ipc;
 
+/// How long a capture request waits for the stage state of its station to arrive settled.
+const SETTLED_WAIT: Duration = Duration::from_secs(2);
+
 pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
     let node = ipc::node("capture")?;
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
@@ -39,8 +42,17 @@ pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
         }
         while let Some(request) = server.receive()? {
             let cmd = *request.payload();
-            let Some(st) = state.filter(|s| s.settled == 1) else {
-                tracing::warn!("capture for station {} refused: the stage is not settled", cmd.station);
+            // The stage publishes "settled" before it replies to the supervisor, but that
+            // sample can reach us after the supervisor's capture request: wait for it briefly.
+            let deadline = std::time::Instant::now() + SETTLED_WAIT;
+            while !state.is_some_and(|s| s.settled == 1 && s.station == cmd.station) && std::time::Instant::now() < deadline {
+                std::thread::sleep(ipc::COMMAND_POLL);
+                while let Some(s) = state_sub.receive()? {
+                    state = Some(*s.payload());
+                }
+            }
+            let Some(st) = state.filter(|s| s.settled == 1 && s.station == cmd.station) else {
+                tracing::warn!("capture for station {} refused: the stage is not settled there", cmd.station);
                 request.send_copy(Reply { ok: 0, code: REPLY_FAILED, value: 0 })?;
                 continue;
             };
