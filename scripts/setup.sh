@@ -21,10 +21,10 @@ fi
 
 if ! command -v cargo >/dev/null 2>&1; then
     echo "setup: cargo not found. Debian 12's packaged Rust (1.63) is too old for this workspace" >&2
-    echo "       (it needs 1.85 or newer): install a current toolchain with rustup, then rerun." >&2
+    echo "       (it needs 1.89 or newer): install a current toolchain with rustup, then rerun." >&2
     exit 1
 fi
-need="1.85"
+need="1.89"
 have=$(rustc --version | awk '{print $2}')
 if [ "$(printf '%s\n%s\n' "$need" "$have" | sort -V | head -n1)" != "$need" ]; then
     echo "setup: rustc $have is older than $need; run 'rustup update'" >&2
