@@ -61,6 +61,15 @@ fn pids_of(pattern: &str) -> Vec<i32> {
         .collect()
 }
 
+/// Wait (up to two minutes) until a CSV being written has `n` lines, header included.
+fn wait_for_lines(csv: &Path, n: usize) {
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0) < n {
+        assert!(start.elapsed().as_secs() < 120, "{} never reached {n} lines", csv.display());
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
 /// A child that cannot outlive a failed test (it would hold the test's output open).
 struct KillOnDrop(std::process::Child);
 
@@ -89,11 +98,7 @@ fn a_killed_daemon_fails_the_run_with_a_clear_message() {
     let run = spawn_run(&config, &out, &domain);
     // Wait until frames flow, then kill the detector.
     let csv = out.join("run.csv");
-    let start = std::time::Instant::now();
-    while std::fs::read_to_string(&csv).map(|t| t.lines().count()).unwrap_or(0) < 3 {
-        assert!(start.elapsed().as_secs() < 120, "the pipeline never produced estimates");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    wait_for_lines(&csv, 3);
     let pids = pids_of(&format!("daemon detect --domain {domain}"));
     assert_eq!(pids.len(), 1, "{pids:?}");
     unsafe { libc::kill(pids[0], libc::SIGKILL) };
@@ -120,11 +125,7 @@ fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_
     let b = spawn_run(&config, &out_b, &db);
     // Attach a second logger to pipeline A once it is running.
     let csv_a = out_a.join("run.csv");
-    let start = std::time::Instant::now();
-    while std::fs::read_to_string(&csv_a).map(|t| t.lines().count()).unwrap_or(0) < 4 {
-        assert!(start.elapsed().as_secs() < 120, "pipeline A never produced estimates");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+    wait_for_lines(&csv_a, 4);
     let late = tmp.path().join("late.csv");
     let mut logger = KillOnDrop(Command::new(env!("CARGO_BIN_EXE_testbed"))
         .args(["--config", config.to_str().unwrap(), "log", "--domain", &da, "--out", late.to_str().unwrap()])
@@ -157,11 +158,7 @@ fn sigint_disables_the_stage_stops_the_children_and_marks_the_run() {
     let domain = format!("test-sigint-{}", std::process::id());
     let run = spawn_run(&config, &out, &domain);
     let csv = out.join("run.csv");
-    let start = std::time::Instant::now();
-    while std::fs::read_to_string(&csv).map(|t| t.lines().count()).unwrap_or(0) < 3 {
-        assert!(start.elapsed().as_secs() < 120, "the pipeline never produced estimates");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    wait_for_lines(&csv, 3);
     unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
     let o = run.wait_with_output().unwrap();
     assert!(!o.status.success());
