@@ -65,6 +65,17 @@ enum Command {
         #[command(subcommand)]
         daemon: DaemonCommand,
     },
+    /// Launch the simulated pipeline without a sweep (stage homed) until Ctrl-C, for tools to
+    /// attach to by domain.
+    Up {
+        /// Where the daemons' logs go (must not exist).
+        #[arg(long)]
+        logs: PathBuf,
+        #[arg(long)]
+        domain: Option<String>,
+        #[arg(long, default_value_t = 1.0)]
+        time_scale: f64,
+    },
     /// Attach a CSV logger to a running pipeline: one flushed row per estimate from now on.
     Log {
         #[arg(long)]
@@ -162,6 +173,11 @@ fn run(cli: Cli) -> Result<()> {
             DaemonCommand::Estimate { domain } => testbed_pipeline::estimate::run(&config, &domain),
             DaemonCommand::Logger { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),
         },
+        Command::Up { logs, domain, time_scale } => {
+            let domain = domain.unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
+            let opts = supervisor::PipelineOptions { domain, time_scale, seed: config.simulator.seed };
+            supervisor::up(&cli.config, &config, &logs, &opts)
+        }
         Command::Log { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),
         Command::Config { command: ConfigCommand::Check } => {
             println!("{}: valid", cli.config.display());

@@ -128,8 +128,23 @@ fn summarize(config: &Config, dir: &RunDir, received: u64) -> Result<()> {
     Ok(())
 }
 
-/// Launch, sweep, stop; returns the number of estimates received.
-fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
+/// A launched pipeline: the services the supervisor created (kept open for its lifetime),
+/// its own estimates subscriber, and the children.
+struct Launched {
+    node: Node<ipc::Svc>,
+    _frames: ipc::Frames,
+    _observations: ipc::PubSub<ObservationBatch>,
+    _estimates: ipc::PubSub<PoseEstimate>,
+    stage_svc: ipc::Commands<StageCommand>,
+    capture_svc: ipc::Commands<CaptureCommand>,
+    est_sub: iceoryx2::port::subscriber::Subscriber<ipc::Svc, PoseEstimate, ()>,
+    est_listener: iceoryx2::port::listener::Listener<ipc::Svc>,
+    children: Children,
+}
+
+/// Create the services, start the daemons (and a logger writing `log_csv`, if given) and wait
+/// until every port is connected.
+fn launch(config: &Config, opts: &PipelineOptions, config_copy: &Path, logs: &Path, log_csv: Option<&Path>) -> Result<Launched> {
     let d = &opts.domain;
     let node = ipc::node("supervisor")?;
     // The supervisor creates every service first, with the settings it owns.
@@ -145,22 +160,21 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
     let est_sub = estimates.subscriber_builder().create()?;
     let est_listener = ipc::event(&node, d, names::ESTIMATES)?.listener_builder().create()?;
 
-    let logs = dir.path.join("logs");
-    std::fs::create_dir(&logs)?;
-    let config_copy = dir.path.join("config.yaml");
     let domain = vec!["--domain".to_string(), d.clone()];
     let with = |extra: &[String]| [domain.clone(), extra.to_vec()].concat();
-    let csv = dir.path.join("run.csv").display().to_string();
     let mut children = Children(vec![]);
-    children.0.push(Daemon::spawn("logger", &config_copy, &with(&["--out".into(), csv]), &logs)?);
-    children.0.push(Daemon::spawn("stage", &config_copy, &with(&["--time-scale".into(), opts.time_scale.to_string()]), &logs)?);
-    children.0.push(Daemon::spawn("estimate", &config_copy, &with(&[]), &logs)?);
-    children.0.push(Daemon::spawn("detect", &config_copy, &with(&[]), &logs)?);
-    children.0.push(Daemon::spawn("capture", &config_copy, &with(&["--seed".into(), opts.seed.to_string()]), &logs)?);
+    if let Some(csv) = log_csv {
+        children.0.push(Daemon::spawn("logger", config_copy, &with(&["--out".into(), csv.display().to_string()]), logs)?);
+    }
+    children.0.push(Daemon::spawn("stage", config_copy, &with(&["--time-scale".into(), opts.time_scale.to_string()]), logs)?);
+    children.0.push(Daemon::spawn("estimate", config_copy, &with(&[]), logs)?);
+    children.0.push(Daemon::spawn("detect", config_copy, &with(&[]), logs)?);
+    children.0.push(Daemon::spawn("capture", config_copy, &with(&["--seed".into(), opts.seed.to_string()]), logs)?);
 
     // Ready when every port is connected: detect and capture on frames, estimate on
-    // observations, the logger and us on estimates, one server per command service.
+    // observations, the logger (if any) and us on estimates, one server per command service.
     let started = Instant::now();
+    let estimate_subscribers = 1 + log_csv.is_some() as usize;
     loop {
         children.check()?;
         let ready = frames.dynamic_config().number_of_publishers() == 1
@@ -168,7 +182,7 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
             && observations.dynamic_config().number_of_publishers() == 1
             && observations.dynamic_config().number_of_subscribers() >= 1
             && estimates.dynamic_config().number_of_publishers() == 1
-            && estimates.dynamic_config().number_of_subscribers() >= 2
+            && estimates.dynamic_config().number_of_subscribers() >= estimate_subscribers
             && stage_svc.dynamic_config().number_of_servers() == 1
             && capture_svc.dynamic_config().number_of_servers() == 1;
         if ready {
@@ -180,7 +194,47 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
         node.wait(Duration::from_millis(20)).map_err(|_| anyhow!("interrupted (SIGINT or SIGTERM) while starting"))?;
     }
     tracing::info!("pipeline ready on testbed/{d} after {:.1} s", started.elapsed().as_secs_f64());
+    Ok(Launched { node, _frames: frames, _observations: observations, _estimates: estimates, stage_svc, capture_svc, est_sub, est_listener, children })
+}
 
+/// `testbed up`: the pipeline without a sweep, until Ctrl-C or SIGTERM. The stage is homed;
+/// tools attach by domain (`testbed log --domain D --out FILE.csv`).
+pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptions) -> Result<()> {
+    if logs.exists() {
+        bail!("{}: already exists; choose another --logs", logs.display());
+    }
+    std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
+    let config_copy = logs.join("config.yaml");
+    std::fs::copy(config_path, &config_copy).with_context(|| format!("copying {}", config_path.display()))?;
+    let Launched { node, stage_svc, mut children, .. } = launch(config, opts, &config_copy, logs, None)?;
+    let stage = stage_svc.client_builder().create()?;
+    let call_stage = |cmd: StageCommand, children: &mut Children| -> Result<Reply> {
+        let pending = stage.send_copy(cmd)?;
+        wait_reply(&node, || pending.receive().map(|r| r.map(|r| *r.payload())).map_err(|e| anyhow!("{e:?}")), Duration::from_secs(120), children, "stage")
+    };
+    call_stage(StageCommand { kind: STAGE_HOME, ..Default::default() }, &mut children)?;
+    println!("pipeline up on domain {} (logs in {}); attach a logger with `testbed log --domain {} --out FILE.csv`; Ctrl-C stops it", opts.domain, logs.display(), opts.domain);
+    let result = loop {
+        if let Err(e) = children.check() {
+            break Err(e);
+        }
+        if node.wait(Duration::from_millis(100)).is_err() {
+            break Ok(());
+        }
+    };
+    // Drivers off and light off before the children go (the node's signal flag is set, so
+    // the reply cannot be awaited; the stage daemon disables itself on SIGTERM as well).
+    let _ = stage.send_copy(StageCommand { kind: STAGE_DISABLE, ..Default::default() });
+    drop(children);
+    result
+}
+
+/// Launch, sweep, stop; returns the number of estimates received.
+fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
+    let logs = dir.path.join("logs");
+    std::fs::create_dir(&logs)?;
+    let Launched { node, stage_svc, capture_svc, est_sub, est_listener, mut children, .. } =
+        launch(config, opts, &dir.path.join("config.yaml"), &logs, Some(&dir.path.join("run.csv")))?;
     let stage = stage_svc.client_builder().create()?;
     let capture = capture_svc.client_builder().create()?;
     let call_stage = |cmd: StageCommand, timeout: Duration, children: &mut Children| -> Result<Reply> {
