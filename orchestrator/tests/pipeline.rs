@@ -172,3 +172,30 @@ fn sigint_disables_the_stage_stops_the_children_and_marks_the_run() {
     let data = testbed_analysis::read::read_run_csv(&csv).unwrap();
     assert!(data.warnings.is_empty() && !data.rows.is_empty());
 }
+
+#[test]
+fn up_runs_the_pipeline_until_ctrl_c_and_then_disables_the_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4]", 1);
+    let logs = tmp.path().join("logs");
+    let domain = format!("test-up-{}", std::process::id());
+    let up = Command::new(env!("CARGO_BIN_EXE_testbed"))
+        .args(["--config", config.to_str().unwrap(), "up", "--logs", logs.to_str().unwrap(), "--domain", &domain, "--time-scale", "0.01"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while !std::fs::read_to_string(logs.join("stage.log")).unwrap_or_default().contains("ready") || pids_of(&format!("daemon capture --domain {domain}")).is_empty() {
+        assert!(start.elapsed().as_secs() < 120, "the pipeline never came up");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    unsafe { libc::kill(up.id() as i32, libc::SIGINT) };
+    let o = up.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains(&format!("pipeline up on domain {domain}")));
+    assert!(std::fs::read_to_string(logs.join("stage.log")).unwrap().contains("stage disabled"));
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    assert!(pids_of(&format!("--domain {domain}")).is_empty(), "daemons left running");
+}
