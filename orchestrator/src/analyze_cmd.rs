@@ -8,7 +8,7 @@ use clap::Args;
 
 use testbed_analysis::figures::write_figures;
 use testbed_analysis::read::read_run_csv;
-use testbed_analysis::summary::{summarize, SummaryParams};
+use testbed_analysis::summary::{summarize, Summary, SummaryParams};
 use testbed_core::record::RunRow;
 use testbed_core::Config;
 
@@ -40,26 +40,42 @@ fn run_config(csv: &Path, fallback: &Config) -> Result<Config> {
     }
 }
 
-pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
-    let data = read_run_csv(&args.csv)?;
+pub fn summary_params(config: &Config) -> SummaryParams {
+    SummaryParams {
+        steady_state_after: config.run.steady_state_after,
+        converged_position_m: config.run.converged_position_m,
+        sigma_pixel: config.estimator.sigma_pixel,
+    }
+}
+
+/// Read a run's CSV (warnings to stderr) and summarize it: every summary is computed from the
+/// CSV as written, so it can be reproduced from it alone.
+pub fn summarize_csv(csv: &Path, config: &Config) -> Result<(Vec<RunRow>, Summary)> {
+    let data = read_run_csv(csv)?;
     for w in &data.warnings {
         eprintln!("warning: {w}");
     }
+    let summary = summarize(&data.rows, &summary_params(config)).with_context(|| csv.display().to_string())?;
+    Ok((data.rows, summary))
+}
+
+/// Write summary.json and summary.md (a title, the summary's tables, then `extra`) into
+/// `dir`; returns the markdown.
+pub fn write_summary(dir: &Path, title: &str, summary: &Summary, extra: &str) -> Result<String> {
+    let json = dir.join("summary.json");
+    std::fs::write(&json, serde_json::to_string_pretty(summary)? + "\n").with_context(|| format!("writing {}", json.display()))?;
+    let md = format!("# {title}\n\n{}{extra}", summary.to_markdown());
+    let path = dir.join("summary.md");
+    std::fs::write(&path, &md).with_context(|| format!("writing {}", path.display()))?;
+    Ok(md)
+}
+
+pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
     let config = run_config(&args.csv, config)?;
-    let summary = summarize(
-        &data.rows,
-        &SummaryParams {
-            steady_state_after: config.run.steady_state_after,
-            converged_position_m: config.run.converged_position_m,
-            sigma_pixel: config.estimator.sigma_pixel,
-        },
-    )
-    .with_context(|| args.csv.display().to_string())?;
+    let (rows, summary) = summarize_csv(&args.csv, &config)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    std::fs::write(args.out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
-    let md = format!("# Run summary: {}\n\n{}", args.csv.display(), summary.to_markdown());
-    std::fs::write(args.out.join("summary.md"), &md)?;
-    let files = write_figures(&data.rows, &summary, config.estimator.sigma_pixel, &args.out)?;
+    let md = write_summary(&args.out, &format!("Run summary: {}", args.csv.display()), &summary, "")?;
+    let files = write_figures(&rows, &summary, config.estimator.sigma_pixel, &args.out)?;
     println!("{md}");
     for f in files {
         println!("wrote {}", f.display());

@@ -35,9 +35,10 @@ enum Command {
     ///
     /// With --simulate --direct the direct landmark simulator (no images) feeds the MEKF in
     /// process. The run directory gets run.csv (estimate and truth every frame), the config
-    /// used, manifest.json and summary.json / summary.md. With --monte-carlo N it repeats the
-    /// sweep N times with independent noise and initial errors drawn from the initial
-    /// covariance, and reports ANEES and NIS against their chi-square bounds.
+    /// used, manifest.json, summary.json / summary.md and the figures of `testbed analyze`.
+    /// With --monte-carlo N it repeats the sweep N times with independent noise and initial
+    /// errors drawn from the initial covariance, and reports ANEES and NIS against their
+    /// chi-square bounds. Without --direct the pipeline runs as processes (see README).
     Run(simulate::RunArgs),
     /// Characterize a run from its CSV alone: summary.json / summary.md and four figures (PNG
     /// and SVG): errors inside the 3-sigma envelope, error against stand-off, residuals and

@@ -8,13 +8,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
 use testbed_analysis::monte_carlo::{consistency, Consistency};
-use testbed_analysis::read::read_run_csv;
-use testbed_analysis::summary::{summarize, Summary, SummaryParams};
+use testbed_analysis::summary::{summarize, Summary};
 use testbed_core::record::{RunRow, RunWriter};
 use testbed_core::Config;
 use testbed_sim::direct_run::{run_direct, DirectRunOptions, InitialGuess};
 use testbed_sim::sweep::stations;
 
+use crate::analyze_cmd::{summarize_csv, summary_params, write_summary};
 use crate::run_dir::RunDir;
 
 #[derive(Args)]
@@ -74,14 +74,6 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
     }
 }
 
-pub fn summary_params(config: &Config) -> SummaryParams {
-    SummaryParams {
-        steady_state_after: config.run.steady_state_after,
-        converged_position_m: config.run.converged_position_m,
-        sigma_pixel: config.estimator.sigma_pixel,
-    }
-}
-
 fn progress(len: u64) -> ProgressBar {
     let bar = ProgressBar::new(len);
     bar.set_style(
@@ -122,12 +114,9 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
         dir.finish()?;
         return Err(e);
     }
-    // The summary is computed from the CSV as written, so it can be reproduced from it alone.
-    let data = read_run_csv(&csv)?;
-    let summary = summarize(&data.rows, &summary_params(config))?;
-    dir.write_json("summary.json", &summary)?;
-    let md = format!("# Direct simulated sweep\n\n{}\n{}", summary.to_markdown(), reference_table(&summary));
-    dir.write_text("summary.md", &md)?;
+    let (rows, summary) = summarize_csv(&csv, config)?;
+    let md = write_summary(&dir.path, "Direct simulated sweep", &summary, &format!("\n{}", reference_table(&summary)))?;
+    testbed_analysis::figures::write_figures(&rows, &summary, config.estimator.sigma_pixel, &dir.path)?;
     dir.finish()?;
     println!("{md}\nwrote {}", dir.path.display());
     Ok(())

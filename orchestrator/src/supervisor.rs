@@ -114,16 +114,12 @@ pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptio
 
 /// Check that the logger wrote every estimate, then the summary and the figures.
 fn summarize(config: &Config, dir: &RunDir, received: u64) -> Result<()> {
-    let csv = dir.path.join("run.csv");
-    let data = testbed_analysis::read::read_run_csv(&csv)?;
-    if data.rows.len() as u64 != received {
-        bail!("run.csv has {} rows but the supervisor saw {received} estimates: rows were lost", data.rows.len());
+    let (rows, summary) = crate::analyze_cmd::summarize_csv(&dir.path.join("run.csv"), config)?;
+    if rows.len() as u64 != received {
+        bail!("run.csv has {} rows but the supervisor saw {received} estimates: rows were lost", rows.len());
     }
-    let summary = testbed_analysis::summary::summarize(&data.rows, &crate::simulate::summary_params(config))?;
-    dir.write_json("summary.json", &summary)?;
-    let md = format!("# Rendered-image sweep ({:?})\n\n{}", config.run.mode, summary.to_markdown());
-    dir.write_text("summary.md", &md)?;
-    testbed_analysis::figures::write_figures(&data.rows, &summary, config.estimator.sigma_pixel, &dir.path)?;
+    let md = crate::analyze_cmd::write_summary(&dir.path, &format!("Rendered-image sweep ({:?})", config.run.mode), &summary, "")?;
+    testbed_analysis::figures::write_figures(&rows, &summary, config.estimator.sigma_pixel, &dir.path)?;
     println!("{md}\nwrote {}", dir.path.display());
     Ok(())
 }

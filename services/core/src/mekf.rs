@@ -11,8 +11,8 @@
 use nalgebra::{Cholesky, Matrix3, SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
 
 use crate::camera::Camera;
-use crate::config::EstimatorConfig;
-use crate::geometry::{exp_map, local_error, right_jacobian, Pose};
+use crate::config::{EstimatorConfig, InitialConfig};
+use crate::geometry::{axis_angle, exp_map, local_error, right_jacobian, Pose};
 use crate::rig::BodyMotion;
 
 pub type Mat9 = SMatrix<f64, 9, 9>;
@@ -195,6 +195,17 @@ impl System {
 impl Mekf {
     pub fn new(params: MekfParams, camera: Camera, x: State, cov: Mat9) -> Self {
         Mekf { params, camera, x, cov, starvation: 0, excluded: Vec::new() }
+    }
+
+    /// The prior `estimator.initial` describes: the nominal pose (the stage's commanded pose at
+    /// the first frame) offset as configured, zero velocity, and the configured 1-sigma.
+    pub fn configured_prior(i: &InitialConfig, nominal: &Pose) -> (State, Mat9) {
+        let state = State {
+            p: nominal.p + Vector3::from(i.position_offset_m),
+            v: Vector3::zeros(),
+            q: nominal.q * axis_angle(&Vector3::from(i.attitude_offset_axis), i.attitude_offset_deg.to_radians()),
+        };
+        (state, Self::initial_covariance(i.sigma_position_m, i.sigma_velocity_mps, i.sigma_attitude_deg.to_radians()))
     }
 
     /// Diagonal initial covariance from 1-sigma values.

@@ -3,13 +3,11 @@
 //! station change feeds the commanded stage move forward.
 
 use anyhow::{bail, Result};
-use nalgebra::Vector3;
 use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::config::InitialSource;
-use testbed_core::geometry::axis_angle;
 use testbed_core::landmarks::LandmarkMap;
-use testbed_core::mekf::{Measurement, Mekf, MekfParams, State};
+use testbed_core::mekf::{Measurement, Mekf, MekfParams};
 use testbed_core::record::monotonic_ns;
 use testbed_core::rig::BodyMotion;
 use testbed_core::Config;
@@ -39,13 +37,7 @@ pub fn run(config: &Config, domain: &str) -> Result<()> {
             header.stamps.estimate_in_ns = monotonic_ns();
             let truth = ipc::from_wire(&header.truth);
             let (mekf, prev) = filter.get_or_insert_with(|| {
-                let i = &config.estimator.initial;
-                let x = State {
-                    p: truth.p + Vector3::from(i.position_offset_m),
-                    v: Vector3::zeros(),
-                    q: truth.q * axis_angle(&Vector3::from(i.attitude_offset_axis), i.attitude_offset_deg.to_radians()),
-                };
-                let cov = Mekf::initial_covariance(i.sigma_position_m, i.sigma_velocity_mps, i.sigma_attitude_deg.to_radians());
+                let (x, cov) = Mekf::configured_prior(&config.estimator.initial, &truth);
                 (Mekf::new(params.clone(), camera.clone(), x, cov), header)
             });
             if prev.seq != header.seq {

@@ -9,7 +9,7 @@ use rand_distr::{Distribution, StandardNormal};
 use testbed_core::body::{Body, BodyError};
 use testbed_core::camera::Camera;
 use testbed_core::config::Config;
-use testbed_core::geometry::{axis_angle, exp_map, Pose};
+use testbed_core::geometry::{exp_map, Pose};
 use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::{Measurement, Mekf, MekfParams, State};
 use testbed_core::record::{monotonic_ns, FrameContext, RunRow, Stamps};
@@ -54,13 +54,9 @@ pub struct DirectRun {
 /// The filter's initial state and covariance for a sweep starting at `first`.
 pub fn initial_state(config: &Config, first: &Pose, guess: InitialGuess, rng: &mut ChaCha8Rng) -> (State, testbed_core::mekf::Mat9) {
     let i = &config.estimator.initial;
-    let cov = Mekf::initial_covariance(i.sigma_position_m, i.sigma_velocity_mps, i.sigma_attitude_deg.to_radians());
+    let (configured, cov) = Mekf::configured_prior(i, first);
     let state = match guess {
-        InitialGuess::Config => State {
-            p: first.p + Vector3::from(i.position_offset_m),
-            v: Vector3::zeros(),
-            q: first.q * axis_angle(&Vector3::from(i.attitude_offset_axis), i.attitude_offset_deg.to_radians()),
-        },
+        InitialGuess::Config => configured,
         InitialGuess::Sampled => {
             let mut n = || -> f64 { StandardNormal.sample(rng) };
             let dp = Vector3::new(n(), n(), n()) * i.sigma_position_m;
