@@ -153,6 +153,31 @@ detector:                   # OpenCV 4.6 ArUco (contrib)
   adaptive_thresh_win_step: 10
   min_marker_perimeter_rate: 0.02
 
+natural:                    # natural features (run.mode: natural, or run --mode natural)
+  map: data/natural_map.bin # built by `testbed map build` from a fiducial run with recorded frames
+  orb: { features: 3000, scale_factor: 1.2, levels: 8, fast_threshold: 12, edge_px: 31, subpixel_win_px: 2 }
+  klt: { window_px: 21, levels: 3, max_forward_backward_px: 0.5 }
+  association:
+    ratio: 0.8              # Lowe's ratio test on Hamming distances
+    max_hamming: 64         # of 256 bits
+    window_sigma: 3.0       # search window: sigmas of the predicted innovation covariance
+    min_window_px: 4
+    max_window_px: 150      # a wider prior is no prior: match the whole map and solve PnP
+    map_sigma_m: 0.0002     # a map landmark's position error: enters the pixel noise
+    truth_tolerance_m: 0.002  # simulator: an association off by more than this is counted wrong
+  sigma_px: 1.5             # a natural landmark's pixel noise, face-on: the same surface feature found at
+                            # another range and scale lands 0.6 to 1.7 px from its map point (rendered sweep)
+  max_tracks: 250           # at most ipc.max_observations
+  redetect_below: 120
+  marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads
+  max_incidence_deg: 70
+  map_build:
+    merge_radius_m: 0.0015
+    max_hamming: 60
+    min_observations: 4
+    min_stations: 2
+    max_pose_sigma_m: 0.002
+
 capture:                    # the rig's camera (testbed daemon capture --source rpicam)
   rpicam:
     command: rpicam-vid

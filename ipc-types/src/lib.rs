@@ -65,6 +65,31 @@ pub struct Observation {
     pub v: f64,
 }
 
+/// What the natural-feature front end did on a frame (all 0 on the fiducial path, where
+/// association is by marker id). The visibility prediction keeps two kinds of absence apart:
+/// `missed` landmarks were predicted in view and looked for but not found; `not_predicted`
+/// ones were back-facing, occluded or out of the image, and nobody looked.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::DetectionStats")]
+pub struct DetectionStats {
+    /// Map landmarks predicted in view.
+    pub predicted: u32,
+    /// Of those, the ones looked for this frame (carried tracks and matching windows).
+    pub searched: u32,
+    /// Looked for and not found.
+    pub missed: u32,
+    pub not_predicted: u32,
+    /// Tracks of the previous frame that KLT or the prediction dropped.
+    pub tracks_lost: u32,
+    /// Associations made afresh this frame (not carried by KLT).
+    pub new_tracks: u32,
+    /// Simulator: associations the truth says are wrong (see natural.association.truth_tolerance_m).
+    pub truth_mismatches: u32,
+    /// 1 when the frame was associated without a prior (whole-map matching and PnP).
+    pub global: u32,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("testbed::ObservationBatch")]
@@ -73,12 +98,13 @@ pub struct ObservationBatch {
     pub count: u32,
     /// Landmarks the detector found but could not fit (count > capacity): never silently lost.
     pub dropped: u32,
+    pub detection: DetectionStats,
     pub obs: [Observation; MAX_OBSERVATIONS],
 }
 
 impl Default for ObservationBatch {
     fn default() -> Self {
-        ObservationBatch { header: FrameHeader::default(), count: 0, dropped: 0, obs: [Observation::default(); MAX_OBSERVATIONS] }
+        ObservationBatch { header: FrameHeader::default(), count: 0, dropped: 0, detection: DetectionStats::default(), obs: [Observation::default(); MAX_OBSERVATIONS] }
     }
 }
 
@@ -117,6 +143,11 @@ pub struct PoseEstimate {
     pub iterations: u32,
     /// Consecutive empty updates (0 after a good one).
     pub starvation: u32,
+    /// The detector's account of the frame, passed through.
+    pub detection: DetectionStats,
+    /// 1 when the update was skipped because too few landmarks were predicted in view (a bald
+    /// patch): the filter propagated without starvation inflation, nothing was wrong.
+    pub coasted: u32,
 }
 
 impl Default for PoseEstimate {
@@ -134,6 +165,8 @@ impl Default for PoseEstimate {
             n_gated: 0,
             iterations: 0,
             starvation: 0,
+            detection: DetectionStats::default(),
+            coasted: 0,
         }
     }
 }
@@ -271,8 +304,10 @@ mod layout {
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (24, 8));
         assert_eq!(offset_of!(Observation, u), 8);
         assert_eq!(offset_of!(ObservationBatch, count), 152);
-        assert_eq!(offset_of!(ObservationBatch, obs), 160);
-        assert_eq!(size_of::<ObservationBatch>(), 160 + 24 * MAX_OBSERVATIONS);
+        assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (32, 4));
+        assert_eq!(offset_of!(ObservationBatch, detection), 160);
+        assert_eq!(offset_of!(ObservationBatch, obs), 192);
+        assert_eq!(size_of::<ObservationBatch>(), 192 + 24 * MAX_OBSERVATIONS);
     }
 
     #[test]
@@ -280,7 +315,8 @@ mod layout {
         assert_eq!(offset_of!(PoseEstimate, estimate), 152);
         assert_eq!(offset_of!(PoseEstimate, covariance), 232);
         assert_eq!(offset_of!(PoseEstimate, nis), 880);
-        assert_eq!(size_of::<PoseEstimate>(), 920);
+        assert_eq!((offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)), (920, 952));
+        assert_eq!(size_of::<PoseEstimate>(), 960);
         assert_eq!((size_of::<StageState>(), offset_of!(StageState, truth), offset_of!(StageState, stamp_ns), offset_of!(StageState, sim_turntable_rad)), (120, 40, 96, 112));
         assert_eq!((size_of::<StageCommand>(), offset_of!(StageCommand, rail_m)), (32, 8));
         assert_eq!((size_of::<CaptureCommand>(), size_of::<Reply>()), (8, 16));

@@ -74,7 +74,7 @@ pub fn run(config_path: &Path, config: &Config, args: &PipelineBenchArgs) -> Res
     std::fs::write(&derived, format!("# testbed bench pipeline: {} with one station, frames back to back\n{}", config_path.display(), serde_yaml_ng::to_string(&c)?))?;
     // What runs is the file, validated like any other (a stand-off off the rail is refused).
     let c = Config::load(&derived)?;
-    let opts = crate::supervisor::PipelineOptions { domain: format!("bench-pipeline-{}", std::process::id()), source: crate::supervisor::FrameSource::Render, record: None, stage: testbed_pipeline::stage::Backend::Sim, time_scale: 0.0, seed: c.simulator.seed };
+    let opts = crate::supervisor::PipelineOptions { domain: format!("bench-pipeline-{}", std::process::id()), source: crate::supervisor::FrameSource::Render, record: None, stage: testbed_pipeline::stage::Backend::Sim, time_scale: 0.0, seed: c.simulator.seed, detection: testbed_pipeline::natural::Detection::Aruco };
     let run_dir = args.out.join("run");
     crate::supervisor::run(&derived, &c, &run_dir, &opts)?;
 

@@ -6,6 +6,7 @@ mod cad_cmd;
 mod calibrate;
 mod bench_transport;
 mod diagram;
+mod map_cmd;
 mod doctor;
 mod profile;
 mod render_cmd;
@@ -62,6 +63,11 @@ enum Command {
     /// Render one simulated camera frame as a PNG (for a person to look at), with the
     /// projected landmark positions beside it as CSV.
     Render(render_cmd::RenderArgs),
+    /// The natural-feature map: build it from a fiducial run with recorded frames, or show one.
+    Map {
+        #[command(subcommand)]
+        map: MapCommand,
+    },
     /// Write the landmark map (id = marker_id * 4 + corner, position, normal) derived from the
     /// body in config.
     Landmarks {
@@ -150,6 +156,47 @@ enum CaptureSource {
 }
 
 #[derive(Subcommand)]
+enum MapCommand {
+    /// Build the natural map from a fiducial run's recorded frames and estimated poses
+    /// (`testbed run --simulate --record RUN_DIR/frames --out RUN_DIR` first).
+    Build(map_cmd::BuildArgs),
+    /// Provenance and statistics of a natural map.
+    Show { file: PathBuf },
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug, clap::ValueEnum)]
+enum ModeArg {
+    Aruco,
+    Natural,
+}
+
+impl From<ModeArg> for testbed_core::config::Mode {
+    fn from(m: ModeArg) -> Self {
+        match m {
+            ModeArg::Aruco => testbed_core::config::Mode::Aruco,
+            ModeArg::Natural => testbed_core::config::Mode::Natural,
+        }
+    }
+}
+
+/// Which detection path, and on the natural path which map.
+#[derive(clap::Args, Clone, Debug, Default)]
+struct DetectionArgs {
+    /// Detection mode (default run.mode from config): aruco fiducials or natural features.
+    #[arg(long, value_enum)]
+    mode: Option<ModeArg>,
+    /// The natural map (default natural.map from config), from `testbed map build`.
+    #[arg(long, value_name = "FILE")]
+    map: Option<PathBuf>,
+}
+
+impl DetectionArgs {
+    fn resolve(&self, config: &Config) -> testbed_pipeline::natural::Detection {
+        testbed_pipeline::natural::Detection::resolve(config, self.mode.map(Into::into), self.map.as_deref())
+    }
+}
+
+#[derive(Subcommand)]
 enum DaemonCommand {
     /// The stage: serves stage/command, publishes stage/state.
     Stage {
@@ -189,11 +236,15 @@ enum DaemonCommand {
     Detect {
         #[arg(long)]
         domain: String,
+        #[command(flatten)]
+        detection: DetectionArgs,
     },
     /// The estimate daemon: observations -> estimates (MEKF).
     Estimate {
         #[arg(long)]
         domain: String,
+        #[command(flatten)]
+        detection: DetectionArgs,
     },
     /// The CSV logger: estimates -> run.csv.
     Logger {
@@ -235,6 +286,8 @@ fn run(cli: Cli) -> Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
+        Command::Map { map: MapCommand::Build(args) } => map_cmd::build(&config, &args),
+        Command::Map { map: MapCommand::Show { file } } => map_cmd::show(&file),
         Command::Landmarks { out } => {
             let body = Body::from_config(&config.body)?;
             let map = LandmarkMap::from_body(&body);
@@ -254,13 +307,13 @@ fn run(cli: Cli) -> Result<()> {
             DaemonCommand::Capture { domain, source: CaptureSource::Rpicam, .. } => testbed_pipeline::capture::run_rpicam(&config, &domain),
             DaemonCommand::Capture { domain, source: CaptureSource::V4l2, .. } => testbed_pipeline::capture::run_v4l2(&config, &domain),
             DaemonCommand::Direct { domain, seed } => testbed_pipeline::direct::run(&config, &domain, seed),
-            DaemonCommand::Detect { domain } => testbed_pipeline::detect::run(&config, &domain),
-            DaemonCommand::Estimate { domain } => testbed_pipeline::estimate::run(&config, &domain),
+            DaemonCommand::Detect { domain, detection } => testbed_pipeline::detect::run(&config, &domain, &detection.resolve(&config)),
+            DaemonCommand::Estimate { domain, detection } => testbed_pipeline::estimate::run(&config, &domain, &detection.resolve(&config)),
             DaemonCommand::Logger { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),
         },
         Command::Up { logs, domain, time_scale } => {
             let domain = domain.unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
-            let opts = supervisor::PipelineOptions { domain, source: supervisor::FrameSource::Render, record: None, stage: testbed_pipeline::stage::Backend::Sim, time_scale, seed: config.simulator.seed };
+            let opts = supervisor::PipelineOptions { domain, source: supervisor::FrameSource::Render, record: None, stage: testbed_pipeline::stage::Backend::Sim, time_scale, seed: config.simulator.seed, detection: testbed_pipeline::natural::Detection::resolve(&config, None, None) };
             supervisor::up(&cli.config, &config, &logs, &opts)
         }
         Command::Log { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),

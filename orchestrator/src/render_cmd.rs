@@ -72,7 +72,8 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
         let (vis, pixel) = visibility(&camera, &body.ellipsoid, &sc.pose, l, config.simulator.max_incidence_deg.to_radians(), 0.0);
         visible += (vis == testbed_core::landmarks::Visibility::Visible) as usize;
         let (u, v) = pixel.map_or((String::new(), String::new()), |p| (format!("{:.4}", p.x), format!("{:.4}", p.y)));
-        w_csv.write_record([l.id.to_string(), l.marker_id.to_string(), l.corner.to_string(), u, v, format!("{vis:?}")])?;
+        let (marker, corner) = l.marker.map_or((String::new(), String::new()), |(m, c)| (m.to_string(), c.to_string()));
+        w_csv.write_record([l.id.to_string(), marker, corner, u, v, format!("{vis:?}")])?;
     }
     w_csv.flush()?;
     println!("{}: {w}x{h} Mono8; {} ({visible} of {} landmarks visible)", args.out.display(), csv_path.display(), map.len());

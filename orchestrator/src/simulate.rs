@@ -62,9 +62,8 @@ pub struct RunArgs {
     /// ipc.domain plus the process id, so concurrent runs never meet.
     #[arg(long)]
     domain: Option<String>,
-    /// Detection mode (only aruco is built; it must match run.mode in config).
-    #[arg(long)]
-    mode: Option<String>,
+    #[command(flatten)]
+    detection: crate::DetectionArgs,
     /// Run the simulated stage's moves and settling this much faster than real time.
     #[arg(long, default_value_t = 1.0)]
     time_scale: f64,
@@ -75,10 +74,13 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
         bail!("--direct and --replay are simulations: add --simulate");
     }
     let seed = args.seed.unwrap_or(config.simulator.seed);
-    match args.mode.as_deref() {
-        None | Some("aruco") if config.run.mode == testbed_core::config::Mode::Aruco => {}
-        Some("natural") | None => bail!("natural-feature mode (--mode natural or run.mode: natural) is not built yet"),
-        Some(m) => bail!("--mode {m}: use aruco (it must match run.mode in config)"),
+    let detection = args.detection.resolve(config);
+    if let testbed_pipeline::natural::Detection::Natural(map) = &detection {
+        if args.direct {
+            bail!("--mode natural needs images: the direct simulator reports marker corners; drop --direct");
+        }
+        // Fail before anything starts, naming the file and why.
+        testbed_pipeline::natural::load_map(config, map)?;
     }
     if args.monte_carlo.is_some() && !args.direct {
         bail!("--monte-carlo: only with --direct");
@@ -96,7 +98,7 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
         let stage = if args.simulate { testbed_pipeline::stage::Backend::Sim } else { testbed_pipeline::stage::Backend::Rpi };
         let time_scale = if args.simulate { args.time_scale } else { 1.0 };
         let domain = args.domain.clone().unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
-        let opts = crate::supervisor::PipelineOptions { domain, source, record: args.record.clone(), stage, time_scale, seed };
+        let opts = crate::supervisor::PipelineOptions { domain, source, record: args.record.clone(), stage, time_scale, seed, detection };
         return crate::supervisor::run(config_path, config, &args.out, &opts);
     }
     if config.estimator.initial.source == testbed_core::config::InitialSource::Pnp {

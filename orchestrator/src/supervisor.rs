@@ -52,6 +52,8 @@ pub struct PipelineOptions {
     /// Simulated stage moves and settling run this much faster than real time.
     pub time_scale: f64,
     pub seed: u64,
+    /// Fiducial or natural detection (the detect and estimate daemons get it as arguments).
+    pub detection: testbed_pipeline::natural::Detection,
 }
 
 struct Daemon {
@@ -171,12 +173,16 @@ fn summarize(config: &Config, dir: &RunDir, received: u64, opts: &PipelineOption
             bail!("{} holds {recorded} frames but {received} were estimated: frames were not recorded (see logs/record.log)", rec.display());
         }
     }
+    let mode = match &opts.detection {
+        testbed_pipeline::natural::Detection::Aruco => "fiducial".to_string(),
+        testbed_pipeline::natural::Detection::Natural(map) => format!("natural features, map {}", map.display()),
+    };
     let title = match &opts.source {
-        FrameSource::Render => format!("Rendered-image sweep ({:?})", config.run.mode),
-        FrameSource::Replay(from) => format!("Replayed frames from {} ({:?})", from.display(), config.run.mode),
+        FrameSource::Render => format!("Rendered-image sweep ({mode})"),
+        FrameSource::Replay(from) => format!("Replayed frames from {} ({mode})", from.display()),
         FrameSource::Direct => "Direct simulated sweep through the processes".to_string(),
-        FrameSource::Rpicam => format!("Camera frames ({}) ({:?})", config.capture.rpicam.command, config.run.mode),
-        FrameSource::V4l2 => format!("Webcam frames (/dev/video{}) ({:?})", config.capture.v4l2.device, config.run.mode),
+        FrameSource::Rpicam => format!("Camera frames ({}) ({mode})", config.capture.rpicam.command),
+        FrameSource::V4l2 => format!("Webcam frames (/dev/video{}) ({mode})", config.capture.v4l2.device),
     };
     let md = crate::analyze_cmd::write_summary(&dir.path, &title, &summary, "")?;
     testbed_analysis::figures::write_figures(&rows, &summary, config.estimator.sigma_pixel, &dir.path)?;
@@ -230,7 +236,8 @@ fn launch(config: &Config, opts: &PipelineOptions, config_copy: &Path, logs: &Pa
         testbed_pipeline::stage::Backend::Rpi => "rpi",
     };
     children.0.push(Daemon::spawn("stage", config_copy, &with(&["--backend".into(), backend.into(), "--time-scale".into(), opts.time_scale.to_string()]), logs)?);
-    children.0.push(Daemon::spawn("estimate", config_copy, &with(&[]), logs)?);
+    let detection = opts.detection.daemon_args();
+    children.0.push(Daemon::spawn("estimate", config_copy, &with(&detection), logs)?);
     // Every frame source is the capture daemon with its arguments, followed by detect; the
     // direct simulator replaces both.
     let seed = vec!["--seed".to_string(), opts.seed.to_string()];
@@ -244,7 +251,7 @@ fn launch(config: &Config, opts: &PipelineOptions, config_copy: &Path, logs: &Pa
     };
     match &capture_args {
         Some(args) => {
-            children.0.push(Daemon::spawn("detect", config_copy, &with(&[]), logs)?);
+            children.0.push(Daemon::spawn("detect", config_copy, &with(&detection), logs)?);
             children.0.push(Daemon::spawn("capture", config_copy, &with(args), logs)?);
         }
         None => children.0.push(Daemon::spawn("direct", config_copy, &with(&seed), logs)?),

@@ -21,6 +21,7 @@ pub struct Config {
     pub run: RunConfig,
     pub simulator: SimulatorConfig,
     pub detector: DetectorConfig,
+    pub natural: NaturalConfig,
     pub capture: CaptureConfig,
     pub calibration: CalibrationConfig,
     pub ipc: IpcConfig,
@@ -398,6 +399,90 @@ pub struct RunConfig {
     pub steady_state_after: u32,
     /// Position error (m) under which an update counts as converged.
     pub converged_position_m: f64,
+}
+
+/// The natural-feature path (`run.mode: natural`): ORB keypoints, KLT tracks, association to
+/// the natural map (`testbed map build`), and how that map is built.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NaturalConfig {
+    /// The map `--mode natural` loads unless `--map` names another (relative to the working
+    /// directory).
+    pub map: String,
+    pub orb: OrbConfig,
+    pub klt: KltConfig,
+    pub association: AssociationConfig,
+    /// Tracks kept per frame (at most `ipc.max_observations`).
+    pub max_tracks: u32,
+    /// Detect and associate afresh when fewer tracks than this survive tracking.
+    pub redetect_below: u32,
+    /// Keypoints on a marker pad, or this close to one (m), are not natural features.
+    pub marker_margin_m: f64,
+    /// Surface seen more obliquely than this (at the estimated pose) is not mapped or predicted.
+    pub max_incidence_deg: f64,
+    pub map_build: MapBuildConfig,
+    /// 1-sigma pixel noise of a natural landmark per axis, face-on (the filter's R on this
+    /// path, in place of `estimator.sigma_pixel`; `oblique_noise` applies as well).
+    pub sigma_px: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct OrbConfig {
+    pub features: u32,
+    pub scale_factor: f64,
+    pub levels: u32,
+    pub fast_threshold: u32,
+    /// Border (px) where no keypoint is detected; also ORB's patch size.
+    pub edge_px: u32,
+    /// cornerSubPix half-window (px) of the sub-pixel refinement; a keypoint the refinement
+    /// moves farther than this is dropped (it was not a corner).
+    pub subpixel_win_px: u32,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct KltConfig {
+    pub window_px: u32,
+    /// Pyramid levels above the full image.
+    pub levels: u32,
+    /// A track whose backward flow misses its start by more than this (px) is lost.
+    pub max_forward_backward_px: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AssociationConfig {
+    /// Lowe's ratio: best / second-best Hamming distance below this.
+    pub ratio: f64,
+    pub max_hamming: u32,
+    /// Search window: this many sigma of the predicted innovation covariance, at least
+    /// `min_window_px`, at most `max_window_px` (beyond it the prior is no prior: match globally
+    /// and solve PnP).
+    pub window_sigma: f64,
+    pub min_window_px: f64,
+    pub max_window_px: f64,
+    /// 1-sigma position error of a map landmark (m): added to the pixel noise through the
+    /// projection, and to the search window.
+    pub map_sigma_m: f64,
+    /// On the simulator (truth known): an association whose pixel, cast from the true pose onto
+    /// the body, lands farther than this from its map landmark counts as a mis-association.
+    pub truth_tolerance_m: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MapBuildConfig {
+    /// Observations of one feature merge when their surface points are this close (m) and
+    /// their descriptors within `max_hamming`.
+    pub merge_radius_m: f64,
+    pub max_hamming: u32,
+    /// A feature enters the map seen in at least this many frames of at least `min_stations`
+    /// stations.
+    pub min_observations: u32,
+    pub min_stations: u32,
+    /// Frames whose estimated position sigma exceeds this (m) are not used.
+    pub max_pose_sigma_m: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -780,6 +865,45 @@ impl Config {
         }
         v.range("detector.adaptive_thresh_win_step", d.adaptive_thresh_win_step as f64, 1.0, 255.0);
         v.range("detector.min_marker_perimeter_rate", d.min_marker_perimeter_rate, 0.001, 4.0);
+
+        let n = &self.natural;
+        if n.map.is_empty() {
+            v.push("natural.map", &n.map, "empty: name the natural map file");
+        }
+        v.range("natural.orb.features", n.orb.features as f64, 10.0, 100000.0);
+        v.range("natural.orb.scale_factor", n.orb.scale_factor, 1.01, 2.0);
+        v.range("natural.orb.levels", n.orb.levels as f64, 1.0, 16.0);
+        v.range("natural.orb.fast_threshold", n.orb.fast_threshold as f64, 1.0, 255.0);
+        v.range("natural.orb.edge_px", n.orb.edge_px as f64, 3.0, 255.0);
+        v.range("natural.orb.subpixel_win_px", n.orb.subpixel_win_px as f64, 1.0, 15.0);
+        v.range("natural.klt.window_px", n.klt.window_px as f64, 5.0, 101.0);
+        v.range("natural.klt.levels", n.klt.levels as f64, 0.0, 8.0);
+        v.positive("natural.klt.max_forward_backward_px", n.klt.max_forward_backward_px);
+        let a = &n.association;
+        v.range("natural.association.ratio", a.ratio, 0.1, 1.0);
+        v.range("natural.association.max_hamming", a.max_hamming as f64, 1.0, 256.0);
+        v.positive("natural.association.window_sigma", a.window_sigma);
+        v.positive("natural.association.min_window_px", a.min_window_px);
+        if a.max_window_px <= a.min_window_px {
+            v.push("natural.association.max_window_px", a.max_window_px, "must exceed min_window_px");
+        }
+        v.range("natural.association.map_sigma_m", a.map_sigma_m, 0.0, 0.01);
+        v.positive("natural.association.truth_tolerance_m", a.truth_tolerance_m);
+        if n.max_tracks == 0 || n.max_tracks > self.ipc.max_observations {
+            v.push("natural.max_tracks", n.max_tracks, &format!("must be 1 to ipc.max_observations ({})", self.ipc.max_observations));
+        }
+        if n.redetect_below > n.max_tracks {
+            v.push("natural.redetect_below", n.redetect_below, "larger than max_tracks: it would re-detect on every frame");
+        }
+        v.positive("natural.sigma_px", n.sigma_px);
+        v.range("natural.marker_margin_m", n.marker_margin_m, 0.0, 0.02);
+        v.range("natural.max_incidence_deg", n.max_incidence_deg, 1.0, 89.0);
+        let mb = &n.map_build;
+        v.positive("natural.map_build.merge_radius_m", mb.merge_radius_m);
+        v.range("natural.map_build.max_hamming", mb.max_hamming as f64, 1.0, 256.0);
+        v.range("natural.map_build.min_observations", mb.min_observations as f64, 1.0, 1e6);
+        v.range("natural.map_build.min_stations", mb.min_stations as f64, 1.0, 1e6);
+        v.positive("natural.map_build.max_pose_sigma_m", mb.max_pose_sigma_m);
 
         let ipc = &self.ipc;
         if ipc.domain.is_empty() || !ipc.domain.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-') {

@@ -1,5 +1,6 @@
 //! The landmark map: body-frame positions and normals of every landmark, and the visibility
-//! test. On the fiducial path a landmark is a marker corner, id = marker_id * 4 + corner.
+//! test. On the fiducial path a landmark is a marker corner, id = marker_id * 4 + corner; on
+//! the natural path it is a surface feature of the natural map (`natural_map`), id = its index.
 
 use std::path::Path;
 
@@ -13,8 +14,8 @@ use crate::geometry::Pose;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Landmark {
     pub id: u32,
-    pub marker_id: u32,
-    pub corner: u8,
+    /// (marker id, corner in OpenCV's order) for a fiducial corner; `None` for a natural feature.
+    pub marker: Option<(u32, u8)>,
     pub position: Vector3<f64>,
     pub normal: Vector3<f64>,
 }
@@ -82,8 +83,7 @@ impl LandmarkMap {
             .flat_map(|pad| {
                 pad.corners().into_iter().enumerate().map(move |(c, x)| Landmark {
                     id: pad.marker_id * 4 + c as u32,
-                    marker_id: pad.marker_id,
-                    corner: c as u8,
+                    marker: Some((pad.marker_id, c as u8)),
                     position: x,
                     normal: pad.normal,
                 })
@@ -114,10 +114,12 @@ impl LandmarkMap {
         let err = |source| MapError::Csv { file: file.clone(), source };
         let mut w = csv::Writer::from_path(path).map_err(err)?;
         for l in &self.landmarks {
+            // Natural features have no marker: their map is natural_map's binary file.
+            let Some((marker_id, corner)) = l.marker else { continue };
             w.serialize(Row {
                 id: l.id,
-                marker_id: l.marker_id,
-                corner: l.corner,
+                marker_id,
+                corner,
                 x_m: l.position.x,
                 y_m: l.position.y,
                 z_m: l.position.z,
@@ -142,8 +144,7 @@ impl LandmarkMap {
             }
             landmarks.push(Landmark {
                 id: row.id,
-                marker_id: row.marker_id,
-                corner: row.corner,
+                marker: Some((row.marker_id, row.corner)),
                 position: Vector3::new(row.x_m, row.y_m, row.z_m),
                 normal: Vector3::new(row.nx, row.ny, row.nz),
             });
@@ -209,16 +210,17 @@ mod tests {
         let (_, body, map, _) = setup();
         assert_eq!(map.len(), 4 * body.pads.len());
         for l in map.iter() {
-            assert_eq!(l.id, l.marker_id * 4 + l.corner as u32);
+            let (marker, corner) = l.marker.unwrap();
+            assert_eq!(l.id, marker * 4 + corner as u32);
             assert_eq!(map.get(l.id).unwrap(), l);
-            assert_eq!(l.position, body.pads[l.marker_id as usize].corners()[l.corner as usize]);
+            assert_eq!(l.position, body.pads[marker as usize].corners()[corner as usize]);
         }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("map.csv");
         map.write_csv(&path).unwrap();
         let back = LandmarkMap::read_csv(&path).unwrap();
         for (a, b) in map.iter().zip(back.iter()) {
-            assert_eq!((a.id, a.marker_id, a.corner), (b.id, b.marker_id, b.corner));
+            assert_eq!((a.id, a.marker), (b.id, b.marker));
             assert!((a.position - b.position).norm() < 1e-15 && (a.normal - b.normal).norm() < 1e-15);
         }
     }
@@ -262,7 +264,7 @@ mod tests {
         let r = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0);
         let pose = Pose::new(Vector3::new(0.4, 0.0, 0.0), nalgebra::UnitQuaternion::from_matrix(&r));
         // A point on the far side with its normal (artificially) toward the camera.
-        let l = Landmark { id: 0, marker_id: 0, corner: 0, position: Vector3::new(-0.08, 0.0, 0.0), normal: Vector3::x() };
+        let l = Landmark { id: 0, marker: Some((0, 0)), position: Vector3::new(-0.08, 0.0, 0.0), normal: Vector3::x() };
         assert_eq!(visibility(&camera, &e, &pose, &l, 1.5, 0.0).0, Visibility::Occluded);
     }
 

@@ -1,13 +1,15 @@
 //! The testbed's pure core: config schema and validation, rotation helpers, the camera
-//! model, the body and its landmark map, ground-truth geometry of the rig, and the MEKF.
+//! model, the body and its landmark maps (fiducial and natural), ground-truth geometry of the rig, and the MEKF.
 //! No IPC and no OpenCV, so it builds and tests in seconds.
 
 pub mod body;
+pub mod association;
 pub mod camera;
 pub mod config;
 pub mod geometry;
 pub mod landmarks;
 pub mod mekf;
+pub mod natural_map;
 pub mod record;
 pub mod rig;
 

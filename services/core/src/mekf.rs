@@ -149,6 +149,8 @@ pub struct UpdateReport {
     pub starvation: u32,
     /// The gate threshold this update used (grows while starved).
     pub gate_chi2: f64,
+    /// No update was attempted: nothing was expected in view ([`Mekf::coast`]).
+    pub coasted: bool,
 }
 
 impl UpdateReport {
@@ -486,6 +488,7 @@ impl Mekf {
             iterations,
             starvation: 0,
             gate_chi2: gate,
+            coasted: false,
         }
     }
 
@@ -508,6 +511,14 @@ impl Mekf {
             gate_chi2: gate,
             ..Default::default()
         }
+    }
+
+    /// Skip the update because no landmark was expected in view (the natural front end
+    /// predicted too few: a bald patch faces the camera). Unlike starvation nothing failed,
+    /// so neither the covariance nor the gate is inflated: the covariance grows by the process
+    /// noise alone, which is what the filter honestly knows. The starvation count is kept.
+    pub fn coast(&mut self, n_obs: usize) -> UpdateReport {
+        UpdateReport { n_obs: n_obs as u32, n_gated: n_obs as u32, starvation: self.starvation, gate_chi2: self.gate_threshold(), coasted: true, ..Default::default() }
     }
 
     /// Keep each position and attitude variance above what the hardware can resolve (step

@@ -3,6 +3,11 @@
 //! with `source: pnp` from a PnP solution on that batch (falling back to config, with a
 //! warning, when PnP cannot solve it). Each station change feeds the commanded stage move
 //! forward.
+//!
+//! On the natural path the landmarks are the natural map's, the first batch always
+//! initializes by PnP (the detector associated it by PnP already), each landmark's pixel noise
+//! includes the map's position error, and a frame on which the detector predicted too few
+//! landmarks in view is coasted through (propagated, not starved: nothing failed).
 
 use anyhow::Result;
 use testbed_core::body::Body;
@@ -16,17 +21,27 @@ use testbed_core::rig::BodyMotion;
 use testbed_core::Config;
 use testbed_ipc_types::*;
 
-use crate::ipc;
+use testbed_core::association::landmark_sigma_px;
 
-pub fn run(config: &Config, domain: &str) -> Result<()> {
+use crate::ipc;
+use crate::natural::{load_map, Detection};
+
+pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
     let node = ipc::node("estimate")?;
     let sub = ipc::observations(&node, domain, config.ipc.observation_buffers as usize)?.subscriber_builder().create()?;
     let listener = ipc::event(&node, domain, names::OBSERVATIONS)?.listener_builder().create()?;
     let publisher = ipc::estimates(&node, domain, config.ipc.estimate_buffers as usize)?.publisher_builder().create()?;
     let notifier = ipc::event(&node, domain, names::ESTIMATES)?.notifier_builder().create()?;
-    let map = LandmarkMap::from_body(&Body::from_config(&config.body)?);
+    let (map, natural) = match detection {
+        Detection::Aruco => (LandmarkMap::from_body(&Body::from_config(&config.body)?), false),
+        Detection::Natural(path) => (load_map(config, path)?.landmark_map(), true),
+    };
     let camera = Camera::from_config(&config.camera);
-    let params = MekfParams::from_config(&config.estimator);
+    let map_sigma = config.natural.association.map_sigma_m;
+    let mut params = MekfParams::from_config(&config.estimator);
+    if natural {
+        params.sigma_pixel = config.natural.sigma_px;
+    }
     let mut filter: Option<(Mekf, FrameHeader)> = None;
     let mut ms: Vec<Measurement> = Vec::with_capacity(MAX_OBSERVATIONS);
     tracing::info!("estimate (MEKF) ready on testbed/{domain}");
@@ -37,7 +52,8 @@ pub fn run(config: &Config, domain: &str) -> Result<()> {
             header.stamps.estimate_in_ns = monotonic_ns();
             let truth = ipc::from_wire(&header.truth);
             let (mekf, prev) = filter.get_or_insert_with(|| {
-                let (x, cov) = initial(config, &camera, &map, batch, &truth);
+                let source = if natural { InitialSource::Pnp } else { config.estimator.initial.source };
+                let (x, cov) = initial(config, source, &camera, &map, batch, &truth);
                 (Mekf::new(params.clone(), camera.clone(), x, cov), header)
             });
             if prev.seq != header.seq {
@@ -48,9 +64,18 @@ pub fn run(config: &Config, domain: &str) -> Result<()> {
             }
             ms.clear();
             let c = mekf.state().p;
-            ms.extend(batch.observations().iter().filter_map(|o| map.get(o.id).map(|l| params.measurement(l, nalgebra::Vector2::new(o.u, o.v), &c))));
+            ms.extend(batch.observations().iter().filter_map(|o| {
+                let l = map.get(o.id)?;
+                let mut m = params.measurement(l, nalgebra::Vector2::new(o.u, o.v), &c);
+                if natural {
+                    m.sigma_px = landmark_sigma_px(&camera, m.sigma_px, map_sigma, (l.position - c).norm());
+                }
+                Some(m)
+            }));
+            let detection = batch.detection;
             drop(sample);
-            let report = mekf.update(&ms);
+            let blind = natural && detection.predicted < params.min_accepted;
+            let report = if blind { mekf.coast(ms.len()) } else { mekf.update(&ms) };
             *prev = header;
             let s = mekf.state();
             header.stamps.estimate_out_ns = monotonic_ns();
@@ -71,6 +96,8 @@ pub fn run(config: &Config, domain: &str) -> Result<()> {
                 n_gated: report.n_gated,
                 iterations: report.iterations,
                 starvation: report.starvation,
+                detection,
+                coasted: report.coasted as u32,
             })?;
             notifier.notify()?;
         }
@@ -80,10 +107,10 @@ pub fn run(config: &Config, domain: &str) -> Result<()> {
 
 /// The first frame's prior. PnP keeps the configured 1-sigma: the iterated update refines it
 /// on the same frame, and an optimistic prior from one frame would be overconfident.
-fn initial(config: &Config, camera: &Camera, map: &LandmarkMap, batch: &ObservationBatch, nominal: &Pose) -> (State, Mat9) {
+fn initial(config: &Config, source: InitialSource, camera: &Camera, map: &LandmarkMap, batch: &ObservationBatch, nominal: &Pose) -> (State, Mat9) {
     let i = &config.estimator.initial;
     let (configured, cov) = Mekf::configured_prior(i, nominal);
-    if i.source != InitialSource::Pnp {
+    if source != InitialSource::Pnp {
         return (configured, cov);
     }
     let points: Vec<_> = batch

@@ -15,4 +15,5 @@ pub mod frames_dir;
 pub mod recorder;
 pub mod ipc;
 pub mod logger;
+pub mod natural;
 pub mod stage;

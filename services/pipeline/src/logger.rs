@@ -34,8 +34,20 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         iterations: e.iterations,
         starvation: e.starvation,
         gate_chi2: 0.0,
+        coasted: e.coasted != 0,
     };
-    RunRow::new(&ctx, &ipc::from_wire(&h.truth), &ipc::from_wire(&e.estimate), &cov, &report, ipc::row_stamps(&h.stamps))
+    let d = &e.detection;
+    RunRow {
+        predicted: d.predicted,
+        searched: d.searched,
+        missed: d.missed,
+        not_predicted: d.not_predicted,
+        tracks_lost: d.tracks_lost,
+        new_tracks: d.new_tracks,
+        truth_mismatches: d.truth_mismatches,
+        global_association: d.global,
+        ..RunRow::new(&ctx, &ipc::from_wire(&h.truth), &ipc::from_wire(&e.estimate), &cov, &report, ipc::row_stamps(&h.stamps))
+    }
 }
 
 pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {

@@ -5,7 +5,9 @@ pub mod aruco;
 pub mod charuco;
 pub mod edges;
 pub mod frame;
+pub mod map_build;
 pub mod markers;
+pub mod natural;
 pub mod pnp;
 pub mod webcam;
 

@@ -1,0 +1,138 @@
+//! `testbed map build`: the natural map from a fiducial run whose frames were recorded
+//! (`testbed run --simulate --record RUN_DIR/frames --out RUN_DIR`). Each frame is cast from
+//! the run's estimated pose (the fiducial filter's, good to a fraction of a millimetre) onto
+//! the ellipsoid; see `testbed_vision::map_build`. On a simulated run the truth is exact, so
+//! every landmark is also checked against where its keypoints really are.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+use testbed_core::body::Body;
+use testbed_core::camera::Camera;
+use testbed_core::natural_map::{NaturalMap, Provenance};
+use testbed_core::Config;
+use testbed_pipeline::frames_dir::{read_index, read_png_into};
+use testbed_vision::frame::borrow_mono8;
+use testbed_vision::map_build::MapBuilder;
+
+#[derive(Args)]
+pub struct BuildArgs {
+    /// A fiducial run directory (run.csv, config.yaml, manifest.json).
+    #[arg(long, value_name = "RUN_DIR")]
+    from: PathBuf,
+    /// Its recorded frames (default RUN_DIR/frames).
+    #[arg(long, value_name = "DIR")]
+    frames: Option<PathBuf>,
+    /// The map file to write; it must not exist.
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
+}
+
+/// The truth-error distribution of a map (mm), for the report.
+pub fn truth_quantiles(map: &NaturalMap) -> Option<(f64, f64, f64, usize)> {
+    let mut e: Vec<f64> = map.landmarks.iter().map(|l| l.truth_error_m * 1e3).filter(|x| x.is_finite()).collect();
+    if e.is_empty() {
+        return None;
+    }
+    e.sort_by(f64::total_cmp);
+    let q = |f: f64| e[((e.len() - 1) as f64 * f).round() as usize];
+    Some((q(0.5), q(0.95), e[e.len() - 1], e.len()))
+}
+
+pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
+    if args.out.exists() {
+        bail!("{}: already exists; a map is never overwritten (choose another --out)", args.out.display());
+    }
+    let run_config_path = args.from.join("config.yaml");
+    let run_config = Config::load(&run_config_path).with_context(|| format!("{}: the run's config", run_config_path.display()))?;
+    if run_config.body != config.body || run_config.camera != config.camera || run_config.simulator.render.surface_seed != config.simulator.render.surface_seed {
+        bail!("{}: the run's body, camera or surface differs from this config's; build the map with the config the run used (--config {})", args.from.display(), run_config_path.display());
+    }
+    let manifest_path = args.from.join("manifest.json");
+    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&manifest_path).with_context(|| format!("reading {}", manifest_path.display()))?)
+        .with_context(|| format!("{}: not JSON", manifest_path.display()))?;
+    let simulated = manifest["command"].as_array().is_some_and(|c| c.iter().any(|a| a == "--simulate"));
+    let frames_dir = args.frames.clone().unwrap_or_else(|| args.from.join("frames"));
+    let (w, h) = (config.camera.width_px, config.camera.height_px);
+    let index = read_index(&frames_dir, w, h)?;
+    let rows = testbed_analysis::read::read_run_csv(&args.from.join("run.csv"))?.rows;
+    let by_seq: std::collections::HashMap<u64, &testbed_core::record::RunRow> = rows.iter().map(|r| (r.frame_seq, r)).collect();
+
+    let body = Body::from_config(&config.body)?;
+    let mut builder = MapBuilder::new(&config.natural, body, Camera::from_config(&config.camera))?;
+    let mb = &config.natural.map_build;
+    let bar = indicatif::ProgressBar::new(index.len() as u64);
+    let mut pixels = vec![0u8; w as usize * h as usize];
+    let (mut used, mut skipped) = (0u32, 0u32);
+    for f in &index {
+        bar.inc(1);
+        // A frame is used only with a converged, confident fiducial estimate.
+        let Some(r) = by_seq.get(&f.seq).filter(|r| r.starvation == 0 && r.n_accepted >= config.estimator.starvation.min_accepted && r.sig_px.max(r.sig_py).max(r.sig_pz) <= mb.max_pose_sigma_m) else {
+            skipped += 1;
+            continue;
+        };
+        read_png_into(&frames_dir.join(&f.file), w, h, &mut pixels)?;
+        let mat = borrow_mono8(&pixels, w as usize, h as usize)?;
+        let truth = r.truth();
+        builder.add_frame(&mat, &r.estimate(), simulated.then_some(&truth), f.station)?;
+        used += 1;
+    }
+    bar.finish_and_clear();
+    if used == 0 {
+        bail!("{}: no frame had a confident estimate (position sigma <= natural.map_build.max_pose_sigma_m = {} m)", args.from.display(), mb.max_pose_sigma_m);
+    }
+    let counts = builder.counts.clone();
+    let landmarks = builder.finish();
+    if landmarks.is_empty() {
+        bail!("no feature was seen in {} frames of {} stations (natural.map_build); record more stations", mb.min_observations, mb.min_stations);
+    }
+    let map = NaturalMap {
+        provenance: Provenance {
+            run: args.from.display().to_string(),
+            frames: frames_dir.display().to_string(),
+            config_yaml: std::fs::read_to_string(&run_config_path)?,
+            built: humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string(),
+            testbed_version: env!("CARGO_PKG_VERSION").into(),
+            frames_used: used,
+            frames_skipped: skipped,
+            semi_axes_m: config.body.semi_axes_m,
+            surface_seed: simulated.then_some(config.simulator.render.surface_seed),
+        },
+        landmarks,
+    };
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    map.write(&args.out)?;
+    println!(
+        "{}: {} landmarks from {used} frames ({skipped} skipped); keypoints {}: {} on the surface, {} on or near markers, {} too oblique, {} off the body",
+        args.out.display(), map.landmarks.len(), counts.keypoints, counts.surface, counts.marker, counts.oblique, counts.miss
+    );
+    print_truth(&map);
+    Ok(())
+}
+
+fn print_truth(map: &NaturalMap) {
+    match truth_quantiles(map) {
+        Some((median, p95, max, n)) => println!("against the truth ({n} landmarks): median {median:.3} mm, 95% {p95:.3} mm, max {max:.3} mm"),
+        None => println!("no truth check: the run was not simulated"),
+    }
+}
+
+/// `testbed map show FILE`: provenance and statistics of a map.
+pub fn show(path: &Path) -> Result<()> {
+    let map = NaturalMap::read(path)?;
+    let p = &map.provenance;
+    println!("{}: {} landmarks, built {} by testbed {} from {} ({} frames used, {} skipped)", path.display(), map.landmarks.len(), p.built, p.testbed_version, p.run, p.frames_used, p.frames_skipped);
+    let mut scatter: Vec<f64> = map.landmarks.iter().map(|l| l.scatter_m * 1e3).collect();
+    scatter.sort_by(f64::total_cmp);
+    println!("merge scatter: median {:.3} mm; observations per landmark: median {}", scatter[scatter.len() / 2], {
+        let mut o: Vec<u32> = map.landmarks.iter().map(|l| l.observations).collect();
+        o.sort();
+        o[o.len() / 2]
+    });
+    print_truth(&map);
+    Ok(())
+}

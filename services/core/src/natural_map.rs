@@ -1,0 +1,203 @@
+//! The natural landmark map: surface features of the body with an ORB descriptor each, built
+//! by `testbed map build` from a fiducial run (its poses are good) and read by the natural
+//! detect and estimate daemons. Stored as one postcard-encoded file behind a magic and a
+//! format version, with its provenance (the run and config it came from, how it checked
+//! against the truth), so a map cannot be mistaken for another body's.
+
+use std::path::Path;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::landmarks::{Landmark, LandmarkMap};
+
+/// An ORB descriptor: 256 bits.
+pub type Descriptor = [u8; 32];
+
+pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
+    a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
+}
+
+const MAGIC: &[u8; 8] = b"TBNATMAP";
+const FORMAT: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NaturalLandmark {
+    /// Body frame (m), on the ellipsoid.
+    pub position: [f64; 3],
+    /// Outward surface normal there.
+    pub normal: [f64; 3],
+    /// The medoid of the merged observations' descriptors (least total Hamming distance).
+    pub descriptor: Descriptor,
+    /// Frames and stations it was seen in.
+    pub observations: u32,
+    pub stations: u32,
+    /// RMS distance of the merged surface points from `position` (m).
+    pub scatter_m: f64,
+    /// Simulator only: distance (m) from the mean of the same keypoints cast from the true
+    /// poses. NaN where the truth is not exact (the rig).
+    pub truth_error_m: f64,
+}
+
+/// Where a map came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    /// The run directory and frames directory it was built from, as given.
+    pub run: String,
+    pub frames: String,
+    /// The run's config.yaml, verbatim.
+    pub config_yaml: String,
+    pub built: String,
+    pub testbed_version: String,
+    pub frames_used: u32,
+    pub frames_skipped: u32,
+    /// The body it belongs to: a map is refused by a config whose body differs.
+    pub semi_axes_m: [f64; 3],
+    /// The simulated surface's seed (the rendered texture), `None` for a map built on the rig.
+    pub surface_seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NaturalMap {
+    pub provenance: Provenance,
+    /// A landmark's id is its index here.
+    pub landmarks: Vec<NaturalLandmark>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum NaturalMapError {
+    #[error("{file}: {source}")]
+    Io { file: String, source: std::io::Error },
+    #[error("{file}: not a natural map (no {magic:?} header); build one with `testbed map build`", magic = String::from_utf8_lossy(MAGIC))]
+    Magic { file: String },
+    #[error("{file}: natural map format {found}, this build reads {FORMAT}; rebuild it with `testbed map build`")]
+    Format { file: String, found: u32 },
+    #[error("{file}: corrupt natural map: {source}")]
+    Decode { file: String, source: postcard::Error },
+    #[error("encoding the natural map: {0}")]
+    Encode(postcard::Error),
+    #[error("{file}: built for {what} {map}, but the config has {config}")]
+    Body { file: String, what: &'static str, map: String, config: String },
+    #[error("{file}: holds {count} landmarks; ids are u32 and the map must not be empty")]
+    Size { file: String, count: usize },
+}
+
+impl NaturalMap {
+    pub fn write(&self, path: &Path) -> Result<(), NaturalMapError> {
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend_from_slice(&FORMAT.to_le_bytes());
+        bytes.extend(postcard::to_stdvec(self).map_err(NaturalMapError::Encode)?);
+        std::fs::write(path, bytes).map_err(|source| NaturalMapError::Io { file: path.display().to_string(), source })
+    }
+
+    pub fn read(path: &Path) -> Result<Self, NaturalMapError> {
+        let file = path.display().to_string();
+        let bytes = std::fs::read(path).map_err(|source| NaturalMapError::Io { file: file.clone(), source })?;
+        if bytes.len() < 12 || &bytes[..8] != MAGIC {
+            return Err(NaturalMapError::Magic { file });
+        }
+        let found = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+        if found != FORMAT {
+            return Err(NaturalMapError::Format { file, found });
+        }
+        let map: NaturalMap = postcard::from_bytes(&bytes[12..]).map_err(|source| NaturalMapError::Decode { file: file.clone(), source })?;
+        if map.landmarks.is_empty() || map.landmarks.len() > u32::MAX as usize {
+            return Err(NaturalMapError::Size { file, count: map.landmarks.len() });
+        }
+        Ok(map)
+    }
+
+    /// Refuse a map made for another body: other semi-axes, or (simulated surfaces) another
+    /// texture seed.
+    pub fn check_body(&self, file: &Path, semi_axes_m: [f64; 3], surface_seed: u64) -> Result<(), NaturalMapError> {
+        let p = &self.provenance;
+        let file = file.display().to_string();
+        if p.semi_axes_m.iter().zip(&semi_axes_m).any(|(a, b)| (a - b).abs() > 1e-9) {
+            return Err(NaturalMapError::Body { file, what: "semi-axes", map: format!("{:?}", p.semi_axes_m), config: format!("{semi_axes_m:?}") });
+        }
+        match p.surface_seed {
+            Some(s) if s != surface_seed => Err(NaturalMapError::Body { file, what: "simulator.render.surface_seed", map: s.to_string(), config: surface_seed.to_string() }),
+            _ => Ok(()),
+        }
+    }
+
+    /// The positions and normals, for the filter (id = index).
+    pub fn landmark_map(&self) -> LandmarkMap {
+        let landmarks = self
+            .landmarks
+            .iter()
+            .enumerate()
+            .map(|(i, l)| Landmark { id: i as u32, marker: None, position: Vector3::from(l.position), normal: Vector3::from(l.normal) })
+            .collect();
+        // Ids are indices: unique by construction.
+        LandmarkMap::new(landmarks).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map() -> NaturalMap {
+        NaturalMap {
+            provenance: Provenance {
+                run: "runs/a".into(),
+                frames: "runs/a/frames".into(),
+                config_yaml: "body: {}\n".into(),
+                built: "2026-12-13T00:00:00Z".into(),
+                testbed_version: "0.1.0".into(),
+                frames_used: 3,
+                frames_skipped: 1,
+                semi_axes_m: [0.08, 0.065, 0.05],
+                surface_seed: Some(5),
+            },
+            landmarks: (0..3)
+                .map(|i| NaturalLandmark {
+                    position: [0.08, 0.0, i as f64 * 1e-3],
+                    normal: [1.0, 0.0, 0.0],
+                    descriptor: [i as u8; 32],
+                    observations: 4,
+                    stations: 2,
+                    scatter_m: 1e-4,
+                    truth_error_m: f64::NAN,
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn round_trips_and_refuses_other_files_and_bodies() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.bin");
+        let m = map();
+        m.write(&path).unwrap();
+        let back = NaturalMap::read(&path).unwrap();
+        assert_eq!(back.provenance, m.provenance);
+        assert_eq!(back.landmarks[2].descriptor, m.landmarks[2].descriptor);
+        assert_eq!(back.landmark_map().get(2).unwrap().position.z, 2e-3);
+        assert!(back.check_body(&path, [0.08, 0.065, 0.05], 5).is_ok());
+        assert!(matches!(back.check_body(&path, [0.08, 0.065, 0.051], 5), Err(NaturalMapError::Body { what: "semi-axes", .. })));
+        assert!(matches!(back.check_body(&path, [0.08, 0.065, 0.05], 6), Err(NaturalMapError::Body { .. })));
+
+        std::fs::write(&path, b"id,x,y\n").unwrap();
+        assert!(matches!(NaturalMap::read(&path), Err(NaturalMapError::Magic { .. })));
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend_from_slice(&7u32.to_le_bytes());
+        std::fs::write(&path, &bytes).unwrap();
+        assert!(matches!(NaturalMap::read(&path), Err(NaturalMapError::Format { found: 7, .. })));
+        bytes.truncate(8);
+        bytes.extend_from_slice(&FORMAT.to_le_bytes());
+        bytes.extend_from_slice(&[0xff; 5]);
+        std::fs::write(&path, &bytes).unwrap();
+        assert!(matches!(NaturalMap::read(&path), Err(NaturalMapError::Decode { .. })));
+    }
+
+    #[test]
+    fn hamming_counts_differing_bits() {
+        let mut a = [0u8; 32];
+        let b = [0xffu8; 32];
+        assert_eq!(hamming(&a, &b), 256);
+        a[3] = 0b1010_0000;
+        assert_eq!(hamming(&a, &[0u8; 32]), 2);
+    }
+}

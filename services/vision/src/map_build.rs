@@ -1,0 +1,159 @@
+//! Building the natural map from frames with good poses (a fiducial run): ORB keypoints cast
+//! from each frame's estimated pose onto the known ellipsoid, merged across frames and
+//! stations by surface proximity and descriptor distance. On the simulator the same keypoints
+//! are cast from the true pose as well, so every landmark carries its own truth error.
+
+use std::collections::{HashMap, HashSet};
+
+use nalgebra::Vector3;
+use opencv::core::ToInputArray;
+
+use testbed_core::association::{cast, Cast, Feature};
+use testbed_core::body::Body;
+use testbed_core::camera::Camera;
+use testbed_core::config::NaturalConfig;
+use testbed_core::geometry::Pose;
+use testbed_core::natural_map::{hamming, Descriptor, NaturalLandmark};
+
+use crate::natural::OrbDetector;
+use crate::VisionError;
+
+struct Obs {
+    point: Vector3<f64>,
+    truth: Option<Vector3<f64>>,
+    descriptor: Descriptor,
+    frame: u32,
+    station: u32,
+}
+
+/// What happened to the keypoints of the frames added.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CastCounts {
+    pub keypoints: u64,
+    pub surface: u64,
+    pub marker: u64,
+    pub oblique: u64,
+    pub miss: u64,
+}
+
+pub struct MapBuilder {
+    config: NaturalConfig,
+    body: Body,
+    camera: Camera,
+    orb: OrbDetector,
+    features: Vec<Feature>,
+    obs: Vec<Obs>,
+    frames: u32,
+    pub counts: CastCounts,
+}
+
+impl MapBuilder {
+    pub fn new(config: &NaturalConfig, body: Body, camera: Camera) -> Result<Self, VisionError> {
+        Ok(MapBuilder { config: config.clone(), orb: OrbDetector::new(config)?, body, camera, features: Vec::new(), obs: Vec::new(), frames: 0, counts: CastCounts::default() })
+    }
+
+    /// Detect on one frame and cast its keypoints from `estimate` (and `truth`, where exact).
+    pub fn add_frame(&mut self, image: &impl ToInputArray, estimate: &Pose, truth: Option<&Pose>, station: u32) -> Result<(), VisionError> {
+        self.orb.detect(image, None, &mut self.features)?;
+        let (margin, max_inc) = (self.config.marker_margin_m, self.config.max_incidence_deg.to_radians());
+        for f in &self.features {
+            self.counts.keypoints += 1;
+            match cast(&self.camera, &self.body, estimate, &f.pixel, margin, max_inc) {
+                Cast::Surface(point, _) => {
+                    self.counts.surface += 1;
+                    // Cast from the truth with no margin or incidence limit: where this very
+                    // keypoint really is on the body.
+                    let truth = truth.and_then(|t| match cast(&self.camera, &self.body, t, &f.pixel, 0.0, std::f64::consts::FRAC_PI_2) {
+                        Cast::Surface(x, _) => Some(x),
+                        _ => None,
+                    });
+                    self.obs.push(Obs { point, truth, descriptor: f.descriptor, frame: self.frames, station });
+                }
+                Cast::Marker => self.counts.marker += 1,
+                Cast::Oblique => self.counts.oblique += 1,
+                Cast::Miss => self.counts.miss += 1,
+            }
+        }
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Merge the observations into landmarks. Greedy clustering on a grid of `merge_radius`
+    /// cells: an observation joins the nearest cluster within the radius whose first
+    /// descriptor is within `max_hamming`, or starts one. Kept: clusters seen in at least
+    /// `min_observations` frames of `min_stations` stations, at the mean of their points
+    /// pulled back onto the ellipsoid, with the medoid descriptor.
+    pub fn finish(self) -> Vec<NaturalLandmark> {
+        let mb = &self.config.map_build;
+        let r = mb.merge_radius_m;
+        let cell = |x: &Vector3<f64>| ((x.x / r).floor() as i64, (x.y / r).floor() as i64, (x.z / r).floor() as i64);
+        struct Cluster {
+            sum: Vector3<f64>,
+            members: Vec<usize>,
+        }
+        let mut clusters: Vec<Cluster> = Vec::new();
+        let mut grid: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();
+        for (i, o) in self.obs.iter().enumerate() {
+            let (cx, cy, cz) = cell(&o.point);
+            let mut best: Option<(usize, f64)> = None;
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        for &c in grid.get(&(cx + dx, cy + dy, cz + dz)).into_iter().flatten() {
+                            let k = &clusters[c];
+                            let d = (k.sum / k.members.len() as f64 - o.point).norm();
+                            if d <= r && hamming(&self.obs[k.members[0]].descriptor, &o.descriptor) <= mb.max_hamming && best.is_none_or(|(_, bd)| d < bd) {
+                                best = Some((c, d));
+                            }
+                        }
+                    }
+                }
+            }
+            match best {
+                Some((c, _)) => {
+                    clusters[c].sum += o.point;
+                    clusters[c].members.push(i);
+                }
+                None => {
+                    grid.entry((cx, cy, cz)).or_default().push(clusters.len());
+                    clusters.push(Cluster { sum: o.point, members: vec![i] });
+                }
+            }
+        }
+        let ellipsoid = &self.body.ellipsoid;
+        clusters
+            .iter()
+            .filter_map(|k| {
+                let frames: HashSet<u32> = k.members.iter().map(|&i| self.obs[i].frame).collect();
+                let stations: HashSet<u32> = k.members.iter().map(|&i| self.obs[i].station).collect();
+                if (frames.len() as u32) < mb.min_observations || (stations.len() as u32) < mb.min_stations {
+                    return None;
+                }
+                let n = k.members.len() as f64;
+                let position = ellipsoid.point_toward(&(k.sum / n));
+                let scatter = (k.members.iter().map(|&i| (self.obs[i].point - position).norm_squared()).sum::<f64>() / n).sqrt();
+                let medoid = k
+                    .members
+                    .iter()
+                    .min_by_key(|&&a| k.members.iter().map(|&b| hamming(&self.obs[a].descriptor, &self.obs[b].descriptor)).sum::<u32>())
+                    .map(|&i| self.obs[i].descriptor)?;
+                let truths: Vec<Vector3<f64>> = k.members.iter().filter_map(|&i| self.obs[i].truth).collect();
+                let truth_error_m = if truths.len() == k.members.len() {
+                    (truths.iter().sum::<Vector3<f64>>() / n - position).norm()
+                } else {
+                    f64::NAN
+                };
+                let normal = ellipsoid.normal(&position);
+                Some(NaturalLandmark {
+                    position: position.into(),
+                    normal: normal.into(),
+                    descriptor: medoid,
+                    observations: frames.len() as u32,
+                    stations: stations.len() as u32,
+                    scatter_m: scatter,
+                    truth_error_m,
+                })
+            })
+            .collect()
+    }
+}

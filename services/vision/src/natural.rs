@@ -1,0 +1,311 @@
+//! Natural features over borrowed frames: ORB keypoints with descriptors, refined to sub-pixel,
+//! and pyramidal Lucas-Kanade (KLT) tracking from one frame to the next with a
+//! forward-backward check. Association to the map is pure and lives in
+//! `testbed_core::association`.
+
+use nalgebra::Vector2;
+use opencv::core::{KeyPoint, Mat, Point2f, Ptr, Size, TermCriteria, TermCriteria_Type, ToInputArray, Vector};
+use opencv::features2d::{ORB_ScoreType, ORB};
+use opencv::prelude::*;
+use opencv::{imgproc, video};
+
+use testbed_core::association::Feature;
+use testbed_core::config::NaturalConfig;
+
+use crate::VisionError;
+
+pub struct OrbDetector {
+    orb: Ptr<ORB>,
+    subpixel_win: i32,
+    criteria: TermCriteria,
+    keypoints: Vector<KeyPoint>,
+    descriptors: Mat,
+    points: Vector<Point2f>,
+}
+
+impl OrbDetector {
+    pub fn new(c: &NaturalConfig) -> Result<Self, VisionError> {
+        let o = &c.orb;
+        let orb = ORB::create(
+            o.features as i32,
+            o.scale_factor as f32,
+            o.levels as i32,
+            o.edge_px as i32,
+            0,
+            2,
+            ORB_ScoreType::HARRIS_SCORE,
+            o.edge_px as i32,
+            o.fast_threshold as i32,
+        )?;
+        let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 30, 0.01)?;
+        Ok(OrbDetector { orb, subpixel_win: o.subpixel_win_px as i32, criteria, keypoints: Vector::new(), descriptors: Mat::default(), points: Vector::new() })
+    }
+
+    /// Keypoints and descriptors of `image` (Mono8), outside `mask`'s zeros if one is given.
+    /// Each keypoint is refined with cornerSubPix; one the refinement moves by more than its
+    /// window was not a corner at full resolution (a blob found on a coarse level) and is
+    /// dropped rather than reported at a position it does not have.
+    pub fn detect(&mut self, image: &impl ToInputArray, mask: Option<&Mat>, out: &mut Vec<Feature>) -> Result<(), VisionError> {
+        out.clear();
+        let no_mask = Mat::default();
+        self.orb.detect_and_compute(image, mask.unwrap_or(&no_mask), &mut self.keypoints, &mut self.descriptors, false)?;
+        if self.keypoints.is_empty() {
+            return Ok(());
+        }
+        self.points.clear();
+        for k in self.keypoints.iter() {
+            self.points.push(k.pt());
+        }
+        let w = self.subpixel_win;
+        imgproc::corner_sub_pix(image, &mut self.points, Size::new(w, w), Size::new(-1, -1), self.criteria)?;
+        let bytes = self.descriptors.data_bytes()?;
+        for (i, (k, p)) in self.keypoints.iter().zip(self.points.iter()).enumerate() {
+            let (before, after) = (k.pt(), p);
+            if ((after.x - before.x).powi(2) + (after.y - before.y).powi(2)).sqrt() > w as f32 {
+                continue;
+            }
+            let mut descriptor = [0u8; 32];
+            descriptor.copy_from_slice(&bytes[i * 32..(i + 1) * 32]);
+            out.push(Feature { pixel: Vector2::new(after.x as f64, after.y as f64), descriptor });
+        }
+        Ok(())
+    }
+}
+
+pub struct Klt {
+    window: i32,
+    levels: i32,
+    max_fb: f64,
+    criteria: TermCriteria,
+    from: Vector<Point2f>,
+    to: Vector<Point2f>,
+    back: Vector<Point2f>,
+    status: Vector<u8>,
+    status_back: Vector<u8>,
+    err: Vector<f32>,
+}
+
+impl Klt {
+    pub fn new(c: &NaturalConfig) -> Result<Self, VisionError> {
+        Ok(Klt {
+            window: c.klt.window_px as i32,
+            levels: c.klt.levels as i32,
+            max_fb: c.klt.max_forward_backward_px,
+            criteria: TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 30, 0.01)?,
+            from: Vector::new(),
+            to: Vector::new(),
+            back: Vector::new(),
+            status: Vector::new(),
+            status_back: Vector::new(),
+            err: Vector::new(),
+        })
+    }
+
+    /// Track `points` from `prev` to `next`; `None` where the flow failed or the backward flow
+    /// from the result misses the start by more than `max_forward_backward_px` (a track that
+    /// slid along an edge or jumped to a look-alike).
+    pub fn track(&mut self, prev: &impl ToInputArray, next: &impl ToInputArray, points: &[Vector2<f64>], out: &mut Vec<Option<Vector2<f64>>>) -> Result<(), VisionError> {
+        out.clear();
+        if points.is_empty() {
+            return Ok(());
+        }
+        self.from.clear();
+        for p in points {
+            self.from.push(Point2f::new(p.x as f32, p.y as f32));
+        }
+        let win = Size::new(self.window, self.window);
+        video::calc_optical_flow_pyr_lk(prev, next, &self.from, &mut self.to, &mut self.status, &mut self.err, win, self.levels, self.criteria, 0, 1e-4)?;
+        video::calc_optical_flow_pyr_lk(next, prev, &self.to, &mut self.back, &mut self.status_back, &mut self.err, win, self.levels, self.criteria, 0, 1e-4)?;
+        for i in 0..points.len() {
+            let ok = self.status.get(i)? == 1 && self.status_back.get(i)? == 1;
+            let (a, t, b) = (self.from.get(i)?, self.to.get(i)?, self.back.get(i)?);
+            let fb = (((a.x - b.x).powi(2) + (a.y - b.y).powi(2)) as f64).sqrt();
+            out.push((ok && fb <= self.max_fb).then(|| Vector2::new(t.x as f64, t.y as f64)));
+        }
+        Ok(())
+    }
+}
+
+/// A landmark followed in the image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Track {
+    pub id: u32,
+    pub pixel: Vector2<f64>,
+}
+
+/// What one frame's tracking did, for the batch and the CSV.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FrameReport {
+    /// Landmarks predicted in view (0 without a prior: nothing was predicted).
+    pub predicted: u32,
+    /// Landmarks looked for: the tracks carried in, plus the predicted ones matched for when
+    /// detection ran (with a track budget, most predicted landmarks are never looked for).
+    pub searched: u32,
+    /// Looked for and not found.
+    pub missed: u32,
+    /// Map landmarks not predicted in view (back-facing, occluded, out of the image).
+    pub not_predicted: u32,
+    /// Tracks of the previous frame that KLT or the prediction dropped.
+    pub lost: u32,
+    /// Tracks carried over by KLT, and new ones from detection and matching.
+    pub tracked: u32,
+    pub new: u32,
+    /// Keypoints detected this frame (0 when tracking sufficed).
+    pub keypoints: u32,
+    /// Whether the frame was associated without a prior (global matching and PnP).
+    pub global: bool,
+}
+
+/// The prior the tracker is given: the filter's latest estimate carried to this frame.
+pub struct Prior {
+    pub pose: testbed_core::geometry::Pose,
+    pub cov: testbed_core::mekf::Mat9,
+}
+
+/// The natural-feature front end: KLT carries the previous frame's tracks; when fewer than
+/// `redetect_below` survive, ORB runs and new keypoints are associated to the map (guided by
+/// the prior, or globally with PnP when there is none or it is too uncertain).
+pub struct NaturalTracker {
+    config: NaturalConfig,
+    sigma_px: f64,
+    camera: testbed_core::camera::Camera,
+    body: testbed_core::body::Body,
+    map: testbed_core::landmarks::LandmarkMap,
+    descriptors: Vec<testbed_core::natural_map::Descriptor>,
+    orb: OrbDetector,
+    klt: Klt,
+    tracks: Vec<Track>,
+    features: Vec<Feature>,
+    flow: Vec<Option<Vector2<f64>>>,
+}
+
+impl NaturalTracker {
+    pub fn new(config: &testbed_core::Config, map: &testbed_core::natural_map::NaturalMap) -> Result<Self, VisionError> {
+        Ok(NaturalTracker {
+            config: config.natural.clone(),
+            sigma_px: config.natural.sigma_px,
+            camera: testbed_core::camera::Camera::from_config(&config.camera),
+            body: testbed_core::body::Body::from_config(&config.body).map_err(|e| VisionError::Camera(e.to_string()))?,
+            map: map.landmark_map(),
+            descriptors: map.landmarks.iter().map(|l| l.descriptor).collect(),
+            orb: OrbDetector::new(&config.natural)?,
+            klt: Klt::new(&config.natural)?,
+            tracks: Vec::new(),
+            features: Vec::new(),
+            flow: Vec::new(),
+        })
+    }
+
+    pub fn tracks(&self) -> &[Track] {
+        &self.tracks
+    }
+
+    /// Process one frame. `prev` is the previous frame (the one the tracks are in), if any.
+    pub fn process<I: ToInputArray>(&mut self, prev: Option<&I>, image: &I, prior: Option<&Prior>) -> Result<FrameReport, VisionError> {
+        use testbed_core::association::{guided_match, predict};
+        let c = &self.config;
+        let max_inc = c.max_incidence_deg.to_radians();
+        let mut report = FrameReport::default();
+        let prediction = prior
+            .map(|p| predict(&self.camera, &self.body.ellipsoid, &self.map, &p.pose, &p.cov, self.sigma_px, &c.association, max_inc, c.orb.edge_px as f64))
+            .filter(|pr| !pr.too_uncertain(c.association.max_window_px));
+
+        // 1. Carry the tracks by KLT; the prediction drops those that left its window.
+        let before = self.tracks.len();
+        match prev {
+            Some(prev) if !self.tracks.is_empty() => {
+                let points: Vec<Vector2<f64>> = self.tracks.iter().map(|t| t.pixel).collect();
+                self.klt.track(prev, image, &points, &mut self.flow)?;
+                let windows: Option<std::collections::HashMap<u32, (Vector2<f64>, f64)>> =
+                    prediction.as_ref().map(|pr| pr.visible.iter().map(|p| (p.id, (p.pixel, p.window_px))).collect());
+                let flow = &self.flow;
+                let mut k = 0;
+                self.tracks.retain_mut(|t| {
+                    let moved = flow[k];
+                    k += 1;
+                    let Some(px) = moved else { return false };
+                    if let Some(w) = &windows {
+                        match w.get(&t.id) {
+                            Some((center, r)) if (px - center).norm() <= *r => {}
+                            _ => return false,
+                        }
+                    }
+                    t.pixel = px;
+                    true
+                });
+            }
+            _ => self.tracks.clear(),
+        }
+        report.lost = (before - self.tracks.len()) as u32;
+        report.searched = before as u32;
+        report.tracked = self.tracks.len() as u32;
+
+        // 2. Too few: detect, and associate the keypoints away from the surviving tracks.
+        let mut prediction = prediction;
+        if self.tracks.len() < c.redetect_below as usize {
+            self.orb.detect(image, None, &mut self.features)?;
+            report.keypoints = self.features.len() as u32;
+            let spacing = c.klt.window_px as f64 / 2.0;
+            let tracks = &self.tracks;
+            self.features.retain(|f| tracks.iter().all(|t| (t.pixel - f.pixel).norm() > spacing));
+            if prediction.is_none() {
+                report.global = true;
+                prediction = self.global_prior()?;
+            }
+            if let Some(pr) = &prediction {
+                let tracked: std::collections::HashSet<u32> = self.tracks.iter().map(|t| t.id).collect();
+                let open: Vec<_> = pr.visible.iter().filter(|p| !tracked.contains(&p.id)).copied().collect();
+                report.searched += open.len() as u32;
+                for (k, id) in guided_match(&self.features, &open, &self.descriptors, &c.association) {
+                    self.tracks.push(Track { id, pixel: self.features[k].pixel });
+                }
+            }
+        }
+        self.tracks.truncate(c.max_tracks as usize);
+        report.new = self.tracks.len() as u32 - report.tracked.min(self.tracks.len() as u32);
+        report.missed = report.searched.saturating_sub(self.tracks.len() as u32);
+        if let Some(pr) = &prediction {
+            report.predicted = pr.visible.len() as u32;
+            report.not_predicted = pr.not_predicted;
+        }
+        Ok(report)
+    }
+
+    /// No usable prior: match the keypoints against the whole map, solve PnP with RANSAC on
+    /// the matches, and predict from that pose (with a covariance of a few millimetres and
+    /// tenths of a degree) so guided matching finds the rest.
+    fn global_prior(&self) -> Result<Option<testbed_core::association::Prediction>, VisionError> {
+        use testbed_core::association::{global_match, predict};
+        let c = &self.config;
+        let matches = global_match(&self.features, &self.descriptors, &c.association);
+        let points: Vec<_> = matches
+            .iter()
+            .filter_map(|&(k, id)| self.map.get(id).map(|l| (l.position, self.features[k].pixel)))
+            .collect();
+        let Ok(solution) = crate::pnp::solve(&self.camera, &points) else {
+            return Ok(None);
+        };
+        let sigma_p: f64 = 0.001;
+        let sigma_th = 0.1f64.to_radians();
+        let cov = testbed_core::mekf::Mekf::initial_covariance(sigma_p, 0.01, sigma_th);
+        let max_inc = c.max_incidence_deg.to_radians();
+        Ok(Some(predict(&self.camera, &self.body.ellipsoid, &self.map, &solution.pose, &cov, self.sigma_px, &c.association, max_inc, c.orb.edge_px as f64)))
+    }
+
+    /// Tracks whose pixel, cast from the true pose onto the body, lands farther than
+    /// `truth_tolerance_m` from their landmark (exact only where the truth is: the simulator).
+    pub fn truth_mismatches(&self, truth: &testbed_core::geometry::Pose) -> u32 {
+        use testbed_core::association::{cast, Cast};
+        let tol = self.config.association.truth_tolerance_m;
+        self.tracks
+            .iter()
+            .filter(|t| {
+                let Some(l) = self.map.get(t.id) else { return true };
+                match cast(&self.camera, &self.body, truth, &t.pixel, 0.0, std::f64::consts::FRAC_PI_2) {
+                    Cast::Surface(x, _) => (x - l.position).norm() > tol,
+                    _ => true,
+                }
+            })
+            .count() as u32
+    }
+}
