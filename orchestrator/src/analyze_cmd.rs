@@ -3,7 +3,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use testbed_analysis::figures::write_figures;
@@ -107,5 +107,38 @@ pub fn export(args: &ExportArgs) -> Result<()> {
         f.flush()?;
         println!("wrote {} ({} poses)", path.display(), data.rows.len());
     }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct CompareArgs {
+    /// Run directories of the same sweep (a fiducial and a natural run, say); each is
+    /// summarized with its own config.yaml.
+    #[arg(required = true, num_args = 2..)]
+    runs: Vec<PathBuf>,
+    /// Directory for compare.md and compare.png/.svg; created, and never overwritten.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// `testbed compare`: error per station on shared axes, landmarks, tracks lost and wrong
+/// associations.
+pub fn compare(args: &CompareArgs) -> Result<()> {
+    if args.out.join("compare.md").exists() {
+        bail!("{}: already holds a comparison; choose another --out", args.out.display());
+    }
+    let mut loaded = Vec::new();
+    for dir in &args.runs {
+        let config = Config::load(&dir.join("config.yaml")).with_context(|| format!("{}: the run's config", dir.display()))?;
+        let (rows, summary) = summarize_csv(&dir.join("run.csv"), &config)?;
+        let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
+        loaded.push((label, rows, summary));
+    }
+    let runs: Vec<testbed_analysis::compare::Run> = loaded.iter().map(|(label, rows, summary)| testbed_analysis::compare::Run { label: label.clone(), rows, summary }).collect();
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let md = format!("# Comparison: {}\n\n{}", loaded.iter().map(|l| l.0.as_str()).collect::<Vec<_>>().join(" vs "), testbed_analysis::compare::to_markdown(&runs));
+    std::fs::write(args.out.join("compare.md"), &md).with_context(|| format!("writing {}", args.out.join("compare.md").display()))?;
+    let files = testbed_analysis::compare::write_comparison(&runs, &args.out)?;
+    println!("{md}\nwrote {}", files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", "));
     Ok(())
 }

@@ -53,6 +53,9 @@ enum Command {
     /// landmark counts, NEES and NIS against their chi-square bounds. A truncated last row is
     /// reported and skipped; anything else malformed is an error naming line and column.
     Analyze(analyze_cmd::AnalyzeArgs),
+    /// Compare runs of the same sweep (fiducial against natural): error per station on shared
+    /// axes, landmarks accepted, tracks lost, wrong associations (simulator).
+    Compare(analyze_cmd::CompareArgs),
     /// Export a run's estimate and truth trajectories (TUM format, as evo reads it).
     Export(analyze_cmd::ExportArgs),
     /// Draw the rig (side elevation and plan view) from config.yaml as SVG.
@@ -281,6 +284,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(args) => render_cmd::run(&config, &args),
         Command::Analyze(args) => analyze_cmd::analyze(&config, &args),
         Command::Export(args) => analyze_cmd::export(&args),
+        Command::Compare(args) => analyze_cmd::compare(&args),
         Command::Diagram { out } => {
             diagram::write(&config, &out)?;
             println!("wrote {}", out.display());

@@ -3,6 +3,7 @@
 //! from the CSV.
 
 pub mod chi2;
+pub mod compare;
 pub mod errors;
 pub mod figures;
 pub mod latency_figures;
