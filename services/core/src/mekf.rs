@@ -766,4 +766,22 @@ mod tests {
             assert!(s[i] >= 1e-3 - 1e-12, "sigma[{i}] = {}", s[i]);
         }
     }
+
+    #[test]
+    fn coasting_grows_the_covariance_by_the_process_noise_alone() {
+        let (truth, _) = scene();
+        let cov = Mekf::initial_covariance(1e-4, 1e-3, 1e-4);
+        let mut f = Mekf::new(params(), camera(), State { p: truth.p, v: Vector3::zeros(), q: truth.q }, cov);
+        let before = *f.covariance();
+        f.propagate(0.1, None);
+        let propagated = *f.covariance();
+        let r = f.coast(2);
+        assert!(r.coasted && r.starvation == 0 && r.n_accepted == 0 && r.n_gated == 2);
+        // Coasting changes nothing: no inflation, unlike a starved update.
+        assert_eq!(*f.covariance(), propagated);
+        assert!(propagated.trace() > before.trace());
+        let starved = f.update(&[]);
+        assert!(!starved.coasted && starved.starvation == 1);
+        assert!((f.covariance().trace() - 4.0 * propagated.trace()).abs() < 1e-9 * propagated.trace());
+    }
 }

@@ -1,0 +1,76 @@
+//! The natural-feature path end to end, as a user runs it: a fiducial sweep with its frames
+//! recorded, the natural map built from it, then the same sweep on natural features through
+//! the processes. What is asserted is what the path achieves today (see README, "Natural
+//! features"): the map against the truth, convergence from the PnP initialization, errors
+//! bounded at every station, and a bounded rate of wrong associations.
+
+use std::path::Path;
+use std::process::Command;
+
+fn testbed(config: &Path, args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_testbed")).arg("--config").arg(config).args(args).output().unwrap()
+}
+
+#[test]
+fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml")).unwrap();
+    let text = text
+        .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", "stations_m: [0.5, 0.35, 0.25]", 1)
+        .replacen("frames_per_station: 20", "frames_per_station: 6", 1)
+        .replacen("steady_state_after: 10 ", "steady_state_after: 3 ", 1);
+    let config = tmp.path().join("config.yaml");
+    std::fs::write(&config, &text).unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let fid = tmp.path().join("fiducial");
+    let o = testbed(&config, &["run", "--simulate", "--time-scale", "0", "--record", &s(&fid.join("frames")), "--out", &s(&fid)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let map_path = tmp.path().join("natural_map.bin");
+    let o = testbed(&config, &["map", "build", "--from", &s(&fid), "--out", &s(&map_path)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let map = testbed_core::natural_map::NaturalMap::read(&map_path).unwrap();
+    assert!(map.landmarks.len() > 300, "{} landmarks", map.landmarks.len());
+    assert_eq!(map.provenance.surface_seed, Some(5));
+    assert!(map.provenance.config_yaml.contains("stations_m: [0.5, 0.35, 0.25]"));
+    // The issue's bound: every map point within 1 mm of the surface point its keypoints came
+    // from (cast from the true poses).
+    let worst = map.landmarks.iter().map(|l| l.truth_error_m).fold(0.0, f64::max);
+    assert!(map.landmarks.iter().all(|l| l.truth_error_m.is_finite()) && worst < 1e-3, "worst map point {:.3} mm off", worst * 1e3);
+    // Never overwritten.
+    let again = testbed(&config, &["map", "build", "--from", &s(&fid), "--out", &s(&map_path)]);
+    assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("never overwritten"));
+
+    let nat = tmp.path().join("natural");
+    let o = testbed(&config, &["run", "--simulate", "--time-scale", "0", "--mode", "natural", "--map", &s(&map_path), "--out", &s(&nat)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
+    assert_eq!(rows.len(), 18);
+    // No prior on the first frame: associated by whole-map matching and PnP.
+    assert_eq!(rows[0].global_association, 1);
+    let (mut wrong, mut total) = (0, 0);
+    for r in &rows {
+        assert!(r.n_accepted >= 30 && r.predicted > r.n_accepted && r.coasted == 0, "frame {}: {} accepted of {} predicted", r.frame_seq, r.n_accepted, r.predicted);
+        wrong += r.truth_mismatches;
+        total += r.n_obs;
+        let err = (r.estimate().p - r.truth().p).norm();
+        assert!(err < 5e-3, "frame {} at {:.2} m: {:.2} mm", r.frame_seq, r.range_m, err * 1e3);
+    }
+    let rate = wrong as f64 / total as f64;
+    assert!(rate < 0.10, "{wrong} of {total} associations wrong");
+    let last = rows.last().unwrap();
+    assert!((last.estimate().p - last.truth().p).norm() < 2e-3);
+
+    // The comparison figure of the two runs.
+    let cmp = tmp.path().join("compare");
+    let o = testbed(&config, &["compare", &s(&fid), &s(&nat), "--out", &s(&cmp)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(cmp.join("compare.png").is_file() && std::fs::read_to_string(cmp.join("compare.md")).unwrap().contains("natural: position error"));
+
+    // A map is refused by a config of another surface, before anything starts.
+    let other = tmp.path().join("other.yaml");
+    std::fs::write(&other, text.replacen("surface_seed: 5", "surface_seed: 6", 1)).unwrap();
+    let o = testbed(&other, &["run", "--simulate", "--mode", "natural", "--map", &s(&map_path), "--out", &s(&tmp.path().join("never"))]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("surface_seed") && !tmp.path().join("never").exists(), "{err}");
+}
