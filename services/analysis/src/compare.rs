@@ -144,7 +144,7 @@ where
 
     let max_n = counts.iter().flat_map(|c| c.values().map(|v| v.tracks_lost.max(v.truth_mismatches) as f64)).fold(1.0, f64::max) * 1.15;
     let mut chart = ChartBuilder::on(&br).margin(15).x_label_area_size(40).y_label_area_size(60).build_cartesian_2d(xr, 0.0..max_n)?;
-    chart.configure_mesh().x_desc(x_desc).y_desc("per station").label_style(("sans-serif", 14)).draw()?;
+    chart.configure_mesh().x_desc(x_desc).y_desc("summed over the station's frames").label_style(("sans-serif", 14)).draw()?;
     for (i, (r, c)) in runs.iter().zip(&counts).enumerate() {
         let color = Palette99::pick(i).to_rgba();
         let lost: Vec<(f64, f64)> = c.iter().filter_map(|(st, v)| x_at(r, *st).map(|x| (x, v.tracks_lost as f64))).collect();
