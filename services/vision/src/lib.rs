@@ -25,6 +25,8 @@ pub enum VisionError {
     Pnp(String),
     #[error("camera: {0}")]
     Camera(String),
+    #[error("body: {0}")]
+    Body(String),
 }
 
 /// The OpenCV library this build links (for `testbed doctor`).

@@ -185,7 +185,7 @@ impl NaturalTracker {
             config: config.natural.clone(),
             sigma_px: config.natural.sigma_px,
             camera: testbed_core::camera::Camera::from_config(&config.camera),
-            body: testbed_core::body::Body::from_config(&config.body).map_err(|e| VisionError::Camera(e.to_string()))?,
+            body: testbed_core::body::Body::from_config(&config.body).map_err(|e| VisionError::Body(e.to_string()))?,
             map: map.landmark_map(),
             descriptors: map.landmarks.iter().map(|l| l.descriptor).collect(),
             orb: OrbDetector::new(&config.natural)?,
