@@ -155,7 +155,8 @@ detector:                   # OpenCV 4.6 ArUco (contrib)
 
 natural:                    # natural features (run.mode: natural, or run --mode natural)
   map: data/natural_map.bin # built by `testbed map build` from a fiducial run with recorded frames
-  orb: { features: 3000, scale_factor: 1.2, levels: 8, fast_threshold: 12, edge_px: 31, subpixel_win_px: 2 }
+  orb: { features: 3000, scale_factor: 1.2, levels: 8, fast_threshold: 12, edge_px: 31, subpixel_win_px: 0 }   # 0: positions from
+                            # the pyramid level, corrected for its pixel centres (measured best); > 0 also cornerSubPix at level 0
   klt: { window_px: 21, levels: 3, max_forward_backward_px: 0.5 }
   association:
     ratio: 0.8              # Lowe's ratio test on Hamming distances
@@ -165,10 +166,10 @@ natural:                    # natural features (run.mode: natural, or run --mode
     max_window_px: 150      # a wider prior is no prior: match the whole map and solve PnP
     map_sigma_m: 0.0002     # a map landmark's position error: enters the pixel noise
     truth_tolerance_m: 0.002  # simulator: an association off by more than this is counted wrong
-  sigma_px: 1.5             # a natural landmark's pixel noise, face-on: the same surface feature found at
+  sigma_px: 1.0             # a natural landmark's pixel noise, face-on: the same surface feature found at
                             # another range and scale lands 0.6 to 1.7 px from its map point (rendered sweep)
-  max_tracks: 250           # at most ipc.max_observations
-  redetect_below: 120
+  max_tracks: 800           # at most ipc.max_observations
+  redetect_below: 400
   marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads
   max_incidence_deg: 70
   map_build:
@@ -201,4 +202,4 @@ ipc:
   frame_buffers: 4
   observation_buffers: 16
   estimate_buffers: 64
-  max_observations: 256
+  max_observations: 1024   # at most MAX_OBSERVATIONS (1024) of ipc-types

@@ -10,7 +10,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Capacity of one observation batch (validated against the map size in config).
-pub const MAX_OBSERVATIONS: usize = 256;
+pub const MAX_OBSERVATIONS: usize = 1024;
 
 /// CLOCK_MONOTONIC nanoseconds at each stage a frame passes; 0 where a stage did not run.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]

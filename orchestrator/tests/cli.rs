@@ -109,12 +109,16 @@ fn landmarks_writes_the_map_from_config() {
 }
 
 #[test]
-fn the_unbuilt_paths_say_so() {
+fn runs_that_cannot_start_say_why_before_anything_starts() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("never");
-    let o = testbed(&["run", "--simulate", "--mode", "natural", "--out", out.to_str().unwrap()]);
+    let missing = tmp.path().join("no_map.bin");
+    let o = testbed(&["run", "--simulate", "--mode", "natural", "--map", missing.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("natural-feature mode"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no_map.bin") && stderr(&o).contains("testbed map build"), "{}", stderr(&o));
+    assert!(!out.exists());
+    let o = testbed(&["run", "--simulate", "--direct", "--mode", "natural", "--out", out.to_str().unwrap()]);
+    assert!(stderr(&o).contains("--mode natural needs images"), "{}", stderr(&o));
     assert!(!out.exists());
     let o = testbed(&["run", "--direct", "--out", out.to_str().unwrap()]);
     assert!(stderr(&o).contains("--direct and --replay are simulations: add --simulate"), "{}", stderr(&o));

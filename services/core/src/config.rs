@@ -435,8 +435,8 @@ pub struct OrbConfig {
     pub fast_threshold: u32,
     /// Border (px) where no keypoint is detected; also ORB's patch size.
     pub edge_px: u32,
-    /// cornerSubPix half-window (px) of the sub-pixel refinement; a keypoint the refinement
-    /// moves farther than this is dropped (it was not a corner).
+    /// cornerSubPix half-window (px) for level-0 keypoints; 0 turns it off. A keypoint the
+    /// refinement moves farther than this is dropped (it was not a corner).
     pub subpixel_win_px: u32,
 }
 
@@ -875,7 +875,7 @@ impl Config {
         v.range("natural.orb.levels", n.orb.levels as f64, 1.0, 16.0);
         v.range("natural.orb.fast_threshold", n.orb.fast_threshold as f64, 1.0, 255.0);
         v.range("natural.orb.edge_px", n.orb.edge_px as f64, 3.0, 255.0);
-        v.range("natural.orb.subpixel_win_px", n.orb.subpixel_win_px as f64, 1.0, 15.0);
+        v.range("natural.orb.subpixel_win_px", n.orb.subpixel_win_px as f64, 0.0, 15.0);
         v.range("natural.klt.window_px", n.klt.window_px as f64, 5.0, 101.0);
         v.range("natural.klt.levels", n.klt.levels as f64, 0.0, 8.0);
         v.positive("natural.klt.max_forward_backward_px", n.klt.max_forward_backward_px);

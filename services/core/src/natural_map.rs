@@ -66,14 +66,14 @@ pub struct NaturalMap {
 
 #[derive(Debug, thiserror::Error)]
 pub enum NaturalMapError {
-    #[error("{file}: {source}")]
-    Io { file: String, source: std::io::Error },
+    #[error("{file}: {err}")]
+    Io { file: String, err: std::io::Error },
     #[error("{file}: not a natural map (no {magic:?} header); build one with `testbed map build`", magic = String::from_utf8_lossy(MAGIC))]
     Magic { file: String },
     #[error("{file}: natural map format {found}, this build reads {FORMAT}; rebuild it with `testbed map build`")]
     Format { file: String, found: u32 },
-    #[error("{file}: corrupt natural map: {source}")]
-    Decode { file: String, source: postcard::Error },
+    #[error("{file}: corrupt natural map: {err}")]
+    Decode { file: String, err: postcard::Error },
     #[error("encoding the natural map: {0}")]
     Encode(postcard::Error),
     #[error("{file}: built for {what} {map}, but the config has {config}")]
@@ -87,12 +87,12 @@ impl NaturalMap {
         let mut bytes = MAGIC.to_vec();
         bytes.extend_from_slice(&FORMAT.to_le_bytes());
         bytes.extend(postcard::to_stdvec(self).map_err(NaturalMapError::Encode)?);
-        std::fs::write(path, bytes).map_err(|source| NaturalMapError::Io { file: path.display().to_string(), source })
+        std::fs::write(path, bytes).map_err(|err| NaturalMapError::Io { file: path.display().to_string(), err })
     }
 
     pub fn read(path: &Path) -> Result<Self, NaturalMapError> {
         let file = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|source| NaturalMapError::Io { file: file.clone(), source })?;
+        let bytes = std::fs::read(path).map_err(|err| NaturalMapError::Io { file: file.clone(), err })?;
         if bytes.len() < 12 || &bytes[..8] != MAGIC {
             return Err(NaturalMapError::Magic { file });
         }
@@ -100,7 +100,7 @@ impl NaturalMap {
         if found != FORMAT {
             return Err(NaturalMapError::Format { file, found });
         }
-        let map: NaturalMap = postcard::from_bytes(&bytes[12..]).map_err(|source| NaturalMapError::Decode { file: file.clone(), source })?;
+        let map: NaturalMap = postcard::from_bytes(&bytes[12..]).map_err(|err| NaturalMapError::Decode { file: file.clone(), err })?;
         if map.landmarks.is_empty() || map.landmarks.len() > u32::MAX as usize {
             return Err(NaturalMapError::Size { file, count: map.landmarks.len() });
         }

@@ -129,7 +129,7 @@ fn overlapping_marker_pads() {
 
 #[test]
 fn batch_too_small_for_the_map() {
-    assert_rejects("max_observations: 256", "max_observations: 100", "ipc.max_observations = 100", "truncated");
+    assert_rejects("max_observations: 1024", "max_observations: 100", "ipc.max_observations = 100", "truncated");
 }
 
 #[test]

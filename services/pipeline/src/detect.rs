@@ -88,7 +88,8 @@ fn run_natural(config: &Config, domain: &str, map_path: &std::path::Path) -> Res
             let prior = latest.filter(|e| e.header.seq < header.seq).map(|e| carried(&params, &camera, config, &e, &header));
             let report = {
                 let mat = borrow_mono8(sample.payload(), header.width as usize, header.height as usize)?;
-                let prev_mat = match &prev {
+                // KLT only between frames at rest at one station; a stage move re-associates.
+                let prev_mat = match prev.as_ref().filter(|p| p.user_header().station == header.station) {
                     Some(p) => Some(borrow_mono8(p.payload(), header.width as usize, header.height as usize)?),
                     None => None,
                 };

@@ -16,6 +16,7 @@ use crate::VisionError;
 
 pub struct OrbDetector {
     orb: Ptr<ORB>,
+    scale_factor: f32,
     subpixel_win: i32,
     criteria: TermCriteria,
     keypoints: Vector<KeyPoint>,
@@ -38,13 +39,20 @@ impl OrbDetector {
             o.fast_threshold as i32,
         )?;
         let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 30, 0.01)?;
-        Ok(OrbDetector { orb, subpixel_win: o.subpixel_win_px as i32, criteria, keypoints: Vector::new(), descriptors: Mat::default(), points: Vector::new() })
+        Ok(OrbDetector { orb, scale_factor: o.scale_factor as f32, subpixel_win: o.subpixel_win_px as i32, criteria, keypoints: Vector::new(), descriptors: Mat::default(), points: Vector::new() })
     }
 
     /// Keypoints and descriptors of `image` (Mono8), outside `mask`'s zeros if one is given.
-    /// Each keypoint is refined with cornerSubPix; one the refinement moves by more than its
-    /// window was not a corner at full resolution (a blob found on a coarse level) and is
-    /// dropped rather than reported at a position it does not have.
+    ///
+    /// Sub-pixel positions: ORB reports a keypoint found on pyramid level k at
+    /// `x_k * s` (s = scale_factor^k), but the level was resized so that its pixel centres sit
+    /// at `(x_k + 0.5) s - 0.5` in the full image: OpenCV's coordinate is `(s - 1) / 2` px up
+    /// and left of the truth (1.3 px at level 7). Since one surface feature is found on
+    /// different levels at different ranges, the uncorrected offset is a range-dependent bias.
+    /// With `subpixel_win_px > 0`, level-0 keypoints are refined further by cornerSubPix (a
+    /// coarse-level keypoint is not a corner at full resolution, so it is left alone) and one
+    /// the refinement moves beyond its window is dropped. Measured on rendered sweeps
+    /// (BENCHMARKS.md), the correction alone gives the most consistent positions.
     pub fn detect(&mut self, image: &impl ToInputArray, mask: Option<&Mat>, out: &mut Vec<Feature>) -> Result<(), VisionError> {
         out.clear();
         let no_mask = Mat::default();
@@ -54,19 +62,24 @@ impl OrbDetector {
         }
         self.points.clear();
         for k in self.keypoints.iter() {
-            self.points.push(k.pt());
+            let c = 0.5 * (self.scale_factor.powi(k.octave()) - 1.0);
+            self.points.push(Point2f::new(k.pt().x + c, k.pt().y + c));
         }
+        let starts = self.points.clone();
         let w = self.subpixel_win;
-        imgproc::corner_sub_pix(image, &mut self.points, Size::new(w, w), Size::new(-1, -1), self.criteria)?;
+        if w > 0 {
+            imgproc::corner_sub_pix(image, &mut self.points, Size::new(w, w), Size::new(-1, -1), self.criteria)?;
+        }
         let bytes = self.descriptors.data_bytes()?;
-        for (i, (k, p)) in self.keypoints.iter().zip(self.points.iter()).enumerate() {
-            let (before, after) = (k.pt(), p);
-            if ((after.x - before.x).powi(2) + (after.y - before.y).powi(2)).sqrt() > w as f32 {
+        for (i, (k, refined)) in self.keypoints.iter().zip(self.points.iter()).enumerate() {
+            let start = starts.get(i)?;
+            let p = if k.octave() == 0 { refined } else { start };
+            if ((p.x - start.x).powi(2) + (p.y - start.y).powi(2)).sqrt() > w as f32 {
                 continue;
             }
             let mut descriptor = [0u8; 32];
             descriptor.copy_from_slice(&bytes[i * 32..(i + 1) * 32]);
-            out.push(Feature { pixel: Vector2::new(after.x as f64, after.y as f64), descriptor });
+            out.push(Feature { pixel: Vector2::new(p.x as f64, p.y as f64), descriptor });
         }
         Ok(())
     }
@@ -200,7 +213,12 @@ impl NaturalTracker {
         &self.tracks
     }
 
-    /// Process one frame. `prev` is the previous frame (the one the tracks are in), if any.
+    /// Process one frame. `prev` is the previous frame (the one the tracks are in) when the
+    /// stage has not moved since; without it the tracks are dropped and the frame is
+    /// associated afresh. KLT's translation-only model cannot follow the 1.2x to 1.5x scale
+    /// change of a station move: carried tracks drifted by pixels and 2 to 5% of them ended on
+    /// another feature (rendered sweep), while re-detection with the fed-forward prior finds
+    /// them again at once.
     pub fn process<I: ToInputArray>(&mut self, prev: Option<&I>, image: &I, prior: Option<&Prior>) -> Result<FrameReport, VisionError> {
         use testbed_core::association::{guided_match, predict};
         let c = &self.config;
