@@ -166,7 +166,7 @@ natural:                    # natural features (run.mode: natural, or run --mode
     max_window_px: 150      # a wider prior is no prior: match the whole map and solve PnP
     map_sigma_m: 0.0002     # a map landmark's position error: enters the pixel noise
     truth_tolerance_m: 0.002  # simulator: an association off by more than this is counted wrong
-  sigma_px: 1.0             # a natural landmark's pixel noise, face-on: the same surface feature found at
+  sigma_px: 1.2             # a natural landmark's pixel noise, face-on: the same surface feature found at
                             # another range and scale lands 0.6 to 1.7 px from its map point (rendered sweep)
   max_tracks: 800           # at most ipc.max_observations
   redetect_below: 400

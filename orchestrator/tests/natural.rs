@@ -1,8 +1,8 @@
 //! The natural-feature path end to end, as a user runs it: a fiducial sweep with its frames
 //! recorded, the natural map built from it, then the same sweep on natural features through
-//! the processes. What is asserted is what the path achieves today (see README, "Natural
-//! features"): the map against the truth, convergence from the PnP initialization, errors
-//! bounded at every station, and a bounded rate of wrong associations.
+//! the processes. Asserted: the map within 1 mm of the truth, convergence from the PnP
+//! initialization, the natural error within 3 times the fiducial one at every station, and a
+//! bounded rate of wrong associations.
 
 use std::path::Path;
 use std::process::Command;
@@ -17,8 +17,8 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml")).unwrap();
     let text = text
         .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", "stations_m: [0.5, 0.35, 0.25]", 1)
-        .replacen("frames_per_station: 20", "frames_per_station: 6", 1)
-        .replacen("steady_state_after: 10 ", "steady_state_after: 3 ", 1);
+        .replacen("frames_per_station: 20", "frames_per_station: 10", 1)
+        .replacen("steady_state_after: 10 ", "steady_state_after: 5 ", 1);
     let config = tmp.path().join("config.yaml");
     std::fs::write(&config, &text).unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();
@@ -45,21 +45,33 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let o = testbed(&config, &["run", "--simulate", "--time-scale", "0", "--mode", "natural", "--map", &s(&map_path), "--out", &s(&nat)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
-    assert_eq!(rows.len(), 18);
+    assert_eq!(rows.len(), 30);
     // No prior on the first frame: associated by whole-map matching and PnP.
     assert_eq!(rows[0].global_association, 1);
     let (mut wrong, mut total) = (0, 0);
     for r in &rows {
-        assert!(r.n_accepted >= 30 && r.predicted > r.n_accepted && r.coasted == 0, "frame {}: {} accepted of {} predicted", r.frame_seq, r.n_accepted, r.predicted);
+        // (A frame whose prior had not arrived yet predicts nothing; it still carries tracks.)
+        assert!(r.n_accepted >= 30 && (r.predicted == 0 || r.predicted > r.n_accepted) && r.coasted == 0, "frame {}: {} accepted of {} predicted", r.frame_seq, r.n_accepted, r.predicted);
         wrong += r.truth_mismatches;
         total += r.n_obs;
         let err = (r.estimate().p - r.truth().p).norm();
         assert!(err < 5e-3, "frame {} at {:.2} m: {:.2} mm", r.frame_seq, r.range_m, err * 1e3);
     }
+    let predicted = rows.iter().filter(|r| r.predicted > 0).count();
+    assert!(predicted >= rows.len() - 3, "only {predicted} of {} frames had a prediction", rows.len());
     let rate = wrong as f64 / total as f64;
     assert!(rate < 0.10, "{wrong} of {total} associations wrong");
-    let last = rows.last().unwrap();
-    assert!((last.estimate().p - last.truth().p).norm() < 2e-3);
+    // Steady-state error per station, natural against fiducial (each run's summary.json).
+    let stations = |dir: &Path| -> Vec<f64> {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+        v["stations"].as_array().unwrap().iter().map(|s| s["position_error_mm"]["mean"].as_f64().unwrap()).collect()
+    };
+    let (f, n) = (stations(&fid), stations(&nat));
+    assert_eq!(f.len(), 3);
+    for (k, (f, n)) in f.iter().zip(&n).enumerate() {
+        eprintln!("station {k}: fiducial {f:.3} mm, natural {n:.3} mm");
+        assert!(*n <= 3.0 * f, "station {k}: natural {n:.3} mm, more than 3 x fiducial {f:.3} mm");
+    }
 
     // The comparison figure of the two runs.
     let cmp = tmp.path().join("compare");

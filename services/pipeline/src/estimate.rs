@@ -74,7 +74,9 @@ pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
             }));
             let detection = batch.detection;
             drop(sample);
-            let blind = natural && detection.predicted < params.min_accepted;
+            // Coast only when the detector expected too few landmarks and saw too few: a frame
+            // without a prior (no estimate yet) predicts nothing but may carry tracks.
+            let blind = natural && detection.predicted < params.min_accepted && (ms.len() as u32) < params.min_accepted;
             let report = if blind { mekf.coast(ms.len()) } else { mekf.update(&ms) };
             *prev = header;
             let s = mekf.state();
