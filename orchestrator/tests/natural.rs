@@ -86,3 +86,56 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("surface_seed") && !tmp.path().join("never").exists(), "{err}");
 }
+
+/// The bald patch: a turntable sweep at 0.3 m across the side with no markers and no craters
+/// (it faces the camera near 233 deg), on a map surveyed from a fiducial turntable sweep.
+/// Landmarks thin out as the patch comes into view; the filter's covariance must grow with
+/// them, and the estimate must come back when features return, without diverging.
+#[test]
+fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml")).unwrap();
+    let edit = |stations: &str, turntable: &str, frames: u32| {
+        text.replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", &format!("stations_m: {stations}"), 1)
+            .replacen("turntable_deg: [0]", &format!("turntable_deg: {turntable}"), 1)
+            .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
+            .replacen("steady_state_after: 10 ", "steady_state_after: 3 ", 1)
+    };
+    let survey = tmp.path().join("survey.yaml");
+    std::fs::write(&survey, edit("[0.35, 0.28]", "[160, 180, 200, 220, 240, 260, 280, 300]", 6)).unwrap();
+    let sweep = tmp.path().join("sweep.yaml");
+    std::fs::write(&sweep, edit("[0.3]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 8)).unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let fid = tmp.path().join("survey");
+    let o = testbed(&survey, &["run", "--simulate", "--time-scale", "0", "--record", &s(&fid.join("frames")), "--out", &s(&fid)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let map = tmp.path().join("map.bin");
+    let o = testbed(&survey, &["map", "build", "--from", &s(&fid), "--out", &s(&map)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let nat = tmp.path().join("natural");
+    let o = testbed(&sweep, &["run", "--simulate", "--time-scale", "0", "--mode", "natural", "--map", &s(&map), "--out", &s(&nat)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
+    let per_station = |f: &dyn Fn(&testbed_core::record::RunRow) -> f64| -> Vec<f64> {
+        (0..9).map(|st| {
+            let v: Vec<f64> = rows.iter().filter(|r| r.station == st).skip(3).map(f).collect();
+            v.iter().sum::<f64>() / v.len() as f64
+        }).collect()
+    };
+    let accepted = per_station(&|r| r.n_accepted as f64);
+    let sigma = per_station(&|r| (r.sig_px.powi(2) + r.sig_py.powi(2) + r.sig_pz.powi(2)).sqrt());
+    let error = per_station(&|r| (r.estimate().p - r.truth().p).norm());
+    for st in 0..9 {
+        eprintln!("turntable {}: {:.0} landmarks, sigma {:.3} mm, error {:.3} mm", 170 + 15 * st, accepted[st], sigma[st] * 1e3, error[st] * 1e3);
+    }
+    // The patch in view (200 to 230 deg): a fraction of the landmarks of either end.
+    let patch = accepted[2..5].iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(patch < accepted[0] / 3.0 && patch < accepted[8] / 3.0, "{accepted:?}");
+    // The covariance grows there (honestly: the filter knows less) ...
+    let patch_sigma = sigma[2..5].iter().cloned().fold(0.0, f64::max);
+    assert!(patch_sigma > 1.5 * sigma[0] && patch_sigma > 1.5 * sigma[8], "{sigma:?}");
+    // ... no divergence anywhere, and the estimate recovers once features return.
+    assert!(error.iter().all(|e| *e < 5e-3), "{error:?}");
+    assert!(error[7] < 1e-3 && error[8] < 1e-3, "{error:?}");
+}

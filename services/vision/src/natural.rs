@@ -158,7 +158,7 @@ pub struct FrameReport {
     pub missed: u32,
     /// Map landmarks not predicted in view (back-facing, occluded, out of the image).
     pub not_predicted: u32,
-    /// Tracks of the previous frame that KLT or the prediction dropped.
+    /// Tracks of the previous frame (at the same station) that KLT or the prediction dropped.
     pub lost: u32,
     /// Tracks carried over by KLT, and new ones from detection and matching.
     pub tracked: u32,
@@ -229,7 +229,8 @@ impl NaturalTracker {
             .filter(|pr| !pr.too_uncertain(c.association.max_window_px));
 
         // 1. Carry the tracks by KLT; the prediction drops those that left its window.
-        let before = self.tracks.len();
+        // Tracks dropped for a stage move are re-associated, not lost: count only frames at rest.
+        let before = if prev.is_some() { self.tracks.len() } else { 0 };
         match prev {
             Some(prev) if !self.tracks.is_empty() => {
                 let points: Vec<Vector2<f64>> = self.tracks.iter().map(|t| t.pixel).collect();
