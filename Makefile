@@ -9,7 +9,10 @@ setup:
 
 demo: setup
 	cargo build --release -p testbed
-	./target/release/testbed run --simulate --mode aruco --time-scale 0.05 --out $(RUN)-pipeline
+	./target/release/testbed run --simulate --mode aruco --time-scale 0.05 --record $(RUN)-pipeline/frames --out $(RUN)-pipeline
+	./target/release/testbed map build --from $(RUN)-pipeline --out $(RUN)-natural_map.bin
+	./target/release/testbed run --simulate --mode natural --map $(RUN)-natural_map.bin --time-scale 0.05 --out $(RUN)-natural
+	./target/release/testbed compare $(RUN)-pipeline $(RUN)-natural --out $(RUN)-compare
 	./target/release/testbed run --simulate --direct --in-process --out $(RUN)
 	./target/release/testbed run --simulate --direct --monte-carlo 50 --out $(RUN)-monte-carlo
 	./target/release/testbed diagram --out $(RUN)/rig.svg
