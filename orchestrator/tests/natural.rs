@@ -61,6 +61,10 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     assert!(predicted >= rows.len() - 3, "only {predicted} of {} frames had a prediction", rows.len());
     let rate = wrong as f64 / total as f64;
     assert!(rate < 0.10, "{wrong} of {total} associations wrong");
+    // The run's summary reports the same count.
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(nat.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["association"]["wrong"].as_u64(), Some(wrong as u64));
+    assert_eq!(summary["association"]["global_frames"].as_u64(), Some(1));
     // Steady-state error per station, natural against fiducial (each run's summary.json).
     let stations = |dir: &Path| -> Vec<f64> {
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();

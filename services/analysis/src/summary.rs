@@ -79,6 +79,10 @@ pub struct StationSummary {
 pub struct Summary {
     pub frames: usize,
     pub starved_frames: usize,
+    /// Frames the filter coasted through: too few landmarks predicted in view (natural path).
+    pub coasted_frames: usize,
+    /// The natural front end's account, when the run went through it.
+    pub association: Option<Association>,
     pub steady_state_after: u32,
     pub steady_state_updates: usize,
     pub position_error_mm: MeanStd,
@@ -103,6 +107,41 @@ pub struct Summary {
     pub stations: Vec<StationSummary>,
     /// Per-stage latency from the stamps, when the run went through the pipeline.
     pub latency: Option<Latency>,
+}
+
+/// What association did over a natural-feature run (sums over every frame).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Association {
+    /// Associations reported to the filter, and those the truth calls wrong (simulator).
+    pub associations: u64,
+    pub wrong: u64,
+    pub wrong_fraction: f64,
+    pub searched: u64,
+    pub missed: u64,
+    pub tracks_lost: u64,
+    pub new_tracks: u64,
+    /// Frames associated without a prior (whole map and PnP).
+    pub global_frames: usize,
+}
+
+impl Association {
+    fn of(rows: &[RunRow]) -> Option<Self> {
+        if !rows.iter().any(|r| r.predicted > 0 || r.global_association > 0) {
+            return None;
+        }
+        let sum = |f: fn(&RunRow) -> u32| rows.iter().map(|r| f(r) as u64).sum::<u64>();
+        let (associations, wrong) = (sum(|r| r.n_obs), sum(|r| r.truth_mismatches));
+        Some(Association {
+            associations,
+            wrong,
+            wrong_fraction: wrong as f64 / associations.max(1) as f64,
+            searched: sum(|r| r.searched),
+            missed: sum(|r| r.missed),
+            tracks_lost: sum(|r| r.tracks_lost),
+            new_tracks: sum(|r| r.new_tracks),
+            global_frames: rows.iter().filter(|r| r.global_association > 0).count(),
+        })
+    }
 }
 
 /// Latency percentiles (ms) from the CLOCK_MONOTONIC stamps every row carries.
@@ -195,6 +234,8 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
     Ok(Summary {
         frames: rows.len(),
         starved_frames: starved,
+        coasted_frames: rows.iter().filter(|r| r.coasted > 0).count(),
+        association: Association::of(rows),
         steady_state_after: p.steady_state_after,
         steady_state_updates: steady.len(),
         position_error_mm: MeanStd::of(steady.iter().map(mm)),
@@ -263,7 +304,14 @@ impl Summary {
         for (name, b) in [("mean NEES, position (3 dof)", &self.nees_position), ("mean NEES, attitude (3 dof)", &self.nees_attitude), ("mean NIS per dof", &self.nis_per_dof)] {
             s.push_str(&format!("| {name} | {} in [{}, {}]: {} |\n", f(b.mean, 3), f(b.lower, 3), f(b.upper, 3), if b.inside { "inside" } else { "outside" }));
         }
-        s.push_str(&format!("| frames, starved | {}, {} |\n\n", self.frames, self.starved_frames));
+        s.push_str(&format!("| frames, starved, coasted | {}, {}, {} |\n", self.frames, self.starved_frames, self.coasted_frames));
+        if let Some(a) = &self.association {
+            s.push_str(&format!(
+                "| associations, wrong by the truth (simulator) | {}, {} ({}%) |\n| looked for, missed; tracks lost, new | {}, {}; {}, {} |\n| frames associated without a prior | {} |\n",
+                a.associations, a.wrong, f(100.0 * a.wrong_fraction, 2), a.searched, a.missed, a.tracks_lost, a.new_tracks, a.global_frames
+            ));
+        }
+        s.push('\n');
         s.push_str("| station | range (m) | turntable (deg) | light | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof |\n");
         s.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
         for st in &self.stations {
