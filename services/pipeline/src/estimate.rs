@@ -7,9 +7,11 @@
 //! On the natural path the landmarks are the natural map's, the first batch always
 //! initializes by PnP (the detector associated it by PnP already), each landmark's pixel noise
 //! includes the map's position error, and a frame on which the detector predicted too few
-//! landmarks in view is coasted through (propagated, not starved: nothing failed).
+//! landmarks in view (and too few were seen) is coasted through: propagated, not starved,
+//! since nothing failed.
 
 use anyhow::Result;
+use testbed_core::association::landmark_sigma_px;
 use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::config::InitialSource;
@@ -20,8 +22,6 @@ use testbed_core::record::monotonic_ns;
 use testbed_core::rig::BodyMotion;
 use testbed_core::Config;
 use testbed_ipc_types::*;
-
-use testbed_core::association::landmark_sigma_px;
 
 use crate::ipc;
 use crate::natural::{load_map, Detection};

@@ -9,8 +9,15 @@ use opencv::features2d::{ORB_ScoreType, ORB};
 use opencv::prelude::*;
 use opencv::{imgproc, video};
 
-use testbed_core::association::Feature;
+use testbed_core::association::{cast, global_match, guided_match, predict, Cast, Feature, Prediction};
+use testbed_core::body::Body;
+use testbed_core::camera::Camera;
 use testbed_core::config::NaturalConfig;
+use testbed_core::geometry::Pose;
+use testbed_core::landmarks::LandmarkMap;
+use testbed_core::mekf::{Mat9, Mekf};
+use testbed_core::natural_map::{Descriptor, NaturalMap};
+use testbed_core::Config;
 
 use crate::VisionError;
 
@@ -171,8 +178,8 @@ pub struct FrameReport {
 
 /// The prior the tracker is given: the filter's latest estimate carried to this frame.
 pub struct Prior {
-    pub pose: testbed_core::geometry::Pose,
-    pub cov: testbed_core::mekf::Mat9,
+    pub pose: Pose,
+    pub cov: Mat9,
 }
 
 /// The natural-feature front end: KLT carries the previous frame's tracks; when fewer than
@@ -181,10 +188,10 @@ pub struct Prior {
 pub struct NaturalTracker {
     config: NaturalConfig,
     sigma_px: f64,
-    camera: testbed_core::camera::Camera,
-    body: testbed_core::body::Body,
-    map: testbed_core::landmarks::LandmarkMap,
-    descriptors: Vec<testbed_core::natural_map::Descriptor>,
+    camera: Camera,
+    body: Body,
+    map: LandmarkMap,
+    descriptors: Vec<Descriptor>,
     orb: OrbDetector,
     klt: Klt,
     tracks: Vec<Track>,
@@ -193,12 +200,12 @@ pub struct NaturalTracker {
 }
 
 impl NaturalTracker {
-    pub fn new(config: &testbed_core::Config, map: &testbed_core::natural_map::NaturalMap) -> Result<Self, VisionError> {
+    pub fn new(config: &Config, map: &NaturalMap) -> Result<Self, VisionError> {
         Ok(NaturalTracker {
             config: config.natural.clone(),
             sigma_px: config.natural.sigma_px,
-            camera: testbed_core::camera::Camera::from_config(&config.camera),
-            body: testbed_core::body::Body::from_config(&config.body).map_err(|e| VisionError::Body(e.to_string()))?,
+            camera: Camera::from_config(&config.camera),
+            body: Body::from_config(&config.body).map_err(|e| VisionError::Body(e.to_string()))?,
             map: map.landmark_map(),
             descriptors: map.landmarks.iter().map(|l| l.descriptor).collect(),
             orb: OrbDetector::new(&config.natural)?,
@@ -220,7 +227,6 @@ impl NaturalTracker {
     /// another feature (rendered sweep), while re-detection with the fed-forward prior finds
     /// them again at once.
     pub fn process<I: ToInputArray>(&mut self, prev: Option<&I>, image: &I, prior: Option<&Prior>) -> Result<FrameReport, VisionError> {
-        use testbed_core::association::{guided_match, predict};
         let c = &self.config;
         let max_inc = c.max_incidence_deg.to_radians();
         let mut report = FrameReport::default();
@@ -291,10 +297,9 @@ impl NaturalTracker {
     }
 
     /// No usable prior: match the keypoints against the whole map, solve PnP with RANSAC on
-    /// the matches, and predict from that pose (with a covariance of a few millimetres and
-    /// tenths of a degree) so guided matching finds the rest.
-    fn global_prior(&self) -> Result<Option<testbed_core::association::Prediction>, VisionError> {
-        use testbed_core::association::{global_match, predict};
+    /// the matches, and predict from that pose (1-sigma 1 mm and 0.1 deg: a one-frame PnP on
+    /// hundreds of matches is that good) so guided matching finds the rest.
+    fn global_prior(&self) -> Result<Option<Prediction>, VisionError> {
         let c = &self.config;
         let matches = global_match(&self.features, &self.descriptors, &c.association);
         let points: Vec<_> = matches
@@ -306,15 +311,14 @@ impl NaturalTracker {
         };
         let sigma_p: f64 = 0.001;
         let sigma_th = 0.1f64.to_radians();
-        let cov = testbed_core::mekf::Mekf::initial_covariance(sigma_p, 0.01, sigma_th);
+        let cov = Mekf::initial_covariance(sigma_p, 0.01, sigma_th);
         let max_inc = c.max_incidence_deg.to_radians();
         Ok(Some(predict(&self.camera, &self.body.ellipsoid, &self.map, &solution.pose, &cov, self.sigma_px, &c.association, max_inc, c.orb.edge_px as f64)))
     }
 
     /// Tracks whose pixel, cast from the true pose onto the body, lands farther than
     /// `truth_tolerance_m` from their landmark (exact only where the truth is: the simulator).
-    pub fn truth_mismatches(&self, truth: &testbed_core::geometry::Pose) -> u32 {
-        use testbed_core::association::{cast, Cast};
+    pub fn truth_mismatches(&self, truth: &Pose) -> u32 {
         let tol = self.config.association.truth_tolerance_m;
         self.tracks
             .iter()
