@@ -178,6 +178,9 @@ natural:                    # natural features (run.mode: natural, or run --mode
     min_observations: 4
     min_stations: 2
     max_pose_sigma_m: 0.002
+    triangulate: false      # true: refine by the rays (a turntable survey gives the parallax), the
+    surface_sigma_m: 0.0003 #   ellipsoid a prior of this 1-sigma (the print's tolerance)
+    min_parallax_deg: 3
 
 capture:                    # the rig's camera (testbed daemon capture --source rpicam)
   rpicam:

@@ -110,6 +110,10 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
         "{}: {} landmarks from {used} frames ({skipped} skipped); keypoints {}: {} on the surface, {} on or near markers, {} too oblique, {} off the body",
         args.out.display(), map.landmarks.len(), counts.keypoints, counts.surface, counts.marker, counts.oblique, counts.miss
     );
+    if config.natural.map_build.triangulate {
+        let n = map.landmarks.iter().filter(|l| l.triangulated).count();
+        println!("{n} of {} landmarks triangulated (the rest had under {} deg of parallax and stay on the ellipsoid)", map.landmarks.len(), config.natural.map_build.min_parallax_deg);
+    }
     print_truth(&map);
     Ok(())
 }

@@ -483,6 +483,11 @@ pub struct MapBuildConfig {
     pub min_stations: u32,
     /// Frames whose estimated position sigma exceeds this (m) are not used.
     pub max_pose_sigma_m: f64,
+    /// Refine each landmark by multi-view triangulation, with the ellipsoid as a prior of
+    /// 1-sigma `surface_sigma_m` along the normal, when its rays span `min_parallax_deg`.
+    pub triangulate: bool,
+    pub surface_sigma_m: f64,
+    pub min_parallax_deg: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -904,6 +909,8 @@ impl Config {
         v.range("natural.map_build.min_observations", mb.min_observations as f64, 1.0, 1e6);
         v.range("natural.map_build.min_stations", mb.min_stations as f64, 1.0, 1e6);
         v.positive("natural.map_build.max_pose_sigma_m", mb.max_pose_sigma_m);
+        v.positive("natural.map_build.surface_sigma_m", mb.surface_sigma_m);
+        v.range("natural.map_build.min_parallax_deg", mb.min_parallax_deg, 0.0, 90.0);
 
         let ipc = &self.ipc;
         if ipc.domain.is_empty() || !ipc.domain.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-') {

@@ -19,7 +19,7 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
 }
 
 const MAGIC: &[u8; 8] = b"TBNATMAP";
-const FORMAT: u32 = 1;
+const FORMAT: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NaturalLandmark {
@@ -37,6 +37,10 @@ pub struct NaturalLandmark {
     /// Simulator only: distance (m) from the mean of the same keypoints cast from the true
     /// poses. NaN where the truth is not exact (the rig).
     pub truth_error_m: f64,
+    /// Whether multi-view triangulation placed it (else it is the ellipsoid point), and how
+    /// far outside the ellipsoid that put it along the normal (m).
+    pub triangulated: bool,
+    pub surface_offset_m: f64,
 }
 
 /// Where a map came from.
@@ -160,6 +164,8 @@ mod tests {
                     stations: 2,
                     scatter_m: 1e-4,
                     truth_error_m: f64::NAN,
+                    triangulated: false,
+                    surface_offset_m: 0.0,
                 })
                 .collect(),
         }

@@ -20,6 +20,9 @@ use crate::VisionError;
 
 struct Obs {
     point: Vector3<f64>,
+    /// The ray it was cast along (body frame): camera centre and unit direction.
+    origin: Vector3<f64>,
+    dir: Vector3<f64>,
     truth: Option<Vector3<f64>>,
     descriptor: Descriptor,
     frame: u32,
@@ -39,6 +42,8 @@ pub struct CastCounts {
 pub struct MapBuilder {
     config: NaturalConfig,
     body: Body,
+    /// The body the truth is cast onto: the model body unless a test says otherwise.
+    truth_body: Body,
     camera: Camera,
     orb: OrbDetector,
     features: Vec<Feature>,
@@ -49,7 +54,14 @@ pub struct MapBuilder {
 
 impl MapBuilder {
     pub fn new(config: &NaturalConfig, body: Body, camera: Camera) -> Result<Self, VisionError> {
-        Ok(MapBuilder { config: config.clone(), orb: OrbDetector::new(config)?, body, camera, features: Vec::new(), obs: Vec::new(), frames: 0, counts: CastCounts::default() })
+        Ok(MapBuilder { config: config.clone(), orb: OrbDetector::new(config)?, truth_body: body.clone(), body, camera, features: Vec::new(), obs: Vec::new(), frames: 0, counts: CastCounts::default() })
+    }
+
+    /// Cast the truth onto `body` instead of the model (a simulated print that differs from
+    /// the ellipsoid the map is built on).
+    pub fn with_truth_body(mut self, body: Body) -> Self {
+        self.truth_body = body;
+        self
     }
 
     /// Detect on one frame and cast its keypoints from `estimate` (and `truth`, where exact).
@@ -63,11 +75,12 @@ impl MapBuilder {
                     self.counts.surface += 1;
                     // Cast from the truth with no margin or incidence limit: where this very
                     // keypoint really is on the body.
-                    let truth = truth.and_then(|t| match cast(&self.camera, &self.body, t, &f.pixel, 0.0, std::f64::consts::FRAC_PI_2) {
+                    let truth = truth.and_then(|t| match cast(&self.camera, &self.truth_body, t, &f.pixel, 0.0, std::f64::consts::FRAC_PI_2) {
                         Cast::Surface(x, _) => Some(x),
                         _ => None,
                     });
-                    self.obs.push(Obs { point, truth, descriptor: f.descriptor, frame: self.frames, station });
+                    let dir = (point - estimate.p).normalize();
+                    self.obs.push(Obs { point, origin: estimate.p, dir, truth, descriptor: f.descriptor, frame: self.frames, station });
                 }
                 Cast::Marker => self.counts.marker += 1,
                 Cast::Oblique => self.counts.oblique += 1,
@@ -130,7 +143,11 @@ impl MapBuilder {
                     return None;
                 }
                 let n = k.members.len() as f64;
-                let position = ellipsoid.point_toward(&(k.sum / n));
+                let on_surface = ellipsoid.point_toward(&(k.sum / n));
+                let (position, triangulated) = match mb.triangulate.then(|| self.triangulate(&k.members, &on_surface)).flatten() {
+                    Some(x) => (x, true),
+                    None => (on_surface, false),
+                };
                 let scatter = (k.members.iter().map(|&i| (self.obs[i].point - position).norm_squared()).sum::<f64>() / n).sqrt();
                 let medoid = k
                     .members
@@ -143,10 +160,12 @@ impl MapBuilder {
                 } else {
                     f64::NAN
                 };
-                let normal = ellipsoid.normal(&position);
+                let normal = ellipsoid.normal(&on_surface);
                 Some(NaturalLandmark {
                     position: position.into(),
                     normal: normal.into(),
+                    triangulated,
+                    surface_offset_m: (position - on_surface).dot(&normal),
                     descriptor: medoid,
                     observations: frames.len() as u32,
                     stations: stations.len() as u32,
@@ -155,5 +174,34 @@ impl MapBuilder {
                 })
             })
             .collect()
+    }
+
+    /// Multi-view refinement of one landmark: the point nearest, in the least-squares sense,
+    /// to all its rays, each weighted by its angular noise at its range, with the ellipsoid
+    /// as a prior along the normal (`surface_sigma_m`: how far the print may differ from the
+    /// model). Minimizes `sum |(I - d d^T)(x - c)|^2 / (sigma_ang t)^2 + (n.(x - s))^2 / sigma_s^2`,
+    /// a 3 x 3 linear system. `None` below `min_parallax_deg` between the rays: the rail's
+    /// radial moves alone give almost none, and then the ellipsoid is the better estimate.
+    fn triangulate(&self, members: &[usize], surface: &Vector3<f64>) -> Option<Vector3<f64>> {
+        let mb = &self.config.map_build;
+        let dirs: Vec<Vector3<f64>> = members.iter().map(|&i| self.obs[i].dir).collect();
+        let parallax = dirs.iter().flat_map(|a| dirs.iter().map(move |b| a.dot(b).clamp(-1.0, 1.0).acos())).fold(0.0, f64::max);
+        if parallax < mb.min_parallax_deg.to_radians() {
+            return None;
+        }
+        let sigma_ang = self.config.sigma_px / self.camera.fx;
+        let normal = self.body.ellipsoid.normal(surface);
+        let ws = 1.0 / (mb.surface_sigma_m * mb.surface_sigma_m);
+        let mut a = normal * normal.transpose() * ws;
+        let mut b = a * surface;
+        for &i in members {
+            let o = &self.obs[i];
+            let p = nalgebra::Matrix3::identity() - o.dir * o.dir.transpose();
+            let t = (o.point - o.origin).norm();
+            let w = 1.0 / (sigma_ang * t).powi(2);
+            a += p * w;
+            b += p * o.origin * w;
+        }
+        a.cholesky().map(|c| c.solve(&b))
     }
 }
