@@ -168,6 +168,7 @@ natural:                    # natural features (run.mode: natural, or run --mode
     truth_tolerance_m: 0.002  # simulator: an association off by more than this is counted wrong
   sigma_px: 1.2             # a natural landmark's pixel noise, face-on: the same surface feature found at
                             # another range and scale lands 0.6 to 1.7 px from its map point (rendered sweep)
+  min_accepted: 10          # an update, and a PnP without a prior, need this many (fiducials: starvation.min_accepted)
   max_tracks: 800           # at most ipc.max_observations
   redetect_below: 400
   marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads

@@ -30,6 +30,21 @@ pub struct BuildArgs {
     out: PathBuf,
 }
 
+/// The run must have seen the body this config describes. Only the sections that matter are
+/// read (body, camera, the simulated surface's seed), so a run recorded by an older build,
+/// whose config lacks newer fields, still maps.
+fn check_same_body(config: &Config, run_config_path: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(run_config_path).with_context(|| format!("reading {}", run_config_path.display()))?;
+    let v: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text).with_context(|| format!("{}: not YAML", run_config_path.display()))?;
+    let body: testbed_core::config::BodyConfig = serde_yaml_ng::from_value(v["body"].clone()).with_context(|| format!("{}: body", run_config_path.display()))?;
+    let camera: testbed_core::config::CameraConfig = serde_yaml_ng::from_value(v["camera"].clone()).with_context(|| format!("{}: camera", run_config_path.display()))?;
+    let seed = v["simulator"]["render"]["surface_seed"].as_u64();
+    if body != config.body || camera != config.camera || seed != Some(config.simulator.render.surface_seed) {
+        bail!("{}: the run's body, camera or surface seed differs from this config's; build the map with the config the run used (--config {})", run_config_path.display(), run_config_path.display());
+    }
+    Ok(())
+}
+
 /// The truth-error distribution of a map (mm), for the report.
 pub fn truth_quantiles(map: &NaturalMap) -> Option<(f64, f64, f64, usize)> {
     let mut e: Vec<f64> = map.landmarks.iter().map(|l| l.truth_error_m * 1e3).filter(|x| x.is_finite()).collect();
@@ -46,10 +61,7 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
         bail!("{}: already exists; a map is never overwritten (choose another --out)", args.out.display());
     }
     let run_config_path = args.from.join("config.yaml");
-    let run_config = Config::load(&run_config_path).with_context(|| format!("{}: the run's config", run_config_path.display()))?;
-    if run_config.body != config.body || run_config.camera != config.camera || run_config.simulator.render.surface_seed != config.simulator.render.surface_seed {
-        bail!("{}: the run's body, camera or surface differs from this config's; build the map with the config the run used (--config {})", args.from.display(), run_config_path.display());
-    }
+    check_same_body(config, &run_config_path)?;
     let manifest_path = args.from.join("manifest.json");
     let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&manifest_path).with_context(|| format!("reading {}", manifest_path.display()))?)
         .with_context(|| format!("{}: not JSON", manifest_path.display()))?;

@@ -142,4 +142,20 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     // ... no divergence anywhere, and the estimate recovers once features return.
     assert!(error.iter().all(|e| *e < 5e-3), "{error:?}");
     assert!(error[7] < 1e-3 && error[8] < 1e-3, "{error:?}");
+
+    // At 0.15 m the patch fills the view: nothing to associate, the filter starves and then
+    // coasts (no inflation without evidence), and it must neither jump nor stay lost.
+    let close = tmp.path().join("close.yaml");
+    std::fs::write(&close, edit("[0.15]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 8)).unwrap();
+    let nat = tmp.path().join("close");
+    let o = testbed(&close, &["run", "--simulate", "--time-scale", "0", "--mode", "natural", "--map", &s(&map), "--out", &s(&nat)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
+    let coasted: Vec<u32> = rows.iter().filter(|r| r.coasted > 0).map(|r| r.station).collect();
+    eprintln!("close: coasted at stations {coasted:?}");
+    assert!(!coasted.is_empty() && coasted.iter().all(|st| (2..=4).contains(st)), "coasted at {coasted:?}");
+    let worst = rows.iter().map(|r| (r.estimate().p - r.truth().p).norm()).fold(0.0, f64::max);
+    assert!(worst < 5e-3, "the estimate jumped by {:.1} mm", worst * 1e3);
+    let last = rows.iter().rev().take(4).map(|r| (r.estimate().p - r.truth().p).norm()).fold(0.0, f64::max);
+    assert!(last < 1e-3, "not recovered: {:.2} mm at the end", last * 1e3);
 }

@@ -424,6 +424,10 @@ pub struct NaturalConfig {
     /// 1-sigma pixel noise of a natural landmark per axis, face-on (the filter's R on this
     /// path, in place of `estimator.sigma_pixel`; `oblique_noise` applies as well).
     pub sigma_px: f64,
+    /// Landmarks an update must accept on this path (in place of
+    /// `estimator.starvation.min_accepted`), and the PnP inliers a frame without a prior must
+    /// have: associations by appearance can be wrong, and a few wrong ones agree too easily.
+    pub min_accepted: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -901,6 +905,7 @@ impl Config {
             v.push("natural.redetect_below", n.redetect_below, "larger than max_tracks: it would re-detect on every frame");
         }
         v.positive("natural.sigma_px", n.sigma_px);
+        v.range("natural.min_accepted", n.min_accepted as f64, 6.0, 1000.0);
         v.range("natural.marker_margin_m", n.marker_margin_m, 0.0, 0.02);
         v.range("natural.max_incidence_deg", n.max_incidence_deg, 1.0, 89.0);
         let mb = &n.map_build;

@@ -41,6 +41,7 @@ pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
     let mut params = MekfParams::from_config(&config.estimator);
     if natural {
         params.sigma_pixel = config.natural.sigma_px;
+        params.min_accepted = config.natural.min_accepted;
     }
     let mut filter: Option<(Mekf, FrameHeader)> = None;
     let mut ms: Vec<Measurement> = Vec::with_capacity(MAX_OBSERVATIONS);

@@ -270,13 +270,23 @@ impl NaturalTracker {
         if self.tracks.len() < c.redetect_below as usize {
             self.orb.detect(image, None, &mut self.features)?;
             report.keypoints = self.features.len() as u32;
-            let spacing = c.klt.window_px as f64 / 2.0;
-            let tracks = &self.tracks;
-            self.features.retain(|f| tracks.iter().all(|t| (t.pixel - f.pixel).norm() > spacing));
             if prediction.is_none() {
                 report.global = true;
                 prediction = self.global_prior()?;
+                // Tracks carried without a usable prior were never checked: check them now
+                // against the PnP pose, or drop them if there is none (a few wrong tracks,
+                // fed frame after frame to a filter whose gate widens while it starves, are
+                // how a bald patch turns into a jump of centimetres).
+                let windows: std::collections::HashMap<u32, (Vector2<f64>, f64)> =
+                    prediction.iter().flat_map(|pr| pr.visible.iter().map(|p| (p.id, (p.pixel, p.window_px)))).collect();
+                let kept_before = self.tracks.len();
+                self.tracks.retain(|t| windows.get(&t.id).is_some_and(|(center, r)| (t.pixel - center).norm() <= *r));
+                report.lost += (kept_before - self.tracks.len()) as u32;
+                report.tracked = self.tracks.len() as u32;
             }
+            let spacing = c.klt.window_px as f64 / 2.0;
+            let tracks = &self.tracks;
+            self.features.retain(|f| tracks.iter().all(|t| (t.pixel - f.pixel).norm() > spacing));
             if let Some(pr) = &prediction {
                 let tracked: std::collections::HashSet<u32> = self.tracks.iter().map(|t| t.id).collect();
                 let open: Vec<_> = pr.visible.iter().filter(|p| !tracked.contains(&p.id)).copied().collect();
@@ -297,17 +307,22 @@ impl NaturalTracker {
     }
 
     /// No usable prior: match the keypoints against the whole map, solve PnP with RANSAC on
-    /// the matches, and predict from that pose (1-sigma 1 mm and 0.1 deg: a one-frame PnP on
+    /// those matches and the carried tracks, and predict from that pose (1-sigma 1 mm and 0.1 deg: a one-frame PnP on
     /// hundreds of matches is that good) so guided matching finds the rest.
     fn global_prior(&self) -> Result<Option<Prediction>, VisionError> {
         let c = &self.config;
         let matches = global_match(&self.features, &self.descriptors, &c.association);
         let points: Vec<_> = matches
             .iter()
-            .filter_map(|&(k, id)| self.map.get(id).map(|l| (l.position, self.features[k].pixel)))
+            .map(|&(k, id)| (id, self.features[k].pixel))
+            .chain(self.tracks.iter().map(|t| (t.id, t.pixel)))
+            .filter_map(|(id, pixel)| self.map.get(id).map(|l| (l.position, pixel)))
             .collect();
-        let Ok(solution) = crate::pnp::solve(&self.camera, &points) else {
-            return Ok(None);
+        // As many consistent matches as an update needs: a PnP on a handful of look-alikes
+        // can agree with itself and still be wrong.
+        let solution = match crate::pnp::solve(&self.camera, &points) {
+            Ok(s) if s.inliers >= self.config.min_accepted as usize => s,
+            _ => return Ok(None),
         };
         let sigma_p: f64 = 0.001;
         let sigma_th = 0.1f64.to_radians();
