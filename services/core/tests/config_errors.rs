@@ -181,3 +181,18 @@ fn unknown_approach_direction() {
 fn exposure_longer_than_a_frame() {
     assert_rejects("    shutter_us: 20000 ", "    shutter_us: 200000 ", "capture.rpicam.shutter_us = 200000", "longer than a frame at 10 fps");
 }
+
+#[test]
+fn natural_tracks_beyond_the_batch() {
+    assert_rejects("max_tracks: 800 ", "max_tracks: 2000 ", "natural.max_tracks = 2000", "ipc.max_observations");
+}
+
+#[test]
+fn natural_redetection_above_the_track_budget() {
+    assert_rejects("redetect_below: 400", "redetect_below: 900", "natural.redetect_below = 900", "every frame");
+}
+
+#[test]
+fn natural_search_window_inverted() {
+    assert_rejects("max_window_px: 150 ", "max_window_px: 2 ", "natural.association.max_window_px = 2", "min_window_px");
+}
