@@ -95,7 +95,8 @@ impl MapBuilder {
     /// cells: an observation joins the nearest cluster within the radius whose first
     /// descriptor is within `max_hamming`, or starts one. Kept: clusters seen in at least
     /// `min_observations` frames of `min_stations` stations, at the mean of their points
-    /// pulled back onto the ellipsoid, with the medoid descriptor.
+    /// pulled back onto the ellipsoid (or triangulated, with `triangulate`), with the medoid
+    /// descriptor.
     pub fn finish(self) -> Vec<NaturalLandmark> {
         let mb = &self.config.map_build;
         let r = mb.merge_radius_m;
