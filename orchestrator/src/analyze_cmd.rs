@@ -123,13 +123,18 @@ pub struct CompareArgs {
 
 /// `testbed compare`: error per station on shared axes, landmarks, tracks lost and wrong
 /// associations.
-pub fn compare(args: &CompareArgs) -> Result<()> {
+pub fn compare(current: &Config, args: &CompareArgs) -> Result<()> {
     if args.out.join("compare.md").exists() {
         bail!("{}: already holds a comparison; choose another --out", args.out.display());
     }
     let mut loaded = Vec::new();
     for dir in &args.runs {
-        let config = Config::load(&dir.join("config.yaml")).with_context(|| format!("{}: the run's config", dir.display()))?;
+        // The run's own config sets the steady state; one an older build wrote may lack newer
+        // fields, and then this config's summary settings stand in (said, not hidden).
+        let config = Config::load(&dir.join("config.yaml")).unwrap_or_else(|e| {
+            eprintln!("warning: {e:#}; summarizing {} with the current config's run settings", dir.display());
+            current.clone()
+        });
         let (rows, summary) = summarize_csv(&dir.join("run.csv"), &config)?;
         let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
         loaded.push((label, rows, summary));

@@ -284,7 +284,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(args) => render_cmd::run(&config, &args),
         Command::Analyze(args) => analyze_cmd::analyze(&config, &args),
         Command::Export(args) => analyze_cmd::export(&args),
-        Command::Compare(args) => analyze_cmd::compare(&args),
+        Command::Compare(args) => analyze_cmd::compare(&config, &args),
         Command::Diagram { out } => {
             diagram::write(&config, &out)?;
             println!("wrote {}", out.display());
