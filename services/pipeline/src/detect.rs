@@ -25,7 +25,7 @@ use crate::natural::{load_map, Detection};
 pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
     match detection {
         Detection::Aruco => run_aruco(config, domain),
-        Detection::Natural(map) => run_natural(config, domain, map),
+        Detection::Natural(map) => run_natural(config, domain, detection, map),
     }
 }
 
@@ -62,7 +62,7 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
     Ok(())
 }
 
-fn run_natural(config: &Config, domain: &str, map_path: &std::path::Path) -> Result<()> {
+fn run_natural(config: &Config, domain: &str, detection: &Detection, map_path: &std::path::Path) -> Result<()> {
     let map = load_map(config, map_path)?;
     let node = ipc::node("detect")?;
     let frames = ipc::frames(&node, domain, config.ipc.frame_buffers as usize)?.subscriber_builder().create()?;
@@ -71,7 +71,8 @@ fn run_natural(config: &Config, domain: &str, map_path: &std::path::Path) -> Res
     let publisher = ipc::observations(&node, domain, config.ipc.observation_buffers as usize)?.publisher_builder().create()?;
     let notifier = ipc::event(&node, domain, names::OBSERVATIONS)?.notifier_builder().create()?;
     let mut tracker = NaturalTracker::new(config, &map)?;
-    let params = MekfParams::from_config(&config.estimator);
+    // The prior is carried exactly as the estimate daemon's filter carries it.
+    let params = detection.filter_params(config);
     let camera = Camera::from_config(&config.camera);
     let mut latest: Option<PoseEstimate> = None;
     let mut prev: Option<iceoryx2::sample::Sample<ipc::Svc, [u8], FrameHeader>> = None;

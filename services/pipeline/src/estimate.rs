@@ -17,7 +17,7 @@ use testbed_core::camera::Camera;
 use testbed_core::config::InitialSource;
 use testbed_core::landmarks::LandmarkMap;
 use testbed_core::geometry::Pose;
-use testbed_core::mekf::{Mat9, Measurement, Mekf, MekfParams, State};
+use testbed_core::mekf::{Mat9, Measurement, Mekf, State};
 use testbed_core::record::monotonic_ns;
 use testbed_core::rig::BodyMotion;
 use testbed_core::Config;
@@ -38,11 +38,7 @@ pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
     };
     let camera = Camera::from_config(&config.camera);
     let map_sigma = config.natural.association.map_sigma_m;
-    let mut params = MekfParams::from_config(&config.estimator);
-    if natural {
-        params.sigma_pixel = config.natural.sigma_px;
-        params.min_accepted = config.natural.min_accepted;
-    }
+    let params = detection.filter_params(config);
     let mut filter: Option<(Mekf, FrameHeader)> = None;
     let mut ms: Vec<Measurement> = Vec::with_capacity(MAX_OBSERVATIONS);
     tracing::info!("estimate (MEKF) ready on testbed/{domain}");

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use testbed_core::config::Mode;
+use testbed_core::mekf::MekfParams;
 use testbed_core::natural_map::NaturalMap;
 use testbed_core::Config;
 
@@ -28,6 +29,17 @@ impl Detection {
 }
 
 impl Detection {
+    /// The filter's parameters on this path: natural landmarks carry their own pixel noise
+    /// and need more of them per update (`natural.sigma_px`, `natural.min_accepted`).
+    pub fn filter_params(&self, config: &Config) -> MekfParams {
+        let mut params = MekfParams::from_config(&config.estimator);
+        if let Detection::Natural(_) = self {
+            params.sigma_pixel = config.natural.sigma_px;
+            params.min_accepted = config.natural.min_accepted;
+        }
+        params
+    }
+
     /// The same choice as `testbed daemon detect|estimate` arguments.
     pub fn daemon_args(&self) -> Vec<String> {
         match self {

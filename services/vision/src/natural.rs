@@ -67,25 +67,29 @@ impl OrbDetector {
         if self.keypoints.is_empty() {
             return Ok(());
         }
+        let scale = self.scale_factor;
+        let corrected = |k: &KeyPoint| {
+            let c = 0.5 * (scale.powi(k.octave()) - 1.0);
+            Point2f::new(k.pt().x + c, k.pt().y + c)
+        };
         self.points.clear();
         for k in self.keypoints.iter() {
-            let c = 0.5 * (self.scale_factor.powi(k.octave()) - 1.0);
-            self.points.push(Point2f::new(k.pt().x + c, k.pt().y + c));
+            self.points.push(corrected(&k));
         }
-        let starts = self.points.clone();
         let w = self.subpixel_win;
         if w > 0 {
             imgproc::corner_sub_pix(image, &mut self.points, Size::new(w, w), Size::new(-1, -1), self.criteria)?;
         }
-        let bytes = self.descriptors.data_bytes()?;
-        for (i, (k, refined)) in self.keypoints.iter().zip(self.points.iter()).enumerate() {
-            let start = starts.get(i)?;
+        // ORB descriptors are 32 bytes, one row per keypoint.
+        let rows = self.descriptors.data_bytes()?.chunks_exact(32);
+        for ((k, refined), row) in self.keypoints.iter().zip(self.points.iter()).zip(rows) {
+            let start = corrected(&k);
             let p = if k.octave() == 0 { refined } else { start };
             if ((p.x - start.x).powi(2) + (p.y - start.y).powi(2)).sqrt() > w as f32 {
                 continue;
             }
             let mut descriptor = [0u8; 32];
-            descriptor.copy_from_slice(&bytes[i * 32..(i + 1) * 32]);
+            descriptor.copy_from_slice(row);
             out.push(Feature { pixel: Vector2::new(p.x as f64, p.y as f64), descriptor });
         }
         Ok(())
@@ -167,13 +171,22 @@ pub struct FrameReport {
     pub not_predicted: u32,
     /// Tracks of the previous frame (at the same station) that KLT or the prediction dropped.
     pub lost: u32,
-    /// Tracks carried over by KLT, and new ones from detection and matching.
-    pub tracked: u32,
+    /// Tracks new this frame (from detection and matching, not carried by KLT).
     pub new: u32,
-    /// Keypoints detected this frame (0 when tracking sufficed).
-    pub keypoints: u32,
     /// Whether the frame was associated without a prior (global matching and PnP).
     pub global: bool,
+}
+
+/// Each predicted landmark's search window: centre and radius (px).
+type Windows = std::collections::HashMap<u32, (Vector2<f64>, f64)>;
+
+fn windows(prediction: &Prediction) -> Windows {
+    prediction.visible.iter().map(|p| (p.id, (p.pixel, p.window_px))).collect()
+}
+
+/// Whether `pixel` lies in landmark `id`'s window (a landmark not predicted in view has none).
+fn inside(windows: &Windows, id: u32, pixel: &Vector2<f64>) -> bool {
+    windows.get(&id).is_some_and(|(centre, r)| (pixel - centre).norm() <= *r)
 }
 
 /// The prior the tracker is given: the filter's latest estimate carried to this frame.
@@ -241,21 +254,14 @@ impl NaturalTracker {
             Some(prev) if !self.tracks.is_empty() => {
                 let points: Vec<Vector2<f64>> = self.tracks.iter().map(|t| t.pixel).collect();
                 self.klt.track(prev, image, &points, &mut self.flow)?;
-                let windows: Option<std::collections::HashMap<u32, (Vector2<f64>, f64)>> =
-                    prediction.as_ref().map(|pr| pr.visible.iter().map(|p| (p.id, (p.pixel, p.window_px))).collect());
-                let flow = &self.flow;
-                let mut k = 0;
+                let windows = prediction.as_ref().map(windows);
+                let mut flow = self.flow.iter();
                 self.tracks.retain_mut(|t| {
-                    let moved = flow[k];
-                    k += 1;
-                    let Some(px) = moved else { return false };
-                    if let Some(w) = &windows {
-                        match w.get(&t.id) {
-                            Some((center, r)) if (px - center).norm() <= *r => {}
-                            _ => return false,
-                        }
+                    let Some(Some(px)) = flow.next() else { return false };
+                    if windows.as_ref().is_some_and(|w| !inside(w, t.id, px)) {
+                        return false;
                     }
-                    t.pixel = px;
+                    t.pixel = *px;
                     true
                 });
             }
@@ -263,13 +269,12 @@ impl NaturalTracker {
         }
         report.lost = (before - self.tracks.len()) as u32;
         report.searched = before as u32;
-        report.tracked = self.tracks.len() as u32;
 
         // 2. Too few: detect, and associate the keypoints away from the surviving tracks.
         let mut prediction = prediction;
+        let mut carried = self.tracks.len();
         if self.tracks.len() < c.redetect_below as usize {
             self.orb.detect(image, None, &mut self.features)?;
-            report.keypoints = self.features.len() as u32;
             if prediction.is_none() {
                 report.global = true;
                 prediction = self.global_prior()?;
@@ -277,12 +282,11 @@ impl NaturalTracker {
                 // against the PnP pose, or drop them if there is none (a few wrong tracks,
                 // fed frame after frame to a filter whose gate widens while it starves, are
                 // how a bald patch turns into a jump of centimetres).
-                let windows: std::collections::HashMap<u32, (Vector2<f64>, f64)> =
-                    prediction.iter().flat_map(|pr| pr.visible.iter().map(|p| (p.id, (p.pixel, p.window_px)))).collect();
+                let windows = prediction.as_ref().map(windows).unwrap_or_default();
                 let kept_before = self.tracks.len();
-                self.tracks.retain(|t| windows.get(&t.id).is_some_and(|(center, r)| (t.pixel - center).norm() <= *r));
+                self.tracks.retain(|t| inside(&windows, t.id, &t.pixel));
                 report.lost += (kept_before - self.tracks.len()) as u32;
-                report.tracked = self.tracks.len() as u32;
+                carried = self.tracks.len();
             }
             let spacing = c.klt.window_px as f64 / 2.0;
             let tracks = &self.tracks;
@@ -297,7 +301,7 @@ impl NaturalTracker {
             }
         }
         self.tracks.truncate(c.max_tracks as usize);
-        report.new = self.tracks.len() as u32 - report.tracked.min(self.tracks.len() as u32);
+        report.new = self.tracks.len().saturating_sub(carried) as u32;
         report.missed = report.searched.saturating_sub(self.tracks.len() as u32);
         if let Some(pr) = &prediction {
             report.predicted = pr.visible.len() as u32;
