@@ -104,7 +104,13 @@ pub struct ObservationBatch {
 
 impl Default for ObservationBatch {
     fn default() -> Self {
-        ObservationBatch { header: FrameHeader::default(), count: 0, dropped: 0, detection: DetectionStats::default(), obs: [Observation::default(); MAX_OBSERVATIONS] }
+        ObservationBatch {
+            header: FrameHeader::default(),
+            count: 0,
+            dropped: 0,
+            detection: DetectionStats::default(),
+            obs: [Observation::default(); MAX_OBSERVATIONS],
+        }
     }
 }
 
@@ -315,9 +321,20 @@ mod layout {
         assert_eq!(offset_of!(PoseEstimate, estimate), 152);
         assert_eq!(offset_of!(PoseEstimate, covariance), 232);
         assert_eq!(offset_of!(PoseEstimate, nis), 880);
-        assert_eq!((offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)), (920, 952));
+        assert_eq!(
+            (offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)),
+            (920, 952)
+        );
         assert_eq!(size_of::<PoseEstimate>(), 960);
-        assert_eq!((size_of::<StageState>(), offset_of!(StageState, truth), offset_of!(StageState, stamp_ns), offset_of!(StageState, sim_turntable_rad)), (120, 40, 96, 112));
+        assert_eq!(
+            (
+                size_of::<StageState>(),
+                offset_of!(StageState, truth),
+                offset_of!(StageState, stamp_ns),
+                offset_of!(StageState, sim_turntable_rad)
+            ),
+            (120, 40, 96, 112)
+        );
         assert_eq!((size_of::<StageCommand>(), offset_of!(StageCommand, rail_m)), (32, 8));
         assert_eq!((size_of::<CaptureCommand>(), size_of::<Reply>()), (8, 16));
     }

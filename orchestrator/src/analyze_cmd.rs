@@ -55,7 +55,8 @@ pub fn summarize_csv(csv: &Path, config: &Config) -> Result<(Vec<RunRow>, Summar
     for w in &data.warnings {
         eprintln!("warning: {w}");
     }
-    let summary = summarize(&data.rows, &summary_params(config)).with_context(|| csv.display().to_string())?;
+    let summary = summarize(&data.rows, &summary_params(config))
+        .with_context(|| csv.display().to_string())?;
     Ok((data.rows, summary))
 }
 
@@ -63,7 +64,8 @@ pub fn summarize_csv(csv: &Path, config: &Config) -> Result<(Vec<RunRow>, Summar
 /// `dir`; returns the markdown.
 pub fn write_summary(dir: &Path, title: &str, summary: &Summary, extra: &str) -> Result<String> {
     let json = dir.join("summary.json");
-    std::fs::write(&json, serde_json::to_string_pretty(summary)? + "\n").with_context(|| format!("writing {}", json.display()))?;
+    std::fs::write(&json, serde_json::to_string_pretty(summary)? + "\n")
+        .with_context(|| format!("writing {}", json.display()))?;
     let md = format!("# {title}\n\n{}{extra}", summary.to_markdown());
     let path = dir.join("summary.md");
     std::fs::write(&path, &md).with_context(|| format!("writing {}", path.display()))?;
@@ -73,8 +75,10 @@ pub fn write_summary(dir: &Path, title: &str, summary: &Summary, extra: &str) ->
 pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
     let config = run_config(&args.csv, config)?;
     let (rows, summary) = summarize_csv(&args.csv, &config)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let md = write_summary(&args.out, &format!("Run summary: {}", args.csv.display()), &summary, "")?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let md =
+        write_summary(&args.out, &format!("Run summary: {}", args.csv.display()), &summary, "")?;
     let files = write_figures(&rows, &summary, config.estimator.sigma_pixel, &args.out)?;
     println!("{md}");
     for f in files {
@@ -94,15 +98,23 @@ pub fn export(args: &ExportArgs) -> Result<()> {
     for w in &data.warnings {
         eprintln!("warning: {w}");
     }
-    for (name, pose) in [("estimate.tum", RunRow::estimate as fn(&RunRow) -> _), ("truth.tum", RunRow::truth)] {
+    for (name, pose) in
+        [("estimate.tum", RunRow::estimate as fn(&RunRow) -> _), ("truth.tum", RunRow::truth)]
+    {
         let path = args.run_dir.join(name);
-        let mut f = std::io::BufWriter::new(std::fs::File::create(&path).with_context(|| format!("writing {}", path.display()))?);
+        let mut f = std::io::BufWriter::new(
+            std::fs::File::create(&path).with_context(|| format!("writing {}", path.display()))?,
+        );
         writeln!(f, "# timestamp tx ty tz qx qy qz qw  (camera in the body frame; m, s)")?;
         for r in &data.rows {
             let p = pose(r);
             let q = p.q.inverse();
             let q = q.quaternion();
-            writeln!(f, "{:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}", r.t_s, p.p.x, p.p.y, p.p.z, q.i, q.j, q.k, q.w)?;
+            writeln!(
+                f,
+                "{:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
+                r.t_s, p.p.x, p.p.y, p.p.z, q.i, q.j, q.k, q.w
+            )?;
         }
         f.flush()?;
         println!("wrote {} ({} poses)", path.display(), data.rows.len());
@@ -132,18 +144,40 @@ pub fn compare(current: &Config, args: &CompareArgs) -> Result<()> {
         // The run's own config sets the steady state; one an older build wrote may lack newer
         // fields, and then this config's summary settings stand in (said, not hidden).
         let config = Config::load(&dir.join("config.yaml")).unwrap_or_else(|e| {
-            eprintln!("warning: {e:#}; summarizing {} with the current config's run settings", dir.display());
+            eprintln!(
+                "warning: {e:#}; summarizing {} with the current config's run settings",
+                dir.display()
+            );
             current.clone()
         });
         let (rows, summary) = summarize_csv(&dir.join("run.csv"), &config)?;
-        let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
+        let label = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| dir.display().to_string());
         loaded.push((label, rows, summary));
     }
-    let runs: Vec<testbed_analysis::compare::Run> = loaded.iter().map(|(label, rows, summary)| testbed_analysis::compare::Run { label: label.clone(), rows, summary }).collect();
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let md = format!("# Comparison: {}\n\n{}", loaded.iter().map(|l| l.0.as_str()).collect::<Vec<_>>().join(" vs "), testbed_analysis::compare::to_markdown(&runs));
-    std::fs::write(args.out.join("compare.md"), &md).with_context(|| format!("writing {}", args.out.join("compare.md").display()))?;
+    let runs: Vec<testbed_analysis::compare::Run> = loaded
+        .iter()
+        .map(|(label, rows, summary)| testbed_analysis::compare::Run {
+            label: label.clone(),
+            rows,
+            summary,
+        })
+        .collect();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let md = format!(
+        "# Comparison: {}\n\n{}",
+        loaded.iter().map(|l| l.0.as_str()).collect::<Vec<_>>().join(" vs "),
+        testbed_analysis::compare::to_markdown(&runs)
+    );
+    std::fs::write(args.out.join("compare.md"), &md)
+        .with_context(|| format!("writing {}", args.out.join("compare.md").display()))?;
     let files = testbed_analysis::compare::write_comparison(&runs, &args.out)?;
-    println!("{md}\nwrote {}", files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", "));
+    println!(
+        "{md}\nwrote {}",
+        files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", ")
+    );
     Ok(())
 }

@@ -69,27 +69,52 @@ pub fn run(config_path: &Path, config: &Config, args: &PipelineBenchArgs) -> Res
     // Back to back: the capture loop never waits for the interval.
     c.run.frame_interval_s = 1e-6;
     c.run.steady_state_after = c.run.steady_state_after.min(args.frames - 1);
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let derived = args.out.join("config.yaml");
-    std::fs::write(&derived, format!("# testbed bench pipeline: {} with one station, frames back to back\n{}", config_path.display(), serde_yaml_ng::to_string(&c)?))?;
+    std::fs::write(
+        &derived,
+        format!(
+            "# testbed bench pipeline: {} with one station, frames back to back\n{}",
+            config_path.display(),
+            serde_yaml_ng::to_string(&c)?
+        ),
+    )?;
     // What runs is the file, validated like any other (a stand-off off the rail is refused).
     let c = Config::load(&derived)?;
-    let opts = crate::supervisor::PipelineOptions { domain: format!("bench-pipeline-{}", std::process::id()), source: crate::supervisor::FrameSource::Render, record: None, stage: testbed_pipeline::stage::Backend::Sim, time_scale: 0.0, seed: c.simulator.seed, detection: testbed_pipeline::natural::Detection::Aruco };
+    let opts = crate::supervisor::PipelineOptions {
+        domain: format!("bench-pipeline-{}", std::process::id()),
+        source: crate::supervisor::FrameSource::Render,
+        record: None,
+        stage: testbed_pipeline::stage::Backend::Sim,
+        time_scale: 0.0,
+        seed: c.simulator.seed,
+        detection: testbed_pipeline::natural::Detection::Aruco,
+    };
     let run_dir = args.out.join("run");
     crate::supervisor::run(&derived, &c, &run_dir, &opts)?;
 
     let rows = testbed_analysis::read::read_run_csv(&run_dir.join("run.csv"))?.rows;
     let spans: Vec<[u64; 6]> = rows.iter().map(|r| r.stamps().spans()).collect();
     let ms = |ns: u64| ns as f64 * 1e-6;
-    let stages: Vec<StageTime> = STAGES.iter().enumerate().map(|(k, name)| quantiles(spans.iter().map(|s| ms(s[k])).collect(), name)).collect();
+    let stages: Vec<StageTime> = STAGES
+        .iter()
+        .enumerate()
+        .map(|(k, name)| quantiles(spans.iter().map(|s| ms(s[k])).collect(), name))
+        .collect();
     let captured: Vec<u64> = rows.iter().map(|r| r.t_captured_ns).collect();
-    let cycle = quantiles(captured.windows(2).map(|w| ms(w[1].saturating_sub(w[0]))).collect(), "capture cycle");
+    let cycle = quantiles(
+        captured.windows(2).map(|w| ms(w[1].saturating_sub(w[0]))).collect(),
+        "capture cycle",
+    );
     let out_ns: Vec<u64> = rows.iter().map(|r| r.t_estimate_out_ns).collect();
     let span_s = (out_ns[out_ns.len() - 1].saturating_sub(out_ns[0])) as f64 * 1e-9;
     let throughput = (rows.len() - 1) as f64 / span_s;
     // The three stages that do work: capture (render), detect, estimate.
-    let candidates = [("capture", cycle.p50_ms), ("detect", stages[2].p50_ms), ("estimate", stages[4].p50_ms)];
-    let (slowest, slowest_ms) = candidates.into_iter().fold(("capture", 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    let candidates =
+        [("capture", cycle.p50_ms), ("detect", stages[2].p50_ms), ("estimate", stages[4].p50_ms)];
+    let (slowest, slowest_ms) =
+        candidates.into_iter().fold(("capture", 0.0), |a, b| if b.1 > a.1 { b } else { a });
     let report = PipelineBench {
         frames: rows.len(),
         width_px: c.camera.width_px,
@@ -102,7 +127,10 @@ pub fn run(config_path: &Path, config: &Config, args: &PipelineBenchArgs) -> Res
         slowest_stage_ms: slowest_ms,
         pipelining_efficiency: throughput * slowest_ms * 1e-3,
     };
-    println!("{} frames of {}x{} (supersample {}) at {} m", report.frames, report.width_px, report.height_px, report.supersample, args.standoff_m);
+    println!(
+        "{} frames of {}x{} (supersample {}) at {} m",
+        report.frames, report.width_px, report.height_px, report.supersample, args.standoff_m
+    );
     println!("{:<26} {:>9} {:>9}", "stage (ms)", "p50", "p90");
     for s in std::iter::once(&report.capture_cycle_ms).chain(&report.stages) {
         println!("{:<26} {:>9.3} {:>9.3}", s.stage, s.p50_ms, s.p90_ms);

@@ -92,7 +92,10 @@ fn fill(buf: &mut [u8], seq: u64) {
 }
 
 fn intact(buf: &[u8], seq: u64, size: usize) -> bool {
-    buf.len() == size && buf[0] == seq as u8 && buf[size / 2] == seq as u8 && buf[size - 1] == seq as u8
+    buf.len() == size
+        && buf[0] == seq as u8
+        && buf[size / 2] == seq as u8
+        && buf[size - 1] == seq as u8
 }
 
 pub fn run(args: &TransportArgs) -> Result<()> {
@@ -106,11 +109,17 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     let domain = format!("bench-{}", std::process::id());
     let node = ipc::node("bench-pub")?;
     let frames = ipc::frames(&node, &domain, 2)?;
-    let publisher = frames.publisher_builder().initial_max_slice_len(max).allocation_strategy(AllocationStrategy::Static).max_loaned_samples(1).create()?;
+    let publisher = frames
+        .publisher_builder()
+        .initial_max_slice_len(max)
+        .allocation_strategy(AllocationStrategy::Static)
+        .max_loaned_samples(1)
+        .create()?;
     let notifier = ipc::event(&node, &domain, names::FRAMES)?.notifier_builder().create()?;
     let socket = std::env::temp_dir().join(format!("testbed-{domain}.sock"));
     let _ = std::fs::remove_file(&socket);
-    let listener = UnixListener::bind(&socket).with_context(|| format!("binding {}", socket.display()))?;
+    let listener =
+        UnixListener::bind(&socket).with_context(|| format!("binding {}", socket.display()))?;
     let sizes_arg = args.sizes_kib.iter().map(|k| k.to_string()).collect::<Vec<_>>().join(",");
     let mut peer = Command::new(std::env::current_exe()?)
         .args(["bench", "transport-peer", "--domain", &domain, "--socket"])
@@ -135,7 +144,9 @@ pub fn run(args: &TransportArgs) -> Result<()> {
             // The camera writes the frame into shared memory; then it is ready.
             let payload = sample.payload_mut();
             // SAFETY: MaybeUninit<u8> and u8 have the same layout, and every byte is written here.
-            let bytes = unsafe { std::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len()) };
+            let bytes = unsafe {
+                std::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len())
+            };
             fill(bytes, seq);
             let mut sample = unsafe { sample.assume_init() };
             let header = sample.user_header_mut();
@@ -163,12 +174,14 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     }
     bar.finish_and_clear();
     let mut line = String::new();
-    BufReader::new(peer.stdout.take().ok_or_else(|| anyhow!("no stdout from the peer"))?).read_line(&mut line)?;
+    BufReader::new(peer.stdout.take().ok_or_else(|| anyhow!("no stdout from the peer"))?)
+        .read_line(&mut line)?;
     let status = peer.wait()?;
     if !status.success() {
         bail!("the subscriber process failed ({status})");
     }
-    let results: Vec<Latency> = serde_json::from_str(&line).context("reading the subscriber's results")?;
+    let results: Vec<Latency> =
+        serde_json::from_str(&line).context("reading the subscriber's results")?;
     report(&results, args.spin, args.out.as_deref())
 }
 
@@ -176,7 +189,8 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
     let node = ipc::node("bench-sub")?;
     let subscriber = ipc::frames(&node, &args.domain, 2)?.subscriber_builder().create()?;
     let listener = ipc::event(&node, &args.domain, names::FRAMES)?.listener_builder().create()?;
-    let mut stream = UnixStream::connect(&args.socket).with_context(|| format!("connecting {}", args.socket.display()))?;
+    let mut stream = UnixStream::connect(&args.socket)
+        .with_context(|| format!("connecting {}", args.socket.display()))?;
     let mut results = Vec::new();
     let mut seq = 0u64;
     for &kib in &args.sizes_kib {
@@ -215,7 +229,8 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
             read_all(&mut stream, &mut head)?;
             read_all(&mut stream, &mut frame)?;
             let now = monotonic_ns();
-            let word = |k: usize| u64::from_le_bytes(head[k * 8..k * 8 + 8].try_into().unwrap_or([0; 8]));
+            let word =
+                |k: usize| u64::from_le_bytes(head[k * 8..k * 8 + 8].try_into().unwrap_or([0; 8]));
             if word(0) != seq || word(2) as usize != size || !intact(&frame, seq, size) {
                 bail!("socket frame {seq} of {size} bytes arrived damaged or out of order");
             }
@@ -238,7 +253,14 @@ fn read_all(stream: &mut UnixStream, mut buf: &mut [u8]) -> std::io::Result<()> 
         match stream.read(buf) {
             Ok(0) => return Err(std::io::ErrorKind::UnexpectedEof.into()),
             Ok(n) => buf = &mut buf[n..],
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted) => std::hint::spin_loop(),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted
+                ) =>
+            {
+                std::hint::spin_loop()
+            }
             Err(e) => return Err(e),
         }
     }
@@ -250,30 +272,57 @@ fn write_ack(stream: &mut UnixStream) -> std::io::Result<()> {
         match stream.write(&[1]) {
             Ok(1) => return Ok(()),
             Ok(_) => continue,
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted) => std::hint::spin_loop(),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted
+                ) =>
+            {
+                std::hint::spin_loop()
+            }
             Err(e) => return Err(e),
         }
     }
 }
 
 fn report(results: &[Latency], spin: bool, out: Option<&Path>) -> Result<()> {
-    let find = |t: &str, size: usize| results.iter().find(|r| r.transport == t && r.size_bytes == size);
+    let find =
+        |t: &str, size: usize| results.iter().find(|r| r.transport == t && r.size_bytes == size);
     let mut sizes: Vec<usize> = results.iter().map(|r| r.size_bytes).collect();
     sizes.dedup();
-    println!("{:>8}  {:>22}  {:>22}  {:>14}", "size", "iceoryx2 p50 / p99 us", "socket p50 / p99 us", "socket / iox2");
+    println!(
+        "{:>8}  {:>22}  {:>22}  {:>14}",
+        "size", "iceoryx2 p50 / p99 us", "socket p50 / p99 us", "socket / iox2"
+    );
     for &s in &sizes {
         if let (Some(i), Some(u)) = (find("iceoryx2", s), find("unix socket", s)) {
-            println!("{:>5} KiB  {:>10.1} / {:>9.1}  {:>10.1} / {:>9.1}  {:>13.1}x", s / 1024, i.p50_us, i.p99_us, u.p50_us, u.p99_us, u.p50_us / i.p50_us);
+            println!(
+                "{:>5} KiB  {:>10.1} / {:>9.1}  {:>10.1} / {:>9.1}  {:>13.1}x",
+                s / 1024,
+                i.p50_us,
+                i.p99_us,
+                u.p50_us,
+                u.p99_us,
+                u.p50_us / i.p50_us
+            );
         }
     }
     let (Some(&small), Some(&large)) = (sizes.first(), sizes.last()) else { return Ok(()) };
     if let (Some(a), Some(b)) = (find("iceoryx2", small), find("iceoryx2", large)) {
         let flat = b.p50_us / a.p50_us;
-        println!("iceoryx2 p50 at {} KiB / at {} KiB: {flat:.2} (target at most 1.5: {})", large / 1024, small / 1024, if flat <= 1.5 { "met" } else { "missed" });
+        println!(
+            "iceoryx2 p50 at {} KiB / at {} KiB: {flat:.2} (target at most 1.5: {})",
+            large / 1024,
+            small / 1024,
+            if flat <= 1.5 { "met" } else { "missed" }
+        );
     }
     if let (Some(i), Some(u)) = (find("iceoryx2", 2 << 20), find("unix socket", 2 << 20)) {
         let ratio = u.p50_us / i.p50_us;
-        println!("socket / iceoryx2 at 2 MiB: {ratio:.1}x (target at least 20x: {})", if ratio >= 20.0 { "met" } else { "missed" });
+        println!(
+            "socket / iceoryx2 at 2 MiB: {ratio:.1}x (target at least 20x: {})",
+            if ratio >= 20.0 { "met" } else { "missed" }
+        );
     }
     if let Some(out) = out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -285,10 +334,25 @@ fn report(results: &[Latency], spin: bool, out: Option<&Path>) -> Result<()> {
         w.flush()?;
         let series: Vec<TransportSeries> = ["iceoryx2", "unix socket"]
             .iter()
-            .map(|t| TransportSeries { name: t.to_string(), points: results.iter().filter(|r| r.transport == *t).map(|r| (r.size_bytes as f64, r.p50_us, r.p99_us)).collect() })
+            .map(|t| TransportSeries {
+                name: t.to_string(),
+                points: results
+                    .iter()
+                    .filter(|r| r.transport == *t)
+                    .map(|r| (r.size_bytes as f64, r.p50_us, r.p99_us))
+                    .collect(),
+            })
             .collect();
-        let waits = if spin { "subscriber busy-polls" } else { "subscriber woken by an event / a blocking read" };
-        testbed_analysis::latency_figures::transport(&series, &format!("One-way frame latency, iceoryx2 (zero copy) and a Unix socket ({waits})"), out)?;
+        let waits = if spin {
+            "subscriber busy-polls"
+        } else {
+            "subscriber woken by an event / a blocking read"
+        };
+        testbed_analysis::latency_figures::transport(
+            &series,
+            &format!("One-way frame latency, iceoryx2 (zero copy) and a Unix socket ({waits})"),
+            out,
+        )?;
         println!("wrote {}", out.display());
     }
     Ok(())

@@ -95,13 +95,17 @@ fn std_dev(x: &[f64]) -> f64 {
 
 /// A running pipeline's capture service and its stage state, which must be settled: frames
 /// are taken at rest.
-fn camera_at_rest(node: &Node<ipc::Svc>, domain: &str) -> Result<(ipc::Commands<CaptureCommand>, StageState)> {
+fn camera_at_rest(
+    node: &Node<ipc::Svc>,
+    domain: &str,
+) -> Result<(ipc::Commands<CaptureCommand>, StageState)> {
     let capture = ipc::capture_commands(node, domain)?;
     if capture.dynamic_config().number_of_servers() == 0 {
         bail!("no capture daemon on testbed/{domain}: start the pipeline first (`testbed up --domain {domain} --logs DIR`)");
     }
     let state_sub = ipc::stage_state(node, domain)?.subscriber_builder().create()?;
-    let st: StageState = ipc::current_stage_state(node, &state_sub, Duration::from_secs(2))?.ok_or_else(|| anyhow!("no stage state on testbed/{domain}"))?;
+    let st: StageState = ipc::current_stage_state(node, &state_sub, Duration::from_secs(2))?
+        .ok_or_else(|| anyhow!("no stage state on testbed/{domain}"))?;
     if st.settled != 1 {
         bail!("the stage is not parked (settled = 0): home or move it and let it settle first");
     }
@@ -115,13 +119,17 @@ fn noise(config_path: &Path, config: &Config, args: &NoiseArgs) -> Result<()> {
     let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
     let node = ipc::node("calibrate-noise")?;
     let (capture, st) = camera_at_rest(&node, &domain)?;
-    let obs_sub = ipc::observations(&node, &domain, config.ipc.observation_buffers as usize)?.subscriber_builder().create()?;
-    let obs_listener = ipc::event(&node, &domain, names::OBSERVATIONS)?.listener_builder().create()?;
+    let obs_sub = ipc::observations(&node, &domain, config.ipc.observation_buffers as usize)?
+        .subscriber_builder()
+        .create()?;
+    let obs_listener =
+        ipc::event(&node, &domain, names::OBSERVATIONS)?.listener_builder().create()?;
     let client = capture.client_builder().create()?;
     let pending = client.send_copy(CaptureCommand { station: st.station, frames: args.frames })?;
     let mut tracks: BTreeMap<u32, Track> = BTreeMap::new();
     let mut got = 0u32;
-    let deadline = Instant::now() + Duration::from_secs_f64(args.frames as f64 * (config.run.frame_interval_s + 1.0) + 30.0);
+    let deadline = Instant::now()
+        + Duration::from_secs_f64(args.frames as f64 * (config.run.frame_interval_s + 1.0) + 30.0);
     while got < args.frames {
         if Instant::now() > deadline {
             bail!("only {got} of {} frames arrived", args.frames);
@@ -147,11 +155,17 @@ fn noise(config_path: &Path, config: &Config, args: &NoiseArgs) -> Result<()> {
         .map(|(id, t)| (*id, std_dev(&t.u), std_dev(&t.v)))
         .collect();
     if steady.is_empty() {
-        bail!("no landmark was seen in {:.0}% of the {got} frames: is the body in view and lit?", MIN_SEEN * 100.0);
+        bail!(
+            "no landmark was seen in {:.0}% of the {got} frames: is the body in view and lit?",
+            MIN_SEEN * 100.0
+        );
     }
     // Pooled per-axis standard deviation: the RMS of every landmark's u and v spreads.
-    let pooled = (steady.iter().map(|(_, su, sv)| su * su + sv * sv).sum::<f64>() / (2 * steady.len()) as f64).sqrt();
-    let mut per: Vec<f64> = steady.iter().map(|(_, su, sv)| ((su * su + sv * sv) / 2.0).sqrt()).collect();
+    let pooled = (steady.iter().map(|(_, su, sv)| su * su + sv * sv).sum::<f64>()
+        / (2 * steady.len()) as f64)
+        .sqrt();
+    let mut per: Vec<f64> =
+        steady.iter().map(|(_, su, sv)| ((su * su + sv * sv) / 2.0).sqrt()).collect();
     per.sort_by(f64::total_cmp);
     println!(
         "{got} frames at station {} (rail {:.1} mm, light {:.2}): {} landmarks seen in at least {:.0}% of them ({} others left out)",
@@ -173,7 +187,8 @@ fn noise(config_path: &Path, config: &Config, args: &NoiseArgs) -> Result<()> {
 /// indentation and comment, and every other line, as they were; the result must still be a
 /// valid config before it replaces the file.
 fn edit_config(path: &Path, section: &str, keys: &[(&str, String)]) -> Result<()> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut inside = false;
     let mut done = vec![false; keys.len()];
     let lines: Vec<String> = text
@@ -190,7 +205,11 @@ fn edit_config(path: &Path, section: &str, keys: &[(&str, String)]) -> Result<()
                     // Keep the comment in its column where the new value leaves room.
                     let new = format!("{indent}{key}: {value}");
                     return match line.find(" #").map(|i| i + 1) {
-                        Some(hash) => format!("{new}{}{}", " ".repeat(hash.saturating_sub(new.len()).max(2)), &line[hash..]),
+                        Some(hash) => format!(
+                            "{new}{}{}",
+                            " ".repeat(hash.saturating_sub(new.len()).max(2)),
+                            &line[hash..]
+                        ),
                         None => new,
                     };
                 }
@@ -223,12 +242,20 @@ fn cells(corners: &[(f32, f32)], width: u32, height: u32) -> [bool; 16] {
 /// (where distortion is largest and a calibration most needs corners).
 fn coverage(corners: &[(f32, f32)], width: u32, height: u32) -> String {
     let c = cells(corners, width, height);
-    let missing: Vec<&str> = [(0, "top-left"), (3, "top-right"), (12, "bottom-left"), (15, "bottom-right")].iter().filter(|(k, _)| !c[*k]).map(|(_, n)| *n).collect();
+    let missing: Vec<&str> =
+        [(0, "top-left"), (3, "top-right"), (12, "bottom-left"), (15, "bottom-right")]
+            .iter()
+            .filter(|(k, _)| !c[*k])
+            .map(|(_, n)| *n)
+            .collect();
     let covered = c.iter().filter(|x| **x).count() as f64 / 16.0 * 100.0;
     if missing.is_empty() {
         format!("image coverage {covered:.0}%")
     } else {
-        format!("image coverage {covered:.0}%; no corners yet at the {} of the image", missing.join(", "))
+        format!(
+            "image coverage {covered:.0}%; no corners yet at the {} of the image",
+            missing.join(", ")
+        )
     }
 }
 
@@ -256,18 +283,34 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
         }
         let n = view.corners.len() as f32;
         let centre = view.corners.iter().fold((0.0, 0.0), |a, p| (a.0 + p.x / n, a.1 + p.y / n));
-        if last.is_some_and(|l| ((l.0 - centre.0).powi(2) + (l.1 - centre.1).powi(2)).sqrt() < 0.03 * w as f32) {
+        if last.is_some_and(|l| {
+            ((l.0 - centre.0).powi(2) + (l.1 - centre.1).powi(2)).sqrt() < 0.03 * w as f32
+        }) {
             return Ok(false);
         }
         last = Some(centre);
         seen.extend(view.corners.iter().map(|p| (p.x, p.y)));
-        testbed_pipeline::frames_dir::write_png(&args.out.join(format!("view_{kept:03}.png")), img, w as u32, h as u32)?;
+        testbed_pipeline::frames_dir::write_png(
+            &args.out.join(format!("view_{kept:03}.png")),
+            img,
+            w as u32,
+            h as u32,
+        )?;
         *kept += 1;
-        println!("view {kept}: {} corners; {}", view.ids.len(), coverage(seen, camera.width, camera.height));
+        println!(
+            "view {kept}: {} corners; {}",
+            view.ids.len(),
+            coverage(seen, camera.width, camera.height)
+        );
         Ok(true)
     };
     if args.simulate {
-        let texture = testbed_sim::board::BoardTexture { texels: &texels, width: tw, height: th, texel_m: config.calibration.board.square_m / px as f64 };
+        let texture = testbed_sim::board::BoardTexture {
+            texels: &texels,
+            width: tw,
+            height: th,
+            texel_m: config.calibration.board.square_m / px as f64,
+        };
         let renderer = testbed_sim::board::BoardRenderer::new(&camera, 2);
         let mut img = vec![0u8; w * h];
         for pose in testbed_sim::board::calibration_poses(config) {
@@ -280,7 +323,9 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
         let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
         let node = ipc::node("calibrate-capture")?;
         let (capture, st) = camera_at_rest(&node, &domain)?;
-        let frames = ipc::frames(&node, &domain, config.ipc.frame_buffers as usize)?.subscriber_builder().create()?;
+        let frames = ipc::frames(&node, &domain, config.ipc.frame_buffers as usize)?
+            .subscriber_builder()
+            .create()?;
         let listener = ipc::event(&node, &domain, names::FRAMES)?.listener_builder().create()?;
         let client = capture.client_builder().create()?;
         println!("move the board slowly through the view, tilted, into every corner of the image; Ctrl-C stops");
@@ -309,9 +354,16 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
         }
     }
     if kept < config.calibration.min_views {
-        bail!("only {kept} views with at least {min} corners (calibration.min_views = {})", config.calibration.min_views);
+        bail!(
+            "only {kept} views with at least {min} corners (calibration.min_views = {})",
+            config.calibration.min_views
+        );
     }
-    println!("{kept} views in {}; {} (aim for every corner of the image)", args.out.display(), coverage(&seen, camera.width, camera.height));
+    println!(
+        "{kept} views in {}; {} (aim for every corner of the image)",
+        args.out.display(),
+        coverage(&seen, camera.width, camera.height)
+    );
     Ok(())
 }
 
@@ -329,7 +381,8 @@ fn solve(config_path: &Path, config: &Config, args: &SolveArgs) -> Result<()> {
     let mut views = Vec::new();
     for f in &files {
         testbed_pipeline::frames_dir::read_png_into(f, w, h, &mut img)?;
-        let v = charuco.detect(&testbed_vision::frame::borrow_mono8(&img, w as usize, h as usize)?)?;
+        let v =
+            charuco.detect(&testbed_vision::frame::borrow_mono8(&img, w as usize, h as usize)?)?;
         if v.ids.len() >= config.calibration.min_corners as usize {
             views.push(v);
         } else {
@@ -337,23 +390,50 @@ fn solve(config_path: &Path, config: &Config, args: &SolveArgs) -> Result<()> {
         }
     }
     if views.len() < config.calibration.min_views as usize {
-        bail!("{}: {} usable views of {}; calibration.min_views is {}", args.views.display(), views.len(), files.len(), config.calibration.min_views);
+        bail!(
+            "{}: {} usable views of {}; calibration.min_views is {}",
+            args.views.display(),
+            views.len(),
+            files.len(),
+            config.calibration.min_views
+        );
     }
     let k = charuco.calibrate(&views, w, h)?;
     let d = k.dist;
     println!("{} views: fx {:.2} fy {:.2} cx {:.2} cy {:.2} px; k1 {:.5} k2 {:.5} p1 {:.5} p2 {:.5} k3 {:.5}", views.len(), k.fx, k.fy, k.cx, k.cy, d[0], d[1], d[2], d[3], d[4]);
-    println!("reprojection RMS {:.3} px ({})", k.rms_px, if k.rms_px < 0.5 { "below 0.5 px: good" } else { "above 0.5 px: more views, better coverage, or a flatter board" });
-    println!("config has fx {:.2} fy {:.2} cx {:.2} cy {:.2}", config.camera.fx_px, config.camera.fy_px, config.camera.cx_px, config.camera.cy_px);
+    println!(
+        "reprojection RMS {:.3} px ({})",
+        k.rms_px,
+        if k.rms_px < 0.5 {
+            "below 0.5 px: good"
+        } else {
+            "above 0.5 px: more views, better coverage, or a flatter board"
+        }
+    );
+    println!(
+        "config has fx {:.2} fy {:.2} cx {:.2} cy {:.2}",
+        config.camera.fx_px, config.camera.fy_px, config.camera.cx_px, config.camera.cy_px
+    );
     if args.write {
         let hfov = 2.0 * (w as f64 / (2.0 * k.fx)).atan().to_degrees();
-        edit_config(config_path, "camera", &[
-            ("fx_px", format!("{:.2}", k.fx)),
-            ("fy_px", format!("{:.2}", k.fy)),
-            ("cx_px", format!("{:.2}", k.cx)),
-            ("cy_px", format!("{:.2}", k.cy)),
-            ("distortion", format!("{{ k1: {:.6}, k2: {:.6}, p1: {:.6}, p2: {:.6}, k3: {:.6} }}", d[0], d[1], d[2], d[3], d[4])),
-            ("hfov_deg", format!("{hfov:.2}")),
-        ])?;
+        edit_config(
+            config_path,
+            "camera",
+            &[
+                ("fx_px", format!("{:.2}", k.fx)),
+                ("fy_px", format!("{:.2}", k.fy)),
+                ("cx_px", format!("{:.2}", k.cx)),
+                ("cy_px", format!("{:.2}", k.cy)),
+                (
+                    "distortion",
+                    format!(
+                        "{{ k1: {:.6}, k2: {:.6}, p1: {:.6}, p2: {:.6}, k3: {:.6} }}",
+                        d[0], d[1], d[2], d[3], d[4]
+                    ),
+                ),
+                ("hfov_deg", format!("{hfov:.2}")),
+            ],
+        )?;
         println!("wrote the camera block of {}", config_path.display());
     }
     Ok(())
@@ -367,13 +447,20 @@ mod tests {
     fn writing_sigma_pixel_touches_that_value_only() {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("config.yaml");
-        let shipped = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml")).unwrap();
+        let shipped =
+            std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
+                .unwrap();
         std::fs::write(&path, &shipped).unwrap();
         edit_config(&path, "estimator", &[("sigma_pixel", "0.1234".into())]).unwrap();
         let after = std::fs::read_to_string(&path).unwrap();
-        let changed: Vec<(&str, &str)> = shipped.lines().zip(after.lines()).filter(|(a, b)| a != b).collect();
+        let changed: Vec<(&str, &str)> =
+            shipped.lines().zip(after.lines()).filter(|(a, b)| a != b).collect();
         assert_eq!(changed.len(), 1, "{changed:?}");
-        assert!(changed[0].1.trim_start().starts_with("sigma_pixel: 0.1234") && changed[0].1.contains("# measure it"), "{changed:?}");
+        assert!(
+            changed[0].1.trim_start().starts_with("sigma_pixel: 0.1234")
+                && changed[0].1.contains("# measure it"),
+            "{changed:?}"
+        );
         assert_eq!(Config::load(&path).unwrap().estimator.sigma_pixel, 0.1234);
     }
 }

@@ -22,16 +22,24 @@ struct Check {
     fix: String,
 }
 
-fn check(name: &'static str, level: Level, found: impl Into<String>, fix: impl Into<String>) -> Check {
+fn check(
+    name: &'static str,
+    level: Level,
+    found: impl Into<String>,
+    fix: impl Into<String>,
+) -> Check {
     Check { name, level, found: found.into(), fix: fix.into() }
 }
 
 fn read(path: &str) -> Option<String> {
-    std::fs::read_to_string(path).ok().map(|s| s.trim_matches(|c: char| c.is_whitespace() || c == '\0').to_string())
+    std::fs::read_to_string(path)
+        .ok()
+        .map(|s| s.trim_matches(|c: char| c.is_whitespace() || c == '\0').to_string())
 }
 
 fn on_path(program: &str) -> bool {
-    std::env::var_os("PATH").is_some_and(|p| std::env::split_paths(&p).any(|d| d.join(program).is_file()))
+    std::env::var_os("PATH")
+        .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join(program).is_file()))
 }
 
 /// Bytes the frames service preallocates for one publisher (see DESIGN: subscribers x
@@ -48,23 +56,53 @@ fn checks(config: &Config) -> Vec<Check> {
     let rig = if is_pi { Level::Fail } else { Level::Warn };
     out.push(match &model {
         Some(m) => check("machine", Level::Ok, m.clone(), ""),
-        None => check("machine", Level::Warn, "not a Raspberry Pi (no /proc/device-tree/model)", "fine for the simulated pipeline; the rig needs a Pi 5"),
+        None => check(
+            "machine",
+            Level::Warn,
+            "not a Raspberry Pi (no /proc/device-tree/model)",
+            "fine for the simulated pipeline; the rig needs a Pi 5",
+        ),
     });
 
     out.push(match testbed_vision::opencv_version() {
-        Ok(v) if v.starts_with("4.") => check("OpenCV", Level::Ok, format!("{v} (aruco, calib3d, imgproc, videoio linked)"), ""),
-        Ok(v) => check("OpenCV", Level::Warn, v, "built and tested against 4.6 (Debian 12, Raspberry Pi OS bookworm)"),
-        Err(e) => check("OpenCV", Level::Fail, e.to_string(), "apt install libopencv-dev libopencv-contrib-dev"),
+        Ok(v) if v.starts_with("4.") => {
+            check("OpenCV", Level::Ok, format!("{v} (aruco, calib3d, imgproc, videoio linked)"), "")
+        }
+        Ok(v) => check(
+            "OpenCV",
+            Level::Warn,
+            v,
+            "built and tested against 4.6 (Debian 12, Raspberry Pi OS bookworm)",
+        ),
+        Err(e) => check(
+            "OpenCV",
+            Level::Fail,
+            e.to_string(),
+            "apt install libopencv-dev libopencv-contrib-dev",
+        ),
     });
 
     let need = frames_shm_bytes(config);
     out.push(match statvfs("/dev/shm") {
-        Some(free) if free >= 2 * need => check("/dev/shm", Level::Ok, format!("{} MiB free; the frames service needs {} MiB", free >> 20, need >> 20), ""),
-        Some(free) => check("/dev/shm", Level::Fail, format!("{} MiB free; the frames service needs {} MiB", free >> 20, need >> 20),
-            "enlarge it (mount -o remount,size=1G /dev/shm) or lower ipc.frame_buffers"),
+        Some(free) if free >= 2 * need => check(
+            "/dev/shm",
+            Level::Ok,
+            format!("{} MiB free; the frames service needs {} MiB", free >> 20, need >> 20),
+            "",
+        ),
+        Some(free) => check(
+            "/dev/shm",
+            Level::Fail,
+            format!("{} MiB free; the frames service needs {} MiB", free >> 20, need >> 20),
+            "enlarge it (mount -o remount,size=1G /dev/shm) or lower ipc.frame_buffers",
+        ),
         None => check("/dev/shm", Level::Fail, "missing", "iceoryx2 needs a tmpfs at /dev/shm"),
     });
-    let stale = std::fs::read_dir("/dev/shm").map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with("iox2_")).count()).unwrap_or(0);
+    let stale = std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with("iox2_")).count()
+        })
+        .unwrap_or(0);
     out.push(if stale == 0 {
         check("iceoryx2 leftovers", Level::Ok, "none", "")
     } else {
@@ -72,15 +110,38 @@ fn checks(config: &Config) -> Vec<Check> {
             "from running pipelines, or from crashed ones: with no pipeline running, rm /dev/shm/iox2_* and /tmp/iceoryx2 together")
     });
 
-    let chips: Vec<String> = std::fs::read_dir("/dev").map(|d| d.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with("gpiochip")).collect()).unwrap_or_default();
+    let chips: Vec<String> = std::fs::read_dir("/dev")
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with("gpiochip"))
+                .collect()
+        })
+        .unwrap_or_default();
     out.push(if chips.is_empty() {
-        check("GPIO", rig, "no /dev/gpiochip*", "the stage's rppal backend needs the Pi's GPIO; --backend sim runs anywhere")
+        check(
+            "GPIO",
+            rig,
+            "no /dev/gpiochip*",
+            "the stage's rppal backend needs the Pi's GPIO; --backend sim runs anywhere",
+        )
     } else {
-        let writable = chips.iter().all(|c| std::fs::OpenOptions::new().read(true).write(true).open(Path::new("/dev").join(c)).is_ok());
+        let writable = chips.iter().all(|c| {
+            std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .open(Path::new("/dev").join(c))
+                .is_ok()
+        });
         if writable {
             check("GPIO", Level::Ok, chips.join(", "), "")
         } else {
-            check("GPIO", rig, format!("{} not writable by this user", chips.join(", ")), "sudo usermod -aG gpio $USER, then log in again")
+            check(
+                "GPIO",
+                rig,
+                format!("{} not writable by this user", chips.join(", ")),
+                "sudo usermod -aG gpio $USER, then log in again",
+            )
         }
     });
 
@@ -90,19 +151,52 @@ fn checks(config: &Config) -> Vec<Check> {
     });
 
     out.push(if on_path("rpicam-vid") {
-        let listed = Command::new("rpicam-hello").arg("--list-cameras").output().ok().map(|o| String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr));
+        let listed = Command::new("rpicam-hello").arg("--list-cameras").output().ok().map(|o| {
+            String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr)
+        });
         match listed {
-            Some(l) if l.contains("imx708") || (l.contains(": ") && !l.contains("No cameras")) => check("camera", Level::Ok, l.lines().find(|x| x.contains(':')).unwrap_or("listed").trim().to_string(), ""),
-            _ => check("camera", rig, "rpicam-vid is installed but lists no camera", "check the ribbon cable and camera_auto_detect=1 in config.txt"),
+            Some(l) if l.contains("imx708") || (l.contains(": ") && !l.contains("No cameras")) => {
+                check(
+                    "camera",
+                    Level::Ok,
+                    l.lines().find(|x| x.contains(':')).unwrap_or("listed").trim().to_string(),
+                    "",
+                )
+            }
+            _ => check(
+                "camera",
+                rig,
+                "rpicam-vid is installed but lists no camera",
+                "check the ribbon cable and camera_auto_detect=1 in config.txt",
+            ),
         }
     } else {
-        let video = std::fs::read_dir("/dev").map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with("video")).count()).unwrap_or(0);
-        check("camera", rig, format!("no rpicam-vid; {video} /dev/video* devices"), "on the Pi: apt install rpicam-apps")
+        let video = std::fs::read_dir("/dev")
+            .map(|d| {
+                d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with("video")).count()
+            })
+            .unwrap_or(0);
+        check(
+            "camera",
+            rig,
+            format!("no rpicam-vid; {video} /dev/video* devices"),
+            "on the Pi: apt install rpicam-apps",
+        )
     });
 
     out.push(match read("/sys/devices/system/clocksource/clocksource0/current_clocksource") {
-        Some(c) if c == "jiffies" => check("clock source", Level::Warn, c, "a jiffies clock makes the stamps coarse: check the kernel's clocksource"),
-        Some(c) => check("clock source", Level::Ok, format!("{c} (CLOCK_MONOTONIC stamps are system-wide)"), ""),
+        Some(c) if c == "jiffies" => check(
+            "clock source",
+            Level::Warn,
+            c,
+            "a jiffies clock makes the stamps coarse: check the kernel's clocksource",
+        ),
+        Some(c) => check(
+            "clock source",
+            Level::Ok,
+            format!("{c} (CLOCK_MONOTONIC stamps are system-wide)"),
+            "",
+        ),
         None => check("clock source", Level::Warn, "unknown", ""),
     });
 
@@ -115,12 +209,15 @@ fn statvfs(path: &str) -> Option<u64> {
     let c = std::ffi::CString::new(path).ok()?;
     let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
     // SAFETY: c is a valid C string and s a properly sized out-parameter.
-    (unsafe { libc::statvfs(c.as_ptr(), &mut s) } == 0).then(|| s.f_bavail as u64 * s.f_frsize as u64)
+    (unsafe { libc::statvfs(c.as_ptr(), &mut s) } == 0)
+        .then(|| s.f_bavail as u64 * s.f_frsize as u64)
 }
 
 /// Can a step thread get SCHED_FIFO here? Try it on a scratch thread.
 fn realtime() -> Check {
-    let granted = std::thread::spawn(testbed_stage::io::try_realtime).join().unwrap_or_else(|_| Err("probe thread panicked".into()));
+    let granted = std::thread::spawn(testbed_stage::io::try_realtime)
+        .join()
+        .unwrap_or_else(|_| Err("probe thread panicked".into()));
     match granted {
         Ok(()) => check("real-time priority", Level::Ok, "SCHED_FIFO granted: step threads run at priority 50", ""),
         Err(e) => check("real-time priority", Level::Warn, format!("SCHED_FIFO refused ({e})"),

@@ -2,12 +2,12 @@
 
 mod analyze_cmd;
 mod bench_pipeline;
+mod bench_transport;
 mod cad_cmd;
 mod calibrate;
-mod bench_transport;
 mod diagram;
-mod map_cmd;
 mod doctor;
+mod map_cmd;
 mod profile;
 mod render_cmd;
 mod run_dir;
@@ -25,10 +25,14 @@ use testbed_core::landmarks::LandmarkMap;
 use testbed_core::Config;
 
 #[derive(Parser)]
-#[command(name = "testbed", version, about = "Hardware-in-the-loop testbed for optical relative navigation around a small-body analog",
+#[command(
+    name = "testbed",
+    version,
+    about = "Hardware-in-the-loop testbed for optical relative navigation around a small-body analog",
     long_about = "Hardware-in-the-loop testbed for optical relative navigation: a camera on a linear rail approaches a \
 3D-printed tri-axial ellipsoid, detects landmarks on it, estimates its pose with a multiplicative EKF and \
-characterizes the estimate against ground truth from the stage.\n\nEvery subcommand reads config.yaml (or --config).")]
+characterizes the estimate against ground truth from the stage.\n\nEvery subcommand reads config.yaml (or --config)."
+)]
 struct Cli {
     /// The configuration file (validated before anything runs).
     #[arg(long, global = true, default_value = "config.yaml")]
@@ -195,7 +199,11 @@ struct DetectionArgs {
 
 impl DetectionArgs {
     fn resolve(&self, config: &Config) -> testbed_pipeline::natural::Detection {
-        testbed_pipeline::natural::Detection::resolve(config, self.mode.map(Into::into), self.map.as_deref())
+        testbed_pipeline::natural::Detection::resolve(
+            config,
+            self.mode.map(Into::into),
+            self.map.as_deref(),
+        )
     }
 }
 
@@ -268,7 +276,9 @@ fn main() {
     // iceoryx2 warns on every start that it runs without a config file; that is intended.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     if let Err(e) = run(Cli::parse()) {
@@ -296,28 +306,58 @@ fn run(cli: Cli) -> Result<()> {
             let body = Body::from_config(&config.body)?;
             let map = LandmarkMap::from_body(&body);
             if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
             }
             map.write_csv(&out)?;
             println!("{}: {} landmarks on {} markers", out.display(), map.len(), body.pads.len());
             Ok(())
         }
         Command::Daemon { daemon } => match daemon {
-            DaemonCommand::Stage { domain, backend, time_scale } => testbed_pipeline::stage::run(&config, &domain, backend, time_scale),
-            DaemonCommand::Capture { domain, source: CaptureSource::Sim, seed, .. } => testbed_pipeline::capture::run(&config, &domain, seed),
-            DaemonCommand::Capture { domain, source: CaptureSource::Replay, replay, .. } => {
-                testbed_pipeline::capture::run_replay(&config, &domain, &replay.ok_or_else(|| anyhow::anyhow!("--source replay needs --replay DIR"))?)
+            DaemonCommand::Stage { domain, backend, time_scale } => {
+                testbed_pipeline::stage::run(&config, &domain, backend, time_scale)
             }
-            DaemonCommand::Capture { domain, source: CaptureSource::Rpicam, .. } => testbed_pipeline::capture::run_rpicam(&config, &domain),
-            DaemonCommand::Capture { domain, source: CaptureSource::V4l2, .. } => testbed_pipeline::capture::run_v4l2(&config, &domain),
-            DaemonCommand::Direct { domain, seed } => testbed_pipeline::direct::run(&config, &domain, seed),
-            DaemonCommand::Detect { domain, detection } => testbed_pipeline::detect::run(&config, &domain, &detection.resolve(&config)),
-            DaemonCommand::Estimate { domain, detection } => testbed_pipeline::estimate::run(&config, &domain, &detection.resolve(&config)),
-            DaemonCommand::Logger { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),
+            DaemonCommand::Capture { domain, source: CaptureSource::Sim, seed, .. } => {
+                testbed_pipeline::capture::run(&config, &domain, seed)
+            }
+            DaemonCommand::Capture { domain, source: CaptureSource::Replay, replay, .. } => {
+                testbed_pipeline::capture::run_replay(
+                    &config,
+                    &domain,
+                    &replay.ok_or_else(|| anyhow::anyhow!("--source replay needs --replay DIR"))?,
+                )
+            }
+            DaemonCommand::Capture { domain, source: CaptureSource::Rpicam, .. } => {
+                testbed_pipeline::capture::run_rpicam(&config, &domain)
+            }
+            DaemonCommand::Capture { domain, source: CaptureSource::V4l2, .. } => {
+                testbed_pipeline::capture::run_v4l2(&config, &domain)
+            }
+            DaemonCommand::Direct { domain, seed } => {
+                testbed_pipeline::direct::run(&config, &domain, seed)
+            }
+            DaemonCommand::Detect { domain, detection } => {
+                testbed_pipeline::detect::run(&config, &domain, &detection.resolve(&config))
+            }
+            DaemonCommand::Estimate { domain, detection } => {
+                testbed_pipeline::estimate::run(&config, &domain, &detection.resolve(&config))
+            }
+            DaemonCommand::Logger { domain, out } => {
+                testbed_pipeline::logger::run(&config, &domain, &out)
+            }
         },
         Command::Up { logs, domain, time_scale } => {
-            let domain = domain.unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
-            let opts = supervisor::PipelineOptions { domain, source: supervisor::FrameSource::Render, record: None, stage: testbed_pipeline::stage::Backend::Sim, time_scale, seed: config.simulator.seed, detection: testbed_pipeline::natural::Detection::resolve(&config, None, None) };
+            let domain =
+                domain.unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
+            let opts = supervisor::PipelineOptions {
+                domain,
+                source: supervisor::FrameSource::Render,
+                record: None,
+                stage: testbed_pipeline::stage::Backend::Sim,
+                time_scale,
+                seed: config.simulator.seed,
+                detection: testbed_pipeline::natural::Detection::resolve(&config, None, None),
+            };
             supervisor::up(&cli.config, &config, &logs, &opts)
         }
         Command::Log { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),

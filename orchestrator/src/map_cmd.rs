@@ -34,12 +34,19 @@ pub struct BuildArgs {
 /// read (body, camera, the simulated surface's seed), so a run recorded by an older build,
 /// whose config lacks newer fields, still maps.
 fn check_same_body(config: &Config, run_config_path: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(run_config_path).with_context(|| format!("reading {}", run_config_path.display()))?;
-    let v: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text).with_context(|| format!("{}: not YAML", run_config_path.display()))?;
-    let body: testbed_core::config::BodyConfig = serde_yaml_ng::from_value(v["body"].clone()).with_context(|| format!("{}: body", run_config_path.display()))?;
-    let camera: testbed_core::config::CameraConfig = serde_yaml_ng::from_value(v["camera"].clone()).with_context(|| format!("{}: camera", run_config_path.display()))?;
+    let text = std::fs::read_to_string(run_config_path)
+        .with_context(|| format!("reading {}", run_config_path.display()))?;
+    let v: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text)
+        .with_context(|| format!("{}: not YAML", run_config_path.display()))?;
+    let body: testbed_core::config::BodyConfig = serde_yaml_ng::from_value(v["body"].clone())
+        .with_context(|| format!("{}: body", run_config_path.display()))?;
+    let camera: testbed_core::config::CameraConfig = serde_yaml_ng::from_value(v["camera"].clone())
+        .with_context(|| format!("{}: camera", run_config_path.display()))?;
     let seed = v["simulator"]["render"]["surface_seed"].as_u64();
-    if body != config.body || camera != config.camera || seed != Some(config.simulator.render.surface_seed) {
+    if body != config.body
+        || camera != config.camera
+        || seed != Some(config.simulator.render.surface_seed)
+    {
         bail!("{}: the run's body, camera or surface seed differs from this config's; build the map with the config the run used (--config {})", run_config_path.display(), run_config_path.display());
     }
     Ok(())
@@ -47,7 +54,8 @@ fn check_same_body(config: &Config, run_config_path: &Path) -> Result<()> {
 
 /// The truth-error distribution of a map (mm), for the report.
 pub fn truth_quantiles(map: &NaturalMap) -> Option<(f64, f64, f64, usize)> {
-    let mut e: Vec<f64> = map.landmarks.iter().map(|l| l.truth_error_m * 1e3).filter(|x| x.is_finite()).collect();
+    let mut e: Vec<f64> =
+        map.landmarks.iter().map(|l| l.truth_error_m * 1e3).filter(|x| x.is_finite()).collect();
     if e.is_empty() {
         return None;
     }
@@ -58,19 +66,27 @@ pub fn truth_quantiles(map: &NaturalMap) -> Option<(f64, f64, f64, usize)> {
 
 pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
     if args.out.exists() {
-        bail!("{}: already exists; a map is never overwritten (choose another --out)", args.out.display());
+        bail!(
+            "{}: already exists; a map is never overwritten (choose another --out)",
+            args.out.display()
+        );
     }
     let run_config_path = args.from.join("config.yaml");
     check_same_body(config, &run_config_path)?;
     let manifest_path = args.from.join("manifest.json");
-    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&manifest_path).with_context(|| format!("reading {}", manifest_path.display()))?)
-        .with_context(|| format!("{}: not JSON", manifest_path.display()))?;
-    let simulated = manifest["command"].as_array().is_some_and(|c| c.iter().any(|a| a == "--simulate"));
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&manifest_path)
+            .with_context(|| format!("reading {}", manifest_path.display()))?,
+    )
+    .with_context(|| format!("{}: not JSON", manifest_path.display()))?;
+    let simulated =
+        manifest["command"].as_array().is_some_and(|c| c.iter().any(|a| a == "--simulate"));
     let frames_dir = args.frames.clone().unwrap_or_else(|| args.from.join("frames"));
     let (w, h) = (config.camera.width_px, config.camera.height_px);
     let index = read_index(&frames_dir, w, h)?;
     let rows = testbed_analysis::read::read_run_csv(&args.from.join("run.csv"))?.rows;
-    let by_seq: std::collections::HashMap<u64, &testbed_core::record::RunRow> = rows.iter().map(|r| (r.frame_seq, r)).collect();
+    let by_seq: std::collections::HashMap<u64, &testbed_core::record::RunRow> =
+        rows.iter().map(|r| (r.frame_seq, r)).collect();
 
     let body = Body::from_config(&config.body)?;
     let mut builder = MapBuilder::new(&config.natural, body, Camera::from_config(&config.camera))?;
@@ -81,7 +97,11 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
     for f in &index {
         bar.inc(1);
         // A frame is used only with a converged, confident fiducial estimate.
-        let Some(r) = by_seq.get(&f.seq).filter(|r| r.starvation == 0 && r.n_accepted >= config.estimator.starvation.min_accepted && r.sig_px.max(r.sig_py).max(r.sig_pz) <= mb.max_pose_sigma_m) else {
+        let Some(r) = by_seq.get(&f.seq).filter(|r| {
+            r.starvation == 0
+                && r.n_accepted >= config.estimator.starvation.min_accepted
+                && r.sig_px.max(r.sig_py).max(r.sig_pz) <= mb.max_pose_sigma_m
+        }) else {
             skipped += 1;
             continue;
         };
@@ -115,7 +135,8 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
         landmarks,
     };
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
     }
     map.write(&args.out)?;
     println!(
@@ -141,14 +162,27 @@ fn print_truth(map: &NaturalMap) {
 pub fn show(path: &Path) -> Result<()> {
     let map = NaturalMap::read(path)?;
     let p = &map.provenance;
-    println!("{}: {} landmarks, built {} by testbed {} from {} ({} frames used, {} skipped)", path.display(), map.landmarks.len(), p.built, p.testbed_version, p.run, p.frames_used, p.frames_skipped);
+    println!(
+        "{}: {} landmarks, built {} by testbed {} from {} ({} frames used, {} skipped)",
+        path.display(),
+        map.landmarks.len(),
+        p.built,
+        p.testbed_version,
+        p.run,
+        p.frames_used,
+        p.frames_skipped
+    );
     let mut scatter: Vec<f64> = map.landmarks.iter().map(|l| l.scatter_m * 1e3).collect();
     scatter.sort_by(f64::total_cmp);
-    println!("merge scatter: median {:.3} mm; observations per landmark: median {}", scatter[scatter.len() / 2], {
-        let mut o: Vec<u32> = map.landmarks.iter().map(|l| l.observations).collect();
-        o.sort();
-        o[o.len() / 2]
-    });
+    println!(
+        "merge scatter: median {:.3} mm; observations per landmark: median {}",
+        scatter[scatter.len() / 2],
+        {
+            let mut o: Vec<u32> = map.landmarks.iter().map(|l| l.observations).collect();
+            o.sort();
+            o[o.len() / 2]
+        }
+    );
     print_truth(&map);
     Ok(())
 }

@@ -78,13 +78,23 @@ struct Profile {
 
 impl Profile {
     fn new() -> Self {
-        Profile { hist: stage_names().iter().map(|_| latency_histogram()).collect(), estimates: 0, dropped: 0, last_seq: None, started: Instant::now(), first_at: None }
+        Profile {
+            hist: stage_names().iter().map(|_| latency_histogram()).collect(),
+            estimates: 0,
+            dropped: 0,
+            last_seq: None,
+            started: Instant::now(),
+            first_at: None,
+        }
     }
 
     fn add(&mut self, e: &PoseEstimate, received_ns: u64) {
         let stamps = ipc::row_stamps(&e.header.stamps);
         let mut spans = stamps.spans().to_vec();
-        spans.extend([received_ns.saturating_sub(stamps.t_estimate_out_ns), received_ns.saturating_sub(stamps.t_captured_ns)]);
+        spans.extend([
+            received_ns.saturating_sub(stamps.t_estimate_out_ns),
+            received_ns.saturating_sub(stamps.t_captured_ns),
+        ]);
         for (h, ns) in self.hist.iter_mut().zip(spans) {
             h.saturating_record(ns.max(1));
         }
@@ -113,7 +123,10 @@ impl Profile {
                 p90_us: us(h.value_at_quantile(0.9)),
                 p99_us: us(h.value_at_quantile(0.99)),
                 max_us: us(h.max()),
-                cdf: h.iter_recorded().map(|v| (us(v.value_iterated_to()), v.quantile_iterated_to())).collect(),
+                cdf: h
+                    .iter_recorded()
+                    .map(|v| (us(v.value_iterated_to()), v.quantile_iterated_to()))
+                    .collect(),
             })
             .collect();
         let s = self.seconds();
@@ -121,7 +134,11 @@ impl Profile {
             domain: domain.into(),
             estimates: self.estimates,
             seconds: s,
-            frames_per_second: if s > 0.0 { (self.estimates.saturating_sub(1)) as f64 / s } else { 0.0 },
+            frames_per_second: if s > 0.0 {
+                (self.estimates.saturating_sub(1)) as f64 / s
+            } else {
+                0.0
+            },
             dropped_frames: self.dropped,
             stages,
         }
@@ -134,7 +151,10 @@ fn table(r: &Report) -> String {
         r.domain, r.estimates, r.seconds, r.frames_per_second, r.dropped_frames, "stage (us)", "p50", "p90", "p99", "max"
     );
     for st in &r.stages {
-        s += &format!("{:<26} {:>10.1} {:>10.1} {:>10.1} {:>10.1}\n", st.stage, st.p50_us, st.p90_us, st.p99_us, st.max_us);
+        s += &format!(
+            "{:<26} {:>10.1} {:>10.1} {:>10.1} {:>10.1}\n",
+            st.stage, st.p50_us, st.p90_us, st.p99_us, st.max_us
+        );
     }
     s
 }
@@ -170,7 +190,8 @@ pub fn run(config: &Config, args: &ProfileArgs) -> Result<()> {
                 println!("{t}");
             }
         }
-        let done = args.frames.is_some_and(|n| p.estimates >= n) || args.duration.is_some_and(|d| p.started.elapsed() >= d);
+        let done = args.frames.is_some_and(|n| p.estimates >= n)
+            || args.duration.is_some_and(|d| p.started.elapsed() >= d);
         if !running || done {
             break;
         }
@@ -195,8 +216,16 @@ pub fn run(config: &Config, args: &ProfileArgs) -> Result<()> {
             }
         }
         w.flush()?;
-        let stages: Vec<StageDistribution> = report.stages.iter().map(|s| StageDistribution { name: s.stage.to_string(), cdf: s.cdf.clone() }).collect();
-        distributions(&stages, &format!("Per-stage latency over {} frames (testbed/{domain})", report.estimates), out)?;
+        let stages: Vec<StageDistribution> = report
+            .stages
+            .iter()
+            .map(|s| StageDistribution { name: s.stage.to_string(), cdf: s.cdf.clone() })
+            .collect();
+        distributions(
+            &stages,
+            &format!("Per-stage latency over {} frames (testbed/{domain})", report.estimates),
+            out,
+        )?;
         println!("wrote {}", out.display());
     }
     Ok(())

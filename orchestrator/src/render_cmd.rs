@@ -50,7 +50,14 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
     let markers = marker_bitmaps(&config.body.marker_dictionary, body.pads.len())?;
     let mut renderer = scene::renderer(&config, &body, markers)?;
     let level = args.light_level.or(config.run.light_levels.first().copied()).unwrap_or(1.0);
-    let sc = scene::scene(&config, args.rail_m, args.turntable_deg.to_radians(), level, args.seed, args.frame);
+    let sc = scene::scene(
+        &config,
+        args.rail_m,
+        args.turntable_deg.to_radians(),
+        level,
+        args.seed,
+        args.frame,
+    );
     let (w, h) = (renderer.width(), renderer.height());
     let mut pixels = vec![0u8; w * h];
     renderer.render(&sc, as_uninit(&mut pixels))?;
@@ -63,20 +70,39 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
     let map = LandmarkMap::from_body(&body);
     let csv_path = args.out.with_file_name(format!(
         "{}_landmarks.csv",
-        args.out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "frame".into())
+        args.out
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "frame".into())
     ));
-    let mut w_csv = csv::Writer::from_path(&csv_path).with_context(|| format!("writing {}", csv_path.display()))?;
+    let mut w_csv = csv::Writer::from_path(&csv_path)
+        .with_context(|| format!("writing {}", csv_path.display()))?;
     w_csv.write_record(["id", "marker_id", "corner", "u_px", "v_px", "visibility"])?;
     let mut visible = 0;
     for l in map.iter() {
-        let (vis, pixel) = visibility(&camera, &body.ellipsoid, &sc.pose, l, config.simulator.max_incidence_deg.to_radians(), 0.0);
+        let (vis, pixel) = visibility(
+            &camera,
+            &body.ellipsoid,
+            &sc.pose,
+            l,
+            config.simulator.max_incidence_deg.to_radians(),
+            0.0,
+        );
         visible += (vis == testbed_core::landmarks::Visibility::Visible) as usize;
-        let (u, v) = pixel.map_or((String::new(), String::new()), |p| (format!("{:.4}", p.x), format!("{:.4}", p.y)));
-        let (marker, corner) = l.marker.map_or((String::new(), String::new()), |(m, c)| (m.to_string(), c.to_string()));
+        let (u, v) = pixel.map_or((String::new(), String::new()), |p| {
+            (format!("{:.4}", p.x), format!("{:.4}", p.y))
+        });
+        let (marker, corner) = l
+            .marker
+            .map_or((String::new(), String::new()), |(m, c)| (m.to_string(), c.to_string()));
         w_csv.write_record([l.id.to_string(), marker, corner, u, v, format!("{vis:?}")])?;
     }
     w_csv.flush()?;
-    println!("{}: {w}x{h} Mono8; {} ({visible} of {} landmarks visible)", args.out.display(), csv_path.display(), map.len());
+    println!(
+        "{}: {w}x{h} Mono8; {} ({visible} of {} landmarks visible)",
+        args.out.display(),
+        csv_path.display(),
+        map.len()
+    );
     Ok(())
 }
-

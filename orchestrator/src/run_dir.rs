@@ -40,8 +40,13 @@ fn git_revision() -> String {
     };
     match out(&["rev-parse", "HEAD"]) {
         Some(rev) => {
-            let dirty = out(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
-            if dirty { format!("{rev}-dirty") } else { rev }
+            let dirty = out(&["status", "--porcelain", "--untracked-files=no"])
+                .is_some_and(|s| !s.is_empty());
+            if dirty {
+                format!("{rev}-dirty")
+            } else {
+                rev
+            }
         }
         None => "unknown".into(),
     }
@@ -51,15 +56,20 @@ impl RunDir {
     /// Create `path` (its parent may exist; `path` itself must not) and copy the config in.
     pub fn create(path: &Path, config_path: &Path) -> Result<Self> {
         if path.exists() {
-            bail!("{}: already exists; a run directory is never overwritten (choose another --out)", path.display());
+            bail!(
+                "{}: already exists; a run directory is never overwritten (choose another --out)",
+                path.display()
+            );
         }
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("creating {}", parent.display()))?;
         }
         // create_dir (not _all) fails if another process created it meanwhile.
         std::fs::create_dir(path).with_context(|| format!("creating {}", path.display()))?;
-        std::fs::copy(config_path, path.join("config.yaml"))
-            .with_context(|| format!("copying {} into {}", config_path.display(), path.display()))?;
+        std::fs::copy(config_path, path.join("config.yaml")).with_context(|| {
+            format!("copying {} into {}", config_path.display(), path.display())
+        })?;
         let dir = RunDir {
             path: path.to_owned(),
             manifest: Manifest {
@@ -84,18 +94,21 @@ impl RunDir {
     /// Record the end; the status is `failed` if anything failed.
     pub fn finish(&mut self) -> Result<()> {
         self.manifest.ended = Some(now());
-        self.manifest.status = if self.manifest.failures.is_empty() { "ok" } else { "failed" }.into();
+        self.manifest.status =
+            if self.manifest.failures.is_empty() { "ok" } else { "failed" }.into();
         self.write_manifest()
     }
 
     fn write_manifest(&self) -> Result<()> {
         let p = self.path.join("manifest.json");
-        std::fs::write(&p, serde_json::to_string_pretty(&self.manifest)?).with_context(|| format!("writing {}", p.display()))
+        std::fs::write(&p, serde_json::to_string_pretty(&self.manifest)?)
+            .with_context(|| format!("writing {}", p.display()))
     }
 
     pub fn write_json(&self, name: &str, value: &impl Serialize) -> Result<()> {
         let p = self.path.join(name);
-        std::fs::write(&p, serde_json::to_string_pretty(value)? + "\n").with_context(|| format!("writing {}", p.display()))
+        std::fs::write(&p, serde_json::to_string_pretty(value)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))
     }
 
     pub fn write_text(&self, name: &str, text: &str) -> Result<()> {

@@ -95,10 +95,25 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
             (None, false, false, true) => FrameSource::Rpicam,
             (None, false, false, false) => FrameSource::Render,
         };
-        let stage = if args.simulate { testbed_pipeline::stage::Backend::Sim } else { testbed_pipeline::stage::Backend::Rpi };
+        let stage = if args.simulate {
+            testbed_pipeline::stage::Backend::Sim
+        } else {
+            testbed_pipeline::stage::Backend::Rpi
+        };
         let time_scale = if args.simulate { args.time_scale } else { 1.0 };
-        let domain = args.domain.clone().unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
-        let opts = crate::supervisor::PipelineOptions { domain, source, record: args.record.clone(), stage, time_scale, seed, detection };
+        let domain = args
+            .domain
+            .clone()
+            .unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
+        let opts = crate::supervisor::PipelineOptions {
+            domain,
+            source,
+            record: args.record.clone(),
+            stage,
+            time_scale,
+            seed,
+            detection,
+        };
         return crate::supervisor::run(config_path, config, &args.out, &opts);
     }
     if config.estimator.initial.source == testbed_core::config::InitialSource::Pnp {
@@ -114,13 +129,19 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
 fn progress(len: u64) -> ProgressBar {
     let bar = ProgressBar::new(len);
     bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar
 }
 
 /// Run one sweep writing every row to `csv` as it is made; a failed write stops the run.
-fn sweep_to_csv(config: &Config, csv: &Path, opts: &DirectRunOptions, bar: Option<&ProgressBar>) -> Result<Vec<RunRow>> {
+fn sweep_to_csv(
+    config: &Config,
+    csv: &Path,
+    opts: &DirectRunOptions,
+    bar: Option<&ProgressBar>,
+) -> Result<Vec<RunRow>> {
     let mut writer = RunWriter::create(csv)?;
     let mut write_error = None;
     let run = run_direct(config, opts, |row| {
@@ -129,7 +150,10 @@ fn sweep_to_csv(config: &Config, csv: &Path, opts: &DirectRunOptions, bar: Optio
         }
         if let Some(bar) = bar {
             let e = (row.estimate().p - row.truth().p).norm() * 1e3;
-            bar.set_message(format!("station {} at {:.2} m, position error {e:.3} mm", row.station, row.range_m));
+            bar.set_message(format!(
+                "station {} at {:.2} m, position error {e:.3} mm",
+                row.station, row.range_m
+            ));
             bar.inc(1);
         }
     })?;
@@ -144,7 +168,12 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
     let frames = stations(config).len() as u64 * config.run.frames_per_station as u64;
     let bar = progress(frames);
     let csv = dir.path.join("run.csv");
-    let result = sweep_to_csv(config, &csv, &DirectRunOptions { seed, initial: InitialGuess::Config }, Some(&bar));
+    let result = sweep_to_csv(
+        config,
+        &csv,
+        &DirectRunOptions { seed, initial: InitialGuess::Config },
+        Some(&bar),
+    );
     bar.finish_and_clear();
     if let Err(e) = result {
         dir.fail(format!("{e:#}"));
@@ -152,8 +181,18 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
         return Err(e);
     }
     let (rows, summary) = summarize_csv(&csv, config)?;
-    let md = write_summary(&dir.path, "Direct simulated sweep", &summary, &format!("\n{}", reference_table(&summary)))?;
-    testbed_analysis::figures::write_figures(&rows, &summary, config.estimator.sigma_pixel, &dir.path)?;
+    let md = write_summary(
+        &dir.path,
+        "Direct simulated sweep",
+        &summary,
+        &format!("\n{}", reference_table(&summary)),
+    )?;
+    testbed_analysis::figures::write_figures(
+        &rows,
+        &summary,
+        config.estimator.sigma_pixel,
+        &dir.path,
+    )?;
     dir.finish()?;
     println!("{md}\nwrote {}", dir.path.display());
     Ok(())
@@ -211,7 +250,12 @@ struct FirstBand {
 }
 
 fn band(s: &testbed_analysis::monte_carlo::Series, from: usize) -> Band {
-    Band { mean: s.mean(from), lower: s.lower[from], upper: s.upper[from], inside_fraction: s.inside_fraction(from) }
+    Band {
+        mean: s.mean(from),
+        lower: s.lower[from],
+        upper: s.upper[from],
+        inside_fraction: s.inside_fraction(from),
+    }
 }
 
 fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u32) -> Result<()> {
@@ -240,8 +284,12 @@ fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u3
     bar.finish_and_clear();
     let c: Consistency = consistency(&runs)?;
     let from = (config.run.steady_state_after as usize).min(c.anis.value.len().saturating_sub(1));
-    let steady_pos = runs.iter().flat_map(|r| steady_errors(r, from, |r| (r.estimate().p - r.truth().p).norm() * 1e3));
-    let steady_att = runs.iter().flat_map(|r| steady_errors(r, from, |r| r.estimate().q.angle_to(&r.truth().q).to_degrees()));
+    let steady_pos = runs
+        .iter()
+        .flat_map(|r| steady_errors(r, from, |r| (r.estimate().p - r.truth().p).norm() * 1e3));
+    let steady_att = runs.iter().flat_map(|r| {
+        steady_errors(r, from, |r| r.estimate().q.angle_to(&r.truth().q).to_degrees())
+    });
     let report = MonteCarloReport {
         runs: n as usize,
         seed_first: seed,
@@ -249,7 +297,11 @@ fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u3
         anees_position: band(&c.anees_position, from),
         anees_attitude: band(&c.anees_attitude, from),
         anis: band(&c.anis, from),
-        first_update: FirstBand { anees_position: c.anees_position.value[0], anees_attitude: c.anees_attitude.value[0], anis: c.anis.value[0] },
+        first_update: FirstBand {
+            anees_position: c.anees_position.value[0],
+            anees_attitude: c.anees_attitude.value[0],
+            anis: c.anis.value[0],
+        },
         position_error_mm: testbed_analysis::summary::MeanStd::of(steady_pos.collect::<Vec<_>>()),
         attitude_error_deg: testbed_analysis::summary::MeanStd::of(steady_att.collect::<Vec<_>>()),
     };
@@ -267,8 +319,18 @@ fn steady_errors(rows: &[RunRow], from: usize, f: impl Fn(&RunRow) -> f64) -> Ve
 }
 
 fn write_consistency_csv(path: &Path, c: &Consistency) -> Result<()> {
-    let mut w = csv::Writer::from_path(path).with_context(|| format!("writing {}", path.display()))?;
-    w.write_record(["update", "anees_position", "anees_attitude", "nees_lower", "nees_upper", "anis_per_dof", "anis_lower", "anis_upper"])?;
+    let mut w =
+        csv::Writer::from_path(path).with_context(|| format!("writing {}", path.display()))?;
+    w.write_record([
+        "update",
+        "anees_position",
+        "anees_attitude",
+        "nees_lower",
+        "nees_upper",
+        "anis_per_dof",
+        "anis_lower",
+        "anis_upper",
+    ])?;
     for k in 0..c.anis.value.len() {
         w.write_record([
             k.to_string(),
@@ -287,7 +349,13 @@ fn write_consistency_csv(path: &Path, c: &Consistency) -> Result<()> {
 
 fn monte_carlo_markdown(r: &MonteCarloReport) -> String {
     let row = |name: &str, b: &Band| {
-        format!("| {name} | {:.3} | [{:.3}, {:.3}] | {:.0}% |\n", b.mean, b.lower, b.upper, 100.0 * b.inside_fraction)
+        format!(
+            "| {name} | {:.3} | [{:.3}, {:.3}] | {:.0}% |\n",
+            b.mean,
+            b.lower,
+            b.upper,
+            100.0 * b.inside_fraction
+        )
     };
     format!(
         "# Monte Carlo consistency ({} runs)\n\n\

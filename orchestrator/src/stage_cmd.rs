@@ -60,12 +60,15 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
             Ok(())
         }
         (action, true) => dry_run(config, action, args.real_time),
-        (action, false) => on_daemon(config, action, args.domain.as_deref().unwrap_or(&config.ipc.domain)),
+        (action, false) => {
+            on_daemon(config, action, args.domain.as_deref().unwrap_or(&config.ipc.domain))
+        }
     }
 }
 
 fn dry_run(config: &Config, action: Action, real_time: bool) -> Result<()> {
-    let mut stage = if real_time { Stage::simulated_real_time(config) } else { Stage::simulated(config, 0.0) };
+    let mut stage =
+        if real_time { Stage::simulated_real_time(config) } else { Stage::simulated(config, 0.0) };
     let started = Instant::now();
     let clock0 = stage.rail.clock().now();
     stage.home(HomingMode::TwoSpeed)?;
@@ -107,8 +110,17 @@ fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
     if commands.dynamic_config().number_of_servers() == 0 {
         bail!("no stage daemon on testbed/{domain}: start one with `testbed daemon stage --domain {domain} --backend rpi` (or use --dry-run)");
     }
-    let state = ipc::current_stage_state(&node, &state_sub, Duration::from_secs(2))?.ok_or_else(|| anyhow!("the stage daemon on testbed/{domain} published no state within 2 s"))?;
-    let goto = |rail_m: f64, turntable_rad: f64, light_level: f64| StageCommand { kind: STAGE_GOTO, station: state.station, rail_m, turntable_rad, light_level };
+    let state =
+        ipc::current_stage_state(&node, &state_sub, Duration::from_secs(2))?.ok_or_else(|| {
+            anyhow!("the stage daemon on testbed/{domain} published no state within 2 s")
+        })?;
+    let goto = |rail_m: f64, turntable_rad: f64, light_level: f64| StageCommand {
+        kind: STAGE_GOTO,
+        station: state.station,
+        rail_m,
+        turntable_rad,
+        light_level,
+    };
     let cmd = match action {
         Action::Status => {
             print_status(&state);
@@ -123,7 +135,9 @@ fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
     let client = commands.client_builder().create()?;
     let pending = client.send_copy(cmd)?;
     // Homing from the far end at seek speed takes a minute or so; moves less.
-    let timeout = Duration::from_secs_f64(config.stage.rail.homing.timeout_s.max(config.stage.turntable.homing.timeout_s) + 30.0);
+    let timeout = Duration::from_secs_f64(
+        config.stage.rail.homing.timeout_s.max(config.stage.turntable.homing.timeout_s) + 30.0,
+    );
     let deadline = Instant::now() + timeout;
     let reply = loop {
         if let Some(r) = pending.receive()? {
@@ -132,7 +146,9 @@ fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
         if Instant::now() > deadline {
             bail!("no reply from the stage daemon within {timeout:?}");
         }
-        node.wait(ipc::COMMAND_POLL).map_err(|_| anyhow!("interrupted; the daemon finishes or stops the move on its own"))?;
+        node.wait(ipc::COMMAND_POLL).map_err(|_| {
+            anyhow!("interrupted; the daemon finishes or stops the move on its own")
+        })?;
     };
     if reply.ok != 1 {
         bail!("the stage refused: {} (the daemon's log says why)", reply_meaning(reply.code));

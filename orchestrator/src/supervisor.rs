@@ -5,14 +5,14 @@
 //! instead of hanging; Ctrl-C or SIGTERM disables the stage and stops the children.
 
 use std::fs::File;
-use std::path::{Path, PathBuf};
 use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use iceoryx2::prelude::*;
+use indicatif::{ProgressBar, ProgressStyle};
 
 use testbed_core::Config;
 use testbed_ipc_types::*;
@@ -69,7 +69,12 @@ impl Daemon {
     }
 
     /// `testbed <name> args...` (a tool such as the recorder, supervised like a daemon).
-    fn spawn_tool(name: &'static str, config: &Path, args: &[String], logs: &Path) -> Result<Daemon> {
+    fn spawn_tool(
+        name: &'static str,
+        config: &Path,
+        args: &[String],
+        logs: &Path,
+    ) -> Result<Daemon> {
         Self::start(name, config, &[&[name.to_string()], args].concat(), logs)
     }
 
@@ -77,8 +82,7 @@ impl Daemon {
         let log = logs.join(format!("{name}.log"));
         let out = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
         let mut cmd = Command::new(std::env::current_exe()?);
-        cmd
-            .arg("--config")
+        cmd.arg("--config")
             .arg(config)
             .args(args)
             .stdin(Stdio::null())
@@ -95,9 +99,7 @@ impl Daemon {
                 Ok(())
             });
         }
-        let child = cmd
-            .spawn()
-            .with_context(|| format!("starting the {name} daemon"))?;
+        let child = cmd.spawn().with_context(|| format!("starting the {name} daemon"))?;
         Ok(Daemon { name, child, log })
     }
 
@@ -107,7 +109,12 @@ impl Daemon {
             let text = std::fs::read_to_string(&self.log).unwrap_or_default();
             let tail: Vec<&str> = text.lines().rev().take(12).collect();
             let tail: Vec<&str> = tail.into_iter().rev().collect();
-            bail!("the {} daemon exited ({status}); last lines of {}:\n{}", self.name, self.log.display(), tail.join("\n"));
+            bail!(
+                "the {} daemon exited ({status}); last lines of {}:\n{}",
+                self.name,
+                self.log.display(),
+                tail.join("\n")
+            );
         }
         Ok(())
     }
@@ -152,7 +159,8 @@ pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptio
         bail!("{}: already exists; a recording is never overwritten", r.display());
     }
     let mut dir = RunDir::create(out, config_path)?;
-    let result = sweep(config, &dir, opts).and_then(|received| summarize(config, &dir, received, opts));
+    let result =
+        sweep(config, &dir, opts).and_then(|received| summarize(config, &dir, received, opts));
     if let Err(e) = &result {
         dir.fail(format!("{e:#}"));
     }
@@ -164,28 +172,47 @@ pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptio
 fn summarize(config: &Config, dir: &RunDir, received: u64, opts: &PipelineOptions) -> Result<()> {
     let (rows, summary) = crate::analyze_cmd::summarize_csv(&dir.path.join("run.csv"), config)?;
     if rows.len() as u64 != received {
-        bail!("run.csv has {} rows but the supervisor saw {received} estimates: rows were lost", rows.len());
+        bail!(
+            "run.csv has {} rows but the supervisor saw {received} estimates: rows were lost",
+            rows.len()
+        );
     }
     if let Some(rec) = &opts.record {
         // One estimate per frame: the recording must have every frame.
-        let recorded = testbed_pipeline::frames_dir::read_index(rec, config.camera.width_px, config.camera.height_px)?.len() as u64;
+        let recorded = testbed_pipeline::frames_dir::read_index(
+            rec,
+            config.camera.width_px,
+            config.camera.height_px,
+        )?
+        .len() as u64;
         if recorded != received {
             bail!("{} holds {recorded} frames but {received} were estimated: frames were not recorded (see logs/record.log)", rec.display());
         }
     }
     let mode = match &opts.detection {
         testbed_pipeline::natural::Detection::Aruco => "fiducial".to_string(),
-        testbed_pipeline::natural::Detection::Natural(map) => format!("natural features, map {}", map.display()),
+        testbed_pipeline::natural::Detection::Natural(map) => {
+            format!("natural features, map {}", map.display())
+        }
     };
     let title = match &opts.source {
         FrameSource::Render => format!("Rendered-image sweep ({mode})"),
         FrameSource::Replay(from) => format!("Replayed frames from {} ({mode})", from.display()),
         FrameSource::Direct => "Direct simulated sweep through the processes".to_string(),
-        FrameSource::Rpicam => format!("Camera frames ({}) ({mode})", config.capture.rpicam.command),
-        FrameSource::V4l2 => format!("Webcam frames (/dev/video{}) ({mode})", config.capture.v4l2.device),
+        FrameSource::Rpicam => {
+            format!("Camera frames ({}) ({mode})", config.capture.rpicam.command)
+        }
+        FrameSource::V4l2 => {
+            format!("Webcam frames (/dev/video{}) ({mode})", config.capture.v4l2.device)
+        }
     };
     let md = crate::analyze_cmd::write_summary(&dir.path, &title, &summary, "")?;
-    testbed_analysis::figures::write_figures(&rows, &summary, config.estimator.sigma_pixel, &dir.path)?;
+    testbed_analysis::figures::write_figures(
+        &rows,
+        &summary,
+        config.estimator.sigma_pixel,
+        &dir.path,
+    )?;
     println!("{md}\nwrote {}", dir.path.display());
     Ok(())
 }
@@ -206,7 +233,13 @@ struct Launched {
 
 /// Create the services, start the daemons (and a logger writing `log_csv`, if given) and wait
 /// until every port is connected.
-fn launch(config: &Config, opts: &PipelineOptions, config_copy: &Path, logs: &Path, log_csv: Option<&Path>) -> Result<Launched> {
+fn launch(
+    config: &Config,
+    opts: &PipelineOptions,
+    config_copy: &Path,
+    logs: &Path,
+    log_csv: Option<&Path>,
+) -> Result<Launched> {
     let d = &opts.domain;
     let node = ipc::node("supervisor")?;
     // The supervisor creates every service first, with the settings it owns.
@@ -226,16 +259,36 @@ fn launch(config: &Config, opts: &PipelineOptions, config_copy: &Path, logs: &Pa
     let with = |extra: &[String]| [domain.clone(), extra.to_vec()].concat();
     let mut children = Children(vec![]);
     if let Some(dir) = &opts.record {
-        children.0.push(Daemon::spawn_tool("record", config_copy, &with(&["--out".into(), dir.display().to_string()]), logs)?);
+        children.0.push(Daemon::spawn_tool(
+            "record",
+            config_copy,
+            &with(&["--out".into(), dir.display().to_string()]),
+            logs,
+        )?);
     }
     if let Some(csv) = log_csv {
-        children.0.push(Daemon::spawn("logger", config_copy, &with(&["--out".into(), csv.display().to_string()]), logs)?);
+        children.0.push(Daemon::spawn(
+            "logger",
+            config_copy,
+            &with(&["--out".into(), csv.display().to_string()]),
+            logs,
+        )?);
     }
     let backend = match opts.stage {
         testbed_pipeline::stage::Backend::Sim => "sim",
         testbed_pipeline::stage::Backend::Rpi => "rpi",
     };
-    children.0.push(Daemon::spawn("stage", config_copy, &with(&["--backend".into(), backend.into(), "--time-scale".into(), opts.time_scale.to_string()]), logs)?);
+    children.0.push(Daemon::spawn(
+        "stage",
+        config_copy,
+        &with(&[
+            "--backend".into(),
+            backend.into(),
+            "--time-scale".into(),
+            opts.time_scale.to_string(),
+        ]),
+        logs,
+    )?);
     let detection = opts.detection.daemon_args();
     children.0.push(Daemon::spawn("estimate", config_copy, &with(&detection), logs)?);
     // Every frame source is the capture daemon with its arguments, followed by detect; the
@@ -244,7 +297,9 @@ fn launch(config: &Config, opts: &PipelineOptions, config_copy: &Path, logs: &Pa
     let source = |name: &str| vec!["--source".to_string(), name.to_string()];
     let capture_args = match &opts.source {
         FrameSource::Render => Some(seed.clone()),
-        FrameSource::Replay(dir) => Some([source("replay"), vec!["--replay".into(), dir.display().to_string()]].concat()),
+        FrameSource::Replay(dir) => {
+            Some([source("replay"), vec!["--replay".into(), dir.display().to_string()]].concat())
+        }
         FrameSource::Rpicam => Some(source("rpicam")),
         FrameSource::V4l2 => Some(source("v4l2")),
         FrameSource::Direct => None,
@@ -266,7 +321,9 @@ fn launch(config: &Config, opts: &PipelineOptions, config_copy: &Path, logs: &Pa
     loop {
         children.check()?;
         let frame_subscribers = 1 + opts.record.is_some() as usize;
-        let frames_ready = !frames_expected || (frames.dynamic_config().number_of_publishers() == 1 && frames.dynamic_config().number_of_subscribers() >= frame_subscribers);
+        let frames_ready = !frames_expected
+            || (frames.dynamic_config().number_of_publishers() == 1
+                && frames.dynamic_config().number_of_subscribers() >= frame_subscribers);
         let ready = frames_ready
             && observations.dynamic_config().number_of_publishers() == 1
             && observations.dynamic_config().number_of_subscribers() >= 1
@@ -280,10 +337,21 @@ fn launch(config: &Config, opts: &PipelineOptions, config_copy: &Path, logs: &Pa
         if started.elapsed() > READY_TIMEOUT {
             bail!("the daemons did not connect within {READY_TIMEOUT:?}; see {}", logs.display());
         }
-        node.wait(Duration::from_millis(20)).map_err(|_| anyhow!("interrupted (SIGINT or SIGTERM) while starting"))?;
+        node.wait(Duration::from_millis(20))
+            .map_err(|_| anyhow!("interrupted (SIGINT or SIGTERM) while starting"))?;
     }
     tracing::info!("pipeline ready on testbed/{d} after {:.1} s", started.elapsed().as_secs_f64());
-    Ok(Launched { node, _frames: frames, _observations: observations, _estimates: estimates, stage_svc, capture_svc, est_sub, est_listener, children })
+    Ok(Launched {
+        node,
+        _frames: frames,
+        _observations: observations,
+        _estimates: estimates,
+        stage_svc,
+        capture_svc,
+        est_sub,
+        est_listener,
+        children,
+    })
 }
 
 /// `testbed up`: the pipeline without a sweep, until Ctrl-C or SIGTERM. The stage is homed;
@@ -294,12 +362,20 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
     }
     std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
     let config_copy = logs.join("config.yaml");
-    std::fs::copy(config_path, &config_copy).with_context(|| format!("copying {}", config_path.display()))?;
-    let Launched { node, stage_svc, mut children, .. } = launch(config, opts, &config_copy, logs, None)?;
+    std::fs::copy(config_path, &config_copy)
+        .with_context(|| format!("copying {}", config_path.display()))?;
+    let Launched { node, stage_svc, mut children, .. } =
+        launch(config, opts, &config_copy, logs, None)?;
     let stage = stage_svc.client_builder().create()?;
     let call_stage = |cmd: StageCommand, children: &mut Children| -> Result<Reply> {
         let pending = stage.send_copy(cmd)?;
-        wait_reply(&node, || pending.receive().map(|r| r.map(|r| *r.payload())).map_err(|e| anyhow!("{e:?}")), Duration::from_secs(120), children, "stage")
+        wait_reply(
+            &node,
+            || pending.receive().map(|r| r.map(|r| *r.payload())).map_err(|e| anyhow!("{e:?}")),
+            Duration::from_secs(120),
+            children,
+            "stage",
+        )
     };
     call_stage(StageCommand { kind: STAGE_HOME, ..Default::default() }, &mut children)?;
     println!("pipeline up on domain {} (logs in {}); attach a logger with `testbed log --domain {} --out FILE.csv`; Ctrl-C stops it", opts.domain, logs.display(), opts.domain);
@@ -323,32 +399,73 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
     let logs = dir.path.join("logs");
     std::fs::create_dir(&logs)?;
     let Launched { node, stage_svc, capture_svc, est_sub, est_listener, mut children, .. } =
-        launch(config, opts, &dir.path.join("config.yaml"), &logs, Some(&dir.path.join("run.csv")))?;
+        launch(
+            config,
+            opts,
+            &dir.path.join("config.yaml"),
+            &logs,
+            Some(&dir.path.join("run.csv")),
+        )?;
     let stage = stage_svc.client_builder().create()?;
     let capture = capture_svc.client_builder().create()?;
-    let call_stage = |cmd: StageCommand, timeout: Duration, children: &mut Children| -> Result<Reply> {
-        let pending = stage.send_copy(cmd)?;
-        wait_reply(&node, || pending.receive().map(|r| r.map(|r| *r.payload())).map_err(|e| anyhow!("{e:?}")), timeout, children, "stage")
-    };
+    let call_stage =
+        |cmd: StageCommand, timeout: Duration, children: &mut Children| -> Result<Reply> {
+            let pending = stage.send_copy(cmd)?;
+            wait_reply(
+                &node,
+                || pending.receive().map(|r| r.map(|r| *r.payload())).map_err(|e| anyhow!("{e:?}")),
+                timeout,
+                children,
+                "stage",
+            )
+        };
 
     let schedule = stations(config);
     let n = config.run.frames_per_station;
     let bar = ProgressBar::new(schedule.len() as u64 * n as u64);
-    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
     let mut received = 0u64;
     let outcome = (|| -> Result<()> {
-        let home = call_stage(StageCommand { kind: STAGE_HOME, ..Default::default() }, Duration::from_secs(120), &mut children)?;
+        let home = call_stage(
+            StageCommand { kind: STAGE_HOME, ..Default::default() },
+            Duration::from_secs(120),
+            &mut children,
+        )?;
         if home.ok != 1 {
-            bail!("homing failed ({}); see {}", reply_meaning(home.code), logs.join("stage.log").display());
+            bail!(
+                "homing failed ({}); see {}",
+                reply_meaning(home.code),
+                logs.join("stage.log").display()
+            );
         }
         for st in &schedule {
-            let cmd = StageCommand { kind: STAGE_GOTO, station: st.index, rail_m: st.rail_m, turntable_rad: st.turntable_rad, light_level: st.light_level };
-            let r = call_stage(cmd, Duration::from_secs_f64(st.move_s * opts.time_scale) + STATION_SLACK, &mut children)?;
+            let cmd = StageCommand {
+                kind: STAGE_GOTO,
+                station: st.index,
+                rail_m: st.rail_m,
+                turntable_rad: st.turntable_rad,
+                light_level: st.light_level,
+            };
+            let r = call_stage(
+                cmd,
+                Duration::from_secs_f64(st.move_s * opts.time_scale) + STATION_SLACK,
+                &mut children,
+            )?;
             if r.ok != 1 {
-                bail!("station {}: the stage refused the move ({}); see {}", st.index, reply_meaning(r.code), logs.join("stage.log").display());
+                bail!(
+                    "station {}: the stage refused the move ({}); see {}",
+                    st.index,
+                    reply_meaning(r.code),
+                    logs.join("stage.log").display()
+                );
             }
             let pending = capture.send_copy(CaptureCommand { station: st.index, frames: n })?;
-            let deadline = Instant::now() + Duration::from_secs_f64(n as f64 * config.run.frame_interval_s) + STATION_SLACK;
+            let deadline = Instant::now()
+                + Duration::from_secs_f64(n as f64 * config.run.frame_interval_s)
+                + STATION_SLACK;
             let mut got = 0;
             let mut captured = None;
             while got < n {
@@ -365,8 +482,14 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                     if e.header.station == st.index {
                         got += 1;
                         bar.inc(1);
-                        let err = (ipc::from_wire(&e.estimate).p - ipc::from_wire(&e.header.truth).p).norm() * 1e3;
-                        bar.set_message(format!("station {} at {:.2} m, {} landmarks, position error {err:.3} mm", st.index, st.standoff_m, e.n_accepted));
+                        let err = (ipc::from_wire(&e.estimate).p
+                            - ipc::from_wire(&e.header.truth).p)
+                            .norm()
+                            * 1e3;
+                        bar.set_message(format!(
+                            "station {} at {:.2} m, {} landmarks, position error {err:.3} mm",
+                            st.index, st.standoff_m, e.n_accepted
+                        ));
                     }
                 }
                 if captured.is_none() {
@@ -376,7 +499,12 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                         // that (with its log's tail) rather than the bare code.
                         std::thread::sleep(Duration::from_millis(300));
                         children.check()?;
-                        bail!("station {}: capture failed ({}); see {}", st.index, reply_meaning(code), logs.join("capture.log").display());
+                        bail!(
+                            "station {}: capture failed ({}); see {}",
+                            st.index,
+                            reply_meaning(code),
+                            logs.join("capture.log").display()
+                        );
                     }
                 }
             }
@@ -385,7 +513,11 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
     })();
     bar.finish_and_clear();
     // Whatever happened: drivers off, light off, then the children stop (logger last).
-    let _ = call_stage(StageCommand { kind: STAGE_DISABLE, ..Default::default() }, Duration::from_secs(5), &mut children);
+    let _ = call_stage(
+        StageCommand { kind: STAGE_DISABLE, ..Default::default() },
+        Duration::from_secs(5),
+        &mut children,
+    );
     drop(children);
     // Estimates still in our buffer count too (the logger has them as well).
     while let Some(_e) = est_sub.receive()? {
@@ -396,7 +528,13 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
 }
 
 /// Wait for a reply while watching the children and the signals.
-fn wait_reply(node: &Node<ipc::Svc>, mut poll: impl FnMut() -> Result<Option<Reply>>, timeout: Duration, children: &mut Children, what: &str) -> Result<Reply> {
+fn wait_reply(
+    node: &Node<ipc::Svc>,
+    mut poll: impl FnMut() -> Result<Option<Reply>>,
+    timeout: Duration,
+    children: &mut Children,
+    what: &str,
+) -> Result<Reply> {
     let deadline = Instant::now() + timeout;
     loop {
         if let Some(r) = poll()? {
@@ -406,6 +544,8 @@ fn wait_reply(node: &Node<ipc::Svc>, mut poll: impl FnMut() -> Result<Option<Rep
         if Instant::now() > deadline {
             bail!("no reply from the {what} daemon within {timeout:?}");
         }
-        node.wait(ipc::COMMAND_POLL).map_err(|_| anyhow!("interrupted (SIGINT or SIGTERM) while waiting for the {what} daemon"))?;
+        node.wait(ipc::COMMAND_POLL).map_err(|_| {
+            anyhow!("interrupted (SIGINT or SIGTERM) while waiting for the {what} daemon")
+        })?;
     }
 }

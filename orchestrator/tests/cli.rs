@@ -19,14 +19,19 @@ fn stderr(o: &Output) -> String {
 fn direct_run_writes_a_complete_run_directory_whose_summary_the_csv_reproduces() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
-    let o = testbed(&["run", "--simulate", "--direct", "--in-process", "--out", out.to_str().unwrap()]);
+    let o =
+        testbed(&["run", "--simulate", "--direct", "--in-process", "--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     for f in ["run.csv", "config.yaml", "manifest.json", "summary.json", "summary.md"] {
         assert!(out.join(f).is_file(), "missing {f}");
     }
     // The config copy is verbatim.
-    assert_eq!(std::fs::read(out.join("config.yaml")).unwrap(), std::fs::read(repo().join("config.yaml")).unwrap());
-    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        std::fs::read(out.join("config.yaml")).unwrap(),
+        std::fs::read(repo().join("config.yaml")).unwrap()
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["status"], "ok");
     assert!(manifest["ended"].is_string());
 
@@ -35,13 +40,17 @@ fn direct_run_writes_a_complete_run_directory_whose_summary_the_csv_reproduces()
     assert_eq!(data.rows.len(), 100);
     assert!(data.rows.iter().all(|r| r.true_qw != 0.0 && r.est_qw != 0.0));
     let config = testbed_core::Config::load(&out.join("config.yaml")).unwrap();
-    let again = testbed_analysis::summary::summarize(&data.rows, &testbed_analysis::summary::SummaryParams {
-        steady_state_after: config.run.steady_state_after,
-        converged_position_m: config.run.converged_position_m,
-        sigma_pixel: config.estimator.sigma_pixel,
-    })
+    let again = testbed_analysis::summary::summarize(
+        &data.rows,
+        &testbed_analysis::summary::SummaryParams {
+            steady_state_after: config.run.steady_state_after,
+            converged_position_m: config.run.converged_position_m,
+            sigma_pixel: config.estimator.sigma_pixel,
+        },
+    )
     .unwrap();
-    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_close(&json, &serde_json::to_value(&again).unwrap(), "summary");
 }
 
@@ -76,9 +85,14 @@ fn an_existing_run_directory_is_never_overwritten() {
     let out = tmp.path().join("run");
     std::fs::create_dir(&out).unwrap();
     std::fs::write(out.join("run.csv"), "precious").unwrap();
-    let o = testbed(&["run", "--simulate", "--direct", "--in-process", "--out", out.to_str().unwrap()]);
+    let o =
+        testbed(&["run", "--simulate", "--direct", "--in-process", "--out", out.to_str().unwrap()]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("already exists; a run directory is never overwritten"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("already exists; a run directory is never overwritten"),
+        "{}",
+        stderr(&o)
+    );
     assert_eq!(std::fs::read_to_string(out.join("run.csv")).unwrap(), "precious");
 }
 
@@ -86,13 +100,29 @@ fn an_existing_run_directory_is_never_overwritten() {
 fn an_invalid_config_is_rejected_with_its_path_before_anything_runs() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("bad.yaml");
-    let text = std::fs::read_to_string(repo().join("config.yaml")).unwrap().replacen("  sigma_pixel: 0.7 ", "  sigma_pixel: -0.7 ", 1);
+    let text = std::fs::read_to_string(repo().join("config.yaml")).unwrap().replacen(
+        "  sigma_pixel: 0.7 ",
+        "  sigma_pixel: -0.7 ",
+        1,
+    );
     std::fs::write(&cfg, text).unwrap();
     let out = tmp.path().join("run");
-    let o = testbed(&["--config", cfg.to_str().unwrap(), "run", "--simulate", "--direct", "--in-process", "--out", out.to_str().unwrap()]);
+    let o = testbed(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "run",
+        "--simulate",
+        "--direct",
+        "--in-process",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
     let e = stderr(&o);
-    assert!(e.contains("bad.yaml") && e.contains("estimator.sigma_pixel = -0.7: must be positive"), "{e}");
+    assert!(
+        e.contains("bad.yaml") && e.contains("estimator.sigma_pixel = -0.7: must be positive"),
+        "{e}"
+    );
     assert!(!out.exists(), "nothing may be created for an invalid config");
     let o = testbed(&["--config", cfg.to_str().unwrap(), "config", "check"]);
     assert_eq!(o.status.code(), Some(1));
@@ -113,15 +143,40 @@ fn runs_that_cannot_start_say_why_before_anything_starts() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("never");
     let missing = tmp.path().join("no_map.bin");
-    let o = testbed(&["run", "--simulate", "--mode", "natural", "--map", missing.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = testbed(&[
+        "run",
+        "--simulate",
+        "--mode",
+        "natural",
+        "--map",
+        missing.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("no_map.bin") && stderr(&o).contains("testbed map build"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no_map.bin") && stderr(&o).contains("testbed map build"),
+        "{}",
+        stderr(&o)
+    );
     assert!(!out.exists());
-    let o = testbed(&["run", "--simulate", "--direct", "--mode", "natural", "--out", out.to_str().unwrap()]);
+    let o = testbed(&[
+        "run",
+        "--simulate",
+        "--direct",
+        "--mode",
+        "natural",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(stderr(&o).contains("--mode natural needs images"), "{}", stderr(&o));
     assert!(!out.exists());
     let o = testbed(&["run", "--direct", "--out", out.to_str().unwrap()]);
-    assert!(stderr(&o).contains("--direct and --replay are simulations: add --simulate"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("--direct and --replay are simulations: add --simulate"),
+        "{}",
+        stderr(&o)
+    );
     assert!(!out.exists());
 }
 
@@ -129,12 +184,25 @@ fn runs_that_cannot_start_say_why_before_anything_starts() {
 fn monte_carlo_reports_anees_with_bounds() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("mc");
-    let o = testbed(&["run", "--simulate", "--direct", "--monte-carlo", "10", "--out", out.to_str().unwrap()]);
+    let o = testbed(&[
+        "run",
+        "--simulate",
+        "--direct",
+        "--monte-carlo",
+        "10",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("monte_carlo.json")).unwrap()).unwrap();
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("monte_carlo.json")).unwrap()).unwrap();
     assert_eq!(r["runs"], 10);
     for k in ["anees_position", "anees_attitude", "anis"] {
-        let (m, lo, hi) = (r[k]["mean"].as_f64().unwrap(), r[k]["lower"].as_f64().unwrap(), r[k]["upper"].as_f64().unwrap());
+        let (m, lo, hi) = (
+            r[k]["mean"].as_f64().unwrap(),
+            r[k]["lower"].as_f64().unwrap(),
+            r[k]["upper"].as_f64().unwrap(),
+        );
         assert!(lo < hi && m.is_finite(), "{k}: {m} [{lo}, {hi}]");
     }
     // chi2(30) / 10 at 95%: [1.67, 4.70].
@@ -146,14 +214,32 @@ fn monte_carlo_reports_anees_with_bounds() {
 fn analyze_export_and_diagram_work_from_the_run_directory() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
-    assert!(testbed(&["run", "--simulate", "--direct", "--in-process", "--out", run.to_str().unwrap()]).status.success());
+    assert!(testbed(&[
+        "run",
+        "--simulate",
+        "--direct",
+        "--in-process",
+        "--out",
+        run.to_str().unwrap()
+    ])
+    .status
+    .success());
     let figs = tmp.path().join("figs");
-    let o = testbed(&["analyze", run.join("run.csv").to_str().unwrap(), "--out", figs.to_str().unwrap()]);
+    let o = testbed(&[
+        "analyze",
+        run.join("run.csv").to_str().unwrap(),
+        "--out",
+        figs.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     for name in ["errors", "standoff", "residuals", "consistency"] {
         for ext in ["png", "svg"] {
             let f = figs.join(format!("{name}.{ext}"));
-            assert!(std::fs::metadata(&f).map(|m| m.len() > 10_000).unwrap_or(false), "{} missing or tiny", f.display());
+            assert!(
+                std::fs::metadata(&f).map(|m| m.len() > 10_000).unwrap_or(false),
+                "{} missing or tiny",
+                f.display()
+            );
         }
     }
     assert!(figs.join("summary.json").is_file() && figs.join("summary.md").is_file());
@@ -169,7 +255,10 @@ fn analyze_export_and_diagram_work_from_the_run_directory() {
     let o = testbed(&["diagram", "--out", svg.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = std::fs::read_to_string(&svg).unwrap();
-    assert!(text.contains("rail: 600 mm travel") && text.contains("66 deg HFOV"), "the diagram must be drawn from config");
+    assert!(
+        text.contains("rail: 600 mm travel") && text.contains("66 deg HFOV"),
+        "the diagram must be drawn from config"
+    );
 }
 
 #[test]
@@ -177,7 +266,12 @@ fn analyze_rejects_a_broken_csv_with_its_line() {
     let tmp = tempfile::tempdir().unwrap();
     let csv = tmp.path().join("run.csv");
     std::fs::write(&csv, "frame_seq,station\n1,2\n").unwrap();
-    let o = testbed(&["analyze", csv.to_str().unwrap(), "--out", tmp.path().join("o").to_str().unwrap()]);
+    let o = testbed(&[
+        "analyze",
+        csv.to_str().unwrap(),
+        "--out",
+        tmp.path().join("o").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("missing columns"), "{}", stderr(&o));
 }
@@ -187,24 +281,51 @@ fn stage_budget_dry_run_and_a_missing_daemon() {
     let o = testbed(&["stage", "budget"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let table = String::from_utf8_lossy(&o.stdout);
-    for row in ["rail step resolution", "homing repeatability, two-speed", "residual backlash", "mount offset", "total"] {
+    for row in [
+        "rail step resolution",
+        "homing repeatability, two-speed",
+        "residual backlash",
+        "mount offset",
+        "total",
+    ] {
         assert!(table.contains(row), "no {row:?} in\n{table}");
     }
     let o = testbed(&["stage", "move", "--rail-mm", "120", "--dry-run"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = String::from_utf8_lossy(&o.stdout);
-    assert!(out.contains("rail 120.0000 mm") && out.contains("simulated truth: carriage 1"), "{out}");
+    assert!(
+        out.contains("rail 120.0000 mm") && out.contains("simulated truth: carriage 1"),
+        "{out}"
+    );
     let o = testbed(&["stage", "move", "--rail-mm", "620", "--dry-run"]);
-    assert!(!o.status.success() && stderr(&o).contains("outside the travel [0, 0.6"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("outside the travel [0, 0.6"),
+        "{}",
+        stderr(&o)
+    );
     let o = testbed(&["stage", "status", "--domain", &format!("nobody-{}", std::process::id())]);
-    assert!(!o.status.success() && stderr(&o).contains("no stage daemon on testbed/nobody-"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("no stage daemon on testbed/nobody-"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
 fn doctor_reports_every_check_and_fails_only_on_what_the_pipeline_needs() {
     let o = testbed(&["doctor"]);
     let out = String::from_utf8_lossy(&o.stdout);
-    for name in ["machine", "OpenCV", "/dev/shm", "iceoryx2 leftovers", "GPIO", "light PWM", "camera", "clock source", "real-time priority"] {
+    for name in [
+        "machine",
+        "OpenCV",
+        "/dev/shm",
+        "iceoryx2 leftovers",
+        "GPIO",
+        "light PWM",
+        "camera",
+        "clock source",
+        "real-time priority",
+    ] {
         assert!(out.contains(name), "no {name:?} check in\n{out}");
     }
     assert!(out.contains("OpenCV               4."), "{out}");
@@ -220,7 +341,11 @@ fn committed_cad_files_are_what_the_config_generates() {
     let o = testbed(&["cad", "--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     for f in ["body.scad", "markers.svg"] {
-        assert_eq!(std::fs::read_to_string(out.join(f)).unwrap(), std::fs::read_to_string(repo().join("CAD").join(f)).unwrap(), "CAD/{f} is stale: run `testbed cad --out CAD`");
+        assert_eq!(
+            std::fs::read_to_string(out.join(f)).unwrap(),
+            std::fs::read_to_string(repo().join("CAD").join(f)).unwrap(),
+            "CAD/{f} is stale: run `testbed cad --out CAD`"
+        );
     }
     assert!(std::fs::metadata(out.join("body.stl")).unwrap().len() > 1_000_000);
     // Never overwritten.
@@ -236,23 +361,46 @@ fn calibration_on_rendered_board_views_recovers_the_camera_and_writes_only_the_c
     std::fs::write(&config, &shipped).unwrap();
     let views = tmp.path().join("views");
     let cfg = config.to_str().unwrap();
-    let o = testbed(&["--config", cfg, "calibrate", "capture", "--simulate", "--out", views.to_str().unwrap()]);
+    let o = testbed(&[
+        "--config",
+        cfg,
+        "calibrate",
+        "capture",
+        "--simulate",
+        "--out",
+        views.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(String::from_utf8_lossy(&o.stdout).contains("image coverage 100%"));
-    let o = testbed(&["--config", cfg, "calibrate", "solve", "--views", views.to_str().unwrap(), "--write"]);
+    let o = testbed(&[
+        "--config",
+        cfg,
+        "calibrate",
+        "solve",
+        "--views",
+        views.to_str().unwrap(),
+        "--write",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = String::from_utf8_lossy(&o.stdout);
-    let rms: f64 = out.split("reprojection RMS ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+    let rms: f64 =
+        out.split("reprojection RMS ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
     assert!(rms < 0.5, "{out}");
     let written = testbed_core::Config::load(&config).unwrap();
     let truth = testbed_core::Config::load(&repo().join("config.yaml")).unwrap();
-    assert!((written.camera.fx_px / truth.camera.fx_px - 1.0).abs() < 0.005 && (written.camera.fy_px / truth.camera.fy_px - 1.0).abs() < 0.005);
+    assert!(
+        (written.camera.fx_px / truth.camera.fx_px - 1.0).abs() < 0.005
+            && (written.camera.fy_px / truth.camera.fy_px - 1.0).abs() < 0.005
+    );
     // Only the camera block's values changed; comments and every other line as they were.
     let after = std::fs::read_to_string(&config).unwrap();
     for (a, b) in shipped.lines().zip(after.lines()) {
         if a != b {
             let key = a.trim_start().split(':').next().unwrap();
-            assert!(["fx_px", "fy_px", "cx_px", "cy_px", "distortion", "hfov_deg"].contains(&key), "{a:?} became {b:?}");
+            assert!(
+                ["fx_px", "fy_px", "cx_px", "cy_px", "distortion", "hfov_deg"].contains(&key),
+                "{a:?} became {b:?}"
+            );
             if let Some(c) = a.find(" #") {
                 assert!(b.ends_with(&a[c + 1..]), "comment lost: {a:?} became {b:?}");
             }
@@ -264,7 +412,8 @@ fn calibration_on_rendered_board_views_recovers_the_camera_and_writes_only_the_c
 #[test]
 fn a_rig_run_off_the_rig_fails_at_once_naming_the_missing_hardware() {
     // On a Pi this would move the motors: not a test to run there.
-    if std::fs::read_to_string("/proc/device-tree/model").is_ok_and(|m| m.contains("Raspberry Pi")) {
+    if std::fs::read_to_string("/proc/device-tree/model").is_ok_and(|m| m.contains("Raspberry Pi"))
+    {
         eprintln!("skipped on a Raspberry Pi: it would drive the stage");
         return;
     }
@@ -278,7 +427,8 @@ fn a_rig_run_off_the_rig_fails_at_once_naming_the_missing_hardware() {
     let stage = e.contains("the stage daemon exited") && e.contains("GPIO");
     let camera = e.contains("the capture daemon exited") && e.contains("rpicam-vid");
     assert!(stage || camera, "{e}");
-    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["status"], "failed");
 }
 
@@ -290,8 +440,19 @@ fn a_webcam_run_without_a_webcam_says_which_device() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("desk");
-    let o = testbed(&["run", "--simulate", "--webcam", "--time-scale", "0.02", "--out", out.to_str().unwrap()]);
+    let o = testbed(&[
+        "run",
+        "--simulate",
+        "--webcam",
+        "--time-scale",
+        "0.02",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(!o.status.success());
     let e = stderr(&o);
-    assert!(e.contains("the capture daemon exited") && e.contains("/dev/video0: cannot open it"), "{e}");
+    assert!(
+        e.contains("the capture daemon exited") && e.contains("/dev/video0: cannot open it"),
+        "{e}"
+    );
 }

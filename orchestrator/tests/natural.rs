@@ -8,13 +8,20 @@ use std::path::Path;
 use std::process::Command;
 
 fn testbed(config: &Path, args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_testbed")).arg("--config").arg(config).args(args).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_testbed"))
+        .arg("--config")
+        .arg(config)
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 #[test]
 fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let tmp = tempfile::tempdir().unwrap();
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml")).unwrap();
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
+            .unwrap();
     let text = text
         .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", "stations_m: [0.5, 0.35, 0.25]", 1)
         .replacen("frames_per_station: 20", "frames_per_station: 10", 1)
@@ -23,7 +30,19 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     std::fs::write(&config, &text).unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();
     let fid = tmp.path().join("fiducial");
-    let o = testbed(&config, &["run", "--simulate", "--time-scale", "0", "--record", &s(&fid.join("frames")), "--out", &s(&fid)]);
+    let o = testbed(
+        &config,
+        &[
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0",
+            "--record",
+            &s(&fid.join("frames")),
+            "--out",
+            &s(&fid),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
     let map_path = tmp.path().join("natural_map.bin");
@@ -36,13 +55,34 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     // The bound: every map point within 1 mm of the surface point its keypoints came
     // from (cast from the true poses).
     let worst = map.landmarks.iter().map(|l| l.truth_error_m).fold(0.0, f64::max);
-    assert!(map.landmarks.iter().all(|l| l.truth_error_m.is_finite()) && worst < 1e-3, "worst map point {:.3} mm off", worst * 1e3);
+    assert!(
+        map.landmarks.iter().all(|l| l.truth_error_m.is_finite()) && worst < 1e-3,
+        "worst map point {:.3} mm off",
+        worst * 1e3
+    );
     // Never overwritten.
     let again = testbed(&config, &["map", "build", "--from", &s(&fid), "--out", &s(&map_path)]);
-    assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("never overwritten"));
+    assert!(
+        !again.status.success()
+            && String::from_utf8_lossy(&again.stderr).contains("never overwritten")
+    );
 
     let nat = tmp.path().join("natural");
-    let o = testbed(&config, &["run", "--simulate", "--time-scale", "0", "--mode", "natural", "--map", &s(&map_path), "--out", &s(&nat)]);
+    let o = testbed(
+        &config,
+        &[
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0",
+            "--mode",
+            "natural",
+            "--map",
+            &s(&map_path),
+            "--out",
+            &s(&nat),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
     assert_eq!(rows.len(), 30);
@@ -51,24 +91,43 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let (mut wrong, mut total) = (0, 0);
     for r in &rows {
         // (A frame whose prior had not arrived yet predicts nothing; it still carries tracks.)
-        assert!(r.n_accepted >= 30 && (r.predicted == 0 || r.predicted > r.n_accepted) && r.coasted == 0, "frame {}: {} accepted of {} predicted", r.frame_seq, r.n_accepted, r.predicted);
+        assert!(
+            r.n_accepted >= 30
+                && (r.predicted == 0 || r.predicted > r.n_accepted)
+                && r.coasted == 0,
+            "frame {}: {} accepted of {} predicted",
+            r.frame_seq,
+            r.n_accepted,
+            r.predicted
+        );
         wrong += r.truth_mismatches;
         total += r.n_obs;
         let err = (r.estimate().p - r.truth().p).norm();
         assert!(err < 5e-3, "frame {} at {:.2} m: {:.2} mm", r.frame_seq, r.range_m, err * 1e3);
     }
     let predicted = rows.iter().filter(|r| r.predicted > 0).count();
-    assert!(predicted >= rows.len() - 3, "only {predicted} of {} frames had a prediction", rows.len());
+    assert!(
+        predicted >= rows.len() - 3,
+        "only {predicted} of {} frames had a prediction",
+        rows.len()
+    );
     let rate = wrong as f64 / total as f64;
     assert!(rate < 0.10, "{wrong} of {total} associations wrong");
     // The run's summary reports the same count.
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(nat.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(nat.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["association"]["wrong"].as_u64(), Some(wrong as u64));
     assert_eq!(summary["association"]["global_frames"].as_u64(), Some(1));
     // Steady-state error per station, natural against fiducial (each run's summary.json).
     let stations = |dir: &Path| -> Vec<f64> {
-        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
-        v["stations"].as_array().unwrap().iter().map(|s| s["position_error_mm"]["mean"].as_f64().unwrap()).collect()
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+        v["stations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["position_error_mm"]["mean"].as_f64().unwrap())
+            .collect()
     };
     let (f, n) = (stations(&fid), stations(&nat));
     assert_eq!(f.len(), 3);
@@ -81,14 +140,34 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let cmp = tmp.path().join("compare");
     let o = testbed(&config, &["compare", &s(&fid), &s(&nat), "--out", &s(&cmp)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(cmp.join("compare.png").is_file() && std::fs::read_to_string(cmp.join("compare.md")).unwrap().contains("natural: position error"));
+    assert!(
+        cmp.join("compare.png").is_file()
+            && std::fs::read_to_string(cmp.join("compare.md"))
+                .unwrap()
+                .contains("natural: position error")
+    );
 
     // A map is refused by a config of another surface, before anything starts.
     let other = tmp.path().join("other.yaml");
     std::fs::write(&other, text.replacen("surface_seed: 5", "surface_seed: 6", 1)).unwrap();
-    let o = testbed(&other, &["run", "--simulate", "--mode", "natural", "--map", &s(&map_path), "--out", &s(&tmp.path().join("never"))]);
+    let o = testbed(
+        &other,
+        &[
+            "run",
+            "--simulate",
+            "--mode",
+            "natural",
+            "--map",
+            &s(&map_path),
+            "--out",
+            &s(&tmp.path().join("never")),
+        ],
+    );
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("surface_seed") && !tmp.path().join("never").exists(), "{err}");
+    assert!(
+        !o.status.success() && err.contains("surface_seed") && !tmp.path().join("never").exists(),
+        "{err}"
+    );
 }
 
 /// The bald patch: a turntable sweep at 0.3 m across the side with no markers and no craters
@@ -98,40 +177,82 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
 #[test]
 fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     let tmp = tempfile::tempdir().unwrap();
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml")).unwrap();
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
+            .unwrap();
     let edit = |stations: &str, turntable: &str, frames: u32| {
-        text.replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", &format!("stations_m: {stations}"), 1)
-            .replacen("turntable_deg: [0]", &format!("turntable_deg: {turntable}"), 1)
-            .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
-            .replacen("steady_state_after: 10 ", "steady_state_after: 3 ", 1)
+        text.replacen(
+            "stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]",
+            &format!("stations_m: {stations}"),
+            1,
+        )
+        .replacen("turntable_deg: [0]", &format!("turntable_deg: {turntable}"), 1)
+        .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
+        .replacen("steady_state_after: 10 ", "steady_state_after: 3 ", 1)
     };
     let survey = tmp.path().join("survey.yaml");
-    std::fs::write(&survey, edit("[0.35, 0.28]", "[160, 180, 200, 220, 240, 260, 280, 300]", 6)).unwrap();
+    std::fs::write(&survey, edit("[0.35, 0.28]", "[160, 180, 200, 220, 240, 260, 280, 300]", 6))
+        .unwrap();
     let sweep = tmp.path().join("sweep.yaml");
-    std::fs::write(&sweep, edit("[0.3]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 8)).unwrap();
+    std::fs::write(&sweep, edit("[0.3]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 8))
+        .unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();
     let fid = tmp.path().join("survey");
-    let o = testbed(&survey, &["run", "--simulate", "--time-scale", "0", "--record", &s(&fid.join("frames")), "--out", &s(&fid)]);
+    let o = testbed(
+        &survey,
+        &[
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0",
+            "--record",
+            &s(&fid.join("frames")),
+            "--out",
+            &s(&fid),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let map = tmp.path().join("map.bin");
     let o = testbed(&survey, &["map", "build", "--from", &s(&fid), "--out", &s(&map)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let nat = tmp.path().join("natural");
-    let o = testbed(&sweep, &["run", "--simulate", "--time-scale", "0", "--mode", "natural", "--map", &s(&map), "--out", &s(&nat)]);
+    let o = testbed(
+        &sweep,
+        &[
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0",
+            "--mode",
+            "natural",
+            "--map",
+            &s(&map),
+            "--out",
+            &s(&nat),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
     let per_station = |f: &dyn Fn(&testbed_core::record::RunRow) -> f64| -> Vec<f64> {
-        (0..9).map(|st| {
-            let v: Vec<f64> = rows.iter().filter(|r| r.station == st).skip(3).map(f).collect();
-            v.iter().sum::<f64>() / v.len() as f64
-        }).collect()
+        (0..9)
+            .map(|st| {
+                let v: Vec<f64> = rows.iter().filter(|r| r.station == st).skip(3).map(f).collect();
+                v.iter().sum::<f64>() / v.len() as f64
+            })
+            .collect()
     };
     let accepted = per_station(&|r| r.n_accepted as f64);
     let sigma = per_station(&|r| (r.sig_px.powi(2) + r.sig_py.powi(2) + r.sig_pz.powi(2)).sqrt());
     let error = per_station(&|r| (r.estimate().p - r.truth().p).norm());
     for st in 0..9 {
-        eprintln!("turntable {}: {:.0} landmarks, sigma {:.3} mm, error {:.3} mm", 170 + 15 * st, accepted[st], sigma[st] * 1e3, error[st] * 1e3);
+        eprintln!(
+            "turntable {}: {:.0} landmarks, sigma {:.3} mm, error {:.3} mm",
+            170 + 15 * st,
+            accepted[st],
+            sigma[st] * 1e3,
+            error[st] * 1e3
+        );
     }
     // The patch in view (200 to 230 deg): a fraction of the landmarks of either end.
     let patch = accepted[2..5].iter().cloned().fold(f64::INFINITY, f64::min);
@@ -146,16 +267,39 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     // At 0.15 m the patch fills the view: nothing to associate, the filter starves and then
     // coasts (no inflation without evidence), and it must neither jump nor stay lost.
     let close = tmp.path().join("close.yaml");
-    std::fs::write(&close, edit("[0.15]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 8)).unwrap();
+    std::fs::write(&close, edit("[0.15]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 8))
+        .unwrap();
     let nat = tmp.path().join("close");
-    let o = testbed(&close, &["run", "--simulate", "--time-scale", "0", "--mode", "natural", "--map", &s(&map), "--out", &s(&nat)]);
+    let o = testbed(
+        &close,
+        &[
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0",
+            "--mode",
+            "natural",
+            "--map",
+            &s(&map),
+            "--out",
+            &s(&nat),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
     let coasted: Vec<u32> = rows.iter().filter(|r| r.coasted > 0).map(|r| r.station).collect();
     eprintln!("close: coasted at stations {coasted:?}");
-    assert!(!coasted.is_empty() && coasted.iter().all(|st| (2..=4).contains(st)), "coasted at {coasted:?}");
+    assert!(
+        !coasted.is_empty() && coasted.iter().all(|st| (2..=4).contains(st)),
+        "coasted at {coasted:?}"
+    );
     let worst = rows.iter().map(|r| (r.estimate().p - r.truth().p).norm()).fold(0.0, f64::max);
     assert!(worst < 5e-3, "the estimate jumped by {:.1} mm", worst * 1e3);
-    let last = rows.iter().rev().take(4).map(|r| (r.estimate().p - r.truth().p).norm()).fold(0.0, f64::max);
+    let last = rows
+        .iter()
+        .rev()
+        .take(4)
+        .map(|r| (r.estimate().p - r.truth().p).norm())
+        .fold(0.0, f64::max);
     assert!(last < 1e-3, "not recovered: {:.2} mm at the end", last * 1e3);
 }

@@ -4,7 +4,9 @@ use std::path::Path;
 use std::process::Command;
 
 fn short_config(dir: &Path, stations: &str, frames: u32) -> std::path::PathBuf {
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml")).unwrap();
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
+            .unwrap();
     let text = text
         .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", &format!("stations_m: {stations}"), 1)
         .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
@@ -25,7 +27,18 @@ fn a_short_rendered_sweep_through_the_processes_logs_every_frame() {
     let out = tmp.path().join("run");
     let domain = format!("test-sweep-{}", std::process::id());
     let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--out", out.to_str().unwrap(), "--domain", &domain, "--time-scale", "0.02"])
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "run",
+            "--simulate",
+            "--out",
+            out.to_str().unwrap(),
+            "--domain",
+            &domain,
+            "--time-scale",
+            "0.02",
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -38,13 +51,20 @@ fn a_short_rendered_sweep_through_the_processes_logs_every_frame() {
         assert!(r.true_qw != 0.0 && r.est_qw != 0.0);
         assert!(r.n_accepted >= 8, "frame {}: {} landmarks", r.frame_seq, r.n_accepted);
         let s = r.stamps();
-        assert!(s.t_captured_ns < s.t_published_ns && s.t_published_ns <= s.t_detect_in_ns && s.t_detect_in_ns < s.t_detect_out_ns
-            && s.t_detect_out_ns <= s.t_estimate_in_ns && s.t_estimate_in_ns < s.t_estimate_out_ns, "stamps out of order: {s:?}");
+        assert!(
+            s.t_captured_ns < s.t_published_ns
+                && s.t_published_ns <= s.t_detect_in_ns
+                && s.t_detect_in_ns < s.t_detect_out_ns
+                && s.t_detect_out_ns <= s.t_estimate_in_ns
+                && s.t_estimate_in_ns < s.t_estimate_out_ns,
+            "stamps out of order: {s:?}"
+        );
     }
     let last = data.rows.last().unwrap();
     let err = (last.estimate().p - last.truth().p).norm();
     assert!(err < 0.002, "position error at the last station {:.3} mm", err * 1e3);
-    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["status"], "ok", "{manifest}");
     assert!(out.join("errors.png").is_file() && out.join("summary.json").is_file());
 }
@@ -82,7 +102,18 @@ impl Drop for KillOnDrop {
 
 fn spawn_run(config: &Path, out: &Path, domain: &str) -> std::process::Child {
     Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--out", out.to_str().unwrap(), "--domain", domain, "--time-scale", "0.02"])
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "run",
+            "--simulate",
+            "--out",
+            out.to_str().unwrap(),
+            "--domain",
+            domain,
+            "--time-scale",
+            "0.02",
+        ])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -104,11 +135,16 @@ fn a_killed_daemon_fails_the_run_with_a_clear_message() {
     unsafe { libc::kill(pids[0], libc::SIGKILL) };
     let killed = std::time::Instant::now();
     let o = run.wait_with_output().unwrap();
-    assert!(killed.elapsed().as_secs() < 10, "the supervisor took {:?} to notice", killed.elapsed());
+    assert!(
+        killed.elapsed().as_secs() < 10,
+        "the supervisor took {:?} to notice",
+        killed.elapsed()
+    );
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("the detect daemon exited") && e.contains("signal: 9"), "{e}");
-    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["status"], "failed");
     // The other daemons were stopped.
     std::thread::sleep(std::time::Duration::from_millis(200));
@@ -129,7 +165,11 @@ fn a_killed_supervisor_takes_its_daemons_down_and_the_stage_disables_first() {
     run.wait().unwrap();
     let start = std::time::Instant::now();
     while !pids_of(&format!("--domain {domain}")).is_empty() {
-        assert!(start.elapsed().as_secs() < 10, "daemons outlived their supervisor: {:?}", pids_of(&format!("--domain {domain}")));
+        assert!(
+            start.elapsed().as_secs() < 10,
+            "daemons outlived their supervisor: {:?}",
+            pids_of(&format!("--domain {domain}"))
+        );
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     let log = std::fs::read_to_string(out.join("logs/stage.log")).unwrap();
@@ -137,21 +177,33 @@ fn a_killed_supervisor_takes_its_daemons_down_and_the_stage_disables_first() {
 }
 
 #[test]
-fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_gets_every_later_row() {
+fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_gets_every_later_row(
+) {
     let tmp = tempfile::tempdir().unwrap();
     let config = short_config(tmp.path(), "[0.4, 0.3]", 12);
     let (out_a, out_b) = (tmp.path().join("a"), tmp.path().join("b"));
-    let (da, db) = (format!("test-a-{}", std::process::id()), format!("test-b-{}", std::process::id()));
+    let (da, db) =
+        (format!("test-a-{}", std::process::id()), format!("test-b-{}", std::process::id()));
     let a = spawn_run(&config, &out_a, &da);
     let b = spawn_run(&config, &out_b, &db);
     // Attach a second logger to pipeline A once it is running.
     let csv_a = out_a.join("run.csv");
     wait_for_lines(&csv_a, 4);
     let late = tmp.path().join("late.csv");
-    let mut logger = KillOnDrop(Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", config.to_str().unwrap(), "log", "--domain", &da, "--out", late.to_str().unwrap()])
-        .spawn()
-        .unwrap());
+    let mut logger = KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_testbed"))
+            .args([
+                "--config",
+                config.to_str().unwrap(),
+                "log",
+                "--domain",
+                &da,
+                "--out",
+                late.to_str().unwrap(),
+            ])
+            .spawn()
+            .unwrap(),
+    );
     let (oa, ob) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
     assert!(oa.status.success(), "{}", String::from_utf8_lossy(&oa.stderr));
     assert!(ob.status.success(), "{}", String::from_utf8_lossy(&ob.stderr));
@@ -163,7 +215,12 @@ fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_
     assert_eq!(rows(&out_b.join("run.csv")).len(), 24);
     // The late logger has every row from its attachment on: a non-empty suffix of A's.
     let (all, tail) = (rows(&csv_a), rows(&late));
-    assert!(!tail.is_empty() && tail.len() < all.len(), "late logger got {} of {}", tail.len(), all.len());
+    assert!(
+        !tail.is_empty() && tail.len() < all.len(),
+        "late logger got {} of {}",
+        tail.len(),
+        all.len()
+    );
     let offset = all.len() - tail.len();
     for (x, y) in all[offset..].iter().zip(&tail) {
         assert_eq!(x.frame_seq, y.frame_seq);
@@ -183,10 +240,17 @@ fn sigint_disables_the_stage_stops_the_children_and_marks_the_run() {
     unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
     let o = run.wait_with_output().unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("interrupted"), "{}", String::from_utf8_lossy(&o.stderr));
-    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("interrupted"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["status"], "failed");
-    assert!(std::fs::read_to_string(out.join("logs/stage.log")).unwrap().contains("stage disabled"));
+    assert!(std::fs::read_to_string(out.join("logs/stage.log"))
+        .unwrap()
+        .contains("stage disabled"));
     std::thread::sleep(std::time::Duration::from_millis(200));
     assert!(pids_of(&format!("--domain {domain}")).is_empty(), "daemons left running");
     // What was logged is complete rows only.
@@ -201,7 +265,17 @@ fn up_runs_the_pipeline_until_ctrl_c_and_then_disables_the_stage() {
     let logs = tmp.path().join("logs");
     let domain = format!("test-up-{}", std::process::id());
     let mut up = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", config.to_str().unwrap(), "up", "--logs", logs.to_str().unwrap(), "--domain", &domain, "--time-scale", "0.01"])
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "up",
+            "--logs",
+            logs.to_str().unwrap(),
+            "--domain",
+            &domain,
+            "--time-scale",
+            "0.01",
+        ])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -216,7 +290,8 @@ fn up_runs_the_pipeline_until_ctrl_c_and_then_disables_the_stage() {
             let _ = tx.send(line);
         }
     });
-    let said = rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the pipeline never came up");
+    let said =
+        rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the pipeline never came up");
     assert!(said.contains(&format!("pipeline up on domain {domain}")), "{said}");
     assert!(!pids_of(&format!("daemon capture --domain {domain}")).is_empty());
     unsafe { libc::kill(up.id() as i32, libc::SIGINT) };
@@ -233,11 +308,13 @@ fn bench_commands_drive_a_running_stage_daemon() {
     let config = short_config(tmp.path(), "[0.4]", 1);
     let domain = format!("test-bench-{}", std::process::id());
     let cfg = config.to_str().unwrap();
-    let mut daemon = KillOnDrop(Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", cfg, "daemon", "stage", "--domain", &domain, "--time-scale", "0"])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap());
+    let mut daemon = KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_testbed"))
+            .args(["--config", cfg, "daemon", "stage", "--domain", &domain, "--time-scale", "0"])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let stage = |args: &[&str]| {
         let mut all = vec!["--config", cfg, "stage"];
         all.extend_from_slice(args);
@@ -251,7 +328,11 @@ fn bench_commands_drive_a_running_stage_daemon() {
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     let refused = stage(&["move", "--rail-mm", "100"]);
-    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("not homed"), "{}", String::from_utf8_lossy(&refused.stderr));
+    assert!(
+        !refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("not homed"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
     assert!(stage(&["home"]).status.success());
     let moved = stage(&["move", "--rail-mm", "250"]);
     assert!(moved.status.success(), "{}", String::from_utf8_lossy(&moved.stderr));
@@ -259,13 +340,24 @@ fn bench_commands_drive_a_running_stage_daemon() {
     assert!(turned.status.success());
     let status = String::from_utf8_lossy(&stage(&["status"]).stdout).into_owned();
     // 30 deg is 1333.3 microsteps of 0.0225 deg: the table stops at the nearest, 29.9925.
-    assert!(status.contains("homed true") && status.contains("rail 250.0000 mm") && status.contains("turntable 29.99"), "{status}");
+    assert!(
+        status.contains("homed true")
+            && status.contains("rail 250.0000 mm")
+            && status.contains("turntable 29.99"),
+        "{status}"
+    );
     let out_of_travel = stage(&["move", "--rail-mm", "700"]);
-    assert!(String::from_utf8_lossy(&out_of_travel.stderr).contains("target outside the travel"), "{}", String::from_utf8_lossy(&out_of_travel.stderr));
+    assert!(
+        String::from_utf8_lossy(&out_of_travel.stderr).contains("target outside the travel"),
+        "{}",
+        String::from_utf8_lossy(&out_of_travel.stderr)
+    );
     // Still where it was.
     assert!(String::from_utf8_lossy(&stage(&["status"]).stdout).contains("rail 250.0000 mm"));
     unsafe { libc::kill(daemon.0.id() as i32, libc::SIGTERM) };
-    let o = std::mem::replace(&mut daemon.0, Command::new("true").spawn().unwrap()).wait_with_output().unwrap();
+    let o = std::mem::replace(&mut daemon.0, Command::new("true").spawn().unwrap())
+        .wait_with_output()
+        .unwrap();
     assert!(o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("stage disabled: drivers off, light off"));
 }
@@ -278,7 +370,16 @@ fn a_recorded_sweep_replays_through_detect_and_estimate_to_the_same_result() {
     let frames = tmp.path().join("frames");
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
     let run = |extra: &[&str], out: &Path| {
-        let mut args = vec!["--config", cfg, "run", "--simulate", "--time-scale", "0.02", "--out", out.to_str().unwrap()];
+        let mut args = vec![
+            "--config",
+            cfg,
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0.02",
+            "--out",
+            out.to_str().unwrap(),
+        ];
         args.extend_from_slice(extra);
         Command::new(env!("CARGO_BIN_EXE_testbed")).args(&args).output().unwrap()
     };
@@ -294,18 +395,44 @@ fn a_recorded_sweep_replays_through_detect_and_estimate_to_the_same_result() {
     assert_eq!(ra.len(), rb.len());
     for (x, y) in ra.iter().zip(&rb) {
         // The same pixels: the same detections, the same truth.
-        assert_eq!((x.station, x.n_obs, x.n_accepted), (y.station, y.n_obs, y.n_accepted), "frame {}", x.frame_seq);
+        assert_eq!(
+            (x.station, x.n_obs, x.n_accepted),
+            (y.station, y.n_obs, y.n_accepted),
+            "frame {}",
+            x.frame_seq
+        );
         assert_eq!(x.truth().p, y.truth().p);
         // The filter's time steps come from the wall clock, so the estimates agree closely,
         // not bit for bit.
-        assert!((x.estimate().p - y.estimate().p).norm() < 2e-5, "frame {}: {:?} vs {:?}", x.frame_seq, x.estimate().p, y.estimate().p);
+        assert!(
+            (x.estimate().p - y.estimate().p).norm() < 2e-5,
+            "frame {}: {:?} vs {:?}",
+            x.frame_seq,
+            x.estimate().p,
+            y.estimate().p
+        );
     }
     // A recording is never overwritten, and a replay that asks for more than was recorded fails.
     let o = run(&["--record", frames.to_str().unwrap()], &tmp.path().join("c"));
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("already exists"));
-    let more = short_config(&std::fs::create_dir_all(tmp.path().join("more")).map(|_| tmp.path().join("more")).unwrap(), "[0.4, 0.3]", 6);
+    let more = short_config(
+        &std::fs::create_dir_all(tmp.path().join("more")).map(|_| tmp.path().join("more")).unwrap(),
+        "[0.4, 0.3]",
+        6,
+    );
     let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", more.to_str().unwrap(), "run", "--simulate", "--time-scale", "0.02", "--replay", frames.to_str().unwrap(), "--out", tmp.path().join("d").to_str().unwrap()])
+        .args([
+            "--config",
+            more.to_str().unwrap(),
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0.02",
+            "--replay",
+            frames.to_str().unwrap(),
+            "--out",
+            tmp.path().join("d").to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(!o.status.success());
@@ -320,14 +447,39 @@ fn the_direct_simulator_replaces_capture_and_detect_and_agrees_with_the_in_proce
     let cfg = config.to_str().unwrap();
     let (a, b) = (tmp.path().join("procs"), tmp.path().join("inproc"));
     let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", cfg, "run", "--simulate", "--direct", "--time-scale", "0.02", "--out", a.to_str().unwrap()])
+        .args([
+            "--config",
+            cfg,
+            "run",
+            "--simulate",
+            "--direct",
+            "--time-scale",
+            "0.02",
+            "--out",
+            a.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let log = std::fs::read_dir(a.join("logs")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect::<Vec<_>>();
-    assert!(log.contains(&"direct.log".to_string()) && !log.contains(&"detect.log".to_string()), "{log:?}");
+    let log = std::fs::read_dir(a.join("logs"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect::<Vec<_>>();
+    assert!(
+        log.contains(&"direct.log".to_string()) && !log.contains(&"detect.log".to_string()),
+        "{log:?}"
+    );
     let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", cfg, "run", "--simulate", "--direct", "--in-process", "--out", b.to_str().unwrap()])
+        .args([
+            "--config",
+            cfg,
+            "run",
+            "--simulate",
+            "--direct",
+            "--in-process",
+            "--out",
+            b.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -346,7 +498,13 @@ fn the_direct_simulator_replaces_capture_and_detect_and_agrees_with_the_in_proce
     for (x, y) in ra.iter().zip(&rb).skip(2) {
         // Both runs converge alike (from 114 mm to millimetres by the third frame); the process
         // run also carries the stage's real offset.
-        assert!(err(x) < 5e-3 && (err(x) - err(y)).abs() < 3e-4, "frame {}: {:.3} mm through the processes, {:.3} in process", x.frame_seq, err(x) * 1e3, err(y) * 1e3);
+        assert!(
+            err(x) < 5e-3 && (err(x) - err(y)).abs() < 3e-4,
+            "frame {}: {:.3} mm through the processes, {:.3} in process",
+            x.frame_seq,
+            err(x) * 1e3,
+            err(y) * 1e3
+        );
     }
 }
 
@@ -354,12 +512,25 @@ fn the_direct_simulator_replaces_capture_and_detect_and_agrees_with_the_in_proce
 fn pnp_on_the_first_frame_initializes_the_filter() {
     let tmp = tempfile::tempdir().unwrap();
     let config = short_config(tmp.path(), "[0.4, 0.3]", 3);
-    let text = std::fs::read_to_string(&config).unwrap().replacen("    source: config ", "    source: pnp ", 1);
+    let text = std::fs::read_to_string(&config).unwrap().replacen(
+        "    source: config ",
+        "    source: pnp ",
+        1,
+    );
     assert!(text.contains("    source: pnp "), "the shipped config changed shape");
     std::fs::write(&config, text).unwrap();
     let out = tmp.path().join("run");
     let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--time-scale", "0.02", "--out", out.to_str().unwrap()])
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0.02",
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -372,10 +543,22 @@ fn pnp_on_the_first_frame_initializes_the_filter() {
     assert!((rows[0].estimate().p - rows[0].truth().p).norm() < 3e-3);
     // The in-process direct run cannot do PnP: it says so.
     let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--direct", "--in-process", "--out", tmp.path().join("d").to_str().unwrap()])
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "run",
+            "--simulate",
+            "--direct",
+            "--in-process",
+            "--out",
+            tmp.path().join("d").to_str().unwrap(),
+        ])
         .output()
         .unwrap();
-    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("pnp runs in the estimate daemon"));
+    assert!(
+        !o.status.success()
+            && String::from_utf8_lossy(&o.stderr).contains("pnp runs in the estimate daemon")
+    );
 }
 
 #[test]
@@ -385,12 +568,29 @@ fn calibrate_noise_measures_the_detector_at_the_parked_stage_and_writes_the_conf
     let cfg = config.to_str().unwrap();
     let logs = tmp.path().join("logs");
     let domain = format!("test-noise-{}", std::process::id());
-    let up = KillOnDrop(Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", cfg, "up", "--logs", logs.to_str().unwrap(), "--domain", &domain, "--time-scale", "0"])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap());
-    let tb = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_testbed")).args([&["--config", cfg], args].concat()).output().unwrap();
+    let up = KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_testbed"))
+            .args([
+                "--config",
+                cfg,
+                "up",
+                "--logs",
+                logs.to_str().unwrap(),
+                "--domain",
+                &domain,
+                "--time-scale",
+                "0",
+            ])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let tb = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_testbed"))
+            .args([&["--config", cfg], args].concat())
+            .output()
+            .unwrap()
+    };
     let start = std::time::Instant::now();
     // `up` homes the stage; once homed, park it at 0.4 m with the light on.
     while !tb(&["stage", "status", "--domain", &domain]).stdout.starts_with(b"homed true") {
@@ -399,7 +599,12 @@ fn calibrate_noise_measures_the_detector_at_the_parked_stage_and_writes_the_conf
     }
     // Not lit: nothing to measure, and it says why.
     let dark = tb(&["calibrate", "noise", "--domain", &domain, "--frames", "10"]);
-    assert!(!dark.status.success() && String::from_utf8_lossy(&dark.stderr).contains("is the body in view and lit"), "{}", String::from_utf8_lossy(&dark.stderr));
+    assert!(
+        !dark.status.success()
+            && String::from_utf8_lossy(&dark.stderr).contains("is the body in view and lit"),
+        "{}",
+        String::from_utf8_lossy(&dark.stderr)
+    );
     assert!(tb(&["stage", "move", "--rail-mm", "250", "--domain", &domain]).status.success());
     assert!(tb(&["stage", "light", "--level", "1", "--domain", &domain]).status.success());
     let o = tb(&["calibrate", "noise", "--domain", &domain, "--frames", "20", "--write"]);
@@ -412,25 +617,50 @@ fn calibrate_noise_measures_the_detector_at_the_parked_stage_and_writes_the_conf
     // Calibration views from the live camera: the simulated camera shows the body, not a
     // board, so it finds none and says so (views from the rendered board are tested in cli.rs).
     let views = tmp.path().join("views");
-    let o = tb(&["calibrate", "capture", "--domain", &domain, "--out", views.to_str().unwrap(), "--max-frames", "3"]);
-    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no board with at least 12 ChArUco corners in 3 frames"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = tb(&[
+        "calibrate",
+        "capture",
+        "--domain",
+        &domain,
+        "--out",
+        views.to_str().unwrap(),
+        "--max-frames",
+        "3",
+    ]);
+    assert!(
+        !o.status.success()
+            && String::from_utf8_lossy(&o.stderr)
+                .contains("no board with at least 12 ChArUco corners in 3 frames"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     drop(up);
 }
 
 /// A config whose camera is the rpicam stand-in with these extra arguments.
 fn rpicam_config(dir: &Path, extra: &str) -> std::path::PathBuf {
     let path = short_config(dir, "[0.4, 0.3]", 3);
-    let text = std::fs::read_to_string(&path).unwrap()
-        .replacen("    command: rpicam-vid", &format!("    command: {}", env!("CARGO_BIN_EXE_rpicam_stand_in")), 1)
+    let text = std::fs::read_to_string(&path)
+        .unwrap()
+        .replacen(
+            "    command: rpicam-vid",
+            &format!("    command: {}", env!("CARGO_BIN_EXE_rpicam_stand_in")),
+            1,
+        )
         .replacen("    extra_args: []", &format!("    extra_args: {extra}"), 1)
         .replacen("    discard_frames: 3 ", "    discard_frames: 2 ", 1);
-    assert!(text.contains("rpicam_stand_in") && text.contains("discard_frames: 2 "), "the shipped config changed shape");
+    assert!(
+        text.contains("rpicam_stand_in") && text.contains("discard_frames: 2 "),
+        "the shipped config changed shape"
+    );
     std::fs::write(&path, text).unwrap();
     path
 }
 
 fn first_pixel(png: &Path) -> u8 {
-    let mut r = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(png).unwrap())).read_info().unwrap();
+    let mut r = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(png).unwrap()))
+        .read_info()
+        .unwrap();
     let mut buf = vec![0; r.output_buffer_size()];
     r.next_frame(&mut buf).unwrap();
     assert!(buf.iter().all(|b| *b == buf[0]), "{}: not one frame's Y plane", png.display());
@@ -443,26 +673,59 @@ fn the_rpicam_source_reads_y_planes_into_shared_memory_and_reports_a_dying_camer
     let config = rpicam_config(tmp.path(), "[]");
     let (frames, out) = (tmp.path().join("frames"), tmp.path().join("run"));
     let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--rpicam", "--time-scale", "0.02", "--record", frames.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "run",
+            "--simulate",
+            "--rpicam",
+            "--time-scale",
+            "0.02",
+            "--record",
+            frames.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     // Uniform frames have no markers: every update starves and the summary says so.
-    assert!(String::from_utf8_lossy(&o.stderr).contains("no steady-state updates"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no steady-state updates"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     // Each request threw away two frames, then kept three whole Y planes, in stream order.
-    let mut kept: Vec<u8> = (0..6).map(|k| first_pixel(&frames.join(format!("frame_{k:06}.png")))).collect();
+    let mut kept: Vec<u8> =
+        (0..6).map(|k| first_pixel(&frames.join(format!("frame_{k:06}.png")))).collect();
     assert_eq!(kept, [2, 3, 4, 7, 8, 9]);
     kept.clear();
     assert_eq!(testbed_analysis::read::read_run_csv(&out.join("run.csv")).unwrap().rows.len(), 6);
 
     // A camera process that dies after 6 frames (the second request needs 10), and one that
     // dies in the middle of a frame: the run fails and says what happened.
-    for (extra, expect) in [("[--stand-in-frames, '6']", "short read of the Y plane after 6 frames (0 bytes"), ("[--stand-in-frames, '8', --stand-in-short]", "short read of the Y plane after 8 frames (663552 bytes")] {
+    for (extra, expect) in [
+        ("[--stand-in-frames, '6']", "short read of the Y plane after 6 frames (0 bytes"),
+        (
+            "[--stand-in-frames, '8', --stand-in-short]",
+            "short read of the Y plane after 8 frames (663552 bytes",
+        ),
+    ] {
         let dir = tmp.path().join(format!("case-{}", expect.len()));
         std::fs::create_dir_all(&dir).unwrap();
         let config = rpicam_config(&dir, extra);
         let out = dir.join("run");
         let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-            .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--rpicam", "--time-scale", "0.02", "--out", out.to_str().unwrap()])
+            .args([
+                "--config",
+                config.to_str().unwrap(),
+                "run",
+                "--simulate",
+                "--rpicam",
+                "--time-scale",
+                "0.02",
+                "--out",
+                out.to_str().unwrap(),
+            ])
             .output()
             .unwrap();
         assert!(!o.status.success());

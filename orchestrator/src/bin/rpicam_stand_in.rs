@@ -10,7 +10,12 @@ use std::io::Write;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let value = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse::<usize>().ok());
+    let value = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .and_then(|v| v.parse::<usize>().ok())
+    };
     let (Some(w), Some(h)) = (value("--width"), value("--height")) else {
         eprintln!("rpicam_stand_in: --width and --height are required");
         std::process::exit(2);
@@ -31,7 +36,8 @@ fn main() {
         }
         y.fill((k % 251) as u8);
         // The reader closing the pipe ends the stream, as it does for rpicam-vid.
-        if out.write_all(&y).and_then(|_| out.write_all(&chroma)).and_then(|_| out.flush()).is_err() {
+        if out.write_all(&y).and_then(|_| out.write_all(&chroma)).and_then(|_| out.flush()).is_err()
+        {
             return;
         }
         k += 1;

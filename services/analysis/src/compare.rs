@@ -66,8 +66,18 @@ pub fn to_markdown(runs: &[Run]) -> String {
     for st in &first.summary.stations {
         s += &format!("| {} | {:.3} | {:.1} |", st.station, st.range_m, st.turntable_deg);
         for (r, c) in runs.iter().zip(&counts) {
-            match (r.summary.stations.iter().find(|x| x.station == st.station), c.get(&st.station)) {
-                (Some(x), Some(c)) => s += &format!(" {:.3} | {:.4} | {:.1} | {} | {} |", x.position_error_mm.mean, x.attitude_error_deg.mean, c.accepted_mean, c.tracks_lost, c.truth_mismatches),
+            match (r.summary.stations.iter().find(|x| x.station == st.station), c.get(&st.station))
+            {
+                (Some(x), Some(c)) => {
+                    s += &format!(
+                        " {:.3} | {:.4} | {:.1} | {} | {} |",
+                        x.position_error_mm.mean,
+                        x.attitude_error_deg.mean,
+                        c.accepted_mean,
+                        c.tracks_lost,
+                        c.truth_mismatches
+                    )
+                }
                 _ => s += " - | - | - | - | - |",
             }
         }
@@ -89,71 +99,176 @@ where
 {
     root.fill(&WHITE)?;
     let (title, body) = root.split_vertically(40);
-    title.titled("What data association costs: the same sweep, fiducial against natural features", ("sans-serif", 22))?;
+    title.titled(
+        "What data association costs: the same sweep, fiducial against natural features",
+        ("sans-serif", 22),
+    )?;
     let (top, bottom) = body.split_vertically(480);
     let (bl, br) = bottom.split_horizontally(700);
     // A range sweep is plotted against stand-off, a turntable sweep against the angle.
     let stations: Vec<_> = runs.iter().flat_map(|r| r.summary.stations.iter()).collect();
     let spread = |f: &dyn Fn(&crate::summary::StationSummary) -> f64| {
         let v: Vec<f64> = stations.iter().map(|s| f(s)).collect();
-        v.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - v.iter().cloned().fold(f64::INFINITY, f64::min)
+        v.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+            - v.iter().cloned().fold(f64::INFINITY, f64::min)
     };
     let by_angle = spread(&|s| s.turntable_deg) > 0.0 && spread(&|s| s.range_m) == 0.0;
-    let x_of = |s: &crate::summary::StationSummary| if by_angle { s.turntable_deg } else { s.range_m };
+    let x_of =
+        |s: &crate::summary::StationSummary| if by_angle { s.turntable_deg } else { s.range_m };
     let x_desc = if by_angle { "turntable (deg)" } else { "stand-off (m)" };
     let xs: Vec<f64> = stations.iter().map(|s| x_of(s)).collect();
-    let (x0, x1) = (xs.iter().cloned().fold(f64::INFINITY, f64::min), xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max));
+    let (x0, x1) = (
+        xs.iter().cloned().fold(f64::INFINITY, f64::min),
+        xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+    );
     let pad = ((x1 - x0) * 0.05).max(1e-3);
     let xr = (x0 - pad)..(x1 + pad);
 
-    let hi = stations.iter().filter(|s| s.updates > 0).map(|s| s.position_error_mm.mean + s.position_error_mm.std.max(0.0)).fold(0.0, f64::max).max(1e-6) * 1.15;
-    let mut chart = ChartBuilder::on(&top).margin(15).x_label_area_size(40).y_label_area_size(65).build_cartesian_2d(xr.clone(), 0.0..hi)?;
-    chart.configure_mesh().x_desc(x_desc).y_desc("steady-state position error (mm)").label_style(("sans-serif", 14)).draw()?;
+    let hi = stations
+        .iter()
+        .filter(|s| s.updates > 0)
+        .map(|s| s.position_error_mm.mean + s.position_error_mm.std.max(0.0))
+        .fold(0.0, f64::max)
+        .max(1e-6)
+        * 1.15;
+    let mut chart = ChartBuilder::on(&top)
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(65)
+        .build_cartesian_2d(xr.clone(), 0.0..hi)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc("steady-state position error (mm)")
+        .label_style(("sans-serif", 14))
+        .draw()?;
     for (i, r) in runs.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
-        let pts: Vec<(f64, f64)> = r.summary.stations.iter().filter(|s| s.updates > 0).map(|s| (x_of(s), s.position_error_mm.mean)).collect();
-        chart.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+        let pts: Vec<(f64, f64)> = r
+            .summary
+            .stations
+            .iter()
+            .filter(|s| s.updates > 0)
+            .map(|s| (x_of(s), s.position_error_mm.mean))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
             .label(r.label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2))
+            });
         chart.draw_series(pts.iter().map(|p| Circle::new(*p, 4, color.filled())))?;
         chart.draw_series(r.summary.stations.iter().filter(|s| s.updates > 0).map(|s| {
             let m = s.position_error_mm;
-            PathElement::new(vec![(x_of(s), (m.mean - m.std.max(0.0)).max(0.0)), (x_of(s), m.mean + m.std.max(0.0))], color.stroke_width(2))
+            PathElement::new(
+                vec![
+                    (x_of(s), (m.mean - m.std.max(0.0)).max(0.0)),
+                    (x_of(s), m.mean + m.std.max(0.0)),
+                ],
+                color.stroke_width(2),
+            )
         }))?;
         // The filter's own 1-sigma, dashed-looking thin line: what it claims to know.
-        let sig: Vec<(f64, f64)> = r.summary.stations.iter().filter(|s| s.updates > 0).map(|s| (x_of(s), s.position_sigma_mm)).collect();
-        chart.draw_series(LineSeries::new(sig, color.mix(0.5).stroke_width(1)))?
+        let sig: Vec<(f64, f64)> = r
+            .summary
+            .stations
+            .iter()
+            .filter(|s| s.updates > 0)
+            .map(|s| (x_of(s), s.position_sigma_mm))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(sig, color.mix(0.5).stroke_width(1)))?
             .label(format!("{}: filter 1-sigma", r.label))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color.mix(0.5).stroke_width(1)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 15, y)], color.mix(0.5).stroke_width(1))
+            });
     }
-    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
 
     let counts: Vec<_> = runs.iter().map(|r| station_counts(r.rows)).collect();
     let x_at = |r: &Run, st: u32| r.summary.stations.iter().find(|s| s.station == st).map(x_of);
-    let max_acc = counts.iter().flat_map(|c| c.values().map(|v| v.accepted_mean)).fold(1.0, f64::max) * 1.15;
-    let mut chart = ChartBuilder::on(&bl).margin(15).x_label_area_size(40).y_label_area_size(60).build_cartesian_2d(xr.clone(), 0.0..max_acc)?;
-    chart.configure_mesh().x_desc(x_desc).y_desc("landmarks accepted per frame").label_style(("sans-serif", 14)).draw()?;
+    let max_acc =
+        counts.iter().flat_map(|c| c.values().map(|v| v.accepted_mean)).fold(1.0, f64::max) * 1.15;
+    let mut chart = ChartBuilder::on(&bl)
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(xr.clone(), 0.0..max_acc)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc("landmarks accepted per frame")
+        .label_style(("sans-serif", 14))
+        .draw()?;
     for (i, (r, c)) in runs.iter().zip(&counts).enumerate() {
         let color = Palette99::pick(i).to_rgba();
-        let pts: Vec<(f64, f64)> = c.iter().filter_map(|(st, v)| x_at(r, *st).map(|x| (x, v.accepted_mean))).collect();
-        chart.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?.label(r.label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2)));
+        let pts: Vec<(f64, f64)> =
+            c.iter().filter_map(|(st, v)| x_at(r, *st).map(|x| (x, v.accepted_mean))).collect();
+        chart
+            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+            .label(r.label.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2))
+            });
         chart.draw_series(pts.iter().map(|p| Circle::new(*p, 4, color.filled())))?;
     }
-    chart.configure_series_labels().position(SeriesLabelPosition::LowerRight).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
 
-    let max_n = counts.iter().flat_map(|c| c.values().map(|v| v.tracks_lost.max(v.truth_mismatches) as f64)).fold(1.0, f64::max) * 1.15;
-    let mut chart = ChartBuilder::on(&br).margin(15).x_label_area_size(40).y_label_area_size(60).build_cartesian_2d(xr, 0.0..max_n)?;
-    chart.configure_mesh().x_desc(x_desc).y_desc("summed over the station's frames").label_style(("sans-serif", 14)).draw()?;
+    let max_n = counts
+        .iter()
+        .flat_map(|c| c.values().map(|v| v.tracks_lost.max(v.truth_mismatches) as f64))
+        .fold(1.0, f64::max)
+        * 1.15;
+    let mut chart = ChartBuilder::on(&br)
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(xr, 0.0..max_n)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc("summed over the station's frames")
+        .label_style(("sans-serif", 14))
+        .draw()?;
     for (i, (r, c)) in runs.iter().zip(&counts).enumerate() {
         let color = Palette99::pick(i).to_rgba();
-        let lost: Vec<(f64, f64)> = c.iter().filter_map(|(st, v)| x_at(r, *st).map(|x| (x, v.tracks_lost as f64))).collect();
-        let wrong: Vec<(f64, f64)> = c.iter().filter_map(|(st, v)| x_at(r, *st).map(|x| (x, v.truth_mismatches as f64))).collect();
-        chart.draw_series(LineSeries::new(lost, color.stroke_width(2)))?.label(format!("{}: tracks lost", r.label))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2)));
-        chart.draw_series(wrong.iter().map(|p| Cross::new(*p, 5, color.stroke_width(2))))?.label(format!("{}: wrong associations (truth)", r.label))
+        let lost: Vec<(f64, f64)> = c
+            .iter()
+            .filter_map(|(st, v)| x_at(r, *st).map(|x| (x, v.tracks_lost as f64)))
+            .collect();
+        let wrong: Vec<(f64, f64)> = c
+            .iter()
+            .filter_map(|(st, v)| x_at(r, *st).map(|x| (x, v.truth_mismatches as f64)))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(lost, color.stroke_width(2)))?
+            .label(format!("{}: tracks lost", r.label))
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2))
+            });
+        chart
+            .draw_series(wrong.iter().map(|p| Cross::new(*p, 5, color.stroke_width(2))))?
+            .label(format!("{}: wrong associations (truth)", r.label))
             .legend(move |(x, y)| Cross::new((x + 7, y), 5, color.stroke_width(2)));
     }
-    chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
     Ok(())
 }

@@ -34,7 +34,14 @@ impl RowError {
     /// Per-axis |error| <= 3 sigma for the 3 position then the 3 attitude components.
     pub fn inside_3sigma(&self, row: &RunRow) -> [bool; 6] {
         let s = [row.sig_px, row.sig_py, row.sig_pz, row.sig_thx, row.sig_thy, row.sig_thz];
-        let e = [self.position.x, self.position.y, self.position.z, self.attitude.x, self.attitude.y, self.attitude.z];
+        let e = [
+            self.position.x,
+            self.position.y,
+            self.position.z,
+            self.attitude.x,
+            self.attitude.y,
+            self.attitude.z,
+        ];
         std::array::from_fn(|i| e[i].abs() <= 3.0 * s[i])
     }
 }

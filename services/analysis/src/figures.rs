@@ -15,7 +15,8 @@ use crate::summary::Summary;
 
 /// Text needs a font for the PNGs (the SVGs name one); DejaVu Sans from Debian's
 /// fonts-dejavu-core, which scripts/setup.sh installs.
-const FONT_PATHS: [&str; 2] = ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/dejavu/DejaVuSans.ttf"];
+const FONT_PATHS: [&str; 2] =
+    ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/dejavu/DejaVuSans.ttf"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum FigureError {
@@ -46,13 +47,27 @@ macro_rules! png_and_svg {
         let svg = $out.join(format!("{}.svg", $name));
         {
             let $root = BitMapBackend::new(&png, $size).into_drawing_area();
-            let r: Result<(), Box<dyn std::error::Error>> = (|| { $body; $root.present()?; Ok(()) })();
-            r.map_err(|e| FigureError::Draw { file: png.display().to_string(), message: e.to_string() })?;
+            let r: Result<(), Box<dyn std::error::Error>> = (|| {
+                $body;
+                $root.present()?;
+                Ok(())
+            })();
+            r.map_err(|e| FigureError::Draw {
+                file: png.display().to_string(),
+                message: e.to_string(),
+            })?;
         }
         {
             let $root = SVGBackend::new(&svg, $size).into_drawing_area();
-            let r: Result<(), Box<dyn std::error::Error>> = (|| { $body; $root.present()?; Ok(()) })();
-            r.map_err(|e| FigureError::Draw { file: svg.display().to_string(), message: e.to_string() })?;
+            let r: Result<(), Box<dyn std::error::Error>> = (|| {
+                $body;
+                $root.present()?;
+                Ok(())
+            })();
+            r.map_err(|e| FigureError::Draw {
+                file: svg.display().to_string(),
+                message: e.to_string(),
+            })?;
         }
         written.push(png);
         written.push(svg);
@@ -62,15 +77,26 @@ macro_rules! png_and_svg {
 pub(crate) use png_and_svg;
 
 /// Write every figure into `out`; returns the files written.
-pub fn write_figures(rows: &[RunRow], summary: &Summary, sigma_pixel: f64, out: &Path) -> Result<Vec<PathBuf>, FigureError> {
+pub fn write_figures(
+    rows: &[RunRow],
+    summary: &Summary,
+    sigma_pixel: f64,
+    out: &Path,
+) -> Result<Vec<PathBuf>, FigureError> {
     font()?;
     let errs: Vec<RowError> = rows.iter().map(RowError::of).collect();
     let t: Vec<f64> = rows.iter().map(|r| r.t_s).collect();
     let mut files = Vec::new();
-    files.extend(png_and_svg!(out, "errors", (1500, 800), |root| { errors(&root, rows, &errs, &t)? }));
+    files.extend(png_and_svg!(out, "errors", (1500, 800), |root| {
+        errors(&root, rows, &errs, &t)?
+    }));
     files.extend(png_and_svg!(out, "standoff", (1300, 550), |root| { standoff(&root, summary)? }));
-    files.extend(png_and_svg!(out, "residuals", (1300, 800), |root| { residuals(&root, rows, &t, sigma_pixel)? }));
-    files.extend(png_and_svg!(out, "consistency", (1300, 800), |root| { consistency(&root, rows, &errs, &t)? }));
+    files.extend(png_and_svg!(out, "residuals", (1300, 800), |root| {
+        residuals(&root, rows, &t, sigma_pixel)?
+    }));
+    files.extend(png_and_svg!(out, "consistency", (1300, 800), |root| {
+        consistency(&root, rows, &errs, &t)?
+    }));
     Ok(files)
 }
 
@@ -87,13 +113,21 @@ fn range(xs: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
 }
 
 /// Figure 1: each error-state component against time inside +/- 3 sigma.
-fn errors<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, rows: &[RunRow], errs: &[RowError], t: &[f64]) -> Res
+fn errors<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    rows: &[RunRow],
+    errs: &[RowError],
+    t: &[f64],
+) -> Res
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
     let (title, body) = root.split_vertically(40);
-    title.titled("Estimate error inside the filter's 3-sigma envelope (after the first update)", ("sans-serif", 22))?;
+    title.titled(
+        "Estimate error inside the filter's 3-sigma envelope (after the first update)",
+        ("sans-serif", 22),
+    )?;
     let panels = body.split_evenly((2, 3));
     let names = ["x", "y", "z"];
     // Skip the first update in the scale: the 100 mm prior would flatten everything else.
@@ -101,21 +135,72 @@ where
     for (k, panel) in panels.iter().enumerate() {
         let (axis, is_att) = (k % 3, k >= 3);
         let scale = if is_att { 180.0 / std::f64::consts::PI } else { 1e3 };
-        let e: Vec<f64> = errs.iter().map(|e| if is_att { e.attitude[axis] } else { e.position[axis] } * scale).collect();
-        let s: Vec<f64> = rows.iter().map(|r| 3.0 * scale * if is_att { [r.sig_thx, r.sig_thy, r.sig_thz][axis] } else { [r.sig_px, r.sig_py, r.sig_pz][axis] }).collect();
-        let (lo, hi) = range(e[skip..].iter().copied().chain(s[skip..].iter().copied()).chain(s[skip..].iter().map(|v| -v)));
+        let e: Vec<f64> = errs
+            .iter()
+            .map(|e| if is_att { e.attitude[axis] } else { e.position[axis] } * scale)
+            .collect();
+        let s: Vec<f64> = rows
+            .iter()
+            .map(|r| {
+                3.0 * scale
+                    * if is_att {
+                        [r.sig_thx, r.sig_thy, r.sig_thz][axis]
+                    } else {
+                        [r.sig_px, r.sig_py, r.sig_pz][axis]
+                    }
+            })
+            .collect();
+        let (lo, hi) = range(
+            e[skip..]
+                .iter()
+                .copied()
+                .chain(s[skip..].iter().copied())
+                .chain(s[skip..].iter().map(|v| -v)),
+        );
         let unit = if is_att { "deg" } else { "mm" };
-        let label = format!("{} {} error ({unit})", if is_att { "attitude" } else { "position" }, names[axis]);
-        let mut chart = ChartBuilder::on(panel).margin(10).x_label_area_size(35).y_label_area_size(60)
+        let label = format!(
+            "{} {} error ({unit})",
+            if is_att { "attitude" } else { "position" },
+            names[axis]
+        );
+        let mut chart = ChartBuilder::on(panel)
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
             .build_cartesian_2d(t[0]..t[t.len() - 1].max(t[0] + 1e-6), lo..hi)?;
-        chart.configure_mesh().x_desc("time (s)").y_desc(label).label_style(("sans-serif", 14)).draw()?;
-        chart.draw_series(AreaSeries::new(t.iter().zip(&s).map(|(a, b)| (*a, *b)), 0.0, BLUE.mix(0.12)))?;
-        chart.draw_series(AreaSeries::new(t.iter().zip(&s).map(|(a, b)| (*a, -*b)), 0.0, BLUE.mix(0.12)))?
-            .label("+/- 3 sigma").legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], BLUE.mix(0.3).filled()));
-        chart.draw_series(LineSeries::new(t.iter().zip(&e).map(|(a, b)| (*a, *b)), RED.stroke_width(1)))?
-            .label("error").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], RED));
+        chart
+            .configure_mesh()
+            .x_desc("time (s)")
+            .y_desc(label)
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        chart.draw_series(AreaSeries::new(
+            t.iter().zip(&s).map(|(a, b)| (*a, *b)),
+            0.0,
+            BLUE.mix(0.12),
+        ))?;
+        chart
+            .draw_series(AreaSeries::new(
+                t.iter().zip(&s).map(|(a, b)| (*a, -*b)),
+                0.0,
+                BLUE.mix(0.12),
+            ))?
+            .label("+/- 3 sigma")
+            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], BLUE.mix(0.3).filled()));
+        chart
+            .draw_series(LineSeries::new(
+                t.iter().zip(&e).map(|(a, b)| (*a, *b)),
+                RED.stroke_width(1),
+            ))?
+            .label("error")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], RED));
         if k == 0 {
-            chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 13))
+                .draw()?;
         }
     }
     Ok(())
@@ -129,112 +214,274 @@ where
 {
     root.fill(&WHITE)?;
     let (title, body) = root.split_vertically(40);
-    title.titled("Steady-state error against stand-off (mean and +/- 1 std per station)", ("sans-serif", 22))?;
+    title.titled(
+        "Steady-state error against stand-off (mean and +/- 1 std per station)",
+        ("sans-serif", 22),
+    )?;
     let (left, right) = body.split_horizontally(650);
     let mut series: BTreeMap<(i64, i64), Vec<&crate::summary::StationSummary>> = BTreeMap::new();
     for st in summary.stations.iter().filter(|s| s.updates > 0) {
-        series.entry(((st.light_level * 1000.0).round() as i64, (st.turntable_deg * 10.0).round() as i64)).or_default().push(st);
+        series
+            .entry((
+                (st.light_level * 1000.0).round() as i64,
+                (st.turntable_deg * 10.0).round() as i64,
+            ))
+            .or_default()
+            .push(st);
     }
     let ranges = range(summary.stations.iter().map(|s| s.range_m));
     for (panel, is_att) in [(left, false), (right, true)] {
-        let get = |s: &crate::summary::StationSummary| if is_att { s.attitude_error_deg } else { s.position_error_mm };
-        let (_, hi) = range(summary.stations.iter().filter(|s| s.updates > 0).map(|s| get(s).mean + get(s).std.max(0.0)));
-        let mut chart = ChartBuilder::on(&panel).margin(15).x_label_area_size(40).y_label_area_size(65)
+        let get = |s: &crate::summary::StationSummary| {
+            if is_att {
+                s.attitude_error_deg
+            } else {
+                s.position_error_mm
+            }
+        };
+        let (_, hi) = range(
+            summary
+                .stations
+                .iter()
+                .filter(|s| s.updates > 0)
+                .map(|s| get(s).mean + get(s).std.max(0.0)),
+        );
+        let mut chart = ChartBuilder::on(&panel)
+            .margin(15)
+            .x_label_area_size(40)
+            .y_label_area_size(65)
             .build_cartesian_2d(ranges.0..ranges.1, 0.0..hi.max(1e-9))?;
-        chart.configure_mesh().x_desc("stand-off (m)")
-            .y_desc(if is_att { "attitude error (deg)" } else { "position error (mm)" }).label_style(("sans-serif", 14)).draw()?;
+        chart
+            .configure_mesh()
+            .x_desc("stand-off (m)")
+            .y_desc(if is_att { "attitude error (deg)" } else { "position error (mm)" })
+            .label_style(("sans-serif", 14))
+            .draw()?;
         for (i, ((light, tt), sts)) in series.iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
             let pts: Vec<(f64, f64)> = sts.iter().map(|s| (s.range_m, get(s).mean)).collect();
-            chart.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
-                .label(format!("light {:.2}, turntable {:.1} deg", *light as f64 / 1000.0, *tt as f64 / 10.0))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2)));
+            chart
+                .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+                .label(format!(
+                    "light {:.2}, turntable {:.1} deg",
+                    *light as f64 / 1000.0,
+                    *tt as f64 / 10.0
+                ))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2))
+                });
             chart.draw_series(pts.iter().map(|p| Circle::new(*p, 4, color.filled())))?;
             chart.draw_series(sts.iter().map(|s| {
                 let m = get(s);
                 let sd = if m.std.is_finite() { m.std } else { 0.0 };
-                PathElement::new(vec![(s.range_m, (m.mean - sd).max(0.0)), (s.range_m, m.mean + sd)], color.stroke_width(2))
+                PathElement::new(
+                    vec![(s.range_m, (m.mean - sd).max(0.0)), (s.range_m, m.mean + sd)],
+                    color.stroke_width(2),
+                )
             }))?;
         }
-        chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()?;
     }
     Ok(())
 }
 
 /// Figure 3: post-fit residual RMS against the assumed sigma, and landmark counts.
-fn residuals<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, rows: &[RunRow], t: &[f64], sigma: f64) -> Res
+fn residuals<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    rows: &[RunRow],
+    t: &[f64],
+    sigma: f64,
+) -> Res
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
     let (title, body) = root.split_vertically(40);
-    title.titled("Residuals against the assumed pixel noise, and landmarks per frame", ("sans-serif", 22))?;
+    title.titled(
+        "Residuals against the assumed pixel noise, and landmarks per frame",
+        ("sans-serif", 22),
+    )?;
     let (top, bottom) = body.split_vertically(380);
     let x = t[0]..t[t.len() - 1].max(t[0] + 1e-6);
-    let updated: Vec<(f64, f64)> = rows.iter().zip(t).filter(|(r, _)| r.updated()).map(|(r, t)| (*t, r.residual_rms_px)).collect();
+    let updated: Vec<(f64, f64)> = rows
+        .iter()
+        .zip(t)
+        .filter(|(r, _)| r.updated())
+        .map(|(r, t)| (*t, r.residual_rms_px))
+        .collect();
     let (_, hi) = range(updated.iter().map(|p| p.1).chain([sigma * 1.5]));
-    let mut chart = ChartBuilder::on(&top).margin(15).x_label_area_size(35).y_label_area_size(60).build_cartesian_2d(x.clone(), 0.0..hi)?;
-    chart.configure_mesh().x_desc("time (s)").y_desc("residual RMS (px)").label_style(("sans-serif", 14)).draw()?;
-    chart.draw_series(LineSeries::new(updated.clone(), BLUE))?.label("post-fit residual RMS per axis")
+    let mut chart = ChartBuilder::on(&top)
+        .margin(15)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x.clone(), 0.0..hi)?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("residual RMS (px)")
+        .label_style(("sans-serif", 14))
+        .draw()?;
+    chart
+        .draw_series(LineSeries::new(updated.clone(), BLUE))?
+        .label("post-fit residual RMS per axis")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE));
-    chart.draw_series(LineSeries::new(vec![(x.start, sigma), (x.end, sigma)], BLACK.stroke_width(2)))?
-        .label(format!("assumed sigma_pixel = {sigma} px")).legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
-    chart.configure_series_labels().position(SeriesLabelPosition::LowerRight).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+    chart
+        .draw_series(LineSeries::new(
+            vec![(x.start, sigma), (x.end, sigma)],
+            BLACK.stroke_width(2),
+        ))?
+        .label(format!("assumed sigma_pixel = {sigma} px"))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
 
     let max_n = rows.iter().map(|r| r.n_obs).max().unwrap_or(1).max(1) as f64 * 1.1;
-    let mut chart = ChartBuilder::on(&bottom).margin(15).x_label_area_size(35).y_label_area_size(60).build_cartesian_2d(x, 0.0..max_n)?;
-    chart.configure_mesh().x_desc("time (s)").y_desc("landmarks").label_style(("sans-serif", 14)).draw()?;
+    let mut chart = ChartBuilder::on(&bottom)
+        .margin(15)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x, 0.0..max_n)?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("landmarks")
+        .label_style(("sans-serif", 14))
+        .draw()?;
     for (name, color, f) in [
         ("reported", BLACK, (|r: &RunRow| r.n_obs) as fn(&RunRow) -> u32),
         ("accepted", GREEN, |r: &RunRow| r.n_accepted),
         ("gated", RED, |r: &RunRow| r.n_gated),
     ] {
-        chart.draw_series(LineSeries::new(rows.iter().zip(t).map(|(r, t)| (*t, f(r) as f64)), color.stroke_width(2)))?
-            .label(name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2)));
+        chart
+            .draw_series(LineSeries::new(
+                rows.iter().zip(t).map(|(r, t)| (*t, f(r) as f64)),
+                color.stroke_width(2),
+            ))?
+            .label(name)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2))
+            });
     }
-    chart.configure_series_labels().position(SeriesLabelPosition::MiddleRight).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::MiddleRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
     Ok(())
 }
 
 /// Figure 4: NEES (position, attitude; 3 dof) and NIS per dof against their per-sample 95%
 /// chi-square bounds.
-fn consistency<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, rows: &[RunRow], errs: &[RowError], t: &[f64]) -> Res
+fn consistency<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    rows: &[RunRow],
+    errs: &[RowError],
+    t: &[f64],
+) -> Res
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
     let (title, body) = root.split_vertically(40);
-    title.titled("Consistency: NEES and NIS against their 95% chi-square bounds (log scale)", ("sans-serif", 22))?;
+    title.titled(
+        "Consistency: NEES and NIS against their 95% chi-square bounds (log scale)",
+        ("sans-serif", 22),
+    )?;
     let (top, bottom) = body.split_vertically(380);
     let x = t[0]..t[t.len() - 1].max(t[0] + 1e-6);
     let (lo3, hi3) = chi2::interval(3.0, 0.95, 1.0);
-    let nees: Vec<f64> = errs.iter().flat_map(|e| [e.nees_position, e.nees_attitude]).filter(|v| *v > 0.0 && v.is_finite()).collect();
-    let (ymin, ymax) = (nees.iter().copied().fold(lo3, f64::min).max(1e-4), nees.iter().copied().fold(hi3, f64::max));
-    let mut chart = ChartBuilder::on(&top).margin(15).x_label_area_size(35).y_label_area_size(60)
+    let nees: Vec<f64> = errs
+        .iter()
+        .flat_map(|e| [e.nees_position, e.nees_attitude])
+        .filter(|v| *v > 0.0 && v.is_finite())
+        .collect();
+    let (ymin, ymax) = (
+        nees.iter().copied().fold(lo3, f64::min).max(1e-4),
+        nees.iter().copied().fold(hi3, f64::max),
+    );
+    let mut chart = ChartBuilder::on(&top)
+        .margin(15)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
         .build_cartesian_2d(x.clone(), (ymin * 0.8..ymax * 1.2).log_scale())?;
-    chart.configure_mesh().x_desc("time (s)").y_desc("NEES (3 dof)").label_style(("sans-serif", 14)).draw()?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("NEES (3 dof)")
+        .label_style(("sans-serif", 14))
+        .draw()?;
     for (name, color, att) in [("position NEES", BLUE, false), ("attitude NEES", MAGENTA, true)] {
-        chart.draw_series(LineSeries::new(t.iter().zip(errs).map(|(t, e)| (*t, if att { e.nees_attitude } else { e.nees_position }.max(ymin))), color))?
-            .label(name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
+        chart
+            .draw_series(LineSeries::new(
+                t.iter().zip(errs).map(|(t, e)| {
+                    (*t, if att { e.nees_attitude } else { e.nees_position }.max(ymin))
+                }),
+                color,
+            ))?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color));
     }
     for b in [lo3, hi3] {
-        chart.draw_series(LineSeries::new(vec![(x.start, b), (x.end, b)], BLACK.stroke_width(2)))?;
+        chart
+            .draw_series(LineSeries::new(vec![(x.start, b), (x.end, b)], BLACK.stroke_width(2)))?;
     }
-    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
 
-    let nis: Vec<(f64, f64, f64, f64)> = rows.iter().zip(t).filter(|(r, _)| r.updated() && r.nis_dof > 0).map(|(r, t)| {
-        let dof = r.nis_dof as f64;
-        let (l, h) = chi2::interval(dof, 0.95, dof);
-        (*t, r.nis / dof, l, h)
-    }).collect();
+    let nis: Vec<(f64, f64, f64, f64)> = rows
+        .iter()
+        .zip(t)
+        .filter(|(r, _)| r.updated() && r.nis_dof > 0)
+        .map(|(r, t)| {
+            let dof = r.nis_dof as f64;
+            let (l, h) = chi2::interval(dof, 0.95, dof);
+            (*t, r.nis / dof, l, h)
+        })
+        .collect();
     let (_, hi) = range(nis.iter().flat_map(|p| [p.1, p.3]));
-    let mut chart = ChartBuilder::on(&bottom).margin(15).x_label_area_size(35).y_label_area_size(60).build_cartesian_2d(x, 0.0..hi.max(2.0))?;
-    chart.configure_mesh().x_desc("time (s)").y_desc("NIS per dof").label_style(("sans-serif", 14)).draw()?;
-    chart.draw_series(LineSeries::new(nis.iter().map(|p| (p.0, p.1)), BLUE))?.label("NIS / dof")
+    let mut chart = ChartBuilder::on(&bottom)
+        .margin(15)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x, 0.0..hi.max(2.0))?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("NIS per dof")
+        .label_style(("sans-serif", 14))
+        .draw()?;
+    chart
+        .draw_series(LineSeries::new(nis.iter().map(|p| (p.0, p.1)), BLUE))?
+        .label("NIS / dof")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLUE));
-    chart.draw_series(LineSeries::new(nis.iter().map(|p| (p.0, p.2)), BLACK))?.label("95% bounds for that frame's dof")
+    chart
+        .draw_series(LineSeries::new(nis.iter().map(|p| (p.0, p.2)), BLACK))?
+        .label("95% bounds for that frame's dof")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
     chart.draw_series(LineSeries::new(nis.iter().map(|p| (p.0, p.3)), BLACK))?;
-    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
     Ok(())
 }

@@ -22,7 +22,10 @@ impl Series {
     /// Fraction of updates from `from` on that lie inside the bounds.
     pub fn inside_fraction(&self, from: usize) -> f64 {
         let idx: Vec<usize> = (from..self.value.len()).collect();
-        idx.iter().filter(|&&k| self.value[k] >= self.lower[k] && self.value[k] <= self.upper[k]).count() as f64 / idx.len() as f64
+        idx.iter()
+            .filter(|&&k| self.value[k] >= self.lower[k] && self.value[k] <= self.upper[k])
+            .count() as f64
+            / idx.len() as f64
     }
 
     /// Mean over updates from `from` on.
@@ -43,7 +46,9 @@ pub struct Consistency {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConsistencyError {
-    #[error("run {run} has {got} frames, run 0 has {want}: Monte Carlo runs must share one schedule")]
+    #[error(
+        "run {run} has {got} frames, run 0 has {want}: Monte Carlo runs must share one schedule"
+    )]
     Length { run: usize, got: usize, want: usize },
     #[error("no runs")]
     Empty,

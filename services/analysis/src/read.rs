@@ -38,13 +38,18 @@ pub fn columns() -> Vec<String> {
 
 pub fn read_run_csv(path: &Path) -> Result<RunData, ReadError> {
     let file = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| ReadError::Io { file: file.clone(), source })?;
+    let bytes =
+        std::fs::read(path).map_err(|source| ReadError::Io { file: file.clone(), source })?;
     if bytes.iter().all(u8::is_ascii_whitespace) {
         return Err(ReadError::Empty { file });
     }
     let mut r = csv::ReaderBuilder::new().flexible(true).from_reader(bytes.as_slice());
-    let headers = r.headers().map_err(|e| ReadError::Row { file: file.clone(), line: 1, message: e.to_string() })?.clone();
-    let missing: Vec<String> = columns().into_iter().filter(|c| !headers.iter().any(|h| h == c)).collect();
+    let headers = r
+        .headers()
+        .map_err(|e| ReadError::Row { file: file.clone(), line: 1, message: e.to_string() })?
+        .clone();
+    let missing: Vec<String> =
+        columns().into_iter().filter(|c| !headers.iter().any(|h| h == c)).collect();
     if !missing.is_empty() {
         return Err(ReadError::MissingColumns { file, columns: missing });
     }
@@ -53,12 +58,21 @@ pub fn read_run_csv(path: &Path) -> Result<RunData, ReadError> {
     let last = records.len().saturating_sub(1);
     for (k, rec) in records.into_iter().enumerate() {
         let line = k as u64 + 2;
-        let rec = rec.map_err(|e| ReadError::Row { file: file.clone(), line, message: e.to_string() })?;
+        let rec =
+            rec.map_err(|e| ReadError::Row { file: file.clone(), line, message: e.to_string() })?;
         if rec.len() < headers.len() && k == last {
-            data.warnings.push(format!("{file}: line {line}: truncated row ({} of {} fields), skipped", rec.len(), headers.len()));
+            data.warnings.push(format!(
+                "{file}: line {line}: truncated row ({} of {} fields), skipped",
+                rec.len(),
+                headers.len()
+            ));
             continue;
         }
-        let row: RunRow = rec.deserialize(Some(&headers)).map_err(|e| ReadError::Row { file: file.clone(), line, message: describe(&e, &headers) })?;
+        let row: RunRow = rec.deserialize(Some(&headers)).map_err(|e| ReadError::Row {
+            file: file.clone(),
+            line,
+            message: describe(&e, &headers),
+        })?;
         data.rows.push(row);
     }
     if data.rows.is_empty() {

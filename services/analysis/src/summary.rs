@@ -30,7 +30,11 @@ impl MeanStd {
         let xs: Vec<f64> = xs.into_iter().collect();
         let n = xs.len();
         let mean = xs.iter().sum::<f64>() / n as f64;
-        let var = if n > 1 { xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { f64::NAN };
+        let var = if n > 1 {
+            xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64
+        } else {
+            f64::NAN
+        };
         MeanStd { mean, std: var.sqrt(), n }
     }
 }
@@ -168,38 +172,56 @@ impl Percentiles {
     /// Nearest-rank percentiles (no interpolation: every value reported was observed).
     fn of(mut xs: Vec<f64>) -> Self {
         xs.sort_by(f64::total_cmp);
-        let rank = |p: f64| xs[(((p * xs.len() as f64).ceil() as usize).max(1) - 1).min(xs.len() - 1)];
+        let rank =
+            |p: f64| xs[(((p * xs.len() as f64).ceil() as usize).max(1) - 1).min(xs.len() - 1)];
         Percentiles { p50: rank(0.5), p99: rank(0.99), max: xs[xs.len() - 1] }
     }
 }
 
 fn latency(rows: &[RunRow]) -> Option<Latency> {
-    let piped: Vec<&RunRow> = rows.iter().filter(|r| r.t_detect_out_ns > r.t_detect_in_ns && r.t_estimate_out_ns > r.t_captured_ns).collect();
+    let piped: Vec<&RunRow> = rows
+        .iter()
+        .filter(|r| r.t_detect_out_ns > r.t_detect_in_ns && r.t_estimate_out_ns > r.t_captured_ns)
+        .collect();
     if piped.is_empty() {
         return None;
     }
-    let ms = |f: &dyn Fn(&RunRow) -> u64| Percentiles::of(piped.iter().map(|r| f(r) as f64 * 1e-6).collect());
+    let ms = |f: &dyn Fn(&RunRow) -> u64| {
+        Percentiles::of(piped.iter().map(|r| f(r) as f64 * 1e-6).collect())
+    };
     Some(Latency {
         frames: piped.len(),
         end_to_end_ms: ms(&|r| r.t_estimate_out_ns - r.t_captured_ns),
         detect_ms: ms(&|r| r.t_detect_out_ns - r.t_detect_in_ns),
         estimate_ms: ms(&|r| r.t_estimate_out_ns - r.t_estimate_in_ns),
-        other_ms: ms(&|r| (r.t_estimate_out_ns - r.t_captured_ns) - (r.t_detect_out_ns - r.t_detect_in_ns) - (r.t_estimate_out_ns - r.t_estimate_in_ns)),
+        other_ms: ms(&|r| {
+            (r.t_estimate_out_ns - r.t_captured_ns)
+                - (r.t_detect_out_ns - r.t_detect_in_ns)
+                - (r.t_estimate_out_ns - r.t_estimate_in_ns)
+        }),
     })
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum SummaryError {
-    #[error("no steady-state updates: {frames} frames, the first {after} excluded, {starved} starved")]
+    #[error(
+        "no steady-state updates: {frames} frames, the first {after} excluded, {starved} starved"
+    )]
     NoSteadyState { frames: usize, after: u32, starved: usize },
 }
 
 pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryError> {
     let errs: Vec<RowError> = rows.iter().map(RowError::of).collect();
-    let steady: Vec<usize> = (0..rows.len()).filter(|&i| i >= p.steady_state_after as usize && rows[i].updated()).collect();
+    let steady: Vec<usize> = (0..rows.len())
+        .filter(|&i| i >= p.steady_state_after as usize && rows[i].updated())
+        .collect();
     let starved = rows.iter().filter(|r| !r.updated()).count();
     if steady.is_empty() {
-        return Err(SummaryError::NoSteadyState { frames: rows.len(), after: p.steady_state_after, starved });
+        return Err(SummaryError::NoSteadyState {
+            frames: rows.len(),
+            after: p.steady_state_after,
+            starved,
+        });
     }
     let mm = |i: &usize| errs[*i].position.norm() * 1e3;
     let deg = |i: &usize| errs[*i].attitude.norm().to_degrees();
@@ -211,18 +233,21 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
     });
     // The last update above the threshold; convergence is the update after it.
     let updates: Vec<usize> = (0..rows.len()).filter(|&i| rows[i].updated()).collect();
-    let updates_to_converge = match updates.iter().rposition(|i| errs[*i].position.norm() >= p.converged_position_m) {
-        None => Some(1).filter(|_| !updates.is_empty()),
-        Some(k) if k + 1 < updates.len() => Some(k + 2),
-        Some(_) => None,
-    };
+    let updates_to_converge =
+        match updates.iter().rposition(|i| errs[*i].position.norm() >= p.converged_position_m) {
+            None => Some(1).filter(|_| !updates.is_empty()),
+            Some(k) if k + 1 < updates.len() => Some(k + 2),
+            Some(_) => None,
+        };
 
     let (sq, n): (f64, f64) = steady.iter().fold((0.0, 0.0), |(s, n), &i| {
         let m = rows[i].n_accepted as f64;
         (s + rows[i].residual_rms_px.powi(2) * m, n + m)
     });
     let inside: Vec<[bool; 6]> = steady.iter().map(|&i| errs[i].inside_3sigma(&rows[i])).collect();
-    let frac = |f: &dyn Fn(&[bool; 6]) -> bool| inside.iter().filter(|b| f(b)).count() as f64 / inside.len() as f64;
+    let frac = |f: &dyn Fn(&[bool; 6]) -> bool| {
+        inside.iter().filter(|b| f(b)).count() as f64 / inside.len() as f64
+    };
     let per_axis: [f64; 6] = std::array::from_fn(|k| frac(&|b: &[bool; 6]| b[k]));
 
     let n_steady = steady.len() as f64;
@@ -264,7 +289,8 @@ fn stations(rows: &[RunRow], errs: &[RowError], steady: &[usize]) -> Vec<Station
         .map(|s| {
             let all: Vec<&RunRow> = rows.iter().filter(|r| r.station == s).collect();
             let st: Vec<usize> = steady.iter().copied().filter(|&i| rows[i].station == s).collect();
-            let mean = |f: &dyn Fn(usize) -> f64| st.iter().map(|&i| f(i)).sum::<f64>() / st.len() as f64;
+            let mean =
+                |f: &dyn Fn(usize) -> f64| st.iter().map(|&i| f(i)).sum::<f64>() / st.len() as f64;
             let dof: f64 = st.iter().map(|&i| rows[i].nis_dof as f64).sum();
             StationSummary {
                 station: s,
@@ -274,8 +300,12 @@ fn stations(rows: &[RunRow], errs: &[RowError], steady: &[usize]) -> Vec<Station
                 frames: all.len(),
                 updates: st.len(),
                 position_error_mm: MeanStd::of(st.iter().map(|&i| errs[i].position.norm() * 1e3)),
-                attitude_error_deg: MeanStd::of(st.iter().map(|&i| errs[i].attitude.norm().to_degrees())),
-                position_sigma_mm: mean(&|i| ((rows[i].cov_p_xx + rows[i].cov_p_yy + rows[i].cov_p_zz) / 3.0).sqrt() * 1e3),
+                attitude_error_deg: MeanStd::of(
+                    st.iter().map(|&i| errs[i].attitude.norm().to_degrees()),
+                ),
+                position_sigma_mm: mean(&|i| {
+                    ((rows[i].cov_p_xx + rows[i].cov_p_yy + rows[i].cov_p_zz) / 3.0).sqrt() * 1e3
+                }),
                 accepted_mean: mean(&|i| rows[i].n_accepted as f64),
                 gated_mean: mean(&|i| rows[i].n_gated as f64),
                 nis_per_dof: st.iter().map(|&i| rows[i].nis).sum::<f64>() / dof,
@@ -290,21 +320,57 @@ impl Summary {
         let mut s = String::new();
         let f = |x: f64, d: usize| if x.is_finite() { format!("{x:.d$}") } else { "n/a".into() };
         s.push_str("| figure | value |\n|---|---|\n");
-        s.push_str(&format!("| steady-state position error | {} +/- {} mm ({} updates after the first {}) |\n",
-            f(self.position_error_mm.mean, 3), f(self.position_error_mm.std, 3), self.steady_state_updates, self.steady_state_after));
-        s.push_str(&format!("| steady-state attitude error | {} +/- {} deg |\n", f(self.attitude_error_deg.mean, 4), f(self.attitude_error_deg.std, 4)));
+        s.push_str(&format!(
+            "| steady-state position error | {} +/- {} mm ({} updates after the first {}) |\n",
+            f(self.position_error_mm.mean, 3),
+            f(self.position_error_mm.std, 3),
+            self.steady_state_updates,
+            self.steady_state_after
+        ));
+        s.push_str(&format!(
+            "| steady-state attitude error | {} +/- {} deg |\n",
+            f(self.attitude_error_deg.mean, 4),
+            f(self.attitude_error_deg.std, 4)
+        ));
         if let Some(fu) = &self.first_update {
-            s.push_str(&format!("| error after the first update | {} mm, {} deg ({} iterations) |\n",
-                f(fu.position_error_mm, 2), f(fu.attitude_error_deg, 3), fu.iterations));
+            s.push_str(&format!(
+                "| error after the first update | {} mm, {} deg ({} iterations) |\n",
+                f(fu.position_error_mm, 2),
+                f(fu.attitude_error_deg, 3),
+                fu.iterations
+            ));
         }
         let conv = self.updates_to_converge.map_or("never".to_string(), |n| n.to_string());
-        s.push_str(&format!("| updates to converge (< {} mm for good) | {conv} |\n", f(self.converged_position_mm, 1)));
-        s.push_str(&format!("| residual RMS against assumed sigma | {} px against {} px |\n", f(self.residual_rms_px, 3), f(self.sigma_pixel_assumed, 3)));
-        s.push_str(&format!("| updates with all 6 components inside 3 sigma | {}% |\n", f(100.0 * self.inside_3sigma, 1)));
-        for (name, b) in [("mean NEES, position (3 dof)", &self.nees_position), ("mean NEES, attitude (3 dof)", &self.nees_attitude), ("mean NIS per dof", &self.nis_per_dof)] {
-            s.push_str(&format!("| {name} | {} in [{}, {}]: {} |\n", f(b.mean, 3), f(b.lower, 3), f(b.upper, 3), if b.inside { "inside" } else { "outside" }));
+        s.push_str(&format!(
+            "| updates to converge (< {} mm for good) | {conv} |\n",
+            f(self.converged_position_mm, 1)
+        ));
+        s.push_str(&format!(
+            "| residual RMS against assumed sigma | {} px against {} px |\n",
+            f(self.residual_rms_px, 3),
+            f(self.sigma_pixel_assumed, 3)
+        ));
+        s.push_str(&format!(
+            "| updates with all 6 components inside 3 sigma | {}% |\n",
+            f(100.0 * self.inside_3sigma, 1)
+        ));
+        for (name, b) in [
+            ("mean NEES, position (3 dof)", &self.nees_position),
+            ("mean NEES, attitude (3 dof)", &self.nees_attitude),
+            ("mean NIS per dof", &self.nis_per_dof),
+        ] {
+            s.push_str(&format!(
+                "| {name} | {} in [{}, {}]: {} |\n",
+                f(b.mean, 3),
+                f(b.lower, 3),
+                f(b.upper, 3),
+                if b.inside { "inside" } else { "outside" }
+            ));
         }
-        s.push_str(&format!("| frames, starved, coasted | {}, {}, {} |\n", self.frames, self.starved_frames, self.coasted_frames));
+        s.push_str(&format!(
+            "| frames, starved, coasted | {}, {}, {} |\n",
+            self.frames, self.starved_frames, self.coasted_frames
+        ));
         if let Some(a) = &self.association {
             s.push_str(&format!(
                 "| associations, wrong by the truth (simulator) | {}, {} ({}%) |\n| looked for, missed; tracks lost, new | {}, {}; {}, {} |\n| frames associated without a prior | {} |\n",
@@ -315,14 +381,33 @@ impl Summary {
         s.push_str("| station | range (m) | turntable (deg) | light | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof |\n");
         s.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
         for st in &self.stations {
-            s.push_str(&format!("| {} | {:.3} | {:.1} | {:.2} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} |\n",
-                st.station, st.range_m, st.turntable_deg, st.light_level, st.updates,
-                f(st.position_error_mm.mean, 3), f(st.position_error_mm.std, 3), f(st.attitude_error_deg.mean, 4),
-                f(st.position_sigma_mm, 3), st.accepted_mean, st.gated_mean, f(st.nis_per_dof, 2)));
+            s.push_str(&format!(
+                "| {} | {:.3} | {:.1} | {:.2} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} |\n",
+                st.station,
+                st.range_m,
+                st.turntable_deg,
+                st.light_level,
+                st.updates,
+                f(st.position_error_mm.mean, 3),
+                f(st.position_error_mm.std, 3),
+                f(st.attitude_error_deg.mean, 4),
+                f(st.position_sigma_mm, 3),
+                st.accepted_mean,
+                st.gated_mean,
+                f(st.nis_per_dof, 2)
+            ));
         }
         if let Some(l) = &self.latency {
-            s.push_str(&format!("\n| latency over {} frames (ms) | p50 | p99 | max |\n|---|---|---|---|\n", l.frames));
-            for (name, p) in [("capture to estimate", &l.end_to_end_ms), ("detect", &l.detect_ms), ("estimate", &l.estimate_ms), ("everything else (transport, queues)", &l.other_ms)] {
+            s.push_str(&format!(
+                "\n| latency over {} frames (ms) | p50 | p99 | max |\n|---|---|---|---|\n",
+                l.frames
+            ));
+            for (name, p) in [
+                ("capture to estimate", &l.end_to_end_ms),
+                ("detect", &l.detect_ms),
+                ("estimate", &l.estimate_ms),
+                ("everything else (transport, queues)", &l.other_ms),
+            ] {
                 s.push_str(&format!("| {name} | {:.2} | {:.2} | {:.2} |\n", p.p50, p.p99, p.max));
             }
         }

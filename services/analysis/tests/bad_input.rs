@@ -10,7 +10,8 @@ fn good_csv(dir: &tempfile::TempDir, rows: usize) -> PathBuf {
     let path = dir.path().join("run.csv");
     let mut w = RunWriter::create(&path).unwrap();
     for k in 0..rows {
-        w.write(&RunRow { frame_seq: k as u64, true_qw: 1.0, est_qw: 1.0, ..RunRow::default() }).unwrap();
+        w.write(&RunRow { frame_seq: k as u64, true_qw: 1.0, est_qw: 1.0, ..RunRow::default() })
+            .unwrap();
     }
     path
 }

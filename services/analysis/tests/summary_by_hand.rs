@@ -7,7 +7,15 @@ use testbed_core::record::RunRow;
 
 /// A row whose estimate is off by `dx_mm` along body x and `dth_deg` about body z, with
 /// 1-sigma 1 mm and 0.1 deg on every axis.
-fn row(seq: u64, station: u32, dx_mm: f64, dth_deg: f64, rms: f64, accepted: u32, nis: f64) -> RunRow {
+fn row(
+    seq: u64,
+    station: u32,
+    dx_mm: f64,
+    dth_deg: f64,
+    rms: f64,
+    accepted: u32,
+    nis: f64,
+) -> RunRow {
     let q_true = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3);
     // q_true = q_est * exp(dtheta)  =>  q_est = q_true * exp(-dtheta).
     let q_est = q_true * UnitQuaternion::from_scaled_axis(Vector3::z() * -dth_deg.to_radians());
@@ -58,8 +66,14 @@ fn every_figure_matches_the_hand_computation() {
         row(2, 1, 2.0, 0.2, 0.8, 10, 18.0),
         row(3, 1, 3.5, 0.35, 0.7, 20, 44.0),
     ];
-    let s = summarize(&rows, &SummaryParams { steady_state_after: 1, converged_position_m: 0.005, sigma_pixel: 0.7 }).unwrap();
-    let close = |a: f64, b: f64, what: &str| assert!((a - b).abs() < 1e-9 * b.abs().max(1.0), "{what}: {a} vs {b}");
+    let s = summarize(
+        &rows,
+        &SummaryParams { steady_state_after: 1, converged_position_m: 0.005, sigma_pixel: 0.7 },
+    )
+    .unwrap();
+    let close = |a: f64, b: f64, what: &str| {
+        assert!((a - b).abs() < 1e-9 * b.abs().max(1.0), "{what}: {a} vs {b}")
+    };
 
     // Errors 1, 2, 3.5 mm: mean 13/6, sample std sqrt(19/12).
     close(s.position_error_mm.mean, 13.0 / 6.0, "position mean");

@@ -21,14 +21,22 @@ fn scene() -> (Camera, Pose, Vec<Measurement>) {
         dist: Distortion { k1: 0.012, k2: -0.03, p1: 0.0005, p2: -0.0003, k3: 0.0 },
         max_normalized_radius: 1.0,
     };
-    let truth = Pose::new(Vector3::new(0.4, 0.0, 0.0), UnitQuaternion::rotation_between(&-Vector3::x(), &Vector3::z()).unwrap_or_default());
+    let truth = Pose::new(
+        Vector3::new(0.4, 0.0, 0.0),
+        UnitQuaternion::rotation_between(&-Vector3::x(), &Vector3::z()).unwrap_or_default(),
+    );
     // 140 points on the camera-facing cap of the body, deterministic sub-pixel "noise".
     let ms = (0..140)
         .map(|k| {
             let az = -1.0 + 2.0 * (k % 14) as f64 / 13.0;
             let el = -0.7 + 1.4 * (k / 14) as f64 / 9.0;
-            let l = Vector3::new(0.08 * az.cos() * el.cos(), 0.065 * az.sin() * el.cos(), 0.05 * el.sin());
-            let pixel = camera.project(&truth.to_camera(&l)).unwrap_or_default() + Vector2::new((k as f64).sin() * 0.7, (k as f64 * 1.3).cos() * 0.7);
+            let l = Vector3::new(
+                0.08 * az.cos() * el.cos(),
+                0.065 * az.sin() * el.cos(),
+                0.05 * el.sin(),
+            );
+            let pixel = camera.project(&truth.to_camera(&l)).unwrap_or_default()
+                + Vector2::new((k as f64).sin() * 0.7, (k as f64 * 1.3).cos() * 0.7);
             Measurement { landmark: l, pixel, sigma_px: 0.7 }
         })
         .collect();
@@ -58,20 +66,30 @@ fn params() -> MekfParams {
 
 fn bench(c: &mut Criterion) {
     let (camera, truth, ms) = scene();
-    let converged = State { p: truth.p + Vector3::new(1e-4, -1e-4, 2e-4), v: Vector3::zeros(), q: truth.q };
+    let converged =
+        State { p: truth.p + Vector3::new(1e-4, -1e-4, 2e-4), v: Vector3::zeros(), q: truth.q };
     let cov = Mekf::initial_covariance(3e-4, 1e-4, 1e-3);
     let filter = Mekf::new(params(), camera.clone(), converged, cov);
     c.bench_function("mekf_update_140_converged", |b| {
-        b.iter_batched_ref(|| filter.clone(), |f| black_box(f.update(black_box(&ms))), criterion::BatchSize::SmallInput)
+        b.iter_batched_ref(
+            || filter.clone(),
+            |f| black_box(f.update(black_box(&ms))),
+            criterion::BatchSize::SmallInput,
+        )
     });
     let poor = State {
         p: truth.p + Vector3::new(0.066, -0.066, 0.066),
         v: Vector3::zeros(),
         q: truth.q * axis_angle(&Vector3::new(1.0, -1.0, 1.0), 10f64.to_radians()),
     };
-    let filter = Mekf::new(params(), camera, poor, Mekf::initial_covariance(0.1, 0.01, 10f64.to_radians()));
+    let filter =
+        Mekf::new(params(), camera, poor, Mekf::initial_covariance(0.1, 0.01, 10f64.to_radians()));
     c.bench_function("mekf_update_140_from_114mm_10deg", |b| {
-        b.iter_batched_ref(|| filter.clone(), |f| black_box(f.update(black_box(&ms))), criterion::BatchSize::SmallInput)
+        b.iter_batched_ref(
+            || filter.clone(),
+            |f| black_box(f.update(black_box(&ms))),
+            criterion::BatchSize::SmallInput,
+        )
     });
 }
 

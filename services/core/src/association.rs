@@ -69,7 +69,14 @@ pub enum Cast {
     Surface(Vector3<f64>, Vector3<f64>),
 }
 
-pub fn cast(camera: &Camera, body: &Body, pose: &Pose, pixel: &Vector2<f64>, margin_m: f64, max_incidence_rad: f64) -> Cast {
+pub fn cast(
+    camera: &Camera,
+    body: &Body,
+    pose: &Pose,
+    pixel: &Vector2<f64>,
+    margin_m: f64,
+    max_incidence_rad: f64,
+) -> Cast {
     let Some(ray) = camera.ray(pixel) else { return Cast::Miss };
     let dir = (pose.q.inverse() * ray).normalize();
     let Some((t, hit)) = body.intersect(&pose.p, &dir) else { return Cast::Miss };
@@ -123,13 +130,21 @@ pub fn predict(
         let s = o.h * cov * o.h.transpose() + Matrix2::identity() * (s_px * s_px);
         let largest = s.symmetric_eigenvalues().max().max(0.0);
         let raw = cfg.window_sigma * largest.sqrt();
-        out.visible.push(Predicted { id: l.id, pixel: o.pixel, window_px: raw.clamp(cfg.min_window_px, cfg.max_window_px), raw_window_px: raw });
+        out.visible.push(Predicted {
+            id: l.id,
+            pixel: o.pixel,
+            window_px: raw.clamp(cfg.min_window_px, cfg.max_window_px),
+            raw_window_px: raw,
+        });
     }
     out
 }
 
 /// Best and second-best Hamming distance, and the best's index.
-fn two_best(d: &Descriptor, candidates: impl Iterator<Item = (usize, Descriptor)>) -> Option<(usize, u32, u32)> {
+fn two_best(
+    d: &Descriptor,
+    candidates: impl Iterator<Item = (usize, Descriptor)>,
+) -> Option<(usize, u32, u32)> {
     let mut best: Option<(usize, u32)> = None;
     let mut second = u32::MAX;
     for (i, c) in candidates {
@@ -156,16 +171,26 @@ fn unique(mut pairs: Vec<(usize, u32, u32)>) -> Vec<(usize, u32)> {
     pairs.sort_by_key(|&(_, _, h)| h);
     let mut kp_used = std::collections::HashSet::new();
     let mut lm_used = std::collections::HashSet::new();
-    pairs.into_iter().filter(|&(k, id, _)| kp_used.insert(k) && lm_used.insert(id)).map(|(k, id, _)| (k, id)).collect()
+    pairs
+        .into_iter()
+        .filter(|&(k, id, _)| kp_used.insert(k) && lm_used.insert(id))
+        .map(|(k, id, _)| (k, id))
+        .collect()
 }
 
 /// Guided matching: each predicted landmark against the keypoints inside its window.
 /// `descriptors[id]` is landmark `id`'s. Returns (keypoint index, landmark id).
-pub fn guided_match(features: &[Feature], predicted: &[Predicted], descriptors: &[Descriptor], cfg: &AssociationConfig) -> Vec<(usize, u32)> {
+pub fn guided_match(
+    features: &[Feature],
+    predicted: &[Predicted],
+    descriptors: &[Descriptor],
+    cfg: &AssociationConfig,
+) -> Vec<(usize, u32)> {
     // Bucket the keypoints on a coarse grid so a window visits only its neighbourhood.
     const CELL: f64 = 32.0;
     let key = |p: &Vector2<f64>| ((p.x / CELL).floor() as i64, (p.y / CELL).floor() as i64);
-    let mut grid: std::collections::HashMap<(i64, i64), Vec<usize>> = std::collections::HashMap::new();
+    let mut grid: std::collections::HashMap<(i64, i64), Vec<usize>> =
+        std::collections::HashMap::new();
     for (i, f) in features.iter().enumerate() {
         grid.entry(key(&f.pixel)).or_default().push(i);
     }
@@ -193,12 +218,17 @@ pub fn guided_match(features: &[Feature], predicted: &[Predicted], descriptors: 
 
 /// Matching without a prior: every keypoint against the whole map (ratio test over all
 /// landmarks). Expect outliers; PnP with RANSAC decides.
-pub fn global_match(features: &[Feature], descriptors: &[Descriptor], cfg: &AssociationConfig) -> Vec<(usize, u32)> {
+pub fn global_match(
+    features: &[Feature],
+    descriptors: &[Descriptor],
+    cfg: &AssociationConfig,
+) -> Vec<(usize, u32)> {
     let pairs = features
         .iter()
         .enumerate()
         .filter_map(|(k, f)| {
-            let (id, best, second) = two_best(&f.descriptor, descriptors.iter().copied().enumerate())?;
+            let (id, best, second) =
+                two_best(&f.descriptor, descriptors.iter().copied().enumerate())?;
             passes(best, second, cfg).then_some((k, id as u32, best))
         })
         .collect();
@@ -210,13 +240,22 @@ mod tests {
     use super::*;
 
     fn cfg() -> AssociationConfig {
-        AssociationConfig { ratio: 0.8, max_hamming: 64, window_sigma: 3.0, min_window_px: 4.0, max_window_px: 150.0, map_sigma_m: 0.0, truth_tolerance_m: 0.002 }
+        AssociationConfig {
+            ratio: 0.8,
+            max_hamming: 64,
+            window_sigma: 3.0,
+            min_window_px: 4.0,
+            max_window_px: 150.0,
+            map_sigma_m: 0.0,
+            truth_tolerance_m: 0.002,
+        }
     }
 
     fn desc(seed: u8) -> Descriptor {
         let mut d = [0u8; 32];
         for (i, b) in d.iter_mut().enumerate() {
-            *b = (seed as u32 * 73 + i as u32 * 151).wrapping_mul(2_654_435_761) as u8 ^ seed.rotate_left(i as u32);
+            *b = (seed as u32 * 73 + i as u32 * 151).wrapping_mul(2_654_435_761) as u8
+                ^ seed.rotate_left(i as u32);
         }
         d
     }
@@ -257,6 +296,9 @@ mod tests {
         a[0] ^= 1;
         let mut b = d;
         b[1] ^= 0b11;
-        assert_eq!(two_best(&d, [(0, b), (1, a), (2, desc(4))].into_iter()).map(|(i, x, y)| (i, x, y)), Some((1, 1, 2)));
+        assert_eq!(
+            two_best(&d, [(0, b), (1, a), (2, desc(4))].into_iter()).map(|(i, x, y)| (i, x, y)),
+            Some((1, 1, 2))
+        );
     }
 }

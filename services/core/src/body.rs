@@ -191,7 +191,8 @@ impl Body {
     /// with a weight that falls from 1 toward `dense_direction` to `1 - density_bias` opposite,
     /// rejected inside the bald patch or nearer than `min_separation_m` to a placed pad.
     pub fn from_config(b: &BodyConfig) -> Result<Body, BodyError> {
-        dictionary_bits(&b.marker_dictionary).ok_or_else(|| BodyError::Dictionary(b.marker_dictionary.clone()))?;
+        dictionary_bits(&b.marker_dictionary)
+            .ok_or_else(|| BodyError::Dictionary(b.marker_dictionary.clone()))?;
         let ellipsoid = Ellipsoid::new(Vector3::from(b.semi_axes_m));
         let p = &b.placement;
         let patch_dir = Vector3::from(p.bald_patch.direction).normalize();
@@ -219,7 +220,11 @@ impl Body {
             centers.push(x);
         }
         if centers.len() < wanted {
-            return Err(BodyError::Placement { placed: centers.len(), wanted, separation: p.min_separation_m });
+            return Err(BodyError::Placement {
+                placed: centers.len(),
+                wanted,
+                separation: p.min_separation_m,
+            });
         }
         let side = pad_side(b);
         let pads = centers
@@ -233,7 +238,15 @@ impl Body {
                 let up = (up_ref - up_ref.dot(&n) * n).normalize();
                 let v = -up;
                 let u = n.cross(&v);
-                Pad { marker_id: i as u32, center: c, normal: n, u, v, marker_side: b.marker_size_m, pad_side: side }
+                Pad {
+                    marker_id: i as u32,
+                    center: c,
+                    normal: n,
+                    u,
+                    v,
+                    marker_side: b.marker_size_m,
+                    pad_side: side,
+                }
             })
             .collect();
         Ok(Body { ellipsoid, pads })
@@ -329,7 +342,10 @@ mod tests {
             }
         }
         let front = body.pads.iter().filter(|p| p.normal.x > 0.0).count();
-        assert!(front > 2 * (body.pads.len() - front), "the dense side must hold most markers: {front} of 35");
+        assert!(
+            front > 2 * (body.pads.len() - front),
+            "the dense side must hold most markers: {front} of 35"
+        );
         // Deterministic: the same config gives the same body.
         assert_eq!(Body::from_config(&cfg).unwrap(), body);
     }

@@ -54,8 +54,12 @@ impl Camera {
             max_normalized_radius: f64::INFINITY,
         };
         // The image corner farthest from the principal point, undistorted, with a 10% margin.
-        let corners = [(-0.5, -0.5), (c.width_px as f64 - 0.5, -0.5), (-0.5, c.height_px as f64 - 0.5),
-            (c.width_px as f64 - 0.5, c.height_px as f64 - 0.5)];
+        let corners = [
+            (-0.5, -0.5),
+            (c.width_px as f64 - 0.5, -0.5),
+            (-0.5, c.height_px as f64 - 0.5),
+            (c.width_px as f64 - 0.5, c.height_px as f64 - 0.5),
+        ];
         let r = corners
             .iter()
             .filter_map(|&(u, v)| cam.undistort(&Vector2::new(u, v)))
@@ -87,7 +91,10 @@ impl Camera {
 
     /// Project a camera-frame point to a pixel, with d pixel / d x_cam. `None` if the point
     /// is behind the camera or outside the model's valid field (see `max_normalized_radius`).
-    pub fn project_with_jacobian(&self, x: &Vector3<f64>) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+    pub fn project_with_jacobian(
+        &self,
+        x: &Vector3<f64>,
+    ) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
         if x.z < MIN_DEPTH_M {
             return None;
         }
@@ -147,7 +154,12 @@ impl Camera {
     }
 
     /// [`Camera::observe`] with `R(q)` computed once by the caller (the filter's inner loop).
-    pub fn observe_with(&self, r: &Matrix3<f64>, p: &Vector3<f64>, l: &Vector3<f64>) -> Option<Observed> {
+    pub fn observe_with(
+        &self,
+        r: &Matrix3<f64>,
+        p: &Vector3<f64>,
+        l: &Vector3<f64>,
+    ) -> Option<Observed> {
         let pose_p = p;
         let x = r * (l - pose_p);
         let (pixel, jx) = self.project_with_jacobian(&x)?;
@@ -201,16 +213,19 @@ mod tests {
     /// A pose whose camera sees the landmark in front of it: camera 0.2..0.7 m out along a
     /// random direction, looking roughly at the origin, plus a random tilt.
     fn pose_and_landmark() -> impl Strategy<Value = (Pose, Vector3<f64>)> {
-        (vec3(1.0), 0.2..0.7f64, vec3(0.3), vec3(0.05)).prop_filter_map("degenerate", |(dir, range, tilt, l)| {
-            if dir.norm() < 0.1 {
-                return None;
-            }
-            let p = dir.normalize() * range;
-            let look = UnitQuaternion::rotation_between(&(-p).normalize(), &Vector3::z())?;
-            let q = exp_map(&tilt) * look;
-            let pose = Pose::new(p, q);
-            (pose.to_camera(&l).z > 0.05).then_some((pose, l))
-        })
+        (vec3(1.0), 0.2..0.7f64, vec3(0.3), vec3(0.05)).prop_filter_map(
+            "degenerate",
+            |(dir, range, tilt, l)| {
+                if dir.norm() < 0.1 {
+                    return None;
+                }
+                let p = dir.normalize() * range;
+                let look = UnitQuaternion::rotation_between(&(-p).normalize(), &Vector3::z())?;
+                let q = exp_map(&tilt) * look;
+                let pose = Pose::new(p, q);
+                (pose.to_camera(&l).z > 0.05).then_some((pose, l))
+            },
+        )
     }
 
     proptest! {
@@ -272,7 +287,11 @@ mod tests {
     fn principal_point_and_axes_follow_opencv() {
         let cam = camera();
         // On the optical axis: the principal point, whatever the distortion.
-        assert!((cam.project(&Vector3::new(0.0, 0.0, 1.0)).unwrap() - Vector2::new(cam.cx, cam.cy)).norm() < 1e-12);
+        assert!(
+            (cam.project(&Vector3::new(0.0, 0.0, 1.0)).unwrap() - Vector2::new(cam.cx, cam.cy))
+                .norm()
+                < 1e-12
+        );
         // x right, y down.
         let right = cam.project(&Vector3::new(0.1, 0.0, 1.0)).unwrap();
         let down = cam.project(&Vector3::new(0.0, 0.1, 1.0)).unwrap();
@@ -292,7 +311,13 @@ mod tests {
             fy_px: cam.fy,
             cx_px: cam.cx,
             cy_px: cam.cy,
-            distortion: crate::config::DistortionConfig { k1: cam.dist.k1, k2: cam.dist.k2, p1: cam.dist.p1, p2: cam.dist.p2, k3: cam.dist.k3 },
+            distortion: crate::config::DistortionConfig {
+                k1: cam.dist.k1,
+                k2: cam.dist.k2,
+                p1: cam.dist.p1,
+                p2: cam.dist.p2,
+                k3: cam.dist.k3,
+            },
             hfov_deg: 66.0,
         };
         let cam = Camera::from_config(&cfg);

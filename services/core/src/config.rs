@@ -665,7 +665,11 @@ impl Config {
         if c.fx_px > 0.0 {
             let hfov = 2.0 * (c.width_px as f64 / 2.0 / c.fx_px).atan().to_degrees();
             if (hfov - c.hfov_deg).abs() > 1.0 || !c.hfov_deg.is_finite() {
-                v.push("camera.hfov_deg", c.hfov_deg, &format!("fx_px and width_px give {hfov:.2} deg; update one of them"));
+                v.push(
+                    "camera.hfov_deg",
+                    c.hfov_deg,
+                    &format!("fx_px and width_px give {hfov:.2} deg; update one of them"),
+                );
             }
         }
 
@@ -674,7 +678,11 @@ impl Config {
             v.range(&format!("body.semi_axes_m[{i}]"), *a, 0.005, 1.0);
         }
         if crate::body::dictionary_size(&b.marker_dictionary).is_none() {
-            v.push("body.marker_dictionary", &b.marker_dictionary, "not an OpenCV predefined dictionary (e.g. DICT_4X4_50)");
+            v.push(
+                "body.marker_dictionary",
+                &b.marker_dictionary,
+                "not an OpenCV predefined dictionary (e.g. DICT_4X4_50)",
+            );
         }
         v.range("body.marker_size_m", b.marker_size_m, 0.002, 0.2);
         v.range("body.quiet_zone_cells", b.quiet_zone_cells as f64, 1.0, 8.0);
@@ -682,7 +690,11 @@ impl Config {
         v.range("body.placement.count", p.count as f64, 1.0, 1024.0);
         if let Some(n) = crate::body::dictionary_size(&b.marker_dictionary) {
             if p.count as usize > n {
-                v.push("body.placement.count", p.count, &format!("{} holds only {n} markers", b.marker_dictionary));
+                v.push(
+                    "body.placement.count",
+                    p.count,
+                    &format!("{} holds only {n} markers", b.marker_dictionary),
+                );
             }
         }
         let pad = crate::body::pad_side(b);
@@ -706,7 +718,11 @@ impl Config {
         v.positive("stage.geometry.rail_zero_m", g.rail_zero_m);
         let dot: f64 = g.rail_axis.iter().zip(&g.up_axis).map(|(a, b)| a * b).sum();
         if dot.abs() > 0.99 * norm3(g.rail_axis) * norm3(g.up_axis) {
-            v.push("stage.geometry.up_axis", format!("{:?}", g.up_axis), "parallel to rail_axis: the camera's roll is undefined");
+            v.push(
+                "stage.geometry.up_axis",
+                format!("{:?}", g.up_axis),
+                "parallel to rail_axis: the camera's roll is undefined",
+            );
         }
         v.nonnegative("stage.geometry.mount_offset_sigma_m", g.mount_offset_sigma_m);
         for (i, r) in g.mount_rotation_deg.iter().enumerate() {
@@ -716,7 +732,12 @@ impl Config {
         // GPIO: BCM 0..=27, every pin used once.
         let mut pins: BTreeMap<u8, Vec<String>> = BTreeMap::new();
         for (axis, a) in [("rail", &s.rail), ("turntable", &s.turntable)] {
-            for (name, pin) in [("step", a.pins.step), ("dir", a.pins.dir), ("enable", a.pins.enable), ("limit", a.pins.limit)] {
+            for (name, pin) in [
+                ("step", a.pins.step),
+                ("dir", a.pins.dir),
+                ("enable", a.pins.enable),
+                ("limit", a.pins.limit),
+            ] {
                 pins.entry(pin).or_default().push(format!("stage.{axis}.pins.{name}"));
             }
         }
@@ -732,7 +753,11 @@ impl Config {
             }
         }
         if ![12u8, 13, 18, 19].contains(&self.light.pwm_pin) {
-            v.push("light.pwm_pin", self.light.pwm_pin, "no hardware PWM on this pin (use 12, 13, 18 or 19)");
+            v.push(
+                "light.pwm_pin",
+                self.light.pwm_pin,
+                "no hardware PWM on this pin (use 12, 13, 18 or 19)",
+            );
         }
 
         let l = &self.light;
@@ -745,7 +770,12 @@ impl Config {
         v.positive("estimator.sigma_pixel", e.sigma_pixel);
         v.nonnegative("estimator.process_noise.accel_psd", e.process_noise.accel_psd);
         v.nonnegative("estimator.process_noise.attitude_psd", e.process_noise.attitude_psd);
-        v.range("estimator.process_noise.feed_forward_fraction", e.process_noise.feed_forward_fraction, 0.0, 1.0);
+        v.range(
+            "estimator.process_noise.feed_forward_fraction",
+            e.process_noise.feed_forward_fraction,
+            0.0,
+            1.0,
+        );
         v.range("estimator.iterations.max", e.iterations.max as f64, 1.0, 100.0);
         v.positive("estimator.iterations.tol_position_m", e.iterations.tol_position_m);
         v.positive("estimator.iterations.tol_attitude_rad", e.iterations.tol_attitude_rad);
@@ -789,7 +819,11 @@ impl Config {
         let tt_travel = s.turntable.travel.to_degrees();
         for (k, a) in r.turntable_deg.iter().enumerate() {
             if !(0.0..=tt_travel).contains(a) {
-                v.push(&format!("run.turntable_deg[{k}]"), a, &format!("outside the turntable travel [0, {tt_travel:.1}] deg"));
+                v.push(
+                    &format!("run.turntable_deg[{k}]"),
+                    a,
+                    &format!("outside the turntable travel [0, {tt_travel:.1}] deg"),
+                );
             }
         }
         if r.light_levels.is_empty() {
@@ -833,12 +867,24 @@ impl Config {
         v.range("calibration.board.squares_y", cb.squares_y as f64, 3.0, 100.0);
         v.positive("calibration.board.square_m", cb.square_m);
         if !(cb.marker_m > 0.0 && cb.marker_m < cb.square_m) {
-            v.push("calibration.board.marker_m", cb.marker_m, "must be positive and smaller than square_m");
+            v.push(
+                "calibration.board.marker_m",
+                cb.marker_m,
+                "must be positive and smaller than square_m",
+            );
         }
         let markers = (cb.squares_x * cb.squares_y / 2) as usize;
         match crate::body::dictionary_size(&cb.dictionary) {
-            None => v.push("calibration.board.dictionary", &cb.dictionary, "not an OpenCV predefined dictionary (e.g. DICT_5X5_100)"),
-            Some(n) if n < markers => v.push("calibration.board.dictionary", &cb.dictionary, &format!("holds {n} markers; the board needs {markers}")),
+            None => v.push(
+                "calibration.board.dictionary",
+                &cb.dictionary,
+                "not an OpenCV predefined dictionary (e.g. DICT_5X5_100)",
+            ),
+            Some(n) if n < markers => v.push(
+                "calibration.board.dictionary",
+                &cb.dictionary,
+                &format!("holds {n} markers; the board needs {markers}"),
+            ),
             Some(_) => {}
         }
         v.range("calibration.min_corners", self.calibration.min_corners as f64, 6.0, 10000.0);
@@ -851,7 +897,11 @@ impl Config {
         v.range("capture.rpicam.framerate", rp.framerate, 0.1, 120.0);
         v.range("capture.rpicam.shutter_us", rp.shutter_us as f64, 10.0, 1.0e7);
         if (rp.shutter_us as f64) * 1e-6 > 1.0 / rp.framerate {
-            v.push("capture.rpicam.shutter_us", rp.shutter_us, &format!("longer than a frame at {} fps", rp.framerate));
+            v.push(
+                "capture.rpicam.shutter_us",
+                rp.shutter_us,
+                &format!("longer than a frame at {} fps", rp.framerate),
+            );
         }
         v.range("capture.rpicam.analogue_gain", rp.analogue_gain, 1.0, 16.0);
         v.range("capture.rpicam.discard_frames", rp.discard_frames as f64, 0.0, 100.0);
@@ -860,7 +910,11 @@ impl Config {
         v.range("capture.v4l2.framerate", vc.framerate, 0.1, 240.0);
         v.range("capture.v4l2.discard_frames", vc.discard_frames as f64, 0.0, 100.0);
         if self.camera.width_px % 2 != 0 || self.camera.height_px % 2 != 0 {
-            v.push("camera.width_px", self.camera.width_px, "YUV420 needs an even width and height");
+            v.push(
+                "camera.width_px",
+                self.camera.width_px,
+                "YUV420 needs an even width and height",
+            );
         }
 
         let d = &self.detector;
@@ -870,7 +924,11 @@ impl Config {
         v.positive("detector.refine_min_accuracy", d.refine_min_accuracy);
         v.range("detector.adaptive_thresh_win_min", d.adaptive_thresh_win_min as f64, 3.0, 255.0);
         if d.adaptive_thresh_win_max < d.adaptive_thresh_win_min {
-            v.push("detector.adaptive_thresh_win_max", d.adaptive_thresh_win_max, "smaller than adaptive_thresh_win_min");
+            v.push(
+                "detector.adaptive_thresh_win_max",
+                d.adaptive_thresh_win_max,
+                "smaller than adaptive_thresh_win_min",
+            );
         }
         v.range("detector.adaptive_thresh_win_step", d.adaptive_thresh_win_step as f64, 1.0, 255.0);
         v.range("detector.min_marker_perimeter_rate", d.min_marker_perimeter_rate, 0.001, 4.0);
@@ -894,15 +952,27 @@ impl Config {
         v.positive("natural.association.window_sigma", a.window_sigma);
         v.positive("natural.association.min_window_px", a.min_window_px);
         if a.max_window_px <= a.min_window_px {
-            v.push("natural.association.max_window_px", a.max_window_px, "must exceed min_window_px");
+            v.push(
+                "natural.association.max_window_px",
+                a.max_window_px,
+                "must exceed min_window_px",
+            );
         }
         v.range("natural.association.map_sigma_m", a.map_sigma_m, 0.0, 0.01);
         v.positive("natural.association.truth_tolerance_m", a.truth_tolerance_m);
         if n.max_tracks == 0 || n.max_tracks > self.ipc.max_observations {
-            v.push("natural.max_tracks", n.max_tracks, &format!("must be 1 to ipc.max_observations ({})", self.ipc.max_observations));
+            v.push(
+                "natural.max_tracks",
+                n.max_tracks,
+                &format!("must be 1 to ipc.max_observations ({})", self.ipc.max_observations),
+            );
         }
         if n.redetect_below > n.max_tracks {
-            v.push("natural.redetect_below", n.redetect_below, "larger than max_tracks: it would re-detect on every frame");
+            v.push(
+                "natural.redetect_below",
+                n.redetect_below,
+                "larger than max_tracks: it would re-detect on every frame",
+            );
         }
         v.positive("natural.sigma_px", n.sigma_px);
         v.range("natural.min_accepted", n.min_accepted as f64, 6.0, 1000.0);
@@ -918,15 +988,27 @@ impl Config {
         v.range("natural.map_build.min_parallax_deg", mb.min_parallax_deg, 0.0, 90.0);
 
         let ipc = &self.ipc;
-        if ipc.domain.is_empty() || !ipc.domain.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-') {
-            v.push("ipc.domain", &ipc.domain, "use letters, digits, '_' or '-' (it becomes part of a service name)");
+        if ipc.domain.is_empty()
+            || !ipc.domain.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-')
+        {
+            v.push(
+                "ipc.domain",
+                &ipc.domain,
+                "use letters, digits, '_' or '-' (it becomes part of a service name)",
+            );
         }
         v.range("ipc.frame_buffers", ipc.frame_buffers as f64, 1.0, 64.0);
         v.range("ipc.observation_buffers", ipc.observation_buffers as f64, 1.0, 1024.0);
         v.range("ipc.estimate_buffers", ipc.estimate_buffers as f64, 1.0, 4096.0);
         let landmarks = b.placement.count as f64 * 4.0;
         if (ipc.max_observations as f64) < landmarks {
-            v.push("ipc.max_observations", ipc.max_observations, &format!("smaller than the {landmarks} landmarks of the map: a batch could be truncated"));
+            v.push(
+                "ipc.max_observations",
+                ipc.max_observations,
+                &format!(
+                    "smaller than the {landmarks} landmarks of the map: a batch could be truncated"
+                ),
+            );
         }
     }
 }
@@ -942,7 +1024,11 @@ fn check_axis(v: &mut Validator, at: &str, a: &AxisConfig) {
         Driver::Tmc2209 => 256,
     };
     if a.microsteps > max_micro {
-        v.push(&format!("{at}.microsteps"), a.microsteps, &format!("the {:?} driver supports at most {max_micro}", a.driver));
+        v.push(
+            &format!("{at}.microsteps"),
+            a.microsteps,
+            &format!("the {:?} driver supports at most {max_micro}", a.driver),
+        );
     }
     v.positive(&format!("{at}.unit_per_rev"), a.unit_per_rev);
     v.positive(&format!("{at}.travel"), a.travel);
@@ -952,7 +1038,11 @@ fn check_axis(v: &mut Validator, at: &str, a: &AxisConfig) {
     v.positive(&format!("{at}.homing.seek_speed"), h.seek_speed);
     v.positive(&format!("{at}.homing.slow_speed"), h.slow_speed);
     if h.slow_speed >= h.seek_speed {
-        v.push(&format!("{at}.homing.slow_speed"), h.slow_speed, "must be slower than seek_speed (two-speed homing)");
+        v.push(
+            &format!("{at}.homing.slow_speed"),
+            h.slow_speed,
+            "must be slower than seek_speed (two-speed homing)",
+        );
     }
     if h.seek_speed > a.max_speed {
         v.push(&format!("{at}.homing.seek_speed"), h.seek_speed, "faster than max_speed");
@@ -960,13 +1050,24 @@ fn check_axis(v: &mut Validator, at: &str, a: &AxisConfig) {
     v.positive(&format!("{at}.homing.backoff"), h.backoff);
     v.positive(&format!("{at}.homing.timeout_s"), h.timeout_s);
     if h.max_travel < a.travel {
-        v.push(&format!("{at}.homing.max_travel"), h.max_travel, "shorter than the travel: homing could give up before reaching the switch");
+        v.push(
+            &format!("{at}.homing.max_travel"),
+            h.max_travel,
+            "shorter than the travel: homing could give up before reaching the switch",
+        );
     }
     v.positive(&format!("{at}.homing.debounce_s"), h.debounce_s);
     v.nonnegative(&format!("{at}.backlash"), a.backlash);
     if a.approach.direction != Approach::Direct {
         if a.approach.overshoot <= a.backlash {
-            v.push(&format!("{at}.approach.overshoot"), a.approach.overshoot, &format!("must exceed the backlash ({}) for the last leg to take it up", a.backlash));
+            v.push(
+                &format!("{at}.approach.overshoot"),
+                a.approach.overshoot,
+                &format!(
+                    "must exceed the backlash ({}) for the last leg to take it up",
+                    a.backlash
+                ),
+            );
         }
         if a.approach.overshoot >= h.backoff {
             v.push(&format!("{at}.approach.overshoot"), a.approach.overshoot,
@@ -991,7 +1092,11 @@ fn check_sim_axis(v: &mut Validator, at: &str, a: &SimAxisConfig, axis: &AxisCon
     v.nonnegative(&format!("{at}.switch_repeatability"), a.switch_repeatability);
     v.positive(&format!("{at}.switch_hysteresis"), a.switch_hysteresis);
     if a.switch_hysteresis >= axis.homing.backoff {
-        v.push(&format!("{at}.switch_hysteresis"), a.switch_hysteresis, "must be shorter than the homing backoff, or the switch never releases while homing");
+        v.push(
+            &format!("{at}.switch_hysteresis"),
+            a.switch_hysteresis,
+            "must be shorter than the homing backoff, or the switch never releases while homing",
+        );
     }
     v.range(&format!("{at}.start"), a.start, 0.0, axis.homing.max_travel);
 }
@@ -1007,7 +1112,11 @@ struct Validator {
 
 impl Validator {
     fn push(&mut self, path: &str, value: impl fmt::Display, reason: &str) {
-        self.problems.push(Problem { path: path.into(), value: value.to_string(), reason: reason.into() });
+        self.problems.push(Problem {
+            path: path.into(),
+            value: value.to_string(),
+            reason: reason.into(),
+        });
     }
     fn positive(&mut self, path: &str, x: f64) {
         if !(x > 0.0 && x.is_finite()) {
@@ -1029,7 +1138,11 @@ impl Validator {
         if !(n > 1e-9 && n.is_finite()) {
             self.push(path, format!("{a:?}"), "must be a non-zero direction");
         } else if (n - 1.0).abs() > 1e-3 {
-            self.push(path, format!("{a:?}"), &format!("must be a unit vector (its norm is {n:.4})"));
+            self.push(
+                path,
+                format!("{a:?}"),
+                &format!("must be a unit vector (its norm is {n:.4})"),
+            );
         }
     }
 }

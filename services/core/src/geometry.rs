@@ -52,7 +52,8 @@ pub fn right_jacobian(phi: &Vector3<f64>) -> Matrix3<f64> {
         return Matrix3::identity() - 0.5 * k + k * k / 6.0;
     }
     let t2 = theta * theta;
-    Matrix3::identity() - (1.0 - theta.cos()) / t2 * k + (theta - theta.sin()) / (t2 * theta) * k * k
+    Matrix3::identity() - (1.0 - theta.cos()) / t2 * k
+        + (theta - theta.sin()) / (t2 * theta) * k * k
 }
 
 /// Rotation about a unit `axis` by `angle` (rad).
@@ -142,5 +143,4 @@ impl Pose {
     pub fn to_camera(&self, x_body: &Vector3<f64>) -> Vector3<f64> {
         self.q * (x_body - self.p)
     }
-
 }

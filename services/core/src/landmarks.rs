@@ -135,12 +135,19 @@ impl LandmarkMap {
 
     pub fn read_csv(path: &Path) -> Result<Self, MapError> {
         let file = path.display().to_string();
-        let mut r = csv::Reader::from_path(path).map_err(|source| MapError::Csv { file: file.clone(), source })?;
+        let mut r = csv::Reader::from_path(path)
+            .map_err(|source| MapError::Csv { file: file.clone(), source })?;
         let mut landmarks = Vec::new();
         for (k, row) in r.deserialize::<Row>().enumerate() {
             let row = row.map_err(|source| MapError::Csv { file: file.clone(), source })?;
             if row.id != row.marker_id * 4 + row.corner as u32 || row.corner > 3 {
-                return Err(MapError::Id { file, line: k as u64 + 2, id: row.id, marker_id: row.marker_id, corner: row.corner });
+                return Err(MapError::Id {
+                    file,
+                    line: k as u64 + 2,
+                    id: row.id,
+                    marker_id: row.marker_id,
+                    corner: row.corner,
+                });
             }
             landmarks.push(Landmark {
                 id: row.id,
@@ -221,7 +228,9 @@ mod tests {
         let back = LandmarkMap::read_csv(&path).unwrap();
         for (a, b) in map.iter().zip(back.iter()) {
             assert_eq!((a.id, a.marker), (b.id, b.marker));
-            assert!((a.position - b.position).norm() < 1e-15 && (a.normal - b.normal).norm() < 1e-15);
+            assert!(
+                (a.position - b.position).norm() < 1e-15 && (a.normal - b.normal).norm() < 1e-15
+            );
         }
     }
 
@@ -229,7 +238,11 @@ mod tests {
     fn a_map_with_a_wrong_id_is_rejected_with_its_line() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("map.csv");
-        std::fs::write(&path, "id,marker_id,corner,x_m,y_m,z_m,nx,ny,nz\n0,0,0,0,0,0,1,0,0\n5,1,2,0,0,0,1,0,0\n").unwrap();
+        std::fs::write(
+            &path,
+            "id,marker_id,corner,x_m,y_m,z_m,nx,ny,nz\n0,0,0,0,0,0,1,0,0\n5,1,2,0,0,0,1,0,0\n",
+        )
+        .unwrap();
         let e = LandmarkMap::read_csv(&path).unwrap_err().to_string();
         assert!(e.contains("line 3") && e.contains("landmark id 5"), "{e}");
     }
@@ -252,7 +265,12 @@ mod tests {
         assert!(counts[&Visibility::BackFacing] >= 40, "{counts:?}");
         // Closer in, the same landmarks are seen more obliquely: fewer pass.
         let near = rig.camera_pose(rig.rail_for_standoff(0.2), 0.0);
-        let near_visible = map.iter().filter(|l| visibility(&camera, &e, &near, l, 75f64.to_radians(), 0.0).0 == Visibility::Visible).count();
+        let near_visible = map
+            .iter()
+            .filter(|l| {
+                visibility(&camera, &e, &near, l, 75f64.to_radians(), 0.0).0 == Visibility::Visible
+            })
+            .count();
         assert!(near_visible < counts[&Visibility::Visible], "{near_visible}");
     }
 
@@ -262,10 +280,15 @@ mod tests {
         let (_, _, _, camera) = setup();
         // Camera at +x looking at the origin: rows of R are camera x, y, z in the body frame.
         let r = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0);
-        let pose = Pose::new(Vector3::new(0.4, 0.0, 0.0), nalgebra::UnitQuaternion::from_matrix(&r));
+        let pose =
+            Pose::new(Vector3::new(0.4, 0.0, 0.0), nalgebra::UnitQuaternion::from_matrix(&r));
         // A point on the far side with its normal (artificially) toward the camera.
-        let l = Landmark { id: 0, marker: Some((0, 0)), position: Vector3::new(-0.08, 0.0, 0.0), normal: Vector3::x() };
+        let l = Landmark {
+            id: 0,
+            marker: Some((0, 0)),
+            position: Vector3::new(-0.08, 0.0, 0.0),
+            normal: Vector3::x(),
+        };
         assert_eq!(visibility(&camera, &e, &pose, &l, 1.5, 0.0).0, Visibility::Occluded);
     }
-
 }

@@ -2,8 +2,8 @@
 //! model, the body and its landmark maps (fiducial and natural), ground-truth geometry of the rig, and the MEKF.
 //! No IPC and no OpenCV, so it builds and tests in seconds.
 
-pub mod body;
 pub mod association;
+pub mod body;
 pub mod camera;
 pub mod config;
 pub mod geometry;

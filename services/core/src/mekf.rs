@@ -59,8 +59,17 @@ pub fn oblique_scale(l: &Vector3<f64>, n: &Vector3<f64>, c: &Vector3<f64>) -> f6
 impl MekfParams {
     /// A measurement of `landmark` at `pixel`, its noise from the model in config: seen from
     /// `camera` (the predicted position; the scale varies slowly with it).
-    pub fn measurement(&self, landmark: &crate::landmarks::Landmark, pixel: Vector2<f64>, camera: &Vector3<f64>) -> Measurement {
-        let scale = if self.oblique_noise { oblique_scale(&landmark.position, &landmark.normal, camera) } else { 1.0 };
+    pub fn measurement(
+        &self,
+        landmark: &crate::landmarks::Landmark,
+        pixel: Vector2<f64>,
+        camera: &Vector3<f64>,
+    ) -> Measurement {
+        let scale = if self.oblique_noise {
+            oblique_scale(&landmark.position, &landmark.normal, camera)
+        } else {
+            1.0
+        };
         Measurement { landmark: landmark.position, pixel, sigma_px: self.sigma_pixel * scale }
     }
 
@@ -225,9 +234,20 @@ impl Mekf {
         let state = State {
             p: nominal.p + Vector3::from(i.position_offset_m),
             v: Vector3::zeros(),
-            q: nominal.q * axis_angle(&Vector3::from(i.attitude_offset_axis), i.attitude_offset_deg.to_radians()),
+            q: nominal.q
+                * axis_angle(
+                    &Vector3::from(i.attitude_offset_axis),
+                    i.attitude_offset_deg.to_radians(),
+                ),
         };
-        (state, Self::initial_covariance(i.sigma_position_m, i.sigma_velocity_mps, i.sigma_attitude_deg.to_radians()))
+        (
+            state,
+            Self::initial_covariance(
+                i.sigma_position_m,
+                i.sigma_velocity_mps,
+                i.sigma_attitude_deg.to_radians(),
+            ),
+        )
     }
 
     /// Diagonal initial covariance from 1-sigma values.
@@ -331,13 +351,18 @@ impl Mekf {
         let mut iterations = 0;
         let mut round = 0;
         let result = loop {
-            let Some((x_fit, system, steps)) = self.gauss_newton(x, &prior, measurements, gate, &excluded) else {
+            let Some((x_fit, system, steps)) =
+                self.gauss_newton(x, &prior, measurements, gate, &excluded)
+            else {
                 break None;
             };
             x = x_fit;
             iterations += steps;
             round += 1;
-            if !self.params.gate_enabled || round > GATE_ROUNDS || !self.exclude_outliers(&x, &system, measurements, gate, &mut excluded) {
+            if !self.params.gate_enabled
+                || round > GATE_ROUNDS
+                || !self.exclude_outliers(&x, &system, measurements, gate, &mut excluded)
+            {
                 break Some(system);
             }
         };
@@ -351,7 +376,14 @@ impl Mekf {
     /// Gauss-Newton from `x` until the step is below tolerance (or the iteration cap); returns
     /// the final iterate, the system linearized there (so the covariance, NIS and residuals
     /// all belong to the reported estimate) and the steps taken.
-    fn gauss_newton(&self, mut x: State, prior: &State, ms: &[Measurement], gate: f64, excluded: &[bool]) -> Option<(State, System, u32)> {
+    fn gauss_newton(
+        &self,
+        mut x: State,
+        prior: &State,
+        ms: &[Measurement],
+        gate: f64,
+        excluded: &[bool],
+    ) -> Option<(State, System, u32)> {
         let mut steps = 0;
         let mut small = false;
         loop {
@@ -369,10 +401,18 @@ impl Mekf {
 
     /// The Gauss-Newton system at iterate `x`; `None` when the update is empty (too few
     /// landmarks pass the gate) or numerically degenerate.
-    fn normal_equations(&self, x: &State, prior: &State, ms: &[Measurement], gate: f64, excluded: &[bool]) -> Option<System> {
+    fn normal_equations(
+        &self,
+        x: &State,
+        prior: &State,
+        ms: &[Measurement],
+        gate: f64,
+        excluded: &[bool],
+    ) -> Option<System> {
         let e = x.boxminus(prior);
         let mut jt = Mat9::identity();
-        jt.fixed_view_mut::<3, 3>(TH, TH).copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
+        jt.fixed_view_mut::<3, 3>(TH, TH)
+            .copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
         let pt = sym(jt * self.cov * jt.transpose());
         let pt_inv = Cholesky::new(pt)?.inverse();
         let lin = self.linearize(x, &e, &pt, ms, gate, excluded);
@@ -390,7 +430,15 @@ impl Mekf {
     /// `S = H P~ H^T + R`. One mis-associated landmark, ungated, drags the pose by
     /// centimetres while the covariance stays tight: confidently wrong, the worst failure for
     /// anything downstream.
-    fn linearize(&self, x: &State, e: &Vec9, pt: &Mat9, ms: &[Measurement], gate: f64, excluded: &[bool]) -> Linearization {
+    fn linearize(
+        &self,
+        x: &State,
+        e: &Vec9,
+        pt: &Mat9,
+        ms: &[Measurement],
+        gate: f64,
+        excluded: &[bool],
+    ) -> Linearization {
         let r_bc = x.q.to_rotation_matrix().into_inner();
         // The observed 6 x 6 block of P~ (dp, dtheta) and the matching part of e.
         let pt6 = reduce(pt);
@@ -428,7 +476,12 @@ impl Mekf {
 
     /// Residual `z - h(x)` and its Jacobian in the observed (dp, dtheta) dimensions; `None`
     /// if the landmark does not project from `x`.
-    fn residual(&self, r_bc: &Matrix3<f64>, p: &Vector3<f64>, m: &Measurement) -> Option<(Vector2<f64>, SMatrix<f64, 2, 6>)> {
+    fn residual(
+        &self,
+        r_bc: &Matrix3<f64>,
+        p: &Vector3<f64>,
+        m: &Measurement,
+    ) -> Option<(Vector2<f64>, SMatrix<f64, 2, 6>)> {
         let obs = self.camera.observe_with(r_bc, p, &m.landmark)?;
         let mut h = SMatrix::<f64, 2, 6>::zeros();
         h.fixed_view_mut::<2, 3>(0, 0).copy_from(&obs.h.fixed_view::<2, 3>(0, P));
@@ -441,7 +494,14 @@ impl Mekf {
     /// update, 114 mm off) an outlier's innovation is indistinguishable from an inlier's, so
     /// it passes the first gate; against the sharpened fit it stands out. Returns whether any
     /// landmark was newly excluded (the fit is then redone without it).
-    fn exclude_outliers(&self, x: &State, system: &System, ms: &[Measurement], gate: f64, excluded: &mut [bool]) -> bool {
+    fn exclude_outliers(
+        &self,
+        x: &State,
+        system: &System,
+        ms: &[Measurement],
+        gate: f64,
+        excluded: &mut [bool],
+    ) -> bool {
         let p6 = reduce(&system.chol.inverse());
         let r_bc = x.q.to_rotation_matrix().into_inner();
         let mut any = false;
@@ -465,7 +525,14 @@ impl Mekf {
     /// (`Lambda = H^T R^-1 H`), the gain satisfies `K H = A^-1 Lambda` and
     /// `K R K^T = A^-1 Lambda A^-1`, so `P+ = (I - KH) P~ (I - KH)^T + K R K^T` is 9 x 9 algebra.
     /// NIS by the matrix inversion lemma: `nu^T S^-1 nu = nu^T R^-1 nu - b^T A^-1 b`, `b = H^T R^-1 nu`.
-    fn finish(&mut self, x: State, system: &System, n_obs: usize, gate: f64, iterations: u32) -> UpdateReport {
+    fn finish(
+        &mut self,
+        x: State,
+        system: &System,
+        n_obs: usize,
+        gate: f64,
+        iterations: u32,
+    ) -> UpdateReport {
         let lin = &system.lin;
         let info9 = embed(&lin.info);
         let a_inv = system.chol.inverse();
@@ -518,7 +585,14 @@ impl Mekf {
     /// so neither the covariance nor the gate is inflated: the covariance grows by the process
     /// noise alone, which is what the filter honestly knows. The starvation count is kept.
     pub fn coast(&mut self, n_obs: usize) -> UpdateReport {
-        UpdateReport { n_obs: n_obs as u32, n_gated: n_obs as u32, starvation: self.starvation, gate_chi2: self.gate_threshold(), coasted: true, ..Default::default() }
+        UpdateReport {
+            n_obs: n_obs as u32,
+            n_gated: n_obs as u32,
+            starvation: self.starvation,
+            gate_chi2: self.gate_threshold(),
+            coasted: true,
+            ..Default::default()
+        }
     }
 
     /// Keep each position and attitude variance above what the hardware can resolve (step
@@ -617,7 +691,8 @@ mod tests {
     fn scene() -> (Pose, Vec<Vector3<f64>>) {
         let truth = Pose::new(
             Vector3::new(0.4, 0.01, -0.005),
-            axis_angle(&Vector3::new(0.1, 0.2, 1.0), 0.03) * UnitQuaternion::rotation_between(&-Vector3::x(), &Vector3::z()).unwrap(),
+            axis_angle(&Vector3::new(0.1, 0.2, 1.0), 0.03)
+                * UnitQuaternion::rotation_between(&-Vector3::x(), &Vector3::z()).unwrap(),
         );
         let mut ls = vec![];
         for i in 0..8 {
@@ -636,7 +711,8 @@ mod tests {
             .enumerate()
             .map(|(k, l)| Measurement {
                 landmark: *l,
-                pixel: cam.project(&truth.to_camera(l)).unwrap() + Vector2::new((k as f64 * 1.7).sin() * 0.5, (k as f64 * 2.3).cos() * 0.5),
+                pixel: cam.project(&truth.to_camera(l)).unwrap()
+                    + Vector2::new((k as f64 * 1.7).sin() * 0.5, (k as f64 * 2.3).cos() * 0.5),
                 sigma_px: 0.7,
             })
             .collect()
@@ -645,7 +721,13 @@ mod tests {
     #[test]
     fn oblique_noise_grows_as_one_over_the_cosine_and_stops_at_four() {
         let (l, n) = (Vector3::zeros(), Vector3::x());
-        let at = |deg: f64| oblique_scale(&l, &n, &Vector3::new(deg.to_radians().cos(), deg.to_radians().sin(), 0.0));
+        let at = |deg: f64| {
+            oblique_scale(
+                &l,
+                &n,
+                &Vector3::new(deg.to_radians().cos(), deg.to_radians().sin(), 0.0),
+            )
+        };
         assert!((at(0.0) - 1.0).abs() < 1e-12);
         assert!((at(60.0) - 2.0).abs() < 1e-9);
         assert!((at(80.0) - 4.0).abs() < 1e-12 && (at(120.0) - 4.0).abs() < 1e-12);
@@ -658,7 +740,11 @@ mod tests {
         let cam = camera();
         let (truth, ls) = scene();
         let ms = measure(&cam, &truth, &ls);
-        let prior = State { p: truth.p + Vector3::new(0.01, -0.008, 0.006), v: Vector3::new(0.001, 0.0, 0.0), q: truth.q * exp_map(&Vector3::new(0.02, -0.01, 0.015)) };
+        let prior = State {
+            p: truth.p + Vector3::new(0.01, -0.008, 0.006),
+            v: Vector3::new(0.001, 0.0, 0.0),
+            q: truth.q * exp_map(&Vector3::new(0.02, -0.01, 0.015)),
+        };
         let mut cov = Mekf::initial_covariance(0.02, 0.01, 0.05);
         cov[(0, 3)] = 1e-5; // a position-velocity correlation, so velocity is corrected too
         cov[(3, 0)] = 1e-5;
@@ -668,7 +754,8 @@ mod tests {
 
         let e = post.boxminus(&prior);
         let mut jt = Mat9::identity();
-        jt.fixed_view_mut::<3, 3>(TH, TH).copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
+        jt.fixed_view_mut::<3, 3>(TH, TH)
+            .copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
         let pt = DMatrix::from_column_slice(9, 9, (jt * cov * jt.transpose()).as_slice());
         let m = ms.len();
         let mut h = DMatrix::zeros(2 * m, 9);
@@ -690,7 +777,11 @@ mod tests {
         assert!((report.nis - nis).abs() < 1e-6 * nis.max(1.0), "NIS {} vs {nis}", report.nis);
         assert_eq!(report.nis_dof as usize, 2 * m);
         // A prior 14 mm off needs more than one step, and converges well before the cap.
-        assert!(report.iterations >= 2 && report.iterations < 10, "{} iterations", report.iterations);
+        assert!(
+            report.iterations >= 2 && report.iterations < 10,
+            "{} iterations",
+            report.iterations
+        );
     }
 
     #[test]
@@ -710,12 +801,21 @@ mod tests {
         let mut iterated = Mekf::new(params(), cam.clone(), prior, cov);
         iterated.update(&ms);
         let (ep, eq) = error(&iterated);
-        assert!(ep < 0.002 && eq < 0.2f64.to_radians(), "iterated: {:.2} mm, {:.3} deg", ep * 1e3, eq.to_degrees());
+        assert!(
+            ep < 0.002 && eq < 0.2f64.to_radians(),
+            "iterated: {:.2} mm, {:.3} deg",
+            ep * 1e3,
+            eq.to_degrees()
+        );
 
         let mut single = Mekf::new(MekfParams { max_iterations: 1, ..params() }, cam, prior, cov);
         single.update(&ms);
         let (sp, _) = error(&single);
-        assert!(sp > 10.0 * ep && sp > 0.005, "one linearization should be far off: {:.2} mm", sp * 1e3);
+        assert!(
+            sp > 10.0 * ep && sp > 0.005,
+            "one linearization should be far off: {:.2} mm",
+            sp * 1e3
+        );
     }
 
     #[test]
@@ -740,7 +840,8 @@ mod tests {
         let (truth, _) = scene();
         let mut cov = Mat9::zeros();
         cov[(TH, TH)] = 1e-4; // attitude uncertainty about body x only
-        let mut f = Mekf::new(params(), cam, State { p: truth.p, v: Vector3::zeros(), q: truth.q }, cov);
+        let mut f =
+            Mekf::new(params(), cam, State { p: truth.p, v: Vector3::zeros(), q: truth.q }, cov);
         let turn = axis_angle(&Vector3::z(), std::f64::consts::FRAC_PI_2);
         let to = Pose::new(turn.inverse() * truth.p, truth.q * turn);
         f.propagate(0.0, Some(&BodyMotion::between(&truth, &to)));
@@ -748,7 +849,11 @@ mod tests {
         // q exp(dth) D = (q D) exp(D^T dth): for a +90 deg turn about z an error about body x
         // becomes one about D^T x = -y, so the variance moves to the y entry.
         let c = f.covariance();
-        assert!((c[(TH + 1, TH + 1)] - 1e-4).abs() < 1e-12 && c[(TH, TH)].abs() < 1e-12, "{}", c.fixed_view::<3, 3>(TH, TH));
+        assert!(
+            (c[(TH + 1, TH + 1)] - 1e-4).abs() < 1e-12 && c[(TH, TH)].abs() < 1e-12,
+            "{}",
+            c.fixed_view::<3, 3>(TH, TH)
+        );
     }
 
     #[test]
@@ -757,7 +862,12 @@ mod tests {
         let (truth, ls) = scene();
         let ms = measure(&cam, &truth, &ls);
         let p = MekfParams { floor_position_m: 1e-3, floor_attitude_rad: 1e-3, ..params() };
-        let mut f = Mekf::new(p, cam, State { p: truth.p, v: Vector3::zeros(), q: truth.q }, Mekf::initial_covariance(1e-2, 1e-2, 1e-2));
+        let mut f = Mekf::new(
+            p,
+            cam,
+            State { p: truth.p, v: Vector3::zeros(), q: truth.q },
+            Mekf::initial_covariance(1e-2, 1e-2, 1e-2),
+        );
         for _ in 0..20 {
             f.update(&ms);
         }
@@ -771,7 +881,12 @@ mod tests {
     fn coasting_grows_the_covariance_by_the_process_noise_alone() {
         let (truth, _) = scene();
         let cov = Mekf::initial_covariance(1e-4, 1e-3, 1e-4);
-        let mut f = Mekf::new(params(), camera(), State { p: truth.p, v: Vector3::zeros(), q: truth.q }, cov);
+        let mut f = Mekf::new(
+            params(),
+            camera(),
+            State { p: truth.p, v: Vector3::zeros(), q: truth.q },
+            cov,
+        );
         let before = *f.covariance();
         f.propagate(0.1, None);
         let propagated = *f.covariance();
@@ -782,6 +897,8 @@ mod tests {
         assert!(propagated.trace() > before.trace());
         let starved = f.update(&[]);
         assert!(!starved.coasted && starved.starvation == 1);
-        assert!((f.covariance().trace() - 4.0 * propagated.trace()).abs() < 1e-9 * propagated.trace());
+        assert!(
+            (f.covariance().trace() - 4.0 * propagated.trace()).abs() < 1e-9 * propagated.trace()
+        );
     }
 }

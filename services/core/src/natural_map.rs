@@ -91,12 +91,14 @@ impl NaturalMap {
         let mut bytes = MAGIC.to_vec();
         bytes.extend_from_slice(&FORMAT.to_le_bytes());
         bytes.extend(postcard::to_stdvec(self).map_err(NaturalMapError::Encode)?);
-        std::fs::write(path, bytes).map_err(|err| NaturalMapError::Io { file: path.display().to_string(), err })
+        std::fs::write(path, bytes)
+            .map_err(|err| NaturalMapError::Io { file: path.display().to_string(), err })
     }
 
     pub fn read(path: &Path) -> Result<Self, NaturalMapError> {
         let file = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|err| NaturalMapError::Io { file: file.clone(), err })?;
+        let bytes =
+            std::fs::read(path).map_err(|err| NaturalMapError::Io { file: file.clone(), err })?;
         if bytes.len() < 12 || &bytes[..8] != MAGIC {
             return Err(NaturalMapError::Magic { file });
         }
@@ -104,7 +106,8 @@ impl NaturalMap {
         if found != FORMAT {
             return Err(NaturalMapError::Format { file, found });
         }
-        let map: NaturalMap = postcard::from_bytes(&bytes[12..]).map_err(|err| NaturalMapError::Decode { file: file.clone(), err })?;
+        let map: NaturalMap = postcard::from_bytes(&bytes[12..])
+            .map_err(|err| NaturalMapError::Decode { file: file.clone(), err })?;
         if map.landmarks.is_empty() || map.landmarks.len() > u32::MAX as usize {
             return Err(NaturalMapError::Size { file, count: map.landmarks.len() });
         }
@@ -113,14 +116,29 @@ impl NaturalMap {
 
     /// Refuse a map made for another body: other semi-axes, or (simulated surfaces) another
     /// texture seed.
-    pub fn check_body(&self, file: &Path, semi_axes_m: [f64; 3], surface_seed: u64) -> Result<(), NaturalMapError> {
+    pub fn check_body(
+        &self,
+        file: &Path,
+        semi_axes_m: [f64; 3],
+        surface_seed: u64,
+    ) -> Result<(), NaturalMapError> {
         let p = &self.provenance;
         let file = file.display().to_string();
         if p.semi_axes_m.iter().zip(&semi_axes_m).any(|(a, b)| (a - b).abs() > 1e-9) {
-            return Err(NaturalMapError::Body { file, what: "semi-axes", map: format!("{:?}", p.semi_axes_m), config: format!("{semi_axes_m:?}") });
+            return Err(NaturalMapError::Body {
+                file,
+                what: "semi-axes",
+                map: format!("{:?}", p.semi_axes_m),
+                config: format!("{semi_axes_m:?}"),
+            });
         }
         match p.surface_seed {
-            Some(s) if s != surface_seed => Err(NaturalMapError::Body { file, what: "simulator.render.surface_seed", map: s.to_string(), config: surface_seed.to_string() }),
+            Some(s) if s != surface_seed => Err(NaturalMapError::Body {
+                file,
+                what: "simulator.render.surface_seed",
+                map: s.to_string(),
+                config: surface_seed.to_string(),
+            }),
             _ => Ok(()),
         }
     }
@@ -131,7 +149,12 @@ impl NaturalMap {
             .landmarks
             .iter()
             .enumerate()
-            .map(|(i, l)| Landmark { id: i as u32, marker: None, position: Vector3::from(l.position), normal: Vector3::from(l.normal) })
+            .map(|(i, l)| Landmark {
+                id: i as u32,
+                marker: None,
+                position: Vector3::from(l.position),
+                normal: Vector3::from(l.normal),
+            })
             .collect();
         // Ids are indices: unique by construction.
         LandmarkMap::new(landmarks).unwrap_or_default()
@@ -182,8 +205,14 @@ mod tests {
         assert_eq!(back.landmarks[2].descriptor, m.landmarks[2].descriptor);
         assert_eq!(back.landmark_map().get(2).unwrap().position.z, 2e-3);
         assert!(back.check_body(&path, [0.08, 0.065, 0.05], 5).is_ok());
-        assert!(matches!(back.check_body(&path, [0.08, 0.065, 0.051], 5), Err(NaturalMapError::Body { what: "semi-axes", .. })));
-        assert!(matches!(back.check_body(&path, [0.08, 0.065, 0.05], 6), Err(NaturalMapError::Body { .. })));
+        assert!(matches!(
+            back.check_body(&path, [0.08, 0.065, 0.051], 5),
+            Err(NaturalMapError::Body { what: "semi-axes", .. })
+        ));
+        assert!(matches!(
+            back.check_body(&path, [0.08, 0.065, 0.05], 6),
+            Err(NaturalMapError::Body { .. })
+        ));
 
         std::fs::write(&path, b"id,x,y\n").unwrap();
         assert!(matches!(NaturalMap::read(&path), Err(NaturalMapError::Magic { .. })));

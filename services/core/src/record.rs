@@ -24,7 +24,14 @@ pub struct Stamps {
 }
 
 /// The pipeline's stages as spans between consecutive stamps, then the total.
-pub const STAGES: [&str; 6] = ["capture to publish", "frames transport", "detect", "observations transport", "estimate", "capture to estimate"];
+pub const STAGES: [&str; 6] = [
+    "capture to publish",
+    "frames transport",
+    "detect",
+    "observations transport",
+    "estimate",
+    "capture to estimate",
+];
 
 impl Stamps {
     /// The spans named by `STAGES` (ns; 0 where the stamps are out of order).
@@ -127,7 +134,14 @@ pub struct FrameContext {
 }
 
 impl RunRow {
-    pub fn new(ctx: &FrameContext, truth: &Pose, est: &Pose, cov: &Mat9, report: &UpdateReport, stamps: Stamps) -> Self {
+    pub fn new(
+        ctx: &FrameContext,
+        truth: &Pose,
+        est: &Pose,
+        cov: &Mat9,
+        report: &UpdateReport,
+        stamps: Stamps,
+    ) -> Self {
         let s: Vec9 = cov.diagonal().map(|x| x.max(0.0).sqrt());
         let c = |i: usize, j: usize| cov[(i, j)];
         let (tq, eq) = (truth.q.quaternion(), est.q.quaternion());
@@ -212,19 +226,49 @@ impl RunRow {
     }
 
     pub fn truth(&self) -> Pose {
-        pose(self.true_px, self.true_py, self.true_pz, self.true_qw, self.true_qx, self.true_qy, self.true_qz)
+        pose(
+            self.true_px,
+            self.true_py,
+            self.true_pz,
+            self.true_qw,
+            self.true_qx,
+            self.true_qy,
+            self.true_qz,
+        )
     }
 
     pub fn estimate(&self) -> Pose {
-        pose(self.est_px, self.est_py, self.est_pz, self.est_qw, self.est_qx, self.est_qy, self.est_qz)
+        pose(
+            self.est_px,
+            self.est_py,
+            self.est_pz,
+            self.est_qw,
+            self.est_qx,
+            self.est_qy,
+            self.est_qz,
+        )
     }
 
     pub fn cov_position(&self) -> Matrix3<f64> {
-        sym3(self.cov_p_xx, self.cov_p_xy, self.cov_p_xz, self.cov_p_yy, self.cov_p_yz, self.cov_p_zz)
+        sym3(
+            self.cov_p_xx,
+            self.cov_p_xy,
+            self.cov_p_xz,
+            self.cov_p_yy,
+            self.cov_p_yz,
+            self.cov_p_zz,
+        )
     }
 
     pub fn cov_attitude(&self) -> Matrix3<f64> {
-        sym3(self.cov_th_xx, self.cov_th_xy, self.cov_th_xz, self.cov_th_yy, self.cov_th_yz, self.cov_th_zz)
+        sym3(
+            self.cov_th_xx,
+            self.cov_th_xy,
+            self.cov_th_xz,
+            self.cov_th_yy,
+            self.cov_th_yz,
+            self.cov_th_zz,
+        )
     }
 
     /// Whether the filter updated on this frame (it did not while starved).
@@ -235,7 +279,10 @@ impl RunRow {
 
 #[allow(clippy::too_many_arguments)]
 fn pose(px: f64, py: f64, pz: f64, qw: f64, qx: f64, qy: f64, qz: f64) -> Pose {
-    Pose::new(Vector3::new(px, py, pz), UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)))
+    Pose::new(
+        Vector3::new(px, py, pz),
+        UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
+    )
 }
 
 fn sym3(xx: f64, xy: f64, xz: f64, yy: f64, yz: f64, zz: f64) -> Matrix3<f64> {
@@ -272,18 +319,22 @@ pub struct RunWriter {
 impl RunWriter {
     pub fn create(path: &std::path::Path) -> Result<Self, RecordError> {
         let file = path.display().to_string();
-        let f = std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(|source| {
-            if source.kind() == std::io::ErrorKind::AlreadyExists {
-                RecordError::Exists(file.clone())
-            } else {
-                RecordError::Io { file: file.clone(), source }
-            }
-        })?;
+        let f = std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(
+            |source| {
+                if source.kind() == std::io::ErrorKind::AlreadyExists {
+                    RecordError::Exists(file.clone())
+                } else {
+                    RecordError::Io { file: file.clone(), source }
+                }
+            },
+        )?;
         Ok(RunWriter { file, w: csv::Writer::from_writer(f) })
     }
 
     pub fn write(&mut self, row: &RunRow) -> Result<(), RecordError> {
-        self.w.serialize(row).map_err(|source| RecordError::Csv { file: self.file.clone(), source })?;
+        self.w
+            .serialize(row)
+            .map_err(|source| RecordError::Csv { file: self.file.clone(), source })?;
         self.w.flush().map_err(|source| RecordError::Io { file: self.file.clone(), source })
     }
 }

@@ -40,7 +40,11 @@ impl Rig {
         let z_c = -a;
         let y_c = (-up + up.dot(&a) * a).normalize();
         let x_c = y_c.cross(&z_c);
-        let r0 = Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]));
+        let r0 = Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[
+            x_c.transpose(),
+            y_c.transpose(),
+            z_c.transpose(),
+        ]));
         let mount = exp_map(&Vector3::from(g.mount_rotation_deg).map(f64::to_radians));
         Rig {
             rail_axis: a,
@@ -90,7 +94,8 @@ impl Rig {
 
     /// Rig -> body transform at a turntable angle (step 3 inverted).
     pub fn rig_to_body(&self, x_rig: &Vector3<f64>, turntable_rad: f64) -> Vector3<f64> {
-        self.pivot + axis_angle(&self.turntable_axis, turntable_rad).inverse() * (x_rig - self.pivot)
+        self.pivot
+            + axis_angle(&self.turntable_axis, turntable_rad).inverse() * (x_rig - self.pivot)
     }
 
     /// Body -> rig transform at a turntable angle (step 3), for independent checks.
@@ -174,12 +179,22 @@ mod tests {
         let mut g = geometry();
         g.turntable_pivot_m = [0.0; 3];
         let rig = Rig::from_config(&g);
-        let light = LightConfig { arm_angle_deg: 90.0, elevation_deg: 0.0, distance_m: 0.5, pwm_frequency_hz: 1e3, pwm_pin: 18 };
+        let light = LightConfig {
+            arm_angle_deg: 90.0,
+            elevation_deg: 0.0,
+            distance_m: 0.5,
+            pwm_frequency_hz: 1e3,
+            pwm_pin: 18,
+        };
         // Rail +x, up +z: 90 deg about up is +y.
-        assert!((rig.light_position_body(&light, 0.0) - Vector3::new(0.0, 0.5, 0.0)).norm() < 1e-12);
+        assert!(
+            (rig.light_position_body(&light, 0.0) - Vector3::new(0.0, 0.5, 0.0)).norm() < 1e-12
+        );
         // Zero azimuth, 90 deg elevation: straight above.
         let above = LightConfig { arm_angle_deg: 0.0, elevation_deg: 90.0, ..light.clone() };
-        assert!((rig.light_position_body(&above, 1.0) - Vector3::new(0.0, 0.0, 0.5)).norm() < 1e-12);
+        assert!(
+            (rig.light_position_body(&above, 1.0) - Vector3::new(0.0, 0.0, 0.5)).norm() < 1e-12
+        );
         // The light stays in the rig while the body turns: +90 deg of table carries a light on
         // the rail axis (+x) to body -y.
         let front = LightConfig { arm_angle_deg: 0.0, ..light };

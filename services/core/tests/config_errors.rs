@@ -6,7 +6,8 @@ use testbed_core::config::ConfigError;
 use testbed_core::Config;
 
 fn shipped() -> String {
-    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap()
+    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"))
+        .unwrap()
 }
 
 /// Replace exactly one occurrence of `from` in the shipped config, parse, and return the error.
@@ -35,7 +36,12 @@ fn yaml_syntax_error_reports_line() {
 
 #[test]
 fn unknown_key_is_an_error_not_a_default() {
-    assert_rejects("  sigma_pixel: 0.7 ", "  sigma_pixle: 0.7 ", "estimator", "unknown field `sigma_pixle`");
+    assert_rejects(
+        "  sigma_pixel: 0.7 ",
+        "  sigma_pixle: 0.7 ",
+        "estimator",
+        "unknown field `sigma_pixle`",
+    );
 }
 
 #[test]
@@ -50,17 +56,32 @@ fn missing_field() {
 
 #[test]
 fn negative_pixel_noise() {
-    assert_rejects("  sigma_pixel: 0.7 ", "  sigma_pixel: -0.7 ", "estimator.sigma_pixel = -0.7", "positive");
+    assert_rejects(
+        "  sigma_pixel: 0.7 ",
+        "  sigma_pixel: -0.7 ",
+        "estimator.sigma_pixel = -0.7",
+        "positive",
+    );
 }
 
 #[test]
 fn negative_simulator_noise() {
-    assert_rejects("  pixel_noise_px: 0.7", "  pixel_noise_px: -1", "simulator.pixel_noise_px = -1", "positive");
+    assert_rejects(
+        "  pixel_noise_px: 0.7",
+        "  pixel_noise_px: -1",
+        "simulator.pixel_noise_px = -1",
+        "positive",
+    );
 }
 
 #[test]
 fn duplicate_gpio_pin() {
-    assert_rejects("step: 23,", "step: 17,", "stage.turntable.pins.step = 17", "already used by stage.rail.pins.step");
+    assert_rejects(
+        "step: 23,",
+        "step: 17,",
+        "stage.turntable.pins.step = 17",
+        "already used by stage.rail.pins.step",
+    );
 }
 
 #[test]
@@ -75,7 +96,12 @@ fn pwm_on_a_pin_without_hardware_pwm() {
 
 #[test]
 fn station_outside_rail_travel() {
-    assert_rejects("stations_m: [0.6, 0.5,", "stations_m: [0.9, 0.5,", "run.stations_m[0] = 0.9", "outside the travel");
+    assert_rejects(
+        "stations_m: [0.6, 0.5,",
+        "stations_m: [0.9, 0.5,",
+        "run.stations_m[0] = 0.9",
+        "outside the travel",
+    );
 }
 
 #[test]
@@ -86,55 +112,106 @@ fn station_inside_the_body() {
 
 #[test]
 fn probability_out_of_range() {
-    assert_rejects("probability: 0.999", "probability: 1.5", "estimator.gate.probability = 1.5", "(0.5, 1)");
+    assert_rejects(
+        "probability: 0.999",
+        "probability: 1.5",
+        "estimator.gate.probability = 1.5",
+        "(0.5, 1)",
+    );
 }
 
 #[test]
 fn rail_axis_not_unit() {
-    assert_rejects("rail_axis: [1.0, 0.0, 0.0]", "rail_axis: [2.0, 0.0, 0.0]", "stage.geometry.rail_axis", "unit vector");
+    assert_rejects(
+        "rail_axis: [1.0, 0.0, 0.0]",
+        "rail_axis: [2.0, 0.0, 0.0]",
+        "stage.geometry.rail_axis",
+        "unit vector",
+    );
 }
 
 #[test]
 fn hfov_disagrees_with_focal_length() {
-    assert_rejects("  hfov_deg: 66.0", "  hfov_deg: 75.0", "camera.hfov_deg = 75", "fx_px and width_px give 66.00 deg");
+    assert_rejects(
+        "  hfov_deg: 66.0",
+        "  hfov_deg: 75.0",
+        "camera.hfov_deg = 75",
+        "fx_px and width_px give 66.00 deg",
+    );
 }
 
 #[test]
 fn slow_homing_not_slower_than_seek() {
-    assert_rejects("slow_speed: 0.0005", "slow_speed: 0.02", "stage.rail.homing.slow_speed = 0.02", "slower than seek_speed");
+    assert_rejects(
+        "slow_speed: 0.0005",
+        "slow_speed: 0.02",
+        "stage.rail.homing.slow_speed = 0.02",
+        "slower than seek_speed",
+    );
 }
 
 #[test]
 fn microsteps_beyond_driver() {
-    let text = shipped().replacen("driver: tmc2209", "driver: a4988", 1).replacen("microsteps: 16", "microsteps: 32", 1);
+    let text = shipped().replacen("driver: tmc2209", "driver: a4988", 1).replacen(
+        "microsteps: 16",
+        "microsteps: 32",
+        1,
+    );
     let e = Config::parse(&text, Path::new("broken.yaml")).unwrap_err();
-    assert!(e.to_string().contains("stage.rail.microsteps = 32: the A4988 driver supports at most 16"), "{e}");
+    assert!(
+        e.to_string().contains("stage.rail.microsteps = 32: the A4988 driver supports at most 16"),
+        "{e}"
+    );
 }
 
 #[test]
 fn unknown_enum_variant() {
-    assert_rejects("driver: tmc2209\n    steps_per_rev: 200\n    microsteps: 16\n    unit_per_rev: 0.008",
-        "driver: l298n\n    steps_per_rev: 200\n    microsteps: 16\n    unit_per_rev: 0.008", "stage.rail.driver", "unknown variant `l298n`");
+    assert_rejects(
+        "driver: tmc2209\n    steps_per_rev: 200\n    microsteps: 16\n    unit_per_rev: 0.008",
+        "driver: l298n\n    steps_per_rev: 200\n    microsteps: 16\n    unit_per_rev: 0.008",
+        "stage.rail.driver",
+        "unknown variant `l298n`",
+    );
 }
 
 #[test]
 fn unknown_marker_dictionary() {
-    assert_rejects("DICT_4X4_50", "DICT_9X9_50", "body.marker_dictionary = DICT_9X9_50", "not an OpenCV predefined dictionary");
+    assert_rejects(
+        "DICT_4X4_50",
+        "DICT_9X9_50",
+        "body.marker_dictionary = DICT_9X9_50",
+        "not an OpenCV predefined dictionary",
+    );
 }
 
 #[test]
 fn overlapping_marker_pads() {
-    assert_rejects("min_separation_m: 0.021", "min_separation_m: 0.010", "body.placement.min_separation_m = 0.01", "would overlap");
+    assert_rejects(
+        "min_separation_m: 0.021",
+        "min_separation_m: 0.010",
+        "body.placement.min_separation_m = 0.01",
+        "would overlap",
+    );
 }
 
 #[test]
 fn batch_too_small_for_the_map() {
-    assert_rejects("max_observations: 1024", "max_observations: 100", "ipc.max_observations = 100", "truncated");
+    assert_rejects(
+        "max_observations: 1024",
+        "max_observations: 100",
+        "ipc.max_observations = 100",
+        "truncated",
+    );
 }
 
 #[test]
 fn domain_unfit_for_a_service_name() {
-    assert_rejects("domain: testbed", "domain: \"my pipeline/1\"", "ipc.domain = my pipeline/1", "service name");
+    assert_rejects(
+        "domain: testbed",
+        "domain: \"my pipeline/1\"",
+        "ipc.domain = my pipeline/1",
+        "service name",
+    );
 }
 
 #[test]
@@ -145,10 +222,17 @@ fn empty_file() {
 
 #[test]
 fn every_problem_is_reported_not_just_the_first() {
-    let text = shipped().replacen("  sigma_pixel: 0.7 ", "  sigma_pixel: 0 ", 1).replacen("step: 23,", "step: 17,", 1);
+    let text = shipped().replacen("  sigma_pixel: 0.7 ", "  sigma_pixel: 0 ", 1).replacen(
+        "step: 23,",
+        "step: 17,",
+        1,
+    );
     let e = Config::parse(&text, Path::new("broken.yaml")).unwrap_err();
     let paths: Vec<_> = e.problems().iter().map(|p| p.path.as_str()).collect();
-    assert!(paths.contains(&"estimator.sigma_pixel") && paths.contains(&"stage.turntable.pins.step"), "{paths:?}");
+    assert!(
+        paths.contains(&"estimator.sigma_pixel") && paths.contains(&"stage.turntable.pins.step"),
+        "{paths:?}"
+    );
 }
 
 #[test]
@@ -159,40 +243,80 @@ fn missing_file_names_the_file() {
 
 #[test]
 fn overshoot_that_cannot_take_up_the_backlash() {
-    assert_rejects("backlash: 0.0001 ", "backlash: 0.003 ", "stage.rail.approach.overshoot = 0.002", "must exceed the backlash (0.003)");
+    assert_rejects(
+        "backlash: 0.0001 ",
+        "backlash: 0.003 ",
+        "stage.rail.approach.overshoot = 0.002",
+        "must exceed the backlash (0.003)",
+    );
 }
 
 #[test]
 fn overshoot_reaching_the_home_switch() {
-    assert_rejects("direction: positive, overshoot: 0.002", "direction: positive, overshoot: 0.004", "stage.rail.approach.overshoot = 0.004", "shorter than homing.backoff");
+    assert_rejects(
+        "direction: positive, overshoot: 0.002",
+        "direction: positive, overshoot: 0.004",
+        "stage.rail.approach.overshoot = 0.004",
+        "shorter than homing.backoff",
+    );
 }
 
 #[test]
 fn step_rate_beyond_software_stepping() {
-    assert_rejects("    max_speed: 0.02\n", "    max_speed: 0.2\n", "stage.rail.max_speed = 0.2", "needs 80000 steps/s");
+    assert_rejects(
+        "    max_speed: 0.02\n",
+        "    max_speed: 0.2\n",
+        "stage.rail.max_speed = 0.2",
+        "needs 80000 steps/s",
+    );
 }
 
 #[test]
 fn unknown_approach_direction() {
-    assert_rejects("direction: positive, overshoot: 0.002", "direction: sideways, overshoot: 0.002", "stage.rail.approach.direction", "unknown variant `sideways`");
+    assert_rejects(
+        "direction: positive, overshoot: 0.002",
+        "direction: sideways, overshoot: 0.002",
+        "stage.rail.approach.direction",
+        "unknown variant `sideways`",
+    );
 }
 
 #[test]
 fn exposure_longer_than_a_frame() {
-    assert_rejects("    shutter_us: 20000 ", "    shutter_us: 200000 ", "capture.rpicam.shutter_us = 200000", "longer than a frame at 10 fps");
+    assert_rejects(
+        "    shutter_us: 20000 ",
+        "    shutter_us: 200000 ",
+        "capture.rpicam.shutter_us = 200000",
+        "longer than a frame at 10 fps",
+    );
 }
 
 #[test]
 fn natural_tracks_beyond_the_batch() {
-    assert_rejects("max_tracks: 800 ", "max_tracks: 2000 ", "natural.max_tracks = 2000", "ipc.max_observations");
+    assert_rejects(
+        "max_tracks: 800 ",
+        "max_tracks: 2000 ",
+        "natural.max_tracks = 2000",
+        "ipc.max_observations",
+    );
 }
 
 #[test]
 fn natural_redetection_above_the_track_budget() {
-    assert_rejects("redetect_below: 400", "redetect_below: 900", "natural.redetect_below = 900", "every frame");
+    assert_rejects(
+        "redetect_below: 400",
+        "redetect_below: 900",
+        "natural.redetect_below = 900",
+        "every frame",
+    );
 }
 
 #[test]
 fn natural_search_window_inverted() {
-    assert_rejects("max_window_px: 150 ", "max_window_px: 2 ", "natural.association.max_window_px = 2", "min_window_px");
+    assert_rejects(
+        "max_window_px: 150 ",
+        "max_window_px: 2 ",
+        "natural.association.max_window_px = 2",
+        "min_window_px",
+    );
 }

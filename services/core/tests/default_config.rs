@@ -16,9 +16,17 @@ fn committed_landmark_map_matches_the_body_in_config() {
     let config = Config::load(&root.join("config.yaml")).unwrap();
     let derived = LandmarkMap::from_body(&Body::from_config(&config.body).unwrap());
     let committed = LandmarkMap::read_csv(&root.join("data/landmark_map.csv")).unwrap();
-    assert_eq!(derived.len(), committed.len(), "regenerate with `testbed landmarks --out data/landmark_map.csv`");
+    assert_eq!(
+        derived.len(),
+        committed.len(),
+        "regenerate with `testbed landmarks --out data/landmark_map.csv`"
+    );
     for (a, b) in derived.iter().zip(committed.iter()) {
         assert_eq!(a.id, b.id);
-        assert!((a.position - b.position).norm() < 1e-12, "landmark {} moved: regenerate data/landmark_map.csv", a.id);
+        assert!(
+            (a.position - b.position).norm() < 1e-12,
+            "landmark {} moved: regenerate data/landmark_map.csv",
+            a.id
+        );
     }
 }

@@ -27,13 +27,21 @@ pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let frames = FramePublisher::new(&node, config, domain)?;
     let body = Body::from_config(&config.body)?;
-    let mut renderer = scene::renderer(config, &body, marker_bitmaps(&config.body.marker_dictionary, body.pads.len())?)?;
+    let mut renderer = scene::renderer(
+        config,
+        &body,
+        marker_bitmaps(&config.body.marker_dictionary, body.pads.len())?,
+    )?;
     tracing::info!("capture (sim) ready on testbed/{domain}: {w}x{h} Mono8");
     serve(&node, config, domain, |Take { state: st, station, seq, .. }| {
         let mut sample = frames.publisher.loan_slice_uninit(w * h)?;
         // Render where the simulated stage really is (homing, backlash and missed steps
         // included), as a camera would see; the header keeps the stage's belief.
-        let (rail, table) = if st.sim_rail_m.is_finite() { (st.sim_rail_m, st.sim_turntable_rad) } else { (st.rail_m, st.turntable_rad) };
+        let (rail, table) = if st.sim_rail_m.is_finite() {
+            (st.sim_rail_m, st.sim_turntable_rad)
+        } else {
+            (st.rail_m, st.turntable_rad)
+        };
         let sc = scene::scene(config, rail, table, st.light_level, seed, seq);
         // The renderer writes every byte of the loaned sample: no frame buffer exists outside
         // shared memory. The frame counts as captured when it is complete, as a camera's is at
@@ -67,14 +75,20 @@ impl FramePublisher {
 
     /// A sample of `len` bytes, zeroed: for sources whose readers only write into
     /// initialized bytes (a decoder, a pipe, OpenCV).
-    pub fn loan_zeroed(&self, len: usize) -> Result<iceoryx2::sample_mut::SampleMut<ipc::Svc, [u8], FrameHeader>> {
+    pub fn loan_zeroed(
+        &self,
+        len: usize,
+    ) -> Result<iceoryx2::sample_mut::SampleMut<ipc::Svc, [u8], FrameHeader>> {
         let mut sample = self.publisher.loan_slice_uninit(len)?;
         sample.payload_mut().fill(std::mem::MaybeUninit::new(0));
         // SAFETY: every byte was just written.
         Ok(unsafe { sample.assume_init() })
     }
 
-    pub fn send(&self, sample: iceoryx2::sample_mut::SampleMut<ipc::Svc, [u8], FrameHeader>) -> Result<()> {
+    pub fn send(
+        &self,
+        sample: iceoryx2::sample_mut::SampleMut<ipc::Svc, [u8], FrameHeader>,
+    ) -> Result<()> {
         let mut sample = sample;
         sample.user_header_mut().stamps.published_ns = monotonic_ns();
         sample.send()?;
@@ -84,7 +98,14 @@ impl FramePublisher {
 }
 
 /// The header of a frame taken at stage state `st`.
-pub fn frame_header(st: &StageState, station: u32, seq: u64, w: usize, h: usize, captured_ns: u64) -> FrameHeader {
+pub fn frame_header(
+    st: &StageState,
+    station: u32,
+    seq: u64,
+    w: usize,
+    h: usize,
+    captured_ns: u64,
+) -> FrameHeader {
     FrameHeader {
         seq,
         station,
@@ -118,7 +139,12 @@ pub struct Take<'a> {
 /// station, then call `take` once per frame at `run.frame_interval_s`, and reply with the
 /// number of frames taken. A source's error fails the request; a `SourceGone` error also
 /// ends the daemon.
-pub fn serve(node: &Node<ipc::Svc>, config: &Config, domain: &str, mut take: impl FnMut(Take) -> Result<()>) -> Result<()> {
+pub fn serve(
+    node: &Node<ipc::Svc>,
+    config: &Config,
+    domain: &str,
+    mut take: impl FnMut(Take) -> Result<()>,
+) -> Result<()> {
     let state_sub = ipc::stage_state(node, domain)?.subscriber_builder().create()?;
     let server = ipc::capture_commands(node, domain)?.server_builder().create()?;
     let mut state: Option<StageState> = None;
@@ -132,14 +158,19 @@ pub fn serve(node: &Node<ipc::Svc>, config: &Config, domain: &str, mut take: imp
             // The stage publishes "settled" before it replies to the supervisor, but that
             // sample can reach us after the supervisor's capture request: wait for it briefly.
             let deadline = std::time::Instant::now() + SETTLED_WAIT;
-            while !state.is_some_and(|s| s.settled == 1 && s.station == cmd.station) && std::time::Instant::now() < deadline {
+            while !state.is_some_and(|s| s.settled == 1 && s.station == cmd.station)
+                && std::time::Instant::now() < deadline
+            {
                 std::thread::sleep(ipc::COMMAND_POLL);
                 while let Some(s) = state_sub.receive()? {
                     state = Some(*s.payload());
                 }
             }
             let Some(st) = state.filter(|s| s.settled == 1 && s.station == cmd.station) else {
-                tracing::warn!("capture for station {} refused: the stage is not settled there", cmd.station);
+                tracing::warn!(
+                    "capture for station {} refused: the stage is not settled there",
+                    cmd.station
+                );
                 request.send_copy(Reply { ok: 0, code: REPLY_FAILED, value: 0 })?;
                 continue;
             };
@@ -147,7 +178,8 @@ pub fn serve(node: &Node<ipc::Svc>, config: &Config, domain: &str, mut take: imp
             let mut failed = None;
             for k in 0..cmd.frames {
                 let started = std::time::Instant::now();
-                if let Err(e) = take(Take { state: &st, station: cmd.station, seq, first: k == 0 }) {
+                if let Err(e) = take(Take { state: &st, station: cmd.station, seq, first: k == 0 })
+                {
                     failed = Some(e);
                     break;
                 }
@@ -162,7 +194,12 @@ pub fn serve(node: &Node<ipc::Svc>, config: &Config, domain: &str, mut take: imp
             match failed {
                 None => request.send_copy(Reply { ok: 1, code: REPLY_OK, value: taken })?,
                 Some(e) => {
-                    tracing::error!("station {}: frame {} of {}: {e:#}", cmd.station, taken + 1, cmd.frames);
+                    tracing::error!(
+                        "station {}: frame {} of {}: {e:#}",
+                        cmd.station,
+                        taken + 1,
+                        cmd.frames
+                    );
                     request.send_copy(Reply { ok: 0, code: REPLY_FAILED, value: taken })?;
                     if e.is::<SourceGone>() {
                         return Err(e);
@@ -186,10 +223,18 @@ pub fn run_replay(config: &Config, domain: &str, dir: &Path) -> Result<()> {
     let node = ipc::node("capture")?;
     let frames = FramePublisher::new(&node, config, domain)?;
     let mut next = 0usize;
-    tracing::info!("capture (replay) ready on testbed/{domain}: {} frames from {}", rows.len(), dir.display());
+    tracing::info!(
+        "capture (replay) ready on testbed/{domain}: {} frames from {}",
+        rows.len(),
+        dir.display()
+    );
     serve(&node, config, domain, |Take { state: st, station, seq, .. }| {
-        let Some(k) = rows[next..].iter().position(|r| r.station == station).map(|k| k + next) else {
-            bail!("{}: no more recorded frames of station {station}", dir.join(frames_dir::INDEX).display());
+        let Some(k) = rows[next..].iter().position(|r| r.station == station).map(|k| k + next)
+        else {
+            bail!(
+                "{}: no more recorded frames of station {station}",
+                dir.join(frames_dir::INDEX).display()
+            );
         };
         next = k + 1;
         let row = &rows[k];
@@ -226,27 +271,44 @@ pub fn run_rpicam(config: &Config, domain: &str) -> Result<()> {
     let node = ipc::node("capture")?;
     let frames = FramePublisher::new(&node, config, domain)?;
     let mut read_frames = 0u64;
-    tracing::info!("capture (rpicam) ready on testbed/{domain}: {} {w}x{h} YUV420, Y plane kept", r.command);
+    tracing::info!(
+        "capture (rpicam) ready on testbed/{domain}: {} {w}x{h} YUV420, Y plane kept",
+        r.command
+    );
     // A frame that did not arrive whole: the camera process is gone (or its stream is not
     // the format asked for); say which, with its exit status when it has one.
-    let gone = |what: String, got: usize, frames_read: u64, child: &mut std::process::Child| -> anyhow::Error {
+    let gone = |what: String,
+                got: usize,
+                frames_read: u64,
+                child: &mut std::process::Child|
+     -> anyhow::Error {
         // Give a dying process a moment to be reaped, so its exit status can be reported.
         std::thread::sleep(std::time::Duration::from_millis(50));
-        let status = child.try_wait().ok().flatten().map_or("still running".to_string(), |s| s.to_string());
+        let status =
+            child.try_wait().ok().flatten().map_or("still running".to_string(), |s| s.to_string());
         SourceGone(format!("{}: {what} after {frames_read} frames ({got} bytes of the frame); the process is {status}", r.command)).into()
     };
     let result = serve(&node, config, domain, |Take { state: st, station, seq, first }| {
         let mut sample = frames.loan_zeroed(w * h)?;
         let discard = if first { r.discard_frames } else { 0 };
         for _ in 0..=discard {
-            let got = read_full(&mut out, sample.payload_mut()).map_err(|e| gone(format!("reading the Y plane: {e}"), 0, read_frames, &mut child))?;
+            let got = read_full(&mut out, sample.payload_mut()).map_err(|e| {
+                gone(format!("reading the Y plane: {e}"), 0, read_frames, &mut child)
+            })?;
             if got < w * h {
                 return Err(gone("short read of the Y plane".into(), got, read_frames, &mut child));
             }
             let skipped = std::io::copy(&mut (&mut out).take(chroma as u64), &mut std::io::sink())
-                .map_err(|e| gone(format!("reading the chroma: {e}"), w * h, read_frames, &mut child))?;
+                .map_err(|e| {
+                    gone(format!("reading the chroma: {e}"), w * h, read_frames, &mut child)
+                })?;
             if skipped < chroma as u64 {
-                return Err(gone("short read of the chroma planes".into(), w * h + skipped as usize, read_frames, &mut child));
+                return Err(gone(
+                    "short read of the chroma planes".into(),
+                    w * h + skipped as usize,
+                    read_frames,
+                    &mut child,
+                ));
             }
             read_frames += 1;
         }
@@ -277,10 +339,27 @@ fn read_full(r: &mut impl std::io::Read, buf: &mut [u8]) -> std::io::Result<usiz
 pub fn rpicam_args(config: &Config) -> Vec<String> {
     let r = &config.capture.rpicam;
     [
-        "--codec", "yuv420", "--output", "-", "--timeout", "0", "--nopreview",
-        "--width", &config.camera.width_px.to_string(), "--height", &config.camera.height_px.to_string(),
-        "--framerate", &r.framerate.to_string(), "--shutter", &r.shutter_us.to_string(), "--gain", &r.analogue_gain.to_string(),
-        "--awbgains", "1,1", "--denoise", "cdn_off",
+        "--codec",
+        "yuv420",
+        "--output",
+        "-",
+        "--timeout",
+        "0",
+        "--nopreview",
+        "--width",
+        &config.camera.width_px.to_string(),
+        "--height",
+        &config.camera.height_px.to_string(),
+        "--framerate",
+        &r.framerate.to_string(),
+        "--shutter",
+        &r.shutter_us.to_string(),
+        "--gain",
+        &r.analogue_gain.to_string(),
+        "--awbgains",
+        "1,1",
+        "--denoise",
+        "cdn_off",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -293,7 +372,8 @@ pub fn rpicam_args(config: &Config) -> Vec<String> {
 pub fn run_v4l2(config: &Config, domain: &str) -> Result<()> {
     let c = &config.capture.v4l2;
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
-    let mut cam = testbed_vision::webcam::Webcam::open(c.device as i32, w as u32, h as u32, c.framerate)?;
+    let mut cam =
+        testbed_vision::webcam::Webcam::open(c.device as i32, w as u32, h as u32, c.framerate)?;
     let node = ipc::node("capture")?;
     let frames = FramePublisher::new(&node, config, domain)?;
     tracing::info!("capture (v4l2) ready on testbed/{domain}: /dev/video{} {w}x{h}", c.device);

@@ -18,16 +18,28 @@ use crate::ipc;
 
 pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
     let node = ipc::node("direct")?;
-    let publisher = ipc::observations(&node, domain, config.ipc.observation_buffers as usize)?.publisher_builder().create()?;
+    let publisher = ipc::observations(&node, domain, config.ipc.observation_buffers as usize)?
+        .publisher_builder()
+        .create()?;
     let notifier = ipc::event(&node, domain, names::OBSERVATIONS)?.notifier_builder().create()?;
     let body = Body::from_config(&config.body)?;
-    let mut sim = DirectSimulator::new(Camera::from_config(&config.camera), body.ellipsoid.clone(), LandmarkMap::from_body(&body), &config.simulator, seed)?;
+    let mut sim = DirectSimulator::new(
+        Camera::from_config(&config.camera),
+        body.ellipsoid.clone(),
+        LandmarkMap::from_body(&body),
+        &config.simulator,
+        seed,
+    )?;
     let rig = Rig::from_config(&config.stage.geometry);
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let mut obs: Vec<SimObservation> = Vec::new();
     tracing::info!("direct simulator ready on testbed/{domain}: observations without images");
     serve(&node, config, domain, |Take { state: st, station, seq, .. }| {
-        let (rail, table) = if st.sim_rail_m.is_finite() { (st.sim_rail_m, st.sim_turntable_rad) } else { (st.rail_m, st.turntable_rad) };
+        let (rail, table) = if st.sim_rail_m.is_finite() {
+            (st.sim_rail_m, st.sim_turntable_rad)
+        } else {
+            (st.rail_m, st.turntable_rad)
+        };
         sim.observe(&rig.camera_pose(rail, table), &mut obs);
         let now = monotonic_ns();
         let mut header = frame_header(st, station, seq, w, h, now);

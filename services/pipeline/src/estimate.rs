@@ -15,8 +15,8 @@ use testbed_core::association::landmark_sigma_px;
 use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::config::InitialSource;
-use testbed_core::landmarks::LandmarkMap;
 use testbed_core::geometry::Pose;
+use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::{Mat9, Measurement, Mekf, State};
 use testbed_core::record::monotonic_ns;
 use testbed_core::rig::BodyMotion;
@@ -28,9 +28,13 @@ use crate::natural::{load_map, Detection};
 
 pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
     let node = ipc::node("estimate")?;
-    let sub = ipc::observations(&node, domain, config.ipc.observation_buffers as usize)?.subscriber_builder().create()?;
+    let sub = ipc::observations(&node, domain, config.ipc.observation_buffers as usize)?
+        .subscriber_builder()
+        .create()?;
     let listener = ipc::event(&node, domain, names::OBSERVATIONS)?.listener_builder().create()?;
-    let publisher = ipc::estimates(&node, domain, config.ipc.estimate_buffers as usize)?.publisher_builder().create()?;
+    let publisher = ipc::estimates(&node, domain, config.ipc.estimate_buffers as usize)?
+        .publisher_builder()
+        .create()?;
     let notifier = ipc::event(&node, domain, names::ESTIMATES)?.notifier_builder().create()?;
     let (map, natural) = match detection {
         Detection::Aruco => (LandmarkMap::from_body(&Body::from_config(&config.body)?), false),
@@ -49,13 +53,16 @@ pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
             header.stamps.estimate_in_ns = monotonic_ns();
             let truth = ipc::from_wire(&header.truth);
             let (mekf, prev) = filter.get_or_insert_with(|| {
-                let source = if natural { InitialSource::Pnp } else { config.estimator.initial.source };
+                let source =
+                    if natural { InitialSource::Pnp } else { config.estimator.initial.source };
                 let (x, cov) = initial(config, source, &camera, &map, batch, &truth);
                 (Mekf::new(params.clone(), camera.clone(), x, cov), header)
             });
             if prev.seq != header.seq {
-                let dt = header.stamps.captured_ns.saturating_sub(prev.stamps.captured_ns) as f64 * 1e-9;
-                let motion = (config.estimator.stage_feed_forward && prev.station != header.station)
+                let dt =
+                    header.stamps.captured_ns.saturating_sub(prev.stamps.captured_ns) as f64 * 1e-9;
+                let motion = (config.estimator.stage_feed_forward
+                    && prev.station != header.station)
                     .then(|| BodyMotion::between(&ipc::from_wire(&prev.truth), &truth));
                 mekf.propagate(dt, motion.as_ref());
             }
@@ -65,7 +72,8 @@ pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
                 let l = map.get(o.id)?;
                 let mut m = params.measurement(l, nalgebra::Vector2::new(o.u, o.v), &c);
                 if natural {
-                    m.sigma_px = landmark_sigma_px(&camera, m.sigma_px, map_sigma, (l.position - c).norm());
+                    m.sigma_px =
+                        landmark_sigma_px(&camera, m.sigma_px, map_sigma, (l.position - c).norm());
                 }
                 Some(m)
             }));
@@ -73,7 +81,9 @@ pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
             drop(sample);
             // Coast only when the detector expected too few landmarks and saw too few: a frame
             // without a prior (no estimate yet) predicts nothing but may carry tracks.
-            let blind = natural && detection.predicted < params.min_accepted && (ms.len() as u32) < params.min_accepted;
+            let blind = natural
+                && detection.predicted < params.min_accepted
+                && (ms.len() as u32) < params.min_accepted;
             let report = if blind { mekf.coast(ms.len()) } else { mekf.update(&ms) };
             *prev = header;
             let s = mekf.state();
@@ -106,7 +116,14 @@ pub fn run(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
 
 /// The first frame's prior. PnP keeps the configured 1-sigma: the iterated update refines it
 /// on the same frame, and an optimistic prior from one frame would be overconfident.
-fn initial(config: &Config, source: InitialSource, camera: &Camera, map: &LandmarkMap, batch: &ObservationBatch, nominal: &Pose) -> (State, Mat9) {
+fn initial(
+    config: &Config,
+    source: InitialSource,
+    camera: &Camera,
+    map: &LandmarkMap,
+    batch: &ObservationBatch,
+    nominal: &Pose,
+) -> (State, Mat9) {
     let i = &config.estimator.initial;
     let (configured, cov) = Mekf::configured_prior(i, nominal);
     if source != InitialSource::Pnp {

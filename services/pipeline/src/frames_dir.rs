@@ -60,7 +60,10 @@ impl IndexRow {
     }
 
     pub fn truth(&self) -> WirePose {
-        WirePose { p: [self.true_px, self.true_py, self.true_pz], q: [self.true_qw, self.true_qx, self.true_qy, self.true_qz] }
+        WirePose {
+            p: [self.true_px, self.true_py, self.true_pz],
+            q: [self.true_qw, self.true_qx, self.true_qy, self.true_qz],
+        }
     }
 }
 
@@ -81,12 +84,21 @@ pub fn write_png(path: &Path, pixels: &[u8], width: u32, height: u32) -> Result<
 /// (the capture daemon passes the loaned sample: the decoder writes straight into it).
 pub fn read_png_into(path: &Path, width: u32, height: u32, out: &mut [u8]) -> Result<()> {
     let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut reader = png::Decoder::new(BufReader::new(file)).read_info().with_context(|| format!("{}: not a PNG", path.display()))?;
+    let mut reader = png::Decoder::new(BufReader::new(file))
+        .read_info()
+        .with_context(|| format!("{}: not a PNG", path.display()))?;
     let info = reader.info();
-    if (info.width, info.height) != (width, height) || info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Eight {
+    if (info.width, info.height) != (width, height)
+        || info.color_type != png::ColorType::Grayscale
+        || info.bit_depth != png::BitDepth::Eight
+    {
         bail!(
             "{}: {}x{} {:?} {:?}, but the camera is {width}x{height} 8-bit grayscale",
-            path.display(), info.width, info.height, info.color_type, info.bit_depth
+            path.display(),
+            info.width,
+            info.height,
+            info.color_type,
+            info.bit_depth
         );
     }
     reader.next_frame(out).with_context(|| format!("decoding {}", path.display()))?;
@@ -96,15 +108,28 @@ pub fn read_png_into(path: &Path, width: u32, height: u32, out: &mut [u8]) -> Re
 /// The index of a frames directory, every row checked against the camera size.
 pub fn read_index(dir: &Path, width: u32, height: u32) -> Result<Vec<IndexRow>> {
     let path = dir.join(INDEX);
-    let mut reader = csv::Reader::from_path(&path).with_context(|| format!("opening {}", path.display()))?;
+    let mut reader =
+        csv::Reader::from_path(&path).with_context(|| format!("opening {}", path.display()))?;
     let mut rows = Vec::new();
     for (i, row) in reader.deserialize::<IndexRow>().enumerate() {
         let row: IndexRow = row.with_context(|| format!("{}: row {}", path.display(), i + 1))?;
         if (row.width, row.height) != (width, height) {
-            bail!("{}: row {} (frame {}): {}x{}, but the camera is {width}x{height}", path.display(), i + 1, row.seq, row.width, row.height);
+            bail!(
+                "{}: row {} (frame {}): {}x{}, but the camera is {width}x{height}",
+                path.display(),
+                i + 1,
+                row.seq,
+                row.width,
+                row.height
+            );
         }
         if !dir.join(&row.file).is_file() {
-            bail!("{}: row {} names {}, which does not exist", path.display(), i + 1, dir.join(&row.file).display());
+            bail!(
+                "{}: row {} names {}, which does not exist",
+                path.display(),
+                i + 1,
+                dir.join(&row.file).display()
+            );
         }
         rows.push(row);
     }

@@ -6,7 +6,10 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
-use testbed_ipc_types::{names, CaptureCommand, FrameHeader, ObservationBatch, PoseEstimate, Reply, StageCommand, StageState};
+use testbed_ipc_types::{
+    names, CaptureCommand, FrameHeader, ObservationBatch, PoseEstimate, Reply, StageCommand,
+    StageState,
+};
 
 pub type Svc = ipc::Service;
 pub type Frames = publish_subscribe::PortFactory<Svc, [u8], FrameHeader>;
@@ -44,7 +47,8 @@ pub fn node(name: &str) -> Result<Node<Svc>> {
 }
 
 fn service_name(domain: &str, name: &str) -> Result<ServiceName> {
-    ServiceName::new(&names::service(domain, name)).with_context(|| format!("service name for domain {domain:?}"))
+    ServiceName::new(&names::service(domain, name))
+        .with_context(|| format!("service name for domain {domain:?}"))
 }
 
 /// `frames`: Mono8 slices with a FrameHeader. Subscribers hold few buffers: a frame is big
@@ -63,7 +67,13 @@ pub fn frames(node: &Node<Svc>, domain: &str, buffers: usize) -> Result<Frames> 
         .context("opening testbed/<domain>/frames")
 }
 
-fn pubsub<T: std::fmt::Debug + ZeroCopySend>(node: &Node<Svc>, domain: &str, name: &str, buffers: usize, history: usize) -> Result<PubSub<T>> {
+fn pubsub<T: std::fmt::Debug + ZeroCopySend>(
+    node: &Node<Svc>,
+    domain: &str,
+    name: &str,
+    buffers: usize,
+    history: usize,
+) -> Result<PubSub<T>> {
     node.service_builder(&service_name(domain, name)?)
         .publish_subscribe::<T>()
         .max_publishers(2)
@@ -76,7 +86,11 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend>(node: &Node<Svc>, domain: &str, nam
         .with_context(|| format!("opening testbed/<domain>/{name}"))
 }
 
-pub fn observations(node: &Node<Svc>, domain: &str, buffers: usize) -> Result<PubSub<ObservationBatch>> {
+pub fn observations(
+    node: &Node<Svc>,
+    domain: &str,
+    buffers: usize,
+) -> Result<PubSub<ObservationBatch>> {
     pubsub(node, domain, names::OBSERVATIONS, buffers, 0)
 }
 
@@ -104,11 +118,16 @@ pub fn latest_stage_state(sub: &StageStateSubscriber) -> Result<Option<StageStat
 
 /// The current stage state for a new subscriber: the stage daemon hands over its history
 /// sample on its next wake, so wait for it up to `timeout`.
-pub fn current_stage_state(node: &Node<Svc>, sub: &StageStateSubscriber, timeout: Duration) -> Result<Option<StageState>> {
+pub fn current_stage_state(
+    node: &Node<Svc>,
+    sub: &StageStateSubscriber,
+    timeout: Duration,
+) -> Result<Option<StageState>> {
     let started = std::time::Instant::now();
     let mut state = None;
     while state.is_none() && started.elapsed() < timeout {
-        node.wait(Duration::from_millis(10)).map_err(|_| anyhow::anyhow!("interrupted (SIGINT or SIGTERM)"))?;
+        node.wait(Duration::from_millis(10))
+            .map_err(|_| anyhow::anyhow!("interrupted (SIGINT or SIGTERM)"))?;
         state = latest_stage_state(sub)?;
     }
     Ok(state)
@@ -145,7 +164,9 @@ pub fn to_wire(p: &testbed_core::geometry::Pose) -> testbed_ipc_types::WirePose 
 pub fn from_wire(w: &testbed_ipc_types::WirePose) -> testbed_core::geometry::Pose {
     testbed_core::geometry::Pose::new(
         nalgebra::Vector3::from(w.p),
-        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w.q[0], w.q[1], w.q[2], w.q[3])),
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            w.q[0], w.q[1], w.q[2], w.q[3],
+        )),
     )
 }
 

@@ -46,14 +46,23 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         new_tracks: d.new_tracks,
         truth_mismatches: d.truth_mismatches,
         global_association: d.global,
-        ..RunRow::new(&ctx, &ipc::from_wire(&h.truth), &ipc::from_wire(&e.estimate), &cov, &report, ipc::row_stamps(&h.stamps))
+        ..RunRow::new(
+            &ctx,
+            &ipc::from_wire(&h.truth),
+            &ipc::from_wire(&e.estimate),
+            &cov,
+            &report,
+            ipc::row_stamps(&h.stamps),
+        )
     }
 }
 
 pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
     let mut writer = RunWriter::create(out)?;
     let node = ipc::node("logger")?;
-    let sub = ipc::estimates(&node, domain, config.ipc.estimate_buffers as usize)?.subscriber_builder().create()?;
+    let sub = ipc::estimates(&node, domain, config.ipc.estimate_buffers as usize)?
+        .subscriber_builder()
+        .create()?;
     let listener = ipc::event(&node, domain, names::ESTIMATES)?.listener_builder().create()?;
     let mut t0 = None;
     let mut rows = 0u64;

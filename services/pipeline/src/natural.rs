@@ -23,7 +23,9 @@ impl Detection {
     pub fn resolve(config: &Config, mode: Option<Mode>, map: Option<&Path>) -> Detection {
         match mode.unwrap_or(config.run.mode) {
             Mode::Aruco => Detection::Aruco,
-            Mode::Natural => Detection::Natural(map.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(&config.natural.map))),
+            Mode::Natural => Detection::Natural(
+                map.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(&config.natural.map)),
+            ),
         }
     }
 }
@@ -44,14 +46,21 @@ impl Detection {
     pub fn daemon_args(&self) -> Vec<String> {
         match self {
             Detection::Aruco => vec!["--mode".into(), "aruco".into()],
-            Detection::Natural(map) => vec!["--mode".into(), "natural".into(), "--map".into(), map.display().to_string()],
+            Detection::Natural(map) => {
+                vec!["--mode".into(), "natural".into(), "--map".into(), map.display().to_string()]
+            }
         }
     }
 }
 
 /// Read a natural map and refuse one built for another body.
 pub fn load_map(config: &Config, path: &Path) -> Result<NaturalMap> {
-    let map = NaturalMap::read(path).with_context(|| format!("loading the natural map (build one with `testbed map build --from RUN_DIR --out {}`)", path.display()))?;
+    let map = NaturalMap::read(path).with_context(|| {
+        format!(
+            "loading the natural map (build one with `testbed map build --from RUN_DIR --out {}`)",
+            path.display()
+        )
+    })?;
     map.check_body(path, config.body.semi_axes_m, config.simulator.render.surface_seed)?;
     Ok(map)
 }

@@ -15,7 +15,9 @@ use crate::ipc;
 pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
     let mut rec = Recorder::create(out)?;
     let node = ipc::node("record")?;
-    let sub = ipc::frames(&node, domain, config.ipc.frame_buffers as usize)?.subscriber_builder().create()?;
+    let sub = ipc::frames(&node, domain, config.ipc.frame_buffers as usize)?
+        .subscriber_builder()
+        .create()?;
     let listener = ipc::event(&node, domain, names::FRAMES)?.listener_builder().create()?;
     let mut last: Option<u64> = None;
     let mut missed = 0u64;
@@ -25,7 +27,11 @@ pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
         while let Some(sample) = sub.receive()? {
             let h = *sample.user_header();
             if let Some(prev) = last.filter(|p| h.seq > p + 1) {
-                tracing::warn!("frames {}..{} were not recorded (the recorder fell behind)", prev + 1, h.seq - 1);
+                tracing::warn!(
+                    "frames {}..{} were not recorded (the recorder fell behind)",
+                    prev + 1,
+                    h.seq - 1
+                );
                 missed += h.seq - prev - 1;
             }
             last = Some(h.seq);
@@ -36,9 +42,17 @@ pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
             break;
         }
     }
-    tracing::info!("recorded {} frames into {}{}", rec.frames, out.display(), if missed > 0 { format!("; {missed} missed") } else { String::new() });
+    tracing::info!(
+        "recorded {} frames into {}{}",
+        rec.frames,
+        out.display(),
+        if missed > 0 { format!("; {missed} missed") } else { String::new() }
+    );
     if missed > 0 {
-        anyhow::bail!("{missed} frames were not recorded (see the warnings); the {} recorded are complete", rec.frames);
+        anyhow::bail!(
+            "{missed} frames were not recorded (see the warnings); the {} recorded are complete",
+            rec.frames
+        );
     }
     Ok(())
 }

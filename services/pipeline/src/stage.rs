@@ -30,7 +30,9 @@ pub fn run(config: &Config, domain: &str, backend: Backend, time_scale: f64) -> 
         Backend::Sim => Stage::simulated(config, time_scale),
         Backend::Rpi => Stage::raspberry_pi(config)?,
     };
-    let settle = Duration::from_secs_f64(config.stage.settle_s * if backend == Backend::Sim { time_scale } else { 1.0 });
+    let settle = Duration::from_secs_f64(
+        config.stage.settle_s * if backend == Backend::Sim { time_scale } else { 1.0 },
+    );
     let stop = Arc::new(AtomicBool::new(false));
     stage.set_stop_flag(stop.clone());
 
@@ -59,12 +61,19 @@ pub fn run(config: &Config, domain: &str, backend: Backend, time_scale: f64) -> 
             let result = std::thread::scope(|s| {
                 let worker = s.spawn(|| execute(&mut stage, &cmd));
                 while !worker.is_finished() {
-                    if node.wait(Duration::from_millis(10)).is_err() && !stop.swap(true, Ordering::Relaxed) {
+                    if node.wait(Duration::from_millis(10)).is_err()
+                        && !stop.swap(true, Ordering::Relaxed)
+                    {
                         tracing::warn!("signal: stopping the move");
                         interrupted = true;
                     }
                 }
-                worker.join().unwrap_or_else(|_| Err(StageError::Hardware { axis: "stage", message: "command thread panicked".into() }))
+                worker.join().unwrap_or_else(|_| {
+                    Err(StageError::Hardware {
+                        axis: "stage",
+                        message: "command thread panicked".into(),
+                    })
+                })
             });
             let reply = match result {
                 Ok(()) => {
@@ -128,7 +137,9 @@ fn execute(stage: &mut Stage, cmd: &StageCommand) -> Result<(), StageError> {
             stage.set_light(cmd.light_level)?;
             if stage.rail.clock().is_real() {
                 let (r, t) = stage.take_jitter();
-                let us = |h: &testbed_stage::motion::Jitter, q: f64| h.value_at_quantile(q) as f64 * 1e-3;
+                let us = |h: &testbed_stage::motion::Jitter, q: f64| {
+                    h.value_at_quantile(q) as f64 * 1e-3
+                };
                 tracing::info!("station {}: step lateness rail p50 {:.1} us p99 {:.1} max {:.1}; turntable p99 {:.1} us", cmd.station, us(&r, 0.5), us(&r, 0.99), r.max() as f64 * 1e-3, us(&t, 0.99));
             }
             Ok(())
@@ -137,7 +148,10 @@ fn execute(stage: &mut Stage, cmd: &StageCommand) -> Result<(), StageError> {
             stage.disable();
             Ok(())
         }
-        other => Err(StageError::Hardware { axis: "stage", message: format!("unknown command kind {other}") }),
+        other => Err(StageError::Hardware {
+            axis: "stage",
+            message: format!("unknown command kind {other}"),
+        }),
     }
 }
 

@@ -12,20 +12,33 @@ use testbed_vision::markers::marker_bitmaps;
 
 #[test]
 fn the_detector_reads_the_shared_memory_sample_in_place() {
-    let config = Config::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+    let config =
+        Config::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"))
+            .unwrap();
     let domain = format!("test-zero-copy-{}", std::process::id());
     let node = ipc::node("zero-copy-test").unwrap();
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let frames = ipc::frames(&node, &domain, 2).unwrap();
-    let publisher = frames.publisher_builder().initial_max_slice_len(w * h).allocation_strategy(AllocationStrategy::Static).create().unwrap();
+    let publisher = frames
+        .publisher_builder()
+        .initial_max_slice_len(w * h)
+        .allocation_strategy(AllocationStrategy::Static)
+        .create()
+        .unwrap();
     let subscriber = frames.subscriber_builder().create().unwrap();
     let body = Body::from_config(&config.body).unwrap();
-    let mut renderer = scene::renderer(&config, &body, marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap()).unwrap();
+    let mut renderer = scene::renderer(
+        &config,
+        &body,
+        marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap(),
+    )
+    .unwrap();
 
     let mut sample = publisher.loan_slice_uninit(w * h).unwrap();
     let loaned = sample.payload_mut().as_ptr() as usize;
     renderer.render(&scene::scene(&config, 0.3, 0.0, 1.0, 1, 0), sample.payload_mut()).unwrap();
-    *sample.user_header_mut() = FrameHeader { seq: 7, width: w as u32, height: h as u32, ..FrameHeader::default() };
+    *sample.user_header_mut() =
+        FrameHeader { seq: 7, width: w as u32, height: h as u32, ..FrameHeader::default() };
     unsafe { sample.assume_init() }.send().unwrap();
 
     let received = subscriber.receive().unwrap().expect("a frame");
@@ -33,11 +46,18 @@ fn the_detector_reads_the_shared_memory_sample_in_place() {
     let payload = received.payload();
     let mat = borrow_mono8(payload, w, h).unwrap();
     use opencv::prelude::MatTraitConst;
-    assert_eq!(mat.data() as usize, payload.as_ptr() as usize, "the Mat must be a header over the sample");
+    assert_eq!(
+        mat.data() as usize,
+        payload.as_ptr() as usize,
+        "the Mat must be a header over the sample"
+    );
     // The publisher's loan and the subscriber's payload are two mappings of one shared-memory
     // segment: both addresses lie in mappings of the same /dev/shm file, not on the heap.
     let (a, b) = (shm_file_of(loaned), shm_file_of(payload.as_ptr() as usize));
-    assert!(a.as_deref().is_some_and(|f| f.starts_with("/dev/shm/")), "loan not in shared memory: {a:?}");
+    assert!(
+        a.as_deref().is_some_and(|f| f.starts_with("/dev/shm/")),
+        "loan not in shared memory: {a:?}"
+    );
     assert_eq!(a, b, "the received frame must be the published segment, not a copy");
     drop(mat);
 }

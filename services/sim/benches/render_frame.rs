@@ -10,9 +10,17 @@ use testbed_sim::render::as_uninit;
 use testbed_sim::scene;
 
 fn bench(c: &mut Criterion) {
-    let config = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+    let config =
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     let body = Body::from_config(&config.body).unwrap();
-    let bitmaps = || (0..body.pads.len()).map(|i| MarkerBitmap { side: 6, cells: (0..36).map(|k| (k * 7 + i) % 3 == 0).collect() }).collect::<Vec<_>>();
+    let bitmaps = || {
+        (0..body.pads.len())
+            .map(|i| MarkerBitmap {
+                side: 6,
+                cells: (0..36).map(|k| (k * 7 + i) % 3 == 0).collect(),
+            })
+            .collect::<Vec<_>>()
+    };
     let mut group = c.benchmark_group("render_1536x864");
     group.sample_size(20);
     for ss in [1u32, 4] {

@@ -36,7 +36,10 @@ impl BoardRenderer {
                     for sx in 0..ss {
                         // Pixel (0, 0) is the centre of the top-left pixel: samples at
                         // offsets within [-0.5, 0.5).
-                        let p = Vector2::new(x as f64 - 0.5 + (sx as f64 + 0.5) / ss as f64, y as f64 - 0.5 + (sy as f64 + 0.5) / ss as f64);
+                        let p = Vector2::new(
+                            x as f64 - 0.5 + (sx as f64 + 0.5) / ss as f64,
+                            y as f64 - 0.5 + (sy as f64 + 0.5) / ss as f64,
+                        );
                         let n = camera.undistort(&p).unwrap_or(Vector2::new(f64::NAN, f64::NAN));
                         rays.push([n.x as f32, n.y as f32]);
                     }
@@ -60,7 +63,8 @@ impl BoardRenderer {
                 let value = if t > 0.0 && t.is_finite() {
                     let hit = pose.p + t * d;
                     if (0.0..bw).contains(&hit.x) && (0.0..bh).contains(&hit.y) {
-                        let (i, j) = ((hit.x / board.texel_m) as usize, (hit.y / board.texel_m) as usize);
+                        let (i, j) =
+                            ((hit.x / board.texel_m) as usize, (hit.y / board.texel_m) as usize);
                         board.texels[j.min(board.height - 1) * board.width + i.min(board.width - 1)]
                     } else {
                         background
@@ -81,7 +85,11 @@ fn look(from: Vector3<f64>, target: Vector3<f64>, yaw: f64, pitch: f64) -> Pose 
     let z = (target - from).normalize();
     let x = Vector3::y().cross(&z).normalize();
     let y = z.cross(&x);
-    let r = Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]));
+    let r = Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[
+        x.transpose(),
+        y.transpose(),
+        z.transpose(),
+    ]));
     let turn = axis_angle(&Vector3::y(), yaw) * axis_angle(&Vector3::x(), pitch);
     Pose::new(from, turn * UnitQuaternion::from_rotation_matrix(&r))
 }
@@ -91,13 +99,25 @@ fn look(from: Vector3<f64>, target: Vector3<f64>, yaw: f64, pitch: f64) -> Pose 
 /// image quadrants, so the corners reach the image's edges and the distortion shows.
 pub fn calibration_poses(config: &Config) -> Vec<Pose> {
     let b = &config.calibration.board;
-    let centre = Vector3::new(b.squares_x as f64 * b.square_m / 2.0, b.squares_y as f64 * b.square_m / 2.0, 0.0);
+    let centre = Vector3::new(
+        b.squares_x as f64 * b.square_m / 2.0,
+        b.squares_y as f64 * b.square_m / 2.0,
+        0.0,
+    );
     let mut poses = Vec::new();
-    for (k, (tilt_x, tilt_y)) in [(0.0f64, 0.0f64), (25.0, 0.0), (-25.0, 0.0), (0.0, 25.0), (0.0, -25.0)].iter().enumerate() {
+    for (k, (tilt_x, tilt_y)) in
+        [(0.0f64, 0.0f64), (25.0, 0.0), (-25.0, 0.0), (0.0, 25.0), (0.0, -25.0)].iter().enumerate()
+    {
         for (yaw, pitch) in [(-14.0f64, -8.0f64), (14.0, -8.0), (-14.0, 8.0), (14.0, 8.0)] {
             let d = 0.38 + 0.03 * k as f64;
-            let tilt = axis_angle(&Vector3::x(), tilt_x.to_radians()) * axis_angle(&Vector3::y(), tilt_y.to_radians());
-            poses.push(look(centre + tilt * Vector3::new(0.0, 0.0, -d), centre, yaw.to_radians(), pitch.to_radians()));
+            let tilt = axis_angle(&Vector3::x(), tilt_x.to_radians())
+                * axis_angle(&Vector3::y(), tilt_y.to_radians());
+            poses.push(look(
+                centre + tilt * Vector3::new(0.0, 0.0, -d),
+                centre,
+                yaw.to_radians(),
+                pitch.to_radians(),
+            ));
         }
     }
     poses

@@ -40,7 +40,13 @@ pub struct DirectSimulator {
 }
 
 impl DirectSimulator {
-    pub fn new(camera: Camera, ellipsoid: Ellipsoid, map: LandmarkMap, c: &SimulatorConfig, seed: u64) -> Result<Self, rand_distr::NormalError> {
+    pub fn new(
+        camera: Camera,
+        ellipsoid: Ellipsoid,
+        map: LandmarkMap,
+        c: &SimulatorConfig,
+        seed: u64,
+    ) -> Result<Self, rand_distr::NormalError> {
         Ok(DirectSimulator {
             camera,
             ellipsoid,
@@ -65,9 +71,14 @@ impl DirectSimulator {
         out.clear();
         self.visible.clear();
         for l in self.map.iter() {
-            if let (Visibility::Visible, Some(pixel)) =
-                visibility(&self.camera, &self.ellipsoid, truth, l, self.max_incidence_rad, self.edge_margin_px)
-            {
+            if let (Visibility::Visible, Some(pixel)) = visibility(
+                &self.camera,
+                &self.ellipsoid,
+                truth,
+                l,
+                self.max_incidence_rad,
+                self.edge_margin_px,
+            ) {
                 self.visible.push((l.id, pixel));
             }
         }
@@ -78,21 +89,29 @@ impl DirectSimulator {
             let (id, _) = self.visible[k];
             // A mis-association reports this id at another visible landmark's pixel: the
             // detector found a real feature and gave it the wrong name.
-            let source = if self.visible.len() > 1 && self.rng.random::<f64>() < self.outlier_fraction {
-                let mut j = self.rng.random_range(0..self.visible.len() - 1);
-                if j >= k {
-                    j += 1;
-                }
-                j
-            } else {
-                k
-            };
+            let source =
+                if self.visible.len() > 1 && self.rng.random::<f64>() < self.outlier_fraction {
+                    let mut j = self.rng.random_range(0..self.visible.len() - 1);
+                    if j >= k {
+                        j += 1;
+                    }
+                    j
+                } else {
+                    k
+                };
             let (true_id, pixel) = self.visible[source];
             let scale = match (self.oblique_noise, self.map.get(true_id)) {
-                (true, Some(l)) => testbed_core::mekf::oblique_scale(&l.position, &l.normal, &truth.p),
+                (true, Some(l)) => {
+                    testbed_core::mekf::oblique_scale(&l.position, &l.normal, &truth.p)
+                }
                 _ => 1.0,
             };
-            let noisy = pixel + scale * Vector2::new(self.noise.sample(&mut self.rng), self.noise.sample(&mut self.rng));
+            let noisy = pixel
+                + scale
+                    * Vector2::new(
+                        self.noise.sample(&mut self.rng),
+                        self.noise.sample(&mut self.rng),
+                    );
             out.push(SimObservation { id, pixel: noisy, true_id });
         }
     }

@@ -52,7 +52,12 @@ pub struct DirectRun {
 }
 
 /// The filter's initial state and covariance for a sweep starting at `first`.
-pub fn initial_state(config: &Config, first: &Pose, guess: InitialGuess, rng: &mut ChaCha8Rng) -> (State, testbed_core::mekf::Mat9) {
+pub fn initial_state(
+    config: &Config,
+    first: &Pose,
+    guess: InitialGuess,
+    rng: &mut ChaCha8Rng,
+) -> (State, testbed_core::mekf::Mat9) {
     let i = &config.estimator.initial;
     let (configured, cov) = Mekf::configured_prior(i, first);
     let state = match guess {
@@ -69,7 +74,11 @@ pub fn initial_state(config: &Config, first: &Pose, guess: InitialGuess, rng: &m
 }
 
 /// Run the sweep. `on_row` sees every row as it is made (progress display).
-pub fn run_direct(config: &Config, opts: &DirectRunOptions, mut on_row: impl FnMut(&RunRow)) -> Result<DirectRun, SimError> {
+pub fn run_direct(
+    config: &Config,
+    opts: &DirectRunOptions,
+    mut on_row: impl FnMut(&RunRow),
+) -> Result<DirectRun, SimError> {
     let body = Body::from_config(&config.body)?;
     let map = LandmarkMap::from_body(&body);
     let camera = Camera::from_config(&config.camera);
@@ -81,7 +90,13 @@ pub fn run_direct(config: &Config, opts: &DirectRunOptions, mut on_row: impl FnM
     let (state, cov) = initial_state(config, &first.pose, opts.initial, &mut init_rng);
     let params = MekfParams::from_config(&config.estimator);
     let mut mekf = Mekf::new(params.clone(), camera.clone(), state, cov);
-    let mut sim = DirectSimulator::new(camera, body.ellipsoid.clone(), map.clone(), &config.simulator, opts.seed)?;
+    let mut sim = DirectSimulator::new(
+        camera,
+        body.ellipsoid.clone(),
+        map.clone(),
+        &config.simulator,
+        opts.seed,
+    )?;
 
     let mut run = DirectRun::default();
     let mut obs: Vec<SimObservation> = Vec::new();
@@ -93,7 +108,10 @@ pub fn run_direct(config: &Config, opts: &DirectRunOptions, mut on_row: impl FnM
         for k in 0..config.run.frames_per_station {
             if let Some(p) = prev {
                 let (dt, motion) = if k == 0 {
-                    let ff = config.estimator.stage_feed_forward.then(|| BodyMotion::between(&p.pose, &st.pose));
+                    let ff = config
+                        .estimator
+                        .stage_feed_forward
+                        .then(|| BodyMotion::between(&p.pose, &st.pose));
                     (st.move_s, ff)
                 } else {
                     (interval, None)
@@ -105,7 +123,9 @@ pub fn run_direct(config: &Config, opts: &DirectRunOptions, mut on_row: impl FnM
             let t_captured_ns = monotonic_ns();
             sim.observe(&st.pose, &mut obs);
             ms.clear();
-            ms.extend(obs.iter().filter_map(|o| map.get(o.id).map(|l| params.measurement(l, o.pixel, &mekf.state().p))));
+            ms.extend(obs.iter().filter_map(|o| {
+                map.get(o.id).map(|l| params.measurement(l, o.pixel, &mekf.state().p))
+            }));
             run.observations += obs.len() as u64;
             run.mis_associated += obs.iter().filter(|o| o.id != o.true_id).count() as u64;
             let t_estimate_in_ns = monotonic_ns();
@@ -126,7 +146,14 @@ pub fn run_direct(config: &Config, opts: &DirectRunOptions, mut on_row: impl FnM
                 turntable_deg: st.turntable_rad.to_degrees(),
                 light_level: st.light_level,
             };
-            let row = RunRow::new(&ctx, &st.pose, &mekf.state().pose(), mekf.covariance(), &report, stamps);
+            let row = RunRow::new(
+                &ctx,
+                &st.pose,
+                &mekf.state().pose(),
+                mekf.covariance(),
+                &report,
+                stamps,
+            );
             on_row(&row);
             run.rows.push(row);
         }

@@ -13,12 +13,30 @@ use crate::render::{RenderError, Renderer, Scene};
 /// from the rail (rig frame, m).
 const POST_RIG: [f64; 3] = [-0.12, 0.09, 0.0];
 
-pub fn renderer(config: &Config, body: &Body, markers: Vec<MarkerBitmap>) -> Result<Renderer, RenderError> {
-    Renderer::new(&Camera::from_config(&config.camera), body, &config.body, markers, &config.simulator.render, config.light.distance_m)
+pub fn renderer(
+    config: &Config,
+    body: &Body,
+    markers: Vec<MarkerBitmap>,
+) -> Result<Renderer, RenderError> {
+    Renderer::new(
+        &Camera::from_config(&config.camera),
+        body,
+        &config.body,
+        markers,
+        &config.simulator.render,
+        config.light.distance_m,
+    )
 }
 
 /// The scene at a stage state: the camera pose, light and post in the body frame.
-pub fn scene(config: &Config, rail_m: f64, turntable_rad: f64, light_level: f64, seed: u64, frame: u64) -> Scene {
+pub fn scene(
+    config: &Config,
+    rail_m: f64,
+    turntable_rad: f64,
+    light_level: f64,
+    seed: u64,
+    frame: u64,
+) -> Scene {
     let rig = Rig::from_config(&config.stage.geometry);
     let post = rig.rig_to_body(&Vector3::from(POST_RIG), turntable_rad);
     Scene {

@@ -2,10 +2,10 @@
 //! nesting, the stage pose and the time the stage needs to get there.
 
 use testbed_core::config::{Approach, AxisConfig, Config};
-use testbed_stage::axis::AxisSpec;
-use testbed_stage::io::Dir;
 use testbed_core::geometry::Pose;
 use testbed_core::rig::Rig;
+use testbed_stage::axis::AxisSpec;
+use testbed_stage::io::Dir;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Station {
@@ -43,7 +43,8 @@ pub fn stations(config: &Config) -> Vec<Station> {
                 let tt = tt_deg.to_radians();
                 let move_s = out.last().map_or(0.0, |prev| {
                     let rail_t = axis_time(&config.stage.rail, "rail", prev.rail_m, rail);
-                    let tt_t = axis_time(&config.stage.turntable, "turntable", prev.turntable_rad, tt);
+                    let tt_t =
+                        axis_time(&config.stage.turntable, "turntable", prev.turntable_rad, tt);
                     rail_t.max(tt_t) + config.stage.settle_s
                 });
                 out.push(Station {
@@ -67,7 +68,11 @@ mod tests {
 
     #[test]
     fn moves_toward_the_body_take_one_trapezoid() {
-        let c = Config::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config.yaml"))).unwrap();
+        let c = Config::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config.yaml"
+        )))
+        .unwrap();
         let s = stations(&c);
         // 0.6 m -> 0.5 m stand-off: the rail advances 0.1 m in the approach direction,
         // 0.1/0.02 + 0.02/0.05 = 5.4 s, plus the settle time.

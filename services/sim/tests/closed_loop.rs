@@ -28,7 +28,8 @@ fn config() -> Config {
 }
 
 fn summary(config: &Config, seed: u64) -> Summary {
-    let run = run_direct(config, &DirectRunOptions { seed, initial: InitialGuess::Config }, |_| {}).unwrap();
+    let run = run_direct(config, &DirectRunOptions { seed, initial: InitialGuess::Config }, |_| {})
+        .unwrap();
     let p = SummaryParams {
         steady_state_after: config.run.steady_state_after,
         converged_position_m: config.run.converged_position_m,
@@ -41,18 +42,28 @@ fn summary(config: &Config, seed: u64) -> Summary {
 fn converges_from_114_mm_and_10_deg_on_the_first_update_and_beats_the_original() {
     let config = config();
     let i = &config.estimator.initial;
-    assert!((Vector3::from(i.position_offset_m).norm() - 0.114).abs() < 0.001 && i.attitude_offset_deg == 10.0);
+    assert!(
+        (Vector3::from(i.position_offset_m).norm() - 0.114).abs() < 0.001
+            && i.attitude_offset_deg == 10.0
+    );
     // The original Python testbed: 0.31 +/- 0.19 mm, 0.085 deg, 0.67 px against 0.7. One
     // run's mean depends on its noise draw, so compare the mean over eight seeds.
     let seeds = 1..=8u64;
     let summaries: Vec<Summary> = seeds.clone().map(|seed| summary(&config, seed)).collect();
     for (seed, s) in seeds.zip(&summaries) {
         let first = s.first_update.clone().unwrap();
-        assert!(first.position_error_mm < 5.0 && first.attitude_error_deg < 0.5, "seed {seed}: {first:?}");
+        assert!(
+            first.position_error_mm < 5.0 && first.attitude_error_deg < 0.5,
+            "seed {seed}: {first:?}"
+        );
         assert_eq!(s.updates_to_converge, Some(1), "seed {seed}");
         assert!(s.position_error_mm.mean < 0.5, "seed {seed}: {:?}", s.position_error_mm);
         assert!((s.residual_rms_px - 0.7).abs() < 0.05, "seed {seed}: {}", s.residual_rms_px);
-        assert!(s.nis_per_dof.mean > 0.9 && s.nis_per_dof.mean < 1.1, "seed {seed}: {:?}", s.nis_per_dof);
+        assert!(
+            s.nis_per_dof.mean > 0.9 && s.nis_per_dof.mean < 1.1,
+            "seed {seed}: {:?}",
+            s.nis_per_dof
+        );
         assert_eq!(s.starved_frames, 0);
     }
     let n = summaries.len() as f64;
@@ -70,12 +81,22 @@ fn gating_holds_the_estimate_against_mis_association_and_its_absence_does_not() 
     config.estimator.gate.enabled = false;
     let ungated = summary(&config, 1);
     assert!(gated.position_error_mm.mean < 1.0, "gated: {:?}", gated.position_error_mm);
-    assert!(gated.inside_3sigma > 0.9, "gated filter should stay consistent: {}", gated.inside_3sigma);
-    assert!(ungated.position_error_mm.mean > 10.0 * gated.position_error_mm.mean, "ungated: {:?}", ungated.position_error_mm);
+    assert!(
+        gated.inside_3sigma > 0.9,
+        "gated filter should stay consistent: {}",
+        gated.inside_3sigma
+    );
+    assert!(
+        ungated.position_error_mm.mean > 10.0 * gated.position_error_mm.mean,
+        "ungated: {:?}",
+        ungated.position_error_mm
+    );
     // Confidently wrong: the ungated filter's error is far outside its own 3 sigma.
     assert!(ungated.inside_3sigma < 0.2, "ungated inside 3 sigma: {}", ungated.inside_3sigma);
     let last = ungated.stations.last().unwrap();
-    assert!(last.gated_mean == 0.0 && gated.stations.iter().map(|s| s.gated_mean).sum::<f64>() > 0.0);
+    assert!(
+        last.gated_mean == 0.0 && gated.stations.iter().map(|s| s.gated_mean).sum::<f64>() > 0.0
+    );
 }
 
 /// Collapse the covariance to micrometres while the estimate is 3 mm off (a model mismatch:
@@ -91,18 +112,24 @@ fn collapsed_run(starvation_enabled: bool) -> (Vec<u32>, f64) {
     let camera = Camera::from_config(&config.camera);
     let rig = Rig::from_config(&config.stage.geometry);
     let truth = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
-    let x = State { p: truth.p + Vector3::new(0.002, -0.002, 0.001), v: Vector3::zeros(), q: truth.q };
+    let x =
+        State { p: truth.p + Vector3::new(0.002, -0.002, 0.001), v: Vector3::zeros(), q: truth.q };
     let cov = Mekf::initial_covariance(1e-5, 1e-6, 1e-5);
     let params = MekfParams::from_config(&config.estimator);
     let mut mekf = Mekf::new(params.clone(), camera.clone(), x, cov);
-    let mut sim = DirectSimulator::new(camera, body.ellipsoid.clone(), map.clone(), &config.simulator, 7).unwrap();
+    let mut sim =
+        DirectSimulator::new(camera, body.ellipsoid.clone(), map.clone(), &config.simulator, 7)
+            .unwrap();
     let mut obs = Vec::new();
     let mut starvation = Vec::new();
     for _ in 0..40 {
         mekf.propagate(0.1, None);
         sim.observe(&truth, &mut obs);
         let c = mekf.state().p;
-        let ms: Vec<Measurement> = obs.iter().filter_map(|o| map.get(o.id).map(|l| params.measurement(l, o.pixel, &c))).collect();
+        let ms: Vec<Measurement> = obs
+            .iter()
+            .filter_map(|o| map.get(o.id).map(|l| params.measurement(l, o.pixel, &c)))
+            .collect();
         starvation.push(mekf.update(&ms).starvation);
     }
     (starvation, (mekf.state().p - truth.p).norm())
@@ -136,14 +163,31 @@ fn monte_carlo_anees_sits_inside_its_chi_square_bounds() {
 
 fn anees_inside(config: &Config) {
     let runs: Vec<_> = (0..30)
-        .map(|i| run_direct(config, &DirectRunOptions { seed: 100 + i, initial: InitialGuess::Sampled }, |_| {}).unwrap().rows)
+        .map(|i| {
+            run_direct(
+                config,
+                &DirectRunOptions { seed: 100 + i, initial: InitialGuess::Sampled },
+                |_| {},
+            )
+            .unwrap()
+            .rows
+        })
         .collect();
     let c = consistency(&runs).unwrap();
     let from = config.run.steady_state_after as usize;
     for (name, s) in [("position", &c.anees_position), ("attitude", &c.anees_attitude)] {
         let mean = s.mean(from);
-        assert!(mean > s.lower[from] && mean < s.upper[from], "{name}: ANEES {mean} outside [{}, {}]", s.lower[from], s.upper[from]);
-        assert!(s.inside_fraction(from) > 0.85, "{name}: only {} of updates inside", s.inside_fraction(from));
+        assert!(
+            mean > s.lower[from] && mean < s.upper[from],
+            "{name}: ANEES {mean} outside [{}, {}]",
+            s.lower[from],
+            s.upper[from]
+        );
+        assert!(
+            s.inside_fraction(from) > 0.85,
+            "{name}: only {} of updates inside",
+            s.inside_fraction(from)
+        );
     }
     assert!(c.anis.inside_fraction(from) > 0.8, "ANIS inside {}", c.anis.inside_fraction(from));
 }

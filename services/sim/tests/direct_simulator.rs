@@ -9,18 +9,32 @@ use testbed_core::rig::Rig;
 use testbed_core::Config;
 use testbed_sim::direct::{DirectSimulator, SimObservation};
 
-fn setup(outlier: f64, seed: u64) -> (DirectSimulator, Camera, LandmarkMap, testbed_core::geometry::Pose) {
-    let mut config = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+fn setup(
+    outlier: f64,
+    seed: u64,
+) -> (DirectSimulator, Camera, LandmarkMap, testbed_core::geometry::Pose) {
+    let mut config =
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     config.simulator.outlier_fraction = outlier;
     let body = Body::from_config(&config.body).unwrap();
     let map = LandmarkMap::from_body(&body);
     let camera = Camera::from_config(&config.camera);
     let rig = Rig::from_config(&config.stage.geometry);
     let pose = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
-    (DirectSimulator::new(camera.clone(), body.ellipsoid, map.clone(), &config.simulator, seed).unwrap(), camera, map, pose)
+    (
+        DirectSimulator::new(camera.clone(), body.ellipsoid, map.clone(), &config.simulator, seed)
+            .unwrap(),
+        camera,
+        map,
+        pose,
+    )
 }
 
-fn frames(sim: &mut DirectSimulator, pose: &testbed_core::geometry::Pose, n: usize) -> Vec<Vec<SimObservation>> {
+fn frames(
+    sim: &mut DirectSimulator,
+    pose: &testbed_core::geometry::Pose,
+    n: usize,
+) -> Vec<Vec<SimObservation>> {
     (0..n)
         .map(|_| {
             let mut v = Vec::new();
@@ -54,7 +68,11 @@ fn noise_dropout_and_mis_association_rates_match_config() {
     }
     let sigma = (sq / n).sqrt();
     assert!((sigma - 0.7).abs() < 0.02, "face-on pixel noise {sigma}");
-    assert!((raw_sq / n).sqrt() > 1.2, "oblique landmarks must be noisier: {}", (raw_sq / n).sqrt());
+    assert!(
+        (raw_sq / n).sqrt() > 1.2,
+        "oblique landmarks must be noisier: {}",
+        (raw_sq / n).sqrt()
+    );
     let outlier_rate = outliers as f64 / total as f64;
     assert!((outlier_rate - 0.05).abs() < 0.01, "mis-association rate {outlier_rate}");
     let mean_reported = total as f64 / fs.len() as f64;
@@ -67,7 +85,8 @@ fn same_seed_same_observations_different_seed_different_noise() {
     let (mut a, _, _, pose) = setup(0.0, 9);
     let (mut b, _, _, _) = setup(0.0, 9);
     let (mut c, _, _, _) = setup(0.0, 10);
-    let (fa, fb, fc) = (frames(&mut a, &pose, 3), frames(&mut b, &pose, 3), frames(&mut c, &pose, 3));
+    let (fa, fb, fc) =
+        (frames(&mut a, &pose, 3), frames(&mut b, &pose, 3), frames(&mut c, &pose, 3));
     assert_eq!(fa, fb);
     assert_ne!(fa, fc);
 }

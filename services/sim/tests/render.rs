@@ -16,7 +16,9 @@ fn config() -> Config {
 
 /// Stand-in bitmaps (a checker): the renderer does not care which code a pad carries.
 fn bitmaps(n: usize) -> Vec<MarkerBitmap> {
-    (0..n).map(|i| MarkerBitmap { side: 6, cells: (0..36).map(|k| (k + i) % 3 == 0).collect() }).collect()
+    (0..n)
+        .map(|i| MarkerBitmap { side: 6, cells: (0..36).map(|k| (k + i) % 3 == 0).collect() })
+        .collect()
 }
 
 fn render(config: &Config, rail: f64, tt_deg: f64, seed: u64) -> Vec<u8> {
@@ -44,27 +46,38 @@ fn lit_surface_brightness_follows_the_cosine_law() {
     // patch around its pixel. The same pixels for every light angle, so albedo cancels.
     let x = nalgebra::Vector3::new(c.body.semi_axes_m[0], 0.0, 0.0);
     let p = camera.project(&pose.to_camera(&x)).unwrap();
-    let patch: Vec<usize> = (-4..=4).flat_map(|dy| (-4..=4).map(move |dx| (dx, dy)))
-        .map(|(dx, dy)| (p.y.round() as i64 + dy) as usize * camera.width as usize + (p.x.round() as i64 + dx) as usize)
+    let patch: Vec<usize> = (-4..=4)
+        .flat_map(|dy| (-4..=4).map(move |dx| (dx, dy)))
+        .map(|(dx, dy)| {
+            (p.y.round() as i64 + dy) as usize * camera.width as usize
+                + (p.x.round() as i64 + dx) as usize
+        })
         .collect();
     let mean = |img: &[u8]| patch.iter().map(|&i| img[i] as f64).sum::<f64>() / patch.len() as f64;
     let expected = |deg: f64| {
         let mut l = c.light.clone();
         l.arm_angle_deg = deg;
         let to_light = rig.light_position_body(&l, 0.0) - x;
-        nalgebra::Vector3::x().dot(&to_light.normalize()) * (c.light.distance_m / to_light.norm()).powi(2)
+        nalgebra::Vector3::x().dot(&to_light.normalize())
+            * (c.light.distance_m / to_light.norm()).powi(2)
     };
     let mut c0 = c.clone();
     c0.light.arm_angle_deg = 0.0;
     let img0 = render(&c0, rail, 0.0, 1);
     let i0 = mean(&img0);
-    assert!(i0 > 40.0 && patch.iter().all(|&i| img0[i] < 255), "the patch must be lit and not saturated: {i0}");
+    assert!(
+        i0 > 40.0 && patch.iter().all(|&i| img0[i] < 255),
+        "the patch must be lit and not saturated: {i0}"
+    );
     for deg in [20.0, 40.0, 60.0, 75.0] {
         let mut ci = c.clone();
         ci.light.arm_angle_deg = deg;
         let ratio = mean(&render(&ci, rail, 0.0, 1)) / i0;
         let want = expected(deg) / expected(0.0);
-        assert!((ratio - want).abs() < 0.02, "{deg} deg: brightness ratio {ratio:.4}, cosine law {want:.4}");
+        assert!(
+            (ratio - want).abs() < 0.02,
+            "{deg} deg: brightness ratio {ratio:.4}, cosine law {want:.4}"
+        );
     }
     // Past the terminator only the (zero) ambient remains.
     let mut cb = c.clone();
@@ -80,9 +93,13 @@ fn same_seed_same_bytes_different_seed_different_noise() {
     let d = render(&c, 0.25, 30.0, 8);
     assert!(a == b, "a frame must be a pure function of scene and seed");
     let differing = a.iter().zip(&d).filter(|(x, y)| x != y).count();
-    assert!(differing > a.len() / 4, "different seeds must give different noise ({differing} pixels differ)");
+    assert!(
+        differing > a.len() / 4,
+        "different seeds must give different noise ({differing} pixels differ)"
+    );
     // Only noise differs: the mean absolute difference is of the order of the read noise.
-    let mad = a.iter().zip(&d).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64;
+    let mad =
+        a.iter().zip(&d).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64;
     assert!(mad < 3.0, "{mad}");
 }
 
@@ -90,11 +107,17 @@ fn same_seed_same_bytes_different_seed_different_noise() {
 fn wrong_buffer_size_and_marker_count_are_errors() {
     let c = config();
     let body = Body::from_config(&c.body).unwrap();
-    assert!(matches!(scene::renderer(&c, &body, bitmaps(3)), Err(RenderError::Markers { got: 3, want: 35 })));
+    assert!(matches!(
+        scene::renderer(&c, &body, bitmaps(3)),
+        Err(RenderError::Markers { got: 3, want: 35 })
+    ));
     let mut r: Renderer = scene::renderer(&c, &body, bitmaps(body.pads.len())).unwrap();
     let sc = scene::scene(&c, 0.25, 0.0, 1.0, 1, 0);
     let mut small = vec![0u8; 100];
-    assert!(matches!(r.render(&sc, as_uninit(&mut small)), Err(RenderError::Buffer { got: 100, .. })));
+    assert!(matches!(
+        r.render(&sc, as_uninit(&mut small)),
+        Err(RenderError::Buffer { got: 100, .. })
+    ));
 }
 
 #[test]
@@ -106,7 +129,8 @@ fn defocus_blurs_and_the_post_appears_only_when_asked() {
     c.simulator.render.defocus_sigma_px = 2.0;
     let blurred = render(&c, 0.35, 0.0, 1);
     // Blur lowers the gradient energy of the image.
-    let energy = |img: &[u8]| img.windows(2).map(|w| (w[1] as f64 - w[0] as f64).powi(2)).sum::<f64>();
+    let energy =
+        |img: &[u8]| img.windows(2).map(|w| (w[1] as f64 - w[0] as f64).powi(2)).sum::<f64>();
     assert!(energy(&blurred) < 0.5 * energy(&sharp));
     c.simulator.render.defocus_sigma_px = 0.0;
     c.simulator.render.post_in_view = true;

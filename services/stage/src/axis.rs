@@ -57,7 +57,12 @@ impl AxisSpec {
     pub fn target_steps(&self, position: f64) -> Result<i64, StageError> {
         let travel = self.to_units(self.travel_steps);
         if !position.is_finite() || position < 0.0 || position > travel + 0.5 * self.step {
-            return Err(StageError::OutOfTravel { axis: self.name, target: position, travel, unit: self.unit });
+            return Err(StageError::OutOfTravel {
+                axis: self.name,
+                target: position,
+                travel,
+                unit: self.unit,
+            });
         }
         Ok(((position / self.step).round() as i64).min(self.travel_steps))
     }
@@ -86,7 +91,9 @@ impl AxisSpec {
         let mut at = from;
         let mut total = 0.0;
         for leg in self.plan(from, last, to) {
-            total += crate::ramp::Trapezoid::new((leg - at) as f64, self.max_speed_sps, self.accel_sps2).duration();
+            total +=
+                crate::ramp::Trapezoid::new((leg - at) as f64, self.max_speed_sps, self.accel_sps2)
+                    .duration();
             at = leg;
         }
         total
@@ -98,7 +105,11 @@ mod tests {
     use super::*;
 
     fn rail() -> AxisSpec {
-        let c = testbed_core::Config::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config.yaml"))).unwrap();
+        let c = testbed_core::Config::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config.yaml"
+        )))
+        .unwrap();
         AxisSpec::new("rail", "m", &c.stage.rail)
     }
 

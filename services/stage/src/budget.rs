@@ -21,29 +21,58 @@ pub struct Term {
 
 /// Carriage positions at commanded rail position `at` after each of `n` homings, each
 /// started from a random place on the rail (motor released and the carriage pushed there).
-pub fn homing_positions(config: &Config, mode: HomingMode, n: usize, at: f64) -> Result<Vec<f64>, crate::StageError> {
+pub fn homing_positions(
+    config: &Config,
+    mode: HomingMode,
+    n: usize,
+    at: f64,
+) -> Result<Vec<f64>, crate::StageError> {
     homings(config, mode, n, at, false)
 }
 
 /// The same for the turntable (angles).
-pub fn turntable_homing_positions(config: &Config, n: usize, at: f64) -> Result<Vec<f64>, crate::StageError> {
+pub fn turntable_homing_positions(
+    config: &Config,
+    n: usize,
+    at: f64,
+) -> Result<Vec<f64>, crate::StageError> {
     homings(config, HomingMode::TwoSpeed, n, at, true)
 }
 
-fn homings(config: &Config, mode: HomingMode, n: usize, at: f64, table: bool) -> Result<Vec<f64>, crate::StageError> {
+fn homings(
+    config: &Config,
+    mode: HomingMode,
+    n: usize,
+    at: f64,
+    table: bool,
+) -> Result<Vec<f64>, crate::StageError> {
     let mut stage = Stage::simulated(config, 0.0);
     let mut rng = ChaCha8Rng::seed_from_u64(config.simulator.stage.seed);
     let mut out = Vec::with_capacity(n);
     for _ in 0..n {
         stage.disable();
-        let (axis, travel) = if table { (&mut stage.turntable, config.stage.turntable.travel) } else { (&mut stage.rail, config.stage.rail.travel) };
+        let (axis, travel) = if table {
+            (&mut stage.turntable, config.stage.turntable.travel)
+        } else {
+            (&mut stage.rail, config.stage.rail.travel)
+        };
         let start = rng.random_range(0.01 * travel..travel);
         if let Some(sim) = &stage.sim {
-            if table { sim.turntable.push(start) } else { sim.rail.push(start) }
+            if table {
+                sim.turntable.push(start)
+            } else {
+                sim.rail.push(start)
+            }
         }
         axis.home(mode)?;
         axis.move_to(at)?;
-        out.push(stage.sim().map_or(f64::NAN, |s| if table { s.turntable.truth().carriage } else { s.rail.truth().carriage }));
+        out.push(stage.sim().map_or(f64::NAN, |s| {
+            if table {
+                s.turntable.truth().carriage
+            } else {
+                s.rail.truth().carriage
+            }
+        }));
     }
     Ok(out)
 }
@@ -84,7 +113,12 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "rail step resolution".into(),
             value_m: rail.step,
-            how: format!("one microstep ({} x {}, {} mm per rev); the truth uses the step count", r.steps_per_rev, r.microsteps, r.unit_per_rev * 1e3),
+            how: format!(
+                "one microstep ({} x {}, {} mm per rev); the truth uses the step count",
+                r.steps_per_rev,
+                r.microsteps,
+                r.unit_per_rev * 1e3
+            ),
         },
         Term {
             source: "turntable step, lateral at the farthest station".into(),
@@ -94,23 +128,41 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
     ];
     let two = homing_positions(config, HomingMode::TwoSpeed, 20, 0.1)?;
     let fast = homing_positions(config, HomingMode::FastOnly, 20, 0.1)?;
-    out.push(Term { source: "homing repeatability, two-speed".into(), value_m: std_dev(&two), how: "simulated: 20 homings from random places (measure on the rig)".into() });
+    out.push(Term {
+        source: "homing repeatability, two-speed".into(),
+        value_m: std_dev(&two),
+        how: "simulated: 20 homings from random places (measure on the rig)".into(),
+    });
     let table_homes = turntable_homing_positions(config, 20, 0.0)?;
     out.push(Term {
         source: "turntable homing repeatability, lateral".into(),
         value_m: std_dev(&table_homes) * far,
-        how: format!("simulated: 20 homings, {:.4} deg x {far} m (a microstep is {:.4} deg)", std_dev(&table_homes).to_degrees(), table.step.to_degrees()),
+        how: format!(
+            "simulated: 20 homings, {:.4} deg x {far} m (a microstep is {:.4} deg)",
+            std_dev(&table_homes).to_degrees(),
+            table.step.to_degrees()
+        ),
     });
-    out.push(Term { source: "homing repeatability, fast pass only".into(), value_m: std_dev(&fast), how: "simulated, for comparison (not in the total)".into() });
+    out.push(Term {
+        source: "homing repeatability, fast pass only".into(),
+        value_m: std_dev(&fast),
+        how: "simulated, for comparison (not in the total)".into(),
+    });
     out.push(Term {
         source: "residual backlash after unidirectional approach".into(),
         value_m: approach_spread(config, config.stage.rail.approach.direction)?,
-        how: format!("simulated, worst of 5 positions approached from both sides (backlash {} um)", config.simulator.stage.rail.backlash * 1e6),
+        how: format!(
+            "simulated, worst of 5 positions approached from both sides (backlash {} um)",
+            config.simulator.stage.rail.backlash * 1e6
+        ),
     });
     out.push(Term {
         source: "mount offset".into(),
         value_m: config.stage.geometry.mount_offset_sigma_m * 3f64.sqrt(),
-        how: format!("stage.geometry.mount_offset_sigma_m = {} per axis, all three", config.stage.geometry.mount_offset_sigma_m),
+        how: format!(
+            "stage.geometry.mount_offset_sigma_m = {} per axis, all three",
+            config.stage.geometry.mount_offset_sigma_m
+        ),
     });
     Ok(out)
 }

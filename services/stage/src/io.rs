@@ -60,7 +60,9 @@ pub fn timing(driver: Driver) -> DriverTiming {
         // A4988: tA = tB = 1 us, setup 200 ns.
         Driver::A4988 => DriverTiming { step_high_ns: 2000, step_low_ns: 2000, dir_setup_ns: 400 },
         // DRV8825: 1.9 us high and low, setup 650 ns.
-        Driver::Drv8825 => DriverTiming { step_high_ns: 3800, step_low_ns: 3800, dir_setup_ns: 1300 },
+        Driver::Drv8825 => {
+            DriverTiming { step_high_ns: 3800, step_low_ns: 3800, dir_setup_ns: 1300 }
+        }
         // TMC2209: tSH = tSL > 100 ns, DIR to STEP setup 20 ns.
         Driver::Tmc2209 => DriverTiming { step_high_ns: 200, step_low_ns: 200, dir_setup_ns: 40 },
     }
@@ -128,7 +130,12 @@ pub fn try_realtime() -> Result<(), String> {
     use thread_priority::{RealtimeThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy};
     let value = 50u8.try_into().map_err(|e| format!("{e:?}"))?;
     let policy = ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo);
-    thread_priority::set_thread_priority_and_policy(thread_priority::thread_native_id(), ThreadPriority::Crossplatform(value), policy).map_err(|e| format!("{e:?}"))
+    thread_priority::set_thread_priority_and_policy(
+        thread_priority::thread_native_id(),
+        ThreadPriority::Crossplatform(value),
+        policy,
+    )
+    .map_err(|e| format!("{e:?}"))
 }
 
 /// Promote a step thread where permitted; otherwise warn once and step at normal priority

@@ -26,7 +26,9 @@ pub use stage::Stage;
 pub enum StageError {
     #[error("{axis}: target {target} {unit} is outside the travel [0, {travel}] {unit}; refused, not clamped")]
     OutOfTravel { axis: &'static str, target: f64, travel: f64, unit: &'static str },
-    #[error("{axis}: not homed (home first; disabling the drivers or a limit fault loses the home)")]
+    #[error(
+        "{axis}: not homed (home first; disabling the drivers or a limit fault loses the home)"
+    )]
     NotHomed { axis: &'static str },
     #[error("{axis}: the home switch never tripped within {travelled} {unit} (check the switch wiring: normally open to ground, pull-up enabled; or homing.max_travel)")]
     SwitchNeverTripped { axis: &'static str, travelled: f64, unit: &'static str },
@@ -47,6 +49,11 @@ pub enum StageError {
 impl StageError {
     /// True for the homing failures (the others are refusals or faults of a move).
     pub fn is_homing(&self) -> bool {
-        matches!(self, StageError::SwitchNeverTripped { .. } | StageError::SwitchNeverReleased { .. } | StageError::HomingTimeout { .. })
+        matches!(
+            self,
+            StageError::SwitchNeverTripped { .. }
+                | StageError::SwitchNeverReleased { .. }
+                | StageError::HomingTimeout { .. }
+        )
     }
 }

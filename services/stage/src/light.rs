@@ -30,13 +30,21 @@ pub fn rp1_channel(pin: u8) -> Option<u8> {
 /// The pwmchip number whose device is RP1's PWM0, under a sysfs root (normally `/sys`).
 pub fn find_rp1_pwm_chip(sysfs: &Path) -> Result<u8, HwError> {
     let class = sysfs.join("class/pwm");
-    let entries = std::fs::read_dir(&class).map_err(|e| HwError(format!("{}: {e} (is a PWM overlay enabled in config.txt?)", class.display())))?;
+    let entries = std::fs::read_dir(&class).map_err(|e| {
+        HwError(format!("{}: {e} (is a PWM overlay enabled in config.txt?)", class.display()))
+    })?;
     let mut seen = Vec::new();
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
-        let Some(n) = name.strip_prefix("pwmchip").and_then(|n| n.parse::<u8>().ok()) else { continue };
+        let Some(n) = name.strip_prefix("pwmchip").and_then(|n| n.parse::<u8>().ok()) else {
+            continue;
+        };
         let device = std::fs::read_link(entry.path().join("device")).ok();
-        let device = device.as_ref().and_then(|d| d.file_name()).map(|d| d.to_string_lossy().into_owned()).unwrap_or_default();
+        let device = device
+            .as_ref()
+            .and_then(|d| d.file_name())
+            .map(|d| d.to_string_lossy().into_owned())
+            .unwrap_or_default();
         if device == RP1_PWM0 {
             return Ok(n);
         }

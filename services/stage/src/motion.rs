@@ -54,7 +54,16 @@ pub struct Axis {
 
 impl Axis {
     pub fn new(spec: AxisSpec, io: Box<dyn AxisIo>, clock: Arc<dyn Clock>) -> Self {
-        Axis { spec, io, clock, position: 0, homed: false, last_dir: None, jitter: new_jitter(), stop: Arc::new(AtomicBool::new(false)) }
+        Axis {
+            spec,
+            io,
+            clock,
+            position: 0,
+            homed: false,
+            last_dir: None,
+            jitter: new_jitter(),
+            stop: Arc::new(AtomicBool::new(false)),
+        }
     }
 
     /// Share a stop flag: once set, a move in progress stops at its next step and fails.
@@ -119,20 +128,54 @@ impl Axis {
         let deadline = Some(self.clock.now() + s.timeout_s);
         if self.pressed()? {
             // Starting on the switch: leave it first.
-            if self.leg(self.position + s.backoff_steps, s.seek_sps, Watch::UntilReleased, deadline)? == LegEnd::Completed {
-                return Err(StageError::SwitchNeverReleased { axis: s.name, moved: s.config.homing.backoff, unit: s.unit });
+            if self.leg(
+                self.position + s.backoff_steps,
+                s.seek_sps,
+                Watch::UntilReleased,
+                deadline,
+            )? == LegEnd::Completed
+            {
+                return Err(StageError::SwitchNeverReleased {
+                    axis: s.name,
+                    moved: s.config.homing.backoff,
+                    unit: s.unit,
+                });
             }
         }
-        if self.leg(self.position - s.max_travel_steps, s.seek_sps, Watch::UntilPressed, deadline)? == LegEnd::Completed {
-            return Err(StageError::SwitchNeverTripped { axis: s.name, travelled: s.config.homing.max_travel, unit: s.unit });
+        if self.leg(
+            self.position - s.max_travel_steps,
+            s.seek_sps,
+            Watch::UntilPressed,
+            deadline,
+        )? == LegEnd::Completed
+        {
+            return Err(StageError::SwitchNeverTripped {
+                axis: s.name,
+                travelled: s.config.homing.max_travel,
+                unit: s.unit,
+            });
         }
         if mode == HomingMode::TwoSpeed {
             self.leg(self.position + s.backoff_steps, s.seek_sps, Watch::Nothing, deadline)?;
             if self.pressed()? {
-                return Err(StageError::SwitchNeverReleased { axis: s.name, moved: s.config.homing.backoff, unit: s.unit });
+                return Err(StageError::SwitchNeverReleased {
+                    axis: s.name,
+                    moved: s.config.homing.backoff,
+                    unit: s.unit,
+                });
             }
-            if self.leg(self.position - 2 * s.backoff_steps, s.slow_sps, Watch::UntilPressed, deadline)? == LegEnd::Completed {
-                return Err(StageError::SwitchNeverTripped { axis: s.name, travelled: 2.0 * s.config.homing.backoff, unit: s.unit });
+            if self.leg(
+                self.position - 2 * s.backoff_steps,
+                s.slow_sps,
+                Watch::UntilPressed,
+                deadline,
+            )? == LegEnd::Completed
+            {
+                return Err(StageError::SwitchNeverTripped {
+                    axis: s.name,
+                    travelled: 2.0 * s.config.homing.backoff,
+                    unit: s.unit,
+                });
             }
         }
         self.position = -s.backoff_steps;
@@ -151,7 +194,13 @@ impl Axis {
     /// Step to `to` on a trapezoid at peak `speed` (steps/s), checking the switch before
     /// every step. Homing legs stop when the switch changes; a normal move that sees the
     /// switch close stops, drops the home and fails.
-    fn leg(&mut self, to: i64, speed: f64, watch: Watch, deadline: Option<f64>) -> Result<LegEnd, StageError> {
+    fn leg(
+        &mut self,
+        to: i64,
+        speed: f64,
+        watch: Watch,
+        deadline: Option<f64>,
+    ) -> Result<LegEnd, StageError> {
         let n = (to - self.position).unsigned_abs();
         if n == 0 {
             return Ok(LegEnd::Completed);
@@ -170,13 +219,21 @@ impl Axis {
             if self.stop.load(Ordering::Relaxed) {
                 // Where it stopped is known, but a stop mid-ramp may lose steps.
                 self.homed = false;
-                return Err(StageError::Stopped { axis: self.spec.name, at: self.position(), unit: self.spec.unit });
+                return Err(StageError::Stopped {
+                    axis: self.spec.name,
+                    at: self.position(),
+                    unit: self.spec.unit,
+                });
             }
             let pressed = self.pressed()?;
             match watch {
                 Watch::Fault if pressed && !was_pressed => {
                     self.homed = false;
-                    return Err(StageError::UnexpectedLimit { axis: self.spec.name, at: self.position(), unit: self.spec.unit });
+                    return Err(StageError::UnexpectedLimit {
+                        axis: self.spec.name,
+                        at: self.position(),
+                        unit: self.spec.unit,
+                    });
                 }
                 Watch::UntilPressed if pressed => return Ok(LegEnd::Stopped),
                 Watch::UntilReleased if !pressed => return Ok(LegEnd::Stopped),
@@ -184,7 +241,10 @@ impl Axis {
             }
             was_pressed = pressed;
             if deadline.is_some_and(|d| t > d) {
-                return Err(StageError::HomingTimeout { axis: self.spec.name, timeout_s: self.spec.timeout_s });
+                return Err(StageError::HomingTimeout {
+                    axis: self.spec.name,
+                    timeout_s: self.spec.timeout_s,
+                });
             }
             self.io.pulse().map_err(|e| self.hw(e))?;
             self.position += dir.sign();

@@ -69,7 +69,9 @@ mod tests {
     #[test]
     fn steps_never_exceed_speed_or_acceleration() {
         // Trapezoidal (reaches v) and triangular (does not), in steps.
-        for (steps, v, a) in [(20_000u64, 8000.0, 20_000.0), (500, 8000.0, 20_000.0), (3, 1000.0, 50.0)] {
+        for (steps, v, a) in
+            [(20_000u64, 8000.0, 20_000.0), (500, 8000.0, 20_000.0), (3, 1000.0, 50.0)]
+        {
             let t = Trapezoid::new(steps as f64, v, a);
             let (speeds, accels) = kinematics(&t, steps);
             let vmax = speeds.iter().cloned().fold(0.0, f64::max);

@@ -29,20 +29,31 @@ pub struct RppalAxis {
 
 impl RppalAxis {
     pub fn open(gpio: &Gpio, name: &str, c: &AxisConfig) -> Result<Self, HwError> {
-        let out = |pin: u8, what: &str| gpio.get(pin).map(|p| p.into_output_high()).map_err(|e| hw(&format!("{name} {what} (GPIO {pin})"), e));
+        let out = |pin: u8, what: &str| {
+            gpio.get(pin)
+                .map(|p| p.into_output_high())
+                .map_err(|e| hw(&format!("{name} {what} (GPIO {pin})"), e))
+        };
         // ENABLE high = driver off until asked.
         let enable = out(c.pins.enable, "enable")?;
         let mut step = out(c.pins.step, "step")?;
         step.set_low();
         let dir = out(c.pins.dir, "dir")?;
         // Normally-open switch to ground, internal pull-up: pressed reads low.
-        let mut limit = gpio.get(c.pins.limit).map_err(|e| hw(&format!("{name} limit (GPIO {})", c.pins.limit), e))?.into_input_pullup();
+        let mut limit = gpio
+            .get(c.pins.limit)
+            .map_err(|e| hw(&format!("{name} limit (GPIO {})", c.pins.limit), e))?
+            .into_input_pullup();
         let pressed = Arc::new(AtomicBool::new(limit.is_low()));
         let flag = pressed.clone();
         limit
-            .set_async_interrupt(Trigger::Both, Some(Duration::from_secs_f64(c.homing.debounce_s)), move |event| {
-                flag.store(event.trigger == Trigger::FallingEdge, Ordering::Release);
-            })
+            .set_async_interrupt(
+                Trigger::Both,
+                Some(Duration::from_secs_f64(c.homing.debounce_s)),
+                move |event| {
+                    flag.store(event.trigger == Trigger::FallingEdge, Ordering::Release);
+                },
+            )
             .map_err(|e| hw(&format!("{name} limit interrupt"), e))?;
         Ok(RppalAxis { step, dir, enable, _limit: limit, pressed, timing: timing(c.driver) })
     }
@@ -90,8 +101,10 @@ pub enum PiLight {
 impl PiLight {
     pub fn open(gpio: &Gpio, c: &LightConfig) -> Result<Self, HwError> {
         let hardware = find_rp1_pwm_chip(std::path::Path::new("/sys")).and_then(|chip| {
-            let channel = rp1_channel(c.pwm_pin).ok_or_else(|| HwError(format!("GPIO {} has no RP1 PWM channel", c.pwm_pin)))?;
-            let pwm = Pwm::with_pwmchip(chip, channel).map_err(|e| hw(&format!("pwmchip{chip} channel {channel}"), e))?;
+            let channel = rp1_channel(c.pwm_pin)
+                .ok_or_else(|| HwError(format!("GPIO {} has no RP1 PWM channel", c.pwm_pin)))?;
+            let pwm = Pwm::with_pwmchip(chip, channel)
+                .map_err(|e| hw(&format!("pwmchip{chip} channel {channel}"), e))?;
             pwm.set_frequency(c.pwm_frequency_hz, 0.0).map_err(|e| hw("PWM frequency", e))?;
             pwm.set_polarity(Polarity::Normal).map_err(|e| hw("PWM polarity", e))?;
             pwm.enable().map_err(|e| hw("PWM enable", e))?;
@@ -101,7 +114,10 @@ impl PiLight {
             Ok(pwm) => Ok(PiLight::Hardware { pwm, level: 0.0 }),
             Err(e) => {
                 tracing::warn!("light on software PWM: {e}");
-                let pin = gpio.get(c.pwm_pin).map_err(|e| hw(&format!("light (GPIO {})", c.pwm_pin), e))?.into_output_low();
+                let pin = gpio
+                    .get(c.pwm_pin)
+                    .map_err(|e| hw(&format!("light (GPIO {})", c.pwm_pin), e))?
+                    .into_output_low();
                 Ok(PiLight::Software { pin, frequency: c.pwm_frequency_hz, level: 0.0 })
             }
         }

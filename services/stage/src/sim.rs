@@ -116,8 +116,15 @@ impl Model {
     fn update_switch(&mut self, now: f64) {
         let actuated = !self.faults.switch_dead
             && (self.faults.switch_stuck
-                || if self.actuated { self.carriage <= self.trip + self.p.switch_hysteresis } else { self.carriage <= self.trip }
-                || self.faults.pressed_between.is_some_and(|(a, b)| (a..=b).contains(&self.carriage)));
+                || if self.actuated {
+                    self.carriage <= self.trip + self.p.switch_hysteresis
+                } else {
+                    self.carriage <= self.trip
+                }
+                || self
+                    .faults
+                    .pressed_between
+                    .is_some_and(|(a, b)| (a..=b).contains(&self.carriage)));
         if actuated != self.actuated {
             self.actuated = actuated;
             let latency = (self.latency + self.draw(self.latency_jitter)).max(0.0);
@@ -137,7 +144,13 @@ pub struct SimAxis {
 }
 
 impl SimAxis {
-    pub fn new(spec: &AxisSpec, p: &SimAxisConfig, s: &SimStageConfig, seed: u64, clock: Arc<dyn Clock>) -> Self {
+    pub fn new(
+        spec: &AxisSpec,
+        p: &SimAxisConfig,
+        s: &SimStageConfig,
+        seed: u64,
+        clock: Arc<dyn Clock>,
+    ) -> Self {
         let mut model = Model {
             p: p.clone(),
             step: spec.step,
@@ -170,7 +183,12 @@ impl SimAxis {
     }
 
     pub fn truth(&self) -> SimTruth {
-        self.with(|m| SimTruth { motor: m.motor, carriage: m.carriage, pulses: m.pulses, missed: m.missed })
+        self.with(|m| SimTruth {
+            motor: m.motor,
+            carriage: m.carriage,
+            pulses: m.pulses,
+            missed: m.missed,
+        })
     }
 
     pub fn set_faults(&self, faults: SimFaults) {

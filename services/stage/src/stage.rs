@@ -32,7 +32,10 @@ pub struct SimWorld {
 impl SimWorld {
     /// Where the carriage and the table really are, in commanded coordinates.
     pub fn actual(&self) -> (f64, f64) {
-        (self.rail.truth().carriage - self.rail_zero, self.turntable.truth().carriage - self.turntable_zero)
+        (
+            self.rail.truth().carriage - self.rail_zero,
+            self.turntable.truth().carriage - self.turntable_zero,
+        )
     }
 }
 
@@ -58,21 +61,39 @@ impl Stage {
             (Axis::new(spec, Box::new(sim.clone()), clock), sim, zero)
         };
         let (rail, rail_sim, rail_zero) = axis("rail", "m", &config.stage.rail, &s.rail, s.seed);
-        let (turntable, tt_sim, turntable_zero) = axis("turntable", "rad", &config.stage.turntable, &s.turntable, s.seed.wrapping_add(1));
-        Stage { rail, turntable, light: Box::new(SimLight::default()), sim: Some(SimWorld { rail: rail_sim, turntable: tt_sim, rail_zero, turntable_zero }) }
+        let (turntable, tt_sim, turntable_zero) =
+            axis("turntable", "rad", &config.stage.turntable, &s.turntable, s.seed.wrapping_add(1));
+        Stage {
+            rail,
+            turntable,
+            light: Box::new(SimLight::default()),
+            sim: Some(SimWorld { rail: rail_sim, turntable: tt_sim, rail_zero, turntable_zero }),
+        }
     }
 
     /// The rig (rppal); fails off a Pi.
     pub fn raspberry_pi(config: &Config) -> Result<Stage, StageError> {
-        let hw = |axis: &'static str| move |e: crate::io::HwError| StageError::Hardware { axis, message: e.0 };
+        let hw = |axis: &'static str| {
+            move |e: crate::io::HwError| StageError::Hardware { axis, message: e.0 }
+        };
         let gpio = crate::rpi::gpio().map_err(hw("gpio"))?;
         let clock: Arc<dyn Clock> = Arc::new(RealClock::new());
-        let rail = crate::rpi::RppalAxis::open(&gpio, "rail", &config.stage.rail).map_err(hw("rail"))?;
-        let turntable = crate::rpi::RppalAxis::open(&gpio, "turntable", &config.stage.turntable).map_err(hw("turntable"))?;
+        let rail =
+            crate::rpi::RppalAxis::open(&gpio, "rail", &config.stage.rail).map_err(hw("rail"))?;
+        let turntable = crate::rpi::RppalAxis::open(&gpio, "turntable", &config.stage.turntable)
+            .map_err(hw("turntable"))?;
         let light = crate::rpi::PiLight::open(&gpio, &config.light).map_err(hw("light"))?;
         Ok(Stage {
-            rail: Axis::new(AxisSpec::new("rail", "m", &config.stage.rail), Box::new(rail), clock.clone()),
-            turntable: Axis::new(AxisSpec::new("turntable", "rad", &config.stage.turntable), Box::new(turntable), clock),
+            rail: Axis::new(
+                AxisSpec::new("rail", "m", &config.stage.rail),
+                Box::new(rail),
+                clock.clone(),
+            ),
+            turntable: Axis::new(
+                AxisSpec::new("turntable", "rad", &config.stage.turntable),
+                Box::new(turntable),
+                clock,
+            ),
             light: Box::new(light),
             sim: None,
         })
@@ -100,14 +121,21 @@ impl Stage {
     pub fn move_to(&mut self, rail_m: f64, turntable_rad: f64) -> Result<(), StageError> {
         self.rail.spec.target_steps(rail_m)?;
         self.turntable.spec.target_steps(turntable_rad)?;
-        both(&mut self.rail, &mut self.turntable, |a| a.move_to(rail_m), |a| a.move_to(turntable_rad))
+        both(
+            &mut self.rail,
+            &mut self.turntable,
+            |a| a.move_to(rail_m),
+            |a| a.move_to(turntable_rad),
+        )
     }
 
     pub fn set_light(&mut self, level: f64) -> Result<(), StageError> {
         if !(0.0..=1.0).contains(&level) {
             return Err(StageError::LightLevel(level));
         }
-        self.light.set_level(level).map_err(|e| StageError::Hardware { axis: "light", message: e.0 })
+        self.light
+            .set_level(level)
+            .map_err(|e| StageError::Hardware { axis: "light", message: e.0 })
     }
 
     pub fn light_level(&self) -> f64 {
@@ -137,13 +165,17 @@ fn both(
     on_rail: impl FnOnce(&mut Axis) -> Result<(), StageError> + Send,
     on_table: impl FnOnce(&mut Axis) -> Result<(), StageError> + Send,
 ) -> Result<(), StageError> {
-    fn run(a: &mut Axis, f: impl FnOnce(&mut Axis) -> Result<(), StageError>) -> Result<(), StageError> {
+    fn run(
+        a: &mut Axis,
+        f: impl FnOnce(&mut Axis) -> Result<(), StageError>,
+    ) -> Result<(), StageError> {
         if a.clock().is_real() {
             promote_to_realtime();
         }
         f(a)
     }
-    let panicked = |axis| move |_| Err(StageError::Hardware { axis, message: "step thread panicked".into() });
+    let panicked =
+        |axis| move |_| Err(StageError::Hardware { axis, message: "step thread panicked".into() });
     let (r, t) = std::thread::scope(|s| {
         let r = s.spawn(|| run(rail, on_rail));
         let t = s.spawn(|| run(turntable, on_table));

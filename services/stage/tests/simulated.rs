@@ -29,12 +29,23 @@ fn two_speed_homing_repeats_within_10_um_and_fast_only_is_worse() {
     let (r2, rf) = (range(&two), range(&fast));
     println!("20 homings: two-speed spread {:.2} um, fast only {:.2} um", r2 * 1e6, rf * 1e6);
     assert!(r2 < 10e-6, "two-speed homing spread {:.2} um", r2 * 1e6);
-    assert!(rf > 3.0 * r2, "fast-only {:.2} um is not measurably worse than {:.2} um", rf * 1e6, r2 * 1e6);
+    assert!(
+        rf > 3.0 * r2,
+        "fast-only {:.2} um is not measurably worse than {:.2} um",
+        rf * 1e6,
+        r2 * 1e6
+    );
     // The fast pass also trips late by speed x latency: zero moves by tenths of a millimetre.
     let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
     let shift = mean(&two) - mean(&fast);
-    let expected = c.simulator.stage.switch_latency_s * (c.stage.rail.homing.seek_speed - c.stage.rail.homing.slow_speed);
-    assert!((shift - expected).abs() < 0.1 * expected, "zero shifts {:.1} um between modes, expected {:.1}", shift * 1e6, expected * 1e6);
+    let expected = c.simulator.stage.switch_latency_s
+        * (c.stage.rail.homing.seek_speed - c.stage.rail.homing.slow_speed);
+    assert!(
+        (shift - expected).abs() < 0.1 * expected,
+        "zero shifts {:.1} um between modes, expected {:.1}",
+        shift * 1e6,
+        expected * 1e6
+    );
 }
 
 #[test]
@@ -44,9 +55,19 @@ fn unidirectional_approach_removes_the_backlash() {
     let with = approach_spread(&c, Approach::Positive).unwrap();
     let without = approach_spread(&c, Approach::Direct).unwrap();
     let b = c.simulator.stage.rail.backlash;
-    println!("from both sides: {:.2} um with the approach, {:.2} um without (backlash {:.0} um)", with * 1e6, without * 1e6, b * 1e6);
+    println!(
+        "from both sides: {:.2} um with the approach, {:.2} um without (backlash {:.0} um)",
+        with * 1e6,
+        without * 1e6,
+        b * 1e6
+    );
     assert!(with < step, "{:.2} um with the approach, more than one step", with * 1e6);
-    assert!((without - b).abs() < 0.1 * b, "{:.2} um without it, expected about the backlash {:.0} um", without * 1e6, b * 1e6);
+    assert!(
+        (without - b).abs() < 0.1 * b,
+        "{:.2} um without it, expected about the backlash {:.0} um",
+        without * 1e6,
+        b * 1e6
+    );
     // The negative approach works the same way.
     assert!(approach_spread(&c, Approach::Negative).unwrap() < step);
 }
@@ -61,8 +82,16 @@ fn positions_are_where_the_calibration_says() {
     for (rail, table) in [(0.3, 0.5), (0.1, 0.2), (0.45, 1.0), (0.45, 0.0), (0.05, 3.0)] {
         stage.move_to(rail, table).unwrap();
         let (r, t) = stage.sim().unwrap().actual();
-        assert!((r - stage.rail.position()).abs() < 5e-6, "rail at {r}, reported {}", stage.rail.position());
-        assert!((t - stage.turntable.position()).abs() < 1e-4, "table at {t}, reported {}", stage.turntable.position());
+        assert!(
+            (r - stage.rail.position()).abs() < 5e-6,
+            "rail at {r}, reported {}",
+            stage.rail.position()
+        );
+        assert!(
+            (t - stage.turntable.position()).abs() < 1e-4,
+            "table at {t}, reported {}",
+            stage.turntable.position()
+        );
         assert!((stage.rail.position() - rail).abs() <= 0.5 * stage.rail.spec.step + 1e-12);
     }
 }
@@ -97,7 +126,13 @@ fn moves_never_exceed_the_configured_speed_and_acceleration() {
     let c = config();
     let spec = AxisSpec::new("rail", "m", &c.stage.rail);
     let clock = Arc::new(SimClock::new(0.0));
-    let sim = SimAxis::new(&spec, &c.simulator.stage.rail, &c.simulator.stage, 1, clock.clone() as Arc<dyn Clock>);
+    let sim = SimAxis::new(
+        &spec,
+        &c.simulator.stage.rail,
+        &c.simulator.stage,
+        1,
+        clock.clone() as Arc<dyn Clock>,
+    );
     let times = Arc::new(Mutex::new(Vec::new()));
     let io = Recording { inner: sim, clock: clock.clone(), times: times.clone(), dir: 1 };
     let mut axis = Axis::new(spec.clone(), Box::new(io), clock);
@@ -145,13 +180,17 @@ fn soft_limits_refuse_without_moving() {
     assert!(matches!(stage.move_to(0.1, 0.0), Err(StageError::NotHomed { axis: "rail" })));
     stage.home(HomingMode::TwoSpeed).unwrap();
     stage.move_to(0.2, 0.0).unwrap();
-    let pulses = (stage.sim().unwrap().rail.truth().pulses, stage.sim().unwrap().turntable.truth().pulses);
+    let pulses =
+        (stage.sim().unwrap().rail.truth().pulses, stage.sim().unwrap().turntable.truth().pulses);
     let e = stage.move_to(0.3, 7.0).unwrap_err();
     assert!(matches!(e, StageError::OutOfTravel { axis: "turntable", .. }), "{e}");
     let e = stage.move_to(0.65, 0.0).unwrap_err().to_string();
     assert!(e.contains("rail") && e.contains("0.65") && e.contains("refused"), "{e}");
     // Neither axis moved: the rail was not sent toward 0.3 before the table was refused.
-    assert_eq!(pulses, (stage.sim().unwrap().rail.truth().pulses, stage.sim().unwrap().turntable.truth().pulses));
+    assert_eq!(
+        pulses,
+        (stage.sim().unwrap().rail.truth().pulses, stage.sim().unwrap().turntable.truth().pulses)
+    );
     assert!((stage.rail.position() - 0.2).abs() < 1e-9);
     assert!(matches!(stage.set_light(1.5), Err(StageError::LightLevel(_))));
 }
@@ -164,7 +203,8 @@ fn a_switch_closing_mid_move_stops_the_axis() {
     stage.move_to(0.05, 0.0).unwrap();
     let sim = stage.sim().unwrap().clone();
     let at = sim.rail.truth().carriage + 0.1;
-    sim.rail.set_faults(SimFaults { pressed_between: Some((at, at + 0.001)), ..Default::default() });
+    sim.rail
+        .set_faults(SimFaults { pressed_between: Some((at, at + 0.001)), ..Default::default() });
     let e = stage.move_to(0.4, 0.0).unwrap_err();
     let StageError::UnexpectedLimit { axis: "rail", at: stopped, .. } = e else { panic!("{e}") };
     // It stopped within the switch latency of the snag, far short of the target.
@@ -188,7 +228,11 @@ fn homing_faults_are_named() {
     assert!(e.to_string().contains("never tripped within 0.65 m"), "{e}");
 
     let mut stage = Stage::simulated(&c, 0.0);
-    stage.sim().unwrap().turntable.set_faults(SimFaults { switch_stuck: true, ..Default::default() });
+    stage
+        .sim()
+        .unwrap()
+        .turntable
+        .set_faults(SimFaults { switch_stuck: true, ..Default::default() });
     let e = stage.home(HomingMode::TwoSpeed).unwrap_err();
     assert!(matches!(e, StageError::SwitchNeverReleased { axis: "turntable", .. }), "{e}");
 
@@ -196,7 +240,10 @@ fn homing_faults_are_named() {
     let mut slow = c.clone();
     slow.stage.rail.homing.timeout_s = 5.0;
     let mut stage = Stage::simulated(&slow, 0.0);
-    assert!(matches!(stage.home(HomingMode::TwoSpeed), Err(StageError::HomingTimeout { axis: "rail", .. })));
+    assert!(matches!(
+        stage.home(HomingMode::TwoSpeed),
+        Err(StageError::HomingTimeout { axis: "rail", .. })
+    ));
 }
 
 #[test]
@@ -212,5 +259,8 @@ fn missed_steps_show_up_as_position_error() {
     let error = sim.actual().0 - stage.rail.position() - before.1;
     assert!(missed > 50, "{missed} missed of 160000");
     // Each missed step leaves the carriage one step short of the count.
-    assert!((error + missed as f64 * stage.rail.spec.step).abs() < 1e-9, "error {error}, {missed} missed");
+    assert!(
+        (error + missed as f64 * stage.rail.spec.step).abs() < 1e-9,
+        "error {error}, {missed} missed"
+    );
 }

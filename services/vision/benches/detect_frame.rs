@@ -15,13 +15,21 @@ use testbed_vision::frame::borrow_mono8;
 use testbed_vision::markers::marker_bitmaps;
 
 fn bench(c: &mut Criterion) {
-    let config = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+    let config =
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     let body = Body::from_config(&config.body).unwrap();
-    let mut r = scene::renderer(&config, &body, marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap()).unwrap();
+    let mut r = scene::renderer(
+        &config,
+        &body,
+        marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap(),
+    )
+    .unwrap();
     let (w, h) = (r.width(), r.height());
     let mut px = vec![0u8; w * h];
-    r.render(&scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0), as_uninit(&mut px)).unwrap();
-    let mut detector = ArucoDetector::new(&config.body.marker_dictionary, &config.detector).unwrap();
+    r.render(&scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0), as_uninit(&mut px))
+        .unwrap();
+    let mut detector =
+        ArucoDetector::new(&config.body.marker_dictionary, &config.detector).unwrap();
     let mut found = Vec::new();
     detector.detect(&borrow_mono8(&px, w, h).unwrap(), &mut found).unwrap();
     assert!(found.len() >= 5, "the bench frame shows {} markers", found.len());
@@ -42,7 +50,9 @@ fn bench(c: &mut Criterion) {
         })
     });
     // The copy alone, for scale.
-    group.bench_function("copy_only", |b| b.iter(|| borrow_mono8(&px, w, h).unwrap().try_clone().unwrap()));
+    group.bench_function("copy_only", |b| {
+        b.iter(|| borrow_mono8(&px, w, h).unwrap().try_clone().unwrap())
+    });
     group.finish();
 }
 

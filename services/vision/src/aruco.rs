@@ -53,7 +53,8 @@ impl ArucoDetector {
         params.set_adaptive_thresh_win_size_max(c.adaptive_thresh_win_max);
         params.set_adaptive_thresh_win_size_step(c.adaptive_thresh_win_step);
         params.set_min_marker_perimeter_rate(c.min_marker_perimeter_rate);
-        let bits = dictionary_bits(dictionary_name).ok_or_else(|| VisionError::Dictionary(dictionary_name.into()))?;
+        let bits = dictionary_bits(dictionary_name)
+            .ok_or_else(|| VisionError::Dictionary(dictionary_name.into()))?;
         let criteria = TermCriteria::new(
             TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
             c.refine_max_iterations,
@@ -78,10 +79,25 @@ impl ArucoDetector {
     ///
     /// Corners: cornerSubPix first (robust from the contour's pixel corners), then the
     /// edge-line intersection of `edges` (unbiased), when every edge of the marker fits.
-    pub fn detect(&mut self, image: &(impl ToInputArray + MatTraitConst), out: &mut Vec<DetectedMarker>) -> Result<(), VisionError> {
-        let gray = Gray { bytes: image.data_bytes()?, width: image.cols() as usize, height: image.rows() as usize };
+    pub fn detect(
+        &mut self,
+        image: &(impl ToInputArray + MatTraitConst),
+        out: &mut Vec<DetectedMarker>,
+    ) -> Result<(), VisionError> {
+        let gray = Gray {
+            bytes: image.data_bytes()?,
+            width: image.cols() as usize,
+            height: image.rows() as usize,
+        };
         out.clear();
-        aruco::detect_markers(image, &self.dictionary, &mut self.corners, &mut self.ids, &self.params, &mut self.rejected)?;
+        aruco::detect_markers(
+            image,
+            &self.dictionary,
+            &mut self.corners,
+            &mut self.ids,
+            &self.params,
+            &mut self.rejected,
+        )?;
         for (quad, id) in self.corners.iter().zip(self.ids.iter()) {
             if quad.len() != 4 || id < 0 {
                 continue;
@@ -93,15 +109,26 @@ impl ArucoDetector {
                 })
                 .sum::<Result<f64, VisionError>>()?
                 / 4.0;
-            let win = ((self.win_cells * side / self.cells).round() as i32).clamp(2, self.win_max_px);
+            let win =
+                ((self.win_cells * side / self.cells).round() as i32).clamp(2, self.win_max_px);
             self.quad.clear();
             for p in quad.iter() {
                 self.quad.push(p);
             }
-            imgproc::corner_sub_pix(image, &mut self.quad, Size::new(win, win), Size::new(-1, -1), self.criteria)?;
+            imgproc::corner_sub_pix(
+                image,
+                &mut self.quad,
+                Size::new(win, win),
+                Size::new(-1, -1),
+                self.criteria,
+            )?;
             let c = |k: usize| self.quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
             let corners = [c(0)?, c(1)?, c(2)?, c(3)?];
-            let corners = if self.edge_refinement { edges::refine(&gray, &corners, side / self.cells).unwrap_or(corners) } else { corners };
+            let corners = if self.edge_refinement {
+                edges::refine(&gray, &corners, side / self.cells).unwrap_or(corners)
+            } else {
+                corners
+            };
             out.push(DetectedMarker { id: id as u32, corners });
         }
         Ok(())

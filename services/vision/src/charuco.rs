@@ -39,37 +39,91 @@ pub struct Intrinsics {
 impl Charuco {
     pub fn new(spec: &CharucoBoardConfig) -> Result<Self, VisionError> {
         let dict = dictionary(&spec.dictionary)?;
-        let board = aruco::CharucoBoard::create(spec.squares_x as i32, spec.squares_y as i32, spec.square_m as f32, spec.marker_m as f32, &dict)?;
-        Ok(Charuco { board, dictionary: dict, params: aruco::DetectorParameters::create()?, spec: spec.clone() })
+        let board = aruco::CharucoBoard::create(
+            spec.squares_x as i32,
+            spec.squares_y as i32,
+            spec.square_m as f32,
+            spec.marker_m as f32,
+            &dict,
+        )?;
+        Ok(Charuco {
+            board,
+            dictionary: dict,
+            params: aruco::DetectorParameters::create()?,
+            spec: spec.clone(),
+        })
     }
 
     /// The board's image at `px_per_square`, no margin: texel (0, 0) is the board's corner.
     pub fn image(&mut self, px_per_square: usize) -> Result<(Vec<u8>, usize, usize), VisionError> {
-        let (w, h) = (self.spec.squares_x as usize * px_per_square, self.spec.squares_y as usize * px_per_square);
+        let (w, h) = (
+            self.spec.squares_x as usize * px_per_square,
+            self.spec.squares_y as usize * px_per_square,
+        );
         let mut img = Mat::default();
         self.board.draw(Size::new(w as i32, h as i32), &mut img, 0, 1)?;
         Ok((img.data_bytes()?.to_vec(), w, h))
     }
 
     /// ChArUco corners in a Mono8 image (`None` for no marker found).
-    pub fn detect(&self, image: &(impl opencv::core::ToInputArray + MatTraitConst)) -> Result<View, VisionError> {
-        let (mut corners, mut ids, mut rejected) = (Vector::<Vector<Point2f>>::new(), Vector::<i32>::new(), Vector::<Vector<Point2f>>::new());
-        aruco::detect_markers(image, &self.dictionary, &mut corners, &mut ids, &self.params, &mut rejected)?;
+    pub fn detect(
+        &self,
+        image: &(impl opencv::core::ToInputArray + MatTraitConst),
+    ) -> Result<View, VisionError> {
+        let (mut corners, mut ids, mut rejected) = (
+            Vector::<Vector<Point2f>>::new(),
+            Vector::<i32>::new(),
+            Vector::<Vector<Point2f>>::new(),
+        );
+        aruco::detect_markers(
+            image,
+            &self.dictionary,
+            &mut corners,
+            &mut ids,
+            &self.params,
+            &mut rejected,
+        )?;
         let mut view = View::default();
         if !ids.is_empty() {
-            aruco::interpolate_corners_charuco_def(&corners, &ids, image, &self.board, &mut view.corners, &mut view.ids)?;
+            aruco::interpolate_corners_charuco_def(
+                &corners,
+                &ids,
+                image,
+                &self.board,
+                &mut view.corners,
+                &mut view.ids,
+            )?;
         }
         Ok(view)
     }
 
     /// Intrinsics and distortion from views (each with enough corners).
-    pub fn calibrate(&self, views: &[View], width: u32, height: u32) -> Result<Intrinsics, VisionError> {
+    pub fn calibrate(
+        &self,
+        views: &[View],
+        width: u32,
+        height: u32,
+    ) -> Result<Intrinsics, VisionError> {
         let corners: Vector<Vector<Point2f>> = views.iter().map(|v| v.corners.clone()).collect();
         let ids: Vector<Vector<i32>> = views.iter().map(|v| v.ids.clone()).collect();
         let (mut k, mut d) = (Mat::default(), Mat::default());
-        let rms = aruco::calibrate_camera_charuco_def(&corners, &ids, &self.board, Size::new(width as i32, height as i32), &mut k, &mut d)?;
-        let at = |m: &Mat, r: i32, c: i32| -> Result<f64, VisionError> { Ok(*m.at_2d::<f64>(r, c)?) };
-        let dv = |i: i32| -> Result<f64, VisionError> { if (d.total() as i32) > i { Ok(*d.at::<f64>(i)?) } else { Ok(0.0) } };
+        let rms = aruco::calibrate_camera_charuco_def(
+            &corners,
+            &ids,
+            &self.board,
+            Size::new(width as i32, height as i32),
+            &mut k,
+            &mut d,
+        )?;
+        let at =
+            |m: &Mat, r: i32, c: i32| -> Result<f64, VisionError> { Ok(*m.at_2d::<f64>(r, c)?) };
+        let dv = |i: i32| -> Result<f64, VisionError> {
+            if (d.total() as i32) > i {
+                Ok(*d.at::<f64>(i)?)
+            } else {
+                Ok(0.0)
+            }
+        };
         Ok(Intrinsics {
             fx: at(&k, 0, 0)?,
             fy: at(&k, 1, 1)?,

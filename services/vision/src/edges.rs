@@ -91,14 +91,17 @@ pub fn refine(img: &Gray, corners: &[Vector2<f64>; 4], cell_px: f64) -> Option<[
 fn edge_point(img: &Gray, p: &Vector2<f64>, n: &Vector2<f64>, reach: f64) -> Option<Vector2<f64>> {
     let steps = (reach / STEP).ceil() as i32;
     let r = steps as f64 * STEP;
-    let samples: Vec<f64> = (-steps..=steps).map(|i| img.at(&(p + (i as f64 * STEP) * n))).collect::<Option<_>>()?;
+    let samples: Vec<f64> =
+        (-steps..=steps).map(|i| img.at(&(p + (i as f64 * STEP) * n))).collect::<Option<_>>()?;
     let (dark, bright) = (samples[0], samples[samples.len() - 1]);
     if bright - dark < MIN_CONTRAST {
         return None;
     }
-    let darkness: Vec<f64> = samples.iter().map(|v| ((bright - v) / (bright - dark)).clamp(0.0, 1.0)).collect();
+    let darkness: Vec<f64> =
+        samples.iter().map(|v| ((bright - v) / (bright - dark)).clamp(0.0, 1.0)).collect();
     // Trapezoid rule over the samples.
-    let area = STEP * (darkness.iter().sum::<f64>() - 0.5 * (darkness[0] + darkness[darkness.len() - 1]));
+    let area =
+        STEP * (darkness.iter().sum::<f64>() - 0.5 * (darkness[0] + darkness[darkness.len() - 1]));
     Some(p + (area - r) * n)
 }
 
@@ -120,7 +123,8 @@ mod tests {
     fn recovers_the_corners_of_a_blurred_square_without_inward_bias() {
         let (w, h) = (80usize, 80usize);
         let (x0, y0, x1, y1) = (20.3, 25.7, 55.6, 60.1);
-        let cover = |a: f64, lo: f64, hi: f64| ((a + 0.5).min(hi) - (a - 0.5).max(lo)).clamp(0.0, 1.0);
+        let cover =
+            |a: f64, lo: f64, hi: f64| ((a + 0.5).min(hi) - (a - 0.5).max(lo)).clamp(0.0, 1.0);
         let mut img = vec![0u8; w * h];
         for y in 0..h {
             for x in 0..w {
@@ -129,7 +133,12 @@ mod tests {
             }
         }
         let gray = Gray { bytes: &img, width: w, height: h };
-        let truth = [Vector2::new(x0, y0), Vector2::new(x1, y0), Vector2::new(x1, y1), Vector2::new(x0, y1)];
+        let truth = [
+            Vector2::new(x0, y0),
+            Vector2::new(x1, y0),
+            Vector2::new(x1, y1),
+            Vector2::new(x0, y1),
+        ];
         let start = truth.map(|c| c + Vector2::new(0.4, -0.3));
         let got = refine(&gray, &start, 35.0 / 6.0).unwrap();
         for (g, t) in got.iter().zip(&truth) {

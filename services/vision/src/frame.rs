@@ -8,7 +8,11 @@ use crate::VisionError;
 
 /// Wrap `bytes` (row-major, `width` x `height`) as a Mat that borrows them. The Mat's data
 /// pointer is checked to be the frame's: a copy here would defeat the zero-copy frame path.
-pub fn borrow_mono8(bytes: &[u8], width: usize, height: usize) -> Result<BoxedRef<'_, Mat>, VisionError> {
+pub fn borrow_mono8(
+    bytes: &[u8],
+    width: usize,
+    height: usize,
+) -> Result<BoxedRef<'_, Mat>, VisionError> {
     if bytes.len() != width * height {
         return Err(VisionError::FrameSize { got: bytes.len(), width, height });
     }

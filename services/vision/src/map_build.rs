@@ -54,7 +54,17 @@ pub struct MapBuilder {
 
 impl MapBuilder {
     pub fn new(config: &NaturalConfig, body: Body, camera: Camera) -> Result<Self, VisionError> {
-        Ok(MapBuilder { config: config.clone(), orb: OrbDetector::new(config)?, truth_body: body.clone(), body, camera, features: Vec::new(), obs: Vec::new(), frames: 0, counts: CastCounts::default() })
+        Ok(MapBuilder {
+            config: config.clone(),
+            orb: OrbDetector::new(config)?,
+            truth_body: body.clone(),
+            body,
+            camera,
+            features: Vec::new(),
+            obs: Vec::new(),
+            frames: 0,
+            counts: CastCounts::default(),
+        })
     }
 
     /// Cast the truth onto `body` instead of the model (a simulated print that differs from
@@ -65,9 +75,16 @@ impl MapBuilder {
     }
 
     /// Detect on one frame and cast its keypoints from `estimate` (and `truth`, where exact).
-    pub fn add_frame(&mut self, image: &impl ToInputArray, estimate: &Pose, truth: Option<&Pose>, station: u32) -> Result<(), VisionError> {
+    pub fn add_frame(
+        &mut self,
+        image: &impl ToInputArray,
+        estimate: &Pose,
+        truth: Option<&Pose>,
+        station: u32,
+    ) -> Result<(), VisionError> {
         self.orb.detect(image, None, &mut self.features)?;
-        let (margin, max_inc) = (self.config.marker_margin_m, self.config.max_incidence_deg.to_radians());
+        let (margin, max_inc) =
+            (self.config.marker_margin_m, self.config.max_incidence_deg.to_radians());
         for f in &self.features {
             self.counts.keypoints += 1;
             match cast(&self.camera, &self.body, estimate, &f.pixel, margin, max_inc) {
@@ -75,12 +92,29 @@ impl MapBuilder {
                     self.counts.surface += 1;
                     // Cast from the truth with no margin or incidence limit: where this very
                     // keypoint really is on the body.
-                    let truth = truth.and_then(|t| match cast(&self.camera, &self.truth_body, t, &f.pixel, 0.0, std::f64::consts::FRAC_PI_2) {
-                        Cast::Surface(x, _) => Some(x),
-                        _ => None,
+                    let truth = truth.and_then(|t| {
+                        match cast(
+                            &self.camera,
+                            &self.truth_body,
+                            t,
+                            &f.pixel,
+                            0.0,
+                            std::f64::consts::FRAC_PI_2,
+                        ) {
+                            Cast::Surface(x, _) => Some(x),
+                            _ => None,
+                        }
                     });
                     let dir = (point - estimate.p).normalize();
-                    self.obs.push(Obs { point, origin: estimate.p, dir, truth, descriptor: f.descriptor, frame: self.frames, station });
+                    self.obs.push(Obs {
+                        point,
+                        origin: estimate.p,
+                        dir,
+                        truth,
+                        descriptor: f.descriptor,
+                        frame: self.frames,
+                        station,
+                    });
                 }
                 Cast::Marker => self.counts.marker += 1,
                 Cast::Oblique => self.counts.oblique += 1,
@@ -100,7 +134,9 @@ impl MapBuilder {
     pub fn finish(self) -> Vec<NaturalLandmark> {
         let mb = &self.config.map_build;
         let r = mb.merge_radius_m;
-        let cell = |x: &Vector3<f64>| ((x.x / r).floor() as i64, (x.y / r).floor() as i64, (x.z / r).floor() as i64);
+        let cell = |x: &Vector3<f64>| {
+            ((x.x / r).floor() as i64, (x.y / r).floor() as i64, (x.z / r).floor() as i64)
+        };
         struct Cluster {
             sum: Vector3<f64>,
             members: Vec<usize>,
@@ -116,7 +152,11 @@ impl MapBuilder {
                         for &c in grid.get(&(cx + dx, cy + dy, cz + dz)).into_iter().flatten() {
                             let k = &clusters[c];
                             let d = (k.sum / k.members.len() as f64 - o.point).norm();
-                            if d <= r && hamming(&self.obs[k.members[0]].descriptor, &o.descriptor) <= mb.max_hamming && best.is_none_or(|(_, bd)| d < bd) {
+                            if d <= r
+                                && hamming(&self.obs[k.members[0]].descriptor, &o.descriptor)
+                                    <= mb.max_hamming
+                                && best.is_none_or(|(_, bd)| d < bd)
+                            {
                                 best = Some((c, d));
                             }
                         }
@@ -139,23 +179,42 @@ impl MapBuilder {
             .iter()
             .filter_map(|k| {
                 let frames: HashSet<u32> = k.members.iter().map(|&i| self.obs[i].frame).collect();
-                let stations: HashSet<u32> = k.members.iter().map(|&i| self.obs[i].station).collect();
-                if (frames.len() as u32) < mb.min_observations || (stations.len() as u32) < mb.min_stations {
+                let stations: HashSet<u32> =
+                    k.members.iter().map(|&i| self.obs[i].station).collect();
+                if (frames.len() as u32) < mb.min_observations
+                    || (stations.len() as u32) < mb.min_stations
+                {
                     return None;
                 }
                 let n = k.members.len() as f64;
                 let on_surface = ellipsoid.point_toward(&(k.sum / n));
-                let (position, triangulated) = match mb.triangulate.then(|| self.triangulate(&k.members, &on_surface)).flatten() {
+                let (position, triangulated) = match mb
+                    .triangulate
+                    .then(|| self.triangulate(&k.members, &on_surface))
+                    .flatten()
+                {
                     Some(x) => (x, true),
                     None => (on_surface, false),
                 };
-                let scatter = (k.members.iter().map(|&i| (self.obs[i].point - position).norm_squared()).sum::<f64>() / n).sqrt();
+                let scatter = (k
+                    .members
+                    .iter()
+                    .map(|&i| (self.obs[i].point - position).norm_squared())
+                    .sum::<f64>()
+                    / n)
+                    .sqrt();
                 let medoid = k
                     .members
                     .iter()
-                    .min_by_key(|&&a| k.members.iter().map(|&b| hamming(&self.obs[a].descriptor, &self.obs[b].descriptor)).sum::<u32>())
+                    .min_by_key(|&&a| {
+                        k.members
+                            .iter()
+                            .map(|&b| hamming(&self.obs[a].descriptor, &self.obs[b].descriptor))
+                            .sum::<u32>()
+                    })
                     .map(|&i| self.obs[i].descriptor)?;
-                let truths: Vec<Vector3<f64>> = k.members.iter().filter_map(|&i| self.obs[i].truth).collect();
+                let truths: Vec<Vector3<f64>> =
+                    k.members.iter().filter_map(|&i| self.obs[i].truth).collect();
                 let truth_error_m = if truths.len() == k.members.len() {
                     (truths.iter().sum::<Vector3<f64>>() / n - position).norm()
                 } else {
@@ -186,7 +245,10 @@ impl MapBuilder {
     fn triangulate(&self, members: &[usize], surface: &Vector3<f64>) -> Option<Vector3<f64>> {
         let mb = &self.config.map_build;
         let dirs: Vec<Vector3<f64>> = members.iter().map(|&i| self.obs[i].dir).collect();
-        let parallax = dirs.iter().flat_map(|a| dirs.iter().map(move |b| a.dot(b).clamp(-1.0, 1.0).acos())).fold(0.0, f64::max);
+        let parallax = dirs
+            .iter()
+            .flat_map(|a| dirs.iter().map(move |b| a.dot(b).clamp(-1.0, 1.0).acos()))
+            .fold(0.0, f64::max);
         if parallax < mb.min_parallax_deg.to_radians() {
             return None;
         }

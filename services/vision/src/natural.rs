@@ -4,12 +4,16 @@
 //! `testbed_core::association`.
 
 use nalgebra::Vector2;
-use opencv::core::{KeyPoint, Mat, Point2f, Ptr, Size, TermCriteria, TermCriteria_Type, ToInputArray, Vector};
+use opencv::core::{
+    KeyPoint, Mat, Point2f, Ptr, Size, TermCriteria, TermCriteria_Type, ToInputArray, Vector,
+};
 use opencv::features2d::{ORB_ScoreType, ORB};
 use opencv::prelude::*;
 use opencv::{imgproc, video};
 
-use testbed_core::association::{cast, global_match, guided_match, predict, Cast, Feature, Prediction};
+use testbed_core::association::{
+    cast, global_match, guided_match, predict, Cast, Feature, Prediction,
+};
 use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::config::NaturalConfig;
@@ -45,8 +49,20 @@ impl OrbDetector {
             o.edge_px as i32,
             o.fast_threshold as i32,
         )?;
-        let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 30, 0.01)?;
-        Ok(OrbDetector { orb, scale_factor: o.scale_factor as f32, subpixel_win: o.subpixel_win_px as i32, criteria, keypoints: Vector::new(), descriptors: Mat::default(), points: Vector::new() })
+        let criteria = TermCriteria::new(
+            TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
+            30,
+            0.01,
+        )?;
+        Ok(OrbDetector {
+            orb,
+            scale_factor: o.scale_factor as f32,
+            subpixel_win: o.subpixel_win_px as i32,
+            criteria,
+            keypoints: Vector::new(),
+            descriptors: Mat::default(),
+            points: Vector::new(),
+        })
     }
 
     /// Keypoints and descriptors of `image` (Mono8), outside `mask`'s zeros if one is given.
@@ -60,10 +76,21 @@ impl OrbDetector {
     /// coarse-level keypoint is not a corner at full resolution, so it is left alone) and one
     /// the refinement moves beyond its window is dropped. Measured on rendered sweeps
     /// (BENCHMARKS.md), the correction alone gives the most consistent positions.
-    pub fn detect(&mut self, image: &impl ToInputArray, mask: Option<&Mat>, out: &mut Vec<Feature>) -> Result<(), VisionError> {
+    pub fn detect(
+        &mut self,
+        image: &impl ToInputArray,
+        mask: Option<&Mat>,
+        out: &mut Vec<Feature>,
+    ) -> Result<(), VisionError> {
         out.clear();
         let no_mask = Mat::default();
-        self.orb.detect_and_compute(image, mask.unwrap_or(&no_mask), &mut self.keypoints, &mut self.descriptors, false)?;
+        self.orb.detect_and_compute(
+            image,
+            mask.unwrap_or(&no_mask),
+            &mut self.keypoints,
+            &mut self.descriptors,
+            false,
+        )?;
         if self.keypoints.is_empty() {
             return Ok(());
         }
@@ -78,7 +105,13 @@ impl OrbDetector {
         }
         let w = self.subpixel_win;
         if w > 0 {
-            imgproc::corner_sub_pix(image, &mut self.points, Size::new(w, w), Size::new(-1, -1), self.criteria)?;
+            imgproc::corner_sub_pix(
+                image,
+                &mut self.points,
+                Size::new(w, w),
+                Size::new(-1, -1),
+                self.criteria,
+            )?;
         }
         // ORB descriptors are 32 bytes, one row per keypoint.
         let rows = self.descriptors.data_bytes()?.chunks_exact(32);
@@ -115,7 +148,11 @@ impl Klt {
             window: c.klt.window_px as i32,
             levels: c.klt.levels as i32,
             max_fb: c.klt.max_forward_backward_px,
-            criteria: TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 30, 0.01)?,
+            criteria: TermCriteria::new(
+                TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
+                30,
+                0.01,
+            )?,
             from: Vector::new(),
             to: Vector::new(),
             back: Vector::new(),
@@ -128,7 +165,13 @@ impl Klt {
     /// Track `points` from `prev` to `next`; `None` where the flow failed or the backward flow
     /// from the result misses the start by more than `max_forward_backward_px` (a track that
     /// slid along an edge or jumped to a look-alike).
-    pub fn track(&mut self, prev: &impl ToInputArray, next: &impl ToInputArray, points: &[Vector2<f64>], out: &mut Vec<Option<Vector2<f64>>>) -> Result<(), VisionError> {
+    pub fn track(
+        &mut self,
+        prev: &impl ToInputArray,
+        next: &impl ToInputArray,
+        points: &[Vector2<f64>],
+        out: &mut Vec<Option<Vector2<f64>>>,
+    ) -> Result<(), VisionError> {
         out.clear();
         if points.is_empty() {
             return Ok(());
@@ -138,8 +181,32 @@ impl Klt {
             self.from.push(Point2f::new(p.x as f32, p.y as f32));
         }
         let win = Size::new(self.window, self.window);
-        video::calc_optical_flow_pyr_lk(prev, next, &self.from, &mut self.to, &mut self.status, &mut self.err, win, self.levels, self.criteria, 0, 1e-4)?;
-        video::calc_optical_flow_pyr_lk(next, prev, &self.to, &mut self.back, &mut self.status_back, &mut self.err, win, self.levels, self.criteria, 0, 1e-4)?;
+        video::calc_optical_flow_pyr_lk(
+            prev,
+            next,
+            &self.from,
+            &mut self.to,
+            &mut self.status,
+            &mut self.err,
+            win,
+            self.levels,
+            self.criteria,
+            0,
+            1e-4,
+        )?;
+        video::calc_optical_flow_pyr_lk(
+            next,
+            prev,
+            &self.to,
+            &mut self.back,
+            &mut self.status_back,
+            &mut self.err,
+            win,
+            self.levels,
+            self.criteria,
+            0,
+            1e-4,
+        )?;
         for i in 0..points.len() {
             let ok = self.status.get(i)? == 1 && self.status_back.get(i)? == 1;
             let (a, t, b) = (self.from.get(i)?, self.to.get(i)?, self.back.get(i)?);
@@ -239,12 +306,29 @@ impl NaturalTracker {
     /// change of a station move: carried tracks drifted by pixels and 2 to 5% of them ended on
     /// another feature (rendered sweep), while re-detection with the fed-forward prior finds
     /// them again at once.
-    pub fn process<I: ToInputArray>(&mut self, prev: Option<&I>, image: &I, prior: Option<&Prior>) -> Result<FrameReport, VisionError> {
+    pub fn process<I: ToInputArray>(
+        &mut self,
+        prev: Option<&I>,
+        image: &I,
+        prior: Option<&Prior>,
+    ) -> Result<FrameReport, VisionError> {
         let c = &self.config;
         let max_inc = c.max_incidence_deg.to_radians();
         let mut report = FrameReport::default();
         let prediction = prior
-            .map(|p| predict(&self.camera, &self.body.ellipsoid, &self.map, &p.pose, &p.cov, self.sigma_px, &c.association, max_inc, c.orb.edge_px as f64))
+            .map(|p| {
+                predict(
+                    &self.camera,
+                    &self.body.ellipsoid,
+                    &self.map,
+                    &p.pose,
+                    &p.cov,
+                    self.sigma_px,
+                    &c.association,
+                    max_inc,
+                    c.orb.edge_px as f64,
+                )
+            })
             .filter(|pr| !pr.too_uncertain(c.association.max_window_px));
 
         // 1. Carry the tracks by KLT; the prediction drops those that left its window.
@@ -292,10 +376,14 @@ impl NaturalTracker {
             let tracks = &self.tracks;
             self.features.retain(|f| tracks.iter().all(|t| (t.pixel - f.pixel).norm() > spacing));
             if let Some(pr) = &prediction {
-                let tracked: std::collections::HashSet<u32> = self.tracks.iter().map(|t| t.id).collect();
-                let open: Vec<_> = pr.visible.iter().filter(|p| !tracked.contains(&p.id)).copied().collect();
+                let tracked: std::collections::HashSet<u32> =
+                    self.tracks.iter().map(|t| t.id).collect();
+                let open: Vec<_> =
+                    pr.visible.iter().filter(|p| !tracked.contains(&p.id)).copied().collect();
                 report.searched += open.len() as u32;
-                for (k, id) in guided_match(&self.features, &open, &self.descriptors, &c.association) {
+                for (k, id) in
+                    guided_match(&self.features, &open, &self.descriptors, &c.association)
+                {
                     self.tracks.push(Track { id, pixel: self.features[k].pixel });
                 }
             }
@@ -332,7 +420,17 @@ impl NaturalTracker {
         let sigma_th = 0.1f64.to_radians();
         let cov = Mekf::initial_covariance(sigma_p, 0.01, sigma_th);
         let max_inc = c.max_incidence_deg.to_radians();
-        Ok(Some(predict(&self.camera, &self.body.ellipsoid, &self.map, &solution.pose, &cov, self.sigma_px, &c.association, max_inc, c.orb.edge_px as f64)))
+        Ok(Some(predict(
+            &self.camera,
+            &self.body.ellipsoid,
+            &self.map,
+            &solution.pose,
+            &cov,
+            self.sigma_px,
+            &c.association,
+            max_inc,
+            c.orb.edge_px as f64,
+        )))
     }
 
     /// Tracks whose pixel, cast from the true pose onto the body, lands farther than
@@ -343,7 +441,14 @@ impl NaturalTracker {
             .iter()
             .filter(|t| {
                 let Some(l) = self.map.get(t.id) else { return true };
-                match cast(&self.camera, &self.body, truth, &t.pixel, 0.0, std::f64::consts::FRAC_PI_2) {
+                match cast(
+                    &self.camera,
+                    &self.body,
+                    truth,
+                    &t.pixel,
+                    0.0,
+                    std::f64::consts::FRAC_PI_2,
+                ) {
                     Cast::Surface(x, _) => (x - l.position).norm() > tol,
                     _ => true,
                 }

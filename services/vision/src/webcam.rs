@@ -29,29 +29,51 @@ impl Webcam {
         cap.set(videoio::CAP_PROP_FRAME_WIDTH, width as f64)?;
         cap.set(videoio::CAP_PROP_FRAME_HEIGHT, height as f64)?;
         cap.set(videoio::CAP_PROP_FPS, fps)?;
-        let (w, h) = (cap.get(videoio::CAP_PROP_FRAME_WIDTH)? as u32, cap.get(videoio::CAP_PROP_FRAME_HEIGHT)? as u32);
+        let (w, h) = (
+            cap.get(videoio::CAP_PROP_FRAME_WIDTH)? as u32,
+            cap.get(videoio::CAP_PROP_FRAME_HEIGHT)? as u32,
+        );
         if (w, h) != (width, height) {
             return Err(VisionError::Camera(format!(
                 "/dev/video{device} gives {w}x{h}, but camera.width_px x height_px is {width}x{height}: set the camera block to a size it supports (and calibrate at it)"
             )));
         }
-        Ok(Webcam { cap, frame: Mat::default(), width: width as usize, height: height as usize, device })
+        Ok(Webcam {
+            cap,
+            frame: Mat::default(),
+            width: width as usize,
+            height: height as usize,
+            device,
+        })
     }
 
     /// Grab the next frame and write it as Mono8 into `out` (width x height bytes).
     pub fn read_gray_into(&mut self, out: &mut [u8]) -> Result<(), VisionError> {
         if out.len() != self.width * self.height {
-            return Err(VisionError::FrameSize { got: out.len(), width: self.width, height: self.height });
+            return Err(VisionError::FrameSize {
+                got: out.len(),
+                width: self.width,
+                height: self.height,
+            });
         }
         if !self.cap.read(&mut self.frame)? || self.frame.empty() {
-            return Err(VisionError::Camera(format!("/dev/video{}: no frame (unplugged?)", self.device)));
+            return Err(VisionError::Camera(format!(
+                "/dev/video{}: no frame (unplugged?)",
+                self.device
+            )));
         }
         let ptr = out.as_ptr() as usize;
-        let mut dst = Mat::new_rows_cols_with_data_mut::<u8>(self.height as i32, self.width as i32, out)?;
+        let mut dst =
+            Mat::new_rows_cols_with_data_mut::<u8>(self.height as i32, self.width as i32, out)?;
         match self.frame.channels() {
             1 => self.frame.copy_to(&mut dst)?,
             3 => imgproc::cvt_color_def(&self.frame, &mut dst, imgproc::COLOR_BGR2GRAY)?,
-            n => return Err(VisionError::Camera(format!("/dev/video{}: frames with {n} channels", self.device))),
+            n => {
+                return Err(VisionError::Camera(format!(
+                    "/dev/video{}: frames with {n} channels",
+                    self.device
+                )))
+            }
         }
         // OpenCV reallocates a destination of the wrong size or type instead of failing: the
         // gray frame must have landed in `out`, not in a buffer of its own.

@@ -17,7 +17,8 @@ use testbed_vision::map_build::MapBuilder;
 use testbed_vision::markers::marker_bitmaps;
 
 fn median_mm(map: &[NaturalLandmark]) -> f64 {
-    let mut e: Vec<f64> = map.iter().map(|l| l.truth_error_m * 1e3).filter(|e| e.is_finite()).collect();
+    let mut e: Vec<f64> =
+        map.iter().map(|l| l.truth_error_m * 1e3).filter(|e| e.is_finite()).collect();
     assert!(e.len() > 100, "{} landmarks with a truth error", e.len());
     e.sort_by(f64::total_cmp);
     e[e.len() / 2]
@@ -25,7 +26,8 @@ fn median_mm(map: &[NaturalLandmark]) -> f64 {
 
 #[test]
 fn triangulation_corrects_a_wrong_body_model() {
-    let config = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+    let config =
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     let truth_body = Body::from_config(&config.body).unwrap();
     let mut wrong = config.body.clone();
     wrong.semi_axes_m = wrong.semi_axes_m.map(|a| a * 1.01);
@@ -39,7 +41,9 @@ fn triangulation_corrects_a_wrong_body_model() {
 
     let mut nc = config.natural.clone();
     nc.map_build.min_observations = 2;
-    let mut cast_only = MapBuilder::new(&nc, model.clone(), camera.clone()).unwrap().with_truth_body(truth_body.clone());
+    let mut cast_only = MapBuilder::new(&nc, model.clone(), camera.clone())
+        .unwrap()
+        .with_truth_body(truth_body.clone());
     nc.map_build.triangulate = true;
     nc.map_build.surface_sigma_m = 0.002; // a loose prior: the model is known to be off
     let mut triangulated = MapBuilder::new(&nc, model, camera).unwrap().with_truth_body(truth_body);
@@ -56,7 +60,8 @@ fn triangulation_corrects_a_wrong_body_model() {
     let refined = b.iter().filter(|l| l.triangulated).count();
     let (ma, mb) = (median_mm(&a), median_mm(&b));
     let offset = {
-        let mut o: Vec<f64> = b.iter().filter(|l| l.triangulated).map(|l| l.surface_offset_m * 1e3).collect();
+        let mut o: Vec<f64> =
+            b.iter().filter(|l| l.triangulated).map(|l| l.surface_offset_m * 1e3).collect();
         o.sort_by(f64::total_cmp);
         o[o.len() / 2]
     };

@@ -22,7 +22,8 @@ use testbed_vision::natural::{NaturalTracker, Prior};
 
 #[test]
 fn tracks_land_on_their_landmarks_at_every_range() {
-    let config = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+    let config =
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     let body = Body::from_config(&config.body).unwrap();
     let markers = marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap();
     let mut renderer = scene::renderer(&config, &body, markers).unwrap();
@@ -37,7 +38,9 @@ fn tracks_land_on_their_landmarks_at_every_range() {
         for f in 0..2 {
             let sc = scene::scene(&config, rig.rail_for_standoff(*d), 0.0, 1.0, 7 + f, 0);
             renderer.render(&sc, as_uninit(&mut px)).unwrap();
-            builder.add_frame(&borrow_mono8(&px, w, h).unwrap(), &sc.pose, Some(&sc.pose), st as u32).unwrap();
+            builder
+                .add_frame(&borrow_mono8(&px, w, h).unwrap(), &sc.pose, Some(&sc.pose), st as u32)
+                .unwrap();
         }
     }
     let provenance = Provenance {
@@ -64,19 +67,28 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             let image = borrow_mono8(&px, w, h).unwrap();
             // The first frame at a range: the stage moved, no KLT and no prior (whole map +
             // PnP). The second: KLT from the first, the true pose as a tight prior.
-            let prior = Prior { pose: sc.pose.clone(), cov: Mekf::initial_covariance(5e-4, 1e-2, 5e-4) };
-            let prev_image = prev.as_ref().filter(|_| f == 1).map(|p| borrow_mono8(p, w, h).unwrap());
-            let report = tracker.process(prev_image.as_ref(), &image, (f == 1).then_some(&prior)).unwrap();
+            let prior =
+                Prior { pose: sc.pose.clone(), cov: Mekf::initial_covariance(5e-4, 1e-2, 5e-4) };
+            let prev_image =
+                prev.as_ref().filter(|_| f == 1).map(|p| borrow_mono8(p, w, h).unwrap());
+            let report =
+                tracker.process(prev_image.as_ref(), &image, (f == 1).then_some(&prior)).unwrap();
             assert_eq!(report.global, f == 0);
             let residuals: Vec<f64> = tracker
                 .tracks()
                 .iter()
-                .filter_map(|t| camera.project(&sc.pose.to_camera(&positions.get(t.id)?.position)).map(|p| (t.pixel - p).norm_squared()))
+                .filter_map(|t| {
+                    camera
+                        .project(&sc.pose.to_camera(&positions.get(t.id)?.position))
+                        .map(|p| (t.pixel - p).norm_squared())
+                })
                 .collect();
             let rms = (residuals.iter().sum::<f64>() / residuals.len() as f64 / 2.0).sqrt();
             let wrong = tracker.truth_mismatches(&sc.pose);
             let n = tracker.tracks().len();
-            eprintln!("{d} m, frame {f}: {n} tracks, RMS {rms:.3} px at the true pose, {wrong} wrong");
+            eprintln!(
+                "{d} m, frame {f}: {n} tracks, RMS {rms:.3} px at the true pose, {wrong} wrong"
+            );
             assert!(n >= 150, "{d} m: {n} tracks");
             // On the surface (px x depth / f; the body's near side is 0.08 m in front of its
             // centre) the offset is the same at every range: measured 0.21 mm at 0.6 m
@@ -84,8 +96,14 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             // cut: without the level correction 0.28 mm at 0.6 m, with KLT across the move
             // 0.43 mm at 0.4 m.
             let on_surface_mm = rms * (d - 0.08) / camera.fx * 1e3;
-            assert!(on_surface_mm < 0.28, "{d} m: tracks {rms:.3} px ({on_surface_mm:.3} mm) RMS from their landmarks");
-            assert!((wrong as f64) < 0.02 * n as f64, "{d} m: {wrong} of {n} tracks on another feature");
+            assert!(
+                on_surface_mm < 0.28,
+                "{d} m: tracks {rms:.3} px ({on_surface_mm:.3} mm) RMS from their landmarks"
+            );
+            assert!(
+                (wrong as f64) < 0.02 * n as f64,
+                "{d} m: {wrong} of {n} tracks on another feature"
+            );
             drop(prev_image);
             prev = Some(px.clone());
         }

@@ -49,7 +49,13 @@ fn setup(edit: impl FnOnce(&mut Config)) -> Setup {
 }
 
 impl Setup {
-    fn frame(&mut self, standoff: f64, tt_deg: f64, level: f64, seed: u64) -> (Vec<u8>, testbed_sim::render::Scene) {
+    fn frame(
+        &mut self,
+        standoff: f64,
+        tt_deg: f64,
+        level: f64,
+        seed: u64,
+    ) -> (Vec<u8>, testbed_sim::render::Scene) {
         let rail = self.rig.rail_for_standoff(standoff);
         let sc = scene::scene(&self.config, rail, tt_deg.to_radians(), level, seed, 0);
         let mut px = vec![0u8; self.renderer.width() * self.renderer.height()];
@@ -71,9 +77,23 @@ fn in_clear_view(s: &Setup, sc: &testbed_sim::render::Scene, deg: f64) -> Vec<u3
     s.body
         .pads
         .iter()
-        .filter(|p| p.normal.dot(&(sc.light_body - p.center).normalize()) > 70f64.to_radians().cos())
+        .filter(|p| {
+            p.normal.dot(&(sc.light_body - p.center).normalize()) > 70f64.to_radians().cos()
+        })
         .map(|p| p.marker_id)
-        .filter(|&m| (0..4).all(|k| visibility(&s.camera, &s.body.ellipsoid, &sc.pose, s.map.get(m * 4 + k).unwrap(), deg.to_radians(), 5.0).0 == Visibility::Visible))
+        .filter(|&m| {
+            (0..4).all(|k| {
+                visibility(
+                    &s.camera,
+                    &s.body.ellipsoid,
+                    &sc.pose,
+                    s.map.get(m * 4 + k).unwrap(),
+                    deg.to_radians(),
+                    5.0,
+                )
+                .0 == Visibility::Visible
+            })
+        })
         .collect()
 }
 
@@ -91,7 +111,11 @@ fn detected_corners_match_the_projected_landmark_map() {
             let found = s.detect(&px);
             let clear = in_clear_view(&s, &sc, 60.0);
             for d in &found {
-                assert!((d.id as usize) < s.body.pads.len(), "decoded an id that is not on the body: {}", d.id);
+                assert!(
+                    (d.id as usize) < s.body.pads.len(),
+                    "decoded an id that is not on the body: {}",
+                    d.id
+                );
                 for (k, c) in d.corners.iter().enumerate() {
                     let l = s.map.get(d.id * 4 + k as u32).unwrap();
                     let want = s.camera.project(&sc.pose.to_camera(&l.position)).unwrap();
@@ -108,7 +132,11 @@ fn detected_corners_match_the_projected_landmark_map() {
             }
             // Nearly every marker in clear view is found.
             let hit = clear.iter().filter(|m| found.iter().any(|d| d.id == **m)).count();
-            assert!(hit * 10 >= clear.len() * 8, "{standoff} m, {tt} deg: found {hit} of {} markers in clear view", clear.len());
+            assert!(
+                hit * 10 >= clear.len() * 8,
+                "{standoff} m, {tt} deg: found {hit} of {} markers in clear view",
+                clear.len()
+            );
         }
     }
     let rms = (sq / n as f64).sqrt();

@@ -53,16 +53,25 @@ impl AlbedoMap {
         // Features: uniform directions thinned by the density weight, none in the bald patch.
         // Radii follow a 1/r^2-like law (many small, few large): r = r0 (r1/r0)^(u^2).
         let mut features = Vec::new();
-        for (count, (r0, r1), crater) in [(render.crater_count, CRATER_RADIUS, true), (render.boulder_count, BOULDER_RADIUS, false)] {
+        for (count, (r0, r1), crater) in [
+            (render.crater_count, CRATER_RADIUS, true),
+            (render.boulder_count, BOULDER_RADIUS, false),
+        ] {
             let mut placed = 0;
             while placed < count {
                 let z: f64 = rng.random_range(-1.0..1.0);
                 let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-                let c = Vector3::new((1.0 - z * z).sqrt() * phi.cos(), (1.0 - z * z).sqrt() * phi.sin(), z);
+                let c = Vector3::new(
+                    (1.0 - z * z).sqrt() * phi.cos(),
+                    (1.0 - z * z).sqrt() * phi.sin(),
+                    z,
+                );
                 let weight = 0.25 + 0.75 * (1.0 + c.dot(&dense)) / 2.0;
                 let u: f64 = rng.random();
                 let radius = r0 * (r1 / r0).powf(u * u);
-                if rng.random::<f64>() > weight || c.dot(&patch) > (patch_cos.acos() - 1.2 * radius).max(0.0).cos() {
+                if rng.random::<f64>() > weight
+                    || c.dot(&patch) > (patch_cos.acos() - 1.2 * radius).max(0.0).cos()
+                {
                     continue;
                 }
                 features.push(Feature { center: c, radius, crater });
@@ -87,12 +96,15 @@ impl AlbedoMap {
         let seed = render.surface_seed;
         let mut texels = vec![0.0f32; width * height];
         texels.par_chunks_mut(width).enumerate().for_each(|(row, out)| {
-            let lat = std::f64::consts::FRAC_PI_2 - (row as f64 + 0.5) / height as f64 * std::f64::consts::PI;
+            let lat = std::f64::consts::FRAC_PI_2
+                - (row as f64 + 0.5) / height as f64 * std::f64::consts::PI;
             for (col, t) in out.iter_mut().enumerate() {
-                let lon = (col as f64 + 0.5) / width as f64 * std::f64::consts::TAU - std::f64::consts::PI;
+                let lon = (col as f64 + 0.5) / width as f64 * std::f64::consts::TAU
+                    - std::f64::consts::PI;
                 let s = Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin());
                 let bald = s.dot(&patch) > patch_cos;
-                let grain = 0.06 * value_noise(&(s * 60.0), seed) + 0.03 * value_noise(&(s * 160.0), seed ^ 1);
+                let grain = 0.06 * value_noise(&(s * 60.0), seed)
+                    + 0.03 * value_noise(&(s * 160.0), seed ^ 1);
                 let mut a = BASE + if bald { 0.15 * grain } else { grain };
                 for f in &grid[(cell_of(s.x) * GRID + cell_of(s.y)) * GRID + cell_of(s.z)] {
                     let rho = (s - f.center).norm() / f.radius;
@@ -112,7 +124,8 @@ impl AlbedoMap {
         let lon = fast_atan2(s.y, s.x);
         let lat = fast_atan2(s.z, (s.x * s.x + s.y * s.y).sqrt());
         let u = (lon + std::f64::consts::PI) / std::f64::consts::TAU * self.width as f64 - 0.5;
-        let v = (std::f64::consts::FRAC_PI_2 - lat) / std::f64::consts::PI * self.height as f64 - 0.5;
+        let v =
+            (std::f64::consts::FRAC_PI_2 - lat) / std::f64::consts::PI * self.height as f64 - 0.5;
         let (u0, v0) = (u.floor(), v.floor());
         let (fu, fv) = ((u - u0) as f32, (v - v0) as f32);
         // Longitude wraps; latitude clamps at the poles.
@@ -136,14 +149,20 @@ fn fast_atan2(y: f64, x: f64) -> f64 {
     }
     let t = num / den;
     let t2 = t * t;
-    let mut r = t * (0.999_866_0 + t2 * (-0.330_299_5 + t2 * (0.180_141_0 + t2 * (-0.085_133_0 + t2 * 0.020_835_1))));
+    let mut r = t
+        * (0.999_866_0
+            + t2 * (-0.330_299_5 + t2 * (0.180_141_0 + t2 * (-0.085_133_0 + t2 * 0.020_835_1))));
     if swap {
         r = std::f64::consts::FRAC_PI_2 - r;
     }
     if x < 0.0 {
         r = std::f64::consts::PI - r;
     }
-    if y < 0.0 { -r } else { r }
+    if y < 0.0 {
+        -r
+    } else {
+        r
+    }
 }
 
 /// Dark floor, bright raised rim.
@@ -171,7 +190,11 @@ fn value_noise(p: &Vector3<f64>, seed: u64) -> f64 {
     let s = |t: f64| t * t * (3.0 - 2.0 * t);
     let (fx, fy, fz) = (s(p.x - x0), s(p.y - y0), s(p.z - z0));
     let lattice = |i: i64, j: i64, k: i64| {
-        let h = splitmix64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9) ^ (j as u64).wrapping_mul(0x85EB_CA6B).rotate_left(21) ^ (k as u64).wrapping_mul(0xC2B2_AE35).rotate_left(42));
+        let h = splitmix64(
+            seed ^ (i as u64).wrapping_mul(0x9E37_79B9)
+                ^ (j as u64).wrapping_mul(0x85EB_CA6B).rotate_left(21)
+                ^ (k as u64).wrapping_mul(0xC2B2_AE35).rotate_left(42),
+        );
         (h >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
     };
     let (i, j, k) = (x0 as i64, y0 as i64, z0 as i64);

@@ -94,7 +94,14 @@ impl PadBox {
 const ROW_PADS: usize = 64;
 
 impl Renderer {
-    pub fn new(camera: &Camera, body: &Body, body_config: &BodyConfig, markers: Vec<MarkerBitmap>, params: &RenderConfig, light_ref_m: f64) -> Result<Self, RenderError> {
+    pub fn new(
+        camera: &Camera,
+        body: &Body,
+        body_config: &BodyConfig,
+        markers: Vec<MarkerBitmap>,
+        params: &RenderConfig,
+        light_ref_m: f64,
+    ) -> Result<Self, RenderError> {
         if markers.len() != body.pads.len() {
             return Err(RenderError::Markers { got: markers.len(), want: body.pads.len() });
         }
@@ -124,7 +131,11 @@ impl Renderer {
     }
 
     /// Render one Mono8 frame into `out` (width x height bytes, row-major).
-    pub fn render(&mut self, scene: &Scene, out: &mut [MaybeUninit<u8>]) -> Result<(), RenderError> {
+    pub fn render(
+        &mut self,
+        scene: &Scene,
+        out: &mut [MaybeUninit<u8>],
+    ) -> Result<(), RenderError> {
         let (w, h) = (self.width(), self.height());
         if out.len() != w * h {
             return Err(RenderError::Buffer { got: out.len(), want: w * h, width: w, height: h });
@@ -164,7 +175,8 @@ impl Renderer {
             let row_boxes: &[PadBox] = if n <= ROW_PADS { &local[..n] } else { boxes };
             for (x, v) in row.iter_mut().enumerate() {
                 let xc = x as f64;
-                let in_body_box = row_has_body && body_box.x0 <= xc + 0.5 && body_box.x1 >= xc - 0.5;
+                let in_body_box =
+                    row_has_body && body_box.x0 <= xc + 0.5 && body_box.x1 >= xc - 0.5;
                 if !post && !in_body_box {
                     *v = backdrop;
                     continue;
@@ -172,9 +184,16 @@ impl Renderer {
                 let mut sum = 0.0f32;
                 for sy in 0..ss {
                     for sx in 0..ss {
-                        let (fx, fy) = ((sx as f32 + 0.5) / ss as f32, (sy as f32 + 0.5) / ss as f32);
+                        let (fx, fy) =
+                            ((sx as f32 + 0.5) / ss as f32, (sy as f32 + 0.5) / ss as f32);
                         let ray = rays.ray(x, y, fx, fy);
-                        sum += shade.radiance(&ray, row_boxes.iter().filter(|b| b.x0 <= xc + 0.5 && b.x1 >= xc - 0.5).map(|b| b.pad));
+                        sum += shade.radiance(
+                            &ray,
+                            row_boxes
+                                .iter()
+                                .filter(|b| b.x0 <= xc + 0.5 && b.x1 >= xc - 0.5)
+                                .map(|b| b.pad),
+                        );
                     }
                 }
                 *v = sum / (ss * ss) as f32;
@@ -187,7 +206,8 @@ impl Renderer {
         let src = &self.radiance;
         let shot = (255.0 * self.params.gain / self.params.full_well_e) as f32;
         let read2 = (self.params.read_noise_dn * self.params.read_noise_dn) as f32;
-        let key = noise::splitmix64(scene.seed) ^ noise::splitmix64(scene.frame.wrapping_add(0x5eed));
+        let key =
+            noise::splitmix64(scene.seed) ^ noise::splitmix64(scene.frame.wrapping_add(0x5eed));
         out.par_chunks_mut(w).zip(src.par_chunks(w)).enumerate().for_each(|(y, (o, s))| {
             for (x, (o, &signal)) in o.iter_mut().zip(s).enumerate() {
                 // Shot noise (Poisson in electrons, Gaussian at these counts) plus read noise.
@@ -204,24 +224,38 @@ impl Renderer {
     /// supersamples and the distortion's curvature between corners).
     fn cull(&mut self, pose: &Pose) {
         self.boxes.clear();
-        let full = PadBox { pad: 0, x0: -1.0, x1: self.width() as f64, y0: -1.0, y1: self.height() as f64 };
+        let full = PadBox {
+            pad: 0,
+            x0: -1.0,
+            x1: self.width() as f64,
+            y0: -1.0,
+            y1: self.height() as f64,
+        };
         // The body's box: the silhouette of a sphere around it, bounded through the ray table's
         // field (a point outside the model's field could fold back, so such poses get the full
         // image). The sphere's radius covers the ellipsoid and the pads floating above it.
-        let radius = self.body.ellipsoid.semi_axes.max() + self.body.pads.iter().map(|p| p.pad_side).fold(0.0, f64::max);
+        let radius = self.body.ellipsoid.semi_axes.max()
+            + self.body.pads.iter().map(|p| p.pad_side).fold(0.0, f64::max);
         self.body_box = self.sphere_box(pose, radius).unwrap_or(full);
         for (i, pad) in self.body.pads.iter().enumerate() {
             if pad.normal.dot(&(pose.p - pad.center)) <= 0.0 {
                 continue;
             }
             let h = pad.pad_side / 2.0;
-            let corners = [(-h, -h), (h, -h), (h, h), (-h, h)].map(|(a, b)| pad.center + a * pad.u + b * pad.v);
+            let corners = [(-h, -h), (h, -h), (h, h), (-h, h)]
+                .map(|(a, b)| pad.center + a * pad.u + b * pad.v);
             let pixels = corners.map(|c| self.camera.project(&pose.to_camera(&c)));
             let b = if let [Some(a), Some(b), Some(c), Some(d)] = pixels {
                 let (xs, ys) = ([a.x, b.x, c.x, d.x], [a.y, b.y, c.y, d.y]);
                 let lo = |v: [f64; 4]| v.into_iter().fold(f64::INFINITY, f64::min);
                 let hi = |v: [f64; 4]| v.into_iter().fold(f64::NEG_INFINITY, f64::max);
-                PadBox { pad: i, x0: lo(xs) - 2.0, x1: hi(xs) + 2.0, y0: lo(ys) - 2.0, y1: hi(ys) + 2.0 }
+                PadBox {
+                    pad: i,
+                    x0: lo(xs) - 2.0,
+                    x1: hi(xs) + 2.0,
+                    y0: lo(ys) - 2.0,
+                    y1: hi(ys) + 2.0,
+                }
             } else {
                 // Partly outside the model's field: test it everywhere rather than miss it.
                 PadBox { pad: i, ..full }
@@ -252,13 +286,16 @@ impl Renderer {
         }
         let axis = c / d;
         let half = (radius / d).asin() * 1.02;
-        let e1 = axis.cross(&if axis.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() }).normalize();
+        let e1 =
+            axis.cross(&if axis.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() }).normalize();
         let e2 = axis.cross(&e1);
-        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        let (mut x0, mut x1, mut y0, mut y1) =
+            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
         for k in 0..16 {
             let phi = k as f64 * std::f64::consts::TAU / 16.0;
             // Rays at the cone's edge; 16 of them, widened by 1/cos(pi/16) to bound the circle.
-            let off = (half.tan() / (std::f64::consts::PI / 16.0).cos()) * (phi.cos() * e1 + phi.sin() * e2);
+            let off = (half.tan() / (std::f64::consts::PI / 16.0).cos())
+                * (phi.cos() * e1 + phi.sin() * e2);
             let ray = axis + off;
             if ray.z <= 0.0 {
                 return None;
@@ -292,7 +329,8 @@ impl Shader<'_> {
     fn radiance(&self, ray_cam: &Vector3<f64>, pads: impl Iterator<Item = usize>) -> f32 {
         let o = self.scene.pose.p;
         let d = self.r_cb * ray_cam;
-        let mut best: Option<(f64, Hit)> = self.body.ellipsoid.intersect(&o, &d).map(|t| (t, Hit::Surface));
+        let mut best: Option<(f64, Hit)> =
+            self.body.ellipsoid.intersect(&o, &d).map(|t| (t, Hit::Surface));
         for i in pads {
             if let Some(t) = self.body.pads[i].intersect(&o, &d) {
                 // Pads win the tie at their tangent point (see Body::intersect).
@@ -305,7 +343,12 @@ impl Shader<'_> {
             if let Some(t) = post_hit(&o, &d, &self.scene.post_body) {
                 if best.is_none_or(|(tb, _)| t < tb) {
                     let x = o + t * d;
-                    let n = Vector3::new(x.x - self.scene.post_body.x, x.y - self.scene.post_body.y, 0.0).normalize();
+                    let n = Vector3::new(
+                        x.x - self.scene.post_body.x,
+                        x.y - self.scene.post_body.y,
+                        0.0,
+                    )
+                    .normalize();
                     return self.shade(&x, &n, &d, POST_ALBEDO);
                 }
             }
@@ -331,7 +374,13 @@ impl Shader<'_> {
     }
 
     /// Lambertian with inverse-square falloff, ambient fill and optional Blinn-Phong.
-    fn shade(&self, x: &Vector3<f64>, n: &Vector3<f64>, view_dir: &Vector3<f64>, albedo: f32) -> f32 {
+    fn shade(
+        &self,
+        x: &Vector3<f64>,
+        n: &Vector3<f64>,
+        view_dir: &Vector3<f64>,
+        albedo: f32,
+    ) -> f32 {
         let to_light = self.scene.light_body - x;
         let dist = to_light.norm();
         let l = to_light / dist;
@@ -357,7 +406,11 @@ fn marker_albedo(pad: &Pad, m: &MarkerBitmap, x: &Vector3<f64>) -> f32 {
     let cell = pad.marker_side / m.side as f64;
     let col = (((a + h) / cell) as usize).min(m.side - 1);
     let row = (((b + h) / cell) as usize).min(m.side - 1);
-    if m.cells[row * m.side + col] { WHITE } else { BLACK }
+    if m.cells[row * m.side + col] {
+        WHITE
+    } else {
+        BLACK
+    }
 }
 
 /// Nearest hit of a ray with a vertical (body z) cylinder through `c`.
@@ -386,13 +439,22 @@ fn gaussian_blur(img: &mut [f32], tmp: &mut [f32], w: usize, sigma: f32) {
     let h = img.len() / w;
     tmp.par_chunks_mut(w).zip(img.par_chunks(w)).for_each(|(o, s)| {
         for (x, v) in o.iter_mut().enumerate() {
-            *v = (-r..=r).map(|i| k[(i + r) as usize] * s[(x as isize + i).clamp(0, w as isize - 1) as usize]).sum();
+            *v = (-r..=r)
+                .map(|i| {
+                    k[(i + r) as usize] * s[(x as isize + i).clamp(0, w as isize - 1) as usize]
+                })
+                .sum();
         }
     });
     let tmp = &*tmp;
     img.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
         for (x, v) in o.iter_mut().enumerate() {
-            *v = (-r..=r).map(|i| k[(i + r) as usize] * tmp[(y as isize + i).clamp(0, h as isize - 1) as usize * w + x]).sum();
+            *v = (-r..=r)
+                .map(|i| {
+                    k[(i + r) as usize]
+                        * tmp[(y as isize + i).clamp(0, h as isize - 1) as usize * w + x]
+                })
+                .sum();
         }
     });
 }

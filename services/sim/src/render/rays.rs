@@ -16,7 +16,9 @@ pub struct RayTable {
 }
 
 #[derive(Debug, thiserror::Error)]
-#[error("the distortion model cannot be inverted at pixel corner ({u}, {v}): check camera.distortion")]
+#[error(
+    "the distortion model cannot be inverted at pixel corner ({u}, {v}): check camera.distortion"
+)]
 pub struct RayError {
     pub u: f64,
     pub v: f64,
