@@ -169,7 +169,7 @@ natural:                    # natural features (run.mode: natural, or run --mode
   sigma_px: 1.2             # a natural landmark's pixel noise, face-on: the same surface feature found at
                             # another range and scale lands 0.6 to 1.7 px from its map point (rendered sweep)
   min_accepted: 10          # an update, and a PnP without a prior, need this many (fiducials: starvation.min_accepted)
-  max_tracks: 800           # at most ipc.max_observations
+  max_tracks: 800           # at most MAX_OBSERVATIONS (1024), an observation batch
   redetect_below: 400
   marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads
   max_incidence_deg: 70
@@ -206,4 +206,3 @@ ipc:
   frame_buffers: 4
   observation_buffers: 16
   estimate_buffers: 64
-  max_observations: 1024   # at most MAX_OBSERVATIONS (1024) of ipc-types

@@ -3,7 +3,7 @@
 //! below (size, alignment, field offsets), so a change that would silently break a running
 //! peer of another build fails here first.
 //!
-//! Conventions are DESIGN.md's: SI units, positions in the body frame, quaternions Hamilton
+//! Conventions are docs/ARCHITECTURE.md's: SI units, positions in the body frame, quaternions Hamilton
 //! (w, x, y, z) body -> camera, stamps CLOCK_MONOTONIC nanoseconds (system-wide, so any
 //! subscriber can compute per-stage latency from one message).
 
@@ -59,8 +59,6 @@ pub struct FrameHeader {
 #[type_name("testbed::Observation")]
 pub struct Observation {
     pub id: u32,
-    /// Detector confidence in [0, 1] (1 for fiducials).
-    pub quality: f32,
     pub u: f64,
     pub v: f64,
 }
@@ -96,8 +94,6 @@ pub struct DetectionStats {
 pub struct ObservationBatch {
     pub header: FrameHeader,
     pub count: u32,
-    /// Landmarks the detector found but could not fit (count > capacity): never silently lost.
-    pub dropped: u32,
     pub detection: DetectionStats,
     pub obs: [Observation; MAX_OBSERVATIONS],
 }
@@ -119,16 +115,28 @@ impl ObservationBatch {
         &self.obs[..(self.count as usize).min(MAX_OBSERVATIONS)]
     }
 
-    /// Append one observation; beyond the bound it is counted in `dropped`, not lost silently.
-    pub fn push(&mut self, o: Observation) {
-        if (self.count as usize) < MAX_OBSERVATIONS {
-            self.obs[self.count as usize] = o;
-            self.count += 1;
-        } else {
-            self.dropped += 1;
-        }
+    /// Append one observation. A full batch refuses it: config validation keeps every
+    /// detector's output within `MAX_OBSERVATIONS`, so reaching it is a fault to report,
+    /// never a landmark to lose silently.
+    pub fn push(&mut self, o: Observation) -> Result<(), BatchFull> {
+        let slot = self.obs.get_mut(self.count as usize).ok_or(BatchFull)?;
+        *slot = o;
+        self.count += 1;
+        Ok(())
     }
 }
+
+/// An observation that did not fit its batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchFull;
+
+impl core::fmt::Display for BatchFull {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "an observation batch holds at most {MAX_OBSERVATIONS} landmarks")
+    }
+}
+
+impl std::error::Error for BatchFull {}
 
 /// The filter's output for one frame.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -225,12 +233,11 @@ pub struct CaptureCommand {
     pub frames: u32,
 }
 
-/// The reply to either command: `ok` 1 or 0, and an error code (see `REPLY_*`).
+/// The reply to either command: `REPLY_OK` or an error code (see `REPLY_*`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("testbed::Reply")]
 pub struct Reply {
-    pub ok: u32,
     pub code: u32,
     /// Frames published (capture) or the station reached (stage).
     pub value: u64,
@@ -277,12 +284,13 @@ mod layout {
     use core::mem::{align_of, offset_of, size_of};
 
     #[test]
-    fn a_full_batch_counts_what_it_cannot_hold() {
+    fn a_full_batch_refuses_what_it_cannot_hold() {
         let mut b = ObservationBatch::default();
-        for id in 0..MAX_OBSERVATIONS as u32 + 3 {
-            b.push(Observation { id, quality: 1.0, u: 0.0, v: 0.0 });
+        for id in 0..MAX_OBSERVATIONS as u32 {
+            assert_eq!(b.push(Observation { id, u: 0.0, v: 0.0 }), Ok(()));
         }
-        assert_eq!((b.observations().len(), b.dropped), (MAX_OBSERVATIONS, 3));
+        assert_eq!(b.push(Observation { id: 9999, u: 0.0, v: 0.0 }), Err(BatchFull));
+        assert_eq!(b.observations().len(), MAX_OBSERVATIONS);
         assert_eq!(b.observations().last().map(|o| o.id), Some(MAX_OBSERVATIONS as u32 - 1));
     }
 
@@ -311,7 +319,7 @@ mod layout {
         assert_eq!(offset_of!(Observation, u), 8);
         assert_eq!(offset_of!(ObservationBatch, count), 152);
         assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (32, 4));
-        assert_eq!(offset_of!(ObservationBatch, detection), 160);
+        assert_eq!(offset_of!(ObservationBatch, detection), 156);
         assert_eq!(offset_of!(ObservationBatch, obs), 192);
         assert_eq!(size_of::<ObservationBatch>(), 192 + 24 * MAX_OBSERVATIONS);
     }

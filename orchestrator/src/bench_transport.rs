@@ -87,8 +87,10 @@ fn latency(transport: &str, size: usize, h: &Histogram<u64>) -> Latency {
 }
 
 /// Fill a frame so the peer can tell it received this frame, whole: every byte is the seq.
-fn fill(buf: &mut [u8], seq: u64) {
-    buf.fill(seq as u8);
+/// The frame's content for sequence number `seq`, written into any byte buffer (an ordinary
+/// one, or a loaned sample's uninitialized memory).
+fn fill<P: testbed_sim::render::OutPixel + Clone>(buf: &mut [P], seq: u64) {
+    buf.fill(P::from_u8(seq as u8));
 }
 
 fn intact(buf: &[u8], seq: u64, size: usize) -> bool {
@@ -142,12 +144,8 @@ pub fn run(args: &TransportArgs) -> Result<()> {
         for _ in 0..args.frames + WARM_UP {
             let mut sample = publisher.loan_slice_uninit(size)?;
             // The camera writes the frame into shared memory; then it is ready.
-            let payload = sample.payload_mut();
-            // SAFETY: MaybeUninit<u8> and u8 have the same layout, and every byte is written here.
-            let bytes = unsafe {
-                std::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len())
-            };
-            fill(bytes, seq);
+            fill(sample.payload_mut(), seq);
+            // SAFETY: fill() wrote every byte of the payload.
             let mut sample = unsafe { sample.assume_init() };
             let header = sample.user_header_mut();
             *header = FrameHeader { seq, width: size as u32, height: 1, ..FrameHeader::default() };

@@ -44,7 +44,7 @@ pub fn run(config: &Config, args: &CadArgs) -> Result<()> {
         .with_context(|| format!("creating {}", args.out.display()))?;
     let body = Body::from_config(&config.body)?;
     let bitmaps =
-        testbed_vision::markers::marker_bitmaps(&config.body.marker_dictionary, body.pads.len())?;
+        testbed_vision::markers::marker_bitmaps(config.body.marker_dictionary, body.pads.len())?;
     std::fs::write(&files[0], scad(config, &body))?;
     let triangles = mesh(&body);
     let mut stl = std::io::BufWriter::new(std::fs::File::create(&files[1])?);
@@ -339,7 +339,7 @@ mod tests {
         let c = config();
         let body = Body::from_config(&c.body).unwrap();
         let bitmaps =
-            testbed_vision::markers::marker_bitmaps(&c.body.marker_dictionary, body.pads.len())
+            testbed_vision::markers::marker_bitmaps(c.body.marker_dictionary, body.pads.len())
                 .unwrap();
         let svg = marker_sheet(&c, &body, &bitmaps);
         assert!(svg.contains(r#"width="210mm""#) && svg.contains(r#"viewBox="0 0 210 "#));

@@ -9,7 +9,7 @@ use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::landmarks::{visibility, LandmarkMap};
 use testbed_core::Config;
-use testbed_sim::render::as_uninit;
+
 use testbed_sim::scene;
 use testbed_vision::markers::marker_bitmaps;
 
@@ -47,7 +47,7 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
         anyhow::bail!("--rail-m {}: outside the rail travel [0, {travel}] m", args.rail_m);
     }
     let body = Body::from_config(&config.body)?;
-    let markers = marker_bitmaps(&config.body.marker_dictionary, body.pads.len())?;
+    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len())?;
     let mut renderer = scene::renderer(&config, &body, markers)?;
     let level = args.light_level.or(config.run.light_levels.first().copied()).unwrap_or(1.0);
     let sc = scene::scene(
@@ -60,7 +60,7 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
     );
     let (w, h) = (renderer.width(), renderer.height());
     let mut pixels = vec![0u8; w * h];
-    renderer.render(&sc, as_uninit(&mut pixels))?;
+    renderer.render(&sc, &mut pixels)?;
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }

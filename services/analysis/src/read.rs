@@ -7,8 +7,8 @@ use testbed_core::record::RunRow;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
-    #[error("{file}: cannot read: {source}")]
-    Io { file: String, source: std::io::Error },
+    #[error("{file}: cannot read: {err}")]
+    Io { file: String, err: std::io::Error },
     #[error("{file}: empty file (no header)")]
     Empty { file: String },
     #[error("{file}: no data rows after the header")]
@@ -39,7 +39,7 @@ pub fn columns() -> Vec<String> {
 pub fn read_run_csv(path: &Path) -> Result<RunData, ReadError> {
     let file = path.display().to_string();
     let bytes =
-        std::fs::read(path).map_err(|source| ReadError::Io { file: file.clone(), source })?;
+        std::fs::read(path).map_err(|err| ReadError::Io { file: file.clone(), err })?;
     if bytes.iter().all(u8::is_ascii_whitespace) {
         return Err(ReadError::Empty { file });
     }

@@ -46,6 +46,7 @@ fn scene() -> (Camera, Pose, Vec<Measurement>) {
 fn params() -> MekfParams {
     MekfParams {
         sigma_pixel: 0.7,
+        oblique_noise: false,
         accel_psd: 1e-9,
         attitude_psd: 1e-10,
         feed_forward_fraction: 0.02,

@@ -19,48 +19,6 @@ const PLACEMENT_TRIES_PER_MARKER: usize = 20_000;
 pub enum BodyError {
     #[error("body.placement: only {placed} of {wanted} markers fit with min_separation_m = {separation} m outside the bald patch; reduce count or separation")]
     Placement { placed: usize, wanted: usize, separation: f64 },
-    #[error("body.marker_dictionary: unknown dictionary {0:?}")]
-    Dictionary(String),
-}
-
-/// Markers in an OpenCV predefined dictionary, or `None` if the name is not one.
-pub fn dictionary_size(name: &str) -> Option<usize> {
-    dictionary_spec(name).map(|(_, n)| n)
-}
-
-/// Data bits per side of a dictionary's markers (4 for DICT_4X4_*).
-pub fn dictionary_bits(name: &str) -> Option<u32> {
-    dictionary_spec(name).map(|(b, _)| b)
-}
-
-fn dictionary_spec(name: &str) -> Option<(u32, usize)> {
-    if name == "DICT_ARUCO_ORIGINAL" {
-        return Some((5, 1024));
-    }
-    let rest = name.strip_prefix("DICT_")?;
-    let (grid, count) = rest.split_once('_')?;
-    let bits = match grid {
-        "4X4" => 4,
-        "5X5" => 5,
-        "6X6" => 6,
-        "7X7" => 7,
-        _ => return None,
-    };
-    let count = match count {
-        "50" => 50,
-        "100" => 100,
-        "250" => 250,
-        "1000" => 1000,
-        _ => return None,
-    };
-    Some((bits, count))
-}
-
-/// Side of a pad: the marker (data bits plus a one-cell black border) and its white quiet zone.
-pub fn pad_side(b: &BodyConfig) -> f64 {
-    let bits = dictionary_bits(&b.marker_dictionary).unwrap_or(4) as f64;
-    let cell = b.marker_size_m / (bits + 2.0);
-    b.marker_size_m + 2.0 * b.quiet_zone_cells as f64 * cell
 }
 
 /// A marker's bit pattern, border included: `side` x `side` cells, row-major from the top row
@@ -191,8 +149,6 @@ impl Body {
     /// with a weight that falls from 1 toward `dense_direction` to `1 - density_bias` opposite,
     /// rejected inside the bald patch or nearer than `min_separation_m` to a placed pad.
     pub fn from_config(b: &BodyConfig) -> Result<Body, BodyError> {
-        dictionary_bits(&b.marker_dictionary)
-            .ok_or_else(|| BodyError::Dictionary(b.marker_dictionary.clone()))?;
         let ellipsoid = Ellipsoid::new(Vector3::from(b.semi_axes_m));
         let p = &b.placement;
         let patch_dir = Vector3::from(p.bald_patch.direction).normalize();
@@ -226,7 +182,7 @@ impl Body {
                 separation: p.min_separation_m,
             });
         }
-        let side = pad_side(b);
+        let side = b.pad_side();
         let pads = centers
             .into_iter()
             .enumerate()
@@ -291,7 +247,7 @@ mod tests {
     fn config() -> BodyConfig {
         BodyConfig {
             semi_axes_m: [0.08, 0.065, 0.05],
-            marker_dictionary: "DICT_4X4_50".into(),
+            marker_dictionary: crate::dictionary::MarkerDictionary::Dict4x4_50,
             marker_size_m: 0.011,
             quiet_zone_cells: 1,
             placement: PlacementConfig {
@@ -376,12 +332,8 @@ mod tests {
     }
 
     #[test]
-    fn dictionary_names() {
-        assert_eq!(dictionary_size("DICT_4X4_50"), Some(50));
-        assert_eq!(dictionary_bits("DICT_6X6_250"), Some(6));
-        assert_eq!(dictionary_size("DICT_ARUCO_ORIGINAL"), Some(1024));
-        assert_eq!(dictionary_size("DICT_4X4_51"), None);
+    fn pad_side_follows_the_dictionary() {
         // 4x4 data + 1-cell border = 6 cells of 11/6 mm, plus a 1-cell quiet zone each side.
-        assert!((pad_side(&config()) - 0.011 * 8.0 / 6.0).abs() < 1e-12);
+        assert!((config().pad_side() - 0.011 * 8.0 / 6.0).abs() < 1e-12);
     }
 }

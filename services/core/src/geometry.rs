@@ -1,6 +1,6 @@
 //! Rotation helpers on nalgebra's Hamilton quaternions.
 //!
-//! Conventions (DESIGN.md): `q` maps body to camera, `x_cam = R(q) (x_body - p)`; the attitude
+//! Conventions (docs/ARCHITECTURE.md): `q` maps body to camera, `x_cam = R(q) (x_body - p)`; the attitude
 //! error is local and right-multiplied, `q_true = q_nom * exp(dtheta)`, so `dtheta` lives on
 //! the body side of `R`.
 

@@ -36,8 +36,8 @@ struct Row {
 
 #[derive(Debug, thiserror::Error)]
 pub enum MapError {
-    #[error("{file}: {source}")]
-    Csv { file: String, source: csv::Error },
+    #[error("{file}: {err}")]
+    Csv { file: String, err: csv::Error },
     #[error("{file}: line {line}: landmark id {id} is not marker_id * 4 + corner ({marker_id} * 4 + {corner})")]
     Id { file: String, line: u64, id: u32, marker_id: u32, corner: u8 },
     #[error("{file}: landmark id {0} appears twice", file = .1)]
@@ -111,7 +111,7 @@ impl LandmarkMap {
 
     pub fn write_csv(&self, path: &Path) -> Result<(), MapError> {
         let file = path.display().to_string();
-        let err = |source| MapError::Csv { file: file.clone(), source };
+        let err = |err| MapError::Csv { file: file.clone(), err };
         let mut w = csv::Writer::from_path(path).map_err(err)?;
         for l in &self.landmarks {
             // Natural features have no marker: their map is natural_map's binary file.
@@ -136,10 +136,10 @@ impl LandmarkMap {
     pub fn read_csv(path: &Path) -> Result<Self, MapError> {
         let file = path.display().to_string();
         let mut r = csv::Reader::from_path(path)
-            .map_err(|source| MapError::Csv { file: file.clone(), source })?;
+            .map_err(|err| MapError::Csv { file: file.clone(), err })?;
         let mut landmarks = Vec::new();
         for (k, row) in r.deserialize::<Row>().enumerate() {
-            let row = row.map_err(|source| MapError::Csv { file: file.clone(), source })?;
+            let row = row.map_err(|err| MapError::Csv { file: file.clone(), err })?;
             if row.id != row.marker_id * 4 + row.corner as u32 || row.corner > 3 {
                 return Err(MapError::Id {
                     file,

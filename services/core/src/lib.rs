@@ -6,6 +6,8 @@ pub mod association;
 pub mod body;
 pub mod camera;
 pub mod config;
+pub mod dictionary;
+pub mod estimator;
 pub mod geometry;
 pub mod landmarks;
 pub mod mekf;

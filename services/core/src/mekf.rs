@@ -168,6 +168,14 @@ impl UpdateReport {
     }
 }
 
+/// A filter that cannot go on: unlike starvation (too few landmarks accepted), these mean the
+/// filter's own numbers are broken, and the caller must stop or reinitialize.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum MekfError {
+    #[error("the {0} is not positive definite")]
+    NotPositiveDefinite(&'static str),
+}
+
 #[derive(Debug, Clone)]
 pub struct Mekf {
     pub params: MekfParams,
@@ -273,47 +281,16 @@ impl Mekf {
     }
 
     /// Propagate by `dt` under the constant-velocity model, optionally with a commanded stage
-    /// motion (feed-forward) applied over the interval.
-    ///
-    /// Process noise: white acceleration of PSD `qa` gives the classic
-    /// `[[dt^3/3, dt^2/2], [dt^2/2, dt]] qa` on (p, v); the attitude random walk adds
-    /// `q_theta dt`. A fed-forward move `p' = D^T p + b, q' = q D` rotates every error block by
-    /// `D^T` (for the attitude because the error is on the body side:
-    /// `q exp(dth) D = (q D) exp(D^T dth)`) and adds an error proportional to its size.
+    /// motion fed forward: [`predict`], applied to the filter.
     pub fn propagate(&mut self, dt: f64, motion: Option<&BodyMotion>) {
-        let mut f = Mat9::identity();
-        f.fixed_view_mut::<3, 3>(P, V).copy_from(&(Matrix3::identity() * dt));
-        self.x.p += self.x.v * dt;
-        let mut q = Mat9::zeros();
-        let qa = self.params.accel_psd;
-        let i3 = Matrix3::identity();
-        q.fixed_view_mut::<3, 3>(P, P).copy_from(&(i3 * (qa * dt.powi(3) / 3.0)));
-        q.fixed_view_mut::<3, 3>(P, V).copy_from(&(i3 * (qa * dt * dt / 2.0)));
-        q.fixed_view_mut::<3, 3>(V, P).copy_from(&(i3 * (qa * dt * dt / 2.0)));
-        q.fixed_view_mut::<3, 3>(V, V).copy_from(&(i3 * (qa * dt)));
-        q.fixed_view_mut::<3, 3>(TH, TH).copy_from(&(i3 * (self.params.attitude_psd * dt)));
-        self.cov = f * self.cov * f.transpose() + q;
+        (self.x, self.cov) = predict(&self.params, &self.x, &self.cov, dt, motion);
+    }
 
-        if let Some(m) = motion {
-            let before = self.x.pose();
-            let after = m.apply(&before);
-            let dt_r = m.rotation.inverse().to_rotation_matrix().into_inner();
-            let mut g = Mat9::zeros();
-            for k in [P, V, TH] {
-                g.fixed_view_mut::<3, 3>(k, k).copy_from(&dt_r);
-            }
-            self.x.p = after.p;
-            self.x.v = dt_r * self.x.v;
-            self.x.q = after.q;
-            let frac = self.params.feed_forward_fraction;
-            let sp = frac * (after.p - before.p).norm();
-            let sth = frac * m.rotation.angle();
-            let mut qm = Mat9::zeros();
-            qm.fixed_view_mut::<3, 3>(P, P).copy_from(&(i3 * sp * sp));
-            qm.fixed_view_mut::<3, 3>(TH, TH).copy_from(&(i3 * sth * sth));
-            self.cov = g * self.cov * g.transpose() + qm;
-        }
-        symmetrize(&mut self.cov);
+    /// Replace the state and covariance by a prediction made elsewhere ([`predict`]); the
+    /// starvation count and gate are kept.
+    pub fn set_prior(&mut self, x: State, cov: Mat9) {
+        self.x = x;
+        self.cov = cov;
     }
 
     /// The gate threshold in force: widened by `gate_growth` per consecutive empty update.
@@ -341,7 +318,8 @@ impl Mekf {
     /// Gating happens in two places (departure 2, see [`Mekf::linearize`] and
     /// [`Mekf::exclude_outliers`]); after the posterior gate drops a landmark the fit is
     /// iterated again without it, at most `GATE_ROUNDS` times.
-    pub fn update(&mut self, measurements: &[Measurement]) -> UpdateReport {
+    pub fn update(&mut self, measurements: &[Measurement]) -> Result<UpdateReport, MekfError> {
+        debug_assert_symmetric(&self.cov);
         let prior = self.x;
         let gate = self.gate_threshold();
         let mut excluded = std::mem::take(&mut self.excluded);
@@ -351,10 +329,11 @@ impl Mekf {
         let mut iterations = 0;
         let mut round = 0;
         let result = loop {
-            let Some((x_fit, system, steps)) =
-                self.gauss_newton(x, &prior, measurements, gate, &excluded)
-            else {
-                break None;
+            let fit = self.gauss_newton(x, &prior, measurements, gate, &excluded);
+            let (x_fit, system, steps) = match fit {
+                Ok(Some(fit)) => fit,
+                Ok(None) => break Ok(None),
+                Err(e) => break Err(e),
             };
             x = x_fit;
             iterations += steps;
@@ -363,14 +342,14 @@ impl Mekf {
                 || round > GATE_ROUNDS
                 || !self.exclude_outliers(&x, &system, measurements, gate, &mut excluded)
             {
-                break Some(system);
+                break Ok(Some(system));
             }
         };
         self.excluded = excluded;
-        match result {
+        Ok(match result? {
             Some(system) => self.finish(x, &system, measurements.len(), gate, iterations),
             None => self.starve(measurements.len(), gate, iterations),
-        }
+        })
     }
 
     /// Gauss-Newton from `x` until the step is below tolerance (or the iteration cap); returns
@@ -383,13 +362,15 @@ impl Mekf {
         ms: &[Measurement],
         gate: f64,
         excluded: &[bool],
-    ) -> Option<(State, System, u32)> {
+    ) -> Result<Option<(State, System, u32)>, MekfError> {
         let mut steps = 0;
         let mut small = false;
         loop {
-            let system = self.normal_equations(&x, prior, ms, gate, excluded)?;
+            let Some(system) = self.normal_equations(&x, prior, ms, gate, excluded)? else {
+                return Ok(None);
+            };
             if small || steps >= self.params.max_iterations {
-                return Some((x, system, steps));
+                return Ok(Some((x, system, steps)));
             }
             let d = system.step();
             x = x.boxplus(&d);
@@ -400,7 +381,8 @@ impl Mekf {
     }
 
     /// The Gauss-Newton system at iterate `x`; `None` when the update is empty (too few
-    /// landmarks pass the gate) or numerically degenerate.
+    /// landmarks pass the gate), an error when a matrix that must be positive definite is not
+    /// (a broken covariance is a fault, never starvation).
     fn normal_equations(
         &self,
         x: &State,
@@ -408,19 +390,20 @@ impl Mekf {
         ms: &[Measurement],
         gate: f64,
         excluded: &[bool],
-    ) -> Option<System> {
+    ) -> Result<Option<System>, MekfError> {
         let e = x.boxminus(prior);
         let mut jt = Mat9::identity();
         jt.fixed_view_mut::<3, 3>(TH, TH)
             .copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
         let pt = sym(jt * self.cov * jt.transpose());
-        let pt_inv = Cholesky::new(pt)?.inverse();
+        let pt_inv = Cholesky::new(pt).ok_or(MekfError::NotPositiveDefinite("prior covariance"))?.inverse();
         let lin = self.linearize(x, &e, &pt, ms, gate, excluded);
         if lin.accepted < self.params.min_accepted {
-            return None;
+            return Ok(None);
         }
-        let chol = Cholesky::new(pt_inv + embed(&lin.info))?;
-        Some(System { e, pt, pt_inv, chol, lin })
+        let chol = Cholesky::new(pt_inv + embed(&lin.info))
+            .ok_or(MekfError::NotPositiveDefinite("posterior information"))?;
+        Ok(Some(System { e, pt, pt_inv, chol, lin }))
     }
 
     /// Accumulate the normal equations at iterate `x`.
@@ -608,6 +591,69 @@ impl Mekf {
     }
 }
 
+/// The constant-velocity prediction of `(x, cov)` by `dt`, optionally with a commanded
+/// stage motion (feed-forward) applied over the interval. Pure: [`Mekf::propagate`] and
+/// every consumer that needs the filter's prior for a frame (the detector's association)
+/// call this one function.
+///
+/// Process noise: white acceleration of PSD `qa` gives the classic
+/// `[[dt^3/3, dt^2/2], [dt^2/2, dt]] qa` on (p, v); the attitude random walk adds
+/// `q_theta dt`. A fed-forward move `p' = D^T p + b, q' = q D` rotates every error block by
+/// `D^T` (for the attitude because the error is on the body side:
+/// `q exp(dth) D = (q D) exp(D^T dth)`) and adds an error proportional to its size.
+pub fn predict(
+    params: &MekfParams,
+    x: &State,
+    cov: &Mat9,
+    dt: f64,
+    motion: Option<&BodyMotion>,
+) -> (State, Mat9) {
+    let mut x = *x;
+    let mut f = Mat9::identity();
+    f.fixed_view_mut::<3, 3>(P, V).copy_from(&(Matrix3::identity() * dt));
+    x.p += x.v * dt;
+    let mut q = Mat9::zeros();
+    let qa = params.accel_psd;
+    let i3 = Matrix3::identity();
+    q.fixed_view_mut::<3, 3>(P, P).copy_from(&(i3 * (qa * dt.powi(3) / 3.0)));
+    q.fixed_view_mut::<3, 3>(P, V).copy_from(&(i3 * (qa * dt * dt / 2.0)));
+    q.fixed_view_mut::<3, 3>(V, P).copy_from(&(i3 * (qa * dt * dt / 2.0)));
+    q.fixed_view_mut::<3, 3>(V, V).copy_from(&(i3 * (qa * dt)));
+    q.fixed_view_mut::<3, 3>(TH, TH).copy_from(&(i3 * (params.attitude_psd * dt)));
+    let mut cov = f * cov * f.transpose() + q;
+
+    if let Some(m) = motion {
+        let before = x.pose();
+        let after = m.apply(&before);
+        let dt_r = m.rotation.inverse().to_rotation_matrix().into_inner();
+        let mut g = Mat9::zeros();
+        for k in [P, V, TH] {
+            g.fixed_view_mut::<3, 3>(k, k).copy_from(&dt_r);
+        }
+        x.p = after.p;
+        x.v = dt_r * x.v;
+        x.q = after.q;
+        let frac = params.feed_forward_fraction;
+        let sp = frac * (after.p - before.p).norm();
+        let sth = frac * m.rotation.angle();
+        let mut qm = Mat9::zeros();
+        qm.fixed_view_mut::<3, 3>(P, P).copy_from(&(i3 * sp * sp));
+        qm.fixed_view_mut::<3, 3>(TH, TH).copy_from(&(i3 * sth * sth));
+        cov = g * cov * g.transpose() + qm;
+    }
+    symmetrize(&mut cov);
+    (x, cov)
+}
+
+/// In debug builds: a covariance that left symmetry is a bug upstream (every path here
+/// symmetrizes what it writes).
+fn debug_assert_symmetric(m: &Mat9) {
+    debug_assert!(
+        (m - m.transpose()).amax() <= 1e-12 * m.amax().max(f64::MIN_POSITIVE),
+        "covariance not symmetric: {m}"
+    );
+}
+
 fn symmetrize(m: &mut Mat9) {
     *m = (*m + m.transpose()) * 0.5;
 }
@@ -749,7 +795,7 @@ mod tests {
         cov[(0, 3)] = 1e-5; // a position-velocity correlation, so velocity is corrected too
         cov[(3, 0)] = 1e-5;
         let mut f = Mekf::new(params(), cam.clone(), prior, cov);
-        let report = f.update(&ms);
+        let report = f.update(&ms).unwrap();
         let post = *f.state();
 
         let e = post.boxminus(&prior);
@@ -799,7 +845,7 @@ mod tests {
         let error = |f: &Mekf| ((f.state().p - truth.p).norm(), f.state().q.angle_to(&truth.q));
 
         let mut iterated = Mekf::new(params(), cam.clone(), prior, cov);
-        iterated.update(&ms);
+        iterated.update(&ms).unwrap();
         let (ep, eq) = error(&iterated);
         assert!(
             ep < 0.002 && eq < 0.2f64.to_radians(),
@@ -809,7 +855,7 @@ mod tests {
         );
 
         let mut single = Mekf::new(MekfParams { max_iterations: 1, ..params() }, cam, prior, cov);
-        single.update(&ms);
+        single.update(&ms).unwrap();
         let (sp, _) = error(&single);
         assert!(
             sp > 10.0 * ep && sp > 0.005,
@@ -869,7 +915,7 @@ mod tests {
             Mekf::initial_covariance(1e-2, 1e-2, 1e-2),
         );
         for _ in 0..20 {
-            f.update(&ms);
+            f.update(&ms).unwrap();
         }
         let s = f.sigmas();
         for i in [0, 1, 2, 6, 7, 8] {
@@ -895,7 +941,7 @@ mod tests {
         // Coasting changes nothing: no inflation, unlike a starved update.
         assert_eq!(*f.covariance(), propagated);
         assert!(propagated.trace() > before.trace());
-        let starved = f.update(&[]);
+        let starved = f.update(&[]).unwrap();
         assert!(!starved.coasted && starved.starvation == 1);
         assert!(
             (f.covariance().trace() - 4.0 * propagated.trace()).abs() < 1e-9 * propagated.trace()

@@ -303,10 +303,10 @@ pub fn monotonic_ns() -> u64 {
 pub enum RecordError {
     #[error("{0}: already exists; a run's CSV is never overwritten")]
     Exists(String),
-    #[error("{file}: {source}")]
-    Io { file: String, source: std::io::Error },
-    #[error("{file}: {source}")]
-    Csv { file: String, source: csv::Error },
+    #[error("{file}: {err}")]
+    Io { file: String, err: std::io::Error },
+    #[error("{file}: {err}")]
+    Csv { file: String, err: csv::Error },
 }
 
 /// Writes `run.csv`, one flushed row at a time, so a crash loses nothing already written.
@@ -320,11 +320,11 @@ impl RunWriter {
     pub fn create(path: &std::path::Path) -> Result<Self, RecordError> {
         let file = path.display().to_string();
         let f = std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(
-            |source| {
-                if source.kind() == std::io::ErrorKind::AlreadyExists {
+            |err| {
+                if err.kind() == std::io::ErrorKind::AlreadyExists {
                     RecordError::Exists(file.clone())
                 } else {
-                    RecordError::Io { file: file.clone(), source }
+                    RecordError::Io { file: file.clone(), err }
                 }
             },
         )?;
@@ -334,7 +334,7 @@ impl RunWriter {
     pub fn write(&mut self, row: &RunRow) -> Result<(), RecordError> {
         self.w
             .serialize(row)
-            .map_err(|source| RecordError::Csv { file: self.file.clone(), source })?;
-        self.w.flush().map_err(|source| RecordError::Io { file: self.file.clone(), source })
+            .map_err(|err| RecordError::Csv { file: self.file.clone(), err })?;
+        self.w.flush().map_err(|err| RecordError::Io { file: self.file.clone(), err })
     }
 }

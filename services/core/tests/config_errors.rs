@@ -179,8 +179,8 @@ fn unknown_marker_dictionary() {
     assert_rejects(
         "DICT_4X4_50",
         "DICT_9X9_50",
-        "body.marker_dictionary = DICT_9X9_50",
-        "not an OpenCV predefined dictionary",
+        "body.marker_dictionary",
+        "DICT_9X9_50 is not an OpenCV predefined dictionary",
     );
 }
 
@@ -194,14 +194,20 @@ fn overlapping_marker_pads() {
     );
 }
 
+/// What only the wire knows: an observation batch's capacity (`MAX_OBSERVATIONS`), which the
+/// binary checks right after loading.
+fn capacity_error(from: &str, to: &str, capacity: usize) -> String {
+    let text = shipped();
+    assert_eq!(text.matches(from).count(), 1, "the edit {from:?} must match exactly once");
+    let config = Config::parse(&text.replacen(from, to, 1), Path::new("broken.yaml")).unwrap();
+    let e = config.check_observation_capacity(Path::new("broken.yaml"), capacity);
+    e.expect_err("a config whose output overflows a batch was accepted").to_string()
+}
+
 #[test]
 fn batch_too_small_for_the_map() {
-    assert_rejects(
-        "max_observations: 1024",
-        "max_observations: 100",
-        "ipc.max_observations = 100",
-        "truncated",
-    );
+    let msg = capacity_error("count: 35 ", "count: 35 ", 100);
+    assert!(msg.contains("body.placement.count = 35") && msg.contains("overflow"), "{msg}");
 }
 
 #[test]
@@ -293,12 +299,15 @@ fn exposure_longer_than_a_frame() {
 
 #[test]
 fn natural_tracks_beyond_the_batch() {
-    assert_rejects(
-        "max_tracks: 800 ",
-        "max_tracks: 2000 ",
-        "natural.max_tracks = 2000",
-        "ipc.max_observations",
-    );
+    let msg = capacity_error("max_tracks: 800 ", "max_tracks: 2000 ", 1024);
+    assert!(msg.contains("natural.max_tracks = 2000") && msg.contains("at most 1024"), "{msg}");
+}
+
+#[test]
+fn a_missing_file_says_why_once() {
+    let msg = Config::load(Path::new("no/such/config.yaml")).unwrap_err().to_string();
+    assert!(msg.starts_with("no/such/config.yaml: cannot read"), "{msg}");
+    assert_eq!(msg.matches("os error").count(), 1, "{msg}");
 }
 
 #[test]

@@ -1,11 +1,10 @@
 //! The capture daemon: on a `capture/command`, takes N frames into loaned shared-memory samples
 //! and publishes them, only with the stage settled (the camera module is rolling-shutter, so
-//! frames are taken at rest). Sources: `sim` renders from the latest stage state, `replay`
-//! decodes a frames directory.
-
-use std::time::Duration;
+//! frames are taken at rest). Sources ([`FrameSource`]): `render` from the latest stage state,
+//! `replay` decodes a frames directory, `rpicam` and `v4l2` read a camera.
 
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::prelude::*;
@@ -16,25 +15,40 @@ use testbed_ipc_types::*;
 use testbed_sim::scene;
 use testbed_vision::markers::marker_bitmaps;
 
+use crate::args::{CaptureArgs, FrameSource};
+use crate::channel::{self, Sender, Svc};
 use crate::frames_dir;
-use crate::ipc;
+use crate::runner::{self, Runner, Woke};
 
 /// How long a capture request waits for the stage state of its station to arrive settled.
 const SETTLED_WAIT: Duration = Duration::from_secs(2);
 
-pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
-    let node = ipc::node("capture")?;
+pub fn run(config: &Config, args: &CaptureArgs) -> Result<()> {
+    let domain = &args.domain;
+    match args.source {
+        FrameSource::Render => run_render(config, domain, args.seed),
+        FrameSource::Replay => {
+            let dir = args.replay.as_deref().ok_or_else(|| anyhow!("--source replay needs --replay DIR"))?;
+            run_replay(config, domain, dir)
+        }
+        FrameSource::Rpicam => run_rpicam(config, domain),
+        FrameSource::V4l2 => run_v4l2(config, domain),
+    }
+}
+
+fn run_render(config: &Config, domain: &str, seed: u64) -> Result<()> {
+    let runner = Runner::new(channel::node("capture")?)?;
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
-    let frames = FramePublisher::new(&node, config, domain)?;
+    let frames = FramePublisher::new(runner.node(), config, domain)?;
     let body = Body::from_config(&config.body)?;
     let mut renderer = scene::renderer(
         config,
         &body,
-        marker_bitmaps(&config.body.marker_dictionary, body.pads.len())?,
+        marker_bitmaps(config.body.marker_dictionary, body.pads.len())?,
     )?;
-    tracing::info!("capture (sim) ready on testbed/{domain}: {w}x{h} Mono8");
-    serve(&node, config, domain, |Take { state: st, station, seq, .. }| {
-        let mut sample = frames.publisher.loan_slice_uninit(w * h)?;
+    tracing::info!("capture (render) ready on {}: {w}x{h} Mono8", names::service(domain, names::FRAMES));
+    serve(&runner, config, domain, |Take { state: st, station, seq, .. }| {
+        let mut sample = frames.sender.publisher.loan_slice_uninit(w * h)?;
         // Render where the simulated stage really is (homing, backlash and missed steps
         // included), as a camera would see; the header keeps the stage's belief.
         let (rail, table) = if st.sim_rail_m.is_finite() {
@@ -54,46 +68,38 @@ pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
     })
 }
 
+type FrameSample = iceoryx2::sample_mut::SampleMut<Svc, [u8], FrameHeader>;
+
 /// The frames publisher: one static allocation sized for the frame, so it never reallocates.
 pub struct FramePublisher {
-    pub publisher: iceoryx2::port::publisher::Publisher<ipc::Svc, [u8], FrameHeader>,
-    notifier: iceoryx2::port::notifier::Notifier<ipc::Svc>,
+    pub sender: Sender<[u8], FrameHeader>,
 }
 
 impl FramePublisher {
-    pub fn new(node: &Node<ipc::Svc>, config: &Config, domain: &str) -> Result<Self> {
+    pub fn new(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Self> {
         let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
-        let publisher = ipc::frames(node, domain, config.ipc.frame_buffers as usize)?
-            .publisher_builder()
-            .initial_max_slice_len(w * h)
-            .allocation_strategy(AllocationStrategy::Static)
-            .max_loaned_samples(1)
-            .create()?;
-        let notifier = ipc::event(node, domain, names::FRAMES)?.notifier_builder().create()?;
-        Ok(FramePublisher { publisher, notifier })
+        let sender = channel::frames(node, config, domain)?.sender_with(|b| {
+            b.initial_max_slice_len(w * h)
+                .allocation_strategy(AllocationStrategy::Static)
+                .max_loaned_samples(1)
+        })?;
+        Ok(FramePublisher { sender })
     }
 
     /// A sample of `len` bytes, zeroed: for sources whose readers only write into
     /// initialized bytes (a decoder, a pipe, OpenCV).
-    pub fn loan_zeroed(
-        &self,
-        len: usize,
-    ) -> Result<iceoryx2::sample_mut::SampleMut<ipc::Svc, [u8], FrameHeader>> {
-        let mut sample = self.publisher.loan_slice_uninit(len)?;
+    pub fn loan_zeroed(&self, len: usize) -> Result<FrameSample> {
+        let mut sample = self.sender.publisher.loan_slice_uninit(len)?;
         sample.payload_mut().fill(std::mem::MaybeUninit::new(0));
         // SAFETY: every byte was just written.
         Ok(unsafe { sample.assume_init() })
     }
 
-    pub fn send(
-        &self,
-        sample: iceoryx2::sample_mut::SampleMut<ipc::Svc, [u8], FrameHeader>,
-    ) -> Result<()> {
+    pub fn send(&self, sample: FrameSample) -> Result<()> {
         let mut sample = sample;
         sample.user_header_mut().stamps.published_ns = monotonic_ns();
         sample.send()?;
-        self.notifier.notify()?;
-        Ok(())
+        self.sender.notify()
     }
 }
 
@@ -138,74 +144,79 @@ pub struct Take<'a> {
 /// Serve `capture/command` for any source: wait for the stage to be settled at the requested
 /// station, then call `take` once per frame at `run.frame_interval_s`, and reply with the
 /// number of frames taken. A source's error fails the request; a `SourceGone` error also
-/// ends the daemon.
+/// ends the daemon. SIGINT or SIGTERM stops between two frames.
 pub fn serve(
-    node: &Node<ipc::Svc>,
+    runner: &Runner,
     config: &Config,
     domain: &str,
     mut take: impl FnMut(Take) -> Result<()>,
 ) -> Result<()> {
-    let state_sub = ipc::stage_state(node, domain)?.subscriber_builder().create()?;
-    let server = ipc::capture_commands(node, domain)?.server_builder().create()?;
+    let node = runner.node();
+    let states = channel::stage_state(node, config, domain)?.receiver()?;
+    let server = channel::capture_commands(node, domain)?.server()?;
+    let _states = runner.waitset.attach_notification(&states.listener)?;
+    let _requests = runner.waitset.attach_notification(&server.listener)?;
+    let interval = Duration::from_secs_f64(config.run.frame_interval_s);
     let mut state: Option<StageState> = None;
     let mut seq = 0u64;
-    while node.wait(ipc::COMMAND_POLL).is_ok() {
-        while let Some(s) = state_sub.receive()? {
-            state = Some(*s.payload());
-        }
+    let mut stop = false;
+    let settled_at = |s: &Option<StageState>, station: u32| {
+        s.filter(|s| s.settled == 1 && s.station == station)
+    };
+    while !stop && runner.wait(Duration::MAX, |_| Ok(()))? == Woke::Handled {
+        states.take_wakeups()?;
+        state = states.latest()?.or(state);
         while let Some(request) = server.receive()? {
             let cmd = *request.payload();
             // The stage publishes "settled" before it replies to the supervisor, but that
             // sample can reach us after the supervisor's capture request: wait for it briefly.
-            let deadline = std::time::Instant::now() + SETTLED_WAIT;
-            while !state.is_some_and(|s| s.settled == 1 && s.station == cmd.station)
-                && std::time::Instant::now() < deadline
-            {
-                std::thread::sleep(ipc::COMMAND_POLL);
-                while let Some(s) = state_sub.receive()? {
-                    state = Some(*s.payload());
+            let deadline = Instant::now() + SETTLED_WAIT;
+            while settled_at(&state, cmd.station).is_none() && Instant::now() < deadline {
+                if runner.wait(deadline - Instant::now(), |_| Ok(()))? == Woke::Stop {
+                    stop = true;
+                    break;
                 }
+                states.take_wakeups()?;
+                state = states.latest()?.or(state);
             }
-            let Some(st) = state.filter(|s| s.settled == 1 && s.station == cmd.station) else {
-                tracing::warn!(
-                    "capture for station {} refused: the stage is not settled there",
-                    cmd.station
-                );
-                request.send_copy(Reply { ok: 0, code: REPLY_FAILED, value: 0 })?;
+            let Some(st) = settled_at(&state, cmd.station) else {
+                tracing::warn!("capture for station {} refused: the stage is not settled there", cmd.station);
+                server.reply(request, Reply { code: REPLY_FAILED, value: 0 })?;
                 continue;
             };
             let mut taken = 0;
             let mut failed = None;
             for k in 0..cmd.frames {
-                let started = std::time::Instant::now();
-                if let Err(e) = take(Take { state: &st, station: cmd.station, seq, first: k == 0 })
-                {
+                let started = Instant::now();
+                if let Err(e) = take(Take { state: &st, station: cmd.station, seq, first: k == 0 }) {
                     failed = Some(e);
                     break;
                 }
                 seq += 1;
                 taken += 1;
                 // Frames at the configured interval: the consumers must keep up, not queue.
-                let interval = Duration::from_secs_f64(config.run.frame_interval_s);
-                if let Some(rest) = interval.checked_sub(started.elapsed()) {
-                    std::thread::sleep(rest);
+                let rest = interval.saturating_sub(started.elapsed());
+                if k + 1 < cmd.frames && !runner::sleep(node, rest) {
+                    stop = true;
+                    break;
                 }
             }
             match failed {
-                None => request.send_copy(Reply { ok: 1, code: REPLY_OK, value: taken })?,
+                None => {
+                    let code = if taken == cmd.frames { REPLY_OK } else { REPLY_FAILED };
+                    server.reply(request, Reply { code, value: taken as u64 })?
+                }
                 Some(e) => {
-                    tracing::error!(
-                        "station {}: frame {} of {}: {e:#}",
-                        cmd.station,
-                        taken + 1,
-                        cmd.frames
-                    );
-                    request.send_copy(Reply { ok: 0, code: REPLY_FAILED, value: taken })?;
+                    tracing::error!("station {}: frame {} of {}: {e:#}", cmd.station, taken + 1, cmd.frames);
+                    server.reply(request, Reply { code: REPLY_FAILED, value: taken as u64 })?;
                     if e.is::<SourceGone>() {
                         return Err(e);
                     }
                 }
             };
+            if stop {
+                break;
+            }
         }
     }
     if seq == 0 {
@@ -217,18 +228,19 @@ pub fn serve(
 /// The replay source: frames from a frames directory (`testbed record`, or made elsewhere),
 /// served station by station in recording order, each with the stage state and truth it was
 /// recorded with. The live stage only has to be settled at the same station.
-pub fn run_replay(config: &Config, domain: &str, dir: &Path) -> Result<()> {
+fn run_replay(config: &Config, domain: &str, dir: &Path) -> Result<()> {
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let rows = frames_dir::read_index(dir, w as u32, h as u32)?;
-    let node = ipc::node("capture")?;
-    let frames = FramePublisher::new(&node, config, domain)?;
+    let runner = Runner::new(channel::node("capture")?)?;
+    let frames = FramePublisher::new(runner.node(), config, domain)?;
     let mut next = 0usize;
     tracing::info!(
-        "capture (replay) ready on testbed/{domain}: {} frames from {}",
+        "capture (replay) ready on {}: {} frames from {}",
+        names::service(domain, names::FRAMES),
         rows.len(),
         dir.display()
     );
-    serve(&node, config, domain, |Take { state: st, station, seq, .. }| {
+    serve(&runner, config, domain, |Take { state: st, station, seq, .. }| {
         let Some(k) = rows[next..].iter().position(|r| r.station == station).map(|k| k + next)
         else {
             bail!(
@@ -255,7 +267,7 @@ pub fn run_replay(config: &Config, domain: &str, dir: &Path) -> Result<()> {
 /// the chroma planes are skipped. The camera streams continuously (its module is rolling
 /// shutter, so frames only count at rest): each request first throws away
 /// `discard_frames` frames that may have been exposed while the stage moved.
-pub fn run_rpicam(config: &Config, domain: &str) -> Result<()> {
+fn run_rpicam(config: &Config, domain: &str) -> Result<()> {
     use std::io::Read;
     let r = &config.capture.rpicam;
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
@@ -268,11 +280,12 @@ pub fn run_rpicam(config: &Config, domain: &str) -> Result<()> {
         .spawn()
         .with_context(|| format!("starting {} (on the Pi: apt install rpicam-apps)", r.command))?;
     let mut out = child.stdout.take().ok_or_else(|| anyhow!("{}: no stdout", r.command))?;
-    let node = ipc::node("capture")?;
-    let frames = FramePublisher::new(&node, config, domain)?;
+    let runner = Runner::new(channel::node("capture")?)?;
+    let frames = FramePublisher::new(runner.node(), config, domain)?;
     let mut read_frames = 0u64;
     tracing::info!(
-        "capture (rpicam) ready on testbed/{domain}: {} {w}x{h} YUV420, Y plane kept",
+        "capture (rpicam) ready on {}: {} {w}x{h} YUV420, Y plane kept",
+        names::service(domain, names::FRAMES),
         r.command
     );
     // A frame that did not arrive whole: the camera process is gone (or its stream is not
@@ -288,7 +301,7 @@ pub fn run_rpicam(config: &Config, domain: &str) -> Result<()> {
             child.try_wait().ok().flatten().map_or("still running".to_string(), |s| s.to_string());
         SourceGone(format!("{}: {what} after {frames_read} frames ({got} bytes of the frame); the process is {status}", r.command)).into()
     };
-    let result = serve(&node, config, domain, |Take { state: st, station, seq, first }| {
+    let result = serve(&runner, config, domain, |Take { state: st, station, seq, first }| {
         let mut sample = frames.loan_zeroed(w * h)?;
         let discard = if first { r.discard_frames } else { 0 };
         for _ in 0..=discard {
@@ -369,15 +382,19 @@ pub fn rpicam_args(config: &Config) -> Vec<String> {
 /// The v4l2 source: a webcam through OpenCV (`capture.v4l2`), each frame converted to gray
 /// straight into the loaned sample; each request first throws away the frames the driver had
 /// queued while the stage moved.
-pub fn run_v4l2(config: &Config, domain: &str) -> Result<()> {
+fn run_v4l2(config: &Config, domain: &str) -> Result<()> {
     let c = &config.capture.v4l2;
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let mut cam =
         testbed_vision::webcam::Webcam::open(c.device as i32, w as u32, h as u32, c.framerate)?;
-    let node = ipc::node("capture")?;
-    let frames = FramePublisher::new(&node, config, domain)?;
-    tracing::info!("capture (v4l2) ready on testbed/{domain}: /dev/video{} {w}x{h}", c.device);
-    serve(&node, config, domain, |Take { state: st, station, seq, first }| {
+    let runner = Runner::new(channel::node("capture")?)?;
+    let frames = FramePublisher::new(runner.node(), config, domain)?;
+    tracing::info!(
+        "capture (v4l2) ready on {}: /dev/video{} {w}x{h}",
+        names::service(domain, names::FRAMES),
+        c.device
+    );
+    serve(&runner, config, domain, |Take { state: st, station, seq, first }| {
         let mut sample = frames.loan_zeroed(w * h)?;
         for _ in 0..=(if first { c.discard_frames } else { 0 }) {
             cam.read_gray_into(sample.payload_mut()).map_err(|e| SourceGone(e.to_string()))?;

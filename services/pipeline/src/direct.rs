@@ -13,28 +13,30 @@ use testbed_core::Config;
 use testbed_ipc_types::*;
 use testbed_sim::direct::{DirectSimulator, SimObservation};
 
+use crate::args::DirectArgs;
 use crate::capture::{frame_header, serve, Take};
-use crate::ipc;
+use crate::channel;
+use crate::runner::Runner;
 
-pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
-    let node = ipc::node("direct")?;
-    let publisher = ipc::observations(&node, domain, config.ipc.observation_buffers as usize)?
-        .publisher_builder()
-        .create()?;
-    let notifier = ipc::event(&node, domain, names::OBSERVATIONS)?.notifier_builder().create()?;
+pub fn run(config: &Config, args: &DirectArgs) -> Result<()> {
+    let runner = Runner::new(channel::node("direct")?)?;
+    let output = channel::observations(runner.node(), config, &args.domain)?.sender()?;
     let body = Body::from_config(&config.body)?;
     let mut sim = DirectSimulator::new(
         Camera::from_config(&config.camera),
         body.ellipsoid.clone(),
         LandmarkMap::from_body(&body),
         &config.simulator,
-        seed,
+        args.seed,
     )?;
     let rig = Rig::from_config(&config.stage.geometry);
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let mut obs: Vec<SimObservation> = Vec::new();
-    tracing::info!("direct simulator ready on testbed/{domain}: observations without images");
-    serve(&node, config, domain, |Take { state: st, station, seq, .. }| {
+    tracing::info!(
+        "direct simulator ready on {}: observations without images",
+        names::service(&args.domain, names::OBSERVATIONS)
+    );
+    serve(&runner, config, &args.domain, |Take { state: st, station, seq, .. }| {
         let (rail, table) = if st.sim_rail_m.is_finite() {
             (st.sim_rail_m, st.sim_turntable_rad)
         } else {
@@ -48,11 +50,9 @@ pub fn run(config: &Config, domain: &str, seed: u64) -> Result<()> {
         header.stamps.detect_in_ns = now;
         let mut batch = ObservationBatch { header, ..ObservationBatch::default() };
         for o in &obs {
-            batch.push(Observation { id: o.id, quality: 1.0, u: o.pixel.x, v: o.pixel.y });
+            batch.push(Observation { id: o.id, u: o.pixel.x, v: o.pixel.y })?;
         }
         batch.header.stamps.detect_out_ns = monotonic_ns();
-        publisher.send_copy(batch)?;
-        notifier.notify()?;
-        Ok(())
+        output.send(batch)
     })
 }

@@ -1,19 +1,22 @@
-//! The pipeline's daemons, each a loop over iceoryx2 services of one domain. The `testbed`
-//! binary runs each as `testbed daemon <name>` (the same binary a person runs by hand), and
-//! the supervisor launches them as child processes.
+//! The pipeline's daemons, each thin wiring over a processor that lives in its domain crate
+//! (the filter in core, detectors in vision, the renderer in sim, the stage in stage). The
+//! `testbed` binary runs each as `testbed daemon <name>` with the typed arguments of [`args`],
+//! and the supervisor launches them as child processes with the same structs.
 //!
-//! Every consumer blocks on the event service that accompanies its input (a listener woken by
-//! the producer's notifier) and drains its subscriber on every wake; nothing busy-polls. The
-//! command servers (stage, capture) are checked every few milliseconds: commands are rare and
-//! not on the frame path.
+//! Every service is opened in [`channel`] with its QoS (delivery is explicit per channel);
+//! every daemon waits in [`runner`]'s WaitSet loop: a consumer sleeps until its producer
+//! notifies, a command server until a request arrives; nothing busy-polls.
 
+pub mod args;
 pub mod capture;
+pub mod channel;
 pub mod detect;
 pub mod direct;
 pub mod estimate;
 pub mod frames_dir;
-pub mod ipc;
 pub mod logger;
 pub mod natural;
 pub mod recorder;
+pub mod runner;
 pub mod stage;
+pub mod wire;

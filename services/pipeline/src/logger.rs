@@ -4,12 +4,13 @@
 use std::path::Path;
 
 use anyhow::Result;
-use testbed_core::mekf::{Mat9, UpdateReport};
 use testbed_core::record::{FrameContext, RunRow, RunWriter};
 use testbed_core::Config;
 use testbed_ipc_types::*;
 
-use crate::ipc;
+use crate::channel;
+use crate::runner::{Runner, Woke};
+use crate::wire;
 
 /// The run.csv row for an estimate: `range_m` is the stand-off along the rail.
 pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
@@ -23,8 +24,7 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         turntable_deg: h.turntable_rad.to_degrees(),
         light_level: h.light_level,
     };
-    let cov = Mat9::from_row_slice(&e.covariance);
-    let report = UpdateReport {
+    let report = testbed_core::mekf::UpdateReport {
         n_obs: e.n_obs,
         n_accepted: e.n_accepted,
         n_gated: e.n_gated,
@@ -48,35 +48,34 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         global_association: d.global,
         ..RunRow::new(
             &ctx,
-            &ipc::from_wire(&h.truth),
-            &ipc::from_wire(&e.estimate),
-            &cov,
+            &wire::from_wire(&h.truth),
+            &wire::from_wire(&e.estimate),
+            &wire::covariance_from_wire(&e.covariance),
             &report,
-            ipc::row_stamps(&h.stamps),
+            wire::row_stamps(&h.stamps),
         )
     }
 }
 
 pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
     let mut writer = RunWriter::create(out)?;
-    let node = ipc::node("logger")?;
-    let sub = ipc::estimates(&node, domain, config.ipc.estimate_buffers as usize)?
-        .subscriber_builder()
-        .create()?;
-    let listener = ipc::event(&node, domain, names::ESTIMATES)?.listener_builder().create()?;
+    let runner = Runner::new(channel::node("logger")?)?;
+    let input = channel::estimates(runner.node(), config, domain)?.receiver()?;
+    let _input = runner.waitset.attach_notification(&input.listener)?;
     let mut t0 = None;
     let mut rows = 0u64;
-    tracing::info!("logger attached to testbed/{domain}, writing {}", out.display());
+    tracing::info!("logger attached to {}, writing {}", input.name(), out.display());
     loop {
-        let running = ipc::wake(&node, &listener)?;
+        let woke = runner.wait(std::time::Duration::MAX, |_| Ok(()))?;
         // Drain on every wake, and once more on shutdown: nothing received is lost.
-        while let Some(sample) = sub.receive()? {
+        input.take_wakeups()?;
+        while let Some(sample) = input.receive()? {
             let e: &PoseEstimate = sample.payload();
             let t0_ns = *t0.get_or_insert(e.header.stamps.captured_ns);
             writer.write(&row(config, e, t0_ns))?;
             rows += 1;
         }
-        if !running {
+        if woke == Woke::Stop {
             break;
         }
     }

@@ -1,10 +1,14 @@
-//! What the detect and estimate daemons share on the natural path: which detection mode runs,
-//! and the natural map, loaded and checked against the config's body.
+//! What the detect and estimate daemons share about the detection path: which one runs, the
+//! filter model it implies, and the natural map, loaded and checked against the config's body.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use testbed_core::body::Body;
+use testbed_core::camera::Camera;
 use testbed_core::config::Mode;
+use testbed_core::estimator::Model;
+use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::MekfParams;
 use testbed_core::natural_map::NaturalMap;
 use testbed_core::Config;
@@ -28,9 +32,7 @@ impl Detection {
             ),
         }
     }
-}
 
-impl Detection {
     /// The filter's parameters on this path: natural landmarks carry their own pixel noise
     /// and need more of them per update (`natural.sigma_px`, `natural.min_accepted`).
     pub fn filter_params(&self, config: &Config) -> MekfParams {
@@ -42,14 +44,23 @@ impl Detection {
         params
     }
 
-    /// The same choice as `testbed daemon detect|estimate` arguments.
-    pub fn daemon_args(&self) -> Vec<String> {
-        match self {
-            Detection::Aruco => vec!["--mode".into(), "aruco".into()],
-            Detection::Natural(map) => {
-                vec!["--mode".into(), "natural".into(), "--map".into(), map.display().to_string()]
-            }
-        }
+    /// The estimator's model on this path: the body's fiducial corners, or the natural map
+    /// with its position error in every landmark's noise.
+    pub fn filter_model(&self, config: &Config) -> Result<Model> {
+        let (map, map_sigma_m) = match self {
+            Detection::Aruco => (LandmarkMap::from_body(&Body::from_config(&config.body)?), None),
+            Detection::Natural(path) => (
+                load_map(config, path)?.landmark_map(),
+                Some(config.natural.association.map_sigma_m),
+            ),
+        };
+        Ok(Model {
+            params: self.filter_params(config),
+            camera: Camera::from_config(&config.camera),
+            map,
+            map_sigma_m,
+            feed_forward: config.estimator.stage_feed_forward,
+        })
     }
 }
 

@@ -7,24 +7,23 @@ use std::path::Path;
 
 use anyhow::Result;
 use testbed_core::Config;
-use testbed_ipc_types::names;
 
+use crate::channel;
 use crate::frames_dir::Recorder;
-use crate::ipc;
+use crate::runner::{Runner, Woke};
 
 pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
     let mut rec = Recorder::create(out)?;
-    let node = ipc::node("record")?;
-    let sub = ipc::frames(&node, domain, config.ipc.frame_buffers as usize)?
-        .subscriber_builder()
-        .create()?;
-    let listener = ipc::event(&node, domain, names::FRAMES)?.listener_builder().create()?;
+    let runner = Runner::new(channel::node("record")?)?;
+    let input = channel::frames(runner.node(), config, domain)?.receiver()?;
+    let _input = runner.waitset.attach_notification(&input.listener)?;
     let mut last: Option<u64> = None;
     let mut missed = 0u64;
-    tracing::info!("recording testbed/{domain} frames into {}", out.display());
+    tracing::info!("recording {} into {}", input.name(), out.display());
     loop {
-        let running = ipc::wake(&node, &listener)?;
-        while let Some(sample) = sub.receive()? {
+        let woke = runner.wait(std::time::Duration::MAX, |_| Ok(()))?;
+        input.take_wakeups()?;
+        while let Some(sample) = input.receive()? {
             let h = *sample.user_header();
             if let Some(prev) = last.filter(|p| h.seq > p + 1) {
                 tracing::warn!(
@@ -38,7 +37,7 @@ pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
             // Encoded straight from the shared-memory payload.
             rec.write(&h, sample.payload())?;
         }
-        if !running {
+        if woke == Woke::Stop {
             break;
         }
     }

@@ -15,17 +15,19 @@ use testbed_core::Config;
 use testbed_ipc_types::*;
 use testbed_stage::{HomingMode, Stage, StageError};
 
-use crate::ipc;
+pub use crate::args::Backend;
+use crate::args::StageArgs;
+use crate::channel;
+use crate::runner::{self, Runner};
+use crate::wire;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Backend {
-    /// The simulated stage (backlash, switch trip points, step counting).
-    Sim,
-    /// The Raspberry Pi's GPIO through rppal.
-    Rpi,
-}
+/// How often the state publisher connects subscribers that arrived since (a bench tool gets
+/// the history sample then), and how often a running command checks for a stop signal.
+const CONNECT_INTERVAL: Duration = Duration::from_millis(50);
+const SIGNAL_CHECK: Duration = Duration::from_millis(10);
 
-pub fn run(config: &Config, domain: &str, backend: Backend, time_scale: f64) -> Result<()> {
+pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
+    let (backend, time_scale) = (args.backend, args.time_scale);
     let mut stage = match backend {
         Backend::Sim => Stage::simulated(config, time_scale),
         Backend::Rpi => Stage::raspberry_pi(config)?,
@@ -36,34 +38,35 @@ pub fn run(config: &Config, domain: &str, backend: Backend, time_scale: f64) -> 
     let stop = Arc::new(AtomicBool::new(false));
     stage.set_stop_flag(stop.clone());
 
-    let node = ipc::node("stage")?;
-    let publisher = ipc::stage_state(&node, domain)?.publisher_builder().create()?;
-    let notifier = ipc::event(&node, domain, names::STAGE_STATE)?.notifier_builder().create()?;
-    let server = ipc::stage_commands(&node, domain)?.server_builder().create()?;
+    let runner = Runner::new(channel::node("stage")?)?;
+    let node = runner.node();
+    let states = channel::stage_state(node, config, &args.domain)?.sender()?;
+    let server = channel::stage_commands(node, &args.domain)?.server()?;
+    let _requests = runner.waitset.attach_notification(&server.listener)?;
+    let _connect = runner.waitset.attach_interval(CONNECT_INTERVAL)?;
     let rig = Rig::from_config(&config.stage.geometry);
     let mut station = 0u32;
     let publish = |stage: &Stage, station: u32, settled: bool| -> Result<()> {
-        publisher.send_copy(state_of(stage, &rig, station, settled))?;
-        notifier.notify()?;
-        Ok(())
+        states.send(state_of(stage, &rig, station, settled))
     };
     publish(&stage, station, false)?;
-    tracing::info!("stage ({backend:?}) ready on testbed/{domain}");
+    tracing::info!(
+        "stage ({backend:?}) ready on {}",
+        names::service(&args.domain, names::STAGE_COMMAND)
+    );
 
     let mut interrupted = false;
-    while !interrupted && node.wait(ipc::COMMAND_POLL).is_ok() {
-        // Connect subscribers that arrived since (bench tools): they get the history sample now.
-        publisher.update_connections()?;
+    let result = runner.run(|_| {
+        states.publisher.update_connections()?;
         while let Some(request) = server.receive()? {
             let cmd = *request.payload();
             publish(&stage, station, false)?;
-            // The command runs on its own thread; this one watches for signals meanwhile.
+            // The command runs on its own thread; this one watches for SIGINT and SIGTERM
+            // meanwhile (a signal stops a move at its next step).
             let result = std::thread::scope(|s| {
                 let worker = s.spawn(|| execute(&mut stage, &cmd));
                 while !worker.is_finished() {
-                    if node.wait(Duration::from_millis(10)).is_err()
-                        && !stop.swap(true, Ordering::Relaxed)
-                    {
+                    if !runner::sleep(node, SIGNAL_CHECK) && !stop.swap(true, Ordering::Relaxed) {
                         tracing::warn!("signal: stopping the move");
                         interrupted = true;
                     }
@@ -84,25 +87,34 @@ pub fn run(config: &Config, domain: &str, backend: Backend, time_scale: f64) -> 
                         std::thread::sleep(settle);
                     }
                     publish(&stage, station, cmd.kind != STAGE_DISABLE)?;
-                    Reply { ok: 1, code: REPLY_OK, value: station as u64 }
+                    Reply { code: REPLY_OK, value: station as u64 }
                 }
                 Err(e) => {
                     tracing::error!("{e}");
                     publish(&stage, station, false)?;
-                    Reply { ok: 0, code: reply_code(&e), value: 0 }
+                    Reply { code: reply_code(&e), value: 0 }
                 }
             };
-            request.send_copy(reply)?;
+            server.reply(request, reply)?;
             if interrupted {
-                break;
+                return Err(Interrupted.into());
             }
         }
-    }
+        Ok(())
+    });
     stage.disable();
     publish(&stage, station, false)?;
     tracing::info!("stage disabled: drivers off, light off");
-    Ok(())
+    match result {
+        Err(e) if e.is::<Interrupted>() => Ok(()),
+        other => other,
+    }
 }
+
+/// A signal stopped a command: the daemon stops after replying.
+#[derive(Debug, thiserror::Error)]
+#[error("interrupted")]
+struct Interrupted;
 
 /// The wire state of a stage: positions from the step counts, the truth pose derived from
 /// them, and (simulated only) where the carriage really is.
@@ -118,7 +130,7 @@ pub fn state_of(stage: &Stage, rig: &Rig, station: u32, settled: bool) -> StageS
         rail_m: rail,
         turntable_rad: table,
         light_level: stage.light_level(),
-        truth: ipc::to_wire(&rig.camera_pose(rail, table)),
+        truth: wire::to_wire(&rig.camera_pose(rail, table)),
         stamp_ns: monotonic_ns(),
         sim_rail_m,
         sim_turntable_rad,

@@ -30,7 +30,7 @@ fn the_detector_reads_the_shared_memory_sample_in_place() {
     let mut renderer = scene::renderer(
         &config,
         &body,
-        marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap(),
+        marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap(),
     )
     .unwrap();
 

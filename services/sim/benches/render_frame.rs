@@ -6,7 +6,7 @@ use std::path::Path;
 use criterion::{criterion_group, criterion_main, Criterion};
 use testbed_core::body::{Body, MarkerBitmap};
 use testbed_core::Config;
-use testbed_sim::render::as_uninit;
+
 use testbed_sim::scene;
 
 fn bench(c: &mut Criterion) {
@@ -33,7 +33,7 @@ fn bench(c: &mut Criterion) {
             b.iter(|| {
                 frame += 1;
                 let sc = scene::scene(&cfg, 0.3, 30f64.to_radians(), 1.0, 1, frame);
-                r.render(&sc, as_uninit(&mut px)).unwrap();
+                r.render(&sc, &mut px).unwrap();
             })
         });
     }

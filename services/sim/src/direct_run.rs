@@ -11,9 +11,9 @@ use testbed_core::camera::Camera;
 use testbed_core::config::Config;
 use testbed_core::geometry::{exp_map, Pose};
 use testbed_core::landmarks::LandmarkMap;
-use testbed_core::mekf::{Measurement, Mekf, MekfParams, State};
+use testbed_core::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model};
+use testbed_core::mekf::{Mekf, MekfParams, State};
 use testbed_core::record::{monotonic_ns, FrameContext, RunRow, Stamps};
-use testbed_core::rig::BodyMotion;
 
 use crate::direct::{DirectSimulator, SimObservation};
 use crate::sweep::{stations, Station};
@@ -26,6 +26,8 @@ pub enum SimError {
     Noise(#[from] rand_distr::NormalError),
     #[error("run.stations_m: the sweep has no station")]
     NoStations,
+    #[error(transparent)]
+    Estimator(#[from] EstimatorError),
 }
 
 /// How the filter's initial guess is made.
@@ -88,8 +90,14 @@ pub fn run_direct(
     // reshuffle the other.
     let mut init_rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x1a17_1a15);
     let (state, cov) = initial_state(config, &first.pose, opts.initial, &mut init_rng);
-    let params = MekfParams::from_config(&config.estimator);
-    let mut mekf = Mekf::new(params.clone(), camera.clone(), state, cov);
+    let model = Model {
+        params: MekfParams::from_config(&config.estimator),
+        camera: camera.clone(),
+        map: map.clone(),
+        map_sigma_m: None,
+        feed_forward: config.estimator.stage_feed_forward,
+    };
+    let mut estimator = Estimator::new(model, Belief { state, cov });
     let mut sim = DirectSimulator::new(
         camera,
         body.ellipsoid.clone(),
@@ -100,36 +108,23 @@ pub fn run_direct(
 
     let mut run = DirectRun::default();
     let mut obs: Vec<SimObservation> = Vec::new();
-    let mut ms: Vec<Measurement> = Vec::new();
     let mut t = 0.0;
     let mut prev: Option<&Station> = None;
     let interval = config.run.frame_interval_s;
     for st in &schedule {
         for k in 0..config.run.frames_per_station {
-            if let Some(p) = prev {
-                let (dt, motion) = if k == 0 {
-                    let ff = config
-                        .estimator
-                        .stage_feed_forward
-                        .then(|| BodyMotion::between(&p.pose, &st.pose));
-                    (st.move_s, ff)
-                } else {
-                    (interval, None)
-                };
-                t += dt;
-                mekf.propagate(dt, motion.as_ref());
+            // The schedule's clock: the move's duration before a station's first frame.
+            if prev.is_some() {
+                t += if k == 0 { st.move_s } else { interval };
             }
             prev = Some(st);
             let t_captured_ns = monotonic_ns();
             sim.observe(&st.pose, &mut obs);
-            ms.clear();
-            ms.extend(obs.iter().filter_map(|o| {
-                map.get(o.id).map(|l| params.measurement(l, o.pixel, &mekf.state().p))
-            }));
             run.observations += obs.len() as u64;
             run.mis_associated += obs.iter().filter(|o| o.id != o.true_id).count() as u64;
             let t_estimate_in_ns = monotonic_ns();
-            let report = mekf.update(&ms);
+            let frame = FrameMeta { seq: run.rows.len() as u64, station: st.index, t_s: t, stage_pose: st.pose };
+            let estimate = estimator.step(&frame, obs.iter().map(|o| (o.id, o.pixel)), None)?;
             let stamps = Stamps {
                 t_captured_ns,
                 t_published_ns: t_captured_ns,
@@ -146,14 +141,8 @@ pub fn run_direct(
                 turntable_deg: st.turntable_rad.to_degrees(),
                 light_level: st.light_level,
             };
-            let row = RunRow::new(
-                &ctx,
-                &st.pose,
-                &mekf.state().pose(),
-                mekf.covariance(),
-                &report,
-                stamps,
-            );
+            let b = &estimate.belief;
+            let row = RunRow::new(&ctx, &st.pose, &b.state.pose(), &b.cov, &estimate.report, stamps);
             on_row(&row);
             run.rows.push(row);
         }

@@ -130,7 +130,7 @@ fn collapsed_run(starvation_enabled: bool) -> (Vec<u32>, f64) {
             .iter()
             .filter_map(|o| map.get(o.id).map(|l| params.measurement(l, o.pixel, &c)))
             .collect();
-        starvation.push(mekf.update(&ms).starvation);
+        starvation.push(mekf.update(&ms).unwrap().starvation);
     }
     (starvation, (mekf.state().p - truth.p).norm())
 }

@@ -7,7 +7,7 @@ use testbed_core::body::{Body, MarkerBitmap};
 use testbed_core::camera::Camera;
 use testbed_core::rig::Rig;
 use testbed_core::Config;
-use testbed_sim::render::{as_uninit, RenderError, Renderer};
+use testbed_sim::render::{RenderError, Renderer};
 use testbed_sim::scene;
 
 fn config() -> Config {
@@ -26,7 +26,7 @@ fn render(config: &Config, rail: f64, tt_deg: f64, seed: u64) -> Vec<u8> {
     let mut r = scene::renderer(config, &body, bitmaps(body.pads.len())).unwrap();
     let sc = scene::scene(config, rail, tt_deg.to_radians(), 1.0, seed, 0);
     let mut px = vec![0u8; r.width() * r.height()];
-    r.render(&sc, as_uninit(&mut px)).unwrap();
+    r.render(&sc, &mut px).unwrap();
     px
 }
 
@@ -115,7 +115,7 @@ fn wrong_buffer_size_and_marker_count_are_errors() {
     let sc = scene::scene(&c, 0.25, 0.0, 1.0, 1, 0);
     let mut small = vec![0u8; 100];
     assert!(matches!(
-        r.render(&sc, as_uninit(&mut small)),
+        r.render(&sc, &mut small),
         Err(RenderError::Buffer { got: 100, .. })
     ));
 }

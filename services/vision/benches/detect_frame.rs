@@ -8,7 +8,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use opencv::core::{Mat, MatTraitConst};
 use testbed_core::body::Body;
 use testbed_core::Config;
-use testbed_sim::render::as_uninit;
+
 use testbed_sim::scene;
 use testbed_vision::aruco::ArucoDetector;
 use testbed_vision::frame::borrow_mono8;
@@ -21,15 +21,15 @@ fn bench(c: &mut Criterion) {
     let mut r = scene::renderer(
         &config,
         &body,
-        marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap(),
+        marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap(),
     )
     .unwrap();
     let (w, h) = (r.width(), r.height());
     let mut px = vec![0u8; w * h];
-    r.render(&scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0), as_uninit(&mut px))
+    r.render(&scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0), &mut px)
         .unwrap();
     let mut detector =
-        ArucoDetector::new(&config.body.marker_dictionary, &config.detector).unwrap();
+        ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
     let mut found = Vec::new();
     detector.detect(&borrow_mono8(&px, w, h).unwrap(), &mut found).unwrap();
     assert!(found.len() >= 5, "the bench frame shows {} markers", found.len());

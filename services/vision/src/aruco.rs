@@ -6,7 +6,7 @@ use opencv::core::{Point2f, Ptr, Size, TermCriteria, TermCriteria_Type, ToInputA
 use opencv::imgproc;
 use opencv::prelude::*;
 
-use testbed_core::body::dictionary_bits;
+use testbed_core::dictionary::MarkerDictionary;
 use testbed_core::config::DetectorConfig;
 
 use crate::edges::{self, Gray};
@@ -14,7 +14,7 @@ use crate::markers::dictionary;
 use crate::VisionError;
 
 /// One detected marker: its id and its four corners in OpenCV's order (top-left, top-right,
-/// bottom-right, bottom-left of the marker image), in the pixel convention of DESIGN.md
+/// bottom-right, bottom-left of the marker image), in the pixel convention of docs/ARCHITECTURE.md
 /// (OpenCV's: (0, 0) is the centre of the top-left pixel).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DetectedMarker {
@@ -45,7 +45,7 @@ impl ArucoDetector {
     /// (what OpenCV 4.7 later added as a relative window size). Half a cell measured best on
     /// rendered frames from 0.2 to 0.6 m (BENCHMARKS.md). ArUco3 is off by default: in 4.6
     /// it returns integer corners.
-    pub fn new(dictionary_name: &str, c: &DetectorConfig) -> Result<Self, VisionError> {
+    pub fn new(dict: MarkerDictionary, c: &DetectorConfig) -> Result<Self, VisionError> {
         let mut params = aruco::DetectorParameters::create()?;
         params.set_use_aruco3_detection(c.aruco3);
         params.set_corner_refinement_method(aruco::CORNER_REFINE_NONE);
@@ -53,15 +53,14 @@ impl ArucoDetector {
         params.set_adaptive_thresh_win_size_max(c.adaptive_thresh_win_max);
         params.set_adaptive_thresh_win_size_step(c.adaptive_thresh_win_step);
         params.set_min_marker_perimeter_rate(c.min_marker_perimeter_rate);
-        let bits = dictionary_bits(dictionary_name)
-            .ok_or_else(|| VisionError::Dictionary(dictionary_name.into()))?;
+        let bits = dict.bits();
         let criteria = TermCriteria::new(
             TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
             c.refine_max_iterations,
             c.refine_min_accuracy,
         )?;
         Ok(ArucoDetector {
-            dictionary: dictionary(dictionary_name)?,
+            dictionary: dictionary(dict)?,
             params,
             cells: bits as f64 + 2.0,
             win_cells: c.refine_win_cells,

@@ -38,7 +38,7 @@ pub struct Intrinsics {
 
 impl Charuco {
     pub fn new(spec: &CharucoBoardConfig) -> Result<Self, VisionError> {
-        let dict = dictionary(&spec.dictionary)?;
+        let dict = dictionary(spec.dictionary)?;
         let board = aruco::CharucoBoard::create(
             spec.squares_x as i32,
             spec.squares_y as i32,

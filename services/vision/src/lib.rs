@@ -15,8 +15,6 @@ pub mod webcam;
 pub enum VisionError {
     #[error("OpenCV: {0}")]
     OpenCv(#[from] opencv::Error),
-    #[error("unknown marker dictionary {0:?}")]
-    Dictionary(String),
     #[error("frame of {got} bytes is not {width} x {height} Mono8")]
     FrameSize { got: usize, width: usize, height: usize },
     #[error("the Mat does not borrow the frame: data at {mat:#x}, frame at {frame:#x}")]

@@ -4,44 +4,20 @@ use opencv::aruco;
 use opencv::core::{Mat, Ptr};
 use opencv::prelude::*;
 
-use testbed_core::body::{dictionary_bits, MarkerBitmap};
+use testbed_core::body::MarkerBitmap;
+use testbed_core::dictionary::MarkerDictionary;
 
 use crate::VisionError;
 
-const NAMES: [&str; 17] = [
-    "DICT_4X4_50",
-    "DICT_4X4_100",
-    "DICT_4X4_250",
-    "DICT_4X4_1000",
-    "DICT_5X5_50",
-    "DICT_5X5_100",
-    "DICT_5X5_250",
-    "DICT_5X5_1000",
-    "DICT_6X6_50",
-    "DICT_6X6_100",
-    "DICT_6X6_250",
-    "DICT_6X6_1000",
-    "DICT_7X7_50",
-    "DICT_7X7_100",
-    "DICT_7X7_250",
-    "DICT_7X7_1000",
-    "DICT_ARUCO_ORIGINAL",
-];
-
-/// The OpenCV dictionary for a config name (cv::aruco::PREDEFINED_DICTIONARY_NAME order).
-pub fn dictionary(name: &str) -> Result<Ptr<aruco::Dictionary>, VisionError> {
-    let index = NAMES
-        .iter()
-        .position(|n| *n == name)
-        .ok_or_else(|| VisionError::Dictionary(name.into()))?;
-    Ok(aruco::get_predefined_dictionary_i32(index as i32)?)
+/// The OpenCV dictionary.
+pub fn dictionary(d: MarkerDictionary) -> Result<Ptr<aruco::Dictionary>, VisionError> {
+    Ok(aruco::get_predefined_dictionary_i32(d.opencv_index())?)
 }
 
 /// Bitmaps of markers 0..count: one pixel per cell, border included.
-pub fn marker_bitmaps(name: &str, count: usize) -> Result<Vec<MarkerBitmap>, VisionError> {
-    let dict = dictionary(name)?;
-    let side =
-        dictionary_bits(name).ok_or_else(|| VisionError::Dictionary(name.into()))? as usize + 2;
+pub fn marker_bitmaps(d: MarkerDictionary, count: usize) -> Result<Vec<MarkerBitmap>, VisionError> {
+    let dict = dictionary(d)?;
+    let side = d.bits() as usize + 2;
     (0..count)
         .map(|id| {
             let mut img = Mat::default();

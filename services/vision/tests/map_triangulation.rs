@@ -10,7 +10,7 @@ use testbed_core::camera::Camera;
 use testbed_core::natural_map::NaturalLandmark;
 use testbed_core::rig::Rig;
 use testbed_core::Config;
-use testbed_sim::render::as_uninit;
+
 use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::map_build::MapBuilder;
@@ -32,7 +32,7 @@ fn triangulation_corrects_a_wrong_body_model() {
     let mut wrong = config.body.clone();
     wrong.semi_axes_m = wrong.semi_axes_m.map(|a| a * 1.01);
     let model = Body::from_config(&wrong).unwrap();
-    let markers = marker_bitmaps(&config.body.marker_dictionary, truth_body.pads.len()).unwrap();
+    let markers = marker_bitmaps(config.body.marker_dictionary, truth_body.pads.len()).unwrap();
     let mut renderer = scene::renderer(&config, &truth_body, markers).unwrap();
     let rig = Rig::from_config(&config.stage.geometry);
     let camera = Camera::from_config(&config.camera);
@@ -50,7 +50,7 @@ fn triangulation_corrects_a_wrong_body_model() {
     for (st, tt) in [-24.0f64, -12.0, 0.0, 12.0, 24.0].iter().enumerate() {
         for d in [0.35, 0.28] {
             let sc = scene::scene(&config, rig.rail_for_standoff(d), tt.to_radians(), 1.0, 3, 0);
-            renderer.render(&sc, as_uninit(&mut px)).unwrap();
+            renderer.render(&sc, &mut px).unwrap();
             let image = borrow_mono8(&px, w, h).unwrap();
             cast_only.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32).unwrap();
             triangulated.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32).unwrap();

@@ -13,7 +13,7 @@ use testbed_core::mekf::Mekf;
 use testbed_core::natural_map::{NaturalMap, Provenance};
 use testbed_core::rig::Rig;
 use testbed_core::Config;
-use testbed_sim::render::as_uninit;
+
 use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::map_build::MapBuilder;
@@ -25,7 +25,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
     let config =
         Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     let body = Body::from_config(&config.body).unwrap();
-    let markers = marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap();
+    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
     let mut renderer = scene::renderer(&config, &body, markers).unwrap();
     let rig = Rig::from_config(&config.stage.geometry);
     let camera = Camera::from_config(&config.camera);
@@ -37,7 +37,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
     for (st, d) in ranges.iter().enumerate() {
         for f in 0..2 {
             let sc = scene::scene(&config, rig.rail_for_standoff(*d), 0.0, 1.0, 7 + f, 0);
-            renderer.render(&sc, as_uninit(&mut px)).unwrap();
+            renderer.render(&sc, &mut px).unwrap();
             builder
                 .add_frame(&borrow_mono8(&px, w, h).unwrap(), &sc.pose, Some(&sc.pose), st as u32)
                 .unwrap();
@@ -63,7 +63,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
     for d in ranges {
         for f in 0..2 {
             let sc = scene::scene(&config, rig.rail_for_standoff(d), 0.0, 1.0, 99 + f, 1);
-            renderer.render(&sc, as_uninit(&mut px)).unwrap();
+            renderer.render(&sc, &mut px).unwrap();
             let image = borrow_mono8(&px, w, h).unwrap();
             // The first frame at a range: the stage moved, no KLT and no prior (whole map +
             // PnP). The second: KLT from the first, the true pose as a tight prior.

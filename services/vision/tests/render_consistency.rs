@@ -10,7 +10,7 @@ use testbed_core::camera::Camera;
 use testbed_core::landmarks::{visibility, LandmarkMap, Visibility};
 use testbed_core::rig::Rig;
 use testbed_core::Config;
-use testbed_sim::render::as_uninit;
+
 use testbed_sim::scene;
 use testbed_vision::aruco::{ArucoDetector, DetectedMarker};
 use testbed_vision::frame::borrow_mono8;
@@ -34,9 +34,9 @@ fn setup(edit: impl FnOnce(&mut Config)) -> Setup {
     let mut config = config();
     edit(&mut config);
     let body = Body::from_config(&config.body).unwrap();
-    let markers = marker_bitmaps(&config.body.marker_dictionary, body.pads.len()).unwrap();
+    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
     let renderer = scene::renderer(&config, &body, markers).unwrap();
-    let detector = ArucoDetector::new(&config.body.marker_dictionary, &config.detector).unwrap();
+    let detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
     Setup {
         map: LandmarkMap::from_body(&body),
         camera: Camera::from_config(&config.camera),
@@ -59,7 +59,7 @@ impl Setup {
         let rail = self.rig.rail_for_standoff(standoff);
         let sc = scene::scene(&self.config, rail, tt_deg.to_radians(), level, seed, 0);
         let mut px = vec![0u8; self.renderer.width() * self.renderer.height()];
-        self.renderer.render(&sc, as_uninit(&mut px)).unwrap();
+        self.renderer.render(&sc, &mut px).unwrap();
         (px, sc)
     }
 

@@ -130,12 +130,10 @@ impl Renderer {
         self.rays.height()
     }
 
-    /// Render one Mono8 frame into `out` (width x height bytes, row-major).
-    pub fn render(
-        &mut self,
-        scene: &Scene,
-        out: &mut [MaybeUninit<u8>],
-    ) -> Result<(), RenderError> {
+    /// Render one Mono8 frame into `out` (width x height bytes, row-major): an ordinary byte
+    /// buffer, or uninitialized memory such as a loaned shared-memory sample, every byte of
+    /// which is written when this returns `Ok`.
+    pub fn render<P: OutPixel>(&mut self, scene: &Scene, out: &mut [P]) -> Result<(), RenderError> {
         let (w, h) = (self.width(), self.height());
         if out.len() != w * h {
             return Err(RenderError::Buffer { got: out.len(), want: w * h, width: w, height: h });
@@ -214,7 +212,7 @@ impl Renderer {
                 let sd = (signal.max(0.0) * shot + read2).sqrt();
                 let k = key ^ ((y * w + x) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
                 let v = signal + sd * noise::normal(k);
-                *o = MaybeUninit::new(v.round().clamp(0.0, 255.0) as u8);
+                *o = P::from_u8(v.round().clamp(0.0, 255.0) as u8);
             }
         });
         Ok(())
@@ -265,12 +263,22 @@ impl Renderer {
     }
 }
 
-/// View an initialized byte buffer as the renderer's output type (for tools that render into
-/// an ordinary `Vec<u8>`; the pipeline hands over a loaned sample instead).
-pub fn as_uninit(bytes: &mut [u8]) -> &mut [MaybeUninit<u8>] {
-    // SAFETY: MaybeUninit<u8> has the layout of u8, and the renderer only writes initialized
-    // bytes through it, so the slice stays initialized.
-    unsafe { &mut *(bytes as *mut [u8] as *mut [MaybeUninit<u8>]) }
+/// What the renderer writes a pixel into: a byte, or a byte of uninitialized memory (a
+/// loaned sample). Writing through either keeps it initialized, so no cast is needed.
+pub trait OutPixel: Send {
+    fn from_u8(v: u8) -> Self;
+}
+
+impl OutPixel for u8 {
+    fn from_u8(v: u8) -> Self {
+        v
+    }
+}
+
+impl OutPixel for MaybeUninit<u8> {
+    fn from_u8(v: u8) -> Self {
+        MaybeUninit::new(v)
+    }
 }
 
 impl Renderer {

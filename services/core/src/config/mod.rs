@@ -1,0 +1,684 @@
+//! `config.yaml`: one typed struct, parsed once and validated once.
+//!
+//! Every error names the file, the YAML path of the offending field, its value and why it is
+//! rejected, before any process starts or any pin moves. Unknown keys are errors (a typo must
+//! not silently fall back to a default).
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+pub use crate::dictionary::MarkerDictionary;
+pub use check::MAX_STEP_RATE_HZ;
+use check::Validator;
+
+mod check;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub camera: CameraConfig,
+    pub body: BodyConfig,
+    pub stage: StageConfig,
+    pub light: LightConfig,
+    pub estimator: EstimatorConfig,
+    pub run: RunConfig,
+    pub simulator: SimulatorConfig,
+    pub detector: DetectorConfig,
+    pub natural: NaturalConfig,
+    pub capture: CaptureConfig,
+    pub calibration: CalibrationConfig,
+    pub ipc: IpcConfig,
+}
+
+/// Camera calibration (calibration step 1): the ChArUco board and what a usable set of views is.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationConfig {
+    pub board: CharucoBoardConfig,
+    /// A view counts only with at least this many ChArUco corners found.
+    pub min_corners: u32,
+    pub min_views: u32,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CharucoBoardConfig {
+    pub squares_x: u32,
+    pub squares_y: u32,
+    /// Side of a chessboard square and of the marker inside a white square (m), as printed.
+    pub square_m: f64,
+    pub marker_m: f64,
+    pub dictionary: MarkerDictionary,
+}
+
+/// The rig's camera sources.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CaptureConfig {
+    pub rpicam: RpicamConfig,
+    pub v4l2: V4l2Config,
+}
+
+/// Any V4L2 camera (a webcam) through OpenCV, at `camera.width_px` x `camera.height_px`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct V4l2Config {
+    /// N of /dev/videoN.
+    pub device: u32,
+    pub framerate: f64,
+    /// Frames thrown away after each capture request (the driver queues a few).
+    pub discard_frames: u32,
+}
+
+/// `rpicam-vid` in raw YUV420 mode at `camera.width_px` x `camera.height_px`, exposure, gain
+/// and white balance fixed (repeatable frames: no auto exposure between stations).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RpicamConfig {
+    /// The program (a stand-in in tests).
+    pub command: String,
+    /// Appended to the generated arguments.
+    pub extra_args: Vec<String>,
+    pub framerate: f64,
+    pub shutter_us: u32,
+    pub analogue_gain: f64,
+    /// Frames thrown away after each capture request: the camera streams continuously, so the
+    /// first frames out of the pipe may have been exposed while the stage was moving.
+    pub discard_frames: u32,
+}
+
+/// OpenCV ArUco detector parameters (cv::aruco::DetectorParameters in 4.6).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DetectorConfig {
+    /// ArUco3 detection: faster candidate search, tuned for markers that are not tiny.
+    pub aruco3: bool,
+    /// Sub-pixel corner refinement (cornerSubPix): window half-size as a fraction of the
+    /// marker's cell size in the image (under 1, or the window reaches the next edge), its cap
+    /// in pixels, iterations and accuracy (px).
+    pub refine_win_cells: f64,
+    pub refine_win_max_px: i32,
+    /// Then refine corners as intersections of sub-pixel edge lines (removes cornerSubPix's
+    /// inward bias at convex corners).
+    pub edge_refinement: bool,
+    pub refine_max_iterations: i32,
+    pub refine_min_accuracy: f64,
+    pub adaptive_thresh_win_min: i32,
+    pub adaptive_thresh_win_max: i32,
+    pub adaptive_thresh_win_step: i32,
+    /// Smallest marker perimeter, as a fraction of the image's larger side.
+    pub min_marker_perimeter_rate: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub fx_px: f64,
+    pub fy_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+    pub distortion: DistortionConfig,
+    /// For reference only (fx sets the field of view); checked against fx within 1 degree.
+    pub hfov_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DistortionConfig {
+    pub k1: f64,
+    pub k2: f64,
+    pub p1: f64,
+    pub p2: f64,
+    pub k3: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BodyConfig {
+    /// Ellipsoid semi-axes along body x, y, z (m). Body z is the turntable axis.
+    pub semi_axes_m: [f64; 3],
+    /// OpenCV predefined dictionary name, e.g. DICT_4X4_50.
+    pub marker_dictionary: MarkerDictionary,
+    /// Side of the black marker square (m), border included, quiet zone excluded.
+    pub marker_size_m: f64,
+    /// White margin around each marker, in marker cells (OpenCV 4.6 needs at least 1).
+    pub quiet_zone_cells: u32,
+    pub placement: PlacementConfig,
+}
+
+impl BodyConfig {
+    /// Side of a pad: the marker (data bits plus a one-cell black border) and its white quiet
+    /// zone.
+    pub fn pad_side(&self) -> f64 {
+        let cell = self.marker_size_m / (self.marker_dictionary.bits() as f64 + 2.0);
+        self.marker_size_m + 2.0 * self.quiet_zone_cells as f64 * cell
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PlacementConfig {
+    pub count: u32,
+    pub seed: u64,
+    /// Minimum distance between pad centres (m); pads must not overlap.
+    pub min_separation_m: f64,
+    /// 0 places markers uniformly over the surface; toward 1 they crowd the side that
+    /// `dense_direction` points to, so feature density is deliberately uneven.
+    pub density_bias: f64,
+    pub dense_direction: [f64; 3],
+    pub bald_patch: BaldPatchConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BaldPatchConfig {
+    /// Direction from the body centre to the patch centre (body frame, any length).
+    pub direction: [f64; 3],
+    /// Angular radius of the patch about that direction.
+    pub half_angle_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StageConfig {
+    pub rail: AxisConfig,
+    pub turntable: AxisConfig,
+    pub geometry: StageGeometry,
+    /// Time after the last step before the stage reports settled.
+    pub settle_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Driver {
+    A4988,
+    Drv8825,
+    Tmc2209,
+}
+
+/// How every commanded position is reached. `positive` / `negative`: the last leg always runs
+/// that way, long enough (the overshoot) to take the backlash up on the same side, so backlash
+/// drops out of the ground truth. `direct`: straight there, for measuring the backlash itself.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Approach {
+    Positive,
+    Negative,
+    Direct,
+}
+
+/// One stepper axis. Linear axes (the rail) use metres; the turntable uses the same fields in
+/// radians of table rotation (`unit_per_rev` is the table rotation per motor revolution).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AxisConfig {
+    pub driver: Driver,
+    pub steps_per_rev: u32,
+    pub microsteps: u32,
+    /// Rail: lead of the screw (or belt travel) per motor revolution (m). Turntable: table
+    /// rotation per motor revolution (rad), i.e. 2 pi / gear ratio.
+    pub unit_per_rev: f64,
+    /// Soft limits: commanded positions in [0, travel]. Position 0 lies `homing.backoff` beyond
+    /// the home switch's trip point (where homing leaves the axis).
+    pub travel: f64,
+    pub max_speed: f64,
+    pub acceleration: f64,
+    /// Expected (or measured) backlash; the approach overshoot must exceed it.
+    pub backlash: f64,
+    pub homing: HomingConfig,
+    pub approach: ApproachConfig,
+    pub pins: AxisPins,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct HomingConfig {
+    /// Fast seek toward the switch, then back off by `backoff`, then re-approach slowly: the
+    /// switch's trip point moves with approach speed, so only the slow trip defines zero.
+    pub seek_speed: f64,
+    pub slow_speed: f64,
+    pub backoff: f64,
+    pub timeout_s: f64,
+    /// Give up (switch never tripped) after this much travel toward the switch.
+    pub max_travel: f64,
+    /// Limit input debounce (rppal interrupt debounce).
+    pub debounce_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ApproachConfig {
+    pub direction: Approach,
+    /// Length of the last leg when the move runs against the approach direction.
+    pub overshoot: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AxisPins {
+    pub step: u8,
+    pub dir: u8,
+    pub enable: u8,
+    pub limit: u8,
+}
+
+/// Where the camera sits relative to the body; see `rig.rs` for the derivation that uses it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StageGeometry {
+    /// Unit vector (rig frame) from the body toward the camera along the rail.
+    pub rail_axis: [f64; 3],
+    /// Stand-off of the optical centre along `rail_axis` when the rail is homed (m).
+    pub rail_zero_m: f64,
+    /// Optical centre's offset from the rail line through the body origin (rig frame, m).
+    pub mount_offset_m: [f64; 3],
+    /// 1-sigma uncertainty of each mount_offset component as measured (the error budget).
+    pub mount_offset_sigma_m: f64,
+    /// Small rotation of the camera from its nominal mounting (rotation vector, degrees).
+    pub mount_rotation_deg: [f64; 3],
+    /// Rig "up": the camera's image rows run down along -up.
+    pub up_axis: [f64; 3],
+    /// Turntable rotation axis (rig frame) and a point on it (m).
+    pub turntable_axis: [f64; 3],
+    pub turntable_pivot_m: [f64; 3],
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LightConfig {
+    /// Protractor angle of the arm: azimuth of the light from the rail axis about up.
+    pub arm_angle_deg: f64,
+    /// Elevation of the light above the horizontal plane through the body centre.
+    pub elevation_deg: f64,
+    /// Distance from the body centre to the LED panel (m).
+    pub distance_m: f64,
+    pub pwm_frequency_hz: f64,
+    pub pwm_pin: u8,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorConfig {
+    /// 1-sigma pixel noise per axis of a landmark seen face-on. Measure it (`calibrate
+    /// noise`); a guess makes the reported covariance meaningless.
+    pub sigma_pixel: f64,
+    /// Scale each landmark's noise by 1 / cos(incidence) (capped at 4): a marker seen at
+    /// angle theta is foreshortened by cos theta, and its corners are found to a fraction of
+    /// its imaged cell, not to a fixed number of pixels.
+    pub oblique_noise: bool,
+    pub process_noise: ProcessNoiseConfig,
+    pub iterations: IterationConfig,
+    pub gate: GateConfig,
+    pub starvation: StarvationConfig,
+    pub covariance_floor: CovarianceFloorConfig,
+    pub initial: InitialConfig,
+    /// Feed the commanded stage motion between stations forward into the propagation.
+    pub stage_feed_forward: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessNoiseConfig {
+    /// White-acceleration power spectral density of the constant-velocity model (m^2/s^3).
+    pub accel_psd: f64,
+    /// Attitude random-walk power spectral density (rad^2/s).
+    pub attitude_psd: f64,
+    /// 1-sigma error of a fed-forward stage move, as a fraction of its size.
+    pub feed_forward_fraction: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct IterationConfig {
+    pub max: u32,
+    /// The iterated update stops when a step moves less than both of these.
+    pub tol_position_m: f64,
+    pub tol_attitude_rad: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GateConfig {
+    /// Per-landmark chi-square gate (2 dof) as the probability an inlier passes.
+    pub probability: f64,
+    pub enabled: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StarvationConfig {
+    pub enabled: bool,
+    /// An update accepting fewer landmarks than this counts as empty (3 points fix a pose).
+    pub min_accepted: u32,
+    /// Gate threshold multiplier per consecutive empty update, and its cap.
+    pub gate_growth: f64,
+    pub max_gate_factor: f64,
+    /// Covariance multiplier per consecutive empty update.
+    pub covariance_inflation: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CovarianceFloorConfig {
+    /// Smallest 1-sigma the filter may report: what the hardware can resolve.
+    pub position_m: f64,
+    pub attitude_deg: f64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum InitialSource {
+    /// The stage's nominal pose at the first station, offset as below.
+    Config,
+    /// A PnP solution on the first frame (image pipeline).
+    Pnp,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct InitialConfig {
+    pub source: InitialSource,
+    /// Error of the initial guess against the first station's nominal pose.
+    pub position_offset_m: [f64; 3],
+    pub attitude_offset_axis: [f64; 3],
+    pub attitude_offset_deg: f64,
+    pub sigma_position_m: f64,
+    pub sigma_velocity_mps: f64,
+    pub sigma_attitude_deg: f64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    Aruco,
+    Natural,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub mode: Mode,
+    /// Stand-off distances of the stations (m), visited in this order.
+    pub stations_m: Vec<f64>,
+    pub turntable_deg: Vec<f64>,
+    /// LED duty cycles in [0, 1].
+    pub light_levels: Vec<f64>,
+    pub frames_per_station: u32,
+    pub frame_interval_s: f64,
+    /// Updates after which the summary calls the filter converged (its "steady state").
+    pub steady_state_after: u32,
+    /// Position error (m) under which an update counts as converged.
+    pub converged_position_m: f64,
+}
+
+/// The natural-feature path (`run.mode: natural`): ORB keypoints, KLT tracks, association to
+/// the natural map (`testbed map build`), and how that map is built.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NaturalConfig {
+    /// The map `--mode natural` loads unless `--map` names another (relative to the working
+    /// directory).
+    pub map: String,
+    pub orb: OrbConfig,
+    pub klt: KltConfig,
+    pub association: AssociationConfig,
+    /// Tracks kept per frame (at most an observation batch, `MAX_OBSERVATIONS`).
+    pub max_tracks: u32,
+    /// Detect and associate afresh when fewer tracks than this survive tracking.
+    pub redetect_below: u32,
+    /// Keypoints on a marker pad, or this close to one (m), are not natural features.
+    pub marker_margin_m: f64,
+    /// Surface seen more obliquely than this (at the estimated pose) is not mapped or predicted.
+    pub max_incidence_deg: f64,
+    pub map_build: MapBuildConfig,
+    /// 1-sigma pixel noise of a natural landmark per axis, face-on (the filter's R on this
+    /// path, in place of `estimator.sigma_pixel`; `oblique_noise` applies as well).
+    pub sigma_px: f64,
+    /// Landmarks an update must accept on this path (in place of
+    /// `estimator.starvation.min_accepted`), and the PnP inliers a frame without a prior must
+    /// have: associations by appearance can be wrong, and a few wrong ones agree too easily.
+    pub min_accepted: u32,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct OrbConfig {
+    pub features: u32,
+    pub scale_factor: f64,
+    pub levels: u32,
+    pub fast_threshold: u32,
+    /// Border (px) where no keypoint is detected; also ORB's patch size.
+    pub edge_px: u32,
+    /// cornerSubPix half-window (px) for level-0 keypoints; 0 turns it off. A keypoint the
+    /// refinement moves farther than this is dropped (it was not a corner).
+    pub subpixel_win_px: u32,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct KltConfig {
+    pub window_px: u32,
+    /// Pyramid levels above the full image.
+    pub levels: u32,
+    /// A track whose backward flow misses its start by more than this (px) is lost.
+    pub max_forward_backward_px: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AssociationConfig {
+    /// Lowe's ratio: best / second-best Hamming distance below this.
+    pub ratio: f64,
+    pub max_hamming: u32,
+    /// Search window: this many sigma of the predicted innovation covariance, at least
+    /// `min_window_px`, at most `max_window_px` (beyond it the prior is no prior: match globally
+    /// and solve PnP).
+    pub window_sigma: f64,
+    pub min_window_px: f64,
+    pub max_window_px: f64,
+    /// 1-sigma position error of a map landmark (m): added to the pixel noise through the
+    /// projection, and to the search window.
+    pub map_sigma_m: f64,
+    /// On the simulator (truth known): an association whose pixel, cast from the true pose onto
+    /// the body, lands farther than this from its map landmark counts as a mis-association.
+    pub truth_tolerance_m: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MapBuildConfig {
+    /// Observations of one feature merge when their surface points are this close (m) and
+    /// their descriptors within `max_hamming`.
+    pub merge_radius_m: f64,
+    pub max_hamming: u32,
+    /// A feature enters the map seen in at least this many frames of at least `min_stations`
+    /// stations.
+    pub min_observations: u32,
+    pub min_stations: u32,
+    /// Frames whose estimated position sigma exceeds this (m) are not used.
+    pub max_pose_sigma_m: f64,
+    /// Refine each landmark by multi-view triangulation, with the ellipsoid as a prior of
+    /// 1-sigma `surface_sigma_m` along the normal, when its rays span `min_parallax_deg`.
+    pub triangulate: bool,
+    pub surface_sigma_m: f64,
+    pub min_parallax_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SimulatorConfig {
+    /// 1-sigma pixel noise per axis, face-on; with `oblique_noise`, divided by cos(incidence)
+    /// (capped at 4), as `estimator.oblique_noise` assumes.
+    pub pixel_noise_px: f64,
+    pub oblique_noise: bool,
+    /// Probability that a visible landmark is not reported.
+    pub dropout: f64,
+    /// Fraction of reported landmarks carrying another landmark's pixel (mis-association).
+    pub outlier_fraction: f64,
+    pub seed: u64,
+    /// Landmarks seen more obliquely than this are not reported.
+    pub max_incidence_deg: f64,
+    /// Landmarks closer than this to an image edge are not reported (px).
+    pub edge_margin_px: f64,
+    pub render: RenderConfig,
+    pub stage: SimStageConfig,
+}
+
+/// The simulated stage's physics: what the simulated world is, not what the rig believes (the
+/// `stage:` section). Backlash and switch behaviour follow BACKGROUND's budget.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SimStageConfig {
+    /// Delay from the switch actuating to the input reading it (contact travel, debounce): the
+    /// carriage moves on by speed x latency, hence a trip point that depends on speed.
+    pub switch_latency_s: f64,
+    /// 1-sigma of that delay, drawn at every actuation.
+    pub switch_latency_jitter_s: f64,
+    /// Probability that a STEP pulse does not move the motor.
+    pub missed_step_probability: f64,
+    pub seed: u64,
+    pub rail: SimAxisConfig,
+    pub turntable: SimAxisConfig,
+}
+
+/// One simulated axis, in the axis's units (m or rad).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SimAxisConfig {
+    pub backlash: f64,
+    /// 1-sigma of the switch's mechanical actuation point, drawn at every actuation.
+    pub switch_repeatability: f64,
+    /// Differential travel: the switch releases this far beyond where it actuated.
+    pub switch_hysteresis: f64,
+    /// Where the carriage starts before the first homing, from the switch.
+    pub start: f64,
+}
+
+/// The simulated camera's image formation (the scene renderer).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RenderConfig {
+    /// DN of a white (albedo 1) surface facing a level-1 light at `light.distance_m`, gain 1.
+    pub exposure_dn: f64,
+    pub gain: f64,
+    /// Fill light, as a fraction of the key light.
+    pub ambient: f64,
+    /// Electrons at 255 DN (gain 1): sets the shot noise.
+    pub full_well_e: f64,
+    pub read_noise_dn: f64,
+    /// Blinn-Phong weight (0: a matte print) and exponent: highlights that move with the camera.
+    pub specular: f64,
+    pub shininess: f64,
+    /// Gaussian defocus blur (px); 0 is in focus.
+    pub defocus_sigma_px: f64,
+    /// Rays per pixel side (1: one ray through the pixel centre).
+    pub supersample: u32,
+    /// Width (longitude texels) of the surface albedo map; its height is half.
+    pub texture_px: u32,
+    pub surface_seed: u64,
+    pub crater_count: u32,
+    pub boulder_count: u32,
+    /// A post of the light arm in view: the high-contrast static clutter a tracker locks onto.
+    pub post_in_view: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct IpcConfig {
+    /// Services live under testbed/<domain>/; two pipelines with different domains never meet.
+    pub domain: String,
+    pub frame_buffers: u32,
+    pub observation_buffers: u32,
+    pub estimate_buffers: u32,
+}
+
+/// One rejected field.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Problem {
+    pub path: String,
+    pub value: String,
+    pub reason: String,
+}
+
+impl fmt::Display for Problem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} = {}: {}", self.path, self.value, self.reason)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: cannot read: {err}")]
+    Io { file: PathBuf, err: std::io::Error },
+    #[error("{file}: {path}: {message}")]
+    Parse { file: PathBuf, path: String, message: String },
+    #[error("{file}: invalid configuration:\n{}", problems.iter().map(|p| format!("  {p}")).collect::<Vec<_>>().join("\n"))]
+    Invalid { file: PathBuf, problems: Vec<Problem> },
+}
+
+impl ConfigError {
+    pub fn problems(&self) -> &[Problem] {
+        match self {
+            ConfigError::Invalid { problems, .. } => problems,
+            _ => &[],
+        }
+    }
+}
+
+impl Config {
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|err| ConfigError::Io { file: path.to_owned(), err })?;
+        Config::parse(&text, path)
+    }
+
+    /// Parse and validate; `file` only names the source in errors.
+    pub fn parse(text: &str, file: &Path) -> Result<Config, ConfigError> {
+        let de = serde_yaml_ng::Deserializer::from_str(text);
+        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            ConfigError::Parse {
+                file: file.to_owned(),
+                path: if path == "." { "(document)".into() } else { path },
+                message: e.into_inner().to_string(),
+            }
+        })?;
+        let mut v = Validator::default();
+        config.check(&mut v);
+        v.finish(file)?;
+        Ok(config)
+    }
+
+    /// Every semantic problem in the file (empty when valid).
+    pub fn problems(&self) -> Vec<Problem> {
+        let mut v = Validator::default();
+        self.check(&mut v);
+        v.problems
+    }
+
+    /// The problems with a batch of at most `capacity` observations (the wire's
+    /// `MAX_OBSERVATIONS`, which this crate cannot see): every detector's output must fit.
+    pub fn check_observation_capacity(&self, file: &Path, capacity: usize) -> Result<(), ConfigError> {
+        let mut v = Validator::default();
+        let landmarks = self.body.placement.count as usize * 4;
+        if landmarks > capacity {
+            v.push_at(
+                "body.placement.count",
+                self.body.placement.count,
+                &format!("{landmarks} corners exceed an observation batch ({capacity}): a batch would overflow"),
+            );
+        }
+        if self.natural.max_tracks as usize > capacity {
+            v.push_at(
+                "natural.max_tracks",
+                self.natural.max_tracks,
+                &format!("must be at most {capacity}, an observation batch's capacity"),
+            );
+        }
+        v.finish(file)
+    }
+}

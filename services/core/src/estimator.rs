@@ -1,0 +1,270 @@
+//! The filter step, written once. The estimate daemon, the detector's association prior, the
+//! in-process direct run and its Monte Carlo all go through [`Estimator`] (and its pure
+//! [`carry`]), so what the Monte Carlo validates is literally what runs on the rig.
+//!
+//! A step is: carry the filter from the previous frame to this one (constant velocity over
+//! the frames' clock difference, the stage's commanded move fed forward when the station
+//! changed), turn the observed pixels into measurements with the noise model at the predicted
+//! pose, then update, or coast when the detector predicted too little in view to expect any.
+
+use nalgebra::Vector2;
+
+use crate::association::landmark_sigma_px;
+use crate::camera::Camera;
+use crate::geometry::Pose;
+use crate::landmarks::LandmarkMap;
+use crate::mekf::{predict, Mat9, Measurement, Mekf, MekfError, MekfParams, State, UpdateReport};
+use crate::rig::BodyMotion;
+
+/// What the filter needs to know of a frame besides its landmarks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameMeta {
+    pub seq: u64,
+    pub station: u32,
+    /// The filter's clock at the frame (s): capture time on the pipeline, the schedule's time
+    /// in the in-process run. Only differences matter.
+    pub t_s: f64,
+    /// The stage's pose at the frame (from its step counts): the commanded move between two
+    /// stations is the change of this pose.
+    pub stage_pose: Pose,
+}
+
+/// A state and covariance belonging to one frame: the filter's prior for it, or its estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Belief {
+    pub state: State,
+    pub cov: Mat9,
+}
+
+/// The filter's result for one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    pub belief: Belief,
+    pub report: UpdateReport,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EstimatorError {
+    #[error("frame {seq}: {err}")]
+    Filter { seq: u64, err: MekfError },
+    #[error("frame {seq} arrived after frame {last}: the filter only runs forward")]
+    OutOfOrder { seq: u64, last: u64 },
+}
+
+/// Everything that decides how pixels become measurements and how the filter moves.
+#[derive(Debug, Clone)]
+pub struct Model {
+    pub params: MekfParams,
+    pub camera: Camera,
+    pub map: LandmarkMap,
+    /// A natural map's landmark position error (m, 1-sigma), projected into each landmark's
+    /// pixel noise at its depth; `None` for fiducials, whose map is the body's design.
+    pub map_sigma_m: Option<f64>,
+    /// Feed the commanded stage move forward when the station changes.
+    pub feed_forward: bool,
+}
+
+/// `belief` at frame `from` carried to frame `to`: the filter's prediction, pure. The detector
+/// computes its association prior with this exact function.
+pub fn carry(
+    params: &MekfParams,
+    feed_forward: bool,
+    from: &FrameMeta,
+    belief: &Belief,
+    to: &FrameMeta,
+) -> Belief {
+    let dt = (to.t_s - from.t_s).max(0.0);
+    let motion = (feed_forward && from.station != to.station)
+        .then(|| BodyMotion::between(&from.stage_pose, &to.stage_pose));
+    let (state, cov) = predict(params, &belief.state, &belief.cov, dt, motion.as_ref());
+    Belief { state, cov }
+}
+
+/// The MEKF with the frame it was last updated at.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    model: Model,
+    mekf: Mekf,
+    last: Option<FrameMeta>,
+    /// Scratch, reused every frame.
+    measurements: Vec<Measurement>,
+}
+
+impl Estimator {
+    /// A filter starting from `initial` at the first frame it is stepped with.
+    pub fn new(model: Model, initial: Belief) -> Self {
+        let mekf = Mekf::new(model.params.clone(), model.camera.clone(), initial.state, initial.cov);
+        Estimator { model, mekf, last: None, measurements: Vec::new() }
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    pub fn belief(&self) -> Belief {
+        Belief { state: *self.mekf.state(), cov: *self.mekf.covariance() }
+    }
+
+    /// The prior the filter will update from at `frame` (unchanged before the first frame).
+    pub fn predict_to(&self, frame: &FrameMeta) -> Belief {
+        match &self.last {
+            Some(last) => {
+                carry(&self.model.params, self.model.feed_forward, last, &self.belief(), frame)
+            }
+            None => self.belief(),
+        }
+    }
+
+    /// One frame: carry the filter to it, measure the observed `pixels` (landmark id, pixel;
+    /// ids not in the map are ignored) and update. `predicted_in_view` is the detector's count
+    /// of landmarks it expected to see, where it predicts visibility (the natural path): with
+    /// fewer than `min_accepted` expected and seen, nothing can be concluded and the filter
+    /// coasts on the prediction instead of starving.
+    pub fn step(
+        &mut self,
+        frame: &FrameMeta,
+        pixels: impl IntoIterator<Item = (u32, Vector2<f64>)>,
+        predicted_in_view: Option<u32>,
+    ) -> Result<Estimate, EstimatorError> {
+        if let Some(last) = self.last.filter(|l| frame.seq < l.seq) {
+            return Err(EstimatorError::OutOfOrder { seq: frame.seq, last: last.seq });
+        }
+        let prior = self.predict_to(frame);
+        self.mekf.set_prior(prior.state, prior.cov);
+        let m = &self.model;
+        let c = prior.state.p;
+        self.measurements.clear();
+        self.measurements.extend(pixels.into_iter().filter_map(|(id, pixel)| {
+            let l = m.map.get(id)?;
+            let mut meas = m.params.measurement(l, pixel, &c);
+            if let Some(map_sigma) = m.map_sigma_m {
+                meas.sigma_px =
+                    landmark_sigma_px(&m.camera, meas.sigma_px, map_sigma, (l.position - c).norm());
+            }
+            Some(meas)
+        }));
+        let min = m.params.min_accepted;
+        let blind = predicted_in_view
+            .is_some_and(|p| p < min && (self.measurements.len() as u32) < min);
+        let report = if blind {
+            self.mekf.coast(self.measurements.len())
+        } else {
+            self.mekf
+                .update(&self.measurements)
+                .map_err(|err| EstimatorError::Filter { seq: frame.seq, err })?
+        };
+        self.last = Some(*frame);
+        Ok(Estimate { belief: self.belief(), report })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::body::Body;
+    use crate::config::Config;
+    use crate::rig::Rig;
+
+    fn setup() -> (Config, Model, Rig) {
+        let config = Config::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config.yaml"
+        )))
+        .unwrap();
+        let body = Body::from_config(&config.body).unwrap();
+        let model = Model {
+            params: MekfParams::from_config(&config.estimator),
+            camera: Camera::from_config(&config.camera),
+            map: LandmarkMap::from_body(&body),
+            map_sigma_m: None,
+            feed_forward: true,
+        };
+        let rig = Rig::from_config(&config.stage.geometry);
+        (config, model, rig)
+    }
+
+    fn frame(seq: u64, station: u32, t_s: f64, stage_pose: Pose) -> FrameMeta {
+        FrameMeta { seq, station, t_s, stage_pose }
+    }
+
+    /// The exact pixels of every landmark in front of the camera at `pose`.
+    fn pixels(model: &Model, pose: &Pose) -> Vec<(u32, Vector2<f64>)> {
+        model
+            .map
+            .iter()
+            .filter(|l| l.normal.dot(&(pose.p - l.position)) > 0.0)
+            .filter_map(|l| Some((l.id, model.camera.project(&pose.to_camera(&l.position))?)))
+            .collect()
+    }
+
+    #[test]
+    fn predict_to_is_the_prediction_the_step_updates_from() {
+        let (config, model, rig) = setup();
+        let a = rig.camera_pose(rig.rail_for_standoff(0.5), 0.0);
+        let b = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
+        let (x, cov) = Mekf::configured_prior(&config.estimator.initial, &a);
+        let mut est = Estimator::new(model.clone(), Belief { state: x, cov });
+        // Before the first frame there is nothing to carry.
+        assert_eq!(est.predict_to(&frame(0, 0, 0.0, a)), Belief { state: x, cov });
+        est.step(&frame(0, 0, 0.0, a), pixels(&model, &a), None).unwrap();
+        let after_first = est.belief();
+        let next = frame(1, 1, 3.0, b);
+        let prior = est.predict_to(&next);
+        // The station changed: the stage's move is fed forward (the estimate moves with it).
+        let moved = (prior.state.p - after_first.state.p) - (b.p - a.p);
+        assert!(moved.norm() < 1e-3, "fed-forward move off by {moved}");
+        assert!(prior.cov.trace() > after_first.cov.trace());
+        // A step with no landmarks starves from exactly that prior (x inflation).
+        let r = est.step(&next, [], None).unwrap();
+        assert_eq!(r.report.starvation, 1);
+        assert_eq!(r.belief.state, prior.state);
+        let k = config.estimator.starvation.covariance_inflation;
+        assert!((r.belief.cov - prior.cov * k).amax() < 1e-12 * prior.cov.amax());
+    }
+
+    #[test]
+    fn a_frame_with_too_little_in_view_coasts_and_an_old_frame_is_refused() {
+        let (config, model, rig) = setup();
+        let a = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
+        let (x, cov) = Mekf::configured_prior(&config.estimator.initial, &a);
+        let mut est = Estimator::new(model, Belief { state: x, cov });
+        let coasted = est.step(&frame(5, 0, 0.0, a), [], Some(0)).unwrap();
+        assert!(coasted.report.coasted && coasted.report.starvation == 0);
+        assert_eq!(
+            est.step(&frame(4, 0, 0.1, a), [], None),
+            Err(EstimatorError::OutOfOrder { seq: 4, last: 5 })
+        );
+    }
+
+    #[test]
+    fn a_broken_covariance_is_an_error_not_starvation() {
+        let (config, model, rig) = setup();
+        let a = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
+        let (x, _) = Mekf::configured_prior(&config.estimator.initial, &a);
+        let mut cov = Mat9::identity() * 1e-4;
+        cov[(0, 0)] = -1.0;
+        let mut est = Estimator::new(model.clone(), Belief { state: x, cov });
+        let e = est.step(&frame(0, 0, 0.0, a), pixels(&model, &a), None).unwrap_err();
+        assert!(
+            matches!(e, EstimatorError::Filter { seq: 0, err: MekfError::NotPositiveDefinite(_) }),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn natural_maps_widen_each_landmarks_noise_by_the_map_error() {
+        let (config, model, rig) = setup();
+        let a = rig.camera_pose(rig.rail_for_standoff(0.3), 0.0);
+        let (_, cov) = Mekf::configured_prior(&config.estimator.initial, &a);
+        let start = Belief { state: State { p: a.p, v: nalgebra::Vector3::zeros(), q: a.q }, cov };
+        let px = pixels(&model, &a);
+        let exact = Estimator::new(model.clone(), start)
+            .step(&frame(0, 0, 0.0, a), px.clone(), None)
+            .unwrap();
+        let loose = Model { map_sigma_m: Some(1e-3), ..model };
+        let widened = Estimator::new(loose, start).step(&frame(0, 0, 0.0, a), px, None).unwrap();
+        // Same pixels, larger noise: a smaller NIS and a wider posterior.
+        assert!(widened.report.nis < exact.report.nis);
+        assert!(widened.belief.cov.trace() > exact.belief.cov.trace());
+    }
+}

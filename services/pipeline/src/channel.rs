@@ -1,0 +1,457 @@
+//! The pipeline's services, each opened in one place with every QoS choice it needs.
+//!
+//! A [`Channel`] is a publish-subscribe service and the event service of the same name,
+//! bundled as iceoryx2's `event_based_communication` example does: a [`Sender`] publishes and
+//! then notifies, a [`Receiver`] attaches its listener to the daemon's WaitSet and drains its
+//! subscriber on every wake. A [`Commands`] service is request-response with an event for
+//! requests and one for replies, so neither side polls.
+//!
+//! Delivery is chosen per channel here and nowhere else ([`Delivery`]): the estimator's input
+//! and the run's own record never drop a sample; frames and the stage state are streams whose
+//! newest sample is the one that matters.
+
+use std::fmt::Debug;
+
+use anyhow::{Context, Result};
+use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+use testbed_core::Config;
+use testbed_ipc_types::{
+    names, CaptureCommand, FrameHeader, ObservationBatch, PoseEstimate, Reply, StageCommand,
+    StageState,
+};
+
+pub type Svc = ipc::Service;
+
+/// Event id a listener receives when a notifier of its service was found dead (its process
+/// died without dropping it), so a consumer can say its producer is gone.
+pub const NOTIFIER_DEAD: EventId = EventId::new(255);
+/// Event id of a sender's "new sample" notification.
+const NEW_DATA: EventId = EventId::new(1);
+
+/// Subscribers a data service admits: the pipeline's consumer, the logger, the supervisor and
+/// tools attached by hand (profiler, recorder, a second logger).
+const MAX_SUBSCRIBERS: usize = 8;
+
+/// What a publisher does when a subscriber's buffer is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delivery {
+    /// The publisher waits until the subscriber has room: nothing is ever dropped, and a
+    /// subscriber that stops draining holds the publisher.
+    Lossless,
+    /// The oldest sample in the full buffer is overwritten: a late consumer gets the newest.
+    DropOldest,
+}
+
+/// One channel's service settings.
+#[derive(Debug, Clone, Copy)]
+pub struct Spec {
+    pub name: &'static str,
+    pub delivery: Delivery,
+    /// Per-subscriber buffer.
+    pub buffers: usize,
+    /// Samples a late subscriber receives on connecting.
+    pub history: usize,
+    pub max_publishers: usize,
+}
+
+/// Every data channel of the pipeline, with its settings from config.
+pub mod spec {
+    use super::*;
+
+    /// Mono8 frames with a FrameHeader. A late detector drops to the newest frame rather than
+    /// queueing a backlog of large samples.
+    pub fn frames(c: &Config) -> Spec {
+        Spec {
+            name: names::FRAMES,
+            delivery: Delivery::DropOldest,
+            buffers: c.ipc.frame_buffers as usize,
+            history: 0,
+            max_publishers: 1,
+        }
+    }
+
+    /// The estimator's input: lossless. Detect or the direct simulator publishes.
+    pub fn observations(c: &Config) -> Spec {
+        Spec {
+            name: names::OBSERVATIONS,
+            delivery: Delivery::Lossless,
+            buffers: c.ipc.observation_buffers as usize,
+            history: 0,
+            max_publishers: 2,
+        }
+    }
+
+    /// The run's record: lossless, so the logger writes every row.
+    pub fn estimates(c: &Config) -> Spec {
+        Spec {
+            name: names::ESTIMATES,
+            delivery: Delivery::Lossless,
+            buffers: c.ipc.estimate_buffers as usize,
+            history: 0,
+            max_publishers: 2,
+        }
+    }
+
+    /// History 1: a late subscriber (capture, logger, a bench tool) gets the current state at
+    /// once; only the newest state matters.
+    pub fn stage_state(_: &Config) -> Spec {
+        Spec {
+            name: names::STAGE_STATE,
+            delivery: Delivery::DropOldest,
+            buffers: 4,
+            history: 1,
+            max_publishers: 1,
+        }
+    }
+}
+
+/// The iceoryx2 node of a daemon or tool.
+pub fn node(name: &str) -> Result<Node<Svc>> {
+    // iceoryx2 warns at every start that it runs without a config file; that is intended.
+    set_log_level(LogLevel::Error);
+    NodeBuilder::new()
+        .name(&NodeName::new(name).context("node name")?)
+        .create::<Svc>()
+        .context("creating the iceoryx2 node")
+}
+
+fn service_name(domain: &str, name: &str) -> Result<ServiceName> {
+    let full = names::service(domain, name);
+    ServiceName::new(&full).with_context(|| format!("service name {full:?}"))
+}
+
+fn open_event(node: &Node<Svc>, domain: &str, name: &str) -> Result<event::PortFactory<Svc>> {
+    node.service_builder(&service_name(domain, name)?)
+        .event()
+        .notifier_dead_event(NOTIFIER_DEAD)
+        .open_or_create()
+        .with_context(|| format!("opening the event {}", names::service(domain, name)))
+}
+
+/// A publish-subscribe service of `Payload` (a fixed-size message, or `[u8]` for frames) with
+/// a user header, and its event service.
+pub struct Channel<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()> {
+    pub spec: Spec,
+    /// `testbed/<domain>/<name>`, for messages.
+    pub full_name: String,
+    pub data: publish_subscribe::PortFactory<Svc, Payload, Header>,
+    event: event::PortFactory<Svc>,
+}
+
+pub type Frames = Channel<[u8], FrameHeader>;
+
+impl<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend>
+    Channel<Payload, Header>
+{
+    /// Open (or create, with `spec`'s settings) the channel in `domain`.
+    fn with_builder(
+        node: &Node<Svc>,
+        domain: &str,
+        spec: Spec,
+        data: impl FnOnce(
+            ServiceName,
+        ) -> Result<
+            publish_subscribe::PortFactory<Svc, Payload, Header>,
+            iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+        >,
+    ) -> Result<Self> {
+        let full_name = names::service(domain, spec.name);
+        let data = data(service_name(domain, spec.name)?)
+            .with_context(|| format!("opening {full_name}"))?;
+        let event = open_event(node, domain, spec.name)?;
+        Ok(Channel { spec, full_name, data, event })
+    }
+
+    pub fn receiver(&self) -> Result<Receiver<Payload, Header>> {
+        let subscriber = self
+            .data
+            .subscriber_builder()
+            .create()
+            .with_context(|| format!("subscribing to {}", self.full_name))?;
+        let listener = self.event.listener_builder().create()?;
+        Ok(Receiver { subscriber, listener, name: self.full_name.clone() })
+    }
+
+    /// A sender whose publisher `configure` may tune further (slice length, allocation).
+    pub fn sender_with(
+        &self,
+        configure: impl FnOnce(
+            iceoryx2::service::port_factory::publisher::PublisherBuilder<'_, Svc, Payload, Header>,
+        )
+            -> iceoryx2::service::port_factory::publisher::PublisherBuilder<'_, Svc, Payload, Header>,
+    ) -> Result<Sender<Payload, Header>> {
+        let strategy = match self.spec.delivery {
+            Delivery::Lossless => BackpressureStrategy::RetryUntilDelivered,
+            // Unused with safe overflow (the oldest is overwritten), but stated.
+            Delivery::DropOldest => BackpressureStrategy::DiscardData,
+        };
+        let publisher = configure(self.data.publisher_builder().backpressure_strategy(strategy))
+            .create()
+            .with_context(|| format!("publishing on {}", self.full_name))?;
+        let notifier = self.event.notifier_builder().default_event_id(NEW_DATA).create()?;
+        Ok(Sender { publisher, notifier })
+    }
+
+    pub fn number_of_publishers(&self) -> usize {
+        self.data.dynamic_config().number_of_publishers()
+    }
+
+    pub fn number_of_subscribers(&self) -> usize {
+        self.data.dynamic_config().number_of_subscribers()
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Channel<T> {
+    pub fn open(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
+        Self::with_builder(node, domain, spec, |name| {
+            node.service_builder(&name)
+                .publish_subscribe::<T>()
+                .max_publishers(spec.max_publishers)
+                .max_subscribers(MAX_SUBSCRIBERS)
+                .subscriber_max_buffer_size(spec.buffers)
+                .history_size(spec.history)
+                .subscriber_max_borrowed_samples(2)
+                .enable_safe_overflow(spec.delivery == Delivery::DropOldest)
+                .open_or_create()
+        })
+    }
+
+    pub fn sender(&self) -> Result<Sender<T>> {
+        self.sender_with(|b| b)
+    }
+}
+
+impl Frames {
+    /// Subscribers may borrow two frames: the natural tracker holds the previous one for KLT.
+    pub fn open(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
+        Self::with_builder(node, domain, spec, |name| {
+            node.service_builder(&name)
+                .publish_subscribe::<[u8]>()
+                .user_header::<FrameHeader>()
+                .max_publishers(spec.max_publishers)
+                .max_subscribers(MAX_SUBSCRIBERS)
+                .subscriber_max_buffer_size(spec.buffers)
+                .history_size(spec.history)
+                .subscriber_max_borrowed_samples(2)
+                .enable_safe_overflow(spec.delivery == Delivery::DropOldest)
+                .open_or_create()
+        })
+    }
+}
+
+/// The pipeline's fixed-size channels.
+pub type Observations = Channel<ObservationBatch>;
+pub type Estimates = Channel<PoseEstimate>;
+pub type StageStates = Channel<StageState>;
+
+pub fn frames(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Frames> {
+    Frames::open(node, domain, spec::frames(config))
+}
+
+pub fn observations(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Observations> {
+    Channel::open(node, domain, spec::observations(config))
+}
+
+pub fn estimates(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Estimates> {
+    Channel::open(node, domain, spec::estimates(config))
+}
+
+pub fn stage_state(node: &Node<Svc>, config: &Config, domain: &str) -> Result<StageStates> {
+    Channel::open(node, domain, spec::stage_state(config))
+}
+
+/// Publishes and notifies.
+pub struct Sender<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()>
+{
+    pub publisher: Publisher<Svc, Payload, Header>,
+    notifier: Notifier<Svc>,
+}
+
+impl<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend>
+    Sender<Payload, Header>
+{
+    /// Wake the receivers (after a sample was sent).
+    pub fn notify(&self) -> Result<()> {
+        self.notifier.notify()?;
+        Ok(())
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
+    pub fn send(&self, value: T) -> Result<()> {
+        self.publisher.send_copy(value)?;
+        self.notify()
+    }
+}
+
+/// Receives, with the listener a WaitSet wakes on.
+pub struct Receiver<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()>
+{
+    pub subscriber: Subscriber<Svc, Payload, Header>,
+    pub listener: Listener<Svc>,
+    name: String,
+}
+
+/// What a receiver's listener reported since the last drain.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Wakeups {
+    /// A publisher's process died (iceoryx2 found its node dead).
+    pub publisher_died: bool,
+}
+
+impl<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend>
+    Receiver<Payload, Header>
+{
+    /// Consume the pending notifications, so the WaitSet sleeps again until the next one.
+    pub fn take_wakeups(&self) -> Result<Wakeups> {
+        let mut w = Wakeups::default();
+        self.listener
+            .try_wait(|e| w.publisher_died |= e.id == NOTIFIER_DEAD)
+            .with_context(|| format!("listening on {}", self.name))?;
+        if w.publisher_died {
+            tracing::warn!("a publisher of {} died", self.name);
+        }
+        Ok(w)
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
+    pub fn receive(&self) -> Result<Option<Sample<Svc, T, ()>>> {
+        self.subscriber.receive().with_context(|| format!("receiving on {}", self.name))
+    }
+
+    /// The newest pending sample's payload, if any (older ones are drained).
+    pub fn latest(&self) -> Result<Option<T>> {
+        let mut last = None;
+        while let Some(s) = self.receive()? {
+            last = Some(*s.payload());
+        }
+        Ok(last)
+    }
+}
+
+impl Receiver<[u8], FrameHeader> {
+    pub fn receive(&self) -> Result<Option<Sample<Svc, [u8], FrameHeader>>> {
+        self.subscriber.receive().with_context(|| format!("receiving on {}", self.name))
+    }
+}
+
+/// A request-response service (requests of `Req`, a [`Reply`] each) with an event for
+/// requests and one for replies, so the server sleeps until a request arrives and the client
+/// until its reply does.
+pub struct Commands<Req: Debug + ZeroCopySend + Copy + 'static> {
+    pub full_name: String,
+    service: request_response::PortFactory<Svc, Req, (), Reply, ()>,
+    requests: event::PortFactory<Svc>,
+    replies: event::PortFactory<Svc>,
+}
+
+pub type StageCommands = Commands<StageCommand>;
+pub type CaptureCommands = Commands<CaptureCommand>;
+
+pub fn stage_commands(node: &Node<Svc>, domain: &str) -> Result<StageCommands> {
+    Commands::open(node, domain, names::STAGE_COMMAND)
+}
+
+pub fn capture_commands(node: &Node<Svc>, domain: &str) -> Result<CaptureCommands> {
+    Commands::open(node, domain, names::CAPTURE_COMMAND)
+}
+
+impl<Req: Debug + ZeroCopySend + Copy + 'static> Commands<Req> {
+    pub fn open(node: &Node<Svc>, domain: &str, name: &str) -> Result<Self> {
+        let full_name = names::service(domain, name);
+        let service = node
+            .service_builder(&service_name(domain, name)?)
+            .request_response::<Req, Reply>()
+            .open_or_create()
+            .with_context(|| format!("opening {full_name}"))?;
+        let requests = open_event(node, domain, name)?;
+        let replies = open_event(node, domain, &format!("{name}/reply"))?;
+        Ok(Commands { full_name, service, requests, replies })
+    }
+
+    pub fn server(&self) -> Result<CommandServer<Req>> {
+        Ok(CommandServer {
+            server: self
+                .service
+                .server_builder()
+                .create()
+                .with_context(|| format!("serving {}", self.full_name))?,
+            listener: self.requests.listener_builder().create()?,
+            notifier: self.replies.notifier_builder().default_event_id(NEW_DATA).create()?,
+        })
+    }
+
+    pub fn client(&self) -> Result<CommandClient<Req>> {
+        Ok(CommandClient {
+            client: self
+                .service
+                .client_builder()
+                .create()
+                .with_context(|| format!("a client of {}", self.full_name))?,
+            notifier: self.requests.notifier_builder().default_event_id(NEW_DATA).create()?,
+            listener: self.replies.listener_builder().create()?,
+        })
+    }
+
+    pub fn number_of_servers(&self) -> usize {
+        self.service.dynamic_config().number_of_servers()
+    }
+}
+
+pub type ActiveRequest<Req> = iceoryx2::active_request::ActiveRequest<Svc, Req, (), Reply, ()>;
+pub type PendingReply<Req> = iceoryx2::pending_response::PendingResponse<Svc, Req, (), Reply, ()>;
+
+pub struct CommandServer<Req: Debug + ZeroCopySend + Copy + 'static> {
+    server: iceoryx2::port::server::Server<Svc, Req, (), Reply, ()>,
+    /// Woken by every request.
+    pub listener: Listener<Svc>,
+    notifier: Notifier<Svc>,
+}
+
+impl<Req: Debug + ZeroCopySend + Copy + 'static> CommandServer<Req> {
+    /// The next pending request; its notifications are consumed with it.
+    pub fn receive(&self) -> Result<Option<ActiveRequest<Req>>> {
+        self.listener.try_wait(|_| {})?;
+        Ok(self.server.receive()?)
+    }
+
+    pub fn reply(&self, request: ActiveRequest<Req>, reply: Reply) -> Result<()> {
+        request.send_copy(reply)?;
+        drop(request);
+        self.notifier.notify()?;
+        Ok(())
+    }
+}
+
+pub struct CommandClient<Req: Debug + ZeroCopySend + Copy + 'static> {
+    client: iceoryx2::port::client::Client<Svc, Req, (), Reply, ()>,
+    notifier: Notifier<Svc>,
+    /// Woken by every reply.
+    pub listener: Listener<Svc>,
+}
+
+impl<Req: Debug + ZeroCopySend + Copy + 'static> CommandClient<Req> {
+    pub fn send(&self, request: Req) -> Result<PendingReply<Req>> {
+        let pending = self.client.send_copy(request)?;
+        self.notifier.notify()?;
+        Ok(pending)
+    }
+
+    /// The reply to `pending`, if it has arrived (reply notifications are consumed).
+    pub fn try_reply(&self, pending: &PendingReply<Req>) -> Result<Option<Reply>> {
+        self.listener.try_wait(|_| {})?;
+        Ok(pending.receive()?.map(|r| *r.payload()))
+    }
+}

@@ -1,0 +1,98 @@
+//! Conversions between the wire's plain `#[repr(C)]` messages and core's types, in one place:
+//! poses, the row-major covariance, the frame metadata the filter steps on, and stamps.
+
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use testbed_core::estimator::{Belief, Estimate, FrameMeta};
+use testbed_core::geometry::Pose;
+use testbed_core::mekf::{Mat9, State};
+use testbed_ipc_types::{DetectionStats, FrameHeader, PoseEstimate, WirePose};
+
+pub fn to_wire(p: &Pose) -> WirePose {
+    let q = p.q.quaternion();
+    WirePose { p: [p.p.x, p.p.y, p.p.z], q: [q.w, q.i, q.j, q.k] }
+}
+
+pub fn from_wire(w: &WirePose) -> Pose {
+    Pose::new(
+        Vector3::from(w.p),
+        UnitQuaternion::from_quaternion(Quaternion::new(w.q[0], w.q[1], w.q[2], w.q[3])),
+    )
+}
+
+/// The 9 x 9 covariance as the wire carries it: row-major.
+pub fn covariance_to_wire(c: &Mat9) -> [f64; 81] {
+    let mut out = [0.0; 81];
+    // nalgebra stores column-major: the transpose's storage is the row-major order.
+    out.copy_from_slice(c.transpose().as_slice());
+    out
+}
+
+pub fn covariance_from_wire(c: &[f64; 81]) -> Mat9 {
+    Mat9::from_row_slice(c)
+}
+
+/// What the filter needs of a frame: its clock is the capture stamp.
+pub fn frame_meta(h: &FrameHeader) -> FrameMeta {
+    FrameMeta {
+        seq: h.seq,
+        station: h.station,
+        t_s: h.stamps.captured_ns as f64 * 1e-9,
+        stage_pose: from_wire(&h.truth),
+    }
+}
+
+/// The filter's belief a published estimate carries.
+pub fn belief(e: &PoseEstimate) -> Belief {
+    let pose = from_wire(&e.estimate);
+    Belief {
+        state: State { p: pose.p, v: Vector3::from(e.velocity), q: pose.q },
+        cov: covariance_from_wire(&e.covariance),
+    }
+}
+
+/// The wire message of an estimate for the frame of `header`.
+pub fn pose_estimate(header: FrameHeader, e: &Estimate, detection: DetectionStats) -> PoseEstimate {
+    let (s, r) = (&e.belief.state, &e.report);
+    PoseEstimate {
+        header,
+        estimate: to_wire(&s.pose()),
+        velocity: [s.v.x, s.v.y, s.v.z],
+        covariance: covariance_to_wire(&e.belief.cov),
+        nis: r.nis,
+        residual_rms_px: r.residual_rms_px,
+        nis_dof: r.nis_dof,
+        n_obs: r.n_obs,
+        n_accepted: r.n_accepted,
+        n_gated: r.n_gated,
+        iterations: r.iterations,
+        starvation: r.starvation,
+        detection,
+        coasted: r.coasted as u32,
+    }
+}
+
+/// The wire stamps as the record's (same fields, CSV names).
+pub fn row_stamps(s: &testbed_ipc_types::Stamps) -> testbed_core::record::Stamps {
+    testbed_core::record::Stamps {
+        t_captured_ns: s.captured_ns,
+        t_published_ns: s.published_ns,
+        t_detect_in_ns: s.detect_in_ns,
+        t_detect_out_ns: s.detect_out_ns,
+        t_estimate_in_ns: s.estimate_in_ns,
+        t_estimate_out_ns: s.estimate_out_ns,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_covariance_travels_row_major_and_back() {
+        let c = Mat9::from_fn(|i, j| (10 * i + j) as f64);
+        let w = covariance_to_wire(&c);
+        assert_eq!(w[1], 1.0); // row 0, column 1
+        assert_eq!(w[9], 10.0); // row 1, column 0
+        assert_eq!(covariance_from_wire(&w), c);
+    }
+}
