@@ -103,7 +103,6 @@ impl Default for ObservationBatch {
         ObservationBatch {
             header: FrameHeader::default(),
             count: 0,
-            dropped: 0,
             detection: DetectionStats::default(),
             obs: [Observation::default(); MAX_OBSERVATIONS],
         }

@@ -1,15 +1,12 @@
 //! `testbed analyze` and `testbed export --tum`: everything from run.csv.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use testbed_analysis::figures::write_figures;
 use testbed_analysis::read::read_run_csv;
-use testbed_analysis::summary::{summarize, Summary, SummaryParams};
-use testbed_core::record::RunRow;
+use testbed_analysis::report;
 use testbed_core::Config;
 
 #[derive(Args)]
@@ -40,84 +37,35 @@ fn run_config(csv: &Path, fallback: &Config) -> Result<Config> {
     }
 }
 
-pub fn summary_params(config: &Config) -> SummaryParams {
-    SummaryParams {
-        steady_state_after: config.run.steady_state_after,
-        converged_position_m: config.run.converged_position_m,
-        sigma_pixel: config.estimator.sigma_pixel,
-    }
-}
-
-/// Read a run's CSV (warnings to stderr) and summarize it: every summary is computed from the
-/// CSV as written, so it can be reproduced from it alone.
-pub fn summarize_csv(csv: &Path, config: &Config) -> Result<(Vec<RunRow>, Summary)> {
-    let data = read_run_csv(csv)?;
-    for w in &data.warnings {
-        eprintln!("warning: {w}");
-    }
-    let summary = summarize(&data.rows, &summary_params(config))
-        .with_context(|| csv.display().to_string())?;
-    Ok((data.rows, summary))
-}
-
-/// Write summary.json and summary.md (a title, the summary's tables, then `extra`) into
-/// `dir`; returns the markdown.
-pub fn write_summary(dir: &Path, title: &str, summary: &Summary, extra: &str) -> Result<String> {
-    let json = dir.join("summary.json");
-    std::fs::write(&json, serde_json::to_string_pretty(summary)? + "\n")
-        .with_context(|| format!("writing {}", json.display()))?;
-    let md = format!("# {title}\n\n{}{extra}", summary.to_markdown());
-    let path = dir.join("summary.md");
-    std::fs::write(&path, &md).with_context(|| format!("writing {}", path.display()))?;
-    Ok(md)
-}
-
 pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
     let config = run_config(&args.csv, config)?;
-    let (rows, summary) = summarize_csv(&args.csv, &config)?;
+    let (rows, summary) = report::summarize_csv(&args.csv, &config)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let md =
-        write_summary(&args.out, &format!("Run summary: {}", args.csv.display()), &summary, "")?;
-    let files = write_figures(&rows, &summary, config.estimator.sigma_pixel, &args.out)?;
-    println!("{md}");
-    for f in files {
-        println!("wrote {}", f.display());
-    }
+    let title = format!("Run summary: {}", args.csv.display());
+    let md = report::write_run_report(
+        &args.out,
+        &title,
+        &rows,
+        &summary,
+        config.estimator.sigma_pixel,
+        "",
+    )?;
+    println!("{md}\nwrote {}", args.out.display());
     Ok(())
 }
 
-/// TUM trajectory format: `timestamp tx ty tz qx qy qz qw`, the pose of the camera in the
-/// world frame (here the body frame): the camera's position `p` and the camera-to-body
-/// rotation, which is `q^-1` since `q` maps body to camera.
+/// `testbed export --tum`: the estimate and truth trajectories as evo reads them.
 pub fn export(args: &ExportArgs) -> Result<()> {
     if !args.tum {
-        anyhow::bail!("choose a format: --tum");
+        bail!("choose a format: --tum");
     }
     let data = read_run_csv(&args.run_dir.join("run.csv"))?;
     for w in &data.warnings {
         eprintln!("warning: {w}");
     }
-    for (name, pose) in
-        [("estimate.tum", RunRow::estimate as fn(&RunRow) -> _), ("truth.tum", RunRow::truth)]
-    {
-        let path = args.run_dir.join(name);
-        let mut f = std::io::BufWriter::new(
-            std::fs::File::create(&path).with_context(|| format!("writing {}", path.display()))?,
-        );
-        writeln!(f, "# timestamp tx ty tz qx qy qz qw  (camera in the body frame; m, s)")?;
-        for r in &data.rows {
-            let p = pose(r);
-            let q = p.q.inverse();
-            let q = q.quaternion();
-            writeln!(
-                f,
-                "{:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
-                r.t_s, p.p.x, p.p.y, p.p.z, q.i, q.j, q.k, q.w
-            )?;
-        }
-        f.flush()?;
-        println!("wrote {} ({} poses)", path.display(), data.rows.len());
+    for f in report::write_tum(&data.rows, &args.run_dir)? {
+        println!("wrote {} ({} poses)", f.display(), data.rows.len());
     }
     Ok(())
 }
@@ -150,7 +98,7 @@ pub fn compare(current: &Config, args: &CompareArgs) -> Result<()> {
             );
             current.clone()
         });
-        let (rows, summary) = summarize_csv(&dir.join("run.csv"), &config)?;
+        let (rows, summary) = report::summarize_csv(&dir.join("run.csv"), &config)?;
         let label = dir
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())

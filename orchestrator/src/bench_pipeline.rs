@@ -84,7 +84,10 @@ pub fn run(config_path: &Path, config: &Config, args: &PipelineBenchArgs) -> Res
     let c = Config::load(&derived)?;
     let opts = crate::supervisor::PipelineOptions {
         domain: format!("bench-pipeline-{}", std::process::id()),
-        source: crate::supervisor::FrameSource::Render,
+        input: crate::supervisor::Input::Frames {
+            source: testbed_pipeline::args::FrameSource::Render,
+            replay: None,
+        },
         record: None,
         stage: testbed_pipeline::stage::Backend::Sim,
         time_scale: 0.0,

@@ -20,12 +20,17 @@ use std::time::Duration;
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use hdrhistogram::Histogram;
-use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 use testbed_analysis::latency_figures::TransportSeries;
 use testbed_core::record::monotonic_ns;
 use testbed_ipc_types::{names, FrameHeader};
-use testbed_pipeline::ipc;
+use testbed_pipeline::channel::{self, Delivery, Spec};
+use testbed_pipeline::runner::{Runner, Woke};
+
+/// The frames channel of the bench's own domain: two buffers, as a detector's.
+fn bench_spec() -> Spec {
+    Spec { name: names::FRAMES, delivery: Delivery::DropOldest, buffers: 2, history: 0, max_publishers: 1 }
+}
 
 #[derive(Args, Clone)]
 pub struct TransportArgs {
@@ -109,15 +114,9 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     let sizes: Vec<usize> = args.sizes_kib.iter().map(|k| k * 1024).collect();
     let max = *sizes.iter().max().ok_or_else(|| anyhow!("--sizes-kib is empty"))?;
     let domain = format!("bench-{}", std::process::id());
-    let node = ipc::node("bench-pub")?;
-    let frames = ipc::frames(&node, &domain, 2)?;
-    let publisher = frames
-        .publisher_builder()
-        .initial_max_slice_len(max)
-        .allocation_strategy(AllocationStrategy::Static)
-        .max_loaned_samples(1)
-        .create()?;
-    let notifier = ipc::event(&node, &domain, names::FRAMES)?.notifier_builder().create()?;
+    let node = channel::node("bench-pub")?;
+    let frames = channel::Frames::open(&node, &domain, bench_spec())?;
+    let sender = frames.sender(max)?;
     let socket = std::env::temp_dir().join(format!("testbed-{domain}.sock"));
     let _ = std::fs::remove_file(&socket);
     let listener =
@@ -134,7 +133,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     let (mut stream, _) = listener.accept().context("waiting for the subscriber process")?;
     let _ = std::fs::remove_file(&socket);
     // The peer connects the socket only after its subscriber exists.
-    while frames.dynamic_config().number_of_subscribers() < 1 {
+    while frames.number_of_subscribers() < 1 {
         std::thread::sleep(Duration::from_millis(5));
     }
     let mut ack = [0u8; 1];
@@ -142,7 +141,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     let mut seq = 0u64;
     for &size in &sizes {
         for _ in 0..args.frames + WARM_UP {
-            let mut sample = publisher.loan_slice_uninit(size)?;
+            let mut sample = sender.publisher.loan_slice_uninit(size)?;
             // The camera writes the frame into shared memory; then it is ready.
             fill(sample.payload_mut(), seq);
             // SAFETY: fill() wrote every byte of the payload.
@@ -151,7 +150,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
             *header = FrameHeader { seq, width: size as u32, height: 1, ..FrameHeader::default() };
             header.stamps.published_ns = monotonic_ns();
             sample.send()?;
-            notifier.notify()?;
+            sender.notify()?;
             stream.read_exact(&mut ack).context("the subscriber process stopped acknowledging")?;
             seq += 1;
             bar.inc(1);
@@ -184,9 +183,9 @@ pub fn run(args: &TransportArgs) -> Result<()> {
 }
 
 pub fn peer(args: &PeerArgs) -> Result<()> {
-    let node = ipc::node("bench-sub")?;
-    let subscriber = ipc::frames(&node, &args.domain, 2)?.subscriber_builder().create()?;
-    let listener = ipc::event(&node, &args.domain, names::FRAMES)?.listener_builder().create()?;
+    let runner = Runner::new(channel::node("bench-sub")?)?;
+    let input = channel::Frames::open(runner.node(), &args.domain, bench_spec())?.receiver()?;
+    let _input = runner.waitset.attach_notification(&input.listener)?;
     let mut stream = UnixStream::connect(&args.socket)
         .with_context(|| format!("connecting {}", args.socket.display()))?;
     let mut results = Vec::new();
@@ -196,13 +195,12 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
         let mut h = crate::profile::latency_histogram();
         let mut got = 0;
         while got < args.frames + WARM_UP {
-            if args.spin {
-                // Drain the listener's queue so it cannot fill, but never block on it.
-                listener.try_wait(|_| {})?;
-            } else if !ipc::wake(&node, &listener)? {
+            // Spinning drains the listener's queue so it cannot fill, but never blocks on it.
+            if !args.spin && runner.wait(Duration::MAX, |_| Ok(()))? == Woke::Stop {
                 bail!("interrupted");
             }
-            while let Some(sample) = subscriber.receive()? {
+            input.take_wakeups()?;
+            while let Some(sample) = input.receive()? {
                 let now = monotonic_ns();
                 let header = *sample.user_header();
                 if !intact(sample.payload(), seq, size) || header.seq != seq {

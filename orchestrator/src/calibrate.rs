@@ -5,16 +5,17 @@
 //! `--write` puts it into the config file in place (every other line, comments included, as
 //! it was).
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
-use iceoryx2::prelude::*;
+use testbed_analysis::noise::{PixelNoise, Tracks, MIN_SEEN};
+use testbed_core::config::edit;
 use testbed_core::Config;
 use testbed_ipc_types::*;
-use testbed_pipeline::ipc;
+use testbed_pipeline::channel::{self, CommandClient};
+use testbed_pipeline::runner::Runner;
 
 #[derive(Subcommand)]
 pub enum CalibrateCommand {
@@ -70,10 +71,6 @@ pub struct NoiseArgs {
     pub write: bool,
 }
 
-/// Landmarks seen in fewer than this fraction of the frames are left out (their spread would
-/// rest on a handful of samples, and flickering detections are not noise).
-const MIN_SEEN: f64 = 0.8;
-
 pub fn run(config_path: &Path, config: &Config, cmd: &CalibrateCommand) -> Result<()> {
     match cmd {
         CalibrateCommand::Noise(args) => noise(config_path, config, args),
@@ -82,34 +79,27 @@ pub fn run(config_path: &Path, config: &Config, cmd: &CalibrateCommand) -> Resul
     }
 }
 
-#[derive(Default)]
-struct Track {
-    u: Vec<f64>,
-    v: Vec<f64>,
-}
-
-fn std_dev(x: &[f64]) -> f64 {
-    let m = x.iter().sum::<f64>() / x.len() as f64;
-    (x.iter().map(|a| (a - m).powi(2)).sum::<f64>() / (x.len() as f64 - 1.0)).sqrt()
-}
-
 /// A running pipeline's capture service and its stage state, which must be settled: frames
 /// are taken at rest.
 fn camera_at_rest(
-    node: &Node<ipc::Svc>,
+    runner: &Runner,
+    config: &Config,
     domain: &str,
-) -> Result<(ipc::Commands<CaptureCommand>, StageState)> {
-    let capture = ipc::capture_commands(node, domain)?;
-    if capture.dynamic_config().number_of_servers() == 0 {
-        bail!("no capture daemon on testbed/{domain}: start the pipeline first (`testbed up --domain {domain} --logs DIR`)");
+) -> Result<(CommandClient<CaptureCommand>, StageState)> {
+    let capture = channel::capture_commands(runner.node(), domain)?;
+    if capture.number_of_servers() == 0 {
+        bail!(
+            "no capture daemon on domain {domain}: start the pipeline first (`testbed up \
+             --domain {domain} --logs DIR`)"
+        );
     }
-    let state_sub = ipc::stage_state(node, domain)?.subscriber_builder().create()?;
-    let st: StageState = ipc::current_stage_state(node, &state_sub, Duration::from_secs(2))?
-        .ok_or_else(|| anyhow!("no stage state on testbed/{domain}"))?;
+    let states = channel::stage_state(runner.node(), config, domain)?.receiver()?;
+    let st = crate::stage_cmd::current_state(runner, &states, Duration::from_secs(2))?
+        .ok_or_else(|| anyhow!("no stage state on domain {domain}"))?;
     if st.settled != 1 {
         bail!("the stage is not parked (settled = 0): home or move it and let it settle first");
     }
-    Ok((capture, st))
+    Ok((capture.client()?, st))
 }
 
 fn noise(config_path: &Path, config: &Config, args: &NoiseArgs) -> Result<()> {
@@ -117,146 +107,62 @@ fn noise(config_path: &Path, config: &Config, args: &NoiseArgs) -> Result<()> {
         bail!("--frames {}: at least 10 for a standard deviation worth writing down", args.frames);
     }
     let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
-    let node = ipc::node("calibrate-noise")?;
-    let (capture, st) = camera_at_rest(&node, &domain)?;
-    let obs_sub = ipc::observations(&node, &domain, config.ipc.observation_buffers as usize)?
-        .subscriber_builder()
-        .create()?;
-    let obs_listener =
-        ipc::event(&node, &domain, names::OBSERVATIONS)?.listener_builder().create()?;
-    let client = capture.client_builder().create()?;
-    let pending = client.send_copy(CaptureCommand { station: st.station, frames: args.frames })?;
-    let mut tracks: BTreeMap<u32, Track> = BTreeMap::new();
-    let mut got = 0u32;
+    let runner = Runner::new(channel::node("calibrate-noise")?)?;
+    let (client, st) = camera_at_rest(&runner, config, &domain)?;
+    let input = channel::observations(runner.node(), config, &domain)?.receiver()?;
+    let _input = runner.waitset.attach_notification(&input.listener)?;
+    let _replies = runner.waitset.attach_notification(&client.listener)?;
+    let pending = client.send(CaptureCommand { station: st.station, frames: args.frames })?;
+    let mut tracks = Tracks::default();
     let deadline = Instant::now()
         + Duration::from_secs_f64(args.frames as f64 * (config.run.frame_interval_s + 1.0) + 30.0);
-    while got < args.frames {
-        if Instant::now() > deadline {
-            bail!("only {got} of {} frames arrived", args.frames);
+    let done = runner.wait_until(deadline, Duration::MAX, || {
+        input.take_wakeups()?;
+        while let Some(b) = input.receive()? {
+            tracks.add_frame(b.payload().observations().iter().map(|o| (o.id, o.u, o.v)));
         }
-        if !ipc::wake(&node, &obs_listener)? {
-            bail!("interrupted after {got} frames");
+        if let Some(r) = client.try_reply(&pending)?.filter(|r| r.code != REPLY_OK) {
+            bail!("capture refused ({}); see the capture daemon's log", reply_meaning(r.code));
         }
-        while let Some(b) = obs_sub.receive()? {
-            got += 1;
-            for o in b.payload().observations() {
-                let t = tracks.entry(o.id).or_default();
-                t.u.push(o.u);
-                t.v.push(o.v);
-            }
-        }
-        if let Some(Reply { ok: 0, code, .. }) = pending.receive()?.map(|r| *r.payload()) {
-            bail!("capture refused ({}); see the capture daemon's log", reply_meaning(code));
-        }
+        Ok((tracks.frames() >= args.frames).then_some(()))
+    });
+    let got = tracks.frames();
+    match done {
+        Ok(Some(())) => {}
+        Ok(None) => bail!("only {got} of {} frames arrived", args.frames),
+        Err(e) => return Err(e.context(format!("after {got} frames"))),
     }
-    let steady: Vec<(u32, f64, f64)> = tracks
-        .iter()
-        .filter(|(_, t)| t.u.len() as f64 >= MIN_SEEN * got as f64)
-        .map(|(id, t)| (*id, std_dev(&t.u), std_dev(&t.v)))
-        .collect();
-    if steady.is_empty() {
+    let Some(n) = PixelNoise::of(&tracks) else {
         bail!(
             "no landmark was seen in {:.0}% of the {got} frames: is the body in view and lit?",
             MIN_SEEN * 100.0
         );
-    }
-    // Pooled per-axis standard deviation: the RMS of every landmark's u and v spreads.
-    let pooled = (steady.iter().map(|(_, su, sv)| su * su + sv * sv).sum::<f64>()
-        / (2 * steady.len()) as f64)
-        .sqrt();
-    let mut per: Vec<f64> =
-        steady.iter().map(|(_, su, sv)| ((su * su + sv * sv) / 2.0).sqrt()).collect();
-    per.sort_by(f64::total_cmp);
+    };
     println!(
-        "{got} frames at station {} (rail {:.1} mm, light {:.2}): {} landmarks seen in at least {:.0}% of them ({} others left out)",
-        st.station, st.rail_m * 1e3, st.light_level, steady.len(), MIN_SEEN * 100.0, tracks.len() - steady.len()
+        "{got} frames at station {} (rail {:.1} mm, light {:.2}): {} landmarks seen in at least \
+         {:.0}% of them ({} others left out)",
+        st.station,
+        st.rail_m * 1e3,
+        st.light_level,
+        n.landmarks,
+        MIN_SEEN * 100.0,
+        n.left_out
     );
     println!(
-        "per-landmark spread (px): median {:.4}, 90th percentile {:.4}, max {:.4}; pooled per axis {:.4} (config has {})",
-        per[per.len() / 2], per[(per.len() * 9 / 10).min(per.len() - 1)], per[per.len() - 1], pooled, config.estimator.sigma_pixel
+        "per-landmark spread (px): median {:.4}, 90th percentile {:.4}, max {:.4}; pooled per \
+         axis {:.4} (config has {})",
+        n.median_px, n.p90_px, n.max_px, n.pooled_px, config.estimator.sigma_pixel
     );
-    println!("this is the detector's noise at rest; it does not include any bias a corner estimate may carry");
+    println!(
+        "this is the detector's noise at rest; it does not include any bias a corner estimate \
+         may carry"
+    );
+    let pooled = n.pooled_px;
     if args.write {
-        edit_config(config_path, "estimator", &[("sigma_pixel", format!("{pooled:.4}"))])?;
+        edit::set_in_place(config_path, "estimator", &[("sigma_pixel", format!("{pooled:.4}"))])?;
         println!("wrote estimator.sigma_pixel: {pooled:.4} into {}", config_path.display());
     }
     Ok(())
-}
-
-/// Replace the values of `keys` inside the top-level `section:` block, keeping each line's
-/// indentation and comment, and every other line, as they were; the result must still be a
-/// valid config before it replaces the file.
-fn edit_config(path: &Path, section: &str, keys: &[(&str, String)]) -> Result<()> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut inside = false;
-    let mut done = vec![false; keys.len()];
-    let lines: Vec<String> = text
-        .lines()
-        .map(|line| {
-            if !line.starts_with(' ') && !line.starts_with('#') && !line.is_empty() {
-                inside = line.trim_end() == format!("{section}:");
-            }
-            let trimmed = line.trim_start();
-            for (k, (key, value)) in keys.iter().enumerate() {
-                if inside && !done[k] && trimmed.starts_with(&format!("{key}:")) {
-                    done[k] = true;
-                    let indent = &line[..line.len() - trimmed.len()];
-                    // Keep the comment in its column where the new value leaves room.
-                    let new = format!("{indent}{key}: {value}");
-                    return match line.find(" #").map(|i| i + 1) {
-                        Some(hash) => format!(
-                            "{new}{}{}",
-                            " ".repeat(hash.saturating_sub(new.len()).max(2)),
-                            &line[hash..]
-                        ),
-                        None => new,
-                    };
-                }
-            }
-            line.to_string()
-        })
-        .collect();
-    if let Some(k) = done.iter().position(|d| !d) {
-        bail!("{}: no {section}.{} line to replace", path.display(), keys[k].0);
-    }
-    let mut out = lines.join("\n");
-    if text.ends_with('\n') {
-        out.push('\n');
-    }
-    Config::parse(&out, path)?;
-    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
-}
-
-/// Which cells of a 4 x 4 grid over the image hold a detected corner.
-fn cells(corners: &[(f32, f32)], width: u32, height: u32) -> [bool; 16] {
-    let mut cells = [false; 16];
-    for (x, y) in corners {
-        let (i, j) = (((x / width as f32) * 4.0) as usize, ((y / height as f32) * 4.0) as usize);
-        cells[j.min(3) * 4 + i.min(3)] = true;
-    }
-    cells
-}
-
-/// Coverage feedback: the fraction of the grid covered, and the image corners still bare
-/// (where distortion is largest and a calibration most needs corners).
-fn coverage(corners: &[(f32, f32)], width: u32, height: u32) -> String {
-    let c = cells(corners, width, height);
-    let missing: Vec<&str> =
-        [(0, "top-left"), (3, "top-right"), (12, "bottom-left"), (15, "bottom-right")]
-            .iter()
-            .filter(|(k, _)| !c[*k])
-            .map(|(_, n)| *n)
-            .collect();
-    let covered = c.iter().filter(|x| **x).count() as f64 / 16.0 * 100.0;
-    if missing.is_empty() {
-        format!("image coverage {covered:.0}%")
-    } else {
-        format!(
-            "image coverage {covered:.0}%; no corners yet at the {} of the image",
-            missing.join(", ")
-        )
-    }
 }
 
 fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
@@ -300,7 +206,7 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
         println!(
             "view {kept}: {} corners; {}",
             view.ids.len(),
-            coverage(seen, camera.width, camera.height)
+            testbed_vision::charuco::coverage(seen, camera.width, camera.height)
         );
         Ok(true)
     };
@@ -321,33 +227,35 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
         // The live camera, through a running pipeline: one frame per request, half a second
         // apart, while someone moves the printed board through the view.
         let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
-        let node = ipc::node("calibrate-capture")?;
-        let (capture, st) = camera_at_rest(&node, &domain)?;
-        let frames = ipc::frames(&node, &domain, config.ipc.frame_buffers as usize)?
-            .subscriber_builder()
-            .create()?;
-        let listener = ipc::event(&node, &domain, names::FRAMES)?.listener_builder().create()?;
-        let client = capture.client_builder().create()?;
-        println!("move the board slowly through the view, tilted, into every corner of the image; Ctrl-C stops");
+        let runner = Runner::new(channel::node("calibrate-capture")?)?;
+        let (client, st) = camera_at_rest(&runner, config, &domain)?;
+        let frames = channel::frames(runner.node(), config, &domain)?.receiver()?;
+        let _frames = runner.waitset.attach_notification(&frames.listener)?;
+        println!(
+            "move the board slowly through the view, tilted, into every corner of the image; \
+             Ctrl-C stops"
+        );
         let mut taken = 0u32;
         while kept < args.views && taken < args.max_frames {
-            let _pending = client.send_copy(CaptureCommand { station: st.station, frames: 1 })?;
-            let deadline = Instant::now() + Duration::from_secs(10);
-            let mut got = false;
-            while !got {
-                if Instant::now() > deadline {
-                    bail!("no frame from the capture daemon within 10 s");
-                }
-                if !ipc::wake(&node, &listener)? {
-                    bail!("interrupted with {kept} views in {}", args.out.display());
-                }
-                while let Some(sample) = frames.receive()? {
-                    keep(sample.payload(), &mut seen, &mut kept)?;
-                    got = true;
-                }
+            let _pending = client.send(CaptureCommand { station: st.station, frames: 1 })?;
+            let got = runner
+                .wait_until(Instant::now() + Duration::from_secs(10), Duration::MAX, || {
+                    frames.take_wakeups()?;
+                    let mut got = None;
+                    while let Some(sample) = frames.receive()? {
+                        keep(sample.payload(), &mut seen, &mut kept)?;
+                        got = Some(());
+                    }
+                    Ok(got)
+                })
+                .with_context(|| format!("with {kept} views in {}", args.out.display()))?;
+            if got.is_none() {
+                bail!("no frame from the capture daemon within 10 s");
             }
             taken += 1;
-            std::thread::sleep(Duration::from_millis(500));
+            if !testbed_pipeline::runner::sleep(runner.node(), Duration::from_millis(500)) {
+                bail!("interrupted with {kept} views in {}", args.out.display());
+            }
         }
         if kept == 0 {
             bail!("no board with at least {min} ChArUco corners in {taken} frames: is the board ({} x {} squares, {}) in view and lit?", config.calibration.board.squares_x, config.calibration.board.squares_y, config.calibration.board.dictionary);
@@ -362,7 +270,7 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
     println!(
         "{kept} views in {}; {} (aim for every corner of the image)",
         args.out.display(),
-        coverage(&seen, camera.width, camera.height)
+        testbed_vision::charuco::coverage(&seen, camera.width, camera.height)
     );
     Ok(())
 }
@@ -416,7 +324,7 @@ fn solve(config_path: &Path, config: &Config, args: &SolveArgs) -> Result<()> {
     );
     if args.write {
         let hfov = 2.0 * (w as f64 / (2.0 * k.fx)).atan().to_degrees();
-        edit_config(
+        edit::set_in_place(
             config_path,
             "camera",
             &[
@@ -437,30 +345,4 @@ fn solve(config_path: &Path, config: &Config, args: &SolveArgs) -> Result<()> {
         println!("wrote the camera block of {}", config_path.display());
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn writing_sigma_pixel_touches_that_value_only() {
-        let tmp = tempfile::tempdir().unwrap();
-        let path = tmp.path().join("config.yaml");
-        let shipped =
-            std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
-                .unwrap();
-        std::fs::write(&path, &shipped).unwrap();
-        edit_config(&path, "estimator", &[("sigma_pixel", "0.1234".into())]).unwrap();
-        let after = std::fs::read_to_string(&path).unwrap();
-        let changed: Vec<(&str, &str)> =
-            shipped.lines().zip(after.lines()).filter(|(a, b)| a != b).collect();
-        assert_eq!(changed.len(), 1, "{changed:?}");
-        assert!(
-            changed[0].1.trim_start().starts_with("sigma_pixel: 0.1234")
-                && changed[0].1.contains("# measure it"),
-            "{changed:?}"
-        );
-        assert_eq!(Config::load(&path).unwrap().estimator.sigma_pixel, 0.1234);
-    }
 }

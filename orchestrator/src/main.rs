@@ -84,7 +84,7 @@ enum Command {
     /// Run one pipeline daemon (the supervisor starts these; a person can too).
     Daemon {
         #[command(subcommand)]
-        daemon: DaemonCommand,
+        daemon: testbed_pipeline::args::DaemonCommand,
     },
     /// Launch the simulated pipeline without a sweep (stage homed) until Ctrl-C, for tools to
     /// attach to by domain.
@@ -154,14 +154,6 @@ enum BenchCommand {
     TransportPeer(bench_transport::PeerArgs),
 }
 
-#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum CaptureSource {
-    Sim,
-    Replay,
-    Rpicam,
-    V4l2,
-}
-
 #[derive(Subcommand)]
 enum MapCommand {
     /// Build the natural map from a fiducial run's recorded frames and estimated poses
@@ -169,101 +161,6 @@ enum MapCommand {
     Build(map_cmd::BuildArgs),
     /// Provenance and statistics of a natural map.
     Show { file: PathBuf },
-}
-
-#[derive(Clone, Copy, PartialEq, Eq, Debug, clap::ValueEnum)]
-enum ModeArg {
-    Aruco,
-    Natural,
-}
-
-impl From<ModeArg> for testbed_core::config::Mode {
-    fn from(m: ModeArg) -> Self {
-        match m {
-            ModeArg::Aruco => testbed_core::config::Mode::Aruco,
-            ModeArg::Natural => testbed_core::config::Mode::Natural,
-        }
-    }
-}
-
-/// Which detection path, and on the natural path which map.
-#[derive(clap::Args, Clone, Debug, Default)]
-struct DetectionArgs {
-    /// Detection mode (default run.mode from config): aruco fiducials or natural features.
-    #[arg(long, value_enum)]
-    mode: Option<ModeArg>,
-    /// The natural map (default natural.map from config), from `testbed map build`.
-    #[arg(long, value_name = "FILE")]
-    map: Option<PathBuf>,
-}
-
-impl DetectionArgs {
-    fn resolve(&self, config: &Config) -> testbed_pipeline::natural::Detection {
-        testbed_pipeline::natural::Detection::resolve(
-            config,
-            self.mode.map(Into::into),
-            self.map.as_deref(),
-        )
-    }
-}
-
-#[derive(Subcommand)]
-enum DaemonCommand {
-    /// The stage: serves stage/command, publishes stage/state.
-    Stage {
-        #[arg(long)]
-        domain: String,
-        #[arg(long, value_enum, default_value_t = testbed_pipeline::stage::Backend::Sim)]
-        backend: testbed_pipeline::stage::Backend,
-        /// Simulated stage only: real seconds per simulated second (0: instant).
-        #[arg(long, default_value_t = 1.0)]
-        time_scale: f64,
-    },
-    /// The capture daemon, sim source: renders frames into shared memory on capture/command.
-    Capture {
-        #[arg(long)]
-        domain: String,
-        /// sim: render from the stage state; replay: frames from a directory (--replay);
-        /// rpicam: the Camera Module through rpicam-vid (capture.rpicam in config); v4l2: a
-        /// webcam (capture.v4l2).
-        #[arg(long, value_enum, default_value_t = CaptureSource::Sim)]
-        source: CaptureSource,
-        /// The frames directory (index.csv and PNGs, as `testbed record` writes) to replay.
-        #[arg(long, required_if_eq("source", "replay"))]
-        replay: Option<PathBuf>,
-        /// Seed of the rendered noise (sim).
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-    },
-    /// The direct simulator in place of capture and detect: serves capture/command and
-    /// publishes observations (no images).
-    Direct {
-        #[arg(long)]
-        domain: String,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-    },
-    /// The detect daemon: frames -> observations (ArUco over the borrowed frame).
-    Detect {
-        #[arg(long)]
-        domain: String,
-        #[command(flatten)]
-        detection: DetectionArgs,
-    },
-    /// The estimate daemon: observations -> estimates (MEKF).
-    Estimate {
-        #[arg(long)]
-        domain: String,
-        #[command(flatten)]
-        detection: DetectionArgs,
-    },
-    /// The CSV logger: estimates -> run.csv.
-    Logger {
-        #[arg(long)]
-        domain: String,
-        #[arg(long)]
-        out: PathBuf,
-    },
 }
 
 #[derive(Subcommand)]
@@ -289,6 +186,8 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     let config = Config::load(&cli.config)?;
+    // What only the wire knows: every detector's output must fit one observation batch.
+    config.check_observation_capacity(&cli.config, testbed_ipc_types::MAX_OBSERVATIONS)?;
     match cli.command {
         Command::Run(args) => simulate::run(&cli.config, &config, &args),
         Command::Render(args) => render_cmd::run(&config, &args),
@@ -313,45 +212,16 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}: {} landmarks on {} markers", out.display(), map.len(), body.pads.len());
             Ok(())
         }
-        Command::Daemon { daemon } => match daemon {
-            DaemonCommand::Stage { domain, backend, time_scale } => {
-                testbed_pipeline::stage::run(&config, &domain, backend, time_scale)
-            }
-            DaemonCommand::Capture { domain, source: CaptureSource::Sim, seed, .. } => {
-                testbed_pipeline::capture::run(&config, &domain, seed)
-            }
-            DaemonCommand::Capture { domain, source: CaptureSource::Replay, replay, .. } => {
-                testbed_pipeline::capture::run_replay(
-                    &config,
-                    &domain,
-                    &replay.ok_or_else(|| anyhow::anyhow!("--source replay needs --replay DIR"))?,
-                )
-            }
-            DaemonCommand::Capture { domain, source: CaptureSource::Rpicam, .. } => {
-                testbed_pipeline::capture::run_rpicam(&config, &domain)
-            }
-            DaemonCommand::Capture { domain, source: CaptureSource::V4l2, .. } => {
-                testbed_pipeline::capture::run_v4l2(&config, &domain)
-            }
-            DaemonCommand::Direct { domain, seed } => {
-                testbed_pipeline::direct::run(&config, &domain, seed)
-            }
-            DaemonCommand::Detect { domain, detection } => {
-                testbed_pipeline::detect::run(&config, &domain, &detection.resolve(&config))
-            }
-            DaemonCommand::Estimate { domain, detection } => {
-                testbed_pipeline::estimate::run(&config, &domain, &detection.resolve(&config))
-            }
-            DaemonCommand::Logger { domain, out } => {
-                testbed_pipeline::logger::run(&config, &domain, &out)
-            }
-        },
+        Command::Daemon { daemon } => daemon.run(&config),
         Command::Up { logs, domain, time_scale } => {
             let domain =
                 domain.unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
             let opts = supervisor::PipelineOptions {
                 domain,
-                source: supervisor::FrameSource::Render,
+                input: supervisor::Input::Frames {
+                    source: testbed_pipeline::args::FrameSource::Render,
+                    replay: None,
+                },
                 record: None,
                 stage: testbed_pipeline::stage::Backend::Sim,
                 time_scale,

@@ -9,13 +9,14 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use hdrhistogram::Histogram;
-use iceoryx2::prelude::*;
 use serde::Serialize;
 use testbed_analysis::latency_figures::{distributions, StageDistribution};
 use testbed_core::record::{monotonic_ns, STAGES};
 use testbed_core::Config;
-use testbed_ipc_types::{names, PoseEstimate};
-use testbed_pipeline::ipc;
+use testbed_ipc_types::PoseEstimate;
+use testbed_pipeline::channel;
+use testbed_pipeline::runner::{Runner, Woke};
+use testbed_pipeline::wire;
 
 #[derive(Args)]
 pub struct ProfileArgs {
@@ -89,7 +90,7 @@ impl Profile {
     }
 
     fn add(&mut self, e: &PoseEstimate, received_ns: u64) {
-        let stamps = ipc::row_stamps(&e.header.stamps);
+        let stamps = wire::row_stamps(&e.header.stamps);
         let mut spans = stamps.spans().to_vec();
         spans.extend([
             received_ns.saturating_sub(stamps.t_estimate_out_ns),
@@ -166,19 +167,26 @@ pub fn run(config: &Config, args: &ProfileArgs) -> Result<()> {
         }
     }
     let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
-    let node = ipc::node("profile")?;
-    let estimates = ipc::estimates(&node, &domain, config.ipc.estimate_buffers as usize)?;
-    if estimates.dynamic_config().number_of_publishers() == 0 {
-        bail!("no pipeline on testbed/{domain} (nothing publishes estimates); start one with `testbed up` or `testbed run --simulate`");
+    let runner = Runner::new(channel::node("profile")?)?;
+    let estimates = channel::estimates(runner.node(), config, &domain)?;
+    if estimates.number_of_publishers() == 0 {
+        bail!(
+            "no pipeline on domain {domain} (nothing publishes {}); start one with `testbed up` \
+             or `testbed run --simulate`",
+            estimates.full_name
+        );
     }
-    let sub = estimates.subscriber_builder().create()?;
-    let listener = ipc::event(&node, &domain, names::ESTIMATES)?.listener_builder().create()?;
+    let input = estimates.receiver()?;
+    let _input = runner.waitset.attach_notification(&input.listener)?;
+    // The table refreshes and the duration is checked on this tick, between estimates too.
+    let _tick = runner.waitset.attach_interval(Duration::from_millis(100))?;
     let live = std::io::stdout().is_terminal();
     let mut p = Profile::new();
     let mut shown = Instant::now();
     loop {
-        let running = ipc::wake(&node, &listener)?;
-        while let Some(e) = sub.receive()? {
+        let running = runner.wait(Duration::MAX, |_| Ok(()))? == Woke::Handled;
+        input.take_wakeups()?;
+        while let Some(e) = input.receive()? {
             p.add(e.payload(), monotonic_ns());
         }
         if shown.elapsed() >= Duration::from_secs(1) && p.estimates > 0 {
@@ -195,7 +203,7 @@ pub fn run(config: &Config, args: &ProfileArgs) -> Result<()> {
         if !running || done {
             break;
         }
-        if estimates.dynamic_config().number_of_publishers() == 0 && p.estimates > 0 {
+        if estimates.number_of_publishers() == 0 && p.estimates > 0 {
             tracing::info!("the pipeline's estimator has gone");
             break;
         }

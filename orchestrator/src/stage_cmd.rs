@@ -5,12 +5,12 @@
 
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
-use iceoryx2::prelude::*;
 use testbed_core::Config;
 use testbed_ipc_types::*;
-use testbed_pipeline::ipc;
+use testbed_pipeline::channel::{self, Receiver};
+use testbed_pipeline::runner::Runner;
 use testbed_stage::{HomingMode, Stage};
 
 #[derive(Args)]
@@ -104,16 +104,18 @@ fn dry_run(config: &Config, action: Action, real_time: bool) -> Result<()> {
 }
 
 fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
-    let node = ipc::node("stage-cli")?;
-    let state_sub = ipc::stage_state(&node, domain)?.subscriber_builder().create()?;
-    let commands = ipc::stage_commands(&node, domain)?;
-    if commands.dynamic_config().number_of_servers() == 0 {
-        bail!("no stage daemon on testbed/{domain}: start one with `testbed daemon stage --domain {domain} --backend rpi` (or use --dry-run)");
+    let runner = Runner::new(channel::node("stage-cli")?)?;
+    let states = channel::stage_state(runner.node(), config, domain)?.receiver()?;
+    let commands = channel::stage_commands(runner.node(), domain)?;
+    if commands.number_of_servers() == 0 {
+        bail!(
+            "no stage daemon on domain {domain}: start one with `testbed daemon stage --domain \
+             {domain} --backend rpi` (or use --dry-run)"
+        );
     }
-    let state =
-        ipc::current_stage_state(&node, &state_sub, Duration::from_secs(2))?.ok_or_else(|| {
-            anyhow!("the stage daemon on testbed/{domain} published no state within 2 s")
-        })?;
+    let state = current_state(&runner, &states, Duration::from_secs(2))?.ok_or_else(|| {
+        anyhow!("the stage daemon on domain {domain} published no state within 2 s")
+    })?;
     let goto = |rail_m: f64, turntable_rad: f64, light_level: f64| StageCommand {
         kind: STAGE_GOTO,
         station: state.station,
@@ -132,29 +134,21 @@ fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
         Action::Light { level } => goto(state.rail_m, state.turntable_rad, level),
         Action::Budget => unreachable!("handled without a daemon"),
     };
-    let client = commands.client_builder().create()?;
-    let pending = client.send_copy(cmd)?;
+    let client = commands.client()?;
+    let _replies = runner.waitset.attach_notification(&client.listener)?;
+    let pending = client.send(cmd)?;
     // Homing from the far end at seek speed takes a minute or so; moves less.
     let timeout = Duration::from_secs_f64(
         config.stage.rail.homing.timeout_s.max(config.stage.turntable.homing.timeout_s) + 30.0,
     );
-    let deadline = Instant::now() + timeout;
-    let reply = loop {
-        if let Some(r) = pending.receive()? {
-            break *r.payload();
-        }
-        if Instant::now() > deadline {
-            bail!("no reply from the stage daemon within {timeout:?}");
-        }
-        node.wait(ipc::COMMAND_POLL).map_err(|_| {
-            anyhow!("interrupted; the daemon finishes or stops the move on its own")
-        })?;
-    };
-    if reply.ok != 1 {
+    let reply = runner
+        .wait_until(Instant::now() + timeout, timeout, || client.try_reply(&pending))
+        .context("the daemon finishes or stops the move on its own")?
+        .ok_or_else(|| anyhow!("no reply from the stage daemon within {timeout:?}"))?;
+    if reply.code != REPLY_OK {
         bail!("the stage refused: {} (the daemon's log says why)", reply_meaning(reply.code));
     }
-    std::thread::sleep(Duration::from_millis(50));
-    if let Some(s) = ipc::latest_stage_state(&state_sub)? {
+    if let Some(s) = current_state(&runner, &states, Duration::from_millis(200))? {
         print_status(&s);
     }
     Ok(())
@@ -165,4 +159,15 @@ fn print_status(s: &StageState) {
         "homed {} settled {} | rail {:.4} mm | turntable {:.4} deg | light {:.2} | camera in body frame [{:.4}, {:.4}, {:.4}] m",
         s.homed == 1, s.settled == 1, s.rail_m * 1e3, s.turntable_rad.to_degrees(), s.light_level, s.truth.p[0], s.truth.p[1], s.truth.p[2]
     );
+}
+
+/// The stage's current state for a new subscriber: the stage daemon hands over its history
+/// sample when it next connects subscribers (every 50 ms), which raises no event, so this
+/// looks every 10 ms up to `timeout`.
+pub fn current_state(
+    runner: &Runner,
+    states: &Receiver<StageState>,
+    timeout: Duration,
+) -> Result<Option<StageState>> {
+    runner.wait_until(Instant::now() + timeout, Duration::from_millis(10), || states.latest())
 }

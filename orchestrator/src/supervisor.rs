@@ -1,8 +1,13 @@
 //! The supervisor: creates the services of a domain, launches the daemons as child processes
-//! (`testbed daemon <name>`, the same commands a person runs by hand), waits until each is
-//! connected, runs the sweep from `run:`, and writes the run directory. A daemon that dies is
-//! reported with its exit status and the tail of its log, and the run is marked failed
-//! instead of hanging; Ctrl-C or SIGTERM disables the stage and stops the children.
+//! (`testbed daemon <name>` with the typed arguments of `testbed_pipeline::args`, the same
+//! commands a person runs by hand), waits until each is connected, runs the sweep from `run:`,
+//! and writes the run directory. A daemon that dies is reported with its exit status and the
+//! tail of its log, and the run is marked failed instead of hanging; Ctrl-C or SIGTERM
+//! disables the stage and stops the children.
+//!
+//! Every wait sleeps in one WaitSet (estimates, the two command services' replies, a tick for
+//! the children) and decides by the pure functions of [`deadline`], which are tested at their
+//! edges.
 
 use std::fs::File;
 use std::os::unix::process::CommandExt;
@@ -10,13 +15,19 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, bail, Context, Result};
-use iceoryx2::prelude::*;
+use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use testbed_core::Config;
 use testbed_ipc_types::*;
-use testbed_pipeline::ipc;
+use testbed_pipeline::args::{
+    Backend, CaptureArgs, DaemonCommand, DetectArgs, DetectionArgs, DirectArgs, FrameSource,
+    LoggerArgs, StageArgs,
+};
+use testbed_pipeline::channel::{self, CommandClient, Receiver};
+use testbed_pipeline::natural::Detection;
+use testbed_pipeline::runner::{Runner, Woke};
+use testbed_pipeline::wire;
 use testbed_sim::sweep::stations;
 
 use crate::run_dir::RunDir;
@@ -25,35 +36,116 @@ use crate::run_dir::RunDir;
 /// frames (a timeout is recorded in the manifest, not hidden).
 const READY_TIMEOUT: Duration = Duration::from_secs(60);
 const STATION_SLACK: Duration = Duration::from_secs(30);
+const HOME_TIMEOUT: Duration = Duration::from_secs(120);
+/// How often a wait looks at the children (exit status) between events.
+const CHILD_CHECK: Duration = Duration::from_millis(200);
+
+/// The timeout decisions, as pure functions of the clock (dora's node_exit style).
+pub mod deadline {
+    use std::time::{Duration, Instant};
+
+    /// When a station must be done: its frames at the configured interval, plus the slack.
+    pub fn station(start: Instant, frames: u32, interval_s: f64, slack: Duration) -> Instant {
+        start + Duration::from_secs_f64(frames as f64 * interval_s) + slack
+    }
+
+    /// When a stage move must have been replied to: the move (scaled like the simulated
+    /// stage's clock), plus the slack.
+    pub fn stage_move(start: Instant, move_s: f64, time_scale: f64, slack: Duration) -> Instant {
+        start + Duration::from_secs_f64((move_s * time_scale).max(0.0)) + slack
+    }
+
+    /// Whether a wait that must end by `deadline` has run out at `now` (the deadline itself
+    /// is still in time).
+    pub fn expired(now: Instant, deadline: Instant) -> bool {
+        now > deadline
+    }
+
+    /// How long to sleep at `now` before looking again: until the deadline, at most `tick`.
+    pub fn next_wake(now: Instant, deadline: Instant, tick: Duration) -> Duration {
+        deadline.saturating_duration_since(now).min(tick)
+    }
+}
 
 /// What feeds the estimator.
 #[derive(Debug, Clone, PartialEq)]
-pub enum FrameSource {
-    /// capture renders frames, detect finds the markers.
-    Render,
-    /// capture replays a frames directory, detect finds the markers.
-    Replay(PathBuf),
+pub enum Input {
+    /// The capture daemon takes frames from `source` (`replay`: this frames directory) and
+    /// detect finds the landmarks.
+    Frames { source: FrameSource, replay: Option<PathBuf> },
     /// The direct simulator publishes observations; no frames, no detector.
     Direct,
-    /// capture reads the camera through rpicam-vid (config capture.rpicam), detect finds
-    /// the markers.
-    Rpicam,
-    /// capture reads a webcam (config capture.v4l2), detect finds the markers.
-    V4l2,
 }
 
 pub struct PipelineOptions {
     pub domain: String,
-    pub source: FrameSource,
+    pub input: Input,
     /// Record every frame into this frames directory (`testbed record` as a child).
     pub record: Option<PathBuf>,
     /// The stage daemon's backend: the simulated stage, or the rig's (rppal).
-    pub stage: testbed_pipeline::stage::Backend,
+    pub stage: Backend,
     /// Simulated stage moves and settling run this much faster than real time.
     pub time_scale: f64,
     pub seed: u64,
     /// Fiducial or natural detection (the detect and estimate daemons get it as arguments).
-    pub detection: testbed_pipeline::natural::Detection,
+    pub detection: Detection,
+}
+
+impl PipelineOptions {
+    /// The daemons of this pipeline, in start order (the logger first: it drains last).
+    fn daemons(&self, log_csv: Option<&Path>) -> Vec<DaemonCommand> {
+        let domain = self.domain.clone();
+        let detection = DetectionArgs::of(&self.detection);
+        let mut d = Vec::new();
+        if let Some(out) = log_csv {
+            d.push(DaemonCommand::Logger(LoggerArgs { domain: domain.clone(), out: out.into() }));
+        }
+        d.push(DaemonCommand::Stage(StageArgs {
+            domain: domain.clone(),
+            backend: self.stage,
+            time_scale: self.time_scale,
+        }));
+        d.push(DaemonCommand::Estimate(DetectArgs {
+            domain: domain.clone(),
+            detection: detection.clone(),
+        }));
+        match &self.input {
+            Input::Frames { source, replay } => {
+                d.push(DaemonCommand::Detect(DetectArgs { domain: domain.clone(), detection }));
+                d.push(DaemonCommand::Capture(CaptureArgs {
+                    domain,
+                    source: *source,
+                    replay: replay.clone(),
+                    seed: self.seed,
+                }));
+            }
+            Input::Direct => d.push(DaemonCommand::Direct(DirectArgs { domain, seed: self.seed })),
+        }
+        d
+    }
+
+    fn title(&self, config: &Config) -> String {
+        let mode = match &self.detection {
+            Detection::Aruco => "fiducial".to_string(),
+            Detection::Natural(map) => format!("natural features, map {}", map.display()),
+        };
+        match &self.input {
+            Input::Direct => "Direct simulated sweep through the processes".to_string(),
+            Input::Frames { source: FrameSource::Render, .. } => {
+                format!("Rendered-image sweep ({mode})")
+            }
+            Input::Frames { source: FrameSource::Replay, replay } => format!(
+                "Replayed frames from {} ({mode})",
+                replay.as_deref().unwrap_or(Path::new("?")).display()
+            ),
+            Input::Frames { source: FrameSource::Rpicam, .. } => {
+                format!("Camera frames ({}) ({mode})", config.capture.rpicam.command)
+            }
+            Input::Frames { source: FrameSource::V4l2, .. } => {
+                format!("Webcam frames (/dev/video{}) ({mode})", config.capture.v4l2.device)
+            }
+        }
+    }
 }
 
 struct Daemon {
@@ -63,21 +155,7 @@ struct Daemon {
 }
 
 impl Daemon {
-    /// `testbed daemon <name> args...`
-    fn spawn(name: &'static str, config: &Path, args: &[String], logs: &Path) -> Result<Daemon> {
-        Self::start(name, config, &[&["daemon".to_string(), name.to_string()], args].concat(), logs)
-    }
-
-    /// `testbed <name> args...` (a tool such as the recorder, supervised like a daemon).
-    fn spawn_tool(
-        name: &'static str,
-        config: &Path,
-        args: &[String],
-        logs: &Path,
-    ) -> Result<Daemon> {
-        Self::start(name, config, &[&[name.to_string()], args].concat(), logs)
-    }
-
+    /// `testbed <args...>` with the config, its output to `logs/<name>.log`.
     fn start(name: &'static str, config: &Path, args: &[String], logs: &Path) -> Result<Daemon> {
         let log = logs.join(format!("{name}.log"));
         let out = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
@@ -170,7 +248,7 @@ pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptio
 
 /// Check that the logger wrote every estimate, then the summary and the figures.
 fn summarize(config: &Config, dir: &RunDir, received: u64, opts: &PipelineOptions) -> Result<()> {
-    let (rows, summary) = crate::analyze_cmd::summarize_csv(&dir.path.join("run.csv"), config)?;
+    let (rows, summary) = testbed_analysis::report::summarize_csv(&dir.path.join("run.csv"), config)?;
     if rows.len() as u64 != received {
         bail!(
             "run.csv has {} rows but the supervisor saw {received} estimates: rows were lost",
@@ -186,49 +264,91 @@ fn summarize(config: &Config, dir: &RunDir, received: u64, opts: &PipelineOption
         )?
         .len() as u64;
         if recorded != received {
-            bail!("{} holds {recorded} frames but {received} were estimated: frames were not recorded (see logs/record.log)", rec.display());
+            bail!(
+                "{} holds {recorded} frames but {received} were estimated: frames were not \
+                 recorded (see logs/record.log)",
+                rec.display()
+            );
         }
     }
-    let mode = match &opts.detection {
-        testbed_pipeline::natural::Detection::Aruco => "fiducial".to_string(),
-        testbed_pipeline::natural::Detection::Natural(map) => {
-            format!("natural features, map {}", map.display())
-        }
-    };
-    let title = match &opts.source {
-        FrameSource::Render => format!("Rendered-image sweep ({mode})"),
-        FrameSource::Replay(from) => format!("Replayed frames from {} ({mode})", from.display()),
-        FrameSource::Direct => "Direct simulated sweep through the processes".to_string(),
-        FrameSource::Rpicam => {
-            format!("Camera frames ({}) ({mode})", config.capture.rpicam.command)
-        }
-        FrameSource::V4l2 => {
-            format!("Webcam frames (/dev/video{}) ({mode})", config.capture.v4l2.device)
-        }
-    };
-    let md = crate::analyze_cmd::write_summary(&dir.path, &title, &summary, "")?;
-    testbed_analysis::figures::write_figures(
+    let md = testbed_analysis::report::write_run_report(
+        &dir.path,
+        &opts.title(config),
         &rows,
         &summary,
         config.estimator.sigma_pixel,
-        &dir.path,
+        "",
     )?;
     println!("{md}\nwrote {}", dir.path.display());
     Ok(())
 }
 
+/// The supervisor's own ports on a launched pipeline: its WaitSet, the command clients and
+/// its estimates receiver.
+struct Ports {
+    runner: Runner,
+    stage: CommandClient<StageCommand>,
+    capture: CommandClient<CaptureCommand>,
+    estimates: Receiver<PoseEstimate>,
+}
+
 /// A launched pipeline: the services the supervisor created (kept open for its lifetime),
-/// its own estimates subscriber, and the children.
+/// its ports and the children.
 struct Launched {
-    node: Node<ipc::Svc>,
-    _frames: ipc::Frames,
-    _observations: ipc::PubSub<ObservationBatch>,
-    _estimates: ipc::PubSub<PoseEstimate>,
-    stage_svc: ipc::Commands<StageCommand>,
-    capture_svc: ipc::Commands<CaptureCommand>,
-    est_sub: iceoryx2::port::subscriber::Subscriber<ipc::Svc, PoseEstimate, ()>,
-    est_listener: iceoryx2::port::listener::Listener<ipc::Svc>,
+    _services: Services,
+    ports: Ports,
     children: Children,
+}
+
+struct Services {
+    frames: channel::Frames,
+    observations: channel::Observations,
+    estimates: channel::Estimates,
+    _stage_state: channel::StageStates,
+    stage: channel::StageCommands,
+    capture: channel::CaptureCommands,
+}
+
+impl Ports {
+    /// Wait until `step` returns a value, sleeping in the WaitSet between events and ticks,
+    /// watching the children; fail at `deadline` or on SIGINT or SIGTERM, naming `what`.
+    fn wait_for<T>(
+        &self,
+        children: &mut Children,
+        what: &str,
+        deadline: Instant,
+        mut step: impl FnMut(&Ports) -> Result<Option<T>>,
+    ) -> Result<T> {
+        let ws = &self.runner.waitset;
+        let _estimates = ws.attach_notification(&self.estimates.listener)?;
+        let _stage = ws.attach_notification(&self.stage.listener)?;
+        let _capture = ws.attach_notification(&self.capture.listener)?;
+        loop {
+            if let Some(v) = step(self)? {
+                return Ok(v);
+            }
+            children.check()?;
+            let now = Instant::now();
+            if deadline::expired(now, deadline) {
+                bail!("{what}: timed out");
+            }
+            let nap = deadline::next_wake(now, deadline, CHILD_CHECK);
+            if self.runner.wait(nap, |_| Ok(()))? == Woke::Stop {
+                bail!("interrupted (SIGINT or SIGTERM) while {what}: the stage is disabled and the daemons stopped");
+            }
+        }
+    }
+
+    fn call_stage(
+        &self,
+        children: &mut Children,
+        cmd: StageCommand,
+        deadline: Instant,
+    ) -> Result<Reply> {
+        let pending = self.stage.send(cmd)?;
+        let what = format!("waiting for the stage daemon's reply to command {}", cmd.kind);
+        self.wait_for(children, &what, deadline, |p| p.stage.try_reply(&pending))
+    }
 }
 
 /// Create the services, start the daemons (and a logger writing `log_csv`, if given) and wait
@@ -241,117 +361,80 @@ fn launch(
     log_csv: Option<&Path>,
 ) -> Result<Launched> {
     let d = &opts.domain;
-    let node = ipc::node("supervisor")?;
+    let runner = Runner::new(channel::node("supervisor")?)?;
+    let node = runner.node();
     // The supervisor creates every service first, with the settings it owns.
-    let frames = ipc::frames(&node, d, config.ipc.frame_buffers as usize)?;
-    let observations = ipc::observations(&node, d, config.ipc.observation_buffers as usize)?;
-    let estimates = ipc::estimates(&node, d, config.ipc.estimate_buffers as usize)?;
-    let stage_svc = ipc::stage_commands(&node, d)?;
-    let capture_svc = ipc::capture_commands(&node, d)?;
-    for name in [names::FRAMES, names::OBSERVATIONS, names::ESTIMATES, names::STAGE_STATE] {
-        ipc::event(&node, d, name)?;
-    }
-    ipc::stage_state(&node, d)?;
-    let est_sub = estimates.subscriber_builder().create()?;
-    let est_listener = ipc::event(&node, d, names::ESTIMATES)?.listener_builder().create()?;
+    let services = Services {
+        frames: channel::frames(node, config, d)?,
+        observations: channel::observations(node, config, d)?,
+        estimates: channel::estimates(node, config, d)?,
+        _stage_state: channel::stage_state(node, config, d)?,
+        stage: channel::stage_commands(node, d)?,
+        capture: channel::capture_commands(node, d)?,
+    };
+    let ports = Ports {
+        stage: services.stage.client()?,
+        capture: services.capture.client()?,
+        estimates: services.estimates.receiver()?,
+        runner,
+    };
 
-    let domain = vec!["--domain".to_string(), d.clone()];
-    let with = |extra: &[String]| [domain.clone(), extra.to_vec()].concat();
     let mut children = Children(vec![]);
     if let Some(dir) = &opts.record {
-        children.0.push(Daemon::spawn_tool(
-            "record",
-            config_copy,
-            &with(&["--out".into(), dir.display().to_string()]),
-            logs,
-        )?);
+        let args = ["record", "--domain", d, "--out"].map(String::from).into_iter();
+        let args: Vec<String> = args.chain([dir.display().to_string()]).collect();
+        children.0.push(Daemon::start("record", config_copy, &args, logs)?);
     }
-    if let Some(csv) = log_csv {
-        children.0.push(Daemon::spawn(
-            "logger",
-            config_copy,
-            &with(&["--out".into(), csv.display().to_string()]),
-            logs,
-        )?);
+    for daemon in opts.daemons(log_csv) {
+        let args: Vec<String> = std::iter::once("daemon".to_string()).chain(daemon.argv()).collect();
+        children.0.push(Daemon::start(daemon.name(), config_copy, &args, logs)?);
     }
-    let backend = match opts.stage {
-        testbed_pipeline::stage::Backend::Sim => "sim",
-        testbed_pipeline::stage::Backend::Rpi => "rpi",
-    };
-    children.0.push(Daemon::spawn(
-        "stage",
-        config_copy,
-        &with(&[
-            "--backend".into(),
-            backend.into(),
-            "--time-scale".into(),
-            opts.time_scale.to_string(),
-        ]),
-        logs,
-    )?);
-    let detection = opts.detection.daemon_args();
-    children.0.push(Daemon::spawn("estimate", config_copy, &with(&detection), logs)?);
-    // Every frame source is the capture daemon with its arguments, followed by detect; the
-    // direct simulator replaces both.
-    let seed = vec!["--seed".to_string(), opts.seed.to_string()];
-    let source = |name: &str| vec!["--source".to_string(), name.to_string()];
-    let capture_args = match &opts.source {
-        FrameSource::Render => Some(seed.clone()),
-        FrameSource::Replay(dir) => {
-            Some([source("replay"), vec!["--replay".into(), dir.display().to_string()]].concat())
-        }
-        FrameSource::Rpicam => Some(source("rpicam")),
-        FrameSource::V4l2 => Some(source("v4l2")),
-        FrameSource::Direct => None,
-    };
-    match &capture_args {
-        Some(args) => {
-            children.0.push(Daemon::spawn("detect", config_copy, &with(&detection), logs)?);
-            children.0.push(Daemon::spawn("capture", config_copy, &with(args), logs)?);
-        }
-        None => children.0.push(Daemon::spawn("direct", config_copy, &with(&seed), logs)?),
-    }
-    let frames_expected = capture_args.is_some();
 
     // Ready when every port is connected: detect and capture on frames (unless the direct
     // simulator replaces both), estimate on observations, the logger (if any) and us on
-    // estimates, one server per command service.
-    let started = Instant::now();
+    // estimates, one server per command service. Connections raise no event, so this looks
+    // every 20 ms, at start-up only.
+    let frames_expected = matches!(opts.input, Input::Frames { .. });
+    let frame_subscribers = 1 + opts.record.is_some() as usize;
     let estimate_subscribers = 1 + log_csv.is_some() as usize;
-    loop {
-        children.check()?;
-        let frame_subscribers = 1 + opts.record.is_some() as usize;
+    let s = &services;
+    let connected = || {
         let frames_ready = !frames_expected
-            || (frames.dynamic_config().number_of_publishers() == 1
-                && frames.dynamic_config().number_of_subscribers() >= frame_subscribers);
-        let ready = frames_ready
-            && observations.dynamic_config().number_of_publishers() == 1
-            && observations.dynamic_config().number_of_subscribers() >= 1
-            && estimates.dynamic_config().number_of_publishers() == 1
-            && estimates.dynamic_config().number_of_subscribers() >= estimate_subscribers
-            && stage_svc.dynamic_config().number_of_servers() == 1
-            && capture_svc.dynamic_config().number_of_servers() == 1;
-        if ready {
-            break;
-        }
-        if started.elapsed() > READY_TIMEOUT {
+            || (s.frames.number_of_publishers() == 1
+                && s.frames.number_of_subscribers() >= frame_subscribers);
+        frames_ready
+            && s.observations.number_of_publishers() == 1
+            && s.observations.number_of_subscribers() >= 1
+            && s.estimates.number_of_publishers() == 1
+            && s.estimates.number_of_subscribers() >= estimate_subscribers
+            && s.stage.number_of_servers() == 1
+            && s.capture.number_of_servers() == 1
+    };
+    let started = Instant::now();
+    let deadline = started + READY_TIMEOUT;
+    while !connected() {
+        children.check()?;
+        if deadline::expired(Instant::now(), deadline) {
             bail!("the daemons did not connect within {READY_TIMEOUT:?}; see {}", logs.display());
         }
-        node.wait(Duration::from_millis(20))
-            .map_err(|_| anyhow!("interrupted (SIGINT or SIGTERM) while starting"))?;
+        if !testbed_pipeline::runner::sleep(ports.runner.node(), Duration::from_millis(20)) {
+            bail!("interrupted (SIGINT or SIGTERM) while starting");
+        }
     }
-    tracing::info!("pipeline ready on testbed/{d} after {:.1} s", started.elapsed().as_secs_f64());
-    Ok(Launched {
-        node,
-        _frames: frames,
-        _observations: observations,
-        _estimates: estimates,
-        stage_svc,
-        capture_svc,
-        est_sub,
-        est_listener,
-        children,
-    })
+    tracing::info!(
+        "pipeline ready on domain {d} after {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    Ok(Launched { _services: services, ports, children })
+}
+
+fn home(ports: &Ports, children: &mut Children, logs: &Path) -> Result<()> {
+    let cmd = StageCommand { kind: STAGE_HOME, ..Default::default() };
+    let r = ports.call_stage(children, cmd, Instant::now() + HOME_TIMEOUT)?;
+    if r.code != REPLY_OK {
+        bail!("homing failed ({}); see {}", reply_meaning(r.code), logs.join("stage.log").display());
+    }
+    Ok(())
 }
 
 /// `testbed up`: the pipeline without a sweep, until Ctrl-C or SIGTERM. The stage is homed;
@@ -364,32 +447,32 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
     let config_copy = logs.join("config.yaml");
     std::fs::copy(config_path, &config_copy)
         .with_context(|| format!("copying {}", config_path.display()))?;
-    let Launched { node, stage_svc, mut children, .. } =
-        launch(config, opts, &config_copy, logs, None)?;
-    let stage = stage_svc.client_builder().create()?;
-    let call_stage = |cmd: StageCommand, children: &mut Children| -> Result<Reply> {
-        let pending = stage.send_copy(cmd)?;
-        wait_reply(
-            &node,
-            || pending.receive().map(|r| r.map(|r| *r.payload())).map_err(|e| anyhow!("{e:?}")),
-            Duration::from_secs(120),
-            children,
-            "stage",
-        )
-    };
-    call_stage(StageCommand { kind: STAGE_HOME, ..Default::default() }, &mut children)?;
-    println!("pipeline up on domain {} (logs in {}); attach a logger with `testbed log --domain {} --out FILE.csv`; Ctrl-C stops it", opts.domain, logs.display(), opts.domain);
+    let Launched { ports, mut children, .. } = launch(config, opts, &config_copy, logs, None)?;
+    home(&ports, &mut children, logs)?;
+    println!(
+        "pipeline up on domain {} (logs in {}); attach a logger with `testbed log --domain {} \
+         --out FILE.csv`; Ctrl-C stops it",
+        opts.domain,
+        logs.display(),
+        opts.domain
+    );
+    let _tick = ports.runner.waitset.attach_interval(CHILD_CHECK)?;
     let result = loop {
         if let Err(e) = children.check() {
             break Err(e);
         }
-        if node.wait(Duration::from_millis(100)).is_err() {
-            break Ok(());
+        // Estimates are not ours to keep here: drain them so the pipeline never waits on us.
+        ports.estimates.take_wakeups()?;
+        while ports.estimates.receive()?.is_some() {}
+        match ports.runner.wait(Duration::MAX, |_| Ok(())) {
+            Ok(Woke::Handled) => {}
+            Ok(Woke::Stop) => break Ok(()),
+            Err(e) => break Err(e),
         }
     };
-    // Drivers off and light off before the children go (the node's signal flag is set, so
-    // the reply cannot be awaited; the stage daemon disables itself on SIGTERM as well).
-    let _ = stage.send_copy(StageCommand { kind: STAGE_DISABLE, ..Default::default() });
+    // Drivers off and light off before the children go (the signal has arrived, so the reply
+    // cannot be awaited; the stage daemon disables itself on SIGTERM as well).
+    let _ = ports.stage.send(StageCommand { kind: STAGE_DISABLE, ..Default::default() });
     drop(children);
     result
 }
@@ -398,28 +481,13 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
 fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
     let logs = dir.path.join("logs");
     std::fs::create_dir(&logs)?;
-    let Launched { node, stage_svc, capture_svc, est_sub, est_listener, mut children, .. } =
-        launch(
-            config,
-            opts,
-            &dir.path.join("config.yaml"),
-            &logs,
-            Some(&dir.path.join("run.csv")),
-        )?;
-    let stage = stage_svc.client_builder().create()?;
-    let capture = capture_svc.client_builder().create()?;
-    let call_stage =
-        |cmd: StageCommand, timeout: Duration, children: &mut Children| -> Result<Reply> {
-            let pending = stage.send_copy(cmd)?;
-            wait_reply(
-                &node,
-                || pending.receive().map(|r| r.map(|r| *r.payload())).map_err(|e| anyhow!("{e:?}")),
-                timeout,
-                children,
-                "stage",
-            )
-        };
-
+    let Launched { ports, mut children, .. } = launch(
+        config,
+        opts,
+        &dir.path.join("config.yaml"),
+        &logs,
+        Some(&dir.path.join("run.csv")),
+    )?;
     let schedule = stations(config);
     let n = config.run.frames_per_station;
     let bar = ProgressBar::new(schedule.len() as u64 * n as u64);
@@ -429,18 +497,7 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
     );
     let mut received = 0u64;
     let outcome = (|| -> Result<()> {
-        let home = call_stage(
-            StageCommand { kind: STAGE_HOME, ..Default::default() },
-            Duration::from_secs(120),
-            &mut children,
-        )?;
-        if home.ok != 1 {
-            bail!(
-                "homing failed ({}); see {}",
-                reply_meaning(home.code),
-                logs.join("stage.log").display()
-            );
-        }
+        home(&ports, &mut children, &logs)?;
         for st in &schedule {
             let cmd = StageCommand {
                 kind: STAGE_GOTO,
@@ -449,12 +506,9 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                 turntable_rad: st.turntable_rad,
                 light_level: st.light_level,
             };
-            let r = call_stage(
-                cmd,
-                Duration::from_secs_f64(st.move_s * opts.time_scale) + STATION_SLACK,
-                &mut children,
-            )?;
-            if r.ok != 1 {
+            let by = deadline::stage_move(Instant::now(), st.move_s, opts.time_scale, STATION_SLACK);
+            let r = ports.call_stage(&mut children, cmd, by)?;
+            if r.code != REPLY_OK {
                 bail!(
                     "station {}: the stage refused the move ({}); see {}",
                     st.index,
@@ -462,28 +516,19 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                     logs.join("stage.log").display()
                 );
             }
-            let pending = capture.send_copy(CaptureCommand { station: st.index, frames: n })?;
-            let deadline = Instant::now()
-                + Duration::from_secs_f64(n as f64 * config.run.frame_interval_s)
-                + STATION_SLACK;
+            let pending = ports.capture.send(CaptureCommand { station: st.index, frames: n })?;
+            let by = deadline::station(Instant::now(), n, config.run.frame_interval_s, STATION_SLACK);
             let mut got = 0;
-            let mut captured = None;
-            while got < n {
-                children.check()?;
-                if Instant::now() > deadline {
-                    bail!("station {}: {got} of {n} estimates before the timeout", st.index);
-                }
-                if !ipc::wake(&node, &est_listener)? {
-                    bail!("interrupted (SIGINT or SIGTERM): the stage is disabled and the daemons stopped");
-                }
-                while let Some(e) = est_sub.receive()? {
+            let what = format!("station {}: waiting for {n} estimates", st.index);
+            ports.wait_for(&mut children, &what, by, |p| {
+                p.estimates.take_wakeups()?;
+                while let Some(e) = p.estimates.receive()? {
                     let e: &PoseEstimate = e.payload();
                     received += 1;
                     if e.header.station == st.index {
                         got += 1;
                         bar.inc(1);
-                        let err = (ipc::from_wire(&e.estimate).p
-                            - ipc::from_wire(&e.header.truth).p)
+                        let err = (wire::from_wire(&e.estimate).p - wire::from_wire(&e.header.truth).p)
                             .norm()
                             * 1e3;
                         bar.set_message(format!(
@@ -492,60 +537,76 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                         ));
                     }
                 }
-                if captured.is_none() {
-                    captured = pending.receive()?.map(|r| *r.payload());
-                    if let Some(Reply { ok: 0, code, .. }) = captured {
-                        // A source that cannot go on exits right after its reply: report
-                        // that (with its log's tail) rather than the bare code.
-                        std::thread::sleep(Duration::from_millis(300));
-                        children.check()?;
-                        bail!(
-                            "station {}: capture failed ({}); see {}",
-                            st.index,
-                            reply_meaning(code),
-                            logs.join("capture.log").display()
-                        );
+                if let Some(r) = p.capture.try_reply(&pending)? {
+                    if r.code != REPLY_OK {
+                        bail!(CaptureFailed(r.code));
                     }
                 }
-            }
+                Ok((got >= n).then_some(()))
+            })
+            .or_else(|e| match e.downcast_ref::<CaptureFailed>() {
+                // A source that cannot go on exits right after its reply: report that (with
+                // its log's tail) rather than the bare code.
+                Some(CaptureFailed(code)) => {
+                    std::thread::sleep(Duration::from_millis(300));
+                    children.check()?;
+                    bail!(
+                        "station {}: capture failed ({}); see {}",
+                        st.index,
+                        reply_meaning(*code),
+                        logs.join("capture.log").display()
+                    )
+                }
+                None => Err(e.context(format!("station {}: {got} of {n} estimates", st.index))),
+            })?;
         }
         Ok(())
     })();
     bar.finish_and_clear();
     // Whatever happened: drivers off, light off, then the children stop (logger last).
-    let _ = call_stage(
-        StageCommand { kind: STAGE_DISABLE, ..Default::default() },
-        Duration::from_secs(5),
-        &mut children,
-    );
+    let disable = StageCommand { kind: STAGE_DISABLE, ..Default::default() };
+    let _ = ports.call_stage(&mut children, disable, Instant::now() + Duration::from_secs(5));
     drop(children);
     // Estimates still in our buffer count too (the logger has them as well).
-    while let Some(_e) = est_sub.receive()? {
+    while ports.estimates.receive()?.is_some() {
         received += 1;
     }
     outcome?;
     Ok(received)
 }
 
-/// Wait for a reply while watching the children and the signals.
-fn wait_reply(
-    node: &Node<ipc::Svc>,
-    mut poll: impl FnMut() -> Result<Option<Reply>>,
-    timeout: Duration,
-    children: &mut Children,
-    what: &str,
-) -> Result<Reply> {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Some(r) = poll()? {
-            return Ok(r);
-        }
-        children.check()?;
-        if Instant::now() > deadline {
-            bail!("no reply from the {what} daemon within {timeout:?}");
-        }
-        node.wait(ipc::COMMAND_POLL).map_err(|_| {
-            anyhow!("interrupted (SIGINT or SIGTERM) while waiting for the {what} daemon")
-        })?;
+/// A capture request replied with a failure code.
+#[derive(Debug, thiserror::Error)]
+#[error("capture replied {0}")]
+struct CaptureFailed(u32);
+
+#[cfg(test)]
+mod tests {
+    use super::deadline::*;
+    use std::time::{Duration, Instant};
+
+    #[test]
+    fn a_deadline_is_still_in_time_and_one_nanosecond_later_is_not() {
+        let t0 = Instant::now();
+        let d = station(t0, 20, 0.1, Duration::from_secs(30));
+        assert_eq!(d - t0, Duration::from_secs(32));
+        assert!(!expired(d, d));
+        assert!(expired(d + Duration::from_nanos(1), d));
+    }
+
+    #[test]
+    fn a_scaled_move_gets_its_scaled_time_and_the_slack() {
+        let t0 = Instant::now();
+        assert_eq!(stage_move(t0, 10.0, 0.05, Duration::from_secs(30)) - t0, Duration::from_millis(30_500));
+        assert_eq!(stage_move(t0, 10.0, 0.0, Duration::ZERO), t0);
+    }
+
+    #[test]
+    fn the_wait_never_sleeps_past_the_deadline_or_the_tick() {
+        let t0 = Instant::now();
+        let tick = Duration::from_millis(200);
+        assert_eq!(next_wake(t0, t0 + Duration::from_secs(5), tick), tick);
+        assert_eq!(next_wake(t0, t0 + Duration::from_millis(50), tick), Duration::from_millis(50));
+        assert_eq!(next_wake(t0 + Duration::from_secs(1), t0, tick), Duration::ZERO);
     }
 }

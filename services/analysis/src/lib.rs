@@ -8,5 +8,7 @@ pub mod errors;
 pub mod figures;
 pub mod latency_figures;
 pub mod monte_carlo;
+pub mod noise;
 pub mod read;
+pub mod report;
 pub mod summary;

@@ -78,11 +78,7 @@ pub struct FramePublisher {
 impl FramePublisher {
     pub fn new(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Self> {
         let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
-        let sender = channel::frames(node, config, domain)?.sender_with(|b| {
-            b.initial_max_slice_len(w * h)
-                .allocation_strategy(AllocationStrategy::Static)
-                .max_loaned_samples(1)
-        })?;
+        let sender = channel::frames(node, config, domain)?.sender(w * h)?;
         Ok(FramePublisher { sender })
     }
 

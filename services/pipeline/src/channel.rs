@@ -137,7 +137,7 @@ fn open_event(node: &Node<Svc>, domain: &str, name: &str) -> Result<event::PortF
 
 /// A publish-subscribe service of `Payload` (a fixed-size message, or `[u8]` for frames) with
 /// a user header, and its event service.
-pub struct Channel<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()> {
+pub struct Channel<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()> {
     pub spec: Spec,
     /// `testbed/<domain>/<name>`, for messages.
     pub full_name: String,
@@ -147,7 +147,7 @@ pub struct Channel<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Deb
 
 pub type Frames = Channel<[u8], FrameHeader>;
 
-impl<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend>
+impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend>
     Channel<Payload, Header>
 {
     /// Open (or create, with `spec`'s settings) the channel in `domain`.
@@ -179,22 +179,7 @@ impl<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopyS
         Ok(Receiver { subscriber, listener, name: self.full_name.clone() })
     }
 
-    /// A sender whose publisher `configure` may tune further (slice length, allocation).
-    pub fn sender_with(
-        &self,
-        configure: impl FnOnce(
-            iceoryx2::service::port_factory::publisher::PublisherBuilder<'_, Svc, Payload, Header>,
-        )
-            -> iceoryx2::service::port_factory::publisher::PublisherBuilder<'_, Svc, Payload, Header>,
-    ) -> Result<Sender<Payload, Header>> {
-        let strategy = match self.spec.delivery {
-            Delivery::Lossless => BackpressureStrategy::RetryUntilDelivered,
-            // Unused with safe overflow (the oldest is overwritten), but stated.
-            Delivery::DropOldest => BackpressureStrategy::DiscardData,
-        };
-        let publisher = configure(self.data.publisher_builder().backpressure_strategy(strategy))
-            .create()
-            .with_context(|| format!("publishing on {}", self.full_name))?;
+    fn sender_from(&self, publisher: Publisher<Svc, Payload, Header>) -> Result<Sender<Payload, Header>> {
         let notifier = self.event.notifier_builder().default_event_id(NEW_DATA).create()?;
         Ok(Sender { publisher, notifier })
     }
@@ -209,7 +194,7 @@ impl<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopyS
 }
 
 impl<T: Debug + ZeroCopySend + Copy + 'static> Channel<T> {
-    pub fn open(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
+    pub fn open_fixed(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
         Self::with_builder(node, domain, spec, |name| {
             node.service_builder(&name)
                 .publish_subscribe::<T>()
@@ -224,11 +209,41 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Channel<T> {
     }
 
     pub fn sender(&self) -> Result<Sender<T>> {
-        self.sender_with(|b| b)
+        let publisher = self
+            .data
+            .publisher_builder()
+            .backpressure_strategy(backpressure(self.spec.delivery))
+            .create()
+            .with_context(|| format!("publishing on {}", self.full_name))?;
+        self.sender_from(publisher)
+    }
+}
+
+/// What a publisher does when a subscriber's buffer is full, by the channel's delivery.
+fn backpressure(d: Delivery) -> BackpressureStrategy {
+    match d {
+        Delivery::Lossless => BackpressureStrategy::RetryUntilDelivered,
+        // Not consulted with safe overflow (the oldest is overwritten), but stated.
+        Delivery::DropOldest => BackpressureStrategy::DiscardData,
     }
 }
 
 impl Frames {
+    /// The frames publisher: one static allocation sized for `max_len` bytes, so it never
+    /// reallocates, and one loan at a time (the frame being written).
+    pub fn sender(&self, max_len: usize) -> Result<Sender<[u8], FrameHeader>> {
+        let publisher = self
+            .data
+            .publisher_builder()
+            .backpressure_strategy(backpressure(self.spec.delivery))
+            .initial_max_slice_len(max_len)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            .create()
+            .with_context(|| format!("publishing on {}", self.full_name))?;
+        self.sender_from(publisher)
+    }
+
     /// Subscribers may borrow two frames: the natural tracker holds the previous one for KLT.
     pub fn open(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
         Self::with_builder(node, domain, spec, |name| {
@@ -256,25 +271,25 @@ pub fn frames(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Frames>
 }
 
 pub fn observations(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Observations> {
-    Channel::open(node, domain, spec::observations(config))
+    Channel::open_fixed(node, domain, spec::observations(config))
 }
 
 pub fn estimates(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Estimates> {
-    Channel::open(node, domain, spec::estimates(config))
+    Channel::open_fixed(node, domain, spec::estimates(config))
 }
 
 pub fn stage_state(node: &Node<Svc>, config: &Config, domain: &str) -> Result<StageStates> {
-    Channel::open(node, domain, spec::stage_state(config))
+    Channel::open_fixed(node, domain, spec::stage_state(config))
 }
 
 /// Publishes and notifies.
-pub struct Sender<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()>
+pub struct Sender<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()>
 {
     pub publisher: Publisher<Svc, Payload, Header>,
     notifier: Notifier<Svc>,
 }
 
-impl<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend>
+impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend>
     Sender<Payload, Header>
 {
     /// Wake the receivers (after a sample was sent).
@@ -292,7 +307,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
 }
 
 /// Receives, with the listener a WaitSet wakes on.
-pub struct Receiver<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()>
+pub struct Receiver<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()>
 {
     pub subscriber: Subscriber<Svc, Payload, Header>,
     pub listener: Listener<Svc>,
@@ -306,7 +321,7 @@ pub struct Wakeups {
     pub publisher_died: bool,
 }
 
-impl<Payload: Debug + ZeroCopySend + ?Sized + 'static, Header: Debug + ZeroCopySend>
+impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend>
     Receiver<Payload, Header>
 {
     /// Consume the pending notifications, so the WaitSet sleeps again until the next one.

@@ -88,6 +88,29 @@ impl Runner {
         }
     }
 
+    /// Call `poll` on every wake (and at least every `tick`) until it returns a value; `None`
+    /// once `deadline` has passed. The caller attaches what should wake it (a reply's listener,
+    /// say); `tick` covers what raises no event (a history sample arriving).
+    pub fn wait_until<T>(
+        &self,
+        deadline: std::time::Instant,
+        tick: Duration,
+        mut poll: impl FnMut() -> Result<Option<T>>,
+    ) -> Result<Option<T>> {
+        loop {
+            if let Some(v) = poll()? {
+                return Ok(Some(v));
+            }
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            if self.wait(left.min(tick), |_| Ok(()))? == Woke::Stop {
+                return Err(anyhow!("interrupted (SIGINT or SIGTERM)"));
+            }
+        }
+    }
+
     /// Wait and handle until SIGINT or SIGTERM (`Ok`) or until `on_wake` fails.
     pub fn run(&self, mut on_wake: impl FnMut(WaitSetAttachmentId<Svc>) -> Result<()>) -> Result<()> {
         while self.wait(Duration::MAX, &mut on_wake)? == Woke::Handled {}

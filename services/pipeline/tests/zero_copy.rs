@@ -1,11 +1,10 @@
 //! The frame path never copies: the renderer writes into the loaned sample, and the Mat the
 //! detector reads is a header over the received sample's bytes in shared memory.
 
-use iceoryx2::prelude::*;
 use testbed_core::body::Body;
 use testbed_core::Config;
 use testbed_ipc_types::FrameHeader;
-use testbed_pipeline::ipc;
+use testbed_pipeline::channel;
 use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::markers::marker_bitmaps;
@@ -16,16 +15,12 @@ fn the_detector_reads_the_shared_memory_sample_in_place() {
         Config::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"))
             .unwrap();
     let domain = format!("test-zero-copy-{}", std::process::id());
-    let node = ipc::node("zero-copy-test").unwrap();
+    let node = channel::node("zero-copy-test").unwrap();
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
-    let frames = ipc::frames(&node, &domain, 2).unwrap();
-    let publisher = frames
-        .publisher_builder()
-        .initial_max_slice_len(w * h)
-        .allocation_strategy(AllocationStrategy::Static)
-        .create()
-        .unwrap();
-    let subscriber = frames.subscriber_builder().create().unwrap();
+    // The pipeline's own frames channel and ports, as capture and detect open them.
+    let frames = channel::frames(&node, &config, &domain).unwrap();
+    let sender = frames.sender(w * h).unwrap();
+    let receiver = frames.receiver().unwrap();
     let body = Body::from_config(&config.body).unwrap();
     let mut renderer = scene::renderer(
         &config,
@@ -34,14 +29,15 @@ fn the_detector_reads_the_shared_memory_sample_in_place() {
     )
     .unwrap();
 
-    let mut sample = publisher.loan_slice_uninit(w * h).unwrap();
+    let mut sample = sender.publisher.loan_slice_uninit(w * h).unwrap();
     let loaned = sample.payload_mut().as_ptr() as usize;
     renderer.render(&scene::scene(&config, 0.3, 0.0, 1.0, 1, 0), sample.payload_mut()).unwrap();
     *sample.user_header_mut() =
         FrameHeader { seq: 7, width: w as u32, height: h as u32, ..FrameHeader::default() };
+    // SAFETY: render() succeeded, so every byte is written.
     unsafe { sample.assume_init() }.send().unwrap();
 
-    let received = subscriber.receive().unwrap().expect("a frame");
+    let received = receiver.receive().unwrap().expect("a frame");
     assert_eq!(received.user_header().seq, 7);
     let payload = received.payload();
     let mat = borrow_mono8(payload, w, h).unwrap();

@@ -134,3 +134,35 @@ impl Charuco {
         })
     }
 }
+
+/// Which cells of a 4 x 4 grid over the image hold a detected corner.
+fn cells(corners: &[(f32, f32)], width: u32, height: u32) -> [bool; 16] {
+    let mut cells = [false; 16];
+    for (x, y) in corners {
+        let (i, j) = (((x / width as f32) * 4.0) as usize, ((y / height as f32) * 4.0) as usize);
+        cells[j.min(3) * 4 + i.min(3)] = true;
+    }
+    cells
+}
+
+/// Coverage feedback for a set of views: the fraction of a 4 x 4 grid over the image that
+/// holds corners, and the image corners still bare (where distortion is largest and a
+/// calibration most needs corners).
+pub fn coverage(corners: &[(f32, f32)], width: u32, height: u32) -> String {
+    let c = cells(corners, width, height);
+    let missing: Vec<&str> =
+        [(0, "top-left"), (3, "top-right"), (12, "bottom-left"), (15, "bottom-right")]
+            .iter()
+            .filter(|(k, _)| !c[*k])
+            .map(|(_, n)| *n)
+            .collect();
+    let covered = c.iter().filter(|x| **x).count() as f64 / 16.0 * 100.0;
+    if missing.is_empty() {
+        format!("image coverage {covered:.0}%")
+    } else {
+        format!(
+            "image coverage {covered:.0}%; no corners yet at the {} of the image",
+            missing.join(", ")
+        )
+    }
+}

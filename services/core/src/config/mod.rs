@@ -14,6 +14,7 @@ pub use check::MAX_STEP_RATE_HZ;
 use check::Validator;
 
 mod check;
+pub mod edit;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
