@@ -1,5 +1,5 @@
 # The two commands of the README. Both install what they need first (scripts/setup.sh).
-.PHONY: setup demo test bench
+.PHONY: setup demo test lint bench
 
 # Run directories are never overwritten: each demo gets a fresh, timestamped one.
 RUN := data/runs/$(shell date -u +%Y%m%dT%H%M%SZ)
@@ -19,6 +19,11 @@ demo: setup
 
 test: setup
 	cargo test --workspace --locked
+
+# The gates CI runs before the tests: formatting, and clippy over every target (benches too).
+lint: setup
+	cargo fmt --all -- --check
+	cargo clippy --workspace --all-targets --locked -- -D warnings
 
 bench: setup
 	cargo bench -p testbed-core --bench mekf_update

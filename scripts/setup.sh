@@ -31,5 +31,12 @@ if [ "$(printf '%s\n%s\n' "$need" "$have" | sort -V | head -n1)" != "$need" ]; t
     exit 1
 fi
 
+# The style and lint gates (`make lint`) need rustfmt and clippy; rustup's default profile has
+# them, a minimal one does not.
+if command -v rustup >/dev/null 2>&1; then
+    rustup component list --installed 2>/dev/null | grep -q '^rustfmt' || rustup component add rustfmt
+    rustup component list --installed 2>/dev/null | grep -q '^clippy' || rustup component add clippy
+fi
+
 # Crates: fetched once, then builds work offline.
 cargo fetch --locked 2>/dev/null || cargo fetch

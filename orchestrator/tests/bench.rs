@@ -84,7 +84,7 @@ fn profile_attaches_to_a_running_pipeline_and_accounts_for_every_frame() {
         .unwrap();
     assert!(
         !o.status.success()
-            && String::from_utf8_lossy(&o.stderr).contains("no pipeline on testbed/nobody-"),
+            && String::from_utf8_lossy(&o.stderr).contains("no pipeline on domain nobody-"),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );

@@ -305,7 +305,7 @@ fn stage_budget_dry_run_and_a_missing_daemon() {
     );
     let o = testbed(&["stage", "status", "--domain", &format!("nobody-{}", std::process::id())]);
     assert!(
-        !o.status.success() && stderr(&o).contains("no stage daemon on testbed/nobody-"),
+        !o.status.success() && stderr(&o).contains("no stage daemon on domain nobody-"),
         "{}",
         stderr(&o)
     );

@@ -48,8 +48,10 @@ pub enum MapError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Visibility {
     Visible,
-    /// Faces away, or is seen more obliquely than the limit.
+    /// Faces away from the camera.
     BackFacing,
+    /// Faces the camera, but more obliquely than the limit.
+    TooOblique,
     Behind,
     OutOfImage,
     /// The body is in the way.
@@ -175,8 +177,12 @@ pub fn visibility(
 ) -> (Visibility, Option<Vector2<f64>>) {
     let to_cam = pose.p - l.position;
     let dist = to_cam.norm();
-    if l.normal.dot(&to_cam) <= max_incidence_rad.cos() * dist {
+    let facing = l.normal.dot(&to_cam);
+    if facing <= 0.0 {
         return (Visibility::BackFacing, None);
+    }
+    if facing <= max_incidence_rad.cos() * dist {
+        return (Visibility::TooOblique, None);
     }
     let x = pose.to_camera(&l.position);
     let Some(pixel) = camera.project(&x) else {
@@ -248,7 +254,7 @@ mod tests {
     }
 
     #[test]
-    fn visibility_separates_back_facing_out_of_image_and_visible() {
+    fn visibility_separates_back_facing_too_oblique_out_of_image_and_visible() {
         let (config, _, map, camera) = setup();
         let rig = Rig::from_config(&config.stage.geometry);
         let e = crate::body::Ellipsoid::new(Vector3::from(config.body.semi_axes_m));
@@ -257,9 +263,10 @@ mod tests {
         for l in map.iter() {
             let (v, _) = visibility(&camera, &e, &pose, l, 75f64.to_radians(), 0.0);
             *counts.entry(v).or_insert(0) += 1;
-            // Back-facing exactly when the normal points away from the camera (beyond 75 deg).
+            // Back-facing exactly when the normal points away, too oblique beyond 75 deg.
             let cos = l.normal.dot(&(pose.p - l.position).normalize());
-            assert_eq!(v == Visibility::BackFacing, cos <= 75f64.to_radians().cos());
+            assert_eq!(v == Visibility::BackFacing, cos <= 0.0);
+            assert_eq!(v == Visibility::TooOblique, cos > 0.0 && cos <= 75f64.to_radians().cos());
         }
         assert!(counts[&Visibility::Visible] >= 40, "{counts:?}");
         assert!(counts[&Visibility::BackFacing] >= 40, "{counts:?}");

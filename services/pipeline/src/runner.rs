@@ -19,10 +19,14 @@ pub fn termination_requested(node: &Node<Svc>) -> bool {
 
 /// Sleep `d`, resuming across interrupted sleeps; `false` once a termination was requested.
 pub fn sleep(node: &Node<Svc>, d: Duration) -> bool {
-    let until = std::time::Instant::now() + d;
+    // `Duration::MAX` (no timeout) sleeps until a signal, a day at a time.
+    let until = std::time::Instant::now().checked_add(d);
     loop {
-        let left = until.saturating_duration_since(std::time::Instant::now());
+        let left = until.map_or(Duration::from_secs(86_400), |u| {
+            u.saturating_duration_since(std::time::Instant::now())
+        });
         match node.wait(left) {
+            Ok(()) if until.is_none() => {}
             Ok(()) => return true,
             Err(NodeWaitFailure::TerminationRequest) => return false,
             Err(NodeWaitFailure::Interrupt) if left.is_zero() => return true,
@@ -64,6 +68,10 @@ impl Runner {
         timeout: Duration,
         mut on_wake: impl FnMut(WaitSetAttachmentId<Svc>) -> Result<()>,
     ) -> Result<Woke> {
+        if self.waitset.is_empty() {
+            // Nothing attached (a caller that only waits for time): a plain sleep.
+            return Ok(if sleep(&self.node, timeout) { Woke::Handled } else { Woke::Stop });
+        }
         let mut failed = None;
         let result = self.waitset.wait_and_process_once_with_timeout(
             |id| match on_wake(id) {
