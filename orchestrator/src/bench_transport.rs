@@ -29,7 +29,13 @@ use testbed_pipeline::runner::{Runner, Woke};
 
 /// The frames channel of the bench's own domain: two buffers, as a detector's.
 fn bench_spec() -> Spec {
-    Spec { name: names::FRAMES, delivery: Delivery::DropOldest, buffers: 2, history: 0, max_publishers: 1 }
+    Spec {
+        name: names::FRAMES,
+        delivery: Delivery::DropOldest,
+        buffers: 2,
+        history: 0,
+        max_publishers: 1,
+    }
 }
 
 #[derive(Args, Clone)]

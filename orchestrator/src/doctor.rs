@@ -207,6 +207,7 @@ fn checks(config: &Config) -> Vec<Check> {
 /// Free bytes of a filesystem.
 fn statvfs(path: &str) -> Option<u64> {
     let c = std::ffi::CString::new(path).ok()?;
+    // SAFETY: statvfs is a plain C struct of integers, for which all zeroes is a valid value.
     let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
     // SAFETY: c is a valid C string and s a properly sized out-parameter.
     (unsafe { libc::statvfs(c.as_ptr(), &mut s) } == 0)

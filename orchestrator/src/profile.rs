@@ -34,7 +34,9 @@ pub struct ProfileArgs {
     pub out: Option<PathBuf>,
 }
 
-/// Latencies from 1 ns to 100 s at 3 significant digits (the bounds are constants, valid).
+/// Latencies from 1 ns to 100 s at 3 significant digits: constant bounds that hdrhistogram
+/// accepts (low >= 1, high >= 2 low, sigfig <= 5), so this cannot fail.
+#[allow(clippy::expect_used)]
 pub fn latency_histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 100_000_000_000, 3).expect("valid histogram bounds")
 }

@@ -75,7 +75,9 @@ impl RunArgs {
     fn input(&self) -> Input {
         let camera = |source| Input::Frames { source, replay: None };
         match (&self.replay, self.direct) {
-            (Some(dir), _) => Input::Frames { source: FrameSource::Replay, replay: Some(dir.clone()) },
+            (Some(dir), _) => {
+                Input::Frames { source: FrameSource::Replay, replay: Some(dir.clone()) }
+            }
             (None, true) => Input::Direct,
             // Without --simulate: the rig, the Camera Module and the real stage.
             _ if self.webcam => camera(FrameSource::V4l2),
@@ -178,8 +180,12 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
     let frames = stations(config).len() as u64 * config.run.frames_per_station as u64;
     let bar = progress(frames);
     let csv = dir.path.join("run.csv");
-    let result =
-        sweep_to_csv(config, &csv, &DirectRunOptions { seed, initial: InitialGuess::Config }, Some(&bar));
+    let result = sweep_to_csv(
+        config,
+        &csv,
+        &DirectRunOptions { seed, initial: InitialGuess::Config },
+        Some(&bar),
+    );
     bar.finish_and_clear();
     if let Err(e) = result {
         dir.fail(format!("{e:#}"));
@@ -226,7 +232,8 @@ fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u3
     let report = monte_carlo::Report::new(&runs, &c, seed, config.run.steady_state_after);
     dir.write_json("monte_carlo.json", &report)?;
     let csv = dir.path.join("consistency.csv");
-    monte_carlo::write_consistency_csv(&csv, &c).with_context(|| format!("writing {}", csv.display()))?;
+    monte_carlo::write_consistency_csv(&csv, &c)
+        .with_context(|| format!("writing {}", csv.display()))?;
     let md = report.to_markdown();
     dir.write_text("summary.md", &md)?;
     dir.finish()?;

@@ -95,7 +95,7 @@ fn dry_run(config: &Config, action: Action, real_time: bool) -> Result<()> {
     }
     if real_time {
         let (r, _) = stage.take_jitter();
-        if r.len() > 0 {
+        if !r.is_empty() {
             let us = |q: f64| r.value_at_quantile(q) as f64 * 1e-3;
             println!("step lateness over {} rail steps: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us", r.len(), us(0.5), us(0.99), us(0.999), r.max() as f64 * 1e-3);
         }

@@ -248,7 +248,8 @@ pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptio
 
 /// Check that the logger wrote every estimate, then the summary and the figures.
 fn summarize(config: &Config, dir: &RunDir, received: u64, opts: &PipelineOptions) -> Result<()> {
-    let (rows, summary) = testbed_analysis::report::summarize_csv(&dir.path.join("run.csv"), config)?;
+    let (rows, summary) =
+        testbed_analysis::report::summarize_csv(&dir.path.join("run.csv"), config)?;
     if rows.len() as u64 != received {
         bail!(
             "run.csv has {} rows but the supervisor saw {received} estimates: rows were lost",
@@ -386,7 +387,8 @@ fn launch(
         children.0.push(Daemon::start("record", config_copy, &args, logs)?);
     }
     for daemon in opts.daemons(log_csv) {
-        let args: Vec<String> = std::iter::once("daemon".to_string()).chain(daemon.argv()).collect();
+        let args: Vec<String> =
+            std::iter::once("daemon".to_string()).chain(daemon.argv()).collect();
         children.0.push(Daemon::start(daemon.name(), config_copy, &args, logs)?);
     }
 
@@ -421,10 +423,7 @@ fn launch(
             bail!("interrupted (SIGINT or SIGTERM) while starting");
         }
     }
-    tracing::info!(
-        "pipeline ready on domain {d} after {:.1} s",
-        started.elapsed().as_secs_f64()
-    );
+    tracing::info!("pipeline ready on domain {d} after {:.1} s", started.elapsed().as_secs_f64());
     Ok(Launched { _services: services, ports, children })
 }
 
@@ -432,7 +431,11 @@ fn home(ports: &Ports, children: &mut Children, logs: &Path) -> Result<()> {
     let cmd = StageCommand { kind: STAGE_HOME, ..Default::default() };
     let r = ports.call_stage(children, cmd, Instant::now() + HOME_TIMEOUT)?;
     if r.code != REPLY_OK {
-        bail!("homing failed ({}); see {}", reply_meaning(r.code), logs.join("stage.log").display());
+        bail!(
+            "homing failed ({}); see {}",
+            reply_meaning(r.code),
+            logs.join("stage.log").display()
+        );
     }
     Ok(())
 }
@@ -506,7 +509,8 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                 turntable_rad: st.turntable_rad,
                 light_level: st.light_level,
             };
-            let by = deadline::stage_move(Instant::now(), st.move_s, opts.time_scale, STATION_SLACK);
+            let by =
+                deadline::stage_move(Instant::now(), st.move_s, opts.time_scale, STATION_SLACK);
             let r = ports.call_stage(&mut children, cmd, by)?;
             if r.code != REPLY_OK {
                 bail!(
@@ -517,48 +521,51 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                 );
             }
             let pending = ports.capture.send(CaptureCommand { station: st.index, frames: n })?;
-            let by = deadline::station(Instant::now(), n, config.run.frame_interval_s, STATION_SLACK);
+            let by =
+                deadline::station(Instant::now(), n, config.run.frame_interval_s, STATION_SLACK);
             let mut got = 0;
             let what = format!("station {}: waiting for {n} estimates", st.index);
-            ports.wait_for(&mut children, &what, by, |p| {
-                p.estimates.take_wakeups()?;
-                while let Some(e) = p.estimates.receive()? {
-                    let e: &PoseEstimate = e.payload();
-                    received += 1;
-                    if e.header.station == st.index {
-                        got += 1;
-                        bar.inc(1);
-                        let err = (wire::from_wire(&e.estimate).p - wire::from_wire(&e.header.truth).p)
-                            .norm()
-                            * 1e3;
-                        bar.set_message(format!(
-                            "station {} at {:.2} m, {} landmarks, position error {err:.3} mm",
-                            st.index, st.standoff_m, e.n_accepted
-                        ));
+            ports
+                .wait_for(&mut children, &what, by, |p| {
+                    p.estimates.take_wakeups()?;
+                    while let Some(e) = p.estimates.receive()? {
+                        let e: &PoseEstimate = e.payload();
+                        received += 1;
+                        if e.header.station == st.index {
+                            got += 1;
+                            bar.inc(1);
+                            let err = (wire::from_wire(&e.estimate).p
+                                - wire::from_wire(&e.header.truth).p)
+                                .norm()
+                                * 1e3;
+                            bar.set_message(format!(
+                                "station {} at {:.2} m, {} landmarks, position error {err:.3} mm",
+                                st.index, st.standoff_m, e.n_accepted
+                            ));
+                        }
                     }
-                }
-                if let Some(r) = p.capture.try_reply(&pending)? {
-                    if r.code != REPLY_OK {
-                        bail!(CaptureFailed(r.code));
+                    if let Some(r) = p.capture.try_reply(&pending)? {
+                        if r.code != REPLY_OK {
+                            bail!(CaptureFailed(r.code));
+                        }
                     }
-                }
-                Ok((got >= n).then_some(()))
-            })
-            .or_else(|e| match e.downcast_ref::<CaptureFailed>() {
-                // A source that cannot go on exits right after its reply: report that (with
-                // its log's tail) rather than the bare code.
-                Some(CaptureFailed(code)) => {
-                    std::thread::sleep(Duration::from_millis(300));
-                    children.check()?;
-                    bail!(
-                        "station {}: capture failed ({}); see {}",
-                        st.index,
-                        reply_meaning(*code),
-                        logs.join("capture.log").display()
-                    )
-                }
-                None => Err(e.context(format!("station {}: {got} of {n} estimates", st.index))),
-            })?;
+                    Ok((got >= n).then_some(()))
+                })
+                .or_else(|e| match e.downcast_ref::<CaptureFailed>() {
+                    // A source that cannot go on exits right after its reply: report that (with
+                    // its log's tail) rather than the bare code.
+                    Some(CaptureFailed(code)) => {
+                        std::thread::sleep(Duration::from_millis(300));
+                        children.check()?;
+                        bail!(
+                            "station {}: capture failed ({}); see {}",
+                            st.index,
+                            reply_meaning(*code),
+                            logs.join("capture.log").display()
+                        )
+                    }
+                    None => Err(e.context(format!("station {}: {got} of {n} estimates", st.index))),
+                })?;
         }
         Ok(())
     })();
@@ -597,7 +604,10 @@ mod tests {
     #[test]
     fn a_scaled_move_gets_its_scaled_time_and_the_slack() {
         let t0 = Instant::now();
-        assert_eq!(stage_move(t0, 10.0, 0.05, Duration::from_secs(30)) - t0, Duration::from_millis(30_500));
+        assert_eq!(
+            stage_move(t0, 10.0, 0.05, Duration::from_secs(30)) - t0,
+            Duration::from_millis(30_500)
+        );
         assert_eq!(stage_move(t0, 10.0, 0.0, Duration::ZERO), t0);
     }
 

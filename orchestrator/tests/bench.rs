@@ -1,5 +1,8 @@
 //! `testbed bench transport` and `testbed profile`, as processes over real shared memory.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 use std::process::Command;
 

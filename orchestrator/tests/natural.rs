@@ -4,6 +4,9 @@
 //! initialization, the natural error within 3 times the fiducial one at every station, and a
 //! bounded rate of wrong associations.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 use std::process::Command;
 

@@ -1,5 +1,8 @@
 //! The pipeline as processes over real iceoryx2 shared memory, each test in its own domain.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 use std::process::Command;
 
@@ -132,6 +135,7 @@ fn a_killed_daemon_fails_the_run_with_a_clear_message() {
     wait_for_lines(&csv, 3);
     let pids = pids_of(&format!("daemon detect --domain {domain}"));
     assert_eq!(pids.len(), 1, "{pids:?}");
+    // SAFETY: kill(2) on a child of this test; at worst the pid is already gone.
     unsafe { libc::kill(pids[0], libc::SIGKILL) };
     let killed = std::time::Instant::now();
     let o = run.wait_with_output().unwrap();
@@ -207,6 +211,7 @@ fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_
     let (oa, ob) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
     assert!(oa.status.success(), "{}", String::from_utf8_lossy(&oa.stderr));
     assert!(ob.status.success(), "{}", String::from_utf8_lossy(&ob.stderr));
+    // SAFETY: kill(2) on a child of this test; at worst the pid is already gone.
     unsafe { libc::kill(logger.0.id() as i32, libc::SIGTERM) };
     assert!(logger.0.wait().unwrap().success());
     let rows = |p: &Path| testbed_analysis::read::read_run_csv(p).unwrap().rows;
@@ -237,6 +242,7 @@ fn sigint_disables_the_stage_stops_the_children_and_marks_the_run() {
     let run = spawn_run(&config, &out, &domain);
     let csv = out.join("run.csv");
     wait_for_lines(&csv, 3);
+    // SAFETY: kill(2) on a child of this test; at worst the pid is already gone.
     unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
     let o = run.wait_with_output().unwrap();
     assert!(!o.status.success());
@@ -294,6 +300,7 @@ fn up_runs_the_pipeline_until_ctrl_c_and_then_disables_the_stage() {
         rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the pipeline never came up");
     assert!(said.contains(&format!("pipeline up on domain {domain}")), "{said}");
     assert!(!pids_of(&format!("daemon capture --domain {domain}")).is_empty());
+    // SAFETY: kill(2) on a child of this test; at worst the pid is already gone.
     unsafe { libc::kill(up.id() as i32, libc::SIGINT) };
     let o = up.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -354,6 +361,7 @@ fn bench_commands_drive_a_running_stage_daemon() {
     );
     // Still where it was.
     assert!(String::from_utf8_lossy(&stage(&["status"]).stdout).contains("rail 250.0000 mm"));
+    // SAFETY: kill(2) on a child of this test; at worst the pid is already gone.
     unsafe { libc::kill(daemon.0.id() as i32, libc::SIGTERM) };
     let o = std::mem::replace(&mut daemon.0, Command::new("true").spawn().unwrap())
         .wait_with_output()

@@ -139,7 +139,12 @@ pub struct Report {
 impl Report {
     /// The report of `runs` (one schedule) whose consistency is `c`; the steady state starts
     /// at update `steady_state_after`.
-    pub fn new(runs: &[Vec<RunRow>], c: &Consistency, seed_first: u64, steady_state_after: u32) -> Self {
+    pub fn new(
+        runs: &[Vec<RunRow>],
+        c: &Consistency,
+        seed_first: u64,
+        steady_state_after: u32,
+    ) -> Self {
         let from = (steady_state_after as usize).min(c.anis.value.len().saturating_sub(1));
         let steady = |f: fn(&RunRow) -> f64| {
             crate::summary::MeanStd::of(

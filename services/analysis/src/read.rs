@@ -38,8 +38,7 @@ pub fn columns() -> Vec<String> {
 
 pub fn read_run_csv(path: &Path) -> Result<RunData, ReadError> {
     let file = path.display().to_string();
-    let bytes =
-        std::fs::read(path).map_err(|err| ReadError::Io { file: file.clone(), err })?;
+    let bytes = std::fs::read(path).map_err(|err| ReadError::Io { file: file.clone(), err })?;
     if bytes.iter().all(u8::is_ascii_whitespace) {
         return Err(ReadError::Empty { file });
     }

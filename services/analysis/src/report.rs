@@ -89,7 +89,8 @@ pub fn write_tum(rows: &[RunRow], dir: &Path) -> Result<Vec<PathBuf>, ReportErro
     for (name, pose) in
         [("estimate.tum", RunRow::estimate as fn(&RunRow) -> _), ("truth.tum", RunRow::truth)]
     {
-        let mut text = String::from("# timestamp tx ty tz qx qy qz qw  (camera in the body frame; m, s)\n");
+        let mut text =
+            String::from("# timestamp tx ty tz qx qy qz qw  (camera in the body frame; m, s)\n");
         for r in rows {
             let p = pose(r);
             let q = p.q.inverse();

@@ -1,6 +1,9 @@
 //! Every kind of bad run.csv gets an error naming the file, line and column, or, for a
 //! truncated last row, a warning with the rest analysed.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::PathBuf;
 
 use testbed_analysis::read::{columns, read_run_csv, ReadError};

@@ -1,5 +1,8 @@
 //! Figures are written at their size, and are not blank.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use testbed_analysis::figures::write_figures;

@@ -1,6 +1,9 @@
 //! On synthetic rows with known errors and covariances, every summary figure equals the value
 //! computed by hand.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use nalgebra::{UnitQuaternion, Vector3};
 use testbed_analysis::summary::{summarize, SummaryParams};
 use testbed_core::record::RunRow;

@@ -2,6 +2,9 @@
 //! visible so the batch is the worst case), from a converged prior and from the poor initial
 //! guess (114 mm / 10 deg), each with the gate on.
 
+// A benchmark states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion};

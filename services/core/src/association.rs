@@ -296,9 +296,6 @@ mod tests {
         a[0] ^= 1;
         let mut b = d;
         b[1] ^= 0b11;
-        assert_eq!(
-            two_best(&d, [(0, b), (1, a), (2, desc(4))].into_iter()).map(|(i, x, y)| (i, x, y)),
-            Some((1, 1, 2))
-        );
+        assert_eq!(two_best(&d, [(0, b), (1, a), (2, desc(4))].into_iter()), Some((1, 1, 2)));
     }
 }

@@ -93,7 +93,8 @@ pub struct Estimator {
 impl Estimator {
     /// A filter starting from `initial` at the first frame it is stepped with.
     pub fn new(model: Model, initial: Belief) -> Self {
-        let mekf = Mekf::new(model.params.clone(), model.camera.clone(), initial.state, initial.cov);
+        let mekf =
+            Mekf::new(model.params.clone(), model.camera.clone(), initial.state, initial.cov);
         Estimator { model, mekf, last: None, measurements: Vec::new() }
     }
 
@@ -144,8 +145,8 @@ impl Estimator {
             Some(meas)
         }));
         let min = m.params.min_accepted;
-        let blind = predicted_in_view
-            .is_some_and(|p| p < min && (self.measurements.len() as u32) < min);
+        let blind =
+            predicted_in_view.is_some_and(|p| p < min && (self.measurements.len() as u32) < min);
         let report = if blind {
             self.mekf.coast(self.measurements.len())
         } else {

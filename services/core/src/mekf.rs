@@ -396,7 +396,8 @@ impl Mekf {
         jt.fixed_view_mut::<3, 3>(TH, TH)
             .copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
         let pt = sym(jt * self.cov * jt.transpose());
-        let pt_inv = Cholesky::new(pt).ok_or(MekfError::NotPositiveDefinite("prior covariance"))?.inverse();
+        let pt_inv =
+            Cholesky::new(pt).ok_or(MekfError::NotPositiveDefinite("prior covariance"))?.inverse();
         let lin = self.linearize(x, &e, &pt, ms, gate, excluded);
         if lin.accepted < self.params.min_accepted {
             return Ok(None);

@@ -319,22 +319,19 @@ pub struct RunWriter {
 impl RunWriter {
     pub fn create(path: &std::path::Path) -> Result<Self, RecordError> {
         let file = path.display().to_string();
-        let f = std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(
-            |err| {
+        let f =
+            std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(|err| {
                 if err.kind() == std::io::ErrorKind::AlreadyExists {
                     RecordError::Exists(file.clone())
                 } else {
                     RecordError::Io { file: file.clone(), err }
                 }
-            },
-        )?;
+            })?;
         Ok(RunWriter { file, w: csv::Writer::from_writer(f) })
     }
 
     pub fn write(&mut self, row: &RunRow) -> Result<(), RecordError> {
-        self.w
-            .serialize(row)
-            .map_err(|err| RecordError::Csv { file: self.file.clone(), err })?;
+        self.w.serialize(row).map_err(|err| RecordError::Csv { file: self.file.clone(), err })?;
         self.w.flush().map_err(|err| RecordError::Io { file: self.file.clone(), err })
     }
 }

@@ -1,6 +1,9 @@
 //! Malformed configuration files: each must be rejected with the YAML path of the field, and
 //! the reason, before anything starts.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 use testbed_core::config::ConfigError;
 use testbed_core::Config;

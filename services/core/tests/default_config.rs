@@ -1,3 +1,5 @@
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 use std::path::Path;
 use testbed_core::{body::Body, landmarks::LandmarkMap, Config};
 

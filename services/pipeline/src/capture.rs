@@ -28,7 +28,10 @@ pub fn run(config: &Config, args: &CaptureArgs) -> Result<()> {
     match args.source {
         FrameSource::Render => run_render(config, domain, args.seed),
         FrameSource::Replay => {
-            let dir = args.replay.as_deref().ok_or_else(|| anyhow!("--source replay needs --replay DIR"))?;
+            let dir = args
+                .replay
+                .as_deref()
+                .ok_or_else(|| anyhow!("--source replay needs --replay DIR"))?;
             run_replay(config, domain, dir)
         }
         FrameSource::Rpicam => run_rpicam(config, domain),
@@ -46,7 +49,10 @@ fn run_render(config: &Config, domain: &str, seed: u64) -> Result<()> {
         &body,
         marker_bitmaps(config.body.marker_dictionary, body.pads.len())?,
     )?;
-    tracing::info!("capture (render) ready on {}: {w}x{h} Mono8", names::service(domain, names::FRAMES));
+    tracing::info!(
+        "capture (render) ready on {}: {w}x{h} Mono8",
+        names::service(domain, names::FRAMES)
+    );
     serve(&runner, config, domain, |Take { state: st, station, seq, .. }| {
         let mut sample = frames.sender.publisher.loan_slice_uninit(w * h)?;
         // Render where the simulated stage really is (homing, backlash and missed steps
@@ -156,9 +162,8 @@ pub fn serve(
     let mut state: Option<StageState> = None;
     let mut seq = 0u64;
     let mut stop = false;
-    let settled_at = |s: &Option<StageState>, station: u32| {
-        s.filter(|s| s.settled == 1 && s.station == station)
-    };
+    let settled_at =
+        |s: &Option<StageState>, station: u32| s.filter(|s| s.settled == 1 && s.station == station);
     while !stop && runner.wait(Duration::MAX, |_| Ok(()))? == Woke::Handled {
         states.take_wakeups()?;
         state = states.latest()?.or(state);
@@ -176,7 +181,10 @@ pub fn serve(
                 state = states.latest()?.or(state);
             }
             let Some(st) = settled_at(&state, cmd.station) else {
-                tracing::warn!("capture for station {} refused: the stage is not settled there", cmd.station);
+                tracing::warn!(
+                    "capture for station {} refused: the stage is not settled there",
+                    cmd.station
+                );
                 server.reply(request, Reply { code: REPLY_FAILED, value: 0 })?;
                 continue;
             };
@@ -184,7 +192,8 @@ pub fn serve(
             let mut failed = None;
             for k in 0..cmd.frames {
                 let started = Instant::now();
-                if let Err(e) = take(Take { state: &st, station: cmd.station, seq, first: k == 0 }) {
+                if let Err(e) = take(Take { state: &st, station: cmd.station, seq, first: k == 0 })
+                {
                     failed = Some(e);
                     break;
                 }
@@ -203,7 +212,12 @@ pub fn serve(
                     server.reply(request, Reply { code, value: taken as u64 })?
                 }
                 Some(e) => {
-                    tracing::error!("station {}: frame {} of {}: {e:#}", cmd.station, taken + 1, cmd.frames);
+                    tracing::error!(
+                        "station {}: frame {} of {}: {e:#}",
+                        cmd.station,
+                        taken + 1,
+                        cmd.frames
+                    );
                     server.reply(request, Reply { code: REPLY_FAILED, value: taken as u64 })?;
                     if e.is::<SourceGone>() {
                         return Err(e);

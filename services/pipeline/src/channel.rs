@@ -137,7 +137,10 @@ fn open_event(node: &Node<Svc>, domain: &str, name: &str) -> Result<event::PortF
 
 /// A publish-subscribe service of `Payload` (a fixed-size message, or `[u8]` for frames) with
 /// a user header, and its event service.
-pub struct Channel<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()> {
+pub struct Channel<
+    Payload: Debug + IceoryxSend + ?Sized + 'static,
+    Header: Debug + ZeroCopySend = (),
+> {
     pub spec: Spec,
     /// `testbed/<domain>/<name>`, for messages.
     pub full_name: String,
@@ -179,7 +182,10 @@ impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySe
         Ok(Receiver { subscriber, listener, name: self.full_name.clone() })
     }
 
-    fn sender_from(&self, publisher: Publisher<Svc, Payload, Header>) -> Result<Sender<Payload, Header>> {
+    fn sender_from(
+        &self,
+        publisher: Publisher<Svc, Payload, Header>,
+    ) -> Result<Sender<Payload, Header>> {
         let notifier = self.event.notifier_builder().default_event_id(NEW_DATA).create()?;
         Ok(Sender { publisher, notifier })
     }
@@ -283,8 +289,10 @@ pub fn stage_state(node: &Node<Svc>, config: &Config, domain: &str) -> Result<St
 }
 
 /// Publishes and notifies.
-pub struct Sender<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()>
-{
+pub struct Sender<
+    Payload: Debug + IceoryxSend + ?Sized + 'static,
+    Header: Debug + ZeroCopySend = (),
+> {
     pub publisher: Publisher<Svc, Payload, Header>,
     notifier: Notifier<Svc>,
 }
@@ -307,8 +315,10 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
 }
 
 /// Receives, with the listener a WaitSet wakes on.
-pub struct Receiver<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend = ()>
-{
+pub struct Receiver<
+    Payload: Debug + IceoryxSend + ?Sized + 'static,
+    Header: Debug + ZeroCopySend = (),
+> {
     pub subscriber: Subscriber<Svc, Payload, Header>,
     pub listener: Listener<Svc>,
     name: String,

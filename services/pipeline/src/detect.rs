@@ -95,17 +95,24 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
             }
             let frame = wire::frame_meta(&header);
             let prior = latest.filter(|e| e.header.seq < header.seq).map(|e| {
-                let b = carry(&params, feed_forward, &wire::frame_meta(&e.header), &wire::belief(&e), &frame);
+                let b = carry(
+                    &params,
+                    feed_forward,
+                    &wire::frame_meta(&e.header),
+                    &wire::belief(&e),
+                    &frame,
+                );
                 Prior { pose: b.state.pose(), cov: b.cov }
             });
             let report = {
                 let (w, h) = (header.width as usize, header.height as usize);
                 let mat = borrow_mono8(sample.payload(), w, h)?;
                 // KLT only between frames at rest at one station; a stage move re-associates.
-                let prev_mat = match prev.as_ref().filter(|p| p.user_header().station == header.station) {
-                    Some(p) => Some(borrow_mono8(p.payload(), w, h)?),
-                    None => None,
-                };
+                let prev_mat =
+                    match prev.as_ref().filter(|p| p.user_header().station == header.station) {
+                        Some(p) => Some(borrow_mono8(p.payload(), w, h)?),
+                        None => None,
+                    };
                 tracker.process(prev_mat.as_ref(), &mat, prior.as_ref())?
             }; // both Mat headers are gone before either sample is released
             prev = Some(sample); // the previous frame's sample is released here

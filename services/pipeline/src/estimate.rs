@@ -18,8 +18,8 @@ use testbed_core::Config;
 use testbed_ipc_types::*;
 
 use crate::args::EstimateArgs;
-use crate::natural::Detection;
 use crate::channel;
+use crate::natural::Detection;
 use crate::runner::Runner;
 use crate::wire;
 
@@ -43,7 +43,8 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
             header.stamps.estimate_in_ns = monotonic_ns();
             let frame = wire::frame_meta(&header);
             let filter = filter.get_or_insert_with(|| {
-                let initial = initial(config, source, &model.camera, &model.map, batch, &frame.stage_pose);
+                let initial =
+                    initial(config, source, &model.camera, &model.map, batch, &frame.stage_pose);
                 Estimator::new(model.clone(), initial)
             });
             let pixels =

@@ -120,7 +120,10 @@ impl Runner {
     }
 
     /// Wait and handle until SIGINT or SIGTERM (`Ok`) or until `on_wake` fails.
-    pub fn run(&self, mut on_wake: impl FnMut(WaitSetAttachmentId<Svc>) -> Result<()>) -> Result<()> {
+    pub fn run(
+        &self,
+        mut on_wake: impl FnMut(WaitSetAttachmentId<Svc>) -> Result<()>,
+    ) -> Result<()> {
         while self.wait(Duration::MAX, &mut on_wake)? == Woke::Handled {}
         Ok(())
     }

@@ -1,6 +1,9 @@
 //! The frame path never copies: the renderer writes into the loaned sample, and the Mat the
 //! detector reads is a header over the received sample's bytes in shared memory.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use testbed_core::body::Body;
 use testbed_core::Config;
 use testbed_ipc_types::FrameHeader;

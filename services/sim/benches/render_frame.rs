@@ -1,6 +1,9 @@
 //! One 1536 x 864 frame of the default scene (0.35 m, turntable 30 deg), without and with
 //! 4 x 4 supersampling.
 
+// A benchmark states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion};

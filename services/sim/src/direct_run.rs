@@ -9,9 +9,9 @@ use rand_distr::{Distribution, StandardNormal};
 use testbed_core::body::{Body, BodyError};
 use testbed_core::camera::Camera;
 use testbed_core::config::Config;
+use testbed_core::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model};
 use testbed_core::geometry::{exp_map, Pose};
 use testbed_core::landmarks::LandmarkMap;
-use testbed_core::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model};
 use testbed_core::mekf::{Mekf, MekfParams, State};
 use testbed_core::record::{monotonic_ns, FrameContext, RunRow, Stamps};
 
@@ -123,7 +123,12 @@ pub fn run_direct(
             run.observations += obs.len() as u64;
             run.mis_associated += obs.iter().filter(|o| o.id != o.true_id).count() as u64;
             let t_estimate_in_ns = monotonic_ns();
-            let frame = FrameMeta { seq: run.rows.len() as u64, station: st.index, t_s: t, stage_pose: st.pose };
+            let frame = FrameMeta {
+                seq: run.rows.len() as u64,
+                station: st.index,
+                t_s: t,
+                stage_pose: st.pose,
+            };
             let estimate = estimator.step(&frame, obs.iter().map(|o| (o.id, o.pixel)), None)?;
             let stamps = Stamps {
                 t_captured_ns,
@@ -142,7 +147,8 @@ pub fn run_direct(
                 light_level: st.light_level,
             };
             let b = &estimate.belief;
-            let row = RunRow::new(&ctx, &st.pose, &b.state.pose(), &b.cov, &estimate.report, stamps);
+            let row =
+                RunRow::new(&ctx, &st.pose, &b.state.pose(), &b.cov, &estimate.report, stamps);
             on_row(&row);
             run.rows.push(row);
         }

@@ -1,6 +1,9 @@
 //! The estimator closed around the direct simulator: convergence, gating, starvation
 //! recovery and Monte Carlo consistency on the shipped config.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use nalgebra::Vector3;

@@ -1,5 +1,8 @@
 //! The direct simulator's statistics are the configured ones.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use testbed_core::body::Body;

@@ -1,6 +1,9 @@
 //! The renderer's physics and bookkeeping: the cosine law, determinism, buffer checks.
 //! (Geometry against the detector is in services/vision/tests/render_consistency.rs.)
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use testbed_core::body::{Body, MarkerBitmap};
@@ -114,10 +117,7 @@ fn wrong_buffer_size_and_marker_count_are_errors() {
     let mut r: Renderer = scene::renderer(&c, &body, bitmaps(body.pads.len())).unwrap();
     let sc = scene::scene(&c, 0.25, 0.0, 1.0, 1, 0);
     let mut small = vec![0u8; 100];
-    assert!(matches!(
-        r.render(&sc, &mut small),
-        Err(RenderError::Buffer { got: 100, .. })
-    ));
+    assert!(matches!(r.render(&sc, &mut small), Err(RenderError::Buffer { got: 100, .. })));
 }
 
 #[test]

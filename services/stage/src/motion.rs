@@ -253,7 +253,9 @@ impl Axis {
     }
 }
 
+// 1 ns .. 10 s at 3 significant digits: constant bounds that hdrhistogram accepts (low >= 1,
+// high >= 2 low, sigfig <= 5), so this cannot fail.
+#[allow(clippy::expect_used)]
 fn new_jitter() -> Jitter {
-    // 1 ns .. 10 s at 3 significant digits; the bounds are constants, so this cannot fail.
     Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("valid histogram bounds")
 }

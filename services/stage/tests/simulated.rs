@@ -1,6 +1,9 @@
 //! The stage's two error-budget choices, proven on the simulated backend: two-speed homing and
 //! unidirectional approach; plus ramps, soft limits and switch faults.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 

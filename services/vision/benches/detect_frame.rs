@@ -2,6 +2,9 @@
 //! borrowed over the frame's bytes (what the detect daemon does with the shared-memory sample)
 //! against a Mat copied from them (what a copying pipeline would do per frame).
 
+// A benchmark states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -26,10 +29,8 @@ fn bench(c: &mut Criterion) {
     .unwrap();
     let (w, h) = (r.width(), r.height());
     let mut px = vec![0u8; w * h];
-    r.render(&scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0), &mut px)
-        .unwrap();
-    let mut detector =
-        ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
+    r.render(&scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0), &mut px).unwrap();
+    let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
     let mut found = Vec::new();
     detector.detect(&borrow_mono8(&px, w, h).unwrap(), &mut found).unwrap();
     assert!(found.len() >= 5, "the bench frame shows {} markers", found.len());

@@ -2,6 +2,9 @@
 //! through the configured camera (distortion included) from 20 poses that cover the image,
 //! detected, and calibrated. The known camera must come back.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use testbed_core::camera::Camera;

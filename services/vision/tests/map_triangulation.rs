@@ -3,6 +3,9 @@
 //! wrong surface; triangulation over a turntable survey (the parallax comes from the table)
 //! pulls the landmarks back to where the keypoints really are.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use testbed_core::body::Body;

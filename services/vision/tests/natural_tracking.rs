@@ -5,6 +5,9 @@
 //! and almost none on another feature. This pins the keypoint positions (the pyramid-level correction) and the
 //! re-association after a stage move, which decided the natural path's accuracy.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use testbed_core::body::Body;
@@ -67,8 +70,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             let image = borrow_mono8(&px, w, h).unwrap();
             // The first frame at a range: the stage moved, no KLT and no prior (whole map +
             // PnP). The second: KLT from the first, the true pose as a tight prior.
-            let prior =
-                Prior { pose: sc.pose.clone(), cov: Mekf::initial_covariance(5e-4, 1e-2, 5e-4) };
+            let prior = Prior { pose: sc.pose, cov: Mekf::initial_covariance(5e-4, 1e-2, 5e-4) };
             let prev_image =
                 prev.as_ref().filter(|_| f == 1).map(|p| borrow_mono8(p, w, h).unwrap());
             let report =

@@ -3,6 +3,9 @@
 //! through the camera model, says they are. Any convention error (pixel centre, corner order,
 //! distortion sign, frame handedness) fails it.
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 
 use testbed_core::body::Body;

@@ -78,7 +78,11 @@ impl Validator {
         if !(n > 1e-9 && n.is_finite()) {
             self.push(field, format!("{a:?}"), "must be a non-zero direction");
         } else if (n - 1.0).abs() > 1e-3 {
-            self.push(field, format!("{a:?}"), &format!("must be a unit vector (its norm is {n:.4})"));
+            self.push(
+                field,
+                format!("{a:?}"),
+                &format!("must be a unit vector (its norm is {n:.4})"),
+            );
         }
     }
 }
@@ -102,8 +106,12 @@ impl Config {
         v.at("natural", |v| self.natural.check(v));
         v.at("ipc", |v| self.ipc.check(v));
         self.check_pins(v);
-        if self.camera.width_px % 2 != 0 || self.camera.height_px % 2 != 0 {
-            v.push_at("camera.width_px", self.camera.width_px, "YUV420 needs an even width and height");
+        if !self.camera.width_px.is_multiple_of(2) || !self.camera.height_px.is_multiple_of(2) {
+            v.push_at(
+                "camera.width_px",
+                self.camera.width_px,
+                "YUV420 needs an even width and height",
+            );
         }
     }
 
@@ -152,7 +160,8 @@ impl CameraConfig {
         v.range("cy_px", self.cy_px, 0.0, self.height_px as f64);
         let d = &self.distortion;
         v.at("distortion", |v| {
-            for (name, k) in [("k1", d.k1), ("k2", d.k2), ("p1", d.p1), ("p2", d.p2), ("k3", d.k3)] {
+            for (name, k) in [("k1", d.k1), ("k2", d.k2), ("p1", d.p1), ("p2", d.p2), ("k3", d.k3)]
+            {
                 v.range(name, k, -2.0, 2.0);
             }
         });

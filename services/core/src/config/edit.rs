@@ -63,8 +63,8 @@ pub fn with_values(text: &str, section: &str, keys: &[(&str, String)]) -> Result
 /// Replace the values of `keys` in `section` of the config file at `path`, checked first.
 pub fn set_in_place(path: &Path, section: &str, keys: &[(&str, String)]) -> Result<(), EditError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path)
-        .map_err(|err| EditError::Read { file: file.clone(), err })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|err| EditError::Read { file: file.clone(), err })?;
     let out = with_values(&text, section, keys)
         .map_err(|path| EditError::Missing { file: file.clone(), path })?;
     Config::parse(&out, path)?;

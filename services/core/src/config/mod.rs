@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use crate::dictionary::MarkerDictionary;
-pub use check::MAX_STEP_RATE_HZ;
 use check::Validator;
+pub use check::MAX_STEP_RATE_HZ;
 
 mod check;
 pub mod edit;
@@ -663,7 +663,11 @@ impl Config {
 
     /// The problems with a batch of at most `capacity` observations (the wire's
     /// `MAX_OBSERVATIONS`, which this crate cannot see): every detector's output must fit.
-    pub fn check_observation_capacity(&self, file: &Path, capacity: usize) -> Result<(), ConfigError> {
+    pub fn check_observation_capacity(
+        &self,
+        file: &Path,
+        capacity: usize,
+    ) -> Result<(), ConfigError> {
         let mut v = Validator::default();
         let landmarks = self.body.placement.count as usize * 4;
         if landmarks > capacity {
