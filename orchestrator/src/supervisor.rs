@@ -324,11 +324,16 @@ impl Ports {
         let _estimates = ws.attach_notification(&self.estimates.listener)?;
         let _stage = ws.attach_notification(&self.stage.listener)?;
         let _capture = ws.attach_notification(&self.capture.listener)?;
+        let mut last_check = Instant::now();
         loop {
             if let Some(v) = step(self)? {
                 return Ok(v);
             }
             children.check()?;
+            if last_check.elapsed() >= CHILD_CHECK {
+                last_check = Instant::now();
+                self.clean_up_dead_peers();
+            }
             let now = Instant::now();
             if deadline::expired(now, deadline) {
                 bail!("{what}: timed out");
@@ -337,6 +342,16 @@ impl Ports {
             if self.runner.wait(nap, |_| Ok(()))? == Woke::Stop {
                 bail!("interrupted (SIGINT or SIGTERM) while {what}: the stage is disabled and the daemons stopped");
             }
+        }
+    }
+
+    /// Reclaim what processes that died left in the domain's services (an attached tool
+    /// killed mid-run): their ports are removed, so no publisher waits on a dead subscriber,
+    /// and listeners of their notifiers get `NOTIFIER_DEAD`.
+    fn clean_up_dead_peers(&self) {
+        let state = self.runner.node().try_cleanup_dead_nodes();
+        if state.cleanups > 0 {
+            tracing::warn!("cleaned up {} dead process(es) attached to the pipeline", state.cleanups);
         }
     }
 
@@ -464,6 +479,7 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
         if let Err(e) = children.check() {
             break Err(e);
         }
+        ports.clean_up_dead_peers();
         // Estimates are not ours to keep here: drain them so the pipeline never waits on us.
         ports.estimates.take_wakeups()?;
         while ports.estimates.receive()?.is_some() {}
