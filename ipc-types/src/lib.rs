@@ -161,6 +161,9 @@ pub struct PoseEstimate {
     /// 1 when the update was skipped because too few landmarks were predicted in view (a bald
     /// patch): the filter propagated without starvation inflation, nothing was wrong.
     pub coasted: u32,
+    /// Estimates the estimator has published before this one: consecutive on the lossless
+    /// channel, so an observer that fell behind counts what it lost from the gaps.
+    pub index: u64,
 }
 
 impl Default for PoseEstimate {
@@ -180,6 +183,7 @@ impl Default for PoseEstimate {
             starvation: 0,
             detection: DetectionStats::default(),
             coasted: 0,
+            index: 0,
         }
     }
 }
@@ -272,6 +276,8 @@ pub mod names {
     pub const FRAMES: &str = "frames";
     pub const OBSERVATIONS: &str = "observations";
     pub const ESTIMATES: &str = "estimates";
+    /// The same estimates for observers attached by hand, bounded (drop oldest).
+    pub const ESTIMATES_OBSERVED: &str = "estimates/observed";
     pub const STAGE_STATE: &str = "stage/state";
     pub const STAGE_COMMAND: &str = "stage/command";
     pub const CAPTURE_COMMAND: &str = "capture/command";
@@ -332,7 +338,8 @@ mod layout {
             (offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)),
             (920, 952)
         );
-        assert_eq!(size_of::<PoseEstimate>(), 960);
+        assert_eq!(offset_of!(PoseEstimate, index), 960);
+        assert_eq!(size_of::<PoseEstimate>(), 968);
         assert_eq!(
             (
                 size_of::<StageState>(),

@@ -37,7 +37,16 @@ fn run_config(csv: &Path, fallback: &Config) -> Result<Config> {
     }
 }
 
+/// Say so, and mark the manifest, when the run in `dir` was aborted.
+fn warn_if_aborted(dir: &Path) -> Result<()> {
+    if let Some(w) = crate::run_dir::mark_if_aborted(dir)? {
+        eprintln!("warning: {w}");
+    }
+    Ok(())
+}
+
 pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
+    warn_if_aborted(args.csv.parent().unwrap_or(Path::new(".")))?;
     let config = run_config(&args.csv, config)?;
     let (rows, summary) = report::summarize_csv(&args.csv, &config)?;
     std::fs::create_dir_all(&args.out)
@@ -60,6 +69,7 @@ pub fn export(args: &ExportArgs) -> Result<()> {
     if !args.tum {
         bail!("choose a format: --tum");
     }
+    warn_if_aborted(&args.run_dir)?;
     let data = read_run_csv(&args.run_dir.join("run.csv"))?;
     for w in &data.warnings {
         eprintln!("warning: {w}");
@@ -89,6 +99,7 @@ pub fn compare(current: &Config, args: &CompareArgs) -> Result<()> {
     }
     let mut loaded = Vec::new();
     for dir in &args.runs {
+        warn_if_aborted(dir)?;
         // The run's own config sets the steady state; one an older build wrote may lack newer
         // fields, and then this config's summary settings stand in (said, not hidden).
         let config = Config::load(&dir.join("config.yaml")).unwrap_or_else(|e| {

@@ -42,13 +42,6 @@ fn on_path(program: &str) -> bool {
         .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join(program).is_file()))
 }
 
-/// Bytes the frames service preallocates for one publisher (see DESIGN: subscribers x
-/// (buffer + borrowed) + history + loaned), the largest single demand on /dev/shm.
-fn frames_shm_bytes(config: &Config) -> u64 {
-    let frame = config.camera.width_px as u64 * config.camera.height_px as u64;
-    frame * (8 * (config.ipc.frame_buffers as u64 + 2) + 1)
-}
-
 fn checks(config: &Config) -> Vec<Check> {
     let mut out = Vec::new();
     let model = read("/proc/device-tree/model");
@@ -82,8 +75,8 @@ fn checks(config: &Config) -> Vec<Check> {
         ),
     });
 
-    let need = frames_shm_bytes(config);
-    out.push(match statvfs("/dev/shm") {
+    let need = testbed_pipeline::channel::frames_shm_bytes(config);
+    out.push(match testbed_pipeline::channel::free_bytes("/dev/shm") {
         Some(free) if free >= 2 * need => check(
             "/dev/shm",
             Level::Ok,
@@ -204,17 +197,6 @@ fn checks(config: &Config) -> Vec<Check> {
     out
 }
 
-/// Free bytes of a filesystem.
-fn statvfs(path: &str) -> Option<u64> {
-    let c = std::ffi::CString::new(path).ok()?;
-    // SAFETY: statvfs is a plain C struct of integers, for which all zeroes is a valid value.
-    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
-    // SAFETY: c is a valid C string and s a properly sized out-parameter.
-    (unsafe { libc::statvfs(c.as_ptr(), &mut s) } == 0)
-        .then(|| s.f_bavail as u64 * s.f_frsize as u64)
-}
-
-/// Can a step thread get SCHED_FIFO here? Try it on a scratch thread.
 fn realtime() -> Check {
     let granted = std::thread::spawn(testbed_stage::io::try_realtime)
         .join()

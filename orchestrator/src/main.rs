@@ -8,6 +8,7 @@ mod calibrate;
 mod diagram;
 mod doctor;
 mod map_cmd;
+mod owner;
 mod profile;
 mod render_cmd;
 mod run_dir;
@@ -169,6 +170,9 @@ enum ConfigCommand {
     Check,
 }
 
+/// How long a tool attached by hand waits for the pipeline it names.
+const ATTACH_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
+
 fn main() {
     // iceoryx2 warns on every start that it runs without a config file; that is intended.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
@@ -177,6 +181,9 @@ fn main() {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        // Colour only for a person at a terminal: daemon logs and the manifest's failures
+        // (which quote them) stay plain text.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {e:#}");
@@ -230,8 +237,14 @@ fn run(cli: Cli) -> Result<()> {
             };
             supervisor::up(&cli.config, &config, &logs, &opts)
         }
-        Command::Log { domain, out } => testbed_pipeline::logger::run(&config, &domain, &out),
-        Command::Record { domain, out } => testbed_pipeline::recorder::run(&config, &domain, &out),
+        Command::Log { domain, out } => {
+            testbed_pipeline::channel::require_pipeline(&config, &domain, ATTACH_WAIT)?;
+            testbed_pipeline::logger::attach(&config, &domain, &out)
+        }
+        Command::Record { domain, out } => {
+            testbed_pipeline::channel::require_pipeline(&config, &domain, ATTACH_WAIT)?;
+            testbed_pipeline::recorder::run(&config, &domain, &out)
+        }
         Command::Stage(args) => stage_cmd::run(&config, &args),
         Command::Profile(args) => profile::run(&config, &args),
         Command::Doctor => doctor::run(&config),

@@ -1,6 +1,7 @@
 //! `testbed profile`: per-stage latency of a running pipeline, from the stamps every estimate
-//! carries (CLOCK_MONOTONIC is system-wide, so each message alone gives every span). It is one
-//! more subscriber on `estimates`, draining on every wake: it adds no work to the pipeline.
+//! carries (CLOCK_MONOTONIC is system-wide, so each message alone gives every span). It is an
+//! observer on `estimates/observed`, the bounded copy: it adds no work to the pipeline, and if
+//! it falls behind it loses its oldest samples rather than holding the estimator.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -170,7 +171,7 @@ pub fn run(config: &Config, args: &ProfileArgs) -> Result<()> {
     }
     let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
     let runner = Runner::new(channel::node("profile")?)?;
-    let estimates = channel::estimates(runner.node(), config, &domain)?;
+    let estimates = channel::observed_estimates(runner.node(), config, &domain)?;
     if estimates.number_of_publishers() == 0 {
         bail!(
             "no pipeline on domain {domain} (nothing publishes {}); start one with `testbed up` \

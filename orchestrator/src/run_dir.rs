@@ -18,9 +18,13 @@ struct Manifest {
     git_revision: String,
     command: Vec<String>,
     config: String,
+    /// The process that writes this run: while `status` is `running`, a run whose writer is
+    /// gone was aborted (see [`mark_if_aborted`]).
+    pid: u32,
     started: String,
     ended: Option<String>,
-    /// `running` until finished; then `ok` or `failed`.
+    /// `running` until finished; then `ok` or `failed` (or `aborted`, set by the next command
+    /// that finds the writer dead).
     status: String,
     failures: Vec<String>,
 }
@@ -77,6 +81,7 @@ impl RunDir {
                 git_revision: git_revision(),
                 command: std::env::args().collect(),
                 config: config_path.display().to_string(),
+                pid: std::process::id(),
                 started: now(),
                 ended: None,
                 status: "running".into(),
@@ -114,5 +119,58 @@ impl RunDir {
     pub fn write_text(&self, name: &str, text: &str) -> Result<()> {
         let p = self.path.join(name);
         std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))
+    }
+}
+
+/// Whether the process `pid` still exists.
+fn alive(pid: u32) -> bool {
+    Path::new(&format!("/proc/{pid}")).exists()
+}
+
+/// A run whose manifest says `running` but whose writer is gone (killed, the machine lost
+/// power) is marked `aborted` here, by whichever command touches it next, and the returned
+/// warning says so. `None` for a finished run, one still running, or a directory without a
+/// manifest.
+pub fn mark_if_aborted(dir: &Path) -> Result<Option<String>> {
+    let path = dir.join("manifest.json");
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
+    let mut m: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let pid = m["pid"].as_u64().and_then(|p| u32::try_from(p).ok());
+    if m["status"] != "running" || pid.is_some_and(alive) {
+        return Ok(None);
+    }
+    let who = pid.map_or("its writer (no pid recorded)".to_string(), |p| format!("pid {p}"));
+    let why = format!("aborted: {who} is gone and never finished the run (found {})", now());
+    m["status"] = "aborted".into();
+    if let Some(f) = m["failures"].as_array_mut() {
+        f.push(why.clone().into());
+    }
+    std::fs::write(&path, serde_json::to_string_pretty(&m)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(Some(format!("{}: {why}; its rows end where it stopped", dir.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_whose_writer_died_is_marked_aborted_once_and_a_live_one_is_left_alone() {
+        let tmp = tempfile::tempdir().unwrap();
+        let m = |pid: u32, status: &str| {
+            format!(r#"{{"pid": {pid}, "status": "{status}", "failures": []}}"#)
+        };
+        std::fs::write(tmp.path().join("manifest.json"), m(std::process::id(), "running")).unwrap();
+        assert_eq!(mark_if_aborted(tmp.path()).unwrap(), None);
+        // pid_max is at most 2^22: this pid cannot exist.
+        std::fs::write(tmp.path().join("manifest.json"), m(4_194_305, "running")).unwrap();
+        let w = mark_if_aborted(tmp.path()).unwrap().unwrap();
+        assert!(w.contains("aborted") && w.contains("pid 4194305"), "{w}");
+        let after: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(tmp.path().join("manifest.json")).unwrap())
+                .unwrap();
+        assert_eq!(after["status"], "aborted");
+        assert_eq!(mark_if_aborted(tmp.path()).unwrap(), None);
     }
 }

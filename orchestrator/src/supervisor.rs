@@ -30,6 +30,7 @@ use testbed_pipeline::runner::{Runner, Woke};
 use testbed_pipeline::wire;
 use testbed_sim::sweep::stations;
 
+use crate::owner::DomainOwner;
 use crate::run_dir::RunDir;
 
 /// How long the daemons get to connect, and how long a station may take beyond its expected
@@ -64,6 +65,23 @@ pub mod deadline {
     /// How long to sleep at `now` before looking again: until the deadline, at most `tick`.
     pub fn next_wake(now: Instant, deadline: Instant, tick: Duration) -> Duration {
         deadline.saturating_duration_since(now).min(tick)
+    }
+
+    /// A nap that overslept by more than this was a pause of the supervisor (Ctrl-Z, SIGSTOP)
+    /// or of the whole machine, not slowness.
+    pub const PAUSE: Duration = Duration::from_secs(1);
+
+    /// The deadline after a nap of `asked` that took `took`: time the pipeline was not
+    /// running does not count against it. While a daemon is stopped (SIGSTOP) the whole nap
+    /// is added; a nap that overslept by more than [`PAUSE`] adds the oversleep.
+    pub fn after_nap(deadline: Instant, asked: Duration, took: Duration, daemon_stopped: bool) -> Instant {
+        if daemon_stopped {
+            deadline + took
+        } else if took > asked + PAUSE {
+            deadline + (took - asked)
+        } else {
+            deadline
+        }
     }
 }
 
@@ -221,6 +239,20 @@ impl Children {
     fn check(&mut self) -> Result<()> {
         self.0.iter_mut().try_for_each(Daemon::check)
     }
+
+    /// The first daemon that is stopped (SIGSTOP, Ctrl-Z of it alone), if any.
+    fn stopped(&self) -> Option<&'static str> {
+        self.0.iter().find(|d| process_stopped(d.child.id())).map(|d| d.name)
+    }
+}
+
+/// Whether process `pid` is stopped by a signal (state `T` in /proc/PID/stat).
+fn process_stopped(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        // The state follows the command name, which is in parentheses and may hold spaces.
+        .and_then(|s| s.rsplit_once(')').map(|(_, rest)| rest.trim_start().starts_with('T')))
+        .unwrap_or(false)
 }
 
 impl Drop for Children {
@@ -232,10 +264,19 @@ impl Drop for Children {
     }
 }
 
+/// What must hold before a pipeline touches anything: the domain is ours alone, and its
+/// shared memory fits.
+fn preflight(config: &Config, opts: &PipelineOptions) -> Result<DomainOwner> {
+    let owner = DomainOwner::acquire(&opts.domain)?;
+    channel::check_shared_memory(config)?;
+    Ok(owner)
+}
+
 pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptions) -> Result<()> {
     if let Some(r) = opts.record.as_ref().filter(|r| r.exists()) {
         bail!("{}: already exists; a recording is never overwritten", r.display());
     }
+    let _owner = preflight(config, opts)?;
     let mut dir = RunDir::create(out, config_path)?;
     let result =
         sweep(config, &dir, opts).and_then(|received| summarize(config, &dir, received, opts));
@@ -324,7 +365,9 @@ impl Ports {
         let _estimates = ws.attach_notification(&self.estimates.listener)?;
         let _stage = ws.attach_notification(&self.stage.listener)?;
         let _capture = ws.attach_notification(&self.capture.listener)?;
+        let mut deadline = deadline;
         let mut last_check = Instant::now();
+        let mut reported_stop = None;
         loop {
             if let Some(v) = step(self)? {
                 return Ok(v);
@@ -334,12 +377,22 @@ impl Ports {
                 last_check = Instant::now();
                 self.clean_up_dead_peers();
             }
+            let stopped = children.stopped();
+            if stopped != reported_stop {
+                match stopped {
+                    Some(name) => tracing::warn!("the {name} daemon is stopped (SIGSTOP): waiting for it to continue"),
+                    None => tracing::info!("every daemon runs again"),
+                }
+                reported_stop = stopped;
+            }
             let now = Instant::now();
             if deadline::expired(now, deadline) {
                 bail!("{what}: timed out");
             }
             let nap = deadline::next_wake(now, deadline, CHILD_CHECK);
-            if self.runner.wait(nap, |_| Ok(()))? == Woke::Stop {
+            let woke = self.runner.wait(nap, |_| Ok(()))?;
+            deadline = deadline::after_nap(deadline, nap, now.elapsed(), stopped.is_some());
+            if woke == Woke::Stop {
                 bail!("interrupted (SIGINT or SIGTERM) while {what}: the stage is disabled and the daemons stopped");
             }
         }
@@ -379,6 +432,11 @@ fn launch(
     let d = &opts.domain;
     let runner = Runner::new(channel::node("supervisor")?)?;
     let node = runner.node();
+    // A previous owner of the domain that died left its services: reclaim them first.
+    let cleaned = node.try_cleanup_dead_nodes();
+    if cleaned.cleanups > 0 {
+        tracing::info!("reclaimed what {} dead process(es) left in shared memory", cleaned.cleanups);
+    }
     // The supervisor creates every service first, with the settings it owns.
     let services = Services {
         frames: channel::frames(node, config, d)?,
@@ -461,6 +519,7 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
     if logs.exists() {
         bail!("{}: already exists; choose another --logs", logs.display());
     }
+    let _owner = preflight(config, opts)?;
     std::fs::create_dir_all(logs).with_context(|| format!("creating {}", logs.display()))?;
     let config_copy = logs.join("config.yaml");
     std::fs::copy(config_path, &config_copy)
@@ -625,6 +684,18 @@ mod tests {
             Duration::from_millis(30_500)
         );
         assert_eq!(stage_move(t0, 10.0, 0.0, Duration::ZERO), t0);
+    }
+
+    #[test]
+    fn time_the_pipeline_was_paused_does_not_count_against_it() {
+        let d = Instant::now() + Duration::from_secs(30);
+        let nap = Duration::from_millis(200);
+        // An ordinary nap, even a late one within the margin: no change.
+        assert_eq!(after_nap(d, nap, Duration::from_millis(1100), false), d);
+        // The supervisor was stopped for a minute: the oversleep is added.
+        assert_eq!(after_nap(d, nap, Duration::from_secs(60), false), d + Duration::from_millis(59_800));
+        // A daemon is stopped: every nap counts as paused.
+        assert_eq!(after_nap(d, nap, nap, true), d + nap);
     }
 
     #[test]

@@ -6,22 +6,8 @@
 use std::path::Path;
 use std::process::Command;
 
-fn short_config(dir: &Path, stations: &str, frames: u32) -> std::path::PathBuf {
-    let text =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
-            .unwrap();
-    let text = text
-        .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", &format!("stations_m: {stations}"), 1)
-        .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
-        .replacen("steady_state_after: 10 ", "steady_state_after: 2 ", 1)
-        // One ray per pixel: these tests are of the plumbing, and several pipelines share the
-        // two cores while they run.
-        .replacen("    supersample: 3 ", "    supersample: 1 ", 1);
-    assert!(text.contains("    supersample: 1 "), "the shipped config changed shape");
-    let path = dir.join("config.yaml");
-    std::fs::write(&path, text).unwrap();
-    path
-}
+mod common;
+use common::*;
 
 #[test]
 fn a_short_rendered_sweep_through_the_processes_logs_every_frame() {
@@ -70,57 +56,6 @@ fn a_short_rendered_sweep_through_the_processes_logs_every_frame() {
         serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["status"], "ok", "{manifest}");
     assert!(out.join("errors.png").is_file() && out.join("summary.json").is_file());
-}
-
-fn pids_of(pattern: &str) -> Vec<i32> {
-    std::fs::read_dir("/proc")
-        .unwrap()
-        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<i32>().ok())
-        .filter(|pid| {
-            std::fs::read(format!("/proc/{pid}/cmdline"))
-                .map(|c| String::from_utf8_lossy(&c).replace('\0', " ").contains(pattern))
-                .unwrap_or(false)
-        })
-        .collect()
-}
-
-/// Wait (up to two minutes) until a CSV being written has `n` lines, header included.
-fn wait_for_lines(csv: &Path, n: usize) {
-    let start = std::time::Instant::now();
-    while std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0) < n {
-        assert!(start.elapsed().as_secs() < 120, "{} never reached {n} lines", csv.display());
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-}
-
-/// A child that cannot outlive a failed test (it would hold the test's output open).
-struct KillOnDrop(std::process::Child);
-
-impl Drop for KillOnDrop {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn spawn_run(config: &Path, out: &Path, domain: &str) -> std::process::Child {
-    Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args([
-            "--config",
-            config.to_str().unwrap(),
-            "run",
-            "--simulate",
-            "--out",
-            out.to_str().unwrap(),
-            "--domain",
-            domain,
-            "--time-scale",
-            "0.02",
-        ])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap()
 }
 
 #[test]
@@ -178,6 +113,15 @@ fn a_killed_supervisor_takes_its_daemons_down_and_the_stage_disables_first() {
     }
     let log = std::fs::read_to_string(out.join("logs/stage.log")).unwrap();
     assert!(log.contains("stage disabled: drivers off, light off"), "{log}");
+    // The manifest still says "running": the next command that touches the run marks it
+    // aborted and warns, once.
+    assert_eq!(manifest(&out)["status"], "running");
+    let o = testbed().args(["export", "--tum", out.to_str().unwrap()]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && err.contains("aborted"), "{err}");
+    assert_eq!(manifest(&out)["status"], "aborted");
+    let o = testbed().args(["export", "--tum", out.to_str().unwrap()]).output().unwrap();
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("aborted"));
 }
 
 #[test]
@@ -259,9 +203,17 @@ fn sigint_disables_the_stage_stops_the_children_and_marks_the_run() {
         .contains("stage disabled"));
     std::thread::sleep(std::time::Duration::from_millis(200));
     assert!(pids_of(&format!("--domain {domain}")).is_empty(), "daemons left running");
-    // What was logged is complete rows only.
+    // What was logged is complete rows only, and capture stopped within a few frames of the
+    // signal, not at the end of the station's 40.
     let data = testbed_analysis::read::read_run_csv(&csv).unwrap();
     assert!(data.warnings.is_empty() && !data.rows.is_empty());
+    assert!(data.rows.len() < 12, "{} frames after SIGINT at frame 2", data.rows.len());
+    // Files carry no terminal colour codes.
+    for log in ["stage", "capture", "estimate"] {
+        let text = std::fs::read_to_string(out.join(format!("logs/{log}.log"))).unwrap();
+        assert!(!text.contains('\x1b'), "ANSI codes in {log}.log");
+    }
+    assert!(!manifest.to_string().contains("\\u001b"), "ANSI codes in the manifest");
 }
 
 #[test]

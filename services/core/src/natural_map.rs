@@ -1,8 +1,10 @@
 //! The natural landmark map: surface features of the body with an ORB descriptor each, built
 //! by `testbed map build` from a fiducial run (its poses are good) and read by the natural
-//! detect and estimate daemons. Stored as one postcard-encoded file behind a magic and a
-//! format version, with its provenance (the run and config it came from, how it checked
-//! against the truth), so a map cannot be mistaken for another body's.
+//! detect and estimate daemons. Stored as one postcard-encoded file behind a magic, a format
+//! version and a CRC-32 of the payload, with its provenance (the run and config it came from,
+//! how it checked against the truth), so a map cannot be mistaken for another body's, and a
+//! damaged one is refused rather than read. Every value is checked on load (finite, unit
+//! normals, non-negative scatter), naming the landmark.
 
 use std::path::Path;
 
@@ -19,7 +21,10 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
 }
 
 const MAGIC: &[u8; 8] = b"TBNATMAP";
-const FORMAT: u32 = 2;
+/// 3: a CRC-32 of the payload follows the version.
+const FORMAT: u32 = 3;
+/// Magic, format, checksum.
+const HEADER: usize = 16;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NaturalLandmark {
@@ -78,6 +83,10 @@ pub enum NaturalMapError {
     Format { file: String, found: u32 },
     #[error("{file}: corrupt natural map: {err}")]
     Decode { file: String, err: postcard::Error },
+    #[error("{file}: corrupt natural map: checksum {found:08x}, the header says {expected:08x}")]
+    Checksum { file: String, found: u32, expected: u32 },
+    #[error("{file}: landmark {id}: {what}")]
+    Landmark { file: String, id: usize, what: String },
     #[error("encoding the natural map: {0}")]
     Encode(postcard::Error),
     #[error("{file}: built for {what} {map}, but the config has {config}")]
@@ -88,9 +97,11 @@ pub enum NaturalMapError {
 
 impl NaturalMap {
     pub fn write(&self, path: &Path) -> Result<(), NaturalMapError> {
+        let payload = postcard::to_stdvec(self).map_err(NaturalMapError::Encode)?;
         let mut bytes = MAGIC.to_vec();
         bytes.extend_from_slice(&FORMAT.to_le_bytes());
-        bytes.extend(postcard::to_stdvec(self).map_err(NaturalMapError::Encode)?);
+        bytes.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+        bytes.extend(payload);
         std::fs::write(path, bytes)
             .map_err(|err| NaturalMapError::Io { file: path.display().to_string(), err })
     }
@@ -102,16 +113,47 @@ impl NaturalMap {
         if bytes.len() < 12 || &bytes[..8] != MAGIC {
             return Err(NaturalMapError::Magic { file });
         }
-        let found = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+        let word = |k: usize| u32::from_le_bytes([bytes[k], bytes[k + 1], bytes[k + 2], bytes[k + 3]]);
+        let found = word(8);
         if found != FORMAT {
             return Err(NaturalMapError::Format { file, found });
         }
-        let map: NaturalMap = postcard::from_bytes(&bytes[12..])
+        if bytes.len() < HEADER {
+            return Err(NaturalMapError::Checksum { file, found: 0, expected: 0 });
+        }
+        let (expected, found) = (word(12), crc32fast::hash(&bytes[HEADER..]));
+        if found != expected {
+            return Err(NaturalMapError::Checksum { file, found, expected });
+        }
+        let map: NaturalMap = postcard::from_bytes(&bytes[HEADER..])
             .map_err(|err| NaturalMapError::Decode { file: file.clone(), err })?;
         if map.landmarks.is_empty() || map.landmarks.len() > u32::MAX as usize {
             return Err(NaturalMapError::Size { file, count: map.landmarks.len() });
         }
+        map.check_values(&file)?;
         Ok(map)
+    }
+
+    /// Every landmark's values usable by the filter: finite positions, unit normals, a
+    /// non-negative scatter (a map written by a buggy build, or edited, says which landmark).
+    fn check_values(&self, file: &str) -> Result<(), NaturalMapError> {
+        let bad = |id: usize, what: String| NaturalMapError::Landmark { file: file.into(), id, what };
+        for (id, l) in self.landmarks.iter().enumerate() {
+            if !l.position.iter().all(|x| x.is_finite()) {
+                return Err(bad(id, format!("position {:?} is not finite", l.position)));
+            }
+            let n = Vector3::from(l.normal).norm();
+            if !n.is_finite() || (n - 1.0).abs() > 1e-6 {
+                return Err(bad(id, format!("normal {:?} is not a unit vector", l.normal)));
+            }
+            if !(l.scatter_m >= 0.0 && l.scatter_m.is_finite()) {
+                return Err(bad(id, format!("scatter_m {} is not a non-negative length", l.scatter_m)));
+            }
+            if !l.surface_offset_m.is_finite() {
+                return Err(bad(id, format!("surface_offset_m {} is not finite", l.surface_offset_m)));
+            }
+        }
+        Ok(())
     }
 
     /// Refuse a map made for another body: other semi-axes, or (simulated surfaces) another
@@ -222,9 +264,37 @@ mod tests {
         assert!(matches!(NaturalMap::read(&path), Err(NaturalMapError::Format { found: 7, .. })));
         bytes.truncate(8);
         bytes.extend_from_slice(&FORMAT.to_le_bytes());
+        bytes.extend_from_slice(&crc32fast::hash(&[0xff; 5]).to_le_bytes());
         bytes.extend_from_slice(&[0xff; 5]);
         std::fs::write(&path, &bytes).unwrap();
         assert!(matches!(NaturalMap::read(&path), Err(NaturalMapError::Decode { .. })));
+    }
+
+    #[test]
+    fn a_changed_byte_or_a_nan_landmark_is_refused_naming_what() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.bin");
+        map().write(&path).unwrap();
+        // Four bytes changed in the payload: the checksum no longer matches.
+        let mut bytes = std::fs::read(&path).unwrap();
+        let k = bytes.len() - 40;
+        for b in &mut bytes[k..k + 4] {
+            *b ^= 0x5a;
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let e = NaturalMap::read(&path).unwrap_err();
+        assert!(matches!(e, NaturalMapError::Checksum { .. }), "{e}");
+        // A well-formed file whose landmarks are not usable: the first bad one is named.
+        let mut m = map();
+        m.landmarks[1].position[0] = f64::NAN;
+        m.write(&path).unwrap();
+        let e = NaturalMap::read(&path).unwrap_err().to_string();
+        assert!(e.contains("landmark 1: position") && e.contains("not finite"), "{e}");
+        let mut m = map();
+        m.landmarks[2].normal = [0.5, 0.0, 0.0];
+        m.write(&path).unwrap();
+        let e = NaturalMap::read(&path).unwrap_err().to_string();
+        assert!(e.contains("landmark 2: normal"), "{e}");
     }
 
     #[test]

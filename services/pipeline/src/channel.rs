@@ -99,6 +99,19 @@ pub mod spec {
         }
     }
 
+    /// What observers attached by hand (a second logger, the profiler) read: the estimates
+    /// again, bounded. One that stops draining loses its oldest samples, never the pipeline's
+    /// time; it counts them by `PoseEstimate::index`.
+    pub fn observed_estimates(c: &Config) -> Spec {
+        Spec {
+            name: names::ESTIMATES_OBSERVED,
+            delivery: Delivery::DropOldest,
+            buffers: c.ipc.estimate_buffers as usize,
+            history: 0,
+            max_publishers: 2,
+        }
+    }
+
     /// History 1: a late subscriber (capture, logger, a bench tool) gets the current state at
     /// once; only the newest state matters.
     pub fn stage_state(_: &Config) -> Spec {
@@ -282,6 +295,10 @@ pub fn observations(node: &Node<Svc>, config: &Config, domain: &str) -> Result<O
 
 pub fn estimates(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Estimates> {
     Channel::open_fixed(node, domain, spec::estimates(config))
+}
+
+pub fn observed_estimates(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Estimates> {
+    Channel::open_fixed(node, domain, spec::observed_estimates(config))
 }
 
 pub fn stage_state(node: &Node<Svc>, config: &Config, domain: &str) -> Result<StageStates> {
@@ -479,4 +496,79 @@ impl<Req: Debug + ZeroCopySend + Copy + 'static> CommandClient<Req> {
         self.listener.try_wait(|_| {})?;
         Ok(pending.receive()?.map(|r| *r.payload()))
     }
+}
+
+/// Bytes the frames service preallocates for its publisher: every subscriber's buffers and
+/// borrowed samples, the history and the loan, one frame each. The pipeline's largest demand
+/// on /dev/shm by far.
+pub fn frames_shm_bytes(config: &Config) -> u64 {
+    let frame = config.camera.width_px as u64 * config.camera.height_px as u64;
+    let s = spec::frames(config);
+    frame * (MAX_SUBSCRIBERS as u64 * (s.buffers as u64 + 2) + s.history as u64 + 1)
+}
+
+/// Free bytes of the filesystem at `path`.
+pub fn free_bytes(path: &str) -> Option<u64> {
+    let c = std::ffi::CString::new(path).ok()?;
+    // SAFETY: statvfs is a plain C struct of integers, for which all zeroes is a valid value.
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: c is a valid C string and s a properly sized out-parameter.
+    (unsafe { libc::statvfs(c.as_ptr(), &mut s) } == 0)
+        .then(|| s.f_bavail as u64 * s.f_frsize as u64)
+}
+
+/// The kernel's estimate of memory available without swapping (bytes).
+fn available_memory() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+}
+
+/// Refuse a pipeline whose shared memory cannot fit: the frames service alone against the
+/// free space of /dev/shm and the available memory (tmpfs pages are memory), before anything
+/// starts, rather than a run that grows until the machine stops it.
+pub fn check_shared_memory(config: &Config) -> Result<()> {
+    let need = frames_shm_bytes(config);
+    let mib = |b: u64| b >> 20;
+    let (w, h, b) = (config.camera.width_px, config.camera.height_px, config.ipc.frame_buffers);
+    let why = format!(
+        "the frames service needs {} MiB ({w} x {h} frames, ipc.frame_buffers = {b}, up to \
+         {MAX_SUBSCRIBERS} subscribers)",
+        mib(need)
+    );
+    match free_bytes("/dev/shm") {
+        None => anyhow::bail!("/dev/shm is missing: iceoryx2 needs a tmpfs there"),
+        Some(free) if free < need => anyhow::bail!(
+            "/dev/shm has {} MiB free but {why}: enlarge it (mount -o remount,size=...) or \
+             lower the camera size or ipc.frame_buffers",
+            mib(free)
+        ),
+        Some(_) => {}
+    }
+    if let Some(avail) = available_memory().filter(|a| *a < need) {
+        anyhow::bail!(
+            "{} MiB of memory is available but {why}: lower the camera size or ipc.frame_buffers",
+            mib(avail)
+        );
+    }
+    Ok(())
+}
+
+/// For a tool attached by hand (`testbed log`, `testbed record`): fail within `wait` when no
+/// pipeline runs on `domain` (no estimator publishes), naming it, instead of waiting forever
+/// on a typo.
+pub fn require_pipeline(config: &Config, domain: &str, wait: std::time::Duration) -> Result<()> {
+    let node = node("attach-check")?;
+    let estimates = estimates(&node, config, domain)?;
+    let until = std::time::Instant::now() + wait;
+    while estimates.number_of_publishers() == 0 {
+        if std::time::Instant::now() >= until || !crate::runner::sleep(&node, std::time::Duration::from_millis(50)) {
+            anyhow::bail!(
+                "no pipeline on domain {domain} (nothing publishes {} after {wait:?}); start one \
+                 with `testbed up` or `testbed run --simulate --domain {domain}`",
+                estimates.full_name
+            );
+        }
+    }
+    Ok(())
 }

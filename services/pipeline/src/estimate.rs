@@ -32,6 +32,8 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
     let runner = Runner::new(channel::node("estimate")?)?;
     let input = channel::observations(runner.node(), config, domain)?.receiver()?;
     let output = channel::estimates(runner.node(), config, domain)?.sender()?;
+    let observed = channel::observed_estimates(runner.node(), config, domain)?.sender()?;
+    let mut published = 0u64;
     let _input = runner.waitset.attach_notification(&input.listener)?;
     let mut filter: Option<Estimator> = None;
     tracing::info!("estimate (MEKF) ready on {}", input.name());
@@ -54,7 +56,11 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
             let detection = batch.detection;
             drop(sample);
             header.stamps.estimate_out_ns = monotonic_ns();
-            output.send(wire::pose_estimate(header, &estimate, detection))?;
+            let message = wire::pose_estimate(header, &estimate, detection, published);
+            output.send(message)?;
+            // The observers' copy: 1 KB, bounded, never waits.
+            observed.send(message)?;
+            published += 1;
         }
         Ok(())
     })

@@ -3,12 +3,12 @@
 
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use testbed_core::record::{FrameContext, RunRow, RunWriter};
 use testbed_core::Config;
 use testbed_ipc_types::*;
 
-use crate::channel;
+use crate::channel::{self, Receiver};
 use crate::runner::{Runner, Woke};
 use crate::wire;
 
@@ -57,11 +57,35 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
     }
 }
 
+/// The run's own logger (`testbed daemon logger`): on the lossless estimates, so run.csv has
+/// every row; the supervisor checks it.
 pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
-    let mut writer = RunWriter::create(out)?;
     let runner = Runner::new(channel::node("logger")?)?;
     let input = channel::estimates(runner.node(), config, domain)?.receiver()?;
+    log(config, &runner, &input, out, None)
+}
+
+/// A logger attached by hand (`testbed log`): an observer on the bounded copy, so one that
+/// stops draining never holds the pipeline. What it loses is written down: `FILE.gaps.csv`
+/// gets one row per gap (the last estimate index before it, and how many are missing).
+pub fn attach(config: &Config, domain: &str, out: &Path) -> Result<()> {
+    let runner = Runner::new(channel::node("logger")?)?;
+    let input = channel::observed_estimates(runner.node(), config, domain)?.receiver()?;
+    let mut gaps_file = out.as_os_str().to_owned();
+    gaps_file.push(".gaps.csv");
+    log(config, &runner, &input, out, Some(Path::new(&gaps_file)))
+}
+
+fn log(
+    config: &Config,
+    runner: &Runner,
+    input: &Receiver<PoseEstimate>,
+    out: &Path,
+    gaps_file: Option<&Path>,
+) -> Result<()> {
+    let mut writer = RunWriter::create(out)?;
     let _input = runner.waitset.attach_notification(&input.listener)?;
+    let mut gaps = Gaps::default();
     let mut t0 = None;
     let mut rows = 0u64;
     tracing::info!("logger attached to {}, writing {}", input.name(), out.display());
@@ -71,6 +95,13 @@ pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
         input.take_wakeups()?;
         while let Some(sample) = input.receive()? {
             let e: &PoseEstimate = sample.payload();
+            if let (Some(missing), Some(file)) = (gaps.note(e.index), gaps_file) {
+                tracing::warn!(
+                    "{missing} estimates before index {} were lost (this logger fell behind)",
+                    e.index
+                );
+                gaps.write(file, e.index, missing)?;
+            }
             let t0_ns = *t0.get_or_insert(e.header.stamps.captured_ns);
             writer.write(&row(config, e, t0_ns))?;
             rows += 1;
@@ -79,6 +110,53 @@ pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
             break;
         }
     }
-    tracing::info!("logger wrote {rows} rows");
+    match gaps.missing {
+        0 => tracing::info!("logger wrote {rows} rows"),
+        m => tracing::warn!(
+            "logger wrote {rows} rows; {m} estimates were lost in {} gaps (see {})",
+            gaps.count,
+            gaps_file.map_or(String::new(), |f| f.display().to_string())
+        ),
+    }
     Ok(())
+}
+
+/// Gaps in the estimate index an observer sees.
+#[derive(Default)]
+struct Gaps {
+    last: Option<u64>,
+    missing: u64,
+    count: u64,
+    file: Option<csv::Writer<std::fs::File>>,
+}
+
+impl Gaps {
+    /// How many estimates are missing before `index`, if any.
+    fn note(&mut self, index: u64) -> Option<u64> {
+        let missing = self.last.map_or(0, |l| index.saturating_sub(l + 1));
+        self.last = Some(index);
+        (missing > 0).then(|| {
+            self.missing += missing;
+            self.count += 1;
+            missing
+        })
+    }
+
+    fn write(&mut self, path: &Path, before_index: u64, missing: u64) -> Result<()> {
+        if self.file.is_none() {
+            let f = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(path)
+                .with_context(|| format!("creating {}", path.display()))?;
+            let mut w = csv::Writer::from_writer(f);
+            w.write_record(["before_index", "missing"])?;
+            self.file = Some(w);
+        }
+        if let Some(w) = self.file.as_mut() {
+            w.write_record([before_index.to_string(), missing.to_string()])?;
+            w.flush()?;
+        }
+        Ok(())
+    }
 }

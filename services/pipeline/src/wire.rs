@@ -51,7 +51,12 @@ pub fn belief(e: &PoseEstimate) -> Belief {
 }
 
 /// The wire message of an estimate for the frame of `header`.
-pub fn pose_estimate(header: FrameHeader, e: &Estimate, detection: DetectionStats) -> PoseEstimate {
+pub fn pose_estimate(
+    header: FrameHeader,
+    e: &Estimate,
+    detection: DetectionStats,
+    index: u64,
+) -> PoseEstimate {
     let (s, r) = (&e.belief.state, &e.report);
     PoseEstimate {
         header,
@@ -68,6 +73,7 @@ pub fn pose_estimate(header: FrameHeader, e: &Estimate, detection: DetectionStat
         starvation: r.starvation,
         detection,
         coasted: r.coasted as u32,
+        index,
     }
 }
 

@@ -1,0 +1,102 @@
+//! What the process-level tests share: a short config, finding daemons by their command line,
+//! waiting for a CSV to grow, children that die with a failed test, signals.
+
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+use std::process::Command;
+
+pub fn short_config(dir: &Path, stations: &str, frames: u32) -> std::path::PathBuf {
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
+            .unwrap();
+    let text = text
+        .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", &format!("stations_m: {stations}"), 1)
+        .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
+        .replacen("steady_state_after: 10 ", "steady_state_after: 2 ", 1)
+        // One ray per pixel: these tests are of the plumbing, and several pipelines share the
+        // two cores while they run.
+        .replacen("    supersample: 3 ", "    supersample: 1 ", 1);
+    assert!(text.contains("    supersample: 1 "), "the shipped config changed shape");
+    let path = dir.join("config.yaml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+pub fn pids_of(pattern: &str) -> Vec<i32> {
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<i32>().ok())
+        .filter(|pid| {
+            std::fs::read(format!("/proc/{pid}/cmdline"))
+                .map(|c| String::from_utf8_lossy(&c).replace('\0', " ").contains(pattern))
+                .unwrap_or(false)
+        })
+        .collect()
+}
+
+/// Wait (up to two minutes) until a CSV being written has `n` lines, header included.
+pub fn wait_for_lines(csv: &Path, n: usize) {
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0) < n {
+        assert!(start.elapsed().as_secs() < 120, "{} never reached {n} lines", csv.display());
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// A child that cannot outlive a failed test (it would hold the test's output open).
+pub struct KillOnDrop(pub std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+pub fn spawn_run(config: &Path, out: &Path, domain: &str) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_testbed"))
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "run",
+            "--simulate",
+            "--out",
+            out.to_str().unwrap(),
+            "--domain",
+            domain,
+            "--time-scale",
+            "0.02",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+
+/// Send `sig` to `pid` (a child of the test, or its process group when negative).
+pub fn signal(pid: i32, sig: i32) {
+    // SAFETY: kill(2) on a process the test started; at worst it is already gone.
+    unsafe { libc::kill(pid, sig) };
+}
+
+/// The pid of the daemon `name` of `domain`, waiting for it to start.
+pub fn daemon_pid(name: &str, domain: &str) -> i32 {
+    let start = std::time::Instant::now();
+    loop {
+        if let Some(pid) = pids_of(&format!("daemon {name} --domain {domain}")).first() {
+            return *pid;
+        }
+        assert!(start.elapsed().as_secs() < 60, "no {name} daemon on {domain}");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+pub fn manifest(run: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap()
+}
+
+pub fn testbed() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_testbed"))
+}

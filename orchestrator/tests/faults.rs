@@ -1,0 +1,251 @@
+//! Faults a sweep must survive or refuse cleanly, with real processes over real shared memory:
+//! pauses of each daemon and of the whole group, an attached logger that stops draining, a
+//! second owner of a domain, a domain its dead owner left, a pipeline whose shared memory
+//! cannot fit, a tool attached to no pipeline, a damaged natural map.
+
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::os::unix::process::CommandExt;
+use std::path::Path;
+use std::time::Duration;
+
+mod common;
+use common::*;
+
+fn rows(csv: &Path) -> Vec<testbed_core::record::RunRow> {
+    testbed_analysis::read::read_run_csv(csv).unwrap().rows
+}
+
+#[test]
+fn sigstop_and_sigcont_of_each_daemon_and_of_the_whole_group_lose_no_row() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.3]", 40);
+    let out = tmp.path().join("run");
+    let domain = format!("test-pause-{}", std::process::id());
+    // Its own process group, as a shell job is: Ctrl-Z stops the whole group.
+    let run = testbed()
+        .args(["--config", config.to_str().unwrap(), "run", "--simulate"])
+        .args(["--out", out.to_str().unwrap(), "--domain", &domain, "--time-scale", "0.02"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let group = run.id() as i32;
+    wait_for_lines(&out.join("run.csv"), 4);
+    let pause = Duration::from_millis(700);
+    for name in ["estimate", "detect", "capture", "logger", "stage"] {
+        let pid = daemon_pid(name, &domain);
+        signal(pid, libc::SIGSTOP);
+        std::thread::sleep(pause);
+        signal(pid, libc::SIGCONT);
+    }
+    signal(-group, libc::SIGSTOP);
+    std::thread::sleep(pause);
+    signal(-group, libc::SIGCONT);
+    let o = run.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(manifest(&out)["status"], "ok");
+    // Every frame once: no row lost, none twice.
+    let seqs: Vec<u64> = rows(&out.join("run.csv")).iter().map(|r| r.frame_seq).collect();
+    assert_eq!(seqs, (0..80).collect::<Vec<_>>());
+}
+
+#[test]
+fn an_attached_logger_that_stops_draining_never_holds_the_sweep_and_counts_what_it_lost() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.3]", 30);
+    // A small observer buffer, so the stopped logger overflows it within the sweep.
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, text.replacen("estimate_buffers: 64", "estimate_buffers: 4", 1))
+        .unwrap();
+    let out = tmp.path().join("run");
+    let domain = format!("test-observer-{}", std::process::id());
+    let run = spawn_run(&config, &out, &domain);
+    wait_for_lines(&out.join("run.csv"), 3);
+    let attached = tmp.path().join("attached.csv");
+    let logger = KillOnDrop(
+        testbed()
+            .args(["--config", config.to_str().unwrap(), "log", "--domain", &domain])
+            .args(["--out", attached.to_str().unwrap()])
+            .spawn()
+            .unwrap(),
+    );
+    wait_for_lines(&attached, 2);
+    signal(logger.0.id() as i32, libc::SIGSTOP);
+    let o = run.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    signal(logger.0.id() as i32, libc::SIGCONT);
+    std::thread::sleep(Duration::from_millis(300));
+    signal(logger.0.id() as i32, libc::SIGTERM);
+    let mut logger = logger;
+    assert!(logger.0.wait().unwrap().success());
+    // The run's own record is complete; the observer has gaps, written down, that with its
+    // rows account for every estimate from its first row on.
+    let all = rows(&out.join("run.csv"));
+    assert_eq!(all.len(), 60);
+    let seen = rows(&attached);
+    let gaps = std::fs::read_to_string(tmp.path().join("attached.csv.gaps.csv")).unwrap();
+    let missing: u64 = gaps.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse::<u64>().unwrap()).sum();
+    assert!(missing > 0, "the stopped observer lost nothing: {gaps}");
+    let (first, last) = (seen.first().unwrap().frame_seq, seen.last().unwrap().frame_seq);
+    let span = all.iter().filter(|r| (first..=last).contains(&r.frame_seq)).count() as u64;
+    assert_eq!(seen.len() as u64 + missing, span, "{gaps}");
+    // The pipeline did not wait for it: no estimate took long in transport.
+    for r in &all {
+        let s = r.stamps();
+        let queued = s.t_estimate_in_ns.saturating_sub(s.t_detect_out_ns);
+        assert!(queued < 2_000_000_000, "frame {} queued {} ms", r.frame_seq, queued / 1_000_000);
+    }
+}
+
+#[test]
+fn a_second_owner_of_a_live_domain_is_refused_and_a_dead_owners_domain_is_reused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4]", 3);
+    let cfg = config.to_str().unwrap();
+    let domain = format!("test-owner-{}", std::process::id());
+    let mut up = KillOnDrop(
+        testbed()
+            .args(["--config", cfg, "up", "--domain", &domain, "--time-scale", "0.01"])
+            .args(["--logs", tmp.path().join("up").to_str().unwrap()])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    daemon_pid("capture", &domain);
+    let second = tmp.path().join("second");
+    let o = testbed()
+        .args(["--config", cfg, "run", "--simulate", "--domain", &domain])
+        .args(["--out", second.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains(&format!("domain {domain} is in use")), "{err}");
+    assert!(err.contains(&format!("pid {}", up.0.id())), "{err}");
+    assert!(!second.exists(), "the refused run created its directory");
+    let o = testbed()
+        .args(["--config", cfg, "up", "--domain", &domain])
+        .args(["--logs", tmp.path().join("up2").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("is in use"));
+    // The owner dies without cleaning up; its daemons follow; the domain is free again.
+    up.0.kill().unwrap();
+    up.0.wait().unwrap();
+    let start = std::time::Instant::now();
+    while !pids_of(&format!("--domain {domain}")).is_empty() {
+        assert!(start.elapsed().as_secs() < 10, "daemons outlived their supervisor");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let third = tmp.path().join("third");
+    let o = testbed()
+        .args(["--config", cfg, "run", "--simulate", "--domain", &domain, "--time-scale", "0.01"])
+        .args(["--out", third.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(rows(&third.join("run.csv")).len(), 3);
+}
+
+#[test]
+fn a_pipeline_that_cannot_fit_in_shared_memory_is_refused_before_it_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4]", 3);
+    let text = std::fs::read_to_string(&config).unwrap();
+    let huge = text
+        .replacen("width_px: 1536", "width_px: 16384", 1)
+        .replacen("height_px: 864", "height_px: 16384", 1)
+        // The same 66 deg field of view at the new width.
+        .replacen("fx_px: 1182.61", "fx_px: 12614.5", 1)
+        .replacen("fy_px: 1182.61", "fy_px: 12614.5", 1)
+        .replacen("cx_px: 767.5 ", "cx_px: 8191.5 ", 1)
+        .replacen("cy_px: 431.5", "cy_px: 8191.5", 1)
+        .replacen("frame_buffers: 4", "frame_buffers: 64", 1);
+    std::fs::write(&config, huge).unwrap();
+    // Valid as a file (config check passes) ...
+    let o = testbed().args(["--config", config.to_str().unwrap(), "config", "check"]).output();
+    let o = o.unwrap();
+    if !o.status.success() {
+        // The camera block changed shape: say so rather than test nothing.
+        panic!("the edited config is invalid: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    // ... but the run would need over 100 GiB of /dev/shm.
+    let out = tmp.path().join("run");
+    let o = testbed()
+        .args(["--config", config.to_str().unwrap(), "run", "--simulate"])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("the frames service needs"), "{err}");
+    assert!(!out.exists(), "a refused run created its directory");
+}
+
+#[test]
+fn tools_attached_to_no_pipeline_say_so_within_seconds() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4]", 3);
+    let domain = format!("nobody-{}", std::process::id());
+    let start = std::time::Instant::now();
+    for tool in ["log", "record"] {
+        let o = testbed()
+            .args(["--config", config.to_str().unwrap(), tool, "--domain", &domain])
+            .args(["--out", tmp.path().join(tool).to_str().unwrap()])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(&format!("no pipeline on domain {domain}")), "{err}");
+    }
+    assert!(start.elapsed() < Duration::from_secs(20));
+}
+
+#[test]
+fn a_damaged_natural_map_is_refused_before_anything_starts() {
+    use testbed_core::natural_map::{NaturalLandmark, NaturalMap, Provenance};
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4]", 3);
+    let c = testbed_core::Config::load(&config).unwrap();
+    let map = NaturalMap {
+        provenance: Provenance {
+            run: "r".into(),
+            frames: "r/frames".into(),
+            config_yaml: String::new(),
+            built: String::new(),
+            testbed_version: String::new(),
+            frames_used: 1,
+            frames_skipped: 0,
+            semi_axes_m: c.body.semi_axes_m,
+            surface_seed: Some(c.simulator.render.surface_seed),
+        },
+        landmarks: (0..20)
+            .map(|i| NaturalLandmark {
+                position: [c.body.semi_axes_m[0], 0.0, i as f64 * 1e-3],
+                normal: [1.0, 0.0, 0.0],
+                descriptor: [i as u8; 32],
+                observations: 4,
+                stations: 2,
+                scatter_m: 1e-4,
+                truth_error_m: f64::NAN,
+                triangulated: false,
+                surface_offset_m: 0.0,
+            })
+            .collect(),
+    };
+    let path = tmp.path().join("map.bin");
+    map.write(&path).unwrap();
+    let mut bytes = std::fs::read(&path).unwrap();
+    let k = bytes.len() / 2;
+    bytes[k..k + 4].iter_mut().for_each(|b| *b ^= 0xa5);
+    std::fs::write(&path, bytes).unwrap();
+    let out = tmp.path().join("run");
+    let o = testbed()
+        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--mode", "natural"])
+        .args(["--map", path.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("checksum"), "{err}");
+    assert!(!out.exists());
+}
