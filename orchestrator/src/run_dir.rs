@@ -27,6 +27,8 @@ struct Manifest {
     /// that finds the writer dead).
     status: String,
     failures: Vec<String>,
+    /// What happened that a reader of the results should know, without failing the run.
+    notes: Vec<String>,
 }
 
 fn now() -> String {
@@ -86,10 +88,15 @@ impl RunDir {
                 ended: None,
                 status: "running".into(),
                 failures: vec![],
+                notes: vec![],
             },
         };
         dir.write_manifest()?;
         Ok(dir)
+    }
+
+    pub fn note(&mut self, what: impl Into<String>) {
+        self.manifest.notes.push(what.into());
     }
 
     pub fn fail(&mut self, what: impl Into<String>) {
@@ -167,9 +174,10 @@ mod tests {
         std::fs::write(tmp.path().join("manifest.json"), m(4_194_305, "running")).unwrap();
         let w = mark_if_aborted(tmp.path()).unwrap().unwrap();
         assert!(w.contains("aborted") && w.contains("pid 4194305"), "{w}");
-        let after: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(tmp.path().join("manifest.json")).unwrap())
-                .unwrap();
+        let after: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(tmp.path().join("manifest.json")).unwrap(),
+        )
+        .unwrap();
         assert_eq!(after["status"], "aborted");
         assert_eq!(mark_if_aborted(tmp.path()).unwrap(), None);
     }

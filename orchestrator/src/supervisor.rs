@@ -38,6 +38,10 @@ use crate::run_dir::RunDir;
 const READY_TIMEOUT: Duration = Duration::from_secs(60);
 const STATION_SLACK: Duration = Duration::from_secs(30);
 const HOME_TIMEOUT: Duration = Duration::from_secs(120);
+/// After capture replies, how long the last frames' estimates may take before the missing
+/// ones count as dropped, and how often a station may take frames again.
+const RETAKE_AFTER: Duration = Duration::from_secs(2);
+const MAX_RETAKES: u32 = 3;
 /// How often a wait looks at the children (exit status) between events.
 const CHILD_CHECK: Duration = Duration::from_millis(200);
 
@@ -67,6 +71,19 @@ pub mod deadline {
         deadline.saturating_duration_since(now).min(tick)
     }
 
+    /// Frames to take again at a station with `got` of `n` estimates, when capture finished at
+    /// `capture_done` and the rest has had `grace` to arrive since; `None` while waiting.
+    pub fn retake(
+        got: u32,
+        n: u32,
+        capture_done: Option<Instant>,
+        now: Instant,
+        grace: Duration,
+    ) -> Option<u32> {
+        let done = capture_done?;
+        (got < n && now.saturating_duration_since(done) > grace).then(|| n - got)
+    }
+
     /// A nap that overslept by more than this was a pause of the supervisor (Ctrl-Z, SIGSTOP)
     /// or of the whole machine, not slowness.
     pub const PAUSE: Duration = Duration::from_secs(1);
@@ -74,7 +91,12 @@ pub mod deadline {
     /// The deadline after a nap of `asked` that took `took`: time the pipeline was not
     /// running does not count against it. While a daemon is stopped (SIGSTOP) the whole nap
     /// is added; a nap that overslept by more than [`PAUSE`] adds the oversleep.
-    pub fn after_nap(deadline: Instant, asked: Duration, took: Duration, daemon_stopped: bool) -> Instant {
+    pub fn after_nap(
+        deadline: Instant,
+        asked: Duration,
+        took: Duration,
+        daemon_stopped: bool,
+    ) -> Instant {
         if daemon_stopped {
             deadline + took
         } else if took > asked + PAUSE {
@@ -278,8 +300,15 @@ pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptio
     }
     let _owner = preflight(config, opts)?;
     let mut dir = RunDir::create(out, config_path)?;
-    let result =
-        sweep(config, &dir, opts).and_then(|received| summarize(config, &dir, received, opts));
+    let result = sweep(config, &dir, opts).and_then(|swept| {
+        for (station, frames) in &swept.retaken {
+            dir.note(format!(
+                "station {station}: {frames} frames were dropped before they were estimated \
+                 (the detector was behind) and taken again"
+            ));
+        }
+        summarize(config, &dir, swept.received, opts)
+    });
     if let Err(e) = &result {
         dir.fail(format!("{e:#}"));
     }
@@ -299,16 +328,17 @@ fn summarize(config: &Config, dir: &RunDir, received: u64, opts: &PipelineOption
     }
     if let Some(rec) = &opts.record {
         // One estimate per frame: the recording must have every frame.
-        let recorded = testbed_pipeline::frames_dir::read_index(
+        let index = testbed_pipeline::frames_dir::read_index(
             rec,
             config.camera.width_px,
             config.camera.height_px,
-        )?
-        .len() as u64;
-        if recorded != received {
+        )?;
+        let recorded: std::collections::BTreeSet<u64> = index.iter().map(|r| r.seq).collect();
+        let unrecorded = rows.iter().filter(|r| !recorded.contains(&r.frame_seq)).count();
+        if unrecorded > 0 {
             bail!(
-                "{} holds {recorded} frames but {received} were estimated: frames were not \
-                 recorded (see logs/record.log)",
+                "{}: {unrecorded} of the {received} estimated frames were not recorded (see \
+                 logs/record.log)",
                 rec.display()
             );
         }
@@ -359,7 +389,7 @@ impl Ports {
         children: &mut Children,
         what: &str,
         deadline: Instant,
-        mut step: impl FnMut(&Ports) -> Result<Option<T>>,
+        mut step: impl FnMut(&Ports, bool) -> Result<Option<T>>,
     ) -> Result<T> {
         let ws = &self.runner.waitset;
         let _estimates = ws.attach_notification(&self.estimates.listener)?;
@@ -369,7 +399,7 @@ impl Ports {
         let mut last_check = Instant::now();
         let mut reported_stop = None;
         loop {
-            if let Some(v) = step(self)? {
+            if let Some(v) = step(self, reported_stop.is_some())? {
                 return Ok(v);
             }
             children.check()?;
@@ -380,7 +410,9 @@ impl Ports {
             let stopped = children.stopped();
             if stopped != reported_stop {
                 match stopped {
-                    Some(name) => tracing::warn!("the {name} daemon is stopped (SIGSTOP): waiting for it to continue"),
+                    Some(name) => tracing::warn!(
+                        "the {name} daemon is stopped (SIGSTOP): waiting for it to continue"
+                    ),
                     None => tracing::info!("every daemon runs again"),
                 }
                 reported_stop = stopped;
@@ -404,7 +436,10 @@ impl Ports {
     fn clean_up_dead_peers(&self) {
         let state = self.runner.node().try_cleanup_dead_nodes();
         if state.cleanups > 0 {
-            tracing::warn!("cleaned up {} dead process(es) attached to the pipeline", state.cleanups);
+            tracing::warn!(
+                "cleaned up {} dead process(es) attached to the pipeline",
+                state.cleanups
+            );
         }
     }
 
@@ -416,7 +451,7 @@ impl Ports {
     ) -> Result<Reply> {
         let pending = self.stage.send(cmd)?;
         let what = format!("waiting for the stage daemon's reply to command {}", cmd.kind);
-        self.wait_for(children, &what, deadline, |p| p.stage.try_reply(&pending))
+        self.wait_for(children, &what, deadline, |p, _| p.stage.try_reply(&pending))
     }
 }
 
@@ -435,7 +470,10 @@ fn launch(
     // A previous owner of the domain that died left its services: reclaim them first.
     let cleaned = node.try_cleanup_dead_nodes();
     if cleaned.cleanups > 0 {
-        tracing::info!("reclaimed what {} dead process(es) left in shared memory", cleaned.cleanups);
+        tracing::info!(
+            "reclaimed what {} dead process(es) left in shared memory",
+            cleaned.cleanups
+        );
     }
     // The supervisor creates every service first, with the settings it owns.
     let services = Services {
@@ -555,8 +593,15 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
     result
 }
 
-/// Launch, sweep, stop; returns the number of estimates received.
-fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
+/// What a sweep saw: every estimate it received, and the frames it took again per station
+/// (frames that were dropped before they were estimated).
+struct Swept {
+    received: u64,
+    retaken: Vec<(u32, u32)>,
+}
+
+/// Launch, sweep, stop.
+fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<Swept> {
     let logs = dir.path.join("logs");
     std::fs::create_dir(&logs)?;
     let Launched { ports, mut children, .. } = launch(
@@ -574,6 +619,7 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let mut received = 0u64;
+    let mut retaken = Vec::new();
     let outcome = (|| -> Result<()> {
         home(&ports, &mut children, &logs)?;
         for st in &schedule {
@@ -595,13 +641,21 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                     logs.join("stage.log").display()
                 );
             }
-            let pending = ports.capture.send(CaptureCommand { station: st.index, frames: n })?;
-            let by =
-                deadline::station(Instant::now(), n, config.run.frame_interval_s, STATION_SLACK);
+            let mut pending =
+                Some(ports.capture.send(CaptureCommand { station: st.index, frames: n })?);
+            let mut capture_done: Option<Instant> = None;
+            let mut rounds = 0;
+            let frames = n * (1 + MAX_RETAKES);
+            let by = deadline::station(
+                Instant::now(),
+                frames,
+                config.run.frame_interval_s,
+                STATION_SLACK,
+            );
             let mut got = 0;
             let what = format!("station {}: waiting for {n} estimates", st.index);
             ports
-                .wait_for(&mut children, &what, by, |p| {
+                .wait_for(&mut children, &what, by, |p, paused| {
                     p.estimates.take_wakeups()?;
                     while let Some(e) = p.estimates.receive()? {
                         let e: &PoseEstimate = e.payload();
@@ -619,12 +673,34 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
                             ));
                         }
                     }
-                    if let Some(r) = p.capture.try_reply(&pending)? {
+                    let reply = pending.as_ref().map(|q| p.capture.try_reply(q)).transpose()?;
+                    if let Some(r) = reply.flatten() {
                         if r.code != REPLY_OK {
                             bail!(CaptureFailed(r.code));
                         }
+                        pending = None;
+                        capture_done = Some(Instant::now());
                     }
-                    Ok((got >= n).then_some(()))
+                    if got >= n {
+                        return Ok(Some(()));
+                    }
+                    // Frames a late detector dropped (the frames channel keeps the newest)
+                    // are never estimated: once capture is done and the rest has had time to
+                    // arrive, take that many again, unless a daemon is paused (its frames are
+                    // still coming).
+                    if let Some(more) = deadline::retake(got, n, capture_done, Instant::now(), RETAKE_AFTER)
+                        .filter(|_| !paused)
+                    {
+                        rounds += 1;
+                        if rounds > MAX_RETAKES {
+                            bail!("frames were dropped {MAX_RETAKES} times: the detector cannot keep up with a frame every {} s", config.run.frame_interval_s);
+                        }
+                        tracing::warn!("station {}: {more} frames were not estimated (dropped while the detector was behind); taking {more} more", st.index);
+                        retaken.push((st.index, more));
+                        pending = Some(p.capture.send(CaptureCommand { station: st.index, frames: more })?);
+                        capture_done = None;
+                    }
+                    Ok(None)
                 })
                 .or_else(|e| match e.downcast_ref::<CaptureFailed>() {
                     // A source that cannot go on exits right after its reply: report that (with
@@ -654,7 +730,7 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<u64> {
         received += 1;
     }
     outcome?;
-    Ok(received)
+    Ok(Swept { received, retaken })
 }
 
 /// A capture request replied with a failure code.
@@ -687,13 +763,26 @@ mod tests {
     }
 
     #[test]
+    fn dropped_frames_are_taken_again_only_after_capture_is_done_and_the_grace_has_passed() {
+        let t0 = Instant::now();
+        let g = Duration::from_secs(2);
+        assert_eq!(retake(17, 20, None, t0 + Duration::from_secs(9), g), None);
+        assert_eq!(retake(17, 20, Some(t0), t0 + g, g), None);
+        assert_eq!(retake(17, 20, Some(t0), t0 + g + Duration::from_millis(1), g), Some(3));
+        assert_eq!(retake(20, 20, Some(t0), t0 + Duration::from_secs(9), g), None);
+    }
+
+    #[test]
     fn time_the_pipeline_was_paused_does_not_count_against_it() {
         let d = Instant::now() + Duration::from_secs(30);
         let nap = Duration::from_millis(200);
         // An ordinary nap, even a late one within the margin: no change.
         assert_eq!(after_nap(d, nap, Duration::from_millis(1100), false), d);
         // The supervisor was stopped for a minute: the oversleep is added.
-        assert_eq!(after_nap(d, nap, Duration::from_secs(60), false), d + Duration::from_millis(59_800));
+        assert_eq!(
+            after_nap(d, nap, Duration::from_secs(60), false),
+            d + Duration::from_millis(59_800)
+        );
         // A daemon is stopped: every nap counts as paused.
         assert_eq!(after_nap(d, nap, nap, true), d + nap);
     }

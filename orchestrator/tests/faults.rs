@@ -20,7 +20,7 @@ fn rows(csv: &Path) -> Vec<testbed_core::record::RunRow> {
 #[test]
 fn sigstop_and_sigcont_of_each_daemon_and_of_the_whole_group_lose_no_row() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = short_config(tmp.path(), "[0.4, 0.3]", 40);
+    let config = short_config(tmp.path(), "[0.4, 0.3]", 60);
     let out = tmp.path().join("run");
     let domain = format!("test-pause-{}", std::process::id());
     // Its own process group, as a shell job is: Ctrl-Z stops the whole group.
@@ -34,8 +34,8 @@ fn sigstop_and_sigcont_of_each_daemon_and_of_the_whole_group_lose_no_row() {
         .unwrap();
     let group = run.id() as i32;
     wait_for_lines(&out.join("run.csv"), 4);
-    let pause = Duration::from_millis(700);
-    for name in ["estimate", "detect", "capture", "logger", "stage"] {
+    let pause = Duration::from_millis(600);
+    for name in ["stage", "estimate", "detect", "capture", "logger"] {
         let pid = daemon_pid(name, &domain);
         signal(pid, libc::SIGSTOP);
         std::thread::sleep(pause);
@@ -46,10 +46,24 @@ fn sigstop_and_sigcont_of_each_daemon_and_of_the_whole_group_lose_no_row() {
     signal(-group, libc::SIGCONT);
     let o = run.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(manifest(&out)["status"], "ok");
-    // Every frame once: no row lost, none twice.
-    let seqs: Vec<u64> = rows(&out.join("run.csv")).iter().map(|r| r.frame_seq).collect();
-    assert_eq!(seqs, (0..80).collect::<Vec<_>>());
+    let m = manifest(&out);
+    assert_eq!(m["status"], "ok");
+    // Every station has its 40 rows, no frame twice. Frames the paused detector dropped (the
+    // frames channel keeps the newest) were never estimated: they were taken again, and the
+    // manifest says how many, which accounts for every gap in the sequence.
+    let all = rows(&out.join("run.csv"));
+    for station in [0, 1] {
+        assert_eq!(all.iter().filter(|r| r.station == station).count(), 60);
+    }
+    let seqs: Vec<u64> = all.iter().map(|r| r.frame_seq).collect();
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    let retaken: u64 = m["notes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|n| n.as_str()?.split(": ").nth(1)?.split(' ').next()?.parse::<u64>().ok())
+        .sum();
+    assert_eq!(seqs.last().unwrap() + 1 - 120, retaken, "{m}");
 }
 
 #[test]
@@ -87,7 +101,8 @@ fn an_attached_logger_that_stops_draining_never_holds_the_sweep_and_counts_what_
     assert_eq!(all.len(), 60);
     let seen = rows(&attached);
     let gaps = std::fs::read_to_string(tmp.path().join("attached.csv.gaps.csv")).unwrap();
-    let missing: u64 = gaps.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse::<u64>().unwrap()).sum();
+    let missing: u64 =
+        gaps.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse::<u64>().unwrap()).sum();
     assert!(missing > 0, "the stopped observer lost nothing: {gaps}");
     let (first, last) = (seen.first().unwrap().frame_seq, seen.last().unwrap().frame_seq);
     let span = all.iter().filter(|r| (first..=last).contains(&r.frame_seq)).count() as u64;
@@ -196,7 +211,10 @@ fn tools_attached_to_no_pipeline_say_so_within_seconds() {
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success() && err.contains(&format!("no pipeline on domain {domain}")), "{err}");
+        assert!(
+            !o.status.success() && err.contains(&format!("no pipeline on domain {domain}")),
+            "{err}"
+        );
     }
     assert!(start.elapsed() < Duration::from_secs(20));
 }

@@ -74,7 +74,6 @@ pub fn spawn_run(config: &Path, out: &Path, domain: &str) -> std::process::Child
         .unwrap()
 }
 
-
 /// Send `sig` to `pid` (a child of the test, or its process group when negative).
 pub fn signal(pid: i32, sig: i32) {
     // SAFETY: kill(2) on a process the test started; at worst it is already gone.

@@ -113,7 +113,8 @@ impl NaturalMap {
         if bytes.len() < 12 || &bytes[..8] != MAGIC {
             return Err(NaturalMapError::Magic { file });
         }
-        let word = |k: usize| u32::from_le_bytes([bytes[k], bytes[k + 1], bytes[k + 2], bytes[k + 3]]);
+        let word =
+            |k: usize| u32::from_le_bytes([bytes[k], bytes[k + 1], bytes[k + 2], bytes[k + 3]]);
         let found = word(8);
         if found != FORMAT {
             return Err(NaturalMapError::Format { file, found });
@@ -137,7 +138,8 @@ impl NaturalMap {
     /// Every landmark's values usable by the filter: finite positions, unit normals, a
     /// non-negative scatter (a map written by a buggy build, or edited, says which landmark).
     fn check_values(&self, file: &str) -> Result<(), NaturalMapError> {
-        let bad = |id: usize, what: String| NaturalMapError::Landmark { file: file.into(), id, what };
+        let bad =
+            |id: usize, what: String| NaturalMapError::Landmark { file: file.into(), id, what };
         for (id, l) in self.landmarks.iter().enumerate() {
             if !l.position.iter().all(|x| x.is_finite()) {
                 return Err(bad(id, format!("position {:?} is not finite", l.position)));
@@ -147,10 +149,16 @@ impl NaturalMap {
                 return Err(bad(id, format!("normal {:?} is not a unit vector", l.normal)));
             }
             if !(l.scatter_m >= 0.0 && l.scatter_m.is_finite()) {
-                return Err(bad(id, format!("scatter_m {} is not a non-negative length", l.scatter_m)));
+                return Err(bad(
+                    id,
+                    format!("scatter_m {} is not a non-negative length", l.scatter_m),
+                ));
             }
             if !l.surface_offset_m.is_finite() {
-                return Err(bad(id, format!("surface_offset_m {} is not finite", l.surface_offset_m)));
+                return Err(bad(
+                    id,
+                    format!("surface_offset_m {} is not finite", l.surface_offset_m),
+                ));
             }
         }
         Ok(())

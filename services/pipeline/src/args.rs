@@ -263,12 +263,36 @@ mod tests {
     }
 
     #[test]
-    fn the_domain_comes_first_so_a_daemon_is_found_by_its_command_line() {
-        let argv = DaemonCommand::Detect(DetectArgs {
-            domain: "x".into(),
-            detection: DetectionArgs::default(),
-        })
-        .argv();
-        assert_eq!(argv[..3], ["detect", "--domain", "x"]);
+    fn flags_come_in_declaration_order_with_the_domain_first() {
+        // So `daemon <name> --domain D` finds a daemon by its command line (pgrep, tests).
+        let d = "x".to_string();
+        for daemon in [
+            DaemonCommand::Stage(StageArgs {
+                domain: d.clone(),
+                backend: Backend::Sim,
+                time_scale: 1.0,
+            }),
+            DaemonCommand::Capture(CaptureArgs {
+                domain: d.clone(),
+                source: FrameSource::Render,
+                replay: None,
+                seed: 1,
+            }),
+            DaemonCommand::Direct(DirectArgs { domain: d.clone(), seed: 1 }),
+            DaemonCommand::Estimate(DetectArgs {
+                domain: d.clone(),
+                detection: DetectionArgs::default(),
+            }),
+            DaemonCommand::Logger(LoggerArgs { domain: d.clone(), out: "a.csv".into() }),
+        ] {
+            let argv = daemon.argv();
+            assert_eq!(argv[1..3], ["--domain", "x"], "{argv:?}");
+        }
+        let stage =
+            DaemonCommand::Stage(StageArgs { domain: d, backend: Backend::Rpi, time_scale: 0.5 });
+        assert_eq!(
+            stage.argv(),
+            ["stage", "--domain", "x", "--backend", "rpi", "--time-scale", "0.5"]
+        );
     }
 }

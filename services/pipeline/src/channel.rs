@@ -562,7 +562,9 @@ pub fn require_pipeline(config: &Config, domain: &str, wait: std::time::Duration
     let estimates = estimates(&node, config, domain)?;
     let until = std::time::Instant::now() + wait;
     while estimates.number_of_publishers() == 0 {
-        if std::time::Instant::now() >= until || !crate::runner::sleep(&node, std::time::Duration::from_millis(50)) {
+        if std::time::Instant::now() >= until
+            || !crate::runner::sleep(&node, std::time::Duration::from_millis(50))
+        {
             anyhow::bail!(
                 "no pipeline on domain {domain} (nothing publishes {} after {wait:?}); start one \
                  with `testbed up` or `testbed run --simulate --domain {domain}`",
