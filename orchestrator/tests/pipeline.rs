@@ -116,12 +116,17 @@ fn a_killed_supervisor_takes_its_daemons_down_and_the_stage_disables_first() {
     // The manifest still says "running": the next command that touches the run marks it
     // aborted and warns, once.
     assert_eq!(manifest(&out)["status"], "running");
-    let o = testbed().args(["export", "--tum", out.to_str().unwrap()]).output().unwrap();
+    let export = || {
+        testbed()
+            .args(["--config", config.to_str().unwrap(), "export", "--tum", out.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    let o = export();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success() && err.contains("aborted"), "{err}");
     assert_eq!(manifest(&out)["status"], "aborted");
-    let o = testbed().args(["export", "--tum", out.to_str().unwrap()]).output().unwrap();
-    assert!(!String::from_utf8_lossy(&o.stderr).contains("aborted"));
+    assert!(!String::from_utf8_lossy(&export().stderr).contains("aborted"));
 }
 
 #[test]

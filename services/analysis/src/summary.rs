@@ -77,6 +77,12 @@ pub struct StationSummary {
     pub accepted_mean: f64,
     pub gated_mean: f64,
     pub nis_per_dof: f64,
+    /// Mean NEES at this station (3 dof each) against the 95% interval for its updates taken
+    /// as independent. They are not (a station's frames at rest repeat the same pixel
+    /// errors), so for one run the interval is indicative; a Monte Carlo's per-station ANEES
+    /// is the test.
+    pub nees_position: Bounded,
+    pub nees_attitude: Bounded,
 }
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -280,6 +286,12 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
     })
 }
 
+/// The 95% interval of the mean of `n` NEES values of 3 dof each, taken as independent.
+fn band(n: usize) -> (f64, f64) {
+    let n = n.max(1) as f64;
+    chi2::interval(3.0 * n, 0.95, n)
+}
+
 fn stations(rows: &[RunRow], errs: &[RowError], steady: &[usize]) -> Vec<StationSummary> {
     let mut ids: Vec<u32> = rows.iter().map(|r| r.station).collect();
     ids.dedup();
@@ -309,6 +321,8 @@ fn stations(rows: &[RunRow], errs: &[RowError], steady: &[usize]) -> Vec<Station
                 accepted_mean: mean(&|i| rows[i].n_accepted as f64),
                 gated_mean: mean(&|i| rows[i].n_gated as f64),
                 nis_per_dof: st.iter().map(|&i| rows[i].nis).sum::<f64>() / dof,
+                nees_position: Bounded::new(mean(&|i| errs[i].nees_position), band(st.len())),
+                nees_attitude: Bounded::new(mean(&|i| errs[i].nees_attitude), band(st.len())),
             }
         })
         .collect()
@@ -378,11 +392,22 @@ impl Summary {
             ));
         }
         s.push('\n');
-        s.push_str("| station | range (m) | turntable (deg) | light | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof |\n");
-        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
+        s.push_str("| station | range (m) | turntable (deg) | light | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof | NEES position | NEES attitude |\n");
+        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+        // A NEES outside its (indicative) band is marked, low or high.
+        let nees = |b: &Bounded| {
+            let mark = if b.mean < b.lower {
+                " (low)"
+            } else if b.mean > b.upper {
+                " (high)"
+            } else {
+                ""
+            };
+            format!("{}{mark}", f(b.mean, 2))
+        };
         for st in &self.stations {
             s.push_str(&format!(
-                "| {} | {:.3} | {:.1} | {:.2} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} |\n",
+                "| {} | {:.3} | {:.1} | {:.2} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} | {} | {} |\n",
                 st.station,
                 st.range_m,
                 st.turntable_deg,
@@ -394,7 +419,17 @@ impl Summary {
                 f(st.position_sigma_mm, 3),
                 st.accepted_mean,
                 st.gated_mean,
-                f(st.nis_per_dof, 2)
+                f(st.nis_per_dof, 2),
+                nees(&st.nees_position),
+                nees(&st.nees_attitude)
+            ));
+        }
+        if let Some(st) = self.stations.iter().max_by_key(|st| st.updates) {
+            s.push_str(&format!(
+                "\nPer-station NEES against [{:.2}, {:.2}] for {} updates (3 dof), marked when \
+                 outside: indicative for one run, since a station's frames repeat the same pixel \
+                 errors; a Monte Carlo's per-station ANEES is the test.\n",
+                st.nees_position.lower, st.nees_position.upper, st.updates
             ));
         }
         if let Some(l) = &self.latency {
