@@ -93,6 +93,7 @@ pub fn run(config_path: &Path, config: &Config, args: &PipelineBenchArgs) -> Res
         time_scale: 0.0,
         seed: c.simulator.seed,
         detection: testbed_pipeline::natural::Detection::Aruco,
+        initial_seed: None,
     };
     let run_dir = args.out.join("run");
     crate::supervisor::run(&derived, &c, &run_dir, &opts)?;

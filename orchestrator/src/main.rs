@@ -234,6 +234,7 @@ fn run(cli: Cli) -> Result<()> {
                 time_scale,
                 seed: config.simulator.seed,
                 detection: testbed_pipeline::natural::Detection::resolve(&config, None, None),
+                initial_seed: None,
             };
             supervisor::up(&cli.config, &config, &logs, &opts)
         }

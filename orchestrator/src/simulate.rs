@@ -103,26 +103,28 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
         // Fail before anything starts, naming the file and why.
         testbed_pipeline::natural::load_map(config, map)?;
     }
-    if args.monte_carlo.is_some() && !args.direct {
-        bail!("--monte-carlo: only with --direct");
+    let stage = if args.simulate { Backend::Sim } else { Backend::Rpi };
+    let time_scale = if args.simulate { args.time_scale } else { 1.0 };
+    let domain =
+        args.domain.clone().unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
+    let pipeline = PipelineOptions {
+        domain,
+        input: args.input(),
+        record: args.record.clone(),
+        stage,
+        time_scale,
+        seed,
+        detection,
+        initial_seed: None,
+    };
+    if let (Some(n), false) = (args.monte_carlo, args.direct) {
+        if !args.simulate || args.record.is_some() || args.replay.is_some() {
+            bail!("--monte-carlo renders each sweep: add --simulate, drop --record and --replay");
+        }
+        return rendered_monte_carlo(config_path, config, &args.out, &pipeline, n);
     }
     if !args.in_process && args.monte_carlo.is_none() {
-        let stage = if args.simulate { Backend::Sim } else { Backend::Rpi };
-        let time_scale = if args.simulate { args.time_scale } else { 1.0 };
-        let domain = args
-            .domain
-            .clone()
-            .unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
-        let opts = PipelineOptions {
-            domain,
-            input: args.input(),
-            record: args.record.clone(),
-            stage,
-            time_scale,
-            seed,
-            detection,
-        };
-        return crate::supervisor::run(config_path, config, &args.out, &opts);
+        return crate::supervisor::run(config_path, config, &args.out, &pipeline);
     }
     if config.estimator.initial.source == testbed_core::config::InitialSource::Pnp {
         bail!(
@@ -207,29 +209,74 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
     Ok(())
 }
 
+/// The direct Monte Carlo: N in-process sweeps, seeds `seed..seed+N`, initial errors drawn.
 fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u32) -> Result<()> {
+    monte_carlo_report(config_path, config, out, seed, n, "direct", |i, runs_dir| {
+        let opts = DirectRunOptions { seed: seed + i as u64, initial: InitialGuess::Sampled };
+        sweep_to_csv(config, &runs_dir.join(format!("run_{i:03}.csv")), &opts, None)
+    })
+}
+
+/// The rendered Monte Carlo: N sweeps through the real processes (renderer, detector,
+/// filter), each with its own domain, render-noise seed and initial error drawn from the
+/// initial covariance, each run's directory under `DIR/runs/NNN/`. The renderer already uses
+/// both cores, so the runs go one after another.
+fn rendered_monte_carlo(
+    config_path: &Path,
+    config: &Config,
+    out: &Path,
+    pipeline: &PipelineOptions,
+    n: u32,
+) -> Result<()> {
+    let seed = pipeline.seed;
+    monte_carlo_report(config_path, config, out, seed, n, "rendered", |i, runs_dir| {
+        let run = PipelineOptions {
+            domain: format!("{}-mc{i}", pipeline.domain),
+            seed: seed + i as u64,
+            initial_seed: Some(seed + i as u64),
+            ..pipeline.clone()
+        };
+        let dir = runs_dir.join(format!("{i:03}"));
+        crate::supervisor::run(config_path, config, &dir, &run)?;
+        Ok(testbed_analysis::read::read_run_csv(&dir.join("run.csv"))?.rows)
+    })
+}
+
+/// Run `one(i, runs_dir)` for i in 0..n and write the report: monte_carlo.json, consistency.csv
+/// (per update) and summary.md (over the sweep and per station).
+fn monte_carlo_report(
+    config_path: &Path,
+    config: &Config,
+    out: &Path,
+    seed: u64,
+    n: u32,
+    kind: &str,
+    mut one: impl FnMut(u32, &Path) -> Result<Vec<RunRow>>,
+) -> Result<()> {
+    if n == 0 {
+        bail!("--monte-carlo: needs at least 1 run");
+    }
     let mut dir = RunDir::create(out, config_path)?;
     let runs_dir = dir.path.join("runs");
     std::fs::create_dir(&runs_dir).with_context(|| format!("creating {}", runs_dir.display()))?;
     let bar = progress(n as u64);
     let mut runs = Vec::with_capacity(n as usize);
     for i in 0..n {
-        let opts = DirectRunOptions { seed: seed + i as u64, initial: InitialGuess::Sampled };
-        let csv = runs_dir.join(format!("run_{i:03}.csv"));
-        match sweep_to_csv(config, &csv, &opts, None) {
+        bar.set_message(format!("{kind} run {i}"));
+        match one(i, &runs_dir) {
             Ok(rows) => runs.push(rows),
             Err(e) => {
+                bar.finish_and_clear();
                 dir.fail(format!("run {i}: {e:#}"));
                 dir.finish()?;
-                return Err(e);
+                return Err(e.context(format!("Monte Carlo run {i}")));
             }
         }
-        bar.set_message(format!("run {i}"));
         bar.inc(1);
     }
     bar.finish_and_clear();
     let c = consistency(&runs)?;
-    let report = monte_carlo::Report::new(&runs, &c, seed, config.run.steady_state_after);
+    let report = monte_carlo::Report::new(&runs, &c, seed, config.run.steady_state_after, kind);
     dir.write_json("monte_carlo.json", &report)?;
     let csv = dir.path.join("consistency.csv");
     monte_carlo::write_consistency_csv(&csv, &c)

@@ -21,8 +21,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use testbed_core::Config;
 use testbed_ipc_types::*;
 use testbed_pipeline::args::{
-    Backend, CaptureArgs, DaemonCommand, DetectArgs, DetectionArgs, DirectArgs, FrameSource,
-    LoggerArgs, StageArgs,
+    Backend, CaptureArgs, DaemonCommand, DetectArgs, DetectionArgs, DirectArgs, EstimateArgs,
+    FrameSource, LoggerArgs, StageArgs,
 };
 use testbed_pipeline::channel::{self, CommandClient, Receiver};
 use testbed_pipeline::natural::Detection;
@@ -117,6 +117,7 @@ pub enum Input {
     Direct,
 }
 
+#[derive(Debug, Clone)]
 pub struct PipelineOptions {
     pub domain: String,
     pub input: Input,
@@ -129,6 +130,9 @@ pub struct PipelineOptions {
     pub seed: u64,
     /// Fiducial or natural detection (the detect and estimate daemons get it as arguments).
     pub detection: Detection,
+    /// Draw the filter's initial error from its initial covariance with this seed (a Monte
+    /// Carlo run) instead of the configured offset.
+    pub initial_seed: Option<u64>,
 }
 
 impl PipelineOptions {
@@ -145,9 +149,10 @@ impl PipelineOptions {
             backend: self.stage,
             time_scale: self.time_scale,
         }));
-        d.push(DaemonCommand::Estimate(DetectArgs {
+        d.push(DaemonCommand::Estimate(EstimateArgs {
             domain: domain.clone(),
             detection: detection.clone(),
+            initial_seed: self.initial_seed,
         }));
         match &self.input {
             Input::Frames { source, replay } => {

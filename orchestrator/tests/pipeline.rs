@@ -699,3 +699,44 @@ fn the_rpicam_source_reads_y_planes_into_shared_memory_and_reports_a_dying_camer
         assert!(e.contains(expect), "expected {expect:?} in {e}");
     }
 }
+
+#[test]
+fn a_rendered_monte_carlo_runs_each_sweep_through_the_processes_and_reports_per_station() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.3]", 6);
+    let out = tmp.path().join("mc");
+    let o = testbed()
+        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--monte-carlo", "3"])
+        .args(["--out", out.to_str().unwrap(), "--time-scale", "0.02", "--seed", "5"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Each run is a whole run directory of its own, through the real processes.
+    let runs: Vec<Vec<testbed_core::record::RunRow>> = (0..3)
+        .map(|i| {
+            let dir = out.join(format!("runs/{i:03}"));
+            assert_eq!(manifest(&dir)["status"], "ok");
+            assert!(dir.join("summary.md").is_file() && dir.join("logs/capture.log").is_file());
+            testbed_analysis::read::read_run_csv(&dir.join("run.csv")).unwrap().rows
+        })
+        .collect();
+    assert!(runs.iter().all(|r| r.len() == 12));
+    // Independent initial errors, drawn from the initial covariance (not the fixed offset).
+    let first: Vec<f64> = runs.iter().map(|r| r[0].est_px).collect();
+    assert!(first[0] != first[1] && first[1] != first[2], "{first:?}");
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("monte_carlo.json")).unwrap()).unwrap();
+    assert_eq!((r["kind"].as_str(), r["runs"].as_u64()), (Some("rendered"), Some(3)));
+    let stations = r["stations"].as_array().unwrap();
+    assert_eq!(stations.len(), 2);
+    // Steady state from update 2: station 0 keeps 4 of its 6 updates, station 1 all 6.
+    assert_eq!(stations[0]["updates"], 4);
+    assert_eq!(stations[1]["updates"], 6);
+    for s in stations {
+        let b = &s["anees_position"];
+        assert!(b["lower"].as_f64().unwrap() < 3.0 && b["upper"].as_f64().unwrap() > 3.0, "{s}");
+        assert!(b["mean"].as_f64().unwrap() > 0.0);
+    }
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(md.contains("rendered runs") && md.contains("Per station"), "{md}");
+}

@@ -103,13 +103,48 @@ pub struct Band {
 
 impl Band {
     fn of(s: &Series, from: usize) -> Self {
+        Band::over(s, &(from..s.value.len()).collect::<Vec<_>>())
+    }
+
+    /// Over the updates `idx`: the mean statistic, the mean of its per-update bounds, and the
+    /// fraction of those updates inside their own bounds.
+    fn over(s: &Series, idx: &[usize]) -> Self {
+        let n = idx.len().max(1) as f64;
+        let mean = |v: &[f64]| idx.iter().map(|&k| v[k]).sum::<f64>() / n;
+        let inside =
+            idx.iter().filter(|&&k| s.value[k] >= s.lower[k] && s.value[k] <= s.upper[k]).count();
         Band {
-            mean: s.mean(from),
-            lower: s.lower[from],
-            upper: s.upper[from],
-            inside_fraction: s.inside_fraction(from),
+            mean: mean(&s.value),
+            lower: mean(&s.lower),
+            upper: mean(&s.upper),
+            inside_fraction: inside as f64 / n,
         }
     }
+
+    fn verdict(&self) -> &'static str {
+        if self.mean < self.lower {
+            "below"
+        } else if self.mean > self.upper {
+            "above"
+        } else {
+            "inside"
+        }
+    }
+}
+
+/// The Monte Carlo's statistics at one station: its steady-state updates only, so a far end
+/// that is too pessimistic cannot average with a near end that is too optimistic.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StationBand {
+    pub station: u32,
+    pub range_m: f64,
+    pub turntable_deg: f64,
+    pub light_level: f64,
+    pub updates: usize,
+    pub anees_position: Band,
+    pub anees_attitude: Band,
+    pub anis: Band,
+    pub position_error_mm: crate::summary::MeanStd,
 }
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -122,6 +157,8 @@ pub struct FirstBand {
 /// What a Monte Carlo run reports (monte_carlo.json, summary.md).
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Report {
+    /// What was repeated: "direct" (no images) or "rendered" (the processes, on images).
+    pub kind: String,
     pub runs: usize,
     pub seed_first: u64,
     pub steady_state_after: u32,
@@ -134,6 +171,8 @@ pub struct Report {
     /// Steady-state position and attitude error over all runs.
     pub position_error_mm: crate::summary::MeanStd,
     pub attitude_error_deg: crate::summary::MeanStd,
+    /// The same per station (steady-state updates), in schedule order.
+    pub stations: Vec<StationBand>,
 }
 
 impl Report {
@@ -144,6 +183,7 @@ impl Report {
         c: &Consistency,
         seed_first: u64,
         steady_state_after: u32,
+        kind: &str,
     ) -> Self {
         let from = (steady_state_after as usize).min(c.anis.value.len().saturating_sub(1));
         let steady = |f: fn(&RunRow) -> f64| {
@@ -152,6 +192,7 @@ impl Report {
             )
         };
         Report {
+            kind: kind.into(),
             runs: runs.len(),
             seed_first,
             steady_state_after,
@@ -165,7 +206,15 @@ impl Report {
             },
             position_error_mm: steady(|r| (r.estimate().p - r.truth().p).norm() * 1e3),
             attitude_error_deg: steady(|r| r.estimate().q.angle_to(&r.truth().q).to_degrees()),
+            stations: stations(runs, c, from),
         }
+    }
+
+    /// Whether every station's ANEES (position and attitude) lies inside its bounds.
+    pub fn consistent_at_every_station(&self) -> bool {
+        self.stations.iter().all(|s| {
+            s.anees_position.verdict() == "inside" && s.anees_attitude.verdict() == "inside"
+        })
     }
 
     pub fn to_markdown(&self) -> String {
@@ -179,13 +228,14 @@ impl Report {
             )
         };
         format!(
-            "# Monte Carlo consistency ({} runs)\n\n\
+            "# Monte Carlo consistency ({} {} runs)\n\n\
              Steady state (after update {}): position error {:.3} +/- {:.3} mm, attitude error \
              {:.4} +/- {:.4} deg.\n\n\
              | statistic | time average | 95% bounds per update | updates inside |\n\
              |---|---|---|---|\n{}{}{}\n\
              At the first update: ANEES position {:.2}, attitude {:.2}, ANIS per dof {:.3}.\n",
             self.runs,
+            self.kind,
             self.steady_state_after,
             self.position_error_mm.mean,
             self.position_error_mm.std,
@@ -197,8 +247,75 @@ impl Report {
             self.first_update.anees_position,
             self.first_update.anees_attitude,
             self.first_update.anis,
-        )
+        ) + &self.stations_markdown()
     }
+
+    fn stations_markdown(&self) -> String {
+        let mut s = String::from(
+            "\n## Per station (steady-state updates)\n\n\
+             | station | range (m) | turntable (deg) | light | updates | position error (mm) | \
+             ANEES position | ANEES attitude | 95% bounds | ANIS per dof |\n\
+             |---|---|---|---|---|---|---|---|---|---|\n",
+        );
+        for st in &self.stations {
+            let b = |x: &Band| format!("{:.2} ({})", x.mean, x.verdict());
+            s.push_str(&format!(
+                "| {} | {:.3} | {:.1} | {:.2} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} |\n",
+                st.station,
+                st.range_m,
+                st.turntable_deg,
+                st.light_level,
+                st.updates,
+                st.position_error_mm.mean,
+                st.position_error_mm.std,
+                b(&st.anees_position),
+                b(&st.anees_attitude),
+                st.anees_position.lower,
+                st.anees_position.upper,
+                b(&st.anis),
+            ));
+        }
+        s.push_str(&format!(
+            "\nEvery station inside its bounds (position and attitude): {}.\n",
+            if self.consistent_at_every_station() { "yes" } else { "no" }
+        ));
+        s
+    }
+}
+
+/// Per station of the shared schedule (the station of each update is run 0's): the bands
+/// over its updates from `from` on.
+fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBand> {
+    let Some(schedule) = runs.first() else { return Vec::new() };
+    let mut order: Vec<u32> = Vec::new();
+    for r in schedule {
+        if !order.contains(&r.station) {
+            order.push(r.station);
+        }
+    }
+    order
+        .into_iter()
+        .filter_map(|station| {
+            let idx: Vec<usize> =
+                (from..schedule.len()).filter(|&k| schedule[k].station == station).collect();
+            let first = schedule.iter().find(|r| r.station == station)?;
+            (!idx.is_empty()).then(|| StationBand {
+                station,
+                range_m: first.range_m,
+                turntable_deg: first.turntable_deg,
+                light_level: first.light_level,
+                updates: idx.len(),
+                anees_position: Band::over(&c.anees_position, &idx),
+                anees_attitude: Band::over(&c.anees_attitude, &idx),
+                anis: Band::over(&c.anis, &idx),
+                position_error_mm: crate::summary::MeanStd::of(runs.iter().flat_map(|r| {
+                    idx.iter().filter(|&&k| r[k].updated()).map(|&k| {
+                        (r[k].estimate().p - r[k].truth().p).norm() * 1e3
+                    })
+                })),
+            })
+        })
+        .collect()
 }
 
 /// The per-update series as CSV: update, ANEES position and attitude with their bounds, ANIS

@@ -7,11 +7,15 @@
 //! changed), turn the observed pixels into measurements with the noise model at the predicted
 //! pose, then update, or coast when the detector predicted too little in view to expect any.
 
-use nalgebra::Vector2;
+use nalgebra::{Vector2, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
 
 use crate::association::landmark_sigma_px;
 use crate::camera::Camera;
-use crate::geometry::Pose;
+use crate::config::InitialConfig;
+use crate::geometry::{exp_map, Pose};
 use crate::landmarks::LandmarkMap;
 use crate::mekf::{predict, Mat9, Measurement, Mekf, MekfError, MekfParams, State, UpdateReport};
 use crate::rig::BodyMotion;
@@ -34,6 +38,25 @@ pub struct FrameMeta {
 pub struct Belief {
     pub state: State,
     pub cov: Mat9,
+}
+
+impl Belief {
+    /// The prior `estimator.initial` describes at a sweep's first frame, `nominal` the
+    /// stage's pose there: the configured offset (114 mm / 10 deg by default, to show
+    /// convergence), or with `sample_seed` an error drawn from the initial covariance, as a
+    /// Monte Carlo consistency test needs (the truth is then a draw from the prior).
+    pub fn initial(i: &InitialConfig, nominal: &Pose, sample_seed: Option<u64>) -> Belief {
+        let (configured, cov) = Mekf::configured_prior(i, nominal);
+        let Some(seed) = sample_seed else { return Belief { state: configured, cov } };
+        // Its own stream, apart from any noise seeded by the same number.
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x1a17_1a15);
+        let mut n = || -> f64 { StandardNormal.sample(&mut rng) };
+        let dp = Vector3::new(n(), n(), n()) * i.sigma_position_m;
+        let dv = Vector3::new(n(), n(), n()) * i.sigma_velocity_mps;
+        let dth = Vector3::new(n(), n(), n()) * i.sigma_attitude_deg.to_radians();
+        let state = State { p: nominal.p + dp, v: dv, q: nominal.q * exp_map(&dth) };
+        Belief { state, cov }
+    }
 }
 
 /// The filter's result for one frame.

@@ -121,7 +121,18 @@ pub struct DetectArgs {
     pub detection: DetectionArgs,
 }
 
-pub type EstimateArgs = DetectArgs;
+#[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EstimateArgs {
+    #[arg(long)]
+    pub domain: String,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub detection: DetectionArgs,
+    /// Draw the initial error from the initial covariance with this seed (a Monte Carlo run)
+    /// instead of the configured offset; PnP initialization ignores it.
+    #[arg(long)]
+    pub initial_seed: Option<u64>,
+}
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LoggerArgs {
@@ -168,7 +179,8 @@ impl DaemonCommand {
             DaemonCommand::Stage(a) => to_argv(a),
             DaemonCommand::Capture(a) => to_argv(a),
             DaemonCommand::Direct(a) => to_argv(a),
-            DaemonCommand::Detect(a) | DaemonCommand::Estimate(a) => to_argv(a),
+            DaemonCommand::Detect(a) => to_argv(a),
+            DaemonCommand::Estimate(a) => to_argv(a),
             DaemonCommand::Logger(a) => to_argv(a),
         };
         std::iter::once(self.name().to_string()).chain(flags).collect()
@@ -257,7 +269,11 @@ mod tests {
                 domain: domain.clone(),
                 detection: detection.clone(),
             }));
-            round_trip(DaemonCommand::Estimate(DetectArgs { domain: domain.clone(), detection }));
+            round_trip(DaemonCommand::Estimate(EstimateArgs {
+                domain: domain.clone(),
+                detection,
+                initial_seed: Some(9),
+            }));
         }
         round_trip(DaemonCommand::Logger(LoggerArgs { domain, out: "run.csv".into() }));
     }
@@ -279,9 +295,10 @@ mod tests {
                 seed: 1,
             }),
             DaemonCommand::Direct(DirectArgs { domain: d.clone(), seed: 1 }),
-            DaemonCommand::Estimate(DetectArgs {
+            DaemonCommand::Estimate(EstimateArgs {
                 domain: d.clone(),
                 detection: DetectionArgs::default(),
+                initial_seed: None,
             }),
             DaemonCommand::Logger(LoggerArgs { domain: d.clone(), out: "a.csv".into() }),
         ] {

@@ -10,9 +10,8 @@
 
 use anyhow::{Context, Result};
 use testbed_core::config::InitialSource;
-use testbed_core::estimator::{Belief, Estimator};
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::mekf::{Mekf, State};
+use testbed_core::estimator::{Belief, Estimator, Model};
+use testbed_core::mekf::State;
 use testbed_core::record::monotonic_ns;
 use testbed_core::Config;
 use testbed_ipc_types::*;
@@ -45,8 +44,8 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
             header.stamps.estimate_in_ns = monotonic_ns();
             let frame = wire::frame_meta(&header);
             let filter = filter.get_or_insert_with(|| {
-                let initial =
-                    initial(config, source, &model.camera, &model.map, batch, &frame.stage_pose);
+                let seed = args.initial_seed;
+                let initial = initial(config, source, &model, batch, &frame.stage_pose, seed);
                 Estimator::new(model.clone(), initial)
             });
             let pixels =
@@ -71,15 +70,16 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
 fn initial(
     config: &Config,
     source: InitialSource,
-    camera: &testbed_core::camera::Camera,
-    map: &LandmarkMap,
+    model: &Model,
     batch: &ObservationBatch,
     nominal: &testbed_core::geometry::Pose,
+    sample_seed: Option<u64>,
 ) -> Belief {
-    let (configured, cov) = Mekf::configured_prior(&config.estimator.initial, nominal);
+    let configured = Belief::initial(&config.estimator.initial, nominal, sample_seed);
     if source != InitialSource::Pnp {
-        return Belief { state: configured, cov };
+        return configured;
     }
+    let (camera, map) = (&model.camera, &model.map);
     let points: Vec<_> = batch
         .observations()
         .iter()
@@ -97,11 +97,12 @@ fn initial(
                 s.rms_px,
                 d.norm() * 1e3
             );
-            Belief { state: State { p: s.pose.p, v: nalgebra::Vector3::zeros(), q: s.pose.q }, cov }
+            let state = State { p: s.pose.p, v: nalgebra::Vector3::zeros(), q: s.pose.q };
+            Belief { state, cov: configured.cov }
         }
         Err(e) => {
             tracing::warn!("frame {}: {e}; initialized from config instead", batch.header.seq);
-            Belief { state: configured, cov }
+            configured
         }
     }
 }

@@ -1,18 +1,12 @@
 //! The direct simulated sweep, in process: the stage visits every station, the direct
 //! simulator reports landmarks at rest, the MEKF updates, and every frame becomes a `RunRow`.
 
-use nalgebra::Vector3;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
-
 use testbed_core::body::{Body, BodyError};
 use testbed_core::camera::Camera;
 use testbed_core::config::Config;
 use testbed_core::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model};
-use testbed_core::geometry::{exp_map, Pose};
 use testbed_core::landmarks::LandmarkMap;
-use testbed_core::mekf::{Mekf, MekfParams, State};
+use testbed_core::mekf::MekfParams;
 use testbed_core::record::{monotonic_ns, FrameContext, RunRow, Stamps};
 
 use crate::direct::{DirectSimulator, SimObservation};
@@ -53,28 +47,6 @@ pub struct DirectRun {
     pub mis_associated: u64,
 }
 
-/// The filter's initial state and covariance for a sweep starting at `first`.
-pub fn initial_state(
-    config: &Config,
-    first: &Pose,
-    guess: InitialGuess,
-    rng: &mut ChaCha8Rng,
-) -> (State, testbed_core::mekf::Mat9) {
-    let i = &config.estimator.initial;
-    let (configured, cov) = Mekf::configured_prior(i, first);
-    let state = match guess {
-        InitialGuess::Config => configured,
-        InitialGuess::Sampled => {
-            let mut n = || -> f64 { StandardNormal.sample(rng) };
-            let dp = Vector3::new(n(), n(), n()) * i.sigma_position_m;
-            let dv = Vector3::new(n(), n(), n()) * i.sigma_velocity_mps;
-            let dth = Vector3::new(n(), n(), n()) * i.sigma_attitude_deg.to_radians();
-            State { p: first.p + dp, v: dv, q: first.q * exp_map(&dth) }
-        }
-    };
-    (state, cov)
-}
-
 /// Run the sweep. `on_row` sees every row as it is made (progress display).
 pub fn run_direct(
     config: &Config,
@@ -86,10 +58,10 @@ pub fn run_direct(
     let camera = Camera::from_config(&config.camera);
     let schedule: Vec<Station> = stations(config);
     let first = schedule.first().ok_or(SimError::NoStations)?;
-    // Separate streams for the initial error and the pixel noise, so changing one does not
+    // The initial error's stream is apart from the pixel noise's, so changing one does not
     // reshuffle the other.
-    let mut init_rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x1a17_1a15);
-    let (state, cov) = initial_state(config, &first.pose, opts.initial, &mut init_rng);
+    let sample = (opts.initial == InitialGuess::Sampled).then_some(opts.seed);
+    let initial = Belief::initial(&config.estimator.initial, &first.pose, sample);
     let model = Model {
         params: MekfParams::from_config(&config.estimator),
         camera: camera.clone(),
@@ -97,7 +69,7 @@ pub fn run_direct(
         map_sigma_m: None,
         feed_forward: config.estimator.stage_feed_forward,
     };
-    let mut estimator = Estimator::new(model, Belief { state, cov });
+    let mut estimator = Estimator::new(model, initial);
     let mut sim = DirectSimulator::new(
         camera,
         body.ellipsoid.clone(),
