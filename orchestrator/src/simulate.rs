@@ -105,8 +105,10 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
     }
     let stage = if args.simulate { Backend::Sim } else { Backend::Rpi };
     let time_scale = if args.simulate { args.time_scale } else { 1.0 };
-    let domain =
-        args.domain.clone().unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
+    let domain = args
+        .domain
+        .clone()
+        .unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
     let pipeline = PipelineOptions {
         domain,
         input: args.input(),

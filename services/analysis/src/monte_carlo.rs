@@ -309,9 +309,9 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
                 anees_attitude: Band::over(&c.anees_attitude, &idx),
                 anis: Band::over(&c.anis, &idx),
                 position_error_mm: crate::summary::MeanStd::of(runs.iter().flat_map(|r| {
-                    idx.iter().filter(|&&k| r[k].updated()).map(|&k| {
-                        (r[k].estimate().p - r[k].truth().p).norm() * 1e3
-                    })
+                    idx.iter()
+                        .filter(|&&k| r[k].updated())
+                        .map(|&k| (r[k].estimate().p - r[k].truth().p).norm() * 1e3)
                 })),
             })
         })
