@@ -149,6 +149,8 @@ pub struct PoseEstimate {
     pub covariance: [f64; 81],
     pub nis: f64,
     pub residual_rms_px: f64,
+    /// The same in units of each measurement's own sigma.
+    pub residual_rms_sigma: f64,
     pub nis_dof: u32,
     pub n_obs: u32,
     pub n_accepted: u32,
@@ -175,6 +177,7 @@ impl Default for PoseEstimate {
             covariance: [0.0; 81],
             nis: 0.0,
             residual_rms_px: 0.0,
+            residual_rms_sigma: 0.0,
             nis_dof: 0,
             n_obs: 0,
             n_accepted: 0,
@@ -336,10 +339,10 @@ mod layout {
         assert_eq!(offset_of!(PoseEstimate, nis), 880);
         assert_eq!(
             (offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)),
-            (920, 952)
+            (928, 960)
         );
-        assert_eq!(offset_of!(PoseEstimate, index), 960);
-        assert_eq!(size_of::<PoseEstimate>(), 968);
+        assert_eq!(offset_of!(PoseEstimate, index), 968);
+        assert_eq!(size_of::<PoseEstimate>(), 976);
         assert_eq!(
             (
                 size_of::<StageState>(),

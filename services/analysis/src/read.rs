@@ -27,6 +27,10 @@ pub struct RunData {
 }
 
 /// The columns a `RunRow` needs, in order.
+/// Columns added after run.csv files were first written: an older file lacks them, and reads
+/// them as NaN.
+const OPTIONAL: &[&str] = &["residual_rms_sigma"];
+
 pub fn columns() -> Vec<String> {
     let mut w = csv::Writer::from_writer(Vec::new());
     // A default row serializes to the header plus one record; keep the header.
@@ -47,8 +51,10 @@ pub fn read_run_csv(path: &Path) -> Result<RunData, ReadError> {
         .headers()
         .map_err(|e| ReadError::Row { file: file.clone(), line: 1, message: e.to_string() })?
         .clone();
-    let missing: Vec<String> =
-        columns().into_iter().filter(|c| !headers.iter().any(|h| h == c)).collect();
+    let missing: Vec<String> = columns()
+        .into_iter()
+        .filter(|c| !OPTIONAL.contains(&c.as_str()) && !headers.iter().any(|h| h == c))
+        .collect();
     if !missing.is_empty() {
         return Err(ReadError::MissingColumns { file, columns: missing });
     }
@@ -90,4 +96,37 @@ fn describe(e: &csv::Error, headers: &csv::StringRecord) -> String {
         return err.kind().to_string();
     }
     e.to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_csv_written_before_a_column_existed_reads_it_as_nan() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("run.csv");
+        let mut w = csv::Writer::from_path(&path).unwrap();
+        w.serialize(RunRow { n_accepted: 10, nis_dof: 20, ..RunRow::default() }).unwrap();
+        w.flush().unwrap();
+        drop(w);
+        // Remove the newer column from header and row alike.
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
+        let k = lines[0].iter().position(|h| *h == "residual_rms_sigma").unwrap();
+        let old: Vec<String> = lines
+            .iter()
+            .map(|f| {
+                f.iter()
+                    .enumerate()
+                    .filter(|(i, _)| *i != k)
+                    .map(|(_, x)| *x)
+                    .collect::<Vec<_>>()
+                    .join(",")
+            })
+            .collect();
+        std::fs::write(&path, old.join("\n") + "\n").unwrap();
+        let data = read_run_csv(&path).unwrap();
+        assert!(data.rows[0].residual_rms_sigma.is_nan() && data.rows[0].n_accepted == 10);
+    }
 }

@@ -104,6 +104,9 @@ pub struct Summary {
     /// Pooled RMS per pixel axis of the post-fit residuals, and the sigma the filter assumed.
     pub residual_rms_px: f64,
     pub sigma_pixel_assumed: f64,
+    /// Pooled RMS of the residuals in units of each measurement's own sigma: about 1 when the
+    /// noise model holds (NaN for a run.csv written before the column existed).
+    pub residual_rms_sigma: f64,
     /// Fraction of steady-state updates with every one of the 6 pose components inside 3 sigma,
     /// and the fraction per component (px, py, pz, thx, thy, thz).
     pub inside_3sigma: f64,
@@ -246,10 +249,15 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
             Some(_) => None,
         };
 
-    let (sq, n): (f64, f64) = steady.iter().fold((0.0, 0.0), |(s, n), &i| {
-        let m = rows[i].n_accepted as f64;
-        (s + rows[i].residual_rms_px.powi(2) * m, n + m)
-    });
+    let (sq, sq_sigma, n): (f64, f64, f64) =
+        steady.iter().fold((0.0, 0.0, 0.0), |(s, z, n), &i| {
+            let m = rows[i].n_accepted as f64;
+            (
+                s + rows[i].residual_rms_px.powi(2) * m,
+                z + rows[i].residual_rms_sigma.powi(2) * m,
+                n + m,
+            )
+        });
     let inside: Vec<[bool; 6]> = steady.iter().map(|&i| errs[i].inside_3sigma(&rows[i])).collect();
     let frac = |f: &dyn Fn(&[bool; 6]) -> bool| {
         inside.iter().filter(|b| f(b)).count() as f64 / inside.len() as f64
@@ -276,6 +284,7 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
         converged_position_mm: p.converged_position_m * 1e3,
         residual_rms_px: (sq / n).sqrt(),
         sigma_pixel_assumed: p.sigma_pixel,
+        residual_rms_sigma: (sq_sigma / n).sqrt(),
         inside_3sigma: frac(&|b: &[bool; 6]| b.iter().all(|&x| x)),
         inside_3sigma_per_axis: per_axis,
         nees_position: Bounded::new(nees_p, chi2::interval(3.0 * n_steady, 0.95, n_steady)),
@@ -360,9 +369,13 @@ impl Summary {
             f(self.converged_position_mm, 1)
         ));
         s.push_str(&format!(
-            "| residual RMS against assumed sigma | {} px against {} px |\n",
+            "| residual RMS against assumed sigma (face-on) | {} px against {} px |\n",
             f(self.residual_rms_px, 3),
             f(self.sigma_pixel_assumed, 3)
+        ));
+        s.push_str(&format!(
+            "| residual RMS in units of each measurement's own sigma | {} (1 if the noise model holds) |\n",
+            f(self.residual_rms_sigma, 3)
         ));
         s.push_str(&format!(
             "| updates with all 6 components inside 3 sigma | {}% |\n",

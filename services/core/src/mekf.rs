@@ -152,6 +152,10 @@ pub struct UpdateReport {
     pub nis_dof: u32,
     /// RMS per pixel axis of the accepted post-fit residuals.
     pub residual_rms_px: f64,
+    /// RMS per axis of the accepted residuals, each in units of its own measurement's sigma:
+    /// about 1 when the noise model holds (the px figure compares unlike things once sigmas
+    /// differ per landmark).
+    pub residual_rms_sigma: f64,
     /// Gauss-Newton steps taken.
     pub iterations: u32,
     /// Consecutive empty updates, this one included (0 after a good update).
@@ -208,6 +212,7 @@ struct Linearization {
     nu_grad: Vec6,
     nu_sq: f64,
     r_sq: f64,
+    r_sq_sigma: f64,
     accepted: u32,
     gated: u32,
 }
@@ -433,6 +438,7 @@ impl Mekf {
             nu_grad: Vec6::zeros(),
             nu_sq: 0.0,
             r_sq: 0.0,
+            r_sq_sigma: 0.0,
             accepted: 0,
             gated: 0,
         };
@@ -453,6 +459,7 @@ impl Mekf {
             lin.nu_grad += ht * nu;
             lin.nu_sq += nu.norm_squared() / sigma2;
             lin.r_sq += r.norm_squared();
+            lin.r_sq_sigma += r.norm_squared() / sigma2;
             lin.accepted += 1;
         }
         lin
@@ -536,6 +543,7 @@ impl Mekf {
             nis,
             nis_dof: 2 * lin.accepted,
             residual_rms_px: (lin.r_sq / (2.0 * lin.accepted as f64)).sqrt(),
+            residual_rms_sigma: (lin.r_sq_sigma / (2.0 * lin.accepted as f64)).sqrt(),
             iterations,
             starvation: 0,
             gate_chi2: gate,
@@ -828,6 +836,25 @@ mod tests {
             report.iterations >= 2 && report.iterations < 10,
             "{} iterations",
             report.iterations
+        );
+    }
+
+    #[test]
+    fn residuals_in_units_of_their_own_sigma() {
+        let cam = camera();
+        let (truth, ls) = scene();
+        let ms = measure(&cam, &truth, &ls);
+        let start = State { p: truth.p, v: Vector3::zeros(), q: truth.q };
+        let cov = Mekf::initial_covariance(1e-3, 1e-3, 1e-3);
+        let r = Mekf::new(params(), cam.clone(), start, cov).update(&ms).unwrap();
+        // One sigma for all: the normalized RMS is the pixel RMS over that sigma.
+        assert!((r.residual_rms_sigma - r.residual_rms_px / 0.7).abs() < 1e-12);
+        // Twice the sigma everywhere: half the normalized residual (the fit barely moves).
+        let wide: Vec<Measurement> =
+            ms.iter().map(|m| Measurement { sigma_px: 1.4, ..*m }).collect();
+        let w = Mekf::new(params(), cam, start, cov).update(&wide).unwrap();
+        assert!(
+            (w.residual_rms_sigma - r.residual_rms_sigma / 2.0).abs() < 0.02 * r.residual_rms_sigma
         );
     }
 

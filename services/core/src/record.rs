@@ -99,6 +99,10 @@ pub struct RunRow {
     pub n_accepted: u32,
     pub n_gated: u32,
     pub residual_rms_px: f64,
+    /// In units of each measurement's own sigma (absent from run.csv files written before it
+    /// existed: read as NaN).
+    #[serde(default = "f64_nan")]
+    pub residual_rms_sigma: f64,
     pub iterations: u32,
     pub starvation: u32,
     /// 1: too few landmarks predicted in view, the update was skipped (not starved).
@@ -119,6 +123,10 @@ pub struct RunRow {
     pub t_detect_out_ns: u64,
     pub t_estimate_in_ns: u64,
     pub t_estimate_out_ns: u64,
+}
+
+fn f64_nan() -> f64 {
+    f64::NAN
 }
 
 /// Where a row was taken: the sweep's bookkeeping for one frame.
@@ -194,6 +202,7 @@ impl RunRow {
             n_accepted: report.n_accepted,
             n_gated: report.n_gated,
             residual_rms_px: report.residual_rms_px,
+            residual_rms_sigma: report.residual_rms_sigma,
             iterations: report.iterations,
             starvation: report.starvation,
             coasted: report.coasted as u32,

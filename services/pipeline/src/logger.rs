@@ -31,6 +31,7 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         nis: e.nis,
         nis_dof: e.nis_dof,
         residual_rms_px: e.residual_rms_px,
+        residual_rms_sigma: e.residual_rms_sigma,
         iterations: e.iterations,
         starvation: e.starvation,
         gate_chi2: 0.0,

@@ -65,6 +65,7 @@ pub fn pose_estimate(
         covariance: covariance_to_wire(&e.belief.cov),
         nis: r.nis,
         residual_rms_px: r.residual_rms_px,
+        residual_rms_sigma: r.residual_rms_sigma,
         nis_dof: r.nis_dof,
         n_obs: r.n_obs,
         n_accepted: r.n_accepted,
