@@ -190,10 +190,11 @@ fn pipeline_bench_reports_every_stage_and_an_efficiency_between_the_bounds() {
         ["capture", "detect", "estimate"].contains(&r["slowest_stage"].as_str().unwrap()),
         "{r}"
     );
-    // Throughput can never beat the slowest stage (beyond timing noise), and three stages in
-    // a row would give 1/3.
+    // Throughput can never beat the slowest stage beyond timing noise, and three stages in a
+    // row would give 1/3. The noise is large here: 12 frames, the slowest stage taken at its
+    // median while other tests share the two cores (1.12 was seen under load).
     let eff = r["pipelining_efficiency"].as_f64().unwrap();
-    assert!(eff > 0.2 && eff < 1.1, "efficiency {eff}: {r}");
+    assert!(eff > 0.2 && eff < 1.3, "efficiency {eff}: {r}");
     // The derived config is what ran, and it is a valid config on its own.
     let o = testbed()
         .args(["--config", out.join("config.yaml").to_str().unwrap(), "config", "check"])
