@@ -5,11 +5,22 @@ use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
-/// A predefined dictionary, in `cv::aruco::PREDEFINED_DICTIONARY_NAME` order (the
-/// discriminant is OpenCV's index).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(try_from = "String", into = "String")]
-pub enum MarkerDictionary {
+/// Declares the enum and the list of its variants from one list of names.
+macro_rules! dictionaries {
+    ($($v:ident),* $(,)?) => {
+        /// A predefined dictionary, in `cv::aruco::PREDEFINED_DICTIONARY_NAME` order (the
+        /// discriminant is OpenCV's index).
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+        #[serde(try_from = "String", into = "String")]
+        pub enum MarkerDictionary {
+            $($v),*
+        }
+
+        const ALL: &[MarkerDictionary] = &[$(MarkerDictionary::$v),*];
+    };
+}
+
+dictionaries!(
     Dict4x4_50,
     Dict4x4_100,
     Dict4x4_250,
@@ -27,30 +38,7 @@ pub enum MarkerDictionary {
     Dict7x7_250,
     Dict7x7_1000,
     ArucoOriginal,
-}
-
-const ALL: [MarkerDictionary; 17] = {
-    use MarkerDictionary::*;
-    [
-        Dict4x4_50,
-        Dict4x4_100,
-        Dict4x4_250,
-        Dict4x4_1000,
-        Dict5x5_50,
-        Dict5x5_100,
-        Dict5x5_250,
-        Dict5x5_1000,
-        Dict6x6_50,
-        Dict6x6_100,
-        Dict6x6_250,
-        Dict6x6_1000,
-        Dict7x7_50,
-        Dict7x7_100,
-        Dict7x7_250,
-        Dict7x7_1000,
-        ArucoOriginal,
-    ]
-};
+);
 
 impl MarkerDictionary {
     /// OpenCV's index of the dictionary (`getPredefinedDictionary`).
@@ -93,7 +81,7 @@ impl TryFrom<String> for MarkerDictionary {
     type Error = String;
 
     fn try_from(name: String) -> Result<Self, String> {
-        ALL.into_iter().find(|d| d.name() == name).ok_or_else(|| {
+        ALL.iter().copied().find(|d| d.name() == name).ok_or_else(|| {
             format!("{name} is not an OpenCV predefined dictionary (e.g. DICT_4X4_50)")
         })
     }
@@ -111,7 +99,7 @@ mod tests {
 
     #[test]
     fn every_name_parses_back_to_its_dictionary_in_opencvs_order() {
-        for (i, d) in ALL.into_iter().enumerate() {
+        for (i, &d) in ALL.iter().enumerate() {
             assert_eq!(d.opencv_index(), i as i32);
             assert_eq!(MarkerDictionary::try_from(d.name()), Ok(d));
         }
