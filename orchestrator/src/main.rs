@@ -99,13 +99,7 @@ enum Command {
         time_scale: f64,
     },
     /// Record a running pipeline's frames (PNG and index.csv) for `run --replay`.
-    Record {
-        #[arg(long)]
-        domain: String,
-        /// The frames directory to create; it must not exist.
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Record(testbed_pipeline::args::RecordArgs),
     /// Attach a CSV logger to a running pipeline: one flushed row per estimate from now on.
     Log {
         #[arg(long)]
@@ -242,9 +236,9 @@ fn run(cli: Cli) -> Result<()> {
             testbed_pipeline::channel::require_pipeline(&config, &domain, ATTACH_WAIT)?;
             testbed_pipeline::logger::attach(&config, &domain, &out)
         }
-        Command::Record { domain, out } => {
-            testbed_pipeline::channel::require_pipeline(&config, &domain, ATTACH_WAIT)?;
-            testbed_pipeline::recorder::run(&config, &domain, &out)
+        Command::Record(args) => {
+            testbed_pipeline::channel::require_pipeline(&config, &args.domain, ATTACH_WAIT)?;
+            testbed_pipeline::recorder::run(&config, &args.domain, &args.out)
         }
         Command::Stage(args) => stage_cmd::run(&config, &args),
         Command::Profile(args) => profile::run(&config, &args),

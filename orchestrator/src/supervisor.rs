@@ -21,8 +21,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use testbed_core::Config;
 use testbed_ipc_types::*;
 use testbed_pipeline::args::{
-    Backend, CaptureArgs, DaemonCommand, DetectArgs, DetectionArgs, DirectArgs, EstimateArgs,
-    FrameSource, LoggerArgs, StageArgs,
+    to_argv, Backend, CaptureArgs, DaemonCommand, DetectArgs, DetectionArgs, DirectArgs,
+    EstimateArgs, FrameSource, LoggerArgs, RecordArgs, StageArgs,
 };
 use testbed_pipeline::channel::{self, CommandClient, Receiver};
 use testbed_pipeline::natural::Detection;
@@ -498,8 +498,9 @@ fn launch(
 
     let mut children = Children(vec![]);
     if let Some(dir) = &opts.record {
-        let args = ["record", "--domain", d, "--out"].map(String::from).into_iter();
-        let args: Vec<String> = args.chain([dir.display().to_string()]).collect();
+        let record = RecordArgs { domain: d.clone(), out: dir.clone() };
+        let args: Vec<String> =
+            std::iter::once("record".to_string()).chain(to_argv(&record)).collect();
         children.0.push(Daemon::start("record", config_copy, &args, logs)?);
     }
     for daemon in opts.daemons(log_csv) {

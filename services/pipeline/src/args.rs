@@ -142,6 +142,17 @@ pub struct LoggerArgs {
     pub out: PathBuf,
 }
 
+/// `testbed record`: the recorder, a tool a person attaches by hand and the supervisor starts
+/// for `run --record` (so its arguments are typed the same way).
+#[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordArgs {
+    #[arg(long)]
+    pub domain: String,
+    /// The frames directory to create; it must not exist.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
 /// `testbed daemon <name>`: every daemon of the pipeline.
 #[derive(Subcommand, Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -275,7 +286,18 @@ mod tests {
                 initial_seed: Some(9),
             }));
         }
-        round_trip(DaemonCommand::Logger(LoggerArgs { domain, out: "run.csv".into() }));
+        round_trip(DaemonCommand::Logger(LoggerArgs {
+            domain: domain.clone(),
+            out: "run.csv".into(),
+        }));
+        #[derive(Parser, Debug)]
+        struct Record {
+            #[command(flatten)]
+            args: RecordArgs,
+        }
+        let r = RecordArgs { domain, out: "rec/frames".into() };
+        let argv = std::iter::once("record".to_string()).chain(to_argv(&r));
+        assert_eq!(Record::try_parse_from(argv).unwrap().args, r);
     }
 
     #[test]
