@@ -76,6 +76,9 @@ light:
 estimator:
   sigma_pixel: 0.7          # measure it with `testbed calibrate noise`
   oblique_noise: true       # noise / cos(incidence): foreshortened markers give noisier corners
+  # A station's frames repeat each landmark's error: bias (held at the station) + white (per
+  # frame), face-on px. Off: every frame counts as independent with sigma_pixel (issue 15).
+  repeat_noise: { enabled: false, white_px: 0.04, bias_px: 0.11 }
   process_noise:
     accel_psd: 1.0e-9       # m^2/s^3, constant-velocity model
     attitude_psd: 1.0e-10   # rad^2/s, attitude random walk

@@ -85,6 +85,36 @@ pub struct Model {
     pub map_sigma_m: Option<f64>,
     /// Feed the commanded stage move forward when the station changes.
     pub feed_forward: bool,
+    /// Errors that repeat across a station's frames (`estimator.repeat_noise`), when modelled.
+    pub repeat: Option<RepeatNoise>,
+}
+
+/// A landmark's face-on pixel error at rest: a bias held for the station plus white noise per
+/// frame (1-sigma per axis).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RepeatNoise {
+    pub white_px: f64,
+    pub bias_px: f64,
+}
+
+impl RepeatNoise {
+    pub fn from_config(c: &crate::config::RepeatNoiseConfig) -> Option<Self> {
+        c.enabled.then_some(RepeatNoise { white_px: c.white_px, bias_px: c.bias_px })
+    }
+
+    /// The 1-sigma to give the `k`-th observation (k >= 1) of a landmark at one station.
+    ///
+    /// With `z_j = h + b + w_j` (bias `b` held for the station, white `w_j`), the k frames
+    /// together say as much about the pose as their mean, whose error variance is
+    /// `bias^2 + white^2 / k`: information `I_k = 1 / (bias^2 + white^2 / k)`. Updating frame by
+    /// frame as if independent, frame k must add exactly `I_k - I_(k-1)`, so its variance is
+    /// the inverse of that increment: `bias^2 + white^2` for the first frame, growing without
+    /// bound after it when there is a bias (repetition cannot average a bias away).
+    pub fn sigma(&self, k: u32) -> f64 {
+        let (b2, w2) = (self.bias_px * self.bias_px, self.white_px * self.white_px);
+        let info = |k: u32| if k == 0 { 0.0 } else { 1.0 / (b2 + w2 / k as f64) };
+        (1.0 / (info(k) - info(k - 1))).sqrt()
+    }
 }
 
 /// `belief` at frame `from` carried to frame `to`: the filter's prediction, pure. The detector
@@ -109,6 +139,8 @@ pub struct Estimator {
     model: Model,
     mekf: Mekf,
     last: Option<FrameMeta>,
+    /// Observations of each landmark at the current station (the repeat-noise model).
+    seen: std::collections::HashMap<u32, u32>,
     /// Scratch, reused every frame.
     measurements: Vec<Measurement>,
 }
@@ -118,7 +150,7 @@ impl Estimator {
     pub fn new(model: Model, initial: Belief) -> Self {
         let mekf =
             Mekf::new(model.params.clone(), model.camera.clone(), initial.state, initial.cov);
-        Estimator { model, mekf, last: None, measurements: Vec::new() }
+        Estimator { model, mekf, last: None, seen: Default::default(), measurements: Vec::new() }
     }
 
     pub fn model(&self) -> &Model {
@@ -155,12 +187,22 @@ impl Estimator {
         }
         let prior = self.predict_to(frame);
         self.mekf.set_prior(prior.state, prior.cov);
+        if self.last.is_none_or(|l| l.station != frame.station) {
+            self.seen.clear();
+        }
         let m = &self.model;
         let c = prior.state.p;
+        let seen = &mut self.seen;
         self.measurements.clear();
         self.measurements.extend(pixels.into_iter().filter_map(|(id, pixel)| {
             let l = m.map.get(id)?;
             let mut meas = m.params.measurement(l, pixel, &c);
+            if let Some(r) = &m.repeat {
+                // The same incidence scaling, on the repeat model's face-on sigma.
+                let k = seen.entry(id).or_insert(0);
+                *k += 1;
+                meas.sigma_px *= r.sigma(*k) / m.params.sigma_pixel;
+            }
             if let Some(map_sigma) = m.map_sigma_m {
                 meas.sigma_px =
                     landmark_sigma_px(&m.camera, meas.sigma_px, map_sigma, (l.position - c).norm());
@@ -202,6 +244,7 @@ mod tests {
             map: LandmarkMap::from_body(&body),
             map_sigma_m: None,
             feed_forward: true,
+            repeat: None,
         };
         let rig = Rig::from_config(&config.stage.geometry);
         (config, model, rig)
@@ -244,6 +287,22 @@ mod tests {
         assert_eq!(r.belief.state, prior.state);
         let k = config.estimator.starvation.covariance_inflation;
         assert!((r.belief.cov - prior.cov * k).amax() < 1e-12 * prior.cov.amax());
+    }
+
+    #[test]
+    fn repeated_frames_of_a_biased_landmark_add_only_the_information_their_mean_has() {
+        let r = RepeatNoise { white_px: 0.3, bias_px: 0.1 };
+        // Frame 1: bias and white together.
+        assert!((r.sigma(1) - (0.01f64 + 0.09).sqrt()).abs() < 1e-12);
+        // The information of k frames adds up to that of their mean: 1 / (b^2 + w^2 / k).
+        for k in [2u32, 5, 20] {
+            let info: f64 = (1..=k).map(|j| r.sigma(j).powi(-2)).sum();
+            assert!((info - 1.0 / (0.01 + 0.09 / k as f64)).abs() < 1e-9 * info, "k = {k}");
+        }
+        assert!(r.sigma(20) > r.sigma(2));
+        // Without a bias, frames are independent: each keeps the white sigma.
+        let w = RepeatNoise { white_px: 0.3, bias_px: 0.0 };
+        assert!((w.sigma(7) - 0.3).abs() < 1e-12);
     }
 
     #[test]

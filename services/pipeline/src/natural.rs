@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::config::Mode;
-use testbed_core::estimator::Model;
+use testbed_core::estimator::{Model, RepeatNoise};
 use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::MekfParams;
 use testbed_core::natural_map::NaturalMap;
@@ -60,6 +60,7 @@ impl Detection {
             map,
             map_sigma_m,
             feed_forward: config.estimator.stage_feed_forward,
+            repeat: RepeatNoise::from_config(&config.estimator.repeat_noise),
         })
     }
 }

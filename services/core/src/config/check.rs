@@ -344,6 +344,14 @@ impl LightConfig {
 impl EstimatorConfig {
     fn check(&self, v: &mut Validator) {
         v.positive("sigma_pixel", self.sigma_pixel);
+        let rn = &self.repeat_noise;
+        v.at("repeat_noise", |v| {
+            v.nonnegative("white_px", rn.white_px);
+            v.nonnegative("bias_px", rn.bias_px);
+            if rn.enabled && rn.white_px + rn.bias_px <= 0.0 {
+                v.push("bias_px", rn.bias_px, "white_px and bias_px cannot both be 0 when enabled");
+            }
+        });
         let pn = &self.process_noise;
         v.at("process_noise", |v| {
             v.nonnegative("accel_psd", pn.accel_psd);

@@ -311,6 +311,8 @@ pub struct EstimatorConfig {
     /// angle theta is foreshortened by cos theta, and its corners are found to a fraction of
     /// its imaged cell, not to a fixed number of pixels.
     pub oblique_noise: bool,
+    /// Errors that repeat across a station's frames (see `estimator::repeat_sigma`).
+    pub repeat_noise: RepeatNoiseConfig,
     pub process_noise: ProcessNoiseConfig,
     pub iterations: IterationConfig,
     pub gate: GateConfig,
@@ -319,6 +321,19 @@ pub struct EstimatorConfig {
     pub initial: InitialConfig,
     /// Feed the commanded stage motion between stations forward into the propagation.
     pub stage_feed_forward: bool,
+}
+
+/// A landmark's pixel error at rest as a bias that holds for the station (`bias_px`) plus
+/// white noise per frame (`white_px`), both face-on and scaled like `sigma_pixel` (incidence,
+/// map error). With `enabled`, these replace `sigma_pixel`: the k-th frame of a landmark at a
+/// station gets the variance that makes the k frames together carry the information of their
+/// correlated model, no more.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RepeatNoiseConfig {
+    pub enabled: bool,
+    pub white_px: f64,
+    pub bias_px: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
