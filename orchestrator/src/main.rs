@@ -53,9 +53,9 @@ enum Command {
     /// errors drawn from the initial covariance, and reports ANEES and NIS against their
     /// chi-square bounds. Without --direct the pipeline runs as processes (see README).
     Run(simulate::RunArgs),
-    /// Characterize a run from its CSV alone: summary.json / summary.md and four figures (PNG
+    /// Characterize a run from its CSV alone: summary.json / summary.md and five figures (PNG
     /// and SVG): errors inside the 3-sigma envelope, error against stand-off, residuals and
-    /// landmark counts, NEES and NIS against their chi-square bounds. A truncated last row is
+    /// landmark counts, NEES and NIS against their chi-square bounds, NEES per station. A truncated last row is
     /// reported and skipped; anything else malformed is an error naming line and column.
     Analyze(analyze_cmd::AnalyzeArgs),
     /// Compare runs of the same sweep (fiducial against natural): error per station on shared

@@ -97,6 +97,9 @@ pub fn write_figures(
     files.extend(png_and_svg!(out, "consistency", (1300, 800), |root| {
         consistency(&root, rows, &errs, &t)?
     }));
+    files.extend(png_and_svg!(out, "consistency_station", (1000, 550), |root| {
+        consistency_per_station(&root, summary)?
+    }));
     Ok(files)
 }
 
@@ -287,6 +290,69 @@ where
             .label_font(("sans-serif", 13))
             .draw()?;
     }
+    Ok(())
+}
+
+/// The NEES per station against stand-off (log scale), with each station's band: where a
+/// run's mean NEES hides a far end too pessimistic and a near end too optimistic.
+fn consistency_per_station<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    summary: &Summary,
+) -> Res
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let (title, body) = root.split_vertically(40);
+    title.titled(
+        "NEES per station against its 95% band (indicative for one run; log scale)",
+        ("sans-serif", 20),
+    )?;
+    let sts: Vec<&crate::summary::StationSummary> =
+        summary.stations.iter().filter(|s| s.updates > 0).collect();
+    let values = sts.iter().flat_map(|s| {
+        [s.nees_position.mean, s.nees_attitude.mean, s.nees_position.lower, s.nees_position.upper]
+    });
+    let values: Vec<f64> = values.filter(|v| *v > 0.0 && v.is_finite()).collect();
+    let lo = values.iter().copied().fold(f64::INFINITY, f64::min).min(1.0);
+    let hi = values.iter().copied().fold(0.0, f64::max).max(10.0);
+    let (x0, x1) = range(sts.iter().map(|s| s.range_m));
+    let pad = ((x1 - x0) * 0.08).max(0.01);
+    let mut chart = ChartBuilder::on(&body)
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0 - pad..x1 + pad, (lo.max(1e-3) * 0.7..hi * 1.4).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("stand-off (m)")
+        .y_desc("mean NEES (3 dof)")
+        .label_style(("sans-serif", 14))
+        .draw()?;
+    let w = pad * 0.4;
+    chart.draw_series(sts.iter().flat_map(|s| {
+        let b = &s.nees_position;
+        [b.lower, b.upper].map(|y| {
+            PathElement::new(vec![(s.range_m - w, y), (s.range_m + w, y)], BLACK.stroke_width(2))
+        })
+    }))?;
+    for (name, color, att) in [("position", BLUE, false), ("attitude", MAGENTA, true)] {
+        let pts: Vec<(f64, f64)> = sts
+            .iter()
+            .map(|s| (s.range_m, if att { s.nees_attitude.mean } else { s.nees_position.mean }))
+            .collect();
+        chart.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?.label(name).legend(
+            move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2)),
+        );
+        chart.draw_series(pts.iter().map(|p| Circle::new(*p, 4, color.filled())))?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
     Ok(())
 }
 

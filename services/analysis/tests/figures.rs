@@ -25,7 +25,7 @@ fn every_figure_is_written_at_its_size_and_has_content() {
     .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let files = write_figures(&rows, &summary, 0.7, dir.path()).unwrap();
-    assert_eq!(files.len(), 8);
+    assert_eq!(files.len(), 10);
     for f in files.iter().filter(|f| f.extension().is_some_and(|e| e == "png")) {
         let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(f).unwrap()));
         let mut reader = decoder.read_info().unwrap();

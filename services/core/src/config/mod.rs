@@ -311,7 +311,9 @@ pub struct EstimatorConfig {
     /// angle theta is foreshortened by cos theta, and its corners are found to a fraction of
     /// its imaged cell, not to a fixed number of pixels.
     pub oblique_noise: bool,
-    /// Errors that repeat across a station's frames (see `estimator::repeat_sigma`).
+    /// Errors that repeat across a station's frames (see `estimator::RepeatNoise`). Optional,
+    /// off when absent, so configs written before it existed still load.
+    #[serde(default)]
     pub repeat_noise: RepeatNoiseConfig,
     pub process_noise: ProcessNoiseConfig,
     pub iterations: IterationConfig,
@@ -334,6 +336,13 @@ pub struct RepeatNoiseConfig {
     pub enabled: bool,
     pub white_px: f64,
     pub bias_px: f64,
+}
+
+impl Default for RepeatNoiseConfig {
+    /// Off; the values measured on the rendered camera (BENCHMARKS.md).
+    fn default() -> Self {
+        RepeatNoiseConfig { enabled: false, white_px: 0.04, bias_px: 0.11 }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
