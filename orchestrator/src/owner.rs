@@ -14,8 +14,6 @@ use anyhow::{bail, Context, Result};
 /// Held while the domain is owned; dropping it releases the domain.
 pub struct DomainOwner {
     _file: File,
-    #[cfg(test)]
-    path: PathBuf,
 }
 
 fn lock_path(domain: &str) -> PathBuf {
@@ -47,11 +45,7 @@ impl DomainOwner {
         file.rewind()?;
         write!(file, "{}", std::process::id())?;
         file.flush()?;
-        Ok(DomainOwner {
-            _file: file,
-            #[cfg(test)]
-            path,
-        })
+        Ok(DomainOwner { _file: file })
     }
 }
 
@@ -67,7 +61,7 @@ mod tests {
         assert!(e.contains(&format!("domain {domain} is in use")), "{e}");
         assert!(e.contains(&format!("pid {}", std::process::id())), "{e}");
         drop(first);
-        let again = DomainOwner::acquire(&domain).unwrap();
-        let _ = std::fs::remove_file(&again.path);
+        let _again = DomainOwner::acquire(&domain).unwrap();
+        let _ = std::fs::remove_file(lock_path(&domain));
     }
 }

@@ -15,21 +15,7 @@ fn a_short_rendered_sweep_through_the_processes_logs_every_frame() {
     let config = short_config(tmp.path(), "[0.4, 0.25]", 4);
     let out = tmp.path().join("run");
     let domain = format!("test-sweep-{}", std::process::id());
-    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-        .args([
-            "--config",
-            config.to_str().unwrap(),
-            "run",
-            "--simulate",
-            "--out",
-            out.to_str().unwrap(),
-            "--domain",
-            &domain,
-            "--time-scale",
-            "0.02",
-        ])
-        .output()
-        .unwrap();
+    let o = spawn_run(&config, &out, &domain).wait_with_output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let data = testbed_analysis::read::read_run_csv(&out.join("run.csv")).unwrap();
     // Exactly one row per captured frame, estimate and truth present, the stamps chain full.

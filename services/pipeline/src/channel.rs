@@ -20,6 +20,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::service::builder::publish_subscribe::Builder as PubSubBuilder;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 use testbed_core::Config;
 use testbed_ipc_types::{
@@ -215,15 +216,7 @@ impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySe
 impl<T: Debug + ZeroCopySend + Copy + 'static> Channel<T> {
     pub fn open_fixed(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
         Self::with_builder(node, domain, spec, |name| {
-            node.service_builder(&name)
-                .publish_subscribe::<T>()
-                .max_publishers(spec.max_publishers)
-                .max_subscribers(MAX_SUBSCRIBERS)
-                .subscriber_max_buffer_size(spec.buffers)
-                .history_size(spec.history)
-                .subscriber_max_borrowed_samples(2)
-                .enable_safe_overflow(spec.delivery == Delivery::DropOldest)
-                .open_or_create()
+            configured(node.service_builder(&name).publish_subscribe::<T>(), &spec).open_or_create()
         })
     }
 
@@ -236,6 +229,20 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Channel<T> {
             .with_context(|| format!("publishing on {}", self.full_name))?;
         self.sender_from(publisher)
     }
+}
+
+/// A publish-subscribe service builder with `spec`'s settings, the same for every channel.
+/// Subscribers may borrow two samples: the natural tracker holds the previous frame for KLT.
+fn configured<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
+    b: PubSubBuilder<P, H, Svc>,
+    spec: &Spec,
+) -> PubSubBuilder<P, H, Svc> {
+    b.max_publishers(spec.max_publishers)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .subscriber_max_buffer_size(spec.buffers)
+        .history_size(spec.history)
+        .subscriber_max_borrowed_samples(2)
+        .enable_safe_overflow(spec.delivery == Delivery::DropOldest)
 }
 
 /// What a publisher does when a subscriber's buffer is full, by the channel's delivery.
@@ -263,19 +270,15 @@ impl Frames {
         self.sender_from(publisher)
     }
 
-    /// Subscribers may borrow two frames: the natural tracker holds the previous one for KLT.
     pub fn open(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
         Self::with_builder(node, domain, spec, |name| {
-            node.service_builder(&name)
-                .publish_subscribe::<[u8]>()
-                .user_header::<FrameHeader>()
-                .max_publishers(spec.max_publishers)
-                .max_subscribers(MAX_SUBSCRIBERS)
-                .subscriber_max_buffer_size(spec.buffers)
-                .history_size(spec.history)
-                .subscriber_max_borrowed_samples(2)
-                .enable_safe_overflow(spec.delivery == Delivery::DropOldest)
-                .open_or_create()
+            configured(
+                node.service_builder(&name)
+                    .publish_subscribe::<[u8]>()
+                    .user_header::<FrameHeader>(),
+                &spec,
+            )
+            .open_or_create()
         })
     }
 }
@@ -341,26 +344,20 @@ pub struct Receiver<
     name: String,
 }
 
-/// What a receiver's listener reported since the last drain.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct Wakeups {
-    /// A publisher's process died (iceoryx2 found its node dead).
-    pub publisher_died: bool,
-}
-
 impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySend>
     Receiver<Payload, Header>
 {
-    /// Consume the pending notifications, so the WaitSet sleeps again until the next one.
-    pub fn take_wakeups(&self) -> Result<Wakeups> {
-        let mut w = Wakeups::default();
+    /// Consume the pending notifications, so the WaitSet sleeps again until the next one;
+    /// a publisher whose process died (iceoryx2 found its node dead) is said in the log.
+    pub fn take_wakeups(&self) -> Result<()> {
+        let mut publisher_died = false;
         self.listener
-            .try_wait(|e| w.publisher_died |= e.id == NOTIFIER_DEAD)
+            .try_wait(|e| publisher_died |= e.id == NOTIFIER_DEAD)
             .with_context(|| format!("listening on {}", self.name))?;
-        if w.publisher_died {
+        if publisher_died {
             tracing::warn!("a publisher of {} died", self.name);
         }
-        Ok(w)
+        Ok(())
     }
 
     pub fn name(&self) -> &str {

@@ -174,3 +174,51 @@ fn the_detector_reads_the_frame_in_place() {
     assert_eq!(mat.data(), px.as_ptr(), "the Mat must borrow the frame, not copy it");
     assert!(borrow_mono8(&px[1..], s.renderer.width(), s.renderer.height()).is_err());
 }
+
+/// Mean corner residual (u, v) against the map projected from the rendered pose, its RMS, and
+/// the count, over the detected markers `keep` selects, at turntable 0 (seeds 1-3).
+fn corner_bias(
+    s: &mut Setup,
+    standoff: f64,
+    keep: impl Fn(bool) -> bool,
+) -> (nalgebra::Vector2<f64>, f64, usize) {
+    let (mut sum, mut sq, mut n) = (nalgebra::Vector2::zeros(), 0.0, 0usize);
+    for seed in 1..4 {
+        let (px, sc) = s.frame(standoff, 0.0, 1.0, seed);
+        let found = s.detect(&px);
+        let clear = in_clear_view(s, &sc, 60.0);
+        for d in found.iter().filter(|d| (d.id as usize) < s.body.pads.len()) {
+            if !keep(clear.contains(&d.id)) {
+                continue;
+            }
+            for (k, c) in d.corners.iter().enumerate() {
+                let l = s.map.get(d.id * 4 + k as u32).unwrap();
+                let e = c - s.camera.project(&sc.pose.to_camera(&l.position)).unwrap();
+                sum += e;
+                sq += e.norm_squared();
+                n += 1;
+            }
+        }
+    }
+    (sum / n.max(1) as f64, (sq / n.max(1) as f64).sqrt(), n)
+}
+
+/// Where the image path's bias lives (issue 15; BENCHMARKS.md prints this with
+/// `cargo test --release -p testbed-vision --test render_consistency corner_bias -- --nocapture`):
+/// at the shipped supersampling, corners of markers within 60 deg of face-on are unbiased at
+/// every range; the other detected markers' corners are reported beside them.
+#[test]
+fn corner_bias_face_on_corners_are_unbiased_at_every_range() {
+    let mut s = setup(|_| {});
+    for standoff in [0.2, 0.3, 0.4, 0.5, 0.6] {
+        let (m, rms, n) = corner_bias(&mut s, standoff, |clear| clear);
+        let (mo, rmso, no) = corner_bias(&mut s, standoff, |clear| !clear);
+        eprintln!(
+            "{standoff:.1} m: within 60 deg {n} corners, mean ({:+.3}, {:+.3}) px, RMS {rms:.3} px; \
+             the others {no} corners, mean ({:+.3}, {:+.3}) px, RMS {rmso:.3} px",
+            m.x, m.y, mo.x, mo.y
+        );
+        assert!(n >= 24, "{n} face-on corners at {standoff} m");
+        assert!(m.norm() < 0.05, "face-on corners biased by {m} px at {standoff} m");
+    }
+}
