@@ -101,6 +101,7 @@ estimator:
     sigma_velocity_mps: 0.01
     sigma_attitude_deg: 10
   stage_feed_forward: true  # propagate through the commanded stage move between stations
+  restart_inflation: 4.0    # variance scale on the last estimate when a restarted estimator resumes from it
 
 run:
   mode: aruco               # aruco | natural
@@ -111,6 +112,7 @@ run:
   frame_interval_s: 0.1
   steady_state_after: 10    # updates; the summary's "steady state" starts here
   converged_position_m: 0.005
+  max_restarts: 2           # daemons that die mid-sweep are restarted (this many in all) and the station redone
 
 simulator:
   pixel_noise_px: 0.7

@@ -51,6 +51,9 @@ pub struct FrameHeader {
     pub rail_m: f64,
     pub turntable_rad: f64,
     pub light_level: f64,
+    /// Which attempt at its station the frame belongs to (1 first; a station redone after a
+    /// daemon was restarted, or by a resumed run, takes the next).
+    pub attempt: u32,
 }
 
 /// One detected landmark: id (marker_id * 4 + corner on the fiducial path) and pixel.
@@ -230,13 +233,19 @@ pub const STAGE_HOME: u32 = 1;
 pub const STAGE_GOTO: u32 = 2;
 pub const STAGE_DISABLE: u32 = 3;
 
-/// `capture/command` request: take `frames` frames at `station` (the stage is at rest there).
+/// `capture/command` request: take `frames` frames at `station` (the stage is at rest there)
+/// for `attempt` at the station (0 outside a sweep), numbered from `first_seq` or from the
+/// daemon's own count, whichever is ahead: the supervisor numbers a sweep's frames, so a
+/// restarted capture daemon never repeats a number, and a tool that sends 0 continues the
+/// count.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("testbed::CaptureCommand")]
 pub struct CaptureCommand {
     pub station: u32,
     pub frames: u32,
+    pub attempt: u32,
+    pub first_seq: u64,
 }
 
 /// The reply to either command: `REPLY_OK` or an error code (see `REPLY_*`).
@@ -312,37 +321,38 @@ mod layout {
 
     #[test]
     fn frame_header() {
-        assert_eq!((size_of::<FrameHeader>(), align_of::<FrameHeader>()), (152, 8));
+        assert_eq!((size_of::<FrameHeader>(), align_of::<FrameHeader>()), (160, 8));
         assert_eq!(offset_of!(FrameHeader, station), 8);
         assert_eq!(offset_of!(FrameHeader, settled), 20);
         assert_eq!(offset_of!(FrameHeader, stamps), 24);
         assert_eq!(offset_of!(FrameHeader, truth), 72);
         assert_eq!(offset_of!(FrameHeader, rail_m), 128);
         assert_eq!(offset_of!(FrameHeader, light_level), 144);
+        assert_eq!(offset_of!(FrameHeader, attempt), 152);
     }
 
     #[test]
     fn observations() {
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (24, 8));
         assert_eq!(offset_of!(Observation, u), 8);
-        assert_eq!(offset_of!(ObservationBatch, count), 152);
+        assert_eq!(offset_of!(ObservationBatch, count), 160);
         assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (32, 4));
-        assert_eq!(offset_of!(ObservationBatch, detection), 156);
-        assert_eq!(offset_of!(ObservationBatch, obs), 192);
-        assert_eq!(size_of::<ObservationBatch>(), 192 + 24 * MAX_OBSERVATIONS);
+        assert_eq!(offset_of!(ObservationBatch, detection), 164);
+        assert_eq!(offset_of!(ObservationBatch, obs), 200);
+        assert_eq!(size_of::<ObservationBatch>(), 200 + 24 * MAX_OBSERVATIONS);
     }
 
     #[test]
     fn estimate_stage_and_commands() {
-        assert_eq!(offset_of!(PoseEstimate, estimate), 152);
-        assert_eq!(offset_of!(PoseEstimate, covariance), 232);
-        assert_eq!(offset_of!(PoseEstimate, nis), 880);
+        assert_eq!(offset_of!(PoseEstimate, estimate), 160);
+        assert_eq!(offset_of!(PoseEstimate, covariance), 240);
+        assert_eq!(offset_of!(PoseEstimate, nis), 888);
         assert_eq!(
             (offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)),
-            (928, 960)
+            (936, 968)
         );
-        assert_eq!(offset_of!(PoseEstimate, index), 968);
-        assert_eq!(size_of::<PoseEstimate>(), 976);
+        assert_eq!(offset_of!(PoseEstimate, index), 976);
+        assert_eq!(size_of::<PoseEstimate>(), 984);
         assert_eq!(
             (
                 size_of::<StageState>(),
@@ -353,7 +363,8 @@ mod layout {
             (120, 40, 96, 112)
         );
         assert_eq!((size_of::<StageCommand>(), offset_of!(StageCommand, rail_m)), (32, 8));
-        assert_eq!((size_of::<CaptureCommand>(), size_of::<Reply>()), (8, 16));
+        assert_eq!((size_of::<CaptureCommand>(), size_of::<Reply>()), (24, 16));
+        assert_eq!(offset_of!(CaptureCommand, first_seq), 16);
     }
 
     #[test]

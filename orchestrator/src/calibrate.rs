@@ -112,7 +112,11 @@ fn noise(config_path: &Path, config: &Config, args: &NoiseArgs) -> Result<()> {
     let input = channel::observations(runner.node(), config, &domain)?.receiver()?;
     let _input = runner.waitset.attach_notification(&input.listener)?;
     let _replies = runner.waitset.attach_notification(&client.listener)?;
-    let pending = client.send(CaptureCommand { station: st.station, frames: args.frames })?;
+    let pending = client.send(CaptureCommand {
+        station: st.station,
+        frames: args.frames,
+        ..Default::default()
+    })?;
     let mut tracks = Tracks::default();
     let deadline = Instant::now()
         + Duration::from_secs_f64(args.frames as f64 * (config.run.frame_interval_s + 1.0) + 30.0);
@@ -237,7 +241,11 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
         );
         let mut taken = 0u32;
         while kept < args.views && taken < args.max_frames {
-            let _pending = client.send(CaptureCommand { station: st.station, frames: 1 })?;
+            let _pending = client.send(CaptureCommand {
+                station: st.station,
+                frames: 1,
+                ..Default::default()
+            })?;
             let got = runner
                 .wait_until(Instant::now() + Duration::from_secs(10), Duration::MAX, || {
                     frames.take_wakeups()?;

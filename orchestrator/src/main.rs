@@ -10,6 +10,7 @@ mod doctor;
 mod map_cmd;
 mod owner;
 mod profile;
+mod progress;
 mod render_cmd;
 mod run_dir;
 mod simulate;
@@ -185,7 +186,19 @@ fn main() {
     }
 }
 
+/// The `testbed run` options of a recorded command line (a run's manifest).
+fn run_args_of(command: &[String]) -> Result<simulate::RunArgs> {
+    match Cli::try_parse_from(command)?.command {
+        Command::Run(args) if args.resume.is_none() => Ok(args),
+        _ => anyhow::bail!("not a `testbed run` that started a run: {}", command.join(" ")),
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
+    // A resumed run reads its own config copy, not --config.
+    if let Command::Run(simulate::RunArgs { resume: Some(dir), .. }) = &cli.command {
+        return simulate::resume(dir);
+    }
     let config = Config::load(&cli.config)?;
     // What only the wire knows: every detector's output must fit one observation batch.
     config.check_observation_capacity(&cli.config, testbed_ipc_types::MAX_OBSERVATIONS)?;

@@ -1,22 +1,28 @@
 //! A run directory: created fresh (an existing one is never overwritten), holding a verbatim
-//! copy of the config used and a manifest of what ran.
+//! copy of the config used and a manifest of what ran. A run that did not finish can be
+//! reopened once its writer is gone (`run --resume`): the manifest then keeps every
+//! invocation.
 
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
 use anyhow::{bail, Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 pub struct RunDir {
     pub path: PathBuf,
     manifest: Manifest,
 }
 
-#[derive(Serialize)]
+#[derive(Serialize, Deserialize)]
 struct Manifest {
-    testbed_version: &'static str,
+    testbed_version: String,
     git_revision: String,
     command: Vec<String>,
+    /// Where the command ran (its relative paths are relative to this); absent in manifests
+    /// written before it was recorded.
+    #[serde(default)]
+    cwd: Option<PathBuf>,
     config: String,
     /// The process that writes this run: while `status` is `running`, a run whose writer is
     /// gone was aborted (see [`mark_if_aborted`]).
@@ -29,6 +35,29 @@ struct Manifest {
     failures: Vec<String>,
     /// What happened that a reader of the results should know, without failing the run.
     notes: Vec<String>,
+    /// The earlier invocations of a resumed run, oldest first (the fields above are the
+    /// latest one's; notes accumulate).
+    #[serde(default)]
+    previous: Vec<Invocation>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Invocation {
+    testbed_version: String,
+    git_revision: String,
+    command: Vec<String>,
+    cwd: Option<PathBuf>,
+    pid: u32,
+    started: String,
+    ended: Option<String>,
+    status: String,
+    failures: Vec<String>,
+}
+
+/// What the original invocation of a run was: its command line and where it ran.
+pub struct Origin {
+    pub command: Vec<String>,
+    pub cwd: Option<PathBuf>,
 }
 
 fn now() -> String {
@@ -79,9 +108,10 @@ impl RunDir {
         let dir = RunDir {
             path: path.to_owned(),
             manifest: Manifest {
-                testbed_version: env!("CARGO_PKG_VERSION"),
+                testbed_version: env!("CARGO_PKG_VERSION").into(),
                 git_revision: git_revision(),
                 command: std::env::args().collect(),
+                cwd: std::env::current_dir().ok(),
                 config: config_path.display().to_string(),
                 pid: std::process::id(),
                 started: now(),
@@ -89,8 +119,66 @@ impl RunDir {
                 status: "running".into(),
                 failures: vec![],
                 notes: vec![],
+                previous: vec![],
             },
         };
+        dir.write_manifest()?;
+        Ok(dir)
+    }
+
+    /// The manifest of the run in `path`, read and checked.
+    fn read_manifest(path: &Path) -> Result<Manifest> {
+        let p = path.join("manifest.json");
+        let text = std::fs::read_to_string(&p).with_context(|| {
+            format!("{}: no manifest.json; not a run directory", path.display())
+        })?;
+        serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a run's manifest", p.display()))
+    }
+
+    /// The first invocation of the run in `path` (for `--resume`: the options to go on with).
+    pub fn origin(path: &Path) -> Result<Origin> {
+        let m = RunDir::read_manifest(path)?;
+        Ok(match m.previous.into_iter().next() {
+            Some(first) => Origin { command: first.command, cwd: first.cwd },
+            None => Origin { command: m.command, cwd: m.cwd },
+        })
+    }
+
+    /// Reopen a run that did not finish, for this process to continue it: one whose writer is
+    /// gone (it is marked `aborted` first if it still said `running`) or that failed. A run
+    /// that finished `ok`, or whose writer still runs, is refused.
+    pub fn reopen(path: &Path) -> Result<Self> {
+        if let Some(warning) = mark_if_aborted(path)? {
+            eprintln!("warning: {warning}");
+        }
+        let mut m = RunDir::read_manifest(path)?;
+        match m.status.as_str() {
+            "ok" => bail!("{}: the run finished (status ok): nothing to resume", path.display()),
+            "running" => {
+                bail!("{}: the run is still running (pid {}): stop it first", path.display(), m.pid)
+            }
+            _ => {}
+        }
+        m.previous.push(Invocation {
+            testbed_version: std::mem::take(&mut m.testbed_version),
+            git_revision: std::mem::take(&mut m.git_revision),
+            command: std::mem::take(&mut m.command),
+            cwd: m.cwd.take(),
+            pid: m.pid,
+            started: std::mem::take(&mut m.started),
+            ended: m.ended.take(),
+            status: std::mem::take(&mut m.status),
+            failures: std::mem::take(&mut m.failures),
+        });
+        m.testbed_version = env!("CARGO_PKG_VERSION").into();
+        m.git_revision = git_revision();
+        m.command = std::env::args().collect();
+        m.cwd = std::env::current_dir().ok();
+        m.pid = std::process::id();
+        m.started = now();
+        m.status = "running".into();
+        let dir = RunDir { path: path.to_owned(), manifest: m };
         dir.write_manifest()?;
         Ok(dir)
     }

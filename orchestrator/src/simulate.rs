@@ -50,8 +50,13 @@ pub struct RunArgs {
     #[arg(long, value_name = "DIR", conflicts_with = "direct")]
     record: Option<PathBuf>,
     /// The run directory to create; it must not exist.
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the run in RUN_DIR (its supervisor died, or it failed) from its first
+    /// incomplete station, with its own options, seeds and config copy, appending to its
+    /// run.csv; every other option is the original command's.
+    #[arg(long, value_name = "RUN_DIR", exclusive = true)]
+    pub resume: Option<PathBuf>,
     /// Repeat the sweep N times (independent noise, initial errors drawn from the initial
     /// covariance) and report ANEES and NIS against their chi-square bounds.
     #[arg(long, value_name = "N")]
@@ -85,48 +90,52 @@ impl RunArgs {
             _ => camera(FrameSource::Render),
         }
     }
+
+    /// The pipeline these options describe, checked before anything starts.
+    fn pipeline(&self, config: &Config) -> Result<PipelineOptions> {
+        if !self.simulate && (self.direct || self.replay.is_some()) {
+            bail!("--direct and --replay are simulations: add --simulate");
+        }
+        let detection = self.detection.resolve(config);
+        if let Detection::Natural(map) = &detection {
+            if self.direct {
+                bail!(
+                    "--mode natural needs images: the direct simulator reports marker corners; \
+                     drop --direct"
+                );
+            }
+            // Fail before anything starts, naming the file and why.
+            testbed_pipeline::natural::load_map(config, map)?;
+        }
+        let domain = self
+            .domain
+            .clone()
+            .unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
+        Ok(PipelineOptions {
+            domain,
+            input: self.input(),
+            record: self.record.clone(),
+            stage: if self.simulate { Backend::Sim } else { Backend::Rpi },
+            time_scale: if self.simulate { self.time_scale } else { 1.0 },
+            seed: self.seed.unwrap_or(config.simulator.seed),
+            detection,
+            initial_seed: None,
+        })
+    }
 }
 
 pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
-    if !args.simulate && (args.direct || args.replay.is_some()) {
-        bail!("--direct and --replay are simulations: add --simulate");
-    }
-    let seed = args.seed.unwrap_or(config.simulator.seed);
-    let detection = args.detection.resolve(config);
-    if let Detection::Natural(map) = &detection {
-        if args.direct {
-            bail!(
-                "--mode natural needs images: the direct simulator reports marker corners; drop \
-                 --direct"
-            );
-        }
-        // Fail before anything starts, naming the file and why.
-        testbed_pipeline::natural::load_map(config, map)?;
-    }
-    let stage = if args.simulate { Backend::Sim } else { Backend::Rpi };
-    let time_scale = if args.simulate { args.time_scale } else { 1.0 };
-    let domain = args
-        .domain
-        .clone()
-        .unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
-    let pipeline = PipelineOptions {
-        domain,
-        input: args.input(),
-        record: args.record.clone(),
-        stage,
-        time_scale,
-        seed,
-        detection,
-        initial_seed: None,
-    };
+    let pipeline = args.pipeline(config)?;
+    let seed = pipeline.seed;
+    let Some(out) = args.out.as_deref() else { bail!("--out: the run directory to create") };
     if let (Some(n), false) = (args.monte_carlo, args.direct) {
         if !args.simulate || args.record.is_some() || args.replay.is_some() {
             bail!("--monte-carlo renders each sweep: add --simulate, drop --record and --replay");
         }
-        return rendered_monte_carlo(config_path, config, &args.out, &pipeline, n);
+        return rendered_monte_carlo(config_path, config, out, &pipeline, n);
     }
     if !args.in_process && args.monte_carlo.is_none() {
-        return crate::supervisor::run(config_path, config, &args.out, &pipeline);
+        return crate::supervisor::run(config_path, config, out, &pipeline);
     }
     if config.estimator.initial.source == testbed_core::config::InitialSource::Pnp {
         bail!(
@@ -137,9 +146,38 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
     }
     match args.monte_carlo {
         Some(0) => bail!("--monte-carlo: needs at least 1 run"),
-        Some(n) => monte_carlo(config_path, config, &args.out, seed, n),
-        None => single(config_path, config, &args.out, seed),
+        Some(n) => monte_carlo(config_path, config, out, seed, n),
+        None => single(config_path, config, out, seed),
     }
+}
+
+/// `testbed run --resume RUN_DIR`: the original command's options (from the manifest, its
+/// relative paths from where it ran), the run's own config copy, then the supervisor goes on
+/// from the first incomplete station.
+pub fn resume(dir: &Path) -> Result<()> {
+    let dir = dir
+        .canonicalize()
+        .with_context(|| format!("--resume {}: no such run directory", dir.display()))?;
+    let origin = RunDir::origin(&dir)?;
+    let args = crate::run_args_of(&origin.command)
+        .with_context(|| format!("{}: its manifest's command cannot be resumed", dir.display()))?;
+    if args.monte_carlo.is_some() || args.in_process {
+        bail!(
+            "{}: an in-process or Monte Carlo run is not resumed (it is deterministic and \
+             short): run it again",
+            dir.display()
+        );
+    }
+    if let Some(cwd) = &origin.cwd {
+        std::env::set_current_dir(cwd).with_context(|| {
+            format!("{}: the run's working directory {} is gone", dir.display(), cwd.display())
+        })?;
+    }
+    let config_path = dir.join("config.yaml");
+    let config = Config::load(&config_path)?;
+    config.check_observation_capacity(&config_path, testbed_ipc_types::MAX_OBSERVATIONS)?;
+    let pipeline = args.pipeline(&config)?;
+    crate::supervisor::resume(&config, &dir, &pipeline)
 }
 
 fn progress(len: u64) -> ProgressBar {

@@ -18,6 +18,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use testbed_core::record::monotonic_ns;
 use testbed_core::Config;
 use testbed_ipc_types::*;
 use testbed_pipeline::args::{
@@ -25,12 +26,13 @@ use testbed_pipeline::args::{
     EstimateArgs, FrameSource, LoggerArgs, RecordArgs, StageArgs,
 };
 use testbed_pipeline::channel::{self, CommandClient, Receiver};
+use testbed_pipeline::checkpoint::Checkpoint;
 use testbed_pipeline::natural::Detection;
 use testbed_pipeline::runner::{Runner, Woke};
-use testbed_pipeline::wire;
-use testbed_sim::sweep::stations;
+use testbed_sim::sweep::{stations, Station};
 
 use crate::owner::DomainOwner;
+use crate::progress::{self, Outcome, Progress};
 use crate::run_dir::RunDir;
 
 /// How long the daemons get to connect, and how long a station may take beyond its expected
@@ -136,13 +138,14 @@ pub struct PipelineOptions {
 }
 
 impl PipelineOptions {
-    /// The daemons of this pipeline, in start order (the logger first: it drains last).
-    fn daemons(&self, log_csv: Option<&Path>) -> Vec<DaemonCommand> {
+    /// The daemons of this pipeline, in start order (the logger first: it drains last); the
+    /// estimator goes on from `resume` if given.
+    fn daemons(&self, logger: Option<LoggerArgs>, resume: Option<PathBuf>) -> Vec<DaemonCommand> {
         let domain = self.domain.clone();
         let detection = DetectionArgs::of(&self.detection);
         let mut d = Vec::new();
-        if let Some(out) = log_csv {
-            d.push(DaemonCommand::Logger(LoggerArgs { domain: domain.clone(), out: out.into() }));
+        if let Some(logger) = logger {
+            d.push(DaemonCommand::Logger(logger));
         }
         d.push(DaemonCommand::Stage(StageArgs {
             domain: domain.clone(),
@@ -153,6 +156,7 @@ impl PipelineOptions {
             domain: domain.clone(),
             detection: detection.clone(),
             initial_seed: self.initial_seed,
+            resume,
         }));
         match &self.input {
             Input::Frames { source, replay } => {
@@ -193,17 +197,43 @@ impl PipelineOptions {
     }
 }
 
+/// A daemon that exited: typed, so a sweep can restart it.
+#[derive(Debug, thiserror::Error)]
+#[error("the {name} daemon exited ({status}); last lines of {log}:\n{tail}")]
+pub struct DaemonDied {
+    name: &'static str,
+    status: String,
+    log: String,
+    tail: String,
+}
+
 struct Daemon {
     name: &'static str,
+    /// What it runs, to start it again; `None` for the recorder, which is not restarted (its
+    /// frames directory would have a gap).
+    command: Option<DaemonCommand>,
     child: Child,
     log: PathBuf,
 }
 
 impl Daemon {
-    /// `testbed <args...>` with the config, its output to `logs/<name>.log`.
-    fn start(name: &'static str, config: &Path, args: &[String], logs: &Path) -> Result<Daemon> {
-        let log = logs.join(format!("{name}.log"));
-        let out = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+    /// `testbed --config CONFIG <args...>`, its output to `logs/<name>.log`, or for a daemon
+    /// started again (a restart, a resumed run) `logs/<name>.2.log` and on: every log is kept.
+    fn start(
+        name: &'static str,
+        command: Option<DaemonCommand>,
+        config: &Path,
+        args: &[String],
+        logs: &Path,
+    ) -> Result<Daemon> {
+        let log = (1..)
+            .map(|k| match k {
+                1 => logs.join(format!("{name}.log")),
+                k => logs.join(format!("{name}.{k}.log")),
+            })
+            .find(|p| !p.exists())
+            .unwrap_or_else(|| logs.join(format!("{name}.log")));
+        let out = File::create_new(&log).with_context(|| format!("creating {}", log.display()))?;
         let mut cmd = Command::new(std::env::current_exe()?);
         cmd.arg("--config")
             .arg(config)
@@ -223,21 +253,27 @@ impl Daemon {
             });
         }
         let child = cmd.spawn().with_context(|| format!("starting the {name} daemon"))?;
-        Ok(Daemon { name, child, log })
+        Ok(Daemon { name, command, child, log })
     }
 
-    /// `Err` with the exit status and the tail of the log if the daemon has exited.
+    fn of(command: DaemonCommand, config: &Path, logs: &Path) -> Result<Daemon> {
+        let args: Vec<String> =
+            std::iter::once("daemon".to_string()).chain(command.argv()).collect();
+        Daemon::start(command.name(), Some(command), config, &args, logs)
+    }
+
+    /// `Err(DaemonDied)` with the exit status and the tail of the log if it has exited.
     fn check(&mut self) -> Result<()> {
         if let Some(status) = self.child.try_wait()? {
             let text = std::fs::read_to_string(&self.log).unwrap_or_default();
             let tail: Vec<&str> = text.lines().rev().take(12).collect();
             let tail: Vec<&str> = tail.into_iter().rev().collect();
-            bail!(
-                "the {} daemon exited ({status}); last lines of {}:\n{}",
-                self.name,
-                self.log.display(),
-                tail.join("\n")
-            );
+            bail!(DaemonDied {
+                name: self.name,
+                status: status.to_string(),
+                log: self.log.display().to_string(),
+                tail: tail.join("\n"),
+            });
         }
         Ok(())
     }
@@ -270,6 +306,27 @@ impl Children {
     /// The first daemon that is stopped (SIGSTOP, Ctrl-Z of it alone), if any.
     fn stopped(&self) -> Option<&'static str> {
         self.0.iter().find(|d| process_stopped(d.child.id())).map(|d| d.name)
+    }
+
+    /// Start the daemon `name` (which has exited) again, its command changed by `change`, in
+    /// its place in the stop order; its old log is kept. The log of the new one is returned.
+    fn restart(
+        &mut self,
+        name: &str,
+        config: &Path,
+        logs: &Path,
+        change: impl FnOnce(DaemonCommand) -> DaemonCommand,
+    ) -> Result<PathBuf> {
+        let slot = self
+            .0
+            .iter_mut()
+            .find(|d| d.name == name)
+            .with_context(|| format!("no {name} daemon to restart"))?;
+        let Some(command) = slot.command.clone() else {
+            bail!("the {name} daemon is not restarted (a recording with a gap is no recording)");
+        };
+        *slot = Daemon::of(change(command), config, logs)?;
+        Ok(slot.log.clone())
     }
 }
 
@@ -305,32 +362,90 @@ pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptio
     }
     let _owner = preflight(config, opts)?;
     let mut dir = RunDir::create(out, config_path)?;
-    let result = sweep(config, &dir, opts).and_then(|swept| {
+    let progress = Progress::new(monotonic_ns());
+    execute(config, &mut dir, opts, progress, false)
+}
+
+/// `testbed run --resume RUN_DIR`: continue a run whose supervisor died or that failed, from
+/// its first incomplete station, appending to its run.csv with the same seeds; `opts` are the
+/// original invocation's (see `simulate::resume`), the config the run's own copy.
+pub fn resume(config: &Config, dir: &Path, opts: &PipelineOptions) -> Result<()> {
+    if opts.record.is_some() {
+        bail!(
+            "{}: the run recorded its frames (--record); a recording cannot be continued, so \
+             neither can the run: start a new one",
+            dir.display()
+        );
+    }
+    let _owner = preflight(config, opts)?;
+    let mut dir = RunDir::reopen(dir)?;
+    let csv = dir.path.join("run.csv");
+    let rows = match csv.exists() {
+        true => {
+            testbed_analysis::read::read_run_csv(&csv).map(|d| d.rows).or_else(|e| match e {
+                testbed_analysis::read::ReadError::NoRows { .. } => Ok(vec![]),
+                e => Err(e),
+            })?
+        }
+        false => vec![],
+    };
+    let (progress, notes) = Progress::for_resume(&dir.path, &rows, monotonic_ns())?;
+    let done = stations(config).iter().filter(|s| progress.is_done(s.index)).count();
+    println!(
+        "resuming {}: {done} of {} stations done, {} rows in run.csv",
+        dir.path.display(),
+        stations(config).len(),
+        rows.len()
+    );
+    notes.into_iter().for_each(|n| dir.note(n));
+    dir.note(format!("resumed after {done} stations, {} rows", rows.len()));
+    execute(config, &mut dir, opts, progress, true)
+}
+
+/// Sweep (continuing `progress`), check the rows, summarize; the manifest records the end.
+fn execute(
+    config: &Config,
+    dir: &mut RunDir,
+    opts: &PipelineOptions,
+    progress: Progress,
+    resumed: bool,
+) -> Result<()> {
+    let result = sweep(config, dir, opts, progress, resumed).and_then(|swept| {
         for (station, frames) in &swept.retaken {
             dir.note(format!(
                 "station {station}: {frames} frames were dropped before they were estimated \
                  (the detector was behind) and taken again"
             ));
         }
-        summarize(config, &dir, swept.received, opts)
+        swept.restarts.into_iter().for_each(|n| dir.note(n));
+        summarize(config, dir, &swept.progress, opts)
     });
     if let Err(e) = &result {
         dir.fail(format!("{e:#}"));
     }
-    dir.finish()?;
-    result
+    // A manifest that cannot be written (a full disk) must not hide why the run stopped.
+    match (result, dir.finish()) {
+        (Err(e), Err(m)) => {
+            Err(anyhow::anyhow!("{e:#}\n(and the manifest could not be updated: {m:#})"))
+        }
+        (result, finished) => result.and(finished),
+    }
 }
 
-/// Check that the logger wrote every estimate, then the summary and the figures.
-fn summarize(config: &Config, dir: &RunDir, received: u64, opts: &PipelineOptions) -> Result<()> {
-    let (rows, summary) =
-        testbed_analysis::report::summarize_csv(&dir.path.join("run.csv"), config)?;
-    if rows.len() as u64 != received {
-        bail!(
-            "run.csv has {} rows but the supervisor saw {received} estimates: rows were lost",
-            rows.len()
-        );
+/// Check run.csv against every estimate the supervisor received, then the summary and the
+/// figures.
+fn summarize(
+    config: &Config,
+    dir: &mut RunDir,
+    progress: &Progress,
+    opts: &PipelineOptions,
+) -> Result<()> {
+    let csv = dir.path.join("run.csv");
+    let all = testbed_analysis::read::read_run_csv(&csv)?.rows;
+    for note in progress::check_rows(&all, progress)? {
+        dir.note(note);
     }
+    let (rows, summary) = testbed_analysis::report::summarize_csv(&csv, config)?;
     if let Some(rec) = &opts.record {
         // One estimate per frame: the recording must have every frame.
         let index = testbed_pipeline::frames_dir::read_index(
@@ -342,9 +457,10 @@ fn summarize(config: &Config, dir: &RunDir, received: u64, opts: &PipelineOption
         let unrecorded = rows.iter().filter(|r| !recorded.contains(&r.frame_seq)).count();
         if unrecorded > 0 {
             bail!(
-                "{}: {unrecorded} of the {received} estimated frames were not recorded (see \
+                "{}: {unrecorded} of the {} estimated frames were not recorded (see \
                  logs/record.log)",
-                rec.display()
+                rec.display(),
+                rows.len()
             );
         }
     }
@@ -370,11 +486,12 @@ struct Ports {
 }
 
 /// A launched pipeline: the services the supervisor created (kept open for its lifetime),
-/// its ports and the children.
+/// its ports and the children, and what "every port is connected" means for it.
 struct Launched {
-    _services: Services,
+    services: Services,
     ports: Ports,
     children: Children,
+    expect: Expect,
 }
 
 struct Services {
@@ -386,15 +503,44 @@ struct Services {
     capture: channel::CaptureCommands,
 }
 
+/// The ports a ready pipeline has beyond the supervisor's own.
+struct Expect {
+    /// Capture and detect on frames (not when the direct simulator replaces both).
+    frames: bool,
+    frame_subscribers: usize,
+    estimate_subscribers: usize,
+}
+
+impl Services {
+    /// Whether every daemon's port is connected: detect and capture on frames, estimate on
+    /// observations, the logger (if any) and the supervisor on estimates, one server per
+    /// command service. Connections raise no event: callers look every 20 ms.
+    fn ready(&self, e: &Expect) -> bool {
+        let frames_ready = !e.frames
+            || (self.frames.number_of_publishers() == 1
+                && self.frames.number_of_subscribers() >= e.frame_subscribers);
+        frames_ready
+            && self.observations.number_of_publishers() == 1
+            && self.observations.number_of_subscribers() >= 1
+            && self.estimates.number_of_publishers() == 1
+            && self.estimates.number_of_subscribers() >= e.estimate_subscribers
+            && self.stage.number_of_servers() == 1
+            && self.capture.number_of_servers() == 1
+    }
+}
+
 impl Ports {
     /// Wait until `step` returns a value, sleeping in the WaitSet between events and ticks,
     /// watching the children; fail at `deadline` or on SIGINT or SIGTERM, naming `what`.
+    /// Every estimate that arrives meanwhile is counted in `progress` first, so no wait
+    /// leaves the lossless estimates undrained.
     fn wait_for<T>(
         &self,
         children: &mut Children,
+        progress: &mut Progress,
         what: &str,
         deadline: Instant,
-        mut step: impl FnMut(&Ports, bool) -> Result<Option<T>>,
+        mut step: impl FnMut(&Ports, &mut Progress, bool) -> Result<Option<T>>,
     ) -> Result<T> {
         let ws = &self.runner.waitset;
         let _estimates = ws.attach_notification(&self.estimates.listener)?;
@@ -404,7 +550,8 @@ impl Ports {
         let mut last_check = Instant::now();
         let mut reported_stop = None;
         loop {
-            if let Some(v) = step(self, reported_stop.is_some())? {
+            self.drain(progress)?;
+            if let Some(v) = step(self, progress, reported_stop.is_some())? {
                 return Ok(v);
             }
             children.check()?;
@@ -435,9 +582,18 @@ impl Ports {
         }
     }
 
+    /// Count every estimate waiting for us.
+    fn drain(&self, progress: &mut Progress) -> Result<()> {
+        self.estimates.take_wakeups()?;
+        while let Some(e) = self.estimates.receive()? {
+            progress.receive(e.payload());
+        }
+        Ok(())
+    }
+
     /// Reclaim what processes that died left in the domain's services (an attached tool
-    /// killed mid-run): their ports are removed, so no publisher waits on a dead subscriber,
-    /// and listeners of their notifiers get `NOTIFIER_DEAD`.
+    /// killed mid-run, a daemon that died): their ports are removed, so no publisher waits on
+    /// a dead subscriber, and listeners of their notifiers get `NOTIFIER_DEAD`.
     fn clean_up_dead_peers(&self) {
         let state = self.runner.node().try_cleanup_dead_nodes();
         if state.cleanups > 0 {
@@ -451,12 +607,13 @@ impl Ports {
     fn call_stage(
         &self,
         children: &mut Children,
+        progress: &mut Progress,
         cmd: StageCommand,
         deadline: Instant,
     ) -> Result<Reply> {
         let pending = self.stage.send(cmd)?;
         let what = format!("waiting for the stage daemon's reply to command {}", cmd.kind);
-        self.wait_for(children, &what, deadline, |p, _| p.stage.try_reply(&pending))
+        self.wait_for(children, progress, &what, deadline, |p, _, _| p.stage.try_reply(&pending))
     }
 }
 
@@ -467,7 +624,8 @@ fn launch(
     opts: &PipelineOptions,
     config_copy: &Path,
     logs: &Path,
-    log_csv: Option<&Path>,
+    logger: Option<LoggerArgs>,
+    resume: Option<PathBuf>,
 ) -> Result<Launched> {
     let d = &opts.domain;
     let runner = Runner::new(channel::node("supervisor")?)?;
@@ -495,58 +653,59 @@ fn launch(
         estimates: services.estimates.receiver()?,
         runner,
     };
+    let expect = Expect {
+        frames: matches!(opts.input, Input::Frames { .. }),
+        frame_subscribers: 1 + opts.record.is_some() as usize,
+        estimate_subscribers: 1 + logger.is_some() as usize,
+    };
 
     let mut children = Children(vec![]);
     if let Some(dir) = &opts.record {
         let record = RecordArgs { domain: d.clone(), out: dir.clone() };
         let args: Vec<String> =
             std::iter::once("record".to_string()).chain(to_argv(&record)).collect();
-        children.0.push(Daemon::start("record", config_copy, &args, logs)?);
+        children.0.push(Daemon::start("record", None, config_copy, &args, logs)?);
     }
-    for daemon in opts.daemons(log_csv) {
-        let args: Vec<String> =
-            std::iter::once("daemon".to_string()).chain(daemon.argv()).collect();
-        children.0.push(Daemon::start(daemon.name(), config_copy, &args, logs)?);
+    for daemon in opts.daemons(logger, resume) {
+        children.0.push(Daemon::of(daemon, config_copy, logs)?);
     }
-
-    // Ready when every port is connected: detect and capture on frames (unless the direct
-    // simulator replaces both), estimate on observations, the logger (if any) and us on
-    // estimates, one server per command service. Connections raise no event, so this looks
-    // every 20 ms, at start-up only.
-    let frames_expected = matches!(opts.input, Input::Frames { .. });
-    let frame_subscribers = 1 + opts.record.is_some() as usize;
-    let estimate_subscribers = 1 + log_csv.is_some() as usize;
-    let s = &services;
-    let connected = || {
-        let frames_ready = !frames_expected
-            || (s.frames.number_of_publishers() == 1
-                && s.frames.number_of_subscribers() >= frame_subscribers);
-        frames_ready
-            && s.observations.number_of_publishers() == 1
-            && s.observations.number_of_subscribers() >= 1
-            && s.estimates.number_of_publishers() == 1
-            && s.estimates.number_of_subscribers() >= estimate_subscribers
-            && s.stage.number_of_servers() == 1
-            && s.capture.number_of_servers() == 1
-    };
+    let mut launched = Launched { services, ports, children, expect };
     let started = Instant::now();
-    let deadline = started + READY_TIMEOUT;
-    while !connected() {
-        children.check()?;
-        if deadline::expired(Instant::now(), deadline) {
-            bail!("the daemons did not connect within {READY_TIMEOUT:?}; see {}", logs.display());
-        }
-        if !testbed_pipeline::runner::sleep(ports.runner.node(), Duration::from_millis(20)) {
-            bail!("interrupted (SIGINT or SIGTERM) while starting");
-        }
-    }
+    launched.await_ready(logs, &mut Progress::default())?;
     tracing::info!("pipeline ready on domain {d} after {:.1} s", started.elapsed().as_secs_f64());
-    Ok(Launched { _services: services, ports, children })
+    Ok(launched)
 }
 
-fn home(ports: &Ports, children: &mut Children, logs: &Path) -> Result<()> {
+impl Launched {
+    /// Wait until every port is connected (counting any estimate that arrives meanwhile).
+    fn await_ready(&mut self, logs: &Path, progress: &mut Progress) -> Result<()> {
+        let deadline = Instant::now() + READY_TIMEOUT;
+        while !self.services.ready(&self.expect) {
+            self.children.check()?;
+            self.ports.drain(progress)?;
+            if deadline::expired(Instant::now(), deadline) {
+                bail!(
+                    "the daemons did not connect within {READY_TIMEOUT:?}; see {}",
+                    logs.display()
+                );
+            }
+            if !testbed_pipeline::runner::sleep(self.ports.runner.node(), Duration::from_millis(20))
+            {
+                bail!("interrupted (SIGINT or SIGTERM) while starting");
+            }
+        }
+        Ok(())
+    }
+}
+
+fn home(
+    ports: &Ports,
+    children: &mut Children,
+    progress: &mut Progress,
+    logs: &Path,
+) -> Result<()> {
     let cmd = StageCommand { kind: STAGE_HOME, ..Default::default() };
-    let r = ports.call_stage(children, cmd, Instant::now() + HOME_TIMEOUT)?;
+    let r = ports.call_stage(children, progress, cmd, Instant::now() + HOME_TIMEOUT)?;
     if r.code != REPLY_OK {
         bail!(
             "homing failed ({}); see {}",
@@ -568,8 +727,12 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
     let config_copy = logs.join("config.yaml");
     std::fs::copy(config_path, &config_copy)
         .with_context(|| format!("copying {}", config_path.display()))?;
-    let Launched { ports, mut children, .. } = launch(config, opts, &config_copy, logs, None)?;
-    home(&ports, &mut children, logs)?;
+    let Launched { ports, mut children, .. } =
+        launch(config, opts, &config_copy, logs, None, None)?;
+    // Estimates are not ours to keep here: they are drained (so the pipeline never waits on
+    // us) into a tally nobody reads.
+    let mut progress = Progress::default();
+    home(&ports, &mut children, &mut progress, logs)?;
     println!(
         "pipeline up on domain {} (logs in {}); attach a logger with `testbed log --domain {} \
          --out FILE.csv`; Ctrl-C stops it",
@@ -583,9 +746,9 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
             break Err(e);
         }
         ports.clean_up_dead_peers();
-        // Estimates are not ours to keep here: drain them so the pipeline never waits on us.
-        ports.estimates.take_wakeups()?;
-        while ports.estimates.receive()?.is_some() {}
+        if let Err(e) = ports.drain(&mut progress) {
+            break Err(e);
+        }
         match ports.runner.wait(Duration::MAX, |_| Ok(())) {
             Ok(Woke::Handled) => {}
             Ok(Woke::Stop) => break Ok(()),
@@ -599,24 +762,50 @@ pub fn up(config_path: &Path, config: &Config, logs: &Path, opts: &PipelineOptio
     result
 }
 
-/// What a sweep saw: every estimate it received, and the frames it took again per station
-/// (frames that were dropped before they were estimated).
+/// What a sweep did: its progress (every estimate counted per attempt), the frames it took
+/// again per station (dropped before they were estimated), and its restarts, for the manifest.
 struct Swept {
-    received: u64,
+    progress: Progress,
     retaken: Vec<(u32, u32)>,
+    restarts: Vec<String>,
 }
 
-/// Launch, sweep, stop.
-fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<Swept> {
+/// A running sweep: the launched pipeline and the run's bookkeeping.
+struct Sweep<'a> {
+    config: &'a Config,
+    opts: &'a PipelineOptions,
+    dir: &'a Path,
+    logs: PathBuf,
+    pipeline: Launched,
+    progress: Progress,
+    retaken: Vec<(u32, u32)>,
+    restarts: Vec<String>,
+    bar: ProgressBar,
+}
+
+/// Launch (continuing `progress`: a resumed run appends and the estimator goes on from its
+/// checkpoint), sweep the stations not yet done, stop.
+fn sweep(
+    config: &Config,
+    dir: &RunDir,
+    opts: &PipelineOptions,
+    progress: Progress,
+    resumed: bool,
+) -> Result<Swept> {
     let logs = dir.path.join("logs");
-    std::fs::create_dir(&logs)?;
-    let Launched { ports, mut children, .. } = launch(
-        config,
-        opts,
-        &dir.path.join("config.yaml"),
-        &logs,
-        Some(&dir.path.join("run.csv")),
-    )?;
+    std::fs::create_dir_all(&logs)?;
+    let logger = LoggerArgs {
+        domain: opts.domain.clone(),
+        out: dir.path.join("run.csv"),
+        append: resumed,
+        t0_ns: Some(progress.t0_ns),
+    };
+    let resume = match (&progress.checkpoint, resumed) {
+        (Some(c), true) => Some(write_checkpoint(&logs, c)?),
+        _ => None,
+    };
+    let pipeline =
+        launch(config, opts, &dir.path.join("config.yaml"), &logs, Some(logger), resume)?;
     let schedule = stations(config);
     let n = config.run.frames_per_station;
     let bar = ProgressBar::new(schedule.len() as u64 * n as u64);
@@ -624,119 +813,232 @@ fn sweep(config: &Config, dir: &RunDir, opts: &PipelineOptions) -> Result<Swept>
         ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let mut received = 0u64;
-    let mut retaken = Vec::new();
-    let outcome = (|| -> Result<()> {
-        home(&ports, &mut children, &logs)?;
-        for st in &schedule {
-            let cmd = StageCommand {
-                kind: STAGE_GOTO,
-                station: st.index,
-                rail_m: st.rail_m,
-                turntable_rad: st.turntable_rad,
-                light_level: st.light_level,
-            };
-            let by =
-                deadline::stage_move(Instant::now(), st.move_s, opts.time_scale, STATION_SLACK);
-            let r = ports.call_stage(&mut children, cmd, by)?;
-            if r.code != REPLY_OK {
-                bail!(
-                    "station {}: the stage refused the move ({}); see {}",
-                    st.index,
-                    reply_meaning(r.code),
-                    logs.join("stage.log").display()
-                );
-            }
-            let mut pending =
-                Some(ports.capture.send(CaptureCommand { station: st.index, frames: n })?);
-            let mut capture_done: Option<Instant> = None;
-            let mut rounds = 0;
-            let frames = n * (1 + MAX_RETAKES);
-            let by = deadline::station(
-                Instant::now(),
-                frames,
-                config.run.frame_interval_s,
-                STATION_SLACK,
-            );
-            let mut got = 0;
-            let what = format!("station {}: waiting for {n} estimates", st.index);
-            ports
-                .wait_for(&mut children, &what, by, |p, paused| {
-                    p.estimates.take_wakeups()?;
-                    while let Some(e) = p.estimates.receive()? {
-                        let e: &PoseEstimate = e.payload();
-                        received += 1;
-                        if e.header.station == st.index {
-                            got += 1;
-                            bar.inc(1);
-                            let err = (wire::from_wire(&e.estimate).p
-                                - wire::from_wire(&e.header.truth).p)
-                                .norm()
-                                * 1e3;
-                            bar.set_message(format!(
-                                "station {} at {:.2} m, {} landmarks, position error {err:.3} mm",
-                                st.index, st.standoff_m, e.n_accepted
-                            ));
-                        }
-                    }
-                    let reply = pending.as_ref().map(|q| p.capture.try_reply(q)).transpose()?;
-                    if let Some(r) = reply.flatten() {
-                        if r.code != REPLY_OK {
-                            bail!(CaptureFailed(r.code));
-                        }
-                        pending = None;
-                        capture_done = Some(Instant::now());
-                    }
-                    if got >= n {
-                        return Ok(Some(()));
-                    }
-                    // Frames a late detector dropped (the frames channel keeps the newest)
-                    // are never estimated: once capture is done and the rest has had time to
-                    // arrive, take that many again, unless a daemon is paused (its frames are
-                    // still coming).
-                    if let Some(more) = deadline::retake(got, n, capture_done, Instant::now(), RETAKE_AFTER)
-                        .filter(|_| !paused)
-                    {
-                        rounds += 1;
-                        if rounds > MAX_RETAKES {
-                            bail!("frames were dropped {MAX_RETAKES} times: the detector cannot keep up with a frame every {} s", config.run.frame_interval_s);
-                        }
-                        tracing::warn!("station {}: {more} frames were not estimated (dropped while the detector was behind); taking {more} more", st.index);
-                        retaken.push((st.index, more));
-                        pending = Some(p.capture.send(CaptureCommand { station: st.index, frames: more })?);
-                        capture_done = None;
-                    }
-                    Ok(None)
-                })
-                .or_else(|e| match e.downcast_ref::<CaptureFailed>() {
-                    // A source that cannot go on exits right after its reply: report that (with
-                    // its log's tail) rather than the bare code.
-                    Some(CaptureFailed(code)) => {
-                        std::thread::sleep(Duration::from_millis(300));
-                        children.check()?;
-                        bail!(
-                            "station {}: capture failed ({}); see {}",
-                            st.index,
-                            reply_meaning(*code),
-                            logs.join("capture.log").display()
-                        )
-                    }
-                    None => Err(e.context(format!("station {}: {got} of {n} estimates", st.index))),
-                })?;
-        }
-        Ok(())
-    })();
-    bar.finish_and_clear();
+    let done = schedule.iter().filter(|s| progress.is_done(s.index)).count();
+    bar.inc(done as u64 * n as u64);
+    let mut s = Sweep {
+        config,
+        opts,
+        dir: &dir.path,
+        logs,
+        pipeline,
+        progress,
+        retaken: vec![],
+        restarts: vec![],
+        bar,
+    };
+    let outcome = s.stations(&schedule);
+    s.bar.finish_and_clear();
     // Whatever happened: drivers off, light off, then the children stop (logger last).
+    let Launched { ports, mut children, services, .. } = s.pipeline;
     let disable = StageCommand { kind: STAGE_DISABLE, ..Default::default() };
-    let _ = ports.call_stage(&mut children, disable, Instant::now() + Duration::from_secs(5));
+    let by = Instant::now() + Duration::from_secs(5);
+    let _ = ports.call_stage(&mut children, &mut s.progress, disable, by);
     drop(children);
     // Estimates still in our buffer count too (the logger has them as well).
-    while ports.estimates.receive()?.is_some() {
-        received += 1;
-    }
+    ports.drain(&mut s.progress)?;
+    drop(services);
+    s.progress.save(&dir.path)?;
     outcome?;
-    Ok(Swept { received, retaken })
+    Ok(Swept { progress: s.progress, retaken: s.retaken, restarts: s.restarts })
+}
+
+/// The estimator's restart point, where the estimate daemon reads it.
+fn write_checkpoint(logs: &Path, c: &Checkpoint) -> Result<PathBuf> {
+    let path = logs.join("estimate.checkpoint.json");
+    c.write(&path)?;
+    Ok(path)
+}
+
+impl Sweep<'_> {
+    /// Home, then every station not done yet; a daemon that dies is restarted (at most
+    /// `run.max_restarts` times in all) and its station redone as the next attempt.
+    fn stations(&mut self, schedule: &[Station]) -> Result<()> {
+        let p = &mut self.pipeline;
+        home(&p.ports, &mut p.children, &mut self.progress, &self.logs)?;
+        let todo: Vec<&Station> =
+            schedule.iter().filter(|s| !self.progress.is_done(s.index)).collect();
+        for st in todo {
+            loop {
+                let attempt = self.progress.begin(st.index);
+                self.progress.save(self.dir)?;
+                let error = match self.station(st, attempt) {
+                    Ok(()) => {
+                        self.progress.end(st.index, attempt, Outcome::Complete);
+                        self.progress.save(self.dir)?;
+                        break;
+                    }
+                    Err(e) => e,
+                };
+                let Some(died) = error.downcast_ref::<DaemonDied>() else {
+                    let why = format!("the run failed: {error:#}");
+                    self.progress.end(st.index, attempt, Outcome::Abandoned(why));
+                    self.progress.save(self.dir)?;
+                    return Err(error);
+                };
+                let name = died.name;
+                let why = format!("the {name} daemon died ({})", died.status);
+                self.progress.end(st.index, attempt, Outcome::Abandoned(why.clone()));
+                self.progress.save(self.dir)?;
+                if self.progress.restarts >= self.config.run.max_restarts {
+                    return Err(error.context(format!(
+                        "station {} attempt {attempt}: no restarts left (run.max_restarts = {})",
+                        st.index, self.config.run.max_restarts
+                    )));
+                }
+                tracing::warn!("station {} attempt {attempt}: {why}; restarting it", st.index);
+                let log = self.restart(name)?;
+                self.restarts.push(format!(
+                    "station {} attempt {attempt}: {why}; restarted (log {}) and the station \
+                     redone",
+                    st.index,
+                    log.display()
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Start the daemon `name` again and wait until the pipeline is connected: the logger
+    /// appends; the estimator goes on from the last estimate received (or starts afresh if
+    /// there was none); a restarted stage is homed again.
+    fn restart(&mut self, name: &'static str) -> Result<PathBuf> {
+        self.progress.restarts += 1;
+        let p = &mut self.pipeline;
+        // The dead daemon's ports go first, or its replacement would find them taken.
+        p.ports.clean_up_dead_peers();
+        let checkpoint = match (&self.progress.checkpoint, name) {
+            (Some(c), "estimate") => Some(write_checkpoint(&self.logs, c)?),
+            _ => None,
+        };
+        let config_copy = self.dir.join("config.yaml");
+        let log = p.children.restart(name, &config_copy, &self.logs, |command| match command {
+            DaemonCommand::Logger(a) => DaemonCommand::Logger(LoggerArgs { append: true, ..a }),
+            DaemonCommand::Estimate(a) => {
+                DaemonCommand::Estimate(EstimateArgs { resume: checkpoint, ..a })
+            }
+            other => other,
+        })?;
+        p.await_ready(&self.logs, &mut self.progress)?;
+        if name == "stage" {
+            home(&p.ports, &mut p.children, &mut self.progress, &self.logs)?;
+        }
+        Ok(log)
+    }
+
+    /// One attempt at a station: move there, take the frames, wait for every estimate (taking
+    /// again frames a late detector dropped).
+    fn station(&mut self, st: &Station, attempt: u32) -> Result<()> {
+        let (config, logs) = (self.config, &self.logs);
+        let n = config.run.frames_per_station;
+        let Launched { ports, children, .. } = &mut self.pipeline;
+        let progress = &mut self.progress;
+        let cmd = StageCommand {
+            kind: STAGE_GOTO,
+            station: st.index,
+            rail_m: st.rail_m,
+            turntable_rad: st.turntable_rad,
+            light_level: st.light_level,
+        };
+        let by =
+            deadline::stage_move(Instant::now(), st.move_s, self.opts.time_scale, STATION_SLACK);
+        let r = ports.call_stage(children, progress, cmd, by)?;
+        if r.code != REPLY_OK {
+            bail!(
+                "station {}: the stage refused the move ({}); see {}",
+                st.index,
+                reply_meaning(r.code),
+                logs.join("stage.log").display()
+            );
+        }
+        let capture = |progress: &mut Progress, frames: u32| CaptureCommand {
+            station: st.index,
+            frames,
+            attempt,
+            first_seq: progress.take_seqs(frames),
+        };
+        let mut pending = Some(ports.capture.send(capture(progress, n))?);
+        let mut capture_done: Option<Instant> = None;
+        let mut rounds = 0;
+        let by = deadline::station(
+            Instant::now(),
+            n * (1 + MAX_RETAKES),
+            config.run.frame_interval_s,
+            STATION_SLACK,
+        );
+        let what = format!("station {} attempt {attempt}: waiting for {n} estimates", st.index);
+        let (bar, retaken) = (&self.bar, &mut self.retaken);
+        let mut shown = 0;
+        let waited = ports.wait_for(children, progress, &what, by, |p, progress, paused| {
+            let got = progress.received(st.index, attempt) as u32;
+            if got > shown {
+                bar.inc((got - shown) as u64);
+                shown = got;
+                if let Some(e) = &progress.checkpoint {
+                    let err = nalgebra::Vector3::from(e.p) - nalgebra::Vector3::from(e.stage_p);
+                    bar.set_message(format!(
+                        "station {} at {:.2} m (attempt {attempt}), position error {:.3} mm",
+                        st.index,
+                        st.standoff_m,
+                        err.norm() * 1e3
+                    ));
+                }
+            }
+            let reply = pending.as_ref().map(|q| p.capture.try_reply(q)).transpose()?;
+            if let Some(r) = reply.flatten() {
+                if r.code != REPLY_OK {
+                    bail!(CaptureFailed(r.code));
+                }
+                pending = None;
+                capture_done = Some(Instant::now());
+            }
+            if got >= n {
+                return Ok(Some(()));
+            }
+            // Frames a late detector dropped (the frames channel keeps the newest) are never
+            // estimated: once capture is done and the rest has had time to arrive, take that
+            // many again, unless a daemon is paused (its frames are still coming).
+            if let Some(more) = deadline::retake(got, n, capture_done, Instant::now(), RETAKE_AFTER)
+                .filter(|_| !paused)
+            {
+                rounds += 1;
+                if rounds > MAX_RETAKES {
+                    bail!(
+                        "frames were dropped {MAX_RETAKES} times: the detector cannot keep up \
+                         with a frame every {} s",
+                        config.run.frame_interval_s
+                    );
+                }
+                tracing::warn!(
+                    "station {}: {more} frames were not estimated (dropped while the detector \
+                     was behind); taking {more} more",
+                    st.index
+                );
+                retaken.push((st.index, more));
+                pending = Some(p.capture.send(capture(progress, more))?);
+                capture_done = None;
+            }
+            Ok(None)
+        });
+        waited.or_else(|e| match e.downcast_ref::<CaptureFailed>() {
+            // A source that cannot go on exits right after its reply: report that (with its
+            // log's tail) rather than the bare code.
+            Some(CaptureFailed(code)) => {
+                std::thread::sleep(Duration::from_millis(300));
+                children.check()?;
+                bail!(
+                    "station {}: capture failed ({}); see {}",
+                    st.index,
+                    reply_meaning(*code),
+                    logs.join("capture.log").display()
+                )
+            }
+            None => Err(e.context(format!(
+                "station {}: {} of {n} estimates",
+                st.index,
+                progress.received(st.index, attempt)
+            ))),
+        })
+    }
 }
 
 /// A capture request replied with a failure code.

@@ -26,10 +26,22 @@ pub struct RunData {
     pub warnings: Vec<String>,
 }
 
+/// The rows of each station's last attempt, in file order: what a run with redone stations
+/// (a daemon restarted, a resumed run) measured as it completed. Earlier attempts' rows stay
+/// in run.csv for the record; the summary leaves them out.
+pub fn final_attempts(rows: &[RunRow]) -> Vec<RunRow> {
+    let mut last = std::collections::BTreeMap::new();
+    for r in rows {
+        let a = last.entry(r.station).or_insert(r.attempt);
+        *a = (*a).max(r.attempt);
+    }
+    rows.iter().filter(|r| last.get(&r.station) == Some(&r.attempt)).cloned().collect()
+}
+
 /// The columns a `RunRow` needs, in order.
 /// Columns added after run.csv files were first written: an older file lacks them, and reads
-/// them as NaN.
-const OPTIONAL: &[&str] = &["residual_rms_sigma"];
+/// their defaults (`residual_rms_sigma` NaN, `attempt` 1).
+const OPTIONAL: &[&str] = &["residual_rms_sigma", "attempt"];
 
 pub fn columns() -> Vec<String> {
     let mut w = csv::Writer::from_writer(Vec::new());

@@ -34,15 +34,25 @@ impl SummaryParams {
 
 /// Read a run's CSV (its warnings to stderr: a truncated last row is reported and skipped)
 /// and summarize it: every summary is computed from the CSV as written, so it can be
-/// reproduced from it alone.
+/// reproduced from it alone. Only each station's final attempt is summarized (see
+/// [`crate::read::final_attempts`]); those rows are returned with the summary.
 pub fn summarize_csv(csv: &Path, config: &Config) -> Result<(Vec<RunRow>, Summary), ReportError> {
     let data = read_run_csv(csv)?;
     for w in &data.warnings {
         eprintln!("warning: {w}");
     }
-    let summary = summarize(&data.rows, &SummaryParams::from_config(config))
+    let rows = crate::read::final_attempts(&data.rows);
+    if rows.len() < data.rows.len() {
+        eprintln!(
+            "note: {}: {} rows of earlier attempts at redone stations are kept in the file and \
+             left out of the summary",
+            csv.display(),
+            data.rows.len() - rows.len()
+        );
+    }
+    let summary = summarize(&rows, &SummaryParams::from_config(config))
         .map_err(|err| ReportError::Summary { file: csv.display().to_string(), err })?;
-    Ok((data.rows, summary))
+    Ok((rows, summary))
 }
 
 fn write(path: PathBuf, text: &str) -> Result<(), ReportError> {

@@ -57,6 +57,18 @@ impl Belief {
         let state = State { p: nominal.p + dp, v: dv, q: nominal.q * exp_map(&dth) };
         Belief { state, cov }
     }
+
+    /// The prior of an estimator restarted from this, its last published belief (a daemon
+    /// restarted mid-sweep, a resumed run): the same state, the covariance times `inflation`
+    /// (`estimator.restart_inflation`, at least 1). The wire carries the state and the full
+    /// covariance exactly, so nothing is lost in transit; what the inflation covers is what
+    /// the filter's model does not: the stage is homed again after a restart of its daemon
+    /// or a resume (its repeatability is not in the fed-forward move), the rig may have been
+    /// touched while the run stood, and a belief held when a fault struck should not be
+    /// restored as confidently as it was held. The redone station's frames re-weigh it.
+    pub fn restarted(&self, inflation: f64) -> Belief {
+        Belief { state: self.state, cov: self.cov * inflation.max(1.0) }
+    }
 }
 
 /// The filter's result for one frame.
@@ -151,6 +163,12 @@ impl Estimator {
         let mekf =
             Mekf::new(model.params.clone(), model.camera.clone(), initial.state, initial.cov);
         Estimator { model, mekf, last: None, seen: Default::default(), measurements: Vec::new() }
+    }
+
+    /// A filter continuing from `belief` as it stood after frame `last`: the next frame is
+    /// carried from `last` (elapsed time, fed-forward stage move) like any other.
+    pub fn resume(model: Model, belief: Belief, last: FrameMeta) -> Self {
+        Estimator { last: Some(last), ..Estimator::new(model, belief) }
     }
 
     pub fn model(&self) -> &Model {
@@ -287,6 +305,30 @@ mod tests {
         assert_eq!(r.belief.state, prior.state);
         let k = config.estimator.starvation.covariance_inflation;
         assert!((r.belief.cov - prior.cov * k).amax() < 1e-12 * prior.cov.amax());
+    }
+
+    #[test]
+    fn a_filter_resumed_from_its_published_belief_goes_on_as_the_uninterrupted_one() {
+        let (config, model, rig) = setup();
+        let a = rig.camera_pose(rig.rail_for_standoff(0.5), 0.0);
+        let b = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
+        let (x, cov) = Mekf::configured_prior(&config.estimator.initial, &a);
+        let mut whole = Estimator::new(model.clone(), Belief { state: x, cov });
+        let f0 = frame(0, 0, 0.0, a);
+        let published = whole.step(&f0, pixels(&model, &a), None).unwrap().belief;
+        // Restarted from what was published (no inflation): the next station, same result.
+        let mut resumed = Estimator::resume(model.clone(), published.restarted(1.0), f0);
+        let f1 = frame(1, 1, 3.0, b);
+        let w = whole.step(&f1, pixels(&model, &b), None).unwrap().belief;
+        let r = resumed.step(&f1, pixels(&model, &b), None).unwrap().belief;
+        assert!((w.state.p - r.state.p).norm() < 1e-12);
+        assert!((w.cov - r.cov).amax() < 1e-12 * w.cov.amax());
+        // Inflated: the prior widens by the factor, and an inflation below 1 is taken as 1.
+        assert_eq!(published.restarted(4.0).cov, published.cov * 4.0);
+        assert_eq!(published.restarted(0.5).cov, published.cov);
+        // The resumed filter refuses a frame older than the one it resumed after.
+        let mut again = Estimator::resume(model.clone(), published, f1);
+        assert!(again.step(&f0, pixels(&model, &a), None).is_err());
     }
 
     #[test]

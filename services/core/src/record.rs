@@ -52,6 +52,11 @@ impl Stamps {
 pub struct RunRow {
     pub frame_seq: u64,
     pub station: u32,
+    /// The attempt at the station (1 first): a station redone after a daemon was restarted,
+    /// or by a resumed run, keeps its earlier rows under their attempt (absent from run.csv
+    /// files written before it existed: read as 1).
+    #[serde(default = "first_attempt")]
+    pub attempt: u32,
     /// Run time of the frame (s), on the sweep's clock.
     pub t_s: f64,
     pub range_m: f64,
@@ -129,11 +134,16 @@ fn f64_nan() -> f64 {
     f64::NAN
 }
 
+fn first_attempt() -> u32 {
+    1
+}
+
 /// Where a row was taken: the sweep's bookkeeping for one frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameContext {
     pub frame_seq: u64,
     pub station: u32,
+    pub attempt: u32,
     pub t_s: f64,
     pub range_m: f64,
     pub rail_m: f64,
@@ -156,6 +166,7 @@ impl RunRow {
         RunRow {
             frame_seq: ctx.frame_seq,
             station: ctx.station,
+            attempt: ctx.attempt,
             t_s: ctx.t_s,
             range_m: ctx.range_m,
             rail_m: ctx.rail_m,
@@ -337,6 +348,23 @@ impl RunWriter {
                 }
             })?;
         Ok(RunWriter { file, w: csv::Writer::from_writer(f) })
+    }
+
+    /// Continue an existing `run.csv` (a restarted logger, a resumed run): rows are appended
+    /// without a second header. A last line a crash cut off (no newline) was never a row: it
+    /// is cut away, and the number of bytes removed is returned so the caller can say so.
+    pub fn append(path: &std::path::Path) -> Result<(Self, u64), RecordError> {
+        use std::io::{Read, Seek, SeekFrom};
+        let file = path.display().to_string();
+        let io = |err| RecordError::Io { file: file.clone(), err };
+        let mut f = std::fs::OpenOptions::new().read(true).write(true).open(path).map_err(io)?;
+        let mut text = Vec::new();
+        f.read_to_end(&mut text).map_err(io)?;
+        let complete = text.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+        f.set_len(complete as u64).map_err(io)?;
+        f.seek(SeekFrom::End(0)).map_err(io)?;
+        let w = csv::WriterBuilder::new().has_headers(complete == 0).from_writer(f);
+        Ok((RunWriter { file, w }, (text.len() - complete) as u64))
     }
 
     pub fn write(&mut self, row: &RunRow) -> Result<(), RecordError> {

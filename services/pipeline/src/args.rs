@@ -132,6 +132,10 @@ pub struct EstimateArgs {
     /// instead of the configured offset; PnP initialization ignores it.
     #[arg(long)]
     pub initial_seed: Option<u64>,
+    /// Go on from this checkpoint (`checkpoint::Checkpoint`: a restarted estimator, a resumed
+    /// run), its covariance times `estimator.restart_inflation`, instead of initializing.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
 }
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -140,6 +144,13 @@ pub struct LoggerArgs {
     pub domain: String,
     #[arg(long)]
     pub out: PathBuf,
+    /// Continue `out` (a restarted logger, a resumed run) instead of creating it.
+    #[arg(long)]
+    pub append: bool,
+    /// The run's clock origin (CLOCK_MONOTONIC ns) for `t_s`; default the first estimate's
+    /// capture.
+    #[arg(long)]
+    pub t0_ns: Option<u64>,
 }
 
 /// `testbed record`: the recorder, a tool a person attaches by hand and the supervisor starts
@@ -204,7 +215,7 @@ impl DaemonCommand {
             DaemonCommand::Direct(a) => crate::direct::run(config, a),
             DaemonCommand::Detect(a) => crate::detect::run(config, a),
             DaemonCommand::Estimate(a) => crate::estimate::run(config, a),
-            DaemonCommand::Logger(a) => crate::logger::run(config, &a.domain, &a.out),
+            DaemonCommand::Logger(a) => crate::logger::run(config, a),
         }
     }
 }
@@ -284,11 +295,20 @@ mod tests {
                 domain: domain.clone(),
                 detection,
                 initial_seed: Some(9),
+                resume: Some("logs/estimate.checkpoint.json".into()),
             }));
         }
         round_trip(DaemonCommand::Logger(LoggerArgs {
             domain: domain.clone(),
             out: "run.csv".into(),
+            append: false,
+            t0_ns: None,
+        }));
+        round_trip(DaemonCommand::Logger(LoggerArgs {
+            domain: domain.clone(),
+            out: "run.csv".into(),
+            append: true,
+            t0_ns: Some(12_345_678_901),
         }));
         #[derive(Parser, Debug)]
         struct Record {
@@ -321,8 +341,14 @@ mod tests {
                 domain: d.clone(),
                 detection: DetectionArgs::default(),
                 initial_seed: None,
+                resume: None,
             }),
-            DaemonCommand::Logger(LoggerArgs { domain: d.clone(), out: "a.csv".into() }),
+            DaemonCommand::Logger(LoggerArgs {
+                domain: d.clone(),
+                out: "a.csv".into(),
+                append: false,
+                t0_ns: None,
+            }),
         ] {
             let argv = daemon.argv();
             assert_eq!(argv[1..3], ["--domain", "x"], "{argv:?}");

@@ -53,7 +53,8 @@ fn run_render(config: &Config, domain: &str, seed: u64) -> Result<()> {
         "capture (render) ready on {}: {w}x{h} Mono8",
         names::service(domain, names::FRAMES)
     );
-    serve(&runner, config, domain, |Take { state: st, station, seq, .. }| {
+    serve(&runner, config, domain, |take| {
+        let (st, seq) = (take.state, take.seq);
         let mut sample = frames.sender.publisher.loan_slice_uninit(w * h)?;
         // Render where the simulated stage really is (homing, backlash and missed steps
         // included), as a camera would see; the header keeps the stage's belief.
@@ -67,7 +68,7 @@ fn run_render(config: &Config, domain: &str, seed: u64) -> Result<()> {
         // shared memory. The frame counts as captured when it is complete, as a camera's is at
         // the end of readout.
         renderer.render(&sc, sample.payload_mut())?;
-        *sample.user_header_mut() = frame_header(st, station, seq, w, h, monotonic_ns());
+        *sample.user_header_mut() = frame_header(&take, w, h, monotonic_ns());
         // SAFETY: render() succeeded, so it initialized all w * h bytes.
         let sample = unsafe { sample.assume_init() };
         frames.send(sample)
@@ -105,18 +106,13 @@ impl FramePublisher {
     }
 }
 
-/// The header of a frame taken at stage state `st`.
-pub fn frame_header(
-    st: &StageState,
-    station: u32,
-    seq: u64,
-    w: usize,
-    h: usize,
-    captured_ns: u64,
-) -> FrameHeader {
+/// The header of the frame `take`.
+pub fn frame_header(take: &Take, w: usize, h: usize, captured_ns: u64) -> FrameHeader {
+    let st = take.state;
     FrameHeader {
-        seq,
-        station,
+        seq: take.seq,
+        station: take.station,
+        attempt: take.attempt,
         width: w as u32,
         height: h as u32,
         settled: st.settled,
@@ -134,11 +130,12 @@ pub fn frame_header(
 #[error("{0}")]
 pub struct SourceGone(pub String);
 
-/// One frame to take: the stage state it is taken at, the station, the frame sequence number,
-/// and whether it is the first of its request.
+/// One frame to take: the stage state it is taken at, the station and attempt, the frame
+/// sequence number, and whether it is the first of its request.
 pub struct Take<'a> {
     pub state: &'a StageState,
     pub station: u32,
+    pub attempt: u32,
     pub seq: u64,
     pub first: bool,
 }
@@ -160,7 +157,9 @@ pub fn serve(
     let _requests = runner.waitset.attach_notification(&server.listener)?;
     let interval = Duration::from_secs_f64(config.run.frame_interval_s);
     let mut state: Option<StageState> = None;
-    let mut seq = 0u64;
+    // The next frame number: a request's `first_seq` when it is ahead (the supervisor numbers
+    // a sweep's frames), otherwise this daemon's own count (a tool that sends 0 continues it).
+    let mut next_seq = 0u64;
     let mut stop = false;
     let settled_at =
         |s: &Option<StageState>, station: u32| s.filter(|s| s.settled == 1 && s.station == station);
@@ -190,15 +189,22 @@ pub fn serve(
             };
             let mut taken = 0;
             let mut failed = None;
+            next_seq = next_seq.max(cmd.first_seq);
             for k in 0..cmd.frames {
                 let started = Instant::now();
-                if let Err(e) = take(Take { state: &st, station: cmd.station, seq, first: k == 0 })
-                {
+                let frame = Take {
+                    state: &st,
+                    station: cmd.station,
+                    attempt: cmd.attempt,
+                    seq: next_seq,
+                    first: k == 0,
+                };
+                if let Err(e) = take(frame) {
                     failed = Some(e);
                     break;
                 }
-                seq += 1;
                 taken += 1;
+                next_seq += 1;
                 // Frames at the configured interval: the consumers must keep up, not queue.
                 let rest = interval.saturating_sub(started.elapsed());
                 if k + 1 < cmd.frames && !runner::sleep(node, rest) {
@@ -229,7 +235,7 @@ pub fn serve(
             }
         }
     }
-    if seq == 0 {
+    if next_seq == 0 {
         tracing::info!("capture stopped before any frame");
     }
     Ok(())
@@ -250,7 +256,8 @@ fn run_replay(config: &Config, domain: &str, dir: &Path) -> Result<()> {
         rows.len(),
         dir.display()
     );
-    serve(&runner, config, domain, |Take { state: st, station, seq, .. }| {
+    serve(&runner, config, domain, |take| {
+        let station = take.station;
         let Some(k) = rows[next..].iter().position(|r| r.station == station).map(|k| k + next)
         else {
             bail!(
@@ -262,7 +269,7 @@ fn run_replay(config: &Config, domain: &str, dir: &Path) -> Result<()> {
         let row = &rows[k];
         let mut sample = frames.loan_zeroed(w * h)?;
         frames_dir::read_png_into(&dir.join(&row.file), w as u32, h as u32, sample.payload_mut())?;
-        let mut header = frame_header(st, station, seq, w, h, monotonic_ns());
+        let mut header = frame_header(&take, w, h, monotonic_ns());
         header.truth = row.truth();
         header.rail_m = row.rail_m;
         header.turntable_rad = row.turntable_rad;
@@ -311,9 +318,9 @@ fn run_rpicam(config: &Config, domain: &str) -> Result<()> {
             child.try_wait().ok().flatten().map_or("still running".to_string(), |s| s.to_string());
         SourceGone(format!("{}: {what} after {frames_read} frames ({got} bytes of the frame); the process is {status}", r.command)).into()
     };
-    let result = serve(&runner, config, domain, |Take { state: st, station, seq, first }| {
+    let result = serve(&runner, config, domain, |take| {
         let mut sample = frames.loan_zeroed(w * h)?;
-        let discard = if first { r.discard_frames } else { 0 };
+        let discard = if take.first { r.discard_frames } else { 0 };
         for _ in 0..=discard {
             let got = read_full(&mut out, sample.payload_mut()).map_err(|e| {
                 gone(format!("reading the Y plane: {e}"), 0, read_frames, &mut child)
@@ -335,7 +342,7 @@ fn run_rpicam(config: &Config, domain: &str) -> Result<()> {
             }
             read_frames += 1;
         }
-        *sample.user_header_mut() = frame_header(st, station, seq, w, h, monotonic_ns());
+        *sample.user_header_mut() = frame_header(&take, w, h, monotonic_ns());
         frames.send(sample)
     });
     let _ = child.kill();
@@ -404,12 +411,12 @@ fn run_v4l2(config: &Config, domain: &str) -> Result<()> {
         names::service(domain, names::FRAMES),
         c.device
     );
-    serve(&runner, config, domain, |Take { state: st, station, seq, first }| {
+    serve(&runner, config, domain, |take| {
         let mut sample = frames.loan_zeroed(w * h)?;
-        for _ in 0..=(if first { c.discard_frames } else { 0 }) {
+        for _ in 0..=(if take.first { c.discard_frames } else { 0 }) {
             cam.read_gray_into(sample.payload_mut()).map_err(|e| SourceGone(e.to_string()))?;
         }
-        *sample.user_header_mut() = frame_header(st, station, seq, w, h, monotonic_ns());
+        *sample.user_header_mut() = frame_header(&take, w, h, monotonic_ns());
         frames.send(sample)
     })
 }

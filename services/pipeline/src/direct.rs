@@ -14,7 +14,7 @@ use testbed_ipc_types::*;
 use testbed_sim::direct::{DirectSimulator, SimObservation};
 
 use crate::args::DirectArgs;
-use crate::capture::{frame_header, serve, Take};
+use crate::capture::{frame_header, serve};
 use crate::channel;
 use crate::runner::Runner;
 
@@ -36,7 +36,8 @@ pub fn run(config: &Config, args: &DirectArgs) -> Result<()> {
         "direct simulator ready on {}: observations without images",
         names::service(&args.domain, names::OBSERVATIONS)
     );
-    serve(&runner, config, &args.domain, |Take { state: st, station, seq, .. }| {
+    serve(&runner, config, &args.domain, |take| {
+        let st = take.state;
         let (rail, table) = if st.sim_rail_m.is_finite() {
             (st.sim_rail_m, st.sim_turntable_rad)
         } else {
@@ -44,7 +45,7 @@ pub fn run(config: &Config, args: &DirectArgs) -> Result<()> {
         };
         sim.observe(&rig.camera_pose(rail, table), &mut obs);
         let now = monotonic_ns();
-        let mut header = frame_header(st, station, seq, w, h, now);
+        let mut header = frame_header(&take, w, h, now);
         // No image and no detector: published, detect in and out all at once.
         header.stamps.published_ns = now;
         header.stamps.detect_in_ns = now;

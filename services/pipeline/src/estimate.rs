@@ -3,6 +3,9 @@
 //! by `estimator.initial`), or with `source: pnp` from a PnP solution on that batch (falling
 //! back to config, with a warning, when PnP cannot solve it).
 //!
+//! With `--resume` (a restarted daemon, a resumed run) it goes on from the supervisor's
+//! checkpoint of the last published estimate instead (see `Belief::restarted`).
+//!
 //! On the natural path the landmarks are the natural map's, the first batch always
 //! initializes by PnP (the detector associated it by PnP already), each landmark's pixel noise
 //! includes the map's position error, and a frame on which the detector predicted too few
@@ -18,6 +21,7 @@ use testbed_ipc_types::*;
 
 use crate::args::EstimateArgs;
 use crate::channel;
+use crate::checkpoint::Checkpoint;
 use crate::natural::Detection;
 use crate::runner::Runner;
 use crate::wire;
@@ -35,6 +39,19 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
     let mut published = 0u64;
     let _input = runner.waitset.attach_notification(&input.listener)?;
     let mut filter: Option<Estimator> = None;
+    if let Some(path) = &args.resume {
+        let c = Checkpoint::read(path)?;
+        let (belief, last) = c.belief();
+        let inflation = config.estimator.restart_inflation;
+        tracing::info!(
+            "resuming after frame {} (station {}) from {}, covariance x {inflation}",
+            c.seq,
+            c.station,
+            path.display()
+        );
+        filter = Some(Estimator::resume(model.clone(), belief.restarted(inflation), last));
+        published = c.next_index;
+    }
     tracing::info!("estimate (MEKF) ready on {}", input.name());
     runner.run(|_| {
         input.take_wakeups()?;

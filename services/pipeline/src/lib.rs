@@ -10,6 +10,7 @@
 pub mod args;
 pub mod capture;
 pub mod channel;
+pub mod checkpoint;
 pub mod detect;
 pub mod direct;
 pub mod estimate;

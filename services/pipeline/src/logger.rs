@@ -8,6 +8,7 @@ use testbed_core::record::{FrameContext, RunRow, RunWriter};
 use testbed_core::Config;
 use testbed_ipc_types::*;
 
+use crate::args::LoggerArgs;
 use crate::channel::{self, Receiver};
 use crate::runner::{Runner, Woke};
 use crate::wire;
@@ -18,6 +19,7 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
     let ctx = FrameContext {
         frame_seq: h.seq,
         station: h.station,
+        attempt: h.attempt,
         t_s: h.stamps.captured_ns.saturating_sub(t0_ns) as f64 * 1e-9,
         range_m: config.stage.geometry.rail_zero_m - h.rail_m,
         rail_m: h.rail_m,
@@ -59,11 +61,24 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
 }
 
 /// The run's own logger (`testbed daemon logger`): on the lossless estimates, so run.csv has
-/// every row; the supervisor checks it.
-pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
+/// every row; the supervisor checks it. Restarted (or for a resumed run) it appends.
+pub fn run(config: &Config, args: &LoggerArgs) -> Result<()> {
     let runner = Runner::new(channel::node("logger")?)?;
-    let input = channel::estimates(runner.node(), config, domain)?.receiver()?;
-    log(config, &runner, &input, out, None)
+    let input = channel::estimates(runner.node(), config, &args.domain)?.receiver()?;
+    let out = &args.out;
+    let writer = if args.append {
+        let (writer, cut) = RunWriter::append(out)?;
+        if cut > 0 {
+            tracing::warn!(
+                "{}: its last line was cut off ({cut} bytes, no newline) and is removed",
+                out.display()
+            );
+        }
+        writer
+    } else {
+        RunWriter::create(out)?
+    };
+    log(config, &runner, &input, (writer, out), args.t0_ns, None)
 }
 
 /// A logger attached by hand (`testbed log`): an observer on the bounded copy, so one that
@@ -74,20 +89,21 @@ pub fn attach(config: &Config, domain: &str, out: &Path) -> Result<()> {
     let input = channel::observed_estimates(runner.node(), config, domain)?.receiver()?;
     let mut gaps_file = out.as_os_str().to_owned();
     gaps_file.push(".gaps.csv");
-    log(config, &runner, &input, out, Some(Path::new(&gaps_file)))
+    let writer = RunWriter::create(out)?;
+    log(config, &runner, &input, (writer, out), None, Some(Path::new(&gaps_file)))
 }
 
 fn log(
     config: &Config,
     runner: &Runner,
     input: &Receiver<PoseEstimate>,
-    out: &Path,
+    (mut writer, out): (RunWriter, &Path),
+    t0_ns: Option<u64>,
     gaps_file: Option<&Path>,
 ) -> Result<()> {
-    let mut writer = RunWriter::create(out)?;
     let _input = runner.waitset.attach_notification(&input.listener)?;
     let mut gaps = Gaps::default();
-    let mut t0 = None;
+    let mut t0 = t0_ns;
     let mut rows = 0u64;
     tracing::info!("logger attached to {}, writing {}", input.name(), out.display());
     loop {

@@ -115,6 +115,7 @@ pub fn run_direct(
             let ctx = FrameContext {
                 frame_seq: run.rows.len() as u64,
                 station: st.index,
+                attempt: 1,
                 t_s: t,
                 range_m: st.standoff_m,
                 rail_m: st.rail_m,

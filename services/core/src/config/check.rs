@@ -344,6 +344,7 @@ impl LightConfig {
 impl EstimatorConfig {
     fn check(&self, v: &mut Validator) {
         v.positive("sigma_pixel", self.sigma_pixel);
+        v.range("restart_inflation", self.restart_inflation, 1.0, 1.0e6);
         let rn = &self.repeat_noise;
         v.at("repeat_noise", |v| {
             v.nonnegative("white_px", rn.white_px);
@@ -437,6 +438,7 @@ impl RunConfig {
             v.range(&format!("light_levels[{k}]"), *l, 0.0, 1.0);
         }
         v.range("frames_per_station", self.frames_per_station, 1.0, 100000.0);
+        v.range("max_restarts", self.max_restarts, 0.0, 100.0);
         v.positive("frame_interval_s", self.frame_interval_s);
         v.positive("converged_position_m", self.converged_position_m);
     }

@@ -323,6 +323,15 @@ pub struct EstimatorConfig {
     pub initial: InitialConfig,
     /// Feed the commanded stage motion between stations forward into the propagation.
     pub stage_feed_forward: bool,
+    /// The variance scale on the last published covariance when an estimator restarts from
+    /// it (a daemon restarted mid-sweep, a resumed run); see `estimator::Belief::restarted`.
+    /// Optional (default 4: twice the sigma) so older configs load.
+    #[serde(default = "default_restart_inflation")]
+    pub restart_inflation: f64,
+}
+
+fn default_restart_inflation() -> f64 {
+    4.0
 }
 
 /// A landmark's pixel error at rest as a bias that holds for the station (`bias_px`) plus
@@ -438,6 +447,14 @@ pub struct RunConfig {
     pub steady_state_after: u32,
     /// Position error (m) under which an update counts as converged.
     pub converged_position_m: f64,
+    /// How many times a run restarts daemons that died mid-sweep (all together; each restart
+    /// redoes the station in progress). Optional (default 2) so older configs load.
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+}
+
+fn default_max_restarts() -> u32 {
+    2
 }
 
 /// The natural-feature path (`run.mode: natural`): ORB keypoints, KLT tracks, association to

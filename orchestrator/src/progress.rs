@@ -1,0 +1,301 @@
+//! A sweep's bookkeeping: which stations are done, every attempt at a station with the
+//! estimates the supervisor received for it, the next frame number, and the estimator's
+//! restart point. Kept in `progress.json` in the run directory at every station's start and
+//! end, so a supervisor that dies leaves what `run --resume` needs; and checked against
+//! run.csv at the end, so no row is lost or written twice without the run saying so.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use testbed_core::record::RunRow;
+use testbed_ipc_types::PoseEstimate;
+use testbed_pipeline::checkpoint::Checkpoint;
+
+pub const FILE: &str = "progress.json";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// Being measured (in the file: the supervisor that wrote it died during the attempt).
+    InProgress,
+    Complete,
+    /// Given up for a redo, and why (a daemon died and was restarted).
+    Abandoned(String),
+    /// Its supervisor died during it: the rows the logger wrote are kept, their count
+    /// unverified (what the supervisor had received died with it).
+    Interrupted,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Attempt {
+    pub station: u32,
+    pub attempt: u32,
+    /// Estimates the supervisor received for it.
+    pub estimates: u64,
+    pub outcome: Outcome,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Progress {
+    /// The run's clock origin (CLOCK_MONOTONIC ns): run.csv's `t_s` counts from it.
+    pub t0_ns: u64,
+    /// The number the next requested frame gets.
+    pub next_seq: u64,
+    pub attempts: Vec<Attempt>,
+    /// The last estimate received when this was written: where a restarted or resumed
+    /// estimator goes on from.
+    pub checkpoint: Option<Checkpoint>,
+    /// Daemon restarts so far (bounded by `run.max_restarts`).
+    pub restarts: u32,
+}
+
+impl Progress {
+    pub fn new(t0_ns: u64) -> Self {
+        Progress { t0_ns, ..Progress::default() }
+    }
+
+    pub fn is_done(&self, station: u32) -> bool {
+        self.attempts.iter().any(|a| a.station == station && a.outcome == Outcome::Complete)
+    }
+
+    /// Begin the next attempt at `station` (1 for the first) and return its number.
+    pub fn begin(&mut self, station: u32) -> u32 {
+        let attempt = 1 + self
+            .attempts
+            .iter()
+            .filter(|a| a.station == station)
+            .map(|a| a.attempt)
+            .max()
+            .unwrap_or(0);
+        self.attempts.push(Attempt {
+            station,
+            attempt,
+            estimates: 0,
+            outcome: Outcome::InProgress,
+        });
+        attempt
+    }
+
+    /// Frame numbers for `frames` frames, from the next unused one.
+    pub fn take_seqs(&mut self, frames: u32) -> u64 {
+        let first = self.next_seq;
+        self.next_seq += frames as u64;
+        first
+    }
+
+    /// Count an estimate under its station and attempt, and keep it as the restart point.
+    /// One outside any attempt (a tool's frame on a live pipeline) is kept as neither.
+    pub fn receive(&mut self, e: &PoseEstimate) {
+        let h = &e.header;
+        if let Some(a) =
+            self.attempts.iter_mut().find(|a| a.station == h.station && a.attempt == h.attempt)
+        {
+            a.estimates += 1;
+            self.checkpoint = Some(Checkpoint::of(e));
+        }
+    }
+
+    /// Estimates received so far for `station`'s `attempt`.
+    pub fn received(&self, station: u32, attempt: u32) -> u64 {
+        self.find(station, attempt).map_or(0, |a| a.estimates)
+    }
+
+    pub fn end(&mut self, station: u32, attempt: u32, outcome: Outcome) {
+        if let Some(a) =
+            self.attempts.iter_mut().find(|a| a.station == station && a.attempt == attempt)
+        {
+            a.outcome = outcome;
+        }
+    }
+
+    fn find(&self, station: u32, attempt: u32) -> Option<&Attempt> {
+        self.attempts.iter().find(|a| a.station == station && a.attempt == attempt)
+    }
+
+    /// Written whole or not at all.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let (path, tmp) = (dir.join(FILE), dir.join(format!("{FILE}.tmp")));
+        std::fs::write(&tmp, serde_json::to_string_pretty(self)? + "\n")
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))
+    }
+
+    /// The progress of a run to resume, reconciled with what its run.csv holds: attempts its
+    /// supervisor died in are `Interrupted`, the frame numbers and attempt numbers go on after
+    /// every row in the file (even rows written after the file was last saved). Without a
+    /// progress.json (a supervisor that died before its first station) it starts from the rows.
+    pub fn for_resume(dir: &Path, rows: &[RunRow], now_ns: u64) -> Result<(Self, Vec<String>)> {
+        let path = dir.join(FILE);
+        let mut notes = Vec::new();
+        let mut p = match std::fs::read_to_string(&path) {
+            Ok(text) => serde_json::from_str::<Progress>(&text)
+                .with_context(|| format!("{}: not a run's progress", path.display()))?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Progress::new(now_ns),
+            Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+        };
+        for a in &mut p.attempts {
+            if a.outcome == Outcome::InProgress {
+                a.outcome = Outcome::Interrupted;
+            }
+        }
+        for (station, attempt) in by_attempt(rows).into_keys() {
+            if p.find(station, attempt).is_none() {
+                p.attempts.push(Attempt {
+                    station,
+                    attempt,
+                    estimates: 0,
+                    outcome: Outcome::Interrupted,
+                });
+            }
+        }
+        if let Some(last) = rows.iter().map(|r| r.frame_seq).max() {
+            p.next_seq = p.next_seq.max(last + 1);
+        }
+        if p.t0_ns > now_ns {
+            notes.push(
+                "the machine restarted since the run began (its clock is behind the run's \
+                 origin): t_s of the resumed rows counts from the resume"
+                    .to_string(),
+            );
+            p.t0_ns = now_ns;
+        }
+        Ok((p, notes))
+    }
+}
+
+fn by_attempt(rows: &[RunRow]) -> BTreeMap<(u32, u32), u64> {
+    let mut n = BTreeMap::new();
+    for r in rows {
+        *n.entry((r.station, r.attempt)).or_insert(0) += 1;
+    }
+    n
+}
+
+/// Check run.csv's rows against what the supervisor received, attempt by attempt. A row
+/// written twice, or a complete attempt with a row missing, fails the run; what an abandoned
+/// or interrupted attempt holds is reported (returned as notes for the manifest), since it
+/// was redone.
+pub fn check_rows(rows: &[RunRow], p: &Progress) -> Result<Vec<String>> {
+    let mut seqs: Vec<u64> = rows.iter().map(|r| r.frame_seq).collect();
+    seqs.sort_unstable();
+    if let Some(w) = seqs.windows(2).find(|w| w[0] == w[1]) {
+        bail!("run.csv has frame {} twice: a row was duplicated", w[0]);
+    }
+    let csv = by_attempt(rows);
+    let mut notes = Vec::new();
+    for a in &p.attempts {
+        let written = csv.get(&(a.station, a.attempt)).copied().unwrap_or(0);
+        let what = format!("station {} attempt {}", a.station, a.attempt);
+        match &a.outcome {
+            _ if written > a.estimates && a.outcome != Outcome::Interrupted => bail!(
+                "{what}: run.csv has {written} rows but the supervisor received {} estimates",
+                a.estimates
+            ),
+            Outcome::Complete | Outcome::InProgress if written < a.estimates => bail!(
+                "{what}: run.csv has {written} rows but the supervisor received {} estimates: \
+                 rows were lost",
+                a.estimates
+            ),
+            Outcome::Abandoned(why) if written < a.estimates => notes.push(format!(
+                "{what} ({why}): {} of its {} estimates are not in run.csv (the logger died \
+                 with them); the station was redone",
+                a.estimates - written,
+                a.estimates
+            )),
+            Outcome::Interrupted => notes.push(format!(
+                "{what}: its supervisor died during it; its {written} rows in run.csv are kept \
+                 (not verified) and the station was redone"
+            )),
+            _ => {}
+        }
+    }
+    Ok(notes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(seq: u64, station: u32, attempt: u32) -> RunRow {
+        RunRow { frame_seq: seq, station, attempt, ..RunRow::default() }
+    }
+
+    fn estimate(station: u32, attempt: u32) -> PoseEstimate {
+        let mut e = PoseEstimate::default();
+        e.header.station = station;
+        e.header.attempt = attempt;
+        e
+    }
+
+    #[test]
+    fn attempts_count_their_own_estimates_and_a_redo_takes_the_next_number() {
+        let mut p = Progress::new(0);
+        assert_eq!(p.begin(0), 1);
+        p.receive(&estimate(0, 1));
+        p.receive(&estimate(0, 1));
+        // A frame outside every attempt (a tool's) counts nowhere.
+        p.receive(&estimate(0, 0));
+        p.end(0, 1, Outcome::Abandoned("the detect daemon died".into()));
+        assert_eq!(p.begin(0), 2);
+        p.receive(&estimate(0, 2));
+        p.end(0, 2, Outcome::Complete);
+        assert_eq!((p.received(0, 1), p.received(0, 2)), (2, 1));
+        assert!(p.is_done(0) && !p.is_done(1));
+        assert_eq!((p.take_seqs(20), p.take_seqs(3), p.next_seq), (0, 20, 23));
+    }
+
+    #[test]
+    fn rows_are_checked_attempt_by_attempt() {
+        let mut p = Progress::new(0);
+        p.begin(0);
+        for _ in 0..3 {
+            p.receive(&estimate(0, 1));
+        }
+        p.end(0, 1, Outcome::Abandoned("the logger daemon died".into()));
+        p.begin(0);
+        for _ in 0..2 {
+            p.receive(&estimate(0, 2));
+        }
+        p.end(0, 2, Outcome::Complete);
+        // The logger wrote 2 of the abandoned attempt's 3, all of the complete one's: noted.
+        let rows = [row(0, 0, 1), row(1, 0, 1), row(5, 0, 2), row(6, 0, 2)];
+        let notes = check_rows(&rows, &p).unwrap();
+        assert_eq!(notes.len(), 1);
+        assert!(notes[0].contains("1 of its 3 estimates"), "{notes:?}");
+        // A row of the complete attempt missing fails the run.
+        let e = check_rows(&rows[..3], &p).unwrap_err().to_string();
+        assert!(e.contains("station 0 attempt 2") && e.contains("lost"), "{e}");
+        // So does a frame written twice.
+        let twice = [row(0, 0, 1), row(5, 0, 2), row(5, 0, 2)];
+        assert!(check_rows(&twice, &p).unwrap_err().to_string().contains("frame 5 twice"));
+    }
+
+    #[test]
+    fn a_resume_goes_on_after_every_row_and_marks_the_attempt_its_supervisor_died_in() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut p = Progress::new(1_000);
+        p.begin(0);
+        p.end(0, 1, Outcome::Complete);
+        p.begin(1);
+        p.next_seq = 25;
+        p.save(tmp.path()).unwrap();
+        // Rows written after the save: station 1's first attempt went on to frame 31.
+        let rows: Vec<RunRow> = (0..32).map(|s| row(s, (s >= 20) as u32, 1)).collect();
+        let (r, notes) = Progress::for_resume(tmp.path(), &rows, 5_000).unwrap();
+        assert!(notes.is_empty());
+        assert_eq!(r.next_seq, 32);
+        assert!(r.is_done(0) && !r.is_done(1));
+        assert_eq!(r.attempts[1].outcome, Outcome::Interrupted);
+        let mut r = r;
+        assert_eq!(r.begin(1), 2);
+        // The machine rebooted: the clock is behind the run's origin.
+        let (r, notes) = Progress::for_resume(tmp.path(), &rows, 10).unwrap();
+        assert_eq!((r.t0_ns, notes.len()), (10, 1));
+        // No progress.json: everything from the rows.
+        let empty = tempfile::tempdir().unwrap();
+        let (r, _) = Progress::for_resume(empty.path(), &rows[..5], 7).unwrap();
+        assert_eq!((r.next_seq, r.attempts.len(), r.t0_ns), (5, 1, 7));
+    }
+}
