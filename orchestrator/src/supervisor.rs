@@ -199,12 +199,27 @@ impl PipelineOptions {
 
 /// A daemon that exited: typed, so a sweep can restart it.
 #[derive(Debug, thiserror::Error)]
-#[error("the {name} daemon exited ({status}); last lines of {log}:\n{tail}")]
+#[error("the {name} daemon exited ({status}); last lines of {log}:\n{tail}{}", disk_full.as_deref().unwrap_or(""))]
 pub struct DaemonDied {
     name: &'static str,
     status: String,
     log: String,
     tail: String,
+    /// Set when the file system of its log (the run directory) is full: no restart can help.
+    disk_full: Option<String>,
+}
+
+/// Below this, a run directory's file system counts as full.
+const DISK_FULL: u64 = 64 * 1024;
+
+/// Bytes available to us on the file system holding `path`.
+fn disk_free(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    // SAFETY: statvfs(3) fills the struct we own from a NUL-terminated path.
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: as above; `c` outlives the call.
+    (unsafe { libc::statvfs(c.as_ptr(), &mut s) } == 0).then(|| s.f_bavail * s.f_frsize)
 }
 
 struct Daemon {
@@ -268,11 +283,20 @@ impl Daemon {
             let text = std::fs::read_to_string(&self.log).unwrap_or_default();
             let tail: Vec<&str> = text.lines().rev().take(12).collect();
             let tail: Vec<&str> = tail.into_iter().rev().collect();
+            let dir = self.log.parent().unwrap_or(Path::new("."));
+            let disk_full = disk_free(dir).filter(|&free| free < DISK_FULL).map(|free| {
+                format!(
+                    "\nthe file system of {} is full ({free} bytes free): free space, then \
+                     `testbed run --resume` the run",
+                    dir.display()
+                )
+            });
             bail!(DaemonDied {
                 name: self.name,
                 status: status.to_string(),
                 log: self.log.display().to_string(),
                 tail: tail.join("\n"),
+                disk_full,
             });
         }
         Ok(())
@@ -780,6 +804,8 @@ struct Sweep<'a> {
     progress: Progress,
     retaken: Vec<(u32, u32)>,
     restarts: Vec<String>,
+    /// The stage daemon was restarted and has not been homed since.
+    unhomed: bool,
     bar: ProgressBar,
 }
 
@@ -824,6 +850,7 @@ fn sweep(
         progress,
         retaken: vec![],
         restarts: vec![],
+        unhomed: false,
         bar,
     };
     let outcome = s.stations(&schedule);
@@ -851,17 +878,26 @@ fn write_checkpoint(logs: &Path, c: &Checkpoint) -> Result<PathBuf> {
 
 impl Sweep<'_> {
     /// Home, then every station not done yet; a daemon that dies is restarted (at most
-    /// `run.max_restarts` times in all) and its station redone as the next attempt.
+    /// `run.max_restarts` times in all) and its station redone as the next attempt. A daemon
+    /// that dies while another is being restarted is handled the same way.
     fn stations(&mut self, schedule: &[Station]) -> Result<()> {
         let p = &mut self.pipeline;
         home(&p.ports, &mut p.children, &mut self.progress, &self.logs)?;
         let todo: Vec<&Station> =
             schedule.iter().filter(|s| !self.progress.is_done(s.index)).collect();
         for st in todo {
+            // The daemon to start again before the next attempt, and why.
+            let mut dead: Option<(&'static str, String)> = None;
             loop {
                 let attempt = self.progress.begin(st.index);
                 self.progress.save(self.dir)?;
-                let error = match self.station(st, attempt) {
+                let result = match dead.take() {
+                    Some((name, why)) => self.restart(st.index, attempt, name, &why),
+                    None => Ok(()),
+                }
+                .and_then(|()| self.home_if_needed())
+                .and_then(|()| self.station(st, attempt));
+                let error = match result {
                     Ok(()) => {
                         self.progress.end(st.index, attempt, Outcome::Complete);
                         self.progress.save(self.dir)?;
@@ -878,7 +914,19 @@ impl Sweep<'_> {
                 let name = died.name;
                 let why = format!("the {name} daemon died ({})", died.status);
                 self.progress.end(st.index, attempt, Outcome::Abandoned(why.clone()));
-                self.progress.save(self.dir)?;
+                // On a full disk neither a restart nor the progress file can help: say why
+                // the daemon died first.
+                let unsaved = self.progress.save(self.dir).err();
+                if died.disk_full.is_some() || unsaved.is_some() {
+                    let why = match unsaved {
+                        Some(e) => format!("{e:#}"),
+                        None => "the disk is full".into(),
+                    };
+                    return Err(error.context(format!(
+                        "station {} attempt {attempt}: not restarted: {why}",
+                        st.index
+                    )));
+                }
                 if self.progress.restarts >= self.config.run.max_restarts {
                     return Err(error.context(format!(
                         "station {} attempt {attempt}: no restarts left (run.max_restarts = {})",
@@ -886,22 +934,17 @@ impl Sweep<'_> {
                     )));
                 }
                 tracing::warn!("station {} attempt {attempt}: {why}; restarting it", st.index);
-                let log = self.restart(name)?;
-                self.restarts.push(format!(
-                    "station {} attempt {attempt}: {why}; restarted (log {}) and the station \
-                     redone",
-                    st.index,
-                    log.display()
-                ));
+                dead = Some((name, why));
             }
         }
         Ok(())
     }
 
-    /// Start the daemon `name` again and wait until the pipeline is connected: the logger
-    /// appends; the estimator goes on from the last estimate received (or starts afresh if
-    /// there was none); a restarted stage is homed again.
-    fn restart(&mut self, name: &'static str) -> Result<PathBuf> {
+    /// Start the daemon `name` again (before `attempt` at `station`, noting it for the
+    /// manifest) and wait until the pipeline is connected: the logger appends; the estimator
+    /// goes on from the last estimate received (or starts afresh if there was none); a
+    /// restarted stage must be homed again before it moves.
+    fn restart(&mut self, station: u32, attempt: u32, name: &'static str, why: &str) -> Result<()> {
         self.progress.restarts += 1;
         let p = &mut self.pipeline;
         // The dead daemon's ports go first, or its replacement would find them taken.
@@ -918,11 +961,24 @@ impl Sweep<'_> {
             }
             other => other,
         })?;
+        self.restarts.push(format!(
+            "station {station}: {why}; restarted (log {}) and the station redone as attempt \
+             {attempt}",
+            log.display()
+        ));
+        self.unhomed |= name == "stage";
         p.await_ready(&self.logs, &mut self.progress)?;
-        if name == "stage" {
+        Ok(())
+    }
+
+    /// Home a restarted stage (its step counts died with it).
+    fn home_if_needed(&mut self) -> Result<()> {
+        if self.unhomed {
+            let p = &mut self.pipeline;
             home(&p.ports, &mut p.children, &mut self.progress, &self.logs)?;
+            self.unhomed = false;
         }
-        Ok(log)
+        Ok(())
     }
 
     /// One attempt at a station: move there, take the frames, wait for every estimate (taking

@@ -1,7 +1,8 @@
 //! Faults a sweep must survive or refuse cleanly, with real processes over real shared memory:
 //! pauses of each daemon and of the whole group, an attached logger that stops draining, a
 //! second owner of a domain, a domain its dead owner left, a pipeline whose shared memory
-//! cannot fit, a tool attached to no pipeline, a damaged natural map.
+//! cannot fit, a tool attached to no pipeline, a damaged natural map; each daemon killed and
+//! restarted, the supervisor killed and the run resumed, a full disk.
 
 // A test states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -266,4 +267,226 @@ fn a_damaged_natural_map_is_refused_before_anything_starts() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("checksum"), "{err}");
     assert!(!out.exists());
+}
+
+/// Per station, over the second half of its final attempt's rows: the mean position error and
+/// the mean reported 1-sigma (root of the position covariance's trace), m.
+fn station_errors(run: &Path) -> Vec<(f64, f64)> {
+    let last = testbed_analysis::read::final_attempts(&rows(&run.join("run.csv")));
+    let mut stations: Vec<u32> = last.iter().map(|r| r.station).collect();
+    stations.dedup();
+    stations
+        .into_iter()
+        .map(|s| {
+            let at: Vec<_> = last.iter().filter(|r| r.station == s).collect();
+            let half = &at[at.len() / 2..];
+            let n = half.len() as f64;
+            let err = half.iter().map(|r| (r.estimate().p - r.truth().p).norm()).sum::<f64>() / n;
+            let sigma = half.iter().map(|r| r.cov_position().trace().sqrt()).sum::<f64>() / n;
+            (err, sigma)
+        })
+        .collect()
+}
+
+/// A faulted run's errors per station are those of a clean run of the same config and seed,
+/// within three of the clean run's reported sigmas.
+fn assert_within_noise(faulted: &Path, clean: &Path) {
+    let (f, c) = (station_errors(faulted), station_errors(clean));
+    assert_eq!(f.len(), c.len());
+    for (k, ((fe, _), (ce, cs))) in f.iter().zip(&c).enumerate() {
+        assert!(
+            (fe - ce).abs() < 3.0 * cs,
+            "station {k}: {:.3} mm after the faults, {:.3} mm clean (1-sigma {:.3} mm)",
+            fe * 1e3,
+            ce * 1e3,
+            cs * 1e3
+        );
+    }
+}
+
+fn clean_run(config: &Path, out: &Path, domain: &str) {
+    let o = spawn_run(config, out, domain).wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn with_restarts(config: &Path, n: u32) {
+    let text = std::fs::read_to_string(config).unwrap();
+    let text = text.replacen("max_restarts: 2 ", &format!("max_restarts: {n} "), 1);
+    assert!(text.contains(&format!("max_restarts: {n} ")), "the shipped config changed shape");
+    std::fs::write(config, text).unwrap();
+}
+
+fn wait_for_file(path: &Path) {
+    let start = std::time::Instant::now();
+    while !path.exists() {
+        assert!(start.elapsed().as_secs() < 60, "{} never appeared", path.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn lines(csv: &Path) -> usize {
+    std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0)
+}
+
+fn notes(m: &serde_json::Value) -> String {
+    m["notes"].as_array().unwrap().iter().filter_map(|n| n.as_str()).collect::<Vec<_>>().join("\n")
+}
+
+#[test]
+fn each_daemon_killed_mid_station_is_restarted_and_its_station_redone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.35, 0.3]", 50);
+    with_restarts(&config, 5);
+    let out = tmp.path().join("run");
+    let domain = format!("test-restart-{}", std::process::id());
+    let run = spawn_run(&config, &out, &domain);
+    let csv = out.join("run.csv");
+    wait_for_lines(&csv, 4);
+    let names = ["detect", "estimate", "capture", "stage", "logger"];
+    for name in names {
+        signal(daemon_pid(name, &domain), libc::SIGKILL);
+        wait_for_file(&out.join(format!("logs/{name}.2.log")));
+        // Rows flow again before the next fault.
+        wait_for_lines(&csv, lines(&csv) + 3);
+    }
+    let o = run.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m = manifest(&out);
+    assert_eq!(m["status"], "ok", "{m}");
+    let said = notes(&m);
+    for name in names {
+        let restarted = format!("the {name} daemon died (signal: 9 (SIGKILL)); restarted");
+        assert!(said.contains(&restarted), "{name}: {said}");
+        // Both logs are kept.
+        assert!(out.join(format!("logs/{name}.log")).is_file());
+    }
+    // No frame twice; every station's final attempt has all its rows; earlier attempts' rows
+    // stay, marked.
+    let all = rows(&csv);
+    let mut seqs: Vec<u64> = all.iter().map(|r| r.frame_seq).collect();
+    seqs.sort_unstable();
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "a frame is in run.csv twice");
+    let last = testbed_analysis::read::final_attempts(&all);
+    for station in 0..3 {
+        assert_eq!(last.iter().filter(|r| r.station == station).count(), 50, "station {station}");
+    }
+    assert!(all.iter().any(|r| r.attempt >= 2) && all.len() > last.len());
+    let clean = tmp.path().join("clean");
+    clean_run(&config, &clean, &format!("{domain}-clean"));
+    assert_within_noise(&out, &clean);
+}
+
+#[test]
+fn a_killed_supervisor_is_resumed_from_its_first_incomplete_station() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4, 0.35, 0.3]", 30);
+    let out = tmp.path().join("run");
+    let domain = format!("test-resume-{}", std::process::id());
+    let mut run = spawn_run(&config, &out, &domain);
+    let csv = out.join("run.csv");
+    // Into the second station, then SIGKILL: the supervisor runs no code of its own.
+    wait_for_lines(&csv, 1 + 30 + 5);
+    run.kill().unwrap();
+    run.wait().unwrap();
+    let start = std::time::Instant::now();
+    while !pids_of(&format!("--domain {domain}")).is_empty() {
+        assert!(start.elapsed().as_secs() < 10, "daemons outlived their supervisor");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let before = rows(&csv).len();
+    // No --config: a resumed run reads its own copy, and the original command's options.
+    let resume = || {
+        testbed()
+            .args(["run", "--resume", out.to_str().unwrap()])
+            .current_dir(tmp.path())
+            .output()
+            .unwrap()
+    };
+    let o = resume();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m = manifest(&out);
+    assert_eq!(m["status"], "ok", "{m}");
+    assert_eq!(m["previous"].as_array().unwrap().len(), 1, "{m}");
+    assert_eq!(m["previous"][0]["status"], "aborted", "{m}");
+    assert!(notes(&m).contains("station 1 attempt 1: its supervisor died during it"), "{m}");
+    // Station 0 was not redone; station 1's interrupted rows stay under attempt 1, and its
+    // redo was appended after them; nothing twice.
+    let all = rows(&csv);
+    assert!(all.len() > before);
+    assert!(all.iter().filter(|r| r.station == 0).all(|r| r.attempt == 1));
+    assert!(all.iter().any(|r| r.station == 1 && r.attempt == 1));
+    let seqs: Vec<u64> = all.iter().map(|r| r.frame_seq).collect();
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    let last = testbed_analysis::read::final_attempts(&all);
+    for station in 0..3 {
+        assert_eq!(last.iter().filter(|r| r.station == station).count(), 30, "station {station}");
+    }
+    // A finished run is not resumed again.
+    let o = resume();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nothing to resume"));
+    let clean = tmp.path().join("clean");
+    clean_run(&config, &clean, &format!("{domain}-clean"));
+    assert_within_noise(&out, &clean);
+}
+
+/// A small tmpfs, unmounted when dropped.
+struct SmallDisk(std::path::PathBuf);
+
+impl SmallDisk {
+    fn mount(path: &Path, size: &str) -> Option<SmallDisk> {
+        std::fs::create_dir_all(path).unwrap();
+        let ok = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(path)
+            .stderr(std::process::Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        ok.then(|| SmallDisk(path.to_owned()))
+    }
+
+    fn grow(&self, size: &str) {
+        let s = std::process::Command::new("mount")
+            .args(["-o", &format!("remount,size={size}")])
+            .arg(&self.0)
+            .status()
+            .unwrap();
+        assert!(s.success());
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_fails_the_run_cleanly_and_it_resumes_once_there_is_room() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(disk) = SmallDisk::mount(&tmp.path().join("disk"), "96k") else {
+        eprintln!("skipped: mounting a small tmpfs needs root (CI runs as root)");
+        return;
+    };
+    let config = short_config(tmp.path(), "[0.4, 0.3]", 40);
+    let out = disk.0.join("run");
+    let domain = format!("test-disk-{}", std::process::id());
+    let o = spawn_run(&config, &out, &domain).wait_with_output().unwrap();
+    assert!(!o.status.success(), "the run fit in 96 KiB");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("No space left on device") || e.contains("is full"), "{e}");
+    // What was written is intact: rows (a last one cut off is skipped), none twice.
+    let before = rows(&out.join("run.csv"));
+    assert!(!before.is_empty());
+    disk.grow("16m");
+    let o = testbed().args(["run", "--resume", out.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let all = rows(&out.join("run.csv"));
+    let seqs: Vec<u64> = all.iter().map(|r| r.frame_seq).collect();
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    let last = testbed_analysis::read::final_attempts(&all);
+    for station in 0..2 {
+        assert_eq!(last.iter().filter(|r| r.station == station).count(), 40, "station {station}");
+    }
+    assert_eq!(manifest(&out)["status"], "ok");
 }

@@ -45,9 +45,12 @@ fn a_short_rendered_sweep_through_the_processes_logs_every_frame() {
 }
 
 #[test]
-fn a_killed_daemon_fails_the_run_with_a_clear_message() {
+fn a_killed_daemon_with_no_restarts_left_fails_the_run_with_a_clear_message() {
     let tmp = tempfile::tempdir().unwrap();
     let config = short_config(tmp.path(), "[0.4, 0.3, 0.25]", 40);
+    // No restarts: the death itself is the failure (faults.rs restarts daemons).
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, text.replacen("max_restarts: 2 ", "max_restarts: 0 ", 1)).unwrap();
     let out = tmp.path().join("run");
     let domain = format!("test-kill-{}", std::process::id());
     let run = spawn_run(&config, &out, &domain);
@@ -68,6 +71,7 @@ fn a_killed_daemon_fails_the_run_with_a_clear_message() {
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("the detect daemon exited") && e.contains("signal: 9"), "{e}");
+    assert!(e.contains("no restarts left (run.max_restarts = 0)"), "{e}");
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["status"], "failed");
