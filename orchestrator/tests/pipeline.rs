@@ -657,7 +657,22 @@ fn the_rpicam_source_reads_y_planes_into_shared_memory_and_reports_a_dying_camer
     assert_eq!(testbed_analysis::read::read_run_csv(&out.join("run.csv")).unwrap().rows.len(), 6);
 
     // A camera process that dies after 6 frames (the second request needs 10), and one that
-    // dies in the middle of a frame: the run fails and says what happened.
+    // dies in the middle of a frame. With no restarts the run fails and says what happened;
+    // with restarts (the default) the camera process is started again and the station redone.
+    let rpicam_run = |dir: &Path, extra: &str, restarts: u32| {
+        std::fs::create_dir_all(dir).unwrap();
+        let config = rpicam_config(dir, extra);
+        let text = std::fs::read_to_string(&config).unwrap();
+        let text = text.replacen("max_restarts: 2 ", &format!("max_restarts: {restarts} "), 1);
+        std::fs::write(&config, text).unwrap();
+        let out = dir.join("run");
+        let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+            .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--rpicam"])
+            .args(["--time-scale", "0.02", "--out", out.to_str().unwrap()])
+            .output()
+            .unwrap();
+        (o, out)
+    };
     for (extra, expect) in [
         ("[--stand-in-frames, '6']", "short read of the Y plane after 6 frames (0 bytes"),
         (
@@ -665,29 +680,25 @@ fn the_rpicam_source_reads_y_planes_into_shared_memory_and_reports_a_dying_camer
             "short read of the Y plane after 8 frames (663552 bytes",
         ),
     ] {
-        let dir = tmp.path().join(format!("case-{}", expect.len()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let config = rpicam_config(&dir, extra);
-        let out = dir.join("run");
-        let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
-            .args([
-                "--config",
-                config.to_str().unwrap(),
-                "run",
-                "--simulate",
-                "--rpicam",
-                "--time-scale",
-                "0.02",
-                "--out",
-                out.to_str().unwrap(),
-            ])
-            .output()
-            .unwrap();
+        let (o, _) = rpicam_run(&tmp.path().join(format!("case-{}", expect.len())), extra, 0);
         assert!(!o.status.success());
         let e = String::from_utf8_lossy(&o.stderr);
         assert!(e.contains("the capture daemon exited"), "{e}");
         assert!(e.contains(expect), "expected {expect:?} in {e}");
     }
+    let (o, out) = rpicam_run(&tmp.path().join("restarted"), "[--stand-in-frames, '6']", 2);
+    // The sweep got all its frames (uniform ones, so the summary still has nothing to say).
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("no steady-state updates"), "{e}");
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let notes = m["notes"].to_string();
+    assert!(
+        notes.contains("station 1: the capture daemon died (exit status: 1); restarted"),
+        "{m}"
+    );
+    let log = std::fs::read_to_string(out.join("logs/capture.log")).unwrap();
+    assert!(log.contains("short read of the Y plane after 6 frames"), "{log}");
 }
 
 #[test]
