@@ -101,13 +101,17 @@ impl ArucoDetector {
             if quad.len() != 4 || id < 0 {
                 continue;
             }
-            let side = (0..4)
+            let sides = (0..4)
                 .map(|k| -> Result<f64, VisionError> {
                     let (a, b) = (quad.get(k)?, quad.get((k + 1) % 4)?);
                     Ok(((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt() as f64)
                 })
-                .sum::<Result<f64, VisionError>>()?
-                / 4.0;
+                .collect::<Result<Vec<f64>, VisionError>>()?;
+            let mean_side = sides.iter().sum::<f64>() / 4.0;
+            // cornerSubPix's window from the shortest side: a marker seen obliquely is
+            // foreshortened across it, and a window wider than half a cell there is pulled by
+            // pixels to a data cell's corner (BENCHMARKS.md, issue 15).
+            let side = sides.iter().copied().fold(f64::INFINITY, f64::min);
             let win =
                 ((self.win_cells * side / self.cells).round() as i32).clamp(2, self.win_max_px);
             self.quad.clear();
@@ -124,7 +128,7 @@ impl ArucoDetector {
             let c = |k: usize| self.quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
             let corners = [c(0)?, c(1)?, c(2)?, c(3)?];
             let corners = if self.edge_refinement {
-                edges::refine(&gray, &corners, side / self.cells).unwrap_or(corners)
+                edges::refine(&gray, &corners, mean_side / self.cells).unwrap_or(corners)
             } else {
                 corners
             };
