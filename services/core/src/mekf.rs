@@ -45,6 +45,9 @@ pub struct MekfParams {
     pub covariance_inflation: f64,
     pub floor_position_m: f64,
     pub floor_attitude_rad: f64,
+    /// Landmarks seen at a larger incidence (cos below this) are not measured
+    /// (`estimator.max_incidence_deg`).
+    pub min_cos_incidence: f64,
 }
 
 /// Incidence beyond which the noise stops growing (cos = 0.25, 75.5 deg).
@@ -77,6 +80,7 @@ impl MekfParams {
         MekfParams {
             sigma_pixel: e.sigma_pixel,
             oblique_noise: e.oblique_noise,
+            min_cos_incidence: e.max_incidence_deg.to_radians().cos(),
             accel_psd: e.process_noise.accel_psd,
             attitude_psd: e.process_noise.attitude_psd,
             feed_forward_fraction: e.process_noise.feed_forward_fraction,
@@ -739,6 +743,7 @@ mod tests {
             covariance_inflation: 4.0,
             floor_position_m: 1e-9,
             floor_attitude_rad: 1e-9,
+            min_cos_incidence: 0.0,
         }
     }
 

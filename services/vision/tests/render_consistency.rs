@@ -222,3 +222,40 @@ fn corner_bias_face_on_corners_are_unbiased_at_every_range() {
         assert!(m.norm() < 0.05, "face-on corners biased by {m} px at {standoff} m");
     }
 }
+
+#[test]
+#[ignore]
+fn debug_other_corners() {
+    let mut s = setup(|_| {});
+    for standoff in [0.2, 0.4] {
+        let (px, sc) = s.frame(standoff, 0.0, 1.0, 1);
+        let found = s.detect(&px);
+        let clear = in_clear_view(&s, &sc, 60.0);
+        for d in found.iter().filter(|d| (d.id as usize) < s.body.pads.len()) {
+            let pad = s.body.pads.iter().find(|p| p.marker_id == d.id).unwrap();
+            let cam = sc.pose.p;
+            let view = pad.normal.dot(&(cam - pad.center).normalize()).acos().to_degrees();
+            let light =
+                pad.normal.dot(&(sc.light_body - pad.center).normalize()).acos().to_degrees();
+            let errs: Vec<String> = d
+                .corners
+                .iter()
+                .enumerate()
+                .map(|(k, c)| {
+                    let l = s.map.get(d.id * 4 + k as u32).unwrap();
+                    let e = c - s.camera.project(&sc.pose.to_camera(&l.position)).unwrap();
+                    format!("({:+.2},{:+.2})", e.x, e.y)
+                })
+                .collect();
+            let c0 = d.corners[0];
+            eprintln!(
+                "{standoff} m id {} clear {} view {view:.0} light {light:.0} at ({:.0},{:.0}) {}",
+                d.id,
+                clear.contains(&d.id),
+                c0.x,
+                c0.y,
+                errs.join(" ")
+            );
+        }
+    }
+}

@@ -311,6 +311,11 @@ pub struct EstimatorConfig {
     /// angle theta is foreshortened by cos theta, and its corners are found to a fraction of
     /// its imaged cell, not to a fixed number of pixels.
     pub oblique_noise: bool,
+    /// Landmarks whose predicted incidence exceeds this are not measured: a marker seen this
+    /// close to edge-on has corners the detector places to pixels. Optional (default 90: all)
+    /// so older configs keep their meaning.
+    #[serde(default = "default_max_incidence_deg")]
+    pub max_incidence_deg: f64,
     /// Errors that repeat across a station's frames (see `estimator::RepeatNoise`). Optional,
     /// off when absent, so configs written before it existed still load.
     #[serde(default)]
@@ -328,6 +333,10 @@ pub struct EstimatorConfig {
     /// Optional (default 4: twice the sigma) so older configs load.
     #[serde(default = "default_restart_inflation")]
     pub restart_inflation: f64,
+}
+
+fn default_max_incidence_deg() -> f64 {
+    90.0
 }
 
 fn default_restart_inflation() -> f64 {
