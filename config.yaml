@@ -76,7 +76,6 @@ light:
 estimator:
   sigma_pixel: 0.7          # measure it with `testbed calibrate noise`
   oblique_noise: true       # noise / cos(incidence): foreshortened markers give noisier corners
-  max_incidence_deg: 75     # landmarks seen closer to edge-on are not measured (their corners are off by pixels)
   # A station's frames repeat each landmark's error: bias (held at the station) + white (per
   # frame), face-on px. Off: every frame counts as independent with sigma_pixel (issue 15).
   repeat_noise: { enabled: false, white_px: 0.04, bias_px: 0.11 }

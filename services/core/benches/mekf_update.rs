@@ -65,7 +65,6 @@ fn params() -> MekfParams {
         covariance_inflation: 10.0,
         floor_position_m: 2e-5,
         floor_attitude_rad: 0.002f64.to_radians(),
-        min_cos_incidence: 0.0,
     }
 }
 

@@ -214,11 +214,6 @@ impl Estimator {
         self.measurements.clear();
         self.measurements.extend(pixels.into_iter().filter_map(|(id, pixel)| {
             let l = m.map.get(id)?;
-            // Beyond the model: corners of a marker seen this close to edge-on are placed to
-            // pixels by any detector (BENCHMARKS.md, issue 15), as no sigma describes.
-            if l.normal.dot(&(c - l.position).normalize()) < m.params.min_cos_incidence {
-                return None;
-            }
             let mut meas = m.params.measurement(l, pixel, &c);
             if let Some(r) = &m.repeat {
                 // The same incidence scaling, on the repeat model's face-on sigma.

@@ -45,13 +45,13 @@ pub struct MekfParams {
     pub covariance_inflation: f64,
     pub floor_position_m: f64,
     pub floor_attitude_rad: f64,
-    /// Landmarks seen at a larger incidence (cos below this) are not measured
-    /// (`estimator.max_incidence_deg`).
-    pub min_cos_incidence: f64,
 }
 
-/// Incidence beyond which the noise stops growing (cos = 0.25, 75.5 deg).
-const MIN_COS_INCIDENCE: f64 = 0.25;
+/// Incidence beyond which the noise stops growing (cos = 0.1, 84 deg). Rendered corners of
+/// markers seen 77 to 81 deg from face-on are off by 1 to 4 px, as 1 / cos says of 0.7 px
+/// (BENCHMARKS.md, issue 15); a cap at 4 (75.5 deg) made them count as 2.8 px and pulled
+/// the near stations' estimates.
+const MIN_COS_INCIDENCE: f64 = 0.1;
 
 /// The noise model's scale for a landmark at `l` with outward normal `n` seen from `c`:
 /// 1 / cos(incidence), capped.
@@ -80,7 +80,6 @@ impl MekfParams {
         MekfParams {
             sigma_pixel: e.sigma_pixel,
             oblique_noise: e.oblique_noise,
-            min_cos_incidence: e.max_incidence_deg.to_radians().cos(),
             accel_psd: e.process_noise.accel_psd,
             attitude_psd: e.process_noise.attitude_psd,
             feed_forward_fraction: e.process_noise.feed_forward_fraction,
@@ -743,7 +742,6 @@ mod tests {
             covariance_inflation: 4.0,
             floor_position_m: 1e-9,
             floor_attitude_rad: 1e-9,
-            min_cos_incidence: 0.0,
         }
     }
 

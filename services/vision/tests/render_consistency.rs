@@ -223,9 +223,13 @@ fn corner_bias_face_on_corners_are_unbiased_at_every_range() {
     }
 }
 
+/// The corner errors of every detected marker that is not in clear view, with its view and
+/// light incidence (deg): the probe behind BENCHMARKS.md's issue 15 section. A report, not a
+/// check: `cargo test --release -p testbed-vision --test render_consistency
+/// corner_errors_per_marker -- --ignored --nocapture`.
 #[test]
 #[ignore]
-fn debug_other_corners() {
+fn corner_errors_per_marker() {
     let mut s = setup(|_| {});
     for standoff in [0.2, 0.4] {
         let (px, sc) = s.frame(standoff, 0.0, 1.0, 1);

@@ -345,7 +345,6 @@ impl EstimatorConfig {
     fn check(&self, v: &mut Validator) {
         v.positive("sigma_pixel", self.sigma_pixel);
         v.range("restart_inflation", self.restart_inflation, 1.0, 1.0e6);
-        v.range("max_incidence_deg", self.max_incidence_deg, 30.0, 90.0);
         let rn = &self.repeat_noise;
         v.at("repeat_noise", |v| {
             v.nonnegative("white_px", rn.white_px);

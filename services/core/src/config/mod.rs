@@ -307,15 +307,10 @@ pub struct EstimatorConfig {
     /// 1-sigma pixel noise per axis of a landmark seen face-on. Measure it (`calibrate
     /// noise`); a guess makes the reported covariance meaningless.
     pub sigma_pixel: f64,
-    /// Scale each landmark's noise by 1 / cos(incidence) (capped at 4): a marker seen at
+    /// Scale each landmark's noise by 1 / cos(incidence) (capped at 10): a marker seen at
     /// angle theta is foreshortened by cos theta, and its corners are found to a fraction of
     /// its imaged cell, not to a fixed number of pixels.
     pub oblique_noise: bool,
-    /// Landmarks whose predicted incidence exceeds this are not measured: a marker seen this
-    /// close to edge-on has corners the detector places to pixels. Optional (default 90: all)
-    /// so older configs keep their meaning.
-    #[serde(default = "default_max_incidence_deg")]
-    pub max_incidence_deg: f64,
     /// Errors that repeat across a station's frames (see `estimator::RepeatNoise`). Optional,
     /// off when absent, so configs written before it existed still load.
     #[serde(default)]
@@ -333,10 +328,6 @@ pub struct EstimatorConfig {
     /// Optional (default 4: twice the sigma) so older configs load.
     #[serde(default = "default_restart_inflation")]
     pub restart_inflation: f64,
-}
-
-fn default_max_incidence_deg() -> f64 {
-    90.0
 }
 
 fn default_restart_inflation() -> f64 {
@@ -563,7 +554,7 @@ pub struct MapBuildConfig {
 #[serde(deny_unknown_fields)]
 pub struct SimulatorConfig {
     /// 1-sigma pixel noise per axis, face-on; with `oblique_noise`, divided by cos(incidence)
-    /// (capped at 4), as `estimator.oblique_noise` assumes.
+    /// (capped at 10), as `estimator.oblique_noise` assumes.
     pub pixel_noise_px: f64,
     pub oblique_noise: bool,
     /// Probability that a visible landmark is not reported.
