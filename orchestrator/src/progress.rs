@@ -49,6 +49,10 @@ pub struct Progress {
     pub checkpoint: Option<Checkpoint>,
     /// Daemon restarts so far (bounded by `run.max_restarts`).
     pub restarts: u32,
+    /// This invocation's copy of every estimate of an attempt not yet complete: what a logger
+    /// that dies takes with it is written from here (`rows_missing`).
+    #[serde(skip)]
+    kept: BTreeMap<(u32, u32), Vec<PoseEstimate>>,
 }
 
 impl Progress {
@@ -94,7 +98,17 @@ impl Progress {
         {
             a.estimates += 1;
             self.checkpoint = Some(Checkpoint::of(e));
+            if a.outcome != Outcome::Complete {
+                self.kept.entry((h.station, h.attempt)).or_default().push(*e);
+            }
         }
+    }
+
+    /// The estimates this invocation received whose rows are not among `rows` (a logger that
+    /// died with them), in the order received.
+    pub fn rows_missing(&self, rows: &[RunRow]) -> Vec<PoseEstimate> {
+        let written: std::collections::BTreeSet<u64> = rows.iter().map(|r| r.frame_seq).collect();
+        self.kept.values().flatten().filter(|e| !written.contains(&e.header.seq)).copied().collect()
     }
 
     /// Estimates received so far for `station`'s `attempt`.
@@ -103,6 +117,10 @@ impl Progress {
     }
 
     pub fn end(&mut self, station: u32, attempt: u32, outcome: Outcome) {
+        if outcome == Outcome::Complete {
+            // The logger wrote it as it came, and the end's check counts it.
+            self.kept.remove(&(station, attempt));
+        }
         if let Some(a) =
             self.attempts.iter_mut().find(|a| a.station == station && a.attempt == attempt)
         {
@@ -173,10 +191,10 @@ fn by_attempt(rows: &[RunRow]) -> BTreeMap<(u32, u32), u64> {
     n
 }
 
-/// Check run.csv's rows against what the supervisor received, attempt by attempt. A row
-/// written twice, or a complete attempt with a row missing, fails the run; what an abandoned
-/// or interrupted attempt holds is reported (returned as notes for the manifest), since it
-/// was redone.
+/// Check run.csv's rows against what the supervisor received, attempt by attempt (after the
+/// rows a dead logger took with it were written from `rows_missing`). A row written twice, or
+/// any attempt with a row missing, fails the run; an attempt whose supervisor died is
+/// reported (returned as a note for the manifest): what it received died with it.
 pub fn check_rows(rows: &[RunRow], p: &Progress) -> Result<Vec<String>> {
     let mut seqs: Vec<u64> = rows.iter().map(|r| r.frame_seq).collect();
     seqs.sort_unstable();
@@ -198,12 +216,11 @@ pub fn check_rows(rows: &[RunRow], p: &Progress) -> Result<Vec<String>> {
                  rows were lost",
                 a.estimates
             ),
-            Outcome::Abandoned(why) if written < a.estimates => notes.push(format!(
-                "{what} ({why}): {} of its {} estimates are not in run.csv (the logger died \
-                 with them); the station was redone",
-                a.estimates - written,
+            Outcome::Abandoned(why) if written < a.estimates => bail!(
+                "{what} ({why}): run.csv has {written} rows but the supervisor received {} \
+                 estimates: rows were lost",
                 a.estimates
-            )),
+            ),
             Outcome::Interrupted => notes.push(format!(
                 "{what}: its supervisor died during it; its {written} rows in run.csv are kept \
                  (not verified) and the station was redone"
@@ -223,7 +240,12 @@ mod tests {
     }
 
     fn estimate(station: u32, attempt: u32) -> PoseEstimate {
+        numbered(0, station, attempt)
+    }
+
+    fn numbered(seq: u64, station: u32, attempt: u32) -> PoseEstimate {
         let mut e = PoseEstimate::default();
+        e.header.seq = seq;
         e.header.station = station;
         e.header.attempt = attempt;
         e
@@ -250,22 +272,32 @@ mod tests {
     fn rows_are_checked_attempt_by_attempt() {
         let mut p = Progress::new(0);
         p.begin(0);
-        for _ in 0..3 {
-            p.receive(&estimate(0, 1));
+        for seq in 0..3 {
+            p.receive(&numbered(seq, 0, 1));
         }
         p.end(0, 1, Outcome::Abandoned("the logger daemon died".into()));
         p.begin(0);
-        for _ in 0..2 {
-            p.receive(&estimate(0, 2));
+        for seq in 5..7 {
+            p.receive(&numbered(seq, 0, 2));
         }
         p.end(0, 2, Outcome::Complete);
-        // The logger wrote 2 of the abandoned attempt's 3, all of the complete one's: noted.
-        let rows = [row(0, 0, 1), row(1, 0, 1), row(5, 0, 2), row(6, 0, 2)];
-        let notes = check_rows(&rows, &p).unwrap();
-        assert_eq!(notes.len(), 1);
-        assert!(notes[0].contains("1 of its 3 estimates"), "{notes:?}");
+        // The logger died with frame 2 of the abandoned attempt: its copy is kept, and until
+        // it is written the check fails.
+        let rows = vec![row(0, 0, 1), row(1, 0, 1), row(5, 0, 2), row(6, 0, 2)];
+        let missing: Vec<u64> = p.rows_missing(&rows).iter().map(|e| e.header.seq).collect();
+        assert_eq!(missing, [2]);
+        let e = check_rows(&rows, &p).unwrap_err().to_string();
+        assert!(e.contains("station 0 attempt 1") && e.contains("lost"), "{e}");
+        let mut full = rows.clone();
+        full.push(row(2, 0, 1));
+        assert!(check_rows(&full, &p).unwrap().is_empty());
+        assert!(p.rows_missing(&full).is_empty());
         // A row of the complete attempt missing fails the run.
-        let e = check_rows(&rows[..3], &p).unwrap_err().to_string();
+        let e = check_rows(&full[1..], &p).unwrap_err().to_string();
+        assert!(e.contains("station 0 attempt 1") && e.contains("lost"), "{e}");
+        let e = check_rows(&[row(0, 0, 1), row(1, 0, 1), row(2, 0, 1), row(5, 0, 2)], &p)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("station 0 attempt 2") && e.contains("lost"), "{e}");
         // So does a frame written twice.
         let twice = [row(0, 0, 1), row(5, 0, 2), row(5, 0, 2)];

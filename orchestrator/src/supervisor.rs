@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use testbed_core::record::monotonic_ns;
+use testbed_core::record::{monotonic_ns, RunWriter};
 use testbed_core::Config;
 use testbed_ipc_types::*;
 use testbed_pipeline::args::{
@@ -864,9 +864,38 @@ fn sweep(
     // Estimates still in our buffer count too (the logger has them as well).
     ports.drain(&mut s.progress)?;
     drop(services);
+    // What a logger that died took with it, from our copy (every logger is gone now).
+    match write_missing_rows(config, &dir.path.join("run.csv"), &s.progress) {
+        Ok(0) => {}
+        Ok(n) => s.restarts.push(format!(
+            "{n} rows a dead logger took with it were written from the supervisor's copy of \
+             their estimates (at the end of run.csv)"
+        )),
+        Err(e) if outcome.is_ok() => return Err(e),
+        Err(e) => tracing::error!("{e:#}"),
+    }
     s.progress.save(&dir.path)?;
     outcome?;
     Ok(Swept { progress: s.progress, retaken: s.retaken, restarts: s.restarts })
+}
+
+/// Append the rows of every estimate this invocation received that run.csv lacks (a logger
+/// killed with rows in its buffer), with the logger's own row function; returns how many.
+fn write_missing_rows(config: &Config, csv: &Path, progress: &Progress) -> Result<usize> {
+    let rows = match testbed_analysis::read::read_run_csv(csv) {
+        Ok(data) => data.rows,
+        Err(testbed_analysis::read::ReadError::NoRows { .. }) => vec![],
+        Err(e) => return Err(e.into()),
+    };
+    let missing = progress.rows_missing(&rows);
+    if missing.is_empty() {
+        return Ok(0);
+    }
+    let (mut writer, _) = RunWriter::append(csv)?;
+    for e in &missing {
+        writer.write(&testbed_pipeline::logger::row(config, e, progress.t0_ns))?;
+    }
+    Ok(missing.len())
 }
 
 /// The estimator's restart point, where the estimate daemon reads it.
