@@ -14,6 +14,7 @@ camera:
   cy_px: 431.5
   distortion: { k1: 0.012, k2: -0.03, p1: 0.0005, p2: -0.0003, k3: 0.0 }   # OpenCV model
   hfov_deg: 66.0            # reference only; must agree with fx_px within 1 deg
+  calibrated_at: null       # the capture.rpicam.lock these intrinsics hold at (`calibrate solve --write` records it)
 
 body:
   semi_axes_m: [0.080, 0.065, 0.050]   # body x (toward the camera at turntable 0), y, z (up)
@@ -196,6 +197,7 @@ capture:                    # the rig's camera (testbed daemon capture --source 
     shutter_us: 20000         # fixed exposure, gain and white balance: repeatable frames
     analogue_gain: 1.0
     discard_frames: 3         # after each capture request: frames exposed while moving
+    lock: { lens_position: 2.5, mode: "1536:864:10:P" }   # manual focus (dioptres: 1 / 0.4 m) and sensor mode: the intrinsics hold only here
   v4l2:                     # a webcam (testbed daemon capture --source v4l2): set camera: to its size
     device: 0               # /dev/video0
     framerate: 30

@@ -53,7 +53,8 @@ pub struct SolveArgs {
     /// The views (PNGs) from `calibrate capture`.
     #[arg(long)]
     pub views: PathBuf,
-    /// Write fx, fy, cx, cy and the distortion into the config file's camera block.
+    /// Write fx, fy, cx, cy, the distortion and the lens lock the views were taken at
+    /// (`calibrated_at`) into the config file's camera block.
     #[arg(long)]
     pub write: bool,
 }
@@ -169,6 +170,9 @@ fn noise(config_path: &Path, config: &Config, args: &NoiseArgs) -> Result<()> {
     Ok(())
 }
 
+/// Beside the views of a live capture: the lens and mode the camera was locked to.
+const LOCK_FILE: &str = "lens_lock.json";
+
 fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
     if args.out.exists() {
         bail!("{}: already exists; views are never overwritten", args.out.display());
@@ -229,7 +233,12 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
         }
     } else {
         // The live camera, through a running pipeline: one frame per request, half a second
-        // apart, while someone moves the printed board through the view.
+        // apart, while someone moves the printed board through the view. The lens and mode it
+        // is locked to go with the views, for `solve --write` to record.
+        std::fs::write(
+            args.out.join(LOCK_FILE),
+            serde_json::to_string_pretty(&config.capture.rpicam.lock)? + "\n",
+        )?;
         let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
         let runner = Runner::new(channel::node("calibrate-capture")?)?;
         let (client, st) = camera_at_rest(&runner, config, &domain)?;
@@ -330,6 +339,18 @@ fn solve(config_path: &Path, config: &Config, args: &SolveArgs) -> Result<()> {
         "config has fx {:.2} fy {:.2} cx {:.2} cy {:.2}",
         config.camera.fx_px, config.camera.fy_px, config.camera.cx_px, config.camera.cy_px
     );
+    let lock_file = args.views.join(LOCK_FILE);
+    let lock: Option<testbed_core::config::LensLock> = match std::fs::read_to_string(&lock_file) {
+        Ok(text) => Some(
+            serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a lens lock", lock_file.display()))?,
+        ),
+        Err(_) => None,
+    };
+    match &lock {
+        Some(l) => println!("views taken at {l}"),
+        None => println!("no {LOCK_FILE} with the views (simulated): no lens position to record"),
+    }
     if args.write {
         let hfov = 2.0 * (w as f64 / (2.0 * k.fx)).atan().to_degrees();
         edit::set_in_place(
@@ -348,6 +369,12 @@ fn solve(config_path: &Path, config: &Config, args: &SolveArgs) -> Result<()> {
                     ),
                 ),
                 ("hfov_deg", format!("{hfov:.2}")),
+                (
+                    "calibrated_at",
+                    lock.as_ref().map_or("null".into(), |l| {
+                        format!("{{ lens_position: {}, mode: \"{}\" }}", l.lens_position, l.mode)
+                    }),
+                ),
             ],
         )?;
         println!("wrote the camera block of {}", config_path.display());

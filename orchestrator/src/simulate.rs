@@ -107,13 +107,22 @@ impl RunArgs {
             // Fail before anything starts, naming the file and why.
             testbed_pipeline::natural::load_map(config, map)?;
         }
+        let input = self.input();
+        if let Input::Frames { source: FrameSource::Rpicam, .. } = input {
+            // The Camera Module at another lens position or mode than its intrinsics: refused.
+            match config.check_lens_lock() {
+                Ok(None) => {}
+                Ok(Some(warning)) => eprintln!("warning: {warning}"),
+                Err(e) => bail!("{e}"),
+            }
+        }
         let domain = self
             .domain
             .clone()
             .unwrap_or_else(|| format!("{}-{}", config.ipc.domain, std::process::id()));
         Ok(PipelineOptions {
             domain,
-            input: self.input(),
+            input,
             record: self.record.clone(),
             stage: if self.simulate { Backend::Sim } else { Backend::Rpi },
             time_scale: if self.simulate { self.time_scale } else { 1.0 },

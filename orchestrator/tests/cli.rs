@@ -459,3 +459,32 @@ fn a_webcam_run_without_a_webcam_says_which_device() {
         "{e}"
     );
 }
+
+#[test]
+fn a_camera_refocused_since_its_calibration_is_refused_before_anything_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let shipped = std::fs::read_to_string(repo().join("config.yaml")).unwrap();
+    // Calibrated at 3 dioptres; the capture lock says 2.5.
+    let text = shipped.replacen(
+        "calibrated_at: null",
+        "calibrated_at: { lens_position: 3.0, mode: \"1536:864:10:P\" }",
+        1,
+    );
+    assert_ne!(text, shipped, "the shipped config changed shape");
+    let config = tmp.path().join("config.yaml");
+    std::fs::write(&config, text).unwrap();
+    let out = tmp.path().join("run");
+    let o = testbed(&[
+        "--config",
+        config.to_str().unwrap(),
+        "run",
+        "--simulate",
+        "--rpicam",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("capture.rpicam.lock") && e.contains("camera.calibrated_at"), "{e}");
+    assert!(!out.exists(), "a refused run left a directory");
+}

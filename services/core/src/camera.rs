@@ -319,6 +319,7 @@ mod tests {
                 k3: cam.dist.k3,
             },
             hfov_deg: 66.0,
+            calibrated_at: None,
         };
         let cam = Camera::from_config(&cfg);
         let corner = cam.ray(&Vector2::new(-0.5, -0.5)).unwrap();

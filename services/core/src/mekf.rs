@@ -777,7 +777,7 @@ mod tests {
     }
 
     #[test]
-    fn oblique_noise_grows_as_one_over_the_cosine_and_stops_at_four() {
+    fn oblique_noise_grows_as_one_over_the_cosine_and_stops_at_ten() {
         let (l, n) = (Vector3::zeros(), Vector3::x());
         let at = |deg: f64| {
             oblique_scale(
@@ -788,7 +788,8 @@ mod tests {
         };
         assert!((at(0.0) - 1.0).abs() < 1e-12);
         assert!((at(60.0) - 2.0).abs() < 1e-9);
-        assert!((at(80.0) - 4.0).abs() < 1e-12 && (at(120.0) - 4.0).abs() < 1e-12);
+        assert!((at(80.0) - 1.0 / 80f64.to_radians().cos()).abs() < 1e-9);
+        assert!((at(85.0) - 10.0).abs() < 1e-12 && (at(120.0) - 10.0).abs() < 1e-12);
     }
 
     #[test]

@@ -332,3 +332,32 @@ fn natural_search_window_inverted() {
         "min_window_px",
     );
 }
+
+#[test]
+fn a_lens_lock_that_is_not_a_sensor_mode() {
+    assert_rejects(
+        "mode: \"1536:864:10:P\"",
+        "mode: \"1536x864\"",
+        "capture.rpicam.lock.mode = 1536x864",
+        "width:height:bit-depth:packing",
+    );
+}
+
+#[test]
+fn the_lens_lock_is_checked_against_what_the_intrinsics_were_calibrated_at() {
+    let parse = |text: &str| Config::parse(text, Path::new("c.yaml")).unwrap();
+    // Shipped: placeholder intrinsics, no record: a warning that says what to do.
+    let w = parse(&shipped()).check_lens_lock().unwrap().unwrap();
+    assert!(w.contains("camera.calibrated_at is not set"), "{w}");
+    let at = |lens: &str| {
+        shipped().replacen(
+            "calibrated_at: null",
+            &format!("calibrated_at: {{ lens_position: {lens}, mode: \"1536:864:10:P\" }}"),
+            1,
+        )
+    };
+    assert_eq!(parse(&at("2.5")).check_lens_lock(), Ok(None));
+    // Refocused since: refused, naming both.
+    let e = parse(&at("3.0")).check_lens_lock().unwrap_err();
+    assert!(e.contains("lens position 2.5") && e.contains("lens position 3"), "{e}");
+}

@@ -390,6 +390,13 @@ pub fn rpicam_args(config: &Config) -> Vec<String> {
         "1,1",
         "--denoise",
         "cdn_off",
+        // The lens and sensor mode the intrinsics hold at: no autofocus, no mode of its own.
+        "--autofocus-mode",
+        "manual",
+        "--lens-position",
+        &r.lock.lens_position.to_string(),
+        "--mode",
+        &r.lock.mode,
     ]
     .iter()
     .map(|s| s.to_string())
@@ -419,4 +426,21 @@ fn run_v4l2(config: &Config, domain: &str) -> Result<()> {
         *sample.user_header_mut() = frame_header(&take, w, h, monotonic_ns());
         frames.send(sample)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_camera_module_runs_with_its_lens_and_mode_locked() {
+        let config = testbed_core::Config::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config.yaml"
+        )))
+        .unwrap();
+        let args = super::rpicam_args(&config).join(" ");
+        assert!(
+            args.contains("--autofocus-mode manual --lens-position 2.5 --mode 1536:864:10:P"),
+            "{args}"
+        );
+    }
 }

@@ -535,6 +535,19 @@ impl CaptureConfig {
             }
             v.range("analogue_gain", rp.analogue_gain, 1.0, 16.0);
             v.range("discard_frames", rp.discard_frames, 0.0, 100.0);
+            v.at("lock", |v| {
+                // Camera Module 3: 0 (infinity) to about 15 dioptres (its close limit).
+                v.range("lens_position", rp.lock.lens_position, 0.0, 32.0);
+                let parts: Vec<&str> = rp.lock.mode.split(':').collect();
+                let numeric = |s: &str| s.parse::<u32>().is_ok_and(|n| n > 0);
+                if parts.len() != 4 || !parts[..3].iter().all(|p| numeric(p)) {
+                    v.push(
+                        "mode",
+                        &rp.lock.mode,
+                        "must be width:height:bit-depth:packing (1536:864:10:P)",
+                    );
+                }
+            });
         });
         let vc = &self.v4l2;
         v.at("v4l2", |v| {

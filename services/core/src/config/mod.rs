@@ -88,6 +88,34 @@ pub struct RpicamConfig {
     /// Frames thrown away after each capture request: the camera streams continuously, so the
     /// first frames out of the pipe may have been exposed while the stage was moving.
     pub discard_frames: u32,
+    /// The lens and sensor mode, locked: the Camera Module 3 focuses by itself otherwise, and
+    /// a lens that moves changes the focal length the intrinsics hold (a 1% focal length
+    /// error is a 1% range bias). Optional (older configs get the shipped values).
+    #[serde(default)]
+    pub lock: LensLock,
+}
+
+/// What the intrinsics hold at: the lens position (dioptres, 1 / focus distance in m;
+/// rpicam-vid `--lens-position` with `--autofocus-mode manual`) and the sensor mode (rpicam-vid
+/// `--mode`, width:height:bit-depth:packing).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LensLock {
+    pub lens_position: f64,
+    pub mode: String,
+}
+
+impl Default for LensLock {
+    /// Focused at 0.4 m, the sweep's middle; the 1536 x 864 mode of the camera block.
+    fn default() -> Self {
+        LensLock { lens_position: 2.5, mode: "1536:864:10:P".into() }
+    }
+}
+
+impl std::fmt::Display for LensLock {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "lens position {} dioptres, mode {}", self.lens_position, self.mode)
+    }
 }
 
 /// OpenCV ArUco detector parameters (cv::aruco::DetectorParameters in 4.6).
@@ -125,6 +153,10 @@ pub struct CameraConfig {
     pub distortion: DistortionConfig,
     /// For reference only (fx sets the field of view); checked against fx within 1 degree.
     pub hfov_deg: f64,
+    /// The lens and mode these intrinsics were calibrated at (`calibrate solve --write`
+    /// records `capture.rpicam.lock`); absent or null for placeholder or simulated ones.
+    #[serde(default)]
+    pub calibrated_at: Option<LensLock>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -700,6 +732,28 @@ impl Config {
         let mut v = Validator::default();
         self.check(&mut v);
         v.problems
+    }
+
+    /// Whether the Camera Module's locked lens and mode (`capture.rpicam.lock`) are those the
+    /// intrinsics were calibrated at (`camera.calibrated_at`): `Err` naming both when they
+    /// differ, `Ok(Some(warning))` when the intrinsics record none (placeholders, or measured
+    /// before the record existed), `Ok(None)` when they agree.
+    pub fn check_lens_lock(&self) -> Result<Option<String>, String> {
+        let lock = &self.capture.rpicam.lock;
+        match &self.camera.calibrated_at {
+            Some(at) if at == lock => Ok(None),
+            Some(at) => Err(format!(
+                "capture.rpicam.lock ({lock}) is not what the intrinsics were calibrated at \
+                 (camera.calibrated_at: {at}): a lens or mode that moved changes the focal \
+                 length; set the lock back, or calibrate again (`testbed calibrate capture`, \
+                 `calibrate solve --write`)"
+            )),
+            None => Ok(Some(format!(
+                "camera.calibrated_at is not set: the intrinsics record no lens position or \
+                 mode (placeholders?); the camera runs locked at {lock}, calibrate it there \
+                 (`testbed calibrate capture`, `calibrate solve --write`)"
+            ))),
+        }
     }
 
     /// The problems with a batch of at most `capacity` observations (the wire's
