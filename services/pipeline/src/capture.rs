@@ -411,6 +411,9 @@ fn run_v4l2(config: &Config, domain: &str) -> Result<()> {
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let mut cam =
         testbed_vision::webcam::Webcam::open(c.device as i32, w as u32, h as u32, c.framerate)?;
+    for line in cam.hold_focus_and_exposure()? {
+        tracing::info!("{line}");
+    }
     let runner = Runner::new(channel::node("capture")?)?;
     let frames = FramePublisher::new(runner.node(), config, domain)?;
     tracing::info!(

@@ -47,6 +47,32 @@ impl Webcam {
         })
     }
 
+    /// Hold focus and exposure where they are, as far as the driver allows: autofocus off
+    /// (the intrinsics hold at one focus only), auto exposure off (V4L2's manual mode, 1: no
+    /// brightness change between stations). Returns what was held and what the driver
+    /// refused, a line each, for the log: many webcams have a fixed-focus lens and no such
+    /// control, which is what a refusal usually means.
+    pub fn hold_focus_and_exposure(&mut self) -> Result<Vec<String>, VisionError> {
+        let dev = self.device;
+        let mut said = Vec::new();
+        for (name, prop, value, then) in [
+            ("autofocus", videoio::CAP_PROP_AUTOFOCUS, 0.0, videoio::CAP_PROP_FOCUS),
+            ("auto exposure", videoio::CAP_PROP_AUTO_EXPOSURE, 1.0, videoio::CAP_PROP_EXPOSURE),
+        ] {
+            let held = self.cap.set(prop, value)? && self.cap.get(prop)? == value;
+            let at = self.cap.get(then)?;
+            said.push(if held {
+                format!("/dev/video{dev}: {name} off, held at {at}")
+            } else {
+                format!(
+                    "/dev/video{dev}: the driver does not turn {name} off (a fixed lens or no such \
+                     control); if it moves, the intrinsics and the noise do not hold"
+                )
+            });
+        }
+        Ok(said)
+    }
+
     /// Grab the next frame and write it as Mono8 into `out` (width x height bytes).
     pub fn read_gray_into(&mut self, out: &mut [u8]) -> Result<(), VisionError> {
         if out.len() != self.width * self.height {
