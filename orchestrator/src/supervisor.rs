@@ -465,11 +465,11 @@ fn summarize(
     opts: &PipelineOptions,
 ) -> Result<()> {
     let csv = dir.path.join("run.csv");
-    let all = testbed_analysis::read::read_run_csv(&csv)?.rows;
-    for note in progress::check_rows(&all, progress)? {
+    let data = testbed_analysis::read::read_run_csv(&csv)?;
+    for note in progress::check_rows(&data.rows, progress)? {
         dir.note(note);
     }
-    let (rows, summary) = testbed_analysis::report::summarize_csv(&csv, config)?;
+    let (rows, summary) = testbed_analysis::report::summarize_run(&csv, &data, config)?;
     if let Some(rec) = &opts.record {
         // One estimate per frame: the recording must have every frame.
         let index = testbed_pipeline::frames_dir::read_index(

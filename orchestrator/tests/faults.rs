@@ -150,11 +150,7 @@ fn a_second_owner_of_a_live_domain_is_refused_and_a_dead_owners_domain_is_reused
     // The owner dies without cleaning up; its daemons follow; the domain is free again.
     up.0.kill().unwrap();
     up.0.wait().unwrap();
-    let start = std::time::Instant::now();
-    while !pids_of(&format!("--domain {domain}")).is_empty() {
-        assert!(start.elapsed().as_secs() < 10, "daemons outlived their supervisor");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until_daemons_gone(&domain);
     let third = tmp.path().join("third");
     let o = testbed()
         .args(["--config", cfg, "run", "--simulate", "--domain", &domain, "--time-scale", "0.01"])
@@ -388,11 +384,7 @@ fn a_killed_supervisor_is_resumed_from_its_first_incomplete_station() {
     wait_for_lines(&csv, 1 + 30 + 5);
     run.kill().unwrap();
     run.wait().unwrap();
-    let start = std::time::Instant::now();
-    while !pids_of(&format!("--domain {domain}")).is_empty() {
-        assert!(start.elapsed().as_secs() < 10, "daemons outlived their supervisor");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_until_daemons_gone(&domain);
     let before = rows(&csv).len();
     // No --config: a resumed run reads its own copy, and the original command's options.
     let resume = || {

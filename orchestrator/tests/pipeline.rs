@@ -92,15 +92,7 @@ fn a_killed_supervisor_takes_its_daemons_down_and_the_stage_disables_first() {
     // reach every daemon.
     run.kill().unwrap();
     run.wait().unwrap();
-    let start = std::time::Instant::now();
-    while !pids_of(&format!("--domain {domain}")).is_empty() {
-        assert!(
-            start.elapsed().as_secs() < 10,
-            "daemons outlived their supervisor: {:?}",
-            pids_of(&format!("--domain {domain}"))
-        );
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    wait_until_daemons_gone(&domain);
     let log = std::fs::read_to_string(out.join("logs/stage.log")).unwrap();
     assert!(log.contains("stage disabled: drivers off, light off"), "{log}");
     // The manifest still says "running": the next command that touches the run marks it

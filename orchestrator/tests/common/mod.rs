@@ -92,6 +92,20 @@ pub fn daemon_pid(name: &str, domain: &str) -> i32 {
     }
 }
 
+/// Wait (up to ten seconds) until no daemon of `domain` runs: they go with a killed
+/// supervisor (the kernel's parent-death signal).
+pub fn wait_until_daemons_gone(domain: &str) {
+    let start = std::time::Instant::now();
+    while !pids_of(&format!("--domain {domain}")).is_empty() {
+        assert!(
+            start.elapsed().as_secs() < 10,
+            "daemons outlived their supervisor: {:?}",
+            pids_of(&format!("--domain {domain}"))
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
 pub fn manifest(run: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap()
 }

@@ -7,7 +7,7 @@ use testbed_core::record::RunRow;
 use testbed_core::Config;
 
 use crate::figures::{write_figures, FigureError};
-use crate::read::{read_run_csv, ReadError};
+use crate::read::{read_run_csv, ReadError, RunData};
 use crate::summary::{summarize, Summary, SummaryError, SummaryParams};
 
 #[derive(Debug, thiserror::Error)]
@@ -37,7 +37,15 @@ impl SummaryParams {
 /// reproduced from it alone. Only each station's final attempt is summarized (see
 /// [`crate::read::final_attempts`]); those rows are returned with the summary.
 pub fn summarize_csv(csv: &Path, config: &Config) -> Result<(Vec<RunRow>, Summary), ReportError> {
-    let data = read_run_csv(csv)?;
+    summarize_run(csv, &read_run_csv(csv)?, config)
+}
+
+/// The same for a run.csv already read (`data`, from the file `csv`).
+pub fn summarize_run(
+    csv: &Path,
+    data: &RunData,
+    config: &Config,
+) -> Result<(Vec<RunRow>, Summary), ReportError> {
     for w in &data.warnings {
         eprintln!("warning: {w}");
     }

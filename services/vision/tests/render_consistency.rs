@@ -223,13 +223,13 @@ fn corner_bias_face_on_corners_are_unbiased_at_every_range() {
     }
 }
 
-/// The corner errors of every detected marker that is not in clear view, with its view and
-/// light incidence (deg): the probe behind BENCHMARKS.md's issue 15 section. A report, not a
-/// check: `cargo test --release -p testbed-vision --test render_consistency
-/// corner_errors_per_marker -- --ignored --nocapture`.
+/// The corner errors of every detected marker, with its view and light incidence (deg): the
+/// probe behind BENCHMARKS.md's issue 15 section (`cargo test --release -p testbed-vision
+/// --test render_consistency corner_errors_per_marker -- --nocapture` prints them). Up to 70
+/// deg from face-on every corner stays within half a pixel of the map; with cornerSubPix's
+/// window from a marker's mean side, one at 67 deg was off by 4 px.
 #[test]
-#[ignore]
-fn corner_errors_per_marker() {
+fn corner_errors_per_marker_stay_within_half_a_pixel_up_to_70_deg() {
     let mut s = setup(|_| {});
     for standoff in [0.2, 0.4] {
         let (px, sc) = s.frame(standoff, 0.0, 1.0, 1);
@@ -241,16 +241,17 @@ fn corner_errors_per_marker() {
             let view = pad.normal.dot(&(cam - pad.center).normalize()).acos().to_degrees();
             let light =
                 pad.normal.dot(&(sc.light_body - pad.center).normalize()).acos().to_degrees();
-            let errs: Vec<String> = d
+            let errs: Vec<nalgebra::Vector2<f64>> = d
                 .corners
                 .iter()
                 .enumerate()
                 .map(|(k, c)| {
                     let l = s.map.get(d.id * 4 + k as u32).unwrap();
-                    let e = c - s.camera.project(&sc.pose.to_camera(&l.position)).unwrap();
-                    format!("({:+.2},{:+.2})", e.x, e.y)
+                    c - s.camera.project(&sc.pose.to_camera(&l.position)).unwrap()
                 })
                 .collect();
+            let shown: Vec<String> =
+                errs.iter().map(|e| format!("({:+.2},{:+.2})", e.x, e.y)).collect();
             let c0 = d.corners[0];
             eprintln!(
                 "{standoff} m id {} clear {} view {view:.0} light {light:.0} at ({:.0},{:.0}) {}",
@@ -258,8 +259,16 @@ fn corner_errors_per_marker() {
                 clear.contains(&d.id),
                 c0.x,
                 c0.y,
-                errs.join(" ")
+                shown.join(" ")
             );
+            if view < 70.0 {
+                let worst = errs.iter().map(|e| e.norm()).fold(0.0, f64::max);
+                assert!(
+                    worst < 0.5,
+                    "{standoff} m, marker {} at {view:.0} deg: {worst:.2} px",
+                    d.id
+                );
+            }
         }
     }
 }
