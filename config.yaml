@@ -65,6 +65,7 @@ stage:
     up_axis: [0.0, 0.0, 1.0]
     turntable_axis: [0.0, 0.0, 1.0]
     turntable_pivot_m: [0.0, 0.0, 0.0]
+    calibrated: null                  # written by `testbed calibrate rig --write`
   settle_s: 0.3
 
 light:
@@ -146,6 +147,13 @@ simulator:
     seed: 3
     rail: { backlash: 0.0001, switch_repeatability: 0.0000005, switch_hysteresis: 0.0003, start: 0.3 }
     turntable: { backlash: 0.002, switch_repeatability: 0.00001, switch_hysteresis: 0.01, start: 1.0 }
+  as_built:                 # the rig as it was really built; stage.geometry is what it believes
+    rail_axis: [0.9999802, 0.0052359, -0.0034907]  # 0.3 deg yaw, 0.2 deg pitch off the design
+    rail_zero_m: 0.6508                             # the rail's zero 0.8 mm farther out
+    mount_offset_m: [0.0004, -0.0005, 0.0003]       # what calipers miss
+    mount_rotation_deg: [0.3, -0.2, 0.4]
+    turntable_axis: [0.0043633, -0.002618, 0.9999871]  # 0.25 and 0.15 deg off vertical
+    turntable_pivot_m: [0.0006, -0.0004, 0.002]     # the height along the axis changes nothing
 
 detector:                   # OpenCV 4.6 ArUco (contrib)
   aruco3: false             # 4.6 skips the sub-pixel refinement under ArUco3: corners come out integer

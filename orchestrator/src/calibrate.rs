@@ -27,6 +27,10 @@ pub enum CalibrateCommand {
     Solve(SolveArgs),
     /// Measure the detector's pixel noise at the parked stage and propose sigma_pixel.
     Noise(NoiseArgs),
+    /// The rig's geometry (mount offset and rotation, rail axis and zero, turntable axis and
+    /// pivot) fitted to fiducial corners over a sweep of rail stations and turntable angles;
+    /// --write puts it into stage.geometry.
+    Rig(crate::calibrate_rig::RigArgs),
 }
 
 #[derive(Args)]
@@ -77,6 +81,7 @@ pub fn run(config_path: &Path, config: &Config, cmd: &CalibrateCommand) -> Resul
         CalibrateCommand::Noise(args) => noise(config_path, config, args),
         CalibrateCommand::Capture(args) => capture(config, args),
         CalibrateCommand::Solve(args) => solve(config_path, config, args),
+        CalibrateCommand::Rig(args) => crate::calibrate_rig::run(config_path, config, args),
     }
 }
 

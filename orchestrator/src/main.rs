@@ -5,6 +5,7 @@ mod bench_pipeline;
 mod bench_transport;
 mod cad_cmd;
 mod calibrate;
+mod calibrate_rig;
 mod diagram;
 mod doctor;
 mod map_cmd;

@@ -9,7 +9,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
 use testbed_core::Config;
 use testbed_ipc_types::*;
-use testbed_pipeline::channel::{self, Receiver};
+use testbed_pipeline::channel::{self, CommandClient, Receiver};
 use testbed_pipeline::runner::Runner;
 use testbed_stage::{HomingMode, Stage};
 
@@ -134,10 +134,23 @@ fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
         Action::Light { level } => goto(state.rail_m, state.turntable_rad, level),
         Action::Budget => unreachable!("handled without a daemon"),
     };
-    let client = commands.client()?;
+    send_and_wait(&runner, config, &commands.client()?, cmd)?;
+    if let Some(s) = current_state(&runner, &states, Duration::from_millis(200))? {
+        print_status(&s);
+    }
+    Ok(())
+}
+
+/// Send one command to a stage daemon and wait for its reply: homing from the far end at
+/// seek speed takes a minute or so, moves less.
+pub fn send_and_wait(
+    runner: &Runner,
+    config: &Config,
+    client: &CommandClient<StageCommand>,
+    cmd: StageCommand,
+) -> Result<()> {
     let _replies = runner.waitset.attach_notification(&client.listener)?;
     let pending = client.send(cmd)?;
-    // Homing from the far end at seek speed takes a minute or so; moves less.
     let timeout = Duration::from_secs_f64(
         config.stage.rail.homing.timeout_s.max(config.stage.turntable.homing.timeout_s) + 30.0,
     );
@@ -147,9 +160,6 @@ fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
         .ok_or_else(|| anyhow!("no reply from the stage daemon within {timeout:?}"))?;
     if reply.code != REPLY_OK {
         bail!("the stage refused: {} (the daemon's log says why)", reply_meaning(reply.code));
-    }
-    if let Some(s) = current_state(&runner, &states, Duration::from_millis(200))? {
-        print_status(&s);
     }
     Ok(())
 }

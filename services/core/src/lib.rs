@@ -15,5 +15,6 @@ pub mod mekf;
 pub mod natural_map;
 pub mod record;
 pub mod rig;
+pub mod rig_fit;
 
 pub use config::Config;

@@ -140,6 +140,7 @@ mod tests {
             up_axis: [0.0, 0.0, 1.0],
             turntable_axis: [0.0, 0.0, 1.0],
             turntable_pivot_m: [0.001, 0.002, 0.0],
+            calibrated: None,
         }
     }
 

@@ -29,7 +29,8 @@ pub fn run(config: &Config, args: &DirectArgs) -> Result<()> {
         &config.simulator,
         args.seed,
     )?;
-    let rig = Rig::from_config(&config.stage.geometry);
+    // The rig as built: the stage's truth (the header) keeps what the rig believes.
+    let rig = Rig::from_config(&config.true_geometry());
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let mut obs: Vec<SimObservation> = Vec::new();
     tracing::info!(

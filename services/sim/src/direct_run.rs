@@ -94,7 +94,7 @@ pub fn run_direct(
             }
             prev = Some(st);
             let t_captured_ns = monotonic_ns();
-            sim.observe(&st.pose, &mut obs);
+            sim.observe(&st.actual, &mut obs);
             run.observations += obs.len() as u64;
             run.mis_associated += obs.iter().filter(|o| o.id != o.true_id).count() as u64;
             let t_estimate_in_ns = monotonic_ns();

@@ -37,7 +37,8 @@ pub fn scene(
     seed: u64,
     frame: u64,
 ) -> Scene {
-    let rig = Rig::from_config(&config.stage.geometry);
+    // Where the camera really is: the rig as built, not as believed.
+    let rig = Rig::from_config(&config.true_geometry());
     let post = rig.rig_to_body(&Vector3::from(POST_RIG), turntable_rad);
     Scene {
         pose: rig.camera_pose(rail_m, turntable_rad),

@@ -17,6 +17,8 @@ pub struct Station {
     pub rail_m: f64,
     /// The camera pose the stage commands (truth for a perfect stage).
     pub pose: Pose,
+    /// Where the camera really is (`simulator.as_built`): what the simulator observes from.
+    pub actual: Pose,
     /// Time to move here from the previous station and settle (s); 0 for the first.
     pub move_s: f64,
 }
@@ -35,6 +37,7 @@ fn axis_time(axis: &AxisConfig, name: &'static str, from: f64, to: f64) -> f64 {
 
 pub fn stations(config: &Config) -> Vec<Station> {
     let rig = Rig::from_config(&config.stage.geometry);
+    let built = Rig::from_config(&config.true_geometry());
     let mut out: Vec<Station> = Vec::new();
     for &light in &config.run.light_levels {
         for &tt_deg in &config.run.turntable_deg {
@@ -54,6 +57,7 @@ pub fn stations(config: &Config) -> Vec<Station> {
                     standoff_m: d,
                     rail_m: rail,
                     pose: rig.camera_pose(rail, tt),
+                    actual: built.camera_pose(rail, tt),
                     move_s,
                 });
             }

@@ -156,13 +156,25 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
             config.simulator.stage.rail.backlash * 1e6
         ),
     });
-    out.push(Term {
-        source: "mount offset".into(),
-        value_m: config.stage.geometry.mount_offset_sigma_m * 3f64.sqrt(),
-        how: format!(
-            "stage.geometry.mount_offset_sigma_m = {} per axis, all three",
-            config.stage.geometry.mount_offset_sigma_m
-        ),
+    out.push(match &config.stage.geometry.calibrated {
+        Some(c) => Term {
+            source: "rig geometry, calibrated".into(),
+            value_m: c.position_sigma_m,
+            how: format!(
+                "calibrate rig at {} ({}): largest camera-position 1-sigma over its views and \
+                 the run's stations",
+                c.at, c.views
+            ),
+        },
+        None => Term {
+            source: "mount offset".into(),
+            value_m: config.stage.geometry.mount_offset_sigma_m * 3f64.sqrt(),
+            how: format!(
+                "stage.geometry.mount_offset_sigma_m = {} per axis, all three (measured by \
+                 hand; `testbed calibrate rig` measures the geometry from the body)",
+                config.stage.geometry.mount_offset_sigma_m
+            ),
+        },
     });
     Ok(out)
 }

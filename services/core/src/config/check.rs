@@ -237,6 +237,13 @@ impl StageConfig {
             for (i, r) in g.mount_rotation_deg.iter().enumerate() {
                 v.range(&format!("mount_rotation_deg[{i}]"), *r, -30.0, 30.0);
             }
+            if let Some(c) = &g.calibrated {
+                v.at("calibrated", |v| {
+                    v.positive("position_sigma_m", c.position_sigma_m);
+                    v.positive("attitude_sigma_deg", c.attitude_sigma_deg);
+                    v.nonnegative("rms_px", c.rms_px);
+                });
+            }
         });
     }
 }
@@ -451,6 +458,20 @@ impl SimulatorConfig {
         v.range("outlier_fraction", self.outlier_fraction, 0.0, 0.5);
         v.range("max_incidence_deg", self.max_incidence_deg, 1.0, 89.0);
         v.nonnegative("edge_margin_px", self.edge_margin_px);
+        if let Some(a) = &self.as_built {
+            v.at("as_built", |v| {
+                v.unit_vector("rail_axis", a.rail_axis);
+                v.unit_vector("turntable_axis", a.turntable_axis);
+                v.positive("rail_zero_m", a.rail_zero_m);
+                for (i, r) in a.mount_rotation_deg.iter().enumerate() {
+                    v.range(&format!("mount_rotation_deg[{i}]"), *r, -30.0, 30.0);
+                }
+                for (i, m) in a.mount_offset_m.iter().chain(&a.turntable_pivot_m).enumerate() {
+                    let field = if i < 3 { "mount_offset_m" } else { "turntable_pivot_m" };
+                    v.range(&format!("{field}[{}]", i % 3), *m, -0.05, 0.05);
+                }
+            });
+        }
         let rc = &self.render;
         v.at("render", |v| {
             v.range("exposure_dn", rc.exposure_dn, 1.0, 10000.0);

@@ -318,6 +318,41 @@ pub struct StageGeometry {
     /// Turntable rotation axis (rig frame) and a point on it (m).
     pub turntable_axis: [f64; 3],
     pub turntable_pivot_m: [f64; 3],
+    /// What `testbed calibrate rig --write` fitted these values from; absent: measured by
+    /// hand (the budget then uses `mount_offset_sigma_m`).
+    #[serde(default)]
+    pub calibrated: Option<RigCalibration>,
+}
+
+/// The record a rig calibration leaves beside the geometry it wrote.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RigCalibration {
+    /// When (UTC, RFC 3339) and from which views (the calibration's directory).
+    pub at: String,
+    pub views: String,
+    /// The largest 1-sigma camera position the fitted geometry leaves at any view of the
+    /// calibration sweep (m): the truth's geometry term in `stage budget`.
+    pub position_sigma_m: f64,
+    /// The same for the camera's attitude (deg).
+    pub attitude_sigma_deg: f64,
+    /// Reprojection RMS of the fit (px).
+    pub rms_px: f64,
+}
+
+/// The simulated rig as it was really built: the renderer and the direct simulator put the
+/// camera where this geometry says, while the stage's truth uses `stage.geometry` (what the
+/// rig believes), so a run shows what an uncalibrated rig does. Absent or null: the rig is
+/// exactly as believed. Up is shared with `stage.geometry` (a convention, not a part).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AsBuilt {
+    pub rail_axis: [f64; 3],
+    pub rail_zero_m: f64,
+    pub mount_offset_m: [f64; 3],
+    pub mount_rotation_deg: [f64; 3],
+    pub turntable_axis: [f64; 3],
+    pub turntable_pivot_m: [f64; 3],
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -600,6 +635,8 @@ pub struct SimulatorConfig {
     pub edge_margin_px: f64,
     pub render: RenderConfig,
     pub stage: SimStageConfig,
+    #[serde(default)]
+    pub as_built: Option<AsBuilt>,
 }
 
 /// The simulated stage's physics: what the simulated world is, not what the rig believes (the
@@ -732,6 +769,20 @@ impl Config {
         let mut v = Validator::default();
         self.check(&mut v);
         v.problems
+    }
+
+    /// The rig's real geometry: `simulator.as_built` where given, else what the rig believes.
+    pub fn true_geometry(&self) -> StageGeometry {
+        let mut g = self.stage.geometry.clone();
+        if let Some(a) = &self.simulator.as_built {
+            g.rail_axis = a.rail_axis;
+            g.rail_zero_m = a.rail_zero_m;
+            g.mount_offset_m = a.mount_offset_m;
+            g.mount_rotation_deg = a.mount_rotation_deg;
+            g.turntable_axis = a.turntable_axis;
+            g.turntable_pivot_m = a.turntable_pivot_m;
+        }
+        g
     }
 
     /// Whether the Camera Module's locked lens and mode (`capture.rpicam.lock`) are those the

@@ -1,0 +1,550 @@
+//! `testbed calibrate rig`: the rig's geometry from the body itself (calibration step 4).
+//! A calibration sweep (rail stations times turntable angles) through a running pipeline's
+//! stage, camera and fiducial detector: at each view the corners of a few frames, averaged per
+//! corner, beside the stage's reading. The fit (`testbed_core::rig_fit`) gives every geometry
+//! parameter with its covariance; `--write` puts the fitted geometry and its record
+//! (`stage.geometry.calibrated`, which `stage budget` then uses) into the config file.
+//! `--simulate` runs the same sweep against a simulated pipeline (`testbed up`, the rig as
+//! built from `simulator.as_built`) that it starts and stops itself.
+
+use std::collections::BTreeMap;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Args;
+use nalgebra::Vector2;
+use serde::Serialize;
+use testbed_core::config::{edit, Mode, StageGeometry};
+use testbed_core::rig::Rig;
+use testbed_core::rig_fit::{self, Fit, Noise, View, PARAMETERS};
+use testbed_core::Config;
+use testbed_ipc_types::*;
+use testbed_pipeline::channel;
+use testbed_pipeline::runner::Runner;
+
+#[derive(Args)]
+pub struct RigArgs {
+    /// Where the views (views.csv), the fit (calibration.json) and, with --simulate, the
+    /// pipeline's logs go (must not exist).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Start a simulated pipeline (the rig as built: simulator.as_built) and calibrate it.
+    #[arg(long)]
+    pub simulate: bool,
+    /// The running pipeline whose stage and camera to use (default: ipc.domain).
+    #[arg(long, conflicts_with = "simulate")]
+    pub domain: Option<String>,
+    /// Stand-offs of the sweep (m): spread over the rail, so its direction is observed.
+    #[arg(long, value_delimiter = ',', default_value = "0.6,0.5,0.4,0.3,0.25,0.2")]
+    pub stations_m: Vec<f64>,
+    /// Turntable angles of the sweep (deg, taken modulo 360): spread, so the table's axis is
+    /// observed.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        default_value = "0,30,60,90,120,150,180,210,240,270,300,330"
+    )]
+    pub turntable_deg: Vec<f64>,
+    /// Frames per view, averaged per corner.
+    #[arg(long, default_value_t = 4)]
+    pub frames: u32,
+    /// With --simulate: the simulated stage's time scale (0.05: moves 20x faster).
+    #[arg(long, default_value_t = 0.05, requires = "simulate")]
+    pub time_scale: f64,
+    /// Write the fitted geometry and its record into the config file's stage.geometry.
+    #[arg(long)]
+    pub write: bool,
+    /// Corners seen more obliquely than this are left out of the fit (deg): on rendered
+    /// frames every corner is within 0.5 px up to 70 deg from face-on, and off by 1 to 4 px
+    /// beyond 75 (README, "Is the filter consistent?"); a calibration can afford to be picky.
+    #[arg(long, default_value_t = 70.0)]
+    pub max_incidence_deg: f64,
+    /// Fit the views of an earlier calibration (its views.csv) instead of taking new ones.
+    #[arg(long, conflicts_with_all = ["simulate", "domain"])]
+    pub from: Option<PathBuf>,
+}
+
+/// At least this fraction of a view's frames must see a corner for its mean to be kept.
+const MIN_SEEN: f64 = 0.5;
+
+pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
+    if config.run.mode != Mode::Aruco {
+        bail!(
+            "run.mode is {:?}: the rig is calibrated on the fiducial corners; set run.mode: aruco",
+            config.run.mode
+        );
+    }
+    if args.frames == 0 {
+        bail!("--frames 0: at least one frame per view");
+    }
+    let plan = plan(config, args)?;
+    if args.out.exists() {
+        bail!("{}: already exists; a calibration is never overwritten", args.out.display());
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let started = Instant::now();
+    let views = if let Some(dir) = &args.from {
+        read_views(&dir.join("views.csv"))?
+    } else if args.simulate {
+        let domain = format!("{}-calibrate-{}", config.ipc.domain, std::process::id());
+        let pipeline = SimulatedPipeline::start(config_path, &args.out, &domain, args.time_scale)?;
+        let views = collect(config, &domain, &plan, args.frames);
+        pipeline.stop()?;
+        views?
+    } else {
+        let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
+        collect(config, &domain, &plan, args.frames)?
+    };
+    let sweep_s = started.elapsed().as_secs_f64();
+    write_views(&args.out.join("views.csv"), &views)?;
+    let body = testbed_core::body::Body::from_config(&config.body)?;
+    let fit = rig_fit::fit(
+        &config.stage.geometry,
+        &testbed_core::camera::Camera::from_config(&config.camera),
+        &testbed_core::landmarks::LandmarkMap::from_body(&body),
+        Noise {
+            sigma_pixel: config.estimator.sigma_pixel,
+            oblique: config.estimator.oblique_noise,
+            max_incidence_deg: args.max_incidence_deg,
+        },
+        &views,
+    )?;
+    let (position_sigma_m, attitude_sigma_deg) = worst_pose_sigma(config, &fit, &views);
+    print!("{}", report(config, &fit, &views, sweep_s));
+    println!(
+        "camera pose from the fitted geometry, largest 1-sigma over the sweep's views and the \
+         run's stations: position {:.1} um, attitude {:.4} deg",
+        position_sigma_m * 1e6,
+        attitude_sigma_deg
+    );
+    let record = testbed_core::config::RigCalibration {
+        at: humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string(),
+        views: args.out.display().to_string(),
+        position_sigma_m,
+        attitude_sigma_deg,
+        rms_px: fit.rms_after_px,
+    };
+    std::fs::write(
+        args.out.join("calibration.json"),
+        serde_json::to_string_pretty(&Record::of(&fit, &record, sweep_s))? + "\n",
+    )?;
+    if args.domain.is_none() && config.simulator.as_built.is_some() {
+        print!("{}", against_as_built(config, &fit));
+    }
+    if args.write {
+        write_geometry(config_path, &fit.geometry, &record)?;
+        println!(
+            "wrote stage.geometry (and stage.geometry.calibrated) into {}",
+            config_path.display()
+        );
+    }
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
+/// The views of the sweep: (rail m, turntable rad), stations in the order given within each
+/// angle, every one inside the rail's soft limits.
+fn plan(config: &Config, args: &RigArgs) -> Result<Vec<(f64, f64)>> {
+    let rig = Rig::from_config(&config.stage.geometry);
+    let travel = config.stage.rail.travel;
+    let mut out = Vec::new();
+    for &deg in &args.turntable_deg {
+        for &d in &args.stations_m {
+            let rail = rig.rail_for_standoff(d);
+            if !(0.0..=travel).contains(&rail) || !d.is_finite() {
+                bail!(
+                    "--stations-m {d}: rail position {:.1} mm is outside [0, {:.1}] mm \
+                     (stage.rail.travel, stage.geometry.rail_zero_m)",
+                    rail * 1e3,
+                    travel * 1e3
+                );
+            }
+            out.push((rail, deg.rem_euclid(360.0).to_radians()));
+        }
+    }
+    if args.stations_m.len() < 2 || args.turntable_deg.len() < 2 {
+        bail!(
+            "--stations-m and --turntable-deg need two values each at least: one station leaves \
+             the rail's direction unobserved, one angle the table's axis"
+        );
+    }
+    Ok(out)
+}
+
+/// `testbed up` on a private domain, its output in `out/pipeline.log`, its daemons' logs in
+/// `out/pipeline/`; stopped (SIGTERM, then waited for) when done.
+struct SimulatedPipeline {
+    child: Child,
+}
+
+impl SimulatedPipeline {
+    fn start(config_path: &Path, out: &Path, domain: &str, time_scale: f64) -> Result<Self> {
+        let log = std::fs::File::create(out.join("pipeline.log"))?;
+        let child = Command::new(std::env::current_exe()?)
+            .arg("--config")
+            .arg(config_path)
+            .args(["up", "--domain", domain, "--time-scale", &time_scale.to_string(), "--logs"])
+            .arg(out.join("pipeline"))
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .spawn()
+            .context("starting the simulated pipeline (testbed up)")?;
+        let mut pipeline = SimulatedPipeline { child };
+        let config = Config::load(config_path)?;
+        let ready = channel::require_pipeline(&config, domain, Duration::from_secs(60));
+        if let Some(status) = pipeline.child.try_wait()? {
+            bail!(
+                "the simulated pipeline exited ({status}); see {}",
+                out.join("pipeline.log").display()
+            );
+        }
+        ready?;
+        // `up` homes the stage before it idles: wait for that rather than home it twice.
+        let runner = Runner::new(channel::node("calibrate-rig-wait")?)?;
+        let states = channel::stage_state(runner.node(), &config, domain)?.receiver()?;
+        let homed = runner.wait_until(
+            Instant::now() + Duration::from_secs(120),
+            Duration::from_millis(50),
+            || Ok(states.latest()?.filter(|s| s.homed == 1)),
+        )?;
+        if homed.is_none() {
+            bail!(
+                "the simulated pipeline did not home within 120 s; see {}",
+                out.join("pipeline.log").display()
+            );
+        }
+        Ok(pipeline)
+    }
+
+    fn stop(mut self) -> Result<()> {
+        // SAFETY: signalling our own child by its pid.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        self.child.wait().context("waiting for the simulated pipeline to stop")?;
+        Ok(())
+    }
+}
+
+impl Drop for SimulatedPipeline {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            // SAFETY: as in stop(); an error path must not leave the pipeline running.
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// The sweep through a running pipeline: home if needed, then per view move, settle, take
+/// `frames` frames and average each corner seen in at least half of them.
+fn collect(config: &Config, domain: &str, plan: &[(f64, f64)], frames: u32) -> Result<Vec<View>> {
+    let runner = Runner::new(channel::node("calibrate-rig")?)?;
+    let stage = channel::stage_commands(runner.node(), domain)?;
+    let capture = channel::capture_commands(runner.node(), domain)?;
+    if stage.number_of_servers() == 0 || capture.number_of_servers() == 0 {
+        bail!(
+            "no stage or capture daemon on domain {domain}: start the pipeline first (`testbed \
+             up --domain {domain} --logs DIR`, or on the rig `testbed run`'s daemons)"
+        );
+    }
+    let (stage, capture) = (stage.client()?, capture.client()?);
+    let states = channel::stage_state(runner.node(), config, domain)?.receiver()?;
+    let input = channel::observations(runner.node(), config, domain)?.receiver()?;
+    let _input = runner.waitset.attach_notification(&input.listener)?;
+    let state = crate::stage_cmd::current_state(&runner, &states, Duration::from_secs(5))?
+        .ok_or_else(|| anyhow!("no stage state on domain {domain} within 5 s"))?;
+    if state.homed != 1 {
+        println!("homing the stage");
+        crate::stage_cmd::send_and_wait(
+            &runner,
+            config,
+            &stage,
+            StageCommand { kind: STAGE_HOME, ..Default::default() },
+        )?;
+    }
+    let light = config.run.light_levels.first().copied().unwrap_or(1.0);
+    let mut views = Vec::with_capacity(plan.len());
+    for (i, &(rail_m, turntable_rad)) in plan.iter().enumerate() {
+        let station = 1000 + i as u32;
+        let goto =
+            StageCommand { kind: STAGE_GOTO, station, rail_m, turntable_rad, light_level: light };
+        crate::stage_cmd::send_and_wait(&runner, config, &stage, goto)
+            .with_context(|| format!("moving to view {i}"))?;
+        // Whatever arrived before this view's frames is not this view's.
+        input.take_wakeups()?;
+        while input.receive()?.is_some() {}
+        let _replies = runner.waitset.attach_notification(&capture.listener)?;
+        let pending = capture.send(CaptureCommand { station, frames, ..Default::default() })?;
+        let mut sums: BTreeMap<u32, (Vector2<f64>, u32)> = BTreeMap::new();
+        let mut reading = None;
+        let mut got = 0;
+        let deadline = Instant::now()
+            + Duration::from_secs_f64(frames as f64 * (config.run.frame_interval_s + 1.0) + 30.0);
+        let done = runner.wait_until(deadline, Duration::MAX, || {
+            input.take_wakeups()?;
+            while let Some(b) = input.receive()? {
+                let h = b.payload().header;
+                if h.station != station || h.settled != 1 {
+                    continue;
+                }
+                got += 1;
+                reading = Some((h.rail_m, h.turntable_rad));
+                for o in b.payload().observations() {
+                    let e = sums.entry(o.id).or_insert((Vector2::zeros(), 0));
+                    e.0 += Vector2::new(o.u, o.v);
+                    e.1 += 1;
+                }
+            }
+            if let Some(r) = capture.try_reply(&pending)?.filter(|r| r.code != REPLY_OK) {
+                bail!("capture refused ({}); see the capture daemon's log", reply_meaning(r.code));
+            }
+            Ok((got >= frames).then_some(()))
+        })?;
+        if done.is_none() {
+            bail!(
+                "view {i}: only {got} of {frames} frames arrived within {:?}",
+                deadline - Instant::now().min(deadline)
+            );
+        }
+        let (rail_m, turntable_rad) = reading.expect("frames arrived");
+        let corners: Vec<_> = sums
+            .into_iter()
+            .filter(|(_, (_, n))| *n as f64 >= MIN_SEEN * frames as f64)
+            .map(|(id, (s, n))| (id, s / n as f64))
+            .collect();
+        println!(
+            "view {:>2}/{}: rail {:7.2} mm, turntable {:6.1} deg: {} corners",
+            i + 1,
+            plan.len(),
+            rail_m * 1e3,
+            turntable_rad.to_degrees(),
+            corners.len()
+        );
+        views.push(View { rail_m, turntable_rad, corners });
+    }
+    Ok(views)
+}
+
+fn read_views(path: &Path) -> Result<Vec<View>> {
+    let mut r =
+        csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut views: Vec<View> = Vec::new();
+    for (line, row) in r.deserialize::<(usize, f64, f64, u32, f64, f64)>().enumerate() {
+        let (i, rail_m, turntable_rad, id, u, v) =
+            row.with_context(|| format!("{}: row {}", path.display(), line + 1))?;
+        if i == views.len() {
+            views.push(View { rail_m, turntable_rad, corners: Vec::new() });
+        } else if i + 1 != views.len() {
+            bail!("{}: row {}: view {i} out of order", path.display(), line + 1);
+        }
+        views[i].corners.push((id, Vector2::new(u, v)));
+    }
+    Ok(views)
+}
+
+fn write_views(path: &Path, views: &[View]) -> Result<()> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(f, "view,rail_m,turntable_rad,landmark,u_px,v_px")?;
+    for (i, v) in views.iter().enumerate() {
+        for (id, p) in &v.corners {
+            writeln!(f, "{i},{},{},{id},{},{}", v.rail_m, v.turntable_rad, p.x, p.y)?;
+        }
+    }
+    f.flush()?;
+    Ok(())
+}
+
+/// The largest camera-pose 1-sigma the fitted geometry leaves, over the sweep's views and the
+/// configured run's stations: what the truth inherits from the geometry.
+fn worst_pose_sigma(config: &Config, fit: &Fit, views: &[View]) -> (f64, f64) {
+    let rig = Rig::from_config(&fit.geometry);
+    let run = config.run.turntable_deg.iter().flat_map(|deg| {
+        config.run.stations_m.iter().map(|d| (rig.rail_for_standoff(*d), deg.to_radians()))
+    });
+    views
+        .iter()
+        .map(|v| (v.rail_m, v.turntable_rad))
+        .chain(run)
+        .map(|(rail, table)| fit.pose_sigma(rail, table))
+        .fold((0.0, 0.0), |(p, a), (sp, sa)| (f64::max(p, sp), f64::max(a, sa.to_degrees())))
+}
+
+fn value(i: usize, x: f64) -> String {
+    if rig_fit::is_angle(i) {
+        format!("{:10.4} deg", x.to_degrees())
+    } else {
+        format!("{:10.1} um ", x * 1e6)
+    }
+}
+
+fn report(config: &Config, fit: &Fit, views: &[View], sweep_s: f64) -> String {
+    let mut s = format!(
+        "{} views, {} corners in {:.0} s; reprojection RMS {:.3} px with the believed geometry, \
+         {:.3} px fitted ({} iterations); variance factor {:.3} (chi-square per dof with \
+         sigma_pixel {})\n\n{:<24} {:>14} {:>14}\n",
+        views.len(),
+        fit.corners,
+        sweep_s,
+        fit.rms_before_px,
+        fit.rms_after_px,
+        fit.iterations,
+        fit.variance_factor,
+        config.estimator.sigma_pixel,
+        "parameter",
+        "change",
+        "1-sigma"
+    );
+    for (i, name) in PARAMETERS.iter().enumerate() {
+        let sigma =
+            if fit.unobserved(i) { "not observed".to_string() } else { value(i, fit.sigma(i)) };
+        s += &format!("{name:<24} {} {sigma:>14}\n", value(i, fit.delta[i]));
+    }
+    s += "\nresidual RMS by incidence (deg: corners, px):";
+    for lo in [0.0, 30.0, 50.0, 60.0, 70.0, 80.0] {
+        let hi = if lo == 80.0 {
+            90.0
+        } else {
+            [30.0, 50.0, 60.0, 70.0, 80.0]
+                [[0.0, 30.0, 50.0, 60.0, 70.0].iter().position(|x| *x == lo).unwrap()]
+        };
+        let r: Vec<f64> = fit
+            .residuals
+            .iter()
+            .filter(|r| (lo..hi).contains(&r.incidence_deg))
+            .map(|r| r.px.norm_squared())
+            .collect();
+        if !r.is_empty() {
+            s += &format!(
+                "  {lo:.0}-{hi:.0}: {}, {:.3}",
+                r.len(),
+                (r.iter().sum::<f64>() / r.len() as f64).sqrt()
+            );
+        }
+    }
+    s += "\n";
+    for d in &fit.unobserved {
+        s += &format!(
+            "not observed: {} (it moves no camera pose; kept as believed)\n",
+            rig_fit::describe(d)
+        );
+    }
+    s
+}
+
+/// On the simulated rig the truth is known: the fitted camera poses against the as-built ones
+/// at the run's stations, and each observed parameter's error in sigmas.
+fn against_as_built(config: &Config, fit: &Fit) -> String {
+    let (fitted, built, believed) = (
+        Rig::from_config(&fit.geometry),
+        Rig::from_config(&config.true_geometry()),
+        Rig::from_config(&config.stage.geometry),
+    );
+    let mut s =
+        String::from("against the as-built rig (simulator.as_built), at the run's stations:\n");
+    for deg in &config.run.turntable_deg {
+        for d in &config.run.stations_m {
+            let (rail, table) = (believed.rail_for_standoff(*d), deg.to_radians());
+            let b = built.camera_pose(rail, table);
+            let (before, after) =
+                (believed.camera_pose(rail, table), fitted.camera_pose(rail, table));
+            let (sp, sa) = fit.pose_sigma(rail, table);
+            s += &format!(
+                "  {d:.2} m, {deg:.0} deg: camera position off by {:8.1} um before, {:6.1} um after (1-sigma {:6.1}); attitude {:.4} / {:.4} deg (1-sigma {:.4})\n",
+                (before.p - b.p).norm() * 1e6,
+                (after.p - b.p).norm() * 1e6,
+                sp * 1e6,
+                before.q.angle_to(&b.q).to_degrees(),
+                after.q.angle_to(&b.q).to_degrees(),
+                sa.to_degrees(),
+            );
+        }
+    }
+    s
+}
+
+#[derive(Serialize)]
+struct Record<'a> {
+    calibration: &'a testbed_core::config::RigCalibration,
+    geometry: &'a StageGeometry,
+    believed: &'a StageGeometry,
+    parameters: Vec<Parameter>,
+    unobserved: Vec<String>,
+    corners: usize,
+    rms_before_px: f64,
+    rms_after_px: f64,
+    variance_factor: f64,
+    sweep_s: f64,
+}
+
+#[derive(Serialize)]
+struct Parameter {
+    name: &'static str,
+    unit: &'static str,
+    change: f64,
+    /// None where the sweep does not observe it.
+    sigma: Option<f64>,
+}
+
+impl<'a> Record<'a> {
+    fn of(
+        fit: &'a Fit,
+        calibration: &'a testbed_core::config::RigCalibration,
+        sweep_s: f64,
+    ) -> Self {
+        Record {
+            calibration,
+            geometry: &fit.geometry,
+            believed: &fit.believed,
+            parameters: PARAMETERS
+                .iter()
+                .enumerate()
+                .map(|(i, name)| Parameter {
+                    name,
+                    unit: if rig_fit::is_angle(i) { "rad" } else { "m" },
+                    change: fit.delta[i],
+                    sigma: (!fit.unobserved(i)).then(|| fit.sigma(i)),
+                })
+                .collect(),
+            unobserved: fit.unobserved.iter().map(rig_fit::describe).collect(),
+            corners: fit.corners,
+            rms_before_px: fit.rms_before_px,
+            rms_after_px: fit.rms_after_px,
+            variance_factor: fit.variance_factor,
+            sweep_s,
+        }
+    }
+}
+
+fn vec3(a: [f64; 3], digits: usize) -> String {
+    format!("[{:.digits$}, {:.digits$}, {:.digits$}]", a[0], a[1], a[2])
+}
+
+fn write_geometry(
+    path: &Path,
+    g: &StageGeometry,
+    record: &testbed_core::config::RigCalibration,
+) -> Result<()> {
+    let calibrated = format!(
+        "{{ at: \"{}\", views: \"{}\", position_sigma_m: {:.3e}, attitude_sigma_deg: {:.3e}, rms_px: {:.4} }}",
+        record.at, record.views, record.position_sigma_m, record.attitude_sigma_deg, record.rms_px
+    );
+    edit::set_in_place(
+        path,
+        "stage",
+        &[
+            ("rail_axis", vec3(g.rail_axis, 9)),
+            ("rail_zero_m", format!("{:.7}", g.rail_zero_m)),
+            ("mount_offset_m", vec3(g.mount_offset_m, 7)),
+            ("mount_rotation_deg", vec3(g.mount_rotation_deg, 5)),
+            ("turntable_axis", vec3(g.turntable_axis, 9)),
+            ("turntable_pivot_m", vec3(g.turntable_pivot_m, 7)),
+            ("calibrated", calibrated),
+        ],
+    )
+    .map_err(|e| anyhow!("{e}"))
+}

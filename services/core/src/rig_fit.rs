@@ -1,0 +1,413 @@
+//! Rig calibration: the geometry of `stage.geometry` fitted to fiducial corners seen over a
+//! sweep of rail positions and turntable angles (`testbed calibrate rig`).
+//!
+//! Each view's stage reading is exact (step counts); what is unknown is where the rail, the
+//! camera on its carriage and the turntable's axis really are, and the corners measure exactly
+//! that: `pixel = project(Rig(g).camera_pose(rail, theta), landmark)`. This is the hand-eye /
+//! kinematic calibration of robotics (Tsai-Lenz, Park-Martin), solved on the pixels rather than
+//! on intermediate per-view poses, so each corner's noise enters once and nothing is assumed
+//! about a PnP covariance: weighted nonlinear least squares (Gauss-Newton on residuals whitened
+//! by the estimator's own noise model) over 14 parameters.
+//!
+//! Two combinations change no camera pose and so no sweep can observe them: the rail zero
+//! against the mount offset along the rail (only `rail_zero_m a + m` enters step 1 of
+//! rig.rs), and the pivot along the turntable axis. The SVD of the whitened Jacobian finds
+//! them, and any other the sweep leaves open (one turntable angle leaves the axis open, one
+//! rail station the rail's direction). Steps and the covariance live on the observed subspace,
+//! so an unobserved combination keeps what the rig believed, and is reported as such.
+//!
+//! The covariance is scaled by the a-posteriori variance factor (the residuals' chi-square per
+//! degree of freedom), as photogrammetric adjustment does: the configured `sigma_pixel` sets
+//! the relative weights, the residuals set the scale. A view's frames are averaged per corner
+//! first, so a corner error repeated over a view's frames counts once.
+
+use nalgebra::{DMatrix, DVector, Vector2, Vector3};
+
+use crate::camera::Camera;
+use crate::config::StageGeometry;
+use crate::geometry::{exp_map, local_error};
+use crate::landmarks::LandmarkMap;
+use crate::mekf::oblique_scale;
+use crate::rig::Rig;
+
+/// One view of the calibration sweep: the stage's reading and the corners seen (mean over
+/// the view's frames).
+#[derive(Debug, Clone, PartialEq)]
+pub struct View {
+    pub rail_m: f64,
+    pub turntable_rad: f64,
+    pub corners: Vec<(u32, Vector2<f64>)>,
+}
+
+/// The fitted parameters, as offsets from the believed geometry. Lengths in m, angles in rad;
+/// the tilts are small rotations of the believed axis about two directions normal to it.
+pub const PARAMETERS: [&str; 14] = [
+    "mount_offset_m[0]",
+    "mount_offset_m[1]",
+    "mount_offset_m[2]",
+    "mount_rotation[0]",
+    "mount_rotation[1]",
+    "mount_rotation[2]",
+    "rail_axis tilt 1",
+    "rail_axis tilt 2",
+    "rail_zero_m",
+    "turntable_axis tilt 1",
+    "turntable_axis tilt 2",
+    "turntable_pivot_m[0]",
+    "turntable_pivot_m[1]",
+    "turntable_pivot_m[2]",
+];
+
+/// Whether parameter `i` is an angle (rad) rather than a length (m).
+pub fn is_angle(i: usize) -> bool {
+    matches!(i, 3..=7 | 9 | 10)
+}
+
+/// Working units: 1 mm and 1 mrad, so the whitened Jacobian's columns are comparable and the
+/// SVD's threshold means the same for every parameter.
+const UNIT: f64 = 1e-3;
+/// Singular values below this fraction of the largest: a direction the sweep does not observe
+/// (its sigma would be a million times the best-observed one's).
+const RANK_TOLERANCE: f64 = 1e-6;
+const MAX_ITERATIONS: usize = 20;
+
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    #[error("{0} corners seen over the sweep; at least 30 are needed for 14 parameters")]
+    TooFew(usize),
+    #[error("landmark {0} is not in the fiducial map")]
+    UnknownLandmark(u32),
+    #[error(
+        "view {view} (rail {rail_mm:.1} mm, turntable {table_deg:.1} deg): landmark {id} \
+         projects behind the camera under the believed geometry"
+    )]
+    BehindCamera { view: usize, rail_mm: f64, table_deg: f64, id: u32 },
+}
+
+/// How the corners are weighted: the estimator's noise model (face-on sigma, grown as
+/// 1 / cos(incidence) when `oblique`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Noise {
+    pub sigma_pixel: f64,
+    pub oblique: bool,
+    /// Corners seen more obliquely than this (deg, under the believed geometry) are left out.
+    pub max_incidence_deg: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Fit {
+    pub believed: StageGeometry,
+    pub geometry: StageGeometry,
+    /// Fitted offsets from the believed geometry (PARAMETERS order, m and rad).
+    pub delta: DVector<f64>,
+    /// Their covariance (m and rad), zero along unobserved directions.
+    pub covariance: DMatrix<f64>,
+    /// Unit directions in parameter space (working units) the sweep did not observe.
+    pub unobserved: Vec<DVector<f64>>,
+    pub corners: usize,
+    pub rms_before_px: f64,
+    pub rms_after_px: f64,
+    /// Chi-square per degree of freedom at the solution, with the configured sigma.
+    pub variance_factor: f64,
+    pub iterations: usize,
+    /// Every corner's residual at the solution (observed - predicted, px).
+    pub residuals: Vec<Residual>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Residual {
+    pub view: usize,
+    pub id: u32,
+    /// Angle between the landmark's normal and the direction to the camera (deg).
+    pub incidence_deg: f64,
+    pub px: Vector2<f64>,
+}
+
+/// The believed geometry moved by `x` (PARAMETERS order, working units).
+pub fn apply(believed: &StageGeometry, x: &DVector<f64>) -> StageGeometry {
+    let mut g = believed.clone();
+    let x = x * UNIT;
+    for i in 0..3 {
+        g.mount_offset_m[i] += x[i];
+        g.turntable_pivot_m[i] += x[11 + i];
+    }
+    let r = Vector3::from(believed.mount_rotation_deg).map(f64::to_radians)
+        + Vector3::new(x[3], x[4], x[5]);
+    g.mount_rotation_deg = r.map(f64::to_degrees).into();
+    g.rail_axis = tilted(believed.rail_axis, x[6], x[7]);
+    g.rail_zero_m += x[8];
+    g.turntable_axis = tilted(believed.turntable_axis, x[9], x[10]);
+    g
+}
+
+/// `axis` turned by the small angles `a`, `b` about two directions normal to it.
+fn tilted(axis: [f64; 3], a: f64, b: f64) -> [f64; 3] {
+    let k = Vector3::from(axis).normalize();
+    let seed = if k.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let e1 = k.cross(&seed).normalize();
+    let e2 = k.cross(&e1);
+    (exp_map(&(a * e1 + b * e2)) * k).into()
+}
+
+struct Problem<'a> {
+    believed: &'a StageGeometry,
+    camera: &'a Camera,
+    /// (view, landmark position, observed pixel, sigma).
+    rows: Vec<(usize, Vector3<f64>, Vector2<f64>, f64)>,
+    /// (id, incidence in deg) of each row.
+    about: Vec<(u32, f64)>,
+    views: &'a [View],
+}
+
+impl Problem<'_> {
+    fn residuals(&self, x: &DVector<f64>) -> Option<DVector<f64>> {
+        let rig = Rig::from_config(&apply(self.believed, x));
+        let poses: Vec<_> =
+            self.views.iter().map(|v| rig.camera_pose(v.rail_m, v.turntable_rad)).collect();
+        let mut r = DVector::zeros(2 * self.rows.len());
+        for (k, (view, l, seen, sigma)) in self.rows.iter().enumerate() {
+            let predicted = self.camera.observe(&poses[*view], l)?.pixel;
+            let e = (seen - predicted) / *sigma;
+            r[2 * k] = e.x;
+            r[2 * k + 1] = e.y;
+        }
+        Some(r)
+    }
+
+    /// Central differences: the model is a chain of rig.rs and the camera model, whose
+    /// analytic derivative in these 14 parameters would be a second copy of both.
+    fn jacobian(&self, x: &DVector<f64>) -> Option<DMatrix<f64>> {
+        const H: f64 = 1e-4; // 0.1 um, 0.1 urad
+        let mut j = DMatrix::zeros(2 * self.rows.len(), PARAMETERS.len());
+        for i in 0..PARAMETERS.len() {
+            let (mut up, mut down) = (x.clone(), x.clone());
+            up[i] += H;
+            down[i] -= H;
+            let d = (self.residuals(&up)? - self.residuals(&down)?) / (2.0 * H);
+            j.set_column(i, &d);
+        }
+        Some(j)
+    }
+}
+
+fn rms_px(r: &DVector<f64>, rows: &[(usize, Vector3<f64>, Vector2<f64>, f64)]) -> f64 {
+    let s: f64 = rows
+        .iter()
+        .enumerate()
+        .map(|(k, row)| (r[2 * k].powi(2) + r[2 * k + 1].powi(2)) * row.3 * row.3)
+        .sum();
+    (s / rows.len().max(1) as f64).sqrt()
+}
+
+pub fn fit(
+    believed: &StageGeometry,
+    camera: &Camera,
+    map: &LandmarkMap,
+    noise: Noise,
+    views: &[View],
+) -> Result<Fit, FitError> {
+    let rig = Rig::from_config(believed);
+    let (mut rows, mut about) = (Vec::new(), Vec::new());
+    for (i, v) in views.iter().enumerate() {
+        let pose = rig.camera_pose(v.rail_m, v.turntable_rad);
+        for (id, pixel) in &v.corners {
+            let l = map.get(*id).ok_or(FitError::UnknownLandmark(*id))?;
+            if camera.observe(&pose, &l.position).is_none() {
+                return Err(FitError::BehindCamera {
+                    view: i,
+                    rail_mm: v.rail_m * 1e3,
+                    table_deg: v.turntable_rad.to_degrees(),
+                    id: *id,
+                });
+            }
+            let cos = l.normal.dot(&(pose.p - l.position).normalize());
+            let incidence_deg = cos.clamp(-1.0, 1.0).acos().to_degrees();
+            if incidence_deg > noise.max_incidence_deg {
+                continue;
+            }
+            let scale =
+                if noise.oblique { oblique_scale(&l.position, &l.normal, &pose.p) } else { 1.0 };
+            rows.push((i, l.position, *pixel, noise.sigma_pixel * scale));
+            about.push((*id, incidence_deg));
+        }
+    }
+    if rows.len() < 30 {
+        return Err(FitError::TooFew(rows.len()));
+    }
+    let problem = Problem { believed, camera, rows, about, views };
+    let n = PARAMETERS.len();
+    let mut x = DVector::zeros(n);
+    let r0 = problem.residuals(&x).expect("checked above");
+    let rms_before_px = rms_px(&r0, &problem.rows);
+    let mut iterations = 0;
+    let (svd, r) = loop {
+        let r = problem.residuals(&x).expect("every step is checked");
+        let j = problem.jacobian(&x).expect("every step is checked");
+        let svd = j.svd(true, true);
+        iterations += 1;
+        if iterations > MAX_ITERATIONS {
+            break (svd, r);
+        }
+        // Gauss-Newton on the observed subspace: the minimum-norm step, so unobserved
+        // directions keep the believed values. Halved while it would not lower the cost (or
+        // would put a corner behind the camera).
+        let step = -truncated_solve(&svd, &r);
+        let cost = r.norm_squared();
+        let mut t = 1.0;
+        let next = loop {
+            let trial = &x + &step * t;
+            match problem.residuals(&trial) {
+                Some(rt) if rt.norm_squared() <= cost => break Some(trial),
+                _ if t < 1e-3 => break None,
+                _ => t *= 0.5,
+            }
+        };
+        let Some(next) = next else { break (svd, r) };
+        let moved = (&next - &x).norm();
+        x = next;
+        if moved < 1e-7 {
+            let r = problem.residuals(&x).expect("accepted above");
+            let j = problem.jacobian(&x).expect("accepted above");
+            break (j.svd(true, true), r);
+        }
+    };
+    let dof = (r.len() as f64 - rank(&svd) as f64).max(1.0);
+    let variance_factor = r.norm_squared() / dof;
+    let (covariance, unobserved) = covariance(&svd, variance_factor);
+    let scale = DVector::from_element(n, UNIT);
+    let residuals = problem
+        .rows
+        .iter()
+        .zip(&problem.about)
+        .enumerate()
+        .map(|(k, (row, (id, incidence_deg)))| Residual {
+            view: row.0,
+            id: *id,
+            incidence_deg: *incidence_deg,
+            px: Vector2::new(r[2 * k], r[2 * k + 1]) * row.3,
+        })
+        .collect();
+    Ok(Fit {
+        believed: believed.clone(),
+        geometry: apply(believed, &x),
+        delta: x * UNIT,
+        covariance: DMatrix::from_diagonal(&scale) * covariance * DMatrix::from_diagonal(&scale),
+        unobserved,
+        corners: problem.rows.len(),
+        rms_before_px,
+        rms_after_px: rms_px(&r, &problem.rows),
+        variance_factor,
+        iterations,
+        residuals,
+    })
+}
+
+fn observed(svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>) -> Vec<bool> {
+    let max = svd.singular_values.max();
+    svd.singular_values.iter().map(|s| *s > RANK_TOLERANCE * max).collect()
+}
+
+fn rank(svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>) -> usize {
+    observed(svd).into_iter().filter(|o| *o).count()
+}
+
+/// `J^+ r` over the observed singular directions.
+fn truncated_solve(
+    svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>,
+    r: &DVector<f64>,
+) -> DVector<f64> {
+    let (u, vt) = (svd.u.as_ref().expect("computed"), svd.v_t.as_ref().expect("computed"));
+    let mut x = DVector::zeros(vt.ncols());
+    for (i, keep) in observed(svd).into_iter().enumerate() {
+        if keep {
+            let c = u.column(i).dot(r) / svd.singular_values[i];
+            x += vt.row(i).transpose() * c;
+        }
+    }
+    x
+}
+
+/// `s2 (J^T J)^+` over the observed directions (working units), and the unobserved ones.
+fn covariance(
+    svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>,
+    s2: f64,
+) -> (DMatrix<f64>, Vec<DVector<f64>>) {
+    let vt = svd.v_t.as_ref().expect("computed");
+    let n = vt.ncols();
+    let mut cov = DMatrix::zeros(n, n);
+    let mut open = Vec::new();
+    for (i, keep) in observed(svd).into_iter().enumerate() {
+        let v = vt.row(i).transpose();
+        if keep {
+            cov += &v * v.transpose() * (s2 / svd.singular_values[i].powi(2));
+        } else {
+            open.push(v);
+        }
+    }
+    (cov, open)
+}
+
+/// A direction in parameter space in words: its components above 0.2, largest first.
+pub fn describe(direction: &DVector<f64>) -> String {
+    let mut parts: Vec<(usize, f64)> =
+        direction.iter().cloned().enumerate().filter(|(_, c)| c.abs() > 0.2).collect();
+    parts.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
+    let sign = parts.first().map_or(1.0, |p| p.1.signum());
+    parts
+        .iter()
+        .map(|(i, c)| format!("{:+.2} {}", c * sign, PARAMETERS[*i]))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+impl Fit {
+    /// 1-sigma of parameter `i` (m or rad).
+    pub fn sigma(&self, i: usize) -> f64 {
+        self.covariance[(i, i)].max(0.0).sqrt()
+    }
+
+    /// Whether parameter `i` lies (mostly) in an unobserved direction.
+    pub fn unobserved(&self, i: usize) -> bool {
+        self.unobserved.iter().any(|d| d[i].abs() > 0.2)
+    }
+
+    /// The camera pose's 1-sigma at a stage reading from the geometry's covariance:
+    /// (position RSS over the three axes in m, attitude RSS in rad).
+    pub fn pose_sigma(&self, rail_m: f64, turntable_rad: f64) -> (f64, f64) {
+        let n = PARAMETERS.len();
+        let x0 = &self.delta / UNIT;
+        let at = |x: &DVector<f64>| {
+            Rig::from_config(&apply(&self.believed, x)).camera_pose(rail_m, turntable_rad)
+        };
+        let mid = at(&x0);
+        const H: f64 = 1e-4;
+        let mut j = DMatrix::zeros(6, n);
+        for i in 0..n {
+            let (mut up, mut down) = (x0.clone(), x0.clone());
+            up[i] += H;
+            down[i] -= H;
+            let (a, b) = (at(&up), at(&down));
+            let dp = (a.p - b.p) / (2.0 * H * UNIT);
+            let dq = (local_error(&mid.q, &a.q) - local_error(&mid.q, &b.q)) / (2.0 * H * UNIT);
+            for k in 0..3 {
+                j[(k, i)] = dp[k];
+                j[(3 + k, i)] = dq[k];
+            }
+        }
+        let p = &j * &self.covariance * j.transpose();
+        ((p[(0, 0)] + p[(1, 1)] + p[(2, 2)]).sqrt(), (p[(3, 3)] + p[(4, 4)] + p[(5, 5)]).sqrt())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tilting_turns_the_axis_by_the_angle() {
+        let a = tilted([1.0, 0.0, 0.0], 0.003, -0.004);
+        let angle = Vector3::from(a).angle(&Vector3::x());
+        assert!((angle - 0.005).abs() < 1e-9, "{angle}");
+        assert!((Vector3::from(a).norm() - 1.0).abs() < 1e-12);
+    }
+}
