@@ -129,13 +129,23 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
         attitude_sigma_deg,
         rms_px: fit.rms_after_px,
     };
+    // Simulated views (--simulate, or --from a simulated calibration) came from
+    // simulator.as_built: the truth to check against.
+    let simulated = match &args.from {
+        Some(dir) => std::fs::read_to_string(dir.join("calibration.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["simulated"].as_bool())
+            .unwrap_or(false),
+        None => args.simulate,
+    };
+    let stations = at_stations(config, &fit, simulated);
+    print!("{}", stations_table(&stations));
     std::fs::write(
         args.out.join("calibration.json"),
-        serde_json::to_string_pretty(&Record::of(&fit, &record, sweep_s))? + "\n",
+        serde_json::to_string_pretty(&Record::of(&fit, &record, sweep_s, simulated, stations))?
+            + "\n",
     )?;
-    if args.domain.is_none() && config.simulator.as_built.is_some() {
-        print!("{}", against_as_built(config, &fit));
-    }
     if args.write {
         write_geometry(config_path, &fit.geometry, &record)?;
         println!(
@@ -305,13 +315,11 @@ fn collect(config: &Config, domain: &str, plan: &[(f64, f64)], frames: u32) -> R
             }
             Ok((got >= frames).then_some(()))
         })?;
-        if done.is_none() {
+        let (Some(()), Some((rail_m, turntable_rad))) = (done, reading) else {
             bail!(
-                "view {i}: only {got} of {frames} frames arrived within {:?}",
-                deadline - Instant::now().min(deadline)
+                "view {i}: only {got} of {frames} frames arrived (settled, at this view) in time"
             );
-        }
-        let (rail_m, turntable_rad) = reading.expect("frames arrived");
+        };
         let corners: Vec<_> = sums
             .into_iter()
             .filter(|(_, (_, n))| *n as f64 >= MIN_SEEN * frames as f64)
@@ -405,13 +413,9 @@ fn report(config: &Config, fit: &Fit, views: &[View], sweep_s: f64) -> String {
         s += &format!("{name:<24} {} {sigma:>14}\n", value(i, fit.delta[i]));
     }
     s += "\nresidual RMS by incidence (deg: corners, px):";
-    for lo in [0.0, 30.0, 50.0, 60.0, 70.0, 80.0] {
-        let hi = if lo == 80.0 {
-            90.0
-        } else {
-            [30.0, 50.0, 60.0, 70.0, 80.0]
-                [[0.0, 30.0, 50.0, 60.0, 70.0].iter().position(|x| *x == lo).unwrap()]
-        };
+    const EDGES: [f64; 7] = [0.0, 30.0, 50.0, 60.0, 70.0, 80.0, 90.0];
+    for bin in EDGES.windows(2) {
+        let (lo, hi) = (bin[0], bin[1]);
         let r: Vec<f64> = fit
             .residuals
             .iter()
@@ -436,16 +440,30 @@ fn report(config: &Config, fit: &Fit, views: &[View], sweep_s: f64) -> String {
     s
 }
 
-/// On the simulated rig the truth is known: the fitted camera poses against the as-built ones
-/// at the run's stations, and each observed parameter's error in sigmas.
-fn against_as_built(config: &Config, fit: &Fit) -> String {
+/// The fitted geometry at one of the run's stations: the camera pose's 1-sigma, and on the
+/// simulated rig (where the truth is known) its error against the as-built rig.
+#[derive(Serialize)]
+struct AtStation {
+    standoff_m: f64,
+    turntable_deg: f64,
+    position_sigma_m: f64,
+    attitude_sigma_deg: f64,
+    /// Simulated only: the camera position's error against simulator.as_built, with the
+    /// believed (uncalibrated) geometry and with the fitted one.
+    position_error_before_m: Option<f64>,
+    position_error_m: Option<f64>,
+    attitude_error_before_deg: Option<f64>,
+    attitude_error_deg: Option<f64>,
+}
+
+fn at_stations(config: &Config, fit: &Fit, simulated: bool) -> Vec<AtStation> {
     let (fitted, built, believed) = (
         Rig::from_config(&fit.geometry),
         Rig::from_config(&config.true_geometry()),
         Rig::from_config(&config.stage.geometry),
     );
-    let mut s =
-        String::from("against the as-built rig (simulator.as_built), at the run's stations:\n");
+    let known = simulated && config.simulator.as_built.is_some();
+    let mut out = Vec::new();
     for deg in &config.run.turntable_deg {
         for d in &config.run.stations_m {
             let (rail, table) = (believed.rail_for_standoff(*d), deg.to_radians());
@@ -453,16 +471,49 @@ fn against_as_built(config: &Config, fit: &Fit) -> String {
             let (before, after) =
                 (believed.camera_pose(rail, table), fitted.camera_pose(rail, table));
             let (sp, sa) = fit.pose_sigma(rail, table);
+            out.push(AtStation {
+                standoff_m: *d,
+                turntable_deg: *deg,
+                position_sigma_m: sp,
+                attitude_sigma_deg: sa.to_degrees(),
+                position_error_before_m: known.then(|| (before.p - b.p).norm()),
+                position_error_m: known.then(|| (after.p - b.p).norm()),
+                attitude_error_before_deg: known.then(|| before.q.angle_to(&b.q).to_degrees()),
+                attitude_error_deg: known.then(|| after.q.angle_to(&b.q).to_degrees()),
+            });
+        }
+    }
+    out
+}
+
+fn stations_table(rows: &[AtStation]) -> String {
+    let mut s = String::from(
+        "\nthe camera pose the fitted geometry gives at the run's stations (1-sigma; on the \
+         simulated rig, the error against simulator.as_built before -> after):\n",
+    );
+    for r in rows {
+        s += &format!(
+            "  {:.2} m, {:5.1} deg: position {:6.1} um, attitude {:.4} deg",
+            r.standoff_m,
+            r.turntable_deg,
+            r.position_sigma_m * 1e6,
+            r.attitude_sigma_deg
+        );
+        if let (Some(b), Some(a), Some(qb), Some(qa)) = (
+            r.position_error_before_m,
+            r.position_error_m,
+            r.attitude_error_before_deg,
+            r.attitude_error_deg,
+        ) {
             s += &format!(
-                "  {d:.2} m, {deg:.0} deg: camera position off by {:8.1} um before, {:6.1} um after (1-sigma {:6.1}); attitude {:.4} / {:.4} deg (1-sigma {:.4})\n",
-                (before.p - b.p).norm() * 1e6,
-                (after.p - b.p).norm() * 1e6,
-                sp * 1e6,
-                before.q.angle_to(&b.q).to_degrees(),
-                after.q.angle_to(&b.q).to_degrees(),
-                sa.to_degrees(),
+                "; off by {:7.1} -> {:5.1} um, {:.4} -> {:.4} deg",
+                b * 1e6,
+                a * 1e6,
+                qb,
+                qa
             );
         }
+        s += "\n";
     }
     s
 }
@@ -479,6 +530,9 @@ struct Record<'a> {
     rms_after_px: f64,
     variance_factor: f64,
     sweep_s: f64,
+    /// Whether the views came from the simulated rig (simulator.as_built is their truth).
+    simulated: bool,
+    stations: Vec<AtStation>,
 }
 
 #[derive(Serialize)]
@@ -495,6 +549,8 @@ impl<'a> Record<'a> {
         fit: &'a Fit,
         calibration: &'a testbed_core::config::RigCalibration,
         sweep_s: f64,
+        simulated: bool,
+        stations: Vec<AtStation>,
     ) -> Self {
         Record {
             calibration,
@@ -516,6 +572,8 @@ impl<'a> Record<'a> {
             rms_after_px: fit.rms_after_px,
             variance_factor: fit.variance_factor,
             sweep_s,
+            simulated,
+            stations,
         }
     }
 }

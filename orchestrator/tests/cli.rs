@@ -488,3 +488,168 @@ fn a_camera_refocused_since_its_calibration_is_refused_before_anything_starts() 
     assert!(e.contains("capture.rpicam.lock") && e.contains("camera.calibrated_at"), "{e}");
     assert!(!out.exists(), "a refused run left a directory");
 }
+
+/// The shipped config with the simulated rig built exactly as it believes itself.
+fn perfect_rig(text: &str) -> String {
+    let start = text.find("\n  as_built:").unwrap() + 1;
+    let end = start + text[start..].find("\n\n").unwrap() + 1;
+    format!("{}  as_built: null\n{}", &text[..start], &text[end..])
+}
+
+fn station_errors_mm(monte_carlo: &Path) -> Vec<(f64, f64)> {
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(monte_carlo.join("monte_carlo.json")).unwrap())
+            .unwrap();
+    r["stations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            let e = &s["position_error_mm"];
+            let n = e["n"].as_f64().unwrap();
+            (e["mean"].as_f64().unwrap(), e["std"].as_f64().unwrap() / n.sqrt())
+        })
+        .collect()
+}
+
+/// Issue 18 end to end on the simulated as-built rig: the calibration sweep through the real
+/// pipeline (rendered frames, OpenCV's corners), the fit, --write, the budget, and a sweep on
+/// the calibrated geometry against one on a perfect rig.
+#[test]
+fn calibrate_rig_recovers_the_as_built_rig_and_the_budget_and_runs_inherit_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let shipped = std::fs::read_to_string(repo().join("config.yaml")).unwrap();
+    let config = tmp.path().join("config.yaml");
+    std::fs::write(&config, shipped.replacen("    supersample: 3 ", "    supersample: 1 ", 1))
+        .unwrap();
+    let c = config.to_str().unwrap();
+    let before =
+        String::from_utf8_lossy(&testbed(&["--config", c, "stage", "budget"]).stdout).into_owned();
+    // Bad sweeps are refused before anything starts.
+    let cal = tmp.path().join("calibration");
+    let cal_s = cal.to_str().unwrap();
+    let o = testbed(&[
+        "--config",
+        c,
+        "calibrate",
+        "rig",
+        "--simulate",
+        "--out",
+        cal_s,
+        "--stations-m",
+        "0.9,0.3",
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("--stations-m 0.9"), "{}", stderr(&o));
+    let o = testbed(&[
+        "--config",
+        c,
+        "calibrate",
+        "rig",
+        "--simulate",
+        "--out",
+        cal_s,
+        "--turntable-deg",
+        "0",
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("two values each"), "{}", stderr(&o));
+    assert!(!cal.exists());
+
+    let o = testbed(&[
+        "--config",
+        c,
+        "calibrate",
+        "rig",
+        "--simulate",
+        "--write",
+        "--out",
+        cal_s,
+        "--stations-m",
+        "0.5,0.35,0.2",
+        "--turntable-deg",
+        "0,60,120,240,300",
+        "--frames",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("not observed: +0.70 rail_zero_m -0.70 mount_offset_m[0]"), "{out}");
+    assert!(cal.join("views.csv").is_file(), "{out}");
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cal.join("calibration.json")).unwrap()).unwrap();
+    // At every run station the fitted camera pose is within 3 sigma of the as-built one and
+    // far closer than the believed geometry put it.
+    for s in record["stations"].as_array().unwrap() {
+        let (err, sigma, was) = (
+            s["position_error_m"].as_f64().unwrap(),
+            s["position_sigma_m"].as_f64().unwrap(),
+            s["position_error_before_m"].as_f64().unwrap(),
+        );
+        assert!(err < 3.0 * sigma && err < was / 5.0, "{s}");
+        let (qe, qs) =
+            (s["attitude_error_deg"].as_f64().unwrap(), s["attitude_sigma_deg"].as_f64().unwrap());
+        assert!(qe < 3.0 * qs, "{s}");
+    }
+    // --write: the geometry and its record, which the budget then uses.
+    let written = testbed_core::Config::load(&config).unwrap();
+    let rec = written.stage.geometry.calibrated.clone().expect("calibrated record written");
+    assert_eq!(rec.views, cal_s);
+    assert!(written.stage.geometry.mount_rotation_deg[2] > 0.3, "{:?}", written.stage.geometry);
+    let after =
+        String::from_utf8_lossy(&testbed(&["--config", c, "stage", "budget"]).stdout).into_owned();
+    let total = |t: &str| -> f64 {
+        let line = t.lines().find(|l| l.starts_with("total")).unwrap();
+        line.split_whitespace().nth(1).unwrap().parse().unwrap()
+    };
+    assert!(
+        after.contains("rig geometry, calibrated") && !after.contains("mount offset"),
+        "{after}"
+    );
+    assert!(total(&after) < total(&before) / 2.0, "{before}\n{after}");
+    // A run's manifest names the calibration its truth came from.
+    let run = tmp.path().join("run");
+    let o = testbed(&[
+        "--config",
+        c,
+        "run",
+        "--simulate",
+        "--direct",
+        "--in-process",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["geometry_calibration"]["views"], cal_s);
+
+    // Position error per station on the calibrated rig no worse than on a perfect one (the
+    // same Monte Carlo seeds; within 3 standard errors of their difference plus the
+    // calibration's own 3-sigma), where the uncalibrated rig is millimetres off.
+    let perfect = tmp.path().join("perfect.yaml");
+    std::fs::write(&perfect, perfect_rig(&std::fs::read_to_string(&config).unwrap())).unwrap();
+    let mc = |cfg: &Path, name: &str| {
+        let dir = tmp.path().join(name);
+        let o = testbed(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "run",
+            "--simulate",
+            "--direct",
+            "--monte-carlo",
+            "10",
+            "--out",
+            dir.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        station_errors_mm(&dir)
+    };
+    let (calibrated, ideal) = (mc(&config, "mc-calibrated"), mc(&perfect, "mc-perfect"));
+    let bound_mm = 3.0 * rec.position_sigma_m * 1e3;
+    for (k, ((a, sa), (b, sb))) in calibrated.iter().zip(&ideal).enumerate() {
+        let slack = 3.0 * (sa * sa + sb * sb).sqrt() + bound_mm;
+        assert!(
+            a <= &(b + slack),
+            "station {k}: {a:.3} mm calibrated, {b:.3} mm perfect (slack {slack:.3})"
+        );
+    }
+}

@@ -10,6 +10,8 @@
 use std::path::Path;
 use std::process::Command;
 
+mod common;
+
 fn testbed(config: &Path, args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_testbed"))
         .arg("--config")
@@ -25,7 +27,8 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let text =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
             .unwrap();
-    let text = text
+    // The map's truth error is measured against the stage's truth: a perfect rig here.
+    let text = common::perfect_rig(&text)
         .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", "stations_m: [0.5, 0.35, 0.25]", 1)
         .replacen("frames_per_station: 20", "frames_per_station: 10", 1)
         .replacen("steady_state_after: 10 ", "steady_state_after: 5 ", 1);
@@ -183,6 +186,8 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     let text =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
             .unwrap();
+    // Errors against the stage's truth: a perfect rig here.
+    let text = common::perfect_rig(&text);
     let edit = |stations: &str, turntable: &str, frames: u32| {
         text.replacen(
             "stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]",

@@ -6,11 +6,21 @@
 use std::path::Path;
 use std::process::Command;
 
+/// The shipped config's text with the simulated rig built exactly as it believes itself
+/// (`simulator.as_built: null`): for tests of the estimator and the detectors, not of the
+/// rig's geometry, whose error would otherwise sit in every truth.
+pub fn perfect_rig(text: &str) -> String {
+    let start = text.find("\n  as_built:").expect("the shipped config has simulator.as_built") + 1;
+    let end = text[start..].find("\n\n").map_or(text.len(), |e| start + e + 1);
+    format!("{}  as_built: null\n{}", &text[..start], &text[end..])
+}
+
 pub fn short_config(dir: &Path, stations: &str, frames: u32) -> std::path::PathBuf {
     let text =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config.yaml"))
             .unwrap();
-    let text = text
+    // A perfect rig: these tests are of the plumbing, their error bounds of the estimator.
+    let text = perfect_rig(&text)
         .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", &format!("stations_m: {stations}"), 1)
         .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
         .replacen("steady_state_after: 10 ", "steady_state_after: 2 ", 1)

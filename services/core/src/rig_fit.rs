@@ -82,6 +82,8 @@ pub enum FitError {
          projects behind the camera under the believed geometry"
     )]
     BehindCamera { view: usize, rail_mm: f64, table_deg: f64, id: u32 },
+    #[error("the fit broke down: {0}")]
+    Degenerate(String),
 }
 
 /// How the corners are weighted: the estimator's noise model (face-on sigma, grown as
@@ -237,22 +239,16 @@ pub fn fit(
     let problem = Problem { believed, camera, rows, about, views };
     let n = PARAMETERS.len();
     let mut x = DVector::zeros(n);
-    let r0 = problem.residuals(&x).expect("checked above");
-    let rms_before_px = rms_px(&r0, &problem.rows);
+    let mut at = Linearized::at(&problem, &x)?;
+    let rms_before_px = rms_px(&at.r, &problem.rows);
     let mut iterations = 0;
-    let (svd, r) = loop {
-        let r = problem.residuals(&x).expect("every step is checked");
-        let j = problem.jacobian(&x).expect("every step is checked");
-        let svd = j.svd(true, true);
+    while iterations < MAX_ITERATIONS {
         iterations += 1;
-        if iterations > MAX_ITERATIONS {
-            break (svd, r);
-        }
         // Gauss-Newton on the observed subspace: the minimum-norm step, so unobserved
         // directions keep the believed values. Halved while it would not lower the cost (or
         // would put a corner behind the camera).
-        let step = -truncated_solve(&svd, &r);
-        let cost = r.norm_squared();
+        let step = -at.solve();
+        let cost = at.r.norm_squared();
         let mut t = 1.0;
         let next = loop {
             let trial = &x + &step * t;
@@ -262,18 +258,18 @@ pub fn fit(
                 _ => t *= 0.5,
             }
         };
-        let Some(next) = next else { break (svd, r) };
+        let Some(next) = next else { break };
         let moved = (&next - &x).norm();
         x = next;
+        at = Linearized::at(&problem, &x)?;
         if moved < 1e-7 {
-            let r = problem.residuals(&x).expect("accepted above");
-            let j = problem.jacobian(&x).expect("accepted above");
-            break (j.svd(true, true), r);
+            break;
         }
-    };
-    let dof = (r.len() as f64 - rank(&svd) as f64).max(1.0);
+    }
+    let r = &at.r;
+    let dof = (r.len() as f64 - at.observed.iter().filter(|o| **o).count() as f64).max(1.0);
     let variance_factor = r.norm_squared() / dof;
-    let (covariance, unobserved) = covariance(&svd, variance_factor);
+    let (covariance, unobserved) = at.covariance(variance_factor);
     let scale = DVector::from_element(n, UNIT);
     let residuals = problem
         .rows
@@ -295,56 +291,61 @@ pub fn fit(
         unobserved,
         corners: problem.rows.len(),
         rms_before_px,
-        rms_after_px: rms_px(&r, &problem.rows),
+        rms_after_px: rms_px(r, &problem.rows),
         variance_factor,
         iterations,
         residuals,
     })
 }
 
-fn observed(svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>) -> Vec<bool> {
-    let max = svd.singular_values.max();
-    svd.singular_values.iter().map(|s| *s > RANK_TOLERANCE * max).collect()
+/// The whitened residuals at a point and the SVD of their Jacobian, `J = U S V^T`.
+struct Linearized {
+    r: DVector<f64>,
+    u: DMatrix<f64>,
+    s: DVector<f64>,
+    vt: DMatrix<f64>,
+    /// Per singular direction: observed (above RANK_TOLERANCE of the largest).
+    observed: Vec<bool>,
 }
 
-fn rank(svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>) -> usize {
-    observed(svd).into_iter().filter(|o| *o).count()
-}
-
-/// `J^+ r` over the observed singular directions.
-fn truncated_solve(
-    svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>,
-    r: &DVector<f64>,
-) -> DVector<f64> {
-    let (u, vt) = (svd.u.as_ref().expect("computed"), svd.v_t.as_ref().expect("computed"));
-    let mut x = DVector::zeros(vt.ncols());
-    for (i, keep) in observed(svd).into_iter().enumerate() {
-        if keep {
-            let c = u.column(i).dot(r) / svd.singular_values[i];
-            x += vt.row(i).transpose() * c;
-        }
+impl Linearized {
+    fn at(problem: &Problem, x: &DVector<f64>) -> Result<Self, FitError> {
+        let (Some(r), Some(j)) = (problem.residuals(x), problem.jacobian(x)) else {
+            return Err(FitError::Degenerate("a corner went behind the camera".into()));
+        };
+        let svd = j.svd(true, true);
+        let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+            return Err(FitError::Degenerate("the SVD returned no singular vectors".into()));
+        };
+        let max = svd.singular_values.max();
+        let observed = svd.singular_values.iter().map(|s| *s > RANK_TOLERANCE * max).collect();
+        Ok(Linearized { r, u, s: svd.singular_values, vt, observed })
     }
-    x
-}
 
-/// `s2 (J^T J)^+` over the observed directions (working units), and the unobserved ones.
-fn covariance(
-    svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>,
-    s2: f64,
-) -> (DMatrix<f64>, Vec<DVector<f64>>) {
-    let vt = svd.v_t.as_ref().expect("computed");
-    let n = vt.ncols();
-    let mut cov = DMatrix::zeros(n, n);
-    let mut open = Vec::new();
-    for (i, keep) in observed(svd).into_iter().enumerate() {
-        let v = vt.row(i).transpose();
-        if keep {
-            cov += &v * v.transpose() * (s2 / svd.singular_values[i].powi(2));
-        } else {
-            open.push(v);
+    /// `J^+ r` over the observed singular directions.
+    fn solve(&self) -> DVector<f64> {
+        let mut x = DVector::zeros(self.vt.ncols());
+        for (i, _) in self.observed.iter().enumerate().filter(|(_, o)| **o) {
+            x += self.vt.row(i).transpose() * (self.u.column(i).dot(&self.r) / self.s[i]);
         }
+        x
     }
-    (cov, open)
+
+    /// `s2 (J^T J)^+` over the observed directions (working units), and the unobserved ones.
+    fn covariance(&self, s2: f64) -> (DMatrix<f64>, Vec<DVector<f64>>) {
+        let n = self.vt.ncols();
+        let mut cov = DMatrix::zeros(n, n);
+        let mut open = Vec::new();
+        for (i, observed) in self.observed.iter().enumerate() {
+            let v = self.vt.row(i).transpose();
+            if *observed {
+                cov += &v * v.transpose() * (s2 / self.s[i].powi(2));
+            } else {
+                open.push(v);
+            }
+        }
+        (cov, open)
+    }
 }
 
 /// A direction in parameter space in words: its components above 0.2, largest first.

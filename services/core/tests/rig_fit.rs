@@ -3,6 +3,9 @@
 //! started from what the rig believes (`stage.geometry`). The rendered, end-to-end version
 //! runs in orchestrator/tests/cli.rs (`calibrate rig --simulate`).
 
+// A test states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use nalgebra::{DVector, Vector2, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -142,18 +145,20 @@ fn over_twenty_calibrations_every_parameter_lands_within_its_three_sigma() {
         }
         nees.push(chi2);
         if seed == 1 {
-            for i in 0..PARAMETERS.len() {
+            for (i, name) in PARAMETERS.iter().enumerate() {
                 let (unit, k) =
                     if rig_fit::is_angle(i) { ("deg", 1f64.to_degrees()) } else { ("um", 1e6) };
-                println!("{:<24} sigma {:9.4} {unit}", PARAMETERS[i], f.sigma(i) * k);
+                println!("{name:<24} sigma {:9.4} {unit}", f.sigma(i) * k);
             }
         }
-        // Targets of issue 18 at this noise: mount offset <= 30 um, rotations <= 0.01 deg.
-        for i in 1..3 {
-            assert!(f.sigma(i) < 30e-6, "{}: {} um", PARAMETERS[i], f.sigma(i) * 1e6);
-        }
-        for i in 3..6 {
-            assert!(f.sigma(i).to_degrees() < 0.01, "{}", PARAMETERS[i]);
+        // Targets of issue 18 at this noise: mount offset across the rail <= 30 um (along it
+        // only its sum with the rail zero is observed), mount rotation <= 0.01 deg.
+        for (i, name) in PARAMETERS.iter().enumerate() {
+            match i {
+                1 | 2 => assert!(f.sigma(i) < 30e-6, "{name}: {} um", f.sigma(i) * 1e6),
+                3..=5 => assert!(f.sigma(i).to_degrees() < 0.01, "{name}"),
+                _ => {}
+            }
         }
     }
     // Per-parameter z-scores pooled: their mean square is 1 for an honest covariance (the

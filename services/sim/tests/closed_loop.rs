@@ -18,8 +18,13 @@ use testbed_core::Config;
 use testbed_sim::direct::DirectSimulator;
 use testbed_sim::direct_run::{run_direct, DirectRunOptions, InitialGuess};
 
+/// The shipped config on a rig built exactly as it believes itself: these tests are of the
+/// filter, and the as-built rig's geometry error (issue 18) would sit in every truth.
 fn shipped() -> Config {
-    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap()
+    let mut c =
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+    c.simulator.as_built = None;
+    c
 }
 
 /// The original testbed's conditions: isotropic pixel noise in the simulator and the filter.

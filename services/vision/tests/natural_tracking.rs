@@ -25,8 +25,10 @@ use testbed_vision::natural::{NaturalTracker, Prior};
 
 #[test]
 fn tracks_land_on_their_landmarks_at_every_range() {
-    let config =
+    let mut config =
         Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+    // Tracks are checked against the rig's truth: a rig built as it believes itself.
+    config.simulator.as_built = None;
     let body = Body::from_config(&config.body).unwrap();
     let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
     let mut renderer = scene::renderer(&config, &body, markers).unwrap();
