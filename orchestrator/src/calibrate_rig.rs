@@ -17,7 +17,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use nalgebra::Vector2;
 use serde::Serialize;
-use testbed_core::config::{edit, Mode, StageGeometry};
+use testbed_core::config::{edit, Mode, RigCalibration, StageGeometry};
 use testbed_core::rig::Rig;
 use testbed_core::rig_fit::{self, Fit, Noise, View, PARAMETERS};
 use testbed_core::Config;
@@ -63,6 +63,10 @@ pub struct RigArgs {
     /// beyond 75 (README, "Is the filter consistent?"); a calibration can afford to be picky.
     #[arg(long, default_value_t = 70.0)]
     pub max_incidence_deg: f64,
+    /// With --simulate: N calibrations with independent noise, and how their errors against the
+    /// as-built rig compare with the sigmas they report.
+    #[arg(long, requires = "simulate", conflicts_with = "write")]
+    pub monte_carlo: Option<u32>,
     /// Fit the views of an earlier calibration (its views.csv) instead of taking new ones.
     #[arg(long, conflicts_with_all = ["simulate", "domain"])]
     pub from: Option<PathBuf>,
@@ -87,21 +91,47 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
+    match args.monte_carlo {
+        None => {
+            let (fit, record) = calibrate(config_path, config, args, &plan, &args.out)?;
+            if args.write {
+                write_geometry(config_path, &fit.geometry, &record)?;
+                println!(
+                    "wrote stage.geometry (and stage.geometry.calibrated) into {}",
+                    config_path.display()
+                );
+            }
+        }
+        Some(n) => monte_carlo(config_path, config, args, &plan, n)?,
+    }
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
+/// One calibration into `out`: the sweep (or the views of --from), the fit, the report and
+/// calibration.json.
+fn calibrate(
+    config_path: &Path,
+    config: &Config,
+    args: &RigArgs,
+    plan: &[(f64, f64)],
+    out: &Path,
+) -> Result<(Fit, RigCalibration)> {
     let started = Instant::now();
     let views = if let Some(dir) = &args.from {
         read_views(&dir.join("views.csv"))?
     } else if args.simulate {
         let domain = format!("{}-calibrate-{}", config.ipc.domain, std::process::id());
-        let pipeline = SimulatedPipeline::start(config_path, &args.out, &domain, args.time_scale)?;
-        let views = collect(config, &domain, &plan, args.frames);
+        let pipeline = SimulatedPipeline::start(config_path, out, &domain, args.time_scale)?;
+        let views = collect(config, &domain, plan, args.frames);
         pipeline.stop()?;
         views?
     } else {
         let domain = args.domain.clone().unwrap_or_else(|| config.ipc.domain.clone());
-        collect(config, &domain, &plan, args.frames)?
+        collect(config, &domain, plan, args.frames)?
     };
     let sweep_s = started.elapsed().as_secs_f64();
-    write_views(&args.out.join("views.csv"), &views)?;
+    write_views(&out.join("views.csv"), &views)?;
     let body = testbed_core::body::Body::from_config(&config.body)?;
     let fit = rig_fit::fit(
         &config.stage.geometry,
@@ -122,9 +152,9 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
         position_sigma_m * 1e6,
         attitude_sigma_deg
     );
-    let record = testbed_core::config::RigCalibration {
+    let record = RigCalibration {
         at: humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string(),
-        views: args.out.display().to_string(),
+        views: out.display().to_string(),
         position_sigma_m,
         attitude_sigma_deg,
         rms_px: fit.rms_after_px,
@@ -142,18 +172,100 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
     let stations = at_stations(config, &fit, simulated);
     print!("{}", stations_table(&stations));
     std::fs::write(
-        args.out.join("calibration.json"),
+        out.join("calibration.json"),
         serde_json::to_string_pretty(&Record::of(&fit, &record, sweep_s, simulated, stations))?
             + "\n",
     )?;
-    if args.write {
-        write_geometry(config_path, &fit.geometry, &record)?;
-        println!(
-            "wrote stage.geometry (and stage.geometry.calibrated) into {}",
-            config_path.display()
+    Ok((fit, record))
+}
+
+/// N simulated calibrations with independent render and detector noise (simulator.seed, then
+/// the next N - 1), each in `out/runs/NNN/`; the report says per run station how the fitted
+/// camera pose's error against the as-built rig compares with its reported 1-sigma.
+fn monte_carlo(
+    config_path: &Path,
+    config: &Config,
+    args: &RigArgs,
+    plan: &[(f64, f64)],
+    n: u32,
+) -> Result<()> {
+    if config.simulator.as_built.is_none() {
+        bail!("--monte-carlo checks the fit against simulator.as_built, which is null here");
+    }
+    let mut errors: Vec<Vec<(f64, f64, f64, f64)>> = Vec::new();
+    for k in 0..n {
+        let dir = args.out.join("runs").join(format!("{k:03}"));
+        std::fs::create_dir_all(&dir)?;
+        let copy = dir.join("config.yaml");
+        std::fs::copy(config_path, &copy)?;
+        let seed = config.simulator.seed + k as u64;
+        edit::set_in_place(&copy, "simulator", &[("seed", seed.to_string())])?;
+        let c = Config::load(&copy)?;
+        println!("calibration {}/{n} (simulator.seed {seed})", k + 1);
+        let (fit, _) = calibrate(&copy, &c, args, plan, &dir)?;
+        errors.push(
+            at_stations(&c, &fit, true)
+                .iter()
+                .map(|s| {
+                    (
+                        s.position_error_m.unwrap_or(f64::NAN),
+                        s.position_sigma_m,
+                        s.attitude_error_deg.unwrap_or(f64::NAN),
+                        s.attitude_sigma_deg,
+                    )
+                })
+                .collect(),
         );
     }
-    println!("wrote {}", args.out.display());
+    let stations = run_stations(config);
+    let mut table = format!(
+        "\n# Rig calibration Monte Carlo ({n} simulated calibrations)\n\nPer run station, the \
+         fitted camera pose against simulator.as_built: RMS error, mean reported 1-sigma, their \
+         ratio (1 when the covariance is honest) and how many errors lie within 3 sigma.\n\n\
+         | station | position RMS (um) | 1-sigma (um) | ratio | within 3 sigma | attitude RMS \
+         (deg) | 1-sigma (deg) | ratio | within 3 sigma |\n|---|---|---|---|---|---|---|---|---|\n"
+    );
+    let mut json = Vec::new();
+    for (i, st) in stations.iter().enumerate() {
+        let col = |f: fn(&(f64, f64, f64, f64)) -> f64| -> Vec<f64> {
+            errors.iter().map(|e| f(&e[i])).collect()
+        };
+        let rms = |x: &[f64]| (x.iter().map(|v| v * v).sum::<f64>() / x.len() as f64).sqrt();
+        let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+        let (pe, ps, ae, asg) = (col(|e| e.0), col(|e| e.1), col(|e| e.2), col(|e| e.3));
+        let within =
+            |e: &[f64], s: &[f64]| e.iter().zip(s).filter(|(e, s)| **e < 3.0 * **s).count();
+        table += &format!(
+            "| {:.2} m, {:.0} deg | {:.1} | {:.1} | {:.2} | {}/{n} | {:.4} | {:.4} | {:.2} | {}/{n} |\n",
+            st.0,
+            st.1,
+            rms(&pe) * 1e6,
+            mean(&ps) * 1e6,
+            rms(&pe) / mean(&ps),
+            within(&pe, &ps),
+            rms(&ae),
+            mean(&asg),
+            rms(&ae) / mean(&asg),
+            within(&ae, &asg),
+        );
+        json.push(serde_json::json!({
+            "standoff_m": st.0,
+            "turntable_deg": st.1,
+            "position_rms_m": rms(&pe),
+            "position_sigma_m": mean(&ps),
+            "position_within_3_sigma": within(&pe, &ps),
+            "attitude_rms_deg": rms(&ae),
+            "attitude_sigma_deg": mean(&asg),
+            "attitude_within_3_sigma": within(&ae, &asg),
+        }));
+    }
+    print!("{table}");
+    std::fs::write(args.out.join("monte_carlo.md"), &table)?;
+    std::fs::write(
+        args.out.join("monte_carlo.json"),
+        serde_json::to_string_pretty(&serde_json::json!({ "calibrations": n, "stations": json }))?
+            + "\n",
+    )?;
     Ok(())
 }
 
@@ -371,9 +483,9 @@ fn write_views(path: &Path, views: &[View]) -> Result<()> {
 /// configured run's stations: what the truth inherits from the geometry.
 fn worst_pose_sigma(config: &Config, fit: &Fit, views: &[View]) -> (f64, f64) {
     let rig = Rig::from_config(&fit.geometry);
-    let run = config.run.turntable_deg.iter().flat_map(|deg| {
-        config.run.stations_m.iter().map(|d| (rig.rail_for_standoff(*d), deg.to_radians()))
-    });
+    let run = run_stations(config)
+        .into_iter()
+        .map(|(d, deg)| (rig.rail_for_standoff(d), deg.to_radians()));
     views
         .iter()
         .map(|v| (v.rail_m, v.turntable_rad))
@@ -456,6 +568,16 @@ struct AtStation {
     attitude_error_deg: Option<f64>,
 }
 
+/// The configured run's stations: (stand-off m, turntable deg).
+fn run_stations(config: &Config) -> Vec<(f64, f64)> {
+    config
+        .run
+        .turntable_deg
+        .iter()
+        .flat_map(|deg| config.run.stations_m.iter().map(move |d| (*d, *deg)))
+        .collect()
+}
+
 fn at_stations(config: &Config, fit: &Fit, simulated: bool) -> Vec<AtStation> {
     let (fitted, built, believed) = (
         Rig::from_config(&fit.geometry),
@@ -463,27 +585,26 @@ fn at_stations(config: &Config, fit: &Fit, simulated: bool) -> Vec<AtStation> {
         Rig::from_config(&config.stage.geometry),
     );
     let known = simulated && config.simulator.as_built.is_some();
-    let mut out = Vec::new();
-    for deg in &config.run.turntable_deg {
-        for d in &config.run.stations_m {
-            let (rail, table) = (believed.rail_for_standoff(*d), deg.to_radians());
+    run_stations(config)
+        .into_iter()
+        .map(|(d, deg)| {
+            let (rail, table) = (believed.rail_for_standoff(d), deg.to_radians());
             let b = built.camera_pose(rail, table);
             let (before, after) =
                 (believed.camera_pose(rail, table), fitted.camera_pose(rail, table));
             let (sp, sa) = fit.pose_sigma(rail, table);
-            out.push(AtStation {
-                standoff_m: *d,
-                turntable_deg: *deg,
+            AtStation {
+                standoff_m: d,
+                turntable_deg: deg,
                 position_sigma_m: sp,
                 attitude_sigma_deg: sa.to_degrees(),
                 position_error_before_m: known.then(|| (before.p - b.p).norm()),
                 position_error_m: known.then(|| (after.p - b.p).norm()),
                 attitude_error_before_deg: known.then(|| before.q.angle_to(&b.q).to_degrees()),
                 attitude_error_deg: known.then(|| after.q.angle_to(&b.q).to_degrees()),
-            });
-        }
-    }
-    out
+            }
+        })
+        .collect()
 }
 
 fn stations_table(rows: &[AtStation]) -> String {
@@ -520,7 +641,7 @@ fn stations_table(rows: &[AtStation]) -> String {
 
 #[derive(Serialize)]
 struct Record<'a> {
-    calibration: &'a testbed_core::config::RigCalibration,
+    calibration: &'a RigCalibration,
     geometry: &'a StageGeometry,
     believed: &'a StageGeometry,
     parameters: Vec<Parameter>,
@@ -547,7 +668,7 @@ struct Parameter {
 impl<'a> Record<'a> {
     fn of(
         fit: &'a Fit,
-        calibration: &'a testbed_core::config::RigCalibration,
+        calibration: &'a RigCalibration,
         sweep_s: f64,
         simulated: bool,
         stations: Vec<AtStation>,
@@ -582,11 +703,7 @@ fn vec3(a: [f64; 3], digits: usize) -> String {
     format!("[{:.digits$}, {:.digits$}, {:.digits$}]", a[0], a[1], a[2])
 }
 
-fn write_geometry(
-    path: &Path,
-    g: &StageGeometry,
-    record: &testbed_core::config::RigCalibration,
-) -> Result<()> {
+fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Result<()> {
     let calibrated = format!(
         "{{ at: \"{}\", views: \"{}\", position_sigma_m: {:.3e}, attitude_sigma_deg: {:.3e}, rms_px: {:.4} }}",
         record.at, record.views, record.position_sigma_m, record.attitude_sigma_deg, record.rms_px
