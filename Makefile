@@ -7,15 +7,22 @@ RUN := data/runs/$(shell date -u +%Y%m%dT%H%M%SZ)
 setup:
 	@scripts/setup.sh
 
+# The simulated rig is built imperfectly (simulator.as_built), as a real one is: the demo
+# calibrates its geometry first, into a copy of config.yaml that every later step uses.
+CONFIG := $(RUN)-config.yaml
+TESTBED := ./target/release/testbed --config $(CONFIG)
+
 demo: setup
 	cargo build --release -p testbed
-	./target/release/testbed run --simulate --mode aruco --time-scale 0.05 --record $(RUN)-pipeline/frames --out $(RUN)-pipeline
-	./target/release/testbed map build --from $(RUN)-pipeline --out $(RUN)-natural_map.bin
-	./target/release/testbed run --simulate --mode natural --map $(RUN)-natural_map.bin --time-scale 0.05 --out $(RUN)-natural
-	./target/release/testbed compare $(RUN)-pipeline $(RUN)-natural --out $(RUN)-compare
-	./target/release/testbed run --simulate --direct --in-process --out $(RUN)
-	./target/release/testbed run --simulate --direct --monte-carlo 50 --out $(RUN)-monte-carlo
-	./target/release/testbed diagram --out $(RUN)/rig.svg
+	mkdir -p data/runs && cp -n config.yaml $(CONFIG)
+	$(TESTBED) calibrate rig --simulate --write --out $(RUN)-calibration
+	$(TESTBED) run --simulate --mode aruco --time-scale 0.05 --record $(RUN)-pipeline/frames --out $(RUN)-pipeline
+	$(TESTBED) map build --from $(RUN)-pipeline --out $(RUN)-natural_map.bin
+	$(TESTBED) run --simulate --mode natural --map $(RUN)-natural_map.bin --time-scale 0.05 --out $(RUN)-natural
+	$(TESTBED) compare $(RUN)-pipeline $(RUN)-natural --out $(RUN)-compare
+	$(TESTBED) run --simulate --direct --in-process --out $(RUN)
+	$(TESTBED) run --simulate --direct --monte-carlo 50 --out $(RUN)-monte-carlo
+	$(TESTBED) diagram --out $(RUN)/rig.svg
 
 test: setup
 	cargo test --workspace --locked

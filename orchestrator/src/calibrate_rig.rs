@@ -17,6 +17,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use nalgebra::Vector2;
 use serde::Serialize;
+use testbed_analysis::calibration_figures::StationTruth;
 use testbed_core::config::{edit, Mode, RigCalibration, StageGeometry};
 use testbed_core::rig::Rig;
 use testbed_core::rig_fit::{self, Fit, Noise, View, PARAMETERS};
@@ -171,6 +172,17 @@ fn calibrate(
     };
     let stations = at_stations(config, &fit, simulated);
     print!("{}", stations_table(&stations));
+    let truths: Vec<_> = stations
+        .iter()
+        .map(|s| StationTruth {
+            standoff_m: s.standoff_m,
+            position_sigma_m: s.position_sigma_m,
+            attitude_sigma_deg: s.attitude_sigma_deg,
+            before: s.position_error_before_m.zip(s.attitude_error_before_deg),
+            after: s.position_error_m.zip(s.attitude_error_deg),
+        })
+        .collect();
+    testbed_analysis::calibration_figures::calibration(&truths, out)?;
     std::fs::write(
         out.join("calibration.json"),
         serde_json::to_string_pretty(&Record::of(&fit, &record, sweep_s, simulated, stations))?
@@ -453,16 +465,22 @@ fn collect(config: &Config, domain: &str, plan: &[(f64, f64)], frames: u32) -> R
 fn read_views(path: &Path) -> Result<Vec<View>> {
     let mut r =
         csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut views: Vec<View> = Vec::new();
+    // Rows come grouped by view, in order; a view with no corners has no rows.
+    let (mut views, mut last): (Vec<View>, Option<usize>) = (Vec::new(), None);
     for (line, row) in r.deserialize::<(usize, f64, f64, u32, f64, f64)>().enumerate() {
         let (i, rail_m, turntable_rad, id, u, v) =
             row.with_context(|| format!("{}: row {}", path.display(), line + 1))?;
-        if i == views.len() {
-            views.push(View { rail_m, turntable_rad, corners: Vec::new() });
-        } else if i + 1 != views.len() {
-            bail!("{}: row {}: view {i} out of order", path.display(), line + 1);
+        match last {
+            Some(l) if i < l => {
+                bail!("{}: row {}: view {i} out of order", path.display(), line + 1)
+            }
+            Some(l) if i == l => {}
+            _ => views.push(View { rail_m, turntable_rad, corners: Vec::new() }),
         }
-        views[i].corners.push((id, Vector2::new(u, v)));
+        last = Some(i);
+        if let Some(view) = views.last_mut() {
+            view.corners.push((id, Vector2::new(u, v)));
+        }
     }
     Ok(views)
 }

@@ -2,6 +2,7 @@
 //! Everything here is computed from `run.csv` rows alone, so any figure can be reproduced
 //! from the CSV.
 
+pub mod calibration_figures;
 pub mod chi2;
 pub mod compare;
 pub mod errors;
