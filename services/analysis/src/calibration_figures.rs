@@ -68,15 +68,24 @@ where
             .y_desc(if attitude { "camera attitude (deg)" } else { "camera position (um)" })
             .label_style(("sans-serif", 14))
             .draw()?;
-        let curves: [(&str, RGBColor, Box<dyn Fn(&StationTruth) -> Option<f64>>); 4] = [
-            ("error, believed geometry", RED, Box::new(move |s| pick(s).1)),
-            ("error, fitted geometry", BLUE, Box::new(move |s| pick(s).2)),
-            ("fitted geometry's 1-sigma", BLACK, Box::new(move |s| Some(pick(s).0))),
-            ("3-sigma", RGBColor(150, 150, 150), Box::new(move |s| Some(3.0 * pick(s).0))),
+        let picked: Vec<_> = stations.iter().map(|s| (s.standoff_m, pick(s))).collect();
+        let curves = [
+            ("error, believed geometry", RED, picked.iter().map(|(x, p)| (*x, p.1)).collect()),
+            ("error, fitted geometry", BLUE, picked.iter().map(|(x, p)| (*x, p.2)).collect()),
+            (
+                "fitted geometry's 1-sigma",
+                BLACK,
+                picked.iter().map(|(x, p)| (*x, Some(p.0))).collect(),
+            ),
+            (
+                "3-sigma",
+                RGBColor(150, 150, 150),
+                picked.iter().map(|(x, p)| (*x, Some(3.0 * p.0))).collect::<Vec<_>>(),
+            ),
         ];
-        for (name, color, f) in curves {
+        for (name, color, values) in curves {
             let pts: Vec<(f64, f64)> =
-                stations.iter().filter_map(|s| f(s).map(|v| (s.standoff_m, v))).collect();
+                values.into_iter().filter_map(|(x, v)| v.map(|v| (x, v))).collect();
             if pts.is_empty() {
                 continue;
             }
