@@ -87,6 +87,16 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
         bail!("--frames 0: at least one frame per view");
     }
     let plan = plan(config, args)?;
+    let (moves_s, frames_s) = rig_seconds(config, &plan, args.frames);
+    println!(
+        "{} views x {} frames; on the rig's stage about {:.1} min ({:.0} s of moves, {:.0} s \
+         of frames, besides detection)",
+        plan.len(),
+        args.frames,
+        (moves_s + frames_s) / 60.0,
+        moves_s,
+        frames_s
+    );
     if args.out.exists() {
         bail!("{}: already exists; a calibration is never overwritten", args.out.display());
     }
@@ -138,11 +148,7 @@ fn calibrate(
         &config.stage.geometry,
         &testbed_core::camera::Camera::from_config(&config.camera),
         &testbed_core::landmarks::LandmarkMap::from_body(&body),
-        Noise {
-            sigma_pixel: config.estimator.sigma_pixel,
-            oblique: config.estimator.oblique_noise,
-            max_incidence_deg: args.max_incidence_deg,
-        },
+        noise(config, args),
         &views,
     )?;
     let (position_sigma_m, attitude_sigma_deg) = worst_pose_sigma(config, &fit, &views);
@@ -204,6 +210,25 @@ fn monte_carlo(
     if config.simulator.as_built.is_none() {
         bail!("--monte-carlo checks the fit against simulator.as_built, which is null here");
     }
+    // Each parameter's truth in the fit's own terms: the fit of noiseless views of the
+    // as-built rig over the same plan (unobserved combinations at their minimum-norm values,
+    // as every fit leaves them).
+    let body = testbed_core::body::Body::from_config(&config.body)?;
+    let (camera, map) = (
+        testbed_core::camera::Camera::from_config(&config.camera),
+        testbed_core::landmarks::LandmarkMap::from_body(&body),
+    );
+    let exact = rig_fit::projected_views(
+        &Rig::from_config(&config.true_geometry()),
+        &camera,
+        &map,
+        &body.ellipsoid,
+        plan,
+        args.max_incidence_deg,
+        config.simulator.edge_margin_px,
+    );
+    let truth = rig_fit::fit(&config.stage.geometry, &camera, &map, noise(config, args), &exact)?;
+    let mut z: Vec<Vec<Option<f64>>> = Vec::new();
     let mut errors: Vec<Vec<(f64, f64, f64, f64)>> = Vec::new();
     for k in 0..n {
         let dir = args.out.join("runs").join(format!("{k:03}"));
@@ -215,6 +240,13 @@ fn monte_carlo(
         let c = Config::load(&copy)?;
         println!("calibration {}/{n} (simulator.seed {seed})", k + 1);
         let (fit, _) = calibrate(&copy, &c, args, plan, &dir)?;
+        z.push(
+            (0..PARAMETERS.len())
+                .map(|i| {
+                    (!fit.unobserved(i)).then(|| (fit.delta[i] - truth.delta[i]) / fit.sigma(i))
+                })
+                .collect(),
+        );
         errors.push(
             at_stations(&c, &fit, true)
                 .iter()
@@ -271,35 +303,58 @@ fn monte_carlo(
             "attitude_within_3_sigma": within(&ae, &asg),
         }));
     }
+    table += "\nPer parameter, the fitted change against the as-built rig's (a noiseless fit of \
+              the same views) in units of the reported 1-sigma: RMS z (1 when honest) and how \
+              many within 3 sigma.\n\n| parameter | RMS z | within 3 sigma |\n|---|---|---|\n";
+    let mut per_parameter = Vec::new();
+    for (i, name) in PARAMETERS.iter().enumerate() {
+        let zs: Vec<f64> = z.iter().filter_map(|run| run[i]).collect();
+        if zs.is_empty() {
+            table += &format!("| {name} | not observed | |\n");
+            continue;
+        }
+        let rms = (zs.iter().map(|v| v * v).sum::<f64>() / zs.len() as f64).sqrt();
+        let within = zs.iter().filter(|v| v.abs() < 3.0).count();
+        table += &format!("| {name} | {rms:.2} | {within}/{} |\n", zs.len());
+        per_parameter.push(serde_json::json!({ "name": name, "rms_z": rms, "within_3_sigma": within, "n": zs.len() }));
+    }
     print!("{table}");
     std::fs::write(args.out.join("monte_carlo.md"), &table)?;
     std::fs::write(
         args.out.join("monte_carlo.json"),
-        serde_json::to_string_pretty(&serde_json::json!({ "calibrations": n, "stations": json }))?
-            + "\n",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "calibrations": n,
+            "stations": json,
+            "parameters": per_parameter,
+        }))? + "\n",
     )?;
     Ok(())
 }
 
-/// The views of the sweep: (rail m, turntable rad), stations in the order given within each
-/// angle, every one inside the rail's soft limits.
+/// The views of the sweep: (rail m, turntable rad), every one inside the rail's soft limits.
 fn plan(config: &Config, args: &RigArgs) -> Result<Vec<(f64, f64)>> {
     let rig = Rig::from_config(&config.stage.geometry);
     let travel = config.stage.rail.travel;
     let mut out = Vec::new();
-    for &deg in &args.turntable_deg {
-        for &d in &args.stations_m {
-            let rail = rig.rail_for_standoff(d);
-            if !(0.0..=travel).contains(&rail) || !d.is_finite() {
-                bail!(
-                    "--stations-m {d}: rail position {:.1} mm is outside [0, {:.1}] mm \
-                     (stage.rail.travel, stage.geometry.rail_zero_m)",
-                    rail * 1e3,
-                    travel * 1e3
-                );
-            }
-            out.push((rail, deg.rem_euclid(360.0).to_radians()));
+    // Station by station, the angles serpentine: the rail is the slow axis (all of its travel
+    // once), the table turns back and forth between neighbouring angles.
+    for (k, &d) in args.stations_m.iter().enumerate() {
+        let rail = rig.rail_for_standoff(d);
+        if !(0.0..=travel).contains(&rail) || !d.is_finite() {
+            bail!(
+                "--stations-m {d}: rail position {:.1} mm is outside [0, {:.1}] mm \
+                 (stage.rail.travel, stage.geometry.rail_zero_m)",
+                rail * 1e3,
+                travel * 1e3
+            );
         }
+        let mut angles: Vec<f64> =
+            args.turntable_deg.iter().map(|deg| deg.rem_euclid(360.0).to_radians()).collect();
+        angles.sort_by(f64::total_cmp);
+        if k % 2 == 1 {
+            angles.reverse();
+        }
+        out.extend(angles.into_iter().map(|a| (rail, a)));
     }
     if args.stations_m.len() < 2 || args.turntable_deg.len() < 2 {
         bail!(
@@ -308,6 +363,27 @@ fn plan(config: &Config, args: &RigArgs) -> Result<Vec<(f64, f64)>> {
         );
     }
     Ok(out)
+}
+
+/// The corners' weights: the estimator's noise model, and the incidence cut of --max-incidence-deg.
+fn noise(config: &Config, args: &RigArgs) -> Noise {
+    Noise {
+        sigma_pixel: config.estimator.sigma_pixel,
+        oblique: config.estimator.oblique_noise,
+        max_incidence_deg: args.max_incidence_deg,
+    }
+}
+
+/// How long the sweep takes on the rig's stage (s): the moves by the stage's own plan from
+/// home, and the frames at `run.frame_interval_s`.
+fn rig_seconds(config: &Config, plan: &[(f64, f64)], frames: u32) -> (f64, f64) {
+    let moves: f64 = std::iter::once((0.0, 0.0))
+        .chain(plan.iter().copied())
+        .collect::<Vec<_>>()
+        .windows(2)
+        .map(|w| testbed_sim::sweep::move_time(config, w[0], w[1]))
+        .sum();
+    (moves, plan.len() as f64 * frames as f64 * config.run.frame_interval_s)
 }
 
 /// `testbed up` on a private domain, its output in `out/pipeline.log`, its daemons' logs in

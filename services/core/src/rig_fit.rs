@@ -23,10 +23,11 @@
 
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 
+use crate::body::Ellipsoid;
 use crate::camera::Camera;
 use crate::config::StageGeometry;
 use crate::geometry::{exp_map, local_error};
-use crate::landmarks::LandmarkMap;
+use crate::landmarks::{visibility, LandmarkMap, Visibility};
 use crate::mekf::oblique_scale;
 use crate::rig::Rig;
 
@@ -37,6 +38,37 @@ pub struct View {
     pub rail_m: f64,
     pub turntable_rad: f64,
     pub corners: Vec<(u32, Vector2<f64>)>,
+}
+
+/// Noiseless views of a sweep from a known rig: every landmark visible (facing the camera
+/// within `max_incidence_deg`, in the image `margin_px` in, not hidden by the ellipsoid)
+/// at its exact projection. The truth a calibration's fit is checked against: fitting these
+/// gives the rig's parameters in the fit's own terms.
+pub fn projected_views(
+    rig: &Rig,
+    camera: &Camera,
+    map: &LandmarkMap,
+    ellipsoid: &Ellipsoid,
+    plan: &[(f64, f64)],
+    max_incidence_deg: f64,
+    margin_px: f64,
+) -> Vec<View> {
+    plan.iter()
+        .map(|&(rail_m, turntable_rad)| {
+            let pose = rig.camera_pose(rail_m, turntable_rad);
+            let corners = map
+                .iter()
+                .filter_map(|l| {
+                    let max = max_incidence_deg.to_radians();
+                    match visibility(camera, ellipsoid, &pose, l, max, margin_px) {
+                        (Visibility::Visible, Some(pixel)) => Some((l.id, pixel)),
+                        _ => None,
+                    }
+                })
+                .collect();
+            View { rail_m, turntable_rad, corners }
+        })
+        .collect()
 }
 
 /// The fitted parameters, as offsets from the believed geometry. Lengths in m, angles in rad;

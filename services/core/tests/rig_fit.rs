@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use testbed_core::body::{Body, Ellipsoid};
 use testbed_core::camera::Camera;
-use testbed_core::landmarks::{visibility, LandmarkMap, Visibility};
+use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::oblique_scale;
 use testbed_core::rig::Rig;
 use testbed_core::rig_fit::{self, Fit, Noise, View, PARAMETERS};
@@ -38,27 +38,22 @@ fn views(
     let ellipsoid = Ellipsoid::new(Vector3::from(config.body.semi_axes_m));
     let believed = Rig::from_config(&config.stage.geometry);
     let built = Rig::from_config(&config.true_geometry());
+    let plan: Vec<(f64, f64)> = stations
+        .iter()
+        .flat_map(|d| angles_deg.iter().map(|a| (believed.rail_for_standoff(*d), a.to_radians())))
+        .collect();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let unit = Normal::new(0.0, 1.0).unwrap();
-    let mut out = Vec::new();
-    for &d in stations {
-        for &deg in angles_deg {
-            let (rail, table) = (believed.rail_for_standoff(d), deg.to_radians());
-            let pose = built.camera_pose(rail, table);
-            let corners = map
-                .iter()
-                .filter_map(|l| {
-                    let (v, pixel) =
-                        visibility(&camera, &ellipsoid, &pose, l, 70f64.to_radians(), 4.0);
-                    let s = sigma * oblique_scale(&l.position, &l.normal, &pose.p);
-                    let noise = Vector2::new(unit.sample(&mut rng), unit.sample(&mut rng)) * s;
-                    (v == Visibility::Visible).then(|| (l.id, pixel.unwrap() + noise))
-                })
-                .collect();
-            out.push(View { rail_m: rail, turntable_rad: table, corners });
+    let mut views = rig_fit::projected_views(&built, &camera, &map, &ellipsoid, &plan, 70.0, 4.0);
+    for v in &mut views {
+        let pose = built.camera_pose(v.rail_m, v.turntable_rad);
+        for (id, pixel) in &mut v.corners {
+            let l = map.get(*id).unwrap();
+            let s = sigma * oblique_scale(&l.position, &l.normal, &pose.p);
+            *pixel += Vector2::new(unit.sample(&mut rng), unit.sample(&mut rng)) * s;
         }
     }
-    out
+    views
 }
 
 fn fit(config: &Config, views: &[View], sigma: f64) -> Fit {

@@ -35,6 +35,14 @@ fn axis_time(axis: &AxisConfig, name: &'static str, from: f64, to: f64) -> f64 {
     spec.move_duration(steps(from), Some(last), steps(to))
 }
 
+/// Time to move the stage between (rail m, turntable rad) readings, both axes at once, and
+/// settle.
+pub fn move_time(config: &Config, from: (f64, f64), to: (f64, f64)) -> f64 {
+    let rail_t = axis_time(&config.stage.rail, "rail", from.0, to.0);
+    let tt_t = axis_time(&config.stage.turntable, "turntable", from.1, to.1);
+    rail_t.max(tt_t) + config.stage.settle_s
+}
+
 pub fn stations(config: &Config) -> Vec<Station> {
     let rig = Rig::from_config(&config.stage.geometry);
     let built = Rig::from_config(&config.true_geometry());
@@ -45,10 +53,7 @@ pub fn stations(config: &Config) -> Vec<Station> {
                 let rail = rig.rail_for_standoff(d);
                 let tt = tt_deg.to_radians();
                 let move_s = out.last().map_or(0.0, |prev| {
-                    let rail_t = axis_time(&config.stage.rail, "rail", prev.rail_m, rail);
-                    let tt_t =
-                        axis_time(&config.stage.turntable, "turntable", prev.turntable_rad, tt);
-                    rail_t.max(tt_t) + config.stage.settle_s
+                    move_time(config, (prev.rail_m, prev.turntable_rad), (rail, tt))
                 });
                 out.push(Station {
                     index: out.len() as u32,
