@@ -135,6 +135,11 @@ impl RunArgs {
 
 pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
     let pipeline = args.pipeline(config)?;
+    if args.simulate {
+        if let Some(warning) = uncalibrated_warning(config) {
+            eprintln!("warning: {warning}");
+        }
+    }
     let seed = pipeline.seed;
     let Some(out) = args.out.as_deref() else { bail!("--out: the run directory to create") };
     if let (Some(n), false) = (args.monte_carlo, args.direct) {
@@ -158,6 +163,28 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
         Some(n) => monte_carlo(config_path, config, out, seed, n),
         None => single(config_path, config, out, seed),
     }
+}
+
+/// A simulated rig built off its belief (`simulator.as_built`) whose geometry was never
+/// calibrated: every truth is off by the difference, which the run would report as the
+/// estimator's error.
+fn uncalibrated_warning(config: &Config) -> Option<String> {
+    if config.simulator.as_built.is_none() || config.stage.geometry.calibrated.is_some() {
+        return None;
+    }
+    let worst = testbed_sim::sweep::stations(config)
+        .iter()
+        .map(|s| (s.pose.p - s.actual.p).norm())
+        .fold(0.0, f64::max);
+    (worst > 1e-6).then(|| {
+        format!(
+            "the simulated rig is built off what stage.geometry believes (simulator.as_built) \
+             and stage.geometry.calibrated is null: the truth is up to {:.2} mm from where the \
+             camera really is, and that is in every error this run reports; calibrate first \
+             (`testbed calibrate rig --simulate --write --out DIR`)",
+            worst * 1e3
+        )
+    })
 }
 
 /// `testbed run --resume RUN_DIR`: the original command's options (from the manifest, its
