@@ -361,3 +361,29 @@ fn the_lens_lock_is_checked_against_what_the_intrinsics_were_calibrated_at() {
     let e = parse(&at("3.0")).check_lens_lock().unwrap_err();
     assert!(e.contains("lens position 2.5") && e.contains("lens position 3"), "{e}");
 }
+
+#[test]
+fn as_built_rig_checked_like_the_believed_one() {
+    assert_rejects(
+        "turntable_axis: [0.0043633, -0.002618, 0.9999871]",
+        "turntable_axis: [0.0, 0.0, 0.5]",
+        "simulator.as_built.turntable_axis",
+        "unit vector",
+    );
+    assert_rejects(
+        "mount_offset_m: [0.0004, -0.0005, 0.0003]",
+        "mount_offset_m: [0.0004, -0.5, 0.0003]",
+        "simulator.as_built.mount_offset_m[1]",
+        "must lie in [-0.05, 0.05]",
+    );
+}
+
+#[test]
+fn calibration_record_needs_a_positive_sigma() {
+    assert_rejects(
+        "calibrated: null",
+        "calibrated: { at: \"2026-12-15T00:00:00Z\", views: \"cal\", position_sigma_m: -1.0, attitude_sigma_deg: 0.01, rms_px: 0.3 }",
+        "stage.geometry.calibrated.position_sigma_m",
+        "positive",
+    );
+}
