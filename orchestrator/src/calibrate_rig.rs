@@ -1,4 +1,4 @@
-//! `testbed calibrate rig`: the rig's geometry from the body itself (calibration step 4).
+//! `testbed calibrate rig`: the rig's geometry from the body itself (calibration step 3).
 //! A calibration sweep (rail stations times turntable angles) through a running pipeline's
 //! stage, camera and fiducial detector: at each view the corners of a few frames, averaged per
 //! corner, beside the stage's reading. The fit (`testbed_core::rig_fit`) gives every geometry
@@ -815,5 +815,13 @@ fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Re
             ("calibrated", calibrated),
         ],
     )
-    .map_err(|e| anyhow!("{e}"))
+    .map_err(|e| match e {
+        // A config from before the record existed has no line to put it on.
+        edit::EditError::Missing { .. } => anyhow!(
+            "{e}: add `calibrated: null` under stage.geometry (the shipped config.yaml has it) \
+             and run again with --from {}",
+            record.views
+        ),
+        e => anyhow!("{e}"),
+    })
 }
