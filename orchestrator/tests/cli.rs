@@ -6,6 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+mod common;
+
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
@@ -489,13 +491,6 @@ fn a_camera_refocused_since_its_calibration_is_refused_before_anything_starts() 
     assert!(!out.exists(), "a refused run left a directory");
 }
 
-/// The shipped config with the simulated rig built exactly as it believes itself.
-fn perfect_rig(text: &str) -> String {
-    let start = text.find("\n  as_built:").unwrap() + 1;
-    let end = start + text[start..].find("\n\n").unwrap() + 1;
-    format!("{}  as_built: null\n{}", &text[..start], &text[end..])
-}
-
 fn station_errors_mm(monte_carlo: &Path) -> Vec<(f64, f64)> {
     let r: serde_json::Value =
         serde_json::from_slice(&std::fs::read(monte_carlo.join("monte_carlo.json")).unwrap())
@@ -626,7 +621,8 @@ fn calibrate_rig_recovers_the_as_built_rig_and_the_budget_and_runs_inherit_it() 
     // same Monte Carlo seeds; within 3 standard errors of their difference plus the
     // calibration's own 3-sigma), where the uncalibrated rig is millimetres off.
     let perfect = tmp.path().join("perfect.yaml");
-    std::fs::write(&perfect, perfect_rig(&std::fs::read_to_string(&config).unwrap())).unwrap();
+    std::fs::write(&perfect, common::perfect_rig(&std::fs::read_to_string(&config).unwrap()))
+        .unwrap();
     let mc = |cfg: &Path, name: &str| {
         let dir = tmp.path().join(name);
         let o = testbed(&[
