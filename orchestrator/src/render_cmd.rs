@@ -24,6 +24,14 @@ pub struct RenderArgs {
     /// LED level in [0, 1] (default: the first of run.light_levels).
     #[arg(long)]
     light_level: Option<f64>,
+    /// The light arm's protractor angle: azimuth from the rail axis about up (deg; default
+    /// light.arm_angle_deg).
+    #[arg(long, allow_hyphen_values = true)]
+    light_arm_deg: Option<f64>,
+    /// The LED panel's elevation above the horizontal plane through the body centre (deg;
+    /// default light.elevation_deg).
+    #[arg(long, allow_hyphen_values = true)]
+    light_elevation_deg: Option<f64>,
     /// Rays per pixel side (default: simulator.render.supersample).
     #[arg(long)]
     supersample: Option<u32>,
@@ -41,6 +49,18 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
     let mut config = config.clone();
     if let Some(s) = args.supersample {
         config.simulator.render.supersample = s;
+    }
+    if let Some(az) = args.light_arm_deg {
+        if !az.is_finite() {
+            anyhow::bail!("--light-arm-deg {az}: must be a finite angle");
+        }
+        config.light.arm_angle_deg = az;
+    }
+    if let Some(el) = args.light_elevation_deg {
+        if !(-90.0..=90.0).contains(&el) {
+            anyhow::bail!("--light-elevation-deg {el}: must lie in [-90, 90] deg");
+        }
+        config.light.elevation_deg = el;
     }
     let travel = config.stage.rail.travel;
     if !(0.0..=travel).contains(&args.rail_m) {

@@ -649,3 +649,44 @@ fn calibrate_rig_recovers_the_as_built_rig_and_the_budget_and_runs_inherit_it() 
         );
     }
 }
+
+/// `testbed render` with the light's geometry from the command line: the same pose under two
+/// arm azimuths is a different image, and an elevation beyond the zenith is refused.
+#[test]
+fn render_takes_the_light_arm_and_elevation() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frame = |arm: &str, name: &str| {
+        let out = tmp.path().join(name);
+        let o = testbed(&[
+            "render",
+            "--rail-m",
+            "0.3",
+            "--supersample",
+            "1",
+            "--light-elevation-deg",
+            "12",
+            "--light-arm-deg",
+            arm,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        std::fs::read(out).unwrap()
+    };
+    let (a, b) = (frame("20", "a.png"), frame("80", "b.png"));
+    assert_ne!(a, b, "the light moved and the frame did not change");
+    let o = testbed(&[
+        "render",
+        "--rail-m",
+        "0.3",
+        "--light-elevation-deg",
+        "95",
+        "--out",
+        tmp.path().join("c.png").to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--light-elevation-deg 95"),
+        "{}",
+        stderr(&o)
+    );
+}
