@@ -133,7 +133,8 @@ fn calibrate(
         read_views(&dir.join("views.csv"))?
     } else if args.simulate {
         let domain = format!("{}-calibrate-{}", config.ipc.domain, std::process::id());
-        let pipeline = SimulatedPipeline::start(config_path, out, &domain, args.time_scale)?;
+        let pipeline =
+            SimulatedPipeline::start(config_path, config, out, &domain, args.time_scale)?;
         let views = collect(config, &domain, plan, args.frames);
         pipeline.stop()?;
         views?
@@ -151,7 +152,18 @@ fn calibrate(
         noise(config, args),
         &views,
     )?;
-    let (position_sigma_m, attitude_sigma_deg) = worst_pose_sigma(config, &fit, &views);
+    // Simulated views (--simulate, or --from a simulated calibration) came from
+    // simulator.as_built: the truth to check against.
+    let simulated = match &args.from {
+        Some(dir) => std::fs::read_to_string(dir.join("calibration.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["simulated"].as_bool())
+            .unwrap_or(false),
+        None => args.simulate,
+    };
+    let stations = at_stations(config, &fit, simulated);
+    let (position_sigma_m, attitude_sigma_deg) = worst_pose_sigma(&fit, &views, &stations);
     print!("{}", report(config, &fit, &views, sweep_s));
     println!(
         "camera pose from the fitted geometry, largest 1-sigma over the sweep's views and the \
@@ -166,17 +178,6 @@ fn calibrate(
         attitude_sigma_deg,
         rms_px: fit.rms_after_px,
     };
-    // Simulated views (--simulate, or --from a simulated calibration) came from
-    // simulator.as_built: the truth to check against.
-    let simulated = match &args.from {
-        Some(dir) => std::fs::read_to_string(dir.join("calibration.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .and_then(|v| v["simulated"].as_bool())
-            .unwrap_or(false),
-        None => args.simulate,
-    };
-    let stations = at_stations(config, &fit, simulated);
     print!("{}", stations_table(&stations));
     let truths: Vec<_> = stations
         .iter()
@@ -393,7 +394,13 @@ struct SimulatedPipeline {
 }
 
 impl SimulatedPipeline {
-    fn start(config_path: &Path, out: &Path, domain: &str, time_scale: f64) -> Result<Self> {
+    fn start(
+        config_path: &Path,
+        config: &Config,
+        out: &Path,
+        domain: &str,
+        time_scale: f64,
+    ) -> Result<Self> {
         let log = std::fs::File::create(out.join("pipeline.log"))?;
         let child = Command::new(std::env::current_exe()?)
             .arg("--config")
@@ -406,8 +413,7 @@ impl SimulatedPipeline {
             .spawn()
             .context("starting the simulated pipeline (testbed up)")?;
         let mut pipeline = SimulatedPipeline { child };
-        let config = Config::load(config_path)?;
-        let ready = channel::require_pipeline(&config, domain, Duration::from_secs(60));
+        let ready = channel::require_pipeline(config, domain, Duration::from_secs(60));
         if let Some(status) = pipeline.child.try_wait()? {
             bail!(
                 "the simulated pipeline exited ({status}); see {}",
@@ -417,7 +423,7 @@ impl SimulatedPipeline {
         ready?;
         // `up` homes the stage before it idles: wait for that rather than home it twice.
         let runner = Runner::new(channel::node("calibrate-rig-wait")?)?;
-        let states = channel::stage_state(runner.node(), &config, domain)?.receiver()?;
+        let states = channel::stage_state(runner.node(), config, domain)?.receiver()?;
         let homed = runner.wait_until(
             Instant::now() + Duration::from_secs(120),
             Duration::from_millis(50),
@@ -433,20 +439,24 @@ impl SimulatedPipeline {
     }
 
     fn stop(mut self) -> Result<()> {
-        // SAFETY: signalling our own child by its pid.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-        self.child.wait().context("waiting for the simulated pipeline to stop")?;
+        self.terminate().context("waiting for the simulated pipeline to stop")
+    }
+
+    /// SIGTERM (`up` then stops its daemons) and wait, unless it has exited already.
+    fn terminate(&mut self) -> std::io::Result<()> {
+        if self.child.try_wait()?.is_none() {
+            // SAFETY: signalling our own child by its pid.
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+            self.child.wait()?;
+        }
         Ok(())
     }
 }
 
 impl Drop for SimulatedPipeline {
     fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            // SAFETY: as in stop(); an error path must not leave the pipeline running.
-            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-            let _ = self.child.wait();
-        }
+        // An error path must not leave the pipeline running.
+        let _ = self.terminate();
     }
 }
 
@@ -466,6 +476,7 @@ fn collect(config: &Config, domain: &str, plan: &[(f64, f64)], frames: u32) -> R
     let states = channel::stage_state(runner.node(), config, domain)?.receiver()?;
     let input = channel::observations(runner.node(), config, domain)?.receiver()?;
     let _input = runner.waitset.attach_notification(&input.listener)?;
+    let _replies = runner.waitset.attach_notification(&capture.listener)?;
     let state = crate::stage_cmd::current_state(&runner, &states, Duration::from_secs(5))?
         .ok_or_else(|| anyhow!("no stage state on domain {domain} within 5 s"))?;
     if state.homed != 1 {
@@ -488,7 +499,6 @@ fn collect(config: &Config, domain: &str, plan: &[(f64, f64)], frames: u32) -> R
         // Whatever arrived before this view's frames is not this view's.
         input.take_wakeups()?;
         while input.receive()?.is_some() {}
-        let _replies = runner.waitset.attach_notification(&capture.listener)?;
         let pending = capture.send(CaptureCommand { station, frames, ..Default::default() })?;
         let mut sums: BTreeMap<u32, (Vector2<f64>, u32)> = BTreeMap::new();
         let mut reading = None;
@@ -575,17 +585,15 @@ fn write_views(path: &Path, views: &[View]) -> Result<()> {
 
 /// The largest camera-pose 1-sigma the fitted geometry leaves, over the sweep's views and the
 /// configured run's stations: what the truth inherits from the geometry.
-fn worst_pose_sigma(config: &Config, fit: &Fit, views: &[View]) -> (f64, f64) {
-    let rig = Rig::from_config(&fit.geometry);
-    let run = run_stations(config)
-        .into_iter()
-        .map(|(d, deg)| (rig.rail_for_standoff(d), deg.to_radians()));
+fn worst_pose_sigma(fit: &Fit, views: &[View], stations: &[AtStation]) -> (f64, f64) {
     views
         .iter()
-        .map(|v| (v.rail_m, v.turntable_rad))
-        .chain(run)
-        .map(|(rail, table)| fit.pose_sigma(rail, table))
-        .fold((0.0, 0.0), |(p, a), (sp, sa)| (f64::max(p, sp), f64::max(a, sa.to_degrees())))
+        .map(|v| {
+            let (p, a) = fit.pose_sigma(v.rail_m, v.turntable_rad);
+            (p, a.to_degrees())
+        })
+        .chain(stations.iter().map(|s| (s.position_sigma_m, s.attitude_sigma_deg)))
+        .fold((0.0, 0.0), |(p, a), (sp, sa)| (f64::max(p, sp), f64::max(a, sa)))
 }
 
 fn value(i: usize, x: f64) -> String {

@@ -186,11 +186,18 @@ fn tilted(axis: [f64; 3], a: f64, b: f64) -> [f64; 3] {
 struct Problem<'a> {
     believed: &'a StageGeometry,
     camera: &'a Camera,
-    /// (view, landmark position, observed pixel, sigma).
-    rows: Vec<(usize, Vector3<f64>, Vector2<f64>, f64)>,
-    /// (id, incidence in deg) of each row.
-    about: Vec<(u32, f64)>,
+    rows: Vec<Row>,
     views: &'a [View],
+}
+
+/// One corner of the fit: which view and landmark, where it was seen, how it is weighted.
+struct Row {
+    view: usize,
+    id: u32,
+    landmark: Vector3<f64>,
+    seen: Vector2<f64>,
+    sigma_px: f64,
+    incidence_deg: f64,
 }
 
 impl Problem<'_> {
@@ -199,9 +206,9 @@ impl Problem<'_> {
         let poses: Vec<_> =
             self.views.iter().map(|v| rig.camera_pose(v.rail_m, v.turntable_rad)).collect();
         let mut r = DVector::zeros(2 * self.rows.len());
-        for (k, (view, l, seen, sigma)) in self.rows.iter().enumerate() {
-            let predicted = self.camera.observe(&poses[*view], l)?.pixel;
-            let e = (seen - predicted) / *sigma;
+        for (k, row) in self.rows.iter().enumerate() {
+            let predicted = self.camera.observe(&poses[row.view], &row.landmark)?.pixel;
+            let e = (row.seen - predicted) / row.sigma_px;
             r[2 * k] = e.x;
             r[2 * k + 1] = e.y;
         }
@@ -224,11 +231,11 @@ impl Problem<'_> {
     }
 }
 
-fn rms_px(r: &DVector<f64>, rows: &[(usize, Vector3<f64>, Vector2<f64>, f64)]) -> f64 {
+fn rms_px(r: &DVector<f64>, rows: &[Row]) -> f64 {
     let s: f64 = rows
         .iter()
         .enumerate()
-        .map(|(k, row)| (r[2 * k].powi(2) + r[2 * k + 1].powi(2)) * row.3 * row.3)
+        .map(|(k, row)| (r[2 * k].powi(2) + r[2 * k + 1].powi(2)) * row.sigma_px.powi(2))
         .sum();
     (s / rows.len().max(1) as f64).sqrt()
 }
@@ -241,7 +248,7 @@ pub fn fit(
     views: &[View],
 ) -> Result<Fit, FitError> {
     let rig = Rig::from_config(believed);
-    let (mut rows, mut about) = (Vec::new(), Vec::new());
+    let mut rows = Vec::new();
     for (i, v) in views.iter().enumerate() {
         let pose = rig.camera_pose(v.rail_m, v.turntable_rad);
         for (id, pixel) in &v.corners {
@@ -261,14 +268,20 @@ pub fn fit(
             }
             let scale =
                 if noise.oblique { oblique_scale(&l.position, &l.normal, &pose.p) } else { 1.0 };
-            rows.push((i, l.position, *pixel, noise.sigma_pixel * scale));
-            about.push((*id, incidence_deg));
+            rows.push(Row {
+                view: i,
+                id: *id,
+                landmark: l.position,
+                seen: *pixel,
+                sigma_px: noise.sigma_pixel * scale,
+                incidence_deg,
+            });
         }
     }
     if rows.len() < 30 {
         return Err(FitError::TooFew(rows.len()));
     }
-    let problem = Problem { believed, camera, rows, about, views };
+    let problem = Problem { believed, camera, rows, views };
     let n = PARAMETERS.len();
     let mut x = DVector::zeros(n);
     let mut at = Linearized::at(&problem, &x)?;
@@ -306,13 +319,12 @@ pub fn fit(
     let residuals = problem
         .rows
         .iter()
-        .zip(&problem.about)
         .enumerate()
-        .map(|(k, (row, (id, incidence_deg)))| Residual {
-            view: row.0,
-            id: *id,
-            incidence_deg: *incidence_deg,
-            px: Vector2::new(r[2 * k], r[2 * k + 1]) * row.3,
+        .map(|(k, row)| Residual {
+            view: row.view,
+            id: row.id,
+            incidence_deg: row.incidence_deg,
+            px: Vector2::new(r[2 * k], r[2 * k + 1]) * row.sigma_px,
         })
         .collect();
     Ok(Fit {

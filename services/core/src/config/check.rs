@@ -466,9 +466,13 @@ impl SimulatorConfig {
                 for (i, r) in a.mount_rotation_deg.iter().enumerate() {
                     v.range(&format!("mount_rotation_deg[{i}]"), *r, -30.0, 30.0);
                 }
-                for (i, m) in a.mount_offset_m.iter().chain(&a.turntable_pivot_m).enumerate() {
-                    let field = if i < 3 { "mount_offset_m" } else { "turntable_pivot_m" };
-                    v.range(&format!("{field}[{}]", i % 3), *m, -0.05, 0.05);
+                for (field, xs) in [
+                    ("mount_offset_m", a.mount_offset_m),
+                    ("turntable_pivot_m", a.turntable_pivot_m),
+                ] {
+                    for (i, x) in xs.iter().enumerate() {
+                        v.range(&format!("{field}[{i}]"), *x, -0.05, 0.05);
+                    }
                 }
             });
         }
