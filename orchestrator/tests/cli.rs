@@ -547,6 +547,27 @@ fn calibrate_rig_recovers_the_as_built_rig_and_the_budget_and_runs_inherit_it() 
         "0",
     ]);
     assert!(!o.status.success() && stderr(&o).contains("two values each"), "{}", stderr(&o));
+    // A live calibration with no pipeline on its domain names the domain and leaves only the
+    // empty calibration directory it had created.
+    let nobody = format!("nobody-{}", std::process::id());
+    let live = tmp.path().join("live");
+    let o = testbed(&[
+        "--config",
+        c,
+        "calibrate",
+        "rig",
+        "--domain",
+        &nobody,
+        "--out",
+        live.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success()
+            && stderr(&o).contains(&format!("no stage or capture daemon on domain {nobody}")),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!live.join("calibration.json").exists());
     assert!(!cal.exists());
 
     let o = testbed(&[
