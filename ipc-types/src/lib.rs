@@ -66,8 +66,8 @@ pub struct Observation {
     pub v: f64,
 }
 
-/// What the natural-feature front end did on a frame (all 0 on the fiducial path, where
-/// association is by marker id). The visibility prediction keeps two kinds of absence apart:
+/// What the front end did on a frame. On the fiducial path, where association is by marker
+/// id, only `unrefined` is counted. The visibility prediction keeps two kinds of absence apart:
 /// `missed` landmarks were predicted in view and looked for but not found; `not_predicted`
 /// ones were back-facing, occluded or out of the image, and nobody looked.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
@@ -89,6 +89,9 @@ pub struct DetectionStats {
     pub truth_mismatches: u32,
     /// 1 when the frame was associated without a prior (whole-map matching and PnP).
     pub global: u32,
+    /// Fiducial path: corners of markers found but left out because their edges could not
+    /// be located to sub-pixel (their cornerSubPix corners are biased by up to a pixel).
+    pub unrefined: u32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]

@@ -588,7 +588,8 @@ fn calibrate_rig_recovers_the_as_built_rig_and_the_budget_and_runs_inherit_it() 
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = String::from_utf8_lossy(&o.stdout);
-    assert!(out.contains("not observed: +0.70 rail_zero_m -0.70 mount_offset_m[0]"), "{out}");
+    assert!(out.contains("not observed: +0.71 mount_offset_m[0] -0.71 rail_zero_m ("), "{out}");
+    assert!(out.contains("not observed: +1.00 turntable_pivot_m[2] ("), "{out}");
     assert!(cal.join("views.csv").is_file(), "{out}");
     let record: serde_json::Value =
         serde_json::from_slice(&std::fs::read(cal.join("calibration.json")).unwrap()).unwrap();

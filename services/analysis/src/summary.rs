@@ -91,6 +91,10 @@ pub struct Summary {
     pub starved_frames: usize,
     /// Frames the filter coasted through: too few landmarks predicted in view (natural path).
     pub coasted_frames: usize,
+    /// Fiducial path: corners of markers found but left out, their edges unrefined, and their
+    /// fraction of every corner found.
+    pub unrefined_corners: u64,
+    pub unrefined_fraction: f64,
     /// The natural front end's account, when the run went through it.
     pub association: Option<Association>,
     pub steady_state_after: u32,
@@ -268,12 +272,16 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
     let nees_p = steady.iter().map(|&i| errs[i].nees_position).sum::<f64>() / n_steady;
     let nees_th = steady.iter().map(|&i| errs[i].nees_attitude).sum::<f64>() / n_steady;
     let nis_sum: f64 = steady.iter().map(|&i| rows[i].nis).sum();
+    let unrefined: u64 = rows.iter().map(|r| r.unrefined as u64).sum();
+    let observed: u64 = rows.iter().map(|r| r.n_obs as u64).sum();
     let dof_sum: f64 = steady.iter().map(|&i| rows[i].nis_dof as f64).sum();
 
     Ok(Summary {
         frames: rows.len(),
         starved_frames: starved,
         coasted_frames: rows.iter().filter(|r| r.coasted > 0).count(),
+        unrefined_corners: unrefined,
+        unrefined_fraction: unrefined as f64 / (unrefined + observed).max(1) as f64,
         association: Association::of(rows),
         steady_state_after: p.steady_state_after,
         steady_state_updates: steady.len(),
@@ -398,6 +406,13 @@ impl Summary {
             "| frames, starved, coasted | {}, {}, {} |\n",
             self.frames, self.starved_frames, self.coasted_frames
         ));
+        if self.unrefined_corners > 0 {
+            s.push_str(&format!(
+                "| corners found but left out, their marker's edges unrefined | {} ({}%) |\n",
+                self.unrefined_corners,
+                f(100.0 * self.unrefined_fraction, 1)
+            ));
+        }
         if let Some(a) = &self.association {
             s.push_str(&format!(
                 "| associations, wrong by the truth (simulator) | {}, {} ({}%) |\n| looked for, missed; tracks lost, new | {}, {}; {}, {} |\n| frames associated without a prior | {} |\n",

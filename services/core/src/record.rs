@@ -121,6 +121,10 @@ pub struct RunRow {
     pub new_tracks: u32,
     pub truth_mismatches: u32,
     pub global_association: u32,
+    /// Fiducial path: corners of markers found but left out, unrefined (absent from run.csv
+    /// files written before it existed: read as 0).
+    #[serde(default)]
+    pub unrefined: u32,
     // Stamps inline: the csv crate cannot serialize a flattened struct.
     pub t_captured_ns: u64,
     pub t_published_ns: u64,
@@ -225,6 +229,7 @@ impl RunRow {
             new_tracks: 0,
             truth_mismatches: 0,
             global_association: 0,
+            unrefined: 0,
             t_captured_ns: stamps.t_captured_ns,
             t_published_ns: stamps.t_published_ns,
             t_detect_in_ns: stamps.t_detect_in_ns,

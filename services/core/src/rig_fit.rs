@@ -388,15 +388,49 @@ impl Linearized {
                 open.push(v);
             }
         }
-        (cov, open)
+        (cov, canonical(open))
     }
+}
+
+/// The unobserved subspace in a basis that does not depend on the SVD's arbitrary rotation of
+/// it (two exactly degenerate directions have equal singular values, so any mix of them is
+/// returned, differently from one set of views to the next): Gauss-Jordan elimination with
+/// full pivoting, each row then normalised. Degeneracies over disjoint parameters come out
+/// disjoint, as a person would state them.
+fn canonical(mut rows: Vec<DVector<f64>>) -> Vec<DVector<f64>> {
+    let mut pivots = Vec::with_capacity(rows.len());
+    for r in 0..rows.len() {
+        let Some((row, col)) = (r..rows.len())
+            .flat_map(|i| (0..rows[i].len()).map(move |j| (i, j)))
+            .filter(|(_, j)| !pivots.contains(j))
+            .max_by(|a, b| rows[a.0][a.1].abs().total_cmp(&rows[b.0][b.1].abs()))
+        else {
+            break;
+        };
+        rows.swap(r, row);
+        let p = rows[r].clone() / rows[r][col];
+        for (i, other) in rows.iter_mut().enumerate() {
+            if i != r {
+                let f = other[col];
+                *other -= &p * f;
+            }
+        }
+        rows[r] = p;
+        pivots.push(col);
+    }
+    let mut out: Vec<(usize, DVector<f64>)> =
+        pivots.into_iter().zip(rows).map(|(c, v)| (c, v.normalize())).collect();
+    out.sort_by_key(|(c, _)| *c);
+    out.into_iter().map(|(_, v)| v).collect()
 }
 
 /// A direction in parameter space in words: its components above 0.2, largest first.
 pub fn describe(direction: &DVector<f64>) -> String {
     let mut parts: Vec<(usize, f64)> =
         direction.iter().cloned().enumerate().filter(|(_, c)| c.abs() > 0.2).collect();
-    parts.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
+    // Largest first; equal to two decimals (as printed), in the order of PARAMETERS.
+    let key = |c: f64| (c.abs() * 100.0).round() as i64;
+    parts.sort_by_key(|&(i, c)| (-key(c), i));
     let sign = parts.first().map_or(1.0, |p| p.1.signum());
     parts
         .iter()
@@ -454,5 +488,17 @@ mod tests {
         let angle = Vector3::from(a).angle(&Vector3::x());
         assert!((angle - 0.005).abs() < 1e-9, "{angle}");
         assert!((Vector3::from(a).norm() - 1.0).abs() < 1e-12);
+    }
+
+    /// Any rotation of a subspace spanned by two disjoint degeneracies gives them back apart.
+    #[test]
+    fn an_unobserved_subspace_is_stated_the_same_whatever_basis_the_svd_returns() {
+        let a = DVector::from_vec(vec![1.0, 0.0, -1.0, 0.0]).normalize();
+        let b = DVector::from_vec(vec![0.0, 0.0, 0.0, 1.0]);
+        let (c, s) = (0.6_f64, 0.8_f64);
+        let got = canonical(vec![&a * c + &b * s, &b * c - &a * s]);
+        assert_eq!(got.len(), 2);
+        assert!((got[0].dot(&a).abs() - 1.0).abs() < 1e-12, "{}", got[0]);
+        assert!((got[1].dot(&b).abs() - 1.0).abs() < 1e-12, "{}", got[1]);
     }
 }

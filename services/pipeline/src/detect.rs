@@ -51,6 +51,7 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
             } // the Mat header is gone before the sample is released
             drop(sample);
             let mut batch = ObservationBatch { header, ..ObservationBatch::default() };
+            batch.detection.unrefined = 4 * detector.unrefined();
             for m in found.iter().filter(|m| m.id < markers) {
                 for (k, c) in m.corners.iter().enumerate() {
                     batch.push(Observation { id: m.id * 4 + k as u32, u: c.x, v: c.y })?;
@@ -129,6 +130,7 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
                 new_tracks: report.new,
                 truth_mismatches: tracker.truth_mismatches(&frame.stage_pose),
                 global: report.global as u32,
+                unrefined: 0,
             };
             batch.header.stamps.detect_out_ns = monotonic_ns();
             output.send(batch)?;

@@ -49,6 +49,7 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         new_tracks: d.new_tracks,
         truth_mismatches: d.truth_mismatches,
         global_association: d.global,
+        unrefined: d.unrefined,
         ..RunRow::new(
             &ctx,
             &wire::from_wire(&h.truth),

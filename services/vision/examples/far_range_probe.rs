@@ -55,6 +55,7 @@ fn main() {
     // Per marker: sum of its corners' residuals, count, and where it is in the image.
     let mut per_marker: std::collections::BTreeMap<u32, (Vector2<f64>, u32, Vector2<f64>)> =
         Default::default();
+    let (mut kept_sq, mut kept_n) = (0.0, 0);
     for seed in 1..=3 {
         let sc = scene::scene(&config, rail, 0.0, 1.0, seed, 0);
         let mut px = vec![0u8; renderer.width() * renderer.height()];
@@ -63,12 +64,21 @@ fn main() {
         detector
             .detect(&borrow_mono8(&px, renderer.width(), renderer.height()).unwrap(), &mut found)
             .unwrap();
+        println!(
+            "seed {seed}: {} markers, {} left out unrefined",
+            found.len(),
+            detector.unrefined()
+        );
         let corners: Vec<_> = found
             .iter()
             .flat_map(|d| (0..4).map(move |k| (d.id, map_id(d.id, k), d.corners[k])))
             .collect();
         for (marker, id, seen) in &corners {
             let projected = camera.observe(&sc.pose, &map.get(*id).unwrap().position).unwrap();
+            if !left_out.contains(marker) {
+                kept_sq += (seen - projected.pixel).norm_squared();
+                kept_n += 1;
+            }
             let e = per_marker.entry(*marker).or_insert((Vector2::zeros(), 0, projected.pixel));
             e.0 += seen - projected.pixel;
             e.1 += 1;
@@ -95,6 +105,10 @@ fn main() {
             println!("        without {left_out:?}: {}", pnp(&|m| !left_out.contains(&m)));
         }
     }
+    println!(
+        "RMS corner residual without {left_out:?}: {:.3} px over {kept_n} corners",
+        (kept_sq / kept_n as f64).sqrt()
+    );
     println!("mean corner residual per marker (detected - projected from the true pose):");
     for (marker, (sum, n, at)) in per_marker {
         let m = sum / n as f64;

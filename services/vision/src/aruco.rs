@@ -31,6 +31,7 @@ pub struct ArucoDetector {
     win_max_px: i32,
     criteria: TermCriteria,
     edge_refinement: bool,
+    unrefined: u32,
     quad: Vector<Point2f>,
     corners: Vector<Vector<Point2f>>,
     ids: Vector<i32>,
@@ -67,6 +68,7 @@ impl ArucoDetector {
             win_max_px: c.refine_win_max_px,
             criteria,
             edge_refinement: c.edge_refinement,
+            unrefined: 0,
             quad: Vector::new(),
             corners: Vector::new(),
             ids: Vector::new(),
@@ -74,10 +76,16 @@ impl ArucoDetector {
         })
     }
 
+    /// Markers of the last `detect` left out because their edges could not be refined.
+    pub fn unrefined(&self) -> u32 {
+        self.unrefined
+    }
+
     /// Detect markers in a Mono8 image (typically a borrowed frame, see `frame::borrow_mono8`).
     ///
     /// Corners: cornerSubPix first (robust from the contour's pixel corners), then the
-    /// edge-line intersection of `edges` (unbiased), when every edge of the marker fits.
+    /// edge-line intersection of `edges` (unbiased). With edge refinement on, a marker whose
+    /// edges do not all fit is left out and counted (`unrefined`).
     pub fn detect(
         &mut self,
         image: &(impl ToInputArray + MatTraitConst),
@@ -89,6 +97,7 @@ impl ArucoDetector {
             height: image.rows() as usize,
         };
         out.clear();
+        self.unrefined = 0;
         aruco::detect_markers(
             image,
             &self.dictionary,
@@ -107,7 +116,6 @@ impl ArucoDetector {
                     Ok(((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt() as f64)
                 })
                 .collect::<Result<Vec<f64>, VisionError>>()?;
-            let mean_side = sides.iter().sum::<f64>() / 4.0;
             // cornerSubPix's window from the shortest side: a marker seen obliquely is
             // foreshortened across it, and a window wider than half a cell there is pulled by
             // pixels to a data cell's corner (BENCHMARKS.md, issue 15).
@@ -128,7 +136,17 @@ impl ArucoDetector {
             let c = |k: usize| self.quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
             let corners = [c(0)?, c(1)?, c(2)?, c(3)?];
             let corners = if self.edge_refinement {
-                edges::refine(&gray, &corners, mean_side / self.cells).unwrap_or(corners)
+                // A marker whose edges cannot all be located (a few pixels per cell, seen
+                // obliquely, dimly lit) keeps cornerSubPix's corners, which on such markers are
+                // off by up to a pixel, coherently over the marker and every frame at a
+                // station: far away that is millimetres (BENCHMARKS.md, issue 15). Not reported.
+                match edges::refine(&gray, &corners, self.cells) {
+                    Some(c) => c,
+                    None => {
+                        self.unrefined += 1;
+                        continue;
+                    }
+                }
             } else {
                 corners
             };

@@ -17,6 +17,8 @@ const STEP: f64 = 0.25;
 const MIN_CONTRAST: f64 = 20.0;
 /// A refined corner farther than this from its initial position is not trusted (px).
 const MAX_MOVE: f64 = 1.5;
+/// Most re-centrings of an edge profile's window (`edge_point`).
+const RECENTRE: usize = 4;
 
 /// A Mono8 image, row-major, pixel (0, 0) centred at (0, 0).
 pub struct Gray<'a> {
@@ -41,12 +43,10 @@ impl Gray<'_> {
     }
 }
 
-/// Refined corners (OpenCV order) from initial ones and the marker's cell size in pixels;
-/// `None` when an edge is too weak or too short to fit (keep the initial corners then).
-pub fn refine(img: &Gray, corners: &[Vector2<f64>; 4], cell_px: f64) -> Option<[Vector2<f64>; 4]> {
-    // Search the normal within less than half a cell either side: one cell in is the data,
-    // one cell out the quiet zone's edge.
-    let reach = (0.45 * cell_px).max(1.0);
+/// Refined corners (OpenCV order) from initial ones and the number of cells across the
+/// marker (border included); `None` when an edge is too weak or too short to fit (keep the
+/// initial corners then).
+pub fn refine(img: &Gray, corners: &[Vector2<f64>; 4], cells: f64) -> Option<[Vector2<f64>; 4]> {
     let mut lines = [(Vector2::zeros(), Vector2::zeros()); 4];
     for (k, line) in lines.iter_mut().enumerate() {
         let (a, b) = (corners[k], corners[(k + 1) % 4]);
@@ -55,6 +55,12 @@ pub fn refine(img: &Gray, corners: &[Vector2<f64>; 4], cell_px: f64) -> Option<[
         // Corners run clockwise in the image (y down), so the outward normal is (d.y, -d.x):
         // dark inside, bright outside.
         let n = Vector2::new(d.y, -d.x);
+        // Search the normal within less than half a cell either side: one cell in is the
+        // data, one cell out the quiet zone's edge. The cell is measured across this edge (the
+        // distance to the opposite side): a marker seen obliquely is foreshortened across
+        // some edges only, and a reach from its mean size lands in the data there.
+        let across = n.dot(&(a - 0.5 * (corners[(k + 2) % 4] + corners[(k + 3) % 4]))).abs();
+        let reach = (0.45 * across / cells).max(1.0);
         let mut pts: Vec<Vector2<f64>> = Vec::with_capacity(64);
         let count = ((SPAN.1 - SPAN.0) * len).floor().max(4.0) as usize;
         for j in 0..count {
@@ -83,12 +89,29 @@ pub fn refine(img: &Gray, corners: &[Vector2<f64>; 4], cell_px: f64) -> Option<[
     Some(out)
 }
 
-/// The sub-pixel position of the dark-to-bright edge along `n` through `p`, by the area
-/// (first moment) of the step: with darkness `(I_b - I(s)) / (I_b - I_d)` over the window
-/// `[-r, r]`, the edge sits at `integral(darkness) - r`. Exact for an area-sampled step, and
-/// unlike the gradient maximum it does not snap to pixel boundaries when the edge is sharper
-/// than a pixel.
+/// The sub-pixel position of the dark-to-bright edge along `n` near `p`: `edge_step` from `p`,
+/// then again from each result. A window off the edge sees the step's profile cut on one
+/// side, and the area then pulls toward the window's centre (the initial corner, which is
+/// itself biased); re-centred, a profile symmetric about the edge gives the edge exactly. This
+/// matters where the window is not much wider than the blur, on markers a few pixels across.
 fn edge_point(img: &Gray, p: &Vector2<f64>, n: &Vector2<f64>, reach: f64) -> Option<Vector2<f64>> {
+    let mut at = *p;
+    for _ in 0..RECENTRE {
+        let next = edge_step(img, &at, n, reach)?;
+        let moved = (next - at).norm();
+        at = next;
+        if moved < 0.01 {
+            break;
+        }
+    }
+    Some(at)
+}
+
+/// One estimate of the edge along `n` through `p`, by the area (first moment) of the step:
+/// with darkness `(I_b - I(s)) / (I_b - I_d)` over the window `[-r, r]`, the edge sits at
+/// `integral(darkness) - r`. Exact for an area-sampled step, and unlike the gradient maximum
+/// it does not snap to pixel boundaries when the edge is sharper than a pixel.
+fn edge_step(img: &Gray, p: &Vector2<f64>, n: &Vector2<f64>, reach: f64) -> Option<Vector2<f64>> {
     let steps = (reach / STEP).ceil() as i32;
     let r = steps as f64 * STEP;
     let samples: Vec<f64> =
@@ -140,7 +163,7 @@ mod tests {
             Vector2::new(x0, y1),
         ];
         let start = truth.map(|c| c + Vector2::new(0.4, -0.3));
-        let got = refine(&gray, &start, 35.0 / 6.0).unwrap();
+        let got = refine(&gray, &start, 6.0).unwrap();
         for (g, t) in got.iter().zip(&truth) {
             assert!((g - t).norm() < 0.05, "{g} vs {t}");
         }
