@@ -78,9 +78,13 @@ light:
 estimator:
   sigma_pixel: 0.7          # measure it with `testbed calibrate noise`
   oblique_noise: true       # noise / cos(incidence): foreshortened markers give noisier corners
-  # A station's frames repeat each landmark's error: bias (held at the station) + white (per
-  # frame), face-on px. Off: every frame counts as independent with sigma_pixel (issue 15).
-  repeat_noise: { enabled: false, white_px: 0.04, bias_px: 0.11 }
+  # A station's frames repeat each landmark's error: a bias held at the station (face-on px per
+  # m of the landmark's distance) + white noise per frame (face-on px); replaces sigma_pixel.
+  # Off: every frame counts as independent with sigma_pixel (issue 15).
+  repeat_noise: { enabled: true, white_px: 0.027, bias_px_per_m: 0.135 }
+  # Frames are taken with the stage settled: between two of one station the camera has not
+  # moved (a zero-velocity update, to within what a settled stage's vibration leaves).
+  at_rest: { enabled: true, velocity_sigma_mps: 1.0e-5 }
   process_noise:
     accel_psd: 1.0e-9       # m^2/s^3, constant-velocity model
     attitude_psd: 1.0e-10   # rad^2/s, attitude random walk

@@ -339,7 +339,7 @@ mod layout {
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (24, 8));
         assert_eq!(offset_of!(Observation, u), 8);
         assert_eq!(offset_of!(ObservationBatch, count), 160);
-        assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (32, 4));
+        assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (36, 4));
         assert_eq!(offset_of!(ObservationBatch, detection), 164);
         assert_eq!(offset_of!(ObservationBatch, obs), 200);
         assert_eq!(size_of::<ObservationBatch>(), 200 + 24 * MAX_OBSERVATIONS);
@@ -352,7 +352,7 @@ mod layout {
         assert_eq!(offset_of!(PoseEstimate, nis), 888);
         assert_eq!(
             (offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)),
-            (936, 968)
+            (936, 972)
         );
         assert_eq!(offset_of!(PoseEstimate, index), 976);
         assert_eq!(size_of::<PoseEstimate>(), 984);

@@ -18,7 +18,7 @@ use clap::Args;
 use nalgebra::Vector2;
 use serde::Serialize;
 use testbed_analysis::calibration_figures::StationTruth;
-use testbed_core::config::{edit, Mode, RigCalibration, StageGeometry};
+use testbed_core::config::{edit, Mode, RepeatNoiseConfig, RigCalibration, StageGeometry};
 use testbed_core::rig::Rig;
 use testbed_core::rig_fit::{self, Fit, Noise, View, PARAMETERS};
 use testbed_core::Config;
@@ -104,13 +104,20 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
         .with_context(|| format!("creating {}", args.out.display()))?;
     match args.monte_carlo {
         None => {
-            let (fit, record) = calibrate(config_path, config, args, &plan, &args.out)?;
+            let (fit, record, bias) = calibrate(config_path, config, args, &plan, &args.out)?;
             if args.write {
                 write_geometry(config_path, &fit.geometry, &record)?;
                 println!(
                     "wrote stage.geometry (and stage.geometry.calibrated) into {}",
                     config_path.display()
                 );
+                if let Some(bias) = bias {
+                    write_repeat_bias(config_path, &config.estimator.repeat_noise, bias)?;
+                    println!(
+                        "wrote estimator.repeat_noise.bias_px_per_m into {}",
+                        config_path.display()
+                    );
+                }
             }
         }
         Some(n) => monte_carlo(config_path, config, args, &plan, n)?,
@@ -127,7 +134,7 @@ fn calibrate(
     args: &RigArgs,
     plan: &[(f64, f64)],
     out: &Path,
-) -> Result<(Fit, RigCalibration)> {
+) -> Result<(Fit, RigCalibration, Option<f64>)> {
     let started = Instant::now();
     let views = if let Some(dir) = &args.from {
         read_views(&dir.join("views.csv"))?
@@ -178,6 +185,20 @@ fn calibrate(
         attitude_sigma_deg,
         rms_px: fit.rms_after_px,
     };
+    let white = config.estimator.repeat_noise.white_px;
+    let bias = rig_fit::repeated_bias_per_m(&fit, white, args.frames);
+    match bias {
+        Some(b) => println!(
+            "corners' repeated error, face-on (estimator.repeat_noise.bias_px_per_m): {b:.3} px \
+             per m of depth ({:.3} px at 0.4 m), with white_px {white} over {} frames taken out",
+            0.4 * b,
+            args.frames
+        ),
+        None => println!(
+            "corners' repeated error: none left beyond white_px {white} over {} frames",
+            args.frames
+        ),
+    }
     print!("{}", stations_table(&stations));
     let truths: Vec<_> = stations
         .iter()
@@ -192,10 +213,11 @@ fn calibrate(
     testbed_analysis::calibration_figures::calibration(&truths, out)?;
     std::fs::write(
         out.join("calibration.json"),
-        serde_json::to_string_pretty(&Record::of(&fit, &record, sweep_s, simulated, stations))?
-            + "\n",
+        serde_json::to_string_pretty(&Record::of(
+            &fit, &record, bias, sweep_s, simulated, stations,
+        ))? + "\n",
     )?;
-    Ok((fit, record))
+    Ok((fit, record, bias))
 }
 
 /// N simulated calibrations with independent render and detector noise (simulator.seed, then
@@ -240,7 +262,7 @@ fn monte_carlo(
         edit::set_in_place(&copy, "simulator", &[("seed", seed.to_string())])?;
         let c = Config::load(&copy)?;
         println!("calibration {}/{n} (simulator.seed {seed})", k + 1);
-        let (fit, _) = calibrate(&copy, &c, args, plan, &dir)?;
+        let (fit, _, _) = calibrate(&copy, &c, args, plan, &dir)?;
         z.push(
             (0..PARAMETERS.len())
                 .map(|i| {
@@ -752,6 +774,8 @@ struct Record<'a> {
     rms_before_px: f64,
     rms_after_px: f64,
     variance_factor: f64,
+    /// The corners' repeated error per metre of depth (`rig_fit::repeated_bias_per_m`).
+    repeat_bias_px_per_m: Option<f64>,
     sweep_s: f64,
     /// Whether the views came from the simulated rig (simulator.as_built is their truth).
     simulated: bool,
@@ -771,6 +795,7 @@ impl<'a> Record<'a> {
     fn of(
         fit: &'a Fit,
         calibration: &'a RigCalibration,
+        repeat_bias_px_per_m: Option<f64>,
         sweep_s: f64,
         simulated: bool,
         stations: Vec<AtStation>,
@@ -794,6 +819,7 @@ impl<'a> Record<'a> {
             rms_before_px: fit.rms_before_px,
             rms_after_px: fit.rms_after_px,
             variance_factor: fit.variance_factor,
+            repeat_bias_px_per_m,
             sweep_s,
             simulated,
             stations,
@@ -803,6 +829,15 @@ impl<'a> Record<'a> {
 
 fn vec3(a: [f64; 3], digits: usize) -> String {
     format!("[{:.digits$}, {:.digits$}, {:.digits$}]", a[0], a[1], a[2])
+}
+
+/// The measured bias into `estimator.repeat_noise`, its other values as configured.
+fn write_repeat_bias(path: &Path, now: &RepeatNoiseConfig, bias: f64) -> Result<()> {
+    let value = format!(
+        "{{ enabled: {}, white_px: {}, bias_px_per_m: {bias:.4} }}",
+        now.enabled, now.white_px
+    );
+    edit::set_in_place(path, "estimator", &[("repeat_noise", value)]).map_err(|e| anyhow!("{e}"))
 }
 
 fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Result<()> {

@@ -157,6 +157,7 @@ impl PipelineOptions {
             detection: detection.clone(),
             initial_seed: self.initial_seed,
             resume,
+            direct: matches!(self.input, Input::Direct),
         }));
         match &self.input {
             Input::Frames { source, replay } => {

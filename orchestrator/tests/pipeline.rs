@@ -486,7 +486,13 @@ fn pnp_on_the_first_frame_initializes_the_filter() {
     let rows = testbed_analysis::read::read_run_csv(&out.join("run.csv")).unwrap().rows;
     // Started at the PnP pose, not 114 mm / 10 deg off: the first update converges in fewer
     // Gauss-Newton steps than from the configured guess (5), to the same accuracy.
-    assert!(rows[0].iterations <= 3, "{} iterations", rows[0].iterations);
+    assert!(
+        rows[0].iterations <= 3,
+        "{} iterations, {} gated of {}",
+        rows[0].iterations,
+        rows[0].n_gated,
+        rows[0].n_obs
+    );
     assert!((rows[0].estimate().p - rows[0].truth().p).norm() < 3e-3);
     // The in-process direct run cannot do PnP: it says so.
     let o = Command::new(env!("CARGO_BIN_EXE_testbed"))

@@ -26,8 +26,12 @@ pub fn short_config(dir: &Path, stations: &str, frames: u32) -> std::path::PathB
         .replacen("steady_state_after: 10 ", "steady_state_after: 2 ", 1)
         // One ray per pixel: these tests are of the plumbing, and several pipelines share the
         // two cores while they run.
-        .replacen("    supersample: 3 ", "    supersample: 1 ", 1);
+        .replacen("    supersample: 3 ", "    supersample: 1 ", 1)
+        // The repeated corner error was measured at the shipped supersampling; one ray per
+        // pixel places corners worse, so these frames count as independent at sigma_pixel.
+        .replacen("repeat_noise: { enabled: true,", "repeat_noise: { enabled: false,", 1);
     assert!(text.contains("    supersample: 1 "), "the shipped config changed shape");
+    assert!(text.contains("repeat_noise: { enabled: false,"), "the shipped config changed shape");
     let path = dir.join("config.yaml");
     std::fs::write(&path, text).unwrap();
     path

@@ -48,6 +48,7 @@ fn scene() -> (Camera, Pose, Vec<Measurement>) {
 
 fn params() -> MekfParams {
     MekfParams {
+        at_rest_sigma_mps: None,
         sigma_pixel: 0.7,
         oblique_noise: false,
         accel_psd: 1e-9,

@@ -17,7 +17,9 @@ use crate::camera::Camera;
 use crate::config::InitialConfig;
 use crate::geometry::{exp_map, Pose};
 use crate::landmarks::LandmarkMap;
-use crate::mekf::{predict, Mat9, Measurement, Mekf, MekfError, MekfParams, State, UpdateReport};
+use crate::mekf::{
+    at_rest, predict, Mat9, Measurement, Mekf, MekfError, MekfParams, State, UpdateReport,
+};
 use crate::rig::BodyMotion;
 
 /// What the filter needs to know of a frame besides its landmarks.
@@ -101,20 +103,21 @@ pub struct Model {
     pub repeat: Option<RepeatNoise>,
 }
 
-/// A landmark's face-on pixel error at rest: a bias held for the station plus white noise per
-/// frame (1-sigma per axis).
+/// A landmark's face-on pixel error at rest: a bias held for the station, proportional to the
+/// landmark's distance, plus white noise per frame (1-sigma per axis).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RepeatNoise {
     pub white_px: f64,
-    pub bias_px: f64,
+    pub bias_px_per_m: f64,
 }
 
 impl RepeatNoise {
     pub fn from_config(c: &crate::config::RepeatNoiseConfig) -> Option<Self> {
-        c.enabled.then_some(RepeatNoise { white_px: c.white_px, bias_px: c.bias_px })
+        c.enabled.then_some(RepeatNoise { white_px: c.white_px, bias_px_per_m: c.bias_px_per_m })
     }
 
-    /// The 1-sigma to give the `k`-th observation (k >= 1) of a landmark at one station.
+    /// The 1-sigma to give the `k`-th observation (k >= 1) of a landmark `depth_m` away at
+    /// one station.
     ///
     /// With `z_j = h + b + w_j` (bias `b` held for the station, white `w_j`), the k frames
     /// together say as much about the pose as their mean, whose error variance is
@@ -122,8 +125,9 @@ impl RepeatNoise {
     /// frame as if independent, frame k must add exactly `I_k - I_(k-1)`, so its variance is
     /// the inverse of that increment: `bias^2 + white^2` for the first frame, growing without
     /// bound after it when there is a bias (repetition cannot average a bias away).
-    pub fn sigma(&self, k: u32) -> f64 {
-        let (b2, w2) = (self.bias_px * self.bias_px, self.white_px * self.white_px);
+    pub fn sigma(&self, k: u32, depth_m: f64) -> f64 {
+        let bias = self.bias_px_per_m * depth_m;
+        let (b2, w2) = (bias * bias, self.white_px * self.white_px);
         let info = |k: u32| if k == 0 { 0.0 } else { 1.0 / (b2 + w2 / k as f64) };
         (1.0 / (info(k) - info(k - 1))).sqrt()
     }
@@ -142,7 +146,13 @@ pub fn carry(
     let motion = (feed_forward && from.station != to.station)
         .then(|| BodyMotion::between(&from.stage_pose, &to.stage_pose));
     let (state, cov) = predict(params, &belief.state, &belief.cov, dt, motion.as_ref());
-    Belief { state, cov }
+    match params.at_rest_sigma_mps.filter(|_| from.station == to.station) {
+        Some(sigma) => {
+            let (state, cov) = at_rest(&state, &cov, sigma);
+            Belief { state, cov }
+        }
+        None => Belief { state, cov },
+    }
 }
 
 /// The MEKF with the frame it was last updated at.
@@ -219,7 +229,7 @@ impl Estimator {
                 // The same incidence scaling, on the repeat model's face-on sigma.
                 let k = seen.entry(id).or_insert(0);
                 *k += 1;
-                meas.sigma_px *= r.sigma(*k) / m.params.sigma_pixel;
+                meas.sigma_px *= r.sigma(*k, (l.position - c).norm()) / m.params.sigma_pixel;
             }
             if let Some(map_sigma) = m.map_sigma_m {
                 meas.sigma_px =
@@ -333,18 +343,21 @@ mod tests {
 
     #[test]
     fn repeated_frames_of_a_biased_landmark_add_only_the_information_their_mean_has() {
-        let r = RepeatNoise { white_px: 0.3, bias_px: 0.1 };
+        // A bias of 0.1 px at 0.5 m.
+        let r = RepeatNoise { white_px: 0.3, bias_px_per_m: 0.2 };
         // Frame 1: bias and white together.
-        assert!((r.sigma(1) - (0.01f64 + 0.09).sqrt()).abs() < 1e-12);
+        assert!((r.sigma(1, 0.5) - (0.01f64 + 0.09).sqrt()).abs() < 1e-12);
         // The information of k frames adds up to that of their mean: 1 / (b^2 + w^2 / k).
         for k in [2u32, 5, 20] {
-            let info: f64 = (1..=k).map(|j| r.sigma(j).powi(-2)).sum();
+            let info: f64 = (1..=k).map(|j| r.sigma(j, 0.5).powi(-2)).sum();
             assert!((info - 1.0 / (0.01 + 0.09 / k as f64)).abs() < 1e-9 * info, "k = {k}");
         }
-        assert!(r.sigma(20) > r.sigma(2));
+        assert!(r.sigma(20, 0.5) > r.sigma(2, 0.5));
+        // Twice as far, twice the bias.
+        assert!((r.sigma(1, 1.0) - (0.04f64 + 0.09).sqrt()).abs() < 1e-12);
         // Without a bias, frames are independent: each keeps the white sigma.
-        let w = RepeatNoise { white_px: 0.3, bias_px: 0.0 };
-        assert!((w.sigma(7) - 0.3).abs() < 1e-12);
+        let w = RepeatNoise { white_px: 0.3, bias_px_per_m: 0.0 };
+        assert!((w.sigma(7, 0.5) - 0.3).abs() < 1e-12);
     }
 
     #[test]

@@ -28,6 +28,8 @@ pub const TH: usize = 6;
 #[derive(Debug, Clone, PartialEq)]
 pub struct MekfParams {
     pub sigma_pixel: f64,
+    /// 1-sigma of the zero-velocity update between frames of one station; `None`: off.
+    pub at_rest_sigma_mps: Option<f64>,
     pub oblique_noise: bool,
     pub accel_psd: f64,
     pub attitude_psd: f64,
@@ -79,6 +81,7 @@ impl MekfParams {
     pub fn from_config(e: &EstimatorConfig) -> Self {
         MekfParams {
             sigma_pixel: e.sigma_pixel,
+            at_rest_sigma_mps: e.at_rest.enabled.then_some(e.at_rest.velocity_sigma_mps),
             oblique_noise: e.oblique_noise,
             accel_psd: e.process_noise.accel_psd,
             attitude_psd: e.process_noise.attitude_psd,
@@ -657,6 +660,30 @@ pub fn predict(
     (x, cov)
 }
 
+/// A zero-velocity update (ZUPT, as inertial navigation does at standstill): the pseudo-
+/// measurement `0 = v + n`, `n ~ N(0, sigma^2 I)`, a linear Kalman update in Joseph form.
+///
+/// Why it is needed, and right: frames are taken only with the stage settled, so within a
+/// station the camera does not move. The constant-velocity model does not know that; it learns
+/// the velocity from differences between frames, which a model of repeated pixel errors
+/// (`estimator::RepeatNoise`) rightly down-weights frame after frame, so without this the
+/// velocity stays at its initial uncertainty and drags the position's with it.
+pub fn at_rest(x: &State, cov: &Mat9, sigma_mps: f64) -> (State, Mat9) {
+    let mut h = nalgebra::SMatrix::<f64, 3, 9>::zeros();
+    h.fixed_view_mut::<3, 3>(0, V).copy_from(&Matrix3::identity());
+    let r = Matrix3::identity() * (sigma_mps * sigma_mps);
+    let s = h * cov * h.transpose() + r;
+    let Some(s_inv) = s.try_inverse() else {
+        return (*x, *cov);
+    };
+    let k = cov * h.transpose() * s_inv;
+    let d = k * (-x.v);
+    let ikh = Mat9::identity() - k * h;
+    let mut p = ikh * cov * ikh.transpose() + k * r * k.transpose();
+    symmetrize(&mut p);
+    (x.boxplus(&d), p)
+}
+
 /// In debug builds: a covariance that left symmetry is a bug upstream (every path here
 /// symmetrizes what it writes).
 fn debug_assert_symmetric(m: &Mat9) {
@@ -725,6 +752,7 @@ mod tests {
 
     fn params() -> MekfParams {
         MekfParams {
+            at_rest_sigma_mps: None,
             sigma_pixel: 0.7,
             oblique_noise: false,
             accel_psd: 1e-9,
@@ -774,6 +802,34 @@ mod tests {
                 sigma_px: 0.7,
             })
             .collect()
+    }
+
+    /// The zero-velocity update pins the velocity, and through their correlation corrects the
+    /// position: a position error that came from a velocity error is taken back.
+    #[test]
+    fn at_rest_pins_the_velocity_and_corrects_what_it_carried() {
+        let x = State {
+            p: Vector3::new(0.0, 0.0, 0.3),
+            v: Vector3::new(1e-3, 0.0, 0.0),
+            q: UnitQuaternion::identity(),
+        };
+        // Position and velocity fully correlated along x (a drift over 1 s), as after a
+        // prediction from an uncertain velocity.
+        let mut cov = Mat9::identity() * 1e-8;
+        cov[(V, V)] = 1e-6;
+        cov[(P, P)] = 1e-6 + 1e-8;
+        cov[(P, V)] = 1e-6;
+        cov[(V, P)] = 1e-6;
+        let (after, p) = at_rest(&x, &cov, 1e-5);
+        assert!(after.v.norm() < 1e-6, "{}", after.v);
+        assert!((p[(V, V)].sqrt() - 1e-5).abs() < 1e-6, "{}", p[(V, V)].sqrt());
+        // The drift's position error is taken back with the velocity.
+        assert!((after.p.x + 1e-3).abs() < 1e-5, "{}", after.p.x);
+        assert!(p[(P, P)] < 2e-8, "{}", p[(P, P)]);
+        assert!((p - p.transpose()).amax() < 1e-18);
+        assert!(p.symmetric_eigen().eigenvalues.min() > 0.0);
+        // Axes it did not touch keep their variance.
+        assert_eq!(p[(TH, TH)], cov[(TH, TH)]);
     }
 
     #[test]

@@ -154,7 +154,40 @@ pub struct Residual {
     pub id: u32,
     /// Angle between the landmark's normal and the direction to the camera (deg).
     pub incidence_deg: f64,
+    /// The noise model's oblique scale (1 without `Noise::oblique`).
+    pub oblique: f64,
+    /// Camera to landmark (m).
+    pub depth_m: f64,
     pub px: Vector2<f64>,
+}
+
+/// The repeated corner error per metre of depth (`estimator.repeat_noise.bias_px_per_m`,
+/// face-on px per axis) that the fit's residuals show, with `white_px` of per-frame noise in
+/// corners averaged over `frames` frames taken out.
+///
+/// A view's corners are averaged over its frames at rest, so what is left after the fit is
+/// each corner's repeated error plus `white^2 / frames`. With the model's
+/// `E[r_x^2] = E[r_y^2] = s^2 (beta^2 d^2 + white^2 / frames)` (s the oblique scale, d the
+/// depth), `beta^2` is the least-squares fit of `r^2 / (2 s^2) - white^2 / frames` on `d^2`.
+/// The fit's own parameters take a few residual degrees of freedom (`dof / 2n` of them are
+/// left): the sum is scaled by that. `None` with no residual or a fit below zero (the frames'
+/// white noise explains everything).
+pub fn repeated_bias_per_m(fit: &Fit, white_px: f64, frames: u32) -> Option<f64> {
+    let n = fit.residuals.len() as f64;
+    let observed = fit.unobserved.len();
+    let dof = 2.0 * n - (PARAMETERS.len() - observed) as f64;
+    if dof <= 0.0 {
+        return None;
+    }
+    let keep = dof / (2.0 * n);
+    let w2 = white_px * white_px / frames.max(1) as f64;
+    let (num, den) = fit.residuals.iter().fold((0.0, 0.0), |(num, den), r| {
+        let d2 = r.depth_m * r.depth_m;
+        let q = r.px.norm_squared() / (2.0 * r.oblique * r.oblique) / keep - w2;
+        (num + d2 * q, den + d2 * d2)
+    });
+    let beta2 = num / den;
+    (den > 0.0 && beta2 > 0.0).then(|| beta2.sqrt())
 }
 
 /// The believed geometry moved by `x` (PARAMETERS order, working units).
@@ -198,6 +231,8 @@ struct Row {
     seen: Vector2<f64>,
     sigma_px: f64,
     incidence_deg: f64,
+    oblique: f64,
+    depth_m: f64,
 }
 
 impl Problem<'_> {
@@ -275,6 +310,8 @@ pub fn fit(
                 seen: *pixel,
                 sigma_px: noise.sigma_pixel * scale,
                 incidence_deg,
+                oblique: scale,
+                depth_m: (pose.p - l.position).norm(),
             });
         }
     }
@@ -324,6 +361,8 @@ pub fn fit(
             view: row.view,
             id: row.id,
             incidence_deg: row.incidence_deg,
+            oblique: row.oblique,
+            depth_m: row.depth_m,
             px: Vector2::new(r[2 * k], r[2 * k + 1]) * row.sigma_px,
         })
         .collect();

@@ -136,6 +136,10 @@ pub struct EstimateArgs {
     /// run), its covariance times `estimator.restart_inflation`, instead of initializing.
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// The observations come from the direct simulator: independent pixel noise per frame,
+    /// which the filter then models exactly (no `estimator.repeat_noise`), as in process.
+    #[arg(long)]
+    pub direct: bool,
 }
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -296,6 +300,7 @@ mod tests {
                 detection,
                 initial_seed: Some(9),
                 resume: Some("logs/estimate.checkpoint.json".into()),
+                direct: true,
             }));
         }
         round_trip(DaemonCommand::Logger(LoggerArgs {
@@ -342,6 +347,7 @@ mod tests {
                 detection: DetectionArgs::default(),
                 initial_seed: None,
                 resume: None,
+                direct: false,
             }),
             DaemonCommand::Logger(LoggerArgs {
                 domain: d.clone(),

@@ -29,7 +29,10 @@ use crate::wire;
 pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
     let domain = &args.domain;
     let detection = args.detection.resolve(config);
-    let model = detection.filter_model(config)?;
+    let mut model = detection.filter_model(config)?;
+    if args.direct {
+        model.repeat = None;
+    }
     let natural = matches!(detection, Detection::Natural(_));
     let source = if natural { InitialSource::Pnp } else { config.estimator.initial.source };
     let runner = Runner::new(channel::node("estimate")?)?;

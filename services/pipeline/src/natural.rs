@@ -60,7 +60,12 @@ impl Detection {
             map,
             map_sigma_m,
             feed_forward: config.estimator.stage_feed_forward,
-            repeat: RepeatNoise::from_config(&config.estimator.repeat_noise),
+            // Measured on fiducial corners (their face-on values); natural features keep
+            // natural.sigma_px, frame by frame.
+            repeat: match self {
+                Detection::Aruco => RepeatNoise::from_config(&config.estimator.repeat_noise),
+                Detection::Natural(_) => None,
+            },
         })
     }
 }

@@ -4,7 +4,7 @@
 use testbed_core::body::{Body, BodyError};
 use testbed_core::camera::Camera;
 use testbed_core::config::Config;
-use testbed_core::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model, RepeatNoise};
+use testbed_core::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model};
 use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::MekfParams;
 use testbed_core::record::{monotonic_ns, FrameContext, RunRow, Stamps};
@@ -68,9 +68,10 @@ pub fn run_direct(
         map: map.clone(),
         map_sigma_m: None,
         feed_forward: config.estimator.stage_feed_forward,
-        // The direct simulator draws independent noise per frame: with the model on, the
-        // filter is pessimistic here, as configured.
-        repeat: RepeatNoise::from_config(&config.estimator.repeat_noise),
+        // The direct simulator draws independent noise per frame (simulator.pixel_noise_px),
+        // and the filter models exactly that: the rendered corners' repeated error
+        // (estimator.repeat_noise) is not in this simulator.
+        repeat: None,
     };
     let mut estimator = Estimator::new(model, initial);
     let mut sim = DirectSimulator::new(

@@ -355,11 +355,16 @@ impl EstimatorConfig {
         let rn = &self.repeat_noise;
         v.at("repeat_noise", |v| {
             v.nonnegative("white_px", rn.white_px);
-            v.nonnegative("bias_px", rn.bias_px);
-            if rn.enabled && rn.white_px + rn.bias_px <= 0.0 {
-                v.push("bias_px", rn.bias_px, "white_px and bias_px cannot both be 0 when enabled");
+            v.nonnegative("bias_px_per_m", rn.bias_px_per_m);
+            if rn.enabled && rn.white_px + rn.bias_px_per_m <= 0.0 {
+                v.push(
+                    "bias_px_per_m",
+                    rn.bias_px_per_m,
+                    "white_px and bias_px_per_m cannot both be 0 when enabled",
+                );
             }
         });
+        v.at("at_rest", |v| v.positive("velocity_sigma_mps", self.at_rest.velocity_sigma_mps));
         let pn = &self.process_noise;
         v.at("process_noise", |v| {
             v.nonnegative("accel_psd", pn.accel_psd);

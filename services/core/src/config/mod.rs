@@ -382,6 +382,10 @@ pub struct EstimatorConfig {
     /// off when absent, so configs written before it existed still load.
     #[serde(default)]
     pub repeat_noise: RepeatNoiseConfig,
+    /// Frames of one station are taken at rest (see `mekf::at_rest`). Optional, off when
+    /// absent, so configs written before it existed still load.
+    #[serde(default)]
+    pub at_rest: AtRestConfig,
     pub process_noise: ProcessNoiseConfig,
     pub iterations: IterationConfig,
     pub gate: GateConfig,
@@ -401,23 +405,25 @@ fn default_restart_inflation() -> f64 {
     4.0
 }
 
-/// A landmark's pixel error at rest as a bias that holds for the station (`bias_px`) plus
-/// white noise per frame (`white_px`), both face-on and scaled like `sigma_pixel` (incidence,
-/// map error). With `enabled`, these replace `sigma_pixel`: the k-th frame of a landmark at a
-/// station gets the variance that makes the k frames together carry the information of their
-/// correlated model, no more.
+/// A landmark's pixel error at rest as a bias that holds for the station plus white noise per
+/// frame (`white_px`), both face-on and scaled like `sigma_pixel` (incidence, map error). The
+/// bias grows with the landmark's distance (`bias_px_per_m` times it): a corner's repeated
+/// error falls as its marker is imaged larger, about as one over the imaged cell size, which
+/// is depth over the focal length (BENCHMARKS.md, issue 15). With `enabled`, these replace
+/// `sigma_pixel`: the k-th frame of a landmark at a station gets the variance that makes the k
+/// frames together carry the information of their correlated model, no more.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RepeatNoiseConfig {
     pub enabled: bool,
     pub white_px: f64,
-    pub bias_px: f64,
+    pub bias_px_per_m: f64,
 }
 
 impl Default for RepeatNoiseConfig {
     /// Off; the values measured on the rendered camera (BENCHMARKS.md).
     fn default() -> Self {
-        RepeatNoiseConfig { enabled: false, white_px: 0.04, bias_px: 0.11 }
+        RepeatNoiseConfig { enabled: false, white_px: 0.027, bias_px_per_m: 0.135 }
     }
 }
 
@@ -439,6 +445,22 @@ pub struct IterationConfig {
     /// The iterated update stops when a step moves less than both of these.
     pub tol_position_m: f64,
     pub tol_attitude_rad: f64,
+}
+
+/// A zero-velocity update between two frames of one station: the capture publishes frames
+/// only with the stage settled, so the camera has not moved relative to the body, to within
+/// `velocity_sigma_mps` (what a settled stage's vibration could leave).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AtRestConfig {
+    pub enabled: bool,
+    pub velocity_sigma_mps: f64,
+}
+
+impl Default for AtRestConfig {
+    fn default() -> Self {
+        AtRestConfig { enabled: false, velocity_sigma_mps: 1.0e-5 }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

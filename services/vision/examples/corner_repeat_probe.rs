@@ -1,0 +1,119 @@
+//! How a fiducial corner's error splits into what repeats at rest and what does not, per
+//! stand-off (issue 15's noise model; BENCHMARKS.md prints its output): the shipped config,
+//! the rig as built (its truth exact), frames at rest, detected corners against the map
+//! projected from the camera's true pose. Per landmark, its mean over the frames is the part
+//! that repeats (`bias`), its scatter about that mean the part that does not (`white`); both
+//! are given per axis as RMS, in pixels and in units of the noise model's oblique scale
+//! (1 / cos(incidence)), the face-on values `estimator.repeat_noise` takes.
+//!
+//! `cargo run --release -p testbed-vision --example corner_repeat_probe -- [FRAMES [TURNTABLE_DEG...]]`
+
+// A probe states what it expects with unwrap and expect: a failure is the report.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use nalgebra::Vector2;
+use testbed_core::body::Body;
+use testbed_core::camera::Camera;
+use testbed_core::landmarks::LandmarkMap;
+use testbed_core::mekf::oblique_scale;
+use testbed_core::rig::Rig;
+use testbed_core::Config;
+use testbed_sim::scene;
+use testbed_vision::aruco::ArucoDetector;
+use testbed_vision::frame::borrow_mono8;
+use testbed_vision::markers::marker_bitmaps;
+
+/// One landmark in one view: its residuals over the frames, oblique scale, marker cell (px).
+type Seen = (Vec<Vector2<f64>>, f64, f64);
+
+fn main() {
+    let args: Vec<f64> = std::env::args().skip(1).map(|a| a.parse().expect("numbers")).collect();
+    let frames = args.first().map_or(12, |f| *f as u64);
+    let turntable: Vec<f64> = if args.len() > 1 { args[1..].to_vec() } else { vec![0.0] };
+
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml");
+    let config = Config::load(&path).unwrap();
+    let body = Body::from_config(&config.body).unwrap();
+    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
+    let mut renderer = scene::renderer(&config, &body, markers).unwrap();
+    let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
+    let map = LandmarkMap::from_body(&body);
+    let camera = Camera::from_config(&config.camera);
+    let rig = Rig::from_config(&config.stage.geometry);
+    let cells = config.body.marker_dictionary.bits() as f64 + 2.0;
+
+    println!(
+        "{frames} frames at rest per view, turntable {turntable:?} deg; per axis RMS (px, and x cos(incidence))"
+    );
+    println!("| stand-off (m) | corners | cell (px) | bias (px) | white (px) | bias face-on | white face-on | bias face-on, shared by a marker's corners | unrefined markers x frames |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for &standoff in &config.run.stations_m {
+        let rail = rig.rail_for_standoff(standoff);
+        let mut per: BTreeMap<(usize, u32), Seen> = BTreeMap::new();
+        let mut unrefined = 0;
+        for (view, tt) in turntable.iter().enumerate() {
+            for frame in 0..frames {
+                let sc = scene::scene(&config, rail, tt.to_radians(), 1.0, 1, frame);
+                let mut px = vec![0u8; renderer.width() * renderer.height()];
+                renderer.render(&sc, &mut px).unwrap();
+                let mut found = Vec::new();
+                let image = borrow_mono8(&px, renderer.width(), renderer.height()).unwrap();
+                detector.detect(&image, &mut found).unwrap();
+                unrefined += detector.unrefined();
+                for d in found.iter().filter(|d| (d.id as usize) < body.pads.len()) {
+                    let side = (0..4)
+                        .map(|k| (d.corners[k] - d.corners[(k + 1) % 4]).norm())
+                        .fold(f64::INFINITY, f64::min);
+                    for (k, c) in d.corners.iter().enumerate() {
+                        let l = map.get(d.id * 4 + k as u32).unwrap();
+                        let e = c - camera.observe(&sc.pose, &l.position).unwrap().pixel;
+                        let scale = oblique_scale(&l.position, &l.normal, &sc.pose.p);
+                        let entry =
+                            per.entry((view, l.id)).or_insert((Vec::new(), scale, side / cells));
+                        entry.0.push(e);
+                    }
+                }
+            }
+        }
+        // The part of the repeated error a marker's four corners share (the marker shifted),
+        // face-on: what moves a pose; the rest (a marker shrunk, grown or sheared) mostly
+        // does not.
+        let mut shared: BTreeMap<(usize, u32), (Vector2<f64>, u32)> = BTreeMap::new();
+        for ((view, id), (errs, scale, _)) in per.iter().filter(|(_, (e, _, _))| e.len() >= 2) {
+            let mean = errs.iter().sum::<Vector2<f64>>() / errs.len() as f64;
+            let m = shared.entry((*view, id / 4)).or_insert((Vector2::zeros(), 0));
+            m.0 += mean / *scale;
+            m.1 += 1;
+        }
+        let full: Vec<_> = shared.values().filter(|(_, n)| *n == 4).collect();
+        let shared_rms = (full.iter().map(|(s, n)| (s / *n as f64).norm_squared()).sum::<f64>()
+            / (2 * full.len().max(1)) as f64)
+            .sqrt();
+        let (mut bias, mut white, mut bias_n, mut white_n) = (0.0, 0.0, 0.0, 0.0);
+        let (mut n_bias, mut n_white, mut cell) = (0usize, 0usize, 0.0);
+        for (errs, scale, cell_px) in per.values().filter(|(e, _, _)| e.len() >= 2) {
+            let mean = errs.iter().sum::<Vector2<f64>>() / errs.len() as f64;
+            let spread: f64 = errs.iter().map(|e| (e - mean).norm_squared()).sum();
+            bias += mean.norm_squared();
+            bias_n += (mean / *scale).norm_squared();
+            white += spread;
+            white_n += spread / (scale * scale);
+            n_bias += 1;
+            n_white += errs.len() - 1;
+            cell += cell_px;
+        }
+        // Per axis: two components per corner.
+        let rms = |s: f64, n: usize| (s / (2 * n.max(1)) as f64).sqrt();
+        println!(
+            "| {standoff:.2} | {n_bias} | {:.1} | {:.3} | {:.3} | {:.3} | {:.3} | {shared_rms:.3} | {unrefined} |",
+            cell / n_bias.max(1) as f64,
+            rms(bias, n_bias),
+            rms(white, n_white),
+            rms(bias_n, n_bias),
+            rms(white_n, n_white),
+        );
+    }
+}
