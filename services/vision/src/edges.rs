@@ -44,8 +44,8 @@ impl Gray<'_> {
 }
 
 /// Refined corners (OpenCV order) from initial ones and the number of cells across the
-/// marker (border included); `None` when an edge is too weak or too short to fit (keep the
-/// initial corners then).
+/// marker (border included); `None` when an edge is too weak or too short to fit, or a corner
+/// would move farther than `MAX_MOVE` (the detector then leaves the marker out).
 pub fn refine(img: &Gray, corners: &[Vector2<f64>; 4], cells: f64) -> Option<[Vector2<f64>; 4]> {
     let mut lines = [(Vector2::zeros(), Vector2::zeros()); 4];
     for (k, line) in lines.iter_mut().enumerate() {
