@@ -174,8 +174,7 @@ pub struct Residual {
 /// white noise explains everything).
 pub fn repeated_bias_per_m(fit: &Fit, white_px: f64, frames: u32) -> Option<f64> {
     let n = fit.residuals.len() as f64;
-    let observed = fit.unobserved.len();
-    let dof = 2.0 * n - (PARAMETERS.len() - observed) as f64;
+    let dof = 2.0 * n - (PARAMETERS.len() - fit.unobserved.len()) as f64;
     if dof <= 0.0 {
         return None;
     }
