@@ -144,6 +144,12 @@ simulator:
     crater_count: 400
     boulder_count: 800
     post_in_view: false     # a light-arm post in frame (clutter)
+    relief:                 # the craters and boulders as topography: shading and cast shadows
+      enabled: true
+      crater_depth_to_diameter: 0.15   # bowl depth below the rim over the rim's diameter
+      rim_to_depth: 0.3                # rim height above the surroundings over the depth
+      boulder_height_to_diameter: 0.25
+      light_radius_m: 0.025            # the LED panel's radius: every shadow's penumbra
   stage:                    # the simulated stage's physics (the stage: section is what the rig believes)
     switch_latency_s: 0.02        # actuation to input: 0.2 mm late at seek speed, 10 um at slow
     switch_latency_jitter_s: 0.001

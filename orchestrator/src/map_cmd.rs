@@ -88,7 +88,8 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
     let by_seq: std::collections::HashMap<u64, &testbed_core::record::RunRow> =
         rows.iter().map(|r| (r.frame_seq, r)).collect();
 
-    let body = Body::from_config(&config.body)?;
+    // Keypoints are cast onto the surface as printed: its relief too.
+    let body = Body::from_config(&config.body)?.with_relief(&config.body, &config.simulator.render);
     let mut builder = MapBuilder::new(&config.natural, body, Camera::from_config(&config.camera))?;
     let mb = &config.natural.map_build;
     let bar = indicatif::ProgressBar::new(index.len() as u64);

@@ -92,7 +92,7 @@ pub fn cast(
     if near_pad {
         return Cast::Marker;
     }
-    let n = body.ellipsoid.normal(&x);
+    let n = body.normal(&x);
     if -n.dot(&dir) < max_incidence_rad.cos() {
         return Cast::Oblique;
     }

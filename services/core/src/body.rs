@@ -9,7 +9,10 @@ use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::config::BodyConfig;
+use std::sync::Arc;
+
+use crate::config::{BodyConfig, RenderConfig};
+use crate::relief::Relief;
 
 /// Sample budget per marker for the placement; a layout that cannot be found within it is an
 /// error (the separation or the patch leaves no room), never a silently shorter map.
@@ -139,6 +142,10 @@ impl Pad {
 pub struct Body {
     pub ellipsoid: Ellipsoid,
     pub pads: Vec<Pad>,
+    /// The craters and boulders as topography, when attached (`with_relief`): then rays meet
+    /// the relief, not the bare ellipsoid. Baking it takes a second, so only the users that
+    /// cast rays onto the surface attach it.
+    pub relief: Option<Arc<Relief>>,
 }
 
 impl Body {
@@ -205,24 +212,58 @@ impl Body {
                 }
             })
             .collect();
-        Ok(Body { ellipsoid, pads })
+        Ok(Body { ellipsoid, pads, relief: None })
     }
 
-    /// The first surface hit along a ray: ellipsoid or pad, whichever is nearer.
+    /// The body with the relief of `simulator.render.relief` attached (none when it is off).
+    pub fn with_relief(mut self, body: &BodyConfig, render: &RenderConfig) -> Body {
+        self.relief = Relief::from_config(body, render, &self.pads).map(Arc::new);
+        self
+    }
+
+    /// The first surface hit along a ray: the surface (relief or ellipsoid) or a pad,
+    /// whichever is nearer.
     pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<(f64, Hit)> {
-        let mut best = self.ellipsoid.intersect(origin, dir).map(|t| (t, Hit::Surface));
+        let surface = match &self.relief {
+            Some(r) => r.intersect(origin, dir, None),
+            None => self.ellipsoid.intersect(origin, dir),
+        };
+        let mut best = surface.map(|t| (t, Hit::Surface));
         for (i, pad) in self.pads.iter().enumerate() {
             if let Some(t) = pad.intersect(origin, dir) {
-                // A pad touches the ellipsoid at its centre: there the two hits coincide, and
-                // the pad must win the tie (1 um of slack), or its centre would flicker.
-                if best.is_none_or(|(tb, hit)| t < tb || (hit == Hit::Surface && t < tb + 1e-6)) {
+                // A pad touches the surface at its centre: there the two hits coincide, and
+                // the pad must win the tie, or its centre would flicker.
+                if best
+                    .is_none_or(|(tb, hit)| t < tb || (hit == Hit::Surface && t < tb + PAD_TIE_M))
+                {
                     best = Some((t, Hit::Pad(i)));
                 }
             }
         }
         best
     }
+
+    /// The surface point (relief or ellipsoid) in direction `d` from the centre.
+    pub fn point_toward(&self, d: &Vector3<f64>) -> Vector3<f64> {
+        match &self.relief {
+            Some(r) => r.point_toward(d),
+            None => self.ellipsoid.point_toward(d),
+        }
+    }
+
+    /// Outward unit normal at a surface point (not on a pad).
+    pub fn normal(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        match &self.relief {
+            Some(r) => r.normal(x, &r.locate(x)),
+            None => self.ellipsoid.normal(x),
+        }
+    }
 }
+
+/// A pad beats the surface it touches at its centre when their hits are this close along a
+/// ray (m): more than the relief march's error, less than the sag of the surface under any
+/// part of a pad a ray could reach first (the relief is level near a pad).
+pub const PAD_TIE_M: f64 = 1e-5;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Hit {

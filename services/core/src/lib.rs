@@ -14,7 +14,9 @@ pub mod landmarks;
 pub mod mekf;
 pub mod natural_map;
 pub mod record;
+pub mod relief;
 pub mod rig;
 pub mod rig_fit;
+pub mod surface;
 
 pub use config::Config;

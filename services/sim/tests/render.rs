@@ -138,3 +138,56 @@ fn defocus_blurs_and_the_post_appears_only_when_asked() {
     let changed = with_post.iter().zip(&sharp).filter(|(a, b)| a != b).count();
     assert!(changed > 1000, "the post must show in frame ({changed} pixels changed)");
 }
+
+/// The relief's shadows move with the light: the test. At 12 deg elevation, with the
+/// arm at 20 and at 80 deg, the share of the body facing both lights that is in shadow under
+/// one and lit under the other.
+#[test]
+fn grazing_light_from_two_azimuths_casts_different_shadows() {
+    let c = config();
+    assert!(c.simulator.render.relief.enabled, "the shipped body has relief");
+    let body = Body::from_config(&c.body).unwrap();
+    let relief =
+        testbed_core::relief::Relief::from_config(&c.body, &c.simulator.render, &body.pads)
+            .unwrap();
+    let rig = Rig::from_config(&c.stage.geometry);
+    let pose = rig.camera_pose(rig.rail_for_standoff(0.35), 0.0);
+    let camera = Camera::from_config(&c.camera);
+    let lights: Vec<_> = [20.0, 80.0]
+        .map(|arm| {
+            let light = testbed_core::config::LightConfig {
+                arm_angle_deg: arm,
+                elevation_deg: 12.0,
+                ..c.light.clone()
+            };
+            let at = rig.light_position_body(&light, 0.0);
+            (at, relief.shadow_map(&at, c.simulator.render.relief.light_radius_m))
+        })
+        .into();
+    let r_cb = pose.q.to_rotation_matrix().into_inner().transpose();
+    let (mut facing, mut moved) = (0usize, 0usize);
+    for v in (0..camera.height).step_by(2) {
+        for u in (0..camera.width).step_by(2) {
+            let Some(ray) = camera.ray(&nalgebra::Vector2::new(u as f64, v as f64)) else {
+                continue;
+            };
+            let d = r_cb * ray;
+            let Some(t) = relief.intersect(&pose.p, &d, None) else { continue };
+            let x = pose.p + t * d;
+            let l = relief.locate(&x);
+            let n = relief.normal(&x, &l);
+            if lights.iter().any(|(at, _)| n.dot(&(at - x)) <= 0.0) {
+                continue;
+            }
+            facing += 1;
+            let [a, b] = [&lights[0].1, &lights[1].1].map(|m| m.at(&l));
+            if (a - b).abs() > 0.5 {
+                moved += 1;
+            }
+        }
+    }
+    let share = moved as f64 / facing as f64;
+    println!("{moved} of {facing} sampled pixels facing both lights change shadow: {share:.3}");
+    assert!(facing > 10_000, "{facing}");
+    assert!(share >= 0.03, "{share}");
+}

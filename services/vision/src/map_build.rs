@@ -174,7 +174,7 @@ impl MapBuilder {
                 }
             }
         }
-        let ellipsoid = &self.body.ellipsoid;
+        let body = &self.body;
         clusters
             .iter()
             .filter_map(|k| {
@@ -187,7 +187,7 @@ impl MapBuilder {
                     return None;
                 }
                 let n = k.members.len() as f64;
-                let on_surface = ellipsoid.point_toward(&(k.sum / n));
+                let on_surface = body.point_toward(&(k.sum / n));
                 let (position, triangulated) = match mb
                     .triangulate
                     .then(|| self.triangulate(&k.members, &on_surface))
@@ -220,7 +220,7 @@ impl MapBuilder {
                 } else {
                     f64::NAN
                 };
-                let normal = ellipsoid.normal(&on_surface);
+                let normal = body.normal(&on_surface);
                 Some(NaturalLandmark {
                     position: position.into(),
                     normal: normal.into(),
@@ -253,7 +253,7 @@ impl MapBuilder {
             return None;
         }
         let sigma_ang = self.config.sigma_px / self.camera.fx;
-        let normal = self.body.ellipsoid.normal(surface);
+        let normal = self.body.normal(surface);
         let ws = 1.0 / (mb.surface_sigma_m * mb.surface_sigma_m);
         let mut a = normal * normal.transpose() * ws;
         let mut b = a * surface;

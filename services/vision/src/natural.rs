@@ -285,7 +285,10 @@ impl NaturalTracker {
             config: config.natural.clone(),
             sigma_px: config.natural.sigma_px,
             camera: Camera::from_config(&config.camera),
-            body: Body::from_config(&config.body).map_err(|e| VisionError::Body(e.to_string()))?,
+            // The truth is cast onto the surface as printed: its relief too.
+            body: Body::from_config(&config.body)
+                .map_err(|e| VisionError::Body(e.to_string()))?
+                .with_relief(&config.body, &config.simulator.render),
             map: map.landmark_map(),
             descriptors: map.landmarks.iter().map(|l| l.descriptor).collect(),
             orb: OrbDetector::new(&config.natural)?,

@@ -31,10 +31,12 @@ fn median_mm(map: &[NaturalLandmark]) -> f64 {
 fn triangulation_corrects_a_wrong_body_model() {
     let config =
         Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
-    let truth_body = Body::from_config(&config.body).unwrap();
+    // The print's relief is on both: the model is wrong in size only.
+    let render = &config.simulator.render;
+    let truth_body = Body::from_config(&config.body).unwrap().with_relief(&config.body, render);
     let mut wrong = config.body.clone();
     wrong.semi_axes_m = wrong.semi_axes_m.map(|a| a * 1.01);
-    let model = Body::from_config(&wrong).unwrap();
+    let model = Body::from_config(&wrong).unwrap().with_relief(&wrong, render);
     let markers = marker_bitmaps(config.body.marker_dictionary, truth_body.pads.len()).unwrap();
     let mut renderer = scene::renderer(&config, &truth_body, markers).unwrap();
     let rig = Rig::from_config(&config.stage.geometry);
@@ -71,7 +73,10 @@ fn triangulation_corrects_a_wrong_body_model() {
     eprintln!("cast only: median {ma:.3} mm; triangulated ({refined} of {}): median {mb:.3} mm, median offset {offset:.3} mm", b.len());
     assert!(refined > b.len() / 2, "{refined} of {} triangulated", b.len());
     assert!(ma > 0.3, "a 1% larger model should misplace the cast landmarks: {ma:.3} mm");
-    assert!(mb < 0.5 * ma, "triangulation: {mb:.3} mm against {ma:.3} mm cast only");
+    // Not all the way back: the relief's shadows move over the surface as the table turns the
+    // body under the light, so a keypoint on a shadow's edge is no fixed point of the body
+    // (on the bare ellipsoid 0.39 mm against 1.00 cast only; with relief 0.44 against 0.87).
+    assert!(mb < 0.6 * ma, "triangulation: {mb:.3} mm against {ma:.3} mm cast only");
     // The model is too large: the true points lie inside it.
     assert!(offset < -0.2, "median offset {offset:.3} mm");
 }

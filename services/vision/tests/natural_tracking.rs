@@ -29,7 +29,10 @@ fn tracks_land_on_their_landmarks_at_every_range() {
         Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     // Tracks are checked against the rig's truth: a rig built as it believes itself.
     config.simulator.as_built = None;
-    let body = Body::from_config(&config.body).unwrap();
+    // The map is cast onto the surface the frames are rendered from: relief included.
+    let body = Body::from_config(&config.body)
+        .unwrap()
+        .with_relief(&config.body, &config.simulator.render);
     let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
     let mut renderer = scene::renderer(&config, &body, markers).unwrap();
     let rig = Rig::from_config(&config.stage.geometry);
@@ -95,13 +98,14 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             );
             assert!(n >= 150, "{d} m: {n} tracks");
             // On the surface (px x depth / f; the body's near side is 0.08 m in front of its
-            // centre) the offset is the same at every range: measured 0.21 mm at 0.6 m
-            // (0.49 px) and 0.20 mm at 0.25 m (1.38 px). Measured the same way on the first
-            // cut: without the level correction 0.28 mm at 0.6 m, with KLT across the move
-            // 0.43 mm at 0.4 m.
+            // centre) the offset is about the same at every range. On the bare ellipsoid:
+            // 0.21 mm at 0.6 m (0.49 px), 0.20 mm at 0.25 m (1.38 px). With the relief
+            // (shipped): 0.29 mm at 0.6 m (0.66 px), 0.20 at 0.4 m, 0.26 at 0.25 m (1.82 px),
+            // since a rim's or a shadow's edge is no fixed point of the surface: where ORB
+            // puts it moves with the viewpoint and the scale it is seen at.
             let on_surface_mm = rms * (d - 0.08) / camera.fx * 1e3;
             assert!(
-                on_surface_mm < 0.28,
+                on_surface_mm < 0.35,
                 "{d} m: tracks {rms:.3} px ({on_surface_mm:.3} mm) RMS from their landmarks"
             );
             assert!(

@@ -495,6 +495,13 @@ impl SimulatorConfig {
             v.range("texture_px", rc.texture_px, 64.0, 16384.0);
             v.range("crater_count", rc.crater_count, 0.0, 100000.0);
             v.range("boulder_count", rc.boulder_count, 0.0, 100000.0);
+            let r = &rc.relief;
+            v.at("relief", |v| {
+                v.range("crater_depth_to_diameter", r.crater_depth_to_diameter, 0.0, 0.5);
+                v.range("rim_to_depth", r.rim_to_depth, 0.0, 1.0);
+                v.range("boulder_height_to_diameter", r.boulder_height_to_diameter, 0.0, 1.0);
+                v.range("light_radius_m", r.light_radius_m, 0.001, 0.5);
+            });
         });
         let ss = &self.stage;
         v.at("stage", |v| {

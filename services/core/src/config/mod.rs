@@ -717,6 +717,35 @@ pub struct RenderConfig {
     pub boulder_count: u32,
     /// A post of the light arm in view: the high-contrast static clutter a tracker locks onto.
     pub post_in_view: bool,
+    /// The craters and boulders as topography (shading and cast shadows), not only paint.
+    /// A config without it renders painted features on the bare ellipsoid.
+    #[serde(default)]
+    pub relief: ReliefConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ReliefConfig {
+    pub enabled: bool,
+    /// Bowl depth below the rim over rim diameter (fresh lunar craters: about 0.2).
+    pub crater_depth_to_diameter: f64,
+    /// Rim height above the surroundings as a fraction of the depth.
+    pub rim_to_depth: f64,
+    pub boulder_height_to_diameter: f64,
+    /// Radius of the LED panel (m): the penumbra of every cast shadow.
+    pub light_radius_m: f64,
+}
+
+impl Default for ReliefConfig {
+    fn default() -> Self {
+        ReliefConfig {
+            enabled: false,
+            crater_depth_to_diameter: 0.15,
+            rim_to_depth: 0.3,
+            boulder_height_to_diameter: 0.25,
+            light_radius_m: 0.025,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -2,9 +2,12 @@
 //! detectors run on them exactly as on the rig.
 //!
 //! Per pixel: the undistorted camera ray (from the ray table) is carried into the body frame
-//! and intersected with the ellipsoid and the marker pads (analytic, nearest hit). The hit is
-//! shaded Lambertian under the LED panel (inverse-square falloff, terminator, ambient fill,
-//! optional Blinn-Phong specular), the matte black backdrop takes what misses. Then exposure,
+//! and intersected with the surface (the relief, marched; or the bare ellipsoid, analytic)
+//! and the marker pads (analytic), nearest hit. The hit is shaded Lambertian under the LED
+//! panel (inverse-square falloff, terminator, ambient fill, optional Blinn-Phong specular)
+//! with the relief's normal, darkened by the panel's cast shadows (a map baked per light
+//! position: the light stays put in the body frame for a station's frames); the matte black
+//! backdrop takes what misses. Then exposure,
 //! gain, optional defocus blur, shot and read noise, and 8-bit quantization, written straight
 //! into the caller's buffer (the loaned shared-memory sample in the pipeline). Nothing is
 //! allocated per frame; everything is a pure function of (scene, seed, frame).
@@ -18,10 +21,12 @@ use std::mem::MaybeUninit;
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use testbed_core::body::{Body, Hit, MarkerBitmap, Pad};
+use testbed_core::body::{Body, Hit, MarkerBitmap, Pad, PAD_TIE_M};
 use testbed_core::camera::Camera;
 use testbed_core::config::{BodyConfig, RenderConfig};
 use testbed_core::geometry::Pose;
+use testbed_core::relief::Relief;
+use testbed_core::surface::{Features, SphereMap};
 
 use albedo::AlbedoMap;
 use rays::{RayError, RayTable};
@@ -65,6 +70,9 @@ pub struct Renderer {
     body: Body,
     markers: Vec<MarkerBitmap>,
     albedo: AlbedoMap,
+    relief: Option<Relief>,
+    /// The light position the shadow map was baked for, and the map.
+    shadow: Option<(Vector3<f64>, SphereMap<f32>)>,
     params: RenderConfig,
     /// Light distance at which a level-1 light gives `exposure_dn` on a white facing surface.
     light_ref_m: f64,
@@ -107,12 +115,15 @@ impl Renderer {
         }
         let rays = RayTable::new(camera)?;
         let n = rays.width() * rays.height();
+        let features = Features::new(body_config, params);
         Ok(Renderer {
             camera: camera.clone(),
             rays,
             body: body.clone(),
             markers,
-            albedo: AlbedoMap::new(body_config, params),
+            albedo: AlbedoMap::new(body_config, params, &features),
+            relief: Relief::from_config(body_config, params, &body.pads),
+            shadow: None,
             params: params.clone(),
             light_ref_m,
             radiance: vec![0.0; n],
@@ -139,7 +150,14 @@ impl Renderer {
             return Err(RenderError::Buffer { got: out.len(), want: w * h, width: w, height: h });
         }
         self.cull(&scene.pose);
+        if let Some(relief) = &self.relief {
+            if self.shadow.as_ref().is_none_or(|(at, _)| *at != scene.light_body) {
+                let map = relief.shadow_map(&scene.light_body, self.params.relief.light_radius_m);
+                self.shadow = Some((scene.light_body, map));
+            }
+        }
         let shade = Shader {
+            relief: self.relief.as_ref().zip(self.shadow.as_ref().map(|(_, m)| m)),
             r_cb: scene.pose.q.to_rotation_matrix().into_inner().transpose(),
             scene,
             body: &self.body,
@@ -171,6 +189,8 @@ impl Renderer {
                 n += 1;
             }
             let row_boxes: &[PadBox] = if n <= ROW_PADS { &local[..n] } else { boxes };
+            // The last surface hit: the relief's march starts near it on the next ray.
+            let mut hint = None;
             for (x, v) in row.iter_mut().enumerate() {
                 let xc = x as f64;
                 let in_body_box =
@@ -187,6 +207,7 @@ impl Renderer {
                         let ray = rays.ray(x, y, fx, fy);
                         sum += shade.radiance(
                             &ray,
+                            &mut hint,
                             row_boxes
                                 .iter()
                                 .filter(|b| b.x0 <= xc + 0.5 && b.x1 >= xc - 0.5)
@@ -232,7 +253,8 @@ impl Renderer {
         // The body's box: the silhouette of a sphere around it, bounded through the ray table's
         // field (a point outside the model's field could fold back, so such poses get the full
         // image). The sphere's radius covers the ellipsoid and the pads floating above it.
-        let radius = self.body.ellipsoid.semi_axes.max()
+        let relief = self.relief.as_ref().map_or(0.0, |r| r.top());
+        let radius = self.body.ellipsoid.semi_axes.max() * (1.0 + relief)
             + self.body.pads.iter().map(|p| p.pad_side).fold(0.0, f64::max);
         self.body_box = self.sphere_box(pose, radius).unwrap_or(full);
         for (i, pad) in self.body.pads.iter().enumerate() {
@@ -325,6 +347,8 @@ struct Shader<'a> {
     body: &'a Body,
     markers: &'a [MarkerBitmap],
     albedo: &'a AlbedoMap,
+    /// The relief and the shadow map of this frame's light.
+    relief: Option<(&'a Relief, &'a SphereMap<f32>)>,
     params: &'a RenderConfig,
     light_ref_m: f64,
     gain: f32,
@@ -334,15 +358,30 @@ struct Shader<'a> {
 
 impl Shader<'_> {
     /// Radiance (DN before noise) along one camera ray, testing only the listed pads.
-    fn radiance(&self, ray_cam: &Vector3<f64>, pads: impl Iterator<Item = usize>) -> f32 {
+    /// `hint` carries the last surface hit from ray to ray.
+    fn radiance(
+        &self,
+        ray_cam: &Vector3<f64>,
+        hint: &mut Option<f64>,
+        pads: impl Iterator<Item = usize>,
+    ) -> f32 {
         let o = self.scene.pose.p;
         let d = self.r_cb * ray_cam;
-        let mut best: Option<(f64, Hit)> =
-            self.body.ellipsoid.intersect(&o, &d).map(|t| (t, Hit::Surface));
+        let surface = match self.relief {
+            Some((relief, _)) => relief.intersect(&o, &d, *hint),
+            None => self.body.ellipsoid.intersect(&o, &d),
+        };
+        if surface.is_some() {
+            *hint = surface;
+        }
+        let mut best: Option<(f64, Hit)> = surface.map(|t| (t, Hit::Surface));
         for i in pads {
             if let Some(t) = self.body.pads[i].intersect(&o, &d) {
-                // Pads win the tie at their tangent point (see Body::intersect).
-                if best.is_none_or(|(tb, hit)| t < tb || (hit == Hit::Surface && t < tb + 1e-6)) {
+                // Pads win the tie at their tangent point (see Body::intersect), within the
+                // relief march's tolerance.
+                if best
+                    .is_none_or(|(tb, hit)| t < tb || (hit == Hit::Surface && t < tb + PAD_TIE_M))
+                {
                     best = Some((t, Hit::Pad(i)));
                 }
             }
@@ -357,7 +396,7 @@ impl Shader<'_> {
                         0.0,
                     )
                     .normalize();
-                    return self.shade(&x, &n, &d, POST_ALBEDO);
+                    return self.shade(&x, &n, &d, POST_ALBEDO, 1.0);
                 }
             }
         }
@@ -365,13 +404,24 @@ impl Shader<'_> {
             None => self.backdrop(),
             Some((t, Hit::Surface)) => {
                 let x = o + t * d;
-                let n = x.component_mul(&self.inv_axes2).normalize();
-                self.shade(&x, &n, &d, self.albedo.sample(&x))
+                match self.relief {
+                    Some((relief, shadow)) => {
+                        // The albedo, relief and shadow maps share one width: one lookup.
+                        let l = relief.locate(&x);
+                        let n = relief.normal(&x, &l);
+                        self.shade(&x, &n, &d, self.albedo.at(&l), shadow.at(&l))
+                    }
+                    None => {
+                        let n = x.component_mul(&self.inv_axes2).normalize();
+                        self.shade(&x, &n, &d, self.albedo.sample(&x), 1.0)
+                    }
+                }
             }
             Some((t, Hit::Pad(i))) => {
                 let x = o + t * d;
                 let pad = &self.body.pads[i];
-                self.shade(&x, &pad.normal, &d, marker_albedo(pad, &self.markers[i], &x))
+                let lit = self.relief.map_or(1.0, |(relief, shadow)| shadow.at(&relief.locate(&x)));
+                self.shade(&x, &pad.normal, &d, marker_albedo(pad, &self.markers[i], &x), lit)
             }
         }
     }
@@ -381,20 +431,22 @@ impl Shader<'_> {
         self.gain * BACKDROP * (self.params.ambient as f32 + self.scene.light_level as f32 * 0.5)
     }
 
-    /// Lambertian with inverse-square falloff, ambient fill and optional Blinn-Phong.
+    /// Lambertian with inverse-square falloff, ambient fill and optional Blinn-Phong; `lit`
+    /// is the fraction of the panel not hidden by a cast shadow.
     fn shade(
         &self,
         x: &Vector3<f64>,
         n: &Vector3<f64>,
         view_dir: &Vector3<f64>,
         albedo: f32,
+        lit: f32,
     ) -> f32 {
         let to_light = self.scene.light_body - x;
         let dist = to_light.norm();
         let l = to_light / dist;
         let falloff = (self.light_ref_m / dist).powi(2);
         let cos = n.dot(&l).max(0.0);
-        let key = self.scene.light_level * falloff;
+        let key = self.scene.light_level * falloff * lit as f64;
         let mut r = albedo as f64 * (self.params.ambient + key * cos);
         if self.params.specular > 0.0 && cos > 0.0 {
             let half = (l - view_dir).normalize();
