@@ -36,6 +36,10 @@ const MAX_STEPS: usize = 256;
 /// A ray near one that hit at `t` starts this much before it (m): far less than any feature
 /// is tall, so a neighbouring ray never starts inside a nearer feature it would have hit.
 const HINT_MARGIN_M: f64 = 0.0002;
+/// A neighbour's tangent plane predicts a ray's hit; the prediction is taken (after one Newton
+/// step) when it lies this close to the surface (y units: about 6 um), else the ray is
+/// marched. Farther off means an edge between the two rays: a rim, a boulder, the limb.
+const PLANE_ACCEPT: f64 = 1e-4;
 /// Shadow rays: samples along the way to the light (m), dense where small features cast
 /// short shadows, sparse out to the largest crater's rim.
 const SHADOW_STEPS: [f64; 24] = [
@@ -53,6 +57,18 @@ pub struct Shape {
     /// Rim height above the surroundings, as a fraction of the crater's depth.
     pub rim_to_depth: f64,
     pub boulder_height_to_diameter: f64,
+}
+
+/// Where a ray met the surface, and that point's lookup in the relief's maps (and in the
+/// albedo and shadow maps of the same width), so shading it needs no second lookup.
+#[derive(Debug, Clone, Copy)]
+pub struct SurfaceHit {
+    pub t: f64,
+    pub lookup: Lookup,
+    /// The gradient of F there (y space): the normal before it is scaled back to the body.
+    grad: Vector3<f64>,
+    /// The hit relative to the ray's origin (y space): a neighbouring ray's prediction.
+    offset: Vector3<f64>,
 }
 
 #[derive(PartialEq)]
@@ -200,10 +216,6 @@ impl Relief {
         }
     }
 
-    pub fn stats(&self) -> (f64, f64, f64, f64) {
-        (self.lo, self.hi, self.occluder_hi, self.slope)
-    }
-
     /// How far the relief reaches above the bare ellipsoid, relative to its radius.
     pub fn top(&self) -> f64 {
         self.occluder_hi
@@ -298,6 +310,52 @@ impl Relief {
             (t, v) = (tn, vn);
         }
         Some(t)
+    }
+
+    /// `intersect` for a ray from the same origin as a neighbour that hit at `near`: the
+    /// neighbour's tangent plane predicts this ray's hit, one lookup checks it (and serves
+    /// the shading), one Newton step along the ray refines it. A prediction off the surface
+    /// (an edge between the rays) is marched instead.
+    pub fn intersect_from(
+        &self,
+        origin: &Vector3<f64>,
+        dir: &Vector3<f64>,
+        near: Option<&SurfaceHit>,
+    ) -> Option<SurfaceHit> {
+        let o = origin.component_mul(&self.inv);
+        let d = dir.component_mul(&self.inv);
+        if let Some(n) = near {
+            let across = n.grad.dot(&d);
+            if across < -1e-3 * n.grad.norm() * d.norm() {
+                let t = n.grad.dot(&n.offset) / across;
+                let hit = self.hit(&o, &d, t);
+                let y = o + d * t;
+                let v = y.norm() - 1.0 - self.surface.channel(&hit.lookup, 0) as f64;
+                let slope = hit.grad.dot(&d);
+                if v.abs() < PLANE_ACCEPT && slope < 0.0 {
+                    let t = t - v / slope;
+                    return Some(SurfaceHit { t, offset: d * t, ..hit });
+                }
+            }
+        }
+        let t = self.intersect(origin, dir, near.map(|n| n.t))?;
+        Some(self.hit(&o, &d, t))
+    }
+
+    /// The hit at parameter `t` of the y-space ray `o + t d`.
+    fn hit(&self, o: &Vector3<f64>, d: &Vector3<f64>, t: f64) -> SurfaceHit {
+        let offset = d * t;
+        let y = o + offset;
+        let r = y.norm();
+        let lookup = self.surface.locate(&y);
+        let c = self.surface.at(&lookup);
+        let g = Vector3::new(c[1] as f64, c[2] as f64, c[3] as f64);
+        SurfaceHit { t, lookup, grad: (y - g) / r, offset }
+    }
+
+    /// Outward unit normal (body frame) at a hit.
+    pub fn hit_normal(&self, hit: &SurfaceHit) -> Vector3<f64> {
+        hit.grad.component_mul(&self.inv).normalize()
     }
 
     /// Lit fraction of the LED panel (a disc of `radius_m` at `light`, body frame) seen from
@@ -461,6 +519,30 @@ mod tests {
             // A hint from a neighbour changes nothing.
             let again = r.intersect(&o, &d, Some(t + 1e-4)).unwrap();
             assert!((again - t).abs() < 1e-6, "ray {i} {j}: {again} vs {t}");
+        }
+    }
+
+    #[test]
+    fn a_hit_predicted_from_the_neighbouring_ray_is_the_marched_one() {
+        let r = relief();
+        let o = Vector3::new(0.3, 0.01, 0.02);
+        let mut near: Option<SurfaceHit> = None;
+        // Rays 20 um apart on the surface, across the crater, its rim and the boulder: most
+        // come from the prediction, those across an edge from the march; all must agree.
+        for i in 0..2000 {
+            let target = Vector3::new(
+                0.07,
+                -0.012 + i as f64 * 1.2e-5,
+                0.002 + 0.006 * (i % 7) as f64 / 7.0,
+            );
+            let d = (target - o).normalize();
+            let hit = r.intersect_from(&o, &d, near.as_ref()).unwrap();
+            let t = r.intersect(&o, &d, None).unwrap();
+            assert!((hit.t - t).abs() < 1e-6, "ray {i}: {} vs {t}", hit.t);
+            let x = o + t * d;
+            let n = r.normal(&x, &r.locate(&x));
+            assert!((r.hit_normal(&hit) - n).norm() < 1e-3, "ray {i}: normal");
+            near = Some(hit);
         }
     }
 

@@ -113,7 +113,7 @@ pub struct SphereMap<T> {
 }
 
 /// Where a direction falls in a map: the four texels around it and the blend weights.
-#[derive(Clone, Copy)]
+#[derive(Debug, Clone, Copy)]
 pub struct Lookup {
     // Rows and columns of the four texels, and the blend toward the second of each.
     r0: usize,

@@ -1,5 +1,6 @@
-//! One 1536 x 864 frame of the default scene (0.35 m, turntable 30 deg), without and with
-//! 4 x 4 supersampling.
+//! One 1536 x 864 frame of the default scene (0.35 m, turntable 30 deg) at one ray per pixel
+//! and at the default 3 x 3, with the relief (the shipped body) and without it (painted
+//! features on the bare ellipsoid), and the shadow map the relief bakes per light position.
 
 // A benchmark states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -8,6 +9,7 @@ use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use testbed_core::body::{Body, MarkerBitmap};
+use testbed_core::relief::Relief;
 use testbed_core::Config;
 
 use testbed_sim::scene;
@@ -25,21 +27,29 @@ fn bench(c: &mut Criterion) {
             .collect::<Vec<_>>()
     };
     let mut group = c.benchmark_group("render_1536x864");
-    group.sample_size(20);
-    for ss in [1u32, 4] {
+    group.sample_size(10);
+    for (relief, ss) in [(true, 1u32), (true, 3), (false, 1), (false, 3)] {
         let mut cfg = config.clone();
         cfg.simulator.render.supersample = ss;
+        cfg.simulator.render.relief.enabled = relief;
         let mut r = scene::renderer(&cfg, &body, bitmaps()).unwrap();
         let mut px = vec![0u8; r.width() * r.height()];
         let mut frame = 0;
-        group.bench_function(format!("supersample_{ss}"), |b| {
+        let name = if relief { "relief" } else { "bare" };
+        group.bench_function(format!("{name}_supersample_{ss}"), |b| {
             b.iter(|| {
+                // Frames of one station: the shadow map is baked once, as at a station.
                 frame += 1;
                 let sc = scene::scene(&cfg, 0.3, 30f64.to_radians(), 1.0, 1, frame);
                 r.render(&sc, &mut px).unwrap();
             })
         });
     }
+    let relief = Relief::from_config(&config.body, &config.simulator.render, &body.pads).unwrap();
+    let light = scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0).light_body;
+    group.bench_function("relief_shadow_map", |b| {
+        b.iter(|| relief.shadow_map(&light, config.simulator.render.relief.light_radius_m))
+    });
     group.finish();
 }
 

@@ -25,7 +25,7 @@ use testbed_core::body::{Body, Hit, MarkerBitmap, Pad, PAD_TIE_M};
 use testbed_core::camera::Camera;
 use testbed_core::config::{BodyConfig, RenderConfig};
 use testbed_core::geometry::Pose;
-use testbed_core::relief::Relief;
+use testbed_core::relief::{Relief, SurfaceHit};
 use testbed_core::surface::{Features, SphereMap};
 
 use albedo::AlbedoMap;
@@ -362,18 +362,22 @@ impl Shader<'_> {
     fn radiance(
         &self,
         ray_cam: &Vector3<f64>,
-        hint: &mut Option<f64>,
+        hint: &mut Option<SurfaceHit>,
         pads: impl Iterator<Item = usize>,
     ) -> f32 {
         let o = self.scene.pose.p;
         let d = self.r_cb * ray_cam;
+        let mut relief_hit = None;
         let surface = match self.relief {
-            Some((relief, _)) => relief.intersect(&o, &d, *hint),
+            Some((relief, _)) => {
+                relief_hit = relief.intersect_from(&o, &d, hint.as_ref());
+                if relief_hit.is_some() {
+                    *hint = relief_hit;
+                }
+                relief_hit.map(|h| h.t)
+            }
             None => self.body.ellipsoid.intersect(&o, &d),
         };
-        if surface.is_some() {
-            *hint = surface;
-        }
         let mut best: Option<(f64, Hit)> = surface.map(|t| (t, Hit::Surface));
         for i in pads {
             if let Some(t) = self.body.pads[i].intersect(&o, &d) {
@@ -404,14 +408,14 @@ impl Shader<'_> {
             None => self.backdrop(),
             Some((t, Hit::Surface)) => {
                 let x = o + t * d;
-                match self.relief {
-                    Some((relief, shadow)) => {
-                        // The albedo, relief and shadow maps share one width: one lookup.
-                        let l = relief.locate(&x);
-                        let n = relief.normal(&x, &l);
-                        self.shade(&x, &n, &d, self.albedo.at(&l), shadow.at(&l))
+                match (self.relief, relief_hit) {
+                    (Some((relief, shadow)), Some(hit)) => {
+                        // The albedo, relief and shadow maps share one width: the hit's lookup
+                        // serves all three.
+                        let (n, l) = (relief.hit_normal(&hit), &hit.lookup);
+                        self.shade(&x, &n, &d, self.albedo.at(l), shadow.at(l))
                     }
-                    None => {
+                    _ => {
                         let n = x.component_mul(&self.inv_axes2).normalize();
                         self.shade(&x, &n, &d, self.albedo.sample(&x), 1.0)
                     }
