@@ -144,7 +144,7 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
         // natural path's stayed at 1.13 mm. Near in, the natural path's floor is its map:
         // ORB's keypoints sit 0.2 to 0.3 mm from their landmarks on the relief
         // (services/vision/tests/natural_tracking.rs), while the fiducial path reaches 0.04 mm
-        // at 0.25 m; measured with the relief: 0.56 / 0.32 / 0.21 mm against 0.25 / 0.10 / 0.04.
+        // at 0.25 m; measured with the relief: about 0.56 / 0.32 / 0.21 mm against 0.25 / 0.10 / 0.04.
         assert!(
             *n <= (4.0 * f).max(0.3),
             "station {k}: natural {n:.3} mm, more than 4 x fiducial {f:.3} mm and 0.3 mm"
@@ -251,14 +251,7 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
-    let per_station = |f: &dyn Fn(&testbed_core::record::RunRow) -> f64| -> Vec<f64> {
-        (0..9)
-            .map(|st| {
-                let v: Vec<f64> = rows.iter().filter(|r| r.station == st).skip(3).map(f).collect();
-                v.iter().sum::<f64>() / v.len() as f64
-            })
-            .collect()
-    };
+    let per_station = |f: &dyn Fn(&testbed_core::record::RunRow) -> f64| per_station_of(&rows, f);
     let accepted = per_station(&|r| r.n_accepted as f64);
     let sigma = per_station(&|r| (r.sig_px.powi(2) + r.sig_py.powi(2) + r.sig_pz.powi(2)).sqrt());
     let error = per_station(&|r| (r.estimate().p - r.truth().p).norm());
@@ -282,8 +275,11 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     assert!(error.iter().all(|e| *e < 5e-3), "{error:?}");
     assert!(error[7] < 1e-3 && error[8] < 1e-3, "{error:?}");
 
-    // At 0.15 m the patch fills the view: nothing to associate, the filter starves and then
-    // coasts (no inflation without evidence), and it must neither jump nor stay lost.
+    // At 0.15 m the patch fills most of the view: on the bare ellipsoid nothing was left to
+    // associate and the filter coasted at the patch's stations (no inflation without
+    // evidence). With the relief, the rims and shadows at the patch's edge stay in view and
+    // are tracked: the filter may coast there, nowhere else, and it must neither jump nor
+    // stay lost.
     let close = tmp.path().join("close.yaml");
     std::fs::write(&close, edit("[0.15]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 8))
         .unwrap();
@@ -306,11 +302,11 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
     let coasted: Vec<u32> = rows.iter().filter(|r| r.coasted > 0).map(|r| r.station).collect();
-    eprintln!("close: coasted at stations {coasted:?}");
-    assert!(
-        !coasted.is_empty() && coasted.iter().all(|st| (2..=4).contains(st)),
-        "coasted at {coasted:?}"
-    );
+    let accepted = per_station_of(&rows, &|r| r.n_accepted as f64);
+    eprintln!("close: coasted at stations {coasted:?}, landmarks per station {accepted:.0?}");
+    assert!(coasted.iter().all(|st| (2..=4).contains(st)), "coasted at {coasted:?}");
+    let patch = accepted[2..5].iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(patch < accepted[0] / 2.5 && patch < accepted[8] / 2.5, "{accepted:?}");
     let worst = rows.iter().map(|r| (r.estimate().p - r.truth().p).norm()).fold(0.0, f64::max);
     assert!(worst < 5e-3, "the estimate jumped by {:.1} mm", worst * 1e3);
     let last = rows
@@ -320,4 +316,17 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
         .map(|r| (r.estimate().p - r.truth().p).norm())
         .fold(0.0, f64::max);
     assert!(last < 1e-3, "not recovered: {:.2} mm at the end", last * 1e3);
+}
+
+/// Mean of `f` over each of the 9 stations' rows after the first 3.
+fn per_station_of(
+    rows: &[testbed_core::record::RunRow],
+    f: &dyn Fn(&testbed_core::record::RunRow) -> f64,
+) -> Vec<f64> {
+    (0..9)
+        .map(|st| {
+            let v: Vec<f64> = rows.iter().filter(|r| r.station == st).skip(3).map(f).collect();
+            v.iter().sum::<f64>() / v.len() as f64
+        })
+        .collect()
 }

@@ -43,8 +43,8 @@ fn cell_of(x: f64) -> usize {
 }
 
 impl Features {
-    /// Uniform directions thinned by the density weight, none in the bald patch. Radii follow
-    /// a 1/r^2-like law (many small, few large): r = r0 (r1/r0)^(u^2).
+    /// Uniform directions thinned by the density weight, none reaching into the bald patch.
+    /// Radii follow a 1/r^2-like law (many small, few large): r = r0 (r1/r0)^(u^2).
     pub fn new(body: &BodyConfig, render: &RenderConfig) -> Self {
         let patch = Vector3::from(body.placement.bald_patch.direction).normalize();
         let patch_cos = body.placement.bald_patch.half_angle_deg.to_radians().cos();
@@ -68,7 +68,7 @@ impl Features {
                 let u: f64 = rng.random();
                 let radius = r0 * (r1 / r0).powf(u * u);
                 if rng.random::<f64>() > weight
-                    || c.dot(&patch) > (patch_cos.acos() - 1.2 * radius).max(0.0).cos()
+                    || c.dot(&patch) > (patch_cos.acos() - REACH * radius).max(0.0).cos()
                 {
                     continue;
                 }

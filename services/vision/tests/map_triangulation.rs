@@ -75,7 +75,7 @@ fn triangulation_corrects_a_wrong_body_model() {
     assert!(ma > 0.3, "a 1% larger model should misplace the cast landmarks: {ma:.3} mm");
     // Not all the way back: the relief's shadows move over the surface as the table turns the
     // body under the light, so a keypoint on a shadow's edge is no fixed point of the body
-    // (on the bare ellipsoid 0.39 mm against 1.00 cast only; with relief 0.44 against 0.87).
+    // (on the bare ellipsoid 0.39 mm against 1.00 cast only; with relief 0.44 against 0.86).
     assert!(mb < 0.6 * ma, "triangulation: {mb:.3} mm against {ma:.3} mm cast only");
     // The model is too large: the true points lie inside it.
     assert!(offset < -0.2, "median offset {offset:.3} mm");

@@ -100,7 +100,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             // On the surface (px x depth / f; the body's near side is 0.08 m in front of its
             // centre) the offset is about the same at every range. On the bare ellipsoid:
             // 0.21 mm at 0.6 m (0.49 px), 0.20 mm at 0.25 m (1.38 px). With the relief
-            // (shipped): 0.29 mm at 0.6 m (0.66 px), 0.20 at 0.4 m, 0.26 at 0.25 m (1.82 px),
+            // (shipped): 0.31 mm at 0.6 m (0.71 px), 0.19 at 0.4 m, 0.25 at 0.25 m (1.72 px),
             // since a rim's or a shadow's edge is no fixed point of the surface: where ORB
             // puts it moves with the viewpoint and the scale it is seen at.
             let on_surface_mm = rms * (d - 0.08) / camera.fx * 1e3;
