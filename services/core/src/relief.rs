@@ -1,7 +1,7 @@
 //! The body's relief: craters (a bowl inside a raised rim, its ejecta falling away outside)
 //! and boulders (domes), a height field over the ellipsoid drawn from the same features as
-//! the albedo (`surface.rs`), so the renderer, the natural map builder and CAD see one
-//! surface.
+//! the albedo (`surface.rs`), so the renderer and the natural map builder see one surface
+//! (CAD does not carry the relief yet).
 //!
 //! The surface is star-shaped in the ellipsoid's scaled space `y = x / semi_axes`: in unit
 //! direction `s` it lies at `y = (1 + eta(s)) s`. Heights are in the units of the features'
@@ -12,7 +12,7 @@
 //!
 //! `eta` and its gradient are baked once into a longitude-latitude map; a camera ray is
 //! marched through the shell the relief occupies (sphere tracing bounded by the relief's
-//! slope, then false position). Shadows from the LED panel are baked per light position
+//! slope, then false position), or predicted from a neighbouring ray's hit. Shadows from the LED panel are baked per light position
 //! (`shadow_map`), since the light stays put in the body frame for a whole station.
 
 use nalgebra::Vector3;
@@ -33,8 +33,9 @@ const OVERRELAX: f64 = 1.6;
 const SECANT_CAP: f64 = 8.0;
 const CONVERGED: f64 = 3e-6;
 const MAX_STEPS: usize = 256;
-/// A ray near one that hit at `t` starts this much before it (m): far less than any feature
-/// is tall, so a neighbouring ray never starts inside a nearer feature it would have hit.
+/// A ray beside one that hit at `t` starts its march this much before it (m), or from the
+/// shell if it is already inside the body there: only a surface the ray passed right
+/// through before that point (a thin crest seen edge-on) could be missed.
 const HINT_MARGIN_M: f64 = 0.0002;
 /// A neighbour's tangent plane predicts a ray's hit; the prediction is taken (after one Newton
 /// step) when it lies this close to the surface (y units: about 6 um), else the ray is
