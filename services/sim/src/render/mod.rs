@@ -17,6 +17,7 @@ pub mod noise;
 pub mod rays;
 
 use std::mem::MaybeUninit;
+use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -70,7 +71,7 @@ pub struct Renderer {
     body: Body,
     markers: Vec<MarkerBitmap>,
     albedo: AlbedoMap,
-    relief: Option<Relief>,
+    relief: Option<Arc<Relief>>,
     /// The light position the shadow map was baked for, and the map.
     shadow: Option<(Vector3<f64>, SphereMap<f32>)>,
     params: RenderConfig,
@@ -122,7 +123,11 @@ impl Renderer {
             body: body.clone(),
             markers,
             albedo: AlbedoMap::new(body_config, params, &features),
-            relief: Relief::from_config(body_config, params, &body.pads),
+            // The body's relief when it carries one (baked once), else the config's.
+            relief: body
+                .relief
+                .clone()
+                .or_else(|| Relief::from_config(body_config, params, &body.pads).map(Arc::new)),
             shadow: None,
             params: params.clone(),
             light_ref_m,
@@ -157,7 +162,7 @@ impl Renderer {
             }
         }
         let shade = Shader {
-            relief: self.relief.as_ref().zip(self.shadow.as_ref().map(|(_, m)| m)),
+            relief: self.relief.as_deref().zip(self.shadow.as_ref().map(|(_, m)| m)),
             r_cb: scene.pose.q.to_rotation_matrix().into_inner().transpose(),
             scene,
             body: &self.body,
