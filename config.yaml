@@ -68,9 +68,7 @@ stage:
     calibrated: null                  # written by `testbed calibrate rig --write`
   settle_s: 0.3
 
-light:
-  arm_angle_deg: 40         # protractor: azimuth of the light from the rail axis, about up
-  elevation_deg: 30
+light:                      # the arm's settings are sweep axes: run.light_arm_deg, run.light_elevation_deg
   distance_m: 0.5
   pwm_frequency_hz: 25000   # far above the rolling shutter's line rate: no banding
   pwm_pin: 18
@@ -114,6 +112,8 @@ run:
   stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]   # stand-off, visited far to near
   turntable_deg: [0]
   light_levels: [1.0]
+  light_arm_deg: [40]       # protractor: azimuth of the light from the rail axis, about up (set by hand on the rig)
+  light_elevation_deg: [30] # above the horizontal plane through the pivot (set by hand on the rig)
   frames_per_station: 20
   frame_interval_s: 0.1
   steady_state_after: 10    # updates; the summary's "steady state" starts here

@@ -54,6 +54,9 @@ pub struct FrameHeader {
     /// Which attempt at its station the frame belongs to (1 first; a station redone after a
     /// daemon was restarted, or by a resumed run, takes the next).
     pub attempt: u32,
+    /// The light arm's setting at capture (see `StageState`).
+    pub light_arm_rad: f64,
+    pub light_elevation_rad: f64,
 }
 
 /// One detected landmark: id (marker_id * 4 + corner on the fiducial path) and pixel.
@@ -92,6 +95,11 @@ pub struct DetectionStats {
     /// Fiducial path: corners of markers found but left out because their edges could not
     /// be located to sub-pixel (their cornerSubPix corners are biased by up to a pixel).
     pub unrefined: u32,
+    /// Landmarks of the map in view from the stage's truth pose (facing, inside the image,
+    /// not hidden) and lit by the light...
+    pub lit_in_view: u32,
+    /// ... and in view but in shadow: cast by the relief or the pads, or past the terminator.
+    pub shadowed_in_view: u32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -217,6 +225,10 @@ pub struct StageState {
     /// simulated camera renders from these; NaN on hardware.
     pub sim_rail_m: f64,
     pub sim_turntable_rad: f64,
+    /// The light arm as last commanded: on the rig it has no motor, the operator set it when
+    /// the supervisor asked (`StageCommand`).
+    pub light_arm_rad: f64,
+    pub light_elevation_rad: f64,
 }
 
 /// `stage/command` request. `kind` is one of the `STAGE_*` constants.
@@ -229,11 +241,17 @@ pub struct StageCommand {
     pub rail_m: f64,
     pub turntable_rad: f64,
     pub light_level: f64,
+    /// Where the light arm is: the simulator moves it, the rig's daemon records it.
+    pub light_arm_rad: f64,
+    pub light_elevation_rad: f64,
 }
 
 pub const STAGE_HOME: u32 = 1;
 /// Move rail and turntable, set the light, and report settled after the settle time.
 pub const STAGE_GOTO: u32 = 2;
+/// The station number of a move that serves no station: the stage parked, light off, while
+/// the operator sets the light arm.
+pub const STATION_PARKED: u32 = u32::MAX;
 pub const STAGE_DISABLE: u32 = 3;
 
 /// `capture/command` request: take `frames` frames at `station` (the stage is at rest there)
@@ -324,7 +342,7 @@ mod layout {
 
     #[test]
     fn frame_header() {
-        assert_eq!((size_of::<FrameHeader>(), align_of::<FrameHeader>()), (160, 8));
+        assert_eq!((size_of::<FrameHeader>(), align_of::<FrameHeader>()), (176, 8));
         assert_eq!(offset_of!(FrameHeader, station), 8);
         assert_eq!(offset_of!(FrameHeader, settled), 20);
         assert_eq!(offset_of!(FrameHeader, stamps), 24);
@@ -332,40 +350,43 @@ mod layout {
         assert_eq!(offset_of!(FrameHeader, rail_m), 128);
         assert_eq!(offset_of!(FrameHeader, light_level), 144);
         assert_eq!(offset_of!(FrameHeader, attempt), 152);
+        assert_eq!(offset_of!(FrameHeader, light_arm_rad), 160);
     }
 
     #[test]
     fn observations() {
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (24, 8));
         assert_eq!(offset_of!(Observation, u), 8);
-        assert_eq!(offset_of!(ObservationBatch, count), 160);
-        assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (36, 4));
-        assert_eq!(offset_of!(ObservationBatch, detection), 164);
-        assert_eq!(offset_of!(ObservationBatch, obs), 200);
-        assert_eq!(size_of::<ObservationBatch>(), 200 + 24 * MAX_OBSERVATIONS);
+        assert_eq!(offset_of!(ObservationBatch, count), 176);
+        assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (44, 4));
+        assert_eq!(offset_of!(ObservationBatch, detection), 180);
+        assert_eq!(offset_of!(ObservationBatch, obs), 224);
+        assert_eq!(size_of::<ObservationBatch>(), 224 + 24 * MAX_OBSERVATIONS);
     }
 
     #[test]
     fn estimate_stage_and_commands() {
-        assert_eq!(offset_of!(PoseEstimate, estimate), 160);
-        assert_eq!(offset_of!(PoseEstimate, covariance), 240);
-        assert_eq!(offset_of!(PoseEstimate, nis), 888);
+        assert_eq!(offset_of!(PoseEstimate, estimate), 176);
+        assert_eq!(offset_of!(PoseEstimate, covariance), 256);
+        assert_eq!(offset_of!(PoseEstimate, nis), 904);
         assert_eq!(
             (offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)),
-            (936, 972)
+            (952, 996)
         );
-        assert_eq!(offset_of!(PoseEstimate, index), 976);
-        assert_eq!(size_of::<PoseEstimate>(), 984);
+        assert_eq!(offset_of!(PoseEstimate, index), 1000);
+        assert_eq!(size_of::<PoseEstimate>(), 1008);
         assert_eq!(
             (
                 size_of::<StageState>(),
                 offset_of!(StageState, truth),
                 offset_of!(StageState, stamp_ns),
-                offset_of!(StageState, sim_turntable_rad)
+                offset_of!(StageState, sim_turntable_rad),
+                offset_of!(StageState, light_elevation_rad)
             ),
-            (120, 40, 96, 112)
+            (136, 40, 96, 112, 128)
         );
-        assert_eq!((size_of::<StageCommand>(), offset_of!(StageCommand, rail_m)), (32, 8));
+        assert_eq!((size_of::<StageCommand>(), offset_of!(StageCommand, rail_m)), (48, 8));
+        assert_eq!(offset_of!(StageCommand, light_elevation_rad), 40);
         assert_eq!((size_of::<CaptureCommand>(), size_of::<Reply>()), (24, 16));
         assert_eq!(offset_of!(CaptureCommand, first_seq), 16);
     }

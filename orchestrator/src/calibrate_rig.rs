@@ -510,12 +510,19 @@ fn collect(config: &Config, domain: &str, plan: &[(f64, f64)], frames: u32) -> R
             StageCommand { kind: STAGE_HOME, ..Default::default() },
         )?;
     }
-    let light = config.run.light_levels.first().copied().unwrap_or(1.0);
+    let light = config.run.first_light();
     let mut views = Vec::with_capacity(plan.len());
     for (i, &(rail_m, turntable_rad)) in plan.iter().enumerate() {
         let station = 1000 + i as u32;
-        let goto =
-            StageCommand { kind: STAGE_GOTO, station, rail_m, turntable_rad, light_level: light };
+        let goto = StageCommand {
+            kind: STAGE_GOTO,
+            station,
+            rail_m,
+            turntable_rad,
+            light_level: light.level,
+            light_arm_rad: light.arm_rad,
+            light_elevation_rad: light.elevation_rad,
+        };
         crate::stage_cmd::send_and_wait(&runner, config, &stage, goto)
             .with_context(|| format!("moving to view {i}"))?;
         // Whatever arrived before this view's frames is not this view's.

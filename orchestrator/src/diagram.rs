@@ -217,7 +217,9 @@ where
         .map_err(err)?;
 
     // Light arm from the pivot to the LED panel.
-    let light = to2(&rig.light_position_body(&config.light, 0.0));
+    // The sweep's first arm setting (the figure draws one).
+    let first = config.run.first_light();
+    let light = to2(&rig.light_position_body(&first, config.light.distance_m, 0.0));
     let pivot = to2(&Vector3::from(g.turntable_pivot_m));
     chart
         .draw_series(std::iter::once(PathElement::new(
@@ -229,9 +231,9 @@ where
         .draw_series(std::iter::once(Circle::new(light, 8, RGBColor(255, 200, 0).filled())))
         .map_err(err)?;
     let what = if v == View::Side {
-        format!("LED, {:.0} deg elevation", config.light.elevation_deg)
+        format!("LED, {:.0} deg elevation", first.elevation_rad.to_degrees())
     } else {
-        format!("LED, arm at {:.0} deg", config.light.arm_angle_deg)
+        format!("LED, arm at {:.0} deg", first.arm_rad.to_degrees())
     };
     chart
         .draw_series(std::iter::once(text(

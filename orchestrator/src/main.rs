@@ -8,6 +8,7 @@ mod calibrate;
 mod calibrate_rig;
 mod diagram;
 mod doctor;
+mod light_arm;
 mod map_cmd;
 mod owner;
 mod profile;

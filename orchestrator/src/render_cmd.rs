@@ -25,11 +25,11 @@ pub struct RenderArgs {
     #[arg(long)]
     light_level: Option<f64>,
     /// The light arm's protractor angle: azimuth from the rail axis about up (deg; default
-    /// light.arm_angle_deg).
+    /// the first of run.light_arm_deg).
     #[arg(long, allow_hyphen_values = true)]
     light_arm_deg: Option<f64>,
-    /// The LED panel's elevation above the horizontal plane through the body centre (deg;
-    /// default light.elevation_deg).
+    /// The LED panel's elevation above the horizontal plane through the pivot (deg; default
+    /// the first of run.light_elevation_deg).
     #[arg(long, allow_hyphen_values = true)]
     light_elevation_deg: Option<f64>,
     /// Rays per pixel side (default: simulator.render.supersample).
@@ -50,17 +50,24 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
     if let Some(s) = args.supersample {
         config.simulator.render.supersample = s;
     }
+    let mut light = config.run.first_light();
+    if let Some(level) = args.light_level {
+        if !(0.0..=1.0).contains(&level) {
+            anyhow::bail!("--light-level {level}: must lie in [0, 1]");
+        }
+        light.level = level;
+    }
     if let Some(az) = args.light_arm_deg {
         if !az.is_finite() {
             anyhow::bail!("--light-arm-deg {az}: must be a finite angle");
         }
-        config.light.arm_angle_deg = az;
+        light.arm_rad = az.to_radians();
     }
     if let Some(el) = args.light_elevation_deg {
         if !(-90.0..=90.0).contains(&el) {
             anyhow::bail!("--light-elevation-deg {el}: must lie in [-90, 90] deg");
         }
-        config.light.elevation_deg = el;
+        light.elevation_rad = el.to_radians();
     }
     let travel = config.stage.rail.travel;
     if !(0.0..=travel).contains(&args.rail_m) {
@@ -69,12 +76,11 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
     let body = Body::from_config(&config.body)?;
     let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len())?;
     let mut renderer = scene::renderer(&config, &body, markers)?;
-    let level = args.light_level.or(config.run.light_levels.first().copied()).unwrap_or(1.0);
     let sc = scene::scene(
         &config,
         args.rail_m,
         args.turntable_deg.to_radians(),
-        level,
+        &light,
         args.seed,
         args.frame,
     );

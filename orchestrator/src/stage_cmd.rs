@@ -85,7 +85,9 @@ fn dry_run(config: &Config, action: Action, real_time: bool) -> Result<()> {
     }
     let moving = (stage.rail.clock().now() - t0.0).max(stage.turntable.clock().now() - t0.1);
     let rig = testbed_core::rig::Rig::from_config(&config.stage.geometry);
-    print_status(&testbed_pipeline::stage::state_of(&stage, &rig, 0, true));
+    let first = config.run.first_light();
+    let arm = [first.arm_rad, first.elevation_rad];
+    print_status(&testbed_pipeline::stage::state_of(&stage, &rig, 0, arm, true));
     if let Some(sim) = stage.sim() {
         let (r, t) = sim.actual();
         println!(
@@ -122,6 +124,9 @@ fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
         rail_m,
         turntable_rad,
         light_level,
+        // The arm stays where it is: these commands do not move it.
+        light_arm_rad: state.light_arm_rad,
+        light_elevation_rad: state.light_elevation_rad,
     };
     let cmd = match action {
         Action::Status => {
@@ -166,8 +171,8 @@ pub fn send_and_wait(
 
 fn print_status(s: &StageState) {
     println!(
-        "homed {} settled {} | rail {:.4} mm | turntable {:.4} deg | light {:.2} | camera in body frame [{:.4}, {:.4}, {:.4}] m",
-        s.homed == 1, s.settled == 1, s.rail_m * 1e3, s.turntable_rad.to_degrees(), s.light_level, s.truth.p[0], s.truth.p[1], s.truth.p[2]
+        "homed {} settled {} | rail {:.4} mm | turntable {:.4} deg | light {:.2}, arm {:.1} deg at {:.1} deg elevation | camera in body frame [{:.4}, {:.4}, {:.4}] m",
+        s.homed == 1, s.settled == 1, s.rail_m * 1e3, s.turntable_rad.to_degrees(), s.light_level, s.light_arm_rad.to_degrees(), s.light_elevation_rad.to_degrees(), s.truth.p[0], s.truth.p[1], s.truth.p[2]
     );
 }
 

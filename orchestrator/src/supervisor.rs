@@ -18,6 +18,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use testbed_core::lighting::Light;
 use testbed_core::record::{monotonic_ns, RunWriter};
 use testbed_core::Config;
 use testbed_ipc_types::*;
@@ -29,8 +30,9 @@ use testbed_pipeline::channel::{self, CommandClient, Receiver};
 use testbed_pipeline::checkpoint::Checkpoint;
 use testbed_pipeline::natural::Detection;
 use testbed_pipeline::runner::{Runner, Woke};
-use testbed_sim::sweep::{stations, Station};
+use testbed_sim::sweep::{move_time, stations, Station};
 
+use crate::light_arm;
 use crate::owner::DomainOwner;
 use crate::progress::{self, Outcome, Progress};
 use crate::run_dir::RunDir;
@@ -381,10 +383,20 @@ fn preflight(config: &Config, opts: &PipelineOptions) -> Result<DomainOwner> {
     Ok(owner)
 }
 
+/// A sweep on the rig that moves the light arm has someone to ask (`light_arm`).
+fn attended(config: &Config, opts: &PipelineOptions) -> Result<()> {
+    use std::io::IsTerminal;
+    match opts.stage {
+        Backend::Rpi => light_arm::refuse_unattended(config, std::io::stdin().is_terminal()),
+        Backend::Sim => Ok(()),
+    }
+}
+
 pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptions) -> Result<()> {
     if let Some(r) = opts.record.as_ref().filter(|r| r.exists()) {
         bail!("{}: already exists; a recording is never overwritten", r.display());
     }
+    attended(config, opts)?;
     let _owner = preflight(config, opts)?;
     let mut dir = RunDir::create(out, config_path)?;
     let progress = Progress::new(monotonic_ns());
@@ -402,6 +414,7 @@ pub fn resume(config: &Config, dir: &Path, opts: &PipelineOptions) -> Result<()>
             dir.display()
         );
     }
+    attended(config, opts)?;
     let _owner = preflight(config, opts)?;
     let mut dir = RunDir::reopen(dir)?;
     let csv = dir.path.join("run.csv");
@@ -807,6 +820,8 @@ struct Sweep<'a> {
     restarts: Vec<String>,
     /// The stage daemon was restarted and has not been homed since.
     unhomed: bool,
+    /// The light arm as the operator last set it in this invocation (the rig only).
+    arm: Option<Light>,
     bar: ProgressBar,
 }
 
@@ -852,6 +867,7 @@ fn sweep(
         retaken: vec![],
         restarts: vec![],
         unhomed: false,
+        arm: None,
         bar,
     };
     let outcome = s.stations(&schedule);
@@ -926,6 +942,7 @@ impl Sweep<'_> {
                     None => Ok(()),
                 }
                 .and_then(|()| self.home_if_needed())
+                .and_then(|()| self.set_arm(st))
                 .and_then(|()| self.station(st, attempt));
                 let error = match result {
                     Ok(()) => {
@@ -1011,6 +1028,45 @@ impl Sweep<'_> {
         Ok(())
     }
 
+    /// On the rig, before a station under another arm setting: park the stage at the home
+    /// end with the light off and wait for the operator to set the arm (see `light_arm`).
+    fn set_arm(&mut self, st: &Station) -> Result<()> {
+        let settings = light_arm::settings(self.config);
+        if self.opts.stage != Backend::Rpi
+            || !light_arm::operator_needed(self.arm.as_ref(), &st.light, settings)
+        {
+            return Ok(());
+        }
+        let c = self.config;
+        let park = StageCommand {
+            kind: STAGE_GOTO,
+            station: STATION_PARKED,
+            rail_m: 0.0,
+            turntable_rad: st.turntable_rad,
+            light_level: 0.0,
+            light_arm_rad: st.light.arm_rad,
+            light_elevation_rad: st.light.elevation_rad,
+        };
+        // From wherever the carriage is: at most the whole travel.
+        let worst = move_time(c, (c.stage.rail.travel, 0.0), (0.0, st.turntable_rad));
+        let by = deadline::stage_move(Instant::now(), worst, self.opts.time_scale, STATION_SLACK);
+        let Launched { ports, children, .. } = &mut self.pipeline;
+        let r = ports.call_stage(children, &mut self.progress, park, by)?;
+        if r.code != REPLY_OK {
+            bail!("parking for the light arm: the stage refused ({})", reply_meaning(r.code));
+        }
+        self.bar.suspend(|| {
+            light_arm::ask(
+                &st.light,
+                st.index,
+                &mut std::io::stdin().lock(),
+                &mut std::io::stdout(),
+            )
+        })?;
+        self.arm = Some(st.light);
+        Ok(())
+    }
+
     /// One attempt at a station: move there, take the frames, wait for every estimate (taking
     /// again frames a late detector dropped).
     fn station(&mut self, st: &Station, attempt: u32) -> Result<()> {
@@ -1023,7 +1079,9 @@ impl Sweep<'_> {
             station: st.index,
             rail_m: st.rail_m,
             turntable_rad: st.turntable_rad,
-            light_level: st.light_level,
+            light_level: st.light.level,
+            light_arm_rad: st.light.arm_rad,
+            light_elevation_rad: st.light.elevation_rad,
         };
         let by =
             deadline::stage_move(Instant::now(), st.move_s, self.opts.time_scale, STATION_SLACK);

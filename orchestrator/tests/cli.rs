@@ -437,6 +437,29 @@ fn a_rig_run_off_the_rig_fails_at_once_naming_the_missing_hardware() {
     assert_eq!(manifest["status"], "failed");
 }
 
+/// The rig's light arm is set by hand: a rig sweep over several arm settings with nobody at a
+/// terminal to ask is refused before anything starts (here stdin is not a terminal).
+#[test]
+fn an_unattended_rig_run_that_moves_the_light_arm_is_refused_before_it_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let shipped = std::fs::read_to_string(repo().join("config.yaml")).unwrap();
+    let config = tmp.path().join("config.yaml");
+    std::fs::write(&config, shipped.replacen("light_arm_deg: [40]", "light_arm_deg: [20, 80]", 1))
+        .unwrap();
+    let out = tmp.path().join("rig");
+    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+        .args(["--config", config.to_str().unwrap(), "run", "--out", out.to_str().unwrap()])
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("2 arm settings") && e.contains("not a terminal"),
+        "{e}"
+    );
+    assert!(!out.exists(), "a refused run left a directory");
+}
+
 #[test]
 fn a_webcam_run_without_a_webcam_says_which_device() {
     if std::path::Path::new("/dev/video0").exists() {

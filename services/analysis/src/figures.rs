@@ -222,12 +222,18 @@ where
         ("sans-serif", 22),
     )?;
     let (left, right) = body.split_horizontally(650);
-    let mut series: BTreeMap<(i64, i64), Vec<&crate::summary::StationSummary>> = BTreeMap::new();
+    // One curve per light setting and turntable angle (keys in tenths and thousandths, so
+    // that they sort and compare exactly).
+    type Key = (i64, i64, i64, i64);
+    let mut series: BTreeMap<Key, Vec<&crate::summary::StationSummary>> = BTreeMap::new();
+    let tenths = |x: f64| if x.is_finite() { (x * 10.0).round() as i64 } else { i64::MIN };
     for st in summary.stations.iter().filter(|s| s.updates > 0) {
         series
             .entry((
+                tenths(st.light_arm_deg),
+                tenths(st.light_elevation_deg),
                 (st.light_level * 1000.0).round() as i64,
-                (st.turntable_deg * 10.0).round() as i64,
+                tenths(st.turntable_deg),
             ))
             .or_default()
             .push(st);
@@ -259,15 +265,15 @@ where
             .y_desc(if is_att { "attitude error (deg)" } else { "position error (mm)" })
             .label_style(("sans-serif", 14))
             .draw()?;
-        for (i, ((light, tt), sts)) in series.iter().enumerate() {
+        for (i, (_, sts)) in series.iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
             let pts: Vec<(f64, f64)> = sts.iter().map(|s| (s.range_m, get(s).mean)).collect();
+            let s0 = sts[0];
             chart
                 .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
                 .label(format!(
-                    "light {:.2}, turntable {:.1} deg",
-                    *light as f64 / 1000.0,
-                    *tt as f64 / 10.0
+                    "light {:.2} at {:.0} / {:.0} deg, turntable {:.1} deg",
+                    s0.light_level, s0.light_arm_deg, s0.light_elevation_deg, s0.turntable_deg
                 ))
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 15, y)], color.stroke_width(2))

@@ -140,6 +140,8 @@ pub struct StationBand {
     pub range_m: f64,
     pub turntable_deg: f64,
     pub light_level: f64,
+    pub light_arm_deg: f64,
+    pub light_elevation_deg: f64,
     pub updates: usize,
     pub anees_position: Band,
     pub anees_attitude: Band,
@@ -253,18 +255,20 @@ impl Report {
     fn stations_markdown(&self) -> String {
         let mut s = String::from(
             "\n## Per station (steady-state updates)\n\n\
-             | station | range (m) | turntable (deg) | light | updates | position error (mm) | \
-             ANEES position | ANEES attitude | 95% bounds | ANIS per dof |\n\
-             |---|---|---|---|---|---|---|---|---|---|\n",
+             | station | range (m) | turntable (deg) | light | arm / elevation (deg) | updates | \
+             position error (mm) | ANEES position | ANEES attitude | 95% bounds | ANIS per dof |\n\
+             |---|---|---|---|---|---|---|---|---|---|---|\n",
         );
         for st in &self.stations {
             let b = |x: &Band| format!("{:.2} ({})", x.mean, x.verdict());
             s.push_str(&format!(
-                "| {} | {:.3} | {:.1} | {:.2} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} |\n",
+                "| {} | {:.3} | {:.1} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} |\n",
                 st.station,
                 st.range_m,
                 st.turntable_deg,
                 st.light_level,
+                st.light_arm_deg,
+                st.light_elevation_deg,
                 st.updates,
                 st.position_error_mm.mean,
                 st.position_error_mm.std,
@@ -304,6 +308,8 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
                 range_m: first.range_m,
                 turntable_deg: first.turntable_deg,
                 light_level: first.light_level,
+                light_arm_deg: first.light_arm_deg,
+                light_elevation_deg: first.light_elevation_deg,
                 updates: idx.len(),
                 anees_position: Band::over(&c.anees_position, &idx),
                 anees_attitude: Band::over(&c.anees_attitude, &idx),

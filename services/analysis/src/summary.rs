@@ -67,6 +67,14 @@ pub struct StationSummary {
     pub range_m: f64,
     pub turntable_deg: f64,
     pub light_level: f64,
+    pub light_arm_deg: f64,
+    pub light_elevation_deg: f64,
+    /// Means over the station's frames (see `RunRow`): the phase angle, the light's incidence
+    /// at the sub-camera point, and the landmarks in view lit and shadowed by the truth.
+    pub phase_deg: f64,
+    pub incidence_deg: f64,
+    pub lit_in_view: f64,
+    pub shadowed_in_view: f64,
     pub frames: usize,
     /// Steady-state updates at this station.
     pub updates: usize,
@@ -320,12 +328,21 @@ fn stations(rows: &[RunRow], errs: &[RowError], steady: &[usize]) -> Vec<Station
             let st: Vec<usize> = steady.iter().copied().filter(|&i| rows[i].station == s).collect();
             let mean =
                 |f: &dyn Fn(usize) -> f64| st.iter().map(|&i| f(i)).sum::<f64>() / st.len() as f64;
+            let over_all = |f: &dyn Fn(&RunRow) -> f64| {
+                all.iter().map(|r| f(r)).sum::<f64>() / all.len() as f64
+            };
             let dof: f64 = st.iter().map(|&i| rows[i].nis_dof as f64).sum();
             StationSummary {
                 station: s,
                 range_m: all[0].range_m,
                 turntable_deg: all[0].turntable_deg,
                 light_level: all[0].light_level,
+                light_arm_deg: all[0].light_arm_deg,
+                light_elevation_deg: all[0].light_elevation_deg,
+                phase_deg: over_all(&|r| r.phase_deg),
+                incidence_deg: over_all(&|r| r.incidence_deg),
+                lit_in_view: over_all(&|r| r.lit_in_view as f64),
+                shadowed_in_view: over_all(&|r| r.shadowed_in_view as f64),
                 frames: all.len(),
                 updates: st.len(),
                 position_error_mm: MeanStd::of(st.iter().map(|&i| errs[i].position.norm() * 1e3)),
@@ -420,8 +437,8 @@ impl Summary {
             ));
         }
         s.push('\n');
-        s.push_str("| station | range (m) | turntable (deg) | light | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof | NEES position | NEES attitude |\n");
-        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+        s.push_str("| station | range (m) | turntable (deg) | light | arm / elevation (deg) | phase (deg) | in view: lit, shadowed | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof | NEES position | NEES attitude |\n");
+        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
         // A NEES outside its (indicative) band is marked, low or high.
         let nees = |b: &Bounded| {
             let mark = if b.mean < b.lower {
@@ -435,11 +452,16 @@ impl Summary {
         };
         for st in &self.stations {
             s.push_str(&format!(
-                "| {} | {:.3} | {:.1} | {:.2} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} | {} | {} |\n",
+                "| {} | {:.3} | {:.1} | {:.2} | {:.0} / {:.0} | {:.1} | {:.0}, {:.0} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} | {} | {} |\n",
                 st.station,
                 st.range_m,
                 st.turntable_deg,
                 st.light_level,
+                st.light_arm_deg,
+                st.light_elevation_deg,
+                st.phase_deg,
+                st.lit_in_view,
+                st.shadowed_in_view,
                 st.updates,
                 f(st.position_error_mm.mean, 3),
                 f(st.position_error_mm.std, 3),

@@ -251,6 +251,16 @@ impl Body {
         }
     }
 
+    /// Fraction of the LED panel (a disc of `radius_m` at `light`) that reaches the surface
+    /// point `x`: the relief's marched shadow (relief on relief, the pads' bosses, the limb),
+    /// or on the bare ellipsoid the terminator alone.
+    pub fn lit_fraction(&self, x: &Vector3<f64>, light: &Vector3<f64>, radius_m: f64) -> f64 {
+        match &self.relief {
+            Some(r) => r.lit_fraction(x, light, radius_m),
+            None => (self.ellipsoid.normal(x).dot(&(light - x)) > 0.0) as u8 as f64,
+        }
+    }
+
     /// Outward unit normal at a surface point (not on a pad).
     pub fn normal(&self, x: &Vector3<f64>) -> Vector3<f64> {
         match &self.relief {

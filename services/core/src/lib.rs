@@ -11,6 +11,7 @@ pub mod dictionary;
 pub mod estimator;
 pub mod geometry;
 pub mod landmarks;
+pub mod lighting;
 pub mod mekf;
 pub mod natural_map;
 pub mod record;

@@ -11,6 +11,7 @@ use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::Pose;
+use crate::lighting::{Illumination, Light};
 use crate::mekf::{Mat9, UpdateReport, Vec9, P, TH};
 
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -63,6 +64,18 @@ pub struct RunRow {
     pub rail_m: f64,
     pub turntable_deg: f64,
     pub light_level: f64,
+    /// The light arm's setting (absent from run.csv files written before it was a sweep axis:
+    /// read as NaN).
+    #[serde(default = "f64_nan")]
+    pub light_arm_deg: f64,
+    #[serde(default = "f64_nan")]
+    pub light_elevation_deg: f64,
+    /// Light - body centre - camera, from the truth (see `lighting::Illumination`).
+    #[serde(default = "f64_nan")]
+    pub phase_deg: f64,
+    /// The light's incidence at the sub-camera point of the bare ellipsoid, from the truth.
+    #[serde(default = "f64_nan")]
+    pub incidence_deg: f64,
     pub true_px: f64,
     pub true_py: f64,
     pub true_pz: f64,
@@ -125,6 +138,12 @@ pub struct RunRow {
     /// files written before it existed: read as 0).
     #[serde(default)]
     pub unrefined: u32,
+    /// Landmarks the stage's truth pose puts in view and lit, and in view but shadowed
+    /// (`DetectionStats`; absent from older run.csv files: read as 0).
+    #[serde(default)]
+    pub lit_in_view: u32,
+    #[serde(default)]
+    pub shadowed_in_view: u32,
     // Stamps inline: the csv crate cannot serialize a flattened struct.
     pub t_captured_ns: u64,
     pub t_published_ns: u64,
@@ -136,6 +155,12 @@ pub struct RunRow {
 
 fn f64_nan() -> f64 {
     f64::NAN
+}
+
+/// A protractor setting back in degrees as it was written (the wire carries radians):
+/// 12 deg, not 12.000000000000002.
+fn setting_deg(rad: f64) -> f64 {
+    (rad.to_degrees() * 1e9).round() / 1e9
 }
 
 fn first_attempt() -> u32 {
@@ -152,7 +177,8 @@ pub struct FrameContext {
     pub range_m: f64,
     pub rail_m: f64,
     pub turntable_deg: f64,
-    pub light_level: f64,
+    pub light: Light,
+    pub illumination: Illumination,
 }
 
 impl RunRow {
@@ -175,7 +201,11 @@ impl RunRow {
             range_m: ctx.range_m,
             rail_m: ctx.rail_m,
             turntable_deg: ctx.turntable_deg,
-            light_level: ctx.light_level,
+            light_level: ctx.light.level,
+            light_arm_deg: setting_deg(ctx.light.arm_rad),
+            light_elevation_deg: setting_deg(ctx.light.elevation_rad),
+            phase_deg: ctx.illumination.phase_rad.to_degrees(),
+            incidence_deg: ctx.illumination.incidence_rad.to_degrees(),
             true_px: truth.p.x,
             true_py: truth.p.y,
             true_pz: truth.p.z,
@@ -230,6 +260,8 @@ impl RunRow {
             truth_mismatches: 0,
             global_association: 0,
             unrefined: 0,
+            lit_in_view: 0,
+            shadowed_in_view: 0,
             t_captured_ns: stamps.t_captured_ns,
             t_published_ns: stamps.t_published_ns,
             t_detect_in_ns: stamps.t_detect_in_ns,

@@ -368,30 +368,36 @@ impl Relief {
         let occ = &self.occluder;
         SphereMap::bake(occ.width, |i, s| {
             let p = self.semi_axes.component_mul(&(s * (1.0 + occ.texels[i] as f64)));
-            let to = light - p;
-            let dist = to.norm();
-            let l = to / dist;
-            let n0 = s.component_mul(&self.inv).normalize();
-            if n0.dot(&l) < SELF_SHADOW_COS {
-                return 0.0;
-            }
-            let tan_a = radius_m / dist;
-            let mut closest = f64::INFINITY;
-            for step in SHADOW_STEPS {
-                let q = p + l * step;
-                let y = q.component_mul(&self.inv);
-                let r = y.norm();
-                if r > 1.0 + self.occluder_hi {
-                    break;
-                }
-                let above = (r - 1.0 - occ.sample(&y) as f64) * q.norm() / r;
-                closest = closest.min(above / step);
-                if closest < -tan_a {
-                    break;
-                }
-            }
-            smoothstep(0.5 + closest / (2.0 * tan_a)) as f32
+            self.lit_fraction(&p, light, radius_m) as f32
         })
+    }
+
+    /// Lit fraction of the panel (as `shadow_map`) at one point `p` on the occluders'
+    /// surface (the relief, or a pad's top face), body frame.
+    pub fn lit_fraction(&self, p: &Vector3<f64>, light: &Vector3<f64>, radius_m: f64) -> f64 {
+        let to = light - p;
+        let dist = to.norm();
+        let l = to / dist;
+        let n0 = p.component_mul(&self.inv).component_mul(&self.inv).normalize();
+        if n0.dot(&l) < SELF_SHADOW_COS {
+            return 0.0;
+        }
+        let tan_a = radius_m / dist;
+        let mut closest = f64::INFINITY;
+        for step in SHADOW_STEPS {
+            let q = p + l * step;
+            let y = q.component_mul(&self.inv);
+            let r = y.norm();
+            if r > 1.0 + self.occluder_hi {
+                break;
+            }
+            let above = (r - 1.0 - self.occluder.sample(&y) as f64) * q.norm() / r;
+            closest = closest.min(above / step);
+            if closest < -tan_a {
+                break;
+            }
+        }
+        smoothstep(0.5 + closest / (2.0 * tan_a))
     }
 
     /// Width of every map of this relief (and of the albedo drawn from the same config).

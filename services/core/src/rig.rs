@@ -17,8 +17,9 @@
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
-use crate::config::{LightConfig, StageGeometry};
+use crate::config::StageGeometry;
 use crate::geometry::{axis_angle, exp_map, Pose};
+use crate::lighting::Light;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rig {
@@ -81,15 +82,20 @@ impl Rig {
 
     /// Position of the LED panel in the body frame at a turntable angle.
     ///
-    /// The arm is fixed to the rig: azimuth `arm_angle_deg` from the rail axis about up,
-    /// elevation above the horizontal plane through the pivot, at `distance_m`. Step 3 inverted
+    /// The arm stands on the rig: azimuth `arm_rad` from the rail axis about up, elevation
+    /// above the horizontal plane through the pivot, `distance_m` from it. Step 3 inverted
     /// carries it into the body frame: `x_body = o + R_k(theta)^T (x_rig - o)`.
-    pub fn light_position_body(&self, light: &LightConfig, turntable_rad: f64) -> Vector3<f64> {
-        let (az, el) = (light.arm_angle_deg.to_radians(), light.elevation_deg.to_radians());
+    pub fn light_position_body(
+        &self,
+        light: &Light,
+        distance_m: f64,
+        turntable_rad: f64,
+    ) -> Vector3<f64> {
+        let (az, el) = (light.arm_rad, light.elevation_rad);
         let up = self.up;
         let side = up.cross(&self.rail_axis).normalize();
         let dir = el.cos() * (az.cos() * self.rail_axis + az.sin() * side) + el.sin() * up;
-        self.rig_to_body(&(self.pivot + light.distance_m * dir), turntable_rad)
+        self.rig_to_body(&(self.pivot + distance_m * dir), turntable_rad)
     }
 
     /// Rig -> body transform at a turntable angle (step 3 inverted).
@@ -128,7 +134,7 @@ impl BodyMotion {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{LightConfig, StageGeometry};
+    use crate::config::StageGeometry;
 
     fn geometry() -> StageGeometry {
         StageGeometry {
@@ -180,26 +186,20 @@ mod tests {
         let mut g = geometry();
         g.turntable_pivot_m = [0.0; 3];
         let rig = Rig::from_config(&g);
-        let light = LightConfig {
-            arm_angle_deg: 90.0,
-            elevation_deg: 0.0,
-            distance_m: 0.5,
-            pwm_frequency_hz: 1e3,
-            pwm_pin: 18,
+        let deg = |arm: f64, elevation: f64| Light {
+            level: 1.0,
+            arm_rad: arm.to_radians(),
+            elevation_rad: elevation.to_radians(),
         };
         // Rail +x, up +z: 90 deg about up is +y.
-        assert!(
-            (rig.light_position_body(&light, 0.0) - Vector3::new(0.0, 0.5, 0.0)).norm() < 1e-12
-        );
+        let side = rig.light_position_body(&deg(90.0, 0.0), 0.5, 0.0);
+        assert!((side - Vector3::new(0.0, 0.5, 0.0)).norm() < 1e-12);
         // Zero azimuth, 90 deg elevation: straight above.
-        let above = LightConfig { arm_angle_deg: 0.0, elevation_deg: 90.0, ..light.clone() };
-        assert!(
-            (rig.light_position_body(&above, 1.0) - Vector3::new(0.0, 0.0, 0.5)).norm() < 1e-12
-        );
+        let above = rig.light_position_body(&deg(0.0, 90.0), 0.5, 1.0);
+        assert!((above - Vector3::new(0.0, 0.0, 0.5)).norm() < 1e-12);
         // The light stays in the rig while the body turns: +90 deg of table carries a light on
         // the rail axis (+x) to body -y.
-        let front = LightConfig { arm_angle_deg: 0.0, ..light };
-        let turned = rig.light_position_body(&front, std::f64::consts::FRAC_PI_2);
+        let turned = rig.light_position_body(&deg(0.0, 0.0), 0.5, std::f64::consts::FRAC_PI_2);
         assert!((turned - Vector3::new(0.0, -0.5, 0.0)).norm() < 1e-12, "{turned}");
     }
 

@@ -387,3 +387,28 @@ fn calibration_record_needs_a_positive_sigma() {
         "positive",
     );
 }
+
+#[test]
+fn the_light_arm_of_an_older_config_is_told_where_it_went() {
+    let text = shipped().replacen("  light_arm_deg: [40]", "", 1).replacen(
+        "  distance_m: 0.5",
+        "  arm_angle_deg: 40\n  distance_m: 0.5",
+        1,
+    );
+    let msg = Config::parse(&text, Path::new("old.yaml")).unwrap_err().to_string();
+    assert!(
+        msg.contains("light.arm_angle_deg") && msg.contains("moved to run.light_arm_deg"),
+        "{msg}"
+    );
+    assert!(msg.contains("run.light_arm_deg") && msg.contains("at least one setting"), "{msg}");
+}
+
+#[test]
+fn light_arm_settings_out_of_range() {
+    assert_rejects(
+        "  light_elevation_deg: [30]",
+        "  light_elevation_deg: [30, 95]",
+        "run.light_elevation_deg[1]",
+        "must lie in [-89, 89]",
+    );
+}

@@ -19,6 +19,7 @@ use crate::args::{CaptureArgs, FrameSource};
 use crate::channel::{self, Sender, Svc};
 use crate::frames_dir;
 use crate::runner::{self, Runner, Woke};
+use crate::wire;
 
 /// How long a capture request waits for the stage state of its station to arrive settled.
 const SETTLED_WAIT: Duration = Duration::from_secs(2);
@@ -63,7 +64,7 @@ fn run_render(config: &Config, domain: &str, seed: u64) -> Result<()> {
         } else {
             (st.rail_m, st.turntable_rad)
         };
-        let sc = scene::scene(config, rail, table, st.light_level, seed, seq);
+        let sc = scene::scene(config, rail, table, &wire::light_of_state(st), seed, seq);
         // The renderer writes every byte of the loaned sample: no frame buffer exists outside
         // shared memory. The frame counts as captured when it is complete, as a camera's is at
         // the end of readout.
@@ -121,6 +122,8 @@ pub fn frame_header(take: &Take, w: usize, h: usize, captured_ns: u64) -> FrameH
         rail_m: st.rail_m,
         turntable_rad: st.turntable_rad,
         light_level: st.light_level,
+        light_arm_rad: st.light_arm_rad,
+        light_elevation_rad: st.light_elevation_rad,
     }
 }
 
@@ -274,6 +277,8 @@ fn run_replay(config: &Config, domain: &str, dir: &Path) -> Result<()> {
         header.rail_m = row.rail_m;
         header.turntable_rad = row.turntable_rad;
         header.light_level = row.light_level;
+        header.light_arm_rad = row.light_arm_rad;
+        header.light_elevation_rad = row.light_elevation_rad;
         *sample.user_header_mut() = header;
         frames.send(sample)
     })

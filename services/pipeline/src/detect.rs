@@ -9,7 +9,10 @@
 //! filter's own prediction ([`testbed_core::estimator::carry`]).
 
 use anyhow::Result;
+use testbed_core::body::Body;
 use testbed_core::estimator::carry;
+use testbed_core::landmarks::LandmarkMap;
+use testbed_core::lighting::InView;
 use testbed_core::record::monotonic_ns;
 use testbed_core::Config;
 use testbed_ipc_types::*;
@@ -37,6 +40,9 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
     let _frames = runner.waitset.attach_notification(&frames.listener)?;
     let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector)?;
     let markers = config.body.placement.count;
+    let body = Body::from_config(&config.body)?.with_relief(&config.body, &config.simulator.render);
+    let corners = LandmarkMap::from_body(&body);
+    let in_view = InView::new(config, body);
     let mut found = Vec::new();
     tracing::info!("detect (aruco) ready on {}", frames.name());
     runner.run(|_| {
@@ -52,6 +58,8 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
             drop(sample);
             let mut batch = ObservationBatch { header, ..ObservationBatch::default() };
             batch.detection.unrefined = 4 * detector.unrefined();
+            (batch.detection.lit_in_view, batch.detection.shadowed_in_view) =
+                count_in_view(&in_view, &corners, &header);
             for m in found.iter().filter(|m| m.id < markers) {
                 for (k, c) in m.corners.iter().enumerate() {
                     batch.push(Observation { id: m.id * 4 + k as u32, u: c.x, v: c.y })?;
@@ -64,6 +72,12 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
     })
 }
 
+/// The map's landmarks in view from the frame's truth, lit and shadowed.
+fn count_in_view(in_view: &InView, map: &LandmarkMap, h: &FrameHeader) -> (u32, u32) {
+    let pose = wire::from_wire(&h.truth);
+    in_view.count(map, &pose, &wire::light_of_frame(h), h.turntable_rad)
+}
+
 fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
     let Detection::Natural(map_path) = detection else { unreachable!("natural detection") };
     let map = load_map(config, map_path)?;
@@ -73,6 +87,8 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
     let output = channel::observations(runner.node(), config, domain)?.sender()?;
     let _frames = runner.waitset.attach_notification(&frames.listener)?;
     let mut tracker = NaturalTracker::new(config, &map)?;
+    let landmarks = map.landmark_map();
+    let in_view = InView::new(config, tracker.body().clone());
     // The prior is carried exactly as the estimate daemon's filter carries it.
     let params = detection.filter_params(config);
     let feed_forward = config.estimator.stage_feed_forward;
@@ -121,6 +137,7 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
             for t in tracker.tracks() {
                 batch.push(Observation { id: t.id, u: t.pixel.x, v: t.pixel.y })?;
             }
+            let (lit_in_view, shadowed_in_view) = count_in_view(&in_view, &landmarks, &header);
             batch.detection = DetectionStats {
                 predicted: report.predicted,
                 searched: report.searched,
@@ -131,6 +148,8 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
                 truth_mismatches: tracker.truth_mismatches(&frame.stage_pose),
                 global: report.global as u32,
                 unrefined: 0,
+                lit_in_view,
+                shadowed_in_view,
             };
             batch.header.stamps.detect_out_ns = monotonic_ns();
             output.send(batch)?;

@@ -27,6 +27,11 @@ pub struct IndexRow {
     pub rail_m: f64,
     pub turntable_rad: f64,
     pub light_level: f64,
+    /// The light arm (absent from indexes written before it was recorded: read as NaN).
+    #[serde(default = "f64_nan")]
+    pub light_arm_rad: f64,
+    #[serde(default = "f64_nan")]
+    pub light_elevation_rad: f64,
     pub true_px: f64,
     pub true_py: f64,
     pub true_pz: f64,
@@ -34,6 +39,10 @@ pub struct IndexRow {
     pub true_qx: f64,
     pub true_qy: f64,
     pub true_qz: f64,
+}
+
+fn f64_nan() -> f64 {
+    f64::NAN
 }
 
 impl IndexRow {
@@ -49,6 +58,8 @@ impl IndexRow {
             rail_m: h.rail_m,
             turntable_rad: h.turntable_rad,
             light_level: h.light_level,
+            light_arm_rad: h.light_arm_rad,
+            light_elevation_rad: h.light_elevation_rad,
             true_px: p[0],
             true_py: p[1],
             true_pz: p[2],

@@ -4,6 +4,8 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use nalgebra::Vector3;
+use testbed_core::lighting;
 use testbed_core::record::{FrameContext, RunRow, RunWriter};
 use testbed_core::Config;
 use testbed_ipc_types::*;
@@ -24,7 +26,13 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         range_m: config.stage.geometry.rail_zero_m - h.rail_m,
         rail_m: h.rail_m,
         turntable_deg: h.turntable_rad.to_degrees(),
-        light_level: h.light_level,
+        light: wire::light_of_frame(h),
+        illumination: lighting::of_frame(
+            config,
+            &wire::light_of_frame(h),
+            h.turntable_rad,
+            &Vector3::from(h.truth.p),
+        ),
     };
     let report = testbed_core::mekf::UpdateReport {
         n_obs: e.n_obs,
@@ -50,6 +58,8 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         truth_mismatches: d.truth_mismatches,
         global_association: d.global,
         unrefined: d.unrefined,
+        lit_in_view: d.lit_in_view,
+        shadowed_in_view: d.shadowed_in_view,
         ..RunRow::new(
             &ctx,
             &wire::from_wire(&h.truth),

@@ -46,10 +46,14 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
     let _connect = runner.waitset.attach_interval(CONNECT_INTERVAL)?;
     let rig = Rig::from_config(&config.stage.geometry);
     let mut station = 0u32;
-    let publish = |stage: &Stage, station: u32, settled: bool| -> Result<()> {
-        states.send(state_of(stage, &rig, station, settled))
+    // The light arm has no motor: the daemon records where the last move command says it is
+    // (on the rig the supervisor had the operator set it first).
+    let first = config.run.first_light();
+    let mut arm = [first.arm_rad, first.elevation_rad];
+    let publish = |stage: &Stage, station: u32, arm: [f64; 2], settled: bool| -> Result<()> {
+        states.send(state_of(stage, &rig, station, arm, settled))
     };
-    publish(&stage, station, false)?;
+    publish(&stage, station, arm, false)?;
     tracing::info!(
         "stage ({backend:?}) ready on {}",
         names::service(&args.domain, names::STAGE_COMMAND)
@@ -60,7 +64,7 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
         states.publisher.update_connections()?;
         while let Some(request) = server.receive()? {
             let cmd = *request.payload();
-            publish(&stage, station, false)?;
+            publish(&stage, station, arm, false)?;
             // The command runs on its own thread; this one watches for SIGINT and SIGTERM
             // meanwhile (a signal stops a move at its next step).
             let result = std::thread::scope(|s| {
@@ -82,16 +86,17 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
                 Ok(()) => {
                     if cmd.kind == STAGE_GOTO {
                         station = cmd.station;
+                        arm = [cmd.light_arm_rad, cmd.light_elevation_rad];
                     }
                     if cmd.kind != STAGE_DISABLE {
                         std::thread::sleep(settle);
                     }
-                    publish(&stage, station, cmd.kind != STAGE_DISABLE)?;
+                    publish(&stage, station, arm, cmd.kind != STAGE_DISABLE)?;
                     Reply { code: REPLY_OK, value: station as u64 }
                 }
                 Err(e) => {
                     tracing::error!("{e}");
-                    publish(&stage, station, false)?;
+                    publish(&stage, station, arm, false)?;
                     Reply { code: reply_code(&e), value: 0 }
                 }
             };
@@ -103,7 +108,7 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
         Ok(())
     });
     stage.disable();
-    publish(&stage, station, false)?;
+    publish(&stage, station, arm, false)?;
     tracing::info!("stage disabled: drivers off, light off");
     match result {
         Err(e) if e.is::<Interrupted>() => Ok(()),
@@ -117,8 +122,15 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
 struct Interrupted;
 
 /// The wire state of a stage: positions from the step counts, the truth pose derived from
-/// them, and (simulated only) where the carriage really is.
-pub fn state_of(stage: &Stage, rig: &Rig, station: u32, settled: bool) -> StageState {
+/// them, (simulated only) where the carriage really is, and the light arm's `[azimuth,
+/// elevation]` (rad).
+pub fn state_of(
+    stage: &Stage,
+    rig: &Rig,
+    station: u32,
+    arm: [f64; 2],
+    settled: bool,
+) -> StageState {
     let (rail, table) = (stage.rail.position(), stage.turntable.position());
     let (sim_rail_m, sim_turntable_rad) = stage.sim().map_or((f64::NAN, f64::NAN), |s| s.actual());
     StageState {
@@ -134,6 +146,8 @@ pub fn state_of(stage: &Stage, rig: &Rig, station: u32, settled: bool) -> StageS
         stamp_ns: monotonic_ns(),
         sim_rail_m,
         sim_turntable_rad,
+        light_arm_rad: arm[0],
+        light_elevation_rad: arm[1],
     }
 }
 

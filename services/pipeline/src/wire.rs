@@ -4,8 +4,9 @@
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use testbed_core::estimator::{Belief, Estimate, FrameMeta};
 use testbed_core::geometry::Pose;
+use testbed_core::lighting::Light;
 use testbed_core::mekf::{Mat9, State};
-use testbed_ipc_types::{DetectionStats, FrameHeader, PoseEstimate, WirePose};
+use testbed_ipc_types::{DetectionStats, FrameHeader, PoseEstimate, StageState, WirePose};
 
 pub fn to_wire(p: &Pose) -> WirePose {
     let q = p.q.quaternion();
@@ -17,6 +18,16 @@ pub fn from_wire(w: &WirePose) -> Pose {
         Vector3::from(w.p),
         UnitQuaternion::from_quaternion(Quaternion::new(w.q[0], w.q[1], w.q[2], w.q[3])),
     )
+}
+
+/// The light a stage state reports.
+pub fn light_of_state(s: &StageState) -> Light {
+    Light { level: s.light_level, arm_rad: s.light_arm_rad, elevation_rad: s.light_elevation_rad }
+}
+
+/// The light a frame was taken under.
+pub fn light_of_frame(h: &FrameHeader) -> Light {
+    Light { level: h.light_level, arm_rad: h.light_arm_rad, elevation_rad: h.light_elevation_rad }
 }
 
 /// The 9 x 9 covariance as the wire carries it: row-major.

@@ -34,7 +34,12 @@ fn the_detector_reads_the_shared_memory_sample_in_place() {
 
     let mut sample = sender.publisher.loan_slice_uninit(w * h).unwrap();
     let loaned = sample.payload_mut().as_ptr() as usize;
-    renderer.render(&scene::scene(&config, 0.3, 0.0, 1.0, 1, 0), sample.payload_mut()).unwrap();
+    renderer
+        .render(
+            &scene::scene(&config, 0.3, 0.0, &config.run.first_light(), 1, 0),
+            sample.payload_mut(),
+        )
+        .unwrap();
     *sample.user_header_mut() =
         FrameHeader { seq: 7, width: w as u32, height: h as u32, ..FrameHeader::default() };
     // SAFETY: render() succeeded, so every byte is written.

@@ -40,13 +40,15 @@ fn bench(c: &mut Criterion) {
             b.iter(|| {
                 // Frames of one station: the shadow map is baked once, as at a station.
                 frame += 1;
-                let sc = scene::scene(&cfg, 0.3, 30f64.to_radians(), 1.0, 1, frame);
+                let sc =
+                    scene::scene(&cfg, 0.3, 30f64.to_radians(), &cfg.run.first_light(), 1, frame);
                 r.render(&sc, &mut px).unwrap();
             })
         });
     }
     let relief = Relief::from_config(&config.body, &config.simulator.render, &body.pads).unwrap();
-    let light = scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0).light_body;
+    let light =
+        scene::scene(&config, 0.3, 30f64.to_radians(), &config.run.first_light(), 1, 0).light_body;
     group.bench_function("relief_shadow_map", |b| {
         b.iter(|| relief.shadow_map(&light, config.simulator.render.relief.light_radius_m))
     });

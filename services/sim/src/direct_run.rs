@@ -6,6 +6,7 @@ use testbed_core::camera::Camera;
 use testbed_core::config::Config;
 use testbed_core::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model};
 use testbed_core::landmarks::LandmarkMap;
+use testbed_core::lighting;
 use testbed_core::mekf::MekfParams;
 use testbed_core::record::{monotonic_ns, FrameContext, RunRow, Stamps};
 
@@ -121,7 +122,8 @@ pub fn run_direct(
                 range_m: st.standoff_m,
                 rail_m: st.rail_m,
                 turntable_deg: st.turntable_rad.to_degrees(),
-                light_level: st.light_level,
+                light: st.light,
+                illumination: lighting::of_frame(config, &st.light, st.turntable_rad, &st.pose.p),
             };
             let b = &estimate.belief;
             let row =

@@ -5,6 +5,7 @@ use nalgebra::Vector3;
 use testbed_core::body::{Body, MarkerBitmap};
 use testbed_core::camera::Camera;
 use testbed_core::config::Config;
+use testbed_core::lighting::Light;
 use testbed_core::rig::Rig;
 
 use crate::render::{RenderError, Renderer, Scene};
@@ -28,12 +29,13 @@ pub fn renderer(
     )
 }
 
-/// The scene at a stage state: the camera pose, light and post in the body frame.
+/// The scene at a stage state and light setting: the camera pose, light and post in the
+/// body frame.
 pub fn scene(
     config: &Config,
     rail_m: f64,
     turntable_rad: f64,
-    light_level: f64,
+    light: &Light,
     seed: u64,
     frame: u64,
 ) -> Scene {
@@ -42,8 +44,8 @@ pub fn scene(
     let post = rig.rig_to_body(&Vector3::from(POST_RIG), turntable_rad);
     Scene {
         pose: rig.camera_pose(rail_m, turntable_rad),
-        light_body: rig.light_position_body(&config.light, turntable_rad),
-        light_level,
+        light_body: rig.light_position_body(light, config.light.distance_m, turntable_rad),
+        light_level: light.level,
         post_body: post,
         seed,
         frame,

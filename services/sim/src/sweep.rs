@@ -1,8 +1,10 @@
-//! The sweep schedule from `run:`: for each light level, turntable angle and station, in that
-//! nesting, the stage pose and the time the stage needs to get there.
+//! The sweep schedule from `run:`: for each light setting (arm azimuth, elevation, level),
+//! turntable angle and station, in that nesting, the stage pose and the time the stage needs
+//! to get there.
 
 use testbed_core::config::{Approach, AxisConfig, Config};
 use testbed_core::geometry::Pose;
+use testbed_core::lighting::Light;
 use testbed_core::rig::Rig;
 use testbed_stage::axis::AxisSpec;
 use testbed_stage::io::Dir;
@@ -11,7 +13,7 @@ use testbed_stage::io::Dir;
 pub struct Station {
     /// Index in visiting order.
     pub index: u32,
-    pub light_level: f64,
+    pub light: Light,
     pub turntable_rad: f64,
     pub standoff_m: f64,
     pub rail_m: f64,
@@ -47,7 +49,7 @@ pub fn stations(config: &Config) -> Vec<Station> {
     let rig = Rig::from_config(&config.stage.geometry);
     let built = Rig::from_config(&config.true_geometry());
     let mut out: Vec<Station> = Vec::new();
-    for &light in &config.run.light_levels {
+    for light in config.run.lights() {
         for &tt_deg in &config.run.turntable_deg {
             for &d in &config.run.stations_m {
                 let rail = rig.rail_for_standoff(d);
@@ -57,7 +59,7 @@ pub fn stations(config: &Config) -> Vec<Station> {
                 });
                 out.push(Station {
                     index: out.len() as u32,
-                    light_level: light,
+                    light,
                     turntable_rad: tt,
                     standoff_m: d,
                     rail_m: rail,
@@ -87,5 +89,30 @@ mod tests {
         // 0.1/0.02 + 0.02/0.05 = 5.4 s, plus the settle time.
         assert!((s[1].move_s - (5.4 + c.stage.settle_s)).abs() < 1e-6, "{}", s[1].move_s);
         assert_eq!(s[0].move_s, 0.0);
+    }
+
+    #[test]
+    fn the_arm_is_the_outermost_axis_and_every_station_carries_its_light() {
+        let mut c = Config::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config.yaml"
+        )))
+        .unwrap();
+        c.run.light_arm_deg = vec![20.0, 80.0];
+        c.run.light_elevation_deg = vec![12.0, 30.0];
+        c.run.light_levels = vec![1.0, 0.5];
+        c.run.turntable_deg = vec![0.0, 90.0];
+        let s = stations(&c);
+        let per_light = 2 * c.run.stations_m.len();
+        assert_eq!(s.len(), 8 * per_light);
+        // The arm changes once, halfway; the elevation twice; the level at every light.
+        let changes =
+            |f: &dyn Fn(&Station) -> f64| s.windows(2).filter(|w| f(&w[0]) != f(&w[1])).count();
+        assert_eq!(changes(&|s| s.light.arm_rad), 1);
+        assert_eq!(changes(&|s| s.light.elevation_rad), 3);
+        assert_eq!(changes(&|s| s.light.level), 7);
+        assert_eq!(s[4 * per_light].light.arm_rad, 80f64.to_radians());
+        assert_eq!(s[per_light].light.level, 0.5);
+        assert!(s.iter().enumerate().all(|(k, st)| st.index as usize == k));
     }
 }

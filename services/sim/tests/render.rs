@@ -8,6 +8,7 @@ use std::path::Path;
 
 use testbed_core::body::{Body, MarkerBitmap};
 use testbed_core::camera::Camera;
+use testbed_core::lighting::Light;
 use testbed_core::rig::Rig;
 use testbed_core::Config;
 use testbed_sim::render::{RenderError, Renderer};
@@ -27,7 +28,7 @@ fn bitmaps(n: usize) -> Vec<MarkerBitmap> {
 fn render(config: &Config, rail: f64, tt_deg: f64, seed: u64) -> Vec<u8> {
     let body = Body::from_config(&config.body).unwrap();
     let mut r = scene::renderer(config, &body, bitmaps(body.pads.len())).unwrap();
-    let sc = scene::scene(config, rail, tt_deg.to_radians(), 1.0, seed, 0);
+    let sc = scene::scene(config, rail, tt_deg.to_radians(), &config.run.first_light(), seed, 0);
     let mut px = vec![0u8; r.width() * r.height()];
     r.render(&sc, &mut px).unwrap();
     px
@@ -40,7 +41,7 @@ fn lit_surface_brightness_follows_the_cosine_law() {
     c.simulator.render.read_noise_dn = 0.0;
     c.simulator.render.full_well_e = 1e12; // no shot noise: this tests shading alone
     c.simulator.render.exposure_dn = 150.0; // no pixel of the patch may saturate
-    c.light.elevation_deg = 0.0;
+    c.run.light_elevation_deg = vec![0.0];
     let rig = Rig::from_config(&c.stage.geometry);
     let rail = rig.rail_for_standoff(0.4);
     let pose = rig.camera_pose(rail, 0.0);
@@ -58,14 +59,13 @@ fn lit_surface_brightness_follows_the_cosine_law() {
         .collect();
     let mean = |img: &[u8]| patch.iter().map(|&i| img[i] as f64).sum::<f64>() / patch.len() as f64;
     let expected = |deg: f64| {
-        let mut l = c.light.clone();
-        l.arm_angle_deg = deg;
-        let to_light = rig.light_position_body(&l, 0.0) - x;
+        let l = Light { arm_rad: f64::to_radians(deg), ..c.run.first_light() };
+        let to_light = rig.light_position_body(&l, c.light.distance_m, 0.0) - x;
         nalgebra::Vector3::x().dot(&to_light.normalize())
             * (c.light.distance_m / to_light.norm()).powi(2)
     };
     let mut c0 = c.clone();
-    c0.light.arm_angle_deg = 0.0;
+    c0.run.light_arm_deg = vec![0.0];
     let img0 = render(&c0, rail, 0.0, 1);
     let i0 = mean(&img0);
     assert!(
@@ -74,7 +74,7 @@ fn lit_surface_brightness_follows_the_cosine_law() {
     );
     for deg in [20.0, 40.0, 60.0, 75.0] {
         let mut ci = c.clone();
-        ci.light.arm_angle_deg = deg;
+        ci.run.light_arm_deg = vec![deg];
         let ratio = mean(&render(&ci, rail, 0.0, 1)) / i0;
         let want = expected(deg) / expected(0.0);
         assert!(
@@ -84,7 +84,7 @@ fn lit_surface_brightness_follows_the_cosine_law() {
     }
     // Past the terminator only the (zero) ambient remains.
     let mut cb = c.clone();
-    cb.light.arm_angle_deg = 120.0;
+    cb.run.light_arm_deg = vec![120.0];
     assert!(mean(&render(&cb, rail, 0.0, 1)) < 1.0);
 }
 
@@ -115,7 +115,7 @@ fn wrong_buffer_size_and_marker_count_are_errors() {
         Err(RenderError::Markers { got: 3, want: 35 })
     ));
     let mut r: Renderer = scene::renderer(&c, &body, bitmaps(body.pads.len())).unwrap();
-    let sc = scene::scene(&c, 0.25, 0.0, 1.0, 1, 0);
+    let sc = scene::scene(&c, 0.25, 0.0, &c.run.first_light(), 1, 0);
     let mut small = vec![0u8; 100];
     assert!(matches!(r.render(&sc, &mut small), Err(RenderError::Buffer { got: 100, .. })));
 }
@@ -155,12 +155,12 @@ fn grazing_light_from_two_azimuths_casts_different_shadows() {
     let camera = Camera::from_config(&c.camera);
     let lights: Vec<_> = [20.0, 80.0]
         .map(|arm| {
-            let light = testbed_core::config::LightConfig {
-                arm_angle_deg: arm,
-                elevation_deg: 12.0,
-                ..c.light.clone()
+            let light = Light {
+                level: 1.0,
+                arm_rad: f64::to_radians(arm),
+                elevation_rad: 12f64.to_radians(),
             };
-            let at = rig.light_position_body(&light, 0.0);
+            let at = rig.light_position_body(&light, c.light.distance_m, 0.0);
             (at, relief.shadow_map(&at, c.simulator.render.relief.light_radius_m))
         })
         .into();

@@ -29,7 +29,11 @@ fn bench(c: &mut Criterion) {
     .unwrap();
     let (w, h) = (r.width(), r.height());
     let mut px = vec![0u8; w * h];
-    r.render(&scene::scene(&config, 0.3, 30f64.to_radians(), 1.0, 1, 0), &mut px).unwrap();
+    r.render(
+        &scene::scene(&config, 0.3, 30f64.to_radians(), &config.run.first_light(), 1, 0),
+        &mut px,
+    )
+    .unwrap();
     let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
     let mut found = Vec::new();
     detector.detect(&borrow_mono8(&px, w, h).unwrap(), &mut found).unwrap();

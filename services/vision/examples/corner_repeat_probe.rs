@@ -56,7 +56,14 @@ fn main() {
         let mut unrefined = 0;
         for (view, tt) in turntable.iter().enumerate() {
             for frame in 0..frames {
-                let sc = scene::scene(&config, rail, tt.to_radians(), 1.0, 1, frame);
+                let sc = scene::scene(
+                    &config,
+                    rail,
+                    tt.to_radians(),
+                    &config.run.first_light(),
+                    1,
+                    frame,
+                );
                 let mut px = vec![0u8; renderer.width() * renderer.height()];
                 renderer.render(&sc, &mut px).unwrap();
                 let mut found = Vec::new();

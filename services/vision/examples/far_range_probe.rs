@@ -57,7 +57,7 @@ fn main() {
         Default::default();
     let (mut kept_sq, mut kept_n) = (0.0, 0);
     for seed in 1..=3 {
-        let sc = scene::scene(&config, rail, 0.0, 1.0, seed, 0);
+        let sc = scene::scene(&config, rail, 0.0, &config.run.first_light(), seed, 0);
         let mut px = vec![0u8; renderer.width() * renderer.height()];
         renderer.render(&sc, &mut px).unwrap();
         let mut found = Vec::new();

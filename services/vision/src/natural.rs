@@ -280,6 +280,11 @@ pub struct NaturalTracker {
 }
 
 impl NaturalTracker {
+    /// The body as printed (its relief too), which the truth is cast onto.
+    pub fn body(&self) -> &Body {
+        &self.body
+    }
+
     pub fn new(config: &Config, map: &NaturalMap) -> Result<Self, VisionError> {
         Ok(NaturalTracker {
             config: config.natural.clone(),

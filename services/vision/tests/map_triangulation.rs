@@ -54,7 +54,14 @@ fn triangulation_corrects_a_wrong_body_model() {
     let mut triangulated = MapBuilder::new(&nc, model, camera).unwrap().with_truth_body(truth_body);
     for (st, tt) in [-24.0f64, -12.0, 0.0, 12.0, 24.0].iter().enumerate() {
         for d in [0.35, 0.28] {
-            let sc = scene::scene(&config, rig.rail_for_standoff(d), tt.to_radians(), 1.0, 3, 0);
+            let sc = scene::scene(
+                &config,
+                rig.rail_for_standoff(d),
+                tt.to_radians(),
+                &config.run.first_light(),
+                3,
+                0,
+            );
             renderer.render(&sc, &mut px).unwrap();
             let image = borrow_mono8(&px, w, h).unwrap();
             cast_only.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32).unwrap();

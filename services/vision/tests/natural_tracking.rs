@@ -44,7 +44,14 @@ fn tracks_land_on_their_landmarks_at_every_range() {
     let mut builder = MapBuilder::new(&config.natural, body.clone(), camera.clone()).unwrap();
     for (st, d) in ranges.iter().enumerate() {
         for f in 0..2 {
-            let sc = scene::scene(&config, rig.rail_for_standoff(*d), 0.0, 1.0, 7 + f, 0);
+            let sc = scene::scene(
+                &config,
+                rig.rail_for_standoff(*d),
+                0.0,
+                &config.run.first_light(),
+                7 + f,
+                0,
+            );
             renderer.render(&sc, &mut px).unwrap();
             builder
                 .add_frame(&borrow_mono8(&px, w, h).unwrap(), &sc.pose, Some(&sc.pose), st as u32)
@@ -70,7 +77,14 @@ fn tracks_land_on_their_landmarks_at_every_range() {
     let mut prev: Option<Vec<u8>> = None;
     for d in ranges {
         for f in 0..2 {
-            let sc = scene::scene(&config, rig.rail_for_standoff(d), 0.0, 1.0, 99 + f, 1);
+            let sc = scene::scene(
+                &config,
+                rig.rail_for_standoff(d),
+                0.0,
+                &config.run.first_light(),
+                99 + f,
+                1,
+            );
             renderer.render(&sc, &mut px).unwrap();
             let image = borrow_mono8(&px, w, h).unwrap();
             // The first frame at a range: the stage moved, no KLT and no prior (whole map +

@@ -60,7 +60,8 @@ impl Setup {
         seed: u64,
     ) -> (Vec<u8>, testbed_sim::render::Scene) {
         let rail = self.rig.rail_for_standoff(standoff);
-        let sc = scene::scene(&self.config, rail, tt_deg.to_radians(), level, seed, 0);
+        let light = testbed_core::lighting::Light { level, ..self.config.run.first_light() };
+        let sc = scene::scene(&self.config, rail, tt_deg.to_radians(), &light, seed, 0);
         let mut px = vec![0u8; self.renderer.width() * self.renderer.height()];
         self.renderer.render(&sc, &mut px).unwrap();
         (px, sc)
@@ -151,13 +152,13 @@ fn detected_corners_match_the_projected_landmark_map() {
 
 #[test]
 fn with_the_light_behind_the_body_no_marker_is_detected() {
-    let mut front = setup(|c| c.light.arm_angle_deg = 20.0);
+    let mut front = setup(|c| c.run.light_arm_deg = vec![20.0]);
     let (px, _) = front.frame(0.4, 0.0, 1.0, 1);
     let lit = front.detect(&px).len();
     assert!(lit >= 6, "front-lit: {lit} markers");
     // The arm on the backdrop side, behind the body: the camera sees the unlit face, ambient
     // fill only.
-    let mut back = setup(|c| c.light.arm_angle_deg = 180.0);
+    let mut back = setup(|c| c.run.light_arm_deg = vec![180.0]);
     let (px, _) = back.frame(0.4, 0.0, 1.0, 1);
     assert_eq!(back.detect(&px).len(), 0);
     // And with the LED off.

@@ -341,8 +341,15 @@ impl AxisConfig {
 
 impl LightConfig {
     fn check(&self, v: &mut Validator) {
-        v.range("arm_angle_deg", self.arm_angle_deg, -180.0, 180.0);
-        v.range("elevation_deg", self.elevation_deg, -89.0, 89.0);
+        // A config from before the arm became a sweep axis: say where the value goes now.
+        for (field, value, to) in [
+            ("arm_angle_deg", self.arm_angle_deg, "run.light_arm_deg"),
+            ("elevation_deg", self.elevation_deg, "run.light_elevation_deg"),
+        ] {
+            if let Some(x) = value {
+                v.push(field, x, &format!("moved to {to}, a list of sweep settings: {to}: [{x}]"));
+            }
+        }
         v.positive("distance_m", self.distance_m);
         v.range("pwm_frequency_hz", self.pwm_frequency_hz, 50.0, 1.0e6);
     }
@@ -448,6 +455,17 @@ impl RunConfig {
         }
         for (k, l) in self.light_levels.iter().enumerate() {
             v.range(&format!("light_levels[{k}]"), *l, 0.0, 1.0);
+        }
+        for (field, list, lo, hi) in [
+            ("light_arm_deg", &self.light_arm_deg, -180.0, 180.0),
+            ("light_elevation_deg", &self.light_elevation_deg, -89.0, 89.0),
+        ] {
+            if list.is_empty() {
+                v.push(field, "[]", "at least one setting is needed");
+            }
+            for (k, x) in list.iter().enumerate() {
+                v.range(&format!("{field}[{k}]"), *x, lo, hi);
+            }
         }
         v.range("frames_per_station", self.frames_per_station, 1.0, 100000.0);
         v.range("max_restarts", self.max_restarts, 0.0, 100.0);

@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use crate::dictionary::MarkerDictionary;
+use crate::lighting::Light;
 use check::Validator;
+
 pub use check::MAX_STEP_RATE_HZ;
 
 mod check;
@@ -358,10 +360,12 @@ pub struct AsBuilt {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct LightConfig {
-    /// Protractor angle of the arm: azimuth of the light from the rail axis about up.
-    pub arm_angle_deg: f64,
-    /// Elevation of the light above the horizontal plane through the body centre.
-    pub elevation_deg: f64,
+    /// Moved to `run.light_arm_deg` (a sweep axis): read only to say so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub arm_angle_deg: Option<f64>,
+    /// Moved to `run.light_elevation_deg` (a sweep axis): read only to say so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub elevation_deg: Option<f64>,
     /// Distance from the body centre to the LED panel (m).
     pub distance_m: f64,
     pub pwm_frequency_hz: f64,
@@ -530,6 +534,14 @@ pub struct RunConfig {
     pub turntable_deg: Vec<f64>,
     /// LED duty cycles in [0, 1].
     pub light_levels: Vec<f64>,
+    /// Light arm settings, set by hand on the rig: the protractor's azimuth of the light from
+    /// the rail axis about up (deg)... (Defaults to none, so that a config from before they
+    /// were sweep axes loads and is told where its `light.arm_angle_deg` went.)
+    #[serde(default)]
+    pub light_arm_deg: Vec<f64>,
+    /// ... and its elevation above the horizontal plane through the pivot (deg).
+    #[serde(default)]
+    pub light_elevation_deg: Vec<f64>,
     pub frames_per_station: u32,
     pub frame_interval_s: f64,
     /// Updates after which the summary calls the filter converged (its "steady state").
@@ -540,6 +552,36 @@ pub struct RunConfig {
     /// redoes the station in progress). Optional (default 2) so older configs load.
     #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
+}
+
+impl RunConfig {
+    /// Every light setting of the sweep, in visiting order: the arm's azimuth outermost, then
+    /// its elevation (both moved by hand on the rig, so as rarely as possible), then the level.
+    pub fn lights(&self) -> Vec<Light> {
+        let mut out = Vec::new();
+        for arm in &self.light_arm_deg {
+            for elevation in &self.light_elevation_deg {
+                for &level in &self.light_levels {
+                    out.push(Light {
+                        level,
+                        arm_rad: arm.to_radians(),
+                        elevation_rad: elevation.to_radians(),
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    /// The sweep's first light setting: what a single frame or a calibration is taken under.
+    pub fn first_light(&self) -> Light {
+        let deg = |v: &[f64]| v.first().copied().unwrap_or(0.0).to_radians();
+        Light {
+            level: self.light_levels.first().copied().unwrap_or(1.0),
+            arm_rad: deg(&self.light_arm_deg),
+            elevation_rad: deg(&self.light_elevation_deg),
+        }
+    }
 }
 
 fn default_max_restarts() -> u32 {
