@@ -70,9 +70,10 @@ pub struct Observation {
 }
 
 /// What the front end did on a frame. On the fiducial path, where association is by marker
-/// id, only `unrefined` is counted. The visibility prediction keeps two kinds of absence apart:
-/// `missed` landmarks were predicted in view and looked for but not found; `not_predicted`
-/// ones were back-facing, occluded or out of the image, and nobody looked.
+/// id, only `unrefined` and the truth's `lit_in_view` / `shadowed_in_view` are counted. The
+/// visibility prediction keeps two kinds of absence apart: `missed` landmarks were predicted
+/// in view and looked for but not found; `not_predicted` ones were back-facing, occluded, out
+/// of the image or in the light's shadow, and nobody looked.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("testbed::DetectionStats")]

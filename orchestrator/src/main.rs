@@ -19,7 +19,7 @@ mod simulate;
 mod stage_cmd;
 mod supervisor;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -165,6 +165,13 @@ enum MapCommand {
 enum ConfigCommand {
     /// Validate the configuration and print every problem with its YAML path.
     Check,
+    /// Set values in the config file in place, comments kept, checked before it is written:
+    /// `testbed config set run.light_arm_deg='[20, 50, 80]' run.frames_per_station=6`. A key
+    /// is its top-level section and its name (the first line of that name in the section).
+    Set {
+        #[arg(required = true, value_name = "SECTION.KEY=VALUE")]
+        assignments: Vec<String>,
+    },
 }
 
 /// How long a tool attached by hand waits for the pipeline it names.
@@ -194,6 +201,30 @@ fn run_args_of(command: &[String]) -> Result<simulate::RunArgs> {
         Command::Run(args) if args.resume.is_none() => Ok(args),
         _ => anyhow::bail!("not a `testbed run` that started a run: {}", command.join(" ")),
     }
+}
+
+/// `testbed config set`: every assignment of one section in one edit, each section checked.
+fn config_set(path: &Path, assignments: &[String]) -> Result<()> {
+    let mut by_section: Vec<(&str, Vec<(&str, String)>)> = Vec::new();
+    for a in assignments {
+        let parsed = a.split_once('=').and_then(|(k, v)| {
+            let (section, key) = k.split_once('.')?;
+            let key = key.rsplit('.').next()?;
+            Some((section, key, v.trim().to_string()))
+        });
+        let Some((section, key, value)) = parsed else {
+            anyhow::bail!("{a:?}: expected SECTION.KEY=VALUE, as in run.frames_per_station=6");
+        };
+        match by_section.iter_mut().find(|(s, _)| *s == section) {
+            Some((_, keys)) => keys.push((key, value)),
+            None => by_section.push((section, vec![(key, value)])),
+        }
+    }
+    for (section, keys) in &by_section {
+        testbed_core::config::edit::set_in_place(path, section, keys)?;
+    }
+    println!("{}: set {}", path.display(), assignments.join(", "));
+    Ok(())
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -268,6 +299,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Config { command: ConfigCommand::Check } => {
             println!("{}: valid", cli.config.display());
             Ok(())
+        }
+        Command::Config { command: ConfigCommand::Set { assignments } } => {
+            config_set(&cli.config, &assignments)
         }
     }
 }

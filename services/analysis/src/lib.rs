@@ -3,6 +3,7 @@
 //! from the CSV.
 
 pub mod calibration_figures;
+pub mod characterization;
 pub mod chi2;
 pub mod compare;
 pub mod errors;

@@ -94,6 +94,7 @@ pub fn write_run_report(
 ) -> Result<String, ReportError> {
     let md = write_summary(dir, title, summary, extra)?;
     write_figures(rows, summary, sigma_pixel, dir)?;
+    crate::characterization::write(dir, title, rows, summary)?;
     Ok(md)
 }
 

@@ -13,6 +13,7 @@ use crate::camera::Camera;
 use crate::config::AssociationConfig;
 use crate::geometry::Pose;
 use crate::landmarks::{visibility, LandmarkMap, Visibility};
+use crate::lighting::Shadows;
 use crate::mekf::Mat9;
 use crate::natural_map::{hamming, Descriptor};
 
@@ -35,8 +36,9 @@ pub struct Predicted {
 }
 
 /// The visibility prediction of one frame. `visible` face the camera within the incidence
-/// limit, project inside the image and are not hidden by the body; every other landmark of
-/// the map is `not_predicted` (back-facing, occluded or out of view).
+/// limit, project inside the image, are not hidden by the body and (given the light) are lit;
+/// every other landmark of
+/// the map is `not_predicted` (back-facing, occluded, out of view or in shadow).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Prediction {
     pub visible: Vec<Predicted>,
@@ -106,6 +108,8 @@ pub fn landmark_sigma_px(camera: &Camera, sigma_px: f64, map_sigma_m: f64, depth
     (sigma_px * sigma_px + s_map * s_map).sqrt()
 }
 
+/// The landmarks in view from the prior `pose` with their search windows. With `shadows`, a
+/// landmark in shadow is not predicted (nobody looks for it, so it is not missed).
 #[allow(clippy::too_many_arguments)]
 pub fn predict(
     camera: &Camera,
@@ -117,11 +121,15 @@ pub fn predict(
     cfg: &AssociationConfig,
     max_incidence_rad: f64,
     margin_px: f64,
+    shadows: Option<&Shadows>,
 ) -> Prediction {
     let mut out = Prediction::default();
     for l in map.iter() {
         let (vis, _) = visibility(camera, ellipsoid, pose, l, max_incidence_rad, margin_px);
-        let obs = (vis == Visibility::Visible).then(|| camera.observe(pose, &l.position)).flatten();
+        let lit = shadows.is_none_or(|s| s.lit(&l.position));
+        let obs = (vis == Visibility::Visible && lit)
+            .then(|| camera.observe(pose, &l.position))
+            .flatten();
         let Some(o) = obs else {
             out.not_predicted += 1;
             continue;

@@ -70,6 +70,20 @@ pub fn of_frame(
     illumination(&Ellipsoid::new(Vector3::from(config.body.semi_axes_m)), &at, camera)
 }
 
+/// Where the light is in the body frame and what casts its shadows: one frame's.
+pub struct Shadows<'a> {
+    body: &'a Body,
+    light: Vector3<f64>,
+    radius_m: f64,
+}
+
+impl Shadows<'_> {
+    /// A surface point (a landmark) that at least half the LED panel reaches.
+    pub fn lit(&self, x: &Vector3<f64>) -> bool {
+        self.body.lit_fraction(x, &self.light, self.radius_m) >= 0.5
+    }
+}
+
 /// Landmarks in view from a pose, told apart by the light: what the characterization counts
 /// per frame. In view is what the simulated detector could see (`simulator.max_incidence_deg`,
 /// `edge_margin_px`); in shadow is less than half the LED panel reaching the landmark.
@@ -98,8 +112,18 @@ impl InView {
         }
     }
 
+    /// The shadows of `light` at a turntable angle; None when the light's setting is
+    /// unknown (a recording from before it was kept).
+    pub fn shadows(&self, light: &Light, turntable_rad: f64) -> Option<Shadows<'_>> {
+        (light.arm_rad.is_finite() && light.elevation_rad.is_finite()).then(|| Shadows {
+            body: &self.body,
+            light: self.rig.light_position_body(light, self.distance_m, turntable_rad),
+            radius_m: self.radius_m,
+        })
+    }
+
     /// (lit, shadowed) landmarks of `map` in view from `pose` under `light` at a turntable
-    /// angle; (0, 0) when the light's setting is unknown (a recording from before it was kept).
+    /// angle; (0, 0) when the light's setting is unknown.
     pub fn count(
         &self,
         map: &LandmarkMap,
@@ -107,10 +131,7 @@ impl InView {
         light: &Light,
         turntable_rad: f64,
     ) -> (u32, u32) {
-        if !(light.arm_rad.is_finite() && light.elevation_rad.is_finite()) {
-            return (0, 0);
-        }
-        let at = self.rig.light_position_body(light, self.distance_m, turntable_rad);
+        let Some(shadows) = self.shadows(light, turntable_rad) else { return (0, 0) };
         let (mut lit, mut shadowed) = (0, 0);
         for l in map.iter() {
             let (v, _) = visibility(
@@ -122,7 +143,7 @@ impl InView {
                 self.margin_px,
             );
             if v == Visibility::Visible {
-                match self.body.lit_fraction(&l.position, &at, self.radius_m) >= 0.5 {
+                match shadows.lit(&l.position) {
                     true => lit += 1,
                     false => shadowed += 1,
                 }

@@ -130,7 +130,8 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
                         Some(p) => Some(borrow_mono8(p.payload(), w, h)?),
                         None => None,
                     };
-                tracker.process(prev_mat.as_ref(), &mat, prior.as_ref())?
+                let shadows = in_view.shadows(&wire::light_of_frame(&header), header.turntable_rad);
+                tracker.process(prev_mat.as_ref(), &mat, prior.as_ref(), shadows.as_ref())?
             }; // both Mat headers are gone before either sample is released
             prev = Some(sample); // the previous frame's sample is released here
             let mut batch = ObservationBatch { header, ..ObservationBatch::default() };

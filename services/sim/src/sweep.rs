@@ -1,6 +1,8 @@
 //! The sweep schedule from `run:`: for each light setting (arm azimuth, elevation, level),
 //! turntable angle and station, in that nesting, the stage pose and the time the stage needs
-//! to get there.
+//! to get there. The stations run as listed, then back, then as listed again (a serpentine):
+//! a sweep never jumps from the last station to the first, a long move whose fed-forward
+//! uncertainty (2% of it) the far station's frames would have to undo.
 
 use testbed_core::config::{Approach, AxisConfig, Config};
 use testbed_core::geometry::Pose;
@@ -49,9 +51,14 @@ pub fn stations(config: &Config) -> Vec<Station> {
     let rig = Rig::from_config(&config.stage.geometry);
     let built = Rig::from_config(&config.true_geometry());
     let mut out: Vec<Station> = Vec::new();
+    let forth = &config.run.stations_m;
+    let back: Vec<f64> = forth.iter().rev().copied().collect();
+    let mut block = 0;
     for light in config.run.lights() {
         for &tt_deg in &config.run.turntable_deg {
-            for &d in &config.run.stations_m {
+            let stations = if block % 2 == 0 { forth } else { &back };
+            block += 1;
+            for &d in stations {
                 let rail = rig.rail_for_standoff(d);
                 let tt = tt_deg.to_radians();
                 let move_s = out.last().map_or(0.0, |prev| {
@@ -113,6 +120,12 @@ mod tests {
         assert_eq!(changes(&|s| s.light.level), 7);
         assert_eq!(s[4 * per_light].light.arm_rad, 80f64.to_radians());
         assert_eq!(s[per_light].light.level, 0.5);
+        // A serpentine: every other block runs near to far, so no move jumps the rail back.
+        let n = c.run.stations_m.len();
+        assert_eq!(s[n - 1].standoff_m, s[n].standoff_m);
+        assert_eq!(s[2 * n - 1].standoff_m, c.run.stations_m[0]);
+        let longest = s.windows(2).map(|w| (w[1].rail_m - w[0].rail_m).abs()).fold(0.0, f64::max);
+        assert!(longest < 0.1 + 1e-9, "a rail move of {longest} m");
         assert!(s.iter().enumerate().all(|(k, st)| st.index as usize == k));
     }
 }

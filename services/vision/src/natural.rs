@@ -19,6 +19,7 @@ use testbed_core::camera::Camera;
 use testbed_core::config::NaturalConfig;
 use testbed_core::geometry::Pose;
 use testbed_core::landmarks::LandmarkMap;
+use testbed_core::lighting::Shadows;
 use testbed_core::mekf::{Mat9, Mekf};
 use testbed_core::natural_map::{Descriptor, NaturalMap};
 use testbed_core::Config;
@@ -234,7 +235,7 @@ pub struct FrameReport {
     pub searched: u32,
     /// Looked for and not found.
     pub missed: u32,
-    /// Map landmarks not predicted in view (back-facing, occluded, out of the image).
+    /// Map landmarks not predicted in view (back-facing, occluded, out of the image, in shadow).
     pub not_predicted: u32,
     /// Tracks of the previous frame (at the same station) that KLT or the prediction dropped.
     pub lost: u32,
@@ -313,12 +314,14 @@ impl NaturalTracker {
     /// associated afresh. KLT's translation-only model cannot follow the 1.2x to 1.5x scale
     /// change of a station move: carried tracks drifted by pixels and 2 to 5% of them ended on
     /// another feature (rendered sweep), while re-detection with the fed-forward prior finds
-    /// them again at once.
+    /// them again at once. With `shadows` (the frame's light), landmarks in shadow are not
+    /// predicted, so they are neither looked for nor missed.
     pub fn process<I: ToInputArray>(
         &mut self,
         prev: Option<&I>,
         image: &I,
         prior: Option<&Prior>,
+        shadows: Option<&Shadows>,
     ) -> Result<FrameReport, VisionError> {
         let c = &self.config;
         let max_inc = c.max_incidence_deg.to_radians();
@@ -335,6 +338,7 @@ impl NaturalTracker {
                     &c.association,
                     max_inc,
                     c.orb.edge_px as f64,
+                    shadows,
                 )
             })
             .filter(|pr| !pr.too_uncertain(c.association.max_window_px));
@@ -369,7 +373,7 @@ impl NaturalTracker {
             self.orb.detect(image, None, &mut self.features)?;
             if prediction.is_none() {
                 report.global = true;
-                prediction = self.global_prior()?;
+                prediction = self.global_prior(shadows)?;
                 // Tracks carried without a usable prior were never checked: check them now
                 // against the PnP pose, or drop them if there is none (a few wrong tracks,
                 // fed frame after frame to a filter whose gate widens while it starves, are
@@ -409,7 +413,7 @@ impl NaturalTracker {
     /// No usable prior: match the keypoints against the whole map, solve PnP with RANSAC on
     /// those matches and the carried tracks, and predict from that pose (1-sigma 1 mm and 0.1 deg: a one-frame PnP on
     /// hundreds of matches is that good) so guided matching finds the rest.
-    fn global_prior(&self) -> Result<Option<Prediction>, VisionError> {
+    fn global_prior(&self, shadows: Option<&Shadows>) -> Result<Option<Prediction>, VisionError> {
         let c = &self.config;
         let matches = global_match(&self.features, &self.descriptors, &c.association);
         let points: Vec<_> = matches
@@ -438,6 +442,7 @@ impl NaturalTracker {
             &c.association,
             max_inc,
             c.orb.edge_px as f64,
+            shadows,
         )))
     }
 

@@ -92,8 +92,9 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             let prior = Prior { pose: sc.pose, cov: Mekf::initial_covariance(5e-4, 1e-2, 5e-4) };
             let prev_image =
                 prev.as_ref().filter(|_| f == 1).map(|p| borrow_mono8(p, w, h).unwrap());
-            let report =
-                tracker.process(prev_image.as_ref(), &image, (f == 1).then_some(&prior)).unwrap();
+            let report = tracker
+                .process(prev_image.as_ref(), &image, (f == 1).then_some(&prior), None)
+                .unwrap();
             assert_eq!(report.global, f == 0);
             let residuals: Vec<f64> = tracker
                 .tracks()

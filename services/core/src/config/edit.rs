@@ -13,7 +13,7 @@ pub enum EditError {
     Read { file: String, err: std::io::Error },
     #[error("{file}: no {path} line to replace")]
     Missing { file: String, path: String },
-    #[error("the edited file would be invalid: {0}")]
+    #[error("the edited file would be invalid")]
     Invalid(#[from] ConfigError),
     #[error("writing {file}: {err}")]
     Write { file: String, err: std::io::Error },
