@@ -56,10 +56,12 @@ enum Command {
     /// errors drawn from the initial covariance, and reports ANEES and NIS against their
     /// chi-square bounds. Without --direct the pipeline runs as processes (see README).
     Run(simulate::RunArgs),
-    /// Characterize a run from its CSV alone: summary.json / summary.md and five figures (PNG
-    /// and SVG): errors inside the 3-sigma envelope, error against stand-off, residuals and
-    /// landmark counts, NEES and NIS against their chi-square bounds, NEES per station. A truncated last row is
-    /// reported and skipped; anything else malformed is an error naming line and column.
+    /// Characterize a run from its CSV alone: summary.json / summary.md, characterization.md
+    /// and six figures (PNG and SVG): errors inside the 3-sigma envelope, error against
+    /// stand-off, the characterization (range, illumination, landmarks in view, turntable),
+    /// residuals and landmark counts, NEES and NIS against their chi-square bounds, NEES per
+    /// station. A truncated last row is reported and skipped; anything else malformed is an
+    /// error naming line and column.
     Analyze(analyze_cmd::AnalyzeArgs),
     /// Compare runs of the same sweep (fiducial against natural): error per station on shared
     /// axes, landmarks accepted, tracks lost, wrong associations (simulator).

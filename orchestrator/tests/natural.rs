@@ -265,9 +265,10 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
         );
     }
     // The patch in view (200 to 230 deg): a fraction of the landmarks of either end (with the
-    // relief, measured: 111 against 325 and 576).
+    // relief, measured: 111 against 325 and 576; since the survey runs its stations as a
+    // serpentine and landmarks in shadow are not predicted: 128 against 320 and 539).
     let patch = accepted[2..5].iter().cloned().fold(f64::INFINITY, f64::min);
-    assert!(patch < accepted[0] / 2.5 && patch < accepted[8] / 2.5, "{accepted:?}");
+    assert!(patch < accepted[0] / 2.0 && patch < accepted[8] / 2.0, "{accepted:?}");
     // The covariance grows there (honestly: the filter knows less) ...
     let patch_sigma = sigma[2..5].iter().cloned().fold(0.0, f64::max);
     assert!(patch_sigma > 1.5 * sigma[0] && patch_sigma > 1.5 * sigma[8], "{sigma:?}");

@@ -7,6 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use testbed_core::record::RunRow;
@@ -270,6 +271,7 @@ pub fn write(
 }
 
 type Res = Result<(), Box<dyn std::error::Error>>;
+type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
 fn span(xs: impl Iterator<Item = f64>) -> (f64, f64) {
     let v: Vec<f64> = xs.filter(|x| x.is_finite()).collect();
@@ -293,15 +295,7 @@ fn scatter<DB: DrawingBackend>(
     caption: &str,
     x_desc: &str,
     points: &[(f64, f64, RGBAColor)],
-    extra: &dyn Fn(
-        &mut ChartContext<
-            DB,
-            Cartesian2d<
-                plotters::coord::types::RangedCoordf64,
-                plotters::coord::types::RangedCoordf64,
-            >,
-        >,
-    ) -> Res,
+    extra: &dyn Fn(&mut Chart<'_, DB>) -> Res,
 ) -> Res
 where
     DB::ErrorType: 'static,
@@ -381,27 +375,28 @@ where
         .label_font(("sans-serif", 12))
         .draw()?;
 
-    // (b), (c) Against phase and incidence: one point per station, coloured by geometry.
+    // Station scatter points, coloured by geometry.
     let stations: Vec<&StationSummary> =
         summary.stations.iter().filter(|s| s.updates > 0).collect();
     let by = |f: &dyn Fn(&StationSummary) -> f64| -> Vec<(f64, f64, RGBAColor)> {
         let c = |s: &StationSummary| Palette99::pick(colour(&Geometry::of(s))).to_rgba();
         stations.iter().map(|s| (f(s), s.position_error_mm.mean, c(s))).collect()
     };
-    scatter(
-        &panels[1],
-        "station error against phase angle",
-        "phase angle (deg)",
-        &by(&|s| s.phase_deg),
-        &|_| Ok(()),
-    )?;
-    scatter(
-        &panels[2],
-        "station error against the light's incidence at the sub-camera point",
-        "incidence (deg)",
-        &by(&|s| s.incidence_deg),
-        &|_| Ok(()),
-    )?;
+    // (b), (c), (e): one point per station against phase, incidence and turntable angle.
+    type Of = fn(&StationSummary) -> f64;
+    let per_station: [(usize, &str, &str, Of); 3] = [
+        (1, "station error against phase angle", "phase angle (deg)", |s| s.phase_deg),
+        (
+            2,
+            "station error against the light's incidence at the sub-camera point",
+            "incidence (deg)",
+            |s| s.incidence_deg,
+        ),
+        (4, "station error against turntable angle", "turntable (deg)", |s| s.turntable_deg),
+    ];
+    for (panel, caption, x_desc, of) in per_station {
+        scatter(&panels[panel], caption, x_desc, &by(&of), &|_| Ok(()))?;
+    }
 
     // (d) Against the landmarks in view and lit: every steady-state frame coloured by its
     // stand-off (range sets both the error and how much is in view), the mean per bin.
@@ -435,15 +430,6 @@ where
             chart.draw_series(means.iter().map(|p| Circle::new(*p, 5, BLACK.filled())))?;
             Ok(())
         },
-    )?;
-
-    // (e) Against the turntable angle: one point per station.
-    scatter(
-        &panels[4],
-        "station error against turntable angle",
-        "turntable (deg)",
-        &by(&|s| s.turntable_deg),
-        &|_| Ok(()),
     )?;
 
     // (f) What the light leaves in view: lit and shadowed landmarks per geometry.

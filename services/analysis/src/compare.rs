@@ -10,7 +10,7 @@ use plotters::prelude::*;
 use testbed_core::record::RunRow;
 
 use crate::figures::{font, png_and_svg, FigureError};
-use crate::summary::Summary;
+use crate::summary::{StationSummary, Summary};
 
 /// One run to compare.
 pub struct Run<'a> {
@@ -52,22 +52,45 @@ pub fn station_counts(rows: &[RunRow]) -> BTreeMap<u32, StationCounts> {
     out
 }
 
-/// Markdown: per station, each run's error and counts.
+/// Where a station stood and how it was lit: what makes stations of two runs comparable
+/// (runs that differ in any sweep axis share the stations they both visited). Keys in
+/// thousandths, so that they compare exactly.
+fn station_key(s: &StationSummary) -> [i64; 5] {
+    let k = |x: f64| if x.is_finite() { (x * 1000.0).round() as i64 } else { i64::MIN };
+    [
+        k(s.range_m),
+        k(s.turntable_deg),
+        k(s.light_arm_deg),
+        k(s.light_elevation_deg),
+        k(s.light_level),
+    ]
+}
+
+/// Markdown: per station setting any run visited, each run's error and counts there.
 pub fn to_markdown(runs: &[Run]) -> String {
-    let mut s = String::from("| station | range (m) | turntable (deg) |");
+    let mut s =
+        String::from("| range (m) | turntable (deg) | light: arm / elevation (deg), level |");
     for r in runs {
         s += &format!(" {0}: position error (mm) | {0}: attitude (deg) | {0}: accepted | {0}: lost | {0}: wrong |", r.label);
     }
     s += "\n|---|---|---|";
     s += &"---|---|---|---|---|".repeat(runs.len());
     s += "\n";
-    let Some(first) = runs.first() else { return s };
+    let mut settings: Vec<&StationSummary> = Vec::new();
+    for st in runs.iter().flat_map(|r| r.summary.stations.iter()) {
+        if !settings.iter().any(|x| station_key(x) == station_key(st)) {
+            settings.push(st);
+        }
+    }
     let counts: Vec<_> = runs.iter().map(|r| station_counts(r.rows)).collect();
-    for st in &first.summary.stations {
-        s += &format!("| {} | {:.3} | {:.1} |", st.station, st.range_m, st.turntable_deg);
+    for st in settings {
+        s += &format!(
+            "| {:.3} | {:.1} | {:.0} / {:.0}, {:.2} |",
+            st.range_m, st.turntable_deg, st.light_arm_deg, st.light_elevation_deg, st.light_level
+        );
         for (r, c) in runs.iter().zip(&counts) {
-            match (r.summary.stations.iter().find(|x| x.station == st.station), c.get(&st.station))
-            {
+            let here = r.summary.stations.iter().find(|x| station_key(x) == station_key(st));
+            match (here, here.and_then(|x| c.get(&x.station))) {
                 (Some(x), Some(c)) => {
                     s += &format!(
                         " {:.3} | {:.4} | {:.1} | {} | {} |",

@@ -1,6 +1,7 @@
-//! The four figures of a run, each as PNG and SVG (plotters): errors inside the filter's
-//! 3-sigma envelope, steady-state error against stand-off, residuals and landmark counts,
-//! and NEES / NIS against their chi-square bounds.
+//! Five figures of a run, each as PNG and SVG (plotters): errors inside the filter's 3-sigma
+//! envelope, steady-state error against stand-off, residuals and landmark counts, NEES / NIS
+//! against their chi-square bounds, and NEES per station. The sixth, the characterization,
+//! is `characterization.rs`'s.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -34,15 +34,17 @@ pub fn run(config: &Config, args: &DetectArgs) -> Result<()> {
 }
 
 fn run_aruco(config: &Config, domain: &str) -> Result<()> {
+    // Everything slow (the relief's bake, about a second) before the ports open: once they
+    // are connected the supervisor starts sending frames.
+    let body = Body::from_config(&config.body)?.with_relief(&config.body, &config.simulator.render);
+    let corners = LandmarkMap::from_body(&body);
+    let in_view = InView::new(config, body);
     let runner = Runner::new(channel::node("detect")?)?;
     let frames = channel::frames(runner.node(), config, domain)?.receiver()?;
     let output = channel::observations(runner.node(), config, domain)?.sender()?;
     let _frames = runner.waitset.attach_notification(&frames.listener)?;
     let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector)?;
     let markers = config.body.placement.count;
-    let body = Body::from_config(&config.body)?.with_relief(&config.body, &config.simulator.render);
-    let corners = LandmarkMap::from_body(&body);
-    let in_view = InView::new(config, body);
     let mut found = Vec::new();
     tracing::info!("detect (aruco) ready on {}", frames.name());
     runner.run(|_| {
@@ -81,14 +83,15 @@ fn count_in_view(in_view: &InView, map: &LandmarkMap, h: &FrameHeader) -> (u32, 
 fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<()> {
     let Detection::Natural(map_path) = detection else { unreachable!("natural detection") };
     let map = load_map(config, map_path)?;
+    // The tracker (it bakes the relief) before the ports open, as in `run_aruco`.
+    let mut tracker = NaturalTracker::new(config, &map)?;
+    let landmarks = map.landmark_map();
+    let in_view = InView::new(config, tracker.body().clone());
     let runner = Runner::new(channel::node("detect")?)?;
     let frames = channel::frames(runner.node(), config, domain)?.receiver()?;
     let estimates = channel::estimates(runner.node(), config, domain)?.receiver()?;
     let output = channel::observations(runner.node(), config, domain)?.sender()?;
     let _frames = runner.waitset.attach_notification(&frames.listener)?;
-    let mut tracker = NaturalTracker::new(config, &map)?;
-    let landmarks = map.landmark_map();
-    let in_view = InView::new(config, tracker.body().clone());
     // The prior is carried exactly as the estimate daemon's filter carries it.
     let params = detection.filter_params(config);
     let feed_forward = config.estimator.stage_feed_forward;
