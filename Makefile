@@ -25,15 +25,14 @@ demo: setup
 	$(TESTBED) diagram --out $(RUN)/rig.svg
 
 # The characterization sweep (issue 16): 5 stand-offs x 3 turntable angles x 3 arm azimuths x 2
-# elevations, 10 frames a station, on the rig calibrated first (under the shipped light);
-# characterization.md and its
-# figure in the run directory.
+# elevations, 8 frames a station, on the rig calibrated first (under the shipped light);
+# characterization.md and its figure in the run directory.
 characterize: setup
 	cargo build --release -p testbed
 	mkdir -p data/runs && cp -n config.yaml $(CONFIG)
 	$(TESTBED) calibrate rig --simulate --write --out $(RUN)-calibration
 	$(TESTBED) config set run.turntable_deg='[0, 60, 120]' run.light_arm_deg='[20, 50, 80]' \
-		run.light_elevation_deg='[12, 30]' run.frames_per_station=10
+		run.light_elevation_deg='[12, 30]' run.frames_per_station=8
 	$(TESTBED) run --simulate --mode aruco --time-scale 0.05 --out $(RUN)-characterization
 
 test: setup
