@@ -12,7 +12,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use testbed_core::record::RunRow;
 
-use crate::figures::{font, png_and_svg, FigureError};
+use crate::figures::{font, png_and_svg, range, FigureError};
 use crate::summary::{StationSummary, Summary};
 
 /// The fiducial path's accuracy target at every station, for light elevations from
@@ -20,8 +20,8 @@ use crate::summary::{StationSummary, Summary};
 pub const TARGET_MM: f64 = 1.0;
 pub const TARGET_ELEVATION_DEG: f64 = 20.0;
 
-/// An illumination geometry: where the arm stood and the LED's level. Keys in thousandths of
-/// a degree (and of the level), so that settings compare and sort exactly.
+/// An illumination geometry: where the arm stood and the LED's level, keyed as
+/// `StationSummary::setting`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct Geometry {
     arm: i64,
@@ -31,12 +31,8 @@ pub struct Geometry {
 
 impl Geometry {
     fn of(s: &StationSummary) -> Self {
-        let k = |x: f64| if x.is_finite() { (x * 1000.0).round() as i64 } else { i64::MIN };
-        Geometry {
-            arm: k(s.light_arm_deg),
-            elevation: k(s.light_elevation_deg),
-            level: k(s.light_level),
-        }
+        let [_, _, arm, elevation, level] = s.setting();
+        Geometry { arm, elevation, level }
     }
 
     pub fn arm_deg(&self) -> f64 {
@@ -114,7 +110,7 @@ impl Characterization {
     pub fn of(rows: &[RunRow], summary: &Summary) -> Self {
         let mut groups: BTreeMap<(Geometry, i64), Vec<&StationSummary>> = BTreeMap::new();
         for s in summary.stations.iter().filter(|s| s.updates > 0) {
-            groups.entry((Geometry::of(s), -(s.range_m * 1e6).round() as i64)).or_default().push(s);
+            groups.entry((Geometry::of(s), -s.setting()[0])).or_default().push(s);
         }
         let cells = groups
             .into_iter()
@@ -273,18 +269,6 @@ pub fn write(
 type Res = Result<(), Box<dyn std::error::Error>>;
 type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
-fn span(xs: impl Iterator<Item = f64>) -> (f64, f64) {
-    let v: Vec<f64> = xs.filter(|x| x.is_finite()).collect();
-    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
-    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    if !lo.is_finite() {
-        return (0.0, 1.0);
-    }
-    // A single value (one stand-off, one angle) still gets an axis around it.
-    let pad = ((hi - lo) * 0.06).max(hi.abs().max(lo.abs()) * 0.05).max(1e-2);
-    (lo - pad, hi + pad)
-}
-
 fn error_mm(r: &RunRow) -> f64 {
     (r.estimate().p - r.truth().p).norm() * 1e3
 }
@@ -300,7 +284,7 @@ fn scatter<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
-    let (x0, x1) = span(points.iter().map(|p| p.0));
+    let (x0, x1) = range(points.iter().map(|p| p.0));
     let hi = points.iter().map(|p| p.1).filter(|y| y.is_finite()).fold(0.0, f64::max);
     let mut chart = ChartBuilder::on(area)
         .caption(caption, ("sans-serif", 17))
@@ -339,7 +323,7 @@ where
     let colour = |g: &Geometry| geometries.iter().position(|x| x == g).unwrap_or(0);
 
     // (a) Against stand-off: one curve per geometry, its claimed 3 sqrt(tr P) dashed.
-    let (x0, x1) = span(c.cells.iter().map(|c| c.range_m));
+    let (x0, x1) = range(c.cells.iter().map(|c| c.range_m));
     let hi = c.cells.iter().map(|c| c.error_mm.max(c.three_sigma_mm)).fold(0.0, f64::max);
     let mut chart = ChartBuilder::on(&panels[0])
         .caption("error (solid) and 3 sqrt(tr P) (dashed) against stand-off", ("sans-serif", 17))
@@ -400,7 +384,7 @@ where
 
     // (d) Against the landmarks in view and lit: every steady-state frame coloured by its
     // stand-off (range sets both the error and how much is in view), the mean per bin.
-    let (r0, r1) = span(steady.iter().map(|r| r.range_m));
+    let (r0, r1) = range(steady.iter().map(|r| r.range_m));
     let by_range = |r: &RunRow| {
         // Dark blue near, orange far.
         let f = ((r.range_m - r0) / (r1 - r0)).clamp(0.0, 1.0);
@@ -409,7 +393,7 @@ where
     };
     let frames: Vec<(f64, f64, RGBAColor)> =
         steady.iter().map(|r| (r.lit_in_view as f64, error_mm(r), by_range(r))).collect();
-    let (l0, l1) = span(frames.iter().map(|p| p.0));
+    let (l0, l1) = range(frames.iter().map(|p| p.0));
     let bins = 8;
     let width = ((l1 - l0) / bins as f64).max(1.0);
     let mut binned: BTreeMap<i64, (f64, usize)> = BTreeMap::new();

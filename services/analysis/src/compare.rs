@@ -52,21 +52,8 @@ pub fn station_counts(rows: &[RunRow]) -> BTreeMap<u32, StationCounts> {
     out
 }
 
-/// Where a station stood and how it was lit: what makes stations of two runs comparable
-/// (runs that differ in any sweep axis share the stations they both visited). Keys in
-/// thousandths, so that they compare exactly.
-fn station_key(s: &StationSummary) -> [i64; 5] {
-    let k = |x: f64| if x.is_finite() { (x * 1000.0).round() as i64 } else { i64::MIN };
-    [
-        k(s.range_m),
-        k(s.turntable_deg),
-        k(s.light_arm_deg),
-        k(s.light_elevation_deg),
-        k(s.light_level),
-    ]
-}
-
-/// Markdown: per station setting any run visited, each run's error and counts there.
+/// Markdown: per station setting any run visited, each run's error and counts there (runs
+/// that differ in any sweep axis share the stations they both visited).
 pub fn to_markdown(runs: &[Run]) -> String {
     let mut s =
         String::from("| range (m) | turntable (deg) | light: arm / elevation (deg), level |");
@@ -78,7 +65,7 @@ pub fn to_markdown(runs: &[Run]) -> String {
     s += "\n";
     let mut settings: Vec<&StationSummary> = Vec::new();
     for st in runs.iter().flat_map(|r| r.summary.stations.iter()) {
-        if !settings.iter().any(|x| station_key(x) == station_key(st)) {
+        if !settings.iter().any(|x| x.setting() == st.setting()) {
             settings.push(st);
         }
     }
@@ -89,7 +76,7 @@ pub fn to_markdown(runs: &[Run]) -> String {
             st.range_m, st.turntable_deg, st.light_arm_deg, st.light_elevation_deg, st.light_level
         );
         for (r, c) in runs.iter().zip(&counts) {
-            let here = r.summary.stations.iter().find(|x| station_key(x) == station_key(st));
+            let here = r.summary.stations.iter().find(|x| x.setting() == st.setting());
             match (here, here.and_then(|x| c.get(&x.station))) {
                 (Some(x), Some(c)) => {
                     s += &format!(

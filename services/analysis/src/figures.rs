@@ -106,13 +106,15 @@ pub fn write_figures(
 
 type Res = Result<(), Box<dyn std::error::Error>>;
 
-fn range(xs: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+/// An axis around the finite values of `xs`, 5% wider on each side; a single value (one
+/// stand-off, one angle) still gets an axis around it.
+pub(crate) fn range(xs: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
     let lo = xs.clone().filter(|x| x.is_finite()).fold(f64::INFINITY, f64::min);
     let hi = xs.filter(|x| x.is_finite()).fold(f64::NEG_INFINITY, f64::max);
     if !lo.is_finite() || !hi.is_finite() {
         return (0.0, 1.0);
     }
-    let pad = ((hi - lo) * 0.05).max(1e-9);
+    let pad = if hi - lo > 1e-12 { (hi - lo) * 0.05 } else { (hi.abs() * 0.05).max(1e-2) };
     (lo - pad, hi + pad)
 }
 
@@ -223,21 +225,11 @@ where
         ("sans-serif", 22),
     )?;
     let (left, right) = body.split_horizontally(650);
-    // One curve per light setting and turntable angle (keys in tenths and thousandths, so
-    // that they sort and compare exactly).
-    type Key = (i64, i64, i64, i64);
-    let mut series: BTreeMap<Key, Vec<&crate::summary::StationSummary>> = BTreeMap::new();
-    let tenths = |x: f64| if x.is_finite() { (x * 10.0).round() as i64 } else { i64::MIN };
+    // One curve per light setting and turntable angle.
+    let mut series: BTreeMap<[i64; 4], Vec<&crate::summary::StationSummary>> = BTreeMap::new();
     for st in summary.stations.iter().filter(|s| s.updates > 0) {
-        series
-            .entry((
-                tenths(st.light_arm_deg),
-                tenths(st.light_elevation_deg),
-                (st.light_level * 1000.0).round() as i64,
-                tenths(st.turntable_deg),
-            ))
-            .or_default()
-            .push(st);
+        let [_, tt, arm, elevation, level] = st.setting();
+        series.entry([arm, elevation, level, tt]).or_default().push(st);
     }
     let ranges = range(summary.stations.iter().map(|s| s.range_m));
     for (panel, is_att) in [(left, false), (right, true)] {

@@ -93,6 +93,22 @@ pub struct StationSummary {
     pub nees_attitude: Bounded,
 }
 
+impl StationSummary {
+    /// Where the station stood and how it was lit, `[stand-off, turntable, arm, elevation,
+    /// level]` in thousandths (a setting not recorded: `i64::MIN`), so that settings of one
+    /// run or of several compare and sort exactly.
+    pub fn setting(&self) -> [i64; 5] {
+        [
+            self.range_m,
+            self.turntable_deg,
+            self.light_arm_deg,
+            self.light_elevation_deg,
+            self.light_level,
+        ]
+        .map(|x| if x.is_finite() { (x * 1000.0).round() as i64 } else { i64::MIN })
+    }
+}
+
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Summary {
     pub frames: usize,

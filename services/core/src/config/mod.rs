@@ -573,14 +573,11 @@ impl RunConfig {
         out
     }
 
-    /// The sweep's first light setting: what a single frame or a calibration is taken under.
+    /// The sweep's first light setting: what a single frame or a calibration is taken under
+    /// (a validated config has one; else full level with the arm at 0, 0).
     pub fn first_light(&self) -> Light {
-        let deg = |v: &[f64]| v.first().copied().unwrap_or(0.0).to_radians();
-        Light {
-            level: self.light_levels.first().copied().unwrap_or(1.0),
-            arm_rad: deg(&self.light_arm_deg),
-            elevation_rad: deg(&self.light_elevation_deg),
-        }
+        let none = Light { level: 1.0, arm_rad: 0.0, elevation_rad: 0.0 };
+        self.lights().first().copied().unwrap_or(none)
     }
 }
 
