@@ -139,6 +139,8 @@ simulator:
     defocus_sigma_px: 0.0
     supersample: 3          # rays per pixel side: a sensor integrates over its pixels; one
                             # ray per pixel aliases marker edges into a range bias
+    supersample_contrast_dn: 0.5  # ... where a pixel's centre differs from a neighbour's by
+                            # more than this (DN, before noise) or an object's edge crosses it
     texture_px: 2048        # surface albedo map, longitude texels
     surface_seed: 5
     crater_count: 400

@@ -126,8 +126,9 @@ pub fn predict(
     let mut out = Prediction::default();
     for l in map.iter() {
         let (vis, _) = visibility(camera, ellipsoid, pose, l, max_incidence_rad, margin_px);
-        let lit = shadows.is_none_or(|s| s.lit(&l.position));
-        let obs = (vis == Visibility::Visible && lit)
+        // (The shadow march only for landmarks in view: most of the map is not.)
+        let lit = || shadows.is_none_or(|s| s.lit(&l.position));
+        let obs = (vis == Visibility::Visible && lit())
             .then(|| camera.observe(pose, &l.position))
             .flatten();
         let Some(o) = obs else {

@@ -343,6 +343,12 @@ impl Relief {
         Some(self.hit(&o, &d, t))
     }
 
+    /// The hit of a body-frame ray at a parameter `t` known to be on the surface (a ray
+    /// marched before): a neighbouring ray's prediction.
+    pub fn hit_along(&self, origin: &Vector3<f64>, dir: &Vector3<f64>, t: f64) -> SurfaceHit {
+        self.hit(&origin.component_mul(&self.inv), &dir.component_mul(&self.inv), t)
+    }
+
     /// The hit at parameter `t` of the y-space ray `o + t d`.
     fn hit(&self, o: &Vector3<f64>, d: &Vector3<f64>, t: f64) -> SurfaceHit {
         let offset = d * t;

@@ -1,6 +1,7 @@
 //! One 1536 x 864 frame of the default scene (0.35 m, turntable 30 deg) at one ray per pixel
-//! and at the default 3 x 3, with the relief (the shipped body) and without it (painted
-//! features on the bare ellipsoid), and the shadow map the relief bakes per light position.
+//! and at the default 3 x 3 (where it changes the pixel, as shipped, and everywhere), with the
+//! relief (the shipped body) and without it (painted features on the bare ellipsoid), and the
+//! shadow map the relief bakes per light position.
 
 // A benchmark states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -28,15 +29,26 @@ fn bench(c: &mut Criterion) {
     };
     let mut group = c.benchmark_group("render_1536x864");
     group.sample_size(10);
-    for (relief, ss) in [(true, 1u32), (true, 3), (false, 1), (false, 3)] {
+    let adaptive = config.simulator.render.supersample_contrast_dn;
+    // (relief, rays per pixel side, supersampling everywhere rather than where it matters)
+    let cases = [
+        (true, 1u32, false),
+        (true, 3, false),
+        (true, 3, true),
+        (false, 1, false),
+        (false, 3, false),
+    ];
+    for (relief, ss, everywhere) in cases {
         let mut cfg = config.clone();
         cfg.simulator.render.supersample = ss;
+        cfg.simulator.render.supersample_contrast_dn = if everywhere { 0.0 } else { adaptive };
         cfg.simulator.render.relief.enabled = relief;
         let mut r = scene::renderer(&cfg, &body, bitmaps()).unwrap();
         let mut px = vec![0u8; r.width() * r.height()];
         let mut frame = 0;
         let name = if relief { "relief" } else { "bare" };
-        group.bench_function(format!("{name}_supersample_{ss}"), |b| {
+        let everywhere = if everywhere { "_everywhere" } else { "" };
+        group.bench_function(format!("{name}_supersample_{ss}{everywhere}"), |b| {
             b.iter(|| {
                 // Frames of one station: the shadow map is baked once, as at a station.
                 frame += 1;

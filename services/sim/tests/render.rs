@@ -191,3 +191,32 @@ fn grazing_light_from_two_azimuths_casts_different_shadows() {
     assert!(facing > 10_000, "{facing}");
     assert!(share >= 0.03, "{share}");
 }
+
+/// Supersampling only where the centre rays say it matters gives the frame of supersampling
+/// everywhere: over stand-offs, turntable angles and a grazing light, seen through the same
+/// noise, the frames differ by more than a DN at a few pixels in ten thousand of the body.
+#[test]
+fn adaptive_supersampling_is_the_full_supersampling() {
+    let shipped = config();
+    assert!(shipped.simulator.render.supersample_contrast_dn > 0.0);
+    let mut grazing = shipped.clone();
+    (grazing.run.light_arm_deg, grazing.run.light_elevation_deg) = (vec![80.0], vec![12.0]);
+    for (adaptive, rail, tt) in [
+        (&shipped, 0.0, 0.0),
+        (&shipped, 0.3, 30.0),
+        (&shipped, 0.45, 220.0),
+        (&grazing, 0.3, 120.0),
+    ] {
+        let mut full = adaptive.clone();
+        full.simulator.render.supersample_contrast_dn = 0.0;
+        let (a, b) = (render(adaptive, rail, tt, 7), render(&full, rail, tt, 7));
+        // The body: pixels brighter than the backdrop in either.
+        let body = a.iter().zip(&b).filter(|(x, y)| x.max(y) > &&3).count();
+        let off = a.iter().zip(&b).filter(|(x, y)| x.abs_diff(**y) > 1).count();
+        let bias = a.iter().zip(&b).map(|(x, y)| *x as f64 - *y as f64).sum::<f64>() / body as f64;
+        println!("rail {rail} m, turntable {tt} deg: {off} of {body} body pixels off by more than 1 DN, mean {bias:+.4} DN");
+        assert!(body > 10_000, "{body}");
+        assert!((off as f64) < 1e-3 * body as f64, "{off} of {body}");
+        assert!(bias.abs() < 0.01, "{bias}");
+    }
+}

@@ -510,6 +510,7 @@ impl SimulatorConfig {
             v.range("shininess", rc.shininess, 1.0, 10000.0);
             v.range("defocus_sigma_px", rc.defocus_sigma_px, 0.0, 20.0);
             v.range("supersample", rc.supersample, 1.0, 8.0);
+            v.range("supersample_contrast_dn", rc.supersample_contrast_dn, 0.0, 255.0);
             v.range("texture_px", rc.texture_px, 64.0, 16384.0);
             v.range("crater_count", rc.crater_count, 0.0, 100000.0);
             v.range("boulder_count", rc.boulder_count, 0.0, 100000.0);

@@ -749,6 +749,12 @@ pub struct RenderConfig {
     pub defocus_sigma_px: f64,
     /// Rays per pixel side (1: one ray through the pixel centre).
     pub supersample: u32,
+    /// Supersample only where it changes the pixel: a pixel is refined when its centre ray
+    /// differs from a neighbour's by more than this (DN before noise) or meets another
+    /// object; elsewhere the shading is smooth at the pixel's scale and the centre ray is
+    /// its mean. 0 (the default of a config without it) supersamples every pixel.
+    #[serde(default)]
+    pub supersample_contrast_dn: f64,
     /// Width (longitude texels) of the surface albedo map; its height is half.
     pub texture_px: u32,
     pub surface_seed: u64,

@@ -1,9 +1,14 @@
 //! The scene renderer: real 8-bit images of the body, ray-cast per pixel, so the real
 //! detectors run on them exactly as on the rig.
 //!
-//! Per pixel: the undistorted camera ray (from the ray table) is carried into the body frame
+//! Per ray: the undistorted camera ray (from the ray table) is carried into the body frame
 //! and intersected with the surface (the relief, marched; or the bare ellipsoid, analytic)
-//! and the marker pads (analytic), nearest hit. The hit is shaded Lambertian under the LED
+//! and the marker pads (analytic), nearest hit. A pixel is the mean of `supersample` x
+//! `supersample` rays where that differs from its centre ray: a first pass casts the centre
+//! rays, a second supersamples the pixels at an object's edge or whose centre differs from a
+//! neighbour's by more than `supersample_contrast_dn` (elsewhere the radiance is smooth at
+//! the pixel's scale, and the mean of a smooth function over the pixel is its centre value to
+//! second order: about 1 in 5 body pixels is supersampled, 1.7 times faster). The hit is shaded Lambertian under the LED
 //! panel (inverse-square falloff, terminator, ambient fill, optional Blinn-Phong specular)
 //! with the relief's normal, darkened by the panel's cast shadows (a map baked per light
 //! position: the light stays put in the body frame for a station's frames); the matte black
@@ -80,6 +85,11 @@ pub struct Renderer {
     /// Linear radiance (DN before noise), and a second plane for the separable blur.
     radiance: Vec<f32>,
     blurred: Vec<f32>,
+    /// The supersampled radiance, and what each pixel's centre ray met.
+    refined: Vec<f32>,
+    tags: Vec<Tag>,
+    /// The relief hit's ray parameter of each pixel's centre ray (NaN if it met none).
+    centre_t: Vec<f32>,
     /// Per frame: image-space bounding boxes of the pads that face the camera, and of the
     /// whole body (pixels outside it see only the backdrop and the post).
     boxes: Vec<PadBox>,
@@ -97,10 +107,174 @@ struct PadBox {
 
 impl PadBox {
     const EMPTY: PadBox = PadBox { pad: 0, x0: 0.0, x1: -1.0, y0: 0.0, y1: -1.0 };
+
+    /// Whether the box reaches pixel row `y` (rows are a pixel high).
+    fn spans_row(&self, y: f64) -> bool {
+        self.y0 <= y + 0.5 && self.y1 >= y - 0.5
+    }
+
+    fn spans(&self, x: f64, y: f64) -> bool {
+        self.spans_row(y) && self.x0 <= x + 0.5 && self.x1 >= x - 0.5
+    }
 }
 
 /// Pads a row can list on the stack (the rest of a crowded row falls back to all pads).
 const ROW_PADS: usize = 64;
+
+/// The pads whose box spans row `y`, listed in `local`; all of them if too many.
+fn row_pads<'a>(boxes: &'a [PadBox], y: f64, local: &'a mut [PadBox; ROW_PADS]) -> &'a [PadBox] {
+    let mut n = 0;
+    for b in boxes.iter().filter(|b| b.spans_row(y)) {
+        if n < ROW_PADS {
+            local[n] = *b;
+        }
+        n += 1;
+    }
+    if n <= ROW_PADS {
+        &local[..n]
+    } else {
+        boxes
+    }
+}
+
+/// The pads of a row's list whose box spans column `x`.
+fn pads_at(row: &[PadBox], x: f64) -> impl Iterator<Item = usize> + '_ {
+    row.iter().filter(move |b| b.x0 <= x + 0.5 && b.x1 >= x - 0.5).map(|b| b.pad)
+}
+
+/// What a pixel's centre ray met: the backdrop, the surface, the post or a pad. Neighbours
+/// that met different objects have an edge between them.
+#[derive(Clone, Copy, PartialEq, Eq)]
+struct Tag(u16);
+
+impl Tag {
+    const BACKDROP: Tag = Tag(0);
+    const SURFACE: Tag = Tag(1);
+    const POST: Tag = Tag(2);
+
+    fn pad(i: usize) -> Tag {
+        Tag(3u16.saturating_add(i.min(u16::MAX as usize) as u16))
+    }
+}
+
+/// Whether pixel (x, y) needs its supersamples: its centre ray met another object than a
+/// neighbour's (an edge crosses it), or differs from a neighbour's by more than `contrast`
+/// DN. Otherwise the radiance is smooth across it, and the mean of its samples is its centre
+/// value (to second order in the pixel's size). `contrast` 0 refines every pixel.
+fn needs_samples(
+    centre: &[f32],
+    tags: &[Tag],
+    w: usize,
+    x: usize,
+    y: usize,
+    contrast: f32,
+) -> bool {
+    if contrast <= 0.0 {
+        return true;
+    }
+    let h = centre.len() / w;
+    let i = y * w + x;
+    let (v, t) = (centre[i], tags[i]);
+    for ny in y.saturating_sub(1)..(y + 2).min(h) {
+        for nx in x.saturating_sub(1)..(x + 2).min(w) {
+            let j = ny * w + nx;
+            if tags[j] != t || (centre[j] - v).abs() > contrast {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+/// Per pixel, what its centre ray gave: radiance, what it met, the relief hit's parameter.
+type Centres<'a> = (&'a [f32], &'a [Tag], &'a [f32]);
+
+/// One frame's ray casting, in two passes over the image.
+struct Pass<'a> {
+    shade: &'a Shader<'a>,
+    rays: &'a RayTable,
+    boxes: &'a [PadBox],
+    body_box: PadBox,
+    post: bool,
+}
+
+impl Pass<'_> {
+    /// The ray through each pixel's centre: its radiance, and what it met.
+    fn centres(&self, radiance: &mut [f32], tags: &mut [Tag], relief_t: &mut [f32]) {
+        let w = self.rays.width();
+        let backdrop = self.shade.backdrop();
+        let rows = radiance.par_chunks_mut(w).zip(tags.par_chunks_mut(w));
+        rows.zip(relief_t.par_chunks_mut(w)).enumerate().for_each(|(y, ((row, tag), rt))| {
+            let (yc, mut local) = (y as f64, [PadBox::EMPTY; ROW_PADS]);
+            if !self.post && !self.body_box.spans_row(yc) {
+                row.fill(backdrop);
+                tag.fill(Tag::BACKDROP);
+                rt.fill(f32::NAN);
+                return;
+            }
+            let row_boxes = row_pads(self.boxes, yc, &mut local);
+            // The last surface hit: the relief's march starts near it on the next ray.
+            let mut hint: Option<SurfaceHit> = None;
+            for (x, ((v, t), rt)) in row.iter_mut().zip(tag.iter_mut()).zip(rt).enumerate() {
+                let xc = x as f64;
+                (*v, *t) = if !self.post && !self.body_box.spans(xc, yc) {
+                    (backdrop, Tag::BACKDROP)
+                } else {
+                    let ray = self.rays.ray(x, y, 0.5, 0.5);
+                    self.shade.radiance(&ray, &mut hint, pads_at(row_boxes, xc))
+                };
+                *rt = match (hint, *t == Tag::SURFACE) {
+                    (Some(h), true) => h.t as f32,
+                    _ => f32::NAN,
+                };
+            }
+        });
+    }
+
+    /// The mean of `ss` x `ss` rays over each pixel that `needs_samples`; the others keep
+    /// their centre ray.
+    fn supersample(&self, ss: usize, contrast: f32, centres: Centres, out: &mut [f32]) {
+        let (w, (centre, tags, relief_t)) = (self.rays.width(), centres);
+        let odd = ss % 2 == 1;
+        out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let (yc, mut local) = (y as f64, [PadBox::EMPTY; ROW_PADS]);
+            let row_boxes = row_pads(self.boxes, yc, &mut local);
+            let mut hint = None;
+            for (x, v) in row.iter_mut().enumerate() {
+                let (i, xc) = (y * w + x, x as f64);
+                // Outside the body's box (its margin included) everything is backdrop.
+                if (!self.post && !self.body_box.spans(xc, yc))
+                    || !needs_samples(centre, tags, w, x, y, contrast)
+                {
+                    *v = centre[i];
+                    // A hit pixels away predicts nothing (its tangent plane can meet the
+                    // surface behind a crest): the next supersampled pixel marches afresh.
+                    hint = None;
+                    continue;
+                }
+                if hint.is_none() && relief_t[i].is_finite() {
+                    // A run of supersampled pixels starts from its first centre's hit.
+                    hint = self.shade.relief_hit(&self.rays.ray(x, y, 0.5, 0.5), relief_t[i]);
+                }
+                let mut sum = 0.0f32;
+                for sy in 0..ss {
+                    for sx in 0..ss {
+                        if odd && 2 * sx + 1 == ss && 2 * sy + 1 == ss {
+                            // The centre ray is one of the samples: pass 1 cast it.
+                            sum += centre[i];
+                            continue;
+                        }
+                        let (fx, fy) =
+                            ((sx as f32 + 0.5) / ss as f32, (sy as f32 + 0.5) / ss as f32);
+                        let ray = self.rays.ray(x, y, fx, fy);
+                        sum += self.shade.radiance(&ray, &mut hint, pads_at(row_boxes, xc)).0;
+                    }
+                }
+                *v = sum / (ss * ss) as f32;
+            }
+        });
+    }
+}
 
 impl Renderer {
     pub fn new(
@@ -133,6 +307,9 @@ impl Renderer {
             light_ref_m,
             radiance: vec![0.0; n],
             blurred: vec![0.0; n],
+            refined: vec![0.0; n],
+            tags: vec![Tag::BACKDROP; n],
+            centre_t: vec![f32::NAN; n],
             boxes: Vec::with_capacity(body.pads.len()),
             body_box: PadBox::EMPTY,
         })
@@ -173,56 +350,21 @@ impl Renderer {
             gain: (self.params.exposure_dn * self.params.gain) as f32,
             inv_axes2: self.body.ellipsoid.semi_axes.map(|a| 1.0 / (a * a)),
         };
-        let (rays, boxes, ss) = (&self.rays, &self.boxes, self.params.supersample.max(1) as usize);
-        let body_box = self.body_box;
-        let post = self.params.post_in_view;
-        let backdrop = shade.backdrop();
-        self.radiance.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            let yc = y as f64;
-            let row_has_body = body_box.y0 <= yc + 0.5 && body_box.y1 >= yc - 0.5;
-            if !row_has_body && !post {
-                row.fill(backdrop);
-                return;
-            }
-            // The pads whose box spans this row, on the stack; all of them if too many.
-            let mut local = [PadBox::EMPTY; ROW_PADS];
-            let mut n = 0;
-            for b in boxes.iter().filter(|b| b.y0 <= yc + 0.5 && b.y1 >= yc - 0.5) {
-                if n < ROW_PADS {
-                    local[n] = *b;
-                }
-                n += 1;
-            }
-            let row_boxes: &[PadBox] = if n <= ROW_PADS { &local[..n] } else { boxes };
-            // The last surface hit: the relief's march starts near it on the next ray.
-            let mut hint = None;
-            for (x, v) in row.iter_mut().enumerate() {
-                let xc = x as f64;
-                let in_body_box =
-                    row_has_body && body_box.x0 <= xc + 0.5 && body_box.x1 >= xc - 0.5;
-                if !post && !in_body_box {
-                    *v = backdrop;
-                    continue;
-                }
-                let mut sum = 0.0f32;
-                for sy in 0..ss {
-                    for sx in 0..ss {
-                        let (fx, fy) =
-                            ((sx as f32 + 0.5) / ss as f32, (sy as f32 + 0.5) / ss as f32);
-                        let ray = rays.ray(x, y, fx, fy);
-                        sum += shade.radiance(
-                            &ray,
-                            &mut hint,
-                            row_boxes
-                                .iter()
-                                .filter(|b| b.x0 <= xc + 0.5 && b.x1 >= xc - 0.5)
-                                .map(|b| b.pad),
-                        );
-                    }
-                }
-                *v = sum / (ss * ss) as f32;
-            }
-        });
+        let pass = Pass {
+            shade: &shade,
+            rays: &self.rays,
+            boxes: &self.boxes,
+            body_box: self.body_box,
+            post: self.params.post_in_view,
+        };
+        pass.centres(&mut self.radiance, &mut self.tags, &mut self.centre_t);
+        let ss = self.params.supersample.max(1) as usize;
+        if ss > 1 {
+            let contrast = self.params.supersample_contrast_dn as f32;
+            let centre = (&self.radiance[..], &self.tags[..], &self.centre_t[..]);
+            pass.supersample(ss, contrast, centre, &mut self.refined);
+            std::mem::swap(&mut self.radiance, &mut self.refined);
+        }
         let sigma = self.params.defocus_sigma_px as f32;
         if sigma > 0.0 {
             gaussian_blur(&mut self.radiance, &mut self.blurred, w, sigma);
@@ -238,7 +380,8 @@ impl Renderer {
                 let sd = (signal.max(0.0) * shot + read2).sqrt();
                 let k = key ^ ((y * w + x) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
                 let v = signal + sd * noise::normal(k);
-                *o = P::from_u8(v.round().clamp(0.0, 255.0) as u8);
+                // Round half up by truncation (v + 0.5 >= 0 after the clamp): no libm call.
+                *o = P::from_u8((v + 0.5).clamp(0.0, 255.0) as u8);
             }
         });
         Ok(())
@@ -362,14 +505,14 @@ struct Shader<'a> {
 }
 
 impl Shader<'_> {
-    /// Radiance (DN before noise) along one camera ray, testing only the listed pads.
-    /// `hint` carries the last surface hit from ray to ray.
+    /// Radiance (DN before noise) along one camera ray, testing only the listed pads, and
+    /// what it met. `hint` carries the last surface hit from ray to ray.
     fn radiance(
         &self,
         ray_cam: &Vector3<f64>,
         hint: &mut Option<SurfaceHit>,
         pads: impl Iterator<Item = usize>,
-    ) -> f32 {
+    ) -> (f32, Tag) {
         let o = self.scene.pose.p;
         let d = self.r_cb * ray_cam;
         let mut relief_hit = None;
@@ -405,15 +548,15 @@ impl Shader<'_> {
                         0.0,
                     )
                     .normalize();
-                    return self.shade(&x, &n, &d, POST_ALBEDO, 1.0);
+                    return (self.shade(&x, &n, &d, POST_ALBEDO, 1.0), Tag::POST);
                 }
             }
         }
         match best {
-            None => self.backdrop(),
+            None => (self.backdrop(), Tag::BACKDROP),
             Some((t, Hit::Surface)) => {
                 let x = o + t * d;
-                match (self.relief, relief_hit) {
+                let v = match (self.relief, relief_hit) {
                     (Some((relief, shadow)), Some(hit)) => {
                         // The albedo, relief and shadow maps share one width: the hit's lookup
                         // serves all three.
@@ -424,15 +567,23 @@ impl Shader<'_> {
                         let n = x.component_mul(&self.inv_axes2).normalize();
                         self.shade(&x, &n, &d, self.albedo.sample(&x), 1.0)
                     }
-                }
+                };
+                (v, Tag::SURFACE)
             }
             Some((t, Hit::Pad(i))) => {
                 let x = o + t * d;
                 let pad = &self.body.pads[i];
                 let lit = self.relief.map_or(1.0, |(relief, shadow)| shadow.at(&relief.locate(&x)));
-                self.shade(&x, &pad.normal, &d, marker_albedo(pad, &self.markers[i], &x), lit)
+                let albedo = marker_albedo(pad, &self.markers[i], &x);
+                (self.shade(&x, &pad.normal, &d, albedo, lit), Tag::pad(i))
             }
         }
+    }
+
+    /// The relief's hit of a camera ray at parameter `t` (found by an earlier march).
+    fn relief_hit(&self, ray_cam: &Vector3<f64>, t: f32) -> Option<SurfaceHit> {
+        let (relief, _) = self.relief?;
+        Some(relief.hit_along(&self.scene.pose.p, &(self.r_cb * ray_cam), t as f64))
     }
 
     /// The matte black backdrop, lit diffusely.
