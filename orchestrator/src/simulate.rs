@@ -8,6 +8,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use testbed_analysis::monte_carlo::{self, consistency};
 use testbed_analysis::report;
+use testbed_core::map_coverage::{self, Survey};
 use testbed_core::record::{RunRow, RunWriter};
 use testbed_core::Config;
 use testbed_sim::direct_run::{run_direct, DirectRunOptions, InitialGuess};
@@ -104,8 +105,21 @@ impl RunArgs {
                      drop --direct"
                 );
             }
-            // Fail before anything starts, naming the file and why.
-            testbed_pipeline::natural::load_map(config, map)?;
+            // Fail before anything starts, naming the file and why; say what the map's survey
+            // did not cover.
+            let loaded = testbed_pipeline::natural::load_map(config, map)?;
+            let survey = Survey::from_config_yaml(&loaded.provenance.config_yaml);
+            match survey {
+                Some(s) => {
+                    for w in map_coverage::warnings(&s, &config.run) {
+                        eprintln!("warning: {}: {w}", map.display());
+                    }
+                }
+                None => eprintln!(
+                    "warning: {}: its provenance does not say what its survey covered",
+                    map.display()
+                ),
+            }
         }
         let input = self.input();
         if let Input::Frames { source: FrameSource::Rpicam, .. } = input {

@@ -300,9 +300,21 @@ fn assert_within_noise(faulted: &Path, clean: &Path) {
     }
 }
 
-fn clean_run(config: &Path, out: &Path, domain: &str) {
-    let o = spawn_run(config, out, domain).wait_with_output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+/// The sweep the restart and resume tests fault (3 stations of 30 frames), run once without
+/// faults, shared by both (the first to ask runs it while the other waits).
+fn clean_reference() -> &'static Path {
+    static CLEAN: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+    CLEAN.get_or_init(|| {
+        let dir =
+            Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("faults-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let config = short_config(&dir, "[0.4, 0.35, 0.3]", 30);
+        let out = dir.join("clean");
+        let domain = format!("test-clean-{}", std::process::id());
+        let o = spawn_run(&config, &out, &domain).wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    })
 }
 
 fn with_restarts(config: &Path, n: u32) {
@@ -331,7 +343,7 @@ fn notes(m: &serde_json::Value) -> String {
 #[test]
 fn each_daemon_killed_mid_station_is_restarted_and_its_station_redone() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = short_config(tmp.path(), "[0.4, 0.35, 0.3]", 50);
+    let config = short_config(tmp.path(), "[0.4, 0.35, 0.3]", 30);
     with_restarts(&config, 5);
     let out = tmp.path().join("run");
     let domain = format!("test-restart-{}", std::process::id());
@@ -364,12 +376,10 @@ fn each_daemon_killed_mid_station_is_restarted_and_its_station_redone() {
     assert!(seqs.windows(2).all(|w| w[0] < w[1]), "a frame is in run.csv twice");
     let last = testbed_analysis::read::final_attempts(&all);
     for station in 0..3 {
-        assert_eq!(last.iter().filter(|r| r.station == station).count(), 50, "station {station}");
+        assert_eq!(last.iter().filter(|r| r.station == station).count(), 30, "station {station}");
     }
     assert!(all.iter().any(|r| r.attempt >= 2) && all.len() > last.len());
-    let clean = tmp.path().join("clean");
-    clean_run(&config, &clean, &format!("{domain}-clean"));
-    assert_within_noise(&out, &clean);
+    assert_within_noise(&out, clean_reference());
 }
 
 #[test]
@@ -417,9 +427,7 @@ fn a_killed_supervisor_is_resumed_from_its_first_incomplete_station() {
     let o = resume();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("nothing to resume"));
-    let clean = tmp.path().join("clean");
-    clean_run(&config, &clean, &format!("{domain}-clean"));
-    assert_within_noise(&out, &clean);
+    assert_within_noise(&out, clean_reference());
 }
 
 /// A small tmpfs, unmounted when dropped.

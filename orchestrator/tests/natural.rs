@@ -256,6 +256,8 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
         ],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Inside the survey's angles, stand-offs and light: nothing to warn about.
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("warning"));
 
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
     let per_station = |f: &dyn Fn(&testbed_core::record::RunRow) -> f64| per_station_of(&rows, f);
@@ -309,6 +311,9 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
         ],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Closer than the survey came (0.28 m) by more than a pyramid level: told up front.
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("warning") && err.contains("stand-off 0.15 m: outside"), "{err}");
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
     let coasted: Vec<u32> = rows.iter().filter(|r| r.coasted > 0).map(|r| r.station).collect();
     let accepted = per_station_of(&rows, &|r| r.n_accepted as f64);

@@ -12,6 +12,7 @@ pub mod estimator;
 pub mod geometry;
 pub mod landmarks;
 pub mod lighting;
+pub mod map_coverage;
 pub mod mekf;
 pub mod natural_map;
 pub mod record;
