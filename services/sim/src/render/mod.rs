@@ -7,15 +7,16 @@
 //! `supersample` rays where that differs from its centre ray: a first pass casts the centre
 //! rays, a second supersamples the pixels at an object's edge or whose centre differs from a
 //! neighbour's by more than `supersample_contrast_dn` (elsewhere the radiance is smooth at
-//! the pixel's scale, and the mean of a smooth function over the pixel is its centre value to
-//! second order: about 1 in 5 body pixels is supersampled, 1.7 times faster). The hit is shaded Lambertian under the LED
-//! panel (inverse-square falloff, terminator, ambient fill, optional Blinn-Phong specular)
-//! with the relief's normal, darkened by the panel's cast shadows (a map baked per light
-//! position: the light stays put in the body frame for a station's frames); the matte black
-//! backdrop takes what misses. Then exposure,
-//! gain, optional defocus blur, shot and read noise, and 8-bit quantization, written straight
-//! into the caller's buffer (the loaned shared-memory sample in the pipeline). Nothing is
-//! allocated per frame; everything is a pure function of (scene, seed, frame).
+//! the pixel's scale, and the mean of a smooth function over the pixel is its centre value
+//! to second order; about 1 in 5 body pixels is supersampled, 1.3 to 1.5 times faster than
+//! all of them). The hit is shaded Lambertian under the LED panel (inverse-square falloff,
+//! terminator, ambient fill, optional Blinn-Phong specular) with the relief's normal,
+//! darkened by the panel's cast shadows (a map baked per light position: the light stays put
+//! in the body frame for a station's frames); the matte black backdrop takes what misses.
+//! Then exposure, gain, optional defocus blur, shot and read noise, and 8-bit quantization,
+//! written straight into the caller's buffer (the loaned shared-memory sample in the
+//! pipeline). Nothing is allocated per frame; everything is a pure function of (scene, seed,
+//! frame).
 
 pub mod albedo;
 pub mod noise;
