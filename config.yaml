@@ -221,7 +221,7 @@ capture:                    # the rig's camera (testbed daemon capture --source 
   v4l2:                     # a webcam (testbed daemon capture --source v4l2): set camera: to its size
     device: 0               # /dev/video0
     framerate: 30
-    discard_frames: 4         # the driver queues a few frames
+    discard_frames: 5         # the driver queues 4 (OpenCV's V4L2 default), the pipe 1
 
 calibration:                # testbed calibrate capture / solve (calibration step 1)
   board: { squares_x: 9, squares_y: 6, square_m: 0.030, marker_m: 0.022, dictionary: DICT_5X5_100 }   # fits A4

@@ -27,10 +27,14 @@ pub fn short_config(dir: &Path, stations: &str, frames: u32) -> std::path::PathB
         // One ray per pixel: these tests are of the plumbing, and several pipelines share the
         // two cores while they run.
         .replacen("    supersample: 3 ", "    supersample: 1 ", 1)
+        // A quarter of the texels: the relief and its shadow maps are baked at each run's
+        // start (and each restart), a second of two cores at the shipped 2048.
+        .replacen("    texture_px: 2048 ", "    texture_px: 1024 ", 1)
         // The repeated corner error was measured at the shipped supersampling; one ray per
         // pixel places corners worse, so these frames count as independent at sigma_pixel.
         .replacen("repeat_noise: { enabled: true,", "repeat_noise: { enabled: false,", 1);
     assert!(text.contains("    supersample: 1 "), "the shipped config changed shape");
+    assert!(text.contains("    texture_px: 1024 "), "the shipped config changed shape");
     assert!(text.contains("repeat_noise: { enabled: false,"), "the shipped config changed shape");
     let path = dir.join("config.yaml");
     std::fs::write(&path, text).unwrap();

@@ -47,16 +47,21 @@ macro_rules! png_and_svg {
         let png = $out.join(format!("{}.png", $name));
         let svg = $out.join(format!("{}.svg", $name));
         {
-            let $root = BitMapBackend::new(&png, $size).into_drawing_area();
-            let r: Result<(), Box<dyn std::error::Error>> = (|| {
-                $body;
-                $root.present()?;
-                Ok(())
-            })();
-            r.map_err(|e| FigureError::Draw {
-                file: png.display().to_string(),
-                message: e.to_string(),
-            })?;
+            let size: (u32, u32) = $size;
+            let mut rgb = vec![0u8; size.0 as usize * size.1 as usize * 3];
+            {
+                let $root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+                let r: Result<(), Box<dyn std::error::Error>> = (|| {
+                    $body;
+                    $root.present()?;
+                    Ok(())
+                })();
+                r.map_err(|e| FigureError::Draw {
+                    file: png.display().to_string(),
+                    message: e.to_string(),
+                })?;
+            }
+            $crate::figures::write_png(&png, &rgb, size)?;
         }
         {
             let $root = SVGBackend::new(&svg, $size).into_drawing_area();
@@ -76,6 +81,24 @@ macro_rules! png_and_svg {
     }};
 }
 pub(crate) use png_and_svg;
+
+/// Write an RGB8 image drawn by plotters as a PNG. The png crate directly: plotters' own
+/// encoder pulls in the whole `image` crate (a minute of a clean build) for this one call, and
+/// its adaptive filtering took most of a run's figure time.
+pub(crate) fn write_png(path: &Path, rgb: &[u8], (w, h): (u32, u32)) -> Result<(), FigureError> {
+    let draw = |e: &dyn std::fmt::Display| FigureError::Draw {
+        file: path.display().to_string(),
+        message: e.to_string(),
+    };
+    let file = std::fs::File::create(path).map_err(|e| draw(&e))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Default);
+    let mut writer = encoder.write_header().map_err(|e| draw(&e))?;
+    writer.write_image_data(rgb).map_err(|e| draw(&e))?;
+    writer.finish().map_err(|e| draw(&e))
+}
 
 /// Write every figure into `out`; returns the files written.
 pub fn write_figures(

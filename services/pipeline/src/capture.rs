@@ -290,69 +290,126 @@ fn run_replay(config: &Config, domain: &str, dir: &Path) -> Result<()> {
 /// shutter, so frames only count at rest): each request first throws away
 /// `discard_frames` frames that may have been exposed while the stage moved.
 fn run_rpicam(config: &Config, domain: &str) -> Result<()> {
-    use std::io::Read;
     let r = &config.capture.rpicam;
     let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
-    let chroma = (w / 2) * (h / 2) * 2;
-    let mut child = std::process::Command::new(&r.command)
-        .args(rpicam_args(config))
-        .args(&r.extra_args)
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .spawn()
+    let mut args = rpicam_args(config);
+    args.extend(r.extra_args.iter().cloned());
+    let camera = CameraProcess::spawn(Path::new(&r.command), &args, (w / 2) * (h / 2) * 2)
         .with_context(|| format!("starting {} (on the Pi: apt install rpicam-apps)", r.command))?;
-    let mut out = child.stdout.take().ok_or_else(|| anyhow!("{}: no stdout", r.command))?;
+    let what = format!("rpicam: {} {w}x{h} YUV420, Y plane kept", r.command);
+    serve_camera(config, domain, camera, r.discard_frames, &what)
+}
+
+/// The v4l2 source: a webcam, through `testbed-webcam` (installed beside this program), which
+/// streams it as raw Mono8 as rpicam-vid streams YUV420. Its own process so that only it loads
+/// OpenCV's videoio. Each request first throws away `discard_frames` frames: those the driver
+/// queued while the stage moved, and the one waiting in the pipe.
+fn run_v4l2(config: &Config, domain: &str) -> Result<()> {
+    let c = &config.capture.v4l2;
+    let (w, h) = (config.camera.width_px, config.camera.height_px);
+    let program = std::env::current_exe()
+        .context("finding this program, beside which testbed-webcam is installed")?
+        .with_file_name("testbed-webcam");
+    let args = [
+        ("--device", c.device.to_string()),
+        ("--width", w.to_string()),
+        ("--height", h.to_string()),
+        ("--fps", c.framerate.to_string()),
+    ]
+    .into_iter()
+    .flat_map(|(k, v)| [k.to_string(), v])
+    .collect::<Vec<_>>();
+    let camera = CameraProcess::spawn(&program, &args, 0)
+        .with_context(|| format!("starting {} (built with testbed)", program.display()))?;
+    let what = format!("v4l2: /dev/video{} {w}x{h} Mono8", c.device);
+    serve_camera(config, domain, camera, c.discard_frames, &what)
+}
+
+/// Serve capture requests from a camera process, each frame read straight into the loaned
+/// sample, `discard` frames thrown away first on each request.
+fn serve_camera(
+    config: &Config,
+    domain: &str,
+    mut camera: CameraProcess,
+    discard: u32,
+    what: &str,
+) -> Result<()> {
+    let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
     let runner = Runner::new(channel::node("capture")?)?;
     let frames = FramePublisher::new(runner.node(), config, domain)?;
-    let mut read_frames = 0u64;
-    tracing::info!(
-        "capture (rpicam) ready on {}: {} {w}x{h} YUV420, Y plane kept",
-        names::service(domain, names::FRAMES),
-        r.command
-    );
-    // A frame that did not arrive whole: the camera process is gone (or its stream is not
-    // the format asked for); say which, with its exit status when it has one.
-    let gone = |what: String,
-                got: usize,
-                frames_read: u64,
-                child: &mut std::process::Child|
-     -> anyhow::Error {
-        // Give a dying process a moment to be reaped, so its exit status can be reported.
-        std::thread::sleep(std::time::Duration::from_millis(50));
-        let status =
-            child.try_wait().ok().flatten().map_or("still running".to_string(), |s| s.to_string());
-        SourceGone(format!("{}: {what} after {frames_read} frames ({got} bytes of the frame); the process is {status}", r.command)).into()
-    };
-    let result = serve(&runner, config, domain, |take| {
+    tracing::info!("capture ({what}) ready on {}", names::service(domain, names::FRAMES));
+    serve(&runner, config, domain, |take| {
         let mut sample = frames.loan_zeroed(w * h)?;
-        let discard = if take.first { r.discard_frames } else { 0 };
-        for _ in 0..=discard {
-            let got = read_full(&mut out, sample.payload_mut()).map_err(|e| {
-                gone(format!("reading the Y plane: {e}"), 0, read_frames, &mut child)
-            })?;
-            if got < w * h {
-                return Err(gone("short read of the Y plane".into(), got, read_frames, &mut child));
-            }
-            let skipped = std::io::copy(&mut (&mut out).take(chroma as u64), &mut std::io::sink())
-                .map_err(|e| {
-                    gone(format!("reading the chroma: {e}"), w * h, read_frames, &mut child)
-                })?;
-            if skipped < chroma as u64 {
-                return Err(gone(
-                    "short read of the chroma planes".into(),
-                    w * h + skipped as usize,
-                    read_frames,
-                    &mut child,
-                ));
-            }
-            read_frames += 1;
+        for _ in 0..=(if take.first { discard } else { 0 }) {
+            camera.read_into(sample.payload_mut())?;
         }
         *sample.user_header_mut() = frame_header(&take, w, h, monotonic_ns());
         frames.send(sample)
-    });
-    let _ = child.kill();
-    let _ = child.wait();
-    result
+    })
+}
+
+/// A camera that is a process streaming raw frames to our pipe: each frame a Y plane (Mono8)
+/// followed by `skip` bytes thrown away (chroma). Killed when dropped.
+struct CameraProcess {
+    name: String,
+    child: std::process::Child,
+    out: std::process::ChildStdout,
+    skip: u64,
+    frames_read: u64,
+}
+
+impl CameraProcess {
+    fn spawn(program: &Path, args: &[String], skip: usize) -> Result<Self> {
+        let mut child = std::process::Command::new(program)
+            .args(args)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::piped())
+            .spawn()?;
+        let name = program.display().to_string();
+        let out = child.stdout.take().ok_or_else(|| anyhow!("{name}: no stdout"))?;
+        Ok(CameraProcess { name, child, out, skip: skip as u64, frames_read: 0 })
+    }
+
+    /// The next frame's Y plane into `buf` (exactly its size), the chroma skipped. A
+    /// frame that does not arrive whole means the process is gone (or streams another
+    /// format): `SourceGone`, saying which, with its exit status when it has one.
+    fn read_into(&mut self, buf: &mut [u8]) -> Result<(), SourceGone> {
+        use std::io::Read;
+        let got = read_full(&mut self.out, buf)
+            .map_err(|e| self.gone(&format!("reading the Y plane: {e}"), 0))?;
+        if got < buf.len() {
+            return Err(self.gone("short read of the Y plane", got));
+        }
+        let skipped = std::io::copy(&mut (&mut self.out).take(self.skip), &mut std::io::sink())
+            .map_err(|e| self.gone(&format!("reading the chroma: {e}"), got))?;
+        if skipped < self.skip {
+            return Err(self.gone("short read of the chroma planes", got + skipped as usize));
+        }
+        self.frames_read += 1;
+        Ok(())
+    }
+
+    fn gone(&mut self, what: &str, got: usize) -> SourceGone {
+        // Give a dying process a moment to be reaped, so its exit status can be reported.
+        std::thread::sleep(Duration::from_millis(50));
+        let status = self
+            .child
+            .try_wait()
+            .ok()
+            .flatten()
+            .map_or("still running".to_string(), |s| s.to_string());
+        SourceGone(format!(
+            "{}: {what} after {} frames ({got} bytes of the frame); the process is {status}",
+            self.name, self.frames_read
+        ))
+    }
+}
+
+impl Drop for CameraProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }
 
 /// Read until `buf` is full or the stream ends; the count read.
@@ -406,34 +463,6 @@ pub fn rpicam_args(config: &Config) -> Vec<String> {
     .iter()
     .map(|s| s.to_string())
     .collect()
-}
-
-/// The v4l2 source: a webcam through OpenCV (`capture.v4l2`), each frame converted to gray
-/// straight into the loaned sample; each request first throws away the frames the driver had
-/// queued while the stage moved.
-fn run_v4l2(config: &Config, domain: &str) -> Result<()> {
-    let c = &config.capture.v4l2;
-    let (w, h) = (config.camera.width_px as usize, config.camera.height_px as usize);
-    let mut cam =
-        testbed_vision::webcam::Webcam::open(c.device as i32, w as u32, h as u32, c.framerate)?;
-    for line in cam.hold_focus_and_exposure()? {
-        tracing::info!("{line}");
-    }
-    let runner = Runner::new(channel::node("capture")?)?;
-    let frames = FramePublisher::new(runner.node(), config, domain)?;
-    tracing::info!(
-        "capture (v4l2) ready on {}: /dev/video{} {w}x{h}",
-        names::service(domain, names::FRAMES),
-        c.device
-    );
-    serve(&runner, config, domain, |take| {
-        let mut sample = frames.loan_zeroed(w * h)?;
-        for _ in 0..=(if take.first { c.discard_frames } else { 0 }) {
-            cam.read_gray_into(sample.payload_mut()).map_err(|e| SourceGone(e.to_string()))?;
-        }
-        *sample.user_header_mut() = frame_header(&take, w, h, monotonic_ns());
-        frames.send(sample)
-    })
 }
 
 #[cfg(test)]

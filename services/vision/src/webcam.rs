@@ -1,7 +1,8 @@
 //! Any V4L2 camera (a USB webcam) through OpenCV's videoio, so a person with a webcam and a
 //! printed marker can run the fiducial path on a desk. The driver's frame is converted to
-//! gray straight into the caller's buffer (the loaned shared-memory sample): the one copy,
-//! from the driver's buffer into shared memory, that the frame path allows.
+//! gray straight into the caller's buffer. Only the `testbed-webcam` program calls this, so
+//! only it links videoio and its 240-odd libraries; it streams the frames to the capture
+//! daemon as rpicam-vid does.
 
 use opencv::core::{Mat, MatTraitConst};
 use opencv::imgproc;
