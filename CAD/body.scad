@@ -3,7 +3,8 @@
 // Units: mm. Body frame: z is the turntable axis. Print in matte filament.
 
 union() {
-    scale([80.0000, 65.0000, 50.0000]) sphere(r = 1, $fn = 180);
+    // The ellipsoid with its craters and boulders (simulator.render.relief, seed 5), 512 x 1024 facets: written beside this file.
+    import("surface.stl", convexity = 10);
     // marker 0 (landmarks 0..3)
     multmatrix([[-0.975199, 0.000000, 0.221329, 27.2952], [0.007940, -0.999356, 0.034983, 2.8481], [0.221186, 0.035872, 0.974572, 46.9486], [0, 0, 0, 1]])
         translate([-7.3333, -7.3333, -1.5853]) cube([14.6667, 14.6667, 1.5853]);

@@ -2,11 +2,13 @@
 //! `testbed_core::cad`), so the printed body, the marker sheet, the landmark map and the
 //! renderer cannot disagree.
 //!
-//! - `body.scad`: OpenSCAD source, the ellipsoid united with one boss per marker pad. A boss is
+//! - `body.scad`: OpenSCAD source, the surface united with one boss per marker pad. A boss is
 //!   the pad's square extruded from the pad plane into the body (past the ellipsoid's sag
 //!   under the square), so its top face is exactly the flat pad of the landmark map.
-//! - `body.stl`: the same in millimetres as closed shells: the ellipsoid and each boss,
-//!   overlapping (slicers merge overlapping shells; OpenSCAD renders the true union).
+//! - `surface.stl` (with `simulator.render.relief` on): the ellipsoid with its craters and
+//!   boulders, the renderer's height field, as one closed shell; `body.scad` imports it.
+//! - `body.stl`: the surface and each boss as closed shells, overlapping (slicers merge
+//!   overlapping shells; OpenSCAD renders the true union).
 //! - `markers.svg`: the markers at true scale on A4 pages, white quiet zone, id and cut marks
 //!   at each pad's corners. Print at 100% and check the 50 mm scale bar.
 
@@ -15,19 +17,19 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use testbed_core::body::Body;
-use testbed_core::cad::{marker_sheet, mesh, scad};
+use testbed_core::cad::{marker_sheet, mesh, scad, surface, SURFACE_STL};
 use testbed_core::Config;
 
 #[derive(Args)]
 pub struct CadArgs {
-    /// Directory for body.scad, body.stl and markers.svg (created; existing files of these
-    /// names are refused).
+    /// Directory for body.scad, body.stl, markers.svg and surface.stl (created; existing files
+    /// of these names are refused).
     #[arg(long, default_value = "CAD")]
     pub out: PathBuf,
 }
 
 pub fn run(config: &Config, args: &CadArgs) -> Result<()> {
-    let files = ["body.scad", "body.stl", "markers.svg"].map(|f| args.out.join(f));
+    let files = ["body.scad", "body.stl", "markers.svg", SURFACE_STL].map(|f| args.out.join(f));
     if let Some(f) = files.iter().find(|f| f.exists()) {
         bail!(
             "{}: already exists; move it away first (generated files are never overwritten)",
@@ -36,22 +38,36 @@ pub fn run(config: &Config, args: &CadArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let body = Body::from_config(&config.body)?;
+    let body = Body::from_config(&config.body)?.with_relief(&config.body, &config.simulator.render);
     let bitmaps =
         testbed_vision::markers::marker_bitmaps(config.body.marker_dictionary, body.pads.len())?;
     std::fs::write(&files[0], scad(config, &body))?;
     let triangles = mesh(&body);
-    let mut stl = std::io::BufWriter::new(std::fs::File::create(&files[1])?);
-    stl_io::write_stl(&mut stl, triangles.iter())?;
-    drop(stl);
+    write_stl(&files[1], &triangles)?;
     std::fs::write(&files[2], marker_sheet(config, &body, &bitmaps))?;
+    let relief = if body.relief.is_some() {
+        let shell = surface(&body);
+        write_stl(&files[3], &shell)?;
+        format!(", {} ({} triangles, the relief)", files[3].display(), shell.len())
+    } else {
+        String::new()
+    };
     println!(
-        "wrote {}, {} ({} triangles), {} ({} markers)",
+        "wrote {}, {} ({} triangles), {} ({} markers){relief}",
         files[0].display(),
         files[1].display(),
         triangles.len(),
         files[2].display(),
         body.pads.len()
     );
+    Ok(())
+}
+
+fn write_stl(path: &std::path::Path, triangles: &[stl_io::Triangle]) -> Result<()> {
+    let mut stl = std::io::BufWriter::new(
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+    );
+    stl_io::write_stl(&mut stl, triangles.iter())
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }

@@ -352,7 +352,10 @@ fn committed_cad_files_are_what_the_config_generates() {
             "CAD/{f} is stale: run `testbed cad --out CAD`"
         );
     }
-    assert!(std::fs::metadata(out.join("body.stl")).unwrap().len() > 1_000_000);
+    // The relief's shell, which body.scad imports: a million triangles of 50 bytes.
+    for f in ["body.stl", "surface.stl"] {
+        assert!(std::fs::metadata(out.join(f)).unwrap().len() > 50_000_000, "{f}");
+    }
     // Never overwritten.
     let o = testbed(&["cad", "--out", out.to_str().unwrap()]);
     assert!(!o.status.success() && stderr(&o).contains("already exists"));

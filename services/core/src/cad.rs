@@ -1,14 +1,17 @@
 //! The body and its prints, generated from config, so the printed body, the marker sheet, the
 //! landmark map and the renderer cannot disagree (`testbed cad` writes them).
 //!
-//! - [`scad`]: OpenSCAD source, the ellipsoid united with one boss per marker pad. A boss is
+//! - [`surface`]: the body's surface in millimetres as one closed shell: the relief of
+//!   `simulator.render.relief` (craters and boulders, the renderer's own height field) when the
+//!   body carries it, else the bare ellipsoid.
+//! - [`scad`]: OpenSCAD source, that surface united with one boss per marker pad. A boss is
 //!   the pad's square extruded from the pad plane into the body (past the ellipsoid's sag
-//!   under the square), so its top face is exactly the flat pad of the landmark map.
-//! - [`mesh`]: the same in millimetres as closed shells, for STL: the ellipsoid and each boss,
-//!   overlapping (slicers merge overlapping shells; OpenSCAD renders the true union).
+//!   under the square), so its top face is exactly the flat pad of the landmark map. The
+//!   relief is imported from `surface.stl` (OpenSCAD has no height field on a sphere).
+//! - [`mesh`]: the surface and each boss as closed shells, overlapping, for STL (slicers merge
+//!   overlapping shells; OpenSCAD renders the true union).
 //! - [`marker_sheet`]: the markers at true scale on A4 pages (SVG), white quiet zone, id and
 //!   cut marks at each pad's corners. Print at 100% and check the 50 mm scale bar.
-
 use std::fmt::Write as _;
 
 use nalgebra::Vector3;
@@ -16,9 +19,17 @@ use nalgebra::Vector3;
 use crate::body::{Body, MarkerBitmap, Pad};
 use crate::Config;
 
-/// Facets of the ellipsoid: rings of latitude and meridians.
+/// Facets of the bare ellipsoid: rings of latitude and meridians.
 const RINGS: usize = 90;
 const MERIDIANS: usize = 180;
+/// The relief's shell has a meridian for every `RELIEF_TEXELS_PER_MERIDIAN` texels of its
+/// height map: 1024 at the shipped 2048, 0.5 mm apart on the largest semi-axis (80 mm), about
+/// a print's nozzle. The craters (1.5 to 24 mm across) print; the smallest boulders (0.6 mm)
+/// are a vertex or two.
+const RELIEF_TEXELS_PER_MERIDIAN: usize = 2;
+
+/// The surface's file, which `body.scad` imports when the body has relief.
+pub const SURFACE_STL: &str = "surface.stl";
 /// How far each boss reaches into the body beyond the ellipsoid's sag under it (mm).
 const BOSS_OVERLAP_MM: f64 = 1.0;
 
@@ -52,11 +63,20 @@ pub fn scad(config: &Config, body: &Body) -> String {
         s,
         "// Units: mm. Body frame: z is the turntable axis. Print in matte filament.\n"
     );
-    let _ = writeln!(
-        s,
-        "union() {{\n    scale([{:.4}, {:.4}, {:.4}]) sphere(r = 1, $fn = {MERIDIANS});",
-        a.x, a.y, a.z
-    );
+    if body.relief.is_some() {
+        let (rings, meridians) = facets(body);
+        let _ = writeln!(
+            s,
+            "union() {{\n    // The ellipsoid with its craters and boulders (simulator.render.relief, seed {}), {rings} x {meridians} facets: written beside this file.\n    import(\"{SURFACE_STL}\", convexity = 10);",
+            config.simulator.render.surface_seed
+        );
+    } else {
+        let _ = writeln!(
+            s,
+            "union() {{\n    scale([{:.4}, {:.4}, {:.4}]) sphere(r = 1, $fn = {MERIDIANS});",
+            a.x, a.y, a.z
+        );
+    }
     for pad in &body.pads {
         let (u, v, n, c) = (pad.u, pad.v, pad.normal, pad.center * 1e3);
         let (side, depth) = (pad.pad_side * 1e3, boss_depth_mm(body, pad));
@@ -88,37 +108,59 @@ fn tri(a: Vector3<f64>, b: Vector3<f64>, c: Vector3<f64>) -> stl_io::Triangle {
     }
 }
 
-/// The ellipsoid (a UV sphere scaled, triangle fans at the poles) and one box per pad, in mm,
-/// every triangle counter-clockwise seen from outside.
-pub fn mesh(body: &Body) -> Vec<stl_io::Triangle> {
-    let a = body.ellipsoid.semi_axes * 1e3;
+/// Rings of latitude and meridians of the surface's shell.
+fn facets(body: &Body) -> (usize, usize) {
+    match &body.relief {
+        Some(r) => {
+            let meridians = r.width() / RELIEF_TEXELS_PER_MERIDIAN;
+            (meridians / 2, meridians)
+        }
+        None => (RINGS, MERIDIANS),
+    }
+}
+
+/// The body's surface in mm as one closed shell: a UV sphere with triangle fans at the poles,
+/// scaled to the ellipsoid and, with relief, each vertex moved along its radial line to the
+/// relief's height (as the renderer's height field is defined), every triangle
+/// counter-clockwise seen from outside.
+pub fn surface(body: &Body) -> Vec<stl_io::Triangle> {
+    let (rings, meridians) = facets(body);
+    let a = body.ellipsoid.semi_axes;
+    let on_surface = |s: Vector3<f64>| match &body.relief {
+        Some(r) => r.point_toward(&a.component_mul(&s)) * 1e3,
+        None => a.component_mul(&s) * 1e3,
+    };
     // Shared vertices must be bit-identical for the shell to close: the poles exactly, and
     // the last meridian the first one again (sin(pi) and sin(2 pi) are not 0 in floating point).
+    let poles = [on_surface(Vector3::z()), on_surface(-Vector3::z())];
     let point = |i: usize, j: usize| {
-        if i == 0 || i == RINGS {
-            return Vector3::new(0.0, 0.0, if i == 0 { a.z } else { -a.z });
+        if i == 0 || i == rings {
+            return poles[(i == rings) as usize];
         }
-        let theta = std::f64::consts::PI * i as f64 / RINGS as f64;
-        let phi = 2.0 * std::f64::consts::PI * (j % MERIDIANS) as f64 / MERIDIANS as f64;
-        Vector3::new(
-            a.x * theta.sin() * phi.cos(),
-            a.y * theta.sin() * phi.sin(),
-            a.z * theta.cos(),
-        )
+        let theta = std::f64::consts::PI * i as f64 / rings as f64;
+        let phi = 2.0 * std::f64::consts::PI * (j % meridians) as f64 / meridians as f64;
+        on_surface(Vector3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()))
     };
-    let mut out = Vec::new();
-    for i in 0..RINGS {
-        for j in 0..MERIDIANS {
-            let (p00, p01, p10, p11) =
-                (point(i, j), point(i, j + 1), point(i + 1, j), point(i + 1, j + 1));
+    let mut out = Vec::with_capacity(2 * meridians * (rings - 1));
+    for i in 0..rings {
+        let (mut p00, mut p10) = (point(i, 0), point(i + 1, 0));
+        for j in 0..meridians {
+            let (p01, p11) = (point(i, j + 1), point(i + 1, j + 1));
             if i > 0 {
                 out.push(tri(p00, p10, p01));
             }
-            if i + 1 < RINGS {
+            if i + 1 < rings {
                 out.push(tri(p01, p10, p11));
             }
+            (p00, p10) = (p01, p11);
         }
     }
+    out
+}
+
+/// The surface and one box per pad, in mm, every triangle counter-clockwise seen from outside.
+pub fn mesh(body: &Body) -> Vec<stl_io::Triangle> {
+    let mut out = surface(body);
     for pad in &body.pads {
         let h = pad.pad_side * 1e3 / 2.0;
         let (u, v, n) = (pad.u, pad.v, pad.normal);
@@ -240,25 +282,69 @@ mod tests {
         Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config.yaml"))).unwrap()
     }
 
+    fn closed(triangles: &[stl_io::Triangle]) {
+        let mut bytes = Vec::new();
+        stl_io::write_stl(&mut std::io::Cursor::new(&mut bytes), triangles.iter()).unwrap();
+        let indexed = stl_io::read_stl(&mut std::io::Cursor::new(&bytes)).unwrap();
+        indexed.validate().unwrap();
+    }
+
+    fn centroid(t: &stl_io::Triangle) -> Vector3<f64> {
+        t.vertices
+            .iter()
+            .map(|v| Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+            .sum::<Vector3<f64>>()
+            / 3.0
+    }
+
+    /// The printed relief is the rendered one: each vertex of the shell is where a ray from
+    /// outside along its radial line meets the renderer's surface, and the craters are cut
+    /// (the shell reaches well below and above the bare ellipsoid).
+    #[test]
+    fn the_relief_shell_is_closed_and_is_the_renderers_surface() {
+        let c = config();
+        let body = Body::from_config(&c.body).unwrap().with_relief(&c.body, &c.simulator.render);
+        let shell = surface(&body);
+        closed(&shell);
+        let (rings, meridians) = facets(&body);
+        assert_eq!((rings, meridians), (512, 1024), "the shipped texture_px changed");
+        assert_eq!(shell.len(), 2 * meridians * (rings - 1));
+        let (mut below, mut above) = (0.0f64, 0.0f64);
+        for t in shell.iter().step_by(101) {
+            let n = Vector3::new(t.normal[0] as f64, t.normal[1] as f64, t.normal[2] as f64);
+            let x = centroid(t) * 1e-3;
+            assert!(n.dot(&body.ellipsoid.normal(&x)) > 0.0, "an inward-facing triangle at {x:?}");
+            let v = t.vertices[0];
+            let p = Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64) * 1e-3;
+            let dir = -p.normalize();
+            let origin = p - dir * 0.05;
+            let (hit, _) = body.intersect(&origin, &dir).unwrap();
+            let level = body.ellipsoid.level(&p).sqrt();
+            (below, above) = (below.min(level - 1.0), above.max(level - 1.0));
+            // Under a pad's boss the ray meets the boss first; everywhere else the surface.
+            if body.pads.iter().all(|pad| (p - pad.center).norm() > pad.pad_side) {
+                assert!(
+                    (hit - 0.05).abs() < 2e-5,
+                    "vertex {p:?}: the surface is {:.3} mm off",
+                    (hit - 0.05) * 1e3
+                );
+            }
+        }
+        // Crater floors and rims: at least 1% of the radius (0.5 to 0.8 mm) each way.
+        assert!(below < -0.01 && above > 0.005, "relief {below:.4} .. {above:.4} of the radius");
+    }
+
     #[test]
     fn the_stl_is_closed_and_its_pad_faces_are_the_landmark_map() {
         let c = config();
         let body = Body::from_config(&c.body).unwrap();
         let triangles = mesh(&body);
-        let mut bytes = Vec::new();
-        stl_io::write_stl(&mut std::io::Cursor::new(&mut bytes), triangles.iter()).unwrap();
-        let indexed = stl_io::read_stl(&mut std::io::Cursor::new(&bytes)).unwrap();
-        indexed.validate().unwrap();
+        closed(&triangles);
         assert_eq!(triangles.len(), 2 * MERIDIANS * (RINGS - 1) + 12 * body.pads.len());
         // Consistent winding is checked above; outward here (the ellipsoid's triangles; each
         // boss's top face below).
         for t in triangles[..2 * MERIDIANS * (RINGS - 1)].iter().step_by(7) {
-            let centroid: Vector3<f64> = t
-                .vertices
-                .iter()
-                .map(|v| Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64))
-                .sum::<Vector3<f64>>()
-                / 3.0;
+            let centroid = centroid(t);
             let n = Vector3::new(t.normal[0] as f64, t.normal[1] as f64, t.normal[2] as f64);
             let outward = body.ellipsoid.normal(&(centroid * 1e-3));
             assert!(n.dot(&outward) > 0.9, "an inward-facing triangle at {centroid:?}");
