@@ -214,12 +214,19 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
         .replacen("frames_per_station: 20", &format!("frames_per_station: {frames}"), 1)
         .replacen("steady_state_after: 10 ", "steady_state_after: 3 ", 1)
     };
+    // The sweeps are rendered at one ray per pixel: what they test is where landmarks thin
+    // out and the filter coasts and recovers, which the shipped 3 x 3 does not change
+    // (measured: landmarks per station within 10%, errors no larger), at a third of the
+    // time (the close sweep's frames are relief from edge to edge, supersampled almost
+    // everywhere). The survey keeps 3 x 3: the map is what the sweeps are judged against.
+    let one_ray = |text: String| text.replacen("    supersample: 3 ", "    supersample: 1 ", 1);
     let survey = tmp.path().join("survey.yaml");
     std::fs::write(&survey, edit("[0.35, 0.28]", "[160, 180, 200, 220, 240, 260, 280, 300]", 6))
         .unwrap();
     let sweep = tmp.path().join("sweep.yaml");
-    std::fs::write(&sweep, edit("[0.3]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 6))
-        .unwrap();
+    let text = one_ray(edit("[0.3]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 6));
+    assert!(text.contains("    supersample: 1 "), "the shipped config changed shape");
+    std::fs::write(&sweep, text).unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();
     let fid = tmp.path().join("survey");
     let o = testbed(
@@ -276,7 +283,8 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     // The patch in view (200 to 230 deg): a fraction of the landmarks of either end (with the
     // relief, measured: 111 against 325 and 576; since the survey runs its stations as a
     // serpentine and landmarks in shadow are not predicted: 128 against 320 and 539; 6 frames a
-    // station and supersampling where it matters: 119 against 314 and 527).
+    // station and supersampling where it matters: 119 against 314 and 527; one ray per pixel:
+    // 121 against 313 and 495).
     let patch = accepted[2..5].iter().cloned().fold(f64::INFINITY, f64::min);
     assert!(patch < accepted[0] / 2.0 && patch < accepted[8] / 2.0, "{accepted:?}");
     // The covariance grows there (honestly: the filter knows less) ...
@@ -292,8 +300,11 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     // are tracked: the filter may coast there, nowhere else, and it must neither jump nor
     // stay lost.
     let close = tmp.path().join("close.yaml");
-    std::fs::write(&close, edit("[0.15]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 6))
-        .unwrap();
+    std::fs::write(
+        &close,
+        one_ray(edit("[0.15]", "[170, 185, 200, 215, 230, 245, 260, 275, 290]", 6)),
+    )
+    .unwrap();
     let nat = tmp.path().join("close");
     let o = testbed(
         &close,
@@ -320,7 +331,8 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     eprintln!("close: coasted at stations {coasted:?}, landmarks per station {accepted:.0?}");
     assert!(coasted.iter().all(|st| (2..=4).contains(st)), "coasted at {coasted:?}");
     let patch = accepted[2..5].iter().cloned().fold(f64::INFINITY, f64::min);
-    // (Measured, 6 frames a station: 54 against 134 and 191.)
+    // (Measured, 6 frames a station: 54 against 134 and 191; one ray per pixel: 46 against
+    // 127 and 192.)
     assert!(patch < accepted[0] / 2.0 && patch < accepted[8] / 2.0, "{accepted:?}");
     let worst = rows.iter().map(|r| (r.estimate().p - r.truth().p).norm()).fold(0.0, f64::max);
     assert!(worst < 5e-3, "the estimate jumped by {:.1} mm", worst * 1e3);
