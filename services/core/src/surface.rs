@@ -148,22 +148,35 @@ impl<T: Copy + Default + Send> SphereMap<T> {
     pub fn locate(&self, s: &Vector3<f64>) -> Lookup {
         // Per-pixel trigonometry dominated the frame; a 1e-5 rad approximation is far below
         // a texel (3e-3 rad at 2048).
+        use std::f64::consts::{FRAC_1_PI, FRAC_PI_2, PI};
         let lon = fast_atan2(s.y, s.x);
         let lat = fast_atan2(s.z, (s.x * s.x + s.y * s.y).sqrt());
-        let u = (lon + std::f64::consts::PI) / std::f64::consts::TAU * self.width as f64 - 0.5;
-        let v =
-            (std::f64::consts::FRAC_PI_2 - lat) / std::f64::consts::PI * self.height as f64 - 0.5;
-        // u, v >= -0.5: truncation after a shift is floor, without a libm call.
-        let (u0, v0) = ((u + 1.0) as isize as f64 - 1.0, (v + 1.0) as isize as f64 - 1.0);
-        let col = |c: f64| (c as isize).rem_euclid(self.width as isize) as usize;
-        let row = |r: f64| (r as isize).clamp(0, self.height as isize - 1) as usize;
+        let (w, h) = (self.width as f64, self.height as f64);
+        // Multiplications, not divisions, and no integer division for the wrap: this runs at
+        // every step of every ray's march (a quarter of a close frame's time).
+        let u = (lon + PI) * (0.5 * FRAC_1_PI * w) - 0.5;
+        let v = (FRAC_PI_2 - lat) * (FRAC_1_PI * h) - 0.5;
+        // u in [-0.5, width - 0.5], v in [-0.5, height - 0.5]: truncation after a shift is
+        // floor, without a libm call, and a column is at most one width out of range.
+        let (u0, v0) = ((u + 1.0) as isize - 1, (v + 1.0) as isize - 1);
+        let (width, height) = (self.width as isize, self.height as isize);
+        let col = |c: isize| {
+            (if c < 0 {
+                c + width
+            } else if c >= width {
+                c - width
+            } else {
+                c
+            }) as usize
+        };
+        let row = |r: isize| r.clamp(0, height - 1) as usize;
         Lookup {
             r0: row(v0),
-            r1: row(v0 + 1.0),
+            r1: row(v0 + 1),
             c0: col(u0),
-            c1: col(u0 + 1.0),
-            fu: (u - u0) as f32,
-            fv: (v - v0) as f32,
+            c1: col(u0 + 1),
+            fu: (u - u0 as f64) as f32,
+            fv: (v - v0 as f64) as f32,
         }
     }
 }

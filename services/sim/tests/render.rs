@@ -25,8 +25,36 @@ fn bitmaps(n: usize) -> Vec<MarkerBitmap> {
         .collect()
 }
 
+/// The body with its relief, baked once for the file when the relief is the shipped one (most
+/// tests vary the light, the camera or the supersampling, never the relief; a bake is most of
+/// a second).
+fn body(of: &Config) -> Body {
+    static SHIPPED: std::sync::OnceLock<(Config, Body)> = std::sync::OnceLock::new();
+    let (shipped, body) = SHIPPED.get_or_init(|| {
+        let c = config();
+        let body = Body::from_config(&c.body).unwrap().with_relief(&c.body, &c.simulator.render);
+        (c, body)
+    });
+    let relief = |c: &Config| {
+        let r = &c.simulator.render;
+        (
+            c.body.clone(),
+            r.relief.clone(),
+            r.texture_px,
+            r.surface_seed,
+            r.crater_count,
+            r.boulder_count,
+        )
+    };
+    if relief(of) == relief(shipped) {
+        body.clone()
+    } else {
+        Body::from_config(&of.body).unwrap().with_relief(&of.body, &of.simulator.render)
+    }
+}
+
 fn render(config: &Config, rail: f64, tt_deg: f64, seed: u64) -> Vec<u8> {
-    let body = Body::from_config(&config.body).unwrap();
+    let body = body(config);
     let mut r = scene::renderer(config, &body, bitmaps(body.pads.len())).unwrap();
     let sc = scene::scene(config, rail, tt_deg.to_radians(), &config.run.first_light(), seed, 0);
     let mut px = vec![0u8; r.width() * r.height()];
