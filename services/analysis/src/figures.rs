@@ -84,7 +84,8 @@ pub(crate) use png_and_svg;
 
 /// Write an RGB8 image drawn by plotters as a PNG. The png crate directly: plotters' own
 /// encoder pulls in the whole `image` crate (a minute of a clean build) for this one call, and
-/// its adaptive filtering took most of a run's figure time.
+/// its adaptive filtering was a quarter of the supervisor's CPU in a short run (and its files
+/// 4 to 8 times larger).
 pub(crate) fn write_png(path: &Path, rgb: &[u8], (w, h): (u32, u32)) -> Result<(), FigureError> {
     let draw = |e: &dyn std::fmt::Display| FigureError::Draw {
         file: path.display().to_string(),

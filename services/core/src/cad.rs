@@ -12,6 +12,7 @@
 //!   overlapping shells; OpenSCAD renders the true union).
 //! - [`marker_sheet`]: the markers at true scale on A4 pages (SVG), white quiet zone, id and
 //!   cut marks at each pad's corners. Print at 100% and check the 50 mm scale bar.
+
 use std::fmt::Write as _;
 
 use nalgebra::Vector3;
