@@ -17,6 +17,8 @@ use crate::camera::Camera;
 use crate::config::InitialConfig;
 use crate::geometry::{exp_map, Pose};
 use crate::landmarks::LandmarkMap;
+use crate::lighting::Light;
+use crate::map_coverage::SurveyLights;
 use crate::mekf::{
     at_rest, predict, Mat9, Measurement, Mekf, MekfError, MekfParams, State, UpdateReport,
 };
@@ -33,6 +35,9 @@ pub struct FrameMeta {
     /// The stage's pose at the frame (from its step counts): the commanded move between two
     /// stations is the change of this pose.
     pub stage_pose: Pose,
+    /// The light and turntable angle at the frame: where the light is, in the body frame.
+    pub light: Light,
+    pub turntable_rad: f64,
 }
 
 /// A state and covariance belonging to one frame: the filter's prior for it, or its estimate.
@@ -99,38 +104,73 @@ pub struct Model {
     pub map_sigma_m: Option<f64>,
     /// Feed the commanded stage move forward when the station changes.
     pub feed_forward: bool,
-    /// Errors that repeat across a station's frames (`estimator.repeat_noise`), when modelled.
+    /// Errors that repeat across a station's frames (`estimator.repeat_noise`,
+    /// `natural.repeat_noise`), when modelled.
     pub repeat: Option<RepeatNoise>,
+    /// The natural map's survey lights, for the repeat model's light term.
+    pub survey_lights: Option<SurveyLights>,
 }
 
-/// A landmark's face-on pixel error at rest: a bias held for the station, proportional to the
-/// landmark's distance, plus white noise per frame (1-sigma per axis).
+/// A landmark's face-on pixel error at rest (1-sigma per axis): a bias held for the station
+/// plus white noise per frame. The bias has independent parts:
+/// - `bias_px_per_m` times the landmark's depth: a fiducial corner's sampling phase on the
+///   pixel grid, whose pixel error grows with the distance (`estimator.repeat_noise`);
+/// - `bias_px`: a natural feature's offset from its map point, which follows the feature's
+///   scale and so stays the same in pixels at any range (`natural.repeat_noise`);
+/// - `light_px_per_deg` per degree between the frame's light and the nearest the natural map
+///   was surveyed under: relief features' apparent centroids move with the light.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RepeatNoise {
     pub white_px: f64,
     pub bias_px_per_m: f64,
+    pub bias_px: f64,
+    pub light_px_per_deg: f64,
 }
 
 impl RepeatNoise {
+    /// The fiducial corners' model.
     pub fn from_config(c: &crate::config::RepeatNoiseConfig) -> Option<Self> {
-        c.enabled.then_some(RepeatNoise { white_px: c.white_px, bias_px_per_m: c.bias_px_per_m })
+        c.enabled.then_some(RepeatNoise {
+            white_px: c.white_px,
+            bias_px_per_m: c.bias_px_per_m,
+            bias_px: 0.0,
+            light_px_per_deg: 0.0,
+        })
     }
 
-    /// The 1-sigma to give the `k`-th observation (k >= 1) of a landmark `depth_m` away at
-    /// one station.
-    ///
-    /// With `z_j = h + b + w_j` (bias `b` held for the station, white `w_j`), the k frames
-    /// together say as much about the pose as their mean, whose error variance is
-    /// `bias^2 + white^2 / k`: information `I_k = 1 / (bias^2 + white^2 / k)`. Updating frame by
-    /// frame as if independent, frame k must add exactly `I_k - I_(k-1)`, so its variance is
-    /// the inverse of that increment: `bias^2 + white^2` for the first frame, growing without
-    /// bound after it when there is a bias (repetition cannot average a bias away).
-    pub fn sigma(&self, k: u32, depth_m: f64) -> f64 {
-        let bias = self.bias_px_per_m * depth_m;
-        let (b2, w2) = (bias * bias, self.white_px * self.white_px);
-        let info = |k: u32| if k == 0 { 0.0 } else { 1.0 / (b2 + w2 / k as f64) };
-        (1.0 / (info(k) - info(k - 1))).sqrt()
+    /// The natural features' model: `sigma_px` stays a first observation's noise, of which
+    /// `white_px` is white and the rest repeats.
+    pub fn natural(c: &crate::config::NaturalConfig) -> Option<Self> {
+        let r = &c.repeat_noise;
+        r.enabled.then(|| RepeatNoise {
+            white_px: r.white_px,
+            bias_px_per_m: 0.0,
+            bias_px: (c.sigma_px.powi(2) - r.white_px.powi(2)).max(0.0).sqrt(),
+            light_px_per_deg: r.light_px_per_deg,
+        })
     }
+
+    /// The face-on bias of a landmark `depth_m` away, on a frame whose light is `light_deg`
+    /// from the survey's.
+    pub fn bias(&self, depth_m: f64, light_deg: f64) -> f64 {
+        let parts = [self.bias_px_per_m * depth_m, self.bias_px, self.light_px_per_deg * light_deg];
+        parts.iter().map(|p| p * p).sum::<f64>().sqrt()
+    }
+}
+
+/// The 1-sigma to give the `k`-th observation (k >= 1) at one station of a landmark whose
+/// error is a held `bias` plus `white` noise per frame.
+///
+/// With `z_j = h + b + w_j` (bias `b` held for the station, white `w_j`), the k frames together
+/// say as much about the pose as their mean, whose error variance is `bias^2 + white^2 / k`:
+/// information `I_k = 1 / (bias^2 + white^2 / k)`. Updating frame by frame as if independent,
+/// frame k must add exactly `I_k - I_(k-1)`, so its variance is the inverse of that
+/// increment: `bias^2 + white^2` for the first frame, growing without bound after it when
+/// there is a bias (repetition cannot average a bias away).
+pub fn repeat_sigma(k: u32, bias: f64, white: f64) -> f64 {
+    let (b2, w2) = (bias * bias, white * white);
+    let info = |k: u32| if k == 0 { 0.0 } else { 1.0 / (b2 + w2 / k as f64) };
+    (1.0 / (info(k) - info(k - 1))).sqrt()
 }
 
 /// `belief` at frame `from` carried to frame `to`: the filter's prediction, pure. The detector
@@ -220,21 +260,30 @@ impl Estimator {
         }
         let m = &self.model;
         let c = prior.state.p;
+        let light_deg = m
+            .survey_lights
+            .as_ref()
+            .map_or(0.0, |s| s.angle_deg(&frame.light, frame.turntable_rad));
         let seen = &mut self.seen;
         self.measurements.clear();
         self.measurements.extend(pixels.into_iter().filter_map(|(id, pixel)| {
             let l = m.map.get(id)?;
             let mut meas = m.params.measurement(l, pixel, &c);
-            if let Some(r) = &m.repeat {
-                // The same incidence scaling, on the repeat model's face-on sigma.
-                let k = seen.entry(id).or_insert(0);
-                *k += 1;
-                meas.sigma_px *= r.sigma(*k, (l.position - c).norm()) / m.params.sigma_pixel;
-            }
-            if let Some(map_sigma) = m.map_sigma_m {
-                meas.sigma_px =
-                    landmark_sigma_px(&m.camera, meas.sigma_px, map_sigma, (l.position - c).norm());
-            }
+            let depth = (l.position - c).norm();
+            // A natural map's position error is fixed for the run: with the repeat model it
+            // is part of the held bias, so repetition does not average it away either.
+            let map_px = m.map_sigma_m.map_or(0.0, |s| landmark_sigma_px(&m.camera, 0.0, s, depth));
+            meas.sigma_px = match &m.repeat {
+                Some(r) => {
+                    // The measurement's incidence scaling, on the repeat model's face-on values.
+                    let scale = meas.sigma_px / m.params.sigma_pixel;
+                    let k = seen.entry(id).or_insert(0);
+                    *k += 1;
+                    let bias = (scale * r.bias(depth, light_deg)).hypot(map_px);
+                    repeat_sigma(*k, bias, scale * r.white_px)
+                }
+                None => meas.sigma_px.hypot(map_px),
+            };
             Some(meas)
         }));
         let min = m.params.min_accepted;
@@ -273,13 +322,15 @@ mod tests {
             map_sigma_m: None,
             feed_forward: true,
             repeat: None,
+            survey_lights: None,
         };
         let rig = Rig::from_config(&config.stage.geometry);
         (config, model, rig)
     }
 
     fn frame(seq: u64, station: u32, t_s: f64, stage_pose: Pose) -> FrameMeta {
-        FrameMeta { seq, station, t_s, stage_pose }
+        let light = Light { level: 1.0, arm_rad: 0.7, elevation_rad: 0.5 };
+        FrameMeta { seq, station, t_s, stage_pose, light, turntable_rad: 0.0 }
     }
 
     /// The exact pixels of every landmark in front of the camera at `pose`.
@@ -344,20 +395,25 @@ mod tests {
     #[test]
     fn repeated_frames_of_a_biased_landmark_add_only_the_information_their_mean_has() {
         // A bias of 0.1 px at 0.5 m.
-        let r = RepeatNoise { white_px: 0.3, bias_px_per_m: 0.2 };
+        let r =
+            RepeatNoise { white_px: 0.3, bias_px_per_m: 0.2, bias_px: 0.0, light_px_per_deg: 0.0 };
         // Frame 1: bias and white together.
-        assert!((r.sigma(1, 0.5) - (0.01f64 + 0.09).sqrt()).abs() < 1e-12);
+        let sigma = |k: u32, depth: f64| repeat_sigma(k, r.bias(depth, 0.0), r.white_px);
+        assert!((sigma(1, 0.5) - (0.01f64 + 0.09).sqrt()).abs() < 1e-12);
         // The information of k frames adds up to that of their mean: 1 / (b^2 + w^2 / k).
         for k in [2u32, 5, 20] {
-            let info: f64 = (1..=k).map(|j| r.sigma(j, 0.5).powi(-2)).sum();
+            let info: f64 = (1..=k).map(|j| sigma(j, 0.5).powi(-2)).sum();
             assert!((info - 1.0 / (0.01 + 0.09 / k as f64)).abs() < 1e-9 * info, "k = {k}");
         }
-        assert!(r.sigma(20, 0.5) > r.sigma(2, 0.5));
+        assert!(sigma(20, 0.5) > sigma(2, 0.5));
         // Twice as far, twice the bias.
-        assert!((r.sigma(1, 1.0) - (0.04f64 + 0.09).sqrt()).abs() < 1e-12);
+        assert!((sigma(1, 1.0) - (0.04f64 + 0.09).sqrt()).abs() < 1e-12);
         // Without a bias, frames are independent: each keeps the white sigma.
-        let w = RepeatNoise { white_px: 0.3, bias_px_per_m: 0.0 };
-        assert!((w.sigma(7, 0.5) - 0.3).abs() < 1e-12);
+        assert!((repeat_sigma(7, 0.0, 0.3) - 0.3).abs() < 1e-12);
+        // The parts of the bias add in quadrature: depth, a fixed offset, the light's angle.
+        let n =
+            RepeatNoise { white_px: 0.3, bias_px_per_m: 0.2, bias_px: 0.4, light_px_per_deg: 0.05 };
+        assert!((n.bias(0.5, 20.0) - (0.01f64 + 0.16 + 1.0).sqrt()).abs() < 1e-12);
     }
 
     #[test]
@@ -404,5 +460,44 @@ mod tests {
         // Same pixels, larger noise: a smaller NIS and a wider posterior.
         assert!(widened.report.nis < exact.report.nis);
         assert!(widened.belief.cov.trace() > exact.belief.cov.trace());
+    }
+
+    #[test]
+    fn a_natural_map_under_another_light_than_its_surveys_is_trusted_less_and_not_by_repetition() {
+        let (config, model, rig) = setup();
+        let a = rig.camera_pose(rig.rail_for_standoff(0.3), 0.0);
+        let (_, cov) = Mekf::configured_prior(&config.estimator.initial, &a);
+        let start = Belief { state: State { p: a.p, v: nalgebra::Vector3::zeros(), q: a.q }, cov };
+        let px = pixels(&model, &a);
+        let mut natural = config.natural.clone();
+        natural.repeat_noise.enabled = true;
+        let repeat = RepeatNoise::natural(&natural).unwrap();
+        // A first observation keeps natural.sigma_px: white and held parts together.
+        let first = repeat_sigma(1, repeat.bias(0.3, 0.0), repeat.white_px);
+        assert!((first - natural.sigma_px).abs() < 1e-12);
+        let survey = crate::map_coverage::Survey {
+            stations_m: vec![0.3],
+            turntable_deg: vec![0.0],
+            lights_deg: vec![(40.0, 30.0)],
+        };
+        let lights = SurveyLights::new(&survey, rig.clone(), config.light.distance_m);
+        let model = Model { repeat: Some(repeat), survey_lights: lights, ..model };
+        let under = |arm: f64, el: f64, frames: u64| {
+            let light =
+                Light { level: 1.0, arm_rad: arm.to_radians(), elevation_rad: el.to_radians() };
+            let mut est = Estimator::new(model.clone(), start);
+            let mut last = None;
+            for k in 0..frames {
+                let f = FrameMeta { light, ..frame(k, 0, k as f64, a) };
+                last = Some(est.step(&f, px.clone(), None).unwrap());
+            }
+            last.unwrap().belief.cov.fixed_view::<3, 3>(0, 0).trace()
+        };
+        let surveyed = under(40.0, 30.0, 1);
+        let grazing = under(20.0, 12.0, 1);
+        assert!(grazing > 1.5 * surveyed, "{grazing} {surveyed}");
+        // Ten frames at rest under the other light: what is held does not average away.
+        let ten = under(20.0, 12.0, 10);
+        assert!(ten > 0.7 * grazing, "{ten} {grazing}");
     }
 }

@@ -53,7 +53,7 @@ pub fn illumination(
 }
 
 /// The angle between two vectors, exact near 0 and 180 deg too (acos of the cosine is not).
-fn angle(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+pub fn angle(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
     a.cross(b).norm().atan2(a.dot(b))
 }
 

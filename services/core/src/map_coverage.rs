@@ -5,9 +5,12 @@
 //! matched, and another light moves shadows and changes the descriptors. The natural filter
 //! then starves or coasts there; the run is told up front.
 
+use nalgebra::Vector3;
 use serde_yaml_ng::Value;
 
 use crate::config::RunConfig;
+use crate::lighting::{angle, Light};
+use crate::rig::Rig;
 
 /// A turntable angle within this of a surveyed one is covered: binary descriptors (ORB) still
 /// match over about this much change of viewpoint out of the image plane.
@@ -52,6 +55,47 @@ impl Survey {
             turntable_deg: list(&run["turntable_deg"])?,
             lights_deg,
         })
+    }
+}
+
+/// Where the survey's light came from as the body saw it: each surveyed light setting at each
+/// surveyed turntable angle, as a direction from the body's centre. A run's light is as far
+/// from the survey's as the nearest of these: the same arm at another turntable angle can light
+/// the body as the survey did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SurveyLights {
+    rig: Rig,
+    distance_m: f64,
+    directions: Vec<Vector3<f64>>,
+}
+
+impl SurveyLights {
+    /// `None` when the survey did not record its light. The survey's light is placed with the
+    /// run's rig geometry and light distance: one rig surveys and runs.
+    pub fn new(survey: &Survey, rig: Rig, distance_m: f64) -> Option<SurveyLights> {
+        let directions: Vec<_> = survey
+            .lights_deg
+            .iter()
+            .flat_map(|&(arm, elevation)| {
+                let light = Light {
+                    level: 1.0,
+                    arm_rad: arm.to_radians(),
+                    elevation_rad: elevation.to_radians(),
+                };
+                let rig = &rig;
+                survey.turntable_deg.iter().map(move |t| {
+                    rig.light_position_body(&light, distance_m, t.to_radians()).normalize()
+                })
+            })
+            .collect();
+        (!directions.is_empty()).then_some(SurveyLights { rig, distance_m, directions })
+    }
+
+    /// The angle (deg) between `light` at `turntable_rad` and the nearest surveyed light
+    /// direction, seen from the body's centre.
+    pub fn angle_deg(&self, light: &Light, turntable_rad: f64) -> f64 {
+        let d = self.rig.light_position_body(light, self.distance_m, turntable_rad);
+        self.directions.iter().map(|s| angle(&d, s)).fold(f64::INFINITY, f64::min).to_degrees()
     }
 }
 
@@ -167,5 +211,39 @@ mod tests {
         let old = "run: { stations_m: [0.3], turntable_deg: [0] }\nlight: { arm_angle_deg: 20, elevation_deg: 12 }\n";
         assert_eq!(Survey::from_config_yaml(old).unwrap().lights_deg, vec![(20.0, 12.0)]);
         assert_eq!(Survey::from_config_yaml("run: {}"), None);
+    }
+
+    #[test]
+    fn a_light_is_as_far_from_the_survey_as_the_nearest_surveyed_direction() {
+        let config = crate::Config::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
+        )
+        .unwrap();
+        let rig = Rig::from_config(&config.stage.geometry);
+        let survey = Survey {
+            stations_m: vec![0.3],
+            turntable_deg: vec![0.0, 90.0],
+            lights_deg: vec![(40.0, 30.0)],
+        };
+        let lights = SurveyLights::new(&survey, rig, config.light.distance_m).unwrap();
+        let light = |arm: f64, el: f64| Light {
+            level: 0.5,
+            arm_rad: arm.to_radians(),
+            elevation_rad: el.to_radians(),
+        };
+        // The surveyed setting, at either surveyed angle: 0.
+        assert!(lights.angle_deg(&light(40.0, 30.0), 0.0) < 1e-6);
+        assert!(lights.angle_deg(&light(40.0, 30.0), 90f64.to_radians()) < 1e-6);
+        // Lower by 18 deg at the same arm: about 18 deg (the panel is far from the pivot).
+        let lower = lights.angle_deg(&light(40.0, 12.0), 0.0);
+        assert!((lower - 18.0).abs() < 1.5, "{lower}");
+        // The arm moved by the turntable's step lights the body as a surveyed angle did.
+        // (The turntable turns the body: a light 90 deg further round at 90 deg sees the
+        // body as the surveyed light at 0 did, up to the pivot's offset from the centre.)
+        let round = lights.angle_deg(&light(130.0, 30.0), 90f64.to_radians());
+        let other = lights.angle_deg(&light(130.0, 30.0), 0.0);
+        assert!(round < other, "{round} {other}");
+        let none = Survey { lights_deg: vec![], ..survey };
+        assert_eq!(SurveyLights::new(&none, Rig::from_config(&config.stage.geometry), 1.0), None);
     }
 }

@@ -9,8 +9,10 @@ use testbed_core::camera::Camera;
 use testbed_core::config::Mode;
 use testbed_core::estimator::{Model, RepeatNoise};
 use testbed_core::landmarks::LandmarkMap;
+use testbed_core::map_coverage::{Survey, SurveyLights};
 use testbed_core::mekf::MekfParams;
 use testbed_core::natural_map::NaturalMap;
+use testbed_core::rig::Rig;
 use testbed_core::Config;
 
 /// How landmarks are detected and associated.
@@ -45,14 +47,19 @@ impl Detection {
     }
 
     /// The estimator's model on this path: the body's fiducial corners, or the natural map
-    /// with its position error in every landmark's noise.
+    /// with its position error in every landmark's noise and its survey's lights.
     pub fn filter_model(&self, config: &Config) -> Result<Model> {
-        let (map, map_sigma_m) = match self {
-            Detection::Aruco => (LandmarkMap::from_body(&Body::from_config(&config.body)?), None),
-            Detection::Natural(path) => (
-                load_map(config, path)?.landmark_map(),
-                Some(config.natural.association.map_sigma_m),
-            ),
+        let (map, map_sigma_m, survey_lights) = match self {
+            Detection::Aruco => {
+                (LandmarkMap::from_body(&Body::from_config(&config.body)?), None, None)
+            }
+            Detection::Natural(path) => {
+                let map = load_map(config, path)?;
+                let rig = Rig::from_config(&config.stage.geometry);
+                let lights = Survey::from_config_yaml(&map.provenance.config_yaml)
+                    .and_then(|s| SurveyLights::new(&s, rig, config.light.distance_m));
+                (map.landmark_map(), Some(config.natural.association.map_sigma_m), lights)
+            }
         };
         Ok(Model {
             params: self.filter_params(config),
@@ -60,12 +67,11 @@ impl Detection {
             map,
             map_sigma_m,
             feed_forward: config.estimator.stage_feed_forward,
-            // Measured on fiducial corners (their face-on values); natural features keep
-            // natural.sigma_px, frame by frame.
             repeat: match self {
                 Detection::Aruco => RepeatNoise::from_config(&config.estimator.repeat_noise),
-                Detection::Natural(_) => None,
+                Detection::Natural(_) => RepeatNoise::natural(&config.natural),
             },
+            survey_lights,
         })
     }
 }

@@ -49,6 +49,8 @@ pub fn frame_meta(h: &FrameHeader) -> FrameMeta {
         station: h.station,
         t_s: h.stamps.captured_ns as f64 * 1e-9,
         stage_pose: from_wire(&h.truth),
+        light: light_of_frame(h),
+        turntable_rad: h.turntable_rad,
     }
 }
 

@@ -73,6 +73,7 @@ pub fn run_direct(
         // and the filter models exactly that: the rendered corners' repeated error
         // (estimator.repeat_noise) is not in this simulator.
         repeat: None,
+        survey_lights: None,
     };
     let mut estimator = Estimator::new(model, initial);
     let mut sim = DirectSimulator::new(
@@ -105,6 +106,8 @@ pub fn run_direct(
                 station: st.index,
                 t_s: t,
                 stage_pose: st.pose,
+                light: st.light,
+                turntable_rad: st.turntable_rad,
             };
             let estimate = estimator.step(&frame, obs.iter().map(|o| (o.id, o.pixel)), None)?;
             let stamps = Stamps {

@@ -647,6 +647,17 @@ impl NaturalConfig {
             v.range("edge_px", orb.edge_px, 3.0, 255.0);
             v.range("subpixel_win_px", orb.subpixel_win_px, 0.0, 15.0);
         });
+        let rn = &self.repeat_noise;
+        v.at("repeat_noise", |v| {
+            v.nonnegative("light_px_per_deg", rn.light_px_per_deg);
+            if !(0.0..self.sigma_px).contains(&rn.white_px) {
+                v.push(
+                    "white_px",
+                    rn.white_px,
+                    "must lie in [0, natural.sigma_px): it is the part of sigma_px new every frame",
+                );
+            }
+        });
         let klt = &self.klt;
         v.at("klt", |v| {
             v.range("window_px", klt.window_px, 5.0, 101.0);

@@ -612,6 +612,29 @@ pub struct NaturalConfig {
     /// `estimator.starvation.min_accepted`), and the PnP inliers a frame without a prior must
     /// have: associations by appearance can be wrong, and a few wrong ones agree too easily.
     pub min_accepted: u32,
+    /// What of a natural landmark's error repeats across a station's frames.
+    #[serde(default)]
+    pub repeat_noise: NaturalRepeatConfig,
+}
+
+/// A natural landmark's error at rest: of `natural.sigma_px` (a first observation's noise,
+/// face-on), `white_px` is new every frame and the rest is an offset from the map point held
+/// for the station; a light other than the survey's adds `light_px_per_deg` per degree between
+/// the two (held too: the features' apparent centroids moved). Off: every frame counts as
+/// independent, as before.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NaturalRepeatConfig {
+    pub enabled: bool,
+    pub white_px: f64,
+    pub light_px_per_deg: f64,
+}
+
+impl Default for NaturalRepeatConfig {
+    /// Off; the values measured on rendered frames (BENCHMARKS.md, `light_shift_probe`).
+    fn default() -> Self {
+        NaturalRepeatConfig { enabled: false, white_px: 0.3, light_px_per_deg: 0.07 }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
