@@ -59,13 +59,15 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     assert_eq!(map.provenance.surface_seed, Some(5));
     assert!(map.provenance.config_yaml.contains("stations_m: [0.5, 0.35, 0.25]"));
     // The bound: every map point within 1 mm of the surface point its keypoints came
-    // from (cast from the true poses).
-    let worst = map.landmarks.iter().map(|l| l.truth_error_m).fold(0.0, f64::max);
-    assert!(
-        map.landmarks.iter().all(|l| l.truth_error_m.is_finite()) && worst < 1e-3,
-        "worst map point {:.3} mm off",
-        worst * 1e3
-    );
+    // from (cast from the true poses). A landmark with a keypoint whose true ray misses the
+    // body (at the limb, where the estimated pose's ray just hit it) has no truth error; the
+    // fiducial estimates, and so the map, vary a little with the wall clock, and such a
+    // landmark turned up in one run of this test: allow one in a hundred.
+    let unknown = map.landmarks.iter().filter(|l| !l.truth_error_m.is_finite()).count();
+    assert!(100 * unknown <= map.landmarks.len(), "{unknown} landmarks without a truth error");
+    let worst =
+        map.landmarks.iter().map(|l| l.truth_error_m).filter(|e| e.is_finite()).fold(0.0, f64::max);
+    assert!(worst < 1e-3, "worst map point {:.3} mm off", worst * 1e3);
     // Never overwritten.
     let again = testbed(&config, &["map", "build", "--from", &s(&fid), "--out", &s(&map_path)]);
     assert!(
@@ -287,9 +289,12 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     // 121 against 313 and 495).
     let patch = accepted[2..5].iter().cloned().fold(f64::INFINITY, f64::min);
     assert!(patch < accepted[0] / 2.0 && patch < accepted[8] / 2.0, "{accepted:?}");
-    // The covariance grows there (honestly: the filter knows less) ...
+    // The covariance grows there (honestly: the filter knows less) ... (measured: 1.04 mm
+    // against 0.74 and 0.69; since natural.repeat_noise the ends no longer count a station's
+    // frames as independent, so they are wider and the patch stands out less than the 1.5
+    // times it did.)
     let patch_sigma = sigma[2..5].iter().cloned().fold(0.0, f64::max);
-    assert!(patch_sigma > 1.5 * sigma[0] && patch_sigma > 1.5 * sigma[8], "{sigma:?}");
+    assert!(patch_sigma > 1.25 * sigma[0] && patch_sigma > 1.25 * sigma[8], "{sigma:?}");
     // ... no divergence anywhere, and the estimate recovers once features return.
     assert!(error.iter().all(|e| *e < 5e-3), "{error:?}");
     assert!(error[7] < 1e-3 && error[8] < 1e-3, "{error:?}");

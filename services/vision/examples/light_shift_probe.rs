@@ -6,7 +6,9 @@
 //! body; over the pairs, its mean (the coherent part, which a pose absorbs) and the scatter
 //! about it. Then the pose a solver finds from the second frame's pixels against the first
 //! frame's points, as a filter with a map surveyed under the first light would: its error is
-//! what the light change does to the estimate.
+//! what the light change does to the estimate. The fit's NEES, with the noise
+//! `natural.repeat_noise` gives each pair (both frames' white jitter and the light's term),
+//! tests that model: about 3 when it holds.
 //!
 //! `cargo run --release -p testbed-vision --example light_shift_probe -- [STANDOFF_M...]`
 
@@ -33,9 +35,6 @@ use testbed_vision::pnp;
 /// Pairing across the two frames: within this many pixels and Hamming bits.
 const PAIR_PX: f64 = 4.0;
 const PAIR_BITS: u32 = 40;
-/// The repeat model's values under test (`natural.repeat_noise`).
-const WHITE_PX: f64 = 0.3;
-const LIGHT_PX_PER_DEG: f64 = 0.07;
 
 fn hamming(a: &[u8; 32], b: &[u8; 32]) -> u32 {
     a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
@@ -79,6 +78,10 @@ fn main() {
     println!("survey light arm 40 / elevation 30 deg, turntable 0; shifts on the body (mm)");
     println!("| stand-off (m) | arm / elevation (deg) | angle to the survey's light (deg) | pairs | mean shift (mm) | scatter per axis (mm) | scatter per axis (px) | pose error (mm) | along the line of sight (mm) | NEES of the fit |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
+    // The repeat model under test: the shipped natural.repeat_noise.
+    let (white, per_deg) =
+        (config.natural.repeat_noise.white_px, config.natural.repeat_noise.light_px_per_deg);
+    let mut changed = Vec::new();
     for &standoff in &standoffs {
         let rail = rig.rail_for_standoff(standoff);
         let (truth, reference) = detect(rail, &survey, 0);
@@ -119,7 +122,7 @@ fn main() {
             // The filter's view: the pairs as independent measurements with the repeat
             // model's noise for this light (both frames' white jitter and the light's term),
             // from a wide prior at the truth; how far the fit lands, in its own sigmas.
-            let sigma = (2.0 * WHITE_PX * WHITE_PX + (LIGHT_PX_PER_DEG * angle).powi(2)).sqrt();
+            let sigma = (2.0 * white * white + (per_deg * angle).powi(2)).sqrt();
             let ms: Vec<Measurement> = points
                 .iter()
                 .map(|(l, px)| Measurement { landmark: *l, pixel: *px, sigma_px: sigma })
@@ -139,6 +142,9 @@ fn main() {
                 }
                 _ => f64::NAN,
             };
+            if angle > 1.0 && nees.is_finite() {
+                changed.push(nees);
+            }
             println!(
                 "| {standoff:.2} | {arm:.0} / {el:.0} | {angle:.1} | {} | {:.3} | {:.3} | {:.2} | {err:.3} | {los:.3} | {nees:.1} |",
                 shifts.len(),
@@ -148,4 +154,10 @@ fn main() {
             );
         }
     }
+    let n = changed.len().max(1) as f64;
+    println!(
+        "\nmean NEES of the fit over the {} light changes: {:.2} (3 when the model holds)",
+        changed.len(),
+        changed.iter().sum::<f64>() / n
+    );
 }
