@@ -841,8 +841,8 @@ fn vec3(a: [f64; 3], digits: usize) -> String {
 /// The measured bias into `estimator.repeat_noise`, its other values as configured.
 fn write_repeat_bias(path: &Path, now: &RepeatNoiseConfig, bias: f64) -> Result<()> {
     let value = format!(
-        "{{ enabled: {}, white_px: {}, bias_px_per_m: {bias:.4} }}",
-        now.enabled, now.white_px
+        "{{ enabled: {}, white_px: {}, bias_px_per_m: {bias:.4}, marker_shared: {} }}",
+        now.enabled, now.white_px, now.marker_shared
     );
     edit::set_in_place(path, "estimator", &[("repeat_noise", value)]).map_err(|e| anyhow!("{e}"))
 }

@@ -20,7 +20,8 @@ use crate::landmarks::LandmarkMap;
 use crate::lighting::Light;
 use crate::map_coverage::SurveyLights;
 use crate::mekf::{
-    at_rest, predict, Mat9, Measurement, Mekf, MekfError, MekfParams, State, UpdateReport,
+    at_rest, predict, MarkerNoise, Mat9, Measurement, Mekf, MekfError, MekfParams, State,
+    UpdateReport,
 };
 use crate::rig::BodyMotion;
 
@@ -125,6 +126,9 @@ pub struct RepeatNoise {
     pub bias_px_per_m: f64,
     pub bias_px: f64,
     pub light_px_per_deg: f64,
+    /// Fiducial corners: the part of the held bias a marker's four corners share (RMS ratio,
+    /// 0.5 when independent); `None`: every landmark's bias is its own.
+    pub marker_shared: Option<f64>,
 }
 
 impl RepeatNoise {
@@ -135,6 +139,7 @@ impl RepeatNoise {
             bias_px_per_m: c.bias_px_per_m,
             bias_px: 0.0,
             light_px_per_deg: 0.0,
+            marker_shared: Some(c.marker_shared),
         })
     }
 
@@ -147,6 +152,7 @@ impl RepeatNoise {
             bias_px_per_m: 0.0,
             bias_px: (c.sigma_px.powi(2) - r.white_px.powi(2)).max(0.0).sqrt(),
             light_px_per_deg: r.light_px_per_deg,
+            marker_shared: None,
         })
     }
 
@@ -171,6 +177,25 @@ pub fn repeat_sigma(k: u32, bias: f64, white: f64) -> f64 {
     let (b2, w2) = (bias * bias, white * white);
     let info = |k: u32| if k == 0 { 0.0 } else { 1.0 / (b2 + w2 / k as f64) };
     (1.0 / (info(k) - info(k - 1))).sqrt()
+}
+
+/// The k-th observation's noise of one of marker `id`'s corners whose held bias is `bias`
+/// (per axis), of which the fraction `shared` (RMS ratio) is common to the four corners.
+///
+/// A corner's bias is `s + d_i`: `s` shared, RMS `shared * bias`, and `d_i` summing to zero
+/// over the four, so of variance `3/4 sd^2` per corner with `sd^2` per direction of the
+/// three-dimensional zero-sum subspace: `sd^2 = (1 - shared^2) bias^2 / (3/4)`. In the
+/// direction in which all four move alike (normalized, `(1, 1, 1, 1) / 2`) the bias variance is
+/// `4 shared^2 bias^2`. Each direction then repeats as [`repeat_sigma`] says, with the white
+/// noise independent per corner. `shared = 0.5` gives both `bias^2`: independent corners.
+pub fn marker_noise(id: u32, k: u32, bias: f64, shared: f64, white: f64) -> MarkerNoise {
+    let shift = 2.0 * shared * bias;
+    let shape = bias * ((1.0 - shared * shared) / 0.75).sqrt();
+    MarkerNoise {
+        id,
+        shift_var: repeat_sigma(k, shift, white).powi(2),
+        shape_var: repeat_sigma(k, shape, white).powi(2),
+    }
 }
 
 /// `belief` at frame `from` carried to frame `to`: the filter's prediction, pure. The detector
@@ -280,7 +305,15 @@ impl Estimator {
                     let k = seen.entry(id).or_insert(0);
                     *k += 1;
                     let bias = (scale * r.bias(depth, light_deg)).hypot(map_px);
-                    repeat_sigma(*k, bias, scale * r.white_px)
+                    let white = scale * r.white_px;
+                    match r.marker_shared {
+                        Some(shared) => {
+                            let n = marker_noise(id / 4, *k, bias, shared, white);
+                            meas.marker = Some(n);
+                            ((n.shift_var + 3.0 * n.shape_var) / 4.0).sqrt()
+                        }
+                        None => repeat_sigma(*k, bias, white),
+                    }
                 }
                 None => meas.sigma_px.hypot(map_px),
             };
@@ -395,8 +428,13 @@ mod tests {
     #[test]
     fn repeated_frames_of_a_biased_landmark_add_only_the_information_their_mean_has() {
         // A bias of 0.1 px at 0.5 m.
-        let r =
-            RepeatNoise { white_px: 0.3, bias_px_per_m: 0.2, bias_px: 0.0, light_px_per_deg: 0.0 };
+        let r = RepeatNoise {
+            white_px: 0.3,
+            bias_px_per_m: 0.2,
+            bias_px: 0.0,
+            light_px_per_deg: 0.0,
+            marker_shared: None,
+        };
         // Frame 1: bias and white together.
         let sigma = |k: u32, depth: f64| repeat_sigma(k, r.bias(depth, 0.0), r.white_px);
         assert!((sigma(1, 0.5) - (0.01f64 + 0.09).sqrt()).abs() < 1e-12);
@@ -411,9 +449,19 @@ mod tests {
         // Without a bias, frames are independent: each keeps the white sigma.
         assert!((repeat_sigma(7, 0.0, 0.3) - 0.3).abs() < 1e-12);
         // The parts of the bias add in quadrature: depth, a fixed offset, the light's angle.
-        let n =
-            RepeatNoise { white_px: 0.3, bias_px_per_m: 0.2, bias_px: 0.4, light_px_per_deg: 0.05 };
+        let n = RepeatNoise { bias_px: 0.4, light_px_per_deg: 0.05, ..r };
         assert!((n.bias(0.5, 20.0) - (0.01f64 + 0.16 + 1.0).sqrt()).abs() < 1e-12);
+        // A marker whose corners share half their bias (RMS) is four independent corners.
+        for k in [1u32, 3] {
+            let m = marker_noise(7, k, 0.1, 0.5, 0.3);
+            let alone = repeat_sigma(k, 0.1, 0.3).powi(2);
+            assert!((m.shift_var - alone).abs() < 1e-12 && (m.shape_var - alone).abs() < 1e-12);
+        }
+        // Sharing less, the shift is known better and the shape worse; a corner on its own
+        // keeps the bias it has.
+        let m = marker_noise(7, 1, 0.1, 0.17, 0.0);
+        assert!(m.shift_var < 0.01 && m.shape_var > 0.01);
+        assert!(((m.shift_var + 3.0 * m.shape_var) / 4.0 - 0.01).abs() < 1e-12);
     }
 
     #[test]

@@ -75,7 +75,12 @@ impl MekfParams {
         } else {
             1.0
         };
-        Measurement { landmark: landmark.position, pixel, sigma_px: self.sigma_pixel * scale }
+        Measurement {
+            landmark: landmark.position,
+            pixel,
+            sigma_px: self.sigma_pixel * scale,
+            marker: None,
+        }
     }
 
     pub fn from_config(e: &EstimatorConfig) -> Self {
@@ -144,8 +149,29 @@ impl State {
 pub struct Measurement {
     pub landmark: Vector3<f64>,
     pub pixel: Vector2<f64>,
-    /// 1-sigma pixel noise of this measurement, per axis.
+    /// 1-sigma pixel noise of this measurement, per axis, on its own.
     pub sigma_px: f64,
+    /// The marker this is a corner of, when its error is correlated with its three
+    /// neighbours'; `None`: independent of every other landmark's.
+    pub marker: Option<MarkerNoise>,
+}
+
+/// The noise of a marker's four corners taken together, per pixel axis: in the direction in
+/// which all four err alike (the marker shifted) the variance `shift_var`, in the three in
+/// which their errors cancel (the marker shrunk, grown or sheared) `shape_var`; a corner on its
+/// own has `(shift_var + 3 shape_var) / 4`, its `sigma_px` squared.
+///
+/// With `J` the 8 x 8 matrix of 2 x 2 identities, `J / 4` projects onto "all alike", so
+/// `R = shift_var J / 4 + shape_var (I - J / 4)` and
+/// `R^-1 = I / shape_var + (1 / shift_var - 1 / shape_var) J / 4`: the normal equations need
+/// each corner's terms at `1 / shape_var` plus the four corners' sums once, at the difference.
+/// The four must be consecutive in the batch (the fiducial detector emits them so); a marker
+/// with fewer than four accepted counts its corners as independent, each at its `sigma_px`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MarkerNoise {
+    pub id: u32,
+    pub shift_var: f64,
+    pub shape_var: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -221,6 +247,57 @@ struct Linearization {
     r_sq_sigma: f64,
     accepted: u32,
     gated: u32,
+}
+
+/// A measurement that passed the gate, with its residual, Jacobian and prior innovation.
+struct Passed<'a> {
+    m: &'a Measurement,
+    r: Vector2<f64>,
+    h: SMatrix<f64, 2, 6>,
+    nu: Vector2<f64>,
+}
+
+/// The marker noise of `ms[0..4]` (its variances averaged over the four: they share a depth
+/// and incidence to within a marker's size) when they are one marker's four corners.
+fn whole_marker(ms: &[Passed]) -> Option<(f64, f64)> {
+    let id = ms.first()?.m.marker?.id;
+    let four = ms.get(..4)?;
+    let mut sum = (0.0, 0.0);
+    for p in four {
+        let n = p.m.marker.filter(|n| n.id == id)?;
+        sum = (sum.0 + n.shift_var, sum.1 + n.shape_var);
+    }
+    Some((sum.0 / 4.0, sum.1 / 4.0))
+}
+
+impl Linearization {
+    /// Add a group of measurements whose inverse noise is `I w_own + J (w_all - w_own) / n`
+    /// (`weight = (w_own, w_all)`; `J` the matrix of 2 x 2 identities, `n` the group's size):
+    /// one independent measurement when `n = 1` and both weights are its `1 / sigma^2`, a
+    /// marker's four corners otherwise ([`MarkerNoise`]).
+    fn add(&mut self, group: &[Passed], (w_own, w_all): (f64, f64)) {
+        let mut sums = (SMatrix::<f64, 2, 6>::zeros(), Vector2::zeros(), Vector2::zeros());
+        for p in group {
+            let ht = p.h.transpose() * w_own;
+            self.info += ht * p.h;
+            self.grad += ht * p.r;
+            self.nu_grad += ht * p.nu;
+            self.nu_sq += p.nu.norm_squared() * w_own;
+            self.r_sq += p.r.norm_squared();
+            self.r_sq_sigma += p.r.norm_squared() / (p.m.sigma_px * p.m.sigma_px);
+            self.accepted += 1;
+            sums = (sums.0 + p.h, sums.1 + p.r, sums.2 + p.nu);
+        }
+        let c = (w_all - w_own) / group.len() as f64;
+        if c != 0.0 {
+            let (h, r, nu) = sums;
+            let ht = h.transpose() * c;
+            self.info += ht * h;
+            self.grad += ht * r;
+            self.nu_grad += ht * nu;
+            self.nu_sq += nu.norm_squared() * c;
+        }
+    }
 }
 
 /// The Gauss-Newton system at one iterate.
@@ -448,25 +525,30 @@ impl Mekf {
             accepted: 0,
             gated: 0,
         };
+        let mut passed = Vec::with_capacity(ms.len());
         for (m, &skip) in ms.iter().zip(excluded) {
             let Some((r, h)) = (!skip).then(|| self.residual(&r_bc, &x.p, m)).flatten() else {
                 lin.gated += 1;
                 continue;
             };
             let nu = r + h * e6;
-            let sigma2 = m.sigma_px * m.sigma_px;
-            if self.params.gate_enabled && mahalanobis2(&nu, &h, &pt6, sigma2) > gate {
+            if self.params.gate_enabled
+                && mahalanobis2(&nu, &h, &pt6, m.sigma_px * m.sigma_px) > gate
+            {
                 lin.gated += 1;
                 continue;
             }
-            let ht = h.transpose() / sigma2;
-            lin.info += ht * h;
-            lin.grad += ht * r;
-            lin.nu_grad += ht * nu;
-            lin.nu_sq += nu.norm_squared() / sigma2;
-            lin.r_sq += r.norm_squared();
-            lin.r_sq_sigma += r.norm_squared() / sigma2;
-            lin.accepted += 1;
+            passed.push(Passed { m, r, h, nu });
+        }
+        let mut rest = passed.as_slice();
+        while !rest.is_empty() {
+            let (take, weight) = match whole_marker(rest) {
+                Some((shift_var, shape_var)) => (4, (1.0 / shape_var, 1.0 / shift_var)),
+                None => (1, (rest[0].m.sigma_px.powi(-2), rest[0].m.sigma_px.powi(-2))),
+            };
+            let (group, next) = rest.split_at(take);
+            lin.add(group, weight);
+            rest = next;
         }
         lin
     }
@@ -800,6 +882,7 @@ mod tests {
                 pixel: cam.project(&truth.to_camera(l)).unwrap()
                     + Vector2::new((k as f64 * 1.7).sin() * 0.5, (k as f64 * 2.3).cos() * 0.5),
                 sigma_px: 0.7,
+                marker: None,
             })
             .collect()
     }
@@ -897,6 +980,70 @@ mod tests {
             "{} iterations",
             report.iterations
         );
+    }
+
+    #[test]
+    fn a_markers_corners_weigh_as_their_block_of_the_noise_covariance_says() {
+        // Ten markers of four consecutive corners, their errors correlated: the update equals
+        // the stacked Kalman form with the 8 x 8 block R = shape I + (shift - shape) J / 4.
+        let cam = camera();
+        let (truth, ls) = scene();
+        let (shift, shape) = (0.05, 0.6);
+        let ms: Vec<Measurement> = measure(&cam, &truth, &ls)
+            .into_iter()
+            .enumerate()
+            .map(|(k, m)| Measurement {
+                sigma_px: ((shift + 3.0 * shape) / 4.0f64).sqrt(),
+                marker: Some(MarkerNoise { id: k as u32 / 4, shift_var: shift, shape_var: shape }),
+                ..m
+            })
+            .collect();
+        let prior = State {
+            p: truth.p + Vector3::new(0.004, -0.003, 0.002),
+            v: Vector3::zeros(),
+            q: truth.q * exp_map(&Vector3::new(0.005, -0.004, 0.003)),
+        };
+        let cov = Mekf::initial_covariance(0.01, 0.01, 0.02);
+        let mut f = Mekf::new(params(), cam.clone(), prior, cov);
+        let report = f.update(&ms).unwrap();
+        let post = *f.state();
+        let e = post.boxminus(&prior);
+        let mut jt = Mat9::identity();
+        jt.fixed_view_mut::<3, 3>(TH, TH)
+            .copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
+        let pt = DMatrix::from_column_slice(9, 9, (jt * cov * jt.transpose()).as_slice());
+        let m = ms.len();
+        let mut h = DMatrix::zeros(2 * m, 9);
+        let mut nu = DVector::zeros(2 * m);
+        for (k, meas) in ms.iter().enumerate() {
+            let o = cam.observe(&post.pose(), &meas.landmark).unwrap();
+            let r = meas.pixel - o.pixel + o.h * e;
+            h.view_mut((2 * k, 0), (2, 9)).copy_from(&o.h);
+            nu[2 * k] = r.x;
+            nu[2 * k + 1] = r.y;
+        }
+        let mut r = DMatrix::identity(2 * m, 2 * m) * shape;
+        for i in 0..2 * m {
+            for j in 0..2 * m {
+                if i / 8 == j / 8 && i % 2 == j % 2 {
+                    r[(i, j)] += (shift - shape) / 4.0;
+                }
+            }
+        }
+        let s = &h * &pt * h.transpose() + r;
+        let s_inv = s.try_inverse().unwrap();
+        let p_post = &pt - &pt * h.transpose() * &s_inv * &h * &pt;
+        let nis = (nu.transpose() * &s_inv * &nu)[0];
+        let got = DMatrix::from_column_slice(9, 9, f.covariance().as_slice());
+        let rel = (&got - &p_post).norm() / p_post.norm();
+        assert!(rel < 1e-9, "covariance differs from the Kalman form by {rel:e}");
+        assert!((report.nis - nis).abs() < 1e-6 * nis.max(1.0), "NIS {} vs {nis}", report.nis);
+        // The same corners as independent, each at its own sigma: another covariance.
+        let alone: Vec<Measurement> =
+            ms.iter().map(|m| Measurement { marker: None, ..*m }).collect();
+        let mut g = Mekf::new(params(), cam, prior, cov);
+        g.update(&alone).unwrap();
+        assert!((g.covariance() - f.covariance()).norm() > 1e-3 * f.covariance().norm());
     }
 
     #[test]

@@ -125,7 +125,12 @@ fn main() {
             let sigma = (2.0 * white * white + (per_deg * angle).powi(2)).sqrt();
             let ms: Vec<Measurement> = points
                 .iter()
-                .map(|(l, px)| Measurement { landmark: *l, pixel: *px, sigma_px: sigma })
+                .map(|(l, px)| Measurement {
+                    landmark: *l,
+                    pixel: *px,
+                    sigma_px: sigma,
+                    marker: None,
+                })
                 .collect();
             let mut params = MekfParams::from_config(&config.estimator);
             params.gate_enabled = false;

@@ -422,12 +422,26 @@ pub struct RepeatNoiseConfig {
     pub enabled: bool,
     pub white_px: f64,
     pub bias_px_per_m: f64,
+    /// The part of a corner's held bias that its marker's four corners share (the marker
+    /// shifted), as a ratio of RMS values: 0.5 if the four erred independently, less when
+    /// their errors partly cancel (the marker shrunk or sheared), which barely moves a pose.
+    #[serde(default = "independent_corners")]
+    pub marker_shared: f64,
+}
+
+fn independent_corners() -> f64 {
+    0.5
 }
 
 impl Default for RepeatNoiseConfig {
     /// Off; the values measured on the rendered camera (BENCHMARKS.md).
     fn default() -> Self {
-        RepeatNoiseConfig { enabled: false, white_px: 0.027, bias_px_per_m: 0.135 }
+        RepeatNoiseConfig {
+            enabled: false,
+            white_px: 0.027,
+            bias_px_per_m: 0.135,
+            marker_shared: independent_corners(),
+        }
     }
 }
 
