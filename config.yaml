@@ -197,12 +197,12 @@ natural:                    # natural features (run.mode: natural, or run --mode
   sigma_px: 1.2             # a natural landmark's pixel noise, face-on: the same surface feature found at
                             # another range and scale lands 0.6 to 1.7 px from its map point (rendered sweep)
   min_accepted: 10          # an update, and a PnP without a prior, need this many (fiducials: starvation.min_accepted)
-  # Of sigma_px, white_px is new every frame (ORB's jitter between two frames at rest) and the
-  # rest an offset from the map point held for the station; another light than the map's
-  # survey adds light_px_per_deg per degree between the two, held too (the relief's features
-  # move with the light). Measured: `cargo run --release -p testbed-vision --example
-  # light_shift_probe` (BENCHMARKS.md). Off: every frame independent.
-  repeat_noise: { enabled: true, white_px: 0.3, light_px_per_deg: 0.07 }
+  # Of sigma_px, white_px is new every frame (KLT carries a track between frames at rest to
+  # 0.01 px: natural_repeat_probe) and the rest an offset from the map point held for the
+  # station; another light than the map's survey adds light_px_per_deg per degree between the
+  # two, held too (the relief's features move with the light: light_shift_probe). Examples in
+  # services/vision/examples, output in BENCHMARKS.md. Off: every frame independent.
+  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.07 }
   max_tracks: 800           # at most MAX_OBSERVATIONS (1024), an observation batch
   redetect_below: 400
   marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads

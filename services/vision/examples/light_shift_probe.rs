@@ -6,9 +6,9 @@
 //! body; over the pairs, its mean (the coherent part, which a pose absorbs) and the scatter
 //! about it. Then the pose a solver finds from the second frame's pixels against the first
 //! frame's points, as a filter with a map surveyed under the first light would: its error is
-//! what the light change does to the estimate. The fit's NEES, with the noise
-//! `natural.repeat_noise` gives each pair (both frames' white jitter and the light's term),
-//! tests that model: about 3 when it holds.
+//! what the light change does to the estimate. The fit's NEES, each pair's noise the two
+//! frames' ORB jitter (the first row's scatter) and `natural.repeat_noise.light_px_per_deg`
+//! per degree, tests the light's term: about 3 when it holds.
 //!
 //! `cargo run --release -p testbed-vision --example light_shift_probe -- [STANDOFF_M...]`
 
@@ -79,12 +79,13 @@ fn main() {
     println!("| stand-off (m) | arm / elevation (deg) | angle to the survey's light (deg) | pairs | mean shift (mm) | scatter per axis (mm) | scatter per axis (px) | pose error (mm) | along the line of sight (mm) | NEES of the fit |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
     // The repeat model under test: the shipped natural.repeat_noise.
-    let (white, per_deg) =
-        (config.natural.repeat_noise.white_px, config.natural.repeat_noise.light_px_per_deg);
+    let per_deg = config.natural.repeat_noise.light_px_per_deg;
     let mut changed = Vec::new();
     for &standoff in &standoffs {
         let rail = rig.rail_for_standoff(standoff);
         let (truth, reference) = detect(rail, &survey, 0);
+        // ORB's jitter between two frames detected afresh (per axis, px): the first row's.
+        let mut jitter = 0.0;
         // The first row: the survey's light again, the next frame (its own render noise).
         let settings = [(40.0, 30.0), (50.0, 30.0), (20.0, 30.0), (80.0, 30.0), (40.0, 12.0)];
         let settings = settings.into_iter().chain([(50.0, 12.0), (20.0, 12.0), (80.0, 12.0)]);
@@ -119,10 +120,13 @@ fn main() {
                 }
                 Err(_) => (f64::NAN, f64::NAN),
             };
-            // The filter's view: the pairs as independent measurements with the repeat
-            // model's noise for this light (both frames' white jitter and the light's term),
-            // from a wide prior at the truth; how far the fit lands, in its own sigmas.
-            let sigma = (2.0 * white * white + (per_deg * angle).powi(2)).sqrt();
+            if angle < 1e-9 {
+                jitter = scatter * camera.fx / standoff;
+            }
+            // The filter's view: the pairs as independent measurements with the jitter of two
+            // fresh detections and the light's term, from a wide prior at the truth; how far
+            // the fit lands, in its own sigmas.
+            let sigma = jitter.hypot(per_deg * angle);
             let ms: Vec<Measurement> = points
                 .iter()
                 .map(|(l, px)| Measurement {

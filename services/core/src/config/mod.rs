@@ -645,9 +645,10 @@ pub struct NaturalRepeatConfig {
 }
 
 impl Default for NaturalRepeatConfig {
-    /// Off; the values measured on rendered frames (BENCHMARKS.md, `light_shift_probe`).
+    /// Off; the values measured on rendered frames (BENCHMARKS.md, `natural_repeat_probe`,
+    /// `light_shift_probe`).
     fn default() -> Self {
-        NaturalRepeatConfig { enabled: false, white_px: 0.3, light_px_per_deg: 0.07 }
+        NaturalRepeatConfig { enabled: false, white_px: 0.01, light_px_per_deg: 0.07 }
     }
 }
 
