@@ -412,3 +412,19 @@ fn light_arm_settings_out_of_range() {
         "must lie in [-89, 89]",
     );
 }
+
+#[test]
+fn repeat_models_out_of_range() {
+    assert_rejects(
+        "marker_shared: 0.17 }",
+        "marker_shared: 1.0 }",
+        "estimator.repeat_noise.marker_shared = 1",
+        "strictly between 0 and 1",
+    );
+    assert_rejects(
+        "white_px: 0.01, light_px_per_deg",
+        "white_px: 1.5, light_px_per_deg",
+        "natural.repeat_noise.white_px = 1.5",
+        "new every frame",
+    );
+}

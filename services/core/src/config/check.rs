@@ -363,11 +363,11 @@ impl EstimatorConfig {
         v.at("repeat_noise", |v| {
             v.nonnegative("white_px", rn.white_px);
             v.nonnegative("bias_px_per_m", rn.bias_px_per_m);
-            if !(0.0..1.0).contains(&rn.marker_shared) {
+            if !(rn.marker_shared > 0.0 && rn.marker_shared < 1.0) {
                 v.push(
                     "marker_shared",
                     rn.marker_shared,
-                    "must lie in [0, 1): 0.5 is four corners erring independently",
+                    "must lie strictly between 0 and 1 (0.5: four corners erring independently)",
                 );
             }
             if rn.enabled && rn.white_px + rn.bias_px_per_m <= 0.0 {
