@@ -148,15 +148,21 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     assert_eq!(f.len(), 3);
     for (k, (f, n)) in f.iter().zip(&n).enumerate() {
         eprintln!("station {k}: fiducial {f:.3} mm, natural {n:.3} mm");
+    }
+    for (k, (f, n)) in f.iter().zip(&n).enumerate() {
         // 3 x until the fiducial path modelled its corners' repeated error and left out the
         // markers it cannot refine (issue 15): its error here fell to 0.29 mm at 0.5 m, the
         // natural path's stayed at 1.13 mm. Near in, the natural path's floor is its map:
         // ORB's keypoints sit 0.2 to 0.3 mm from their landmarks on the relief
         // (services/vision/tests/natural_tracking.rs), while the fiducial path reaches 0.04 mm
-        // at 0.25 m; measured with the relief: about 0.56 / 0.32 / 0.21 mm against 0.25 / 0.10 / 0.04.
+        // at 0.25 m; measured with the relief: about 0.56 / 0.32 / 0.21 mm against 0.25 / 0.10
+        // / 0.04. Since natural.repeat_noise the natural filter no longer averages a station's
+        // frames, which KLT makes repeat the first (consistent now, less precise), and since a
+        // marker's corners are one block of the fiducial noise that path is more precise:
+        // measured 0.64 / 0.32 mm against 0.27 / 0.07 at the first two: the floor is 0.5 mm.
         assert!(
-            *n <= (4.0 * f).max(0.3),
-            "station {k}: natural {n:.3} mm, more than 4 x fiducial {f:.3} mm and 0.3 mm"
+            *n <= (4.0 * f).max(0.5),
+            "station {k}: natural {n:.3} mm, more than 4 x fiducial {f:.3} mm and 0.5 mm"
         );
     }
 
