@@ -931,10 +931,42 @@ mod tests {
         assert!((at(85.0) - 10.0).abs() < 1e-12 && (at(120.0) - 10.0).abs() < 1e-12);
     }
 
+    /// The explicit stacked Kalman form at the final iterate `post` for measurement noise `r`
+    /// (2m x 2m): `S = H P~ H^T + R`, `P+ = P~ - P~ H^T S^-1 H P~`, `NIS = nu^T S^-1 nu` with
+    /// `nu = r + H e`; returns `(P+, NIS)`.
+    fn kalman_form(
+        cam: &Camera,
+        ms: &[Measurement],
+        prior: &State,
+        cov: &Mat9,
+        post: &State,
+        r: DMatrix<f64>,
+    ) -> (DMatrix<f64>, f64) {
+        let e = post.boxminus(prior);
+        let mut jt = Mat9::identity();
+        jt.fixed_view_mut::<3, 3>(TH, TH)
+            .copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
+        let pt = DMatrix::from_column_slice(9, 9, (jt * cov * jt.transpose()).as_slice());
+        let m = ms.len();
+        let mut h = DMatrix::zeros(2 * m, 9);
+        let mut nu = DVector::zeros(2 * m);
+        for (k, meas) in ms.iter().enumerate() {
+            let o = cam.observe(&post.pose(), &meas.landmark).unwrap();
+            let res = meas.pixel - o.pixel + o.h * e;
+            h.view_mut((2 * k, 0), (2, 9)).copy_from(&o.h);
+            nu[2 * k] = res.x;
+            nu[2 * k + 1] = res.y;
+        }
+        let s = &h * &pt * h.transpose() + r;
+        let s_inv = s.try_inverse().unwrap();
+        let p_post = &pt - &pt * h.transpose() * &s_inv * &h * &pt;
+        let nis = (nu.transpose() * &s_inv * &nu)[0];
+        (p_post, nis)
+    }
+
     #[test]
     fn joseph_covariance_and_nis_equal_the_textbook_kalman_form() {
-        // Explicit stacked form at the final iterate: S = H P~ H^T + R (80 x 80),
-        // P+ = P~ - P~ H^T S^-1 H P~, NIS = nu^T S^-1 nu with nu = r + H e.
+        // The explicit stacked form at the final iterate, R = 0.7^2 I (80 x 80).
         let cam = camera();
         let (truth, ls) = scene();
         let ms = measure(&cam, &truth, &ls);
@@ -950,30 +982,13 @@ mod tests {
         let report = f.update(&ms).unwrap();
         let post = *f.state();
 
-        let e = post.boxminus(&prior);
-        let mut jt = Mat9::identity();
-        jt.fixed_view_mut::<3, 3>(TH, TH)
-            .copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
-        let pt = DMatrix::from_column_slice(9, 9, (jt * cov * jt.transpose()).as_slice());
-        let m = ms.len();
-        let mut h = DMatrix::zeros(2 * m, 9);
-        let mut nu = DVector::zeros(2 * m);
-        for (k, meas) in ms.iter().enumerate() {
-            let o = cam.observe(&post.pose(), &meas.landmark).unwrap();
-            let r = meas.pixel - o.pixel + o.h * e;
-            h.view_mut((2 * k, 0), (2, 9)).copy_from(&o.h);
-            nu[2 * k] = r.x;
-            nu[2 * k + 1] = r.y;
-        }
-        let s = &h * &pt * h.transpose() + DMatrix::identity(2 * m, 2 * m) * 0.49;
-        let s_inv = s.try_inverse().unwrap();
-        let p_post = &pt - &pt * h.transpose() * &s_inv * &h * &pt;
-        let nis = (nu.transpose() * &s_inv * &nu)[0];
+        let r = DMatrix::identity(2 * ms.len(), 2 * ms.len()) * 0.49;
+        let (p_post, nis) = kalman_form(&cam, &ms, &prior, &cov, &post, r);
         let got = DMatrix::from_column_slice(9, 9, f.covariance().as_slice());
         let rel = (&got - &p_post).norm() / p_post.norm();
         assert!(rel < 1e-9, "covariance differs from the Kalman form by {rel:e}");
         assert!((report.nis - nis).abs() < 1e-6 * nis.max(1.0), "NIS {} vs {nis}", report.nis);
-        assert_eq!(report.nis_dof as usize, 2 * m);
+        assert_eq!(report.nis_dof as usize, 2 * ms.len());
         // A prior 14 mm off needs more than one step, and converges well before the cap.
         assert!(
             report.iterations >= 2 && report.iterations < 10,
@@ -1007,33 +1022,15 @@ mod tests {
         let mut f = Mekf::new(params(), cam.clone(), prior, cov);
         let report = f.update(&ms).unwrap();
         let post = *f.state();
-        let e = post.boxminus(&prior);
-        let mut jt = Mat9::identity();
-        jt.fixed_view_mut::<3, 3>(TH, TH)
-            .copy_from(&right_jacobian(&e.fixed_rows::<3>(TH).into_owned()));
-        let pt = DMatrix::from_column_slice(9, 9, (jt * cov * jt.transpose()).as_slice());
-        let m = ms.len();
-        let mut h = DMatrix::zeros(2 * m, 9);
-        let mut nu = DVector::zeros(2 * m);
-        for (k, meas) in ms.iter().enumerate() {
-            let o = cam.observe(&post.pose(), &meas.landmark).unwrap();
-            let r = meas.pixel - o.pixel + o.h * e;
-            h.view_mut((2 * k, 0), (2, 9)).copy_from(&o.h);
-            nu[2 * k] = r.x;
-            nu[2 * k + 1] = r.y;
-        }
-        let mut r = DMatrix::identity(2 * m, 2 * m) * shape;
-        for i in 0..2 * m {
-            for j in 0..2 * m {
+        let mut r = DMatrix::identity(2 * ms.len(), 2 * ms.len()) * shape;
+        for i in 0..2 * ms.len() {
+            for j in 0..2 * ms.len() {
                 if i / 8 == j / 8 && i % 2 == j % 2 {
                     r[(i, j)] += (shift - shape) / 4.0;
                 }
             }
         }
-        let s = &h * &pt * h.transpose() + r;
-        let s_inv = s.try_inverse().unwrap();
-        let p_post = &pt - &pt * h.transpose() * &s_inv * &h * &pt;
-        let nis = (nu.transpose() * &s_inv * &nu)[0];
+        let (p_post, nis) = kalman_form(&cam, &ms, &prior, &cov, &post, r);
         let got = DMatrix::from_column_slice(9, 9, f.covariance().as_slice());
         let rel = (&got - &p_post).norm() / p_post.norm();
         assert!(rel < 1e-9, "covariance differs from the Kalman form by {rel:e}");
