@@ -169,7 +169,7 @@ fn noise(config_path: &Path, config: &Config, args: &NoiseArgs) -> Result<()> {
     );
     let pooled = n.pooled_px;
     if args.write {
-        edit::set_in_place(config_path, "estimator", &[("sigma_pixel", format!("{pooled:.4}"))])?;
+        edit::set_in_place(config_path, &[("estimator.sigma_pixel", format!("{pooled:.4}"))])?;
         println!("wrote estimator.sigma_pixel: {pooled:.4} into {}", config_path.display());
     }
     Ok(())
@@ -360,22 +360,21 @@ fn solve(config_path: &Path, config: &Config, args: &SolveArgs) -> Result<()> {
         let hfov = 2.0 * (w as f64 / (2.0 * k.fx)).atan().to_degrees();
         edit::set_in_place(
             config_path,
-            "camera",
             &[
-                ("fx_px", format!("{:.2}", k.fx)),
-                ("fy_px", format!("{:.2}", k.fy)),
-                ("cx_px", format!("{:.2}", k.cx)),
-                ("cy_px", format!("{:.2}", k.cy)),
+                ("camera.fx_px", format!("{:.2}", k.fx)),
+                ("camera.fy_px", format!("{:.2}", k.fy)),
+                ("camera.cx_px", format!("{:.2}", k.cx)),
+                ("camera.cy_px", format!("{:.2}", k.cy)),
                 (
-                    "distortion",
+                    "camera.distortion",
                     format!(
                         "{{ k1: {:.6}, k2: {:.6}, p1: {:.6}, p2: {:.6}, k3: {:.6} }}",
                         d[0], d[1], d[2], d[3], d[4]
                     ),
                 ),
-                ("hfov_deg", format!("{hfov:.2}")),
+                ("camera.hfov_deg", format!("{hfov:.2}")),
                 (
-                    "calibrated_at",
+                    "camera.calibrated_at",
                     lock.as_ref().map_or("null".into(), |l| {
                         format!("{{ lens_position: {}, mode: \"{}\" }}", l.lens_position, l.mode)
                     }),

@@ -259,7 +259,7 @@ fn monte_carlo(
         let copy = dir.join("config.yaml");
         std::fs::copy(config_path, &copy)?;
         let seed = config.simulator.seed + k as u64;
-        edit::set_in_place(&copy, "simulator", &[("seed", seed.to_string())])?;
+        edit::set_in_place(&copy, &[("simulator.seed", seed.to_string())])?;
         let c = Config::load(&copy)?;
         println!("calibration {}/{n} (simulator.seed {seed})", k + 1);
         let (fit, _, _) = calibrate(&copy, &c, args, plan, &dir)?;
@@ -844,7 +844,7 @@ fn write_repeat_bias(path: &Path, now: &RepeatNoiseConfig, bias: f64) -> Result<
         "{{ enabled: {}, white_px: {}, bias_px_per_m: {bias:.4}, marker_shared: {} }}",
         now.enabled, now.white_px, now.marker_shared
     );
-    edit::set_in_place(path, "estimator", &[("repeat_noise", value)]).map_err(|e| anyhow!("{e}"))
+    edit::set_in_place(path, &[("estimator.repeat_noise", value)]).map_err(|e| anyhow!("{e}"))
 }
 
 fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Result<()> {
@@ -854,15 +854,14 @@ fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Re
     );
     edit::set_in_place(
         path,
-        "stage",
         &[
-            ("rail_axis", vec3(g.rail_axis, 9)),
-            ("rail_zero_m", format!("{:.7}", g.rail_zero_m)),
-            ("mount_offset_m", vec3(g.mount_offset_m, 7)),
-            ("mount_rotation_deg", vec3(g.mount_rotation_deg, 5)),
-            ("turntable_axis", vec3(g.turntable_axis, 9)),
-            ("turntable_pivot_m", vec3(g.turntable_pivot_m, 7)),
-            ("calibrated", calibrated),
+            ("stage.geometry.rail_axis", vec3(g.rail_axis, 9)),
+            ("stage.geometry.rail_zero_m", format!("{:.7}", g.rail_zero_m)),
+            ("stage.geometry.mount_offset_m", vec3(g.mount_offset_m, 7)),
+            ("stage.geometry.mount_rotation_deg", vec3(g.mount_rotation_deg, 5)),
+            ("stage.geometry.turntable_axis", vec3(g.turntable_axis, 9)),
+            ("stage.geometry.turntable_pivot_m", vec3(g.turntable_pivot_m, 7)),
+            ("stage.geometry.calibrated", calibrated),
         ],
     )
     .map_err(|e| match e {

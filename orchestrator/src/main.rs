@@ -168,8 +168,9 @@ enum ConfigCommand {
     /// Validate the configuration and print every problem with its YAML path.
     Check,
     /// Set values in the config file in place, comments kept, checked before it is written:
-    /// `testbed config set run.light_arm_deg='[20, 50, 80]' run.frames_per_station=6`. A key
-    /// is its top-level section and its name (the first line of that name in the section).
+    /// `testbed config set run.light_arm_deg='[20, 50, 80]' stage.turntable.backlash=0.003`.
+    /// A key is its whole path, also into an inline mapping
+    /// (`estimator.repeat_noise.bias_px_per_m`); all assignments are written or none.
     Set {
         #[arg(required = true, value_name = "SECTION.KEY=VALUE")]
         assignments: Vec<String>,
@@ -205,26 +206,16 @@ fn run_args_of(command: &[String]) -> Result<simulate::RunArgs> {
     }
 }
 
-/// `testbed config set`: every assignment of one section in one edit, each section checked.
+/// `testbed config set`: every assignment in one edit, checked before the file is replaced.
 fn config_set(path: &Path, assignments: &[String]) -> Result<()> {
-    let mut by_section: Vec<(&str, Vec<(&str, String)>)> = Vec::new();
-    for a in assignments {
-        let parsed = a.split_once('=').and_then(|(k, v)| {
-            let (section, key) = k.split_once('.')?;
-            let key = key.rsplit('.').next()?;
-            Some((section, key, v.trim().to_string()))
-        });
-        let Some((section, key, value)) = parsed else {
-            anyhow::bail!("{a:?}: expected SECTION.KEY=VALUE, as in run.frames_per_station=6");
-        };
-        match by_section.iter_mut().find(|(s, _)| *s == section) {
-            Some((_, keys)) => keys.push((key, value)),
-            None => by_section.push((section, vec![(key, value)])),
-        }
-    }
-    for (section, keys) in &by_section {
-        testbed_core::config::edit::set_in_place(path, section, keys)?;
-    }
+    let keys = assignments
+        .iter()
+        .map(|a| match a.split_once('=') {
+            Some((k, v)) if k.contains('.') => Ok((k.trim(), v.trim().to_string())),
+            _ => anyhow::bail!("{a:?}: expected SECTION.KEY=VALUE, as in run.frames_per_station=6"),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    testbed_core::config::edit::set_in_place(path, &keys)?;
     println!("{}: set {}", path.display(), assignments.join(", "));
     Ok(())
 }

@@ -134,6 +134,33 @@ fn an_invalid_config_is_rejected_with_its_path_before_anything_runs() {
 }
 
 #[test]
+fn config_set_edits_the_key_its_whole_path_names_and_names_one_it_cannot_find() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("config.yaml");
+    std::fs::copy(repo().join("config.yaml"), &cfg).unwrap();
+    let c = cfg.to_str().unwrap();
+    let o = testbed(&[
+        "--config",
+        c,
+        "config",
+        "set",
+        "stage.turntable.backlash=0.003",
+        "estimator.repeat_noise.bias_px_per_m=0.2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let edited = testbed_core::Config::load(&cfg).unwrap();
+    let shipped = testbed_core::Config::load(&repo().join("config.yaml")).unwrap();
+    assert_eq!(edited.stage.turntable.backlash, 0.003);
+    assert_eq!(edited.stage.rail.backlash, shipped.stage.rail.backlash, "not the rail's");
+    assert_eq!(edited.estimator.repeat_noise.bias_px_per_m, 0.2);
+    let before = std::fs::read_to_string(&cfg).unwrap();
+    let o = testbed(&["--config", c, "config", "set", "stage.backlash=1"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("no key stage.backlash"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(&cfg).unwrap(), before, "a failed edit writes nothing");
+}
+
+#[test]
 fn landmarks_writes_the_map_from_config() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("map.csv");

@@ -347,7 +347,8 @@ fn each_daemon_killed_mid_station_is_restarted_and_its_station_redone() {
     with_restarts(&config, 5);
     let out = tmp.path().join("run");
     let domain = format!("test-restart-{}", std::process::id());
-    let run = spawn_run(&config, &out, &domain);
+    // Killed with a failed test: it would go on running beside the next tests.
+    let mut run = KillOnDrop(spawn_run(&config, &out, &domain));
     let csv = out.join("run.csv");
     wait_for_lines(&csv, 4);
     let names = ["detect", "estimate", "capture", "stage", "logger"];
@@ -357,8 +358,8 @@ fn each_daemon_killed_mid_station_is_restarted_and_its_station_redone() {
         // Rows flow again before the next fault.
         wait_for_lines(&csv, lines(&csv) + 3);
     }
-    let o = run.wait_with_output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (status, stderr) = run.finish();
+    assert!(status.success(), "{stderr}");
     let m = manifest(&out);
     assert_eq!(m["status"], "ok", "{m}");
     let said = notes(&m);

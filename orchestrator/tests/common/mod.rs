@@ -53,17 +53,56 @@ pub fn pids_of(pattern: &str) -> Vec<i32> {
         .collect()
 }
 
-/// Wait (up to two minutes) until a CSV being written has `n` lines, header included.
+/// Wait (up to two minutes) until a CSV being written has `n` lines, header included. A stall
+/// fails with what the run beside the CSV said: its manifest and its logs' last lines.
 pub fn wait_for_lines(csv: &Path, n: usize) {
     let start = std::time::Instant::now();
-    while std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0) < n {
-        assert!(start.elapsed().as_secs() < 120, "{} never reached {n} lines", csv.display());
+    loop {
+        let have = std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0);
+        if have >= n {
+            return;
+        }
+        if start.elapsed().as_secs() >= 120 {
+            let dir = csv.parent().unwrap();
+            panic!("{} never reached {n} lines (has {have})\n{}", csv.display(), run_story(dir));
+        }
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
 }
 
+/// A run directory's manifest and the last lines of each of its logs, for a failed test.
+pub fn run_story(dir: &Path) -> String {
+    let mut story = format!(
+        "manifest: {}\n",
+        std::fs::read_to_string(dir.join("manifest.json")).unwrap_or_default()
+    );
+    let mut logs: Vec<_> = std::fs::read_dir(dir.join("logs"))
+        .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
+        .unwrap_or_default();
+    logs.sort();
+    for log in logs {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        let tail = lines[lines.len().saturating_sub(15)..].join("\n");
+        story += &format!("--- {} ---\n{tail}\n", log.display());
+    }
+    story
+}
+
 /// A child that cannot outlive a failed test (it would hold the test's output open).
 pub struct KillOnDrop(pub std::process::Child);
+
+impl KillOnDrop {
+    /// Wait for the child to exit by itself: its status and stderr.
+    pub fn finish(&mut self) -> (std::process::ExitStatus, String) {
+        use std::io::Read;
+        let mut err = String::new();
+        if let Some(mut e) = self.0.stderr.take() {
+            e.read_to_string(&mut err).unwrap();
+        }
+        (self.0.wait().unwrap(), err)
+    }
+}
 
 impl Drop for KillOnDrop {
     fn drop(&mut self) {

@@ -11,7 +11,7 @@ use super::{Config, ConfigError};
 pub enum EditError {
     #[error("{file}: cannot read: {err}")]
     Read { file: String, err: std::io::Error },
-    #[error("{file}: no {path} line to replace")]
+    #[error("{file}: no key {path} to replace (a key is its whole path, as nested in the file)")]
     Missing { file: String, path: String },
     #[error("the edited file would be invalid")]
     Invalid(#[from] ConfigError),
@@ -19,39 +19,17 @@ pub enum EditError {
     Write { file: String, err: std::io::Error },
 }
 
-/// `text` with the values of `keys` inside the top-level `section:` block replaced (the first
-/// line of each key there); `Err` names the first key not found.
-pub fn with_values(text: &str, section: &str, keys: &[(&str, String)]) -> Result<String, String> {
-    let mut inside = false;
-    let mut done = vec![false; keys.len()];
-    let lines: Vec<String> = text
-        .lines()
-        .map(|line| {
-            if !line.starts_with(' ') && !line.starts_with('#') && !line.is_empty() {
-                inside = line.trim_end() == format!("{section}:");
-            }
-            let trimmed = line.trim_start();
-            for (k, (key, value)) in keys.iter().enumerate() {
-                if inside && !done[k] && trimmed.starts_with(&format!("{key}:")) {
-                    done[k] = true;
-                    let indent = &line[..line.len() - trimmed.len()];
-                    // Keep the comment in its column where the new value leaves room.
-                    let new = format!("{indent}{key}: {value}");
-                    return match line.find(" #").map(|i| i + 1) {
-                        Some(hash) => format!(
-                            "{new}{}{}",
-                            " ".repeat(hash.saturating_sub(new.len()).max(2)),
-                            &line[hash..]
-                        ),
-                        None => new,
-                    };
-                }
-            }
-            line.to_string()
-        })
-        .collect();
-    if let Some(k) = done.iter().position(|d| !d) {
-        return Err(format!("{section}.{}", keys[k].0));
+/// `text` with the values of `keys` replaced. A key is its whole path, dotted
+/// (`stage.rail.backlash`, `estimator.repeat_noise.bias_px_per_m`): block mappings are
+/// followed by indentation, and a last step may be inside an inline mapping
+/// (`repeat_noise: { enabled: true, bias_px_per_m: 0.135 }`). `Err` names the first key not
+/// found.
+pub fn with_values(text: &str, keys: &[(&str, String)]) -> Result<String, String> {
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    for (key, value) in keys {
+        let path: Vec<&str> = key.split('.').collect();
+        let (i, range) = locate(&lines, &path).ok_or_else(|| key.to_string())?;
+        lines[i] = spliced(&lines[i], range, value);
     }
     let mut out = lines.join("\n");
     if text.ends_with('\n') {
@@ -60,13 +38,104 @@ pub fn with_values(text: &str, section: &str, keys: &[(&str, String)]) -> Result
     Ok(out)
 }
 
-/// Replace the values of `keys` in `section` of the config file at `path`, checked first.
-pub fn set_in_place(path: &Path, section: &str, keys: &[(&str, String)]) -> Result<(), EditError> {
+/// The line holding the value at `path` (top-level section first) and the value's byte range
+/// in it.
+fn locate(lines: &[String], path: &[&str]) -> Option<(usize, std::ops::Range<usize>)> {
+    // The block mapping keys enclosing the current line, with their indentation.
+    let mut enclosing: Vec<(usize, &str)> = Vec::new();
+    for (i, line) in lines.iter().enumerate() {
+        let code = line.split(" #").next().unwrap_or("");
+        let trimmed = code.trim_start();
+        let indent = code.len() - trimmed.len();
+        let Some((key, _)) = trimmed.split_once(':') else { continue };
+        if key.is_empty() || trimmed.starts_with('#') || trimmed.starts_with('-') {
+            continue;
+        }
+        while enclosing.last().is_some_and(|&(at, _)| at >= indent) {
+            enclosing.pop();
+        }
+        enclosing.push((indent, key));
+        let depth = enclosing.len();
+        if depth > path.len() || enclosing.iter().zip(path).any(|(&(_, k), p)| k != *p) {
+            continue;
+        }
+        let value_start = indent + key.len() + 1;
+        let value =
+            value_start + (code.len() - value_start - code[value_start..].trim_start().len());
+        let value_end = code.trim_end().len().max(value);
+        if depth == path.len() {
+            return Some((i, value..value_end));
+        }
+        if depth + 1 == path.len() && code[value..].starts_with('{') {
+            return inline_value(&code[value..value_end], path[depth])
+                .map(|r| (i, r.start + value..r.end + value));
+        }
+    }
+    None
+}
+
+/// The byte range of `key`'s value in the inline mapping `flow` (`{ a: 1, b: [2, 3] }`), at
+/// its top level.
+fn inline_value(flow: &str, key: &str) -> Option<std::ops::Range<usize>> {
+    let (mut depth, mut quoted, mut item) = (0, false, 1);
+    for (at, c) in flow.char_indices() {
+        match c {
+            '"' => quoted = !quoted,
+            _ if quoted => {}
+            '{' | '[' => depth += 1,
+            '}' | ']' => depth -= 1,
+            ',' if depth == 1 => item = at + 1,
+            ':' if depth == 1 && flow[item..at].trim() == key => {
+                let rest = &flow[at + 1..];
+                let start = at + 1 + (rest.len() - rest.trim_start().len());
+                let end = value_end(flow, start);
+                return Some(start..start + flow[start..end].trim_end().len());
+            }
+            _ => {}
+        }
+    }
+    None
+}
+
+/// Where an inline mapping's value starting at `start` ends: the next `,` or `}` outside any
+/// brackets or quotes.
+fn value_end(flow: &str, start: usize) -> usize {
+    let (mut depth, mut quoted) = (0, false);
+    for (at, c) in flow[start..].char_indices() {
+        match c {
+            '"' => quoted = !quoted,
+            _ if quoted => {}
+            '{' | '[' => depth += 1,
+            '}' | ']' if depth > 0 => depth -= 1,
+            ',' | '}' if depth == 0 => return start + at,
+            _ => {}
+        }
+    }
+    flow.len()
+}
+
+/// `line` with the bytes `range` replaced by `value`; a comment after it keeps its column
+/// where the new value leaves room.
+fn spliced(line: &str, range: std::ops::Range<usize>, value: &str) -> String {
+    let comment = line.find(" #").map(|i| i + 1).filter(|&hash| hash >= range.end);
+    let code_end = comment.map_or(line.len(), |hash| hash);
+    let new = format!("{}{value}{}", &line[..range.start], line[range.end..code_end].trim_end());
+    match comment {
+        Some(hash) => {
+            format!("{new}{}{}", " ".repeat(hash.saturating_sub(new.len()).max(2)), &line[hash..])
+        }
+        None => new,
+    }
+}
+
+/// Replace the values of `keys` (whole paths) in the config file at `path`: all of them or,
+/// if one is missing or the result would be invalid, none.
+pub fn set_in_place(path: &Path, keys: &[(&str, String)]) -> Result<(), EditError> {
     let file = path.display().to_string();
     let text =
         std::fs::read_to_string(path).map_err(|err| EditError::Read { file: file.clone(), err })?;
-    let out = with_values(&text, section, keys)
-        .map_err(|path| EditError::Missing { file: file.clone(), path })?;
+    let out =
+        with_values(&text, keys).map_err(|path| EditError::Missing { file: file.clone(), path })?;
     Config::parse(&out, path)?;
     std::fs::write(path, out).map_err(|err| EditError::Write { file, err })
 }
@@ -78,14 +147,48 @@ mod tests {
     #[test]
     fn only_the_value_changes_and_the_comment_keeps_its_column() {
         let text = "# top\nestimator:\n  sigma_pixel: 0.7      # face-on\n  other: 1\nrun:\n  sigma_pixel: 9\n";
-        let out = with_values(text, "estimator", &[("sigma_pixel", "0.1234".into())]).unwrap();
+        let out = with_values(text, &[("estimator.sigma_pixel", "0.1234".into())]).unwrap();
         assert_eq!(
             out,
             "# top\nestimator:\n  sigma_pixel: 0.1234   # face-on\n  other: 1\nrun:\n  sigma_pixel: 9\n"
         );
         assert_eq!(
-            with_values(text, "estimator", &[("missing", "1".into())]),
+            with_values(text, &[("estimator.missing", "1".into())]),
             Err("estimator.missing".into())
+        );
+    }
+
+    #[test]
+    fn a_nested_key_is_found_by_its_whole_path_and_inside_an_inline_mapping() {
+        let text =
+            "stage:\n  rail:\n    backlash: 0.0001   # rail\n  turntable:\n    backlash: 0.002\n\
+                    estimator:\n  repeat: { on: true, bias: 0.135, list: [1, 2] }  # held\n";
+        let out = with_values(
+            text,
+            &[("stage.turntable.backlash", "0.003".into()), ("stage.rail.backlash", "0.5".into())],
+        )
+        .unwrap();
+        assert_eq!(
+            out,
+            "stage:\n  rail:\n    backlash: 0.5      # rail\n  turntable:\n    backlash: 0.003\n\
+             estimator:\n  repeat: { on: true, bias: 0.135, list: [1, 2] }  # held\n"
+        );
+        let out = with_values(
+            text,
+            &[("estimator.repeat.bias", "0.2".into()), ("estimator.repeat.list", "[3]".into())],
+        )
+        .unwrap();
+        let (before, after) = (text.lines().last().unwrap(), out.lines().last().unwrap());
+        assert!(after.starts_with("  repeat: { on: true, bias: 0.2, list: [3] }  "), "{out}");
+        assert_eq!(after.find('#'), before.find('#'), "the comment keeps its column");
+        // The whole path, never its last key elsewhere.
+        assert_eq!(
+            with_values(text, &[("stage.backlash", "1".into())]),
+            Err("stage.backlash".into())
+        );
+        assert_eq!(
+            with_values(text, &[("estimator.repeat.missing", "1".into())]),
+            Err("estimator.repeat.missing".into())
         );
     }
 }
@@ -103,7 +206,7 @@ mod shipped {
         )
         .unwrap();
         std::fs::write(&path, &shipped).unwrap();
-        set_in_place(&path, "estimator", &[("sigma_pixel", "0.1234".into())]).unwrap();
+        set_in_place(&path, &[("estimator.sigma_pixel", "0.1234".into())]).unwrap();
         let after = std::fs::read_to_string(&path).unwrap();
         let changed: Vec<(&str, &str)> =
             shipped.lines().zip(after.lines()).filter(|(a, b)| a != b).collect();
@@ -115,7 +218,7 @@ mod shipped {
         );
         assert_eq!(Config::load(&path).unwrap().estimator.sigma_pixel, 0.1234);
         // An edit that would make the file invalid leaves it alone.
-        let e = set_in_place(&path, "estimator", &[("sigma_pixel", "-1".into())]).unwrap_err();
+        let e = set_in_place(&path, &[("estimator.sigma_pixel", "-1".into())]).unwrap_err();
         assert!(matches!(e, EditError::Invalid(_)), "{e}");
         assert_eq!(std::fs::read_to_string(&path).unwrap(), after);
     }
