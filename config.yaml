@@ -97,7 +97,8 @@ estimator:
     gate_growth: 1.5
     max_gate_factor: 1000.0
     covariance_inflation: 10.0
-  covariance_floor: { position_m: 2.0e-5, attitude_deg: 0.002 }
+  covariance_floor: { position_m: 2.0e-6, attitude_deg: 0.0005 }   # a guard against collapse, below the
+                            # best the filter reaches (7 um, 0.0026 deg at 0.2 m); not the truth's resolution
   initial:
     source: config          # config: offset from the first station's nominal pose; pnp: PnP on the first frame (pipeline)
     position_offset_m: [0.066, -0.066, 0.066]          # 114 mm

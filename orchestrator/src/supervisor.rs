@@ -550,20 +550,42 @@ struct Expect {
 }
 
 impl Services {
-    /// Whether every daemon's port is connected: detect and capture on frames, estimate on
-    /// observations, the logger (if any) and the supervisor on estimates, one server per
-    /// command service. Connections raise no event: callers look every 20 ms.
-    fn ready(&self, e: &Expect) -> bool {
-        let frames_ready = !e.frames
-            || (self.frames.number_of_publishers() == 1
-                && self.frames.number_of_subscribers() >= e.frame_subscribers);
-        frames_ready
-            && self.observations.number_of_publishers() == 1
-            && self.observations.number_of_subscribers() >= 1
-            && self.estimates.number_of_publishers() == 1
-            && self.estimates.number_of_subscribers() >= e.estimate_subscribers
-            && self.stage.number_of_servers() == 1
-            && self.capture.number_of_servers() == 1
+    /// What is not connected yet, empty when every daemon's port is: detect and capture on
+    /// frames, estimate on observations, the logger (if any) and the supervisor on estimates,
+    /// one server per command service. Connections raise no event: callers look every 20 ms.
+    fn unconnected(&self, e: &Expect) -> Vec<String> {
+        let count = |what: &str, n: usize, ok: bool, want: &str| {
+            (!ok).then(|| format!("{what}: {n} (want {want})"))
+        };
+        let (fp, fs) = (self.frames.number_of_publishers(), self.frames.number_of_subscribers());
+        let (op, os) =
+            (self.observations.number_of_publishers(), self.observations.number_of_subscribers());
+        let (ep, es) =
+            (self.estimates.number_of_publishers(), self.estimates.number_of_subscribers());
+        let (stage, capture) = (self.stage.number_of_servers(), self.capture.number_of_servers());
+        [
+            count("frame publishers", fp, !e.frames || fp == 1, "1"),
+            count(
+                "frame subscribers",
+                fs,
+                !e.frames || fs >= e.frame_subscribers,
+                &format!(">= {}", e.frame_subscribers),
+            ),
+            count("observation publishers", op, op == 1, "1"),
+            count("observation subscribers", os, os >= 1, ">= 1"),
+            count("estimate publishers", ep, ep == 1, "1"),
+            count(
+                "estimate subscribers",
+                es,
+                es >= e.estimate_subscribers,
+                &format!(">= {}", e.estimate_subscribers),
+            ),
+            count("stage servers", stage, stage == 1, "1"),
+            count("capture servers", capture, capture == 1, "1"),
+        ]
+        .into_iter()
+        .flatten()
+        .collect()
     }
 }
 
@@ -631,8 +653,10 @@ impl Ports {
 
     /// Reclaim what processes that died left in the domain's services (an attached tool
     /// killed mid-run, a daemon that died): their ports are removed, so no publisher waits on
-    /// a dead subscriber, and listeners of their notifiers get `NOTIFIER_DEAD`.
-    fn clean_up_dead_peers(&self) {
+    /// a dead subscriber, and listeners of their notifiers get `NOTIFIER_DEAD`. Returns how
+    /// many dead processes it could not clean up (another process is cleaning them, or they
+    /// are not ours to clean).
+    fn clean_up_dead_peers(&self) -> u64 {
         let state = self.runner.node().try_cleanup_dead_nodes();
         if state.cleanups > 0 {
             tracing::warn!(
@@ -640,6 +664,7 @@ impl Ports {
                 state.cleanups
             );
         }
+        state.failed_cleanups
     }
 
     fn call_stage(
@@ -718,12 +743,25 @@ impl Launched {
     /// Wait until every port is connected (counting any estimate that arrives meanwhile).
     fn await_ready(&mut self, logs: &Path, progress: &mut Progress) -> Result<()> {
         let deadline = Instant::now() + READY_TIMEOUT;
-        while !self.services.ready(&self.expect) {
+        let (mut last_clean, mut not_cleaned) = (Instant::now(), 0);
+        loop {
+            let unconnected = self.services.unconnected(&self.expect);
+            if unconnected.is_empty() {
+                return Ok(());
+            }
             self.children.check()?;
             self.ports.drain(progress)?;
+            // A dead daemon's ports count until they are reclaimed, and one reclaim may have
+            // found its node still being cleaned by another process: look again.
+            if last_clean.elapsed() >= CHILD_CHECK {
+                last_clean = Instant::now();
+                not_cleaned = self.ports.clean_up_dead_peers();
+            }
             if deadline::expired(Instant::now(), deadline) {
                 bail!(
-                    "the daemons did not connect within {READY_TIMEOUT:?}; see {}",
+                    "the daemons did not connect within {READY_TIMEOUT:?} ({}; dead processes \
+                     not cleaned up: {not_cleaned}); see {}",
+                    unconnected.join(", "),
                     logs.display()
                 );
             }
@@ -732,7 +770,6 @@ impl Launched {
                 bail!("interrupted (SIGINT or SIGTERM) while starting");
             }
         }
-        Ok(())
     }
 }
 

@@ -675,9 +675,11 @@ impl Mekf {
         }
     }
 
-    /// Keep each position and attitude variance above what the hardware can resolve (step
-    /// size, homing repeatability, pixel quantization). Adding to the diagonal keeps `P`
-    /// positive definite.
+    /// Keep each position and attitude variance above the floor: with the starvation
+    /// recovery, what stops a covariance collapsed by large batches from gating everything
+    /// out. Below the filter's nearest-station precision, so it shapes no nominal estimate
+    /// (at 20 um it held the 0.2 m station's reported sigma three times above its 7 um
+    /// error). Raising the diagonal keeps `P` positive definite.
     fn apply_floor(&self, cov: &mut Mat9) {
         let fp = self.params.floor_position_m.powi(2);
         let fth = self.params.floor_attitude_rad.powi(2);

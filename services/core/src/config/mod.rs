@@ -505,7 +505,9 @@ pub struct StarvationConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct CovarianceFloorConfig {
-    /// Smallest 1-sigma the filter may report: what the hardware can resolve.
+    /// Smallest 1-sigma the filter may report: a guard against a covariance collapsed by
+    /// large batches, set below what the filter reaches at its nearest station (the truth's
+    /// own uncertainty is the error budget's, not the estimate's).
     pub position_m: f64,
     pub attitude_deg: f64,
 }
