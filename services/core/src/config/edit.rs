@@ -1,7 +1,8 @@
-//! Editing config.yaml in place, as a person would: the value of a key inside one top-level
-//! section is replaced, and every other line (comments, blank lines, the key's own comment
-//! and indentation) stays as it was. The result must still be a valid config before it
-//! replaces the file.
+//! Editing config.yaml in place, as a person would: the value at a key's whole path
+//! (`stage.turntable.backlash`) is replaced, and every other line (comments, blank lines, the
+//! key's own comment and indentation) stays as it was. The result must still be a valid
+//! config before it replaces the file. Written by hand because a YAML round trip through
+//! serde would drop every comment, and the comments are the config's documentation.
 
 use std::path::Path;
 
