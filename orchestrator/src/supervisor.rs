@@ -554,38 +554,38 @@ impl Services {
     /// frames, estimate on observations, the logger (if any) and the supervisor on estimates,
     /// one server per command service. Connections raise no event: callers look every 20 ms.
     fn unconnected(&self, e: &Expect) -> Vec<String> {
-        let count = |what: &str, n: usize, ok: bool, want: &str| {
-            (!ok).then(|| format!("{what}: {n} (want {want})"))
-        };
-        let (fp, fs) = (self.frames.number_of_publishers(), self.frames.number_of_subscribers());
-        let (op, os) =
-            (self.observations.number_of_publishers(), self.observations.number_of_subscribers());
-        let (ep, es) =
-            (self.estimates.number_of_publishers(), self.estimates.number_of_subscribers());
-        let (stage, capture) = (self.stage.number_of_servers(), self.capture.number_of_servers());
-        [
-            count("frame publishers", fp, !e.frames || fp == 1, "1"),
-            count(
+        let frames = |n: usize| e.frames.then_some(n);
+        // What, how many (None: not expected in this pipeline), how many wanted, at least.
+        let ports = [
+            ("frame publishers", frames(self.frames.number_of_publishers()), 1, false),
+            (
                 "frame subscribers",
-                fs,
-                !e.frames || fs >= e.frame_subscribers,
-                &format!(">= {}", e.frame_subscribers),
+                frames(self.frames.number_of_subscribers()),
+                e.frame_subscribers,
+                true,
             ),
-            count("observation publishers", op, op == 1, "1"),
-            count("observation subscribers", os, os >= 1, ">= 1"),
-            count("estimate publishers", ep, ep == 1, "1"),
-            count(
+            ("observation publishers", Some(self.observations.number_of_publishers()), 1, false),
+            ("observation subscribers", Some(self.observations.number_of_subscribers()), 1, true),
+            ("estimate publishers", Some(self.estimates.number_of_publishers()), 1, false),
+            (
                 "estimate subscribers",
-                es,
-                es >= e.estimate_subscribers,
-                &format!(">= {}", e.estimate_subscribers),
+                Some(self.estimates.number_of_subscribers()),
+                e.estimate_subscribers,
+                true,
             ),
-            count("stage servers", stage, stage == 1, "1"),
-            count("capture servers", capture, capture == 1, "1"),
-        ]
-        .into_iter()
-        .flatten()
-        .collect()
+            ("stage servers", Some(self.stage.number_of_servers()), 1, false),
+            ("capture servers", Some(self.capture.number_of_servers()), 1, false),
+        ];
+        ports
+            .into_iter()
+            .filter_map(|(what, n, want, at_least)| {
+                let n = n?;
+                let ok = if at_least { n >= want } else { n == want };
+                (!ok).then(|| {
+                    format!("{what}: {n}, want {}{want}", if at_least { ">= " } else { "" })
+                })
+            })
+            .collect()
     }
 }
 
