@@ -62,6 +62,12 @@ pub struct RunArgs {
     /// covariance) and report ANEES and NIS against their chi-square bounds.
     #[arg(long, value_name = "N")]
     monte_carlo: Option<u32>,
+    /// With a rendered --monte-carlo: turn the body of each run by an angle drawn uniformly
+    /// in +/- DEG (from the run's seed), added to every `run.turntable_deg`. At one pose the
+    /// image's systematic corner errors are the same in every run, so without it the runs
+    /// share one draw of what the filter models as a random per-station bias.
+    #[arg(long, value_name = "DEG", requires = "monte_carlo", conflicts_with = "direct")]
+    vary_turntable_deg: Option<f64>,
     /// Seed of the simulator's noise (default: simulator.seed from config).
     #[arg(long)]
     seed: Option<u64>,
@@ -160,7 +166,14 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
         if !args.simulate || args.record.is_some() || args.replay.is_some() {
             bail!("--monte-carlo renders each sweep: add --simulate, drop --record and --replay");
         }
-        return rendered_monte_carlo(config_path, config, out, &pipeline, n);
+        return rendered_monte_carlo(
+            config_path,
+            config,
+            out,
+            &pipeline,
+            n,
+            args.vary_turntable_deg,
+        );
     }
     if !args.in_process && args.monte_carlo.is_none() {
         return crate::supervisor::run(config_path, config, out, &pipeline);
@@ -301,7 +314,7 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
 
 /// The direct Monte Carlo: N in-process sweeps, seeds `seed..seed+N`, initial errors drawn.
 fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u32) -> Result<()> {
-    monte_carlo_report(config_path, config, out, seed, n, "direct", |i, runs_dir| {
+    monte_carlo_report(config_path, config, out, seed, n, "direct", None, |i, runs_dir| {
         let opts = DirectRunOptions { seed: seed + i as u64, initial: InitialGuess::Sampled };
         sweep_to_csv(config, &runs_dir.join(format!("run_{i:03}.csv")), &opts, None)
     })
@@ -309,17 +322,28 @@ fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u3
 
 /// The rendered Monte Carlo: N sweeps through the real processes (renderer, detector,
 /// filter), each with its own domain, render-noise seed and initial error drawn from the
-/// initial covariance, each run's directory under `DIR/runs/NNN/`. The renderer already uses
-/// both cores, so the runs go one after another.
+/// initial covariance (and, with `vary_deg`, its own turntable offset), each run's directory
+/// under `DIR/runs/NNN/`. The renderer already uses both cores, so the runs go one after
+/// another.
 fn rendered_monte_carlo(
     config_path: &Path,
     config: &Config,
     out: &Path,
     pipeline: &PipelineOptions,
     n: u32,
+    vary_deg: Option<f64>,
 ) -> Result<()> {
+    if let Some(d) = vary_deg.filter(|d| !(d.is_finite() && *d > 0.0 && *d <= 180.0)) {
+        bail!("--vary-turntable-deg {d}: must be above 0 and at most 180");
+    }
     let seed = pipeline.seed;
-    monte_carlo_report(config_path, config, out, seed, n, "rendered", |i, runs_dir| {
+    let note = vary_deg.map(|d| {
+        format!(
+            "Each run's turntable angles offset by a draw uniform in +/- {d} deg (the runs' \
+             `config.yaml`): the per-station rows pool different views of the body."
+        )
+    });
+    monte_carlo_report(config_path, config, out, seed, n, "rendered", note, |i, runs_dir| {
         let run = PipelineOptions {
             domain: format!("{}-mc{i}", pipeline.domain),
             seed: seed + i as u64,
@@ -327,9 +351,51 @@ fn rendered_monte_carlo(
             ..pipeline.clone()
         };
         let dir = runs_dir.join(format!("{i:03}"));
-        crate::supervisor::run(config_path, config, &dir, &run)?;
+        match vary_deg {
+            None => crate::supervisor::run(config_path, config, &dir, &run)?,
+            Some(d) => {
+                // The run's own config file, so its directory's copy says what it ran.
+                let turned = runs_dir.join(format!("{i:03}.yaml"));
+                let c = turned_config(config_path, config, &turned, turntable_offset(d, run.seed))?;
+                let ran = crate::supervisor::run(&turned, &c, &dir, &run);
+                std::fs::remove_file(&turned)?;
+                ran?
+            }
+        }
         Ok(testbed_analysis::read::read_run_csv(&dir.join("run.csv"))?.rows)
     })
+}
+
+/// A Monte Carlo run's turntable offset (deg), uniform in +/- `max_deg`, from its seed.
+fn turntable_offset(max_deg: f64, seed: u64) -> f64 {
+    use rand::{Rng, SeedableRng};
+    rand_chacha::ChaCha8Rng::seed_from_u64(seed).random_range(-max_deg..=max_deg)
+}
+
+/// `config_path`'s file with every `run.turntable_deg` turned by `offset_deg` (modulo a
+/// turn), written to `to` and loaded from it.
+fn turned_config(
+    config_path: &Path,
+    config: &Config,
+    to: &Path,
+    offset_deg: f64,
+) -> Result<Config> {
+    // Within the table's travel [0, 360): -6 deg is 354.
+    let angles: Vec<String> = config
+        .run
+        .turntable_deg
+        .iter()
+        .map(|a| format!("{:.4}", (a + offset_deg).rem_euclid(360.0)))
+        .collect();
+    let text = std::fs::read_to_string(config_path)
+        .with_context(|| format!("reading {}", config_path.display()))?;
+    let text = testbed_core::config::edit::with_values(
+        &text,
+        &[("run.turntable_deg", format!("[{}]", angles.join(", ")))],
+    )
+    .map_err(|key| anyhow::anyhow!("{}: no key {key}", config_path.display()))?;
+    std::fs::write(to, &text).with_context(|| format!("writing {}", to.display()))?;
+    Ok(Config::load(to)?)
 }
 
 /// Run `one(i, runs_dir)` for i in 0..n and write the report: monte_carlo.json, consistency.csv
@@ -341,6 +407,7 @@ fn monte_carlo_report(
     seed: u64,
     n: u32,
     kind: &str,
+    note: Option<String>,
     mut one: impl FnMut(u32, &Path) -> Result<Vec<RunRow>>,
 ) -> Result<()> {
     if n == 0 {
@@ -371,9 +438,27 @@ fn monte_carlo_report(
     let csv = dir.path.join("consistency.csv");
     monte_carlo::write_consistency_csv(&csv, &c)
         .with_context(|| format!("writing {}", csv.display()))?;
-    let md = report.to_markdown();
+    let md = match note {
+        Some(note) => format!("{}\n{note}\n", report.to_markdown()),
+        None => report.to_markdown(),
+    };
     dir.write_text("summary.md", &md)?;
     dir.finish()?;
     println!("{md}\nwrote {}", dir.path.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_runs_turntable_offset_is_its_seeds_and_within_its_bound() {
+        let offsets: Vec<f64> = (0..200).map(|seed| turntable_offset(15.0, seed)).collect();
+        assert!(offsets.iter().all(|a| a.abs() <= 15.0));
+        assert_eq!(turntable_offset(15.0, 7), turntable_offset(15.0, 7));
+        // Spread over the interval, both signs.
+        let (lo, hi) = offsets.iter().fold((0.0f64, 0.0f64), |(l, h), a| (l.min(*a), h.max(*a)));
+        assert!(lo < -12.0 && hi > 12.0, "{lo} .. {hi}");
+    }
 }

@@ -707,6 +707,7 @@ fn a_rendered_monte_carlo_runs_each_sweep_through_the_processes_and_reports_per_
     let o = testbed()
         .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--monte-carlo", "3"])
         .args(["--out", out.to_str().unwrap(), "--time-scale", "0.02", "--seed", "5"])
+        .args(["--vary-turntable-deg", "10"])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -720,6 +721,17 @@ fn a_rendered_monte_carlo_runs_each_sweep_through_the_processes_and_reports_per_
         })
         .collect();
     assert!(runs.iter().all(|r| r.len() == 12));
+    // Each run turned the body by its own offset within +/- 10 deg, and its config copy says so.
+    let turned: Vec<f64> = runs.iter().map(|r| r[0].turntable_deg).collect();
+    let off = |a: f64| if a > 180.0 { a - 360.0 } else { a };
+    assert!(turned.iter().all(|a| off(*a).abs() <= 10.0 && *a != 0.0), "{turned:?}");
+    assert!(turned[0] != turned[1] && turned[1] != turned[2], "{turned:?}");
+    for (i, a) in turned.iter().enumerate() {
+        let copy =
+            testbed_core::Config::load(&out.join(format!("runs/{i:03}/config.yaml"))).unwrap();
+        // Within half a microstep of the table (0.0225 deg).
+        assert!((copy.run.turntable_deg[0] - a).abs() < 0.012, "run {i}: {a} against its config");
+    }
     // Independent initial errors, drawn from the initial covariance (not the fixed offset).
     let first: Vec<f64> = runs.iter().map(|r| r[0].est_px).collect();
     assert!(first[0] != first[1] && first[1] != first[2], "{first:?}");
@@ -738,4 +750,5 @@ fn a_rendered_monte_carlo_runs_each_sweep_through_the_processes_and_reports_per_
     }
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(md.contains("rendered runs") && md.contains("Per station"), "{md}");
+    assert!(md.contains("offset by a draw uniform in +/- 10 deg"), "{md}");
 }
