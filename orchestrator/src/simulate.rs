@@ -314,7 +314,8 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
 
 /// The direct Monte Carlo: N in-process sweeps, seeds `seed..seed+N`, initial errors drawn.
 fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u32) -> Result<()> {
-    monte_carlo_report(config_path, config, out, seed, n, "direct", None, |i, runs_dir| {
+    let kind = Kind { name: "direct", note: None };
+    monte_carlo_report(config_path, config, out, seed, n, kind, |i, runs_dir| {
         let opts = DirectRunOptions { seed: seed + i as u64, initial: InitialGuess::Sampled };
         sweep_to_csv(config, &runs_dir.join(format!("run_{i:03}.csv")), &opts, None)
     })
@@ -343,7 +344,8 @@ fn rendered_monte_carlo(
              `config.yaml`): the per-station rows pool different views of the body."
         )
     });
-    monte_carlo_report(config_path, config, out, seed, n, "rendered", note, |i, runs_dir| {
+    let kind = Kind { name: "rendered", note };
+    monte_carlo_report(config_path, config, out, seed, n, kind, |i, runs_dir| {
         let run = PipelineOptions {
             domain: format!("{}-mc{i}", pipeline.domain),
             seed: seed + i as u64,
@@ -398,6 +400,12 @@ fn turned_config(
     Ok(Config::load(to)?)
 }
 
+/// Which Monte Carlo it is (`direct`, `rendered`), and what its report adds about its runs.
+struct Kind {
+    name: &'static str,
+    note: Option<String>,
+}
+
 /// Run `one(i, runs_dir)` for i in 0..n and write the report: monte_carlo.json, consistency.csv
 /// (per update) and summary.md (over the sweep and per station).
 fn monte_carlo_report(
@@ -406,8 +414,7 @@ fn monte_carlo_report(
     out: &Path,
     seed: u64,
     n: u32,
-    kind: &str,
-    note: Option<String>,
+    kind: Kind,
     mut one: impl FnMut(u32, &Path) -> Result<Vec<RunRow>>,
 ) -> Result<()> {
     if n == 0 {
@@ -419,7 +426,7 @@ fn monte_carlo_report(
     let bar = progress(n as u64);
     let mut runs = Vec::with_capacity(n as usize);
     for i in 0..n {
-        bar.set_message(format!("{kind} run {i}"));
+        bar.set_message(format!("{} run {i}", kind.name));
         match one(i, &runs_dir) {
             Ok(rows) => runs.push(rows),
             Err(e) => {
@@ -433,12 +440,13 @@ fn monte_carlo_report(
     }
     bar.finish_and_clear();
     let c = consistency(&runs)?;
-    let report = monte_carlo::Report::new(&runs, &c, seed, config.run.steady_state_after, kind);
+    let report =
+        monte_carlo::Report::new(&runs, &c, seed, config.run.steady_state_after, kind.name);
     dir.write_json("monte_carlo.json", &report)?;
     let csv = dir.path.join("consistency.csv");
     monte_carlo::write_consistency_csv(&csv, &c)
         .with_context(|| format!("writing {}", csv.display()))?;
-    let md = match note {
+    let md = match kind.note {
         Some(note) => format!("{}\n{note}\n", report.to_markdown()),
         None => report.to_markdown(),
     };
