@@ -751,4 +751,5 @@ fn a_rendered_monte_carlo_runs_each_sweep_through_the_processes_and_reports_per_
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(md.contains("rendered runs") && md.contains("Per station"), "{md}");
     assert!(md.contains("offset by a draw uniform in +/- 10 deg"), "{md}");
+    assert!(md.contains("| 0 | 0.400 | per run |"), "the table names no one run's angle: {md}");
 }

@@ -138,7 +138,10 @@ impl Band {
 pub struct StationBand {
     pub station: u32,
     pub range_m: f64,
+    /// Run 0's; `turntable_varies` when the runs turned the body differently here
+    /// (`--vary-turntable-deg`).
     pub turntable_deg: f64,
+    pub turntable_varies: bool,
     pub light_level: f64,
     pub light_arm_deg: f64,
     pub light_elevation_deg: f64,
@@ -261,11 +264,15 @@ impl Report {
         );
         for st in &self.stations {
             let b = |x: &Band| format!("{:.2} ({})", x.mean, x.verdict());
+            let turntable = match st.turntable_varies {
+                true => "per run".to_string(),
+                false => format!("{:.1}", st.turntable_deg),
+            };
             s.push_str(&format!(
-                "| {} | {:.3} | {:.1} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} |\n",
+                "| {} | {:.3} | {} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} |\n",
                 st.station,
                 st.range_m,
-                st.turntable_deg,
+                turntable,
                 st.light_level,
                 st.light_arm_deg,
                 st.light_elevation_deg,
@@ -307,6 +314,11 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
                 station,
                 range_m: first.range_m,
                 turntable_deg: first.turntable_deg,
+                turntable_varies: runs.iter().any(|r| {
+                    r.iter().any(|x| {
+                        x.station == station && (x.turntable_deg - first.turntable_deg).abs() > 0.05
+                    })
+                }),
                 light_level: first.light_level,
                 light_arm_deg: first.light_arm_deg,
                 light_elevation_deg: first.light_elevation_deg,
