@@ -27,13 +27,27 @@ pub struct ExportArgs {
     run_dir: PathBuf,
 }
 
-/// The run's own config (its copy beside the CSV) if there is one, else the one given.
+/// The run's own config (its copy beside the CSV) if there is one, else the one given; with
+/// the detection its command chose (`--mode natural` over a copy that says `aruco`).
 fn run_config(csv: &Path, fallback: &Config) -> Result<Config> {
-    let copy = csv.parent().unwrap_or(Path::new(".")).join("config.yaml");
-    if copy.is_file() {
-        Ok(Config::load(&copy)?)
-    } else {
-        Ok(fallback.clone())
+    let dir = csv.parent().unwrap_or(Path::new("."));
+    let copy = dir.join("config.yaml");
+    let config = match copy.is_file() {
+        true => Config::load(&copy)?,
+        false => fallback.clone(),
+    };
+    Ok(as_ran(dir, config))
+}
+
+/// `config` with `run.mode` as the run in `dir` detected (its manifest's command), if it says.
+fn as_ran(dir: &Path, config: Config) -> Config {
+    let detection = crate::run_dir::RunDir::origin(dir)
+        .ok()
+        .and_then(|o| crate::run_args_of(&o.command).ok())
+        .map(|args| args.detection(&config));
+    match detection {
+        Some(d) => crate::supervisor::with_mode(config, &d),
+        None => config,
     }
 }
 
@@ -57,7 +71,7 @@ pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
         &title,
         &rows,
         &summary,
-        config.estimator.sigma_pixel,
+        config.face_on_sigma_px(),
         "",
     )?;
     println!("{md}\nwrote {}", args.out.display());
@@ -109,6 +123,7 @@ pub fn compare(current: &Config, args: &CompareArgs) -> Result<()> {
             );
             current.clone()
         });
+        let config = as_ran(dir, config);
         let (rows, summary) = report::summarize_csv(&dir.join("run.csv"), &config)?;
         let label = dir
             .file_name()

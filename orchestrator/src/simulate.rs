@@ -83,6 +83,11 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
+    /// The detection these options select over `config`'s `run.mode`.
+    pub fn detection(&self, config: &Config) -> Detection {
+        self.detection.resolve(config)
+    }
+
     /// What feeds the estimator: the one place the frame-source flags are read.
     fn input(&self) -> Input {
         let camera = |source| Input::Frames { source, replay: None };
@@ -304,7 +309,7 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
         "Direct simulated sweep",
         &rows,
         &summary,
-        config.estimator.sigma_pixel,
+        config.face_on_sigma_px(),
         &extra,
     )?;
     dir.finish()?;

@@ -470,6 +470,16 @@ fn execute(
     }
 }
 
+/// `config` with `run.mode` as `detection` (a run's `--mode` wins over its config's): what
+/// the summary assumes a face-on landmark's noise to be follows it.
+pub fn with_mode(mut config: Config, detection: &Detection) -> Config {
+    config.run.mode = match detection {
+        Detection::Aruco => testbed_core::config::Mode::Aruco,
+        Detection::Natural(_) => testbed_core::config::Mode::Natural,
+    };
+    config
+}
+
 /// Check run.csv against every estimate the supervisor received, then the summary and the
 /// figures.
 fn summarize(
@@ -478,6 +488,7 @@ fn summarize(
     progress: &Progress,
     opts: &PipelineOptions,
 ) -> Result<()> {
+    let config = &with_mode(config.clone(), &opts.detection);
     let csv = dir.path.join("run.csv");
     let data = testbed_analysis::read::read_run_csv(&csv)?;
     for note in progress::check_rows(&data.rows, progress)? {
@@ -507,7 +518,7 @@ fn summarize(
         &opts.title(config),
         &rows,
         &summary,
-        config.estimator.sigma_pixel,
+        config.face_on_sigma_px(),
         "",
     )?;
     println!("{md}\nwrote {}", dir.path.display());

@@ -133,6 +133,16 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
         serde_json::from_slice(&std::fs::read(nat.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["association"]["wrong"].as_u64(), Some(wrong as u64));
     assert_eq!(summary["association"]["global_frames"].as_u64(), Some(global as u64));
+    // Its residuals are set against a natural feature's assumed noise, not a corner's: by the
+    // supervisor, and by `analyze` from the run's command (its config copy says aruco).
+    let natural_sigma = testbed_core::Config::load(&config).unwrap().natural.sigma_px;
+    assert_eq!(summary["sigma_pixel_assumed"].as_f64(), Some(natural_sigma));
+    let again = tmp.path().join("natural_analyzed");
+    let o = testbed(&config, &["analyze", &s(&nat.join("run.csv")), "--out", &s(&again)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let analyzed: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(again.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(analyzed["sigma_pixel_assumed"].as_f64(), Some(natural_sigma));
     // Steady-state error per station, natural against fiducial (each run's summary.json).
     let stations = |dir: &Path| -> Vec<f64> {
         let v: serde_json::Value =

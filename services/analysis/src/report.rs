@@ -27,7 +27,7 @@ impl SummaryParams {
         SummaryParams {
             steady_state_after: config.run.steady_state_after,
             converged_position_m: config.run.converged_position_m,
-            sigma_pixel: config.estimator.sigma_pixel,
+            sigma_pixel: config.face_on_sigma_px(),
         }
     }
 }

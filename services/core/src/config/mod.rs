@@ -877,6 +877,15 @@ impl ConfigError {
 }
 
 impl Config {
+    /// The pixel noise a face-on landmark is assumed to have in this config's `run.mode`: a
+    /// corner's `estimator.sigma_pixel`, or a natural feature's `natural.sigma_px`.
+    pub fn face_on_sigma_px(&self) -> f64 {
+        match self.run.mode {
+            Mode::Aruco => self.estimator.sigma_pixel,
+            Mode::Natural => self.natural.sigma_px,
+        }
+    }
+
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|err| ConfigError::Io { file: path.to_owned(), err })?;
