@@ -40,15 +40,15 @@ fn run_config(csv: &Path, fallback: &Config) -> Result<Config> {
 }
 
 /// `config` with `run.mode` as the run in `dir` detected (its manifest's command), if it says.
-fn as_ran(dir: &Path, config: Config) -> Config {
-    let detection = crate::run_dir::RunDir::origin(dir)
+fn as_ran(dir: &Path, mut config: Config) -> Config {
+    let mode = crate::run_dir::RunDir::origin(dir)
         .ok()
         .and_then(|o| crate::run_args_of(&o.command).ok())
-        .map(|args| args.detection(&config));
-    match detection {
-        Some(d) => crate::supervisor::with_mode(config, &d),
-        None => config,
+        .map(|args| args.detection(&config).mode());
+    if let Some(mode) = mode {
+        config.run.mode = mode;
     }
+    config
 }
 
 /// Say so, and mark the manifest, when the run in `dir` was aborted.

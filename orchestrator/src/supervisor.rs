@@ -470,16 +470,6 @@ fn execute(
     }
 }
 
-/// `config` with `run.mode` as `detection` (a run's `--mode` wins over its config's): what
-/// the summary assumes a face-on landmark's noise to be follows it.
-pub fn with_mode(mut config: Config, detection: &Detection) -> Config {
-    config.run.mode = match detection {
-        Detection::Aruco => testbed_core::config::Mode::Aruco,
-        Detection::Natural(_) => testbed_core::config::Mode::Natural,
-    };
-    config
-}
-
 /// Check run.csv against every estimate the supervisor received, then the summary and the
 /// figures.
 fn summarize(
@@ -488,7 +478,10 @@ fn summarize(
     progress: &Progress,
     opts: &PipelineOptions,
 ) -> Result<()> {
-    let config = &with_mode(config.clone(), &opts.detection);
+    // The summary's assumed face-on noise follows the mode the run used (`--mode` wins).
+    let mut ran = config.clone();
+    ran.run.mode = opts.detection.mode();
+    let config = &ran;
     let csv = dir.path.join("run.csv");
     let data = testbed_analysis::read::read_run_csv(&csv)?;
     for note in progress::check_rows(&data.rows, progress)? {

@@ -332,10 +332,6 @@ fn wait_for_file(path: &Path) {
     }
 }
 
-fn lines(csv: &Path) -> usize {
-    std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0)
-}
-
 fn notes(m: &serde_json::Value) -> String {
     m["notes"].as_array().unwrap().iter().filter_map(|n| n.as_str()).collect::<Vec<_>>().join("\n")
 }

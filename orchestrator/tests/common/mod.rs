@@ -58,7 +58,7 @@ pub fn pids_of(pattern: &str) -> Vec<i32> {
 pub fn wait_for_lines(csv: &Path, n: usize) {
     let start = std::time::Instant::now();
     loop {
-        let have = std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0);
+        let have = lines(csv);
         if have >= n {
             return;
         }
@@ -68,6 +68,11 @@ pub fn wait_for_lines(csv: &Path, n: usize) {
         }
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
+}
+
+/// Lines in a CSV being written (0 before it exists).
+pub fn lines(csv: &Path) -> usize {
+    std::fs::read_to_string(csv).map(|t| t.lines().count()).unwrap_or(0)
 }
 
 /// A run directory's manifest and the last lines of each of its logs, for a failed test.

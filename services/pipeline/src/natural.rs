@@ -35,6 +35,14 @@ impl Detection {
         }
     }
 
+    /// The `run.mode` this detection is.
+    pub fn mode(&self) -> Mode {
+        match self {
+            Detection::Aruco => Mode::Aruco,
+            Detection::Natural(_) => Mode::Natural,
+        }
+    }
+
     /// The filter's parameters on this path: natural landmarks carry their own pixel noise
     /// and need more of them per update (`natural.sigma_px`, `natural.min_accepted`).
     pub fn filter_params(&self, config: &Config) -> MekfParams {

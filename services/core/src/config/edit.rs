@@ -76,43 +76,28 @@ fn locate(lines: &[String], path: &[&str]) -> Option<(usize, std::ops::Range<usi
 }
 
 /// The byte range of `key`'s value in the inline mapping `flow` (`{ a: 1, b: [2, 3] }`), at
-/// its top level.
+/// its top level: from after its `key:` to the next `,` or `}` outside brackets and quotes.
 fn inline_value(flow: &str, key: &str) -> Option<std::ops::Range<usize>> {
-    let (mut depth, mut quoted, mut item) = (0, false, 1);
+    let (mut depth, mut quoted, mut item, mut start) = (0, false, 1, None);
     for (at, c) in flow.char_indices() {
         match c {
             '"' => quoted = !quoted,
             _ if quoted => {}
+            ',' | '}' if depth == 1 && start.is_some() => {
+                let s: usize = start?;
+                return Some(s..s + flow[s..at].trim_end().len());
+            }
             '{' | '[' => depth += 1,
             '}' | ']' => depth -= 1,
             ',' if depth == 1 => item = at + 1,
-            ':' if depth == 1 && flow[item..at].trim() == key => {
+            ':' if depth == 1 && start.is_none() && flow[item..at].trim() == key => {
                 let rest = &flow[at + 1..];
-                let start = at + 1 + (rest.len() - rest.trim_start().len());
-                let end = value_end(flow, start);
-                return Some(start..start + flow[start..end].trim_end().len());
+                start = Some(at + 1 + (rest.len() - rest.trim_start().len()));
             }
             _ => {}
         }
     }
     None
-}
-
-/// Where an inline mapping's value starting at `start` ends: the next `,` or `}` outside any
-/// brackets or quotes.
-fn value_end(flow: &str, start: usize) -> usize {
-    let (mut depth, mut quoted) = (0, false);
-    for (at, c) in flow[start..].char_indices() {
-        match c {
-            '"' => quoted = !quoted,
-            _ if quoted => {}
-            '{' | '[' => depth += 1,
-            '}' | ']' if depth > 0 => depth -= 1,
-            ',' | '}' if depth == 0 => return start + at,
-            _ => {}
-        }
-    }
-    flow.len()
 }
 
 /// `line` with the bytes `range` replaced by `value`; a comment after it keeps its column
