@@ -1,17 +1,22 @@
 //! `testbed map build`: the natural map from a fiducial run whose frames were recorded
 //! (`testbed run --simulate --record RUN_DIR/frames --out RUN_DIR`). Each frame is cast from
 //! the run's estimated pose (the fiducial filter's, good to a fraction of a millimetre) onto
-//! the ellipsoid; see `testbed_vision::map_build`. On a simulated run the truth is exact, so
-//! every landmark is also checked against where its keypoints really are.
+//! the ellipsoid; see `testbed_vision::map_build`. Each frame's light (its arm setting at its
+//! turntable angle) keeps its own landmarks. On a simulated run the truth is exact, so every
+//! landmark is also checked against where its keypoints really are.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
+use nalgebra::Vector3;
 use testbed_core::body::Body;
 use testbed_core::camera::Camera;
-use testbed_core::natural_map::{NaturalMap, Provenance};
+use testbed_core::lighting::Light;
+use testbed_core::natural_map::{ByLight, NaturalMap, Provenance};
+use testbed_core::record::RunRow;
+use testbed_core::rig::Rig;
 use testbed_core::Config;
 use testbed_pipeline::frames_dir::{read_index, read_png_into};
 use testbed_vision::frame::borrow_mono8;
@@ -64,6 +69,18 @@ pub fn truth_quantiles(map: &NaturalMap) -> Option<(f64, f64, f64, usize)> {
     Some((q(0.5), q(0.95), e[e.len() - 1], e.len()))
 }
 
+/// Where a frame's light was in the body frame, as the rig believes it; `None` for a run.csv
+/// from before the light's setting was recorded.
+fn survey_light(rig: &Rig, distance_m: f64, r: &RunRow) -> Option<Vector3<f64>> {
+    let light = Light {
+        level: r.light_level,
+        arm_rad: r.light_arm_deg.to_radians(),
+        elevation_rad: r.light_elevation_deg.to_radians(),
+    };
+    (light.arm_rad.is_finite() && light.elevation_rad.is_finite())
+        .then(|| rig.light_position_body(&light, distance_m, r.turntable_deg.to_radians()))
+}
+
 pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
     if args.out.exists() {
         bail!(
@@ -85,12 +102,13 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
     let (w, h) = (config.camera.width_px, config.camera.height_px);
     let index = read_index(&frames_dir, w, h)?;
     let rows = testbed_analysis::read::read_run_csv(&args.from.join("run.csv"))?.rows;
-    let by_seq: std::collections::HashMap<u64, &testbed_core::record::RunRow> =
+    let by_seq: std::collections::HashMap<u64, &RunRow> =
         rows.iter().map(|r| (r.frame_seq, r)).collect();
 
     // Keypoints are cast onto the surface as printed: its relief too.
     let body = Body::from_config(&config.body)?.with_relief(&config.body, &config.simulator.render);
     let mut builder = MapBuilder::new(&config.natural, body, Camera::from_config(&config.camera))?;
+    let rig = Rig::from_config(&config.stage.geometry);
     let mb = &config.natural.map_build;
     let bar = indicatif::ProgressBar::new(index.len() as u64);
     let mut pixels = vec![0u8; w as usize * h as usize];
@@ -109,7 +127,14 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
         read_png_into(&frames_dir.join(&f.file), w, h, &mut pixels)?;
         let mat = borrow_mono8(&pixels, w as usize, h as usize)?;
         let truth = r.truth();
-        builder.add_frame(&mat, &r.estimate(), simulated.then_some(&truth), f.station)?;
+        let light = survey_light(&rig, config.light.distance_m, r);
+        builder.add_frame(
+            &mat,
+            &r.estimate(),
+            simulated.then_some(&truth),
+            f.station,
+            light.as_ref(),
+        )?;
         used += 1;
     }
     bar.finish_and_clear();
@@ -148,8 +173,23 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
         let n = map.landmarks.iter().filter(|l| l.triangulated).count();
         println!("{n} of {} landmarks triangulated (the rest had under {} deg of parallax and stay on the ellipsoid)", map.landmarks.len(), config.natural.map_build.min_parallax_deg);
     }
+    print_lights(&map);
     print_truth(&map);
     Ok(())
+}
+
+fn print_lights(map: &NaturalMap) {
+    let by = ByLight::new(map);
+    match by.directions().count() {
+        0 => println!("the survey did not record its light: one set of landmarks for every light"),
+        n => println!(
+            "surveyed under {n} lights (arm setting at turntable angle), each with its own landmarks: {}",
+            by.directions()
+                .map(|d| by.for_light(Some(d)).len().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
 }
 
 fn print_truth(map: &NaturalMap) {
@@ -184,6 +224,7 @@ pub fn show(path: &Path) -> Result<()> {
             o[o.len() / 2]
         }
     );
+    print_lights(&map);
     print_truth(&map);
     Ok(())
 }

@@ -245,6 +245,7 @@ fn a_damaged_natural_map_is_refused_before_anything_starts() {
                 truth_error_m: f64::NAN,
                 triangulated: false,
                 surface_offset_m: 0.0,
+                survey_light: None,
             })
             .collect(),
     };

@@ -225,19 +225,22 @@ pub fn guided_match(
     unique(pairs)
 }
 
-/// Matching without a prior: every keypoint against the whole map (ratio test over all
-/// landmarks). Expect outliers; PnP with RANSAC decides.
+/// Matching without a prior: every keypoint against every landmark of `map` (ratio test over
+/// all of them). `descriptors[id]` is landmark `id`'s. Expect outliers; PnP with RANSAC
+/// decides.
 pub fn global_match(
     features: &[Feature],
+    map: &LandmarkMap,
     descriptors: &[Descriptor],
     cfg: &AssociationConfig,
 ) -> Vec<(usize, u32)> {
+    let candidates =
+        || map.iter().filter_map(|l| descriptors.get(l.id as usize).map(|d| (l.id as usize, *d)));
     let pairs = features
         .iter()
         .enumerate()
         .filter_map(|(k, f)| {
-            let (id, best, second) =
-                two_best(&f.descriptor, descriptors.iter().copied().enumerate())?;
+            let (id, best, second) = two_best(&f.descriptor, candidates())?;
             passes(best, second, cfg).then_some((k, id as u32, best))
         })
         .collect();
@@ -294,7 +297,18 @@ mod tests {
         assert_eq!(guided_match(&features, &predicted, &map, &c), vec![(0, 0)]);
         // Globally, the keypoint far away is landmark 1; the two near landmark 0 both prefer
         // it, and only the closer descriptor keeps it.
-        let g = global_match(&features, &map, &c);
+        let all = LandmarkMap::new(
+            (0..3)
+                .map(|id| crate::landmarks::Landmark {
+                    id,
+                    marker: None,
+                    position: Vector3::zeros(),
+                    normal: Vector3::z(),
+                })
+                .collect(),
+        )
+        .unwrap();
+        let g = global_match(&features, &all, &map, &c);
         assert!(g.contains(&(1, 1)) && g.contains(&(0, 0)) && g.len() == 2, "{g:?}");
     }
 

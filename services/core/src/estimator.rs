@@ -523,12 +523,11 @@ mod tests {
         // A first observation keeps natural.sigma_px: white and held parts together.
         let first = repeat_sigma(1, repeat.bias(0.3, 0.0), repeat.white_px);
         assert!((first - natural.sigma_px).abs() < 1e-12);
-        let survey = crate::map_coverage::Survey {
-            stations_m: vec![0.3],
-            turntable_deg: vec![0.0],
-            lights_deg: vec![(40.0, 30.0)],
-        };
-        let lights = SurveyLights::new(&survey, rig.clone(), config.light.distance_m);
+        let d = config.light.distance_m;
+        let arm_40_el_30 =
+            Light { level: 1.0, arm_rad: 40f64.to_radians(), elevation_rad: 30f64.to_radians() };
+        let lights =
+            SurveyLights::new([rig.light_position_body(&arm_40_el_30, d, 0.0)], rig.clone(), d);
         let model = Model { repeat: Some(repeat), survey_lights: lights, ..model };
         let under = |arm: f64, el: f64, frames: u64| {
             let light =

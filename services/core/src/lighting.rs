@@ -78,6 +78,11 @@ pub struct Shadows<'a> {
 }
 
 impl Shadows<'_> {
+    /// The LED panel's centre, body frame.
+    pub fn light(&self) -> &Vector3<f64> {
+        &self.light
+    }
+
     /// A surface point (a landmark) that at least half the LED panel reaches.
     pub fn lit(&self, x: &Vector3<f64>) -> bool {
         self.body.lit_fraction(x, &self.light, self.radius_m) >= 0.5

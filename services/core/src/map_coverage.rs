@@ -58,10 +58,11 @@ impl Survey {
     }
 }
 
-/// Where the survey's light came from as the body saw it: each surveyed light setting at each
-/// surveyed turntable angle, as a direction from the body's centre. A run's light is as far
-/// from the survey's as the nearest of these: the same arm at another turntable angle can light
-/// the body as the survey did.
+/// Where the survey's light came from as the body saw it: each surveyed light (arm setting
+/// and turntable angle together) as a direction from the body's centre, as the natural map
+/// keeps them ([`crate::natural_map::ByLight`]). A run's light is as far from the survey's as
+/// the nearest of these: the same arm at another turntable angle can light the body as the
+/// survey did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SurveyLights {
     rig: Rig,
@@ -70,24 +71,14 @@ pub struct SurveyLights {
 }
 
 impl SurveyLights {
-    /// `None` when the survey did not record its light. The survey's light is placed with the
+    /// `None` when the survey did not record its light. A frame's light is placed with the
     /// run's rig geometry and light distance: one rig surveys and runs.
-    pub fn new(survey: &Survey, rig: Rig, distance_m: f64) -> Option<SurveyLights> {
-        let directions: Vec<_> = survey
-            .lights_deg
-            .iter()
-            .flat_map(|&(arm, elevation)| {
-                let light = Light {
-                    level: 1.0,
-                    arm_rad: arm.to_radians(),
-                    elevation_rad: elevation.to_radians(),
-                };
-                let rig = &rig;
-                survey.turntable_deg.iter().map(move |t| {
-                    rig.light_position_body(&light, distance_m, t.to_radians()).normalize()
-                })
-            })
-            .collect();
+    pub fn new(
+        directions: impl IntoIterator<Item = Vector3<f64>>,
+        rig: Rig,
+        distance_m: f64,
+    ) -> Option<SurveyLights> {
+        let directions: Vec<_> = directions.into_iter().map(|d| d.normalize()).collect();
         (!directions.is_empty()).then_some(SurveyLights { rig, distance_m, directions })
     }
 
@@ -220,17 +211,16 @@ mod tests {
         )
         .unwrap();
         let rig = Rig::from_config(&config.stage.geometry);
-        let survey = Survey {
-            stations_m: vec![0.3],
-            turntable_deg: vec![0.0, 90.0],
-            lights_deg: vec![(40.0, 30.0)],
-        };
-        let lights = SurveyLights::new(&survey, rig, config.light.distance_m).unwrap();
         let light = |arm: f64, el: f64| Light {
             level: 0.5,
             arm_rad: arm.to_radians(),
             elevation_rad: el.to_radians(),
         };
+        // Surveyed under arm 40 / el 30 at turntable 0 and 90 deg.
+        let d = config.light.distance_m;
+        let surveyed =
+            [0.0, 90f64.to_radians()].map(|t| rig.light_position_body(&light(40.0, 30.0), d, t));
+        let lights = SurveyLights::new(surveyed, rig, d).unwrap();
         // The surveyed setting, at either surveyed angle: 0.
         assert!(lights.angle_deg(&light(40.0, 30.0), 0.0) < 1e-6);
         assert!(lights.angle_deg(&light(40.0, 30.0), 90f64.to_radians()) < 1e-6);
@@ -243,7 +233,6 @@ mod tests {
         let round = lights.angle_deg(&light(130.0, 30.0), 90f64.to_radians());
         let other = lights.angle_deg(&light(130.0, 30.0), 0.0);
         assert!(round < other, "{round} {other}");
-        let none = Survey { lights_deg: vec![], ..survey };
-        assert_eq!(SurveyLights::new(&none, Rig::from_config(&config.stage.geometry), 1.0), None);
+        assert_eq!(SurveyLights::new([], Rig::from_config(&config.stage.geometry), 1.0), None);
     }
 }

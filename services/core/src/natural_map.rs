@@ -5,6 +5,10 @@
 //! how it checked against the truth), so a map cannot be mistaken for another body's, and a
 //! damaged one is refused rather than read. Every value is checked on load (finite, unit
 //! normals, non-negative scatter), naming the landmark.
+//!
+//! A landmark belongs to the light it was surveyed under ([`ByLight`]): a relief feature's
+//! apparent centroid moves with the light, so one feature surveyed under several lights is
+//! one landmark per light, and a frame uses those of the surveyed light nearest its own.
 
 use std::path::Path;
 
@@ -12,6 +16,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::landmarks::{Landmark, LandmarkMap};
+use crate::lighting::angle;
 
 /// An ORB descriptor: 256 bits.
 pub type Descriptor = [u8; 32];
@@ -21,8 +26,8 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
 }
 
 const MAGIC: &[u8; 8] = b"TBNATMAP";
-/// 3: a CRC-32 of the payload follows the version.
-const FORMAT: u32 = 3;
+/// 3: a CRC-32 of the payload follows the version. 4: each landmark's survey light.
+const FORMAT: u32 = 4;
 /// Magic, format, checksum.
 const HEADER: usize = 16;
 
@@ -46,6 +51,10 @@ pub struct NaturalLandmark {
     /// far outside the ellipsoid that put it along the normal (m).
     pub triangulated: bool,
     pub surface_offset_m: f64,
+    /// The light it was surveyed under: the unit direction from the body's centre toward the
+    /// LED panel, in the body frame (the arm's setting and the turntable's angle together).
+    /// `None` when the survey's run did not record its light.
+    pub survey_light: Option<[f64; 3]>,
 }
 
 /// Where a map came from.
@@ -154,6 +163,12 @@ impl NaturalMap {
                     format!("scatter_m {} is not a non-negative length", l.scatter_m),
                 ));
             }
+            if let Some(d) = l.survey_light {
+                let n = Vector3::from(d).norm();
+                if !n.is_finite() || (n - 1.0).abs() > 1e-6 {
+                    return Err(bad(id, format!("survey_light {d:?} is not a unit vector")));
+                }
+            }
             if !l.surface_offset_m.is_finite() {
                 return Err(bad(
                     id,
@@ -211,6 +226,66 @@ impl NaturalMap {
     }
 }
 
+/// A map's landmarks kept apart by the light they were surveyed under, one sub-map per
+/// surveyed light (ids are the whole map's). Landmarks of an unrecorded light belong to every
+/// sub-map.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ByLight {
+    all: LandmarkMap,
+    /// Each surveyed light's direction (unit, body frame) and its landmarks.
+    lights: Vec<(Vector3<f64>, LandmarkMap)>,
+}
+
+impl ByLight {
+    pub fn new(map: &NaturalMap) -> ByLight {
+        let all = map.landmark_map();
+        let mut directions: Vec<Vector3<f64>> = Vec::new();
+        for d in map.landmarks.iter().filter_map(|l| l.survey_light) {
+            let d = Vector3::from(d);
+            if !directions.contains(&d) {
+                directions.push(d);
+            }
+        }
+        let lights = directions
+            .into_iter()
+            .map(|d| {
+                let members = all
+                    .iter()
+                    .zip(&map.landmarks)
+                    .filter(|(_, l)| l.survey_light.is_none_or(|s| Vector3::from(s) == d))
+                    .map(|(x, _)| *x)
+                    .collect();
+                // A subset of a map with unique ids has unique ids.
+                (d, LandmarkMap::new(members).unwrap_or_default())
+            })
+            .collect();
+        ByLight { all, lights }
+    }
+
+    /// Every landmark.
+    pub fn all(&self) -> &LandmarkMap {
+        &self.all
+    }
+
+    /// The surveyed lights' directions (unit, body frame); empty when the survey did not
+    /// record its light.
+    pub fn directions(&self) -> impl Iterator<Item = &Vector3<f64>> {
+        self.lights.iter().map(|(d, _)| d)
+    }
+
+    /// The landmarks for a frame lit from `light` (the LED panel's position in the body
+    /// frame): those of the nearest surveyed light (ties: the first surveyed); every landmark
+    /// when the frame's light is unknown or the survey's was not recorded.
+    pub fn for_light(&self, light: Option<&Vector3<f64>>) -> &LandmarkMap {
+        let Some(light) = light else { return &self.all };
+        self.lights
+            .iter()
+            .map(|(d, m)| (angle(d, light), m))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map_or(&self.all, |(_, m)| m)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -239,6 +314,7 @@ mod tests {
                     truth_error_m: f64::NAN,
                     triangulated: false,
                     surface_offset_m: 0.0,
+                    survey_light: None,
                 })
                 .collect(),
         }
@@ -303,6 +379,33 @@ mod tests {
         m.write(&path).unwrap();
         let e = NaturalMap::read(&path).unwrap_err().to_string();
         assert!(e.contains("landmark 2: normal"), "{e}");
+    }
+
+    #[test]
+    fn a_frame_uses_the_landmarks_of_the_nearest_surveyed_light() {
+        let mut m = map();
+        let (a, b) = ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0]);
+        m.landmarks[0].survey_light = Some(a);
+        m.landmarks[1].survey_light = Some(b);
+        // Landmark 2's light was not recorded: it belongs to both.
+        let by = ByLight::new(&m);
+        assert_eq!(by.directions().count(), 2);
+        let ids = |l: &LandmarkMap| l.iter().map(|x| x.id).collect::<Vec<_>>();
+        // Nearer a (the panel's distance does not matter, only its direction).
+        assert_eq!(ids(by.for_light(Some(&Vector3::new(3.0, 1.0, 0.5)))), vec![0, 2]);
+        assert_eq!(ids(by.for_light(Some(&Vector3::new(0.2, 2.0, -0.5)))), vec![1, 2]);
+        assert_eq!(ids(by.for_light(None)), vec![0, 1, 2]);
+        // A survey that recorded no light: every frame uses every landmark.
+        let untagged = ByLight::new(&map());
+        assert_eq!(untagged.directions().count(), 0);
+        assert_eq!(ids(untagged.for_light(Some(&Vector3::x()))), vec![0, 1, 2]);
+        // A tag that is not a unit vector is refused on load, naming the landmark.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.bin");
+        m.landmarks[1].survey_light = Some([0.0, 2.0, 0.0]);
+        m.write(&path).unwrap();
+        let e = NaturalMap::read(&path).unwrap_err().to_string();
+        assert!(e.contains("landmark 1: survey_light"), "{e}");
     }
 
     #[test]

@@ -85,7 +85,6 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
     let map = load_map(config, map_path)?;
     // The tracker (it bakes the relief) before the ports open, as in `run_aruco`.
     let mut tracker = NaturalTracker::new(config, &map)?;
-    let landmarks = map.landmark_map();
     let in_view = InView::new(config, tracker.body().clone());
     let runner = Runner::new(channel::node("detect")?)?;
     let frames = channel::frames(runner.node(), config, domain)?.receiver()?;
@@ -124,6 +123,7 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
                 );
                 Prior { pose: b.state.pose(), cov: b.cov }
             });
+            let shadows = in_view.shadows(&wire::light_of_frame(&header), header.turntable_rad);
             let report = {
                 let (w, h) = (header.width as usize, header.height as usize);
                 let mat = borrow_mono8(sample.payload(), w, h)?;
@@ -133,7 +133,6 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
                         Some(p) => Some(borrow_mono8(p.payload(), w, h)?),
                         None => None,
                     };
-                let shadows = in_view.shadows(&wire::light_of_frame(&header), header.turntable_rad);
                 tracker.process(prev_mat.as_ref(), &mat, prior.as_ref(), shadows.as_ref())?
             }; // both Mat headers are gone before either sample is released
             prev = Some(sample); // the previous frame's sample is released here
@@ -141,7 +140,9 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
             for t in tracker.tracks() {
                 batch.push(Observation { id: t.id, u: t.pixel.x, v: t.pixel.y })?;
             }
-            let (lit_in_view, shadowed_in_view) = count_in_view(&in_view, &landmarks, &header);
+            // In view: the landmarks this frame's light uses.
+            let (lit_in_view, shadowed_in_view) =
+                count_in_view(&in_view, tracker.landmarks(shadows.as_ref()), &header);
             batch.detection = DetectionStats {
                 predicted: report.predicted,
                 searched: report.searched,

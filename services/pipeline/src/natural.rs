@@ -9,9 +9,9 @@ use testbed_core::camera::Camera;
 use testbed_core::config::Mode;
 use testbed_core::estimator::{Model, RepeatNoise};
 use testbed_core::landmarks::LandmarkMap;
-use testbed_core::map_coverage::{Survey, SurveyLights};
+use testbed_core::map_coverage::SurveyLights;
 use testbed_core::mekf::MekfParams;
-use testbed_core::natural_map::NaturalMap;
+use testbed_core::natural_map::{ByLight, NaturalMap};
 use testbed_core::rig::Rig;
 use testbed_core::Config;
 
@@ -64,8 +64,11 @@ impl Detection {
             Detection::Natural(path) => {
                 let map = load_map(config, path)?;
                 let rig = Rig::from_config(&config.stage.geometry);
-                let lights = Survey::from_config_yaml(&map.provenance.config_yaml)
-                    .and_then(|s| SurveyLights::new(&s, rig, config.light.distance_m));
+                let lights = SurveyLights::new(
+                    ByLight::new(&map).directions().copied(),
+                    rig,
+                    config.light.distance_m,
+                );
                 (map.landmark_map(), Some(config.natural.association.map_sigma_m), lights)
             }
         };

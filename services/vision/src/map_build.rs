@@ -1,7 +1,9 @@
 //! Building the natural map from frames with good poses (a fiducial run): ORB keypoints cast
 //! from each frame's estimated pose onto the known ellipsoid, merged across frames and
-//! stations by surface proximity and descriptor distance. On the simulator the same keypoints
-//! are cast from the true pose as well, so every landmark carries its own truth error.
+//! stations by surface proximity and descriptor distance, never across lights: a relief
+//! feature's apparent centroid moves with the light, so each surveyed light (as the body saw
+//! it) keeps its own landmarks. On the simulator the same keypoints are cast from the true
+//! pose as well, so every landmark carries its own truth error.
 
 use std::collections::{HashMap, HashSet};
 
@@ -13,6 +15,8 @@ use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::config::NaturalConfig;
 use testbed_core::geometry::Pose;
+use testbed_core::lighting::angle;
+use testbed_core::map_coverage::LIGHT_TOLERANCE_DEG;
 use testbed_core::natural_map::{hamming, Descriptor, NaturalLandmark};
 
 use crate::natural::OrbDetector;
@@ -27,6 +31,8 @@ struct Obs {
     descriptor: Descriptor,
     frame: u32,
     station: u32,
+    /// Index into `MapBuilder::lights`.
+    light: Option<usize>,
 }
 
 /// What happened to the keypoints of the frames added.
@@ -48,6 +54,8 @@ pub struct MapBuilder {
     orb: OrbDetector,
     features: Vec<Feature>,
     obs: Vec<Obs>,
+    /// The surveyed lights' directions (unit, body frame), in the order first seen.
+    lights: Vec<Vector3<f64>>,
     frames: u32,
     pub counts: CastCounts,
 }
@@ -62,6 +70,7 @@ impl MapBuilder {
             camera,
             features: Vec::new(),
             obs: Vec::new(),
+            lights: Vec::new(),
             frames: 0,
             counts: CastCounts::default(),
         })
@@ -75,13 +84,16 @@ impl MapBuilder {
     }
 
     /// Detect on one frame and cast its keypoints from `estimate` (and `truth`, where exact).
+    /// `light` is the LED panel's position in the body frame, where the run recorded it.
     pub fn add_frame(
         &mut self,
         image: &impl ToInputArray,
         estimate: &Pose,
         truth: Option<&Pose>,
         station: u32,
+        light: Option<&Vector3<f64>>,
     ) -> Result<(), VisionError> {
+        let light = light.map(|l| self.light_index(l));
         self.orb.detect(image, None, &mut self.features)?;
         let (margin, max_inc) =
             (self.config.marker_margin_m, self.config.max_incidence_deg.to_radians());
@@ -114,6 +126,7 @@ impl MapBuilder {
                         descriptor: f.descriptor,
                         frame: self.frames,
                         station,
+                        light,
                     });
                 }
                 Cast::Marker => self.counts.marker += 1,
@@ -125,9 +138,23 @@ impl MapBuilder {
         Ok(())
     }
 
+    /// The surveyed light `light` (body frame) is: one within `LIGHT_TOLERANCE_DEG` of it,
+    /// seen from the body's centre, or a new one.
+    fn light_index(&mut self, light: &Vector3<f64>) -> usize {
+        let d = light.normalize();
+        let tolerance = LIGHT_TOLERANCE_DEG.to_radians();
+        match self.lights.iter().position(|s| angle(s, &d) <= tolerance) {
+            Some(i) => i,
+            None => {
+                self.lights.push(d);
+                self.lights.len() - 1
+            }
+        }
+    }
+
     /// Merge the observations into landmarks. Greedy clustering on a grid of `merge_radius`
-    /// cells: an observation joins the nearest cluster within the radius whose first
-    /// descriptor is within `max_hamming`, or starts one. Kept: clusters seen in at least
+    /// cells: an observation joins the nearest cluster of its light within the radius whose
+    /// first descriptor is within `max_hamming`, or starts one. Kept: clusters seen in at least
     /// `min_observations` frames of `min_stations` stations, at the mean of their points
     /// pulled back onto the ellipsoid (or triangulated, with `triangulate`), with the medoid
     /// descriptor.
@@ -152,7 +179,8 @@ impl MapBuilder {
                         for &c in grid.get(&(cx + dx, cy + dy, cz + dz)).into_iter().flatten() {
                             let k = &clusters[c];
                             let d = (k.sum / k.members.len() as f64 - o.point).norm();
-                            if d <= r
+                            if self.obs[k.members[0]].light == o.light
+                                && d <= r
                                 && hamming(&self.obs[k.members[0]].descriptor, &o.descriptor)
                                     <= mb.max_hamming
                                 && best.is_none_or(|(_, bd)| d < bd)
@@ -231,6 +259,7 @@ impl MapBuilder {
                     stations: stations.len() as u32,
                     scatter_m: scatter,
                     truth_error_m,
+                    survey_light: self.obs[k.members[0]].light.map(|i| self.lights[i].into()),
                 })
             })
             .collect()

@@ -21,7 +21,7 @@ use testbed_core::geometry::Pose;
 use testbed_core::landmarks::LandmarkMap;
 use testbed_core::lighting::Shadows;
 use testbed_core::mekf::{Mat9, Mekf};
-use testbed_core::natural_map::{Descriptor, NaturalMap};
+use testbed_core::natural_map::{ByLight, Descriptor, NaturalMap};
 use testbed_core::Config;
 
 use crate::VisionError;
@@ -271,7 +271,8 @@ pub struct NaturalTracker {
     sigma_px: f64,
     camera: Camera,
     body: Body,
-    map: LandmarkMap,
+    /// The map's landmarks by survey light: each frame uses the nearest light's.
+    map: ByLight,
     descriptors: Vec<Descriptor>,
     orb: OrbDetector,
     klt: Klt,
@@ -295,7 +296,7 @@ impl NaturalTracker {
             body: Body::from_config(&config.body)
                 .map_err(|e| VisionError::Body(e.to_string()))?
                 .with_relief(&config.body, &config.simulator.render),
-            map: map.landmark_map(),
+            map: ByLight::new(map),
             descriptors: map.landmarks.iter().map(|l| l.descriptor).collect(),
             orb: OrbDetector::new(&config.natural)?,
             klt: Klt::new(&config.natural)?,
@@ -309,13 +310,20 @@ impl NaturalTracker {
         &self.tracks
     }
 
+    /// The landmarks a frame lit as `shadows` says is matched against: those surveyed under
+    /// the nearest light (all of them when the light is unknown).
+    pub fn landmarks(&self, shadows: Option<&Shadows>) -> &LandmarkMap {
+        self.map.for_light(shadows.map(Shadows::light))
+    }
+
     /// Process one frame. `prev` is the previous frame (the one the tracks are in) when the
     /// stage has not moved since; without it the tracks are dropped and the frame is
     /// associated afresh. KLT's translation-only model cannot follow the 1.2x to 1.5x scale
     /// change of a station move: carried tracks drifted by pixels and 2 to 5% of them ended on
     /// another feature (rendered sweep), while re-detection with the fed-forward prior finds
-    /// them again at once. With `shadows` (the frame's light), landmarks in shadow are not
-    /// predicted, so they are neither looked for nor missed.
+    /// them again at once. With `shadows` (the frame's light), only the landmarks surveyed
+    /// under the nearest light are used, and those in shadow are not predicted, so they are
+    /// neither looked for nor missed.
     pub fn process<I: ToInputArray>(
         &mut self,
         prev: Option<&I>,
@@ -326,12 +334,13 @@ impl NaturalTracker {
         let c = &self.config;
         let max_inc = c.max_incidence_deg.to_radians();
         let mut report = FrameReport::default();
+        let map = self.map.for_light(shadows.map(Shadows::light));
         let prediction = prior
             .map(|p| {
                 predict(
                     &self.camera,
                     &self.body.ellipsoid,
-                    &self.map,
+                    map,
                     &p.pose,
                     &p.cov,
                     self.sigma_px,
@@ -373,7 +382,7 @@ impl NaturalTracker {
             self.orb.detect(image, None, &mut self.features)?;
             if prediction.is_none() {
                 report.global = true;
-                prediction = self.global_prior(shadows)?;
+                prediction = self.global_prior(map, shadows)?;
                 // Tracks carried without a usable prior were never checked: check them now
                 // against the PnP pose, or drop them if there is none (a few wrong tracks,
                 // fed frame after frame to a filter whose gate widens while it starves, are
@@ -413,14 +422,18 @@ impl NaturalTracker {
     /// No usable prior: match the keypoints against the whole map, solve PnP with RANSAC on
     /// those matches and the carried tracks, and predict from that pose (1-sigma 1 mm and 0.1 deg: a one-frame PnP on
     /// hundreds of matches is that good) so guided matching finds the rest.
-    fn global_prior(&self, shadows: Option<&Shadows>) -> Result<Option<Prediction>, VisionError> {
+    fn global_prior(
+        &self,
+        map: &LandmarkMap,
+        shadows: Option<&Shadows>,
+    ) -> Result<Option<Prediction>, VisionError> {
         let c = &self.config;
-        let matches = global_match(&self.features, &self.descriptors, &c.association);
+        let matches = global_match(&self.features, map, &self.descriptors, &c.association);
         let points: Vec<_> = matches
             .iter()
             .map(|&(k, id)| (id, self.features[k].pixel))
             .chain(self.tracks.iter().map(|t| (t.id, t.pixel)))
-            .filter_map(|(id, pixel)| self.map.get(id).map(|l| (l.position, pixel)))
+            .filter_map(|(id, pixel)| map.get(id).map(|l| (l.position, pixel)))
             .collect();
         // As many consistent matches as an update needs: a PnP on a handful of look-alikes
         // can agree with itself and still be wrong.
@@ -435,7 +448,7 @@ impl NaturalTracker {
         Ok(Some(predict(
             &self.camera,
             &self.body.ellipsoid,
-            &self.map,
+            map,
             &solution.pose,
             &cov,
             self.sigma_px,
@@ -453,7 +466,7 @@ impl NaturalTracker {
         self.tracks
             .iter()
             .filter(|t| {
-                let Some(l) = self.map.get(t.id) else { return true };
+                let Some(l) = self.map.all().get(t.id) else { return true };
                 match cast(
                     &self.camera,
                     &self.body,

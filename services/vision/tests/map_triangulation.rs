@@ -64,8 +64,8 @@ fn triangulation_corrects_a_wrong_body_model() {
             );
             renderer.render(&sc, &mut px).unwrap();
             let image = borrow_mono8(&px, w, h).unwrap();
-            cast_only.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32).unwrap();
-            triangulated.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32).unwrap();
+            cast_only.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32, None).unwrap();
+            triangulated.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32, None).unwrap();
         }
     }
     let (a, b) = (cast_only.finish(), triangulated.finish());

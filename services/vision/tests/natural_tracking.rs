@@ -10,10 +10,12 @@
 
 use std::path::Path;
 
+use nalgebra::Vector3;
 use testbed_core::body::Body;
 use testbed_core::camera::Camera;
+use testbed_core::lighting::Light;
 use testbed_core::mekf::Mekf;
-use testbed_core::natural_map::{NaturalMap, Provenance};
+use testbed_core::natural_map::{ByLight, NaturalMap, Provenance};
 use testbed_core::rig::Rig;
 use testbed_core::Config;
 
@@ -54,7 +56,13 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             );
             renderer.render(&sc, &mut px).unwrap();
             builder
-                .add_frame(&borrow_mono8(&px, w, h).unwrap(), &sc.pose, Some(&sc.pose), st as u32)
+                .add_frame(
+                    &borrow_mono8(&px, w, h).unwrap(),
+                    &sc.pose,
+                    Some(&sc.pose),
+                    st as u32,
+                    None,
+                )
                 .unwrap();
         }
     }
@@ -131,4 +139,96 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             prev = Some(px.clone());
         }
     }
+}
+
+/// A survey under two lights keeps two sets of landmarks, each exactly what a survey under
+/// that light alone builds, and a frame under one light is tracked against its landmarks
+/// alone.
+#[test]
+fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
+    let mut config =
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+    config.simulator.as_built = None;
+    let body = Body::from_config(&config.body)
+        .unwrap()
+        .with_relief(&config.body, &config.simulator.render);
+    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
+    let mut renderer = scene::renderer(&config, &body, markers).unwrap();
+    let rig = Rig::from_config(&config.stage.geometry);
+    let camera = Camera::from_config(&config.camera);
+    let (w, h) = (renderer.width(), renderer.height());
+    let mut px = vec![0u8; w * h];
+    let light = |arm: f64, el: f64| Light {
+        level: config.run.first_light().level,
+        arm_rad: arm.to_radians(),
+        elevation_rad: el.to_radians(),
+    };
+    let lights = [light(20.0, 12.0), light(80.0, 30.0)];
+    let at = |l: &Light| rig.light_position_body(l, config.light.distance_m, 0.0);
+
+    let mut apart = MapBuilder::new(&config.natural, body.clone(), camera.clone()).unwrap();
+    let mut alone = MapBuilder::new(&config.natural, body.clone(), camera.clone()).unwrap();
+    for l in &lights {
+        for (st, d) in [0.5, 0.35].iter().enumerate() {
+            for f in 0..2 {
+                let sc = scene::scene(&config, rig.rail_for_standoff(*d), 0.0, l, 7 + f, 0);
+                renderer.render(&sc, &mut px).unwrap();
+                let image = borrow_mono8(&px, w, h).unwrap();
+                let st = st as u32;
+                apart.add_frame(&image, &sc.pose, Some(&sc.pose), st, Some(&at(l))).unwrap();
+                if l == &lights[1] {
+                    alone.add_frame(&image, &sc.pose, Some(&sc.pose), st, None).unwrap();
+                }
+            }
+        }
+    }
+    let provenance = Provenance {
+        run: "test".into(),
+        frames: "rendered".into(),
+        config_yaml: String::new(),
+        built: String::new(),
+        testbed_version: String::new(),
+        frames_used: 8,
+        frames_skipped: 0,
+        semi_axes_m: config.body.semi_axes_m,
+        surface_seed: Some(config.simulator.render.surface_seed),
+    };
+    let map = NaturalMap { provenance: provenance.clone(), landmarks: apart.finish() };
+    let alone = alone.finish();
+    let by = ByLight::new(&map);
+    let directions: Vec<Vector3<f64>> = by.directions().copied().collect();
+    assert_eq!(directions.len(), 2);
+    for (d, l) in directions.iter().zip(&lights) {
+        assert!((d - at(l).normalize()).norm() < 1e-12);
+    }
+    let sizes: Vec<usize> = directions.iter().map(|d| by.for_light(Some(d)).len()).collect();
+    eprintln!("kept apart: {sizes:?} landmarks");
+    assert!(sizes.iter().all(|&n| n > 100), "{sizes:?}");
+    assert_eq!(sizes.iter().sum::<usize>(), map.landmarks.len());
+    // The second light's landmarks are the survey of that light alone, point for point.
+    let second: Vec<_> = map
+        .landmarks
+        .iter()
+        .filter(|l| l.survey_light.is_some_and(|d| Vector3::from(d) == directions[1]))
+        .collect();
+    assert_eq!(second.len(), alone.len());
+    for (a, b) in second.iter().zip(&alone) {
+        assert_eq!((a.position, a.descriptor), (b.position, b.descriptor));
+    }
+
+    // A frame under the first light, with a prior: every track is one of its landmarks.
+    let in_view = testbed_core::lighting::InView::new(&config, body.clone());
+    let mut tracker = NaturalTracker::new(&config, &map).unwrap();
+    let first = by.for_light(Some(&directions[0]));
+    let sc = scene::scene(&config, rig.rail_for_standoff(0.4), 0.0, &lights[0], 99, 1);
+    renderer.render(&sc, &mut px).unwrap();
+    let image = borrow_mono8(&px, w, h).unwrap();
+    let prior = Prior { pose: sc.pose, cov: Mekf::initial_covariance(5e-4, 1e-2, 5e-4) };
+    let shadows = in_view.shadows(&lights[0], 0.0);
+    assert_eq!(tracker.landmarks(shadows.as_ref()).len(), first.len());
+    let report = tracker.process(None, &image, Some(&prior), shadows.as_ref()).unwrap();
+    let n = tracker.tracks().len();
+    assert!(n >= 50, "{n} tracks");
+    assert!(tracker.tracks().iter().all(|t| first.get(t.id).is_some()));
+    assert!(report.predicted as usize + report.not_predicted as usize == first.len());
 }
