@@ -1,8 +1,8 @@
 //! `testbed map build`: the natural map from a fiducial run whose frames were recorded
 //! (`testbed run --simulate --record RUN_DIR/frames --out RUN_DIR`). Each frame is cast from
 //! the run's estimated pose (the fiducial filter's, good to a fraction of a millimetre) onto
-//! the ellipsoid; see `testbed_vision::map_build`. Each frame's light (its arm setting at its
-//! turntable angle) keeps its own landmarks. On a simulated run the truth is exact, so every
+//! the ellipsoid; see `testbed_vision::map_build`. Each light arm setting keeps its own
+//! landmarks. On a simulated run the truth is exact, so every
 //! landmark is also checked against where its keypoints really are.
 
 use std::path::{Path, PathBuf};
@@ -69,16 +69,19 @@ pub fn truth_quantiles(map: &NaturalMap) -> Option<(f64, f64, f64, usize)> {
     Some((q(0.5), q(0.95), e[e.len() - 1], e.len()))
 }
 
-/// Where a frame's light was in the body frame, as the rig believes it; `None` for a run.csv
-/// from before the light's setting was recorded.
-fn survey_light(rig: &Rig, distance_m: f64, r: &RunRow) -> Option<Vector3<f64>> {
+/// A frame's light arm setting (arm, elevation; deg) and where it put the panel in the body
+/// frame, as the rig believes it; `None` for a run.csv from before the light's setting was
+/// recorded.
+fn survey_light(rig: &Rig, distance_m: f64, r: &RunRow) -> Option<((f64, f64), Vector3<f64>)> {
     let light = Light {
         level: r.light_level,
         arm_rad: r.light_arm_deg.to_radians(),
         elevation_rad: r.light_elevation_deg.to_radians(),
     };
-    (light.arm_rad.is_finite() && light.elevation_rad.is_finite())
-        .then(|| rig.light_position_body(&light, distance_m, r.turntable_deg.to_radians()))
+    (light.arm_rad.is_finite() && light.elevation_rad.is_finite()).then(|| {
+        let at = rig.light_position_body(&light, distance_m, r.turntable_deg.to_radians());
+        ((r.light_arm_deg, r.light_elevation_deg), at)
+    })
 }
 
 pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
@@ -133,7 +136,7 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
             &r.estimate(),
             simulated.then_some(&truth),
             f.station,
-            light.as_ref(),
+            light.as_ref().map(|(setting, at)| (*setting, at)),
         )?;
         used += 1;
     }
@@ -180,12 +183,12 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
 
 fn print_lights(map: &NaturalMap) {
     let by = ByLight::new(map);
-    match by.directions().count() {
+    match by.settings().count() {
         0 => println!("the survey did not record its light: one set of landmarks for every light"),
         n => println!(
-            "surveyed under {n} lights (arm setting at turntable angle), each with its own landmarks: {}",
-            by.directions()
-                .map(|d| by.for_light(Some(d)).len().to_string())
+            "surveyed under {n} light arm settings, each with its own landmarks: {}",
+            by.settings()
+                .map(|((arm, el), m)| format!("{arm}/{el} deg {}", m.len()))
                 .collect::<Vec<_>>()
                 .join(", ")
         ),

@@ -399,8 +399,28 @@ pub fn run(config_path: &Path, config: &Config, out: &Path, opts: &PipelineOptio
     attended(config, opts)?;
     let _owner = preflight(config, opts)?;
     let mut dir = RunDir::create(out, config_path)?;
+    record_detection(&dir.path.join("config.yaml"), config, &opts.detection)?;
     let progress = Progress::new(monotonic_ns());
     execute(config, &mut dir, opts, progress, false)
+}
+
+/// The run directory's config copy says how the run detected: `--mode` and `--map` over the
+/// file's `run.mode` and `natural.map` (so the copy reproduces the run, and whatever reads it
+/// later sees the natural path's noise).
+fn record_detection(copy: &Path, config: &Config, detection: &Detection) -> Result<()> {
+    let mut keys = Vec::new();
+    if detection.mode() != config.run.mode {
+        keys.push(("run.mode", detection.mode().as_str().to_string()));
+    }
+    if let Detection::Natural(map) = detection {
+        if map != Path::new(&config.natural.map) {
+            keys.push(("natural.map", format!("{:?}", map.display().to_string())));
+        }
+    }
+    if !keys.is_empty() {
+        testbed_core::config::edit::set_in_place(copy, &keys)?;
+    }
+    Ok(())
 }
 
 /// `testbed run --resume RUN_DIR`: continue a run whose supervisor died or that failed, from

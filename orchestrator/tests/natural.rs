@@ -133,8 +133,12 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
         serde_json::from_slice(&std::fs::read(nat.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["association"]["wrong"].as_u64(), Some(wrong as u64));
     assert_eq!(summary["association"]["global_frames"].as_u64(), Some(global as u64));
-    // Its residuals are set against a natural feature's assumed noise, not a corner's: by the
-    // supervisor, and by `analyze` from the run's command (its config copy says aruco).
+    // Its config copy says how it ran (the file given says aruco and another map), and its
+    // residuals are set against a natural feature's assumed noise, not a corner's: by the
+    // supervisor, and by `analyze`.
+    let copy = testbed_core::Config::load(&nat.join("config.yaml")).unwrap();
+    assert_eq!(copy.run.mode, testbed_core::config::Mode::Natural);
+    assert_eq!(Path::new(&copy.natural.map), map_path.as_path());
     let natural_sigma = testbed_core::Config::load(&config).unwrap().natural.sigma_px;
     assert_eq!(summary["sigma_pixel_assumed"].as_f64(), Some(natural_sigma));
     let again = tmp.path().join("natural_analyzed");

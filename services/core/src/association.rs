@@ -12,7 +12,7 @@ use crate::body::{Body, Ellipsoid, Hit};
 use crate::camera::Camera;
 use crate::config::AssociationConfig;
 use crate::geometry::Pose;
-use crate::landmarks::{visibility, LandmarkMap, Visibility};
+use crate::landmarks::{visibility, Landmark, LandmarkMap, Visibility};
 use crate::lighting::Shadows;
 use crate::mekf::Mat9;
 use crate::natural_map::{hamming, Descriptor};
@@ -108,13 +108,13 @@ pub fn landmark_sigma_px(camera: &Camera, sigma_px: f64, map_sigma_m: f64, depth
     (sigma_px * sigma_px + s_map * s_map).sqrt()
 }
 
-/// The landmarks in view from the prior `pose` with their search windows. With `shadows`, a
-/// landmark in shadow is not predicted (nobody looks for it, so it is not missed).
+/// Which of `landmarks` are in view from the prior `pose`, with their search windows. With
+/// `shadows`, a landmark in shadow is not predicted (nobody looks for it, so it is not missed).
 #[allow(clippy::too_many_arguments)]
-pub fn predict(
+pub fn predict<'a>(
     camera: &Camera,
     ellipsoid: &Ellipsoid,
-    map: &LandmarkMap,
+    landmarks: impl IntoIterator<Item = &'a Landmark>,
     pose: &Pose,
     cov: &Mat9,
     sigma_px: f64,
@@ -124,7 +124,7 @@ pub fn predict(
     shadows: Option<&Shadows>,
 ) -> Prediction {
     let mut out = Prediction::default();
-    for l in map.iter() {
+    for l in landmarks {
         let (vis, _) = visibility(camera, ellipsoid, pose, l, max_incidence_rad, margin_px);
         // (The shadow march only for landmarks in view: most of the map is not.)
         let lit = || shadows.is_none_or(|s| s.lit(&l.position));
@@ -299,7 +299,7 @@ mod tests {
         // it, and only the closer descriptor keeps it.
         let all = LandmarkMap::new(
             (0..3)
-                .map(|id| crate::landmarks::Landmark {
+                .map(|id| Landmark {
                     id,
                     marker: None,
                     position: Vector3::zeros(),

@@ -108,7 +108,7 @@ pub struct Model {
     /// Errors that repeat across a station's frames (`estimator.repeat_noise`,
     /// `natural.repeat_noise`), when modelled.
     pub repeat: Option<RepeatNoise>,
-    /// The natural map's survey lights, for the repeat model's light term.
+    /// The light each natural landmark was surveyed under, for the repeat model's light term.
     pub survey_lights: Option<SurveyLights>,
 }
 
@@ -118,7 +118,7 @@ pub struct Model {
 ///   pixel grid, whose pixel error grows with the distance (`estimator.repeat_noise`);
 /// - `bias_px`: a natural feature's offset from its map point, which follows the feature's
 ///   scale and so stays the same in pixels at any range (`natural.repeat_noise`);
-/// - `light_px_per_deg` per degree between the frame's light and the nearest the natural map
+/// - `light_px_per_deg` per degree between the frame's light and the one the natural landmark
 ///   was surveyed under: relief features' apparent centroids move with the light.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RepeatNoise {
@@ -285,10 +285,8 @@ impl Estimator {
         }
         let m = &self.model;
         let c = prior.state.p;
-        let light_deg = m
-            .survey_lights
-            .as_ref()
-            .map_or(0.0, |s| s.angle_deg(&frame.light, frame.turntable_rad));
+        let lights =
+            m.survey_lights.as_ref().map(|s| (s, s.frame_light(&frame.light, frame.turntable_rad)));
         let seen = &mut self.seen;
         self.measurements.clear();
         self.measurements.extend(pixels.into_iter().filter_map(|(id, pixel)| {
@@ -304,6 +302,7 @@ impl Estimator {
                     let scale = meas.sigma_px / m.params.sigma_pixel;
                     let k = seen.entry(id).or_insert(0);
                     *k += 1;
+                    let light_deg = lights.map_or(0.0, |(s, at)| s.angle_deg(&at, id));
                     let bias = (scale * r.bias(depth, light_deg)).hypot(map_px);
                     let white = scale * r.white_px;
                     match r.marker_shared {
@@ -526,8 +525,9 @@ mod tests {
         let d = config.light.distance_m;
         let arm_40_el_30 =
             Light { level: 1.0, arm_rad: 40f64.to_radians(), elevation_rad: 30f64.to_radians() };
-        let lights =
-            SurveyLights::new([rig.light_position_body(&arm_40_el_30, d, 0.0)], rig.clone(), d);
+        let at = rig.light_position_body(&arm_40_el_30, d, 0.0);
+        let ids = model.map.iter().map(|l| l.id as usize + 1).max().unwrap();
+        let lights = SurveyLights::new(vec![Some(at); ids], rig.clone(), d);
         let model = Model { repeat: Some(repeat), survey_lights: lights, ..model };
         let under = |arm: f64, el: f64, frames: u64| {
             let light =

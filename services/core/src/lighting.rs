@@ -73,14 +73,15 @@ pub fn of_frame(
 /// Where the light is in the body frame and what casts its shadows: one frame's.
 pub struct Shadows<'a> {
     body: &'a Body,
+    setting: Light,
     light: Vector3<f64>,
     radius_m: f64,
 }
 
 impl Shadows<'_> {
-    /// The LED panel's centre, body frame.
-    pub fn light(&self) -> &Vector3<f64> {
-        &self.light
+    /// The light's setting.
+    pub fn setting(&self) -> &Light {
+        &self.setting
     }
 
     /// A surface point (a landmark) that at least half the LED panel reaches.
@@ -122,6 +123,7 @@ impl InView {
     pub fn shadows(&self, light: &Light, turntable_rad: f64) -> Option<Shadows<'_>> {
         (light.arm_rad.is_finite() && light.elevation_rad.is_finite()).then(|| Shadows {
             body: &self.body,
+            setting: *light,
             light: self.rig.light_position_body(light, self.distance_m, turntable_rad),
             radius_m: self.radius_m,
         })

@@ -58,35 +58,47 @@ impl Survey {
     }
 }
 
-/// Where the survey's light came from as the body saw it: each surveyed light (arm setting
-/// and turntable angle together) as a direction from the body's centre, as the natural map
-/// keeps them ([`crate::natural_map::ByLight`]). A run's light is as far from the survey's as
-/// the nearest of these: the same arm at another turntable angle can light the body as the
-/// survey did.
+/// The light each natural landmark was surveyed under (as the map records it: a direction
+/// from the body's centre, body frame), against which a frame's light is measured: the
+/// estimator's light term grows with the angle between the two (the same arm at another
+/// turntable angle can light the body as the survey did).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SurveyLights {
     rig: Rig,
     distance_m: f64,
-    directions: Vec<Vector3<f64>>,
+    /// By landmark id; `None` where the survey did not record the light.
+    of_landmark: Vec<Option<Vector3<f64>>>,
 }
 
 impl SurveyLights {
-    /// `None` when the survey did not record its light. A frame's light is placed with the
-    /// run's rig geometry and light distance: one rig surveys and runs.
+    /// `None` when no landmark's light was recorded. A frame's light is placed with the run's
+    /// rig geometry and light distance: one rig surveys and runs.
     pub fn new(
-        directions: impl IntoIterator<Item = Vector3<f64>>,
+        of_landmark: Vec<Option<Vector3<f64>>>,
         rig: Rig,
         distance_m: f64,
     ) -> Option<SurveyLights> {
-        let directions: Vec<_> = directions.into_iter().map(|d| d.normalize()).collect();
-        (!directions.is_empty()).then_some(SurveyLights { rig, distance_m, directions })
+        let of_landmark: Vec<_> =
+            of_landmark.into_iter().map(|d| d.map(|d| d.normalize())).collect();
+        of_landmark.iter().any(Option::is_some).then_some(SurveyLights {
+            rig,
+            distance_m,
+            of_landmark,
+        })
     }
 
-    /// The angle (deg) between `light` at `turntable_rad` and the nearest surveyed light
-    /// direction, seen from the body's centre.
-    pub fn angle_deg(&self, light: &Light, turntable_rad: f64) -> f64 {
-        let d = self.rig.light_position_body(light, self.distance_m, turntable_rad);
-        self.directions.iter().map(|s| angle(&d, s)).fold(f64::INFINITY, f64::min).to_degrees()
+    /// Where `light` at `turntable_rad` puts the LED panel in the body frame.
+    pub fn frame_light(&self, light: &Light, turntable_rad: f64) -> Vector3<f64> {
+        self.rig.light_position_body(light, self.distance_m, turntable_rad)
+    }
+
+    /// The angle (deg) between a frame's light (`frame_light`) and landmark `id`'s survey
+    /// light, seen from the body's centre; 0 where that light is not known.
+    pub fn angle_deg(&self, frame_light: &Vector3<f64>, id: u32) -> f64 {
+        match self.of_landmark.get(id as usize).copied().flatten() {
+            Some(s) => angle(frame_light, &s).to_degrees(),
+            None => 0.0,
+        }
     }
 }
 
@@ -205,7 +217,7 @@ mod tests {
     }
 
     #[test]
-    fn a_light_is_as_far_from_the_survey_as_the_nearest_surveyed_direction() {
+    fn a_landmark_s_light_term_is_the_angle_to_the_light_it_was_surveyed_under() {
         let config = crate::Config::load(
             &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
         )
@@ -216,23 +228,28 @@ mod tests {
             arm_rad: arm.to_radians(),
             elevation_rad: el.to_radians(),
         };
-        // Surveyed under arm 40 / el 30 at turntable 0 and 90 deg.
+        // Landmark 0 surveyed under arm 40 / el 30 at turntable 0, landmark 1 at turntable 90;
+        // landmark 2's light not recorded.
         let d = config.light.distance_m;
+        let at = |l: &Light, t: f64| rig.light_position_body(l, d, t.to_radians());
         let surveyed =
-            [0.0, 90f64.to_radians()].map(|t| rig.light_position_body(&light(40.0, 30.0), d, t));
-        let lights = SurveyLights::new(surveyed, rig, d).unwrap();
-        // The surveyed setting, at either surveyed angle: 0.
-        assert!(lights.angle_deg(&light(40.0, 30.0), 0.0) < 1e-6);
-        assert!(lights.angle_deg(&light(40.0, 30.0), 90f64.to_radians()) < 1e-6);
+            vec![Some(at(&light(40.0, 30.0), 0.0)), Some(at(&light(40.0, 30.0), 90.0)), None];
+        let lights = SurveyLights::new(surveyed, rig.clone(), d).unwrap();
+        let frame = |arm: f64, el: f64, t: f64| lights.frame_light(&light(arm, el), t.to_radians());
+        // Under its own light: 0, whatever the level.
+        assert!(lights.angle_deg(&frame(40.0, 30.0, 0.0), 0) < 1e-6);
+        assert!(lights.angle_deg(&frame(40.0, 30.0, 90.0), 1) < 1e-6);
         // Lower by 18 deg at the same arm: about 18 deg (the panel is far from the pivot).
-        let lower = lights.angle_deg(&light(40.0, 12.0), 0.0);
+        let lower = lights.angle_deg(&frame(40.0, 12.0, 0.0), 0);
         assert!((lower - 18.0).abs() < 1.5, "{lower}");
-        // The arm moved by the turntable's step lights the body as a surveyed angle did.
-        // (The turntable turns the body: a light 90 deg further round at 90 deg sees the
-        // body as the surveyed light at 0 did, up to the pivot's offset from the centre.)
-        let round = lights.angle_deg(&light(130.0, 30.0), 90f64.to_radians());
-        let other = lights.angle_deg(&light(130.0, 30.0), 0.0);
-        assert!(round < other, "{round} {other}");
-        assert_eq!(SurveyLights::new([], Rig::from_config(&config.stage.geometry), 1.0), None);
+        // The arm moved round by the turntable's turn lights the body as the survey at
+        // turntable 0 did (up to the pivot's offset from the centre): arm 130 at 90 deg is
+        // near landmark 0's light, far from landmark 1's.
+        let round = frame(130.0, 30.0, 90.0);
+        let (near, far) = (lights.angle_deg(&round, 0), lights.angle_deg(&round, 1));
+        assert!(near < 10.0 && far > 60.0, "{near} {far}");
+        assert_eq!(lights.angle_deg(&round, 2), 0.0);
+        assert_eq!(lights.angle_deg(&round, 7), 0.0);
+        assert_eq!(SurveyLights::new(vec![None, None], rig, 1.0), None);
     }
 }

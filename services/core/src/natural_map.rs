@@ -6,9 +6,9 @@
 //! damaged one is refused rather than read. Every value is checked on load (finite, unit
 //! normals, non-negative scatter), naming the landmark.
 //!
-//! A landmark belongs to the light it was surveyed under ([`ByLight`]): a relief feature's
-//! apparent centroid moves with the light, so one feature surveyed under several lights is
-//! one landmark per light, and a frame uses those of the surveyed light nearest its own.
+//! A landmark belongs to the light arm setting it was surveyed under ([`ByLight`]): a relief
+//! feature's apparent centroid moves with the light, so one feature surveyed under several
+//! settings is one landmark per setting, and a frame uses those of the settings near its own.
 
 use std::path::Path;
 
@@ -16,7 +16,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::landmarks::{Landmark, LandmarkMap};
-use crate::lighting::angle;
+use crate::lighting::{angle, Light};
 
 /// An ORB descriptor: 256 bits.
 pub type Descriptor = [u8; 32];
@@ -51,10 +51,33 @@ pub struct NaturalLandmark {
     /// far outside the ellipsoid that put it along the normal (m).
     pub triangulated: bool,
     pub surface_offset_m: f64,
-    /// The light it was surveyed under: the unit direction from the body's centre toward the
-    /// LED panel, in the body frame (the arm's setting and the turntable's angle together).
-    /// `None` when the survey's run did not record its light.
-    pub survey_light: Option<[f64; 3]>,
+    /// The light it was surveyed under; `None` when the survey's run did not record it.
+    pub survey_light: Option<SurveyLight>,
+}
+
+/// The light a landmark was surveyed under.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SurveyLight {
+    /// The arm's setting (deg): the survey's frames under one setting merge, at whatever
+    /// turntable angle (a turntable survey's neighbouring angles see a feature alike, and
+    /// give the parallax; settings are apart by tens of degrees).
+    pub arm_deg: f64,
+    pub elevation_deg: f64,
+    /// Where that light was as the body saw it, over the landmark's observations: the mean of
+    /// the unit directions from the body's centre toward the LED panel (body frame; the
+    /// turntable's angle turns it), normalized.
+    pub direction: [f64; 3],
+}
+
+impl SurveyLight {
+    /// The angle between two arm settings, seen from the pivot.
+    pub fn setting_angle(a: (f64, f64), b: (f64, f64)) -> f64 {
+        let unit = |(arm, el): (f64, f64)| {
+            let (arm, el) = (arm.to_radians(), el.to_radians());
+            Vector3::new(el.cos() * arm.cos(), el.cos() * arm.sin(), el.sin())
+        };
+        angle(&unit(a), &unit(b))
+    }
 }
 
 /// Where a map came from.
@@ -163,10 +186,22 @@ impl NaturalMap {
                     format!("scatter_m {} is not a non-negative length", l.scatter_m),
                 ));
             }
-            if let Some(d) = l.survey_light {
-                let n = Vector3::from(d).norm();
+            if let Some(sl) = l.survey_light {
+                let n = Vector3::from(sl.direction).norm();
                 if !n.is_finite() || (n - 1.0).abs() > 1e-6 {
-                    return Err(bad(id, format!("survey_light {d:?} is not a unit vector")));
+                    return Err(bad(
+                        id,
+                        format!("survey_light.direction {:?} is not a unit vector", sl.direction),
+                    ));
+                }
+                if !(sl.arm_deg.is_finite() && sl.elevation_deg.is_finite()) {
+                    return Err(bad(
+                        id,
+                        format!(
+                            "survey_light setting {} / {} deg is not finite",
+                            sl.arm_deg, sl.elevation_deg
+                        ),
+                    ));
                 }
             }
             if !l.surface_offset_m.is_finite() {
@@ -226,40 +261,39 @@ impl NaturalMap {
     }
 }
 
-/// A map's landmarks kept apart by the light they were surveyed under, one sub-map per
-/// surveyed light (ids are the whole map's). Landmarks of an unrecorded light belong to every
-/// sub-map.
+/// A map's landmarks kept apart by the light arm setting they were surveyed under, one
+/// sub-map per setting (ids are the whole map's).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ByLight {
     all: LandmarkMap,
-    /// Each surveyed light's direction (unit, body frame) and its landmarks.
-    lights: Vec<(Vector3<f64>, LandmarkMap)>,
+    /// Each surveyed setting (arm, elevation; deg) and its landmarks.
+    settings: Vec<((f64, f64), LandmarkMap)>,
+    /// Landmarks whose light was not recorded: every frame uses them.
+    untagged: LandmarkMap,
 }
 
 impl ByLight {
     pub fn new(map: &NaturalMap) -> ByLight {
         let all = map.landmark_map();
-        let mut directions: Vec<Vector3<f64>> = Vec::new();
-        for d in map.landmarks.iter().filter_map(|l| l.survey_light) {
-            let d = Vector3::from(d);
-            if !directions.contains(&d) {
-                directions.push(d);
+        let setting = |l: &NaturalLandmark| l.survey_light.map(|s| (s.arm_deg, s.elevation_deg));
+        let mut settings: Vec<(f64, f64)> = Vec::new();
+        for s in map.landmarks.iter().filter_map(setting) {
+            if !settings.contains(&s) {
+                settings.push(s);
             }
         }
-        let lights = directions
-            .into_iter()
-            .map(|d| {
-                let members = all
-                    .iter()
-                    .zip(&map.landmarks)
-                    .filter(|(_, l)| l.survey_light.is_none_or(|s| Vector3::from(s) == d))
-                    .map(|(x, _)| *x)
-                    .collect();
-                // A subset of a map with unique ids has unique ids.
-                (d, LandmarkMap::new(members).unwrap_or_default())
-            })
-            .collect();
-        ByLight { all, lights }
+        let of = |s: Option<(f64, f64)>| {
+            let members = all
+                .iter()
+                .zip(&map.landmarks)
+                .filter(|(_, l)| setting(l) == s)
+                .map(|(x, _)| *x)
+                .collect();
+            // A subset of a map with unique ids has unique ids.
+            LandmarkMap::new(members).unwrap_or_default()
+        };
+        let settings = settings.into_iter().map(|s| (s, of(Some(s)))).collect();
+        ByLight { untagged: of(None), all, settings }
     }
 
     /// Every landmark.
@@ -267,24 +301,40 @@ impl ByLight {
         &self.all
     }
 
-    /// The surveyed lights' directions (unit, body frame); empty when the survey did not
-    /// record its light.
-    pub fn directions(&self) -> impl Iterator<Item = &Vector3<f64>> {
-        self.lights.iter().map(|(d, _)| d)
+    /// Each surveyed setting (arm, elevation; deg) and its landmarks; none when the survey did
+    /// not record its light.
+    pub fn settings(&self) -> impl Iterator<Item = ((f64, f64), &LandmarkMap)> {
+        self.settings.iter().map(|(s, m)| (*s, m))
     }
 
-    /// The landmarks for a frame lit from `light` (the LED panel's position in the body
-    /// frame): those of the nearest surveyed light (ties: the first surveyed); every landmark
-    /// when the frame's light is unknown or the survey's was not recorded.
-    pub fn for_light(&self, light: Option<&Vector3<f64>>) -> &LandmarkMap {
-        let Some(light) = light else { return &self.all };
-        self.lights
-            .iter()
-            .map(|(d, m)| (angle(d, light), m))
-            .min_by(|a, b| a.0.total_cmp(&b.0))
-            .map_or(&self.all, |(_, m)| m)
+    /// The landmarks for a frame lit with the arm at `light` (deg), nearest setting first:
+    /// those of the nearest surveyed setting and of every other within [`LIGHT_REACH_DEG`],
+    /// then those whose light was not recorded; every landmark when the frame's light is
+    /// unknown or the survey's was not recorded.
+    pub fn for_light(&self, light: Option<&Light>) -> Vec<&LandmarkMap> {
+        let Some(light) = light.filter(|l| l.arm_rad.is_finite() && l.elevation_rad.is_finite())
+        else {
+            return vec![&self.all];
+        };
+        if self.settings.is_empty() {
+            return vec![&self.all];
+        }
+        let at = (light.arm_rad.to_degrees(), light.elevation_rad.to_degrees());
+        let mut by_angle: Vec<(f64, &LandmarkMap)> =
+            self.settings.iter().map(|(s, m)| (SurveyLight::setting_angle(*s, at), m)).collect();
+        by_angle.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let reach = by_angle[0].0.max(LIGHT_REACH_DEG.to_radians());
+        let near = by_angle.into_iter().take_while(|(a, _)| *a <= reach).map(|(_, m)| m);
+        near.chain((!self.untagged.is_empty()).then_some(&self.untagged)).collect()
     }
 }
+
+/// A frame uses the landmarks of every surveyed arm setting within this of its own, each
+/// trusted by its own angle (the estimator's light term), and always the nearest setting's.
+/// It takes in another elevation 18 deg off, not an arm 30 deg round: beyond about 30 deg few
+/// features still match (BENCHMARKS.md, `light_shift_probe`: some 1400 pairs at the survey's
+/// light, 7 to 40 past 30 deg).
+pub const LIGHT_REACH_DEG: f64 = 25.0;
 
 #[cfg(test)]
 mod tests {
@@ -382,30 +432,47 @@ mod tests {
     }
 
     #[test]
-    fn a_frame_uses_the_landmarks_of_the_nearest_surveyed_light() {
+    fn a_frame_uses_the_landmarks_of_the_surveyed_settings_near_its_own() {
         let mut m = map();
-        let (a, b) = ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0]);
-        m.landmarks[0].survey_light = Some(a);
-        m.landmarks[1].survey_light = Some(b);
-        // Landmark 2's light was not recorded: it belongs to both.
+        m.landmarks.push(NaturalLandmark { position: [0.08, 0.0, 3e-3], ..m.landmarks[0].clone() });
+        let tag = |arm: f64, el: f64| {
+            Some(SurveyLight { arm_deg: arm, elevation_deg: el, direction: [1.0, 0.0, 0.0] })
+        };
+        // Arm settings 20 / 12, 20 / 30 (18 deg higher) and 50 / 12 (29 deg round);
+        // landmark 2's light was not recorded.
+        m.landmarks[0].survey_light = tag(20.0, 12.0);
+        m.landmarks[1].survey_light = tag(50.0, 12.0);
+        m.landmarks[3].survey_light = tag(20.0, 30.0);
         let by = ByLight::new(&m);
-        assert_eq!(by.directions().count(), 2);
-        let ids = |l: &LandmarkMap| l.iter().map(|x| x.id).collect::<Vec<_>>();
-        // Nearer a (the panel's distance does not matter, only its direction).
-        assert_eq!(ids(by.for_light(Some(&Vector3::new(3.0, 1.0, 0.5)))), vec![0, 2]);
-        assert_eq!(ids(by.for_light(Some(&Vector3::new(0.2, 2.0, -0.5)))), vec![1, 2]);
-        assert_eq!(ids(by.for_light(None)), vec![0, 1, 2]);
+        assert_eq!(by.settings().count(), 3);
+        let ids = |maps: Vec<&LandmarkMap>| {
+            maps.iter().map(|l| l.iter().map(|x| x.id).collect::<Vec<_>>()).collect::<Vec<_>>()
+        };
+        let light = |arm: f64, el: f64| Light {
+            level: 0.3,
+            arm_rad: arm.to_radians(),
+            elevation_rad: el.to_radians(),
+        };
+        // Under 20 / 12: its own landmarks, then 20 / 30's (within the reach), not 50 / 12's.
+        assert_eq!(ids(by.for_light(Some(&light(20.0, 12.0)))), vec![vec![0], vec![3], vec![2]]);
+        // Under 80 / 12, nothing within the reach: the nearest setting's alone.
+        assert_eq!(ids(by.for_light(Some(&light(80.0, 12.0)))), vec![vec![1], vec![2]]);
+        assert_eq!(ids(by.for_light(None)), vec![vec![0, 1, 2, 3]]);
+        assert_eq!(ids(by.for_light(Some(&light(f64::NAN, 12.0)))), vec![vec![0, 1, 2, 3]]);
+        let apart = SurveyLight::setting_angle((20.0, 12.0), (50.0, 12.0)).to_degrees();
+        assert!((apart - 29.3).abs() < 0.1, "{apart}");
         // A survey that recorded no light: every frame uses every landmark.
         let untagged = ByLight::new(&map());
-        assert_eq!(untagged.directions().count(), 0);
-        assert_eq!(ids(untagged.for_light(Some(&Vector3::x()))), vec![0, 1, 2]);
-        // A tag that is not a unit vector is refused on load, naming the landmark.
+        assert_eq!(untagged.settings().count(), 0);
+        assert_eq!(ids(untagged.for_light(Some(&light(20.0, 12.0)))), vec![vec![0, 1, 2]]);
+        // A direction that is not a unit vector is refused on load, naming the landmark.
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("m.bin");
-        m.landmarks[1].survey_light = Some([0.0, 2.0, 0.0]);
+        m.landmarks[1].survey_light =
+            Some(SurveyLight { direction: [0.0, 2.0, 0.0], ..tag(50.0, 12.0).unwrap() });
         m.write(&path).unwrap();
         let e = NaturalMap::read(&path).unwrap_err().to_string();
-        assert!(e.contains("landmark 1: survey_light"), "{e}");
+        assert!(e.contains("landmark 1: survey_light.direction"), "{e}");
     }
 
     #[test]

@@ -140,9 +140,12 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
             for t in tracker.tracks() {
                 batch.push(Observation { id: t.id, u: t.pixel.x, v: t.pixel.y })?;
             }
-            // In view: the landmarks this frame's light uses.
-            let (lit_in_view, shadowed_in_view) =
-                count_in_view(&in_view, tracker.landmarks(shadows.as_ref()), &header);
+            // In view: of the landmarks this frame's light uses.
+            let (lit_in_view, shadowed_in_view) = tracker
+                .landmarks(shadows.as_ref())
+                .iter()
+                .map(|m| count_in_view(&in_view, m, &header))
+                .fold((0, 0), |(a, b), (c, d)| (a + c, b + d));
             batch.detection = DetectionStats {
                 predicted: report.predicted,
                 searched: report.searched,

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use nalgebra::Vector3;
 use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::config::Mode;
@@ -11,7 +12,7 @@ use testbed_core::estimator::{Model, RepeatNoise};
 use testbed_core::landmarks::LandmarkMap;
 use testbed_core::map_coverage::SurveyLights;
 use testbed_core::mekf::MekfParams;
-use testbed_core::natural_map::{ByLight, NaturalMap};
+use testbed_core::natural_map::NaturalMap;
 use testbed_core::rig::Rig;
 use testbed_core::Config;
 
@@ -64,11 +65,12 @@ impl Detection {
             Detection::Natural(path) => {
                 let map = load_map(config, path)?;
                 let rig = Rig::from_config(&config.stage.geometry);
-                let lights = SurveyLights::new(
-                    ByLight::new(&map).directions().copied(),
-                    rig,
-                    config.light.distance_m,
-                );
+                let of_landmark = map
+                    .landmarks
+                    .iter()
+                    .map(|l| l.survey_light.map(|s| Vector3::from(s.direction)))
+                    .collect();
+                let lights = SurveyLights::new(of_landmark, rig, config.light.distance_m);
                 (map.landmark_map(), Some(config.natural.association.map_sigma_m), lights)
             }
         };

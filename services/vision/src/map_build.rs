@@ -1,8 +1,8 @@
 //! Building the natural map from frames with good poses (a fiducial run): ORB keypoints cast
 //! from each frame's estimated pose onto the known ellipsoid, merged across frames and
-//! stations by surface proximity and descriptor distance, never across lights: a relief
-//! feature's apparent centroid moves with the light, so each surveyed light (as the body saw
-//! it) keeps its own landmarks. On the simulator the same keypoints are cast from the true
+//! stations by surface proximity and descriptor distance, never across light arm settings: a
+//! relief feature's apparent centroid moves with the light, so each surveyed setting keeps
+//! its own landmarks. On the simulator the same keypoints are cast from the true
 //! pose as well, so every landmark carries its own truth error.
 
 use std::collections::{HashMap, HashSet};
@@ -15,9 +15,7 @@ use testbed_core::body::Body;
 use testbed_core::camera::Camera;
 use testbed_core::config::NaturalConfig;
 use testbed_core::geometry::Pose;
-use testbed_core::lighting::angle;
-use testbed_core::map_coverage::LIGHT_TOLERANCE_DEG;
-use testbed_core::natural_map::{hamming, Descriptor, NaturalLandmark};
+use testbed_core::natural_map::{hamming, Descriptor, NaturalLandmark, SurveyLight};
 
 use crate::natural::OrbDetector;
 use crate::VisionError;
@@ -31,8 +29,8 @@ struct Obs {
     descriptor: Descriptor,
     frame: u32,
     station: u32,
-    /// Index into `MapBuilder::lights`.
-    light: Option<usize>,
+    /// Index into `MapBuilder::settings`, and the unit direction toward the panel (body frame).
+    light: Option<(usize, Vector3<f64>)>,
 }
 
 /// What happened to the keypoints of the frames added.
@@ -54,8 +52,8 @@ pub struct MapBuilder {
     orb: OrbDetector,
     features: Vec<Feature>,
     obs: Vec<Obs>,
-    /// The surveyed lights' directions (unit, body frame), in the order first seen.
-    lights: Vec<Vector3<f64>>,
+    /// The surveyed light arm settings (arm, elevation; deg), in the order first seen.
+    settings: Vec<(f64, f64)>,
     frames: u32,
     pub counts: CastCounts,
 }
@@ -70,7 +68,7 @@ impl MapBuilder {
             camera,
             features: Vec::new(),
             obs: Vec::new(),
-            lights: Vec::new(),
+            settings: Vec::new(),
             frames: 0,
             counts: CastCounts::default(),
         })
@@ -84,16 +82,17 @@ impl MapBuilder {
     }
 
     /// Detect on one frame and cast its keypoints from `estimate` (and `truth`, where exact).
-    /// `light` is the LED panel's position in the body frame, where the run recorded it.
+    /// `light`, where the run recorded it: the arm's setting (arm, elevation; deg, as run.csv
+    /// records it) and where it put the LED panel in the body frame.
     pub fn add_frame(
         &mut self,
         image: &impl ToInputArray,
         estimate: &Pose,
         truth: Option<&Pose>,
         station: u32,
-        light: Option<&Vector3<f64>>,
+        light: Option<((f64, f64), &Vector3<f64>)>,
     ) -> Result<(), VisionError> {
-        let light = light.map(|l| self.light_index(l));
+        let light = light.map(|(setting, at)| (self.setting_index(setting), at.normalize()));
         self.orb.detect(image, None, &mut self.features)?;
         let (margin, max_inc) =
             (self.config.marker_margin_m, self.config.max_incidence_deg.to_radians());
@@ -138,22 +137,18 @@ impl MapBuilder {
         Ok(())
     }
 
-    /// The surveyed light `light` (body frame) is: one within `LIGHT_TOLERANCE_DEG` of it,
-    /// seen from the body's centre, or a new one.
-    fn light_index(&mut self, light: &Vector3<f64>) -> usize {
-        let d = light.normalize();
-        let tolerance = LIGHT_TOLERANCE_DEG.to_radians();
-        match self.lights.iter().position(|s| angle(s, &d) <= tolerance) {
+    fn setting_index(&mut self, setting: (f64, f64)) -> usize {
+        match self.settings.iter().position(|s| *s == setting) {
             Some(i) => i,
             None => {
-                self.lights.push(d);
-                self.lights.len() - 1
+                self.settings.push(setting);
+                self.settings.len() - 1
             }
         }
     }
 
     /// Merge the observations into landmarks. Greedy clustering on a grid of `merge_radius`
-    /// cells: an observation joins the nearest cluster of its light within the radius whose
+    /// cells: an observation joins the nearest cluster of its arm setting within the radius whose
     /// first descriptor is within `max_hamming`, or starts one. Kept: clusters seen in at least
     /// `min_observations` frames of `min_stations` stations, at the mean of their points
     /// pulled back onto the ellipsoid (or triangulated, with `triangulate`), with the medoid
@@ -179,7 +174,8 @@ impl MapBuilder {
                         for &c in grid.get(&(cx + dx, cy + dy, cz + dz)).into_iter().flatten() {
                             let k = &clusters[c];
                             let d = (k.sum / k.members.len() as f64 - o.point).norm();
-                            if self.obs[k.members[0]].light == o.light
+                            let setting = |o: &Obs| o.light.map(|(i, _)| i);
+                            if setting(&self.obs[k.members[0]]) == setting(o)
                                 && d <= r
                                 && hamming(&self.obs[k.members[0]].descriptor, &o.descriptor)
                                     <= mb.max_hamming
@@ -259,10 +255,20 @@ impl MapBuilder {
                     stations: stations.len() as u32,
                     scatter_m: scatter,
                     truth_error_m,
-                    survey_light: self.obs[k.members[0]].light.map(|i| self.lights[i].into()),
+                    survey_light: self.survey_light(&k.members),
                 })
             })
             .collect()
+    }
+
+    /// The light a cluster (all of one setting) was seen under: its setting, and the mean
+    /// direction toward the panel over its observations.
+    fn survey_light(&self, members: &[usize]) -> Option<SurveyLight> {
+        let (setting, _) = self.obs.get(*members.first()?)?.light?;
+        let sum: Vector3<f64> =
+            members.iter().filter_map(|&i| self.obs[i].light).map(|(_, d)| d).sum();
+        let (arm_deg, elevation_deg) = self.settings[setting];
+        Some(SurveyLight { arm_deg, elevation_deg, direction: sum.normalize().into() })
     }
 
     /// Multi-view refinement of one landmark: the point nearest, in the least-squares sense,

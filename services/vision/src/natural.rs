@@ -271,7 +271,8 @@ pub struct NaturalTracker {
     sigma_px: f64,
     camera: Camera,
     body: Body,
-    /// The map's landmarks by survey light: each frame uses the nearest light's.
+    /// The map's landmarks by survey light setting: each frame uses those of the settings
+    /// near its own.
     map: ByLight,
     descriptors: Vec<Descriptor>,
     orb: OrbDetector,
@@ -310,10 +311,10 @@ impl NaturalTracker {
         &self.tracks
     }
 
-    /// The landmarks a frame lit as `shadows` says is matched against: those surveyed under
-    /// the nearest light (all of them when the light is unknown).
-    pub fn landmarks(&self, shadows: Option<&Shadows>) -> &LandmarkMap {
-        self.map.for_light(shadows.map(Shadows::light))
+    /// The landmarks a frame lit as `shadows` says is matched against, nearest surveyed
+    /// setting first ([`ByLight::for_light`]; all of them when the light is unknown).
+    pub fn landmarks(&self, shadows: Option<&Shadows>) -> Vec<&LandmarkMap> {
+        self.map.for_light(shadows.map(Shadows::setting))
     }
 
     /// Process one frame. `prev` is the previous frame (the one the tracks are in) when the
@@ -322,8 +323,8 @@ impl NaturalTracker {
     /// change of a station move: carried tracks drifted by pixels and 2 to 5% of them ended on
     /// another feature (rendered sweep), while re-detection with the fed-forward prior finds
     /// them again at once. With `shadows` (the frame's light), only the landmarks surveyed
-    /// under the nearest light are used, and those in shadow are not predicted, so they are
-    /// neither looked for nor missed.
+    /// under light settings near the frame's are used (`landmarks`), and those in shadow are not
+    /// predicted, so they are neither looked for nor missed.
     pub fn process<I: ToInputArray>(
         &mut self,
         prev: Option<&I>,
@@ -334,13 +335,13 @@ impl NaturalTracker {
         let c = &self.config;
         let max_inc = c.max_incidence_deg.to_radians();
         let mut report = FrameReport::default();
-        let map = self.map.for_light(shadows.map(Shadows::light));
+        let maps = self.map.for_light(shadows.map(Shadows::setting));
         let prediction = prior
             .map(|p| {
                 predict(
                     &self.camera,
                     &self.body.ellipsoid,
-                    map,
+                    maps.iter().flat_map(|m| m.iter()),
                     &p.pose,
                     &p.cov,
                     self.sigma_px,
@@ -382,7 +383,7 @@ impl NaturalTracker {
             self.orb.detect(image, None, &mut self.features)?;
             if prediction.is_none() {
                 report.global = true;
-                prediction = self.global_prior(map, shadows)?;
+                prediction = self.global_prior(&maps, shadows)?;
                 // Tracks carried without a usable prior were never checked: check them now
                 // against the PnP pose, or drop them if there is none (a few wrong tracks,
                 // fed frame after frame to a filter whose gate widens while it starves, are
@@ -419,21 +420,26 @@ impl NaturalTracker {
         Ok(report)
     }
 
-    /// No usable prior: match the keypoints against the whole map, solve PnP with RANSAC on
-    /// those matches and the carried tracks, and predict from that pose (1-sigma 1 mm and 0.1 deg: a one-frame PnP on
-    /// hundreds of matches is that good) so guided matching finds the rest.
+    /// No usable prior: match the keypoints against the landmarks of the nearest surveyed
+    /// light setting (`maps[0]`; a feature surveyed under two settings is two landmarks whose
+    /// descriptors may differ too little for the ratio test), solve PnP with RANSAC on those matches and the
+    /// carried tracks, and predict every one of `maps` from that pose (1-sigma 1 mm and 0.1
+    /// deg: a one-frame PnP on hundreds of matches is that good) so guided matching finds the
+    /// rest.
     fn global_prior(
         &self,
-        map: &LandmarkMap,
+        maps: &[&LandmarkMap],
         shadows: Option<&Shadows>,
     ) -> Result<Option<Prediction>, VisionError> {
         let c = &self.config;
-        let matches = global_match(&self.features, map, &self.descriptors, &c.association);
+        let Some(nearest) = maps.first() else { return Ok(None) };
+        let matches = global_match(&self.features, nearest, &self.descriptors, &c.association);
+        let all = self.map.all();
         let points: Vec<_> = matches
             .iter()
             .map(|&(k, id)| (id, self.features[k].pixel))
             .chain(self.tracks.iter().map(|t| (t.id, t.pixel)))
-            .filter_map(|(id, pixel)| map.get(id).map(|l| (l.position, pixel)))
+            .filter_map(|(id, pixel)| all.get(id).map(|l| (l.position, pixel)))
             .collect();
         // As many consistent matches as an update needs: a PnP on a handful of look-alikes
         // can agree with itself and still be wrong.
@@ -448,7 +454,7 @@ impl NaturalTracker {
         Ok(Some(predict(
             &self.camera,
             &self.body.ellipsoid,
-            map,
+            maps.iter().flat_map(|m| m.iter()),
             &solution.pose,
             &cov,
             self.sigma_px,

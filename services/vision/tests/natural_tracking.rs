@@ -142,8 +142,8 @@ fn tracks_land_on_their_landmarks_at_every_range() {
 }
 
 /// A survey under two lights keeps two sets of landmarks, each exactly what a survey under
-/// that light alone builds, and a frame under one light is tracked against its landmarks
-/// alone.
+/// that light alone builds, and a frame under one light, far from the other, is tracked
+/// against its landmarks alone.
 #[test]
 fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
     let mut config =
@@ -163,19 +163,21 @@ fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
         arm_rad: arm.to_radians(),
         elevation_rad: el.to_radians(),
     };
-    let lights = [light(20.0, 12.0), light(80.0, 30.0)];
+    let settings = [(20.0, 12.0), (80.0, 30.0)];
+    let lights = settings.map(|(a, e)| light(a, e));
     let at = |l: &Light| rig.light_position_body(l, config.light.distance_m, 0.0);
 
     let mut apart = MapBuilder::new(&config.natural, body.clone(), camera.clone()).unwrap();
     let mut alone = MapBuilder::new(&config.natural, body.clone(), camera.clone()).unwrap();
-    for l in &lights {
+    for (l, setting) in lights.iter().zip(settings) {
         for (st, d) in [0.5, 0.35].iter().enumerate() {
             for f in 0..2 {
                 let sc = scene::scene(&config, rig.rail_for_standoff(*d), 0.0, l, 7 + f, 0);
                 renderer.render(&sc, &mut px).unwrap();
                 let image = borrow_mono8(&px, w, h).unwrap();
                 let st = st as u32;
-                apart.add_frame(&image, &sc.pose, Some(&sc.pose), st, Some(&at(l))).unwrap();
+                let light = Some((setting, &at(l)));
+                apart.add_frame(&image, &sc.pose, Some(&sc.pose), st, light).unwrap();
                 if l == &lights[1] {
                     alone.add_frame(&image, &sc.pose, Some(&sc.pose), st, None).unwrap();
                 }
@@ -196,20 +198,23 @@ fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
     let map = NaturalMap { provenance: provenance.clone(), landmarks: apart.finish() };
     let alone = alone.finish();
     let by = ByLight::new(&map);
-    let directions: Vec<Vector3<f64>> = by.directions().copied().collect();
-    assert_eq!(directions.len(), 2);
-    for (d, l) in directions.iter().zip(&lights) {
-        assert!((d - at(l).normalize()).norm() < 1e-12);
-    }
-    let sizes: Vec<usize> = directions.iter().map(|d| by.for_light(Some(d)).len()).collect();
+    assert_eq!(by.settings().map(|(s, _)| s).collect::<Vec<_>>(), settings);
+    let sizes: Vec<usize> = by.settings().map(|(_, m)| m.len()).collect();
     eprintln!("kept apart: {sizes:?} landmarks");
     assert!(sizes.iter().all(|&n| n > 100), "{sizes:?}");
     assert_eq!(sizes.iter().sum::<usize>(), map.landmarks.len());
+    // Each landmark's light is where its setting put the panel (one turntable angle here).
+    for l in &map.landmarks {
+        let s = l.survey_light.unwrap();
+        let k = settings.iter().position(|x| *x == (s.arm_deg, s.elevation_deg)).unwrap();
+        let d = at(&lights[k]).normalize();
+        assert!((Vector3::from(s.direction) - d).norm() < 1e-9);
+    }
     // The second light's landmarks are the survey of that light alone, point for point.
     let second: Vec<_> = map
         .landmarks
         .iter()
-        .filter(|l| l.survey_light.is_some_and(|d| Vector3::from(d) == directions[1]))
+        .filter(|l| l.survey_light.is_some_and(|s| s.arm_deg == 80.0))
         .collect();
     assert_eq!(second.len(), alone.len());
     for (a, b) in second.iter().zip(&alone) {
@@ -219,13 +224,16 @@ fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
     // A frame under the first light, with a prior: every track is one of its landmarks.
     let in_view = testbed_core::lighting::InView::new(&config, body.clone());
     let mut tracker = NaturalTracker::new(&config, &map).unwrap();
-    let first = by.for_light(Some(&directions[0]));
+    // The two lights are farther apart than the reach: the first light's landmarks alone.
+    let first = by.for_light(Some(&lights[0]));
+    assert_eq!(first.len(), 1);
+    let first = first[0];
     let sc = scene::scene(&config, rig.rail_for_standoff(0.4), 0.0, &lights[0], 99, 1);
     renderer.render(&sc, &mut px).unwrap();
     let image = borrow_mono8(&px, w, h).unwrap();
     let prior = Prior { pose: sc.pose, cov: Mekf::initial_covariance(5e-4, 1e-2, 5e-4) };
     let shadows = in_view.shadows(&lights[0], 0.0);
-    assert_eq!(tracker.landmarks(shadows.as_ref()).len(), first.len());
+    assert_eq!(tracker.landmarks(shadows.as_ref()), vec![first]);
     let report = tracker.process(None, &image, Some(&prior), shadows.as_ref()).unwrap();
     let n = tracker.tracks().len();
     assert!(n >= 50, "{n} tracks");

@@ -541,6 +541,16 @@ pub enum Mode {
     Natural,
 }
 
+impl Mode {
+    /// As config.yaml spells it.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Mode::Aruco => "aruco",
+            Mode::Natural => "natural",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
