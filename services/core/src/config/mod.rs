@@ -645,8 +645,9 @@ pub struct NaturalConfig {
 
 /// A natural landmark's error at rest: of `natural.sigma_px` (a first observation's noise,
 /// face-on), `white_px` is new every frame and the rest is an offset from the map point held
-/// for the station; a light other than the survey's adds `light_px_per_deg` per degree between
-/// the two (held too: the features' apparent centroids moved). Off: every frame counts as
+/// for the station; a light other than the one the landmark was surveyed under adds
+/// `light_px_per_deg` per degree between the two (held too: the features' apparent centroids
+/// moved). Off: every frame counts as
 /// independent, as before.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
