@@ -201,8 +201,9 @@ natural:                    # natural features (run.mode: natural, or run --mode
   # Of sigma_px, white_px is new every frame (KLT carries a track between frames at rest to
   # 0.01 px: natural_repeat_probe) and the rest an offset from the map point held for the
   # station; another light than the one a landmark was surveyed under adds light_px_per_deg
-  # per degree between the two, held too (the relief's features move with the light: light_shift_probe). Examples in
-  # services/vision/examples, output in BENCHMARKS.md. Off: every frame independent.
+  # per degree between the two, held too (the relief's features move with the light:
+  # light_shift_probe). Examples in services/vision/examples, output in BENCHMARKS.md. Off:
+  # every frame independent.
   repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.07 }
   max_tracks: 800           # at most MAX_OBSERVATIONS (1024), an observation batch
   redetect_below: 400
