@@ -20,7 +20,7 @@ use serde::Serialize;
 use testbed_analysis::calibration_figures::StationTruth;
 use testbed_core::config::{edit, Mode, RepeatNoiseConfig, RigCalibration, StageGeometry};
 use testbed_core::rig::Rig;
-use testbed_core::rig_fit::{self, Fit, Noise, View, PARAMETERS};
+use testbed_core::rig_fit::{self, Fit, Noise, RepeatedBias, View, PARAMETERS};
 use testbed_core::Config;
 use testbed_ipc_types::*;
 use testbed_pipeline::channel;
@@ -114,7 +114,7 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
                 if let Some(bias) = bias {
                     write_repeat_bias(config_path, &config.estimator.repeat_noise, bias)?;
                     println!(
-                        "wrote estimator.repeat_noise.bias_px_per_m into {}",
+                        "wrote estimator.repeat_noise.bias_px and bias_px_per_m into {}",
                         config_path.display()
                     );
                 }
@@ -134,7 +134,7 @@ fn calibrate(
     args: &RigArgs,
     plan: &[(f64, f64)],
     out: &Path,
-) -> Result<(Fit, RigCalibration, Option<f64>)> {
+) -> Result<(Fit, RigCalibration, Option<RepeatedBias>)> {
     let started = Instant::now();
     let views = if let Some(dir) = &args.from {
         read_views(&dir.join("views.csv"))?
@@ -186,12 +186,15 @@ fn calibrate(
         rms_px: fit.rms_after_px,
     };
     let white = config.estimator.repeat_noise.white_px;
-    let bias = rig_fit::repeated_bias_per_m(&fit, white, args.frames);
+    let bias = rig_fit::repeated_bias(&fit, white, args.frames);
     match bias {
         Some(b) => println!(
-            "corners' repeated error, face-on (estimator.repeat_noise.bias_px_per_m): {b:.3} px \
-             per m of depth ({:.3} px at 0.4 m), with white_px {white} over {} frames taken out",
-            0.4 * b,
+            "corners' repeated error (estimator.repeat_noise): {:.3} px and {:.3} px per m of \
+             depth in quadrature ({:.3} px at 0.4 m), with white_px {white} over {} frames \
+             taken out",
+            b.bias_px,
+            b.bias_px_per_m,
+            b.bias_px.hypot(0.4 * b.bias_px_per_m),
             args.frames
         ),
         None => println!(
@@ -781,8 +784,8 @@ struct Record<'a> {
     rms_before_px: f64,
     rms_after_px: f64,
     variance_factor: f64,
-    /// The corners' repeated error per metre of depth (`rig_fit::repeated_bias_per_m`).
-    repeat_bias_px_per_m: Option<f64>,
+    /// The corners' repeated error (`rig_fit::repeated_bias`).
+    repeat_bias: Option<RepeatedBias>,
     sweep_s: f64,
     /// Whether the views came from the simulated rig (simulator.as_built is their truth).
     simulated: bool,
@@ -802,7 +805,7 @@ impl<'a> Record<'a> {
     fn of(
         fit: &'a Fit,
         calibration: &'a RigCalibration,
-        repeat_bias_px_per_m: Option<f64>,
+        repeat_bias: Option<RepeatedBias>,
         sweep_s: f64,
         simulated: bool,
         stations: Vec<AtStation>,
@@ -826,7 +829,7 @@ impl<'a> Record<'a> {
             rms_before_px: fit.rms_before_px,
             rms_after_px: fit.rms_after_px,
             variance_factor: fit.variance_factor,
-            repeat_bias_px_per_m,
+            repeat_bias,
             sweep_s,
             simulated,
             stations,
@@ -839,10 +842,10 @@ fn vec3(a: [f64; 3], digits: usize) -> String {
 }
 
 /// The measured bias into `estimator.repeat_noise`, its other values as configured.
-fn write_repeat_bias(path: &Path, now: &RepeatNoiseConfig, bias: f64) -> Result<()> {
+fn write_repeat_bias(path: &Path, now: &RepeatNoiseConfig, bias: RepeatedBias) -> Result<()> {
     let value = format!(
-        "{{ enabled: {}, white_px: {}, bias_px_per_m: {bias:.4}, marker_shared: {} }}",
-        now.enabled, now.white_px, now.marker_shared
+        "{{ enabled: {}, white_px: {}, bias_px: {:.4}, bias_px_per_m: {:.4}, marker_shared: {} }}",
+        now.enabled, now.white_px, bias.bias_px, bias.bias_px_per_m, now.marker_shared
     );
     edit::set_in_place(path, &[("estimator.repeat_noise", value)]).map_err(|e| anyhow!("{e}"))
 }

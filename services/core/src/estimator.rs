@@ -112,20 +112,28 @@ pub struct Model {
     pub survey_lights: Option<SurveyLights>,
 }
 
-/// A landmark's face-on pixel error at rest (1-sigma per axis): a bias held for the station
-/// plus white noise per frame. The bias has independent parts:
+/// A landmark's pixel error at rest (1-sigma per axis): a bias held for the station plus
+/// white noise per frame. The bias has independent parts:
 /// - `bias_px_per_m` times the landmark's depth: a fiducial corner's sampling phase on the
 ///   pixel grid, whose pixel error grows with the distance (`estimator.repeat_noise`);
-/// - `bias_px`: a natural feature's offset from its map point, which follows the feature's
-///   scale and so stays the same in pixels at any range (`natural.repeat_noise`);
+/// - `bias_px`: a fiducial corner's part that does not (`estimator.repeat_noise`), or a
+///   natural feature's offset from its map point, which follows the feature's scale and so
+///   stays the same in pixels at any range (`natural.repeat_noise`);
 /// - `light_px_per_deg` per degree between the frame's light and the one the natural landmark
 ///   was surveyed under: relief features' apparent centroids move with the light.
+///
+/// The white part is face-on and grows with the measurement's obliquity, like `sigma_pixel`;
+/// the bias does too only with `oblique_bias` (natural features). A fiducial corner's does
+/// not: measured by incidence, it is the same in pixels face-on and at 70 deg
+/// (`corner_repeat_probe`), so scaling it up made oblique corners too cautious and the
+/// face-on ones, which weigh most, too confident.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RepeatNoise {
     pub white_px: f64,
     pub bias_px_per_m: f64,
     pub bias_px: f64,
     pub light_px_per_deg: f64,
+    pub oblique_bias: bool,
     /// Fiducial corners: the part of the held bias a marker's four corners share (RMS ratio,
     /// 0.5 when independent); `None`: every landmark's bias is its own.
     pub marker_shared: Option<f64>,
@@ -137,8 +145,9 @@ impl RepeatNoise {
         c.enabled.then_some(RepeatNoise {
             white_px: c.white_px,
             bias_px_per_m: c.bias_px_per_m,
-            bias_px: 0.0,
+            bias_px: c.bias_px,
             light_px_per_deg: 0.0,
+            oblique_bias: false,
             marker_shared: Some(c.marker_shared),
         })
     }
@@ -152,15 +161,23 @@ impl RepeatNoise {
             bias_px_per_m: 0.0,
             bias_px: (c.sigma_px.powi(2) - r.white_px.powi(2)).max(0.0).sqrt(),
             light_px_per_deg: r.light_px_per_deg,
+            oblique_bias: true,
             marker_shared: None,
         })
     }
 
-    /// The face-on bias of a landmark `depth_m` away, on a frame whose light is `light_deg`
-    /// from the survey's.
+    /// The bias of a landmark `depth_m` away (face-on where `oblique_bias`), on a frame whose
+    /// light is `light_deg` from the survey's.
     pub fn bias(&self, depth_m: f64, light_deg: f64) -> f64 {
         let parts = [self.bias_px_per_m * depth_m, self.bias_px, self.light_px_per_deg * light_deg];
         parts.iter().map(|p| p * p).sum::<f64>().sqrt()
+    }
+
+    /// The held bias and the white noise (1-sigma per axis, px) of a landmark `depth_m` away
+    /// seen with the measurement's oblique scale `scale` (1 face-on).
+    pub fn seen(&self, scale: f64, depth_m: f64, light_deg: f64) -> (f64, f64) {
+        let oblique = if self.oblique_bias { scale } else { 1.0 };
+        (oblique * self.bias(depth_m, light_deg), scale * self.white_px)
     }
 }
 
@@ -303,8 +320,8 @@ impl Estimator {
                     let k = seen.entry(id).or_insert(0);
                     *k += 1;
                     let light_deg = lights.map_or(0.0, |(s, at)| s.angle_deg(&at, id));
-                    let bias = (scale * r.bias(depth, light_deg)).hypot(map_px);
-                    let white = scale * r.white_px;
+                    let (bias, white) = r.seen(scale, depth, light_deg);
+                    let bias = bias.hypot(map_px);
                     match r.marker_shared {
                         Some(shared) => {
                             let n = marker_noise(id / 4, *k, bias, shared, white);
@@ -432,6 +449,7 @@ mod tests {
             bias_px_per_m: 0.2,
             bias_px: 0.0,
             light_px_per_deg: 0.0,
+            oblique_bias: false,
             marker_shared: None,
         };
         // Frame 1: bias and white together.
@@ -450,6 +468,11 @@ mod tests {
         // The parts of the bias add in quadrature: depth, a fixed offset, the light's angle.
         let n = RepeatNoise { bias_px: 0.4, light_px_per_deg: 0.05, ..r };
         assert!((n.bias(0.5, 20.0) - (0.01f64 + 0.16 + 1.0).sqrt()).abs() < 1e-12);
+        // Seen at 60 deg (oblique scale 2): the white noise doubles; a corner's held bias does
+        // not, a natural feature's (`oblique_bias`) does.
+        assert_eq!(r.seen(2.0, 0.5, 0.0), (r.bias(0.5, 0.0), 0.6));
+        let natural = RepeatNoise { oblique_bias: true, ..r };
+        assert_eq!(natural.seen(2.0, 0.5, 0.0), (2.0 * r.bias(0.5, 0.0), 0.6));
         // A marker whose corners share half their bias (RMS) is four independent corners.
         for k in [1u32, 3] {
             let m = marker_noise(7, k, 0.1, 0.5, 0.3);

@@ -161,18 +161,26 @@ pub struct Residual {
     pub px: Vector2<f64>,
 }
 
-/// The repeated corner error per metre of depth (`estimator.repeat_noise.bias_px_per_m`,
-/// face-on px per axis) that the fit's residuals show, with `white_px` of per-frame noise in
-/// corners averaged over `frames` frames taken out.
-///
+/// The repeated corner error the fit's residuals show (`estimator.repeat_noise`: per axis, in
+/// pixels at any incidence), with `white_px` of per-frame noise in corners averaged over
+/// `frames` frames taken out.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct RepeatedBias {
+    /// The part that does not grow with depth (px).
+    pub bias_px: f64,
+    /// Per metre of depth (px), added in quadrature.
+    pub bias_px_per_m: f64,
+}
+
 /// A view's corners are averaged over its frames at rest, so what is left after the fit is
 /// each corner's repeated error plus `white^2 / frames`. With the model's
-/// `E[r_x^2] = E[r_y^2] = s^2 (beta^2 d^2 + white^2 / frames)` (s the oblique scale, d the
-/// depth), `beta^2` is the least-squares fit of `r^2 / (2 s^2) - white^2 / frames` on `d^2`.
-/// The fit's own parameters take a few residual degrees of freedom (`dof / 2n` of them are
-/// left): the sum is scaled by that. `None` with no residual or a fit below zero (the frames'
-/// white noise explains everything).
-pub fn repeated_bias_per_m(fit: &Fit, white_px: f64, frames: u32) -> Option<f64> {
+/// `E[r_x^2] = E[r_y^2] = b0^2 + b1^2 d^2 + s^2 white^2 / frames` (d the depth, s the oblique
+/// scale: the white noise is face-on, the repeated error is not), `(b0^2, b1^2)` is the
+/// least-squares fit of `r^2 / 2 - s^2 white^2 / frames` on `(1, d^2)`, each kept at or above
+/// zero. The fit's own parameters take a few residual degrees of freedom (`dof / 2n` of them
+/// are left): the sum is scaled by that. `None` with no residual or when the frames' white
+/// noise explains everything.
+pub fn repeated_bias(fit: &Fit, white_px: f64, frames: u32) -> Option<RepeatedBias> {
     let n = fit.residuals.len() as f64;
     let dof = 2.0 * n - (PARAMETERS.len() - fit.unobserved.len()) as f64;
     if dof <= 0.0 {
@@ -180,13 +188,28 @@ pub fn repeated_bias_per_m(fit: &Fit, white_px: f64, frames: u32) -> Option<f64>
     }
     let keep = dof / (2.0 * n);
     let w2 = white_px * white_px / frames.max(1) as f64;
-    let (num, den) = fit.residuals.iter().fold((0.0, 0.0), |(num, den), r| {
-        let d2 = r.depth_m * r.depth_m;
-        let q = r.px.norm_squared() / (2.0 * r.oblique * r.oblique) / keep - w2;
-        (num + d2 * q, den + d2 * d2)
+    let rows: Vec<(f64, f64)> = fit
+        .residuals
+        .iter()
+        .map(|r| (r.depth_m * r.depth_m, r.px.norm_squared() / 2.0 / keep - (r.oblique * r.oblique) * w2))
+        .collect();
+    // Normal equations of q = c0 + c1 d^2.
+    let (s1, sd, sdd, sq, sdq) = rows.iter().fold((0.0, 0.0, 0.0, 0.0, 0.0), |a, &(d2, q)| {
+        (a.0 + 1.0, a.1 + d2, a.2 + d2 * d2, a.3 + q, a.4 + d2 * q)
     });
-    let beta2 = num / den;
-    (den > 0.0 && beta2 > 0.0).then(|| beta2.sqrt())
+    let det = s1 * sdd - sd * sd;
+    let (c0, c1) = if det > 0.0 {
+        ((sdd * sq - sd * sdq) / det, (s1 * sdq - sd * sq) / det)
+    } else {
+        (f64::NAN, f64::NAN)
+    };
+    // A part fitted below zero is none: the other alone.
+    let (c0, c1) = match (c0 >= 0.0, c1 >= 0.0) {
+        (true, true) => (c0, c1),
+        (false, _) if sdd > 0.0 => (0.0, (sdq / sdd).max(0.0)),
+        _ => ((sq / s1).max(0.0), 0.0),
+    };
+    (c0 + c1 > 0.0).then(|| RepeatedBias { bias_px: c0.sqrt(), bias_px_per_m: c1.sqrt() })
 }
 
 /// The believed geometry moved by `x` (PARAMETERS order, working units).

@@ -416,10 +416,16 @@ fn light_arm_settings_out_of_range() {
 #[test]
 fn repeat_models_out_of_range() {
     assert_rejects(
-        "marker_shared: 0.17 }",
+        "marker_shared: 0.24 }",
         "marker_shared: 1.0 }",
         "estimator.repeat_noise.marker_shared = 1",
         "strictly between 0 and 1",
+    );
+    assert_rejects(
+        "bias_px: 0.0558,",
+        "bias_px: -0.1,",
+        "estimator.repeat_noise.bias_px = -0.1",
+        "must be zero or positive",
     );
     assert_rejects(
         "white_px: 0.01, light_px_per_deg",

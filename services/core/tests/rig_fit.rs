@@ -32,7 +32,7 @@ fn views(
     sigma: f64,
     seed: u64,
 ) -> Vec<View> {
-    views_with_bias(config, stations, angles_deg, sigma, 0.0, seed)
+    views_with_bias(config, stations, angles_deg, sigma, (0.0, 0.0), seed)
 }
 
 /// `views` whose corners also carry a repeated error of `bias_per_m` face-on px per metre of
@@ -42,7 +42,7 @@ fn views_with_bias(
     stations: &[f64],
     angles_deg: &[f64],
     sigma: f64,
-    bias_per_m: f64,
+    bias: (f64, f64),
     seed: u64,
 ) -> Vec<View> {
     let body = Body::from_config(&config.body).unwrap();
@@ -62,8 +62,9 @@ fn views_with_bias(
         let pose = built.camera_pose(v.rail_m, v.turntable_rad);
         for (id, pixel) in &mut v.corners {
             let l = map.get(*id).unwrap();
-            let face_on = sigma.hypot(bias_per_m * (pose.p - l.position).norm());
-            let s = face_on * oblique_scale(&l.position, &l.normal, &pose.p);
+            // The white part grows with obliquity, the repeated one does not.
+            let held = bias.0.hypot(bias.1 * (pose.p - l.position).norm());
+            let s = (sigma * oblique_scale(&l.position, &l.normal, &pose.p)).hypot(held);
             *pixel += Vector2::new(unit.sample(&mut rng), unit.sample(&mut rng)) * s;
         }
     }
@@ -177,30 +178,30 @@ fn over_twenty_calibrations_every_parameter_lands_within_its_three_sigma() {
 }
 
 /// The repeated error `calibrate rig` measures for `estimator.repeat_noise`: corners averaged
-/// over 4 frames of 0.03 px white noise, with a repeated error of 0.15 px per metre of depth;
-/// the measurement takes the white part out and finds the rest.
+/// over 4 frames of 0.03 px white noise (face-on), with a repeated error of 0.04 px and 0.15
+/// px per metre of depth in quadrature, the same at any incidence; the measurement takes the
+/// white part out and finds the rest.
 #[test]
-fn the_fit_residuals_give_back_the_repeated_error_per_metre_of_depth() {
+fn the_fit_residuals_give_back_the_repeated_error_and_its_growth_with_depth() {
     let config = config();
-    let (white, frames, per_m) = (0.03, 4, 0.15);
+    let (white, frames, fixed, per_m) = (0.03, 4, 0.04, 0.15);
     for seed in 1..=3 {
         let stations = [0.6, 0.5, 0.4, 0.3, 0.2];
         let averaged = white / (frames as f64).sqrt();
-        let v = views_with_bias(
-            &config,
-            &stations,
-            &[-60.0, -30.0, 0.0, 30.0, 60.0],
-            averaged,
-            per_m,
-            seed,
+        let angles = [-60.0, -30.0, 0.0, 30.0, 60.0];
+        let v = views_with_bias(&config, &stations, &angles, averaged, (fixed, per_m), seed);
+        let f = fit(&config, &v, 0.1);
+        let got = rig_fit::repeated_bias(&f, white, frames).unwrap();
+        assert!(
+            (got.bias_px_per_m / per_m - 1.0).abs() < 0.1
+                && (got.bias_px / fixed - 1.0).abs() < 0.25,
+            "seed {seed}: {got:?} for {fixed} px and {per_m} px per m"
         );
-        let f = fit(&config, &v, 0.1);
-        let got = rig_fit::repeated_bias_per_m(&f, white, frames).unwrap();
-        assert!((got / per_m - 1.0).abs() < 0.1, "seed {seed}: {got:.4} px per m for {per_m}");
         // Without the repeated error, what is left is the frames' white noise.
-        let v = views(&config, &stations, &[-60.0, -30.0, 0.0, 30.0, 60.0], averaged, seed);
+        let v = views(&config, &stations, &angles, averaged, seed);
         let f = fit(&config, &v, 0.1);
-        let none = rig_fit::repeated_bias_per_m(&f, white, frames).unwrap_or(0.0);
-        assert!(none < 0.03, "seed {seed}: {none:.4} px per m from white noise alone");
+        let none = rig_fit::repeated_bias(&f, white, frames)
+            .map_or(0.0, |b| b.bias_px.hypot(0.4 * b.bias_px_per_m));
+        assert!(none < 0.012, "seed {seed}: {none:.4} px at 0.4 m from white noise alone");
     }
 }

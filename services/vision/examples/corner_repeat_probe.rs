@@ -3,8 +3,10 @@
 //! the rig as built (its truth exact), frames at rest, detected corners against the map
 //! projected from the camera's true pose. Per landmark, its mean over the frames is the part
 //! that repeats (`bias`), its scatter about that mean the part that does not (`white`); both
-//! are given per axis as RMS, in pixels and in units of the noise model's oblique scale
-//! (1 / cos(incidence)), the face-on values `estimator.repeat_noise` takes.
+//! are given per axis as RMS, in pixels and in units of the oblique scale (1 / cos(incidence),
+//! face-on). Per stand-off and incidence, the held bias and the part a marker's corners share:
+//! whether the bias grows with obliquity (it does not: `estimator.repeat_noise` takes it in
+//! pixels).
 //!
 //! `cargo run --release -p testbed-vision --example corner_repeat_probe -- [FRAMES [TURNTABLE_DEG...]]`
 
@@ -111,6 +113,55 @@ fn main() {
             n_bias += 1;
             n_white += errs.len() - 1;
             cell += cell_px;
+        }
+        // By incidence: whether the held bias grows as the model's 1 / cos(incidence), and how
+        // much of it a marker's corners share. Per bin: corners, the held bias per axis (px and
+        // face-on), and the markers' shift (their four corners' mean bias) per axis (px).
+        let bins = [0.0, 30.0, 45.0, 60.0, 70.0, 90.0];
+        let mut by_bin = vec![(0usize, 0.0, 0.0, 0usize, 0.0); bins.len() - 1];
+        let bin_of = |scale: f64| {
+            let inc = (1.0 / scale).clamp(-1.0, 1.0).acos().to_degrees();
+            bins.windows(2).position(|w| inc >= w[0] && inc < w[1])
+        };
+        for (errs, scale, _) in per.values().filter(|(e, _, _)| e.len() >= 2) {
+            let mean = errs.iter().sum::<Vector2<f64>>() / errs.len() as f64;
+            if let Some(b) = bin_of(*scale) {
+                by_bin[b].0 += 1;
+                by_bin[b].1 += mean.norm_squared();
+                by_bin[b].2 += (mean / *scale).norm_squared();
+            }
+        }
+        let mut marker_shift: BTreeMap<(usize, u32), (Vector2<f64>, f64, u32)> = BTreeMap::new();
+        for ((view, id), (errs, scale, _)) in per.iter().filter(|(_, (e, _, _))| e.len() >= 2) {
+            let mean = errs.iter().sum::<Vector2<f64>>() / errs.len() as f64;
+            let m = marker_shift.entry((*view, id / 4)).or_insert((Vector2::zeros(), 0.0, 0));
+            m.0 += mean;
+            m.1 += scale;
+            m.2 += 1;
+        }
+        for (sum, scales, n) in marker_shift.values().filter(|(_, _, n)| *n == 4) {
+            if let Some(b) = bin_of(scales / *n as f64) {
+                by_bin[b].3 += 1;
+                by_bin[b].4 += (sum / *n as f64).norm_squared();
+            }
+        }
+        let total = by_bin.iter().fold((0, 0.0, 0, 0.0), |t, b| (t.0 + b.0, t.1 + b.1, t.2 + b.3, t.3 + b.4));
+        println!(
+            "  {standoff:.2} m, every incidence: bias {:.3} px, markers' shift {:.3} px: shared {:.2} (in px)",
+            (total.1 / (2 * total.0.max(1)) as f64).sqrt(),
+            (total.3 / (2 * total.2.max(1)) as f64).sqrt(),
+            (total.3 / (2 * total.2.max(1)) as f64).sqrt() / (total.1 / (2 * total.0.max(1)) as f64).sqrt()
+        );
+        for (k, (n, bias, face_on, markers, shift)) in by_bin.iter().enumerate() {
+            let per_axis = |s: f64, n: usize| (s / (2 * n.max(1)) as f64).sqrt();
+            println!(
+                "  {standoff:.2} m, incidence {:.0}..{:.0} deg: {n} corners, bias {:.3} px ({:.3} face-on); {markers} markers, shift {:.3} px",
+                bins[k],
+                bins[k + 1],
+                per_axis(*bias, *n),
+                per_axis(*face_on, *n),
+                per_axis(*shift, *markers)
+            );
         }
         // Per axis: two components per corner.
         let rms = |s: f64, n: usize| (s / (2 * n.max(1)) as f64).sqrt();
