@@ -5,8 +5,8 @@
 //! NEES. Over many views (stand-offs x turntable angles) the mean is 3 for a noise model that
 //! is right, below for one too wide, above for one too narrow: no filter dynamics, no
 //! calibration error (the shipped config, the rig as built, the truth exact). Printed for the
-//! configured model and for the one before session 14 (the bias face-on, 0.166 px per m,
-//! grown by 1 / cos(incidence)).
+//! configured model, for it without its fixed part (`bias_px`), and for the one before session
+//! 14 (the bias face-on, 0.166 px per m, grown by 1 / cos(incidence)).
 //!
 //! `cargo run --release -p testbed-vision --example pose_repeat_probe -- [FRAMES [TURNTABLE_DEG...]]`
 
@@ -61,7 +61,12 @@ fn main() {
         repeat: Some(repeat),
         survey_lights: None,
     };
-    let models = [("configured", model(configured)), ("before session 14", model(before))];
+    let depth_only = RepeatNoise { bias_px: 0.0, ..configured };
+    let models = [
+        ("configured", model(configured)),
+        ("configured without bias_px", model(depth_only)),
+        ("before session 14", model(before)),
+    ];
 
     println!("{frames} frames at rest per view, turntable {turntable:?} deg; NEES of one update on the mean corners");
     println!("| stand-off (m) | views | model | mean NEES position | mean NEES attitude | RMS error (um) | reported 1-sigma (um) |");
