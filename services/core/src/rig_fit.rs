@@ -191,7 +191,9 @@ pub fn repeated_bias(fit: &Fit, white_px: f64, frames: u32) -> Option<RepeatedBi
     let rows: Vec<(f64, f64)> = fit
         .residuals
         .iter()
-        .map(|r| (r.depth_m * r.depth_m, r.px.norm_squared() / 2.0 / keep - (r.oblique * r.oblique) * w2))
+        .map(|r| {
+            (r.depth_m * r.depth_m, r.px.norm_squared() / 2.0 / keep - (r.oblique * r.oblique) * w2)
+        })
         .collect();
     // Normal equations of q = c0 + c1 d^2.
     let (s1, sd, sdd, sq, sdq) = rows.iter().fold((0.0, 0.0, 0.0, 0.0, 0.0), |a, &(d2, q)| {

@@ -145,7 +145,9 @@ fn main() {
                 by_bin[b].4 += (sum / *n as f64).norm_squared();
             }
         }
-        let total = by_bin.iter().fold((0, 0.0, 0, 0.0), |t, b| (t.0 + b.0, t.1 + b.1, t.2 + b.3, t.3 + b.4));
+        let total = by_bin
+            .iter()
+            .fold((0, 0.0, 0, 0.0), |t, b| (t.0 + b.0, t.1 + b.1, t.2 + b.3, t.3 + b.4));
         println!(
             "  {standoff:.2} m, every incidence: bias {:.3} px, markers' shift {:.3} px: shared {:.2} (in px)",
             (total.1 / (2 * total.0.max(1)) as f64).sqrt(),

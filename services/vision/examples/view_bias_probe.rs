@@ -99,8 +99,8 @@ fn main() {
         }
         let n = ids.len() as f64;
         shift /= n;
-        let shape = (residuals.iter().map(|r| (r - shift).norm_squared()).sum::<f64>() / (2.0 * n))
-            .sqrt();
+        let shape =
+            (residuals.iter().map(|r| (r - shift).norm_squared()).sum::<f64>() / (2.0 * n)).sqrt();
         let incidence = (1.0 / (scale_sum / n)).clamp(-1.0, 1.0).acos().to_degrees();
         println!(
             "| {marker} | {} x {} | ({:.0}, {:.0}) | {incidence:.0} | ({:+.3}, {:+.3}) | {shape:.3} | {:.3} |",
