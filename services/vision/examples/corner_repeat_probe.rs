@@ -13,20 +13,13 @@
 // A probe states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::collections::BTreeMap;
-use std::path::Path;
 
 use nalgebra::Vector2;
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::oblique_scale;
-use testbed_core::rig::Rig;
 use testbed_core::Config;
-use testbed_sim::scene;
-use testbed_vision::aruco::ArucoDetector;
-use testbed_vision::frame::borrow_mono8;
-use testbed_vision::markers::marker_bitmaps;
 
 /// One landmark in one view: its residuals over the frames, oblique scale, marker cell (px).
 type Seen = (Vec<Vector2<f64>>, f64, f64);
@@ -36,15 +29,8 @@ fn main() {
     let frames = args.first().map_or(12, |f| *f as u64);
     let turntable: Vec<f64> = if args.len() > 1 { args[1..].to_vec() } else { vec![0.0] };
 
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml");
-    let config = Config::load(&path).unwrap();
-    let body = Body::from_config(&config.body).unwrap();
-    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
-    let mut renderer = scene::renderer(&config, &body, markers).unwrap();
-    let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
-    let map = LandmarkMap::from_body(&body);
-    let camera = Camera::from_config(&config.camera);
-    let rig = Rig::from_config(&config.stage.geometry);
+    let mut probe = common::Probe::new(Config::load(&common::shipped()).unwrap());
+    let config = probe.config.clone();
     let cells = config.body.marker_dictionary.bits() as f64 + 2.0;
 
     println!(
@@ -53,38 +39,23 @@ fn main() {
     println!("| stand-off (m) | corners | cell (px) | bias (px) | white (px) | bias face-on | white face-on | bias face-on, shared by a marker's corners | unrefined markers x frames |");
     println!("|---|---|---|---|---|---|---|---|---|");
     for &standoff in &config.run.stations_m {
-        let rail = rig.rail_for_standoff(standoff);
+        let rail = probe.rig.rail_for_standoff(standoff);
         let mut per: BTreeMap<(usize, u32), Seen> = BTreeMap::new();
         let mut unrefined = 0;
         for (view, tt) in turntable.iter().enumerate() {
-            for frame in 0..frames {
-                let sc = scene::scene(
-                    &config,
-                    rail,
-                    tt.to_radians(),
-                    &config.run.first_light(),
-                    1,
-                    frame,
-                );
-                let mut px = vec![0u8; renderer.width() * renderer.height()];
-                renderer.render(&sc, &mut px).unwrap();
-                let mut found = Vec::new();
-                let image = borrow_mono8(&px, renderer.width(), renderer.height()).unwrap();
-                detector.detect(&image, &mut found).unwrap();
-                unrefined += detector.unrefined();
-                for d in found.iter().filter(|d| (d.id as usize) < body.pads.len()) {
-                    let side = (0..4)
-                        .map(|k| (d.corners[k] - d.corners[(k + 1) % 4]).norm())
-                        .fold(f64::INFINITY, f64::min);
-                    for (k, c) in d.corners.iter().enumerate() {
-                        let l = map.get(d.id * 4 + k as u32).unwrap();
-                        let e = c - camera.observe(&sc.pose, &l.position).unwrap().pixel;
-                        let scale = oblique_scale(&l.position, &l.normal, &sc.pose.p);
-                        let entry =
-                            per.entry((view, l.id)).or_insert((Vec::new(), scale, side / cells));
-                        entry.0.push(e);
-                    }
-                }
+            let at = probe.at_rest(rail, tt.to_radians(), frames);
+            unrefined += at.unrefined;
+            for (id, seen) in &at.corners {
+                // The marker's cell from its first frame's shortest side.
+                let first = |k: u32| at.corners.get(&(id / 4 * 4 + k)).map(|v| v[0]);
+                let side = (0..4)
+                    .filter_map(|k| Some((first(k)? - first((k + 1) % 4)?).norm()))
+                    .fold(f64::INFINITY, f64::min);
+                let l = probe.map.get(*id).unwrap();
+                let projected = probe.camera.observe(&at.pose, &l.position).unwrap().pixel;
+                let scale = oblique_scale(&l.position, &l.normal, &at.pose.p);
+                let errs = seen.iter().map(|c| c - projected).collect();
+                per.insert((view, *id), (errs, scale, side / cells));
             }
         }
         // The part of the repeated error a marker's four corners share (the marker shifted),

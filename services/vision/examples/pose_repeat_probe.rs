@@ -13,37 +13,23 @@
 // A probe states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::collections::BTreeMap;
-use std::path::Path;
 
 use nalgebra::{Matrix3, Vector2, Vector3};
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
 use testbed_core::estimator::{Belief, Estimator, FrameMeta, Model, RepeatNoise};
 use testbed_core::geometry::log_map;
-use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::{Mekf, MekfParams, State};
-use testbed_core::rig::Rig;
 use testbed_core::Config;
-use testbed_sim::scene;
-use testbed_vision::aruco::ArucoDetector;
-use testbed_vision::frame::borrow_mono8;
-use testbed_vision::markers::marker_bitmaps;
 
 fn main() {
     let args: Vec<f64> = std::env::args().skip(1).map(|a| a.parse().expect("numbers")).collect();
     let frames = args.first().map_or(6, |f| *f as u64);
     let turntable: Vec<f64> = if args.len() > 1 { args[1..].to_vec() } else { vec![0.0] };
 
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml");
-    let config = Config::load(&path).unwrap();
-    let body = Body::from_config(&config.body).unwrap();
-    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
-    let mut renderer = scene::renderer(&config, &body, markers).unwrap();
-    let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
-    let map = LandmarkMap::from_body(&body);
-    let camera = Camera::from_config(&config.camera);
-    let rig = Rig::from_config(&config.stage.geometry);
+    let mut probe = common::Probe::new(Config::load(&common::shipped()).unwrap());
+    let config = probe.config.clone();
     let configured = RepeatNoise::from_config(&config.estimator.repeat_noise).expect("enabled");
     let before = RepeatNoise {
         bias_px: 0.0,
@@ -54,8 +40,8 @@ fn main() {
     };
     let model = |repeat: RepeatNoise| Model {
         params: MekfParams::from_config(&config.estimator),
-        camera: camera.clone(),
-        map: map.clone(),
+        camera: probe.camera.clone(),
+        map: probe.map.clone(),
         map_sigma_m: None,
         feed_forward: false,
         repeat: Some(repeat),
@@ -71,35 +57,13 @@ fn main() {
     println!("{frames} frames at rest per view, turntable {turntable:?} deg; NEES of one update on the mean corners");
     println!("| stand-off (m) | views | model | mean NEES position | mean NEES attitude | RMS error (um) | reported 1-sigma (um) |");
     println!("|---|---|---|---|---|---|---|");
-    let mut px = vec![0u8; renderer.width() * renderer.height()];
     for &standoff in &config.run.stations_m {
-        let rail = rig.rail_for_standoff(standoff);
+        let rail = probe.rig.rail_for_standoff(standoff);
         // Per model: (NEES position, NEES attitude, error^2, trace P / 3) per view.
         let mut per: Vec<Vec<(f64, f64, f64, f64)>> = vec![Vec::new(); models.len()];
         for tt in &turntable {
-            let mut seen: BTreeMap<u32, Vec<Vector2<f64>>> = BTreeMap::new();
-            let mut truth = None;
-            for frame in 0..frames {
-                let sc = scene::scene(
-                    &config,
-                    rail,
-                    tt.to_radians(),
-                    &config.run.first_light(),
-                    1,
-                    frame,
-                );
-                renderer.render(&sc, &mut px).unwrap();
-                let mut found = Vec::new();
-                let image = borrow_mono8(&px, renderer.width(), renderer.height()).unwrap();
-                detector.detect(&image, &mut found).unwrap();
-                for d in found.iter().filter(|d| (d.id as usize) < body.pads.len()) {
-                    for (k, c) in d.corners.iter().enumerate() {
-                        seen.entry(d.id * 4 + k as u32).or_default().push(*c);
-                    }
-                }
-                truth = Some(sc.pose);
-            }
-            let truth = truth.expect("a frame");
+            let common::AtRest { corners: seen, pose: truth, .. } =
+                probe.at_rest(rail, tt.to_radians(), frames);
             // Whole markers seen in every frame, their corners in order (one block each).
             let mut whole: BTreeMap<u32, u32> = BTreeMap::new();
             for (id, v) in &seen {

@@ -15,20 +15,13 @@
 // A probe states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::collections::BTreeMap;
-use std::path::Path;
 
 use nalgebra::{Vector2, Vector3};
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::landmarks::LandmarkMap;
 use testbed_core::mekf::oblique_scale;
-use testbed_core::rig::Rig;
 use testbed_core::Config;
-use testbed_sim::scene;
-use testbed_vision::aruco::ArucoDetector;
-use testbed_vision::frame::borrow_mono8;
-use testbed_vision::markers::marker_bitmaps;
 
 fn main() {
     let raw: Vec<String> = std::env::args().skip(1).collect();
@@ -36,40 +29,13 @@ fn main() {
     let number = |s: &String| s.parse::<f64>().expect("a number");
     let (standoff, turntable) = (number(&raw[0]), number(&raw[1]).to_radians());
     let frames = raw.get(2).map_or(12, |f| number(f) as u64);
-    let path = raw.get(3).map_or_else(
-        || Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
-        std::path::PathBuf::from,
-    );
-    let config = Config::load(&path).unwrap();
-    let body = Body::from_config(&config.body).unwrap();
-    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
-    let mut renderer = scene::renderer(&config, &body, markers).unwrap();
-    let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector).unwrap();
-    let map = LandmarkMap::from_body(&body);
-    let camera = Camera::from_config(&config.camera);
-    let rig = Rig::from_config(&config.stage.geometry);
-    let rail = rig.rail_for_standoff(standoff);
-    let repeat = &config.estimator.repeat_noise;
+    let path = raw.get(3).map_or_else(common::shipped, std::path::PathBuf::from);
+    let mut probe = common::Probe::new(Config::load(&path).unwrap());
+    let repeat = probe.config.estimator.repeat_noise.clone();
     let model = |depth: f64| repeat.bias_px.hypot(repeat.bias_px_per_m * depth);
-
-    // Per corner: the detected positions over the frames.
-    let mut seen: BTreeMap<u32, Vec<Vector2<f64>>> = BTreeMap::new();
-    let mut pose = None;
-    let mut px = vec![0u8; renderer.width() * renderer.height()];
-    for frame in 0..frames {
-        let sc = scene::scene(&config, rail, turntable, &config.run.first_light(), 1, frame);
-        renderer.render(&sc, &mut px).unwrap();
-        let mut found = Vec::new();
-        let image = borrow_mono8(&px, renderer.width(), renderer.height()).unwrap();
-        detector.detect(&image, &mut found).unwrap();
-        for d in found.iter().filter(|d| (d.id as usize) < body.pads.len()) {
-            for (k, c) in d.corners.iter().enumerate() {
-                seen.entry(d.id * 4 + k as u32).or_default().push(*c);
-            }
-        }
-        pose = Some(sc.pose);
-    }
-    let pose = pose.expect("at least one frame");
+    let rail = probe.rig.rail_for_standoff(standoff);
+    let common::AtRest { corners: seen, pose, .. } = probe.at_rest(rail, turntable, frames);
+    let (map, camera, rig) = (&probe.map, &probe.camera, &probe.rig);
     println!(
         "{frames} frames at {standoff} m, turntable {:.3} deg; camera at {:?} mm (body frame)",
         turntable.to_degrees(),
