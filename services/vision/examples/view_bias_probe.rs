@@ -86,7 +86,7 @@ fn main() {
             .filter(|(id, _)| keep(*id / 4))
             .map(|(id, v)| (map.get(*id).unwrap().position, mean_of(v)))
             .collect();
-        let s = testbed_vision::pnp::solve(&camera, &points).ok()?;
+        let s = testbed_vision::pnp::solve(camera, &points).ok()?;
         Some(((s.pose.p - pose.p) * 1e6, s.pose.q.angle_to(&pose.q).to_degrees()))
     };
     let show = |r: Option<(Vector3<f64>, f64)>| match r {

@@ -19,26 +19,33 @@ use testbed_core::natural_map::{ByLight, NaturalMap, Provenance};
 use testbed_core::rig::Rig;
 use testbed_core::Config;
 
+use testbed_sim::render::Renderer;
 use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::map_build::MapBuilder;
 use testbed_vision::markers::marker_bitmaps;
 use testbed_vision::natural::{NaturalTracker, Prior};
 
-#[test]
-fn tracks_land_on_their_landmarks_at_every_range() {
+/// The shipped config with a rig built as it believes itself (tracks are checked against the
+/// rig's truth), the body with its relief (the map is cast onto the surface the frames are
+/// rendered from), its renderer, the rig and the camera.
+fn setup() -> (Config, Body, Renderer, Rig, Camera) {
     let mut config =
         Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
-    // Tracks are checked against the rig's truth: a rig built as it believes itself.
     config.simulator.as_built = None;
-    // The map is cast onto the surface the frames are rendered from: relief included.
     let body = Body::from_config(&config.body)
         .unwrap()
         .with_relief(&config.body, &config.simulator.render);
     let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
-    let mut renderer = scene::renderer(&config, &body, markers).unwrap();
+    let renderer = scene::renderer(&config, &body, markers).unwrap();
     let rig = Rig::from_config(&config.stage.geometry);
     let camera = Camera::from_config(&config.camera);
+    (config, body, renderer, rig, camera)
+}
+
+#[test]
+fn tracks_land_on_their_landmarks_at_every_range() {
+    let (config, body, mut renderer, rig, camera) = setup();
     let (w, h) = (renderer.width(), renderer.height());
     let mut px = vec![0u8; w * h];
     let ranges = [0.6, 0.4, 0.25];
@@ -146,16 +153,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
 /// against its landmarks alone.
 #[test]
 fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
-    let mut config =
-        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
-    config.simulator.as_built = None;
-    let body = Body::from_config(&config.body)
-        .unwrap()
-        .with_relief(&config.body, &config.simulator.render);
-    let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
-    let mut renderer = scene::renderer(&config, &body, markers).unwrap();
-    let rig = Rig::from_config(&config.stage.geometry);
-    let camera = Camera::from_config(&config.camera);
+    let (config, body, mut renderer, rig, camera) = setup();
     let (w, h) = (renderer.width(), renderer.height());
     let mut px = vec![0u8; w * h];
     let light = |arm: f64, el: f64| Light {
