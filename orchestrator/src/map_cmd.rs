@@ -2,8 +2,8 @@
 //! (`testbed run --simulate --record RUN_DIR/frames --out RUN_DIR`). Each frame is cast from
 //! the run's estimated pose (the fiducial filter's, good to a fraction of a millimetre) onto
 //! the ellipsoid; see `testbed_vision::map_build`. Each light arm setting keeps its own
-//! landmarks. On a simulated run the truth is exact, so every
-//! landmark is also checked against where its keypoints really are.
+//! landmarks. On a simulated run the truth is exact, so every landmark is also checked
+//! against where its keypoints really are.
 
 use std::path::{Path, PathBuf};
 
