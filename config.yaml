@@ -76,14 +76,13 @@ light:                      # the arm's settings are sweep axes: run.light_arm_d
 estimator:
   sigma_pixel: 0.7          # measure it with `testbed calibrate noise`
   oblique_noise: true       # noise / cos(incidence): foreshortened markers give noisier corners
-  # A station's frames repeat each landmark's error: a bias held at the station (bias_px and
-  # bias_px_per_m times the landmark's distance, in quadrature; px at any incidence) + white
-  # noise per frame (face-on px); replaces sigma_pixel. `calibrate rig --write` measures the
-  # bias. Off: every frame counts as independent with sigma_pixel (issue 15). marker_shared:
+  # A station's frames repeat each landmark's error: a bias held at the station (px per m of
+  # the landmark's distance, at any incidence) + white noise per frame (face-on px); replaces
+  # sigma_pixel. `calibrate rig --write` measures the bias. Off: every frame counts as independent with sigma_pixel (issue 15). marker_shared:
   # the part of a corner's bias its marker's four corners share (RMS ratio; 0.5 if
   # independent; measured 0.20 to 0.27 by `corner_repeat_probe`): the rest shrinks or shears
   # a marker.
-  repeat_noise: { enabled: true, white_px: 0.027, bias_px: 0.0558, bias_px_per_m: 0.1806, marker_shared: 0.24 }
+  repeat_noise: { enabled: true, white_px: 0.027, bias_px_per_m: 0.1806, marker_shared: 0.24 }
   # Frames are taken with the stage settled: between two of one station the camera has not
   # moved (a zero-velocity update, to within what a settled stage's vibration leaves).
   at_rest: { enabled: true, velocity_sigma_mps: 1.0e-5 }

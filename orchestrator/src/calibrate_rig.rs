@@ -114,7 +114,7 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
                 if let Some(bias) = bias {
                     write_repeat_bias(config_path, &config.estimator.repeat_noise, bias)?;
                     println!(
-                        "wrote estimator.repeat_noise.bias_px and bias_px_per_m into {}",
+                        "wrote estimator.repeat_noise.bias_px_per_m into {}",
                         config_path.display()
                     );
                 }
@@ -189,13 +189,10 @@ fn calibrate(
     let bias = rig_fit::repeated_bias(&fit, white, args.frames);
     match bias {
         Some(b) => println!(
-            "corners' repeated error (estimator.repeat_noise): {:.3} px and {:.3} px per m of \
-             depth in quadrature ({:.3} px at 0.4 m), with white_px {white} over {} frames \
-             taken out",
-            b.bias_px,
-            b.bias_px_per_m,
-            b.bias_px.hypot(0.4 * b.bias_px_per_m),
-            args.frames
+            "corners' repeated error, in pixels at any incidence, with white_px {white} over {} \
+             frames taken out: {:.3} px per m of depth (estimator.repeat_noise.bias_px_per_m) \
+             and, in quadrature, {:.3} px per corner that cancels in the pose (not modelled)",
+            args.frames, b.bias_px_per_m, b.bias_px
         ),
         None => println!(
             "corners' repeated error: none left beyond white_px {white} over {} frames",
@@ -841,11 +838,13 @@ fn vec3(a: [f64; 3], digits: usize) -> String {
     format!("[{:.digits$}, {:.digits$}, {:.digits$}]", a[0], a[1], a[2])
 }
 
-/// The measured bias into `estimator.repeat_noise`, its other values as configured.
+/// The measured bias per metre into `estimator.repeat_noise`, its other values as configured.
+/// (The fixed part is fitted apart so that it does not inflate the slope, and left out: at
+/// the pose it cancels, `pose_repeat_probe`.)
 fn write_repeat_bias(path: &Path, now: &RepeatNoiseConfig, bias: RepeatedBias) -> Result<()> {
     let value = format!(
-        "{{ enabled: {}, white_px: {}, bias_px: {:.4}, bias_px_per_m: {:.4}, marker_shared: {} }}",
-        now.enabled, now.white_px, bias.bias_px, bias.bias_px_per_m, now.marker_shared
+        "{{ enabled: {}, white_px: {}, bias_px_per_m: {:.4}, marker_shared: {} }}",
+        now.enabled, now.white_px, bias.bias_px_per_m, now.marker_shared
     );
     edit::set_in_place(path, &[("estimator.repeat_noise", value)]).map_err(|e| anyhow!("{e}"))
 }

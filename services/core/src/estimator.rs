@@ -116,9 +116,10 @@ pub struct Model {
 /// white noise per frame. The bias has independent parts:
 /// - `bias_px_per_m` times the landmark's depth: a fiducial corner's sampling phase on the
 ///   pixel grid, whose pixel error grows with the distance (`estimator.repeat_noise`);
-/// - `bias_px`: a fiducial corner's part that does not (`estimator.repeat_noise`), or a
-///   natural feature's offset from its map point, which follows the feature's scale and so
-///   stays the same in pixels at any range (`natural.repeat_noise`);
+/// - `bias_px`: a natural feature's offset from its map point, which follows the feature's
+///   scale and so stays the same in pixels at any range (`natural.repeat_noise`). A fiducial
+///   corner has a part like it (`calibrate rig` fits it apart), which cancels in the pose
+///   (`pose_repeat_probe`): not modelled;
 /// - `light_px_per_deg` per degree between the frame's light and the one the natural landmark
 ///   was surveyed under: relief features' apparent centroids move with the light.
 ///
@@ -145,7 +146,7 @@ impl RepeatNoise {
         c.enabled.then_some(RepeatNoise {
             white_px: c.white_px,
             bias_px_per_m: c.bias_px_per_m,
-            bias_px: c.bias_px,
+            bias_px: 0.0,
             light_px_per_deg: 0.0,
             oblique_bias: false,
             marker_shared: Some(c.marker_shared),

@@ -166,7 +166,9 @@ pub struct Residual {
 /// `frames` frames taken out.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct RepeatedBias {
-    /// The part that does not grow with depth (px).
+    /// The part that does not grow with depth (px): per corner, it cancels in the pose
+    /// (`pose_repeat_probe`), so the estimator leaves it out; fitted so that it does not
+    /// inflate the slope.
     pub bias_px: f64,
     /// Per metre of depth (px), added in quadrature.
     pub bias_px_per_m: f64,

@@ -422,9 +422,9 @@ fn repeat_models_out_of_range() {
         "strictly between 0 and 1",
     );
     assert_rejects(
-        "bias_px: 0.0558,",
-        "bias_px: -0.1,",
-        "estimator.repeat_noise.bias_px = -0.1",
+        "bias_px_per_m: 0.1806,",
+        "bias_px_per_m: -0.1,",
+        "estimator.repeat_noise.bias_px_per_m = -0.1",
         "must be zero or positive",
     );
     assert_rejects(

@@ -5,8 +5,9 @@
 //! NEES. Over many views (stand-offs x turntable angles) the mean is 3 for a noise model that
 //! is right, below for one too wide, above for one too narrow: no filter dynamics, no
 //! calibration error (the shipped config, the rig as built, the truth exact). Printed for the
-//! configured model, for it without its fixed part (`bias_px`), and for the one before session
-//! 14 (the bias face-on, 0.166 px per m, grown by 1 / cos(incidence)).
+//! configured model, for it with the fixed part per corner `calibrate rig` fits beside it
+//! (0.056 px in quadrature), and for the one before session 14 (the bias face-on, 0.166 px
+//! per m, grown by 1 / cos(incidence)).
 //!
 //! `cargo run --release -p testbed-vision --example pose_repeat_probe -- [FRAMES [TURNTABLE_DEG...]]`
 
@@ -38,19 +39,23 @@ fn main() {
         marker_shared: Some(0.17),
         ..configured
     };
+    // The update sees the mean of `frames` frames: their white noise averaged.
+    let averaged =
+        |r: RepeatNoise| RepeatNoise { white_px: r.white_px / (frames as f64).sqrt(), ..r };
     let model = |repeat: RepeatNoise| Model {
         params: MekfParams::from_config(&config.estimator),
         camera: probe.camera.clone(),
         map: probe.map.clone(),
         map_sigma_m: None,
         feed_forward: false,
-        repeat: Some(repeat),
+        repeat: Some(averaged(repeat)),
         survey_lights: None,
     };
-    let depth_only = RepeatNoise { bias_px: 0.0, ..configured };
+    // The fixed part `calibrate rig` fits beside the slope, which the estimator leaves out.
+    let with_fixed = RepeatNoise { bias_px: 0.0558, ..configured };
     let models = [
         ("configured", model(configured)),
-        ("configured without bias_px", model(depth_only)),
+        ("with a fixed 0.056 px", model(with_fixed)),
         ("before session 14", model(before)),
     ];
 

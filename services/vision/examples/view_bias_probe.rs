@@ -3,8 +3,8 @@
 //! shipped config (the rig as built, the camera's true pose exact), detect, and per marker
 //! print its corners' mean residual against the projection from the true pose: the part its
 //! four corners share (a shift: what moves a pose) and the rest, in pixels, beside the held
-//! bias the noise model gives a corner there (`estimator.repeat_noise`: `bias_px` and
-//! `bias_px_per_m` times its depth, in quadrature). Then the pose PnP finds from the mean corners (the error a filter converges to
+//! bias the noise model gives a corner there (`estimator.repeat_noise.bias_px_per_m` times its
+//! depth). Then the pose PnP finds from the mean corners (the error a filter converges to
 //! when the frames' noise averages away), and again without each marker in turn, and how far
 //! the rig as believed (the config's `stage.geometry`, which the truth comes from) puts the
 //! camera from where it really is.
@@ -32,7 +32,7 @@ fn main() {
     let path = raw.get(3).map_or_else(common::shipped, std::path::PathBuf::from);
     let mut probe = common::Probe::new(Config::load(&path).unwrap());
     let repeat = probe.config.estimator.repeat_noise.clone();
-    let model = |depth: f64| repeat.bias_px.hypot(repeat.bias_px_per_m * depth);
+    let model = |depth: f64| repeat.bias_px_per_m * depth;
     let rail = probe.rig.rail_for_standoff(standoff);
     let common::AtRest { corners: seen, pose, .. } = probe.at_rest(rail, turntable, frames);
     let (map, camera, rig) = (&probe.map, &probe.camera, &probe.rig);

@@ -362,7 +362,6 @@ impl EstimatorConfig {
         let rn = &self.repeat_noise;
         v.at("repeat_noise", |v| {
             v.nonnegative("white_px", rn.white_px);
-            v.nonnegative("bias_px", rn.bias_px);
             v.nonnegative("bias_px_per_m", rn.bias_px_per_m);
             if !(rn.marker_shared > 0.0 && rn.marker_shared < 1.0) {
                 v.push(
@@ -371,11 +370,11 @@ impl EstimatorConfig {
                     "must lie strictly between 0 and 1 (0.5: four corners erring independently)",
                 );
             }
-            if rn.enabled && rn.white_px + rn.bias_px + rn.bias_px_per_m <= 0.0 {
+            if rn.enabled && rn.white_px + rn.bias_px_per_m <= 0.0 {
                 v.push(
                     "bias_px_per_m",
                     rn.bias_px_per_m,
-                    "white_px, bias_px and bias_px_per_m cannot all be 0 when enabled",
+                    "white_px and bias_px_per_m cannot both be 0 when enabled",
                 );
             }
         });

@@ -411,20 +411,18 @@ fn default_restart_inflation() -> f64 {
 
 /// A landmark's pixel error at rest as a bias that holds for the station plus white noise per
 /// frame (`white_px`, face-on and scaled like `sigma_pixel`: incidence, map error). The bias,
-/// per axis, is `bias_px` and `bias_px_per_m` times the landmark's distance added in
-/// quadrature, in pixels at any incidence: a corner's repeated error is where its marker's
-/// edges fall on the pixel grid, which grows with the distance (the marker is imaged smaller)
-/// but not with its obliquity (measured by incidence: `corner_repeat_probe`, BENCHMARKS.md,
-/// issue 15). With `enabled`, these replace `sigma_pixel`: the k-th frame of a landmark at a
-/// station gets the variance that makes the k frames together carry the information of their
+/// per axis, is `bias_px_per_m` times the landmark's distance, in pixels at any incidence: a
+/// corner's repeated error is where its marker's edges fall on the pixel grid, which grows
+/// with the distance (the marker is imaged smaller) but not with its obliquity (measured by
+/// incidence: `corner_repeat_probe`; at the pose: `pose_repeat_probe`, BENCHMARKS.md, issue
+/// 15). With `enabled`, these replace `sigma_pixel`: the k-th frame of a landmark at a station
+/// gets the variance that makes the k frames together carry the information of their
 /// correlated model, no more.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RepeatNoiseConfig {
     pub enabled: bool,
     pub white_px: f64,
-    #[serde(default)]
-    pub bias_px: f64,
     pub bias_px_per_m: f64,
     /// The part of a corner's held bias that its marker's four corners share (the marker
     /// shifted), as a ratio of RMS values: 0.5 if the four erred independently, less when
@@ -443,7 +441,6 @@ impl Default for RepeatNoiseConfig {
         RepeatNoiseConfig {
             enabled: false,
             white_px: 0.027,
-            bias_px: 0.0558,
             bias_px_per_m: 0.1806,
             marker_shared: 0.24,
         }
