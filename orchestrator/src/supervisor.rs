@@ -414,7 +414,8 @@ fn record_detection(copy: &Path, config: &Config, detection: &Detection) -> Resu
     }
     if let Detection::Natural(map) = detection {
         if map != Path::new(&config.natural.map) {
-            keys.push(("natural.map", format!("{:?}", map.display().to_string())));
+            // A JSON string is a YAML double-quoted scalar, escapes and all.
+            keys.push(("natural.map", serde_json::to_string(&map.display().to_string())?));
         }
     }
     if !keys.is_empty() {

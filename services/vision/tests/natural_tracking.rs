@@ -43,6 +43,21 @@ fn setup() -> (Config, Body, Renderer, Rig, Camera) {
     (config, body, renderer, rig, camera)
 }
 
+/// The provenance of a map built here from `frames` rendered frames of `config`'s body.
+fn rendered(config: &Config, frames: u32) -> Provenance {
+    Provenance {
+        run: "test".into(),
+        frames: "rendered".into(),
+        config_yaml: String::new(),
+        built: String::new(),
+        testbed_version: String::new(),
+        frames_used: frames,
+        frames_skipped: 0,
+        semi_axes_m: config.body.semi_axes_m,
+        surface_seed: Some(config.simulator.render.surface_seed),
+    }
+}
+
 #[test]
 fn tracks_land_on_their_landmarks_at_every_range() {
     let (config, body, mut renderer, rig, camera) = setup();
@@ -73,18 +88,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
                 .unwrap();
         }
     }
-    let provenance = Provenance {
-        run: "test".into(),
-        frames: "rendered".into(),
-        config_yaml: String::new(),
-        built: String::new(),
-        testbed_version: String::new(),
-        frames_used: 6,
-        frames_skipped: 0,
-        semi_axes_m: config.body.semi_axes_m,
-        surface_seed: Some(config.simulator.render.surface_seed),
-    };
-    let map = NaturalMap { provenance, landmarks: builder.finish() };
+    let map = NaturalMap { provenance: rendered(&config, 6), landmarks: builder.finish() };
     assert!(map.landmarks.len() > 300, "{} landmarks", map.landmarks.len());
     let positions = map.landmark_map();
 
@@ -182,18 +186,7 @@ fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
             }
         }
     }
-    let provenance = Provenance {
-        run: "test".into(),
-        frames: "rendered".into(),
-        config_yaml: String::new(),
-        built: String::new(),
-        testbed_version: String::new(),
-        frames_used: 8,
-        frames_skipped: 0,
-        semi_axes_m: config.body.semi_axes_m,
-        surface_seed: Some(config.simulator.render.surface_seed),
-    };
-    let map = NaturalMap { provenance: provenance.clone(), landmarks: apart.finish() };
+    let map = NaturalMap { provenance: rendered(&config, 8), landmarks: apart.finish() };
     let alone = alone.finish();
     let by = ByLight::new(&map);
     assert_eq!(by.settings().map(|(s, _)| s).collect::<Vec<_>>(), settings);
