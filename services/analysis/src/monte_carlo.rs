@@ -149,6 +149,13 @@ pub struct StationBand {
     pub anees_position: Band,
     pub anees_attitude: Band,
     pub anis: Band,
+    /// ANIS per dof at the station's first update, pooled over the runs: the one update whose
+    /// innovation covariance is the innovations' own when the filter models errors that repeat
+    /// at rest (`estimator.repeat_noise`). Frame k after it carries the information the k-th
+    /// repetition adds (`estimator::repeat_sigma`): the same posterior as the station's mean
+    /// measurement, but a noise its innovation does not have, so `anis` there falls below its
+    /// band by construction. Without the repeat model both read alike.
+    pub anis_first: Band,
     pub position_error_mm: crate::summary::MeanStd,
 }
 
@@ -259,8 +266,9 @@ impl Report {
         let mut s = String::from(
             "\n## Per station (steady-state updates)\n\n\
              | station | range (m) | turntable (deg) | light | arm / elevation (deg) | updates | \
-             position error (mm) | ANEES position | ANEES attitude | 95% bounds | ANIS per dof |\n\
-             |---|---|---|---|---|---|---|---|---|---|---|\n",
+             position error (mm) | ANEES position | ANEES attitude | 95% bounds | ANIS per dof | \
+             ANIS per dof, first update | its 95% bounds |\n\
+             |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         );
         for st in &self.stations {
             let b = |x: &Band| format!("{:.2} ({})", x.mean, x.verdict());
@@ -269,7 +277,7 @@ impl Report {
                 false => format!("{:.1}", st.turntable_deg),
             };
             s.push_str(&format!(
-                "| {} | {:.3} | {} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} |\n",
+                "| {} | {:.3} | {} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} | {} | [{:.3}, {:.3}] |\n",
                 st.station,
                 st.range_m,
                 turntable,
@@ -284,12 +292,21 @@ impl Report {
                 st.anees_position.lower,
                 st.anees_position.upper,
                 b(&st.anis),
+                format!("{:.3} ({})", st.anis_first.mean, st.anis_first.verdict()),
+                st.anis_first.lower,
+                st.anis_first.upper,
             ));
         }
         s.push_str(&format!(
             "\nEvery station inside its bounds (position and attitude): {}.\n",
             if self.consistent_at_every_station() { "yes" } else { "no" }
         ));
+        s.push_str(
+            "\nWhere the filter models errors that repeat at rest, a station's first update is the \
+             one whose innovations its NIS tests; each later frame is given the information its \
+             repetition adds, not its innovation's noise, so the steady-state ANIS falls below \
+             its band by design.\n",
+        );
         s
     }
 }
@@ -309,7 +326,8 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
         .filter_map(|station| {
             let idx: Vec<usize> =
                 (from..schedule.len()).filter(|&k| schedule[k].station == station).collect();
-            let first = schedule.iter().find(|r| r.station == station)?;
+            let k0 = schedule.iter().position(|r| r.station == station)?;
+            let first = &schedule[k0];
             (!idx.is_empty()).then(|| StationBand {
                 station,
                 range_m: first.range_m,
@@ -326,6 +344,7 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
                 anees_position: Band::over(&c.anees_position, &idx),
                 anees_attitude: Band::over(&c.anees_attitude, &idx),
                 anis: Band::over(&c.anis, &idx),
+                anis_first: pooled_anis(runs, k0),
                 position_error_mm: crate::summary::MeanStd::of(runs.iter().flat_map(|r| {
                     idx.iter()
                         .filter(|&&k| r[k].updated())
@@ -334,6 +353,21 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
             })
         })
         .collect()
+}
+
+/// NIS per dof at update `k`, summed over the runs, against the 95% chi-square bounds of the
+/// summed dof (a starved update's dof is 0 and adds nothing).
+fn pooled_anis(runs: &[Vec<RunRow>], k: usize) -> Band {
+    let nis: f64 = runs.iter().map(|r| r[k].nis).sum();
+    let dof: f64 = runs.iter().map(|r| r[k].nis_dof as f64).sum();
+    let (lower, upper) = chi2::interval(dof.max(1.0), 0.95, dof.max(1.0));
+    let mean = nis / dof.max(1.0);
+    Band {
+        mean,
+        lower,
+        upper,
+        inside_fraction: f64::from(u8::from(lower <= mean && mean <= upper)),
+    }
 }
 
 /// The per-update series as CSV: update, ANEES position and attitude with their bounds, ANIS
@@ -364,4 +398,50 @@ pub fn write_consistency_csv(path: &std::path::Path, c: &Consistency) -> Result<
     }
     w.flush()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A frame at `station` with the given NIS, truth and estimate at the identity.
+    fn row(station: u32, nis: f64, nis_dof: u32) -> RunRow {
+        RunRow {
+            station,
+            nis,
+            nis_dof,
+            n_accepted: nis_dof / 2,
+            true_qw: 1.0,
+            est_qw: 1.0,
+            cov_p_xx: 1e-6,
+            cov_p_yy: 1e-6,
+            cov_p_zz: 1e-6,
+            cov_th_xx: 1e-6,
+            cov_th_yy: 1e-6,
+            cov_th_zz: 1e-6,
+            ..RunRow::default()
+        }
+    }
+
+    #[test]
+    fn a_station_s_first_update_is_tested_apart_from_its_repetitions() {
+        // Three runs, two stations of two frames: each station's first update as predicted
+        // (NIS = dof), the repetition a tenth of it.
+        let run = || vec![row(0, 40.0, 40), row(0, 4.0, 40), row(1, 38.0, 40), row(1, 4.0, 40)];
+        let runs = vec![run(), run(), run()];
+        let c = consistency(&runs).unwrap();
+        let report = Report::new(&runs, &c, 1, 0, "rendered");
+        let st = &report.stations[1];
+        assert!((st.anis_first.mean - 0.95).abs() < 1e-12, "{}", st.anis_first.mean);
+        // chi2(120) / 120 at 95%: [0.763, 1.268].
+        assert!(
+            (st.anis_first.lower - 0.763).abs() < 0.01
+                && (st.anis_first.upper - 1.268).abs() < 0.01
+        );
+        assert_eq!(st.anis_first.verdict(), "inside");
+        assert!((st.anis.mean - 0.525).abs() < 1e-12);
+        assert_eq!(st.anis.verdict(), "below");
+        let md = report.to_markdown();
+        assert!(md.contains("| 0.950 (inside) | [0.763, 1.268] |"), "{md}");
+    }
 }
