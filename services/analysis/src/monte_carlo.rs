@@ -277,7 +277,7 @@ impl Report {
                 false => format!("{:.1}", st.turntable_deg),
             };
             s.push_str(&format!(
-                "| {} | {:.3} | {} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} | {} | [{:.3}, {:.3}] |\n",
+                "| {} | {:.3} | {} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} | {:.3} ({}) | [{:.3}, {:.3}] |\n",
                 st.station,
                 st.range_m,
                 turntable,
@@ -292,7 +292,8 @@ impl Report {
                 st.anees_position.lower,
                 st.anees_position.upper,
                 b(&st.anis),
-                format!("{:.3} ({})", st.anis_first.mean, st.anis_first.verdict()),
+                st.anis_first.mean,
+                st.anis_first.verdict(),
                 st.anis_first.lower,
                 st.anis_first.upper,
             ));
