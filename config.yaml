@@ -145,7 +145,7 @@ simulator:
                             # ray per pixel aliases marker edges into a range bias
     supersample_contrast_dn: 0.5  # ... where a pixel's centre differs from a neighbour's by
                             # more than this (DN, before noise) or an object's edge crosses it
-    texture_px: 2048        # surface albedo map, longitude texels
+    texture_px: 2048        # surface maps (albedo, relief, shadows): texels around the equator
     surface_seed: 5
     crater_count: 400
     boulder_count: 800

@@ -10,7 +10,7 @@
 //! marker pads the relief fades to the bare ellipsoid (a pad is a flat boss; its top face is
 //! what the camera sees there).
 //!
-//! `eta` and its gradient are baked once into a longitude-latitude map; a camera ray is
+//! `eta` and its gradient are baked once into a cube map (`surface::SphereMap`); a camera ray is
 //! marched through the shell the relief occupies (sphere tracing bounded by the relief's
 //! slope, then false position), or predicted from a neighbouring ray's hit. Shadows from the LED panel are baked per light position
 //! (`shadow_map`), since the light stays put in the body frame for a whole station.
@@ -78,6 +78,9 @@ pub struct Relief {
     inv: Vector3<f64>,
     /// eta and its gradient on the unit sphere (tangent, in y space).
     surface: SphereMap<[f32; 4]>,
+    /// eta alone, what a ray's march looks up at every step: a quarter of the bytes, so four
+    /// times the texels per cache line (the march waits on memory, not on arithmetic).
+    height: SphereMap<f32>,
     /// eta with the pads' top faces raised in: what casts shadows.
     occluder: SphereMap<f32>,
     /// The shell the surface lies in (eta bounds) and the occluder's top.
@@ -91,7 +94,7 @@ pub struct Relief {
 impl std::fmt::Debug for Relief {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Relief")
-            .field("width", &self.surface.width)
+            .field("width", &self.surface.width())
             .field("eta", &(self.lo, self.hi))
             .field("slope", &self.slope)
             .finish_non_exhaustive()
@@ -186,29 +189,22 @@ impl Relief {
             let eta = h * w;
             ([eta as f32, grad.x as f32, grad.y as f32, grad.z as f32], eta.max(top - 1.0) as f32)
         });
-        let surface = SphereMap {
-            width: texels.width,
-            height: texels.height,
-            texels: texels.texels.iter().map(|t| t.0).collect(),
-        };
-        let occluder = SphereMap {
-            width: texels.width,
-            height: texels.height,
-            texels: texels.texels.iter().map(|t| t.1).collect(),
-        };
+        let (surface, occluder) = (texels.map(|t| t.0), texels.map(|t| t.1));
+        let height = surface.map(|t| t[0]);
         let (mut lo, mut hi, mut slope) = (0.0f64, 0.0f64, 0.0f64);
-        for t in &surface.texels {
+        for t in surface.texels() {
             lo = lo.min(t[0] as f64);
             hi = hi.max(t[0] as f64);
             slope = slope.max(Vector3::new(t[1], t[2], t[3]).norm() as f64);
         }
-        let occluder_hi = occluder.texels.iter().fold(hi, |m, &t| m.max(t as f64));
+        let occluder_hi = occluder.texels().iter().fold(hi, |m, &t| m.max(t as f64));
         // Bilinear lookups between texels stay inside the texel bounds; a margin covers the
         // slope between texel centres that the bake did not sample.
         Relief {
             semi_axes,
             inv,
             surface,
+            height,
             occluder,
             lo: lo - 1e-4,
             hi: hi + 1e-4,
@@ -224,7 +220,7 @@ impl Relief {
 
     /// Relief height at the direction of `y` (any length).
     fn eta(&self, y: &Vector3<f64>) -> f64 {
-        self.surface.channel(&self.surface.locate(y), 0) as f64
+        self.height.sample(y) as f64
     }
 
     /// The surface point in body direction `d` from the centre.
@@ -331,7 +327,7 @@ impl Relief {
                 let t = n.grad.dot(&n.offset) / across;
                 let hit = self.hit(&o, &d, t);
                 let y = o + d * t;
-                let v = y.norm() - 1.0 - self.surface.channel(&hit.lookup, 0) as f64;
+                let v = y.norm() - 1.0 - self.height.at(&hit.lookup) as f64;
                 let slope = hit.grad.dot(&d);
                 if v.abs() < PLANE_ACCEPT && slope < 0.0 {
                     let t = t - v / slope;
@@ -372,8 +368,8 @@ impl Relief {
     /// radius sets the fraction.
     pub fn shadow_map(&self, light: &Vector3<f64>, radius_m: f64) -> SphereMap<f32> {
         let occ = &self.occluder;
-        SphereMap::bake(occ.width, |i, s| {
-            let p = self.semi_axes.component_mul(&(s * (1.0 + occ.texels[i] as f64)));
+        SphereMap::bake(occ.width(), |i, s| {
+            let p = self.semi_axes.component_mul(&(s * (1.0 + occ.texels()[i] as f64)));
             self.lit_fraction(&p, light, radius_m) as f32
         })
     }
@@ -408,7 +404,7 @@ impl Relief {
 
     /// Width of every map of this relief (and of the albedo drawn from the same config).
     pub fn width(&self) -> usize {
-        self.surface.width
+        self.surface.width()
     }
 }
 

@@ -1,5 +1,5 @@
 //! The body's surface features, craters and boulders, deterministic from the surface seed,
-//! and the longitude-latitude maps their baked properties are looked up in. The renderer's
+//! and the cube maps their baked properties are looked up in. The renderer's
 //! albedo and the relief (`relief.rs`) are both drawn from these features, so the painted
 //! crater and the dug one are the same crater.
 //!
@@ -103,81 +103,122 @@ impl Features {
     }
 }
 
-/// A longitude-latitude map over the unit sphere, `width` x `width / 2` texels, texel centres
-/// at half-integer steps; longitude wraps, latitude clamps at the poles.
+/// A cube map over the unit sphere: six faces of `face` x `face` texels, a direction falling
+/// on the face of its largest component at the gnomonic coordinates of the other two. Each
+/// face carries a skirt of one texel beyond its edges, baked from the directions there (on
+/// the neighbouring faces), so a bilinear lookup never leaves its face. Against a
+/// longitude-latitude map: no trigonometry per lookup (one division; the lookup ran at every
+/// step of every ray's march, a quarter of a frame) and no pole.
 #[derive(PartialEq)]
 pub struct SphereMap<T> {
-    pub width: usize,
-    pub height: usize,
-    pub texels: Vec<T>,
+    /// Texels around the equator that the map resolves at least (`texture_px`): a face is
+    /// `width / pi` texels wide, so its coarsest texel (at the face's centre, `2 / face` rad)
+    /// is no larger than a longitude-latitude map's of this width at its equator.
+    width: usize,
+    face: usize,
+    texels: Vec<T>,
 }
 
-/// Where a direction falls in a map: the four texels around it and the blend weights.
+/// Where a direction falls in a map of a given width: the texel below and left of it (the
+/// others are the next one in its row and the two in the next row) and the blend weights.
+/// A lookup serves every map of that width.
 #[derive(Debug, Clone, Copy)]
 pub struct Lookup {
-    // Rows and columns of the four texels, and the blend toward the second of each.
-    r0: usize,
-    r1: usize,
-    c0: usize,
-    c1: usize,
+    i: usize,
+    stride: usize,
     fu: f32,
     fv: f32,
 }
 
-impl<T: Copy + Default + Send> SphereMap<T> {
-    /// Bake a map: `f` gets each texel's index and unit direction.
-    pub fn bake(width: usize, f: impl Fn(usize, Vector3<f64>) -> T + Sync) -> Self {
-        let height = (width / 2).max(1);
-        let texels = (0..width * height)
-            .into_par_iter()
-            .map(|i| f(i, Self::direction(width, height, i % width, i / width)))
-            .collect();
-        SphereMap { width, height, texels }
+/// The face of a direction: its largest component's axis and sign, and the two axes of its
+/// gnomonic coordinates (the same for both signs: any fixed pair works, `direction` is the
+/// inverse).
+const FACE_AXES: [(usize, usize); 3] = [(1, 2), (2, 0), (0, 1)];
+
+impl<T> SphereMap<T> {
+    fn face_side(width: usize) -> usize {
+        ((width as f64 / std::f64::consts::PI).ceil() as usize).max(1)
     }
 
-    /// Unit direction of texel (col, row).
-    pub fn direction(width: usize, height: usize, col: usize, row: usize) -> Vector3<f64> {
-        let lat =
-            std::f64::consts::FRAC_PI_2 - (row as f64 + 0.5) / height as f64 * std::f64::consts::PI;
-        let lon = (col as f64 + 0.5) / width as f64 * std::f64::consts::TAU - std::f64::consts::PI;
-        Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin())
+    /// Texels per row, the skirt included.
+    fn stride(&self) -> usize {
+        self.face + 2
     }
 
-    /// The lookup of a direction (any length).
+    /// The width it was baked for: maps of one width share their lookups.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Unit direction of texel `i` (skirt texels lie beyond their face's edge).
+    pub fn direction(&self, i: usize) -> Vector3<f64> {
+        let stride = self.stride();
+        let (f, rest) = (i / (stride * stride), i % (stride * stride));
+        let coord = |k: usize| ((k as f64 - 0.5) / self.face as f64) * 2.0 - 1.0;
+        let (axis, sign) = (f / 2, if f % 2 == 0 { 1.0 } else { -1.0 });
+        let (ua, va) = FACE_AXES[axis];
+        let mut d = Vector3::zeros();
+        d[axis] = sign;
+        d[ua] = coord(rest % stride);
+        d[va] = coord(rest / stride);
+        d.normalize()
+    }
+
+    /// The same map with every texel passed through `f`.
+    pub fn map<U>(&self, f: impl Fn(&T) -> U) -> SphereMap<U> {
+        SphereMap {
+            width: self.width,
+            face: self.face,
+            texels: self.texels.iter().map(f).collect(),
+        }
+    }
+
+    pub fn texels(&self) -> &[T] {
+        &self.texels
+    }
+
+    /// The lookup of a direction (any length, not zero).
     #[inline]
     pub fn locate(&self, s: &Vector3<f64>) -> Lookup {
-        // Per-pixel trigonometry dominated the frame; a 1e-5 rad approximation is far below
-        // a texel (3e-3 rad at 2048).
-        use std::f64::consts::{FRAC_1_PI, FRAC_PI_2, PI};
-        let lon = fast_atan2(s.y, s.x);
-        let lat = fast_atan2(s.z, (s.x * s.x + s.y * s.y).sqrt());
-        let (w, h) = (self.width as f64, self.height as f64);
-        // Multiplications, not divisions, and no integer division for the wrap: this runs at
-        // every step of every ray's march (a quarter of a close frame's time).
-        let u = (lon + PI) * (0.5 * FRAC_1_PI * w) - 0.5;
-        let v = (FRAC_PI_2 - lat) * (FRAC_1_PI * h) - 0.5;
-        // u in [-0.5, width - 0.5], v in [-0.5, height - 0.5]: truncation after a shift is
-        // floor, without a libm call, and a column is at most one width out of range.
-        let (u0, v0) = ((u + 1.0) as isize - 1, (v + 1.0) as isize - 1);
-        let (width, height) = (self.width as isize, self.height as isize);
-        let col = |c: isize| {
-            (if c < 0 {
-                c + width
-            } else if c >= width {
-                c - width
-            } else {
-                c
-            }) as usize
+        let (ax, ay, az) = (s.x.abs(), s.y.abs(), s.z.abs());
+        let (f, m, a, b) = if ax >= ay && ax >= az {
+            (usize::from(s.x < 0.0), ax, s.y, s.z)
+        } else if ay >= az {
+            (2 + usize::from(s.y < 0.0), ay, s.z, s.x)
+        } else {
+            (4 + usize::from(s.z < 0.0), az, s.x, s.y)
         };
-        let row = |r: isize| r.clamp(0, height - 1) as usize;
+        // Texel centres at (k - 0.5) / face * 2 - 1 for k in 0..face + 2 (k = 0 and face + 1
+        // are the skirt): a face coordinate in [-1, 1] falls in [0.5, face + 0.5], so the
+        // texel below it and the next are on the face or its skirt.
+        let half = 0.5 * self.face as f64 / m;
+        let u = a * half + 0.5 * self.face as f64 + 0.5;
+        let v = b * half + 0.5 * self.face as f64 + 0.5;
+        let top = self.face;
+        // u, v >= 0.5 - rounding: truncation is floor, and the clamp keeps the texel's
+        // neighbour on the skirt for a coordinate on the face's edge.
+        let (c, r) = ((u as usize).min(top), (v as usize).min(top));
+        let stride = self.stride();
         Lookup {
-            r0: row(v0),
-            r1: row(v0 + 1),
-            c0: col(u0),
-            c1: col(u0 + 1),
-            fu: (u - u0 as f64) as f32,
-            fv: (v - v0 as f64) as f32,
+            i: (f * stride + r) * stride + c,
+            stride,
+            fu: (u - c as f64) as f32,
+            fv: (v - r as f64) as f32,
         }
+    }
+}
+
+impl<T: Copy + Send> SphereMap<T> {
+    /// Bake a map: `f` gets each texel's index and unit direction.
+    pub fn bake(width: usize, f: impl Fn(usize, Vector3<f64>) -> T + Sync) -> Self
+    where
+        T: Sync,
+    {
+        let face = Self::face_side(width);
+        let shape: SphereMap<()> = SphereMap { width, face, texels: Vec::new() };
+        let n = 6 * (face + 2) * (face + 2);
+        let texels = (0..n).into_par_iter().map(|i| f(i, shape.direction(i))).collect();
+        SphereMap { width, face, texels }
     }
 }
 
@@ -185,9 +226,10 @@ impl SphereMap<f32> {
     /// Bilinear value at a lookup.
     #[inline]
     pub fn at(&self, l: &Lookup) -> f32 {
-        let t = |r: usize, c: usize| self.texels[r * self.width + c];
-        let top = t(l.r0, l.c0) + (t(l.r0, l.c1) - t(l.r0, l.c0)) * l.fu;
-        let bottom = t(l.r1, l.c0) + (t(l.r1, l.c1) - t(l.r1, l.c0)) * l.fu;
+        let t = &self.texels;
+        let (a, b, c, d) = (t[l.i], t[l.i + 1], t[l.i + l.stride], t[l.i + l.stride + 1]);
+        let top = a + (b - a) * l.fu;
+        let bottom = c + (d - c) * l.fu;
         top + (bottom - top) * l.fv
     }
 
@@ -197,20 +239,11 @@ impl SphereMap<f32> {
 }
 
 impl SphereMap<[f32; 4]> {
-    /// Bilinear value of one channel at a lookup.
-    #[inline]
-    pub fn channel(&self, l: &Lookup, k: usize) -> f32 {
-        let t = |r: usize, c: usize| self.texels[r * self.width + c][k];
-        let top = t(l.r0, l.c0) + (t(l.r0, l.c1) - t(l.r0, l.c0)) * l.fu;
-        let bottom = t(l.r1, l.c0) + (t(l.r1, l.c1) - t(l.r1, l.c0)) * l.fu;
-        top + (bottom - top) * l.fv
-    }
-
     /// Bilinear value of all four channels at a lookup.
     #[inline]
     pub fn at(&self, l: &Lookup) -> [f32; 4] {
-        let t = |r: usize, c: usize| self.texels[r * self.width + c];
-        let (a, b, c, d) = (t(l.r0, l.c0), t(l.r0, l.c1), t(l.r1, l.c0), t(l.r1, l.c1));
+        let t = &self.texels;
+        let (a, b, c, d) = (t[l.i], t[l.i + 1], t[l.i + l.stride], t[l.i + l.stride + 1]);
         std::array::from_fn(|k| {
             let top = a[k] + (b[k] - a[k]) * l.fu;
             let bottom = c[k] + (d[k] - c[k]) * l.fu;
@@ -219,48 +252,9 @@ impl SphereMap<[f32; 4]> {
     }
 }
 
-/// atan2 to about 1e-5 rad: octant reduction and a degree-9 odd minimax polynomial for
-/// atan on [0, 1].
-pub fn fast_atan2(y: f64, x: f64) -> f64 {
-    let (ax, ay) = (x.abs(), y.abs());
-    let (num, den, swap) = if ay > ax { (ax, ay, true) } else { (ay, ax, false) };
-    if den == 0.0 {
-        return 0.0;
-    }
-    let t = num / den;
-    let t2 = t * t;
-    let mut r = t
-        * (0.999_866_0
-            + t2 * (-0.330_299_5 + t2 * (0.180_141_0 + t2 * (-0.085_133_0 + t2 * 0.020_835_1))));
-    if swap {
-        r = std::f64::consts::FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = std::f64::consts::PI - r;
-    }
-    if y < 0.0 {
-        -r
-    } else {
-        r
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn fast_atan2_is_accurate_everywhere() {
-        let mut worst = 0.0f64;
-        for i in 0..3600 {
-            let a = (i as f64 / 10.0 - 180.0).to_radians();
-            for r in [1e-3, 1.0, 250.0] {
-                let (y, x) = (r * a.sin(), r * a.cos());
-                worst = worst.max((fast_atan2(y, x) - y.atan2(x)).abs());
-            }
-        }
-        assert!(worst < 2e-5, "{worst}");
-    }
 
     #[test]
     fn a_baked_map_returns_its_function_between_texels() {
@@ -270,6 +264,53 @@ mod tests {
             let s: Vector3<f64> = s.normalize();
             let want = s.x + 2.0 * s.z;
             assert!((m.sample(&(s * 3.0)) as f64 - want).abs() < 0.02, "{s}");
+        }
+    }
+
+    #[test]
+    fn a_lookup_is_continuous_across_the_faces_edges_and_corners() {
+        // Bilinear error of a smooth function is second order in the texel (about 6e-3 rad
+        // here): on either side of a seam, on the seam, at a cube corner, on the axes.
+        let f = |s: &Vector3<f64>| (s.x + 2.0 * s.y * s.z + s.z * s.z) as f32;
+        let m = SphereMap::bake(512, |_, s| f(&s));
+        let e = 1e-9;
+        let mut dirs = vec![Vector3::new(1.0, 1.0, 1.0), Vector3::new(-1.0, 1.0, -1.0)];
+        for k in 0..3 {
+            for sign in [1.0, -1.0] {
+                let mut axis = Vector3::zeros();
+                axis[k] = sign;
+                dirs.push(axis);
+                for t in [-0.7, 0.0, 0.4] {
+                    // On the seam between this face and the next axis's, and just either side.
+                    for off in [-e, 0.0, e] {
+                        let mut d = axis;
+                        d[(k + 1) % 3] = 1.0 + off;
+                        d[(k + 2) % 3] = t;
+                        dirs.push(d);
+                    }
+                }
+            }
+        }
+        for d in dirs {
+            let s = d.normalize();
+            let got = m.sample(&(s * 0.7));
+            assert!((got - f(&s)).abs() < 2e-4, "{s}: {got} vs {}", f(&s));
+        }
+    }
+
+    #[test]
+    fn a_texel_s_own_direction_finds_it() {
+        let m = SphereMap::bake(100, |i, _| i as f32);
+        let stride = m.stride();
+        for i in (0..m.texels().len()).step_by(7) {
+            // Skirt texels belong to a neighbouring face's direction: only the face's own.
+            let (c, r) = (i % stride, (i / stride) % stride);
+            if c == 0 || r == 0 || c == stride - 1 || r == stride - 1 {
+                continue;
+            }
+            // Found as itself, or as the texel before it with a full blend toward it.
+            let l = m.locate(&m.direction(i));
+            assert!((m.at(&l) - i as f32).abs() < 0.01, "{i}: {l:?}");
         }
     }
 }

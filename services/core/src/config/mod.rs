@@ -808,7 +808,8 @@ pub struct RenderConfig {
     /// its mean. 0 (the default of a config without it) supersamples every pixel.
     #[serde(default)]
     pub supersample_contrast_dn: f64,
-    /// Width (longitude texels) of the surface albedo map; its height is half.
+    /// Resolution of the surface maps (albedo, relief, shadows): texels around the equator
+    /// (`surface::SphereMap`; the STL of `testbed cad` takes its meridians from it too).
     pub texture_px: u32,
     pub surface_seed: u64,
     pub crater_count: u32,

@@ -1,6 +1,6 @@
 //! The body's procedural surface albedo: craters, boulders (the features of
 //! `testbed_core::surface`) and fine grain, denser on one side and absent from a bald patch,
-//! baked once into a longitude-latitude map. Deterministic for a seed: the renderer, the
+//! baked once into a cube map (`SphereMap`). Deterministic for a seed: the renderer, the
 //! natural-feature map builder and CAD all see the same surface.
 
 use nalgebra::Vector3;
@@ -38,7 +38,7 @@ impl AlbedoMap {
         AlbedoMap { inv_semi_axes: semi_axes.map(|a| 1.0 / a), map }
     }
 
-    /// Albedo at a body-frame surface point, bilinear in longitude and latitude.
+    /// Albedo at a body-frame surface point, bilinear between texels.
     pub fn sample(&self, x: &Vector3<f64>) -> f32 {
         self.map.sample(&x.component_mul(&self.inv_semi_axes))
     }
@@ -49,7 +49,7 @@ impl AlbedoMap {
     }
 
     pub fn width(&self) -> usize {
-        self.map.width
+        self.map.width()
     }
 }
 
