@@ -76,11 +76,11 @@ pub struct SurfaceHit {
 pub struct Relief {
     semi_axes: Vector3<f64>,
     inv: Vector3<f64>,
-    /// eta and its gradient on the unit sphere (tangent, in y space).
-    surface: SphereMap<[f32; 4]>,
-    /// eta alone, what a ray's march looks up at every step: a quarter of the bytes, so four
-    /// times the texels per cache line (the march waits on memory, not on arithmetic).
+    /// eta, what a ray's march looks up at every step: in a map of its own, so a cache line
+    /// holds sixteen texels (the march waits on memory, not on arithmetic).
     height: SphereMap<f32>,
+    /// eta's gradient on the unit sphere (tangent, in y space): a hit's normal.
+    gradient: SphereMap<[f32; 3]>,
     /// eta with the pads' top faces raised in: what casts shadows.
     occluder: SphereMap<f32>,
     /// The shell the surface lies in (eta bounds) and the occluder's top.
@@ -94,7 +94,7 @@ pub struct Relief {
 impl std::fmt::Debug for Relief {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Relief")
-            .field("width", &self.surface.width())
+            .field("width", &self.height.width())
             .field("eta", &(self.lo, self.hi))
             .field("slope", &self.slope)
             .finish_non_exhaustive()
@@ -187,24 +187,27 @@ impl Relief {
                 .map(|p| p.normal.dot(&p.center) / p.normal.dot(&x))
                 .fold(f64::NEG_INFINITY, f64::max);
             let eta = h * w;
-            ([eta as f32, grad.x as f32, grad.y as f32, grad.z as f32], eta.max(top - 1.0) as f32)
+            (eta as f32, [grad.x as f32, grad.y as f32, grad.z as f32], eta.max(top - 1.0) as f32)
         });
-        let (surface, occluder) = (texels.map(|t| t.0), texels.map(|t| t.1));
-        let height = surface.map(|t| t[0]);
-        let (mut lo, mut hi, mut slope) = (0.0f64, 0.0f64, 0.0f64);
-        for t in surface.texels() {
-            lo = lo.min(t[0] as f64);
-            hi = hi.max(t[0] as f64);
-            slope = slope.max(Vector3::new(t[1], t[2], t[3]).norm() as f64);
+        let (height, gradient, occluder) =
+            (texels.map(|t| t.0), texels.map(|t| t.1), texels.map(|t| t.2));
+        let (mut lo, mut hi) = (0.0f64, 0.0f64);
+        for &eta in height.texels() {
+            lo = lo.min(eta as f64);
+            hi = hi.max(eta as f64);
         }
+        let slope = gradient
+            .texels()
+            .iter()
+            .fold(0.0f64, |m, g| m.max(Vector3::new(g[0], g[1], g[2]).norm() as f64));
         let occluder_hi = occluder.texels().iter().fold(hi, |m, &t| m.max(t as f64));
         // Bilinear lookups between texels stay inside the texel bounds; a margin covers the
         // slope between texel centres that the bake did not sample.
         Relief {
             semi_axes,
             inv,
-            surface,
             height,
+            gradient,
             occluder,
             lo: lo - 1e-4,
             hi: hi + 1e-4,
@@ -232,7 +235,7 @@ impl Relief {
     /// Where a body-frame point falls in the relief's maps (and in any map of the same
     /// width: the albedo, a shadow map), so one lookup serves all of a point's shading.
     pub fn locate(&self, x: &Vector3<f64>) -> Lookup {
-        self.surface.locate(&x.component_mul(&self.inv))
+        self.height.locate(&x.component_mul(&self.inv))
     }
 
     /// Outward unit normal at a surface point `x` (body frame) found at `l`. In y space the
@@ -242,8 +245,7 @@ impl Relief {
     pub fn normal(&self, x: &Vector3<f64>, l: &Lookup) -> Vector3<f64> {
         let y = x.component_mul(&self.inv);
         let r = y.norm();
-        let t = self.surface.at(l);
-        let g = Vector3::new(t[1] as f64, t[2] as f64, t[3] as f64);
+        let g: Vector3<f64> = self.gradient.at(l).map(f64::from).into();
         (y / r - g / r).component_mul(&self.inv).normalize()
     }
 
@@ -350,9 +352,8 @@ impl Relief {
         let offset = d * t;
         let y = o + offset;
         let r = y.norm();
-        let lookup = self.surface.locate(&y);
-        let c = self.surface.at(&lookup);
-        let g = Vector3::new(c[1] as f64, c[2] as f64, c[3] as f64);
+        let lookup = self.height.locate(&y);
+        let g: Vector3<f64> = self.gradient.at(&lookup).map(f64::from).into();
         SurfaceHit { t, lookup, grad: (y - g) / r, offset }
     }
 
@@ -404,7 +405,7 @@ impl Relief {
 
     /// Width of every map of this relief (and of the albedo drawn from the same config).
     pub fn width(&self) -> usize {
-        self.surface.width()
+        self.height.width()
     }
 }
 

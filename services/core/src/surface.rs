@@ -107,8 +107,7 @@ impl Features {
 /// on the face of its largest component at the gnomonic coordinates of the other two. Each
 /// face carries a skirt of one texel beyond its edges, baked from the directions there (on
 /// the neighbouring faces), so a bilinear lookup never leaves its face. Against a
-/// longitude-latitude map: no trigonometry per lookup (one division; the lookup ran at every
-/// step of every ray's march, a quarter of a frame) and no pole.
+/// longitude-latitude map: no trigonometry per lookup (one division) and no pole.
 #[derive(PartialEq)]
 pub struct SphereMap<T> {
     /// Texels around the equator that the map resolves at least (`texture_px`): a face is
@@ -130,9 +129,9 @@ pub struct Lookup {
     fv: f32,
 }
 
-/// The face of a direction: its largest component's axis and sign, and the two axes of its
-/// gnomonic coordinates (the same for both signs: any fixed pair works, `direction` is the
-/// inverse).
+/// Per axis of a face (x, y, z; the face is that axis's sign), the two axes of its gnomonic
+/// coordinates: the same pair for both signs, as any fixed pair works (`direction` is the
+/// inverse of `locate`).
 const FACE_AXES: [(usize, usize); 3] = [(1, 2), (2, 0), (0, 1)];
 
 impl<T> SphereMap<T> {
@@ -238,10 +237,10 @@ impl SphereMap<f32> {
     }
 }
 
-impl SphereMap<[f32; 4]> {
-    /// Bilinear value of all four channels at a lookup.
+impl<const N: usize> SphereMap<[f32; N]> {
+    /// Bilinear value of every channel at a lookup.
     #[inline]
-    pub fn at(&self, l: &Lookup) -> [f32; 4] {
+    pub fn at(&self, l: &Lookup) -> [f32; N] {
         let t = &self.texels;
         let (a, b, c, d) = (t[l.i], t[l.i + 1], t[l.i + l.stride], t[l.i + l.stride + 1]);
         std::array::from_fn(|k| {
