@@ -345,7 +345,7 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
                 anees_position: Band::over(&c.anees_position, &idx),
                 anees_attitude: Band::over(&c.anees_attitude, &idx),
                 anis: Band::over(&c.anis, &idx),
-                anis_first: pooled_anis(runs, k0),
+                anis_first: Band::over(&c.anis, &[k0]),
                 position_error_mm: crate::summary::MeanStd::of(runs.iter().flat_map(|r| {
                     idx.iter()
                         .filter(|&&k| r[k].updated())
@@ -354,21 +354,6 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
             })
         })
         .collect()
-}
-
-/// NIS per dof at update `k`, summed over the runs, against the 95% chi-square bounds of the
-/// summed dof (a starved update's dof is 0 and adds nothing).
-fn pooled_anis(runs: &[Vec<RunRow>], k: usize) -> Band {
-    let nis: f64 = runs.iter().map(|r| r[k].nis).sum();
-    let dof: f64 = runs.iter().map(|r| r[k].nis_dof as f64).sum();
-    let (lower, upper) = chi2::interval(dof.max(1.0), 0.95, dof.max(1.0));
-    let mean = nis / dof.max(1.0);
-    Band {
-        mean,
-        lower,
-        upper,
-        inside_fraction: f64::from(u8::from(lower <= mean && mean <= upper)),
-    }
 }
 
 /// The per-update series as CSV: update, ANEES position and attitude with their bounds, ANIS

@@ -11,6 +11,7 @@
 //! newest sample is the one that matters.
 
 use std::fmt::Debug;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
@@ -130,10 +131,55 @@ pub mod spec {
 pub fn node(name: &str) -> Result<Node<Svc>> {
     // iceoryx2 warns at every start that it runs without a config file; that is intended.
     set_log_level(LogLevel::Error);
+    for path in remove_unfinished_segments(Path::new(SHM_DIR), UNFINISHED_AGE) {
+        tracing::warn!(
+            "removed {}: a service's shared memory that a process killed while creating it left \
+             empty (iceoryx2 0.10 waits forever to open one, in every node's dead-node cleanup)",
+            path.display()
+        );
+    }
     NodeBuilder::new()
         .name(&NodeName::new(name).context("node name")?)
         .create::<Svc>()
         .context("creating the iceoryx2 node")
+}
+
+/// Where POSIX shared memory lives on Linux, and iceoryx2's default names in it.
+const SHM_DIR: &str = "/dev/shm";
+const SEGMENT_PREFIX: &str = "iox2_";
+const DYNAMIC_SUFFIX: &str = ".dynamic";
+/// A creator sizes and initializes its segment microseconds after creating it: one this old
+/// and still empty has no creator left.
+const UNFINISHED_AGE: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Remove the services' dynamic-config segments in `dir` that were created and never sized:
+/// empty, still write-only (iceoryx2 grants read once a segment is initialized) and older
+/// than `min_age`. A process SIGKILLed between creating one and sizing it leaves it so, and
+/// iceoryx2 0.10 then spins forever opening it while cleaning up the dead process's node
+/// (`MappingSizeIsZero` is retried without its timeout): every later node creation on the
+/// machine hangs. Returns what was removed.
+pub fn remove_unfinished_segments(dir: &Path, min_age: std::time::Duration) -> Vec<PathBuf> {
+    use std::os::unix::fs::PermissionsExt;
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    let now = std::time::SystemTime::now();
+    let unfinished = |e: &std::fs::DirEntry| {
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        let Ok(meta) = e.metadata() else { return false };
+        let age = meta.modified().ok().and_then(|m| now.duration_since(m).ok());
+        name.starts_with(SEGMENT_PREFIX)
+            && name.ends_with(DYNAMIC_SUFFIX)
+            && meta.is_file()
+            && meta.len() == 0
+            && meta.permissions().mode() & 0o444 == 0
+            && age.is_some_and(|a| a >= min_age)
+    };
+    entries
+        .flatten()
+        .filter(unfinished)
+        .map(|e| e.path())
+        .filter(|p| std::fs::remove_file(p).is_ok())
+        .collect()
 }
 
 fn service_name(domain: &str, name: &str) -> Result<ServiceName> {
@@ -570,4 +616,36 @@ pub fn require_pipeline(config: &Config, domain: &str, wait: std::time::Duration
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+    use std::time::{Duration, SystemTime};
+
+    #[test]
+    fn only_an_old_empty_write_only_dynamic_segment_is_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let make = |name: &str, bytes: usize, mode: u32, age_s: u64| {
+            let path = dir.path().join(name);
+            std::fs::write(&path, vec![0u8; bytes]).unwrap();
+            let f = std::fs::File::options().write(true).open(&path).unwrap();
+            f.set_modified(SystemTime::now() - Duration::from_secs(age_s)).unwrap();
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+            path
+        };
+        let stale = make("iox2_a.dynamic", 0, 0o200, 3600);
+        let kept = [
+            make("iox2_b.dynamic", 0, 0o200, 0), // being created right now
+            make("iox2_c.dynamic", 16, 0o600, 3600), // initialized
+            make("iox2_d.dynamic", 0, 0o600, 3600), // readable: not iceoryx2's half-made state
+            make("other_a.dynamic", 0, 0o200, 3600), // not iceoryx2's
+            make("iox2_a.data", 0, 0o200, 3600), // not a dynamic config
+        ];
+        let removed = remove_unfinished_segments(dir.path(), Duration::from_secs(10));
+        assert_eq!(removed, vec![stale.clone()]);
+        assert!(!stale.exists());
+        assert!(kept.iter().all(|p| p.exists()));
+    }
 }
