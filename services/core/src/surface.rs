@@ -124,7 +124,6 @@ pub struct SphereMap<T> {
 #[derive(Debug, Clone, Copy)]
 pub struct Lookup {
     i: usize,
-    stride: usize,
     fu: f32,
     fv: f32,
 }
@@ -200,7 +199,6 @@ impl<T> SphereMap<T> {
         let stride = self.stride();
         Lookup {
             i: (f * stride + r) * stride + c,
-            stride,
             fu: (u - c as f64) as f32,
             fv: (v - r as f64) as f32,
         }
@@ -225,8 +223,8 @@ impl SphereMap<f32> {
     /// Bilinear value at a lookup.
     #[inline]
     pub fn at(&self, l: &Lookup) -> f32 {
-        let t = &self.texels;
-        let (a, b, c, d) = (t[l.i], t[l.i + 1], t[l.i + l.stride], t[l.i + l.stride + 1]);
+        let (t, stride) = (&self.texels, self.stride());
+        let (a, b, c, d) = (t[l.i], t[l.i + 1], t[l.i + stride], t[l.i + stride + 1]);
         let top = a + (b - a) * l.fu;
         let bottom = c + (d - c) * l.fu;
         top + (bottom - top) * l.fv
@@ -241,8 +239,8 @@ impl<const N: usize> SphereMap<[f32; N]> {
     /// Bilinear value of every channel at a lookup.
     #[inline]
     pub fn at(&self, l: &Lookup) -> [f32; N] {
-        let t = &self.texels;
-        let (a, b, c, d) = (t[l.i], t[l.i + 1], t[l.i + l.stride], t[l.i + l.stride + 1]);
+        let (t, stride) = (&self.texels, self.stride());
+        let (a, b, c, d) = (t[l.i], t[l.i + 1], t[l.i + stride], t[l.i + stride + 1]);
         std::array::from_fn(|k| {
             let top = a[k] + (b[k] - a[k]) * l.fu;
             let bottom = c[k] + (d[k] - c[k]) * l.fu;
