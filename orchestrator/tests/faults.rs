@@ -1,7 +1,8 @@
 //! Faults a sweep must survive or refuse cleanly, with real processes over real shared memory:
 //! pauses of each daemon and of the whole group, an attached logger that stops draining, a
 //! second owner of a domain, a domain its dead owner left, a pipeline whose shared memory
-//! cannot fit, a tool attached to no pipeline, a damaged natural map; each daemon killed and
+//! cannot fit, a service segment a killed creator left empty, a tool attached to no
+//! pipeline, a damaged natural map; each daemon killed and
 //! restarted, the supervisor killed and the run resumed, a full disk.
 
 // A test states what it expects with unwrap and expect: a failure is the report.
@@ -159,6 +160,33 @@ fn a_second_owner_of_a_live_domain_is_refused_and_a_dead_owners_domain_is_reused
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(rows(&third.join("run.csv")).len(), 3);
+}
+
+#[test]
+fn a_service_segment_a_killed_creator_left_empty_is_removed_and_the_run_goes_on() {
+    use std::os::unix::fs::PermissionsExt;
+    // What a process SIGKILLed between creating a service's dynamic config and sizing it
+    // leaves: empty, write-only, named as iceoryx2 names it. iceoryx2 0.10 waits forever to
+    // open one in the dead-node cleanup of every node created after it.
+    let segment = Path::new("/dev/shm")
+        .join(format!("iox2_testbed_unfinished_{}.dynamic", std::process::id()));
+    std::fs::write(&segment, b"").unwrap();
+    let f = std::fs::File::options().write(true).open(&segment).unwrap();
+    f.set_modified(std::time::SystemTime::now() - Duration::from_secs(3600)).unwrap();
+    std::fs::set_permissions(&segment, std::fs::Permissions::from_mode(0o200)).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let config = short_config(tmp.path(), "[0.4]", 3);
+    let out = tmp.path().join("run");
+    let o = testbed()
+        .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--time-scale", "0.01"])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Removed by this run's first node, or by a node another test created meanwhile: gone
+    // either way, and the run lost no row.
+    assert!(!segment.exists(), "{} is still there", segment.display());
+    assert_eq!(rows(&out.join("run.csv")).len(), 3);
 }
 
 #[test]
