@@ -26,6 +26,8 @@ use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
+use rand::Rng;
+use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
 use testbed_core::body::{Body, Hit, MarkerBitmap, Pad, PAD_TIE_M};
@@ -221,7 +223,7 @@ impl Pass<'_> {
                 (*v, *t) = if !self.post && !self.body_box.spans(xc, yc) {
                     (backdrop, Tag::BACKDROP)
                 } else {
-                    let ray = self.rays.ray(x, y, 0.5, 0.5);
+                    let ray = self.rays.centre(x, y);
                     self.shade.radiance(&ray, &mut hint, pads_at(row_boxes, xc))
                 };
                 *rt = match (hint, *t == Tag::SURFACE) {
@@ -255,7 +257,7 @@ impl Pass<'_> {
                 }
                 if hint.is_none() && relief_t[i].is_finite() {
                     // A run of supersampled pixels starts from its first centre's hit.
-                    hint = self.shade.relief_hit(&self.rays.ray(x, y, 0.5, 0.5), relief_t[i]);
+                    hint = self.shade.relief_hit(&self.rays.centre(x, y), relief_t[i]);
                 }
                 let mut sum = 0.0f32;
                 for sy in 0..ss {
@@ -376,11 +378,11 @@ impl Renderer {
         let key =
             noise::splitmix64(scene.seed) ^ noise::splitmix64(scene.frame.wrapping_add(0x5eed));
         out.par_chunks_mut(w).zip(src.par_chunks(w)).enumerate().for_each(|(y, (o, s))| {
-            for (x, (o, &signal)) in o.iter_mut().zip(s).enumerate() {
+            let mut draws = noise::row_stream(key, y);
+            for (o, &signal) in o.iter_mut().zip(s) {
                 // Shot noise (Poisson in electrons, Gaussian at these counts) plus read noise.
                 let sd = (signal.max(0.0) * shot + read2).sqrt();
-                let k = key ^ ((y * w + x) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-                let v = signal + sd * noise::normal(k);
+                let v = signal + sd * draws.sample::<f32, _>(StandardNormal);
                 // Round half up by truncation (v + 0.5 >= 0 after the clamp): no libm call.
                 *o = P::from_u8((v + 0.5).clamp(0.0, 255.0) as u8);
             }
@@ -520,9 +522,9 @@ impl Shader<'_> {
         let surface = match self.relief {
             Some((relief, _)) => {
                 relief_hit = relief.intersect_from(&o, &d, hint.as_ref());
-                if relief_hit.is_some() {
-                    *hint = relief_hit;
-                }
+                // A miss (past the limb) predicts nothing: the rays after it skip the
+                // neighbour's plane, which could only fail, and march.
+                *hint = relief_hit;
                 relief_hit.map(|h| h.t)
             }
             None => self.body.ellipsoid.intersect(&o, &d),

@@ -1,5 +1,8 @@
-//! Counter-based randomness for sensor noise: every pixel's draw is a pure function of
-//! (seed, frame, pixel), so rows render in parallel in any order and a frame is reproducible.
+//! Randomness for sensor noise: each image row draws from its own stream, a pure function of
+//! (seed, frame, row), so rows render in parallel in any order and a frame is reproducible.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 /// SplitMix64: a full-period 64-bit mixer (Steele, Lea, Flood 2014).
 #[inline]
@@ -10,28 +13,37 @@ pub fn splitmix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// A standard normal draw for `key` (Box-Muller on two 32-bit uniforms from one hash).
-#[inline]
-pub fn normal(key: u64) -> f32 {
-    let h = splitmix64(key);
-    // Uniforms in (0, 1]: the +1 keeps ln away from zero.
-    let u1 = ((h >> 32) as f32 + 1.0) / 4_294_967_296.0;
-    let u2 = ((h & 0xFFFF_FFFF) as f32) / 4_294_967_296.0;
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+/// The stream of row `y` of the frame keyed `key`. ChaCha8 (portable, unlike `SmallRng`)
+/// drawn through rand_distr's ziggurat: a draw costs a few nanoseconds where a per-pixel
+/// Box-Muller's logarithm and cosine took a quarter of a one-ray frame.
+pub fn row_stream(key: u64, y: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(splitmix64(key ^ (y as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::Rng;
+    use rand_distr::StandardNormal;
 
     #[test]
-    fn draws_are_standard_normal() {
-        let n = 200_000u64;
-        let xs: Vec<f64> = (0..n).map(|k| normal(k * 7919) as f64).collect();
-        let mean = xs.iter().sum::<f64>() / n as f64;
-        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
-        assert!(mean.abs() < 0.01 && (var - 1.0).abs() < 0.02, "{mean} {var}");
-        let tail = xs.iter().filter(|x| x.abs() > 3.0).count() as f64 / n as f64;
-        assert!((tail - 0.0027).abs() < 0.0008, "{tail}");
+    fn rows_draw_reproducible_independent_standard_normals() {
+        let row = |key, y| {
+            let mut s = row_stream(key, y);
+            (0..50_000).map(|_| s.sample::<f32, _>(StandardNormal) as f64).collect::<Vec<_>>()
+        };
+        let (a, again, next, other) = (row(7, 3), row(7, 3), row(7, 4), row(8, 3));
+        assert_eq!(a, again, "a row's draws are a pure function of (key, row)");
+        let n = a.len() as f64;
+        let mean = a.iter().sum::<f64>() / n;
+        let var = a.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        assert!(mean.abs() < 0.02 && (var - 1.0).abs() < 0.03, "{mean} {var}");
+        let tail = a.iter().filter(|x| x.abs() > 3.0).count() as f64 / n;
+        assert!((tail - 0.0027).abs() < 0.0012, "{tail}");
+        // Neighbouring rows and frames are uncorrelated streams, not shifted copies.
+        for b in [&next, &other] {
+            let r = a.iter().zip(b.iter()).map(|(x, y)| x * y).sum::<f64>() / n;
+            assert!(r.abs() < 0.02, "correlation {r}");
+        }
     }
 }

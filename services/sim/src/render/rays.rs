@@ -2,7 +2,9 @@
 //! once per camera (inverting the distortion per pixel per frame would dominate the frame).
 //!
 //! Rays inside a pixel are bilinear blends of its four corner rays, renormalized: the
-//! distortion is smooth on a pixel's scale, so one table serves any supersampling.
+//! distortion is smooth on a pixel's scale, so one table serves any supersampling. The
+//! pixels' centre rays, which every frame casts, are kept blended (12 bytes a pixel): the
+//! blend and its square root cost a tenth of a one-ray frame.
 
 use nalgebra::{Vector2, Vector3};
 use testbed_core::camera::Camera;
@@ -13,6 +15,8 @@ pub struct RayTable {
     /// (width + 1) x (height + 1) corner rays, row-major; corner (i, j) is at pixel
     /// coordinates (i - 0.5, j - 0.5).
     corners: Vec<[f32; 3]>,
+    /// width x height unit rays through the pixels' centres, row-major.
+    centres: Vec<[f32; 3]>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -35,7 +39,11 @@ impl RayTable {
                 corners.push([r.x as f32, r.y as f32, r.z as f32]);
             }
         }
-        Ok(RayTable { width: w, height: h, corners })
+        let mut table = RayTable { width: w, height: h, corners, centres: Vec::new() };
+        table.centres = (0..w * h)
+            .map(|i| table.ray(i % w, i / w, 0.5, 0.5).map(|c| c as f32).into())
+            .collect();
+        Ok(table)
     }
 
     pub fn width(&self) -> usize {
@@ -44,6 +52,14 @@ impl RayTable {
 
     pub fn height(&self) -> usize {
         self.height
+    }
+
+    /// The unit ray through the centre of pixel (x, y): `ray(x, y, 0.5, 0.5)` to f32's
+    /// precision.
+    #[inline]
+    pub fn centre(&self, x: usize, y: usize) -> Vector3<f64> {
+        let c = self.centres[y * self.width + x];
+        Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64)
     }
 
     /// The unit ray at fractional position (fx, fy) in [0, 1)^2 inside pixel (x, y).
@@ -87,6 +103,10 @@ mod tests {
             let p = cam.project(&ray).unwrap();
             let want = Vector2::new(x as f64 - 0.5 + fx as f64, y as f64 - 0.5 + fy as f64);
             assert!((p - want).norm() < 2e-3, "pixel ({x}, {y}) + ({fx}, {fy}): {p} vs {want}");
+            if (fx, fy) == (0.5, 0.5) {
+                let c = t.centre(x, y);
+                assert!((c - ray).norm() < 1e-6 && (c.norm() - 1.0).abs() < 1e-6, "{c} {ray}");
+            }
         }
     }
 }
