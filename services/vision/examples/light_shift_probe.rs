@@ -134,6 +134,7 @@ fn main() {
                     pixel: *px,
                     sigma_px: sigma,
                     marker: None,
+                    shift_rad: 0.0,
                 })
                 .collect();
             let mut params = MekfParams::from_config(&config.estimator);
