@@ -40,7 +40,7 @@ fn scene() -> (Camera, Pose, Vec<Measurement>) {
             );
             let pixel = camera.project(&truth.to_camera(&l)).unwrap_or_default()
                 + Vector2::new((k as f64).sin() * 0.7, (k as f64 * 1.3).cos() * 0.7);
-            Measurement { landmark: l, pixel, sigma_px: 0.7, marker: None, shift_rad: 0.0 }
+            Measurement { landmark: l, pixel, sigma_px: 0.7, marker: None }
         })
         .collect();
     (camera, truth, ms)

@@ -121,9 +121,7 @@ pub struct Model {
 ///   corner has a part like it (`calibrate rig` fits it apart), which cancels in the pose
 ///   (`pose_repeat_probe`): not modelled;
 /// - `light_px_per_deg` per degree between the frame's light and the one the natural landmark
-///   was surveyed under: relief features' apparent centroids move with the light, the part
-///   `light_shared` of it (RMS ratio) alike for all: a turn of the whole map
-///   ([`Measurement::shift_rad`](crate::mekf::Measurement)), not part of a landmark's own bias.
+///   was surveyed under: relief features' apparent centroids move with the light.
 ///
 /// The white part is face-on and grows with the measurement's obliquity, like `sigma_pixel`;
 /// the bias does too only with `oblique_bias` (natural features). A fiducial corner's does
@@ -136,7 +134,6 @@ pub struct RepeatNoise {
     pub bias_px_per_m: f64,
     pub bias_px: f64,
     pub light_px_per_deg: f64,
-    pub light_shared: f64,
     pub oblique_bias: bool,
     /// Fiducial corners: the part of the held bias a marker's four corners share (RMS ratio,
     /// 0.5 when independent); `None`: every landmark's bias is its own.
@@ -151,7 +148,6 @@ impl RepeatNoise {
             bias_px_per_m: c.bias_px_per_m,
             bias_px: 0.0,
             light_px_per_deg: 0.0,
-            light_shared: 0.0,
             oblique_bias: false,
             marker_shared: Some(c.marker_shared),
         })
@@ -166,7 +162,6 @@ impl RepeatNoise {
             bias_px_per_m: 0.0,
             bias_px: (c.sigma_px.powi(2) - r.white_px.powi(2)).max(0.0).sqrt(),
             light_px_per_deg: r.light_px_per_deg,
-            light_shared: r.light_shared,
             oblique_bias: true,
             marker_shared: None,
         })
@@ -175,16 +170,8 @@ impl RepeatNoise {
     /// The bias of a landmark `depth_m` away (face-on where `oblique_bias`), on a frame whose
     /// light is `light_deg` from the survey's.
     pub fn bias(&self, depth_m: f64, light_deg: f64) -> f64 {
-        let own = (1.0 - self.light_shared.powi(2)).sqrt();
-        let parts =
-            [self.bias_px_per_m * depth_m, self.bias_px, own * self.light_px_per_deg * light_deg];
+        let parts = [self.bias_px_per_m * depth_m, self.bias_px, self.light_px_per_deg * light_deg];
         parts.iter().map(|p| p * p).sum::<f64>().sqrt()
-    }
-
-    /// The light's term all landmarks share (px per axis, 1-sigma) on a frame whose light is
-    /// `light_deg` from the survey's.
-    pub fn shared_px(&self, light_deg: f64) -> f64 {
-        self.light_shared * self.light_px_per_deg * light_deg
     }
 
     /// The held bias and the white noise (1-sigma per axis, px) of a landmark `depth_m` away
@@ -336,10 +323,6 @@ impl Estimator {
                     let light_deg = lights.map_or(0.0, |(s, at)| s.angle_deg(&at, id));
                     let (bias, white) = r.seen(scale, depth, light_deg);
                     let bias = bias.hypot(map_px);
-                    // The shared part as a turn of the map: a landmark |l| from the centre that
-                    // slides by s px across the line of sight has turned s depth / (f |l|).
-                    let arm = l.position.norm().max(f64::EPSILON);
-                    meas.shift_rad = r.shared_px(light_deg) * depth / (m.camera.fx * arm);
                     match r.marker_shared {
                         Some(shared) => {
                             let n = marker_noise(id / 4, *k, bias, shared, white);
@@ -467,7 +450,6 @@ mod tests {
             bias_px_per_m: 0.2,
             bias_px: 0.0,
             light_px_per_deg: 0.0,
-            light_shared: 0.0,
             oblique_bias: false,
             marker_shared: None,
         };
@@ -571,7 +553,7 @@ mod tests {
         let ids = model.map.iter().map(|l| l.id as usize + 1).max().unwrap();
         let lights = SurveyLights::new(vec![Some(at); ids], rig.clone(), d);
         let model = Model { repeat: Some(repeat), survey_lights: lights, ..model };
-        let under_model = |model: &Model, arm: f64, el: f64, frames: u64| {
+        let under = |arm: f64, el: f64, frames: u64| {
             let light =
                 Light { level: 1.0, arm_rad: arm.to_radians(), elevation_rad: el.to_radians() };
             let mut est = Estimator::new(model.clone(), start);
@@ -580,24 +562,13 @@ mod tests {
                 let f = FrameMeta { light, ..frame(k, 0, k as f64, a) };
                 last = Some(est.step(&f, px.clone(), None).unwrap());
             }
-            // Across the line of sight, where the turn moves the camera (an orbit).
-            let c = last.unwrap().belief.cov.fixed_view::<3, 3>(0, 0).into_owned();
-            let los = a.p.normalize();
-            c.trace() - (los.transpose() * c * los)[0]
+            last.unwrap().belief.cov.fixed_view::<3, 3>(0, 0).trace()
         };
-        let under = |arm, el, frames| under_model(&model, arm, el, frames);
         let surveyed = under(40.0, 30.0, 1);
         let grazing = under(20.0, 12.0, 1);
         assert!(grazing > 1.5 * surveyed, "{grazing} {surveyed}");
         // Ten frames at rest under the other light: what is held does not average away.
         let ten = under(20.0, 12.0, 10);
         assert!(ten > 0.7 * grazing, "{ten} {grazing}");
-        // The same light term, half of it (RMS) shared by every landmark: a shift of the whole
-        // map, which the many landmarks do not average away; under the survey's light, none.
-        let shared = RepeatNoise { light_shared: 0.5, ..repeat };
-        let shared = Model { repeat: Some(shared), ..model.clone() };
-        let moved = under_model(&shared, 20.0, 12.0, 1);
-        assert!((moved - grazing).abs() > 0.05 * grazing, "{moved} {grazing}");
-        assert!((under_model(&shared, 40.0, 30.0, 1) - surveyed).abs() < 1e-12 * surveyed);
     }
 }

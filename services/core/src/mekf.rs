@@ -80,7 +80,6 @@ impl MekfParams {
             pixel,
             sigma_px: self.sigma_pixel * scale,
             marker: None,
-            shift_rad: 0.0,
         }
     }
 
@@ -155,13 +154,6 @@ pub struct Measurement {
     /// The marker this is a corner of, when its error is correlated with its three
     /// neighbours'; `None`: independent of every other landmark's.
     pub marker: Option<MarkerNoise>,
-    /// How far (rad) this landmark turns about the body's centre per unit of the turn the
-    /// whole map shares: a standard normal 3-vector `w`, the landmark moving by
-    /// `shift_rad w x landmark` (see [`Linearization::share_shift`]). Under another light than
-    /// its survey's, every natural feature's apparent centroid slides along the surface
-    /// with its neighbours': on a round body, a turn of the map, which no number of landmarks
-    /// averages away and which a camera's pose takes up as an orbit. 0: its error is its own.
-    pub shift_rad: f64,
 }
 
 /// The noise of a marker's four corners taken together, per pixel axis: in the direction in
@@ -234,19 +226,9 @@ pub struct Mekf {
 /// Refits after the posterior gate drops landmarks, at most this many times per update.
 const GATE_ROUNDS: u32 = 3;
 
-/// The pixel's derivative in the map's shared turn `w` ([`Measurement::shift_rad`]): the
-/// landmark moves by `shift_rad w x l`, and a landmark moved by `d` moves its pixel as the
-/// camera moved by `-d` does (`h`'s first three columns).
-fn shift_jacobian(h: &SMatrix<f64, 2, 6>, m: &Measurement) -> SMatrix<f64, 2, 3> {
-    h.fixed_columns::<3>(0) * m.landmark.cross_matrix() * m.shift_rad
-}
-
-/// `y^T (H C H^T + R) y` for a 2-vector, with `R` measurement `m`'s own noise: its
-/// `sigma_px` per axis and its share of the map's shift ([`Measurement::shift_rad`]).
-fn mahalanobis2(y: &Vector2<f64>, h: &SMatrix<f64, 2, 6>, c: &Mat6, m: &Measurement) -> f64 {
-    let g = shift_jacobian(h, m);
-    let r = nalgebra::Matrix2::identity() * (m.sigma_px * m.sigma_px) + g * g.transpose();
-    let s = h * c * h.transpose() + r;
+/// `y^T (H C H^T + sigma2 I)^-1 y` for a 2-vector.
+fn mahalanobis2(y: &Vector2<f64>, h: &SMatrix<f64, 2, 6>, c: &Mat6, sigma2: f64) -> f64 {
+    let s = h * c * h.transpose() + nalgebra::Matrix2::identity() * sigma2;
     s.try_inverse().map_or(f64::INFINITY, |si| (y.transpose() * si * y)[0])
 }
 
@@ -261,9 +243,6 @@ struct Linearization {
     /// `nu = r + H e` (`e = x_i [-] x_prior`), which the NIS needs.
     nu_grad: Vec6,
     nu_sq: f64,
-    /// The map's shared turn `w` ([`Measurement::shift_rad`]): with `G = dh/dw` stacked,
-    /// `sum G^T R^-1 G`, `sum H^T R^-1 G`, `sum G^T R^-1 r` and `sum G^T R^-1 nu`.
-    shift: (Matrix3<f64>, SMatrix<f64, 6, 3>, Vector3<f64>, Vector3<f64>),
     r_sq: f64,
     r_sq_sigma: f64,
     accepted: u32,
@@ -304,15 +283,6 @@ impl Linearization {
             self.grad += ht * p.r;
             self.nu_grad += ht * p.nu;
             self.nu_sq += p.nu.norm_squared() * w_own;
-            if p.m.shift_rad != 0.0 {
-                debug_assert!(group.len() == 1, "a marker's corners share no map turn");
-                let g = shift_jacobian(&p.h, p.m);
-                let gt = g.transpose() * w_own;
-                self.shift.0 += gt * g;
-                self.shift.1 += ht * g;
-                self.shift.2 += gt * p.r;
-                self.shift.3 += gt * p.nu;
-            }
             self.r_sq += p.r.norm_squared();
             self.r_sq_sigma += p.r.norm_squared() / (p.m.sigma_px * p.m.sigma_px);
             self.accepted += 1;
@@ -327,25 +297,6 @@ impl Linearization {
             self.nu_grad += ht * nu;
             self.nu_sq += nu.norm_squared() * c;
         }
-    }
-
-    /// Take the map's shared turn into the sums: the noise is `R = D + G G^T` (`D` what `add`
-    /// summed), and by the matrix inversion lemma `R^-1 = D^-1 - D^-1 G M G^T D^-1` with
-    /// `M = (I + G^T D^-1 G)^-1`, a 3 x 3 inverse whatever the number of landmarks. Exact for
-    /// one frame. At rest a station's later frames weigh almost nothing (repeat model), so
-    /// the turn their landmarks share with the first frame's is not carried between frames.
-    fn share_shift(&mut self) {
-        let (gg, hg, gr, gnu) = self.shift;
-        if gg == Matrix3::zeros() {
-            return;
-        }
-        // I + G^T D^-1 G is positive definite; NaN sums fail the posterior's Cholesky.
-        let m = (Matrix3::identity() + gg).try_inverse().unwrap_or(Matrix3::from_element(f64::NAN));
-        let hgm = hg * m;
-        self.info -= hgm * hg.transpose();
-        self.grad -= hgm * gr;
-        self.nu_grad -= hgm * gnu;
-        self.nu_sq -= (gnu.transpose() * m * gnu)[0];
     }
 }
 
@@ -569,7 +520,6 @@ impl Mekf {
             grad: Vec6::zeros(),
             nu_grad: Vec6::zeros(),
             nu_sq: 0.0,
-            shift: (Matrix3::zeros(), SMatrix::zeros(), Vector3::zeros(), Vector3::zeros()),
             r_sq: 0.0,
             r_sq_sigma: 0.0,
             accepted: 0,
@@ -582,7 +532,9 @@ impl Mekf {
                 continue;
             };
             let nu = r + h * e6;
-            if self.params.gate_enabled && mahalanobis2(&nu, &h, &pt6, m) > gate {
+            if self.params.gate_enabled
+                && mahalanobis2(&nu, &h, &pt6, m.sigma_px * m.sigma_px) > gate
+            {
                 lin.gated += 1;
                 continue;
             }
@@ -598,7 +550,6 @@ impl Mekf {
             lin.add(group, weight);
             rest = next;
         }
-        lin.share_shift();
         lin
     }
 
@@ -638,7 +589,7 @@ impl Mekf {
                 continue;
             }
             if let Some((r, h)) = self.residual(&r_bc, &x.p, m) {
-                if mahalanobis2(&r, &h, &p6, m) > gate {
+                if mahalanobis2(&r, &h, &p6, m.sigma_px * m.sigma_px) > gate {
                     *skip = true;
                     any = true;
                 }
@@ -934,7 +885,6 @@ mod tests {
                     + Vector2::new((k as f64 * 1.7).sin() * 0.5, (k as f64 * 2.3).cos() * 0.5),
                 sigma_px: 0.7,
                 marker: None,
-                shift_rad: 0.0,
             })
             .collect()
     }
@@ -1093,58 +1043,6 @@ mod tests {
         let mut g = Mekf::new(params(), cam, prior, cov);
         g.update(&alone).unwrap();
         assert!((g.covariance() - f.covariance()).norm() > 1e-3 * f.covariance().norm());
-    }
-
-    #[test]
-    fn a_turn_the_map_shares_weighs_as_its_term_of_the_noise_covariance_says() {
-        // Landmarks that turn together about the body's centre, each by its own share of one
-        // standard normal 3-vector w: the update equals the stacked Kalman form with
-        // R = sigma^2 I + G G^T, G's rows the pixels' derivatives in w (by finite differences
-        // of the projection here).
-        let cam = camera();
-        let (truth, ls) = scene();
-        let ms: Vec<Measurement> = measure(&cam, &truth, &ls)
-            .into_iter()
-            .enumerate()
-            .map(|(k, m)| Measurement { shift_rad: if k % 5 == 0 { 0.0 } else { 0.02 }, ..m })
-            .collect();
-        let prior = State {
-            p: truth.p + Vector3::new(0.004, -0.003, 0.002),
-            v: Vector3::zeros(),
-            q: truth.q * exp_map(&Vector3::new(0.005, -0.004, 0.003)),
-        };
-        let cov = Mekf::initial_covariance(0.01, 0.01, 0.02);
-        let mut f = Mekf::new(params(), cam.clone(), prior, cov);
-        let report = f.update(&ms).unwrap();
-        let post = *f.state();
-        let mut g = DMatrix::zeros(2 * ms.len(), 3);
-        for (k, m) in ms.iter().enumerate() {
-            for a in 0..3 {
-                let turn = Vector3::<f64>::ith(a, 1e-6).cross(&m.landmark);
-                let pixel = |l: Vector3<f64>| cam.observe(&post.pose(), &l).unwrap().pixel;
-                let d = (pixel(m.landmark + turn) - pixel(m.landmark - turn)) / 2e-6;
-                g[(2 * k, a)] = d.x * m.shift_rad;
-                g[(2 * k + 1, a)] = d.y * m.shift_rad;
-            }
-        }
-        let r = DMatrix::identity(2 * ms.len(), 2 * ms.len()) * 0.49 + &g * g.transpose();
-        let (p_post, nis) = kalman_form(&cam, &ms, &prior, &cov, &post, r);
-        let got = DMatrix::from_column_slice(9, 9, f.covariance().as_slice());
-        let rel = (&got - &p_post).norm() / p_post.norm();
-        assert!(rel < 1e-7, "covariance differs from the Kalman form by {rel:e}");
-        assert!((report.nis - nis).abs() < 1e-6 * nis.max(1.0), "NIS {} vs {nis}", report.nis);
-        // Unshared, the same landmarks would claim to know the position better.
-        let alone: Vec<Measurement> =
-            ms.iter().map(|m| Measurement { shift_rad: 0.0, ..*m }).collect();
-        let mut h = Mekf::new(params(), cam, prior, cov);
-        h.update(&alone).unwrap();
-        let trace = |c: &Mat9| c.fixed_view::<3, 3>(P, P).trace();
-        assert!(
-            trace(f.covariance()) > 1.3 * trace(h.covariance()),
-            "{} {}",
-            trace(f.covariance()),
-            trace(h.covariance())
-        );
     }
 
     #[test]

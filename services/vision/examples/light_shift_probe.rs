@@ -134,7 +134,6 @@ fn main() {
                     pixel: *px,
                     sigma_px: sigma,
                     marker: None,
-                    shift_rad: 0.0,
                 })
                 .collect();
             let mut params = MekfParams::from_config(&config.estimator);

@@ -657,13 +657,6 @@ impl NaturalConfig {
         let rn = &self.repeat_noise;
         v.at("repeat_noise", |v| {
             v.nonnegative("light_px_per_deg", rn.light_px_per_deg);
-            if !(0.0..1.0).contains(&rn.light_shared) {
-                v.push(
-                    "light_shared",
-                    rn.light_shared,
-                    "must lie in [0, 1): the part of the light's term all landmarks share",
-                );
-            }
             if !(0.0..self.sigma_px).contains(&rn.white_px) {
                 v.push(
                     "white_px",

@@ -649,8 +649,7 @@ pub struct NaturalConfig {
 /// face-on), `white_px` is new every frame and the rest is an offset from the map point held
 /// for the station; a light other than the one the landmark was surveyed under adds
 /// `light_px_per_deg` per degree between the two (held too: the features' apparent centroids
-/// moved), of which the fraction `light_shared` (RMS ratio) every landmark shares: one shift
-/// of the whole map, which no number of landmarks averages away. Off: every frame counts as
+/// moved). Off: every frame counts as
 /// independent, as before.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -658,20 +657,13 @@ pub struct NaturalRepeatConfig {
     pub enabled: bool,
     pub white_px: f64,
     pub light_px_per_deg: f64,
-    #[serde(default)]
-    pub light_shared: f64,
 }
 
 impl Default for NaturalRepeatConfig {
     /// Off; the values measured on rendered frames (BENCHMARKS.md, `natural_repeat_probe`,
     /// `light_shift_probe`).
     fn default() -> Self {
-        NaturalRepeatConfig {
-            enabled: false,
-            white_px: 0.01,
-            light_px_per_deg: 0.07,
-            light_shared: 0.0,
-        }
+        NaturalRepeatConfig { enabled: false, white_px: 0.01, light_px_per_deg: 0.07 }
     }
 }
 
