@@ -10,6 +10,7 @@ use serde_yaml_ng::Value;
 
 use crate::config::RunConfig;
 use crate::lighting::{angle, Light};
+use crate::natural_map::{SurveyLight, LIGHT_LIMIT_DEG};
 use crate::rig::Rig;
 
 /// A turntable angle within this of a surveyed one is covered: binary descriptors (ORB) still
@@ -152,13 +153,12 @@ pub fn warnings(survey: &Survey, run: &RunConfig) -> Vec<String> {
                 (sa - a).abs() <= LIGHT_TOLERANCE_DEG && (se - e).abs() <= LIGHT_TOLERANCE_DEG
             })
         };
-        let other: Vec<String> = run
+        let lights = run
             .light_arm_deg
             .iter()
-            .flat_map(|&a| run.light_elevation_deg.iter().map(move |&e| (a, e)))
-            .filter(|&(a, e)| !near(a, e))
-            .map(|(a, e)| format!("{a}/{e}"))
-            .collect();
+            .flat_map(|&a| run.light_elevation_deg.iter().map(move |&e| (a, e)));
+        let other: Vec<String> =
+            lights.clone().filter(|&(a, e)| !near(a, e)).map(|(a, e)| format!("{a}/{e}")).collect();
         if !other.is_empty() {
             let surveyed: Vec<String> =
                 survey.lights_deg.iter().map(|(a, e)| format!("{a}/{e}")).collect();
@@ -167,6 +167,22 @@ pub fn warnings(survey: &Survey, run: &RunConfig) -> Vec<String> {
                  move and descriptors change with the light, so expect fewer matches there",
                 other.join(", "),
                 surveyed.join(", ")
+            ));
+        }
+        let beyond: Vec<String> = lights
+            .filter(|&l| {
+                survey
+                    .lights_deg
+                    .iter()
+                    .all(|&s| SurveyLight::setting_angle(s, l).to_degrees() > LIGHT_LIMIT_DEG)
+            })
+            .map(|(a, e)| format!("{a}/{e}"))
+            .collect();
+        if !beyond.is_empty() {
+            out.push(format!(
+                "light arm/elevation {} deg: more than {LIGHT_LIMIT_DEG} deg from every \
+                 surveyed light; the natural path uses no landmark there and coasts",
+                beyond.join(", ")
             ));
         }
     }
@@ -206,10 +222,14 @@ mod tests {
         // 0 and 60 deg (60 is 100 from 160; 0 is 80 from 280 across 360), 0.1 m, another light.
         let outside = run(&[0.3, 0.1], &[0.0, 60.0, 170.0], &[40.0, 80.0], &[30.0]);
         let w = warnings(&survey, &outside);
-        assert_eq!(w.len(), 3, "{w:?}");
+        assert_eq!(w.len(), 4, "{w:?}");
         assert!(w[0].starts_with("turntable 0, 60 deg"), "{}", w[0]);
         assert!(w[1].starts_with("stand-off 0.1 m"), "{}", w[1]);
         assert!(w[2].starts_with("light arm/elevation 80/30 deg"), "{}", w[2]);
+        // 34 deg from the survey's 40 / 30: beyond the limit, the natural path coasts there.
+        assert!(w[3].starts_with("light arm/elevation 80/30 deg: more than 30 deg"), "{}", w[3]);
+        let near = run(&[0.3], &[160.0], &[50.0], &[12.0]);
+        assert_eq!(warnings(&survey, &near).len(), 1, "20 deg away: fewer matches, not none");
         // A survey's config from before the light arm was a sweep axis.
         let old = "run: { stations_m: [0.3], turntable_deg: [0] }\nlight: { arm_angle_deg: 20, elevation_deg: 12 }\n";
         assert_eq!(Survey::from_config_yaml(old).unwrap().lights_deg, vec![(20.0, 12.0)]);

@@ -309,8 +309,8 @@ impl ByLight {
 
     /// The landmarks for a frame lit with the arm at `light` (deg), nearest setting first:
     /// those of the nearest surveyed setting and of every other within [`LIGHT_REACH_DEG`],
-    /// then those whose light was not recorded; every landmark when the frame's light is
-    /// unknown or the survey's was not recorded.
+    /// then those whose light was not recorded; none of a setting beyond [`LIGHT_LIMIT_DEG`];
+    /// every landmark when the frame's light is unknown or the survey's was not recorded.
     pub fn for_light(&self, light: Option<&Light>) -> Vec<&LandmarkMap> {
         let Some(light) = light.filter(|l| l.arm_rad.is_finite() && l.elevation_rad.is_finite())
         else {
@@ -323,7 +323,8 @@ impl ByLight {
         let mut by_angle: Vec<(f64, &LandmarkMap)> =
             self.settings.iter().map(|(s, m)| (SurveyLight::setting_angle(*s, at), m)).collect();
         by_angle.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let reach = by_angle[0].0.max(LIGHT_REACH_DEG.to_radians());
+        let reach =
+            by_angle[0].0.max(LIGHT_REACH_DEG.to_radians()).min(LIGHT_LIMIT_DEG.to_radians());
         let near = by_angle.into_iter().take_while(|(a, _)| *a <= reach).map(|(_, m)| m);
         near.chain((!self.untagged.is_empty()).then_some(&self.untagged)).collect()
     }
@@ -335,6 +336,14 @@ impl ByLight {
 /// features still match (BENCHMARKS.md, `light_shift_probe`: some 1400 pairs at the survey's
 /// light, 7 to 40 past 30 deg).
 pub const LIGHT_REACH_DEG: f64 = 25.0;
+
+/// No surveyed setting serves a frame whose light is farther than this from it: the map
+/// cannot support an estimate there, so the natural filter gets no landmark and coasts, and
+/// says so (`coasted` in run.csv), rather than fit the few that still match. Measured: past
+/// 30 deg some 1.5% of the features still pair (`light_shift_probe`) and a PnP from them is
+/// millimetres off; in the realistic case (BENCHMARKS.md), re-acquired under 41 deg, 6 to 10
+/// of a station's 17 to 22 accepted landmarks were wrong, 59 mm off at NEES 25.
+pub const LIGHT_LIMIT_DEG: f64 = 30.0;
 
 #[cfg(test)]
 mod tests {
@@ -455,8 +464,10 @@ mod tests {
         };
         // Under 20 / 12: its own landmarks, then 20 / 30's (within the reach), not 50 / 12's.
         assert_eq!(ids(by.for_light(Some(&light(20.0, 12.0)))), vec![vec![0], vec![3], vec![2]]);
-        // Under 80 / 12, nothing within the reach: the nearest setting's alone.
-        assert_eq!(ids(by.for_light(Some(&light(80.0, 12.0)))), vec![vec![1], vec![2]]);
+        // Under 70 / 12, nothing within the reach: the nearest setting's alone (20 deg round).
+        assert_eq!(ids(by.for_light(Some(&light(70.0, 12.0)))), vec![vec![1], vec![2]]);
+        // Under 90 / 12, 40 deg from the nearest: no setting serves, only the untagged.
+        assert_eq!(ids(by.for_light(Some(&light(90.0, 12.0)))), vec![vec![2]]);
         assert_eq!(ids(by.for_light(None)), vec![vec![0, 1, 2, 3]]);
         assert_eq!(ids(by.for_light(Some(&light(f64::NAN, 12.0)))), vec![vec![0, 1, 2, 3]]);
         let apart = SurveyLight::setting_angle((20.0, 12.0), (50.0, 12.0)).to_degrees();
