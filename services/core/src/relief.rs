@@ -327,13 +327,17 @@ impl Relief {
             let across = n.grad.dot(&d);
             if across < -1e-3 * n.grad.norm() * d.norm() {
                 let t = n.grad.dot(&n.offset) / across;
-                let hit = self.hit(&o, &d, t);
                 let y = o + d * t;
-                let v = y.norm() - 1.0 - self.height.at(&hit.lookup) as f64;
-                let slope = hit.grad.dot(&d);
-                if v.abs() < PLANE_ACCEPT && slope < 0.0 {
-                    let t = t - v / slope;
-                    return Some(SurfaceHit { t, offset: d * t, ..hit });
+                let lookup = self.height.locate(&y);
+                let v = y.norm() - 1.0 - self.height.at(&lookup) as f64;
+                // The gradient only for a prediction on the surface: near half are not.
+                if v.abs() < PLANE_ACCEPT {
+                    let hit = self.hit_at(&o, &d, t, lookup);
+                    let slope = hit.grad.dot(&d);
+                    if slope < 0.0 {
+                        let t = t - v / slope;
+                        return Some(SurfaceHit { t, offset: d * t, ..hit });
+                    }
                 }
             }
         }
@@ -349,10 +353,14 @@ impl Relief {
 
     /// The hit at parameter `t` of the y-space ray `o + t d`.
     fn hit(&self, o: &Vector3<f64>, d: &Vector3<f64>, t: f64) -> SurfaceHit {
+        self.hit_at(o, d, t, self.height.locate(&(o + d * t)))
+    }
+
+    /// `hit`, with the point's lookup already found.
+    fn hit_at(&self, o: &Vector3<f64>, d: &Vector3<f64>, t: f64, lookup: Lookup) -> SurfaceHit {
         let offset = d * t;
         let y = o + offset;
         let r = y.norm();
-        let lookup = self.height.locate(&y);
         let g: Vector3<f64> = self.gradient.at(&lookup).map(f64::from).into();
         SurfaceHit { t, lookup, grad: (y - g) / r, offset }
     }

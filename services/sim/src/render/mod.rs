@@ -224,7 +224,12 @@ impl Pass<'_> {
                     (backdrop, Tag::BACKDROP)
                 } else {
                     let ray = self.rays.centre(x, y);
-                    self.shade.radiance(&ray, &mut hint, pads_at(row_boxes, xc))
+                    let (v, t, hit) =
+                        self.shade.radiance(&ray, hint.as_ref(), pads_at(row_boxes, xc));
+                    // A miss (past the limb) predicts nothing: the rays after it in the row
+                    // skip the neighbour's plane, which could only fail, and march.
+                    hint = hit;
+                    (v, t)
                 };
                 *rt = match (hint, *t == Tag::SURFACE) {
                     (Some(h), true) => h.t as f32,
@@ -270,7 +275,12 @@ impl Pass<'_> {
                         let (fx, fy) =
                             ((sx as f32 + 0.5) / ss as f32, (sy as f32 + 0.5) / ss as f32);
                         let ray = self.rays.ray(x, y, fx, fy);
-                        sum += self.shade.radiance(&ray, &mut hint, pads_at(row_boxes, xc)).0;
+                        let (v, _, hit) =
+                            self.shade.radiance(&ray, hint.as_ref(), pads_at(row_boxes, xc));
+                        // A pixel's samples zig-zag across its edge: past a miss, the last hit
+                        // (a fraction of a pixel away) still predicts the next sample's.
+                        hint = hit.or(hint);
+                        sum += v;
                     }
                 }
                 *v = sum / (ss * ss) as f32;
@@ -508,23 +518,20 @@ struct Shader<'a> {
 }
 
 impl Shader<'_> {
-    /// Radiance (DN before noise) along one camera ray, testing only the listed pads, and
-    /// what it met. `hint` carries the last surface hit from ray to ray.
+    /// Radiance (DN before noise) along one camera ray, testing only the listed pads, what
+    /// it met, and the relief's hit. `hint`, a neighbouring ray's hit, predicts this one's.
     fn radiance(
         &self,
         ray_cam: &Vector3<f64>,
-        hint: &mut Option<SurfaceHit>,
+        hint: Option<&SurfaceHit>,
         pads: impl Iterator<Item = usize>,
-    ) -> (f32, Tag) {
+    ) -> (f32, Tag, Option<SurfaceHit>) {
         let o = self.scene.pose.p;
         let d = self.r_cb * ray_cam;
         let mut relief_hit = None;
         let surface = match self.relief {
             Some((relief, _)) => {
-                relief_hit = relief.intersect_from(&o, &d, hint.as_ref());
-                // A miss (past the limb) predicts nothing: the rays after it skip the
-                // neighbour's plane, which could only fail, and march.
-                *hint = relief_hit;
+                relief_hit = relief.intersect_from(&o, &d, hint);
                 relief_hit.map(|h| h.t)
             }
             None => self.body.ellipsoid.intersect(&o, &d),
@@ -551,12 +558,12 @@ impl Shader<'_> {
                         0.0,
                     )
                     .normalize();
-                    return (self.shade(&x, &n, &d, POST_ALBEDO, 1.0), Tag::POST);
+                    return (self.shade(&x, &n, &d, POST_ALBEDO, 1.0), Tag::POST, relief_hit);
                 }
             }
         }
         match best {
-            None => (self.backdrop(), Tag::BACKDROP),
+            None => (self.backdrop(), Tag::BACKDROP, relief_hit),
             Some((t, Hit::Surface)) => {
                 let x = o + t * d;
                 let v = match (self.relief, relief_hit) {
@@ -571,14 +578,14 @@ impl Shader<'_> {
                         self.shade(&x, &n, &d, self.albedo.sample(&x), 1.0)
                     }
                 };
-                (v, Tag::SURFACE)
+                (v, Tag::SURFACE, relief_hit)
             }
             Some((t, Hit::Pad(i))) => {
                 let x = o + t * d;
                 let pad = &self.body.pads[i];
                 let lit = self.relief.map_or(1.0, |(relief, shadow)| shadow.at(&relief.locate(&x)));
                 let albedo = marker_albedo(pad, &self.markers[i], &x);
-                (self.shade(&x, &pad.normal, &d, albedo, lit), Tag::pad(i))
+                (self.shade(&x, &pad.normal, &d, albedo, lit), Tag::pad(i), relief_hit)
             }
         }
     }
