@@ -183,6 +183,47 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
         );
     }
 
+    // Under a light 41 deg from the survey's (arm 80 / 12 deg against 40 / 30), no surveyed
+    // setting serves: the run is warned up front, and every frame coasts rather than fit the
+    // few features that still match (once 63 mm off at NEES 26; BENCHMARKS.md, session 16).
+    let far_light = tmp.path().join("far_light.yaml");
+    let far_text = text.replacen("light_arm_deg: [40]", "light_arm_deg: [80]", 1).replacen(
+        "light_elevation_deg: [30]",
+        "light_elevation_deg: [12]",
+        1,
+    );
+    std::fs::write(&far_light, far_text).unwrap();
+    let dark = tmp.path().join("far_light");
+    let o = testbed(
+        &far_light,
+        &[
+            "run",
+            "--simulate",
+            "--time-scale",
+            "0",
+            "--mode",
+            "natural",
+            "--map",
+            &s(&map_path),
+            "--out",
+            &s(&dark),
+        ],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("80/12 deg: more than 30 deg from every surveyed light"), "{err}");
+    let rows = testbed_analysis::read::read_run_csv(&dark.join("run.csv")).unwrap().rows;
+    assert_eq!(rows.len(), 30, "a coasting frame is still a row");
+    // (A frame before the filter's first prior has nothing to predict from: it starves.)
+    assert!(
+        rows.iter().all(|r| r.n_accepted == 0 && r.predicted == 0)
+            && rows.iter().skip(3).all(|r| r.coasted == 1),
+        "frames updated or not coasting under a light no setting serves: {:?}",
+        rows.iter()
+            .map(|r| (r.frame_seq, r.n_accepted, r.predicted, r.coasted))
+            .collect::<Vec<_>>()
+    );
+
     // The comparison figure of the two runs.
     let cmp = tmp.path().join("compare");
     let o = testbed(&config, &["compare", &s(&fid), &s(&nat), "--out", &s(&cmp)]);
