@@ -21,6 +21,13 @@ fn testbed(config: &Path, args: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
+/// A natural run of the rendered sweep on `map`, frames back to back.
+fn natural_run(config: &Path, map: &Path, out: &Path) -> std::process::Output {
+    let map = ["--map", map.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let args = ["run", "--simulate", "--time-scale", "0", "--mode", "natural"];
+    testbed(config, &[&args[..], &map[..]].concat())
+}
+
 #[test]
 fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let tmp = tempfile::tempdir().unwrap();
@@ -76,21 +83,7 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     );
 
     let nat = tmp.path().join("natural");
-    let o = testbed(
-        &config,
-        &[
-            "run",
-            "--simulate",
-            "--time-scale",
-            "0",
-            "--mode",
-            "natural",
-            "--map",
-            &s(&map_path),
-            "--out",
-            &s(&nat),
-        ],
-    );
+    let o = natural_run(&config, &map_path, &nat);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
     assert_eq!(rows.len(), 30);
@@ -194,21 +187,7 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     );
     std::fs::write(&far_light, far_text).unwrap();
     let dark = tmp.path().join("far_light");
-    let o = testbed(
-        &far_light,
-        &[
-            "run",
-            "--simulate",
-            "--time-scale",
-            "0",
-            "--mode",
-            "natural",
-            "--map",
-            &s(&map_path),
-            "--out",
-            &s(&dark),
-        ],
-    );
+    let o = natural_run(&far_light, &map_path, &dark);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(err.contains("80/12 deg: more than 30 deg from every surveyed light"), "{err}");
@@ -313,21 +292,7 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     let o = testbed(&survey, &["map", "build", "--from", &s(&fid), "--out", &s(&map)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let nat = tmp.path().join("natural");
-    let o = testbed(
-        &sweep,
-        &[
-            "run",
-            "--simulate",
-            "--time-scale",
-            "0",
-            "--mode",
-            "natural",
-            "--map",
-            &s(&map),
-            "--out",
-            &s(&nat),
-        ],
-    );
+    let o = natural_run(&sweep, &map, &nat);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // Inside the survey's angles, stand-offs and light: nothing to warn about.
     assert!(!String::from_utf8_lossy(&o.stderr).contains("warning"));
@@ -375,21 +340,7 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     )
     .unwrap();
     let nat = tmp.path().join("close");
-    let o = testbed(
-        &close,
-        &[
-            "run",
-            "--simulate",
-            "--time-scale",
-            "0",
-            "--mode",
-            "natural",
-            "--map",
-            &s(&map),
-            "--out",
-            &s(&nat),
-        ],
-    );
+    let o = natural_run(&close, &map, &nat);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // Closer than the survey came (0.28 m) by more than a pyramid level: told up front.
     let err = String::from_utf8_lossy(&o.stderr);

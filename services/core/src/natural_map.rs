@@ -331,7 +331,8 @@ impl ByLight {
 }
 
 /// A frame uses the landmarks of every surveyed arm setting within this of its own, each
-/// trusted by its own angle (the estimator's light term), and always the nearest setting's.
+/// trusted by its own angle (the estimator's light term), and the nearest setting's when
+/// that is farther, up to [`LIGHT_LIMIT_DEG`].
 /// It takes in another elevation 18 deg off, not an arm 30 deg round: beyond about 30 deg few
 /// features still match (BENCHMARKS.md, `light_shift_probe`: some 1400 pairs at the survey's
 /// light, 7 to 40 past 30 deg).
