@@ -39,11 +39,12 @@ impl RayTable {
                 corners.push([r.x as f32, r.y as f32, r.z as f32]);
             }
         }
-        let mut table = RayTable { width: w, height: h, corners, centres: Vec::new() };
-        table.centres = (0..w * h)
-            .map(|i| table.ray(i % w, i / w, 0.5, 0.5).map(|c| c as f32).into())
+        // The centres are blended from the corners, as any other ray is.
+        let corners_only = RayTable { width: w, height: h, corners, centres: Vec::new() };
+        let centres = (0..w * h)
+            .map(|i| corners_only.ray(i % w, i / w, 0.5, 0.5).map(|c| c as f32).into())
             .collect();
-        Ok(table)
+        Ok(RayTable { centres, ..corners_only })
     }
 
     pub fn width(&self) -> usize {
