@@ -21,10 +21,6 @@ use crate::body::Pad;
 use crate::config::{BodyConfig, RenderConfig};
 use crate::surface::{Feature, Features, Lookup, SphereMap, REACH};
 
-mod bounds;
-
-use bounds::Bounds;
-
 /// Pads stand on a level terrace: the relief is flat to this far outside a pad's edge and
 /// fades in over the next `PAD_RAMP_M` (a steeper fade would be the steepest slope on the
 /// body, and the ray march's step is set by the steepest slope).
@@ -91,8 +87,8 @@ pub struct Relief {
     lo: f64,
     hi: f64,
     occluder_hi: f64,
-    /// The relief's top and slope around each direction: the march's step scale.
-    bounds: Bounds,
+    /// Bound on |grad eta|: the sphere tracer's step scale.
+    slope: f64,
 }
 
 impl std::fmt::Debug for Relief {
@@ -100,6 +96,7 @@ impl std::fmt::Debug for Relief {
         f.debug_struct("Relief")
             .field("width", &self.height.width())
             .field("eta", &(self.lo, self.hi))
+            .field("slope", &self.slope)
             .finish_non_exhaustive()
     }
 }
@@ -199,11 +196,14 @@ impl Relief {
             lo = lo.min(eta as f64);
             hi = hi.max(eta as f64);
         }
+        let slope = gradient
+            .texels()
+            .iter()
+            .fold(0.0f64, |m, g| m.max(Vector3::new(g[0], g[1], g[2]).norm() as f64));
         let occluder_hi = occluder.texels().iter().fold(hi, |m, &t| m.max(t as f64));
         // Bilinear lookups between texels stay inside the texel bounds; a margin covers the
         // slope between texel centres that the bake did not sample.
         Relief {
-            bounds: Bounds::bake(&height, &gradient, 1e-4),
             semi_axes,
             inv,
             height,
@@ -212,6 +212,7 @@ impl Relief {
             lo: lo - 1e-4,
             hi: hi + 1e-4,
             occluder_hi: occluder_hi + 1e-4,
+            slope: slope * 1.25 + 0.05,
         }
     }
 
@@ -269,59 +270,43 @@ impl Relief {
             let y = o + d * t;
             y.norm() - 1.0 - self.eta(&y)
         };
-        let dn = d.norm();
-        // The longest step one cell's bounds cover: a y-space stretch of `reach` above the
-        // inner sphere turns the direction by at most reach / (1 + lo).
-        let reach_t = self.bounds.reach() * (1.0 + self.lo) / dn;
+        let speed = d.norm() * (1.0 + self.slope);
         let mut t = t_in.max(0.0);
         if let Some(h) = hint.map(|h| h - HINT_MARGIN_M) {
             if h > t && h < t_end && f(h) > 0.0 {
                 t = h;
             }
         }
-        let mut v = Some(f(t));
-        if v.is_some_and(|v| v <= 0.0) {
+        let mut v = f(t);
+        if v <= 0.0 {
             return Some(t);
         }
-        // Over a stretch that stays above the surrounding relief's top nothing can be met:
-        // skipped without a lookup. Elsewhere, steps bounded by the surrounding slope,
-        // lengthened toward the secant's root once two samples show the way; the first sample
-        // below the surface brackets the root.
+        // Slope-bounded steps, lengthened toward the secant's root once two samples show the
+        // way; the first sample below the surface brackets the root.
         let mut last: Option<(f64, f64)> = None;
         for _ in 0..MAX_STEPS {
-            let y = o + d * t;
-            let r = y.norm();
-            let bound = self.bounds.at(&(y / r));
-            if stays_above(&o, &d, t, t + reach_t, 1.0 + bound.top) {
-                if t + reach_t >= t_end {
-                    return None;
-                }
-                (t, v, last) = (t + reach_t, None, None);
-                continue;
-            }
-            let v_t = v.unwrap_or_else(|| r - 1.0 - self.eta(&y));
-            if v_t < CONVERGED {
+            if v < CONVERGED {
                 return Some(t);
             }
-            let safe = OVERRELAX * v_t / (dn * bound.lipschitz);
+            let safe = OVERRELAX * v / speed;
             let step = match last {
-                Some((tp, vp)) if vp > v_t => {
-                    (1.05 * v_t * (t - tp) / (vp - v_t)).clamp(safe, SECANT_CAP * safe)
+                Some((tp, vp)) if vp > v => {
+                    (1.05 * v * (t - tp) / (vp - v)).clamp(safe, SECANT_CAP * safe)
                 }
                 _ => safe,
             };
-            let tn = (t + step.min(reach_t)).min(t_end);
+            let tn = (t + step).min(t_end);
             let vn = f(tn);
             if vn <= 0.0 {
-                return Some(false_position(&f, t, v_t, tn, vn));
+                return Some(false_position(&f, t, v, tn, vn));
             }
             if tn >= t_end {
                 // Left the shell without meeting the surface (the inner sphere always meets
                 // it, so this is a miss above the relief).
                 return None;
             }
-            last = Some((t, v_t));
-            (t, v) = (tn, Some(vn));
+            last = Some((t, v));
+            (t, v) = (tn, vn);
         }
         Some(t)
     }
@@ -472,12 +457,6 @@ fn sphere_span(o: &Vector3<f64>, d: &Vector3<f64>, radius: f64) -> Option<(f64, 
         let sq = disc.sqrt();
         ((-b - sq) / a, (-b + sq) / a)
     })
-}
-
-/// Whether the ray `o + t d` stays farther than `radius` from the origin over [t0, t1].
-fn stays_above(o: &Vector3<f64>, d: &Vector3<f64>, t0: f64, t1: f64, radius: f64) -> bool {
-    let closest = (-o.dot(d) / d.norm_squared()).clamp(t0, t1);
-    (o + d * closest).norm_squared() > radius * radius
 }
 
 /// The root of `f` between `t0` (outside, `v0 > 0`) and `t1` (inside), by the Illinois

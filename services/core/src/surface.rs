@@ -162,16 +162,6 @@ impl<T> SphereMap<T> {
         d.normalize()
     }
 
-    /// The texels after texel `i` in its row and in its column, where its face has them (a
-    /// bilinear lookup blends a texel with these).
-    pub fn next_texels(&self, i: usize) -> impl Iterator<Item = usize> {
-        let stride = self.stride();
-        let (c, r) = (i % stride, (i / stride) % stride);
-        [(c + 1 < stride).then_some(i + 1), (r + 1 < stride).then_some(i + stride)]
-            .into_iter()
-            .flatten()
-    }
-
     /// The same map with every texel passed through `f`.
     pub fn map<U>(&self, f: impl Fn(&T) -> U) -> SphereMap<U> {
         SphereMap {
