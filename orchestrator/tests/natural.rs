@@ -87,22 +87,19 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
     assert_eq!(rows.len(), 30);
-    // No prior on the first frame: associated by whole-map matching and PnP, as is any frame
-    // detected before the filter's first prior came back (at time-scale 0 the next frame can
-    // be rendered first); never again after.
+    // No prior on the first frame: associated by whole-map matching and PnP; never again
+    // after, since every later frame waits for the estimate of the one before (at time-scale
+    // 0 the next frame can be rendered first).
     let global = rows.iter().take_while(|r| r.global_association == 1).count();
     assert!(
-        (1..=3).contains(&global) && rows[global..].iter().all(|r| r.global_association == 0),
+        global == 1 && rows[global..].iter().all(|r| r.global_association == 0),
         "whole-map association at frames {:?}",
         rows.iter().filter(|r| r.global_association == 1).map(|r| r.frame_seq).collect::<Vec<_>>()
     );
     let (mut wrong, mut total) = (0, 0);
     for r in &rows {
-        // (A frame whose prior had not arrived yet predicts nothing; it still carries tracks.)
         assert!(
-            r.n_accepted >= 30
-                && (r.predicted == 0 || r.predicted > r.n_accepted)
-                && r.coasted == 0,
+            r.n_accepted >= 30 && r.predicted > r.n_accepted && r.coasted == 0,
             "frame {}: {} accepted of {} predicted",
             r.frame_seq,
             r.n_accepted,
@@ -114,11 +111,7 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
         assert!(err < 5e-3, "frame {} at {:.2} m: {:.2} mm", r.frame_seq, r.range_m, err * 1e3);
     }
     let predicted = rows.iter().filter(|r| r.predicted > 0).count();
-    assert!(
-        predicted >= rows.len() - 3,
-        "only {predicted} of {} frames had a prediction",
-        rows.len()
-    );
+    assert!(predicted == rows.len(), "only {predicted} of {} frames had a prediction", rows.len());
     let rate = wrong as f64 / total as f64;
     assert!(rate < 0.10, "{wrong} of {total} associations wrong");
     // The run's summary reports the same count.

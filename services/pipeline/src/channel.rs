@@ -406,6 +406,15 @@ impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySe
         Ok(())
     }
 
+    /// Sleep until a notification arrives or `timeout` passes, consuming what arrived (as
+    /// `take_wakeups` does).
+    pub fn wait_for_wakeup(&self, timeout: std::time::Duration) -> Result<()> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .with_context(|| format!("waiting on {}", self.name))?;
+        Ok(())
+    }
+
     pub fn name(&self) -> &str {
         &self.name
     }

@@ -5,8 +5,11 @@
 //! Fiducial mode: ArUco, landmark id = marker id * 4 + corner. Natural mode: ORB + KLT against
 //! the natural map. KLT needs the previous frame: its sample is held (the frames service lets a
 //! subscriber borrow two) until the next frame has been tracked, so tracking copies nothing
-//! either. The prior for association is the latest estimate carried to this frame by the
-//! filter's own prediction ([`testbed_core::estimator::carry`]).
+//! either. The prior for association is the estimate of the frame before (waited for, see
+//! [`PRIOR_WAIT`]) carried to this frame by the filter's own prediction
+//! ([`testbed_core::estimator::carry`]).
+
+use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use testbed_core::body::Body;
@@ -95,6 +98,8 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
     let params = detection.filter_params(config);
     let feed_forward = config.estimator.stage_feed_forward;
     let mut latest: Option<PoseEstimate> = None;
+    // The last frame whose observations went to the filter.
+    let mut sent: Option<u64> = None;
     let mut prev: Option<iceoryx2::sample::Sample<Svc, [u8], FrameHeader>> = None;
     tracing::info!(
         "detect (natural, {} landmarks from {}) ready on {}",
@@ -107,9 +112,23 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
         while let Some(sample) = frames.receive()? {
             let mut header = *sample.user_header();
             header.stamps.detect_in_ns = monotonic_ns();
-            while let Some(e) = estimates.receive()? {
-                if latest.is_none_or(|l| e.header.seq >= l.header.seq) {
-                    latest = Some(*e.payload());
+            take_estimates(&estimates, &mut latest)?;
+            // The estimate of the frame before is this one's prior: wait for it, so that an
+            // association does not depend on how fast the filter answered.
+            if let Some(seq) = sent {
+                let deadline = Instant::now() + PRIOR_WAIT;
+                while latest.is_none_or(|l| l.header.seq < seq) {
+                    let left = deadline.saturating_duration_since(Instant::now());
+                    if left.is_zero() {
+                        tracing::warn!(
+                            "frame {}: no estimate of frame {seq} after {PRIOR_WAIT:?}; \
+                             associating from the latest",
+                            header.seq
+                        );
+                        break;
+                    }
+                    estimates.wait_for_wakeup(left)?;
+                    take_estimates(&estimates, &mut latest)?;
                 }
             }
             let frame = wire::frame_meta(&header);
@@ -161,7 +180,28 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
             };
             batch.header.stamps.detect_out_ns = monotonic_ns();
             output.send(batch)?;
+            sent = Some(header.seq);
         }
         Ok(())
     })
+}
+
+/// The longest a frame's association waits for the estimate of the frame before it. At
+/// time-scale 0 the next frame can arrive first (one frame in twenty did), and associating
+/// it from the estimate before that made two runs of the same frames differ (BENCHMARKS.md,
+/// session 17). An estimate follows its observations within milliseconds; past this the
+/// filter is not answering, and the frame goes on from the latest estimate (said in the log).
+const PRIOR_WAIT: Duration = Duration::from_millis(500);
+
+/// Keep the newest of the pending estimates in `latest`.
+fn take_estimates(
+    estimates: &channel::Receiver<PoseEstimate>,
+    latest: &mut Option<PoseEstimate>,
+) -> Result<()> {
+    while let Some(e) = estimates.receive()? {
+        if latest.is_none_or(|l| e.header.seq >= l.header.seq) {
+            *latest = Some(*e.payload());
+        }
+    }
+    Ok(())
 }
