@@ -1,5 +1,5 @@
 # The two commands of the README. Both install what they need first (scripts/setup.sh).
-.PHONY: setup demo characterize test lint bench
+.PHONY: setup demo characterize characterize-natural test lint bench
 
 # Run directories are never overwritten: each demo gets a fresh, timestamped one.
 RUN := data/runs/$(shell date -u +%Y%m%dT%H%M%SZ)
@@ -33,7 +33,16 @@ characterize: setup
 	$(TESTBED) calibrate rig --simulate --write --out $(RUN)-calibration
 	$(TESTBED) config set run.turntable_deg='[0, 60, 120]' run.light_arm_deg='[20, 50, 80]' \
 		run.light_elevation_deg='[12, 30]' run.frames_per_station=8
-	$(TESTBED) run --simulate --mode aruco --time-scale 0.05 --out $(RUN)-characterization
+	$(TESTBED) run --simulate --mode aruco --time-scale 0.05 $(CHARACTERIZE_RECORD) \
+		--out $(RUN)-characterization
+
+# The natural path under the same sweep, on a map surveyed by it: the fiducial sweep above with
+# its frames recorded (about 0.4 GB), a map built from them, the natural sweep on that map.
+characterize-natural: CHARACTERIZE_RECORD = --record $(RUN)-characterization/frames
+characterize-natural: characterize
+	$(TESTBED) map build --from $(RUN)-characterization --out $(RUN)-characterization_map.bin
+	$(TESTBED) run --simulate --mode natural --map $(RUN)-characterization_map.bin \
+		--time-scale 0 --out $(RUN)-natural-characterization
 
 test: setup
 	cargo test --workspace --locked

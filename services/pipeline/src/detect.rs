@@ -112,23 +112,16 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
         while let Some(sample) = frames.receive()? {
             let mut header = *sample.user_header();
             header.stamps.detect_in_ns = monotonic_ns();
-            take_estimates(&estimates, &mut latest)?;
             // The estimate of the frame before is this one's prior: wait for it, so that an
             // association does not depend on how fast the filter answered.
+            take_estimates(&estimates, &mut latest)?;
             if let Some(seq) = sent {
-                let deadline = Instant::now() + PRIOR_WAIT;
-                while latest.is_none_or(|l| l.header.seq < seq) {
-                    let left = deadline.saturating_duration_since(Instant::now());
-                    if left.is_zero() {
-                        tracing::warn!(
-                            "frame {}: no estimate of frame {seq} after {PRIOR_WAIT:?}; \
-                             associating from the latest",
-                            header.seq
-                        );
-                        break;
-                    }
-                    estimates.wait_for_wakeup(left)?;
-                    take_estimates(&estimates, &mut latest)?;
+                if !wait_for_estimate(&estimates, &mut latest, seq)? {
+                    tracing::warn!(
+                        "frame {}: no estimate of frame {seq} after {PRIOR_WAIT:?}; \
+                         associating from the latest",
+                        header.seq
+                    );
                 }
             }
             let frame = wire::frame_meta(&header);
@@ -192,6 +185,25 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
 /// session 17). An estimate follows its observations within milliseconds; past this the
 /// filter is not answering, and the frame goes on from the latest estimate (said in the log).
 const PRIOR_WAIT: Duration = Duration::from_millis(500);
+
+/// Until `latest` holds the estimate of frame `seq` (or a later one), for at most
+/// `PRIOR_WAIT`: sleep on the estimates' listener and take what arrives. Whether it came.
+fn wait_for_estimate(
+    estimates: &channel::Receiver<PoseEstimate>,
+    latest: &mut Option<PoseEstimate>,
+    seq: u64,
+) -> Result<bool> {
+    let deadline = Instant::now() + PRIOR_WAIT;
+    while latest.is_none_or(|l| l.header.seq < seq) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(false);
+        }
+        estimates.wait_for_wakeup(left)?;
+        take_estimates(estimates, latest)?;
+    }
+    Ok(true)
+}
 
 /// Keep the newest of the pending estimates in `latest`.
 fn take_estimates(
