@@ -396,22 +396,26 @@ impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySe
     /// Consume the pending notifications, so the WaitSet sleeps again until the next one;
     /// a publisher whose process died (iceoryx2 found its node dead) is said in the log.
     pub fn take_wakeups(&self) -> Result<()> {
+        self.wakeups(None)
+    }
+
+    /// Sleep until a notification arrives or `timeout` passes, then consume them as
+    /// `take_wakeups` does.
+    pub fn wait_for_wakeup(&self, timeout: std::time::Duration) -> Result<()> {
+        self.wakeups(Some(timeout))
+    }
+
+    fn wakeups(&self, timeout: Option<std::time::Duration>) -> Result<()> {
         let mut publisher_died = false;
-        self.listener
-            .try_wait(|e| publisher_died |= e.id == NOTIFIER_DEAD)
-            .with_context(|| format!("listening on {}", self.name))?;
+        let on = |e: EventActivation| publisher_died |= e.id == NOTIFIER_DEAD;
+        match timeout {
+            None => self.listener.try_wait(on),
+            Some(t) => self.listener.timed_wait(on, t),
+        }
+        .with_context(|| format!("listening on {}", self.name))?;
         if publisher_died {
             tracing::warn!("a publisher of {} died", self.name);
         }
-        Ok(())
-    }
-
-    /// Sleep until a notification arrives or `timeout` passes, consuming what arrived (as
-    /// `take_wakeups` does).
-    pub fn wait_for_wakeup(&self, timeout: std::time::Duration) -> Result<()> {
-        self.listener
-            .timed_wait(|_| {}, timeout)
-            .with_context(|| format!("waiting on {}", self.name))?;
         Ok(())
     }
 
