@@ -370,3 +370,45 @@ fn per_station_of(
         })
         .collect()
 }
+
+/// The natural detector waits for the estimate of the frame before (at most 500 ms): an
+/// estimate daemon paused mid-station is named in the detector's log, frame by frame, and the
+/// run loses no row once it goes on.
+#[test]
+fn a_paused_estimator_is_waited_for_then_passed_and_no_row_is_lost() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = common::short_config(tmp.path(), "[0.35, 0.3]", 12);
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let fid = tmp.path().join("survey");
+    let args = ["run", "--simulate", "--time-scale", "0", "--record", &s(&fid.join("frames"))];
+    let o = testbed(&config, &[&args[..], &["--out", &s(&fid)]].concat());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let map = tmp.path().join("map.bin");
+    let o = testbed(&config, &["map", "build", "--from", &s(&fid), "--out", &s(&map)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let out = tmp.path().join("natural");
+    let domain = format!("test-prior-{}", std::process::id());
+    let run = common::testbed()
+        .args(["--config", &s(&config), "run", "--simulate", "--mode", "natural"])
+        .args(["--map", &s(&map), "--out", &s(&out), "--domain", &domain])
+        .args(["--time-scale", "0.02"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    common::wait_for_lines(&out.join("run.csv"), 4);
+    let estimate = common::daemon_pid("estimate", &domain);
+    common::signal(estimate, libc::SIGSTOP);
+    std::thread::sleep(std::time::Duration::from_millis(2000));
+    common::signal(estimate, libc::SIGCONT);
+    let o = run.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(common::manifest(&out)["status"], "ok");
+    let rows = testbed_analysis::read::read_run_csv(&out.join("run.csv")).unwrap().rows;
+    for station in [0, 1] {
+        assert_eq!(rows.iter().filter(|r| r.station == station).count(), 12, "station {station}");
+    }
+    let log = std::fs::read_to_string(out.join("logs/detect.log")).unwrap();
+    assert!(log.contains("after 500ms; associating from the latest"), "{log}");
+}
