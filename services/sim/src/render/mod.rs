@@ -26,8 +26,6 @@ use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
-use rand::Rng;
-use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
 use testbed_core::body::{Body, Hit, MarkerBitmap, Pad, PAD_TIE_M};
@@ -351,6 +349,8 @@ impl Renderer {
                 self.shadow = Some((scene.light_body, map));
             }
         }
+        // The scaled sphere every surface hit lies in (the bare ellipsoid's, or the relief's).
+        let top = self.relief.as_ref().map_or(0.0, |r| r.top());
         let shade = Shader {
             relief: self.relief.as_deref().zip(self.shadow.as_ref().map(|(_, m)| m)),
             r_cb: scene.pose.q.to_rotation_matrix().into_inner().transpose(),
@@ -362,6 +362,7 @@ impl Renderer {
             light_ref_m: self.light_ref_m,
             gain: (self.params.exposure_dn * self.params.gain) as f32,
             inv_axes2: self.body.ellipsoid.semi_axes.map(|a| 1.0 / (a * a)),
+            shell: Shell::new(&scene.pose, &self.body.ellipsoid.semi_axes, top),
         };
         let pass = Pass {
             shade: &shade,
@@ -388,11 +389,11 @@ impl Renderer {
         let key =
             noise::splitmix64(scene.seed) ^ noise::splitmix64(scene.frame.wrapping_add(0x5eed));
         out.par_chunks_mut(w).zip(src.par_chunks(w)).enumerate().for_each(|(y, (o, s))| {
-            let mut draws = noise::row_stream(key, y);
+            let mut draws = noise::RowNormals::new(key, y);
             for (o, &signal) in o.iter_mut().zip(s) {
                 // Shot noise (Poisson in electrons, Gaussian at these counts) plus read noise.
                 let sd = (signal.max(0.0) * shot + read2).sqrt();
-                let v = signal + sd * draws.sample::<f32, _>(StandardNormal);
+                let v = signal + sd * draws.draw();
                 // Round half up by truncation (v + 0.5 >= 0 after the clamp): no libm call.
                 *o = P::from_u8((v + 0.5).clamp(0.0, 255.0) as u8);
             }
@@ -515,6 +516,39 @@ struct Shader<'a> {
     gain: f32,
     /// 1 / semi_axes^2: the ellipsoid's normal is the gradient x / a^2.
     inv_axes2: Vector3<f64>,
+    shell: Shell,
+}
+
+/// The body's bounding shell (the ellipsoid scaled by `1 + top`) as a quadric cone in the
+/// camera frame: whether a camera ray can meet the surface, in a dozen products of the ray,
+/// before it is carried into the body frame. A third of a one-ray frame's rays inside the
+/// body's box pass beside it.
+struct Shell {
+    /// In the scaled space y = S x (S = 1 / semi_axes) a camera ray r runs along d = M r,
+    /// M = S R_cb, from o = S p: it meets the sphere |y| = R iff o.d < 0 and
+    /// (o.d)^2 >= |d|^2 (|o|^2 - R^2). Here o.d = a.r (a = M^T o) and |d|^2 = r^T G r.
+    a: Vector3<f64>,
+    g: Matrix3<f64>,
+    /// |o|^2 - R^2; not positive when the camera is inside the shell (every ray may meet it).
+    c: f64,
+}
+
+impl Shell {
+    fn new(pose: &Pose, semi_axes: &Vector3<f64>, top: f64) -> Shell {
+        let s = Matrix3::from_diagonal(&semi_axes.map(|a| 1.0 / a));
+        let m = s * pose.q.to_rotation_matrix().into_inner().transpose();
+        let o = s * pose.p;
+        // A hair wider than the shell: a ray it rules out misses it beyond rounding.
+        let r = (1.0 + top) * (1.0 + 1e-6);
+        Shell { a: m.transpose() * o, g: m.transpose() * m, c: o.norm_squared() - r * r }
+    }
+
+    /// Whether the camera ray `r` may meet the shell (false: it surely passes beside).
+    #[inline]
+    fn may_meet(&self, r: &Vector3<f64>) -> bool {
+        let b = self.a.dot(r);
+        self.c <= 0.0 || (b < 0.0 && b * b >= self.c * r.dot(&(self.g * r)))
+    }
 }
 
 impl Shader<'_> {
@@ -526,6 +560,10 @@ impl Shader<'_> {
         hint: Option<&SurfaceHit>,
         pads: impl Iterator<Item = usize>,
     ) -> (f32, Tag, Option<SurfaceHit>) {
+        let mut pads = pads.peekable();
+        if !self.params.post_in_view && pads.peek().is_none() && !self.shell.may_meet(ray_cam) {
+            return (self.backdrop(), Tag::BACKDROP, None);
+        }
         let o = self.scene.pose.p;
         let d = self.r_cb * ray_cam;
         let mut relief_hit = None;
