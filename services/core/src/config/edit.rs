@@ -30,13 +30,40 @@ pub fn with_values(text: &str, keys: &[(&str, String)]) -> Result<String, String
     for (key, value) in keys {
         let path: Vec<&str> = key.split('.').collect();
         let (i, range) = locate(&lines, &path).ok_or_else(|| key.to_string())?;
-        lines[i] = spliced(&lines[i], range, value);
+        if range.is_empty() {
+            // A block mapping's key: the new value replaces the block, its lines too.
+            let indent = lines[i].len() - lines[i].trim_start().len();
+            let block = block_len(&lines[i + 1..], indent);
+            lines.drain(i + 1..i + 1 + block);
+            // The value follows the key's colon (the blanks after it led to a comment).
+            let colon = lines[i][..range.start].rfind(':').map_or(range.start, |c| c + 1);
+            lines[i] = spliced(&lines[i], colon..range.start, &format!(" {value}"));
+        } else {
+            lines[i] = spliced(&lines[i], range, value);
+        }
     }
     let mut out = lines.join("\n");
     if text.ends_with('\n') {
         out.push('\n');
     }
     Ok(out)
+}
+
+/// How many of `lines` belong to a block under a key indented `indent`: up to the first line
+/// indented no deeper (blank lines and comments before it stay outside the block).
+fn block_len(lines: &[String], indent: usize) -> usize {
+    let mut len = 0;
+    for (k, line) in lines.iter().enumerate() {
+        let trimmed = line.trim_start();
+        if trimmed.is_empty() || trimmed.starts_with('#') {
+            continue;
+        }
+        if line.len() - trimmed.len() <= indent {
+            break;
+        }
+        len = k + 1;
+    }
+    len
 }
 
 /// The line holding the value at `path` (top-level section first) and the value's byte range
@@ -167,6 +194,9 @@ mod tests {
         let (before, after) = (text.lines().last().unwrap(), out.lines().last().unwrap());
         assert!(after.starts_with("  repeat: { on: true, bias: 0.2, list: [3] }  "), "{out}");
         assert_eq!(after.find('#'), before.find('#'), "the comment keeps its column");
+        // A block mapping replaced by a value takes its lines with it; the next key stays.
+        let out = with_values(text, &[("stage.rail", "null".into())]).unwrap();
+        assert!(out.starts_with("stage:\n  rail: null\n  turntable:\n    backlash: 0.002\n"), "{out}");
         // The whole path, never its last key elsewhere.
         assert_eq!(
             with_values(text, &[("stage.backlash", "1".into())]),
@@ -207,5 +237,24 @@ mod shipped {
         let e = set_in_place(&path, &[("estimator.sigma_pixel", "-1".into())]).unwrap_err();
         assert!(matches!(e, EditError::Invalid(_)), "{e}");
         assert_eq!(std::fs::read_to_string(&path).unwrap(), after);
+    }
+
+    #[test]
+    fn the_shipped_as_built_rig_can_be_set_perfect() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("config.yaml");
+        let shipped = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
+        )
+        .unwrap();
+        std::fs::write(&path, &shipped).unwrap();
+        assert!(Config::load(&path).unwrap().simulator.as_built.is_some());
+        set_in_place(&path, &[("simulator.as_built", "null".into())]).unwrap();
+        let after = std::fs::read_to_string(&path).unwrap();
+        assert!(Config::load(&path).unwrap().simulator.as_built.is_none());
+        // The block's lines went with it, nothing else.
+        let gone = shipped.lines().count() - after.lines().count();
+        assert!((1..=12).contains(&gone), "{gone} lines removed");
+        assert!(after.contains("  as_built: null"), "{after}");
     }
 }
