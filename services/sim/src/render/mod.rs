@@ -726,3 +726,55 @@ fn gaussian_blur(img: &mut [f32], tmp: &mut [f32], w: usize, sigma: f32) {
         }
     });
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use std::path::Path;
+    use testbed_core::Config;
+
+    /// The shell rules out only rays that miss the body (relief and bare ellipsoid alike), and
+    /// most of those that do: it is what lets them skip the march, never a change of image.
+    #[test]
+    fn the_shell_rules_out_rays_that_miss_the_body_and_only_those() {
+        let config =
+            Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
+        let body = Body::from_config(&config.body).unwrap();
+        let relief =
+            Relief::from_config(&config.body, &config.simulator.render, &body.pads).unwrap();
+        let camera = Camera::from_config(&config.camera);
+        let light = config.run.first_light();
+        let axes = body.ellipsoid.semi_axes;
+        for (rail, tt) in [(0.05, 0.0), (0.3, 30.0), (0.45, 200.0)] {
+            let pose = crate::scene::scene(&config, rail, f64::to_radians(tt), &light, 1, 0).pose;
+            let r_cb = pose.q.to_rotation_matrix().into_inner().transpose();
+            for (top, bare) in [(relief.top(), false), (0.0, true)] {
+                let shell = Shell::new(&pose, &axes, top);
+                let (mut misses, mut ruled_out) = (0usize, 0usize);
+                for v in (0..camera.height).step_by(3) {
+                    for u in (0..camera.width).step_by(3) {
+                        let ray = camera.ray(&nalgebra::Vector2::new(u as f64, v as f64)).unwrap();
+                        let d = r_cb * ray;
+                        let hit = if bare {
+                            body.ellipsoid.intersect(&pose.p, &d)
+                        } else {
+                            relief.intersect(&pose.p, &d, None)
+                        };
+                        misses += usize::from(hit.is_none());
+                        if !shell.may_meet(&ray) {
+                            ruled_out += 1;
+                            assert!(hit.is_none(), "rail {rail}, tt {tt}: ({u}, {v}) hits");
+                        }
+                    }
+                }
+                // The shell is the body's bounding ellipsoid: beside the limb of a body that
+                // fills a good part of the image most misses are ruled out.
+                assert!(
+                    ruled_out as f64 >= 0.8 * misses as f64 && misses > 1000,
+                    "rail {rail}, tt {tt}, bare {bare}: {ruled_out} of {misses} misses"
+                );
+            }
+        }
+    }
+}
