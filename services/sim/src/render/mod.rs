@@ -187,6 +187,18 @@ fn needs_samples(
     false
 }
 
+/// Where sample (sx, sy) of a pixel's `ss` x `ss` lies in it: in cell (sx, sy) of the
+/// regular grid, offset inside it so that every sample has a column and a row of the
+/// ss^2 x ss^2 grid of its own (the n-rooks "canonical arrangement" of multi-jittered
+/// sampling, Chiu, Shirley and Wang 1994, unshuffled so a frame stays a pure function of its
+/// scene). On the regular grid an edge along a pixel row or column is seen in steps of 1 /
+/// ss of a pixel, which moved a face-on marker's corners together by up to a tenth of a
+/// pixel; here in steps of 1 / ss^2. For odd `ss` the middle sample is the centre ray.
+fn sample_offset(ss: usize, sx: usize, sy: usize) -> (f32, f32) {
+    let n = (ss * ss) as f32;
+    (((sx * ss + sy) as f32 + 0.5) / n, ((sy * ss + sx) as f32 + 0.5) / n)
+}
+
 /// Per pixel, what its centre ray gave: radiance, what it met, the relief hit's parameter.
 type Centres<'a> = (&'a [f32], &'a [Tag], &'a [f32]);
 
@@ -270,8 +282,7 @@ impl Pass<'_> {
                             sum += centre[i];
                             continue;
                         }
-                        let (fx, fy) =
-                            ((sx as f32 + 0.5) / ss as f32, (sy as f32 + 0.5) / ss as f32);
+                        let (fx, fy) = sample_offset(ss, sx, sy);
                         let ray = self.rays.ray(x, y, fx, fy);
                         let (v, _, hit) =
                             self.shade.radiance(&ray, hint.as_ref(), pads_at(row_boxes, xc));
@@ -733,6 +744,33 @@ mod tests {
 
     use std::path::Path;
     use testbed_core::Config;
+
+    /// Every sample of a pixel has its own column and row of the ss^2 x ss^2 grid, so the share
+    /// of samples on one side of an edge along a pixel row or column is its true share of the
+    /// pixel to within half a step of 1 / ss^2 (on the regular grid, of 1 / ss); for odd ss the
+    /// middle sample is the pixel's centre (pass 1's ray).
+    #[test]
+    fn samples_see_an_axis_aligned_edge_in_steps_of_one_over_ss_squared() {
+        for ss in 2..=5usize {
+            let n = ss * ss;
+            let samples: Vec<(f32, f32)> =
+                (0..ss).flat_map(|sy| (0..ss).map(move |sx| sample_offset(ss, sx, sy))).collect();
+            for axis in 0..2 {
+                let mut bins: Vec<usize> =
+                    samples.iter().map(|&(x, y)| ([x, y][axis] * n as f32) as usize).collect();
+                bins.sort_unstable();
+                assert_eq!(bins, (0..n).collect::<Vec<_>>(), "ss {ss}, axis {axis}");
+            }
+            for k in 0..=1000 {
+                let edge = k as f32 / 1000.0;
+                let share = samples.iter().filter(|s| s.0 < edge).count() as f32 / n as f32;
+                assert!((share - edge).abs() <= 0.5 / n as f32 + 1e-6, "ss {ss}, edge {edge}");
+            }
+            if ss % 2 == 1 {
+                assert_eq!(sample_offset(ss, ss / 2, ss / 2), (0.5, 0.5));
+            }
+        }
+    }
 
     /// The shell rules out only rays that miss the body (relief and bare ellipsoid alike), and
     /// most of those that do: it is what lets them skip the march, never a change of image.
