@@ -9,7 +9,9 @@
 //! (0.056 px in quadrature), and for the one before session 14 (the bias face-on, 0.166 px
 //! per m, grown by 1 / cos(incidence)).
 //!
-//! `cargo run --release -p testbed-vision --example pose_repeat_probe -- [FRAMES [TURNTABLE_DEG...]]`
+//! `cargo run --release -p testbed-vision --example pose_repeat_probe -- [--config FILE] [FRAMES [TURNTABLE_DEG...]]`
+//! (FILE: another config, e.g. the shipped one with `testbed config set` of its light,
+//! stations or relief; the stations are its `run.stations_m`, the light its first).
 
 // A probe states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -22,14 +24,13 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 use testbed_core::estimator::{Belief, Estimator, FrameMeta, Model, RepeatNoise};
 use testbed_core::geometry::log_map;
 use testbed_core::mekf::{Mekf, MekfParams, State};
-use testbed_core::Config;
 
 fn main() {
-    let args: Vec<f64> = std::env::args().skip(1).map(|a| a.parse().expect("numbers")).collect();
+    let (config, args) = common::config_and_numbers();
     let frames = args.first().map_or(6, |f| *f as u64);
     let turntable: Vec<f64> = if args.len() > 1 { args[1..].to_vec() } else { vec![0.0] };
 
-    let mut probe = common::Probe::new(Config::load(&common::shipped()).unwrap());
+    let mut probe = common::Probe::new(config);
     let config = probe.config.clone();
     let configured = RepeatNoise::from_config(&config.estimator.repeat_noise).expect("enabled");
     let before = RepeatNoise {

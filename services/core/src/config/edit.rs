@@ -196,7 +196,10 @@ mod tests {
         assert_eq!(after.find('#'), before.find('#'), "the comment keeps its column");
         // A block mapping replaced by a value takes its lines with it; the next key stays.
         let out = with_values(text, &[("stage.rail", "null".into())]).unwrap();
-        assert!(out.starts_with("stage:\n  rail: null\n  turntable:\n    backlash: 0.002\n"), "{out}");
+        assert!(
+            out.starts_with("stage:\n  rail: null\n  turntable:\n    backlash: 0.002\n"),
+            "{out}"
+        );
         // The whole path, never its last key elsewhere.
         assert_eq!(
             with_values(text, &[("stage.backlash", "1".into())]),

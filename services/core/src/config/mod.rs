@@ -441,7 +441,7 @@ impl Default for RepeatNoiseConfig {
         RepeatNoiseConfig {
             enabled: false,
             white_px: 0.027,
-            bias_px_per_m: 0.1806,
+            bias_px_per_m: 0.073,
             marker_shared: 0.24,
         }
     }

@@ -25,6 +25,17 @@ pub fn shipped() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")
 }
 
+/// The config of `--config FILE` (else the shipped one) and the other arguments, as numbers.
+pub fn config_and_numbers() -> (Config, Vec<f64>) {
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let path = match args.iter().position(|a| a == "--config") {
+        Some(i) => PathBuf::from(args.drain(i..i + 2).nth(1).expect("--config FILE")),
+        None => shipped(),
+    };
+    let numbers = args.iter().map(|a| a.parse().expect("numbers")).collect();
+    (Config::load(&path).unwrap(), numbers)
+}
+
 pub struct Probe {
     pub config: Config,
     pub body: Body,
