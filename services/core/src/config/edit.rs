@@ -216,8 +216,9 @@ mod tests {
 mod shipped {
     use super::*;
 
-    #[test]
-    fn writing_sigma_pixel_into_the_shipped_config_touches_that_value_only() {
+    /// A copy of the shipped config.yaml in a directory of its own (kept while the guard
+    /// lives), and its text.
+    fn shipped_copy() -> (tempfile::TempDir, std::path::PathBuf, String) {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("config.yaml");
         let shipped = std::fs::read_to_string(
@@ -225,6 +226,12 @@ mod shipped {
         )
         .unwrap();
         std::fs::write(&path, &shipped).unwrap();
+        (tmp, path, shipped)
+    }
+
+    #[test]
+    fn writing_sigma_pixel_into_the_shipped_config_touches_that_value_only() {
+        let (_tmp, path, shipped) = shipped_copy();
         set_in_place(&path, &[("estimator.sigma_pixel", "0.1234".into())]).unwrap();
         let after = std::fs::read_to_string(&path).unwrap();
         let changed: Vec<(&str, &str)> =
@@ -244,13 +251,7 @@ mod shipped {
 
     #[test]
     fn the_shipped_as_built_rig_can_be_set_perfect() {
-        let tmp = tempfile::tempdir().unwrap();
-        let path = tmp.path().join("config.yaml");
-        let shipped = std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
-        )
-        .unwrap();
-        std::fs::write(&path, &shipped).unwrap();
+        let (_tmp, path, shipped) = shipped_copy();
         assert!(Config::load(&path).unwrap().simulator.as_built.is_some());
         set_in_place(&path, &[("simulator.as_built", "null".into())]).unwrap();
         let after = std::fs::read_to_string(&path).unwrap();
