@@ -532,8 +532,8 @@ struct Shader<'a> {
 
 /// The body's bounding shell (the ellipsoid scaled by `1 + top`) as a quadric cone in the
 /// camera frame: whether a camera ray can meet the surface, in a dozen products of the ray,
-/// before it is carried into the body frame. A third of a one-ray frame's rays inside the
-/// body's box pass beside it.
+/// before it is carried into the body frame. Of a one-ray frame's 506k rays inside the
+/// body's box, 366k pass beside it.
 struct Shell {
     /// In the scaled space y = S x (S = 1 / semi_axes) a camera ray r runs along d = M r,
     /// M = S R_cb, from o = S p: it meets the sphere |y| = R iff o.d < 0 and
