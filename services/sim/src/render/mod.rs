@@ -362,9 +362,10 @@ impl Renderer {
         }
         // The scaled sphere every surface hit lies in (the bare ellipsoid's, or the relief's).
         let top = self.relief.as_ref().map_or(0.0, |r| r.top());
+        let r_cb = scene.pose.q.to_rotation_matrix().into_inner().transpose();
         let shade = Shader {
             relief: self.relief.as_deref().zip(self.shadow.as_ref().map(|(_, m)| m)),
-            r_cb: scene.pose.q.to_rotation_matrix().into_inner().transpose(),
+            r_cb,
             scene,
             body: &self.body,
             markers: &self.markers,
@@ -373,7 +374,7 @@ impl Renderer {
             light_ref_m: self.light_ref_m,
             gain: (self.params.exposure_dn * self.params.gain) as f32,
             inv_axes2: self.body.ellipsoid.semi_axes.map(|a| 1.0 / (a * a)),
-            shell: Shell::new(&scene.pose, &self.body.ellipsoid.semi_axes, top),
+            shell: Shell::new(&r_cb, &scene.pose.p, &self.body.ellipsoid.semi_axes, top),
         };
         let pass = Pass {
             shade: &shade,
@@ -545,10 +546,12 @@ struct Shell {
 }
 
 impl Shell {
-    fn new(pose: &Pose, semi_axes: &Vector3<f64>, top: f64) -> Shell {
+    /// The shell seen from a camera at `p` (body frame) whose rays `r_cb` carries into the
+    /// body frame.
+    fn new(r_cb: &Matrix3<f64>, p: &Vector3<f64>, semi_axes: &Vector3<f64>, top: f64) -> Shell {
         let s = Matrix3::from_diagonal(&semi_axes.map(|a| 1.0 / a));
-        let m = s * pose.q.to_rotation_matrix().into_inner().transpose();
-        let o = s * pose.p;
+        let m = s * r_cb;
+        let o = s * p;
         // A hair wider than the shell: a ray it rules out misses it beyond rounding.
         let r = (1.0 + top) * (1.0 + 1e-6);
         Shell { a: m.transpose() * o, g: m.transpose() * m, c: o.norm_squared() - r * r }
@@ -788,7 +791,7 @@ mod tests {
             let pose = crate::scene::scene(&config, rail, f64::to_radians(tt), &light, 1, 0).pose;
             let r_cb = pose.q.to_rotation_matrix().into_inner().transpose();
             for (top, bare) in [(relief.top(), false), (0.0, true)] {
-                let shell = Shell::new(&pose, &axes, top);
+                let shell = Shell::new(&r_cb, &pose.p, &axes, top);
                 let (mut misses, mut ruled_out) = (0usize, 0usize);
                 for v in (0..camera.height).step_by(3) {
                     for u in (0..camera.width).step_by(3) {

@@ -38,6 +38,8 @@ static QUANTILES: LazyLock<Vec<f32>> = LazyLock::new(|| {
 /// (portable, unlike `SmallRng`). The ziggurat took one word and about 5 ns a draw, a fifth
 /// of a one-ray frame; a lookup takes a quarter word and about 1 ns.
 pub struct RowNormals {
+    /// `QUANTILES`, looked up once per row rather than through the lazy static per draw.
+    quantiles: &'static [f32],
     stream: ChaCha8Rng,
     bits: u64,
     left: u32,
@@ -47,7 +49,8 @@ impl RowNormals {
     /// The draws of row `y` of the frame keyed `key`.
     pub fn new(key: u64, y: usize) -> RowNormals {
         let seed = splitmix64(key ^ (y as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        RowNormals { stream: ChaCha8Rng::seed_from_u64(seed), bits: 0, left: 0 }
+        let quantiles = QUANTILES.as_slice();
+        RowNormals { quantiles, stream: ChaCha8Rng::seed_from_u64(seed), bits: 0, left: 0 }
     }
 
     #[inline]
@@ -57,7 +60,7 @@ impl RowNormals {
         }
         let i = (self.bits & ((1 << BITS) - 1)) as usize;
         (self.bits, self.left) = (self.bits >> BITS, self.left - 1);
-        QUANTILES[i]
+        self.quantiles[i]
     }
 }
 
