@@ -41,21 +41,26 @@ stage:
     max_speed: 0.02
     acceleration: 0.05
     backlash: 0.0001        # expected; measure it with `approach: direct` (the overshoot must exceed it)
-    homing: { seek_speed: 0.01, slow_speed: 0.0005, backoff: 0.003, timeout_s: 90, max_travel: 0.65, debounce_s: 0.002 }
+    drive_error: { microstep: 0.03, per_motor_rev: 2.0e-6 }   # expected amplitudes: of a full step; the screw's wobble (m)
+    # trigger_phase: stepper-phase homing, the driver's phase where the switch stops the axis (`testbed stage phase`)
+    homing: { seek_speed: 0.01, slow_speed: 0.0005, backoff: 0.003, timeout_s: 90, max_travel: 0.65, debounce_s: 0.002, trigger_phase: 13 }
     approach: { direction: positive, overshoot: 0.002 }   # positive | negative | direct
     pins: { step: 17, dir: 27, enable: 22, limit: 5 }
+    uart: { device: /dev/ttyAMA0, address: 3 }   # PDN_UART through 1 kOhm to GPIO 14/15; MS1 = MS2 = high: address 3, 16 microsteps
   turntable:                # angular quantities in rad, rad/s, rad/s^2
     driver: tmc2209
     steps_per_rev: 200
     microsteps: 16
-    unit_per_rev: 1.2566370614359172    # 2 pi / 5: a 5:1 reduction
+    unit_per_rev: 0.10471975511965977   # 2 pi / 60: a printed worm (one start) and 60-tooth wheel
     travel: 6.283185307179586
-    max_speed: 0.5
-    acceleration: 1.0
-    backlash: 0.002         # gear backlash at the table
-    homing: { seek_speed: 0.2, slow_speed: 0.01, backoff: 0.05, timeout_s: 60, max_travel: 6.5, debounce_s: 0.002 }
-    approach: { direction: positive, overshoot: 0.02 }
+    max_speed: 0.25         # 7,640 steps/s
+    acceleration: 0.5
+    backlash: 0.002         # the worm's at the table
+    drive_error: { microstep: 0.03, per_motor_rev: 1.5e-5 }   # of a full step; the worm's once-per-turn error (rad)
+    homing: { seek_speed: 0.2, slow_speed: 0.005, backoff: 0.03, timeout_s: 90, max_travel: 6.5, debounce_s: 0.002, trigger_phase: 52 }
+    approach: { direction: positive, overshoot: 0.01 }
     pins: { step: 23, dir: 24, enable: 25, limit: 6 }
+    uart: { device: /dev/ttyAMA3, address: 3 }   # a second UART (GPIO 8/9, dtoverlay=uart3-pi5): both drivers are address 3 at 16 microsteps
   geometry:                 # measure on the assembled rig (calibration step 2)
     rail_axis: [1.0, 0.0, 0.0]        # rig frame, from the body toward the camera
     rail_zero_m: 0.65                 # optical centre's stand-off at rail position 0 (homed, pulled off)
@@ -65,6 +70,8 @@ stage:
     up_axis: [0.0, 0.0, 1.0]
     turntable_axis: [0.0, 0.0, 1.0]
     turntable_pivot_m: [0.0, 0.0, 0.0]
+    turntable_error_deg: [0.0, 0.0]   # the table's once-per-turn angle error (the wheel off centre)
+    turntable_error_sigma_deg: 0.03   # how large it may be uncalibrated (16 um of eccentricity at the 30 mm pitch radius)
     calibrated: null                  # written by `testbed calibrate rig --write`
   settle_s: 0.3
 
@@ -160,9 +167,9 @@ simulator:
     switch_latency_s: 0.02        # actuation to input: 0.2 mm late at seek speed, 10 um at slow
     switch_latency_jitter_s: 0.001
     missed_step_probability: 0.0
-    seed: 3
-    rail: { backlash: 0.0001, switch_repeatability: 0.0000005, switch_hysteresis: 0.0003, start: 0.3 }
-    turntable: { backlash: 0.002, switch_repeatability: 0.00001, switch_hysteresis: 0.01, start: 1.0 }
+    seed: 3                 # the budget's homings; a run's stage draws from the run's seed
+    rail: { backlash: 0.0001, switch_repeatability: 2.0e-6, switch_hysteresis: 0.0003, microstep_phase: 37.6 }
+    turntable: { backlash: 0.002, switch_repeatability: 3.0e-5, switch_hysteresis: 0.01, microstep_phase: 21.3 }
   as_built:                 # the rig as it was really built; stage.geometry is what it believes
     rail_axis: [0.9999802, 0.0052359, -0.0034907]  # 0.3 deg yaw, 0.2 deg pitch off the design
     rail_zero_m: 0.6508                             # the rail's zero 0.8 mm farther out
@@ -170,6 +177,10 @@ simulator:
     mount_rotation_deg: [0.3, -0.2, 0.4]
     turntable_axis: [0.0043633, -0.002618, 0.9999871]  # 0.25 and 0.15 deg off vertical
     turntable_pivot_m: [0.0006, -0.0004, 0.002]     # the height along the axis changes nothing
+    turntable_error_deg: [0.012, -0.018]            # the wheel 11 um off its bearing's centre
+    drive:                                          # what the motors and reductions repeat
+      rail: { microstep: [0.015, 0.02], per_motor_rev: [1.0e-6, -1.5e-6] }
+      turntable: { microstep: [0.02, -0.015], per_motor_rev: [8.0e-6, -1.0e-5] }
 
 detector:                   # OpenCV 4.6 ArUco (contrib)
   aruco3: false             # 4.6 skips the sub-pixel refinement under ArUco3: corners come out integer

@@ -276,8 +276,30 @@ pub struct CaptureCommand {
 #[type_name("testbed::Reply")]
 pub struct Reply {
     pub code: u32,
-    /// Frames published (capture) or the station reached (stage).
+    /// Frames published (capture), the station reached (stage), or for `STAGE_HOME` the
+    /// drivers' phases where the slow passes stopped ([`HomePhases`]).
     pub value: u64,
+}
+
+/// The drivers' microstep phases where a homing's slow passes stopped, as a `STAGE_HOME`
+/// reply carries them: what `testbed stage phase` collects to set `homing.trigger_phase`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HomePhases {
+    pub rail: Option<u32>,
+    pub turntable: Option<u32>,
+}
+
+impl HomePhases {
+    /// Rail in the low 32 bits, turntable in the high; `u32::MAX` where a driver reports none.
+    pub fn to_value(self) -> u64 {
+        let bits = |p: Option<u32>| p.unwrap_or(u32::MAX) as u64;
+        bits(self.rail) | bits(self.turntable) << 32
+    }
+
+    pub fn of_value(v: u64) -> Self {
+        let phase = |bits: u32| (bits != u32::MAX).then_some(bits);
+        HomePhases { rail: phase(v as u32), turntable: phase((v >> 32) as u32) }
+    }
 }
 
 pub const REPLY_OK: u32 = 0;
@@ -321,6 +343,17 @@ pub mod names {
 mod layout {
     use super::*;
     use core::mem::{align_of, offset_of, size_of};
+
+    #[test]
+    fn home_phases_round_trip_with_and_without_a_phase() {
+        for p in [
+            HomePhases { rail: Some(0), turntable: Some(63) },
+            HomePhases { rail: None, turntable: Some(5) },
+            HomePhases { rail: Some(1023), turntable: None },
+        ] {
+            assert_eq!(HomePhases::of_value(p.to_value()), p);
+        }
+    }
 
     #[test]
     fn a_full_batch_refuses_what_it_cannot_hold() {

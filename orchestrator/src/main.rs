@@ -279,7 +279,7 @@ fn run(cli: Cli) -> Result<()> {
             testbed_pipeline::channel::require_pipeline(&config, &args.domain, ATTACH_WAIT)?;
             testbed_pipeline::recorder::run(&config, &args.domain, &args.out)
         }
-        Command::Stage(args) => stage_cmd::run(&config, &args),
+        Command::Stage(args) => stage_cmd::run(&cli.config, &config, &args),
         Command::Profile(args) => profile::run(&config, &args),
         Command::Doctor => doctor::run(&config),
         Command::Calibrate { command } => calibrate::run(&cli.config, &config, &command),

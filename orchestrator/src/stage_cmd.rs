@@ -5,8 +5,11 @@
 
 use std::time::{Duration, Instant};
 
+use std::path::Path;
+
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
+use testbed_core::config::edit;
 use testbed_core::Config;
 use testbed_ipc_types::*;
 use testbed_pipeline::channel::{self, CommandClient, Receiver};
@@ -51,13 +54,33 @@ pub enum Action {
     Status,
     /// Print the ground-truth error budget from config.
     Budget,
+    /// Home N times from spread positions and print the drivers' phases where the switches
+    /// stopped: the trigger phases for stepper-phase homing (`homing.trigger_phase`).
+    Phase {
+        #[arg(long, default_value_t = 10)]
+        homings: u32,
+        /// Write the trigger phases into the config file.
+        #[arg(long)]
+        write: bool,
+    },
 }
 
-pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
+pub fn run(config_path: &Path, config: &Config, args: &StageArgs) -> Result<()> {
     match (args.action, args.dry_run) {
         (Action::Budget, _) => {
-            print!("{}", testbed_stage::budget::to_table(&testbed_stage::budget::terms(config)?));
+            let far = config.run.stations_m.iter().cloned().fold(0.0, f64::max);
+            let terms = testbed_stage::budget::terms(config)?;
+            print!("{}", testbed_stage::budget::to_table(&terms, far));
             Ok(())
+        }
+        (Action::Phase { homings, write }, dry_run) => {
+            let phases = if dry_run {
+                phases_simulated(config, homings)?
+            } else {
+                let domain = args.domain.as_deref().unwrap_or(&config.ipc.domain);
+                phases_on_daemon(config, domain, homings)?
+            };
+            trigger_phases(config_path, config, &phases, write)
         }
         (action, true) => dry_run(config, action, args.real_time),
         (action, false) => {
@@ -67,8 +90,12 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
 }
 
 fn dry_run(config: &Config, action: Action, real_time: bool) -> Result<()> {
-    let mut stage =
-        if real_time { Stage::simulated_real_time(config) } else { Stage::simulated(config, 0.0) };
+    let seed = config.simulator.seed;
+    let mut stage = if real_time {
+        Stage::simulated_real_time(config, seed)?
+    } else {
+        Stage::simulated(config, 0.0, seed)?
+    };
     let started = Instant::now();
     let clock0 = stage.rail.clock().now();
     stage.home(HomingMode::TwoSpeed)?;
@@ -81,7 +108,7 @@ fn dry_run(config: &Config, action: Action, real_time: bool) -> Result<()> {
         Action::Move { rail_mm } => stage.move_to(rail_mm * 1e-3, table)?,
         Action::Turn { deg } => stage.move_to(rail, deg.to_radians())?,
         Action::Light { level } => stage.set_light(level)?,
-        Action::Home | Action::Status | Action::Budget => {}
+        Action::Home | Action::Status | Action::Budget | Action::Phase { .. } => {}
     }
     let moving = (stage.rail.clock().now() - t0.0).max(stage.turntable.clock().now() - t0.1);
     let rig = testbed_core::rig::Rig::from_config(&config.stage.geometry);
@@ -137,7 +164,7 @@ fn on_daemon(config: &Config, action: Action, domain: &str) -> Result<()> {
         Action::Move { rail_mm } => goto(rail_mm * 1e-3, state.turntable_rad, state.light_level),
         Action::Turn { deg } => goto(state.rail_m, deg.to_radians(), state.light_level),
         Action::Light { level } => goto(state.rail_m, state.turntable_rad, level),
-        Action::Budget => unreachable!("handled without a daemon"),
+        Action::Budget | Action::Phase { .. } => unreachable!("handled before"),
     };
     send_and_wait(&runner, config, &commands.client()?, cmd)?;
     if let Some(s) = current_state(&runner, &states, Duration::from_millis(200))? {
@@ -153,7 +180,7 @@ pub fn send_and_wait(
     config: &Config,
     client: &CommandClient<StageCommand>,
     cmd: StageCommand,
-) -> Result<()> {
+) -> Result<Reply> {
     let _replies = runner.waitset.attach_notification(&client.listener)?;
     let pending = client.send(cmd)?;
     let timeout = Duration::from_secs_f64(
@@ -165,6 +192,89 @@ pub fn send_and_wait(
         .ok_or_else(|| anyhow!("no reply from the stage daemon within {timeout:?}"))?;
     if reply.code != REPLY_OK {
         bail!("the stage refused: {} (the daemon's log says why)", reply_meaning(reply.code));
+    }
+    Ok(reply)
+}
+
+/// The `k`-th of `n` places to home from: spread over both axes' travel.
+fn spread(config: &Config, k: u32, n: u32) -> (f64, f64) {
+    let f = (k as f64 + 0.5) / n.max(1) as f64;
+    (f * config.stage.rail.travel, f * config.stage.turntable.travel)
+}
+
+/// `stage phase --dry-run`: the homings on a simulated stage in this process.
+fn phases_simulated(config: &Config, homings: u32) -> Result<Vec<HomePhases>> {
+    let mut stage = Stage::simulated(config, 0.0, config.simulator.seed)?;
+    let mut out = Vec::new();
+    for k in 0..homings {
+        if stage.is_homed() {
+            let (rail, table) = spread(config, k, homings);
+            stage.move_to(rail, table)?;
+        }
+        let (rail, table) = stage.home(HomingMode::TwoSpeed)?;
+        out.push(HomePhases { rail: rail.phase, turntable: table.phase });
+    }
+    Ok(out)
+}
+
+/// `stage phase` on a stage daemon: each homing's reply carries the phases.
+fn phases_on_daemon(config: &Config, domain: &str, homings: u32) -> Result<Vec<HomePhases>> {
+    let runner = Runner::new(channel::node("stage-cli")?)?;
+    let commands = channel::stage_commands(runner.node(), domain)?;
+    if commands.number_of_servers() == 0 {
+        bail!("no stage daemon on domain {domain}: start one with `testbed daemon stage --domain {domain} --backend rpi` (or use --dry-run)");
+    }
+    let client = commands.client()?;
+    let mut out = Vec::new();
+    for k in 0..homings {
+        if k > 0 {
+            let (rail_m, turntable_rad) = spread(config, k, homings);
+            let goto =
+                StageCommand { kind: STAGE_GOTO, rail_m, turntable_rad, ..Default::default() };
+            send_and_wait(&runner, config, &client, goto)?;
+        }
+        let home = StageCommand { kind: STAGE_HOME, ..Default::default() };
+        let reply = send_and_wait(&runner, config, &client, home)?;
+        out.push(HomePhases::of_value(reply.value));
+        println!("homing {}/{homings}: {:?}", k + 1, out[out.len() - 1]);
+    }
+    Ok(out)
+}
+
+/// Print each axis's phases, the trigger phase they give and its margin; with `write`, set
+/// `homing.trigger_phase` in the config file.
+fn trigger_phases(
+    config_path: &Path,
+    config: &Config,
+    phases: &[HomePhases],
+    write: bool,
+) -> Result<()> {
+    let mut edits = Vec::new();
+    for (axis, c, seen) in [
+        ("rail", &config.stage.rail, phases.iter().map(|p| p.rail).collect::<Option<Vec<_>>>()),
+        ("turntable", &config.stage.turntable, phases.iter().map(|p| p.turntable).collect()),
+    ] {
+        let Some(seen) = seen else {
+            println!("{axis}: the driver reports no phase (stepper-phase homing needs the TMC2209's UART, stage.{axis}.uart)");
+            continue;
+        };
+        let cycle = 4 * c.microsteps;
+        let (trigger, spread) = testbed_stage::motion::trigger_phase(&seen, cycle)
+            .ok_or_else(|| anyhow!("{axis}: no homing to take the phase from"))?;
+        println!(
+            "{axis}: phases {seen:?} of {cycle}: trigger phase {trigger}, the farthest stop {spread} away (zero repeats while every stop is within {})",
+            cycle / 2
+        );
+        if 4 * spread >= cycle {
+            bail!("{axis}: the stops scatter by {spread} phases, more than a quarter of a cycle: the switch is too coarse for stepper-phase homing (or it slips); fix it before setting a trigger phase");
+        }
+        edits.push((format!("stage.{axis}.homing.trigger_phase"), trigger.to_string()));
+    }
+    if write && !edits.is_empty() {
+        let edits: Vec<(&str, String)> =
+            edits.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        edit::set_in_place(config_path, &edits)?;
+        println!("wrote the trigger phases into {}", config_path.display());
     }
     Ok(())
 }

@@ -153,6 +153,7 @@ impl PipelineOptions {
             domain: domain.clone(),
             backend: self.stage,
             time_scale: self.time_scale,
+            seed: self.seed,
         }));
         d.push(DaemonCommand::Estimate(EstimateArgs {
             domain: domain.clone(),
@@ -355,6 +356,12 @@ impl Children {
         *slot = Daemon::of(change(command), config, logs)?;
         Ok(slot.log.clone())
     }
+}
+
+/// The seed of a restarted stage daemon's draws: another stream than the one it had, and
+/// than any run's (the run seeds of a Monte Carlo are consecutive).
+fn rehomed_seed(seed: u64) -> u64 {
+    seed.rotate_left(32) ^ 0x5DEE_CE66_D1CE_4E5B
 }
 
 /// Whether process `pid` is stopped by a signal (state `T` in /proc/PID/stat).
@@ -1067,6 +1074,10 @@ impl Sweep<'_> {
             DaemonCommand::Logger(a) => DaemonCommand::Logger(LoggerArgs { append: true, ..a }),
             DaemonCommand::Estimate(a) => {
                 DaemonCommand::Estimate(EstimateArgs { resume: checkpoint, ..a })
+            }
+            // A restarted stage homes anew: on a rig its switch draws again.
+            DaemonCommand::Stage(a) => {
+                DaemonCommand::Stage(StageArgs { seed: rehomed_seed(a.seed), ..a })
             }
             other => other,
         })?;

@@ -20,5 +20,6 @@ pub mod relief;
 pub mod rig;
 pub mod rig_fit;
 pub mod surface;
+pub mod truth;
 
 pub use config::Config;

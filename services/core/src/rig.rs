@@ -10,7 +10,10 @@
 //!    orthogonalized against `z_c`, `x_c = y_c x z_c`; stacked as rows they form `R_cr0`
 //!    (rig -> nominal camera). The mount rotation `exp(r)` maps nominal camera coordinates
 //!    to actual ones: `R_cr = exp(r) R_cr0`.
-//! 3. The turntable turns the body about `k` through `o`: `x_rig = o + R_k(theta) (x_body - o)`.
+//! 3. The turntable turns the body about `k` through `o`: `x_rig = o + R_k(theta) (x_body - o)`,
+//!    `theta` the table's angle at the stage's reading `t`:
+//!    `theta = t + a (cos t - 1) + b sin t` (`turntable_error_deg`: the reduction's wheel off
+//!    its bearing's centre; zero at the homed reading, which the zero already holds).
 //! 4. Substituting 3 into `x_cam = R_cr (x_rig - c)`:
 //!    `x_cam = R_cr R_k(theta) (x_body - p)` with `p = o + R_k(theta)^T (c - o)`,
 //!    i.e. the pose `(p, q)` with `R(q) = R_cr R_k(theta)`.
@@ -32,6 +35,8 @@ pub struct Rig {
     pivot: Vector3<f64>,
     /// Rig up, orthogonalized against the rail axis.
     up: Vector3<f64>,
+    /// The table's once-per-revolution angle error `[a, b]` (rad).
+    table_error: [f64; 2],
 }
 
 impl Rig {
@@ -55,7 +60,26 @@ impl Rig {
             turntable_axis: Vector3::from(g.turntable_axis).normalize(),
             pivot: Vector3::from(g.turntable_pivot_m),
             up: -y_c,
+            table_error: g.turntable_error_deg.map(f64::to_radians),
         }
+    }
+
+    pub fn rail_axis(&self) -> Vector3<f64> {
+        self.rail_axis
+    }
+
+    pub fn turntable_axis(&self) -> Vector3<f64> {
+        self.turntable_axis
+    }
+
+    pub fn pivot(&self) -> Vector3<f64> {
+        self.pivot
+    }
+
+    /// The table's angle at the stage's reading `turntable_rad` (step 3).
+    pub fn table_angle(&self, turntable_rad: f64) -> f64 {
+        let [a, b] = self.table_error;
+        turntable_rad + a * (turntable_rad.cos() - 1.0) + b * turntable_rad.sin()
     }
 
     /// Rail position (m from home) that puts the camera at stand-off `d` along the rail.
@@ -68,9 +92,9 @@ impl Rig {
         (self.rail_zero_m - s) * self.rail_axis + self.mount_offset
     }
 
-    /// The camera's pose in the body frame (step 4).
+    /// The camera's pose in the body frame (step 4) at a stage reading.
     pub fn camera_pose(&self, rail_m: f64, turntable_rad: f64) -> Pose {
-        let r_k = axis_angle(&self.turntable_axis, turntable_rad);
+        let r_k = axis_angle(&self.turntable_axis, self.table_angle(turntable_rad));
         let c = self.camera_center_rig(rail_m);
         Pose::new(self.pivot + r_k.inverse() * (c - self.pivot), self.r_cam_rig * r_k)
     }
@@ -98,15 +122,16 @@ impl Rig {
         self.rig_to_body(&(self.pivot + distance_m * dir), turntable_rad)
     }
 
-    /// Rig -> body transform at a turntable angle (step 3 inverted).
+    /// Rig -> body transform at a turntable reading (step 3 inverted).
     pub fn rig_to_body(&self, x_rig: &Vector3<f64>, turntable_rad: f64) -> Vector3<f64> {
-        self.pivot
-            + axis_angle(&self.turntable_axis, turntable_rad).inverse() * (x_rig - self.pivot)
+        let r_k = axis_angle(&self.turntable_axis, self.table_angle(turntable_rad));
+        self.pivot + r_k.inverse() * (x_rig - self.pivot)
     }
 
-    /// Body -> rig transform at a turntable angle (step 3), for independent checks.
+    /// Body -> rig transform at a turntable reading (step 3), for independent checks.
     pub fn body_to_rig(&self, x_body: &Vector3<f64>, turntable_rad: f64) -> Vector3<f64> {
-        self.pivot + axis_angle(&self.turntable_axis, turntable_rad) * (x_body - self.pivot)
+        let r_k = axis_angle(&self.turntable_axis, self.table_angle(turntable_rad));
+        self.pivot + r_k * (x_body - self.pivot)
     }
 }
 
@@ -146,6 +171,8 @@ mod tests {
             up_axis: [0.0, 0.0, 1.0],
             turntable_axis: [0.0, 0.0, 1.0],
             turntable_pivot_m: [0.001, 0.002, 0.0],
+            turntable_error_deg: [0.0; 2],
+            turntable_error_sigma_deg: 0.0,
             calibrated: None,
         }
     }
@@ -201,6 +228,23 @@ mod tests {
         // the rail axis (+x) to body -y.
         let turned = rig.light_position_body(&deg(0.0, 0.0), 0.5, std::f64::consts::FRAC_PI_2);
         assert!((turned - Vector3::new(0.0, -0.5, 0.0)).norm() < 1e-12, "{turned}");
+    }
+
+    #[test]
+    fn the_table_error_vanishes_at_the_homed_reading_and_turns_the_body_elsewhere() {
+        let mut g = geometry();
+        g.turntable_error_deg = [0.02, -0.03];
+        let rig = Rig::from_config(&g);
+        assert_eq!(rig.table_angle(0.0), 0.0);
+        let t = std::f64::consts::FRAC_PI_2;
+        // At a quarter turn, a (cos t - 1) + b sin t = -a + b.
+        let expected = t + (-0.02 - 0.03_f64).to_radians();
+        assert!((rig.table_angle(t) - expected).abs() < 1e-15);
+        // The same pose as a rig without the error read at the table's true angle.
+        g.turntable_error_deg = [0.0; 2];
+        let exact = Rig::from_config(&g).camera_pose(0.2, rig.table_angle(t));
+        let pose = rig.camera_pose(0.2, t);
+        assert!((pose.p - exact.p).norm() < 1e-15 && pose.q.angle_to(&exact.q) < 1e-15);
     }
 
     #[test]

@@ -1,13 +1,16 @@
 //! Rig calibration: the geometry of `stage.geometry` fitted to fiducial corners seen over a
 //! sweep of rail positions and turntable angles (`testbed calibrate rig`).
 //!
-//! Each view's stage reading is exact (step counts); what is unknown is where the rail, the
-//! camera on its carriage and the turntable's axis really are, and the corners measure exactly
-//! that: `pixel = project(Rig(g).camera_pose(rail, theta), landmark)`. This is the hand-eye /
+//! Each view's stage reading is exact (step counts, and a zero that stepper-phase homing
+//! repeats to the microstep); what is unknown is where the rail, the camera on its carriage
+//! and the turntable's axis really are, and how far the table's angle strays from its reading
+//! over a turn, and the corners measure exactly that: `pixel = project(Rig(g).camera_pose(rail, theta), landmark)`. This is the hand-eye /
 //! kinematic calibration of robotics (Tsai-Lenz, Park-Martin), solved on the pixels rather than
 //! on intermediate per-view poses, so each corner's noise enters once and nothing is assumed
 //! about a PnP covariance: weighted nonlinear least squares (Gauss-Newton on residuals whitened
-//! by the estimator's own noise model) over 14 parameters.
+//! by the estimator's own noise model) over 16 parameters: the geometry's 14 and the table's
+//! once-per-revolution angle error (`turntable_error_deg`, observed once the sweep turns the
+//! table through at least three angles).
 //!
 //! Two combinations change no camera pose and so no sweep can observe them: the rail zero
 //! against the mount offset along the rail (only `rail_zero_m a + m` enters step 1 of
@@ -73,7 +76,7 @@ pub fn projected_views(
 
 /// The fitted parameters, as offsets from the believed geometry. Lengths in m, angles in rad;
 /// the tilts are small rotations of the believed axis about two directions normal to it.
-pub const PARAMETERS: [&str; 14] = [
+pub const PARAMETERS: [&str; 16] = [
     "mount_offset_m[0]",
     "mount_offset_m[1]",
     "mount_offset_m[2]",
@@ -88,11 +91,13 @@ pub const PARAMETERS: [&str; 14] = [
     "turntable_pivot_m[0]",
     "turntable_pivot_m[1]",
     "turntable_pivot_m[2]",
+    "turntable_error[0]",
+    "turntable_error[1]",
 ];
 
 /// Whether parameter `i` is an angle (rad) rather than a length (m).
 pub fn is_angle(i: usize) -> bool {
-    matches!(i, 3..=7 | 9 | 10)
+    matches!(i, 3..=7 | 9 | 10 | 14 | 15)
 }
 
 /// Working units: 1 mm and 1 mrad, so the whitened Jacobian's columns are comparable and the
@@ -105,7 +110,7 @@ const MAX_ITERATIONS: usize = 20;
 
 #[derive(Debug, thiserror::Error)]
 pub enum FitError {
-    #[error("{0} corners seen over the sweep; at least 30 are needed for 14 parameters")]
+    #[error("{0} corners seen over the sweep; at least 30 are needed for 16 parameters")]
     TooFew(usize),
     #[error("landmark {0} is not in the fiducial map")]
     UnknownLandmark(u32),
@@ -230,6 +235,9 @@ pub fn apply(believed: &StageGeometry, x: &DVector<f64>) -> StageGeometry {
     g.rail_axis = tilted(believed.rail_axis, x[6], x[7]);
     g.rail_zero_m += x[8];
     g.turntable_axis = tilted(believed.turntable_axis, x[9], x[10]);
+    for i in 0..2 {
+        g.turntable_error_deg[i] += x[14 + i].to_degrees();
+    }
     g
 }
 
@@ -277,7 +285,7 @@ impl Problem<'_> {
     }
 
     /// Central differences: the model is a chain of rig.rs and the camera model, whose
-    /// analytic derivative in these 14 parameters would be a second copy of both.
+    /// analytic derivative in these parameters would be a second copy of both.
     fn jacobian(&self, x: &DVector<f64>) -> Option<DMatrix<f64>> {
         const H: f64 = 1e-4; // 0.1 um, 0.1 urad
         let mut j = DMatrix::zeros(2 * self.rows.len(), PARAMETERS.len());

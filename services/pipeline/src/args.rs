@@ -88,6 +88,10 @@ pub struct StageArgs {
     /// Simulated stage only: real seconds per simulated second (0: instant).
     #[arg(long, default_value_t = 1.0)]
     pub time_scale: f64,
+    /// Simulated stage only: the run's seed, from which the stage draws where its axes start
+    /// and every actuation of their switches (the rig as built comes from config).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
 }
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -270,6 +274,7 @@ mod tests {
             domain: domain.clone(),
             backend: Backend::Rpi,
             time_scale: 0.05,
+            seed: 12,
         }));
         for source in [FrameSource::Render, FrameSource::Rpicam, FrameSource::V4l2] {
             round_trip(DaemonCommand::Capture(CaptureArgs {
@@ -334,6 +339,7 @@ mod tests {
                 domain: d.clone(),
                 backend: Backend::Sim,
                 time_scale: 1.0,
+                seed: 1,
             }),
             DaemonCommand::Capture(CaptureArgs {
                 domain: d.clone(),
@@ -359,11 +365,15 @@ mod tests {
             let argv = daemon.argv();
             assert_eq!(argv[1..3], ["--domain", "x"], "{argv:?}");
         }
-        let stage =
-            DaemonCommand::Stage(StageArgs { domain: d, backend: Backend::Rpi, time_scale: 0.5 });
+        let stage = DaemonCommand::Stage(StageArgs {
+            domain: d,
+            backend: Backend::Rpi,
+            time_scale: 0.5,
+            seed: 3,
+        });
         assert_eq!(
             stage.argv(),
-            ["stage", "--domain", "x", "--backend", "rpi", "--time-scale", "0.5"]
+            ["stage", "--domain", "x", "--backend", "rpi", "--time-scale", "0.5", "--seed", "3"]
         );
     }
 }

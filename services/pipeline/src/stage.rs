@@ -29,7 +29,7 @@ const SIGNAL_CHECK: Duration = Duration::from_millis(10);
 pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
     let (backend, time_scale) = (args.backend, args.time_scale);
     let mut stage = match backend {
-        Backend::Sim => Stage::simulated(config, time_scale),
+        Backend::Sim => Stage::simulated(config, time_scale, args.seed)?,
         Backend::Rpi => Stage::raspberry_pi(config)?,
     };
     let settle = Duration::from_secs_f64(
@@ -83,7 +83,7 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
                 })
             });
             let reply = match result {
-                Ok(()) => {
+                Ok(value) => {
                     if cmd.kind == STAGE_GOTO {
                         station = cmd.station;
                         arm = [cmd.light_arm_rad, cmd.light_elevation_rad];
@@ -92,7 +92,7 @@ pub fn run(config: &Config, args: &StageArgs) -> Result<()> {
                         std::thread::sleep(settle);
                     }
                     publish(&stage, station, arm, cmd.kind != STAGE_DISABLE)?;
-                    Reply { code: REPLY_OK, value: station as u64 }
+                    Reply { code: REPLY_OK, value: value.unwrap_or(station as u64) }
                 }
                 Err(e) => {
                     tracing::error!("{e}");
@@ -151,12 +151,21 @@ pub fn state_of(
     }
 }
 
-fn execute(stage: &mut Stage, cmd: &StageCommand) -> Result<(), StageError> {
+/// Carry out one command; a homing's reply value is the phases it found (`HomePhases`).
+fn execute(stage: &mut Stage, cmd: &StageCommand) -> Result<Option<u64>, StageError> {
     match cmd.kind {
         STAGE_HOME => {
-            stage.home(HomingMode::TwoSpeed)?;
-            tracing::info!("homed");
-            Ok(())
+            let (rail, table) = stage.home(HomingMode::TwoSpeed)?;
+            let phases = HomePhases { rail: rail.phase, turntable: table.phase };
+            tracing::info!(
+                "homed (driver phases at the switch: rail {:?}, turntable {:?}; zero moved {} \
+                 and {} microsteps by stepper-phase homing)",
+                phases.rail,
+                phases.turntable,
+                rail.offset_steps,
+                table.offset_steps
+            );
+            Ok(Some(phases.to_value()))
         }
         STAGE_GOTO => {
             stage.move_to(cmd.rail_m, cmd.turntable_rad)?;
@@ -168,11 +177,11 @@ fn execute(stage: &mut Stage, cmd: &StageCommand) -> Result<(), StageError> {
                 };
                 tracing::info!("station {}: step lateness rail p50 {:.1} us p99 {:.1} max {:.1}; turntable p99 {:.1} us", cmd.station, us(&r, 0.5), us(&r, 0.99), r.max() as f64 * 1e-3, us(&t, 0.99));
             }
-            Ok(())
+            Ok(None)
         }
         STAGE_DISABLE => {
             stage.disable();
-            Ok(())
+            Ok(None)
         }
         other => Err(StageError::Hardware {
             axis: "stage",

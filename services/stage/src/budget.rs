@@ -1,26 +1,52 @@
 //! The ground-truth error budget from config: what each term of the stage contributes to the
-//! camera position the CSV calls truth. Step resolution and the mount offset come straight
-//! from config; homing repeatability and residual backlash are measured on the simulated
-//! stage built from the same config (on the rig, measure them with a dial indicator).
+//! camera pose the CSV calls truth. The drive's repeatable errors come from the design's
+//! expectations in config (`stage.<axis>.drive_error`, measured on the rig); homing
+//! repeatability and residual backlash are measured on the simulated stage built from the same
+//! config (on the rig, measure them with a dial indicator: README, "The stage and its truth").
+//!
+//! Every term is a 1-sigma of one of four things, which is how it enters the truth's
+//! covariance (`testbed_core::truth::TruthModel`): the camera's position along the rail, the
+//! table's angle, and the rig geometry's position and attitude.
+
+use std::f64::consts::SQRT_2;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use testbed_core::config::Approach;
+use testbed_core::truth::TruthModel;
 use testbed_core::Config;
 
+use crate::axis::AxisSpec;
 use crate::motion::HomingMode;
 use crate::Stage;
+
+/// What a term is an error of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Enters {
+    /// The camera's position along the rail (m).
+    Rail,
+    /// The table's angle (rad): at the camera, a lateral error of angle x stand-off.
+    Table,
+    /// The camera's position from the rig geometry (m, RSS over three axes).
+    GeometryPosition,
+    /// The camera's attitude from the rig geometry (rad, RSS over three axes).
+    GeometryAttitude,
+    /// Shown for comparison, in the rail's metres; in no total.
+    Comparison,
+}
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Term {
     pub source: String,
-    /// 1-sigma, or the bound where `how` says so (m, at the camera).
-    pub value_m: f64,
+    /// 1-sigma in the unit of `enters` (m or rad).
+    pub sigma: f64,
+    pub enters: Enters,
     pub how: String,
 }
 
 /// Carriage positions at commanded rail position `at` after each of `n` homings, each
-/// started from a random place on the rail (motor released and the carriage pushed there).
+/// started from a random place on the rail (motor released and the carriage pushed there),
+/// each with its own draws of the switch.
 pub fn homing_positions(
     config: &Config,
     mode: HomingMode,
@@ -46,8 +72,9 @@ fn homings(
     at: f64,
     table: bool,
 ) -> Result<Vec<f64>, crate::StageError> {
-    let mut stage = Stage::simulated(config, 0.0);
-    let mut rng = ChaCha8Rng::seed_from_u64(config.simulator.stage.seed);
+    let seed = config.simulator.stage.seed;
+    let mut stage = Stage::simulated(config, 0.0, seed)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut out = Vec::with_capacity(n);
     for _ in 0..n {
         stage.disable();
@@ -77,22 +104,38 @@ fn homings(
     Ok(out)
 }
 
-/// Largest difference between the carriage positions reached at the same commanded position
-/// coming from below and from above, over a few positions, with the given approach.
-pub fn approach_spread(config: &Config, approach: Approach) -> Result<f64, crate::StageError> {
+/// Largest difference between the positions reached at the same commanded position coming
+/// from below and from above, over a few positions, with the given approach.
+pub fn approach_spread(
+    config: &Config,
+    approach: Approach,
+    table: bool,
+) -> Result<f64, crate::StageError> {
     let mut c = config.clone();
-    c.stage.rail.approach.direction = approach;
-    let mut stage = Stage::simulated(&c, 0.0);
-    stage.rail.home(HomingMode::TwoSpeed)?;
-    let travel = c.stage.rail.travel;
+    let axis_config = if table { &mut c.stage.turntable } else { &mut c.stage.rail };
+    axis_config.approach.direction = approach;
+    let overshoot = 2.0 * axis_config.approach.overshoot;
+    let mut stage = Stage::simulated(&c, 0.0, c.simulator.stage.seed)?;
+    let (axis, travel) = if table {
+        (&mut stage.turntable, c.stage.turntable.travel)
+    } else {
+        (&mut stage.rail, c.stage.rail.travel)
+    };
+    axis.home(HomingMode::TwoSpeed)?;
     let mut worst: f64 = 0.0;
     for k in 1..=5 {
         let target = travel * k as f64 / 6.0;
         let mut reached = [0.0; 2];
-        for (i, from) in [target - 0.05, target + 0.05].into_iter().enumerate() {
-            stage.rail.move_to(from)?;
-            stage.rail.move_to(target)?;
-            reached[i] = stage.sim().map_or(f64::NAN, |s| s.rail.truth().carriage);
+        for (i, from) in [target - overshoot, target + overshoot].into_iter().enumerate() {
+            axis.move_to(from)?;
+            axis.move_to(target)?;
+            reached[i] = stage.sim.as_ref().map_or(f64::NAN, |s| {
+                if table {
+                    s.turntable.truth().carriage
+                } else {
+                    s.rail.truth().carriage
+                }
+            });
         }
         worst = worst.max((reached[0] - reached[1]).abs());
     }
@@ -104,91 +147,205 @@ fn std_dev(x: &[f64]) -> f64 {
     (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (x.len() as f64 - 1.0).max(1.0)).sqrt()
 }
 
+/// The homing the config asks for, in words.
+fn homing_kind(c: &testbed_core::config::AxisConfig) -> String {
+    match c.homing.trigger_phase {
+        Some(p) => format!("stepper-phase, trigger phase {p} of {}", 4 * c.microsteps),
+        None => "the switch alone".into(),
+    }
+}
+
 pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
-    let rail = crate::axis::AxisSpec::new("rail", "m", &config.stage.rail);
-    let table = crate::axis::AxisSpec::new("turntable", "rad", &config.stage.turntable);
-    let far = config.run.stations_m.iter().cloned().fold(0.0, f64::max);
-    let r = &config.stage.rail;
+    let (r, t) = (&config.stage.rail, &config.stage.turntable);
+    let rail = AxisSpec::new("rail", "m", r);
+    let table = AxisSpec::new("turntable", "rad", t);
+    let full = |spec: &AxisSpec| spec.step * spec.config.microsteps as f64;
+    let n = 20;
     let mut out = vec![
         Term {
             source: "rail step resolution".into(),
-            value_m: rail.step,
+            sigma: rail.step,
+            enters: Enters::Comparison,
             how: format!(
-                "one microstep ({} x {}, {} mm per rev); the truth uses the step count",
+                "one microstep ({} x {}, {} mm per rev); the truth uses the step count: not in \
+                 the total",
                 r.steps_per_rev,
                 r.microsteps,
                 r.unit_per_rev * 1e3
             ),
         },
         Term {
-            source: "turntable step, lateral at the farthest station".into(),
-            value_m: table.step * far,
-            how: format!("{:.4} deg per microstep x {far} m", table.step.to_degrees()),
+            source: "rail homing repeatability".into(),
+            sigma: std_dev(&homing_positions(config, HomingMode::TwoSpeed, n, 0.1)?),
+            enters: Enters::Rail,
+            how: format!(
+                "simulated: {n} homings from random places, each its own switch draw ({})",
+                homing_kind(r)
+            ),
+        },
+        Term {
+            source: "rail homing, fast pass only".into(),
+            sigma: std_dev(&homing_positions(config, HomingMode::FastOnly, n, 0.1)?),
+            enters: Enters::Comparison,
+            how: "simulated, for comparison: not in the total".into(),
+        },
+        Term {
+            source: "rail residual backlash after unidirectional approach".into(),
+            sigma: approach_spread(config, r.approach.direction, false)?,
+            enters: Enters::Rail,
+            how: format!(
+                "simulated, worst of 5 positions approached from both sides (backlash {} um)",
+                config.simulator.stage.rail.backlash * 1e6
+            ),
+        },
+        Term {
+            source: "rail microstep accuracy".into(),
+            sigma: r.drive_error.microstep * full(&rail) / SQRT_2,
+            enters: Enters::Rail,
+            how: format!(
+                "stage.rail.drive_error.microstep = {} of a {:.0} um full step, RMS over positions",
+                r.drive_error.microstep,
+                full(&rail) * 1e6
+            ),
+        },
+        Term {
+            source: "rail screw, once per motor revolution".into(),
+            sigma: r.drive_error.per_motor_rev / SQRT_2,
+            enters: Enters::Rail,
+            how: format!(
+                "stage.rail.drive_error.per_motor_rev = {} um amplitude, RMS over positions",
+                r.drive_error.per_motor_rev * 1e6
+            ),
+        },
+        Term {
+            source: "turntable homing repeatability".into(),
+            sigma: std_dev(&turntable_homing_positions(config, n, 0.0)?),
+            enters: Enters::Table,
+            how: format!(
+                "simulated: {n} homings from random places ({}; a microstep is {:.5} deg)",
+                homing_kind(t),
+                table.step.to_degrees()
+            ),
+        },
+        Term {
+            source: "turntable residual backlash after unidirectional approach".into(),
+            sigma: approach_spread(config, t.approach.direction, true)?,
+            enters: Enters::Table,
+            how: format!(
+                "simulated, worst of 5 angles approached from both sides (backlash {:.3} deg)",
+                config.simulator.stage.turntable.backlash.to_degrees()
+            ),
+        },
+        Term {
+            source: "turntable microstep accuracy".into(),
+            sigma: t.drive_error.microstep * full(&table) / SQRT_2,
+            enters: Enters::Table,
+            how: format!(
+                "stage.turntable.drive_error.microstep = {} of a {:.4} deg full step at the \
+                 table, RMS over angles",
+                t.drive_error.microstep,
+                full(&table).to_degrees()
+            ),
+        },
+        Term {
+            source: "turntable reduction, once per motor revolution".into(),
+            sigma: t.drive_error.per_motor_rev / SQRT_2,
+            enters: Enters::Table,
+            how: format!(
+                "stage.turntable.drive_error.per_motor_rev = {:.5} deg amplitude (the worm), \
+                 RMS over angles",
+                t.drive_error.per_motor_rev.to_degrees()
+            ),
         },
     ];
-    let two = homing_positions(config, HomingMode::TwoSpeed, 20, 0.1)?;
-    let fast = homing_positions(config, HomingMode::FastOnly, 20, 0.1)?;
-    out.push(Term {
-        source: "homing repeatability, two-speed".into(),
-        value_m: std_dev(&two),
-        how: "simulated: 20 homings from random places (measure on the rig)".into(),
-    });
-    let table_homes = turntable_homing_positions(config, 20, 0.0)?;
-    out.push(Term {
-        source: "turntable homing repeatability, lateral".into(),
-        value_m: std_dev(&table_homes) * far,
-        how: format!(
-            "simulated: 20 homings, {:.4} deg x {far} m (a microstep is {:.4} deg)",
-            std_dev(&table_homes).to_degrees(),
-            table.step.to_degrees()
-        ),
-    });
-    out.push(Term {
-        source: "homing repeatability, fast pass only".into(),
-        value_m: std_dev(&fast),
-        how: "simulated, for comparison (not in the total)".into(),
-    });
-    out.push(Term {
-        source: "residual backlash after unidirectional approach".into(),
-        value_m: approach_spread(config, config.stage.rail.approach.direction)?,
-        how: format!(
-            "simulated, worst of 5 positions approached from both sides (backlash {} um)",
-            config.simulator.stage.rail.backlash * 1e6
-        ),
-    });
-    out.push(match &config.stage.geometry.calibrated {
-        Some(c) => Term {
-            source: "rig geometry, calibrated".into(),
-            value_m: c.position_sigma_m,
-            how: format!(
-                "calibrate rig at {} ({}): largest camera-position 1-sigma over its views and \
-                 the run's stations",
-                c.at, c.views
-            ),
-        },
-        None => Term {
-            source: "mount offset".into(),
-            value_m: config.stage.geometry.mount_offset_sigma_m * 3f64.sqrt(),
-            how: format!(
-                "stage.geometry.mount_offset_sigma_m = {} per axis, all three (measured by \
-                 hand; `testbed calibrate rig` measures the geometry from the body)",
-                config.stage.geometry.mount_offset_sigma_m
-            ),
-        },
-    });
+    let g = &config.stage.geometry;
+    match &g.calibrated {
+        Some(c) => {
+            out.push(Term {
+                source: "rig geometry, calibrated: position".into(),
+                sigma: c.position_sigma_m,
+                enters: Enters::GeometryPosition,
+                how: format!(
+                    "calibrate rig at {} ({}): largest camera-position 1-sigma over its views \
+                     and the run's stations (the table's once-per-turn error included)",
+                    c.at, c.views
+                ),
+            });
+            out.push(Term {
+                source: "rig geometry, calibrated: attitude".into(),
+                sigma: c.attitude_sigma_deg.to_radians(),
+                enters: Enters::GeometryAttitude,
+                how: "the same, the camera's attitude (not in the position total)".into(),
+            });
+        }
+        None => {
+            out.push(Term {
+                source: "mount offset".into(),
+                sigma: g.mount_offset_sigma_m * 3f64.sqrt(),
+                enters: Enters::GeometryPosition,
+                how: format!(
+                    "stage.geometry.mount_offset_sigma_m = {} per axis, all three (measured by \
+                     hand; `testbed calibrate rig` measures the geometry from the body)",
+                    g.mount_offset_sigma_m
+                ),
+            });
+            out.push(Term {
+                source: "turntable, once per table revolution".into(),
+                sigma: g.turntable_error_sigma_deg.to_radians(),
+                enters: Enters::Table,
+                how: format!(
+                    "stage.geometry.turntable_error_sigma_deg = {} (the wheel off its bearing's \
+                     centre; `calibrate rig` fits it)",
+                    g.turntable_error_sigma_deg
+                ),
+            });
+        }
+    }
     Ok(out)
 }
 
-/// The terms as a table with their root-sum-square total (comparison rows excluded).
-pub fn to_table(terms: &[Term]) -> String {
-    let mut s = format!("{:<50} {:>10}  {}\n", "source", "um", "how");
+/// The terms' root-sum-squares per kind: what the analysis adds to the estimate's covariance.
+pub fn truth_model(terms: &[Term]) -> TruthModel {
+    let rss = |kind: Enters| {
+        terms.iter().filter(|t| t.enters == kind).map(|t| t.sigma * t.sigma).sum::<f64>().sqrt()
+    };
+    TruthModel {
+        rail_sigma_m: rss(Enters::Rail),
+        table_sigma_rad: rss(Enters::Table),
+        geometry_position_sigma_m: rss(Enters::GeometryPosition),
+        geometry_attitude_sigma_rad: rss(Enters::GeometryAttitude),
+    }
+}
+
+/// The terms as a table of camera-position 1-sigmas at stand-off `far` (the table's angle
+/// times it), with their root-sum-square total.
+pub fn to_table(terms: &[Term], far: f64) -> String {
+    let mut s = format!("{:<56} {:>10}  {}\n", "source", "um", "how");
     let mut total = 0.0;
     for t in terms {
-        s += &format!("{:<50} {:>10.2}  {}\n", t.source, t.value_m * 1e6, t.how);
-        if !t.how.contains("not in the total") {
-            total += t.value_m * t.value_m;
+        let at_camera = match t.enters {
+            Enters::Table => t.sigma * far,
+            Enters::GeometryAttitude => {
+                s += &format!(
+                    "{:<56} {:>10}  {} ({:.5} deg)\n",
+                    t.source,
+                    "-",
+                    t.how,
+                    t.sigma.to_degrees()
+                );
+                continue;
+            }
+            _ => t.sigma,
+        };
+        s += &format!("{:<56} {:>10.2}  {}\n", t.source, at_camera * 1e6, t.how);
+        if t.enters != Enters::Comparison {
+            total += at_camera * at_camera;
         }
     }
-    s += &format!("{:<50} {:>10.2}  root sum square\n", "total", total.sqrt() * 1e6);
+    s += &format!(
+        "{:<56} {:>10.2}  root sum square at the farthest station, {far} m (table angles x {far} m)\n",
+        "total",
+        total.sqrt() * 1e6
+    );
     s
 }

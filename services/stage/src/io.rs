@@ -35,6 +35,11 @@ pub trait AxisIo: Send {
     fn pulse(&mut self) -> Result<(), HwError>;
     /// The home switch as the input reads it now (debounced).
     fn limit_pressed(&mut self) -> Result<bool, HwError>;
+    /// The driver's microstep phase in [0, 4 x microsteps): where in its cycle of four full
+    /// steps the motor is. `None` for a driver whose counter cannot be read.
+    fn phase(&mut self) -> Result<Option<u32>, HwError> {
+        Ok(None)
+    }
 }
 
 /// Time for the step thread. Simulated clocks may run faster than real time.

@@ -8,6 +8,7 @@
 //! - `rpi`: the Raspberry Pi backend (rppal).
 //! - `stage`: both axes and the light, moved together.
 //! - `budget`: the ground-truth error budget from config.
+//! - `tmc`: the TMC2209's UART datagrams (the microstep phase for stepper-phase homing).
 
 pub mod axis;
 pub mod budget;
@@ -18,8 +19,9 @@ pub mod ramp;
 pub mod rpi;
 pub mod sim;
 pub mod stage;
+pub mod tmc;
 
-pub use motion::HomingMode;
+pub use motion::{Homed, HomingMode};
 pub use stage::Stage;
 
 #[derive(Debug, thiserror::Error)]
@@ -42,6 +44,8 @@ pub enum StageError {
     Stopped { axis: &'static str, at: f64, unit: &'static str },
     #[error("light level {0} is outside [0, 1]")]
     LightLevel(f64),
+    #[error("{axis}: stepper-phase homing: {message}")]
+    Phase { axis: &'static str, message: String },
     #[error("{axis}: {message}")]
     Hardware { axis: &'static str, message: String },
 }
@@ -54,6 +58,7 @@ impl StageError {
             StageError::SwitchNeverTripped { .. }
                 | StageError::SwitchNeverReleased { .. }
                 | StageError::HomingTimeout { .. }
+                | StageError::Phase { .. }
         )
     }
 }

@@ -28,6 +28,14 @@ enum LegEnd {
     Stopped,
 }
 
+/// What a homing found: the driver's phase where the slow pass stopped (what `testbed stage
+/// phase` collects) and how far stepper-phase homing moved zero from that stop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Homed {
+    pub phase: Option<u32>,
+    pub offset_steps: i64,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum HomingMode {
     /// Fast seek, back off, slow re-approach: zero at the slow trip.
@@ -119,9 +127,12 @@ impl Axis {
 
     /// Home against the switch. Two-speed: the trip point moves with approach speed (the
     /// carriage coasts on through the switch's latency), so the fast pass only finds the
-    /// switch and the slow pass defines zero. Ends at position 0, `backoff` beyond the trip,
+    /// switch and the slow pass defines zero. With `homing.trigger_phase`, zero is the
+    /// microstep of that driver phase nearest the stop (stepper-phase homing): the switch
+    /// then only has to pick one cycle of four full steps, and its scatter, far below that,
+    /// no longer moves zero at all. Ends at position 0, `backoff` beyond the reference,
     /// reached by the approach plan like every other position.
-    pub fn home(&mut self, mode: HomingMode) -> Result<(), StageError> {
+    pub fn home(&mut self, mode: HomingMode) -> Result<Homed, StageError> {
         let s = self.spec.clone();
         self.homed = false;
         self.enable(true)?;
@@ -178,9 +189,49 @@ impl Axis {
                 });
             }
         }
-        self.position = -s.backoff_steps;
+        let phase = self.io.phase().map_err(|e| self.hw(e))?;
+        let offset = match s.config.homing.trigger_phase {
+            Some(trigger) => self.phase_offset(trigger, phase)?,
+            None => 0,
+        };
+        self.position = -s.backoff_steps + offset;
         self.homed = true;
-        self.move_to(0.0)
+        self.move_to(0.0)?;
+        Ok(Homed { phase, offset_steps: offset })
+    }
+
+    /// Steps from the microstep of phase `trigger` nearest the stop to the stop, in (-cycle/2,
+    /// cycle/2]. One step forward and back first tells which way the driver's counter runs
+    /// (its wiring decides) and that it runs one phase per step (the microsteps agree).
+    fn phase_offset(&mut self, trigger: u32, at: Option<u32>) -> Result<i64, StageError> {
+        let axis = self.spec.name;
+        let no_phase = || StageError::Phase {
+            axis,
+            message: "homing.trigger_phase is set but the driver reports no microstep phase \
+                      (the TMC2209's UART, stage.<axis>.uart)"
+                .into(),
+        };
+        let at = at.ok_or_else(no_phase)? as i64;
+        let cycle = 4 * self.spec.config.microsteps as i64;
+        self.leg(self.position + 1, self.spec.slow_sps, Watch::Nothing, None)?;
+        let ahead = self.io.phase().map_err(|e| self.hw(e))?.ok_or_else(no_phase)? as i64;
+        self.leg(self.position - 1, self.spec.slow_sps, Watch::Nothing, None)?;
+        let sign = match (ahead - at).rem_euclid(cycle) {
+            1 => 1,
+            d if d == cycle - 1 => -1,
+            d => {
+                return Err(StageError::Phase {
+                    axis,
+                    message: format!(
+                        "one step moved the driver's phase by {d} of {cycle}, not one: is the \
+                         driver set to stage.{axis}.microsteps = {}?",
+                        self.spec.config.microsteps
+                    ),
+                })
+            }
+        };
+        let d = (sign * (at - trigger as i64)).rem_euclid(cycle);
+        Ok(if d > cycle / 2 { d - cycle } else { d })
     }
 
     fn pressed(&mut self) -> Result<bool, StageError> {
@@ -253,9 +304,41 @@ impl Axis {
     }
 }
 
+/// The trigger phase for homings that stopped at `phases` (of a cycle of `cycle`): their
+/// circular mean, rounded, and how far the farthest homing stopped from it (phases). Zero
+/// repeats as long as every stop lies within half a cycle of the trigger phase.
+pub fn trigger_phase(phases: &[u32], cycle: u32) -> Option<(u32, u32)> {
+    if phases.is_empty() || cycle == 0 {
+        return None;
+    }
+    let angle = |p: u32| std::f64::consts::TAU * p as f64 / cycle as f64;
+    let (s, c) =
+        phases.iter().fold((0.0, 0.0), |(s, c), &p| (s + angle(p).sin(), c + angle(p).cos()));
+    let mean = s.atan2(c).rem_euclid(std::f64::consts::TAU) / std::f64::consts::TAU;
+    let trigger = ((mean * cycle as f64).round() as u32) % cycle;
+    let distance = |p: u32| {
+        let d = (p as i64 - trigger as i64).rem_euclid(cycle as i64) as u32;
+        d.min(cycle - d)
+    };
+    Some((trigger, phases.iter().map(|&p| distance(p)).max().unwrap_or(0)))
+}
+
 // 1 ns .. 10 s at 3 significant digits: constant bounds that hdrhistogram accepts (low >= 1,
 // high >= 2 low, sigfig <= 5), so this cannot fail.
 #[allow(clippy::expect_used)]
 fn new_jitter() -> Jitter {
     Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("valid histogram bounds")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_trigger_phase_is_the_circular_mean_of_the_stops() {
+        assert_eq!(trigger_phase(&[20, 21, 21, 22], 64), Some((21, 1)));
+        // Across the wrap: 62, 63, 0, 1 centre on 63.5 -> 0 (rounded), farthest 2 away.
+        assert_eq!(trigger_phase(&[62, 63, 0, 1], 64), Some((0, 2)));
+        assert_eq!(trigger_phase(&[], 64), None);
+    }
 }

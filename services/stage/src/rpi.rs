@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use rppal::gpio::{Gpio, InputPin, Level, OutputPin, Trigger};
 use rppal::pwm::{Polarity, Pwm};
+use rppal::uart::{Parity, Queue, Uart};
 use testbed_core::config::{AxisConfig, LightConfig};
 
 use crate::io::{spin_ns, timing, AxisIo, Dir, DriverTiming, HwError};
@@ -25,6 +26,9 @@ pub struct RppalAxis {
     _limit: InputPin,
     pressed: Arc<AtomicBool>,
     timing: DriverTiming,
+    /// The driver's UART and address, for its microstep phase.
+    uart: Option<(Uart, u8)>,
+    microsteps: u32,
 }
 
 impl RppalAxis {
@@ -55,7 +59,28 @@ impl RppalAxis {
                 },
             )
             .map_err(|e| hw(&format!("{name} limit interrupt"), e))?;
-        Ok(RppalAxis { step, dir, enable, _limit: limit, pressed, timing: timing(c.driver) })
+        let uart = match &c.uart {
+            Some(u) => {
+                let mut port = Uart::with_path(&u.device, 115_200, Parity::None, 8, 1)
+                    .map_err(|e| hw(&format!("{name} driver UART {}", u.device.display()), e))?;
+                // Each read returns what arrived, or nothing after 50 ms without a byte (the
+                // echo and the reply take about a millisecond at 115200 baud).
+                port.set_read_mode(0, Duration::from_millis(50))
+                    .map_err(|e| hw(&format!("{name} driver UART"), e))?;
+                Some((port, u.address))
+            }
+            None => None,
+        };
+        Ok(RppalAxis {
+            step,
+            dir,
+            enable,
+            _limit: limit,
+            pressed,
+            timing: timing(c.driver),
+            uart,
+            microsteps: c.microsteps,
+        })
     }
 }
 
@@ -81,6 +106,24 @@ impl AxisIo for RppalAxis {
 
     fn limit_pressed(&mut self) -> Result<bool, HwError> {
         Ok(self.pressed.load(Ordering::Acquire))
+    }
+
+    fn phase(&mut self) -> Result<Option<u32>, HwError> {
+        let Some((port, address)) = &mut self.uart else { return Ok(None) };
+        let request = crate::tmc::read_request(*address, crate::tmc::MSCNT);
+        port.flush(Queue::Input).map_err(|e| hw("driver UART", e))?;
+        port.write(&request).map_err(|e| hw("driver UART", e))?;
+        let mut wire = [0u8; 12];
+        let mut got = 0;
+        while got < wire.len() {
+            match port.read(&mut wire[got..]).map_err(|e| hw("driver UART", e))? {
+                0 => break,
+                n => got += n,
+            }
+        }
+        let mscnt = crate::tmc::parse_reply(&request, &wire[..got])
+            .map_err(|e| HwError(format!("driver UART (address {address}): {e}")))?;
+        Ok(Some(crate::tmc::phase_of_mscnt(mscnt, self.microsteps)))
     }
 }
 

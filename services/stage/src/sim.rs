@@ -1,9 +1,16 @@
 //! The simulated stage: a physical model behind the same `AxisIo` the Pi drives.
 //!
-//! Per axis: a motor that moves one microstep per STEP pulse (unless the pulse is missed), a
-//! carriage coupled to it through a backlash dead band, and a home switch. Coordinates are the
-//! axis's units, carriage positions measured from the switch's nominal actuation point.
+//! Per axis: a motor whose positions are its microsteps (fixed to the stator: every energized
+//! rest is one of them), a carriage coupled to it through a backlash dead band, and a home
+//! switch. Coordinates are the axis's units, carriage positions measured from the switch's
+//! nominal actuation point.
 //!
+//! - The motor: microstep `k` sits at `(k - microstep_phase) step`, plus the drive's
+//!   repeatable errors as built (`simulator.as_built.drive`: a fraction of a full step that
+//!   repeats every full step, the reduction's error that repeats every motor turn). The
+//!   driver's phase is `k` modulo four full steps. A pulse moves it one microstep (unless
+//!   missed); a motor pushed by hand while released settles, once energized, on the nearest
+//!   microstep of the driver's phase.
 //! - Backlash: the carriage follows the motor only once the gap `motor - carriage` reaches
 //!   `b/2` on the side it is pushed from.
 //! - Switch: actuates when the carriage reaches its trip point (nominal 0 plus a draw of
@@ -11,9 +18,13 @@
 //!   The input reads a change only `switch_latency_s` (plus jitter) after it happens, so the
 //!   carriage coasts on by speed x latency: tenths of a millimetre at seek speed, micrometres
 //!   at slow speed. That is what two-speed homing is for.
+//! - Randomness: what the rig as built fixes (the phase at the switch, the drive's errors)
+//!   comes from config; where the axis starts and every draw of its switch, its latency and
+//!   its missed steps come from the run's seed, so every run homes anew, as a rig does.
 //! - Clock: virtual; waits return at once (`scale` 0) or after `scale` real seconds per
 //!   simulated second.
 
+use std::f64::consts::TAU;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -21,7 +32,7 @@ use std::time::{Duration, Instant};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use testbed_core::config::{Approach, SimAxisConfig, SimStageConfig};
+use testbed_core::config::{BuiltDrive, SimAxisConfig, SimStageConfig};
 
 use crate::axis::AxisSpec;
 use crate::io::{AxisIo, Clock, Dir, HwError};
@@ -84,16 +95,50 @@ pub struct SimTruth {
     pub carriage: f64,
     pub pulses: u64,
     pub missed: u64,
+    /// The motor's microstep on its stator (the driver's phase is this modulo four full steps).
+    pub microstep: i64,
+}
+
+/// The drive's geometry: where microstep `k` puts the motor (axis units).
+#[derive(Debug, Clone, PartialEq)]
+struct Drive {
+    step: f64,
+    /// Microsteps per full step, and per phase cycle (four full steps).
+    microsteps: i64,
+    cycle: i64,
+    unit_per_rev: f64,
+    phase: f64,
+    errors: BuiltDrive,
+}
+
+impl Drive {
+    fn motor(&self, k: i64) -> f64 {
+        let nominal = (k as f64 - self.phase) * self.step;
+        let within_step = TAU * k.rem_euclid(self.microsteps) as f64 / self.microsteps as f64;
+        let turn = TAU * nominal / self.unit_per_rev;
+        let [ma, mb] = self.errors.microstep;
+        let [ra, rb] = self.errors.per_motor_rev;
+        nominal
+            + self.step * self.microsteps as f64 * (ma * within_step.cos() + mb * within_step.sin())
+            + ra * turn.cos()
+            + rb * turn.sin()
+    }
+
+    /// The microstep of the driver's phase (that of `k`) nearest `x`.
+    fn settle(&self, k: i64, x: f64) -> i64 {
+        let wanted = x / self.step + self.phase;
+        k + self.cycle * ((wanted - k as f64) / self.cycle as f64).round() as i64
+    }
 }
 
 struct Model {
     p: SimAxisConfig,
-    step: f64,
+    drive: Drive,
     latency: f64,
     latency_jitter: f64,
     missed_probability: f64,
     rng: ChaCha8Rng,
-    motor: f64,
+    k: i64,
     carriage: f64,
     dir: Dir,
     enabled: bool,
@@ -111,6 +156,10 @@ struct Model {
 impl Model {
     fn draw(&mut self, sigma: f64) -> f64 {
         Normal::new(0.0, sigma).map_or(0.0, |n| n.sample(&mut self.rng))
+    }
+
+    fn motor(&self) -> f64 {
+        self.drive.motor(self.k)
     }
 
     fn update_switch(&mut self, now: f64) {
@@ -144,22 +193,38 @@ pub struct SimAxis {
 }
 
 impl SimAxis {
+    /// The axis as built (`p`, `drive`, `s`), its run's draws from `seed`: where it starts
+    /// (anywhere on its travel, as the last run left it) and every actuation of its switch.
     pub fn new(
         spec: &AxisSpec,
         p: &SimAxisConfig,
+        drive: &BuiltDrive,
         s: &SimStageConfig,
         seed: u64,
         clock: Arc<dyn Clock>,
     ) -> Self {
+        let microsteps = spec.config.microsteps as i64;
+        let drive = Drive {
+            step: spec.step,
+            microsteps,
+            cycle: 4 * microsteps,
+            unit_per_rev: spec.config.unit_per_rev,
+            phase: p.microstep_phase,
+            errors: drive.clone(),
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let travel = spec.config.travel;
+        let start = rng.random_range(0.05 * travel..0.95 * travel);
+        let k = (start / spec.step + p.microstep_phase).round() as i64;
         let mut model = Model {
             p: p.clone(),
-            step: spec.step,
+            carriage: drive.motor(k),
+            drive,
             latency: s.switch_latency_s,
             latency_jitter: s.switch_latency_jitter_s,
             missed_probability: s.missed_step_probability,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-            motor: p.start,
-            carriage: p.start,
+            rng,
+            k,
             dir: Dir::Positive,
             enabled: false,
             pulses: 0,
@@ -176,6 +241,27 @@ impl SimAxis {
         SimAxis { model: Arc::new(Mutex::new(model)), clock }
     }
 
+    /// The same axis with nothing random left in it (switch, latency, missed steps), started
+    /// a few backoffs from the switch: where it homes is where a perfect calibration puts
+    /// position 0 (from anywhere else too: the motor's microsteps are fixed to its stator).
+    pub fn noiseless(
+        spec: &AxisSpec,
+        p: &SimAxisConfig,
+        drive: &BuiltDrive,
+        s: &SimStageConfig,
+        clock: Arc<dyn Clock>,
+    ) -> Self {
+        let p = SimAxisConfig { switch_repeatability: 0.0, ..p.clone() };
+        let s = SimStageConfig {
+            switch_latency_jitter_s: 0.0,
+            missed_step_probability: 0.0,
+            ..s.clone()
+        };
+        let axis = SimAxis::new(spec, &p, drive, &s, 0, clock);
+        axis.push(4.0 * spec.config.homing.backoff);
+        axis
+    }
+
     fn with<T>(&self, f: impl FnOnce(&mut Model) -> T) -> T {
         // A poisoned lock means a test thread panicked mid-step; the model is still valid.
         let mut m = self.model.lock().unwrap_or_else(|p| p.into_inner());
@@ -184,10 +270,11 @@ impl SimAxis {
 
     pub fn truth(&self) -> SimTruth {
         self.with(|m| SimTruth {
-            motor: m.motor,
+            motor: m.motor(),
             carriage: m.carriage,
             pulses: m.pulses,
             missed: m.missed,
+            microstep: m.k,
         })
     }
 
@@ -199,31 +286,16 @@ impl SimAxis {
         });
     }
 
-    /// Push the carriage by hand (motor released): the step count no longer knows where it is.
+    /// Push the carriage by hand (motor released): the step count no longer knows where it
+    /// is. Energized again, the motor settles on the nearest microstep of the driver's phase.
     pub fn push(&self, to: f64) {
         let now = self.clock.now();
         self.with(|m| {
-            m.carriage = to;
-            m.motor = to;
+            m.k = m.drive.settle(m.k, to);
+            m.carriage = m.motor();
             m.update_switch(now);
         });
     }
-}
-
-/// Where a perfect calibration of this axis puts commanded position 0, as a carriage
-/// position: where the noise-free model leaves the carriage after two-speed homing and the
-/// pull-off. The slow pass stops when the input reads the switch, latency x slow speed past
-/// the trip point, the motor leading the carriage by b/2 (moving negative); the pull-off
-/// runs `backoff` back, and a positive last leg leaves the carriage b/2 behind the motor.
-/// (Step quantization cancels on average: the trip is crossed half a step early and read
-/// half a step late.)
-pub fn calibrated_zero(spec: &AxisSpec, p: &SimAxisConfig, s: &SimStageConfig) -> f64 {
-    let trip = -s.switch_latency_s * spec.config.homing.slow_speed;
-    let last_leg = match spec.approach {
-        Approach::Positive | Approach::Direct => -p.backlash,
-        Approach::Negative => 0.0,
-    };
-    trip + spec.config.homing.backoff + last_leg
 }
 
 impl AxisIo for SimAxis {
@@ -248,9 +320,9 @@ impl AxisIo for SimAxis {
                 m.missed += 1;
                 return;
             }
-            m.motor += m.dir.sign() as f64 * m.step;
-            let half = 0.5 * m.p.backlash;
-            m.carriage = m.carriage.clamp(m.motor - half, m.motor + half);
+            m.k += m.dir.sign();
+            let (motor, half) = (m.motor(), 0.5 * m.p.backlash);
+            m.carriage = m.carriage.clamp(motor - half, motor + half);
             m.update_switch(now);
         });
         Ok(())
@@ -264,6 +336,10 @@ impl AxisIo for SimAxis {
             }
             m.reads
         }))
+    }
+
+    fn phase(&mut self) -> Result<Option<u32>, HwError> {
+        Ok(Some(self.with(|m| m.k.rem_euclid(m.drive.cycle) as u32)))
     }
 }
 

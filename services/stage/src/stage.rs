@@ -9,9 +9,10 @@ use testbed_core::Config;
 use crate::axis::AxisSpec;
 use crate::io::{promote_to_realtime, Clock, RealClock};
 use crate::light::Light;
-use crate::motion::{Axis, HomingMode, Jitter};
-use crate::sim::{calibrated_zero, SimAxis, SimClock, SimLight};
+use crate::motion::{Axis, Homed, HomingMode, Jitter};
+use crate::sim::{SimAxis, SimClock, SimLight};
 use crate::StageError;
+use testbed_core::config::{BuiltDrive, SimAxisConfig, SimStageConfig};
 
 pub struct Stage {
     pub rail: Axis,
@@ -41,34 +42,41 @@ impl SimWorld {
 
 impl Stage {
     /// The simulated stage; `time_scale` real seconds per simulated second (0: instant).
-    pub fn simulated(config: &Config, time_scale: f64) -> Stage {
-        Self::simulated_on(config, &|| Arc::new(SimClock::new(time_scale)))
+    /// `seed` is the run's: where the axes start and every draw of their switches.
+    pub fn simulated(config: &Config, time_scale: f64, seed: u64) -> Result<Stage, StageError> {
+        Self::simulated_on(config, seed, &|| Arc::new(SimClock::new(time_scale)))
     }
 
     /// The simulated stage stepping on the real clock (sleep, spin, real-time priority) exactly
     /// as on the Pi, but for the GPIO writes: for measuring step timing jitter.
-    pub fn simulated_real_time(config: &Config) -> Stage {
-        Self::simulated_on(config, &|| Arc::new(RealClock::new()))
+    pub fn simulated_real_time(config: &Config, seed: u64) -> Result<Stage, StageError> {
+        Self::simulated_on(config, seed, &|| Arc::new(RealClock::new()))
     }
 
-    fn simulated_on(config: &Config, new_clock: &dyn Fn() -> Arc<dyn Clock>) -> Stage {
+    fn simulated_on(
+        config: &Config,
+        seed: u64,
+        new_clock: &dyn Fn() -> Arc<dyn Clock>,
+    ) -> Result<Stage, StageError> {
         let s = &config.simulator.stage;
-        let axis = |name, unit, c, p, seed| {
+        let drives = config.built_drives();
+        let axis = |name, unit, c, p, drive, stream| -> Result<_, StageError> {
             let spec = AxisSpec::new(name, unit, c);
             let clock = new_clock();
-            let sim = SimAxis::new(&spec, p, s, seed, clock.clone());
-            let zero = calibrated_zero(&spec, p, s);
-            (Axis::new(spec, Box::new(sim.clone()), clock), sim, zero)
+            let sim = SimAxis::new(&spec, p, drive, s, run_stream(seed, stream), clock.clone());
+            let zero = calibrated_zero(&spec, p, drive, s)?;
+            Ok((Axis::new(spec, Box::new(sim.clone()), clock), sim, zero))
         };
-        let (rail, rail_sim, rail_zero) = axis("rail", "m", &config.stage.rail, &s.rail, s.seed);
+        let (rail, rail_sim, rail_zero) =
+            axis("rail", "m", &config.stage.rail, &s.rail, &drives.rail, 0)?;
         let (turntable, tt_sim, turntable_zero) =
-            axis("turntable", "rad", &config.stage.turntable, &s.turntable, s.seed.wrapping_add(1));
-        Stage {
+            axis("turntable", "rad", &config.stage.turntable, &s.turntable, &drives.turntable, 1)?;
+        Ok(Stage {
             rail,
             turntable,
             light: Box::new(SimLight::default()),
             sim: Some(SimWorld { rail: rail_sim, turntable: tt_sim, rail_zero, turntable_zero }),
-        }
+        })
     }
 
     /// The rig (rppal); fails off a Pi.
@@ -113,8 +121,18 @@ impl Stage {
         self.rail.is_homed() && self.turntable.is_homed()
     }
 
-    pub fn home(&mut self, mode: HomingMode) -> Result<(), StageError> {
-        both(&mut self.rail, &mut self.turntable, |a| a.home(mode), |a| a.home(mode))
+    /// Home both axes; what each homing found, rail first.
+    pub fn home(&mut self, mode: HomingMode) -> Result<(Homed, Homed), StageError> {
+        let mut found = (None, None);
+        let (r, t) = (&mut found.0, &mut found.1);
+        both(
+            &mut self.rail,
+            &mut self.turntable,
+            |a| a.home(mode).map(|h| *r = Some(h)),
+            |a| a.home(mode).map(|h| *t = Some(h)),
+        )?;
+        let none = Homed { phase: None, offset_steps: 0 };
+        Ok((found.0.unwrap_or(none), found.1.unwrap_or(none)))
     }
 
     /// Both targets are checked before either axis moves.
@@ -155,6 +173,34 @@ impl Stage {
     pub fn take_jitter(&mut self) -> (Jitter, Jitter) {
         (self.rail.take_jitter(), self.turntable.take_jitter())
     }
+}
+
+/// A run's seed split into one stream per axis (splitmix64 of the pair), so the rail's draws
+/// and the turntable's never coincide and neighbouring run seeds share nothing.
+fn run_stream(seed: u64, axis: u64) -> u64 {
+    let mut z = seed.wrapping_add(axis.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_add(1);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Where a perfect calibration of this axis puts commanded position 0, as a carriage
+/// position: where the same axis with nothing random in it ends its homing (the phase at the
+/// switch, the drive's errors, the speeds and the latency all as built). A rig that is what it
+/// believes is off this only by what its run drew.
+pub fn calibrated_zero(
+    spec: &AxisSpec,
+    p: &SimAxisConfig,
+    drive: &BuiltDrive,
+    s: &SimStageConfig,
+) -> Result<f64, StageError> {
+    let clock: Arc<dyn Clock> = Arc::new(SimClock::new(0.0));
+    let sim = SimAxis::noiseless(spec, p, drive, s, clock.clone());
+    // Without a timeout: a config too slow for its own timeout fails at homing, by name.
+    let spec = AxisSpec { timeout_s: f64::INFINITY, ..spec.clone() };
+    let mut axis = Axis::new(spec, Box::new(sim.clone()), clock);
+    axis.home(HomingMode::TwoSpeed)?;
+    Ok(sim.truth().carriage - axis.position())
 }
 
 /// Run `on_rail` and `on_table` at once, each on a step thread of its own; the rail's error

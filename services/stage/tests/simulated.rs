@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use testbed_core::config::Approach;
 use testbed_core::Config;
 use testbed_stage::axis::AxisSpec;
-use testbed_stage::budget::{approach_spread, homing_positions};
+use testbed_stage::budget::{approach_spread, homing_positions, turntable_homing_positions};
 use testbed_stage::io::{AxisIo, Clock, Dir, HwError};
 use testbed_stage::motion::Axis;
 use testbed_stage::sim::{SimAxis, SimClock, SimFaults};
@@ -20,13 +20,26 @@ fn config() -> Config {
     Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config.yaml"))).unwrap()
 }
 
+/// The shipped config with both axes homed on the switch alone (no stepper phase).
+fn switch_only() -> Config {
+    let mut c = config();
+    c.stage.rail.homing.trigger_phase = None;
+    c.stage.turntable.homing.trigger_phase = None;
+    c
+}
+
+/// A run's simulated stage.
+fn sim_stage(c: &Config) -> Stage {
+    Stage::simulated(c, 0.0, 1).unwrap()
+}
+
 fn range(x: &[f64]) -> f64 {
     x.iter().cloned().fold(f64::MIN, f64::max) - x.iter().cloned().fold(f64::MAX, f64::min)
 }
 
 #[test]
 fn two_speed_homing_repeats_within_10_um_and_fast_only_is_worse() {
-    let c = config();
+    let c = switch_only();
     let two = homing_positions(&c, HomingMode::TwoSpeed, 20, 0.1).unwrap();
     let fast = homing_positions(&c, HomingMode::FastOnly, 20, 0.1).unwrap();
     let (r2, rf) = (range(&two), range(&fast));
@@ -55,8 +68,8 @@ fn two_speed_homing_repeats_within_10_um_and_fast_only_is_worse() {
 fn unidirectional_approach_removes_the_backlash() {
     let c = config();
     let step = AxisSpec::new("rail", "m", &c.stage.rail).step;
-    let with = approach_spread(&c, Approach::Positive).unwrap();
-    let without = approach_spread(&c, Approach::Direct).unwrap();
+    let with = approach_spread(&c, Approach::Positive, false).unwrap();
+    let without = approach_spread(&c, Approach::Direct, false).unwrap();
     let b = c.simulator.stage.rail.backlash;
     println!(
         "from both sides: {:.2} um with the approach, {:.2} um without (backlash {:.0} um)",
@@ -72,7 +85,110 @@ fn unidirectional_approach_removes_the_backlash() {
         b * 1e6
     );
     // The negative approach works the same way.
-    assert!(approach_spread(&c, Approach::Negative).unwrap() < step);
+    assert!(approach_spread(&c, Approach::Negative, false).unwrap() < step);
+    // The turntable's worm likewise.
+    let table_step = AxisSpec::new("turntable", "rad", &c.stage.turntable).step;
+    assert!(approach_spread(&c, Approach::Positive, true).unwrap() < table_step);
+    let b = c.simulator.stage.turntable.backlash;
+    assert!((approach_spread(&c, Approach::Direct, true).unwrap() - b).abs() < 0.1 * b);
+}
+
+/// The motor's microsteps are fixed to its stator, so a switch that scatters by about a
+/// microstep stops the axis on one microstep or the next from homing to homing; stepper-phase
+/// homing takes zero from the driver's phase instead, and repeats exactly.
+#[test]
+fn stepper_phase_homing_repeats_exactly_where_the_switch_alone_scatters_by_a_microstep() {
+    let table_step = AxisSpec::new("turntable", "rad", &config().stage.turntable).step;
+    let phased = turntable_homing_positions(&config(), 20, 0.0).unwrap();
+    let alone = turntable_homing_positions(&switch_only(), 20, 0.0).unwrap();
+    println!(
+        "20 turntable homings: stepper phase spread {:.2e} deg, switch alone {:.5} deg (a \
+         microstep is {:.5})",
+        range(&phased).to_degrees(),
+        range(&alone).to_degrees(),
+        table_step.to_degrees()
+    );
+    assert!(range(&phased) < 1e-12, "{phased:?}");
+    assert!(range(&alone) > 0.99 * table_step, "{alone:?}");
+    let rail = homing_positions(&config(), HomingMode::TwoSpeed, 20, 0.1).unwrap();
+    assert!(range(&rail) < 1e-12, "{rail:?}");
+}
+
+/// On a rig built exactly as believed, a homed stage's truth is exact: the simulated zero is
+/// where the noise-free axis homes, and stepper-phase homing lands there whatever the run
+/// drew. Every run its own seed.
+#[test]
+fn a_perfect_rig_homed_by_its_stepper_phase_is_where_it_says_in_every_run() {
+    let mut c = config();
+    c.simulator.as_built = None;
+    for seed in [1, 2, 3, 40, 500] {
+        let mut stage = Stage::simulated(&c, 0.0, seed).unwrap();
+        stage.home(HomingMode::TwoSpeed).unwrap();
+        for (rail, table) in [(0.3, 0.5), (0.1, 0.2), (0.45, 1.0), (0.05, 3.0)] {
+            stage.move_to(rail, table).unwrap();
+            let (r, t) = stage.sim().unwrap().actual();
+            assert!((r - stage.rail.position()).abs() < 1e-12, "seed {seed}: rail {r}");
+            assert!((t - stage.turntable.position()).abs() < 1e-12, "seed {seed}: table {t}");
+        }
+    }
+}
+
+/// A driver wired to count its phase down, or set to another microstep resolution than
+/// config says: the first homes exactly as one counting up, the second is refused by name.
+#[test]
+fn the_phase_counter_s_direction_is_found_and_a_wrong_resolution_refused() {
+    let c = config();
+    let spec = AxisSpec::new("turntable", "rad", &c.stage.turntable);
+    let cycle = 4 * c.stage.turntable.microsteps;
+    let home = |scale: i64, trigger: u32| {
+        let clock: Arc<dyn Clock> = Arc::new(SimClock::new(0.0));
+        let built = c.built_drives();
+        let sim = SimAxis::new(
+            &spec,
+            &c.simulator.stage.turntable,
+            &built.turntable,
+            &c.simulator.stage,
+            7,
+            clock.clone(),
+        );
+        let mut s = spec.clone();
+        s.config.homing.trigger_phase = Some(trigger);
+        let io = Phased { inner: sim.clone(), scale, cycle };
+        let mut axis = Axis::new(s, Box::new(io), clock);
+        axis.home(HomingMode::TwoSpeed).map(|_| sim.truth().carriage)
+    };
+    let trigger = c.stage.turntable.homing.trigger_phase.unwrap();
+    let up = home(1, trigger).unwrap();
+    let down = home(-1, (cycle - trigger) % cycle).unwrap();
+    assert!((up - down).abs() < 1e-12, "{up} {down}");
+    let e = home(2, trigger).unwrap_err().to_string();
+    assert!(e.contains("turntable") && e.contains("microsteps = 16"), "{e}");
+}
+
+/// A driver whose phase counter runs `scale` phases per step.
+struct Phased {
+    inner: SimAxis,
+    scale: i64,
+    cycle: u32,
+}
+
+impl AxisIo for Phased {
+    fn enable(&mut self, on: bool) -> Result<(), HwError> {
+        self.inner.enable(on)
+    }
+    fn set_direction(&mut self, dir: Dir) -> Result<(), HwError> {
+        self.inner.set_direction(dir)
+    }
+    fn pulse(&mut self) -> Result<(), HwError> {
+        self.inner.pulse()
+    }
+    fn limit_pressed(&mut self) -> Result<bool, HwError> {
+        self.inner.limit_pressed()
+    }
+    fn phase(&mut self) -> Result<Option<u32>, HwError> {
+        let k = self.inner.truth().microstep;
+        Ok(Some((self.scale * k).rem_euclid(self.cycle as i64) as u32))
+    }
 }
 
 #[test]
@@ -80,7 +196,7 @@ fn positions_are_where_the_calibration_says() {
     // After homing, the simulated carriage sits where the stage reports it, to a few steps,
     // whatever the previous direction.
     let c = config();
-    let mut stage = Stage::simulated(&c, 0.0);
+    let mut stage = sim_stage(&c);
     stage.home(HomingMode::TwoSpeed).unwrap();
     for (rail, table) in [(0.3, 0.5), (0.1, 0.2), (0.45, 1.0), (0.45, 0.0), (0.05, 3.0)] {
         stage.move_to(rail, table).unwrap();
@@ -122,6 +238,9 @@ impl AxisIo for Recording {
     fn limit_pressed(&mut self) -> Result<bool, HwError> {
         self.inner.limit_pressed()
     }
+    fn phase(&mut self) -> Result<Option<u32>, HwError> {
+        self.inner.phase()
+    }
 }
 
 #[test]
@@ -132,6 +251,7 @@ fn moves_never_exceed_the_configured_speed_and_acceleration() {
     let sim = SimAxis::new(
         &spec,
         &c.simulator.stage.rail,
+        &c.built_drives().rail,
         &c.simulator.stage,
         1,
         clock.clone() as Arc<dyn Clock>,
@@ -179,7 +299,7 @@ fn moves_never_exceed_the_configured_speed_and_acceleration() {
 #[test]
 fn soft_limits_refuse_without_moving() {
     let c = config();
-    let mut stage = Stage::simulated(&c, 0.0);
+    let mut stage = sim_stage(&c);
     assert!(matches!(stage.move_to(0.1, 0.0), Err(StageError::NotHomed { axis: "rail" })));
     stage.home(HomingMode::TwoSpeed).unwrap();
     stage.move_to(0.2, 0.0).unwrap();
@@ -201,7 +321,7 @@ fn soft_limits_refuse_without_moving() {
 #[test]
 fn a_switch_closing_mid_move_stops_the_axis() {
     let c = config();
-    let mut stage = Stage::simulated(&c, 0.0);
+    let mut stage = sim_stage(&c);
     stage.home(HomingMode::TwoSpeed).unwrap();
     stage.move_to(0.05, 0.0).unwrap();
     let sim = stage.sim().unwrap().clone();
@@ -224,13 +344,13 @@ fn a_switch_closing_mid_move_stops_the_axis() {
 #[test]
 fn homing_faults_are_named() {
     let c = config();
-    let mut stage = Stage::simulated(&c, 0.0);
+    let mut stage = sim_stage(&c);
     stage.sim().unwrap().rail.set_faults(SimFaults { switch_dead: true, ..Default::default() });
     let e = stage.home(HomingMode::TwoSpeed).unwrap_err();
     assert!(matches!(e, StageError::SwitchNeverTripped { axis: "rail", .. }), "{e}");
     assert!(e.to_string().contains("never tripped within 0.65 m"), "{e}");
 
-    let mut stage = Stage::simulated(&c, 0.0);
+    let mut stage = sim_stage(&c);
     stage
         .sim()
         .unwrap()
@@ -242,7 +362,8 @@ fn homing_faults_are_named() {
     // A timeout shorter than the seek: the clock is simulated, the limit is not skipped.
     let mut slow = c.clone();
     slow.stage.rail.homing.timeout_s = 5.0;
-    let mut stage = Stage::simulated(&slow, 0.0);
+    let mut stage = sim_stage(&slow);
+    stage.sim().unwrap().rail.push(0.5);
     assert!(matches!(
         stage.home(HomingMode::TwoSpeed),
         Err(StageError::HomingTimeout { axis: "rail", .. })
@@ -253,7 +374,9 @@ fn homing_faults_are_named() {
 fn missed_steps_show_up_as_position_error() {
     let mut c = config();
     c.simulator.stage.missed_step_probability = 1e-3;
-    let mut stage = Stage::simulated(&c, 0.0);
+    // A drive without repeatable errors, so the only error is the missed steps'.
+    c.simulator.as_built = None;
+    let mut stage = sim_stage(&c);
     stage.home(HomingMode::TwoSpeed).unwrap();
     let sim = stage.sim().unwrap().clone();
     let before = (sim.rail.truth().missed, sim.actual().0 - stage.rail.position());

@@ -43,6 +43,8 @@ fn main() {
         mount_rotation_deg: rotation,
         turntable_axis: g.turntable_axis,
         turntable_pivot_m: g.turntable_pivot_m,
+        turntable_error_deg: g.turntable_error_deg,
+        drive: Default::default(),
     });
     let body = Body::from_config(&config.body).unwrap();
     let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();

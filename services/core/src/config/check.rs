@@ -234,6 +234,8 @@ impl StageConfig {
                 );
             }
             v.nonnegative("mount_offset_sigma_m", g.mount_offset_sigma_m);
+            table_error(v, "turntable_error_deg", g.turntable_error_deg);
+            v.range("turntable_error_sigma_deg", g.turntable_error_sigma_deg, 0.0, 5.0);
             for (i, r) in g.mount_rotation_deg.iter().enumerate() {
                 v.range(&format!("mount_rotation_deg[{i}]"), *r, -30.0, 30.0);
             }
@@ -245,6 +247,13 @@ impl StageConfig {
                 });
             }
         });
+    }
+}
+
+/// A once-per-revolution angle error: a few degrees would be a broken table, not an error.
+fn table_error(v: &mut Validator, field: &str, e: [f64; 2]) {
+    for (i, x) in e.iter().enumerate() {
+        v.range(&format!("{field}[{i}]"), *x, -5.0, 5.0);
     }
 }
 
@@ -294,7 +303,47 @@ impl AxisConfig {
                 );
             }
             v.positive("debounce_s", h.debounce_s);
+            if let Some(phase) = h.trigger_phase {
+                let cycle = 4 * self.microsteps;
+                if phase >= cycle {
+                    v.push(
+                        "trigger_phase",
+                        phase,
+                        &format!(
+                            "must lie in [0, {cycle}): a phase cycle is four full steps of {} \
+                             microsteps",
+                            self.microsteps
+                        ),
+                    );
+                }
+                if self.driver != Driver::Tmc2209 {
+                    v.push(
+                        "trigger_phase",
+                        phase,
+                        &format!(
+                            "needs a driver whose microstep counter can be read (tmc2209 over \
+                             its UART); the {:?} has none: set it to null",
+                            self.driver
+                        ),
+                    );
+                }
+            }
         });
+        let d = &self.drive_error;
+        v.at("drive_error", |v| {
+            v.range("microstep", d.microstep, 0.0, 0.5);
+            v.nonnegative("per_motor_rev", d.per_motor_rev);
+        });
+        if let Some(u) = &self.uart {
+            v.at("uart", |v| {
+                if u.address > 3 {
+                    v.push("address", u.address, "a TMC2209's address is 0..=3 (MS1, MS2)");
+                }
+                if u.device.as_os_str().is_empty() {
+                    v.push("device", "\"\"", "empty: name the serial device (/dev/ttyAMA0)");
+                }
+            });
+        }
         v.nonnegative("backlash", self.backlash);
         let a = &self.approach;
         if a.direction != Approach::Direct {
@@ -504,6 +553,30 @@ impl SimulatorConfig {
                         v.range(&format!("{field}[{i}]"), *x, -0.05, 0.05);
                     }
                 }
+                table_error(v, "turntable_error_deg", a.turntable_error_deg);
+                v.at("drive", |v| {
+                    for (axis, d) in [("rail", &a.drive.rail), ("turntable", &a.drive.turntable)] {
+                        v.at(axis, |v| {
+                            for i in 0..2 {
+                                v.range(&format!("microstep[{i}]"), d.microstep[i], -0.5, 0.5);
+                            }
+                            let unit_per_rev = match axis {
+                                "rail" => stage.rail.unit_per_rev,
+                                _ => stage.turntable.unit_per_rev,
+                            };
+                            for i in 0..2 {
+                                let x = d.per_motor_rev[i];
+                                if !x.is_finite() || x.abs() >= 0.1 * unit_per_rev {
+                                    v.push(
+                                        &format!("per_motor_rev[{i}]"),
+                                        x,
+                                        "must be finite and under a tenth of a motor revolution's travel",
+                                    );
+                                }
+                            }
+                        });
+                    }
+                });
             });
         }
         let rc = &self.render;
@@ -552,7 +625,14 @@ impl SimAxisConfig {
                 "must be shorter than the homing backoff, or the switch never releases while homing",
             );
         }
-        v.range("start", self.start, 0.0, axis.homing.max_travel);
+        let cycle = 4.0 * axis.microsteps as f64;
+        if !(self.microstep_phase >= 0.0 && self.microstep_phase < cycle) {
+            v.push(
+                "microstep_phase",
+                self.microstep_phase,
+                &format!("must lie in [0, {cycle}): four full steps of microsteps"),
+            );
+        }
     }
 }
 

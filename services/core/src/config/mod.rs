@@ -264,9 +264,38 @@ pub struct AxisConfig {
     pub acceleration: f64,
     /// Expected (or measured) backlash; the approach overshoot must exceed it.
     pub backlash: f64,
+    /// Expected repeatable errors of the drive (the truth's budget); measured on the rig.
+    #[serde(default)]
+    pub drive_error: DriveErrorConfig,
     pub homing: HomingConfig,
     pub approach: ApproachConfig,
     pub pins: AxisPins,
+    /// The TMC2209's single-wire UART, from which the rig reads the driver's microstep
+    /// counter for stepper-phase homing (`homing.trigger_phase`).
+    #[serde(default)]
+    pub uart: Option<UartConfig>,
+}
+
+/// What the drive repeats wherever it goes, as amplitudes (the truth's budget): the motor's
+/// microstep positions are off their nominal angles by a fraction of a full step, repeating
+/// every full step, and the reduction (screw, worm) by an error that repeats every motor
+/// revolution. Neither depends on homing, so neither is removed by it; measure both on the
+/// rig (README, "The stage and its truth").
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct DriveErrorConfig {
+    /// Amplitude of the microstep position error, as a fraction of a full step.
+    pub microstep: f64,
+    /// Amplitude of the error repeating once per motor revolution (axis units).
+    pub per_motor_rev: f64,
+}
+
+/// A TMC2209's UART: the device the Pi reaches it on and its address (MS1/MS2).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct UartConfig {
+    pub device: PathBuf,
+    pub address: u8,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -282,6 +311,14 @@ pub struct HomingConfig {
     pub max_travel: f64,
     /// Limit input debounce (rppal interrupt debounce).
     pub debounce_s: f64,
+    /// Stepper-phase homing (Klipper's endstop phase): the driver's microstep phase, in
+    /// [0, 4 x microsteps), at which the slow pass stops on the switch (`testbed stage phase`
+    /// measures it). Set, zero is the position of that phase nearest the stop: the motor's
+    /// phases are fixed to its stator, so the switch's scatter, which is far less than the
+    /// four full steps of a phase cycle, no longer moves zero. Null: zero is where the switch
+    /// stops the axis, to within a microstep and the switch's scatter.
+    #[serde(default)]
+    pub trigger_phase: Option<u32>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -320,8 +357,17 @@ pub struct StageGeometry {
     /// Turntable rotation axis (rig frame) and a point on it (m).
     pub turntable_axis: [f64; 3],
     pub turntable_pivot_m: [f64; 3],
+    /// The table's angle error that repeats once per table revolution (the reduction's wheel
+    /// off its bearing's centre), `[a, b]` in deg: at a reading `theta` the table stands at
+    /// `theta + a (cos theta - 1) + b sin theta` (zero at the homed angle, which the zero
+    /// already holds). `calibrate rig` fits it.
+    #[serde(default)]
+    pub turntable_error_deg: [f64; 2],
+    /// How large that error may be before it is calibrated (deg, amplitude): the budget's.
+    #[serde(default)]
+    pub turntable_error_sigma_deg: f64,
     /// What `testbed calibrate rig --write` fitted these values from; absent: measured by
-    /// hand (the budget then uses `mount_offset_sigma_m`).
+    /// hand (the budget then uses `mount_offset_sigma_m` and `turntable_error_sigma_deg`).
     #[serde(default)]
     pub calibrated: Option<RigCalibration>,
 }
@@ -355,6 +401,34 @@ pub struct AsBuilt {
     pub mount_rotation_deg: [f64; 3],
     pub turntable_axis: [f64; 3],
     pub turntable_pivot_m: [f64; 3],
+    /// The table's once-per-revolution angle error as built (`stage.geometry.turntable_error_deg`).
+    #[serde(default)]
+    pub turntable_error_deg: [f64; 2],
+    /// The drives as built: what the simulated stage's motors and reductions repeat.
+    #[serde(default)]
+    pub drive: BuiltDrives,
+}
+
+/// Both axes' drives as built.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct BuiltDrives {
+    #[serde(default)]
+    pub rail: BuiltDrive,
+    #[serde(default)]
+    pub turntable: BuiltDrive,
+}
+
+/// One drive's repeatable errors as built, each a harmonic `[a, b]`: `a cos phi + b sin phi`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct BuiltDrive {
+    /// The microstep position error, in full steps, over the phase of each full step.
+    #[serde(default)]
+    pub microstep: [f64; 2],
+    /// The reduction's error in axis units, over the motor's turn.
+    #[serde(default)]
+    pub per_motor_rev: [f64; 2],
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -779,8 +853,11 @@ pub struct SimAxisConfig {
     pub switch_repeatability: f64,
     /// Differential travel: the switch releases this far beyond where it actuated.
     pub switch_hysteresis: f64,
-    /// Where the carriage starts before the first homing, from the switch.
-    pub start: f64,
+    /// Where the switch's nominal trip point lies among the motor's microstep positions, which
+    /// are fixed to its stator: the driver's phase there, in microsteps in [0, 4 x
+    /// microsteps). A property of how the rig was assembled; where each run's axis starts and
+    /// its switch's scatter are drawn from the run's seed.
+    pub microstep_phase: f64,
 }
 
 /// The simulated camera's image formation (the scene renderer).
@@ -940,8 +1017,15 @@ impl Config {
             g.mount_rotation_deg = a.mount_rotation_deg;
             g.turntable_axis = a.turntable_axis;
             g.turntable_pivot_m = a.turntable_pivot_m;
+            g.turntable_error_deg = a.turntable_error_deg;
         }
         g
+    }
+
+    /// The simulated drives' repeatable errors: `simulator.as_built.drive`, none on a rig
+    /// built exactly as believed.
+    pub fn built_drives(&self) -> BuiltDrives {
+        self.simulator.as_built.as_ref().map(|a| a.drive.clone()).unwrap_or_default()
     }
 
     /// Whether the Camera Module's locked lens and mode (`capture.rpicam.lock`) are those the
