@@ -7,6 +7,7 @@ use clap::Args;
 
 use testbed_analysis::read::read_run_csv;
 use testbed_analysis::report;
+use testbed_core::truth::TruthModel;
 use testbed_core::Config;
 
 #[derive(Args)]
@@ -51,6 +52,16 @@ fn as_ran(dir: &Path, mut config: Config) -> Config {
     config
 }
 
+/// The truth's uncertainty for the run in `dir`: its stage's budget, unless its manifest says
+/// the run was in process (its truth the schedule's poses, exact).
+fn truth_of(dir: &Path, config: &Config) -> Result<Option<TruthModel>> {
+    let through_stage = crate::run_dir::RunDir::origin(dir)
+        .ok()
+        .and_then(|o| crate::run_args_of(&o.command).ok())
+        .is_none_or(|args| args.through_stage());
+    through_stage.then(|| crate::stage_cmd::truth_model(config)).transpose()
+}
+
 /// Say so, and mark the manifest, when the run in `dir` was aborted.
 fn warn_if_aborted(dir: &Path) -> Result<()> {
     if let Some(w) = crate::run_dir::mark_if_aborted(dir)? {
@@ -62,7 +73,8 @@ fn warn_if_aborted(dir: &Path) -> Result<()> {
 pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
     warn_if_aborted(args.csv.parent().unwrap_or(Path::new(".")))?;
     let config = run_config(&args.csv, config)?;
-    let (rows, summary) = report::summarize_csv(&args.csv, &config)?;
+    let dir = args.csv.parent().unwrap_or(Path::new("."));
+    let (rows, summary) = report::summarize_csv(&args.csv, &config, truth_of(dir, &config)?)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let title = format!("Run summary: {}", args.csv.display());
@@ -124,7 +136,8 @@ pub fn compare(current: &Config, args: &CompareArgs) -> Result<()> {
             current.clone()
         });
         let config = as_ran(dir, config);
-        let (rows, summary) = report::summarize_csv(&dir.join("run.csv"), &config)?;
+        let truth = truth_of(dir, &config)?;
+        let (rows, summary) = report::summarize_csv(&dir.join("run.csv"), &config, truth)?;
         let label = dir
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use testbed_analysis::errors::TruthUncertainty;
 use testbed_analysis::monte_carlo::{self, consistency};
 use testbed_analysis::report;
 use testbed_core::map_coverage::{self, Survey};
@@ -83,6 +84,12 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
+    /// Whether the run's truth came from a stage (simulated or the rig), whose budget it
+    /// then carries; the in-process direct runs take the schedule's poses as exact.
+    pub fn through_stage(&self) -> bool {
+        !(self.in_process || (self.direct && self.monte_carlo.is_some()))
+    }
+
     /// The detection these options select over `config`'s `run.mode`.
     pub fn detection(&self, config: &Config) -> Detection {
         self.detection.resolve(config)
@@ -302,7 +309,7 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
         dir.finish()?;
         return Err(e);
     }
-    let (rows, summary) = report::summarize_csv(&csv, config)?;
+    let (rows, summary) = report::summarize_csv(&csv, config, None)?;
     let extra = format!("\n{}", report::against_the_original(&summary));
     let md = report::write_run_report(
         &dir.path,
@@ -319,7 +326,7 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
 
 /// The direct Monte Carlo: N in-process sweeps, seeds `seed..seed+N`, initial errors drawn.
 fn monte_carlo(config_path: &Path, config: &Config, out: &Path, seed: u64, n: u32) -> Result<()> {
-    let kind = Kind { name: "direct", note: None };
+    let kind = Kind { name: "direct", through_stage: false, note: None };
     monte_carlo_report(config_path, config, out, seed, n, kind, |i, runs_dir| {
         let opts = DirectRunOptions { seed: seed + i as u64, initial: InitialGuess::Sampled };
         sweep_to_csv(config, &runs_dir.join(format!("run_{i:03}.csv")), &opts, None)
@@ -349,7 +356,7 @@ fn rendered_monte_carlo(
              `config.yaml`): the per-station rows pool different views of the body."
         )
     });
-    let kind = Kind { name: "rendered", note };
+    let kind = Kind { name: "rendered", through_stage: true, note };
     monte_carlo_report(config_path, config, out, seed, n, kind, |i, runs_dir| {
         let run = PipelineOptions {
             domain: format!("{}-mc{i}", pipeline.domain),
@@ -405,9 +412,11 @@ fn turned_config(
     Ok(Config::load(to)?)
 }
 
-/// Which Monte Carlo it is (`direct`, `rendered`), and what its report adds about its runs.
+/// Which Monte Carlo it is (`direct`, `rendered`), whether its truth came through a stage,
+/// and what its report adds about its runs.
 struct Kind {
     name: &'static str,
+    through_stage: bool,
     note: Option<String>,
 }
 
@@ -444,7 +453,14 @@ fn monte_carlo_report(
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let c = consistency(&runs)?;
+    let truth = match kind.through_stage {
+        true => Some(TruthUncertainty::new(
+            crate::stage_cmd::truth_model(config)?,
+            &config.stage.geometry,
+        )),
+        false => None,
+    };
+    let c = consistency(&runs, truth.as_ref())?;
     let report =
         monte_carlo::Report::new(&runs, &c, seed, config.run.steady_state_after, kind.name);
     dir.write_json("monte_carlo.json", &report)?;

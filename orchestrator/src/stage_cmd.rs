@@ -196,6 +196,12 @@ pub fn send_and_wait(
     Ok(reply)
 }
 
+/// The truth's uncertainty for a run on `config`'s stage: its budget's terms by what they are
+/// errors of.
+pub fn truth_model(config: &Config) -> Result<testbed_core::truth::TruthModel> {
+    Ok(testbed_stage::budget::truth_model(&testbed_stage::budget::terms(config)?))
+}
+
 /// The `k`-th of `n` places to home from: spread over both axes' travel.
 fn spread(config: &Config, k: u32, n: u32) -> (f64, f64) {
     let f = (k as f64 + 0.5) / n.max(1) as f64;

@@ -515,7 +515,9 @@ fn summarize(
     for note in progress::check_rows(&data.rows, progress)? {
         dir.note(note);
     }
-    let (rows, summary) = testbed_analysis::report::summarize_run(&csv, &data, config)?;
+    let truth = crate::stage_cmd::truth_model(config)?;
+    let (rows, summary) =
+        testbed_analysis::report::summarize_run(&csv, &data, config, Some(truth))?;
     if let Some(rec) = &opts.record {
         // One estimate per frame: the recording must have every frame.
         let index = testbed_pipeline::frames_dir::read_index(

@@ -51,6 +51,7 @@ fn direct_run_writes_a_complete_run_directory_whose_summary_the_csv_reproduces()
             steady_state_after: config.run.steady_state_after,
             converged_position_m: config.run.converged_position_m,
             sigma_pixel: config.estimator.sigma_pixel,
+            truth: None,
         },
     )
     .unwrap();

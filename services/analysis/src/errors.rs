@@ -1,10 +1,14 @@
 //! Error of one row's estimate against its truth, in the filter's own error-state convention:
 //! position `p_est - p_true` (body frame, m) and attitude `dtheta` with
-//! `q_true = q_est * exp(dtheta)` (rad), plus the NEES of each against the row's covariance.
+//! `q_true = q_est * exp(dtheta)` (rad), plus the NEES of each against the row's covariance,
+//! and against that covariance plus the truth's own (`TruthUncertainty`).
 
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
+use testbed_core::config::StageGeometry;
 use testbed_core::geometry::local_error;
 use testbed_core::record::RunRow;
+use testbed_core::rig::Rig;
+use testbed_core::truth::{TruthCovariance, TruthModel};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RowError {
@@ -13,21 +17,51 @@ pub struct RowError {
     /// `e^T P^-1 e` for the 3 x 3 position block; NaN when the block is singular.
     pub nees_position: f64,
     pub nees_attitude: f64,
+    /// The same against `P + P_truth`; NaN without a truth model.
+    pub nees_position_truth: f64,
+    pub nees_attitude_truth: f64,
+}
+
+/// What the truth of a run's rows is uncertain by: the stage's budget (its 1-sigmas by what
+/// they are errors of) on the rig the run believed in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TruthUncertainty {
+    pub model: TruthModel,
+    rig: Rig,
+}
+
+impl TruthUncertainty {
+    pub fn new(model: TruthModel, geometry: &StageGeometry) -> Self {
+        TruthUncertainty { model, rig: Rig::from_config(geometry) }
+    }
+
+    /// At a row's stage reading.
+    pub fn at(&self, row: &RunRow) -> TruthCovariance {
+        self.model.covariance(&self.rig, row.rail_m, row.turntable_deg.to_radians())
+    }
+}
+
+fn nees(e: &Vector3<f64>, p: Matrix3<f64>) -> f64 {
+    p.cholesky().map_or(f64::NAN, |c| e.dot(&c.solve(e)))
 }
 
 impl RowError {
-    pub fn of(row: &RunRow) -> Self {
-        let (est, truth) = (row.estimate(), row.truth());
-        let position = est.p - truth.p;
-        let attitude = local_error(&est.q, &truth.q);
-        let nees = |e: &Vector3<f64>, p: nalgebra::Matrix3<f64>| {
-            p.cholesky().map_or(f64::NAN, |c| e.dot(&c.solve(e)))
+    pub fn of(row: &RunRow, truth: Option<&TruthUncertainty>) -> Self {
+        let (est, true_pose) = (row.estimate(), row.truth());
+        let position = est.p - true_pose.p;
+        let attitude = local_error(&est.q, &true_pose.q);
+        let (p, a) = (row.cov_position(), row.cov_attitude());
+        let (nees_position_truth, nees_attitude_truth) = match truth.map(|t| t.at(row)) {
+            Some(t) => (nees(&position, p + t.position), nees(&attitude, a + t.attitude)),
+            None => (f64::NAN, f64::NAN),
         };
         RowError {
             position,
             attitude,
-            nees_position: nees(&position, row.cov_position()),
-            nees_attitude: nees(&attitude, row.cov_attitude()),
+            nees_position: nees(&position, p),
+            nees_attitude: nees(&attitude, a),
+            nees_position_truth,
+            nees_attitude_truth,
         }
     }
 

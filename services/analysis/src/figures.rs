@@ -109,7 +109,7 @@ pub fn write_figures(
     out: &Path,
 ) -> Result<Vec<PathBuf>, FigureError> {
     font()?;
-    let errs: Vec<RowError> = rows.iter().map(RowError::of).collect();
+    let errs: Vec<RowError> = rows.iter().map(|r| RowError::of(r, None)).collect();
     let t: Vec<f64> = rows.iter().map(|r| r.t_s).collect();
     let mut files = Vec::new();
     files.extend(png_and_svg!(out, "errors", (1500, 800), |root| {

@@ -8,7 +8,7 @@ use serde::Serialize;
 use testbed_core::record::RunRow;
 
 use crate::chi2;
-use crate::errors::RowError;
+use crate::errors::{RowError, TruthUncertainty};
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Series {
@@ -40,6 +40,9 @@ pub struct Consistency {
     pub runs: usize,
     pub anees_position: Series,
     pub anees_attitude: Series,
+    /// The same against each estimate's covariance plus the truth's, when it is known.
+    pub anees_position_truth: Option<Series>,
+    pub anees_attitude_truth: Option<Series>,
     /// Average NIS per degree of freedom.
     pub anis: Series,
 }
@@ -55,8 +58,12 @@ pub enum ConsistencyError {
 }
 
 /// Consistency over runs that share one schedule (the same frame count). Starved frames
-/// contribute their NEES (the filter still claims its covariance) but no NIS.
-pub fn consistency(runs: &[Vec<RunRow>]) -> Result<Consistency, ConsistencyError> {
+/// contribute their NEES (the filter still claims its covariance) but no NIS. With `truth`,
+/// the ANEES against `P + P_truth` too.
+pub fn consistency(
+    runs: &[Vec<RunRow>],
+    truth: Option<&TruthUncertainty>,
+) -> Result<Consistency, ConsistencyError> {
     let want = runs.first().ok_or(ConsistencyError::Empty)?.len();
     for (i, r) in runs.iter().enumerate() {
         if r.len() != want {
@@ -64,22 +71,30 @@ pub fn consistency(runs: &[Vec<RunRow>]) -> Result<Consistency, ConsistencyError
         }
     }
     let n = runs.len() as f64;
+    let empty = || Series { value: vec![], lower: vec![], upper: vec![] };
     let mut out = Consistency {
         runs: runs.len(),
-        anees_position: Series { value: vec![], lower: vec![], upper: vec![] },
-        anees_attitude: Series { value: vec![], lower: vec![], upper: vec![] },
-        anis: Series { value: vec![], lower: vec![], upper: vec![] },
+        anees_position: empty(),
+        anees_attitude: empty(),
+        anees_position_truth: truth.map(|_| empty()),
+        anees_attitude_truth: truth.map(|_| empty()),
+        anis: empty(),
     };
     let (lo, hi) = chi2::interval(3.0 * n, 0.95, n);
     for k in 0..want {
-        let errs: Vec<RowError> = runs.iter().map(|r| RowError::of(&r[k])).collect();
+        let errs: Vec<RowError> = runs.iter().map(|r| RowError::of(&r[k], truth)).collect();
+        let mean = |f: fn(&RowError) -> f64| errs.iter().map(f).sum::<f64>() / n;
         for (series, v) in [
-            (&mut out.anees_position, errs.iter().map(|e| e.nees_position).sum::<f64>() / n),
-            (&mut out.anees_attitude, errs.iter().map(|e| e.nees_attitude).sum::<f64>() / n),
+            (Some(&mut out.anees_position), mean(|e| e.nees_position)),
+            (Some(&mut out.anees_attitude), mean(|e| e.nees_attitude)),
+            (out.anees_position_truth.as_mut(), mean(|e| e.nees_position_truth)),
+            (out.anees_attitude_truth.as_mut(), mean(|e| e.nees_attitude_truth)),
         ] {
-            series.value.push(v);
-            series.lower.push(lo);
-            series.upper.push(hi);
+            if let Some(series) = series {
+                series.value.push(v);
+                series.lower.push(lo);
+                series.upper.push(hi);
+            }
         }
         let nis: f64 = runs.iter().map(|r| r[k].nis).sum();
         let dof: f64 = runs.iter().map(|r| r[k].nis_dof as f64).sum();
@@ -148,6 +163,9 @@ pub struct StationBand {
     pub updates: usize,
     pub anees_position: Band,
     pub anees_attitude: Band,
+    /// Against `P + P_truth`, when the truth's uncertainty is known.
+    pub anees_position_truth: Option<Band>,
+    pub anees_attitude_truth: Option<Band>,
     pub anis: Band,
     /// ANIS per dof at the station's first update, pooled over the runs: the one update whose
     /// innovation covariance is the innovations' own when the filter models errors that repeat
@@ -177,6 +195,8 @@ pub struct Report {
     /// Time averages over the steady state, with the fraction of updates inside the 95% bounds.
     pub anees_position: Band,
     pub anees_attitude: Band,
+    pub anees_position_truth: Option<Band>,
+    pub anees_attitude_truth: Option<Band>,
     pub anis: Band,
     /// The same at the first update (linearization from a large initial error).
     pub first_update: FirstBand,
@@ -210,6 +230,8 @@ impl Report {
             steady_state_after,
             anees_position: Band::of(&c.anees_position, from),
             anees_attitude: Band::of(&c.anees_attitude, from),
+            anees_position_truth: c.anees_position_truth.as_ref().map(|s| Band::of(s, from)),
+            anees_attitude_truth: c.anees_attitude_truth.as_ref().map(|s| Band::of(s, from)),
             anis: Band::of(&c.anis, from),
             first_update: FirstBand {
                 anees_position: c.anees_position.value[0],
@@ -229,6 +251,16 @@ impl Report {
         })
     }
 
+    /// The same against `P + P_truth`; `None` without a truth model.
+    pub fn consistent_with_truth_at_every_station(&self) -> Option<bool> {
+        let inside = |b: &Option<Band>| b.as_ref().map(|b| b.verdict() == "inside");
+        self.stations
+            .iter()
+            .map(|s| Some(inside(&s.anees_position_truth)? && inside(&s.anees_attitude_truth)?))
+            .collect::<Option<Vec<bool>>>()
+            .map(|v| v.iter().all(|x| *x))
+    }
+
     pub fn to_markdown(&self) -> String {
         let row = |name: &str, b: &Band| {
             format!(
@@ -244,7 +276,7 @@ impl Report {
              Steady state (after update {}): position error {:.3} +/- {:.3} mm, attitude error \
              {:.4} +/- {:.4} deg.\n\n\
              | statistic | time average | 95% bounds per update | updates inside |\n\
-             |---|---|---|---|\n{}{}{}\n\
+             |---|---|---|---|\n{}{}{}{}\n\
              At the first update: ANEES position {:.2}, attitude {:.2}, ANIS per dof {:.3}.\n",
             self.runs,
             self.kind,
@@ -255,6 +287,12 @@ impl Report {
             self.attitude_error_deg.std,
             row("ANEES position (3 dof)", &self.anees_position),
             row("ANEES attitude (3 dof)", &self.anees_attitude),
+            match (&self.anees_position_truth, &self.anees_attitude_truth) {
+                (Some(p), Some(a)) =>
+                    row("ANEES position, against P + P_truth", p)
+                        + &row("ANEES attitude, against P + P_truth", a),
+                _ => String::new(),
+            },
             row("ANIS per dof", &self.anis),
             self.first_update.anees_position,
             self.first_update.anees_attitude,
@@ -263,21 +301,28 @@ impl Report {
     }
 
     fn stations_markdown(&self) -> String {
+        let truth = self.anees_position_truth.is_some();
         let mut s = String::from(
             "\n## Per station (steady-state updates)\n\n\
              | station | range (m) | turntable (deg) | light | arm / elevation (deg) | updates | \
              position error (mm) | ANEES position | ANEES attitude | 95% bounds | ANIS per dof | \
-             ANIS per dof, first update | its 95% bounds |\n\
-             |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+             ANIS per dof, first update | its 95% bounds |",
         );
+        s += if truth { " with P_truth: position | attitude |\n" } else { "\n" };
+        s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|";
+        s += if truth { "---|---|\n" } else { "\n" };
         for st in &self.stations {
             let b = |x: &Band| format!("{:.2} ({})", x.mean, x.verdict());
+            let with_truth = match (&st.anees_position_truth, &st.anees_attitude_truth) {
+                (Some(p), Some(a)) => format!(" {} | {} |", b(p), b(a)),
+                _ => String::new(),
+            };
             let turntable = match st.turntable_varies {
                 true => "per run".to_string(),
                 false => format!("{:.1}", st.turntable_deg),
             };
             s.push_str(&format!(
-                "| {} | {:.3} | {} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} | {:.3} ({}) | [{:.3}, {:.3}] |\n",
+                "| {} | {:.3} | {} | {:.2} | {:.0} / {:.0} | {} | {:.3} +/- {:.3} | {} | {} | [{:.2}, {:.2}] | {} | {:.3} ({}) | [{:.3}, {:.3}] |{with_truth}\n",
                 st.station,
                 st.range_m,
                 turntable,
@@ -298,10 +343,18 @@ impl Report {
                 st.anis_first.upper,
             ));
         }
+        let yes = |b: bool| if b { "yes" } else { "no" };
         s.push_str(&format!(
             "\nEvery station inside its bounds (position and attitude): {}.\n",
-            if self.consistent_at_every_station() { "yes" } else { "no" }
+            yes(self.consistent_at_every_station())
         ));
+        if let Some(b) = self.consistent_with_truth_at_every_station() {
+            s.push_str(&format!(
+                "Every station inside its bounds against P + P_truth (the stage's budget and the \
+                 rig calibration's record): {}.\n",
+                yes(b)
+            ));
+        }
         s.push_str(
             "\nWhere the filter models errors that repeat at rest, a station's first update is the \
              one whose innovations its NIS tests; each later frame is given the information its \
@@ -344,6 +397,8 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
                 updates: idx.len(),
                 anees_position: Band::over(&c.anees_position, &idx),
                 anees_attitude: Band::over(&c.anees_attitude, &idx),
+                anees_position_truth: c.anees_position_truth.as_ref().map(|s| Band::over(s, &idx)),
+                anees_attitude_truth: c.anees_attitude_truth.as_ref().map(|s| Band::over(s, &idx)),
                 anis: Band::over(&c.anis, &idx),
                 anis_first: Band::over(&c.anis, &[k0]),
                 position_error_mm: crate::summary::MeanStd::of(runs.iter().flat_map(|r| {
@@ -415,7 +470,7 @@ mod tests {
         // (NIS = dof), the repetition a tenth of it.
         let run = || vec![row(0, 40.0, 40), row(0, 4.0, 40), row(1, 38.0, 40), row(1, 4.0, 40)];
         let runs = vec![run(), run(), run()];
-        let c = consistency(&runs).unwrap();
+        let c = consistency(&runs, None).unwrap();
         let report = Report::new(&runs, &c, 1, 0, "rendered");
         let st = &report.stations[1];
         assert!((st.anis_first.mean - 0.95).abs() < 1e-12, "{}", st.anis_first.mean);

@@ -6,9 +6,11 @@ use std::path::{Path, PathBuf};
 use testbed_core::record::RunRow;
 use testbed_core::Config;
 
+use crate::errors::TruthUncertainty;
 use crate::figures::{write_figures, FigureError};
 use crate::read::{read_run_csv, ReadError, RunData};
 use crate::summary::{summarize, Summary, SummaryError, SummaryParams};
+use testbed_core::truth::TruthModel;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -23,11 +25,13 @@ pub enum ReportError {
 }
 
 impl SummaryParams {
-    pub fn from_config(config: &Config) -> Self {
+    /// The run's parameters; `truth` the stage's budget for it (`testbed_stage::budget`).
+    pub fn from_config(config: &Config, truth: Option<TruthModel>) -> Self {
         SummaryParams {
             steady_state_after: config.run.steady_state_after,
             converged_position_m: config.run.converged_position_m,
             sigma_pixel: config.face_on_sigma_px(),
+            truth: truth.map(|m| TruthUncertainty::new(m, &config.stage.geometry)),
         }
     }
 }
@@ -36,8 +40,12 @@ impl SummaryParams {
 /// and summarize it: every summary is computed from the CSV as written, so it can be
 /// reproduced from it alone. Only each station's final attempt is summarized (see
 /// [`crate::read::final_attempts`]); those rows are returned with the summary.
-pub fn summarize_csv(csv: &Path, config: &Config) -> Result<(Vec<RunRow>, Summary), ReportError> {
-    summarize_run(csv, &read_run_csv(csv)?, config)
+pub fn summarize_csv(
+    csv: &Path,
+    config: &Config,
+    truth: Option<TruthModel>,
+) -> Result<(Vec<RunRow>, Summary), ReportError> {
+    summarize_run(csv, &read_run_csv(csv)?, config, truth)
 }
 
 /// The same for a run.csv already read (`data`, from the file `csv`).
@@ -45,6 +53,7 @@ pub fn summarize_run(
     csv: &Path,
     data: &RunData,
     config: &Config,
+    truth: Option<TruthModel>,
 ) -> Result<(Vec<RunRow>, Summary), ReportError> {
     for w in &data.warnings {
         eprintln!("warning: {w}");
@@ -58,7 +67,7 @@ pub fn summarize_run(
             data.rows.len() - rows.len()
         );
     }
-    let summary = summarize(&rows, &SummaryParams::from_config(config))
+    let summary = summarize(&rows, &SummaryParams::from_config(config, truth))
         .map_err(|err| ReportError::Summary { file: csv.display().to_string(), err })?;
     Ok((rows, summary))
 }

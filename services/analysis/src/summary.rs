@@ -6,15 +6,17 @@ use serde::Serialize;
 use testbed_core::record::RunRow;
 
 use crate::chi2;
-use crate::errors::RowError;
+use crate::errors::{RowError, TruthUncertainty};
 
 /// What the summary needs beyond the rows (all from the run's copy of config.yaml).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct SummaryParams {
     /// Updates excluded from the steady state (the convergence transient).
     pub steady_state_after: u32,
     pub converged_position_m: f64,
     pub sigma_pixel: f64,
+    /// The truth's own uncertainty, for the NEES against `P + P_truth` beside the plain one.
+    pub truth: Option<TruthUncertainty>,
 }
 
 #[derive(Debug, Clone, Copy, Serialize, PartialEq)]
@@ -91,6 +93,9 @@ pub struct StationSummary {
     /// is the test.
     pub nees_position: Bounded,
     pub nees_attitude: Bounded,
+    /// The same against the estimate's covariance plus the truth's (`SummaryParams::truth`).
+    pub nees_position_truth: Option<Bounded>,
+    pub nees_attitude_truth: Option<Bounded>,
 }
 
 impl StationSummary {
@@ -144,6 +149,9 @@ pub struct Summary {
     /// indicative for one run (the Monte Carlo ANEES is the real test).
     pub nees_position: Bounded,
     pub nees_attitude: Bounded,
+    /// The same against `P + P_truth`, when the truth's uncertainty is known.
+    pub nees_position_truth: Option<Bounded>,
+    pub nees_attitude_truth: Option<Bounded>,
     pub nis_per_dof: Bounded,
     pub stations: Vec<StationSummary>,
     /// Per-stage latency from the stamps, when the run went through the pipeline.
@@ -248,7 +256,8 @@ pub enum SummaryError {
 }
 
 pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryError> {
-    let errs: Vec<RowError> = rows.iter().map(RowError::of).collect();
+    let errs: Vec<RowError> = rows.iter().map(|r| RowError::of(r, p.truth.as_ref())).collect();
+    let with_truth = p.truth.is_some();
     let steady: Vec<usize> = (0..rows.len())
         .filter(|&i| i >= p.steady_state_after as usize && rows[i].updated())
         .collect();
@@ -293,8 +302,12 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
     let per_axis: [f64; 6] = std::array::from_fn(|k| frac(&|b: &[bool; 6]| b[k]));
 
     let n_steady = steady.len() as f64;
-    let nees_p = steady.iter().map(|&i| errs[i].nees_position).sum::<f64>() / n_steady;
-    let nees_th = steady.iter().map(|&i| errs[i].nees_attitude).sum::<f64>() / n_steady;
+    let over_steady = |f: fn(&RowError) -> f64| {
+        Bounded::new(
+            steady.iter().map(|&i| f(&errs[i])).sum::<f64>() / n_steady,
+            chi2::interval(3.0 * n_steady, 0.95, n_steady),
+        )
+    };
     let nis_sum: f64 = steady.iter().map(|&i| rows[i].nis).sum();
     let unrefined: u64 = rows.iter().map(|r| r.unrefined as u64).sum();
     let observed: u64 = rows.iter().map(|r| r.n_obs as u64).sum();
@@ -319,10 +332,12 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
         residual_rms_sigma: (sq_sigma / n).sqrt(),
         inside_3sigma: frac(&|b: &[bool; 6]| b.iter().all(|&x| x)),
         inside_3sigma_per_axis: per_axis,
-        nees_position: Bounded::new(nees_p, chi2::interval(3.0 * n_steady, 0.95, n_steady)),
-        nees_attitude: Bounded::new(nees_th, chi2::interval(3.0 * n_steady, 0.95, n_steady)),
+        nees_position: over_steady(|e| e.nees_position),
+        nees_attitude: over_steady(|e| e.nees_attitude),
+        nees_position_truth: with_truth.then(|| over_steady(|e| e.nees_position_truth)),
+        nees_attitude_truth: with_truth.then(|| over_steady(|e| e.nees_attitude_truth)),
         nis_per_dof: Bounded::new(nis_sum / dof_sum, chi2::interval(dof_sum, 0.95, dof_sum)),
-        stations: stations(rows, &errs, &steady),
+        stations: stations(rows, &errs, &steady, with_truth),
         latency: latency(rows),
     })
 }
@@ -333,7 +348,12 @@ fn band(n: usize) -> (f64, f64) {
     chi2::interval(3.0 * n, 0.95, n)
 }
 
-fn stations(rows: &[RunRow], errs: &[RowError], steady: &[usize]) -> Vec<StationSummary> {
+fn stations(
+    rows: &[RunRow],
+    errs: &[RowError],
+    steady: &[usize],
+    with_truth: bool,
+) -> Vec<StationSummary> {
     let mut ids: Vec<u32> = rows.iter().map(|r| r.station).collect();
     ids.dedup();
     ids.sort_unstable();
@@ -373,6 +393,10 @@ fn stations(rows: &[RunRow], errs: &[RowError], steady: &[usize]) -> Vec<Station
                 nis_per_dof: st.iter().map(|&i| rows[i].nis).sum::<f64>() / dof,
                 nees_position: Bounded::new(mean(&|i| errs[i].nees_position), band(st.len())),
                 nees_attitude: Bounded::new(mean(&|i| errs[i].nees_attitude), band(st.len())),
+                nees_position_truth: with_truth
+                    .then(|| Bounded::new(mean(&|i| errs[i].nees_position_truth), band(st.len()))),
+                nees_attitude_truth: with_truth
+                    .then(|| Bounded::new(mean(&|i| errs[i].nees_attitude_truth), band(st.len()))),
             }
         })
         .collect()
@@ -422,11 +446,18 @@ impl Summary {
             "| updates with all 6 components inside 3 sigma | {}% |\n",
             f(100.0 * self.inside_3sigma, 1)
         ));
+        let with_truth = [
+            ("mean NEES against P + P_truth, position", &self.nees_position_truth),
+            ("mean NEES against P + P_truth, attitude", &self.nees_attitude_truth),
+        ];
         for (name, b) in [
             ("mean NEES, position (3 dof)", &self.nees_position),
             ("mean NEES, attitude (3 dof)", &self.nees_attitude),
-            ("mean NIS per dof", &self.nis_per_dof),
-        ] {
+        ]
+        .into_iter()
+        .chain(with_truth.iter().filter_map(|(n, b)| b.as_ref().map(|b| (*n, b))))
+        .chain([("mean NIS per dof", &self.nis_per_dof)])
+        {
             s.push_str(&format!(
                 "| {name} | {} in [{}, {}]: {} |\n",
                 f(b.mean, 3),
@@ -453,8 +484,11 @@ impl Summary {
             ));
         }
         s.push('\n');
-        s.push_str("| station | range (m) | turntable (deg) | light | arm / elevation (deg) | phase (deg) | in view: lit, shadowed | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof | NEES position | NEES attitude |\n");
-        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+        let truth = self.nees_position_truth.is_some();
+        s.push_str("| station | range (m) | turntable (deg) | light | arm / elevation (deg) | phase (deg) | in view: lit, shadowed | updates | position error (mm) | attitude error (deg) | 1-sigma (mm) | accepted | gated | NIS/dof | NEES position | NEES attitude |");
+        s.push_str(if truth { " with P_truth: position | attitude |\n" } else { "\n" });
+        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+        s.push_str(if truth { "---|---|\n" } else { "\n" });
         // A NEES outside its (indicative) band is marked, low or high.
         let nees = |b: &Bounded| {
             let mark = if b.mean < b.lower {
@@ -467,8 +501,12 @@ impl Summary {
             format!("{}{mark}", f(b.mean, 2))
         };
         for st in &self.stations {
+            let with_truth = match (&st.nees_position_truth, &st.nees_attitude_truth) {
+                (Some(p), Some(a)) => format!(" {} | {} |", nees(p), nees(a)),
+                _ => String::new(),
+            };
             s.push_str(&format!(
-                "| {} | {:.3} | {:.1} | {:.2} | {:.0} / {:.0} | {:.1} | {:.0}, {:.0} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} | {} | {} |\n",
+                "| {} | {:.3} | {:.1} | {:.2} | {:.0} / {:.0} | {:.1} | {:.0}, {:.0} | {} | {} +/- {} | {} | {} | {:.1} | {:.1} | {} | {} | {} |{with_truth}\n",
                 st.station,
                 st.range_m,
                 st.turntable_deg,

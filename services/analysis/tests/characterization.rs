@@ -29,7 +29,12 @@ fn a_sweep_over_arm_elevation_and_turntable_is_told_per_geometry_and_range() {
             .rows;
     let summary = summarize(
         &rows,
-        &SummaryParams { steady_state_after: 4, converged_position_m: 0.005, sigma_pixel: 0.7 },
+        &SummaryParams {
+            steady_state_after: 4,
+            converged_position_m: 0.005,
+            sigma_pixel: 0.7,
+            truth: None,
+        },
     )
     .unwrap();
     let c = Characterization::of(&rows, &summary);
@@ -69,8 +74,12 @@ fn the_target_is_judged_only_for_lights_from_twenty_degrees_up() {
         run_direct(&config, &DirectRunOptions { seed: 1, initial: InitialGuess::Config }, |_| {})
             .unwrap()
             .rows;
-    let params =
-        SummaryParams { steady_state_after: 10, converged_position_m: 0.005, sigma_pixel: 0.7 };
+    let params = SummaryParams {
+        steady_state_after: 10,
+        converged_position_m: 0.005,
+        sigma_pixel: 0.7,
+        truth: None,
+    };
     let mut summary = summarize(&rows, &params).unwrap();
     // A grazing light (12 deg) with a station far off the target does not count...
     for s in summary.stations.iter_mut() {
@@ -92,8 +101,12 @@ fn runs_that_differ_in_an_axis_are_compared_on_the_stations_they_share() {
     let mut config =
         Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     config.run.stations_m = vec![0.4, 0.3];
-    let params =
-        SummaryParams { steady_state_after: 5, converged_position_m: 0.005, sigma_pixel: 0.7 };
+    let params = SummaryParams {
+        steady_state_after: 5,
+        converged_position_m: 0.005,
+        sigma_pixel: 0.7,
+        truth: None,
+    };
     let run = |c: &Config| {
         let rows =
             run_direct(c, &DirectRunOptions { seed: 1, initial: InitialGuess::Config }, |_| {})

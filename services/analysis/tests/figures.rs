@@ -20,7 +20,12 @@ fn every_figure_is_written_at_its_size_and_has_content() {
             .rows;
     let summary = summarize(
         &rows,
-        &SummaryParams { steady_state_after: 10, converged_position_m: 0.005, sigma_pixel: 0.7 },
+        &SummaryParams {
+            steady_state_after: 10,
+            converged_position_m: 0.005,
+            sigma_pixel: 0.7,
+            truth: None,
+        },
     )
     .unwrap();
     let dir = tempfile::tempdir().unwrap();

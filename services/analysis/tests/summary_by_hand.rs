@@ -71,7 +71,12 @@ fn every_figure_matches_the_hand_computation() {
     ];
     let s = summarize(
         &rows,
-        &SummaryParams { steady_state_after: 1, converged_position_m: 0.005, sigma_pixel: 0.7 },
+        &SummaryParams {
+            steady_state_after: 1,
+            converged_position_m: 0.005,
+            sigma_pixel: 0.7,
+            truth: None,
+        },
     )
     .unwrap();
     let close = |a: f64, b: f64, what: &str| {

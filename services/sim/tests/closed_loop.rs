@@ -42,6 +42,7 @@ fn summary(config: &Config, seed: u64) -> Summary {
         steady_state_after: config.run.steady_state_after,
         converged_position_m: config.run.converged_position_m,
         sigma_pixel: config.estimator.sigma_pixel,
+        truth: None,
     };
     summarize(&run.rows, &p).unwrap()
 }
@@ -181,7 +182,7 @@ fn anees_inside(config: &Config) {
             .rows
         })
         .collect();
-    let c = consistency(&runs).unwrap();
+    let c = consistency(&runs, None).unwrap();
     let from = config.run.steady_state_after as usize;
     for (name, s) in [("position", &c.anees_position), ("attitude", &c.anees_attitude)] {
         let mean = s.mean(from);
