@@ -282,14 +282,15 @@ fn bench_commands_drive_a_running_stage_daemon() {
     assert!(stage(&["home"]).status.success());
     let moved = stage(&["move", "--rail-mm", "250"]);
     assert!(moved.status.success(), "{}", String::from_utf8_lossy(&moved.stderr));
-    let turned = stage(&["turn", "--deg", "30"]);
+    let turned = stage(&["turn", "--deg", "30.001"]);
     assert!(turned.status.success());
     let status = String::from_utf8_lossy(&stage(&["status"]).stdout).into_owned();
-    // 30 deg is 1333.3 microsteps of 0.0225 deg: the table stops at the nearest, 29.9925.
+    // 30.001 deg is 16000.53 microsteps of 0.001875 deg (the 60:1 worm): the table stops at
+    // the nearest, 30.001875.
     assert!(
         status.contains("homed true")
             && status.contains("rail 250.0000 mm")
-            && status.contains("turntable 29.99"),
+            && status.contains("turntable 30.0019"),
         "{status}"
     );
     let out_of_travel = stage(&["move", "--rail-mm", "700"]);
