@@ -72,6 +72,7 @@ stage:
     turntable_pivot_m: [0.0, 0.0, 0.0]
     turntable_error_deg: [0.0, 0.0]   # the table's once-per-turn angle error (the wheel off centre)
     turntable_error_sigma_deg: 0.03   # how large it may be uncalibrated (16 um of eccentricity at the 30 mm pitch radius)
+    angle_sigma_deg: 0.5              # how well the mounting and the axes are known by hand, per axis
     calibrated: null                  # written by `testbed calibrate rig --write`
   settle_s: 0.3
 

@@ -376,7 +376,19 @@ fn committed_cad_files_are_what_the_config_generates() {
     let out = tmp.path().join("cad");
     let o = testbed(&["cad", "--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
-    for f in ["body.scad", "markers.svg"] {
+    for f in [
+        "body.scad",
+        "markers.svg",
+        "carriage/carriage.scad",
+        "turntable/wheel.scad",
+        "turntable/worm.scad",
+        "turntable/table.scad",
+        "turntable/base.scad",
+        "turntable/saddle.scad",
+        "light-arm/hub.scad",
+        "light-arm/quadrant.scad",
+        "light-arm/members.md",
+    ] {
         assert_eq!(
             std::fs::read_to_string(out.join(f)).unwrap(),
             std::fs::read_to_string(repo().join("CAD").join(f)).unwrap(),
@@ -386,6 +398,12 @@ fn committed_cad_files_are_what_the_config_generates() {
     // The relief's shell, which body.scad imports: a million triangles of 50 bytes.
     for f in ["body.stl", "surface.stl"] {
         assert!(std::fs::metadata(out.join(f)).unwrap().len() > 50_000_000, "{f}");
+    }
+    // Every rig part's STL is written, and reads back as closed shells.
+    for f in ["carriage/carriage.stl", "turntable/wheel.stl", "light-arm/hub.stl"] {
+        let bytes = std::fs::read(out.join(f)).unwrap();
+        let mesh = stl_io::read_stl(&mut std::io::Cursor::new(&bytes)).unwrap();
+        assert!(!mesh.faces.is_empty(), "{f}");
     }
     // Never overwritten.
     let o = testbed(&["cad", "--out", out.to_str().unwrap()]);

@@ -4,7 +4,6 @@
 
 pub mod association;
 pub mod body;
-pub mod cad;
 pub mod camera;
 pub mod config;
 pub mod dictionary;

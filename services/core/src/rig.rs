@@ -173,6 +173,7 @@ mod tests {
             turntable_pivot_m: [0.001, 0.002, 0.0],
             turntable_error_deg: [0.0; 2],
             turntable_error_sigma_deg: 0.0,
+            angle_sigma_deg: 0.0,
             calibrated: None,
         }
     }

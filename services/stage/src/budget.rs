@@ -156,6 +156,7 @@ fn homing_kind(c: &testbed_core::config::AxisConfig) -> String {
 }
 
 pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
+    let far = config.run.stations_m.iter().cloned().fold(0.0, f64::max);
     let (r, t) = (&config.stage.rail, &config.stage.turntable);
     let rail = AxisSpec::new("rail", "m", r);
     let table = AxisSpec::new("turntable", "rad", t);
@@ -279,6 +280,23 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
             });
         }
         None => {
+            let angles = g.angle_sigma_deg.to_radians() * 3f64.sqrt();
+            out.push(Term {
+                source: "rig angles by hand: attitude".into(),
+                sigma: angles,
+                enters: Enters::GeometryAttitude,
+                how: format!(
+                    "stage.geometry.angle_sigma_deg = {} per axis, all three (the camera's \
+                     mounting, the rail's and the table's axes; not in the position total)",
+                    g.angle_sigma_deg
+                ),
+            });
+            out.push(Term {
+                source: "rig angles by hand: lateral at the farthest station".into(),
+                sigma: angles * far,
+                enters: Enters::GeometryPosition,
+                how: format!("the same angles x {far} m"),
+            });
             out.push(Term {
                 source: "mount offset".into(),
                 sigma: g.mount_offset_sigma_m * 3f64.sqrt(),

@@ -236,6 +236,7 @@ impl StageConfig {
             v.nonnegative("mount_offset_sigma_m", g.mount_offset_sigma_m);
             table_error(v, "turntable_error_deg", g.turntable_error_deg);
             v.range("turntable_error_sigma_deg", g.turntable_error_sigma_deg, 0.0, 5.0);
+            v.range("angle_sigma_deg", g.angle_sigma_deg, 0.0, 10.0);
             for (i, r) in g.mount_rotation_deg.iter().enumerate() {
                 v.range(&format!("mount_rotation_deg[{i}]"), *r, -30.0, 30.0);
             }

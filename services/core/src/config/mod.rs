@@ -366,6 +366,10 @@ pub struct StageGeometry {
     /// How large that error may be before it is calibrated (deg, amplitude): the budget's.
     #[serde(default)]
     pub turntable_error_sigma_deg: f64,
+    /// How well the rig's angles are known by hand, per axis (deg): the camera's mounting and
+    /// the rail's and the table's axes. The budget's until `calibrate rig` measures them.
+    #[serde(default)]
+    pub angle_sigma_deg: f64,
     /// What `testbed calibrate rig --write` fitted these values from; absent: measured by
     /// hand (the budget then uses `mount_offset_sigma_m` and `turntable_error_sigma_deg`).
     #[serde(default)]

@@ -6,19 +6,24 @@
 //!   body carries it, else the bare ellipsoid.
 //! - [`scad`]: OpenSCAD source, that surface united with one boss per marker pad. A boss is
 //!   the pad's square extruded from the pad plane into the body (past the ellipsoid's sag
-//!   under the square), so its top face is exactly the flat pad of the landmark map. The
-//!   relief is imported from `surface.stl` (OpenSCAD has no height field on a sphere).
+//!   under the square), so its top face is exactly the flat pad of the landmark map, with a
+//!   V-notch in the middle of the edge above the marker's top (its image's first row): glue
+//!   the marker with the triangle the sheet prints above it at the notch, and its corner 0 is
+//!   the map's. The relief is imported from `surface.stl` (OpenSCAD has no height field on a
+//!   sphere).
 //! - [`mesh`]: the surface and each boss as closed shells, overlapping, for STL (slicers merge
 //!   overlapping shells; OpenSCAD renders the true union).
-//! - [`marker_sheet`]: the markers at true scale on A4 pages (SVG), white quiet zone, id and
-//!   cut marks at each pad's corners. Print at 100% and check the 50 mm scale bar.
+//! - [`marker_sheet`]: the markers at true scale on A4 pages (SVG), white quiet zone, id, cut
+//!   marks at each pad's corners and the notch's triangle above each marker's top edge. Print
+//!   at 100% and check the 50 mm scale bar.
 
 use std::fmt::Write as _;
 
-use nalgebra::Vector3;
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use testbed_core::body::{Body, MarkerBitmap, Pad};
+use testbed_core::Config;
 
-use crate::body::{Body, MarkerBitmap, Pad};
-use crate::Config;
+use crate::solid::{Solid, P2};
 
 /// Facets of the bare ellipsoid: rings of latitude and meridians.
 const RINGS: usize = 90;
@@ -55,6 +60,45 @@ fn boss_depth_mm(body: &Body, pad: &Pad) -> f64 {
     sag(body, pad) * 1e3 + BOSS_OVERLAP_MM
 }
 
+/// The orientation notch: its depth into the pad and its width at the edge, as fractions of
+/// the quiet zone (so it never reaches the black square).
+const NOTCH_DEPTH: f64 = 0.5;
+const NOTCH_WIDTH: f64 = 1.0;
+
+/// A pad's outline in its boss frame (x along the marker's image rows downward `v`, y along
+/// `u`), counter-clockwise, with the V-notch in the edge above the marker's top row (x = -h).
+fn boss_outline(pad: &Pad, quiet_mm: f64) -> Vec<P2> {
+    let h = pad.pad_side * 1e3 / 2.0;
+    let (d, w) = (NOTCH_DEPTH * quiet_mm, NOTCH_WIDTH * quiet_mm / 2.0);
+    vec![[-h, -h], [h, -h], [h, h], [-h, h], [-h, w], [-h + d, 0.0], [-h, -w]]
+}
+
+/// Each pad's boss: its outline extruded from `depth` inside the body up to the pad plane.
+/// The frame (v, u, n) is proper (u x v is -n: the marker's image axes seen from outside).
+pub fn bosses(config: &Config, body: &Body) -> Vec<Solid> {
+    let quiet = quiet_zone_mm(config, body);
+    body.pads
+        .iter()
+        .map(|pad| {
+            let d = boss_depth_mm(body, pad);
+            let r = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[
+                pad.v, pad.u, pad.normal,
+            ]));
+            let place = Isometry3::from_parts(
+                Translation3::from(pad.center * 1e3 - d * pad.normal),
+                UnitQuaternion::from_rotation_matrix(&r),
+            );
+            Solid::prism(boss_outline(pad, quiet), vec![], d, place)
+        })
+        .collect()
+}
+
+/// The quiet zone's width (mm): the pad's margin around the black square.
+fn quiet_zone_mm(config: &Config, body: &Body) -> f64 {
+    let pad = body.pads.first().map_or(0.0, |p| p.pad_side);
+    (pad - config.body.marker_size_m) * 1e3 / 2.0
+}
+
 pub fn scad(config: &Config, body: &Body) -> String {
     let a = body.ellipsoid.semi_axes * 1e3;
     let mut s = String::new();
@@ -78,23 +122,17 @@ pub fn scad(config: &Config, body: &Body) -> String {
             a.x, a.y, a.z
         );
     }
-    for pad in &body.pads {
-        let (u, v, n, c) = (pad.u, pad.v, pad.normal, pad.center * 1e3);
-        let (side, depth) = (pad.pad_side * 1e3, boss_depth_mm(body, pad));
-        // Columns v, u, n, c: a proper rotation from the boss's frame to the body's (u x v is -n;
-        // the square is symmetric, so the swap changes no point); the boss spans z in [-depth, 0].
+    for (pad, boss) in body.pads.iter().zip(bosses(config, body)) {
         let _ = writeln!(
             s,
-            "    // marker {} (landmarks {}..{})",
+            "    // marker {} (landmarks {}..{}); the notch is above its top row",
             pad.marker_id,
             pad.marker_id * 4,
             pad.marker_id * 4 + 3
         );
-        let _ = writeln!(
-            s,
-            "    multmatrix([[{:.6}, {:.6}, {:.6}, {:.4}], [{:.6}, {:.6}, {:.6}, {:.4}], [{:.6}, {:.6}, {:.6}, {:.4}], [0, 0, 0, 1]])\n        translate([{:.4}, {:.4}, {:.4}]) cube([{side:.4}, {side:.4}, {depth:.4}]);",
-            v.x, u.x, n.x, c.x, v.y, u.y, n.y, c.y, v.z, u.z, n.z, c.z, -side / 2.0, -side / 2.0, -depth
-        );
+        let mut one = String::new();
+        boss.scad(&mut one);
+        s.push_str(&one);
     }
     s.push_str("}\n");
     s
@@ -159,29 +197,11 @@ pub fn surface(body: &Body) -> Vec<stl_io::Triangle> {
     out
 }
 
-/// The surface and one box per pad, in mm, every triangle counter-clockwise seen from outside.
-pub fn mesh(body: &Body) -> Vec<stl_io::Triangle> {
+/// The surface and each pad's boss, in mm, every triangle counter-clockwise seen from outside.
+pub fn mesh(config: &Config, body: &Body) -> Vec<stl_io::Triangle> {
     let mut out = surface(body);
-    for pad in &body.pads {
-        let h = pad.pad_side * 1e3 / 2.0;
-        let (u, v, n) = (pad.u, pad.v, pad.normal);
-        let c = pad.center * 1e3;
-        let d = boss_depth_mm(body, pad);
-        // The marker's image axes u (right), v (down) give u x v = -n (seen from outside, like a
-        // camera's x and y); the proper frame (v, u, n) orders the top face counter-clockwise
-        // about +n. The square is symmetric, so the swap changes no point.
-        let top: Vec<Vector3<f64>> =
-            [(-h, -h), (h, -h), (h, h), (-h, h)].iter().map(|(x, y)| c + *x * v + *y * u).collect();
-        let bottom: Vec<Vector3<f64>> = top.iter().map(|p| p - d * n).collect();
-        out.push(tri(top[0], top[1], top[2]));
-        out.push(tri(top[0], top[2], top[3]));
-        out.push(tri(bottom[0], bottom[2], bottom[1]));
-        out.push(tri(bottom[0], bottom[3], bottom[2]));
-        for k in 0..4 {
-            let m = (k + 1) % 4;
-            out.push(tri(bottom[k], bottom[m], top[m]));
-            out.push(tri(bottom[k], top[m], top[k]));
-        }
+    for boss in bosses(config, body) {
+        out.extend(boss.mesh().stl());
     }
     out
 }
@@ -260,6 +280,14 @@ pub fn marker_sheet(config: &Config, body: &Body, bitmaps: &[MarkerBitmap]) -> S
                     mx, my
                 );
             }
+            // The boss's notch is in the middle of the edge above the top row: a triangle
+            // pointing at it, outside the cut.
+            let _ = writeln!(
+                s,
+                r#"<path d="M {:.3} {:.3} l -1 -1.6 h 2 z" fill="black"/>"#,
+                x + pad / 2.0,
+                y - 0.4
+            );
             let _ = writeln!(
                 s,
                 r#"<text x="{:.3}" y="{:.3}" font-family="DejaVu Sans, sans-serif" font-size="2.5" text-anchor="middle">id {}</text>"#,
@@ -339,43 +367,35 @@ mod tests {
     fn the_stl_is_closed_and_its_pad_faces_are_the_landmark_map() {
         let c = config();
         let body = Body::from_config(&c.body).unwrap();
-        let triangles = mesh(&body);
+        let triangles = mesh(&c, &body);
         closed(&triangles);
-        assert_eq!(triangles.len(), 2 * MERIDIANS * (RINGS - 1) + 12 * body.pads.len());
-        // Consistent winding is checked above; outward here (the ellipsoid's triangles; each
-        // boss's top face below).
-        for t in triangles[..2 * MERIDIANS * (RINGS - 1)].iter().step_by(7) {
+        let shell = surface(&body);
+        assert_eq!(shell.len(), 2 * MERIDIANS * (RINGS - 1));
+        for t in shell.iter().step_by(7) {
             let centroid = centroid(t);
             let n = Vector3::new(t.normal[0] as f64, t.normal[1] as f64, t.normal[2] as f64);
             let outward = body.ellipsoid.normal(&(centroid * 1e-3));
             assert!(n.dot(&outward) > 0.9, "an inward-facing triangle at {centroid:?}");
         }
-        // Every marker corner of the landmark map lies on its boss's top face, in mm.
-        let map = crate::landmarks::LandmarkMap::from_body(&body);
-        for pad in &body.pads {
-            assert!(
-                (pad.v.cross(&pad.u) - pad.normal).norm() < 1e-9,
-                "pad {}: (v, u, n) is not a proper frame",
-                pad.marker_id
-            );
-            let top = &triangles[triangles.len() - 12 * (body.pads.len() - pad.marker_id as usize)];
-            let plane_n =
-                Vector3::new(top.normal[0] as f64, top.normal[1] as f64, top.normal[2] as f64);
-            let p0 = Vector3::new(
-                top.vertices[0][0] as f64,
-                top.vertices[0][1] as f64,
-                top.vertices[0][2] as f64,
-            );
-            assert!((plane_n - pad.normal).norm() < 1e-5);
-            for k in 0..4 {
-                let l = map.get(pad.marker_id * 4 + k).unwrap().position * 1e3;
-                assert!(
-                    (l - p0).dot(&pad.normal).abs() < 1e-3,
-                    "corner {k} of marker {} is off its pad face",
-                    pad.marker_id
-                );
+        // Every boss is closed and outward; every marker corner of the landmark map lies on its
+        // top face, inside its outline (the notch stays in the quiet zone); its bottom is inside.
+        let map = testbed_core::landmarks::LandmarkMap::from_body(&body);
+        for (pad, boss) in body.pads.iter().zip(bosses(&c, &body)) {
+            let m = boss.mesh();
+            assert!(m.closed() && m.volume() > 0.0, "marker {}", pad.marker_id);
+            let top: Vec<Vector3<f64>> =
+                m.vertices[m.vertices.len() / 2..].iter().map(|p| p.coords * 1e-3).collect();
+            for p in &top {
+                assert!((p - pad.center).dot(&pad.normal).abs() < 1e-9);
             }
-            // The boss reaches into the ellipsoid: its bottom is inside.
+            for k in 0..4 {
+                let l = map.get(pad.marker_id * 4 + k).unwrap().position;
+                assert!((l - pad.center).dot(&pad.normal).abs() < 1e-9);
+                let notch = top[5];
+                assert!((l - notch).norm() > 1e-3, "the notch reaches corner {k}");
+            }
+            // The notch is on the edge above the marker's top row (-v).
+            assert!((top[5] - pad.center).dot(&pad.v) < 0.0);
             let bottom = pad.center - (boss_depth_mm(&body, pad) * 1e-3) * pad.normal;
             assert!(body.ellipsoid.level(&bottom) < 1.0);
         }
@@ -406,6 +426,8 @@ mod tests {
             c.body.marker_size_m * 1e3
         )));
         let scad = scad(&c, &body);
-        assert_eq!(scad.matches("cube([").count(), body.pads.len());
+        assert_eq!(scad.matches("linear_extrude(").count(), body.pads.len());
+        // Each marker has the notch's triangle above it.
+        assert!(g.contains("l -1 -1.6 h 2 z"), "{g}");
     }
 }
