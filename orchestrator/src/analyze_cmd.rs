@@ -12,7 +12,8 @@ use testbed_core::Config;
 
 #[derive(Args)]
 pub struct AnalyzeArgs {
-    /// The run's CSV (RUN_DIR/run.csv).
+    /// The run's CSV (RUN_DIR/run.csv), its directory, or a Monte Carlo's directory (its
+    /// report is computed again from its runs).
     csv: PathBuf,
     /// Where the figures and summary go (created if needed; derived files are rewritten).
     #[arg(long)]
@@ -71,13 +72,20 @@ fn warn_if_aborted(dir: &Path) -> Result<()> {
 }
 
 pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
-    warn_if_aborted(args.csv.parent().unwrap_or(Path::new(".")))?;
-    let config = run_config(&args.csv, config)?;
-    let dir = args.csv.parent().unwrap_or(Path::new("."));
-    let (rows, summary) = report::summarize_csv(&args.csv, &config, truth_of(dir, &config)?)?;
+    if args.csv.join("monte_carlo.json").is_file() {
+        return crate::simulate::reanalyze_monte_carlo(&args.csv, &args.out);
+    }
+    let csv = match args.csv.is_dir() {
+        true => args.csv.join("run.csv"),
+        false => args.csv.clone(),
+    };
+    let dir = csv.parent().unwrap_or(Path::new("."));
+    warn_if_aborted(dir)?;
+    let config = run_config(&csv, config)?;
+    let (rows, summary) = report::summarize_csv(&csv, &config, truth_of(dir, &config)?)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let title = format!("Run summary: {}", args.csv.display());
+    let title = format!("Run summary: {}", csv.display());
     let md = report::write_run_report(
         &args.out,
         &title,

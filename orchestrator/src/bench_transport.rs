@@ -111,6 +111,34 @@ fn intact(buf: &[u8], seq: u64, size: usize) -> bool {
         && buf[size - 1] == seq as u8
 }
 
+/// How long the subscriber process may take to start and connect.
+const PEER_START: Duration = Duration::from_secs(20);
+
+/// The subscriber's connection: accepted once it connects, or the reason it never will (it
+/// exited, naming why on its stderr, or it took longer than `PEER_START`).
+fn accept_peer(listener: &UnixListener, peer: &mut std::process::Child) -> Result<UnixStream> {
+    listener.set_nonblocking(true)?;
+    let started = std::time::Instant::now();
+    loop {
+        match listener.accept() {
+            Ok((stream, _)) => {
+                stream.set_nonblocking(false)?;
+                return Ok(stream);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+            Err(e) => return Err(e).context("waiting for the subscriber process"),
+        }
+        if let Some(status) = peer.try_wait()? {
+            bail!("the subscriber process (`bench transport-peer`) exited ({status}) before connecting; its error is above");
+        }
+        if started.elapsed() > PEER_START {
+            let _ = peer.kill();
+            bail!("the subscriber process did not connect within {PEER_START:?}");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 pub fn run(args: &TransportArgs) -> Result<()> {
     if let Some(out) = &args.out {
         if out.exists() {
@@ -136,7 +164,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
         .stdout(Stdio::piped())
         .spawn()
         .context("starting the subscriber process")?;
-    let (mut stream, _) = listener.accept().context("waiting for the subscriber process")?;
+    let mut stream = accept_peer(&listener, &mut peer)?;
     let _ = std::fs::remove_file(&socket);
     // The peer connects the socket only after its subscriber exists.
     while frames.number_of_subscribers() < 1 {

@@ -184,6 +184,10 @@ fn calibrate(
         position_sigma_m,
         attitude_sigma_deg,
         rms_px: fit.rms_after_px,
+        station_position_sigma_m: Some(nearest_and_farthest(&stations)),
+        station_attitude_sigma_deg: Some(
+            stations.iter().map(|s| s.attitude_sigma_deg).fold(0.0, f64::max),
+        ),
     };
     let white = config.estimator.repeat_noise.white_px;
     let bias = rig_fit::repeated_bias(&fit, white, args.frames);
@@ -625,6 +629,20 @@ fn worst_pose_sigma(fit: &Fit, views: &[View], stations: &[AtStation]) -> (f64, 
         .fold((0.0, 0.0), |(p, a), (sp, sa)| (f64::max(p, sp), f64::max(a, sa)))
 }
 
+/// The camera position's 1-sigma at the run's nearest and farthest stations (the largest
+/// over their turntable angles).
+fn nearest_and_farthest(stations: &[AtStation]) -> [f64; 2] {
+    let at = |pick: fn(f64, f64) -> f64, from: f64| {
+        let d = stations.iter().map(|s| s.standoff_m).fold(from, pick);
+        stations
+            .iter()
+            .filter(|s| (s.standoff_m - d).abs() < 1e-9)
+            .map(|s| s.position_sigma_m)
+            .fold(0.0, f64::max)
+    };
+    [at(f64::min, f64::MAX), at(f64::max, 0.0)]
+}
+
 fn value(i: usize, x: f64) -> String {
     if rig_fit::is_angle(i) {
         format!("{:10.4} deg", x.to_degrees())
@@ -850,9 +868,15 @@ fn write_repeat_bias(path: &Path, now: &RepeatNoiseConfig, bias: RepeatedBias) -
 }
 
 fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Result<()> {
+    let [near, far] = record.station_position_sigma_m.unwrap_or([record.position_sigma_m; 2]);
     let calibrated = format!(
-        "{{ at: \"{}\", views: \"{}\", position_sigma_m: {:.3e}, attitude_sigma_deg: {:.3e}, rms_px: {:.4} }}",
-        record.at, record.views, record.position_sigma_m, record.attitude_sigma_deg, record.rms_px
+        "{{ at: \"{}\", views: \"{}\", position_sigma_m: {:.3e}, attitude_sigma_deg: {:.3e}, rms_px: {:.4}, station_position_sigma_m: [{near:.3e}, {far:.3e}], station_attitude_sigma_deg: {:.3e} }}",
+        record.at,
+        record.views,
+        record.position_sigma_m,
+        record.attitude_sigma_deg,
+        record.rms_px,
+        record.station_attitude_sigma_deg.unwrap_or(record.attitude_sigma_deg)
     );
     edit::set_in_place(
         path,
@@ -863,14 +887,18 @@ fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Re
             ("stage.geometry.mount_rotation_deg", vec3(g.mount_rotation_deg, 5)),
             ("stage.geometry.turntable_axis", vec3(g.turntable_axis, 9)),
             ("stage.geometry.turntable_pivot_m", vec3(g.turntable_pivot_m, 7)),
+            (
+                "stage.geometry.turntable_error_deg",
+                format!("[{:.6}, {:.6}]", g.turntable_error_deg[0], g.turntable_error_deg[1]),
+            ),
             ("stage.geometry.calibrated", calibrated),
         ],
     )
     .map_err(|e| match e {
         // A config from before the record existed has no line to put it on.
         edit::EditError::Missing { .. } => anyhow!(
-            "{e}: add `calibrated: null` under stage.geometry (the shipped config.yaml has it) \
-             and run again with --from {}",
+            "{e}: add `turntable_error_deg: [0.0, 0.0]` and `calibrated: null` under \
+             stage.geometry (the shipped config.yaml has both) and run again with --from {}",
             record.views
         ),
         e => anyhow!("{e}"),

@@ -225,6 +225,16 @@ fn run(cli: Cli) -> Result<()> {
     if let Command::Run(simulate::RunArgs { resume: Some(dir), .. }) = &cli.command {
         return simulate::resume(dir);
     }
+    // The transport bench reads no config: it runs from any directory.
+    match &cli.command {
+        Command::Bench { bench: BenchCommand::Transport(args) } => {
+            return bench_transport::run(args)
+        }
+        Command::Bench { bench: BenchCommand::TransportPeer(args) } => {
+            return bench_transport::peer(args)
+        }
+        _ => {}
+    }
     let config = Config::load(&cli.config)?;
     // What only the wire knows: every detector's output must fit one observation batch.
     config.check_observation_capacity(&cli.config, testbed_ipc_types::MAX_OBSERVATIONS)?;
@@ -285,9 +295,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Calibrate { command } => calibrate::run(&cli.config, &config, &command),
         Command::Cad(args) => cad_cmd::run(&config, &args),
         Command::Bench { bench } => match bench {
-            BenchCommand::Transport(args) => bench_transport::run(&args),
             BenchCommand::Pipeline(args) => bench_pipeline::run(&cli.config, &config, &args),
-            BenchCommand::TransportPeer(args) => bench_transport::peer(&args),
+            BenchCommand::Transport(_) | BenchCommand::TransportPeer(_) => {
+                unreachable!("run without a config above")
+            }
         },
         Command::Config { command: ConfigCommand::Check } => {
             println!("{}: valid", cli.config.display());

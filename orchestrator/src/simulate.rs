@@ -12,7 +12,7 @@ use testbed_analysis::report;
 use testbed_core::map_coverage::{self, Survey};
 use testbed_core::record::{RunRow, RunWriter};
 use testbed_core::Config;
-use testbed_sim::direct_run::{run_direct, DirectRunOptions, InitialGuess};
+use testbed_sim::direct_run::{original_conditions, run_direct, DirectRunOptions, InitialGuess};
 use testbed_sim::sweep::stations;
 
 use testbed_pipeline::args::{Backend, DetectionArgs, FrameSource};
@@ -310,7 +310,23 @@ fn single(config_path: &Path, config: &Config, out: &Path, seed: u64) -> Result<
         return Err(e);
     }
     let (rows, summary) = report::summarize_csv(&csv, config, None)?;
-    let extra = format!("\n{}", report::against_the_original(&summary));
+    // The comparison with the original runs under its conditions, whatever the config says.
+    let original = original_conditions(config);
+    let original_dir = dir.path.join("original");
+    std::fs::create_dir(&original_dir)
+        .with_context(|| format!("creating {}", original_dir.display()))?;
+    let original_csv = original_dir.join("run.csv");
+    sweep_to_csv(
+        &original,
+        &original_csv,
+        &DirectRunOptions { seed, initial: InitialGuess::Config },
+        None,
+    )?;
+    let (_, under_original) = report::summarize_csv(&original_csv, &original, None)?;
+    let extra = format!(
+        "\n{}",
+        report::against_the_original(&under_original, &original_csv.display().to_string())
+    );
     let md = report::write_run_report(
         &dir.path,
         "Direct simulated sweep",
@@ -378,6 +394,55 @@ fn rendered_monte_carlo(
         }
         Ok(testbed_analysis::read::read_run_csv(&dir.join("run.csv"))?.rows)
     })
+}
+
+/// `testbed analyze MC_DIR`: a Monte Carlo's report computed again from its runs' CSVs, with
+/// the config it ran (its directory's copy), into `out`.
+pub fn reanalyze_monte_carlo(dir: &Path, out: &Path) -> Result<()> {
+    let config = Config::load(&dir.join("config.yaml"))?;
+    let json = dir.join("monte_carlo.json");
+    let before: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&json).with_context(|| format!("reading {}", json.display()))?,
+    )
+    .with_context(|| format!("{}: not a Monte Carlo report", json.display()))?;
+    let kind = before["kind"].as_str().unwrap_or("rendered").to_string();
+    let seed = before["seed_first"].as_u64().unwrap_or(config.simulator.seed);
+    let runs_dir = dir.join("runs");
+    let mut csvs: Vec<PathBuf> = std::fs::read_dir(&runs_dir)
+        .with_context(|| format!("reading {}", runs_dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .map(|p| if p.is_dir() { p.join("run.csv") } else { p })
+        .filter(|p| p.extension().is_some_and(|e| e == "csv") && p.is_file())
+        .collect();
+    csvs.sort();
+    if csvs.is_empty() {
+        bail!("{}: no runs' CSVs", runs_dir.display());
+    }
+    let runs = csvs
+        .iter()
+        .map(|c| Ok(testbed_analysis::read::read_run_csv(c)?.rows))
+        .collect::<Result<Vec<_>>>()?;
+    let truth = match kind.as_str() {
+        "direct" => None,
+        _ => Some(TruthUncertainty::new(
+            crate::stage_cmd::truth_model(&config)?,
+            &config.stage.geometry,
+        )),
+    };
+    let c = consistency(&runs, truth.as_ref())?;
+    let report = monte_carlo::Report::new(&runs, &c, seed, config.run.steady_state_after, &kind);
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(out.join("monte_carlo.json"), serde_json::to_string_pretty(&report)? + "\n")?;
+    monte_carlo::write_consistency_csv(&out.join("consistency.csv"), &c)?;
+    let md = format!(
+        "{}\nComputed again from the {} runs in {}.\n",
+        report.to_markdown(),
+        runs.len(),
+        runs_dir.display()
+    );
+    std::fs::write(out.join("summary.md"), &md)?;
+    println!("{md}\nwrote {}", out.display());
+    Ok(())
 }
 
 /// A Monte Carlo run's turntable offset (deg), uniform in +/- `max_deg`, from its seed.

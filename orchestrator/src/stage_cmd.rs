@@ -199,7 +199,7 @@ pub fn send_and_wait(
 /// The truth's uncertainty for a run on `config`'s stage: its budget's terms by what they are
 /// errors of.
 pub fn truth_model(config: &Config) -> Result<testbed_core::truth::TruthModel> {
-    Ok(testbed_stage::budget::truth_model(&testbed_stage::budget::terms(config)?))
+    Ok(testbed_stage::budget::truth_model(config, &testbed_stage::budget::terms(config)?))
 }
 
 /// The `k`-th of `n` places to home from: spread over both axes' travel.

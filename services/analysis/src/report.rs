@@ -137,11 +137,16 @@ pub fn write_tum(rows: &[RunRow], dir: &Path) -> Result<Vec<PathBuf>, ReportErro
 }
 
 /// The original Python testbed's published direct-simulation figures beside this run's.
-pub fn against_the_original(s: &Summary) -> String {
+/// The comparison with the original Python testbed's published results; `s` must be a run
+/// under its conditions (`testbed_sim::direct_run::original_conditions`), in `dir`.
+pub fn against_the_original(s: &Summary, dir: &str) -> String {
     let fu = s.first_update.as_ref();
     format!(
-        "## Against the original Python testbed (140 landmarks, 0.7 px, 5% dropout, 0.2-0.6 m)\n\n\
-         | figure | original | this run |\n|---|---|---|\n\
+        "## Against the original Python testbed\n\n\
+         Both under the original's simulated conditions: a rig exactly as believed, 140 \
+         landmarks, isotropic 0.7 px noise (assumed by the filter too), 5% dropout, no \
+         outliers, 0.6 to 0.2 m (this project's run of them: {dir}).\n\n\
+         | figure | original | this filter |\n|---|---|---|\n\
          | steady-state position error | 0.31 +/- 0.19 mm | {:.3} +/- {:.3} mm |\n\
          | attitude error | 0.085 deg | {:.4} deg |\n\
          | convergence from 114 mm / 10 deg | first update | {:.2} mm, {:.3} deg after the first \

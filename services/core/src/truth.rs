@@ -7,8 +7,10 @@
 //! - along the rail: the camera moves along the rail axis, `dp = R_k^T a ds`;
 //! - the table's angle: the body turns about its axis `k` through the pivot `o`, so
 //!   `dp = -(k x (p - o)) d(theta)` and the attitude error is `k d(theta)`;
-//! - the rig geometry's position and attitude, as calibrated (isotropic: the calibration
-//!   records their RSS over three axes).
+//! - the rig geometry's position and attitude (isotropic: the calibration records their RSS
+//!   over three axes). The position's grows with the stand-off (the geometry's angles turn a
+//!   camera farther out by more): it is given at the run's nearest and farthest stations and
+//!   taken linearly between them (held beyond).
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -20,8 +22,10 @@ use crate::rig::Rig;
 pub struct TruthModel {
     pub rail_sigma_m: f64,
     pub table_sigma_rad: f64,
-    /// RSS over three axes (m, rad).
-    pub geometry_position_sigma_m: f64,
+    /// RSS over three axes (m) at the stand-offs `standoffs_m` (nearest, farthest).
+    pub geometry_position_sigma_m: [f64; 2],
+    pub standoffs_m: [f64; 2],
+    /// RSS over three axes (rad).
     pub geometry_attitude_sigma_rad: f64,
 }
 
@@ -33,6 +37,16 @@ pub struct TruthCovariance {
 }
 
 impl TruthModel {
+    /// The geometry's position 1-sigma at a camera `d` from the body's centre.
+    pub fn geometry_position_sigma(&self, d: f64) -> f64 {
+        let ([near, far], [s_near, s_far]) = (self.standoffs_m, self.geometry_position_sigma_m);
+        if far - near <= 0.0 {
+            return s_far.max(s_near);
+        }
+        let t = ((d - near) / (far - near)).clamp(0.0, 1.0);
+        s_near + t * (s_far - s_near)
+    }
+
     pub fn covariance(&self, rig: &Rig, rail_m: f64, turntable_rad: f64) -> TruthCovariance {
         let k = rig.turntable_axis();
         let r_k = axis_angle(&k, rig.table_angle(turntable_rad));
@@ -44,7 +58,7 @@ impl TruthModel {
         TruthCovariance {
             position: outer(&along, self.rail_sigma_m)
                 + outer(&lateral, self.table_sigma_rad)
-                + iso(self.geometry_position_sigma_m),
+                + iso(self.geometry_position_sigma(p.norm())),
             attitude: outer(&k, self.table_sigma_rad) + iso(self.geometry_attitude_sigma_rad),
         }
     }
@@ -96,12 +110,19 @@ mod tests {
     #[test]
     fn the_geometry_terms_are_isotropic_with_their_rss() {
         let m = TruthModel {
-            geometry_position_sigma_m: 3e-5,
+            geometry_position_sigma_m: [1e-5, 3e-5],
+            standoffs_m: [0.2, 0.6],
             geometry_attitude_sigma_rad: 2e-5,
             ..Default::default()
         };
-        let c = m.covariance(&rig(), 0.2, 0.0);
-        assert!((c.position.trace().sqrt() - 3e-5).abs() < 1e-15);
+        let rig = rig();
+        // Rail position 0.25 is 0.4 m out (rail_zero 0.65, the mount offset 1 mm along).
+        let c = m.covariance(&rig, 0.25, 0.0);
+        let d = rig.camera_pose(0.25, 0.0).p.norm();
+        assert!((c.position.trace().sqrt() - (1e-5 + (d - 0.2) / 0.4 * 2e-5)).abs() < 1e-15);
         assert!((c.attitude.trace().sqrt() - 2e-5).abs() < 1e-15);
+        // Held beyond the stations.
+        assert_eq!(m.geometry_position_sigma(0.1), 1e-5);
+        assert_eq!(m.geometry_position_sigma(0.9), 3e-5);
     }
 }

@@ -49,6 +49,28 @@ pub struct DirectRun {
 }
 
 /// Run the sweep. `on_row` sees every row as it is made (progress display).
+/// `config` under the original Python testbed's simulated conditions, whatever it says: a
+/// rig exactly as believed, 140 landmarks (35 markers), isotropic 0.7 px noise that the filter
+/// assumes too, 5% dropout, no outliers, 0.6 to 0.2 m at one turntable angle and one light.
+/// Its published results (0.31 mm, 0.085 deg) came from there.
+pub fn original_conditions(config: &Config) -> Config {
+    let mut c = config.clone();
+    c.simulator.as_built = None;
+    c.simulator.pixel_noise_px = 0.7;
+    c.simulator.oblique_noise = false;
+    c.simulator.dropout = 0.05;
+    c.simulator.outlier_fraction = 0.0;
+    c.estimator.sigma_pixel = 0.7;
+    c.estimator.oblique_noise = false;
+    c.body.placement.count = 35;
+    c.run.stations_m = vec![0.6, 0.5, 0.4, 0.3, 0.2];
+    c.run.turntable_deg = vec![0.0];
+    c.run.light_levels = vec![1.0];
+    c.run.light_arm_deg.truncate(1);
+    c.run.light_elevation_deg.truncate(1);
+    c
+}
+
 pub fn run_direct(
     config: &Config,
     opts: &DirectRunOptions,

@@ -38,8 +38,11 @@ pub enum Enters {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Term {
     pub source: String,
-    /// 1-sigma in the unit of `enters` (m or rad).
+    /// 1-sigma in the unit of `enters` (m or rad); a geometry position's at the farthest
+    /// station.
     pub sigma: f64,
+    /// A geometry position's 1-sigma at the nearest station, where it is smaller.
+    pub near: Option<f64>,
     pub enters: Enters,
     pub how: String,
 }
@@ -156,7 +159,7 @@ fn homing_kind(c: &testbed_core::config::AxisConfig) -> String {
 }
 
 pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
-    let far = config.run.stations_m.iter().cloned().fold(0.0, f64::max);
+    let (near, far) = stand_offs(config);
     let (r, t) = (&config.stage.rail, &config.stage.turntable);
     let rail = AxisSpec::new("rail", "m", r);
     let table = AxisSpec::new("turntable", "rad", t);
@@ -166,6 +169,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "rail step resolution".into(),
             sigma: rail.step,
+            near: None,
             enters: Enters::Comparison,
             how: format!(
                 "one microstep ({} x {}, {} mm per rev); the truth uses the step count: not in \
@@ -178,6 +182,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "rail homing repeatability".into(),
             sigma: std_dev(&homing_positions(config, HomingMode::TwoSpeed, n, 0.1)?),
+            near: None,
             enters: Enters::Rail,
             how: format!(
                 "simulated: {n} homings from random places, each its own switch draw ({})",
@@ -187,12 +192,14 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "rail homing, fast pass only".into(),
             sigma: std_dev(&homing_positions(config, HomingMode::FastOnly, n, 0.1)?),
+            near: None,
             enters: Enters::Comparison,
             how: "simulated, for comparison: not in the total".into(),
         },
         Term {
             source: "rail residual backlash after unidirectional approach".into(),
             sigma: approach_spread(config, r.approach.direction, false)?,
+            near: None,
             enters: Enters::Rail,
             how: format!(
                 "simulated, worst of 5 positions approached from both sides (backlash {} um)",
@@ -202,6 +209,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "rail microstep accuracy".into(),
             sigma: r.drive_error.microstep * full(&rail) / SQRT_2,
+            near: None,
             enters: Enters::Rail,
             how: format!(
                 "stage.rail.drive_error.microstep = {} of a {:.0} um full step, RMS over positions",
@@ -212,6 +220,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "rail screw, once per motor revolution".into(),
             sigma: r.drive_error.per_motor_rev / SQRT_2,
+            near: None,
             enters: Enters::Rail,
             how: format!(
                 "stage.rail.drive_error.per_motor_rev = {} um amplitude, RMS over positions",
@@ -221,6 +230,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "turntable homing repeatability".into(),
             sigma: std_dev(&turntable_homing_positions(config, n, 0.0)?),
+            near: None,
             enters: Enters::Table,
             how: format!(
                 "simulated: {n} homings from random places ({}; a microstep is {:.5} deg)",
@@ -231,6 +241,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "turntable residual backlash after unidirectional approach".into(),
             sigma: approach_spread(config, t.approach.direction, true)?,
+            near: None,
             enters: Enters::Table,
             how: format!(
                 "simulated, worst of 5 angles approached from both sides (backlash {:.3} deg)",
@@ -240,6 +251,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "turntable microstep accuracy".into(),
             sigma: t.drive_error.microstep * full(&table) / SQRT_2,
+            near: None,
             enters: Enters::Table,
             how: format!(
                 "stage.turntable.drive_error.microstep = {} of a {:.4} deg full step at the \
@@ -251,6 +263,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
         Term {
             source: "turntable reduction, once per motor revolution".into(),
             sigma: t.drive_error.per_motor_rev / SQRT_2,
+            near: None,
             enters: Enters::Table,
             how: format!(
                 "stage.turntable.drive_error.per_motor_rev = {:.5} deg amplitude (the worm), \
@@ -265,6 +278,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
             out.push(Term {
                 source: "rig geometry, calibrated: position".into(),
                 sigma: c.position_sigma_m,
+                near: None,
                 enters: Enters::GeometryPosition,
                 how: format!(
                     "calibrate rig at {} ({}): largest camera-position 1-sigma over its views \
@@ -275,6 +289,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
             out.push(Term {
                 source: "rig geometry, calibrated: attitude".into(),
                 sigma: c.attitude_sigma_deg.to_radians(),
+                near: None,
                 enters: Enters::GeometryAttitude,
                 how: "the same, the camera's attitude (not in the position total)".into(),
             });
@@ -284,6 +299,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
             out.push(Term {
                 source: "rig angles by hand: attitude".into(),
                 sigma: angles,
+                near: None,
                 enters: Enters::GeometryAttitude,
                 how: format!(
                     "stage.geometry.angle_sigma_deg = {} per axis, all three (the camera's \
@@ -294,12 +310,14 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
             out.push(Term {
                 source: "rig angles by hand: lateral at the farthest station".into(),
                 sigma: angles * far,
+                near: Some(angles * near),
                 enters: Enters::GeometryPosition,
                 how: format!("the same angles x {far} m"),
             });
             out.push(Term {
                 source: "mount offset".into(),
                 sigma: g.mount_offset_sigma_m * 3f64.sqrt(),
+                near: None,
                 enters: Enters::GeometryPosition,
                 how: format!(
                     "stage.geometry.mount_offset_sigma_m = {} per axis, all three (measured by \
@@ -310,6 +328,7 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
             out.push(Term {
                 source: "turntable, once per table revolution".into(),
                 sigma: g.turntable_error_sigma_deg.to_radians(),
+                near: None,
                 enters: Enters::Table,
                 how: format!(
                     "stage.geometry.turntable_error_sigma_deg = {} (the wheel off its bearing's \
@@ -322,16 +341,32 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
     Ok(out)
 }
 
+/// The run's nearest and farthest stand-offs (m).
+fn stand_offs(config: &Config) -> (f64, f64) {
+    let s = &config.run.stations_m;
+    (s.iter().cloned().fold(f64::MAX, f64::min), s.iter().cloned().fold(0.0, f64::max))
+}
+
 /// The terms' root-sum-squares per kind: what the analysis adds to the estimate's covariance.
-pub fn truth_model(terms: &[Term]) -> TruthModel {
-    let rss = |kind: Enters| {
-        terms.iter().filter(|t| t.enters == kind).map(|t| t.sigma * t.sigma).sum::<f64>().sqrt()
+pub fn truth_model(config: &Config, terms: &[Term]) -> TruthModel {
+    let rss = |kind: Enters, near: bool| {
+        terms
+            .iter()
+            .filter(|t| t.enters == kind)
+            .map(|t| if near { t.near.unwrap_or(t.sigma) } else { t.sigma }.powi(2))
+            .sum::<f64>()
+            .sqrt()
     };
+    let (near, far) = stand_offs(config);
     TruthModel {
-        rail_sigma_m: rss(Enters::Rail),
-        table_sigma_rad: rss(Enters::Table),
-        geometry_position_sigma_m: rss(Enters::GeometryPosition),
-        geometry_attitude_sigma_rad: rss(Enters::GeometryAttitude),
+        rail_sigma_m: rss(Enters::Rail, false),
+        table_sigma_rad: rss(Enters::Table, false),
+        geometry_position_sigma_m: [
+            rss(Enters::GeometryPosition, true),
+            rss(Enters::GeometryPosition, false),
+        ],
+        standoffs_m: [near, far],
+        geometry_attitude_sigma_rad: rss(Enters::GeometryAttitude, false),
     }
 }
 

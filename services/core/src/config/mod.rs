@@ -390,6 +390,13 @@ pub struct RigCalibration {
     pub attitude_sigma_deg: f64,
     /// Reprojection RMS of the fit (px).
     pub rms_px: f64,
+    /// The camera position's 1-sigma at the run's nearest and farthest stations (m), and the
+    /// attitude's largest there (deg): the truth's geometry term per station. Absent (a
+    /// record written before them): the largest values stand in.
+    #[serde(default)]
+    pub station_position_sigma_m: Option<[f64; 2]>,
+    #[serde(default)]
+    pub station_attitude_sigma_deg: Option<f64>,
 }
 
 /// The simulated rig as it was really built: the renderer and the direct simulator put the
