@@ -29,14 +29,17 @@ pub struct ExportArgs {
     run_dir: PathBuf,
 }
 
-/// The run's own config (its copy beside the CSV) if there is one, else the one given; with
-/// the detection its command chose (`--mode natural` over a copy that says `aruco`).
-fn run_config(csv: &Path, fallback: &Config) -> Result<Config> {
+/// The run's own config (its copy beside the CSV) if there is one, else the file given
+/// (`--config`); with the detection its command chose (`--mode natural` over a copy that says
+/// `aruco`).
+fn run_config(csv: &Path, fallback: &Path) -> Result<Config> {
     let dir = csv.parent().unwrap_or(Path::new("."));
     let copy = dir.join("config.yaml");
     let config = match copy.is_file() {
         true => Config::load(&copy)?,
-        false => fallback.clone(),
+        false => Config::load(fallback).with_context(|| {
+            format!("{} has no config.yaml beside it, so --config is read", csv.display())
+        })?,
     };
     Ok(as_ran(dir, config))
 }
@@ -71,7 +74,7 @@ fn warn_if_aborted(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-pub fn analyze(config: &Config, args: &AnalyzeArgs) -> Result<()> {
+pub fn analyze(config: &Path, args: &AnalyzeArgs) -> Result<()> {
     if args.csv.join("monte_carlo.json").is_file() {
         return crate::simulate::reanalyze_monte_carlo(&args.csv, &args.out);
     }
@@ -127,7 +130,7 @@ pub struct CompareArgs {
 
 /// `testbed compare`: error per station on shared axes, landmarks, tracks lost and wrong
 /// associations.
-pub fn compare(current: &Config, args: &CompareArgs) -> Result<()> {
+pub fn compare(current: &Path, args: &CompareArgs) -> Result<()> {
     if args.out.join("compare.md").exists() {
         bail!("{}: already holds a comparison; choose another --out", args.out.display());
     }
@@ -136,13 +139,17 @@ pub fn compare(current: &Config, args: &CompareArgs) -> Result<()> {
         warn_if_aborted(dir)?;
         // The run's own config sets the steady state; one an older build wrote may lack newer
         // fields, and then this config's summary settings stand in (said, not hidden).
-        let config = Config::load(&dir.join("config.yaml")).unwrap_or_else(|e| {
-            eprintln!(
-                "warning: {e:#}; summarizing {} with the current config's run settings",
-                dir.display()
-            );
-            current.clone()
-        });
+        let config = match Config::load(&dir.join("config.yaml")) {
+            Ok(c) => c,
+            Err(e) => {
+                eprintln!(
+                    "warning: {e:#}; summarizing {} with {}'s run settings",
+                    dir.display(),
+                    current.display()
+                );
+                Config::load(current)?
+            }
+        };
         let config = as_ran(dir, config);
         let truth = truth_of(dir, &config)?;
         let (rows, summary) = report::summarize_csv(&dir.join("run.csv"), &config, truth)?;

@@ -42,7 +42,7 @@ pub struct CaptureArgs {
     #[arg(long)]
     pub simulate: bool,
     /// The running pipeline whose camera to use (default: ipc.domain).
-    #[arg(long, conflicts_with = "simulate")]
+    #[arg(long, conflicts_with = "simulate", value_parser = testbed_pipeline::args::domain)]
     pub domain: Option<String>,
     /// Views to collect from the camera.
     #[arg(long, default_value_t = 25)]
@@ -66,7 +66,7 @@ pub struct SolveArgs {
 #[derive(Args)]
 pub struct NoiseArgs {
     /// The running pipeline's domain (default: ipc.domain).
-    #[arg(long)]
+    #[arg(long, value_parser = testbed_pipeline::args::domain)]
     pub domain: Option<String>,
     /// Frames to take (a few hundred on the rig).
     #[arg(long, default_value_t = 200)]

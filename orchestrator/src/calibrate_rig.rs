@@ -36,7 +36,7 @@ pub struct RigArgs {
     #[arg(long)]
     pub simulate: bool,
     /// The running pipeline whose stage and camera to use (default: ipc.domain).
-    #[arg(long, conflicts_with = "simulate")]
+    #[arg(long, conflicts_with = "simulate", value_parser = testbed_pipeline::args::domain)]
     pub domain: Option<String>,
     /// Stand-offs of the sweep (m): spread over the rail, so its direction is observed.
     #[arg(long, value_delimiter = ',', default_value = "0.6,0.5,0.4,0.3,0.25,0.2")]

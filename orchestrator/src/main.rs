@@ -98,7 +98,7 @@ enum Command {
         /// Where the daemons' logs go (must not exist).
         #[arg(long)]
         logs: PathBuf,
-        #[arg(long)]
+        #[arg(long, value_parser = testbed_pipeline::args::domain)]
         domain: Option<String>,
         #[arg(long, default_value_t = 1.0)]
         time_scale: f64,
@@ -107,7 +107,7 @@ enum Command {
     Record(testbed_pipeline::args::RecordArgs),
     /// Attach a CSV logger to a running pipeline: one flushed row per estimate from now on.
     Log {
-        #[arg(long)]
+        #[arg(long, value_parser = testbed_pipeline::args::domain)]
         domain: String,
         #[arg(long)]
         out: PathBuf,
@@ -180,7 +180,20 @@ enum ConfigCommand {
 /// How long a tool attached by hand waits for the pipeline it names.
 const ATTACH_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
 
+/// SIGHUP (the terminal closed) ends every process the way SIGTERM does: the supervisor stops
+/// its sweep, disables the stage and records the run as failed; a daemon stops cleanly.
+extern "C" fn hangup(_: libc::c_int) {
+    // SAFETY: raise(3) is async-signal-safe.
+    unsafe {
+        libc::raise(libc::SIGTERM);
+    }
+}
+
 fn main() {
+    // SAFETY: signal(2) with a handler that only calls an async-signal-safe function.
+    unsafe {
+        libc::signal(libc::SIGHUP, hangup as *const () as libc::sighandler_t);
+    }
     // iceoryx2 warns on every start that it runs without a config file; that is intended.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     tracing_subscriber::fmt()
@@ -225,8 +238,12 @@ fn run(cli: Cli) -> Result<()> {
     if let Command::Run(simulate::RunArgs { resume: Some(dir), .. }) = &cli.command {
         return simulate::resume(dir);
     }
-    // The transport bench reads no config: it runs from any directory.
+    // The transport bench reads no config, and the tools that read a run directory use its
+    // own (`--config` only where it has none): they run from any directory.
     match &cli.command {
+        Command::Analyze(args) => return analyze_cmd::analyze(&cli.config, args),
+        Command::Export(args) => return analyze_cmd::export(args),
+        Command::Compare(args) => return analyze_cmd::compare(&cli.config, args),
         Command::Bench { bench: BenchCommand::Transport(args) } => {
             return bench_transport::run(args)
         }
@@ -241,9 +258,9 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Run(args) => simulate::run(&cli.config, &config, &args),
         Command::Render(args) => render_cmd::run(&config, &args),
-        Command::Analyze(args) => analyze_cmd::analyze(&config, &args),
-        Command::Export(args) => analyze_cmd::export(&args),
-        Command::Compare(args) => analyze_cmd::compare(&config, &args),
+        Command::Analyze(_) | Command::Export(_) | Command::Compare(_) => {
+            unreachable!("run with the run directories' configs above")
+        }
         Command::Diagram { out } => {
             diagram::write(&config, &out)?;
             println!("wrote {}", out.display());

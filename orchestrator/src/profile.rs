@@ -22,7 +22,7 @@ use testbed_pipeline::wire;
 #[derive(Args)]
 pub struct ProfileArgs {
     /// The pipeline's domain (default: ipc.domain).
-    #[arg(long)]
+    #[arg(long, value_parser = testbed_pipeline::args::domain)]
     pub domain: Option<String>,
     /// Stop after this many estimates (default: until Ctrl-C or --duration).
     #[arg(long)]
@@ -184,6 +184,7 @@ pub fn run(config: &Config, args: &ProfileArgs) -> Result<()> {
     // The table refreshes and the duration is checked on this tick, between estimates too.
     let _tick = runner.waitset.attach_interval(Duration::from_millis(100))?;
     let live = std::io::stdout().is_terminal();
+    let mut ended = testbed_pipeline::observer::PipelineEnd::new(&estimates);
     let mut p = Profile::new();
     let mut shown = Instant::now();
     loop {
@@ -206,8 +207,10 @@ pub fn run(config: &Config, args: &ProfileArgs) -> Result<()> {
         if !running || done {
             break;
         }
-        if estimates.number_of_publishers() == 0 && p.estimates > 0 {
-            tracing::info!("the pipeline's estimator has gone");
+        if ended.check() {
+            if let Some(why) = ended.why() {
+                tracing::info!("{why}: the profile stops");
+            }
             break;
         }
     }

@@ -239,6 +239,16 @@ pub fn mark_if_aborted(dir: &Path) -> Result<Option<String>> {
     let mut m: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
     let pid = m["pid"].as_u64().and_then(|p| u32::try_from(p).ok());
+    // Marked before: say so again, to every command that reads the run.
+    if m["status"] == "aborted" {
+        let why = m["failures"]
+            .as_array()
+            .and_then(|f| {
+                f.iter().rev().find_map(|x| x.as_str().filter(|s| s.starts_with("aborted")))
+            })
+            .unwrap_or("aborted");
+        return Ok(Some(format!("{}: {why}; its rows end where it stopped", dir.display())));
+    }
     if m["status"] != "running" || pid.is_some_and(alive) {
         return Ok(None);
     }
@@ -258,7 +268,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_run_whose_writer_died_is_marked_aborted_once_and_a_live_one_is_left_alone() {
+    fn a_run_whose_writer_died_is_marked_aborted_once_said_every_time_and_a_live_one_left_alone() {
         let tmp = tempfile::tempdir().unwrap();
         let m = |pid: u32, status: &str| {
             format!(r#"{{"pid": {pid}, "status": "{status}", "failures": []}}"#)
@@ -274,6 +284,13 @@ mod tests {
         )
         .unwrap();
         assert_eq!(after["status"], "aborted");
-        assert_eq!(mark_if_aborted(tmp.path()).unwrap(), None);
+        // Marked once; said to every later command, the manifest unchanged by them.
+        let again = mark_if_aborted(tmp.path()).unwrap().unwrap();
+        assert!(again.contains("pid 4194305"), "{again}");
+        let later: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(tmp.path().join("manifest.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(later["failures"].as_array().unwrap().len(), 1);
     }
 }

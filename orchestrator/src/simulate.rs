@@ -74,7 +74,7 @@ pub struct RunArgs {
     seed: Option<u64>,
     /// The pipeline's domain (its services live under testbed/<domain>/); default
     /// ipc.domain plus the process id, so concurrent runs never meet.
-    #[arg(long)]
+    #[arg(long, value_parser = testbed_pipeline::args::domain)]
     domain: Option<String>,
     #[command(flatten)]
     detection: DetectionArgs,

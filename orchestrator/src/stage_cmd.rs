@@ -21,7 +21,7 @@ pub struct StageArgs {
     #[command(subcommand)]
     pub action: Action,
     /// The pipeline domain whose stage daemon takes the command (default: ipc.domain).
-    #[arg(long, global = true)]
+    #[arg(long, global = true, value_parser = testbed_pipeline::args::domain)]
     pub domain: Option<String>,
     /// Run on a simulated stage in this process (homed first), not on the daemon.
     #[arg(long, global = true)]

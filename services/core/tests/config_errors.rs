@@ -50,6 +50,20 @@ fn unknown_key_is_an_error_not_a_default() {
 #[test]
 fn wrong_type() {
     assert_rejects("  fx_px: 1182.61", "  fx_px: wide", "camera.fx_px", "invalid type");
+    // The path once, not twice.
+    let msg = broken("  fx_px: 1182.61", "  fx_px: wide").to_string();
+    assert_eq!(msg.matches("camera.fx_px").count(), 1, "{msg}");
+}
+
+/// A quote left open swallows the rest of the file into one value: the message stays short,
+/// keeps the line it names, and says what usually causes it.
+#[test]
+fn a_quote_left_open_gives_a_short_message_with_its_line() {
+    let msg = broken("  marker_dictionary: DICT_4X4_50", "  marker_dictionary: \"DICT_4X4_50")
+        .to_string();
+    assert!(msg.len() < 500, "{} characters: {msg}", msg.len());
+    assert!(msg.contains("body.marker_dictionary") && msg.contains("at line"), "{msg}");
+    assert!(msg.contains("quote left open"), "{msg}");
 }
 
 #[test]

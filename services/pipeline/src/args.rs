@@ -12,6 +12,23 @@ use testbed_core::Config;
 
 use crate::natural::Detection;
 
+/// A `--domain` a person gives, checked as `ipc.domain` is (clap's value parser).
+pub fn domain(s: &str) -> Result<String, String> {
+    checked_domain(s, testbed_core::config::MAX_DOMAIN_LEN)
+}
+
+/// A daemon's `--domain`: a person's, or one a tool derived from it with a suffix.
+fn daemon_domain(s: &str) -> Result<String, String> {
+    checked_domain(s, 2 * testbed_core::config::MAX_DOMAIN_LEN)
+}
+
+fn checked_domain(s: &str, max: usize) -> Result<String, String> {
+    match testbed_core::config::domain_problem(s, max) {
+        None => Ok(s.to_string()),
+        Some(why) => Err(format!("{s:?}: {why}")),
+    }
+}
+
 /// The stage daemon's backend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -81,7 +98,7 @@ impl DetectionArgs {
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StageArgs {
-    #[arg(long)]
+    #[arg(long, value_parser = daemon_domain)]
     pub domain: String,
     #[arg(long, value_enum, default_value_t = Backend::Sim)]
     pub backend: Backend,
@@ -96,7 +113,7 @@ pub struct StageArgs {
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CaptureArgs {
-    #[arg(long)]
+    #[arg(long, value_parser = daemon_domain)]
     pub domain: String,
     #[arg(long, value_enum, default_value_t = FrameSource::Render)]
     pub source: FrameSource,
@@ -110,7 +127,7 @@ pub struct CaptureArgs {
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DirectArgs {
-    #[arg(long)]
+    #[arg(long, value_parser = daemon_domain)]
     pub domain: String,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -118,7 +135,7 @@ pub struct DirectArgs {
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DetectArgs {
-    #[arg(long)]
+    #[arg(long, value_parser = daemon_domain)]
     pub domain: String,
     #[command(flatten)]
     #[serde(flatten)]
@@ -127,7 +144,7 @@ pub struct DetectArgs {
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EstimateArgs {
-    #[arg(long)]
+    #[arg(long, value_parser = daemon_domain)]
     pub domain: String,
     #[command(flatten)]
     #[serde(flatten)]
@@ -148,7 +165,7 @@ pub struct EstimateArgs {
 
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LoggerArgs {
-    #[arg(long)]
+    #[arg(long, value_parser = daemon_domain)]
     pub domain: String,
     #[arg(long)]
     pub out: PathBuf,
@@ -165,7 +182,7 @@ pub struct LoggerArgs {
 /// for `run --record` (so its arguments are typed the same way).
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RecordArgs {
-    #[arg(long)]
+    #[arg(long, value_parser = daemon_domain)]
     pub domain: String,
     /// The frames directory to create; it must not exist.
     #[arg(long)]

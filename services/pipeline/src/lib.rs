@@ -17,6 +17,7 @@ pub mod estimate;
 pub mod frames_dir;
 pub mod logger;
 pub mod natural;
+pub mod observer;
 pub mod recorder;
 pub mod runner;
 pub mod stage;

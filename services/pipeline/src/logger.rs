@@ -89,7 +89,7 @@ pub fn run(config: &Config, args: &LoggerArgs) -> Result<()> {
     } else {
         RunWriter::create(out)?
     };
-    log(config, &runner, &input, (writer, out), args.t0_ns, None)
+    log(config, &runner, &input, (writer, out), args.t0_ns, None, &mut || false)
 }
 
 /// A logger attached by hand (`testbed log`): an observer on the bounded copy, so one that
@@ -97,11 +97,19 @@ pub fn run(config: &Config, args: &LoggerArgs) -> Result<()> {
 /// gets one row per gap (the last estimate index before it, and how many are missing).
 pub fn attach(config: &Config, domain: &str, out: &Path) -> Result<()> {
     let runner = Runner::new(channel::node("logger")?)?;
-    let input = channel::observed_estimates(runner.node(), config, domain)?.receiver()?;
+    let channel = channel::observed_estimates(runner.node(), config, domain)?;
+    let input = channel.receiver()?;
     let mut gaps_file = out.as_os_str().to_owned();
     gaps_file.push(".gaps.csv");
     let writer = RunWriter::create(out)?;
-    log(config, &runner, &input, (writer, out), None, Some(Path::new(&gaps_file)))
+    let _tick = runner.waitset.attach_interval(std::time::Duration::from_secs(1))?;
+    let mut ended = crate::observer::PipelineEnd::new(&channel);
+    let gaps = Some(Path::new(&gaps_file));
+    log(config, &runner, &input, (writer, out), None, gaps, &mut || ended.check())?;
+    if let Some(why) = ended.why() {
+        tracing::info!("{why}: the logger stops");
+    }
+    Ok(())
 }
 
 fn log(
@@ -111,6 +119,7 @@ fn log(
     (mut writer, out): (RunWriter, &Path),
     t0_ns: Option<u64>,
     gaps_file: Option<&Path>,
+    ended: &mut dyn FnMut() -> bool,
 ) -> Result<()> {
     let _input = runner.waitset.attach_notification(&input.listener)?;
     let mut gaps = Gaps::default();
@@ -134,7 +143,7 @@ fn log(
             writer.write(&row(config, e, t0_ns))?;
             rows += 1;
         }
-        if woke == Woke::Stop {
+        if woke == Woke::Stop || ended() {
             break;
         }
     }

@@ -15,8 +15,11 @@ use crate::runner::{Runner, Woke};
 pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
     let mut rec = Recorder::create(out)?;
     let runner = Runner::new(channel::node("record")?)?;
-    let input = channel::frames(runner.node(), config, domain)?.receiver()?;
+    let frames = channel::frames(runner.node(), config, domain)?;
+    let input = frames.receiver()?;
     let _input = runner.waitset.attach_notification(&input.listener)?;
+    let _tick = runner.waitset.attach_interval(std::time::Duration::from_secs(1))?;
+    let mut ended = crate::observer::PipelineEnd::new(&frames);
     let mut last: Option<u64> = None;
     let mut missed = 0u64;
     tracing::info!("recording {} into {}", input.name(), out.display());
@@ -38,6 +41,12 @@ pub fn run(config: &Config, domain: &str, out: &Path) -> Result<()> {
             rec.write(&h, sample.payload())?;
         }
         if woke == Woke::Stop {
+            break;
+        }
+        if ended.check() {
+            if let Some(why) = ended.why() {
+                tracing::info!("{why}: the recorder stops");
+            }
             break;
         }
     }

@@ -295,24 +295,26 @@ pub fn terms(config: &Config) -> Result<Vec<Term>, crate::StageError> {
             });
         }
         None => {
-            let angles = g.angle_sigma_deg.to_radians() * 3f64.sqrt();
+            let angle = g.angle_sigma_deg.to_radians();
             out.push(Term {
                 source: "rig angles by hand: attitude".into(),
-                sigma: angles,
+                // The camera's mounting (three axes) and the rail's direction (two), which
+                // the camera's axes follow.
+                sigma: angle * 5f64.sqrt(),
                 near: None,
                 enters: Enters::GeometryAttitude,
                 how: format!(
-                    "stage.geometry.angle_sigma_deg = {} per axis, all three (the camera's \
-                     mounting, the rail's and the table's axes; not in the position total)",
+                    "stage.geometry.angle_sigma_deg = {} per axis: the mounting's three and the \
+                     rail's two (not in the position total)",
                     g.angle_sigma_deg
                 ),
             });
             out.push(Term {
-                source: "rig angles by hand: lateral at the farthest station".into(),
-                sigma: angles * far,
-                near: Some(angles * near),
+                source: "rail direction by hand: lateral at the farthest station".into(),
+                sigma: angle * 2f64.sqrt() * far,
+                near: Some(angle * 2f64.sqrt() * near),
                 enters: Enters::GeometryPosition,
-                how: format!("the same angles x {far} m"),
+                how: format!("its two angles x {far} m"),
             });
             out.push(Term {
                 source: "mount offset".into(),

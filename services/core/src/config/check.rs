@@ -793,13 +793,8 @@ impl NaturalConfig {
 
 impl IpcConfig {
     fn check(&self, v: &mut Validator) {
-        let fit = |ch: char| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-';
-        if self.domain.is_empty() || !self.domain.chars().all(fit) {
-            v.push(
-                "domain",
-                &self.domain,
-                "use letters, digits, '_' or '-' (it becomes part of a service name)",
-            );
+        if let Some(why) = super::domain_problem(&self.domain, super::MAX_DOMAIN_LEN) {
+            v.push("domain", &self.domain, &why);
         }
         v.range("frame_buffers", self.frame_buffers, 1.0, 64.0);
         v.range("observation_buffers", self.observation_buffers, 1.0, 1024.0);

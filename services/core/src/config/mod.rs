@@ -969,6 +969,44 @@ pub enum ConfigError {
     Invalid { file: PathBuf, problems: Vec<Problem> },
 }
 
+/// The longest domain a person or the config names: it names the services
+/// (`testbed/<domain>/...`) and a lock file, and the tools add suffixes of their own (a
+/// Monte Carlo's `-mc7`, a calibration's `-calibrate-<pid>`), up to `MAX_DOMAIN_LEN * 2`.
+pub const MAX_DOMAIN_LEN: usize = 48;
+
+/// Why `domain` cannot name a pipeline, if it cannot: it becomes part of every service's name
+/// and of a file name, so only ASCII letters, digits, '_' and '-', 1 to `max` of them.
+pub fn domain_problem(domain: &str, max: usize) -> Option<String> {
+    let fit = |ch: char| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-';
+    if domain.is_empty() || domain.len() > max || !domain.chars().all(fit) {
+        Some(format!(
+            "use 1 to {max} ASCII letters, digits, '_' or '-' (it becomes part of a service name \
+             and a file name)"
+        ))
+    } else {
+        None
+    }
+}
+
+/// A parser's message for a person: without the path it already names (the error prints it),
+/// and short. A quote left open swallows the rest of the file into one value, which the
+/// message would quote whole: it keeps the start and the end (where the line is), and says so.
+fn parse_message(path: &str, message: &str) -> String {
+    let message = message.strip_prefix(&format!("{path}: ")).unwrap_or(message);
+    const KEEP: usize = 100;
+    let chars: Vec<char> = message.chars().collect();
+    if chars.len() <= 3 * KEEP {
+        return message.to_string();
+    }
+    let head: String = chars[..KEEP].iter().collect();
+    let tail: String = chars[chars.len() - KEEP..].iter().collect();
+    format!(
+        "{head} [... {} characters ...] {tail} (a value that long usually means a quote left \
+         open: look at the line named)",
+        chars.len() - 2 * KEEP
+    )
+}
+
 impl ConfigError {
     pub fn problems(&self) -> &[Problem] {
         match self {
@@ -999,11 +1037,9 @@ impl Config {
         let de = serde_yaml_ng::Deserializer::from_str(text);
         let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
             let path = e.path().to_string();
-            ConfigError::Parse {
-                file: file.to_owned(),
-                path: if path == "." { "(document)".into() } else { path },
-                message: e.into_inner().to_string(),
-            }
+            let path = if path == "." { "(document)".into() } else { path };
+            let message = parse_message(&path, &e.into_inner().to_string());
+            ConfigError::Parse { file: file.to_owned(), path, message }
         })?;
         let mut v = Validator::default();
         config.check(&mut v);
