@@ -86,6 +86,9 @@ pub fn run(config_path: &Path, config: &Config, args: &RigArgs) -> Result<()> {
     if args.frames == 0 {
         bail!("--frames 0: at least one frame per view");
     }
+    if args.write {
+        check_writable(config_path, config)?;
+    }
     let plan = plan(config, args)?;
     let (moves_s, frames_s) = rig_seconds(config, &plan, args.frames);
     println!(
@@ -860,14 +863,19 @@ fn vec3(a: [f64; 3], digits: usize) -> String {
 /// (The fixed part is fitted apart so that it does not inflate the slope, and left out: at
 /// the pose it cancels, `pose_repeat_probe`.)
 fn write_repeat_bias(path: &Path, now: &RepeatNoiseConfig, bias: RepeatedBias) -> Result<()> {
-    let value = format!(
-        "{{ enabled: {}, white_px: {}, bias_px_per_m: {:.4}, marker_shared: {} }}",
-        now.enabled, now.white_px, bias.bias_px_per_m, now.marker_shared
-    );
+    let value = repeat_bias_value(now, bias.bias_px_per_m);
     edit::set_in_place(path, &[("estimator.repeat_noise", value)]).map_err(|e| anyhow!("{e}"))
 }
 
-fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Result<()> {
+fn repeat_bias_value(now: &RepeatNoiseConfig, bias_px_per_m: f64) -> String {
+    format!(
+        "{{ enabled: {}, white_px: {}, bias_px_per_m: {bias_px_per_m:.4}, marker_shared: {} }}",
+        now.enabled, now.white_px, now.marker_shared
+    )
+}
+
+/// The config keys a calibration writes: the fitted geometry and its record.
+fn geometry_keys(g: &StageGeometry, record: &RigCalibration) -> Vec<(&'static str, String)> {
     let [near, far] = record.station_position_sigma_m.unwrap_or([record.position_sigma_m; 2]);
     let calibrated = format!(
         "{{ at: \"{}\", views: \"{}\", position_sigma_m: {:.3e}, attitude_sigma_deg: {:.3e}, rms_px: {:.4}, station_position_sigma_m: [{near:.3e}, {far:.3e}], station_attitude_sigma_deg: {:.3e} }}",
@@ -878,29 +886,60 @@ fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Re
         record.rms_px,
         record.station_attitude_sigma_deg.unwrap_or(record.attitude_sigma_deg)
     );
-    edit::set_in_place(
-        path,
-        &[
-            ("stage.geometry.rail_axis", vec3(g.rail_axis, 9)),
-            ("stage.geometry.rail_zero_m", format!("{:.7}", g.rail_zero_m)),
-            ("stage.geometry.mount_offset_m", vec3(g.mount_offset_m, 7)),
-            ("stage.geometry.mount_rotation_deg", vec3(g.mount_rotation_deg, 5)),
-            ("stage.geometry.turntable_axis", vec3(g.turntable_axis, 9)),
-            ("stage.geometry.turntable_pivot_m", vec3(g.turntable_pivot_m, 7)),
-            (
-                "stage.geometry.turntable_error_deg",
-                format!("[{:.6}, {:.6}]", g.turntable_error_deg[0], g.turntable_error_deg[1]),
-            ),
-            ("stage.geometry.calibrated", calibrated),
-        ],
-    )
-    .map_err(|e| match e {
+    vec![
+        ("stage.geometry.rail_axis", vec3(g.rail_axis, 9)),
+        ("stage.geometry.rail_zero_m", format!("{:.7}", g.rail_zero_m)),
+        ("stage.geometry.mount_offset_m", vec3(g.mount_offset_m, 7)),
+        ("stage.geometry.mount_rotation_deg", vec3(g.mount_rotation_deg, 5)),
+        ("stage.geometry.turntable_axis", vec3(g.turntable_axis, 9)),
+        ("stage.geometry.turntable_pivot_m", vec3(g.turntable_pivot_m, 7)),
+        (
+            "stage.geometry.turntable_error_deg",
+            format!("[{:.6}, {:.6}]", g.turntable_error_deg[0], g.turntable_error_deg[1]),
+        ),
+        ("stage.geometry.calibrated", calibrated),
+    ]
+}
+
+/// Before a calibration that will `--write`: the edit it will make, tried now on the file
+/// with the values it has, so a file the edit cannot take is refused before the sweep.
+fn check_writable(path: &Path, config: &Config) -> Result<()> {
+    let record = RigCalibration {
+        at: "now".into(),
+        views: "here".into(),
+        position_sigma_m: 1e-5,
+        attitude_sigma_deg: 1e-3,
+        rms_px: 0.1,
+        station_position_sigma_m: Some([1e-5, 1e-5]),
+        station_attitude_sigma_deg: Some(1e-3),
+    };
+    let mut keys = geometry_keys(&config.stage.geometry, &record);
+    keys.push(("estimator.repeat_noise", repeat_bias_value(&config.estimator.repeat_noise, 0.1)));
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let keys: Vec<(&str, String)> = keys.iter().map(|(k, v)| (*k, v.clone())).collect();
+    edit::check_edit(&text, path, &keys).map_err(|e| {
+        anyhow!(
+            "--write: {}: {e}; refused before the sweep (nothing was calibrated)",
+            path.display()
+        )
+    })?;
+    Ok(())
+}
+
+fn write_geometry(path: &Path, g: &StageGeometry, record: &RigCalibration) -> Result<()> {
+    let keys = geometry_keys(g, record);
+    edit::set_in_place(path, &keys).map_err(|e| match e {
         // A config from before the record existed has no line to put it on.
         edit::EditError::Missing { .. } => anyhow!(
             "{e}: add `turntable_error_deg: [0.0, 0.0]` and `calibrated: null` under \
              stage.geometry (the shipped config.yaml has both) and run again with --from {}",
             record.views
         ),
-        e => anyhow!("{e}"),
+        e => anyhow!(
+            "{e}; the fit is kept in {}/calibration.json: fix the file and run again with --from {}",
+            record.views,
+            record.views
+        ),
     })
 }

@@ -111,6 +111,12 @@ impl Progress {
         self.kept.values().flatten().filter(|e| !written.contains(&e.header.seq)).copied().collect()
     }
 
+    /// The frame numbers of the estimates this invocation received for an attempt not yet
+    /// complete.
+    pub fn estimated_seqs(&self, station: u32, attempt: u32) -> std::collections::BTreeSet<u64> {
+        self.kept.get(&(station, attempt)).into_iter().flatten().map(|e| e.header.seq).collect()
+    }
+
     /// Estimates received so far for `station`'s `attempt`.
     pub fn received(&self, station: u32, attempt: u32) -> u64 {
         self.find(station, attempt).map_or(0, |a| a.estimates)
@@ -143,14 +149,50 @@ impl Progress {
     /// The progress of a run to resume, reconciled with what its run.csv holds: attempts its
     /// supervisor died in are `Interrupted`, the frame numbers and attempt numbers go on after
     /// every row in the file (even rows written after the file was last saved). Without a
-    /// progress.json (a supervisor that died before its first station) it starts from the rows.
-    pub fn for_resume(dir: &Path, rows: &[RunRow], now_ns: u64) -> Result<(Self, Vec<String>)> {
+    /// progress.json (a supervisor that died before its first station, or a file lost) the
+    /// attempts come from the rows: one with all `frames` rows is complete, said in a note.
+    pub fn for_resume(
+        dir: &Path,
+        rows: &[RunRow],
+        frames: u32,
+        now_ns: u64,
+    ) -> Result<(Self, Vec<String>)> {
         let path = dir.join(FILE);
         let mut notes = Vec::new();
         let mut p = match std::fs::read_to_string(&path) {
-            Ok(text) => serde_json::from_str::<Progress>(&text)
-                .with_context(|| format!("{}: not a run's progress", path.display()))?,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Progress::new(now_ns),
+            Ok(text) => serde_json::from_str::<Progress>(&text).with_context(|| {
+                format!(
+                    "{}: not a run's progress (empty, cut short or edited): the resume is \
+                     refused and the run left as it was; delete the file to rebuild the \
+                     progress from run.csv",
+                    path.display()
+                )
+            })?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                let mut p = Progress::new(now_ns);
+                let complete: Vec<(u32, u32)> = by_attempt(rows)
+                    .into_iter()
+                    .filter(|(_, n)| *n == frames as u64)
+                    .map(|(k, _)| k)
+                    .collect();
+                for &(station, attempt) in &complete {
+                    p.attempts.push(Attempt {
+                        station,
+                        attempt,
+                        estimates: frames as u64,
+                        outcome: Outcome::Complete,
+                    });
+                }
+                if !rows.is_empty() {
+                    notes.push(format!(
+                        "{} was missing: the attempts were taken from run.csv ({} complete, \
+                         with all {frames} rows; any other is redone)",
+                        path.display(),
+                        complete.len()
+                    ));
+                }
+                p
+            }
             Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
         };
         for a in &mut p.attempts {
@@ -315,7 +357,7 @@ mod tests {
         p.save(tmp.path()).unwrap();
         // Rows written after the save: station 1's first attempt went on to frame 31.
         let rows: Vec<RunRow> = (0..32).map(|s| row(s, (s >= 20) as u32, 1)).collect();
-        let (r, notes) = Progress::for_resume(tmp.path(), &rows, 5_000).unwrap();
+        let (r, notes) = Progress::for_resume(tmp.path(), &rows, 20, 5_000).unwrap();
         assert!(notes.is_empty());
         assert_eq!(r.next_seq, 32);
         assert!(r.is_done(0) && !r.is_done(1));
@@ -323,11 +365,20 @@ mod tests {
         let mut r = r;
         assert_eq!(r.begin(1), 2);
         // The machine rebooted: the clock is behind the run's origin.
-        let (r, notes) = Progress::for_resume(tmp.path(), &rows, 10).unwrap();
+        let (r, notes) = Progress::for_resume(tmp.path(), &rows, 20, 10).unwrap();
         assert_eq!((r.t0_ns, notes.len()), (10, 1));
-        // No progress.json: everything from the rows.
+        // No progress.json: everything from the rows, an attempt with all its rows complete
+        // (station 0's 20), the other redone, and a note that says so.
         let empty = tempfile::tempdir().unwrap();
-        let (r, _) = Progress::for_resume(empty.path(), &rows[..5], 7).unwrap();
-        assert_eq!((r.next_seq, r.attempts.len(), r.t0_ns), (5, 1, 7));
+        let (r, notes) = Progress::for_resume(empty.path(), &rows, 20, 7).unwrap();
+        assert_eq!((r.next_seq, r.attempts.len(), r.t0_ns), (32, 2, 7));
+        assert!(r.is_done(0) && !r.is_done(1), "{:?}", r.attempts);
+        assert!(notes[0].contains("1 complete"), "{notes:?}");
+        // A progress.json that is not one is refused, naming it.
+        for bad in ["", "{\"t0_ns\": 1", "[1, 2]"] {
+            std::fs::write(tmp.path().join(FILE), bad).unwrap();
+            let e = Progress::for_resume(tmp.path(), &rows, 20, 7).unwrap_err();
+            assert!(format!("{e:#}").contains("not a run's progress"), "{e:#}");
+        }
     }
 }

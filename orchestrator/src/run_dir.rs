@@ -155,18 +155,26 @@ impl RunDir {
     /// Reopen a run that did not finish, for this process to continue it: one whose writer is
     /// gone (it is marked `aborted` first if it still said `running`) or that failed. A run
     /// that finished `ok`, or whose writer still runs, is refused.
-    pub fn reopen(path: &Path) -> Result<Self> {
+    /// Whether the run in `path` can be resumed, read only: a refused resume must leave the
+    /// run's record as it was (only a supervisor writes a run's status).
+    pub fn check_resumable(path: &Path) -> Result<()> {
         if let Some(warning) = mark_if_aborted(path)? {
             eprintln!("warning: {warning}");
         }
-        let mut m = RunDir::read_manifest(path)?;
+        let m = RunDir::read_manifest(path)?;
         match m.status.as_str() {
             "ok" => bail!("{}: the run finished (status ok): nothing to resume", path.display()),
             "running" => {
                 bail!("{}: the run is still running (pid {}): stop it first", path.display(), m.pid)
             }
-            _ => {}
+            _ => Ok(()),
         }
+    }
+
+    /// The run in `path` taken over by this process to resume it (`check_resumable` first).
+    pub fn reopen(path: &Path) -> Result<Self> {
+        RunDir::check_resumable(path)?;
+        let mut m = RunDir::read_manifest(path)?;
         m.previous.push(Invocation {
             testbed_version: std::mem::take(&mut m.testbed_version),
             git_revision: std::mem::take(&mut m.git_revision),

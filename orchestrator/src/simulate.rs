@@ -140,6 +140,12 @@ impl RunArgs {
             }
         }
         let input = self.input();
+        if let Input::Frames { source: FrameSource::Replay, replay: Some(dir) } = &input {
+            let (w, h) = (config.camera.width_px, config.camera.height_px);
+            let rows = testbed_pipeline::frames_dir::check(dir, w, h)
+                .with_context(|| format!("--replay {}: refused before the run", dir.display()))?;
+            println!("--replay {}: {} frames checked", dir.display(), rows.len());
+        }
         if let Input::Frames { source: FrameSource::Rpicam, .. } = input {
             // The Camera Module at another lens position or mode than its intrinsics: refused.
             match config.check_lens_lock() {

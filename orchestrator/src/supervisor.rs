@@ -75,17 +75,38 @@ pub mod deadline {
         deadline.saturating_duration_since(now).min(tick)
     }
 
-    /// Frames to take again at a station with `got` of `n` estimates, when capture finished at
-    /// `capture_done` and the rest has had `grace` to arrive since; `None` while waiting.
-    pub fn retake(
-        got: u32,
-        n: u32,
+    /// The frames of a station to take again: of those `requested`, the ones no estimate came
+    /// for although a later frame's did (frames go through the pipeline in order, and the
+    /// frames channel drops its oldest: these were dropped, and will never come); and once
+    /// the station has `settled` (capture done, no daemon paused, and nothing arrived for a
+    /// while since), the rest still missing. What is still on its way is never taken twice,
+    /// so a station gets exactly its frames.
+    pub fn dropped(
+        requested: &[u64],
+        estimated: &std::collections::BTreeSet<u64>,
+        settled: bool,
+    ) -> Vec<u64> {
+        let last = estimated.iter().next_back().copied();
+        requested
+            .iter()
+            .copied()
+            .filter(|s| !estimated.contains(s) && (settled || last.is_some_and(|l| *s < l)))
+            .collect()
+    }
+
+    /// Whether a station's wait has settled at `now`: capture finished, no daemon is paused,
+    /// and `grace` has passed since the later of capture's end and the last change (an
+    /// estimate arriving, a pause ending).
+    pub fn settled(
         capture_done: Option<Instant>,
+        last_change: Instant,
+        paused: bool,
         now: Instant,
         grace: Duration,
-    ) -> Option<u32> {
-        let done = capture_done?;
-        (got < n && now.saturating_duration_since(done) > grace).then(|| n - got)
+    ) -> bool {
+        capture_done.is_some_and(|done| {
+            !paused && now.saturating_duration_since(done.max(last_change)) > grace
+        })
     }
 
     /// A nap that overslept by more than this was a pause of the supervisor (Ctrl-Z, SIGSTOP)
@@ -444,18 +465,24 @@ pub fn resume(config: &Config, dir: &Path, opts: &PipelineOptions) -> Result<()>
     }
     attended(config, opts)?;
     let _owner = preflight(config, opts)?;
-    let mut dir = RunDir::reopen(dir)?;
-    let csv = dir.path.join("run.csv");
+    // Everything that could refuse the resume is read first: a refused resume writes nothing.
+    RunDir::check_resumable(dir)?;
+    let csv = dir.join("run.csv");
     let rows = match csv.exists() {
         true => {
+            // A run stopped before its first row (or before its logger wrote the header)
+            // resumes from its start.
             testbed_analysis::read::read_run_csv(&csv).map(|d| d.rows).or_else(|e| match e {
-                testbed_analysis::read::ReadError::NoRows { .. } => Ok(vec![]),
+                testbed_analysis::read::ReadError::NoRows { .. }
+                | testbed_analysis::read::ReadError::Empty { .. } => Ok(vec![]),
                 e => Err(e),
             })?
         }
         false => vec![],
     };
-    let (progress, notes) = Progress::for_resume(&dir.path, &rows, monotonic_ns())?;
+    let (progress, notes) =
+        Progress::for_resume(dir, &rows, config.run.frames_per_station, monotonic_ns())?;
+    let mut dir = RunDir::reopen(dir)?;
     let done = stations(config).iter().filter(|s| progress.is_done(s.index)).count();
     println!(
         "resuming {}: {done} of {} stations done, {} rows in run.csv",
@@ -1169,14 +1196,17 @@ impl Sweep<'_> {
                 logs.join("stage.log").display()
             );
         }
-        let capture = |progress: &mut Progress, frames: u32| CaptureCommand {
-            station: st.index,
-            frames,
-            attempt,
-            first_seq: progress.take_seqs(frames),
+        let mut requested: Vec<u64> = Vec::new();
+        let capture = |progress: &mut Progress, requested: &mut Vec<u64>, frames: u32| {
+            let first_seq = progress.take_seqs(frames);
+            requested.extend(first_seq..first_seq + frames as u64);
+            CaptureCommand { station: st.index, frames, attempt, first_seq }
         };
-        let mut pending = Some(ports.capture.send(capture(progress, n))?);
+        let mut pending = Some(ports.capture.send(capture(progress, &mut requested, n))?);
         let mut capture_done: Option<Instant> = None;
+        let mut last_change = Instant::now();
+        let mut taken_again: std::collections::BTreeSet<u64> = Default::default();
+        let mut owed = 0u32;
         let mut rounds = 0;
         let by = deadline::station(
             Instant::now(),
@@ -1189,6 +1219,9 @@ impl Sweep<'_> {
         let mut shown = 0;
         let waited = ports.wait_for(children, progress, &what, by, |p, progress, paused| {
             let got = progress.received(st.index, attempt) as u32;
+            if got > shown || paused {
+                last_change = Instant::now();
+            }
             if got > shown {
                 bar.inc((got - shown) as u64);
                 shown = got;
@@ -1214,11 +1247,17 @@ impl Sweep<'_> {
                 return Ok(Some(()));
             }
             // Frames a late detector dropped (the frames channel keeps the newest) are never
-            // estimated: once capture is done and the rest has had time to arrive, take that
-            // many again, unless a daemon is paused (its frames are still coming).
-            if let Some(more) = deadline::retake(got, n, capture_done, Instant::now(), RETAKE_AFTER)
-                .filter(|_| !paused)
-            {
+            // estimated: take exactly those again, as many as were dropped.
+            let estimated = progress.estimated_seqs(st.index, attempt);
+            let settled =
+                deadline::settled(capture_done, last_change, paused, Instant::now(), RETAKE_AFTER);
+            let lost: Vec<u64> = deadline::dropped(&requested, &estimated, settled)
+                .into_iter()
+                .filter(|s| !taken_again.contains(s))
+                .collect();
+            if !lost.is_empty() {
+                let more = lost.len() as u32;
+                taken_again.extend(lost);
                 rounds += 1;
                 if rounds > MAX_RETAKES {
                     bail!(
@@ -1233,8 +1272,13 @@ impl Sweep<'_> {
                     st.index
                 );
                 retaken.push((st.index, more));
-                pending = Some(p.capture.send(capture(progress, more))?);
+                owed += more;
+            }
+            // Frames owed go out once capture has replied to the last request.
+            if owed > 0 && pending.is_none() {
+                pending = Some(p.capture.send(capture(progress, &mut requested, owed))?);
                 capture_done = None;
+                owed = 0;
             }
             Ok(None)
         });
@@ -1244,11 +1288,22 @@ impl Sweep<'_> {
             Some(CaptureFailed(code)) => {
                 std::thread::sleep(Duration::from_millis(300));
                 children.check()?;
+                let log = logs.join("capture.log");
+                // The cause, from the log's last error line: not only where to look.
+                let cause = std::fs::read_to_string(&log)
+                    .ok()
+                    .and_then(|t| {
+                        t.lines()
+                            .rev()
+                            .find(|l| l.contains("ERROR"))
+                            .map(|l| l.split_once("ERROR").map_or(l, |(_, m)| m).trim().to_string())
+                    })
+                    .map_or(String::new(), |c| format!(": {c}"));
                 bail!(
-                    "station {}: capture failed ({}); see {}",
+                    "station {}: capture failed ({}){cause}; see {}",
                     st.index,
                     reply_meaning(*code),
-                    logs.join("capture.log").display()
+                    log.display()
                 )
             }
             None => Err(e.context(format!(
@@ -1290,13 +1345,33 @@ mod tests {
     }
 
     #[test]
-    fn dropped_frames_are_taken_again_only_after_capture_is_done_and_the_grace_has_passed() {
+    fn dropped_frames_are_those_a_later_frame_overtook_and_the_rest_once_settled() {
+        let requested: Vec<u64> = (10..22).collect();
+        // Frames 10..14 estimated, 15..17 dropped while detect was paused, 18..21 in the
+        // frames channel's four buffers: only 15..17 are known lost once 18 comes.
+        let seen = |s: &[u64]| s.iter().copied().collect::<std::collections::BTreeSet<u64>>();
+        assert!(dropped(&requested, &seen(&[10, 11, 12, 13, 14]), false).is_empty());
+        assert_eq!(dropped(&requested, &seen(&[10, 11, 12, 13, 14, 18]), false), [15, 16, 17]);
+        // The buffered ones are still on their way: not taken again until settled.
+        assert_eq!(
+            dropped(&requested, &seen(&[10, 11, 12, 13, 14, 18]), true),
+            [15, 16, 17, 19, 20, 21]
+        );
+        assert!(dropped(&requested, &seen(&requested), true).is_empty());
+    }
+
+    #[test]
+    fn a_station_settles_a_grace_after_capture_and_after_the_last_change() {
         let t0 = Instant::now();
         let g = Duration::from_secs(2);
-        assert_eq!(retake(17, 20, None, t0 + Duration::from_secs(9), g), None);
-        assert_eq!(retake(17, 20, Some(t0), t0 + g, g), None);
-        assert_eq!(retake(17, 20, Some(t0), t0 + g + Duration::from_millis(1), g), Some(3));
-        assert_eq!(retake(20, 20, Some(t0), t0 + Duration::from_secs(9), g), None);
+        let later = |s: u64| t0 + Duration::from_secs(s);
+        assert!(!settled(None, t0, false, later(9), g));
+        assert!(!settled(Some(t0), t0, false, t0 + g, g));
+        assert!(settled(Some(t0), t0, false, t0 + g + Duration::from_millis(1), g));
+        // A daemon paused: never settled; resumed at 10 s: the grace starts again there.
+        assert!(!settled(Some(t0), later(1), true, later(9), g));
+        assert!(!settled(Some(t0), later(10), false, later(11), g));
+        assert!(settled(Some(t0), later(10), false, later(13), g));
     }
 
     #[test]

@@ -387,14 +387,21 @@ impl RunWriter {
         Ok(RunWriter { file, w: csv::Writer::from_writer(f) })
     }
 
-    /// Continue an existing `run.csv` (a restarted logger, a resumed run): rows are appended
-    /// without a second header. A last line a crash cut off (no newline) was never a row: it
+    /// Continue a `run.csv` (a restarted logger, a resumed run): rows are appended without a
+    /// second header; a file that is empty or missing (a run stopped before its first row)
+    /// gets the header first. A last line a crash cut off (no newline) was never a row: it
     /// is cut away, and the number of bytes removed is returned so the caller can say so.
     pub fn append(path: &std::path::Path) -> Result<(Self, u64), RecordError> {
         use std::io::{Read, Seek, SeekFrom};
         let file = path.display().to_string();
         let io = |err| RecordError::Io { file: file.clone(), err };
-        let mut f = std::fs::OpenOptions::new().read(true).write(true).open(path).map_err(io)?;
+        let mut f = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(path)
+            .map_err(io)?;
         let mut text = Vec::new();
         f.read_to_end(&mut text).map_err(io)?;
         let complete = text.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);

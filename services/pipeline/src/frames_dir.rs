@@ -150,6 +150,19 @@ pub fn read_index(dir: &Path, width: u32, height: u32) -> Result<Vec<IndexRow>> 
     Ok(rows)
 }
 
+/// A frames directory checked whole before a replay starts: its index (every row the camera's
+/// size, every file there) and every PNG decoded (its size and its data), so a bad frame is
+/// refused, named and with its cause, before the first station rather than at its own.
+pub fn check(dir: &Path, width: u32, height: u32) -> Result<Vec<IndexRow>> {
+    let rows = read_index(dir, width, height)?;
+    let mut scratch = vec![0u8; width as usize * height as usize];
+    for row in &rows {
+        read_png_into(&dir.join(&row.file), width, height, &mut scratch)
+            .with_context(|| format!("{}: frame {}", dir.join(INDEX).display(), row.seq))?;
+    }
+    Ok(rows)
+}
+
 /// Writes a frames directory; it must not exist (a recording is never overwritten). Every
 /// index row is flushed as it is written.
 pub struct Recorder {

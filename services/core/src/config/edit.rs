@@ -14,8 +14,8 @@ pub enum EditError {
     Read { file: String, err: std::io::Error },
     #[error("{file}: no key {path} to replace (a key is its whole path, as nested in the file)")]
     Missing { file: String, path: String },
-    #[error("the edited file would be invalid")]
-    Invalid(#[from] ConfigError),
+    #[error("setting {keys} would leave the file invalid: {err}")]
+    Invalid { keys: String, err: ConfigError },
     #[error("writing {file}: {err}")]
     Write { file: String, err: std::io::Error },
 }
@@ -50,7 +50,9 @@ pub fn with_values(text: &str, keys: &[(&str, String)]) -> Result<String, String
 }
 
 /// How many of `lines` belong to a block under a key indented `indent`: up to the first line
-/// indented no deeper (blank lines and comments before it stay outside the block).
+/// indented no deeper (blank lines and comments before it stay outside the block), a block
+/// sequence's items included where they stand at the key's own indentation (`key:` then
+/// `- 1.0` below it, as many YAML writers put them).
 fn block_len(lines: &[String], indent: usize) -> usize {
     let mut len = 0;
     for (k, line) in lines.iter().enumerate() {
@@ -58,7 +60,9 @@ fn block_len(lines: &[String], indent: usize) -> usize {
         if trimmed.is_empty() || trimmed.starts_with('#') {
             continue;
         }
-        if line.len() - trimmed.len() <= indent {
+        let at = line.len() - trimmed.len();
+        let item = trimmed == "-" || trimmed.starts_with("- ");
+        if at < indent || (at == indent && !item) {
             break;
         }
         len = k + 1;
@@ -147,15 +151,45 @@ pub fn set_in_place(path: &Path, keys: &[(&str, String)]) -> Result<(), EditErro
     let file = path.display().to_string();
     let text =
         std::fs::read_to_string(path).map_err(|err| EditError::Read { file: file.clone(), err })?;
-    let out =
-        with_values(&text, keys).map_err(|path| EditError::Missing { file: file.clone(), path })?;
-    Config::parse(&out, path)?;
+    let out = check_edit(&text, path, keys)?;
     std::fs::write(path, out).map_err(|err| EditError::Write { file, err })
+}
+
+/// `text` (of the file `path`) with `keys` set, checked to be a valid config: what
+/// `set_in_place` would write. A tool that will write values it has yet to compute checks
+/// the edit first with the values there are now.
+pub fn check_edit(text: &str, path: &Path, keys: &[(&str, String)]) -> Result<String, EditError> {
+    let file = path.display().to_string();
+    let out = with_values(text, keys).map_err(|path| EditError::Missing { file, path })?;
+    Config::parse(&out, path).map_err(|err| EditError::Invalid {
+        keys: keys.iter().map(|(k, _)| *k).collect::<Vec<_>>().join(", "),
+        err,
+    })?;
+    Ok(out)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A file another YAML tool wrote: block sequences, their items at the key's indentation
+    /// or deeper, no comments.
+    #[test]
+    fn a_block_sequence_is_replaced_with_its_items_at_any_indentation() {
+        let text = "stage:\n  geometry:\n    rail_axis:\n    - 1.0\n    - 0.0\n    rail_zero_m: 0.65\n    up:\n      - 0\n      - 1\n    mount: [0, 0]\n";
+        let out = with_values(
+            text,
+            &[
+                ("stage.geometry.rail_axis", "[0.9, 0.1]".into()),
+                ("stage.geometry.up", "[1, 0]".into()),
+            ],
+        )
+        .unwrap();
+        assert_eq!(
+            out,
+            "stage:\n  geometry:\n    rail_axis: [0.9, 0.1]\n    rail_zero_m: 0.65\n    up: [1, 0]\n    mount: [0, 0]\n"
+        );
+    }
 
     #[test]
     fn only_the_value_changes_and_the_comment_keeps_its_column() {
@@ -245,7 +279,7 @@ mod shipped {
         assert_eq!(Config::load(&path).unwrap().estimator.sigma_pixel, 0.1234);
         // An edit that would make the file invalid leaves it alone.
         let e = set_in_place(&path, &[("estimator.sigma_pixel", "-1".into())]).unwrap_err();
-        assert!(matches!(e, EditError::Invalid(_)), "{e}");
+        assert!(matches!(e, EditError::Invalid { .. }), "{e}");
         assert_eq!(std::fs::read_to_string(&path).unwrap(), after);
     }
 
