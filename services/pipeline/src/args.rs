@@ -25,7 +25,8 @@ fn daemon_domain(s: &str) -> Result<String, String> {
 fn checked_domain(s: &str, max: usize) -> Result<String, String> {
     match testbed_core::config::domain_problem(s, max) {
         None => Ok(s.to_string()),
-        Some(why) => Err(format!("{s:?}: {why}")),
+        // clap quotes the value itself.
+        Some(why) => Err(why),
     }
 }
 
