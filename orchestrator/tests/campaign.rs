@@ -184,7 +184,7 @@ fn a_bad_frame_in_a_replay_is_refused_before_the_run_naming_it_and_why() {
 #[test]
 fn a_domain_is_a_name_and_its_lock_goes_with_its_owner() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = short_config(tmp.path(), "[0.4]", 2);
+    let config = short_config(tmp.path(), "[0.4]", 3);
     let long = "d".repeat(300);
     for bad in ["a/b", "", "my dom", "..", long.as_str()] {
         let out = tmp.path().join("never");
