@@ -7,8 +7,8 @@ use clap::Args;
 
 use testbed_analysis::read::read_run_csv;
 use testbed_analysis::report;
-use testbed_core::truth::TruthModel;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::truth::TruthModel;
 
 #[derive(Args)]
 pub struct AnalyzeArgs {

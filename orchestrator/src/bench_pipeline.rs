@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde::Serialize;
-use testbed_core::record::STAGES;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::record::STAGES;
 
 #[derive(Args)]
 pub struct PipelineBenchArgs {

@@ -22,7 +22,7 @@ use clap::Args;
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 use testbed_analysis::latency_figures::TransportSeries;
-use testbed_core::record::monotonic_ns;
+use testbed_estimator::record::monotonic_ns;
 use testbed_ipc_types::{names, FrameHeader};
 use testbed_pipeline::channel::{self, Delivery, Spec};
 use testbed_pipeline::runner::{Runner, Woke};

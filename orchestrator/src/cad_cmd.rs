@@ -14,8 +14,8 @@ use clap::Args;
 use testbed_cad::body::{marker_sheet, mesh, scad, surface, SURFACE_STL};
 use testbed_cad::solid::Part;
 use testbed_cad::{carriage, light_arm, turntable};
-use testbed_core::body::Body;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
 
 #[derive(Args)]
 pub struct CadArgs {

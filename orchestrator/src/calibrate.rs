@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
 use testbed_analysis::noise::{PixelNoise, Tracks, MIN_SEEN};
-use testbed_core::config::edit;
-use testbed_core::Config;
+use testbed_config::edit;
+use testbed_config::Config;
 use testbed_ipc_types::*;
 use testbed_pipeline::channel::{self, CommandClient};
 use testbed_pipeline::runner::Runner;
@@ -182,7 +182,7 @@ fn capture(config: &Config, args: &CaptureArgs) -> Result<()> {
     if args.out.exists() {
         bail!("{}: already exists; views are never overwritten", args.out.display());
     }
-    let camera = testbed_core::camera::Camera::from_config(&config.camera);
+    let camera = testbed_scene::camera::Camera::from_config(&config.camera);
     let (w, h) = (camera.width as usize, camera.height as usize);
     let mut charuco = testbed_vision::charuco::Charuco::new(&config.calibration.board)?;
     let min = config.calibration.min_corners as usize;
@@ -345,7 +345,7 @@ fn solve(config_path: &Path, config: &Config, args: &SolveArgs) -> Result<()> {
         config.camera.fx_px, config.camera.fy_px, config.camera.cx_px, config.camera.cy_px
     );
     let lock_file = args.views.join(LOCK_FILE);
-    let lock: Option<testbed_core::config::LensLock> = match std::fs::read_to_string(&lock_file) {
+    let lock: Option<testbed_config::LensLock> = match std::fs::read_to_string(&lock_file) {
         Ok(text) => Some(
             serde_json::from_str(&text)
                 .with_context(|| format!("{}: not a lens lock", lock_file.display()))?,

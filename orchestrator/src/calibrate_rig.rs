@@ -1,7 +1,7 @@
 //! `testbed calibrate rig`: the rig's geometry from the body itself (calibration step 3).
 //! A calibration sweep (rail stations times turntable angles) through a running pipeline's
 //! stage, camera and fiducial detector: at each view the corners of a few frames, averaged per
-//! corner, beside the stage's reading. The fit (`testbed_core::rig_fit`) gives every geometry
+//! corner, beside the stage's reading. The fit (`testbed_scene::rig_fit`) gives every geometry
 //! parameter with its covariance; `--write` puts the fitted geometry and its record
 //! (`stage.geometry.calibrated`, which `stage budget` then uses) into the config file.
 //! `--simulate` runs the same sweep against a simulated pipeline (`testbed up`, the rig as
@@ -18,13 +18,13 @@ use clap::Args;
 use nalgebra::Vector2;
 use serde::Serialize;
 use testbed_analysis::calibration_figures::StationTruth;
-use testbed_core::config::{edit, Mode, RepeatNoiseConfig, RigCalibration, StageGeometry};
-use testbed_core::rig::Rig;
-use testbed_core::rig_fit::{self, Fit, Noise, RepeatedBias, View, PARAMETERS};
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::{edit, Mode, RepeatNoiseConfig, RigCalibration, StageGeometry};
 use testbed_ipc_types::*;
 use testbed_pipeline::channel;
 use testbed_pipeline::runner::Runner;
+use testbed_scene::rig::Rig;
+use testbed_scene::rig_fit::{self, Fit, Noise, RepeatedBias, View, PARAMETERS};
 
 #[derive(Args)]
 pub struct RigArgs {
@@ -154,11 +154,11 @@ fn calibrate(
     };
     let sweep_s = started.elapsed().as_secs_f64();
     write_views(&out.join("views.csv"), &views)?;
-    let body = testbed_core::body::Body::from_config(&config.body)?;
+    let body = testbed_scene::body::Body::from_config(&config.body)?;
     let fit = rig_fit::fit(
         &config.stage.geometry,
-        &testbed_core::camera::Camera::from_config(&config.camera),
-        &testbed_core::landmarks::LandmarkMap::from_body(&body),
+        &testbed_scene::camera::Camera::from_config(&config.camera),
+        &testbed_scene::landmarks::LandmarkMap::from_body(&body),
         noise(config, args),
         &views,
     )?;
@@ -243,10 +243,10 @@ fn monte_carlo(
     // Each parameter's truth in the fit's own terms: the fit of noiseless views of the
     // as-built rig over the same plan (unobserved combinations at their minimum-norm values,
     // as every fit leaves them).
-    let body = testbed_core::body::Body::from_config(&config.body)?;
+    let body = testbed_scene::body::Body::from_config(&config.body)?;
     let (camera, map) = (
-        testbed_core::camera::Camera::from_config(&config.camera),
-        testbed_core::landmarks::LandmarkMap::from_body(&body),
+        testbed_scene::camera::Camera::from_config(&config.camera),
+        testbed_scene::landmarks::LandmarkMap::from_body(&body),
     );
     let exact = rig_fit::projected_views(
         &Rig::from_config(&config.true_geometry()),

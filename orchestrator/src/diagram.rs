@@ -7,8 +7,8 @@ use anyhow::{Context, Result};
 use nalgebra::Vector3;
 use plotters::prelude::*;
 
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::rig::Rig;
 
 const SIZE: (u32, u32) = (1400, 1700);
 /// Chart margins and label areas (px), for the equal-aspect scale.

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::Command;
 
 use anyhow::Result;
-use testbed_core::Config;
+use testbed_config::Config;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Level {

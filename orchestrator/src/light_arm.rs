@@ -6,8 +6,8 @@
 use std::io::{BufRead, Write};
 
 use anyhow::{bail, Result};
-use testbed_core::lighting::Light;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::Light;
 
 /// How many arm settings (azimuth x elevation) the sweep visits.
 pub fn settings(config: &Config) -> usize {

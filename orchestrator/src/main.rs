@@ -24,9 +24,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use testbed_core::body::Body;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
+use testbed_scene::landmarks::LandmarkMap;
 
 #[derive(Parser)]
 #[command(
@@ -228,7 +228,7 @@ fn config_set(path: &Path, assignments: &[String]) -> Result<()> {
             _ => anyhow::bail!("{a:?}: expected SECTION.KEY=VALUE, as in run.frames_per_station=6"),
         })
         .collect::<Result<Vec<_>>>()?;
-    testbed_core::config::edit::set_in_place(path, &keys)?;
+    testbed_config::edit::set_in_place(path, &keys)?;
     println!("{}: set {}", path.display(), assignments.join(", "));
     Ok(())
 }

@@ -11,14 +11,14 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use nalgebra::Vector3;
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::lighting::Light;
-use testbed_core::natural_map::{ByLight, NaturalMap, Provenance};
-use testbed_core::record::RunRow;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::Light;
+use testbed_estimator::record::RunRow;
 use testbed_pipeline::frames_dir::{read_index, read_png_into};
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::natural_map::{ByLight, NaturalMap, Provenance};
+use testbed_scene::rig::Rig;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::map_build::MapBuilder;
 
@@ -43,9 +43,9 @@ fn check_same_body(config: &Config, run_config_path: &Path) -> Result<()> {
         .with_context(|| format!("reading {}", run_config_path.display()))?;
     let v: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text)
         .with_context(|| format!("{}: not YAML", run_config_path.display()))?;
-    let body: testbed_core::config::BodyConfig = serde_yaml_ng::from_value(v["body"].clone())
+    let body: testbed_config::BodyConfig = serde_yaml_ng::from_value(v["body"].clone())
         .with_context(|| format!("{}: body", run_config_path.display()))?;
-    let camera: testbed_core::config::CameraConfig = serde_yaml_ng::from_value(v["camera"].clone())
+    let camera: testbed_config::CameraConfig = serde_yaml_ng::from_value(v["camera"].clone())
         .with_context(|| format!("{}: camera", run_config_path.display()))?;
     let seed = v["simulator"]["render"]["surface_seed"].as_u64();
     if body != config.body

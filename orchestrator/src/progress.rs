@@ -9,7 +9,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use testbed_core::record::RunRow;
+use testbed_estimator::record::RunRow;
 use testbed_ipc_types::PoseEstimate;
 use testbed_pipeline::checkpoint::Checkpoint;
 

@@ -5,10 +5,10 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::landmarks::{visibility, LandmarkMap};
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::landmarks::{visibility, LandmarkMap};
 
 use testbed_sim::scene;
 use testbed_vision::markers::marker_bitmaps;
@@ -114,7 +114,7 @@ pub fn run(config: &Config, args: &RenderArgs) -> Result<()> {
             config.simulator.max_incidence_deg.to_radians(),
             0.0,
         );
-        visible += (vis == testbed_core::landmarks::Visibility::Visible) as usize;
+        visible += (vis == testbed_scene::landmarks::Visibility::Visible) as usize;
         let (u, v) = pixel.map_or((String::new(), String::new()), |p| {
             (format!("{:.4}", p.x), format!("{:.4}", p.y))
         });

@@ -27,7 +27,7 @@ struct Manifest {
     /// The rig calibration the truth's geometry comes from (`stage.geometry.calibrated`);
     /// null: the geometry was measured by hand.
     #[serde(default)]
-    geometry_calibration: Option<testbed_core::config::RigCalibration>,
+    geometry_calibration: Option<testbed_config::RigCalibration>,
     /// The process that writes this run: while `status` is `running`, a run whose writer is
     /// gone was aborted (see [`mark_if_aborted`]).
     pid: u32,
@@ -117,7 +117,7 @@ impl RunDir {
                 command: std::env::args().collect(),
                 cwd: std::env::current_dir().ok(),
                 config: config_path.display().to_string(),
-                geometry_calibration: testbed_core::Config::load(config_path)
+                geometry_calibration: testbed_config::Config::load(config_path)
                     .ok()
                     .and_then(|c| c.stage.geometry.calibrated),
                 pid: std::process::id(),

@@ -9,9 +9,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use testbed_analysis::errors::TruthUncertainty;
 use testbed_analysis::monte_carlo::{self, consistency};
 use testbed_analysis::report;
-use testbed_core::map_coverage::{self, Survey};
-use testbed_core::record::{RunRow, RunWriter};
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::record::{RunRow, RunWriter};
+use testbed_scene::map_coverage::{self, Survey};
 use testbed_sim::direct_run::{original_conditions, run_direct, DirectRunOptions, InitialGuess};
 use testbed_sim::sweep::stations;
 
@@ -196,7 +196,7 @@ pub fn run(config_path: &Path, config: &Config, args: &RunArgs) -> Result<()> {
     if !args.in_process && args.monte_carlo.is_none() {
         return crate::supervisor::run(config_path, config, out, &pipeline);
     }
-    if config.estimator.initial.source == testbed_core::config::InitialSource::Pnp {
+    if config.estimator.initial.source == testbed_config::InitialSource::Pnp {
         bail!(
             "estimator.initial.source: pnp runs in the estimate daemon (OpenCV's PnP); the \
              in-process direct run and the Monte Carlo start from config. Drop --in-process, or \
@@ -474,7 +474,7 @@ fn turned_config(
         .collect();
     let text = std::fs::read_to_string(config_path)
         .with_context(|| format!("reading {}", config_path.display()))?;
-    let text = testbed_core::config::edit::with_values(
+    let text = testbed_config::edit::with_values(
         &text,
         &[("run.turntable_deg", format!("[{}]", angles.join(", ")))],
     )

@@ -9,8 +9,8 @@ use std::path::Path;
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
-use testbed_core::config::edit;
-use testbed_core::Config;
+use testbed_config::edit;
+use testbed_config::Config;
 use testbed_ipc_types::*;
 use testbed_pipeline::channel::{self, CommandClient, Receiver};
 use testbed_pipeline::runner::Runner;
@@ -111,7 +111,7 @@ fn dry_run(config: &Config, action: Action, real_time: bool) -> Result<()> {
         Action::Home | Action::Status | Action::Budget | Action::Phase { .. } => {}
     }
     let moving = (stage.rail.clock().now() - t0.0).max(stage.turntable.clock().now() - t0.1);
-    let rig = testbed_core::rig::Rig::from_config(&config.stage.geometry);
+    let rig = testbed_scene::rig::Rig::from_config(&config.stage.geometry);
     let first = config.run.first_light();
     let arm = [first.arm_rad, first.elevation_rad];
     print_status(&testbed_pipeline::stage::state_of(&stage, &rig, 0, arm, true));
@@ -198,7 +198,7 @@ pub fn send_and_wait(
 
 /// The truth's uncertainty for a run on `config`'s stage: its budget's terms by what they are
 /// errors of.
-pub fn truth_model(config: &Config) -> Result<testbed_core::truth::TruthModel> {
+pub fn truth_model(config: &Config) -> Result<testbed_scene::truth::TruthModel> {
     Ok(testbed_stage::budget::truth_model(config, &testbed_stage::budget::terms(config)?))
 }
 

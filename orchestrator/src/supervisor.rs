@@ -18,9 +18,9 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use testbed_core::lighting::Light;
-use testbed_core::record::{monotonic_ns, RunWriter};
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::Light;
+use testbed_estimator::record::{monotonic_ns, RunWriter};
 use testbed_ipc_types::*;
 use testbed_pipeline::args::{
     to_argv, Backend, CaptureArgs, DaemonCommand, DetectArgs, DetectionArgs, DirectArgs,
@@ -447,7 +447,7 @@ fn record_detection(copy: &Path, config: &Config, detection: &Detection) -> Resu
         }
     }
     if !keys.is_empty() {
-        testbed_core::config::edit::set_in_place(copy, &keys)?;
+        testbed_config::edit::set_in_place(copy, &keys)?;
     }
     Ok(())
 }

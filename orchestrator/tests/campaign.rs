@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 mod common;
 use common::*;
 
-fn rows(csv: &Path) -> Vec<testbed_core::record::RunRow> {
+fn rows(csv: &Path) -> Vec<testbed_estimator::record::RunRow> {
     testbed_analysis::read::read_run_csv(csv).unwrap().rows
 }
 
@@ -288,7 +288,7 @@ fn analyze_and_compare_read_the_runs_own_config_from_any_directory() {
 fn calibrate_rig_writes_into_a_config_another_yaml_tool_wrote() {
     let tmp = tempfile::tempdir().unwrap();
     let config = short_config(tmp.path(), "[0.4]", 2);
-    let loaded = testbed_core::Config::load(&config).unwrap();
+    let loaded = testbed_config::Config::load(&config).unwrap();
     let block = serde_yaml_ng::to_string(&loaded).unwrap();
     assert!(block.contains("rail_axis:\n") && !block.contains('#'), "not block style");
     std::fs::write(&config, &block).unwrap();
@@ -300,7 +300,7 @@ fn calibrate_rig_writes_into_a_config_another_yaml_tool_wrote() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let written = testbed_core::Config::load(&config).unwrap();
+    let written = testbed_config::Config::load(&config).unwrap();
     assert!(written.stage.geometry.calibrated.is_some());
     // A valid file the edit cannot take (no `turntable_error_deg` line: it defaults): refused
     // before the sweep, at once, and nothing calibrated.
@@ -316,7 +316,7 @@ fn calibrate_rig_writes_into_a_config_another_yaml_tool_wrote() {
     lines.drain(at..at + 1 + items);
     let old = tmp.path().join("old.yaml");
     std::fs::write(&old, lines.join("\n") + "\n").unwrap();
-    testbed_core::Config::load(&old).unwrap();
+    testbed_config::Config::load(&old).unwrap();
     let cal = tmp.path().join("cal-old");
     let started = Instant::now();
     let o = testbed()

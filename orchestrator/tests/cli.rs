@@ -44,7 +44,7 @@ fn direct_run_writes_a_complete_run_directory_whose_summary_the_csv_reproduces()
     let data = testbed_analysis::read::read_run_csv(&out.join("run.csv")).unwrap();
     assert_eq!(data.rows.len(), 100);
     assert!(data.rows.iter().all(|r| r.true_qw != 0.0 && r.est_qw != 0.0));
-    let config = testbed_core::Config::load(&out.join("config.yaml")).unwrap();
+    let config = testbed_config::Config::load(&out.join("config.yaml")).unwrap();
     let again = testbed_analysis::summary::summarize(
         &data.rows,
         &testbed_analysis::summary::SummaryParams {
@@ -149,8 +149,8 @@ fn config_set_edits_the_key_its_whole_path_names_and_names_one_it_cannot_find() 
         "estimator.repeat_noise.bias_px_per_m=0.2",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let edited = testbed_core::Config::load(&cfg).unwrap();
-    let shipped = testbed_core::Config::load(&repo().join("config.yaml")).unwrap();
+    let edited = testbed_config::Config::load(&cfg).unwrap();
+    let shipped = testbed_config::Config::load(&repo().join("config.yaml")).unwrap();
     assert_eq!(edited.stage.turntable.backlash, 0.003);
     assert_eq!(edited.stage.rail.backlash, shipped.stage.rail.backlash, "not the rail's");
     assert_eq!(edited.estimator.repeat_noise.bias_px_per_m, 0.2);
@@ -167,7 +167,7 @@ fn landmarks_writes_the_map_from_config() {
     let out = tmp.path().join("map.csv");
     let o = testbed(&["landmarks", "--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let map = testbed_core::landmarks::LandmarkMap::read_csv(&out).unwrap();
+    let map = testbed_scene::landmarks::LandmarkMap::read_csv(&out).unwrap();
     assert_eq!(map.len(), 140);
 }
 
@@ -443,8 +443,8 @@ fn calibration_on_rendered_board_views_recovers_the_camera_and_writes_only_the_c
     let rms: f64 =
         out.split("reprojection RMS ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
     assert!(rms < 0.5, "{out}");
-    let written = testbed_core::Config::load(&config).unwrap();
-    let truth = testbed_core::Config::load(&repo().join("config.yaml")).unwrap();
+    let written = testbed_config::Config::load(&config).unwrap();
+    let truth = testbed_config::Config::load(&repo().join("config.yaml")).unwrap();
     assert!(
         (written.camera.fx_px / truth.camera.fx_px - 1.0).abs() < 0.005
             && (written.camera.fy_px / truth.camera.fy_px - 1.0).abs() < 0.005
@@ -682,7 +682,7 @@ fn calibrate_rig_recovers_the_as_built_rig_and_the_budget_and_runs_inherit_it() 
         assert!(qe < 3.0 * qs, "{s}");
     }
     // --write: the geometry and its record, which the budget then uses.
-    let written = testbed_core::Config::load(&config).unwrap();
+    let written = testbed_config::Config::load(&config).unwrap();
     let rec = written.stage.geometry.calibrated.clone().expect("calibrated record written");
     assert_eq!(rec.views, cal_s);
     assert!(written.stage.geometry.mount_rotation_deg[2] > 0.3, "{:?}", written.stage.geometry);

@@ -15,7 +15,7 @@ use std::time::Duration;
 mod common;
 use common::*;
 
-fn rows(csv: &Path) -> Vec<testbed_core::record::RunRow> {
+fn rows(csv: &Path) -> Vec<testbed_estimator::record::RunRow> {
     testbed_analysis::read::read_run_csv(csv).unwrap().rows
 }
 
@@ -246,10 +246,10 @@ fn tools_attached_to_no_pipeline_say_so_within_seconds() {
 
 #[test]
 fn a_damaged_natural_map_is_refused_before_anything_starts() {
-    use testbed_core::natural_map::{NaturalLandmark, NaturalMap, Provenance};
+    use testbed_scene::natural_map::{NaturalLandmark, NaturalMap, Provenance};
     let tmp = tempfile::tempdir().unwrap();
     let config = short_config(tmp.path(), "[0.4]", 3);
-    let c = testbed_core::Config::load(&config).unwrap();
+    let c = testbed_config::Config::load(&config).unwrap();
     let map = NaturalMap {
         provenance: Provenance {
             run: "r".into(),

@@ -61,7 +61,7 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     let map_path = tmp.path().join("natural_map.bin");
     let o = testbed(&config, &["map", "build", "--from", &s(&fid), "--out", &s(&map_path)]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let map = testbed_core::natural_map::NaturalMap::read(&map_path).unwrap();
+    let map = testbed_scene::natural_map::NaturalMap::read(&map_path).unwrap();
     assert!(map.landmarks.len() > 300, "{} landmarks", map.landmarks.len());
     assert_eq!(map.provenance.surface_seed, Some(5));
     assert!(map.provenance.config_yaml.contains("stations_m: [0.5, 0.35, 0.25]"));
@@ -122,10 +122,10 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     // Its config copy says how it ran (the file given says aruco and another map), and its
     // residuals are set against a natural feature's assumed noise, not a corner's: by the
     // supervisor, and by `analyze`.
-    let copy = testbed_core::Config::load(&nat.join("config.yaml")).unwrap();
-    assert_eq!(copy.run.mode, testbed_core::config::Mode::Natural);
+    let copy = testbed_config::Config::load(&nat.join("config.yaml")).unwrap();
+    assert_eq!(copy.run.mode, testbed_config::Mode::Natural);
     assert_eq!(Path::new(&copy.natural.map), map_path.as_path());
-    let natural_sigma = testbed_core::Config::load(&config).unwrap().natural.sigma_px;
+    let natural_sigma = testbed_config::Config::load(&config).unwrap().natural.sigma_px;
     assert_eq!(summary["sigma_pixel_assumed"].as_f64(), Some(natural_sigma));
     let again = tmp.path().join("natural_analyzed");
     let o = testbed(&config, &["analyze", &s(&nat.join("run.csv")), "--out", &s(&again)]);
@@ -291,7 +291,8 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
     assert!(!String::from_utf8_lossy(&o.stderr).contains("warning"));
 
     let rows = testbed_analysis::read::read_run_csv(&nat.join("run.csv")).unwrap().rows;
-    let per_station = |f: &dyn Fn(&testbed_core::record::RunRow) -> f64| per_station_of(&rows, f);
+    let per_station =
+        |f: &dyn Fn(&testbed_estimator::record::RunRow) -> f64| per_station_of(&rows, f);
     let accepted = per_station(&|r| r.n_accepted as f64);
     let sigma = per_station(&|r| (r.sig_px.powi(2) + r.sig_py.powi(2) + r.sig_pz.powi(2)).sqrt());
     let error = per_station(&|r| (r.estimate().p - r.truth().p).norm());
@@ -360,8 +361,8 @@ fn a_sweep_across_the_bald_patch_loses_features_and_recovers() {
 
 /// Mean of `f` over each of the 9 stations' rows after the first 3.
 fn per_station_of(
-    rows: &[testbed_core::record::RunRow],
-    f: &dyn Fn(&testbed_core::record::RunRow) -> f64,
+    rows: &[testbed_estimator::record::RunRow],
+    f: &dyn Fn(&testbed_estimator::record::RunRow) -> f64,
 ) -> Vec<f64> {
     (0..9)
         .map(|st| {

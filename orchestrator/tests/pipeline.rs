@@ -442,7 +442,7 @@ fn the_direct_simulator_replaces_capture_and_detect_and_agrees_with_the_in_proce
     let first = (ra[0].estimate().p - rb[0].estimate().p).norm();
     assert!(first < 1e-4, "first updates differ by {:.2} um", first * 1e6);
     assert_eq!(ra[0].n_obs, rb[0].n_obs);
-    let err = |r: &testbed_core::record::RunRow| (r.estimate().p - r.truth().p).norm();
+    let err = |r: &testbed_estimator::record::RunRow| (r.estimate().p - r.truth().p).norm();
     for (x, y) in ra.iter().zip(&rb).skip(2) {
         // Both runs converge alike (from 114 mm to millimetres by the third frame); the process
         // run also carries the stage's real offset.
@@ -566,7 +566,7 @@ fn calibrate_noise_measures_the_detector_at_the_parked_stage_and_writes_the_conf
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(out.contains("20 frames at station 0") && out.contains("pooled per axis"), "{out}");
     // Rendered corners jitter by hundredths to tenths of a pixel: far below the shipped 0.7.
-    let written = testbed_core::Config::load(&config).unwrap().estimator.sigma_pixel;
+    let written = testbed_config::Config::load(&config).unwrap().estimator.sigma_pixel;
     assert!(written > 0.0 && written < 0.5, "sigma_pixel {written}");
     // Calibration views from the live camera: the simulated camera shows the body, not a
     // board, so it finds none and says so (views from the rendered board are tested in cli.rs).
@@ -713,7 +713,7 @@ fn a_rendered_monte_carlo_runs_each_sweep_through_the_processes_and_reports_per_
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // Each run is a whole run directory of its own, through the real processes.
-    let runs: Vec<Vec<testbed_core::record::RunRow>> = (0..3)
+    let runs: Vec<Vec<testbed_estimator::record::RunRow>> = (0..3)
         .map(|i| {
             let dir = out.join(format!("runs/{i:03}"));
             assert_eq!(manifest(&dir)["status"], "ok");
@@ -729,7 +729,7 @@ fn a_rendered_monte_carlo_runs_each_sweep_through_the_processes_and_reports_per_
     assert!(turned[0] != turned[1] && turned[1] != turned[2], "{turned:?}");
     for (i, a) in turned.iter().enumerate() {
         let copy =
-            testbed_core::Config::load(&out.join(format!("runs/{i:03}/config.yaml"))).unwrap();
+            testbed_config::Config::load(&out.join(format!("runs/{i:03}/config.yaml"))).unwrap();
         // Within half a microstep of the table (0.0225 deg).
         assert!((copy.run.turntable_deg[0] - a).abs() < 0.012, "run {i}: {a} against its config");
     }

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use testbed_core::record::RunRow;
+use testbed_estimator::record::RunRow;
 
 use crate::figures::{font, png_and_svg, range, FigureError};
 use crate::summary::{StationSummary, Summary};

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use testbed_core::record::RunRow;
+use testbed_estimator::record::RunRow;
 
 use crate::figures::{font, png_and_svg, FigureError};
 use crate::summary::{StationSummary, Summary};

@@ -4,11 +4,11 @@
 //! and against that covariance plus the truth's own (`TruthUncertainty`).
 
 use nalgebra::{Matrix3, Vector3};
-use testbed_core::config::StageGeometry;
-use testbed_core::geometry::local_error;
-use testbed_core::record::RunRow;
-use testbed_core::rig::Rig;
-use testbed_core::truth::{TruthCovariance, TruthModel};
+use testbed_config::StageGeometry;
+use testbed_estimator::record::RunRow;
+use testbed_scene::geometry::local_error;
+use testbed_scene::rig::Rig;
+use testbed_scene::truth::{TruthCovariance, TruthModel};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RowError {

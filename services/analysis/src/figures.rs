@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use testbed_core::record::RunRow;
+use testbed_estimator::record::RunRow;
 
 use crate::chi2;
 use crate::errors::RowError;

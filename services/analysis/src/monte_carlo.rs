@@ -5,7 +5,7 @@
 //! position, 3 for attitude), and `sum_i NIS_ik ~ chi2(sum_i dof_ik)`.
 
 use serde::Serialize;
-use testbed_core::record::RunRow;
+use testbed_estimator::record::RunRow;
 
 use crate::chi2;
 use crate::errors::{RowError, TruthUncertainty};

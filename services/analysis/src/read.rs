@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use testbed_core::record::RunRow;
+use testbed_estimator::record::RunRow;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {

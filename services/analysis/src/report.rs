@@ -3,14 +3,14 @@
 
 use std::path::{Path, PathBuf};
 
-use testbed_core::record::RunRow;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::record::RunRow;
 
 use crate::errors::TruthUncertainty;
 use crate::figures::{write_figures, FigureError};
 use crate::read::{read_run_csv, ReadError, RunData};
 use crate::summary::{summarize, Summary, SummaryError, SummaryParams};
-use testbed_core::truth::TruthModel;
+use testbed_scene::truth::TruthModel;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {

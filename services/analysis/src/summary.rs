@@ -3,7 +3,7 @@
 //! table. Computed from rows alone.
 
 use serde::Serialize;
-use testbed_core::record::RunRow;
+use testbed_estimator::record::RunRow;
 
 use crate::chi2;
 use crate::errors::{RowError, TruthUncertainty};

@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use testbed_analysis::read::{columns, read_run_csv, ReadError};
-use testbed_core::record::{RunRow, RunWriter};
+use testbed_estimator::record::{RunRow, RunWriter};
 
 fn good_csv(dir: &tempfile::TempDir, rows: usize) -> PathBuf {
     let path = dir.path().join("run.csv");

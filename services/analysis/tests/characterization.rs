@@ -9,7 +9,7 @@ use std::path::Path;
 
 use testbed_analysis::characterization::{self, Characterization};
 use testbed_analysis::summary::{summarize, SummaryParams};
-use testbed_core::Config;
+use testbed_config::Config;
 use testbed_sim::direct_run::{run_direct, DirectRunOptions, InitialGuess};
 
 #[test]

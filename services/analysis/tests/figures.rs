@@ -7,7 +7,7 @@ use std::path::Path;
 
 use testbed_analysis::figures::write_figures;
 use testbed_analysis::summary::{summarize, SummaryParams};
-use testbed_core::Config;
+use testbed_config::Config;
 use testbed_sim::direct_run::{run_direct, DirectRunOptions, InitialGuess};
 
 #[test]

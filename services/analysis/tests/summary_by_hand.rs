@@ -6,7 +6,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 use testbed_analysis::summary::{summarize, SummaryParams};
-use testbed_core::record::RunRow;
+use testbed_estimator::record::RunRow;
 
 /// A row whose estimate is off by `dx_mm` along body x and `dth_deg` about body z, with
 /// 1-sigma 1 mm and 0.1 deg on every axis.

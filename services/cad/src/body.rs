@@ -20,8 +20,9 @@
 use std::fmt::Write as _;
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use testbed_core::body::{Body, MarkerBitmap, Pad};
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::{Body, MarkerBitmap};
+use testbed_scene::pads::Pad;
 
 use crate::solid::{Solid, P2};
 
@@ -379,7 +380,7 @@ mod tests {
         }
         // Every boss is closed and outward; every marker corner of the landmark map lies on its
         // top face, inside its outline (the notch stays in the quiet zone); its bottom is inside.
-        let map = testbed_core::landmarks::LandmarkMap::from_body(&body);
+        let map = testbed_scene::landmarks::LandmarkMap::from_body(&body);
         for (pad, boss) in body.pads.iter().zip(bosses(&c, &body)) {
             let m = boss.mesh();
             assert!(m.closed() && m.volume() > 0.0, "marker {}", pad.marker_id);

@@ -9,7 +9,7 @@
 //! believed `mount_offset_m` (rig y is the part's -y: the rig's x points at the camera).
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use testbed_core::Config;
+use testbed_config::Config;
 
 use crate::solid::{circle, rect, Part, Solid};
 

@@ -13,9 +13,9 @@
 use std::f64::consts::TAU;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
-use testbed_core::camera::Camera;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::camera::Camera;
+use testbed_scene::rig::Rig;
 
 use crate::solid::{circle, rect, Part, Solid};
 

@@ -17,7 +17,7 @@
 use std::f64::consts::TAU;
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
-use testbed_core::Config;
+use testbed_config::Config;
 
 use crate::gear::{lead_angle, wheel_outline, worm_pitch, worm_section};
 use crate::solid::{circle, rect, Mesh, Part, Solid};

@@ -6,7 +6,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use testbed_cad::{carriage, light_arm, turntable};
-use testbed_core::Config;
+use testbed_config::Config;
 
 fn config() -> Config {
     Config::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config.yaml")))

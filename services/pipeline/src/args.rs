@@ -7,23 +7,23 @@ use std::path::PathBuf;
 
 use clap::{Args, Subcommand, ValueEnum};
 use serde::{Deserialize, Serialize};
-use testbed_core::config::Mode;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::Mode;
 
 use crate::natural::Detection;
 
 /// A `--domain` a person gives, checked as `ipc.domain` is (clap's value parser).
 pub fn domain(s: &str) -> Result<String, String> {
-    checked_domain(s, testbed_core::config::MAX_DOMAIN_LEN)
+    checked_domain(s, testbed_config::MAX_DOMAIN_LEN)
 }
 
 /// A daemon's `--domain`: a person's, or one a tool derived from it with a suffix.
 fn daemon_domain(s: &str) -> Result<String, String> {
-    checked_domain(s, 2 * testbed_core::config::MAX_DOMAIN_LEN)
+    checked_domain(s, 2 * testbed_config::MAX_DOMAIN_LEN)
 }
 
 fn checked_domain(s: &str, max: usize) -> Result<String, String> {
-    match testbed_core::config::domain_problem(s, max) {
+    match testbed_config::domain_problem(s, max) {
         None => Ok(s.to_string()),
         // clap quotes the value itself.
         Some(why) => Err(why),

@@ -8,10 +8,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::prelude::*;
-use testbed_core::body::Body;
-use testbed_core::record::monotonic_ns;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::record::monotonic_ns;
 use testbed_ipc_types::*;
+use testbed_scene::body::Body;
 use testbed_sim::scene;
 use testbed_vision::markers::marker_bitmaps;
 
@@ -469,7 +469,7 @@ pub fn rpicam_args(config: &Config) -> Vec<String> {
 mod tests {
     #[test]
     fn the_camera_module_runs_with_its_lens_and_mode_locked() {
-        let config = testbed_core::Config::load(std::path::Path::new(concat!(
+        let config = testbed_config::Config::load(std::path::Path::new(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../../config.yaml"
         )))

@@ -23,7 +23,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::builder::publish_subscribe::Builder as PubSubBuilder;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
-use testbed_core::Config;
+use testbed_config::Config;
 use testbed_ipc_types::{
     names, CaptureCommand, FrameHeader, ObservationBatch, PoseEstimate, Reply, StageCommand,
     StageState,

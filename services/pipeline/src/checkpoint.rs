@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use testbed_core::estimator::{Belief, FrameMeta};
+use testbed_estimator::estimator::{Belief, FrameMeta};
 use testbed_ipc_types::{PoseEstimate, WirePose};
 
 use crate::wire;

@@ -7,18 +7,18 @@
 //! subscriber borrow two) until the next frame has been tracked, so tracking copies nothing
 //! either. The prior for association is the estimate of the frame before (waited for, see
 //! [`PRIOR_WAIT`]) carried to this frame by the filter's own prediction
-//! ([`testbed_core::estimator::carry`]).
+//! ([`testbed_estimator::estimator::carry`]).
 
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use testbed_core::body::Body;
-use testbed_core::estimator::carry;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::lighting::InView;
-use testbed_core::record::monotonic_ns;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::estimator::carry;
+use testbed_estimator::record::monotonic_ns;
 use testbed_ipc_types::*;
+use testbed_scene::body::Body;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::lighting::InView;
 use testbed_vision::aruco::ArucoDetector;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::natural::{NaturalTracker, Prior};

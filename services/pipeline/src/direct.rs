@@ -4,13 +4,13 @@
 //! is, with the simulator's noise, dropout and mis-association.
 
 use anyhow::Result;
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::record::monotonic_ns;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::record::monotonic_ns;
 use testbed_ipc_types::*;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::rig::Rig;
 use testbed_sim::direct::{DirectSimulator, SimObservation};
 
 use crate::args::DirectArgs;

@@ -12,11 +12,11 @@
 //! landmarks in view is coasted through (see [`Estimator::step`]).
 
 use anyhow::{Context, Result};
-use testbed_core::config::InitialSource;
-use testbed_core::estimator::{Belief, Estimator, Model};
-use testbed_core::mekf::State;
-use testbed_core::record::monotonic_ns;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::InitialSource;
+use testbed_estimator::estimator::{Belief, Estimator, Model};
+use testbed_estimator::mekf::State;
+use testbed_estimator::record::monotonic_ns;
 use testbed_ipc_types::*;
 
 use crate::args::EstimateArgs;
@@ -92,7 +92,7 @@ fn initial(
     source: InitialSource,
     model: &Model,
     batch: &ObservationBatch,
-    nominal: &testbed_core::geometry::Pose,
+    nominal: &testbed_scene::geometry::Pose,
     sample_seed: Option<u64>,
 ) -> Belief {
     let configured = Belief::initial(&config.estimator.initial, nominal, sample_seed);

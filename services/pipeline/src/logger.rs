@@ -5,10 +5,10 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use nalgebra::Vector3;
-use testbed_core::lighting;
-use testbed_core::record::{FrameContext, RunRow, RunWriter};
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::record::{FrameContext, RunRow, RunWriter};
 use testbed_ipc_types::*;
+use testbed_scene::lighting;
 
 use crate::args::LoggerArgs;
 use crate::channel::{self, Receiver};
@@ -34,7 +34,7 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
             &Vector3::from(h.truth.p),
         ),
     };
-    let report = testbed_core::mekf::UpdateReport {
+    let report = testbed_estimator::mekf::UpdateReport {
         n_obs: e.n_obs,
         n_accepted: e.n_accepted,
         n_gated: e.n_gated,

@@ -5,16 +5,16 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use nalgebra::Vector3;
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::config::Mode;
-use testbed_core::estimator::{Model, RepeatNoise};
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::map_coverage::SurveyLights;
-use testbed_core::mekf::MekfParams;
-use testbed_core::natural_map::NaturalMap;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::Mode;
+use testbed_estimator::estimator::{Model, RepeatNoise};
+use testbed_estimator::mekf::MekfParams;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::map_coverage::SurveyLights;
+use testbed_scene::natural_map::NaturalMap;
+use testbed_scene::rig::Rig;
 
 /// How landmarks are detected and associated.
 #[derive(Debug, Clone, PartialEq)]

@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use anyhow::Result;
-use testbed_core::Config;
+use testbed_config::Config;
 
 use crate::channel;
 use crate::frames_dir::Recorder;

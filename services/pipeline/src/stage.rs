@@ -9,10 +9,10 @@ use std::time::Duration;
 
 use anyhow::Result;
 use iceoryx2::port::update_connections::UpdateConnections;
-use testbed_core::record::monotonic_ns;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::record::monotonic_ns;
 use testbed_ipc_types::*;
+use testbed_scene::rig::Rig;
 use testbed_stage::{HomingMode, Stage, StageError};
 
 pub use crate::args::Backend;

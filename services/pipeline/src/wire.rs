@@ -2,11 +2,11 @@
 //! poses, the row-major covariance, the frame metadata the filter steps on, and stamps.
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-use testbed_core::estimator::{Belief, Estimate, FrameMeta};
-use testbed_core::geometry::Pose;
-use testbed_core::lighting::Light;
-use testbed_core::mekf::{Mat9, State};
+use testbed_config::Light;
+use testbed_estimator::estimator::{Belief, Estimate, FrameMeta};
+use testbed_estimator::mekf::{Mat9, State};
 use testbed_ipc_types::{DetectionStats, FrameHeader, PoseEstimate, StageState, WirePose};
+use testbed_scene::geometry::Pose;
 
 pub fn to_wire(p: &Pose) -> WirePose {
     let q = p.q.quaternion();
@@ -92,8 +92,8 @@ pub fn pose_estimate(
 }
 
 /// The wire stamps as the record's (same fields, CSV names).
-pub fn row_stamps(s: &testbed_ipc_types::Stamps) -> testbed_core::record::Stamps {
-    testbed_core::record::Stamps {
+pub fn row_stamps(s: &testbed_ipc_types::Stamps) -> testbed_estimator::record::Stamps {
+    testbed_estimator::record::Stamps {
         t_captured_ns: s.captured_ns,
         t_published_ns: s.published_ns,
         t_detect_in_ns: s.detect_in_ns,

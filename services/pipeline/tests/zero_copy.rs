@@ -4,10 +4,10 @@
 // A test states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use testbed_core::body::Body;
-use testbed_core::Config;
+use testbed_config::Config;
 use testbed_ipc_types::FrameHeader;
 use testbed_pipeline::channel;
+use testbed_scene::body::Body;
 use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::markers::marker_bitmaps;

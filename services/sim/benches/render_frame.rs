@@ -9,9 +9,9 @@
 use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use testbed_core::body::{Body, MarkerBitmap};
-use testbed_core::relief::Relief;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::{Body, MarkerBitmap};
+use testbed_scene::relief::Relief;
 
 use testbed_sim::scene;
 

@@ -9,8 +9,8 @@
 
 use std::path::Path;
 
-use testbed_core::body::{Body, MarkerBitmap};
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::{Body, MarkerBitmap};
 use testbed_sim::scene;
 
 fn main() {

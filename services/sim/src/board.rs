@@ -6,9 +6,9 @@
 //! calibration sees the distortion it has to recover. Off the board is black.
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector2, Vector3};
-use testbed_core::camera::Camera;
-use testbed_core::config::Config;
-use testbed_core::geometry::{axis_angle, Pose};
+use testbed_config::Config;
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::{axis_angle, Pose};
 
 pub struct BoardRenderer {
     width: usize,

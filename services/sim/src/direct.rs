@@ -9,11 +9,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use testbed_core::body::Ellipsoid;
-use testbed_core::camera::Camera;
-use testbed_core::config::SimulatorConfig;
-use testbed_core::geometry::Pose;
-use testbed_core::landmarks::{visibility, LandmarkMap, Visibility};
+use testbed_config::SimulatorConfig;
+use testbed_scene::camera::Camera;
+use testbed_scene::ellipsoid::Ellipsoid;
+use testbed_scene::geometry::Pose;
+use testbed_scene::landmarks::{visibility, LandmarkMap, Visibility};
 
 /// One simulated detection.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -102,7 +102,7 @@ impl DirectSimulator {
             let (true_id, pixel) = self.visible[source];
             let scale = match (self.oblique_noise, self.map.get(true_id)) {
                 (true, Some(l)) => {
-                    testbed_core::mekf::oblique_scale(&l.position, &l.normal, &truth.p)
+                    testbed_scene::landmarks::oblique_scale(&l.position, &l.normal, &truth.p)
                 }
                 _ => 1.0,
             };

@@ -1,14 +1,14 @@
 //! The direct simulated sweep, in process: the stage visits every station, the direct
 //! simulator reports landmarks at rest, the MEKF updates, and every frame becomes a `RunRow`.
 
-use testbed_core::body::{Body, BodyError};
-use testbed_core::camera::Camera;
-use testbed_core::config::Config;
-use testbed_core::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model};
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::lighting;
-use testbed_core::mekf::MekfParams;
-use testbed_core::record::{monotonic_ns, FrameContext, RunRow, Stamps};
+use testbed_config::Config;
+use testbed_estimator::estimator::{Belief, Estimator, EstimatorError, FrameMeta, Model};
+use testbed_estimator::mekf::MekfParams;
+use testbed_estimator::record::{monotonic_ns, FrameContext, RunRow, Stamps};
+use testbed_scene::body::{Body, BodyError};
+use testbed_scene::camera::Camera;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::lighting;
 
 use crate::direct::{DirectSimulator, SimObservation};
 use crate::sweep::{stations, Station};

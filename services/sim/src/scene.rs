@@ -2,11 +2,11 @@
 //! every caller of the renderer needs (the `render` tool, the capture daemon, tests).
 
 use nalgebra::Vector3;
-use testbed_core::body::{Body, MarkerBitmap};
-use testbed_core::camera::Camera;
-use testbed_core::config::Config;
-use testbed_core::lighting::Light;
-use testbed_core::rig::Rig;
+use testbed_config::Config;
+use testbed_config::Light;
+use testbed_scene::body::{Body, MarkerBitmap};
+use testbed_scene::camera::Camera;
+use testbed_scene::rig::Rig;
 
 use crate::render::{RenderError, Renderer, Scene};
 

@@ -4,10 +4,10 @@
 //! a sweep never jumps from the last station to the first, a long move whose fed-forward
 //! uncertainty (2% of it) the far station's frames would have to undo.
 
-use testbed_core::config::{Approach, AxisConfig, Config};
-use testbed_core::geometry::Pose;
-use testbed_core::lighting::Light;
-use testbed_core::rig::Rig;
+use testbed_config::Light;
+use testbed_config::{Approach, AxisConfig, Config};
+use testbed_scene::geometry::Pose;
+use testbed_scene::rig::Rig;
 use testbed_stage::axis::AxisSpec;
 use testbed_stage::io::Dir;
 

@@ -9,12 +9,12 @@ use std::path::Path;
 use nalgebra::Vector3;
 use testbed_analysis::monte_carlo::consistency;
 use testbed_analysis::summary::{summarize, Summary, SummaryParams};
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::mekf::{Measurement, Mekf, MekfParams, State};
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_estimator::mekf::{Measurement, Mekf, MekfParams, State};
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::rig::Rig;
 use testbed_sim::direct::DirectSimulator;
 use testbed_sim::direct_run::{run_direct, DirectRunOptions, InitialGuess};
 

@@ -5,17 +5,17 @@
 
 use std::path::Path;
 
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::rig::Rig;
 use testbed_sim::direct::{DirectSimulator, SimObservation};
 
 fn setup(
     outlier: f64,
     seed: u64,
-) -> (DirectSimulator, Camera, LandmarkMap, testbed_core::geometry::Pose) {
+) -> (DirectSimulator, Camera, LandmarkMap, testbed_scene::geometry::Pose) {
     let mut config =
         Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();
     config.simulator.outlier_fraction = outlier;
@@ -35,7 +35,7 @@ fn setup(
 
 fn frames(
     sim: &mut DirectSimulator,
-    pose: &testbed_core::geometry::Pose,
+    pose: &testbed_scene::geometry::Pose,
     n: usize,
 ) -> Vec<Vec<SimObservation>> {
     (0..n)
@@ -63,7 +63,7 @@ fn noise_dropout_and_mis_association_rates_match_config() {
             let l = map.get(o.id).unwrap();
             let exact = camera.project(&pose.to_camera(&l.position)).unwrap();
             // The shipped noise model: 0.7 px face-on, divided by cos(incidence).
-            let scale = testbed_core::mekf::oblique_scale(&l.position, &l.normal, &pose.p);
+            let scale = testbed_scene::landmarks::oblique_scale(&l.position, &l.normal, &pose.p);
             sq += ((o.pixel - exact) / scale).norm_squared();
             raw_sq += (o.pixel - exact).norm_squared();
             n += 2.0;

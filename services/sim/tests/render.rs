@@ -6,11 +6,11 @@
 
 use std::path::Path;
 
-use testbed_core::body::{Body, MarkerBitmap};
-use testbed_core::camera::Camera;
-use testbed_core::lighting::Light;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::Light;
+use testbed_scene::body::{Body, MarkerBitmap};
+use testbed_scene::camera::Camera;
+use testbed_scene::rig::Rig;
 use testbed_sim::render::{RenderError, Renderer};
 use testbed_sim::scene;
 
@@ -176,7 +176,7 @@ fn grazing_light_from_two_azimuths_casts_different_shadows() {
     assert!(c.simulator.render.relief.enabled, "the shipped body has relief");
     let body = Body::from_config(&c.body).unwrap();
     let relief =
-        testbed_core::relief::Relief::from_config(&c.body, &c.simulator.render, &body.pads)
+        testbed_scene::relief::Relief::from_config(&c.body, &c.simulator.render, &body.pads)
             .unwrap();
     let rig = Rig::from_config(&c.stage.geometry);
     let pose = rig.camera_pose(rig.rail_for_standoff(0.35), 0.0);

@@ -1,6 +1,6 @@
 //! An axis from config, in steps: conversions, soft limits and the approach plan.
 
-use testbed_core::config::{Approach, AxisConfig};
+use testbed_config::{Approach, AxisConfig};
 
 use crate::io::{timing, Dir, DriverTiming};
 use crate::StageError;
@@ -105,7 +105,7 @@ mod tests {
     use super::*;
 
     fn rail() -> AxisSpec {
-        let c = testbed_core::Config::load(std::path::Path::new(concat!(
+        let c = testbed_config::Config::load(std::path::Path::new(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../../config.yaml"
         )))

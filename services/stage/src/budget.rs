@@ -5,16 +5,16 @@
 //! config (on the rig, measure them with a dial indicator: README, "The stage and its truth").
 //!
 //! Every term is a 1-sigma of one of four things, which is how it enters the truth's
-//! covariance (`testbed_core::truth::TruthModel`): the camera's position along the rail, the
+//! covariance (`testbed_scene::truth::TruthModel`): the camera's position along the rail, the
 //! table's angle, and the rig geometry's position and attitude.
 
 use std::f64::consts::SQRT_2;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use testbed_core::config::Approach;
-use testbed_core::truth::TruthModel;
-use testbed_core::Config;
+use testbed_config::Approach;
+use testbed_config::Config;
+use testbed_scene::truth::TruthModel;
 
 use crate::axis::AxisSpec;
 use crate::motion::HomingMode;
@@ -151,7 +151,7 @@ fn std_dev(x: &[f64]) -> f64 {
 }
 
 /// The homing the config asks for, in words.
-fn homing_kind(c: &testbed_core::config::AxisConfig) -> String {
+fn homing_kind(c: &testbed_config::AxisConfig) -> String {
     match c.homing.trigger_phase {
         Some(p) => format!("stepper-phase, trigger phase {p} of {}", 4 * c.microsteps),
         None => "the switch alone".into(),

@@ -4,7 +4,7 @@
 use std::sync::Once;
 use std::time::{Duration, Instant};
 
-use testbed_core::config::Driver;
+use testbed_config::Driver;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Dir {

@@ -9,7 +9,7 @@ use std::time::Duration;
 use rppal::gpio::{Gpio, InputPin, Level, OutputPin, Trigger};
 use rppal::pwm::{Polarity, Pwm};
 use rppal::uart::{Parity, Queue, Uart};
-use testbed_core::config::{AxisConfig, LightConfig};
+use testbed_config::{AxisConfig, LightConfig};
 
 use crate::io::{spin_ns, timing, AxisIo, Dir, DriverTiming, HwError};
 use crate::light::{find_rp1_pwm_chip, rp1_channel, Light};

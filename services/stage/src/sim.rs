@@ -32,7 +32,7 @@ use std::time::{Duration, Instant};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use testbed_core::config::{BuiltDrive, SimAxisConfig, SimStageConfig};
+use testbed_config::{BuiltDrive, SimAxisConfig, SimStageConfig};
 
 use crate::axis::AxisSpec;
 use crate::io::{AxisIo, Clock, Dir, HwError};

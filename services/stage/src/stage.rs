@@ -4,7 +4,7 @@
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
-use testbed_core::Config;
+use testbed_config::Config;
 
 use crate::axis::AxisSpec;
 use crate::io::{promote_to_realtime, Clock, RealClock};
@@ -12,7 +12,7 @@ use crate::light::Light;
 use crate::motion::{Axis, Homed, HomingMode, Jitter};
 use crate::sim::{SimAxis, SimClock, SimLight};
 use crate::StageError;
-use testbed_core::config::{BuiltDrive, SimAxisConfig, SimStageConfig};
+use testbed_config::{BuiltDrive, SimAxisConfig, SimStageConfig};
 
 pub struct Stage {
     pub rail: Axis,

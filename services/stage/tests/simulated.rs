@@ -7,8 +7,8 @@
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
-use testbed_core::config::Approach;
-use testbed_core::Config;
+use testbed_config::Approach;
+use testbed_config::Config;
 use testbed_stage::axis::AxisSpec;
 use testbed_stage::budget::{approach_spread, homing_positions, turntable_homing_positions};
 use testbed_stage::io::{AxisIo, Clock, Dir, HwError};

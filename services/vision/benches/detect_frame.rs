@@ -9,8 +9,8 @@ use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use opencv::core::{Mat, MatTraitConst};
-use testbed_core::body::Body;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
 
 use testbed_sim::scene;
 use testbed_vision::aruco::ArucoDetector;

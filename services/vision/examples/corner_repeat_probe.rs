@@ -18,8 +18,8 @@ mod common;
 use std::collections::BTreeMap;
 
 use nalgebra::Vector2;
-use testbed_core::mekf::oblique_scale;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::landmarks::oblique_scale;
 
 /// One landmark in one view: its residuals over the frames, oblique scale, marker cell (px).
 type Seen = (Vec<Vector2<f64>>, f64, f64);

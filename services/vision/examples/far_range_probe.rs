@@ -13,12 +13,12 @@
 use std::path::Path;
 
 use nalgebra::Vector2;
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::config::AsBuilt;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::AsBuilt;
+use testbed_config::Config;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::rig::Rig;
 use testbed_sim::scene;
 use testbed_vision::aruco::ArucoDetector;
 use testbed_vision::frame::borrow_mono8;

@@ -18,14 +18,14 @@
 use std::path::Path;
 
 use nalgebra::Vector3;
-use testbed_core::association::{cast, Cast, Feature};
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::geometry::Pose;
-use testbed_core::lighting::Light;
-use testbed_core::mekf::{Measurement, Mekf, MekfParams, State};
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::Light;
+use testbed_estimator::association::{cast, Cast, Feature};
+use testbed_estimator::mekf::{Measurement, Mekf, MekfParams, State};
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::Pose;
+use testbed_scene::rig::Rig;
 use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::markers::marker_bitmaps;

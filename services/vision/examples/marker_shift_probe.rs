@@ -15,7 +15,7 @@
 mod common;
 
 use nalgebra::Vector2;
-use testbed_core::relief::Relief;
+use testbed_scene::relief::Relief;
 use testbed_sim::scene;
 
 const FRAMES: u64 = 4;

@@ -21,9 +21,9 @@ mod common;
 use std::collections::BTreeMap;
 
 use nalgebra::{Matrix3, Vector2, Vector3};
-use testbed_core::estimator::{Belief, Estimator, FrameMeta, Model, RepeatNoise};
-use testbed_core::geometry::log_map;
-use testbed_core::mekf::{Mekf, MekfParams, State};
+use testbed_estimator::estimator::{Belief, Estimator, FrameMeta, Model, RepeatNoise};
+use testbed_estimator::mekf::{Mekf, MekfParams, State};
+use testbed_scene::geometry::log_map;
 
 fn main() {
     let (config, args) = common::config_and_numbers();

@@ -20,8 +20,8 @@ mod common;
 use std::collections::BTreeMap;
 
 use nalgebra::{Vector2, Vector3};
-use testbed_core::mekf::oblique_scale;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::landmarks::oblique_scale;
 
 fn main() {
     let raw: Vec<String> = std::env::args().skip(1).collect();

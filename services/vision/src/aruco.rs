@@ -6,8 +6,8 @@ use opencv::core::{Point2f, Ptr, Size, TermCriteria, TermCriteria_Type, ToInputA
 use opencv::imgproc;
 use opencv::prelude::*;
 
-use testbed_core::config::DetectorConfig;
-use testbed_core::dictionary::MarkerDictionary;
+use testbed_config::DetectorConfig;
+use testbed_config::MarkerDictionary;
 
 use crate::edges::{self, Gray};
 use crate::markers::dictionary;

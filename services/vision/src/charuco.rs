@@ -4,7 +4,7 @@
 use opencv::aruco;
 use opencv::core::{Mat, Point2f, Ptr, Size, Vector};
 use opencv::prelude::*;
-use testbed_core::config::CharucoBoardConfig;
+use testbed_config::CharucoBoardConfig;
 
 use crate::markers::dictionary;
 use crate::VisionError;

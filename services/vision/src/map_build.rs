@@ -10,12 +10,12 @@ use std::collections::{HashMap, HashSet};
 use nalgebra::Vector3;
 use opencv::core::ToInputArray;
 
-use testbed_core::association::{cast, Cast, Feature};
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::config::NaturalConfig;
-use testbed_core::geometry::Pose;
-use testbed_core::natural_map::{hamming, Descriptor, NaturalLandmark, SurveyLight};
+use testbed_config::NaturalConfig;
+use testbed_estimator::association::{cast, Cast, Feature};
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::Pose;
+use testbed_scene::natural_map::{hamming, Descriptor, NaturalLandmark, SurveyLight};
 
 use crate::natural::OrbDetector;
 use crate::VisionError;

@@ -4,8 +4,8 @@ use opencv::aruco;
 use opencv::core::{Mat, Ptr};
 use opencv::prelude::*;
 
-use testbed_core::body::MarkerBitmap;
-use testbed_core::dictionary::MarkerDictionary;
+use testbed_config::MarkerDictionary;
+use testbed_scene::body::MarkerBitmap;
 
 use crate::VisionError;
 

@@ -1,7 +1,7 @@
 //! Natural features over borrowed frames: ORB keypoints with descriptors, refined to sub-pixel,
 //! and pyramidal Lucas-Kanade (KLT) tracking from one frame to the next with a
 //! forward-backward check. Association to the map is pure and lives in
-//! `testbed_core::association`.
+//! `testbed_estimator::association`.
 
 use nalgebra::Vector2;
 use opencv::core::{
@@ -11,18 +11,18 @@ use opencv::features2d::{ORB_ScoreType, ORB};
 use opencv::prelude::*;
 use opencv::{imgproc, video};
 
-use testbed_core::association::{
+use testbed_config::Config;
+use testbed_config::NaturalConfig;
+use testbed_estimator::association::{
     cast, global_match, guided_match, predict, Cast, Feature, Prediction,
 };
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::config::NaturalConfig;
-use testbed_core::geometry::Pose;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::lighting::Shadows;
-use testbed_core::mekf::{Mat9, Mekf};
-use testbed_core::natural_map::{ByLight, Descriptor, NaturalMap};
-use testbed_core::Config;
+use testbed_estimator::mekf::{Mat9, Mekf};
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::Pose;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::lighting::Shadows;
+use testbed_scene::natural_map::{ByLight, Descriptor, NaturalMap};
 
 use crate::VisionError;
 

@@ -6,8 +6,8 @@
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector2, Vector3};
 use opencv::calib3d;
 use opencv::core::{Mat, MatTraitConst, Point2d, Point3d, Vector};
-use testbed_core::camera::Camera;
-use testbed_core::geometry::Pose;
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::Pose;
 
 use crate::VisionError;
 
@@ -116,10 +116,10 @@ pub fn solve(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use testbed_core::body::Body;
-    use testbed_core::landmarks::LandmarkMap;
-    use testbed_core::rig::Rig;
-    use testbed_core::Config;
+    use testbed_config::Config;
+    use testbed_scene::body::Body;
+    use testbed_scene::landmarks::LandmarkMap;
+    use testbed_scene::rig::Rig;
 
     #[test]
     fn recovers_the_pose_through_distortion_noise_and_a_wrong_marker() {

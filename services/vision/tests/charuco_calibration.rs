@@ -7,8 +7,8 @@
 
 use std::path::Path;
 
-use testbed_core::camera::Camera;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::camera::Camera;
 use testbed_sim::board::{calibration_poses, BoardRenderer, BoardTexture};
 use testbed_vision::charuco::Charuco;
 use testbed_vision::frame::borrow_mono8;

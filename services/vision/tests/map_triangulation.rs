@@ -8,11 +8,11 @@
 
 use std::path::Path;
 
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::natural_map::NaturalLandmark;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::natural_map::NaturalLandmark;
+use testbed_scene::rig::Rig;
 
 use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;

@@ -11,13 +11,13 @@
 use std::path::Path;
 
 use nalgebra::Vector3;
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::lighting::Light;
-use testbed_core::mekf::Mekf;
-use testbed_core::natural_map::{ByLight, NaturalMap, Provenance};
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::Light;
+use testbed_estimator::mekf::Mekf;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::natural_map::{ByLight, NaturalMap, Provenance};
+use testbed_scene::rig::Rig;
 
 use testbed_sim::render::Renderer;
 use testbed_sim::scene;
@@ -213,7 +213,7 @@ fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
     }
 
     // A frame under the first light, with a prior: every track is one of its landmarks.
-    let in_view = testbed_core::lighting::InView::new(&config, body.clone());
+    let in_view = testbed_scene::lighting::InView::new(&config, body.clone());
     let mut tracker = NaturalTracker::new(&config, &map).unwrap();
     // The two lights are farther apart than the reach: the first light's landmarks alone.
     let first = by.for_light(Some(&lights[0]));

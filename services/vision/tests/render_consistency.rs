@@ -8,11 +8,11 @@
 
 use std::path::Path;
 
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::landmarks::{visibility, LandmarkMap, Visibility};
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::landmarks::{visibility, LandmarkMap, Visibility};
+use testbed_scene::rig::Rig;
 
 use testbed_sim::scene;
 use testbed_vision::aruco::{ArucoDetector, DetectedMarker};
@@ -60,7 +60,7 @@ impl Setup {
         seed: u64,
     ) -> (Vec<u8>, testbed_sim::render::Scene) {
         let rail = self.rig.rail_for_standoff(standoff);
-        let light = testbed_core::lighting::Light { level, ..self.config.run.first_light() };
+        let light = testbed_config::Light { level, ..self.config.run.first_light() };
         let sc = scene::scene(&self.config, rail, tt_deg.to_radians(), &light, seed, 0);
         let mut px = vec![0u8; self.renderer.width() * self.renderer.height()];
         self.renderer.render(&sc, &mut px).unwrap();

@@ -1,12 +1,12 @@
 //! The body's procedural surface albedo: craters, boulders (the features of
-//! `testbed_core::surface`) and fine grain, denser on one side and absent from a bald patch,
+//! `testbed_scene::surface`) and fine grain, denser on one side and absent from a bald patch,
 //! baked once into a cube map (`SphereMap`). Deterministic for a seed: the renderer, the
 //! natural-feature map builder and CAD all see the same surface.
 
 use nalgebra::Vector3;
 
-use testbed_core::config::{BodyConfig, RenderConfig};
-use testbed_core::surface::{Features, Lookup, SphereMap};
+use testbed_config::{BodyConfig, RenderConfig};
+use testbed_scene::surface::{Features, Lookup, SphereMap};
 
 use super::noise::splitmix64;
 

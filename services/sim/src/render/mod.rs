@@ -28,12 +28,13 @@ use std::sync::Arc;
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use testbed_core::body::{Body, Hit, MarkerBitmap, Pad, PAD_TIE_M};
-use testbed_core::camera::Camera;
-use testbed_core::config::{BodyConfig, RenderConfig};
-use testbed_core::geometry::Pose;
-use testbed_core::relief::{Relief, SurfaceHit};
-use testbed_core::surface::{Features, SphereMap};
+use testbed_config::{BodyConfig, RenderConfig};
+use testbed_scene::body::{Body, Hit, MarkerBitmap, PAD_TIE_M};
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::Pose;
+use testbed_scene::pads::Pad;
+use testbed_scene::relief::{Relief, SurfaceHit};
+use testbed_scene::surface::{Features, SphereMap};
 
 use albedo::AlbedoMap;
 use rays::{RayError, RayTable};
@@ -746,7 +747,7 @@ mod tests {
     use super::*;
 
     use std::path::Path;
-    use testbed_core::Config;
+    use testbed_config::Config;
 
     /// Every sample of a pixel has its own column and row of the ss^2 x ss^2 grid, so the share
     /// of samples on one side of an edge along a pixel row or column is its true share of the

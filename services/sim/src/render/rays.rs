@@ -7,7 +7,7 @@
 //! blend and its square root cost a tenth of a one-ray frame.
 
 use nalgebra::{Vector2, Vector3};
-use testbed_core::camera::Camera;
+use testbed_scene::camera::Camera;
 
 pub struct RayTable {
     width: usize,
@@ -83,7 +83,7 @@ impl RayTable {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use testbed_core::camera::Distortion;
+    use testbed_scene::camera::Distortion;
 
     #[test]
     fn interpolated_rays_project_back_to_their_pixel() {

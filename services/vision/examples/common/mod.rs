@@ -8,12 +8,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
-use testbed_core::body::Body;
-use testbed_core::camera::Camera;
-use testbed_core::geometry::Pose;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::rig::Rig;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::Pose;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::rig::Rig;
 use testbed_sim::render::Renderer;
 use testbed_sim::scene;
 use testbed_vision::aruco::ArucoDetector;

@@ -10,13 +10,14 @@ use nalgebra::{DVector, Vector2, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use testbed_core::body::{Body, Ellipsoid};
-use testbed_core::camera::Camera;
-use testbed_core::landmarks::LandmarkMap;
-use testbed_core::mekf::oblique_scale;
-use testbed_core::rig::Rig;
-use testbed_core::rig_fit::{self, Fit, Noise, View, PARAMETERS};
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
+use testbed_scene::ellipsoid::Ellipsoid;
+use testbed_scene::landmarks::oblique_scale;
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::rig::Rig;
+use testbed_scene::rig_fit::{self, Fit, Noise, View, PARAMETERS};
 
 fn config() -> Config {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml");
@@ -114,7 +115,7 @@ fn a_noiseless_sweep_recovers_the_as_built_rig_and_names_what_it_cannot_see() {
     // `rail_zero a + m` and the pivot across the axis; the camera poses are right everywhere.
     let built = config.true_geometry();
     let g = &f.geometry;
-    let zero_point = |g: &testbed_core::config::StageGeometry| {
+    let zero_point = |g: &testbed_config::StageGeometry| {
         g.rail_zero_m * Vector3::from(g.rail_axis) + Vector3::from(g.mount_offset_m)
     };
     assert!((zero_point(g) - zero_point(&built)).norm() < 1e-7);

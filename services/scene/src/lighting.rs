@@ -2,30 +2,14 @@
 
 use nalgebra::Vector3;
 
-use crate::body::{Body, Ellipsoid};
+use crate::body::Body;
 use crate::camera::Camera;
-use crate::config::Config;
+use crate::ellipsoid::Ellipsoid;
 use crate::geometry::Pose;
 use crate::landmarks::{visibility, LandmarkMap, Visibility};
 use crate::rig::Rig;
-
-/// One setting of the LED panel: its duty cycle and where the hand-set arm puts it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Light {
-    /// Duty cycle in [0, 1].
-    pub level: f64,
-    /// The arm's protractor azimuth from the rail axis, about up (rad).
-    pub arm_rad: f64,
-    /// Elevation above the horizontal plane through the turntable's pivot (rad).
-    pub elevation_rad: f64,
-}
-
-impl Light {
-    /// The same arm setting: no one needs to walk to the protractor between the two.
-    pub fn same_arm(&self, other: &Light) -> bool {
-        self.arm_rad == other.arm_rad && self.elevation_rad == other.elevation_rad
-    }
-}
+use testbed_config::Config;
+use testbed_config::Light;
 
 /// How a frame is lit, in the angles a small-body navigator reports.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -13,17 +13,17 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::association::landmark_sigma_px;
-use crate::camera::Camera;
-use crate::config::InitialConfig;
-use crate::geometry::{exp_map, Pose};
-use crate::landmarks::LandmarkMap;
-use crate::lighting::Light;
-use crate::map_coverage::SurveyLights;
 use crate::mekf::{
     at_rest, predict, MarkerNoise, Mat9, Measurement, Mekf, MekfError, MekfParams, State,
     UpdateReport,
 };
-use crate::rig::BodyMotion;
+use testbed_config::InitialConfig;
+use testbed_config::Light;
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::{exp_map, Pose};
+use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::map_coverage::SurveyLights;
+use testbed_scene::rig::BodyMotion;
 
 /// What the filter needs to know of a frame besides its landmarks.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -142,7 +142,7 @@ pub struct RepeatNoise {
 
 impl RepeatNoise {
     /// The fiducial corners' model.
-    pub fn from_config(c: &crate::config::RepeatNoiseConfig) -> Option<Self> {
+    pub fn from_config(c: &testbed_config::RepeatNoiseConfig) -> Option<Self> {
         c.enabled.then_some(RepeatNoise {
             white_px: c.white_px,
             bias_px_per_m: c.bias_px_per_m,
@@ -155,7 +155,7 @@ impl RepeatNoise {
 
     /// The natural features' model: `sigma_px` stays a first observation's noise, of which
     /// `white_px` is white and the rest repeats.
-    pub fn natural(c: &crate::config::NaturalConfig) -> Option<Self> {
+    pub fn natural(c: &testbed_config::NaturalConfig) -> Option<Self> {
         let r = &c.repeat_noise;
         r.enabled.then(|| RepeatNoise {
             white_px: r.white_px,
@@ -354,9 +354,9 @@ impl Estimator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::body::Body;
-    use crate::config::Config;
-    use crate::rig::Rig;
+    use testbed_config::Config;
+    use testbed_scene::body::Body;
+    use testbed_scene::rig::Rig;
 
     fn setup() -> (Config, Model, Rig) {
         let config = Config::load(std::path::Path::new(concat!(

@@ -1,7 +1,8 @@
 // A test states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 use std::path::Path;
-use testbed_core::{body::Body, landmarks::LandmarkMap, Config};
+use testbed_config::Config;
+use testbed_scene::{body::Body, landmarks::LandmarkMap};
 
 #[test]
 fn shipped_config_is_valid_and_builds_140_landmarks() {

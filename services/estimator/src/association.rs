@@ -8,14 +8,15 @@
 
 use nalgebra::{Matrix2, Vector2, Vector3};
 
-use crate::body::{Body, Ellipsoid, Hit};
-use crate::camera::Camera;
-use crate::config::AssociationConfig;
-use crate::geometry::Pose;
-use crate::landmarks::{visibility, Landmark, LandmarkMap, Visibility};
-use crate::lighting::Shadows;
 use crate::mekf::Mat9;
-use crate::natural_map::{hamming, Descriptor};
+use testbed_config::AssociationConfig;
+use testbed_scene::body::{Body, Hit};
+use testbed_scene::camera::Camera;
+use testbed_scene::ellipsoid::Ellipsoid;
+use testbed_scene::geometry::Pose;
+use testbed_scene::landmarks::{visibility, Landmark, LandmarkMap, Visibility};
+use testbed_scene::lighting::Shadows;
+use testbed_scene::natural_map::{hamming, Descriptor};
 
 /// A keypoint of this frame: sub-pixel position and ORB descriptor.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -8,10 +8,11 @@
 use nalgebra::Vector3;
 use serde_yaml_ng::Value;
 
-use crate::config::RunConfig;
-use crate::lighting::{angle, Light};
+use crate::lighting::angle;
 use crate::natural_map::{SurveyLight, LIGHT_LIMIT_DEG};
 use crate::rig::Rig;
+use testbed_config::Light;
+use testbed_config::RunConfig;
 
 /// A turntable angle within this of a surveyed one is covered: binary descriptors (ORB) still
 /// match over about this much change of viewpoint out of the image plane.
@@ -194,7 +195,7 @@ mod tests {
     use super::*;
 
     fn run(stations: &[f64], turntable: &[f64], arms: &[f64], elevations: &[f64]) -> RunConfig {
-        let mut c = crate::Config::load(
+        let mut c = testbed_config::Config::load(
             &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
         )
         .unwrap()
@@ -238,7 +239,7 @@ mod tests {
 
     #[test]
     fn a_landmark_s_light_term_is_the_angle_to_the_light_it_was_surveyed_under() {
-        let config = crate::Config::load(
+        let config = testbed_config::Config::load(
             &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
         )
         .unwrap();

@@ -26,13 +26,13 @@
 
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 
-use crate::body::Ellipsoid;
 use crate::camera::Camera;
-use crate::config::StageGeometry;
+use crate::ellipsoid::Ellipsoid;
 use crate::geometry::{exp_map, local_error};
+use crate::landmarks::oblique_scale;
 use crate::landmarks::{visibility, LandmarkMap, Visibility};
-use crate::mekf::oblique_scale;
 use crate::rig::Rig;
+use testbed_config::StageGeometry;
 
 /// One view of the calibration sweep: the stage's reading and the corners seen (mean over
 /// the view's frames).

@@ -6,8 +6,8 @@
 
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, SMatrix, Vector2, Vector3};
 
-use crate::config::CameraConfig;
 use crate::geometry::{skew, Pose};
+use testbed_config::CameraConfig;
 
 /// Jacobian of a pixel with respect to the 9-dimensional error state [dp, dv, dtheta].
 pub type PixelJacobian = SMatrix<f64, 2, 9>;
@@ -304,14 +304,14 @@ mod tests {
     fn valid_field_reaches_the_image_corners() {
         let mut cam = camera();
         cam.max_normalized_radius = f64::INFINITY;
-        let cfg = crate::config::CameraConfig {
+        let cfg = testbed_config::CameraConfig {
             width_px: cam.width,
             height_px: cam.height,
             fx_px: cam.fx,
             fy_px: cam.fy,
             cx_px: cam.cx,
             cy_px: cam.cy,
-            distortion: crate::config::DistortionConfig {
+            distortion: testbed_config::DistortionConfig {
                 k1: cam.dist.k1,
                 k2: cam.dist.k2,
                 p1: cam.dist.p1,

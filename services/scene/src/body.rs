@@ -11,8 +11,10 @@ use rand_chacha::ChaCha8Rng;
 
 use std::sync::Arc;
 
-use crate::config::{BodyConfig, RenderConfig};
+use crate::ellipsoid::Ellipsoid;
+use crate::pads::Pad;
 use crate::relief::Relief;
+use testbed_config::{BodyConfig, RenderConfig};
 
 /// Sample budget per marker for the placement; a layout that cannot be found within it is an
 /// error (the separation or the patch leaves no room), never a silently shorter map.
@@ -31,111 +33,6 @@ pub enum BodyError {
 pub struct MarkerBitmap {
     pub side: usize,
     pub cells: Vec<bool>,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct Ellipsoid {
-    pub semi_axes: Vector3<f64>,
-    /// 1 / semi_axes: the renderer intersects a million rays a frame, and a multiply is
-    /// several times cheaper than a divide.
-    inv: Vector3<f64>,
-}
-
-impl Ellipsoid {
-    pub fn new(semi_axes: Vector3<f64>) -> Self {
-        Self { semi_axes, inv: semi_axes.map(|a| 1.0 / a) }
-    }
-
-    /// The surface point in direction `d` from the centre.
-    pub fn point_toward(&self, d: &Vector3<f64>) -> Vector3<f64> {
-        let s = d.component_div(&self.semi_axes);
-        d / s.norm()
-    }
-
-    /// Outward unit normal at a surface point: the gradient of (x/a)^2 + (y/b)^2 + (z/c)^2.
-    pub fn normal(&self, x: &Vector3<f64>) -> Vector3<f64> {
-        let a2 = self.semi_axes.component_mul(&self.semi_axes);
-        x.component_div(&a2).normalize()
-    }
-
-    /// Implicit function: < 1 inside, 1 on the surface, > 1 outside.
-    pub fn level(&self, x: &Vector3<f64>) -> f64 {
-        x.component_div(&self.semi_axes).norm_squared()
-    }
-
-    /// Nearest ray parameter `t > 0` at which `origin + t dir` enters the ellipsoid.
-    /// Scaling by the semi-axes maps the ellipsoid to the unit sphere, where the
-    /// intersection is a quadratic in `t`.
-    pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<f64> {
-        let o = origin.component_mul(&self.inv);
-        let d = dir.component_mul(&self.inv);
-        let a = d.norm_squared();
-        let b = o.dot(&d);
-        let c = o.norm_squared() - 1.0;
-        let disc = b * b - a * c;
-        if disc < 0.0 {
-            return None;
-        }
-        let sq = disc.sqrt();
-        let t0 = (-b - sq) / a;
-        let t1 = (-b + sq) / a;
-        if t0 > 0.0 {
-            Some(t0)
-        } else if t1 > 0.0 {
-            Some(t1)
-        } else {
-            None
-        }
-    }
-}
-
-/// A flat square pad carrying one marker. `u` and `v` are the marker image's x (right) and y
-/// (down) directions as seen looking at the pad against its normal, so `u x v = -normal`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Pad {
-    pub marker_id: u32,
-    pub center: Vector3<f64>,
-    pub normal: Vector3<f64>,
-    pub u: Vector3<f64>,
-    pub v: Vector3<f64>,
-    /// Side of the black marker square (m).
-    pub marker_side: f64,
-    /// Side of the whole pad, quiet zone included (m).
-    pub pad_side: f64,
-}
-
-impl Pad {
-    /// Marker corners in OpenCV's order: top-left, top-right, bottom-right, bottom-left.
-    pub fn corners(&self) -> [Vector3<f64>; 4] {
-        let h = self.marker_side / 2.0;
-        [
-            self.center - h * self.u - h * self.v,
-            self.center + h * self.u - h * self.v,
-            self.center + h * self.u + h * self.v,
-            self.center - h * self.u + h * self.v,
-        ]
-    }
-
-    /// Pad-plane coordinates (along u, along v) of a point on the plane, origin at the centre.
-    pub fn local(&self, x: &Vector3<f64>) -> (f64, f64) {
-        let d = x - self.center;
-        (d.dot(&self.u), d.dot(&self.v))
-    }
-
-    /// Ray parameter of the hit on the pad's front face, if the ray hits inside the pad.
-    pub fn intersect(&self, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<f64> {
-        let denom = dir.dot(&self.normal);
-        if denom >= 0.0 {
-            return None; // parallel, or hitting the back face
-        }
-        let t = (self.center - origin).dot(&self.normal) / denom;
-        if t <= 0.0 {
-            return None;
-        }
-        let (a, b) = self.local(&(origin + t * dir));
-        let h = self.pad_side / 2.0;
-        (a.abs() <= h && b.abs() <= h).then_some(t)
-    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -293,12 +190,12 @@ fn random_unit(rng: &mut impl Rng) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{BaldPatchConfig, PlacementConfig};
+    use testbed_config::{BaldPatchConfig, PlacementConfig};
 
     fn config() -> BodyConfig {
         BodyConfig {
             semi_axes_m: [0.08, 0.065, 0.05],
-            marker_dictionary: crate::dictionary::MarkerDictionary::Dict4x4_50,
+            marker_dictionary: testbed_config::MarkerDictionary::Dict4x4_50,
             marker_size_m: 0.011,
             quiet_zone_cells: 1,
             placement: PlacementConfig {

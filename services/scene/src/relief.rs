@@ -17,9 +17,9 @@
 
 use nalgebra::Vector3;
 
-use crate::body::Pad;
-use crate::config::{BodyConfig, RenderConfig};
+use crate::pads::Pad;
 use crate::surface::{Feature, Features, Lookup, SphereMap, REACH};
+use testbed_config::{BodyConfig, RenderConfig};
 
 /// Pads stand on a level terrace: the relief is flat to this far outside a pad's edge and
 /// fades in over the next `PAD_RAMP_M` (a steeper fade would be the steepest slope on the
@@ -569,7 +569,7 @@ mod tests {
         let r = relief();
         // Directions in y space (the features' sphere): the rim is 0.1 rad from the centre.
         let rim = r.point_toward(&Vector3::new(AXES[0], AXES[1] * 0.1f64.tan(), 0.0)).norm();
-        let bare = crate::body::Ellipsoid::new(Vector3::from(AXES))
+        let bare = crate::ellipsoid::Ellipsoid::new(Vector3::from(AXES))
             .point_toward(&Vector3::new(AXES[0], AXES[1] * 0.1f64.tan(), 0.0))
             .norm();
         let floor = r.point_toward(&Vector3::x()).norm();
@@ -617,7 +617,7 @@ mod tests {
     #[test]
     fn under_a_pad_the_surface_is_the_bare_ellipsoid() {
         let semi = Vector3::from(AXES);
-        let e = crate::body::Ellipsoid::new(semi);
+        let e = crate::ellipsoid::Ellipsoid::new(semi);
         let c = e.point_toward(&Vector3::x());
         let pad = Pad {
             marker_id: 0,

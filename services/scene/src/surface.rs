@@ -11,7 +11,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::config::{BodyConfig, RenderConfig};
+use testbed_config::{BodyConfig, RenderConfig};
 
 /// Crater and boulder angular radii (rad on the unit sphere): 1 to 10 mm and 0.4 to 1.3 mm on
 /// the default body.

@@ -10,9 +10,10 @@
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::Pose;
-use crate::lighting::{Illumination, Light};
 use crate::mekf::{Mat9, UpdateReport, Vec9, P, TH};
+use testbed_config::Light;
+use testbed_scene::geometry::Pose;
+use testbed_scene::lighting::Illumination;
 
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Stamps {

@@ -16,7 +16,8 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::landmarks::{Landmark, LandmarkMap};
-use crate::lighting::{angle, Light};
+use crate::lighting::angle;
+use testbed_config::Light;
 
 /// An ORB descriptor: 256 bits.
 pub type Descriptor = [u8; 32];

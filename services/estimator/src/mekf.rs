@@ -10,10 +10,11 @@
 
 use nalgebra::{Cholesky, Matrix3, SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
 
-use crate::camera::Camera;
-use crate::config::{EstimatorConfig, InitialConfig};
-use crate::geometry::{axis_angle, exp_map, local_error, right_jacobian, Pose};
-use crate::rig::BodyMotion;
+use testbed_config::{EstimatorConfig, InitialConfig};
+use testbed_scene::camera::Camera;
+use testbed_scene::geometry::{axis_angle, exp_map, local_error, right_jacobian, Pose};
+use testbed_scene::landmarks::oblique_scale;
+use testbed_scene::rig::BodyMotion;
 
 pub type Mat9 = SMatrix<f64, 9, 9>;
 pub type Vec9 = SVector<f64, 9>;
@@ -49,24 +50,12 @@ pub struct MekfParams {
     pub floor_attitude_rad: f64,
 }
 
-/// Incidence beyond which the noise stops growing (cos = 0.1, 84 deg). Rendered corners of
-/// markers seen 77 to 81 deg from face-on are off by 1 to 4 px, as 1 / cos says of 0.7 px
-/// (BENCHMARKS.md, issue 15); a cap at 4 (75.5 deg) made them count as 2.8 px and pulled
-/// the near stations' estimates.
-const MIN_COS_INCIDENCE: f64 = 0.1;
-
-/// The noise model's scale for a landmark at `l` with outward normal `n` seen from `c`:
-/// 1 / cos(incidence), capped.
-pub fn oblique_scale(l: &Vector3<f64>, n: &Vector3<f64>, c: &Vector3<f64>) -> f64 {
-    1.0 / n.dot(&(c - l).normalize()).clamp(MIN_COS_INCIDENCE, 1.0)
-}
-
 impl MekfParams {
     /// A measurement of `landmark` at `pixel`, its noise from the model in config: seen from
     /// `camera` (the predicted position; the scale varies slowly with it).
     pub fn measurement(
         &self,
-        landmark: &crate::landmarks::Landmark,
+        landmark: &testbed_scene::landmarks::Landmark,
         pixel: Vector2<f64>,
         camera: &Vector3<f64>,
     ) -> Measurement {
@@ -817,9 +806,9 @@ fn embed_vec(v: &Vec6) -> Vec9 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::Distortion;
-    use crate::geometry::{axis_angle, exp_map};
     use nalgebra::{DMatrix, DVector};
+    use testbed_scene::camera::Distortion;
+    use testbed_scene::geometry::{axis_angle, exp_map};
 
     fn camera() -> Camera {
         Camera {

@@ -67,8 +67,8 @@ impl TruthModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::StageGeometry;
     use crate::geometry::local_error;
+    use testbed_config::StageGeometry;
 
     fn rig() -> Rig {
         Rig::from_config(&StageGeometry {

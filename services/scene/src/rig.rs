@@ -20,9 +20,9 @@
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
-use crate::config::StageGeometry;
 use crate::geometry::{axis_angle, exp_map, Pose};
-use crate::lighting::Light;
+use testbed_config::Light;
+use testbed_config::StageGeometry;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rig {
@@ -159,7 +159,7 @@ impl BodyMotion {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::StageGeometry;
+    use testbed_config::StageGeometry;
 
     fn geometry() -> StageGeometry {
         StageGeometry {

@@ -10,13 +10,15 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use crate::dictionary::MarkerDictionary;
-use crate::lighting::Light;
+pub use crate::light::Light;
 use check::Validator;
 
 pub use check::MAX_STEP_RATE_HZ;
 
 mod check;
+mod dictionary;
 pub mod edit;
+mod light;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]

@@ -7,9 +7,22 @@ use std::path::Path;
 use nalgebra::{Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::body::{Body, Ellipsoid};
+use crate::body::Body;
 use crate::camera::Camera;
+use crate::ellipsoid::Ellipsoid;
 use crate::geometry::Pose;
+
+/// Incidence beyond which the noise stops growing (cos = 0.1, 84 deg). Rendered corners of
+/// markers seen 77 to 81 deg from face-on are off by 1 to 4 px, as 1 / cos says of 0.7 px
+/// (BENCHMARKS.md, issue 15); a cap at 4 (75.5 deg) made them count as 2.8 px and pulled
+/// the near stations' estimates.
+const MIN_COS_INCIDENCE: f64 = 0.1;
+
+/// The noise model's scale for a landmark at `l` with outward normal `n` seen from `c`:
+/// 1 / cos(incidence), capped.
+pub fn oblique_scale(l: &Vector3<f64>, n: &Vector3<f64>, c: &Vector3<f64>) -> f64 {
+    1.0 / n.dot(&(c - l).normalize()).clamp(MIN_COS_INCIDENCE, 1.0)
+}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Landmark {
@@ -206,8 +219,8 @@ pub fn visibility(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
     use crate::rig::Rig;
+    use testbed_config::Config;
 
     fn setup() -> (Config, Body, LandmarkMap, Camera) {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml");
@@ -257,7 +270,7 @@ mod tests {
     fn visibility_separates_back_facing_too_oblique_out_of_image_and_visible() {
         let (config, _, map, camera) = setup();
         let rig = Rig::from_config(&config.stage.geometry);
-        let e = crate::body::Ellipsoid::new(Vector3::from(config.body.semi_axes_m));
+        let e = crate::ellipsoid::Ellipsoid::new(Vector3::from(config.body.semi_axes_m));
         let pose = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
         let mut counts = std::collections::HashMap::new();
         for l in map.iter() {
@@ -283,7 +296,7 @@ mod tests {
 
     #[test]
     fn a_surface_point_behind_the_limb_is_occluded() {
-        let e = crate::body::Ellipsoid::new(Vector3::new(0.08, 0.065, 0.05));
+        let e = crate::ellipsoid::Ellipsoid::new(Vector3::new(0.08, 0.065, 0.05));
         let (_, _, _, camera) = setup();
         // Camera at +x looking at the origin: rows of R are camera x, y, z in the body frame.
         let r = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0);

@@ -5,8 +5,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::Path;
-use testbed_core::config::ConfigError;
-use testbed_core::Config;
+use testbed_config::Config;
+use testbed_config::ConfigError;
 
 fn shipped() -> String {
     std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"))

@@ -9,9 +9,9 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
-use testbed_core::camera::{Camera, Distortion};
-use testbed_core::geometry::{axis_angle, Pose};
-use testbed_core::mekf::{chi2_2dof_quantile, Measurement, Mekf, MekfParams, State};
+use testbed_estimator::mekf::{chi2_2dof_quantile, Measurement, Mekf, MekfParams, State};
+use testbed_scene::camera::{Camera, Distortion};
+use testbed_scene::geometry::{axis_angle, Pose};
 
 fn scene() -> (Camera, Pose, Vec<Measurement>) {
     let camera = Camera {
