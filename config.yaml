@@ -90,7 +90,7 @@ estimator:
   # the part of a corner's bias its marker's four corners share (RMS ratio; 0.5 if
   # independent; measured 0.20 to 0.27 by `corner_repeat_probe`): the rest shrinks or shears
   # a marker.
-  repeat_noise: { enabled: true, white_px: 0.027, bias_px_per_m: 0.073, marker_shared: 0.24 }
+  repeat_noise: { enabled: true, white_px: 0.027, bias_px_per_m: 0.088, marker_shared: 0.24 }
   # Frames are taken with the stage settled: between two of one station the camera has not
   # moved (a zero-velocity update, to within what a settled stage's vibration leaves).
   at_rest: { enabled: true, velocity_sigma_mps: 1.0e-5 }

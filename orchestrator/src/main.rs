@@ -326,3 +326,67 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every `testbed ...` line in a code block of README.md and docs/*.md, continuation lines
+    /// joined and comments cut: the commands the guide shows.
+    fn documented_commands() -> Vec<(String, String)> {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut files = vec![root.join("README.md")];
+        let mut docs: Vec<PathBuf> = std::fs::read_dir(root.join("docs"))
+            .unwrap()
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "md"))
+            .collect();
+        docs.sort();
+        files.extend(docs);
+        let mut out = Vec::new();
+        for file in files {
+            let text = std::fs::read_to_string(&file).unwrap();
+            let mut in_block = false;
+            let mut pending = String::new();
+            for line in text.lines() {
+                if line.trim_start().starts_with("```") {
+                    in_block = !in_block;
+                    continue;
+                }
+                if !in_block {
+                    continue;
+                }
+                let code = line.split(" #").next().unwrap_or("").trim();
+                let joined = format!("{pending}{}", code.trim_end_matches('\\'));
+                if code.ends_with('\\') {
+                    pending = format!("{} ", joined.trim_end());
+                    continue;
+                }
+                pending.clear();
+                let cmd = joined.trim();
+                let cmd = cmd.strip_prefix("./target/release/").unwrap_or(cmd);
+                if cmd.starts_with("testbed ") {
+                    out.push((file.display().to_string(), cmd.to_string()));
+                }
+            }
+        }
+        out
+    }
+
+    /// The guide cannot drift from the program: each command it shows parses with the CLI.
+    #[test]
+    fn every_command_in_the_readme_and_docs_parses() {
+        let commands = documented_commands();
+        assert!(commands.len() > 30, "only {} commands found", commands.len());
+        let mut bad = Vec::new();
+        for (file, cmd) in &commands {
+            let args = shlex::split(cmd).unwrap_or_default();
+            if let Err(e) = Cli::try_parse_from(&args) {
+                if e.kind() != clap::error::ErrorKind::DisplayHelp {
+                    bad.push(format!("{file}: {cmd}\n  {}", e.to_string().lines().next().unwrap_or("")));
+                }
+            }
+        }
+        assert!(bad.is_empty(), "{} commands do not parse:\n{}", bad.len(), bad.join("\n"));
+    }
+}

@@ -528,7 +528,7 @@ impl Default for RepeatNoiseConfig {
         RepeatNoiseConfig {
             enabled: false,
             white_px: 0.027,
-            bias_px_per_m: 0.073,
+            bias_px_per_m: 0.088,
             marker_shared: 0.24,
         }
     }

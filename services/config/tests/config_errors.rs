@@ -436,7 +436,7 @@ fn repeat_models_out_of_range() {
         "strictly between 0 and 1",
     );
     assert_rejects(
-        "bias_px_per_m: 0.073,",
+        "bias_px_per_m: 0.088,",
         "bias_px_per_m: -0.1,",
         "estimator.repeat_noise.bias_px_per_m = -0.1",
         "must be zero or positive",
