@@ -383,7 +383,10 @@ mod tests {
             let args = shlex::split(cmd).unwrap_or_default();
             if let Err(e) = Cli::try_parse_from(&args) {
                 if e.kind() != clap::error::ErrorKind::DisplayHelp {
-                    bad.push(format!("{file}: {cmd}\n  {}", e.to_string().lines().next().unwrap_or("")));
+                    bad.push(format!(
+                        "{file}: {cmd}\n  {}",
+                        e.to_string().lines().next().unwrap_or("")
+                    ));
                 }
             }
         }

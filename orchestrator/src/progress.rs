@@ -49,6 +49,10 @@ pub struct Progress {
     pub checkpoint: Option<Checkpoint>,
     /// Daemon restarts so far (bounded by `run.max_restarts`).
     pub restarts: u32,
+    /// Why the attempts marked `Interrupted` were: the failure the last invocation recorded,
+    /// or none (its supervisor died).
+    #[serde(default)]
+    pub interrupted_by: Option<String>,
     /// This invocation's copy of every estimate of an attempt not yet complete: what a logger
     /// that dies takes with it is written from here (`rows_missing`).
     #[serde(skip)]
@@ -264,8 +268,13 @@ pub fn check_rows(rows: &[RunRow], p: &Progress) -> Result<Vec<String>> {
                 a.estimates
             ),
             Outcome::Interrupted => notes.push(format!(
-                "{what}: its supervisor died during it; its {written} rows in run.csv are kept \
-                 (not verified) and the station was redone"
+                "{what}: {}; its {written} rows in run.csv are kept (not verified) and the \
+                 station was redone",
+                p.interrupted_by
+                    .as_deref()
+                    .map_or("its supervisor died during it".to_string(), |w| {
+                        format!("the run failed during it ({w})")
+                    })
             )),
             _ => {}
         }

@@ -152,11 +152,10 @@ impl RunDir {
         })
     }
 
-    /// Reopen a run that did not finish, for this process to continue it: one whose writer is
-    /// gone (it is marked `aborted` first if it still said `running`) or that failed. A run
-    /// that finished `ok`, or whose writer still runs, is refused.
     /// Whether the run in `path` can be resumed, read only: a refused resume must leave the
-    /// run's record as it was (only a supervisor writes a run's status).
+    /// run's record as it was (only a supervisor writes a run's status). A run whose writer is
+    /// gone (marked `aborted` first if it still said `running`) or that failed can be; one
+    /// that finished `ok`, or whose writer still runs, cannot.
     pub fn check_resumable(path: &Path) -> Result<()> {
         if let Some(warning) = mark_if_aborted(path)? {
             eprintln!("warning: {warning}");
@@ -169,6 +168,13 @@ impl RunDir {
             }
             _ => Ok(()),
         }
+    }
+
+    /// Why the last invocation of the run in `path` ended, when it failed by itself (not
+    /// killed): its last failure.
+    pub fn failed_because(path: &Path) -> Option<String> {
+        let m = RunDir::read_manifest(path).ok()?;
+        (m.status == "failed").then(|| m.failures.last().cloned()).flatten()
     }
 
     /// The run in `path` taken over by this process to resume it (`check_resumable` first).

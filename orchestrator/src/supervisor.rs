@@ -480,8 +480,9 @@ pub fn resume(config: &Config, dir: &Path, opts: &PipelineOptions) -> Result<()>
         }
         false => vec![],
     };
-    let (progress, notes) =
+    let (mut progress, notes) =
         Progress::for_resume(dir, &rows, config.run.frames_per_station, monotonic_ns())?;
+    progress.interrupted_by = RunDir::failed_because(dir);
     let mut dir = RunDir::reopen(dir)?;
     let done = stations(config).iter().filter(|s| progress.is_done(s.index)).count();
     println!(

@@ -514,5 +514,13 @@ fn a_full_disk_fails_the_run_cleanly_and_it_resumes_once_there_is_room() {
     for station in 0..2 {
         assert_eq!(last.iter().filter(|r| r.station == station).count(), 40, "station {station}");
     }
-    assert_eq!(manifest(&out)["status"], "ok");
+    let m = manifest(&out);
+    assert_eq!(m["status"], "ok");
+    // The resume says the run failed during the station it redid, not that its supervisor
+    // died.
+    let notes = m["notes"].to_string();
+    assert!(
+        notes.contains("the run failed during it") && !notes.contains("supervisor died"),
+        "{m}"
+    );
 }
