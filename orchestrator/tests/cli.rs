@@ -790,3 +790,62 @@ fn render_takes_the_light_arm_and_elevation() {
         stderr(&o)
     );
 }
+
+/// Every subcommand that reads a config, run from a directory that has no config.yaml with
+/// `--config` naming one: each process the CLI starts (the daemons, a calibration's
+/// pipeline, a bench's runs) is given that config too.
+#[test]
+fn every_subcommand_that_reads_a_config_runs_from_any_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let shipped = std::fs::read_to_string(repo().join("config.yaml")).unwrap();
+    let config = tmp.path().join("elsewhere.yaml");
+    let short = common::perfect_rig(&shipped)
+        .replacen("stations_m: [0.6, 0.5, 0.4, 0.3, 0.2]", "stations_m: [0.4]", 1)
+        .replacen("frames_per_station: 20", "frames_per_station: 3", 1)
+        .replacen("steady_state_after: 10 ", "steady_state_after: 1 ", 1)
+        .replacen("    supersample: 3 ", "    supersample: 1 ", 1);
+    std::fs::write(&config, short).unwrap();
+    let cwd = tempfile::tempdir().unwrap();
+    let c = config.to_str().unwrap();
+    let at = |name: &str| tmp.path().join(name).to_str().unwrap().to_string();
+    let commands: Vec<Vec<String>> = vec![
+        vec!["config", "check"],
+        vec!["stage", "budget"],
+        vec!["stage", "move", "--rail-mm", "100", "--dry-run"],
+        vec!["stage", "phase", "--dry-run", "--homings", "3"],
+        vec!["render", "--rail-m", "0.3", "--supersample", "1", "--out", &at("f.png")],
+        vec!["landmarks", "--out", &at("landmarks.csv")],
+        vec!["diagram", "--out", &at("rig.svg")],
+        vec!["run", "--simulate", "--direct", "--in-process", "--out", &at("direct")],
+        vec!["run", "--simulate", "--time-scale", "0", "--out", &at("rendered")],
+        vec!["bench", "pipeline", "--frames", "3", "--out", &at("bench")],
+        vec![
+            "calibrate",
+            "rig",
+            "--simulate",
+            "--out",
+            &at("cal"),
+            "--stations-m",
+            "0.4,0.3",
+            "--turntable-deg",
+            "0,90,180,270",
+            "--frames",
+            "1",
+        ],
+        vec!["bench", "transport", "--frames", "5", "--sizes-kib", "64"],
+    ]
+    .into_iter()
+    .map(|v| v.into_iter().map(String::from).collect())
+    .collect();
+    for args in commands {
+        let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+            .current_dir(cwd.path())
+            .arg("--config")
+            .arg(c)
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "testbed {}:\n{}", args.join(" "), stderr(&o));
+    }
+    assert!(!cwd.path().join("config.yaml").exists());
+}
