@@ -24,7 +24,7 @@ demo: setup
 	$(TESTBED) run --simulate --direct --monte-carlo 50 --out $(RUN)-monte-carlo
 	$(TESTBED) diagram --out $(RUN)/rig.svg
 
-# The characterization sweep (issue 16): 5 stand-offs x 3 turntable angles x 3 arm azimuths x 2
+# The characterization sweep: 5 stand-offs x 3 turntable angles x 3 arm azimuths x 2
 # elevations, 8 frames a station, on the rig calibrated first (under the shipped light);
 # characterization.md and its figure in the run directory.
 characterize: setup
@@ -53,7 +53,7 @@ lint: setup
 	cargo clippy --workspace --all-targets --locked -- -D warnings
 
 bench: setup
-	cargo bench -p testbed-core --bench mekf_update
+	cargo bench -p testbed-estimator --bench mekf_update
 	cargo bench -p testbed-sim --bench render_frame
 	cargo bench -p testbed-vision --bench detect_frame
 	cargo build --release -p testbed

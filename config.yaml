@@ -86,7 +86,7 @@ estimator:
   oblique_noise: true       # noise / cos(incidence): foreshortened markers give noisier corners
   # A station's frames repeat each landmark's error: a bias held at the station (px per m of
   # the landmark's distance, at any incidence) + white noise per frame (face-on px); replaces
-  # sigma_pixel. `calibrate rig --write` measures the bias. Off: every frame counts as independent with sigma_pixel (issue 15). marker_shared:
+  # sigma_pixel. `calibrate rig --write` measures the bias. Off: every frame counts as independent with sigma_pixel. marker_shared:
   # the part of a corner's bias its marker's four corners share (RMS ratio; 0.5 if
   # independent; measured 0.20 to 0.27 by `corner_repeat_probe`): the rest shrinks or shears
   # a marker.

@@ -176,9 +176,18 @@ fn a_bad_frame_in_a_replay_is_refused_before_the_run_naming_it_and_why() {
     );
     std::fs::write(&pngs[2], &good).unwrap();
     // A frame of another size.
+    let kept = std::fs::read(&pngs[1]).unwrap();
     testbed_pipeline::frames_dir::write_png(&pngs[1], &vec![0u8; 768 * 432], 768, 432).unwrap();
     let err = replay("small");
     assert!(err.contains("768x432") && err.contains("but the camera is 1536x864"), "{err}");
+    std::fs::write(&pngs[1], kept).unwrap();
+    // A frame missing.
+    std::fs::remove_file(&pngs[0]).unwrap();
+    let err = replay("missing");
+    assert!(
+        err.contains("which does not exist") && err.contains(&pngs[0].display().to_string()),
+        "{err}"
+    );
 }
 
 #[test]

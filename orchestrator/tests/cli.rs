@@ -582,7 +582,7 @@ fn station_errors_mm(monte_carlo: &Path) -> Vec<(f64, f64)> {
         .collect()
 }
 
-/// Issue 18 end to end on the simulated as-built rig: the calibration sweep through the real
+/// The rig calibration end to end on the simulated as-built rig: the calibration sweep through the real
 /// pipeline (rendered frames, OpenCV's corners), the fit, --write, the budget, and a sweep on
 /// the calibrated geometry against one on a perfect rig.
 #[test]

@@ -65,7 +65,7 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     assert!(map.landmarks.len() > 300, "{} landmarks", map.landmarks.len());
     assert_eq!(map.provenance.surface_seed, Some(5));
     assert!(map.provenance.config_yaml.contains("stations_m: [0.5, 0.35, 0.25]"));
-    // The issue's bound: every map point within 1 mm of the surface point its keypoints came
+    // The map's bound: every map point within 1 mm of the surface point its keypoints came
     // from (cast from the true poses). A landmark with a keypoint whose true ray misses the
     // body (at the limb, where the estimated pose's ray just hit it) has no truth error; the
     // fiducial estimates, and so the map, vary a little with the wall clock, and such a
@@ -151,7 +151,7 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     }
     for (k, (f, n)) in f.iter().zip(&n).enumerate() {
         // 3 x until the fiducial path modelled its corners' repeated error and left out the
-        // markers it cannot refine (issue 15): its error here fell to 0.29 mm at 0.5 m, the
+        // markers it cannot refine: its error here fell to 0.29 mm at 0.5 m, the
         // natural path's stayed at 1.13 mm. Near in, the natural path's floor is its map:
         // ORB's keypoints sit 0.2 to 0.3 mm from their landmarks on the relief
         // (services/vision/tests/natural_tracking.rs), while the fiducial path reaches 0.04 mm
@@ -171,7 +171,7 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
 
     // Under a light 41 deg from the survey's (arm 80 / 12 deg against 40 / 30), no surveyed
     // setting serves: the run is warned up front, and every frame coasts rather than fit the
-    // few features that still match (once 63 mm off at NEES 26; BENCHMARKS.md, session 16).
+    // few features that still match (re-acquired 63 mm off at NEES 26 before it coasted there).
     let far_light = tmp.path().join("far_light.yaml");
     let far_text = text.replacen("light_arm_deg: [40]", "light_arm_deg: [80]", 1).replacen(
         "light_elevation_deg: [30]",

@@ -96,7 +96,7 @@ fn a_killed_supervisor_takes_its_daemons_down_and_the_stage_disables_first() {
     let log = std::fs::read_to_string(out.join("logs/stage.log")).unwrap();
     assert!(log.contains("stage disabled: drivers off, light off"), "{log}");
     // The manifest still says "running": the next command that touches the run marks it
-    // aborted and warns, once.
+    // aborted and warns; every later one warns too, and leaves the manifest as it is.
     assert_eq!(manifest(&out)["status"], "running");
     let export = || {
         testbed()
@@ -108,7 +108,9 @@ fn a_killed_supervisor_takes_its_daemons_down_and_the_stage_disables_first() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success() && err.contains("aborted"), "{err}");
     assert_eq!(manifest(&out)["status"], "aborted");
-    assert!(!String::from_utf8_lossy(&export().stderr).contains("aborted"));
+    let marked = std::fs::read(out.join("manifest.json")).unwrap();
+    assert!(String::from_utf8_lossy(&export().stderr).contains("aborted"));
+    assert_eq!(std::fs::read(out.join("manifest.json")).unwrap(), marked);
 }
 
 #[test]

@@ -16,7 +16,7 @@ use crate::figures::{font, png_and_svg, range, FigureError};
 use crate::summary::{StationSummary, Summary};
 
 /// The fiducial path's accuracy target at every station, for light elevations from
-/// `TARGET_ELEVATION_DEG` up (issue 16).
+/// `TARGET_ELEVATION_DEG` up.
 pub const TARGET_MM: f64 = 1.0;
 pub const TARGET_ELEVATION_DEG: f64 = 20.0;
 

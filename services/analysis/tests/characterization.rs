@@ -21,7 +21,7 @@ fn a_sweep_over_arm_elevation_and_turntable_is_told_per_geometry_and_range() {
     config.run.turntable_deg = vec![0.0, 60.0];
     // The shipped 20 frames a station: after the return from 0.2 to 0.6 m (the fed-forward
     // move's 2% error is 8 mm), fewer leave the far station short of converged.
-    // A perfect rig: the uncalibrated one's truth is 0.9 mm off (issue 18's budget).
+    // A perfect rig: the uncalibrated one's truth is 0.9 mm off (the by-hand budget).
     config.simulator.as_built = None;
     let rows =
         run_direct(&config, &DirectRunOptions { seed: 1, initial: InitialGuess::Config }, |_| {})

@@ -181,8 +181,7 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
 
 /// The longest a frame's association waits for the estimate of the frame before it. At
 /// time-scale 0 the next frame can arrive first (one frame in twenty did), and associating
-/// it from the estimate before that made two runs of the same frames differ (BENCHMARKS.md,
-/// session 17). An estimate follows its observations within milliseconds; past this the
+/// it from the estimate before that made two runs of the same frames differ. An estimate follows its observations within milliseconds; past this the
 /// filter is not answering, and the frame goes on from the latest estimate (said in the log).
 const PRIOR_WAIT: Duration = Duration::from_millis(500);
 

@@ -14,7 +14,7 @@ use crate::geometry::Pose;
 
 /// Incidence beyond which the noise stops growing (cos = 0.1, 84 deg). Rendered corners of
 /// markers seen 77 to 81 deg from face-on are off by 1 to 4 px, as 1 / cos says of 0.7 px
-/// (BENCHMARKS.md, issue 15); a cap at 4 (75.5 deg) made them count as 2.8 px and pulled
+/// (BENCHMARKS.md, "Estimator"); a cap at 4 (75.5 deg) made them count as 2.8 px and pulled
 /// the near stations' estimates.
 const MIN_COS_INCIDENCE: f64 = 0.1;
 

@@ -343,7 +343,7 @@ pub const LIGHT_REACH_DEG: f64 = 25.0;
 /// cannot support an estimate there, so the natural filter gets no landmark and coasts, and
 /// says so (`coasted` in run.csv), rather than fit the few that still match. Measured: past
 /// 30 deg some 1.5% of the features still pair (`light_shift_probe`) and a PnP from them is
-/// millimetres off; in the realistic case (BENCHMARKS.md, session 16), re-acquired under 41
+/// millimetres off; in the realistic case (BENCHMARKS.md, "Natural path"), re-acquired under 41
 /// deg, 6 to 10 of a station's 17 to 22 accepted landmarks were wrong, 63 mm off at NEES 26.
 /// At 26 deg a map still serves (NEES 1.7 to 2.7, a survey under 50 / 30 lit from 20 and 80 / 30).
 pub const LIGHT_LIMIT_DEG: f64 = 30.0;

@@ -122,7 +122,7 @@ mod tests {
         assert!((c.position.trace().sqrt() - (1e-5 + (d - 0.2) / 0.4 * 2e-5)).abs() < 1e-15);
         assert!((c.attitude.trace().sqrt() - 2e-5).abs() < 1e-15);
         // Held beyond the stations.
-        assert_eq!(m.geometry_position_sigma(0.1), 1e-5);
-        assert_eq!(m.geometry_position_sigma(0.9), 3e-5);
+        assert!((m.geometry_position_sigma(0.1) - 1e-5).abs() < 1e-18);
+        assert!((m.geometry_position_sigma(0.9) - 3e-5).abs() < 1e-18);
     }
 }

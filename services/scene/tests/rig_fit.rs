@@ -162,7 +162,7 @@ fn over_twenty_calibrations_every_parameter_lands_within_its_three_sigma() {
                 println!("{name:<24} sigma {:9.4} {unit}", f.sigma(i) * k);
             }
         }
-        // Targets of issue 18 at this noise: mount offset across the rail <= 30 um (along it
+        // The calibration's targets at this noise: mount offset across the rail <= 30 um (along it
         // only its sum with the rail zero is observed), mount rotation <= 0.01 deg.
         for (i, name) in PARAMETERS.iter().enumerate() {
             match i {

@@ -1,6 +1,6 @@
 //! The render bench's scene (0.3 m, turntable 30 deg, the shipped body and light) rendered
 //! frame after frame, without criterion's sampling: the milliseconds a frame, to pair two
-//! builds of the renderer run in turn (BENCHMARKS.md, session 17).
+//! builds of the renderer run in turn (BENCHMARKS.md, "Renderer").
 //!
 //! `cargo run --release -p testbed-sim --example frame_loop -- [RAYS_PER_SIDE] [FRAMES]`
 

@@ -19,7 +19,7 @@ use testbed_sim::direct::DirectSimulator;
 use testbed_sim::direct_run::{run_direct, DirectRunOptions, InitialGuess};
 
 /// The shipped config on a rig built exactly as it believes itself: these tests are of the
-/// filter, and the as-built rig's geometry error (issue 18) would sit in every truth.
+/// filter, and the as-built rig's geometry error would sit in every truth.
 fn shipped() -> Config {
     let mut c =
         Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml")).unwrap();

@@ -167,7 +167,7 @@ fn defocus_blurs_and_the_post_appears_only_when_asked() {
     assert!(changed > 1000, "the post must show in frame ({changed} pixels changed)");
 }
 
-/// The relief's shadows move with the light: the test. At 12 deg elevation, with the
+/// The relief's shadows move with the light. At 12 deg elevation, with the
 /// arm at 20 and at 80 deg, the share of the body facing both lights that is in shadow under
 /// one and lit under the other.
 #[test]

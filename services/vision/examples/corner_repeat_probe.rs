@@ -1,5 +1,5 @@
 //! How a fiducial corner's error splits into what repeats at rest and what does not, per
-//! stand-off (issue 15's noise model; BENCHMARKS.md prints its output): the shipped config,
+//! stand-off (the repeated-error noise model; BENCHMARKS.md prints its output): the shipped config,
 //! the rig as built (its truth exact), frames at rest, detected corners against the map
 //! projected from the camera's true pose. Per landmark, its mean over the frames is the part
 //! that repeats (`bias`), its scatter about that mean the part that does not (`white`); both

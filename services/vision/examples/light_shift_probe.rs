@@ -1,5 +1,5 @@
 //! How far a change of light moves natural features on the body, and the pose with them
-//! (issue 16's realistic case; BENCHMARKS.md prints its output). At one stand-off and the
+//! (the natural path's realistic case; BENCHMARKS.md prints its output). At one stand-off and the
 //! true pose, a frame under the survey's light and one under another: ORB keypoints of both,
 //! each cast from the true pose onto the map's ellipsoid, paired across the two frames (the
 //! same descriptor within a few pixels). Per pair, the shift of the apparent feature on the

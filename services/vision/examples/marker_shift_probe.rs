@@ -1,11 +1,11 @@
-//! What each marker's four corners hold in common at rest, per view (session 18): the part
+//! What each marker's four corners hold in common at rest, per view: the part
 //! of the repeated corner error that moves a pose. Per marker seen whole in every frame: the
 //! mean over its corners of each corner's held error (|mean over the frames| against the map
 //! projected from the true pose), the marker's shift (the four corners' mean error, and its
 //! components), its incidence to the camera and to the light, and the least and mean lit
 //! fraction over its pad (the relief's shadow map). Then the shift common to all markers.
 //! This is how the renderer's regular supersampling grid was found to move a face-on marker
-//! by a tenth of a pixel (BENCHMARKS.md, session 18).
+//! by a tenth of a pixel (BENCHMARKS.md, "Consistency").
 //!
 //! `cargo run --release -p testbed-vision --example marker_shift_probe -- [--config FILE] STANDOFF_M TURNTABLE_DEG...`
 

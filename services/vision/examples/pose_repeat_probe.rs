@@ -1,13 +1,12 @@
-//! Whether the corners' repeated-error model is right where it matters, at the pose (issue
-//! 15): per view, the corners averaged over FRAMES frames at rest (what is left is their held
+//! Whether the corners' repeated-error model is right where it matters, at the pose: per view, the corners averaged over FRAMES frames at rest (what is left is their held
 //! bias) go through one update of the filter's own estimator from the true pose with a wide
 //! prior; its error against the truth, weighed by the covariance it reports, is that view's
 //! NEES. Over many views (stand-offs x turntable angles) the mean is 3 for a noise model that
 //! is right, below for one too wide, above for one too narrow: no filter dynamics, no
 //! calibration error (the shipped config, the rig as built, the truth exact). Printed for the
 //! configured model, for it with the fixed part per corner `calibrate rig` fits beside it
-//! (0.056 px in quadrature), and for the one before session 14 (the bias face-on, 0.166 px
-//! per m, grown by 1 / cos(incidence)).
+//! (0.056 px in quadrature), and for a model that takes the bias face-on and grows it by
+//! 1 / cos(incidence) (0.166 px per m).
 //!
 //! `cargo run --release -p testbed-vision --example pose_repeat_probe -- [--config FILE] [FRAMES [TURNTABLE_DEG...]]`
 //! (FILE: another config, e.g. the shipped one with `testbed config set` of its light,
@@ -57,7 +56,7 @@ fn main() {
     let models = [
         ("configured", model(configured)),
         ("with a fixed 0.056 px", model(with_fixed)),
-        ("before session 14", model(before)),
+        ("face-on, grown by 1 / cos", model(before)),
     ];
 
     println!("{frames} frames at rest per view, turntable {turntable:?} deg; NEES of one update on the mean corners");

@@ -1,4 +1,4 @@
-//! Which markers carry the repeated corner error of one view (issue 15: the turned Monte
+//! Which markers carry the repeated corner error of one view (the turned Monte
 //! Carlo's outlying views): render FRAMES at rest at a stand-off and turntable angle with the
 //! shipped config (the rig as built, the camera's true pose exact), detect, and per marker
 //! print its corners' mean residual against the projection from the true pose: the part its

@@ -118,7 +118,7 @@ impl ArucoDetector {
                 .collect::<Result<Vec<f64>, VisionError>>()?;
             // cornerSubPix's window from the shortest side: a marker seen obliquely is
             // foreshortened across it, and a window wider than half a cell there is pulled by
-            // pixels to a data cell's corner (BENCHMARKS.md, issue 15).
+            // pixels to a data cell's corner (BENCHMARKS.md, "Detection").
             let side = sides.iter().copied().fold(f64::INFINITY, f64::min);
             let win =
                 ((self.win_cells * side / self.cells).round() as i32).clamp(2, self.win_max_px);
@@ -139,7 +139,7 @@ impl ArucoDetector {
                 // A marker whose edges cannot all be located (a few pixels per cell, seen
                 // obliquely, dimly lit) keeps cornerSubPix's corners, which on such markers are
                 // off by up to a pixel, coherently over the marker and every frame at a
-                // station: far away that is millimetres (BENCHMARKS.md, issue 15). Not reported.
+                // station: far away that is millimetres (BENCHMARKS.md, "Detection"). Not reported.
                 match edges::refine(&gray, &corners, self.cells) {
                     Some(c) => c,
                     None => {

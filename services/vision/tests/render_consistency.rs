@@ -204,7 +204,7 @@ fn corner_bias(
     (sum / n.max(1) as f64, (sq / n.max(1) as f64).sqrt(), n)
 }
 
-/// Where the image path's bias lives (issue 15; BENCHMARKS.md prints this with
+/// Where the image path's bias lives (BENCHMARKS.md prints this with
 /// `cargo test --release -p testbed-vision --test render_consistency corner_bias -- --nocapture`):
 /// at the shipped supersampling, corners of markers within 60 deg of face-on are unbiased at
 /// every range; the other detected markers' corners are reported beside them.
@@ -225,7 +225,7 @@ fn corner_bias_face_on_corners_are_unbiased_at_every_range() {
 }
 
 /// The corner errors of every detected marker, with its view and light incidence (deg): the
-/// probe behind BENCHMARKS.md's issue 15 section (`cargo test --release -p testbed-vision
+/// probe behind BENCHMARKS.md's detection figures (`cargo test --release -p testbed-vision
 /// --test render_consistency corner_errors_per_marker -- --nocapture` prints them). Up to 70
 /// deg from face-on every corner stays within half a pixel of the map; with cornerSubPix's
 /// window from a marker's mean side, one at 67 deg was off by 4 px.
