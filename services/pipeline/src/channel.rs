@@ -21,7 +21,14 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
 use iceoryx2::service::builder::publish_subscribe::Builder as PubSubBuilder;
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
+use iceoryx2::service::builder::request_response::{
+    RequestResponseCreateError, RequestResponseOpenError, RequestResponseOpenOrCreateError,
+};
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 use testbed_config::Config;
 use testbed_ipc_types::{
@@ -131,34 +138,145 @@ pub mod spec {
 pub fn node(name: &str) -> Result<Node<Svc>> {
     // iceoryx2 warns at every start that it runs without a config file; that is intended.
     set_log_level(LogLevel::Error);
-    for path in remove_unfinished_segments(Path::new(SHM_DIR), UNFINISHED_AGE) {
-        tracing::warn!(
-            "removed {}: a service's shared memory that a process killed while creating it left \
-             empty (iceoryx2 0.10 waits forever to open one, in every node's dead-node cleanup)",
-            path.display()
-        );
-    }
+    remove_unfinished_services(&[Unfinished::Dynamic, Unfinished::Static]);
     NodeBuilder::new()
         .name(&NodeName::new(name).context("node name")?)
         .create::<Svc>()
         .context("creating the iceoryx2 node")
 }
 
-/// Where POSIX shared memory lives on Linux, and iceoryx2's default names in it.
+/// Remove what killed creators left unfinished of these kinds, saying so.
+fn remove_unfinished_services(kinds: &[Unfinished]) {
+    for &kind in kinds {
+        let dir = match kind {
+            Unfinished::Dynamic => PathBuf::from(SHM_DIR),
+            Unfinished::Static => PathBuf::from(
+                iceoryx2::config::Config::global_config().global.service_dir().to_string(),
+            ),
+        };
+        for path in remove_unfinished(&dir, kind, UNFINISHED_AGE) {
+            tracing::warn!(
+                "removed {}: a service's {} that a process killed while creating it left \
+                 unfinished (iceoryx2 0.10 would wait on it forever, or refuse the service as \
+                 hanging in creation)",
+                path.display(),
+                kind.what()
+            );
+        }
+    }
+}
+
+/// An open-or-create error that says the service hangs in creation.
+trait HangsInCreation {
+    fn hangs(&self) -> bool;
+}
+
+impl HangsInCreation for PublishSubscribeOpenOrCreateError {
+    fn hangs(&self) -> bool {
+        matches!(
+            self,
+            Self::PublishSubscribeOpenError(PublishSubscribeOpenError::HangsInCreation)
+                | Self::PublishSubscribeCreateError(PublishSubscribeCreateError::HangsInCreation)
+        )
+    }
+}
+
+impl HangsInCreation for EventOpenOrCreateError {
+    fn hangs(&self) -> bool {
+        matches!(self, Self::EventOpenError(EventOpenError::HangsInCreation))
+    }
+}
+
+impl HangsInCreation for RequestResponseOpenOrCreateError {
+    fn hangs(&self) -> bool {
+        matches!(
+            self,
+            Self::RequestResponseOpenError(RequestResponseOpenError::HangsInCreation)
+                | Self::RequestResponseCreateError(RequestResponseCreateError::HangsInCreation)
+        )
+    }
+}
+
+/// Open or create a service past a creation that a killed process left unfinished: while the
+/// service hangs in creation, wait for its static config to age past [`UNFINISHED_AGE`] (a
+/// live creator finishes within microseconds), remove it and try again.
+fn past_unfinished<T, E: HangsInCreation>(
+    name: &str,
+    mut open: impl FnMut() -> Result<T, E>,
+) -> Result<T, E> {
+    let until = std::time::Instant::now() + UNFINISHED_AGE + std::time::Duration::from_secs(2);
+    let mut said = false;
+    loop {
+        match open() {
+            Err(e) if e.hangs() && std::time::Instant::now() < until => {
+                if !said {
+                    tracing::warn!(
+                        "{name} hangs in creation; waiting up to {UNFINISHED_AGE:?} for the \
+                         creation to end or to be found abandoned"
+                    );
+                    said = true;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(250));
+                remove_unfinished_services(&[Unfinished::Static]);
+            }
+            other => return other,
+        }
+    }
+}
+
+/// Where POSIX shared memory lives on Linux.
 const SHM_DIR: &str = "/dev/shm";
 const SEGMENT_PREFIX: &str = "iox2_";
-const DYNAMIC_SUFFIX: &str = ".dynamic";
-/// A creator sizes and initializes its segment microseconds after creating it: one this old
-/// and still empty has no creator left.
+/// A creator finishes what it created microseconds after creating it: one this old and
+/// still unfinished has no creator left.
 const UNFINISHED_AGE: std::time::Duration = std::time::Duration::from_secs(10);
 
-/// Remove the services' dynamic-config segments in `dir` that were created and never sized:
-/// empty, still write-only (iceoryx2 grants read once a segment is initialized) and older
-/// than `min_age`. A process SIGKILLed between creating one and sizing it leaves it so, and
-/// iceoryx2 0.10 then spins forever opening it while cleaning up the dead process's node
-/// (`MappingSizeIsZero` is retried without its timeout): every later node creation on the
-/// machine hangs. Returns what was removed.
-pub fn remove_unfinished_segments(dir: &Path, min_age: std::time::Duration) -> Vec<PathBuf> {
+/// What a process SIGKILLed while creating a service can leave behind.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Unfinished {
+    /// A dynamic-config segment (in /dev/shm) created and never sized: empty and still
+    /// write-only (iceoryx2 grants read once it is initialized). iceoryx2 0.10 then spins
+    /// forever opening it while cleaning up the dead process's node (`MappingSizeIsZero` is
+    /// retried without its timeout): every later node creation on the machine hangs.
+    Dynamic,
+    /// A static config (in iceoryx2's service directory) written and never unlocked: still
+    /// owner-writable (unlocked, it is read-only). Every later open or create of that service
+    /// fails as `HangsInCreation`. Nothing else of the service exists yet at that point (its
+    /// dynamic config is created after the unlock).
+    Static,
+}
+
+impl Unfinished {
+    fn suffix(self) -> &'static str {
+        match self {
+            Unfinished::Dynamic => ".dynamic",
+            Unfinished::Static => ".service",
+        }
+    }
+
+    fn what(self) -> &'static str {
+        match self {
+            Unfinished::Dynamic => "shared memory",
+            Unfinished::Static => "static config",
+        }
+    }
+
+    /// Whether a file of this kind, with these permission bits and length, is unfinished.
+    fn is_unfinished(self, mode: u32, len: u64) -> bool {
+        match self {
+            Unfinished::Dynamic => len == 0 && mode & 0o444 == 0,
+            Unfinished::Static => mode & 0o222 != 0,
+        }
+    }
+}
+
+/// Remove the services' files of `kind` in `dir` that are unfinished and older than
+/// `min_age`. Returns what was removed.
+pub fn remove_unfinished(
+    dir: &Path,
+    kind: Unfinished,
+    min_age: std::time::Duration,
+) -> Vec<PathBuf> {
     use std::os::unix::fs::PermissionsExt;
     let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
     let now = std::time::SystemTime::now();
@@ -168,10 +286,9 @@ pub fn remove_unfinished_segments(dir: &Path, min_age: std::time::Duration) -> V
         let Ok(meta) = e.metadata() else { return false };
         let age = meta.modified().ok().and_then(|m| now.duration_since(m).ok());
         name.starts_with(SEGMENT_PREFIX)
-            && name.ends_with(DYNAMIC_SUFFIX)
+            && name.ends_with(kind.suffix())
             && meta.is_file()
-            && meta.len() == 0
-            && meta.permissions().mode() & 0o444 == 0
+            && kind.is_unfinished(meta.permissions().mode(), meta.len())
             && age.is_some_and(|a| a >= min_age)
     };
     entries
@@ -188,11 +305,11 @@ fn service_name(domain: &str, name: &str) -> Result<ServiceName> {
 }
 
 fn open_event(node: &Node<Svc>, domain: &str, name: &str) -> Result<event::PortFactory<Svc>> {
-    node.service_builder(&service_name(domain, name)?)
-        .event()
-        .notifier_dead_event(NOTIFIER_DEAD)
-        .open_or_create()
-        .with_context(|| format!("opening the event {}", names::service(domain, name)))
+    let service = service_name(domain, name)?;
+    past_unfinished(service.as_str(), || {
+        node.service_builder(&service).event().notifier_dead_event(NOTIFIER_DEAD).open_or_create()
+    })
+    .with_context(|| format!("opening the event {}", names::service(domain, name)))
 }
 
 /// A publish-subscribe service of `Payload` (a fixed-size message, or `[u8]` for frames) with
@@ -218,15 +335,16 @@ impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySe
         node: &Node<Svc>,
         domain: &str,
         spec: Spec,
-        data: impl FnOnce(
-            ServiceName,
+        data: impl Fn(
+            &ServiceName,
         ) -> Result<
             publish_subscribe::PortFactory<Svc, Payload, Header>,
-            iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+            PublishSubscribeOpenOrCreateError,
         >,
     ) -> Result<Self> {
         let full_name = names::service(domain, spec.name);
-        let data = data(service_name(domain, spec.name)?)
+        let service = service_name(domain, spec.name)?;
+        let data = past_unfinished(&full_name, || data(&service))
             .with_context(|| format!("opening {full_name}"))?;
         let event = open_event(node, domain, spec.name)?;
         Ok(Channel { spec, full_name, data, event })
@@ -262,7 +380,7 @@ impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySe
 impl<T: Debug + ZeroCopySend + Copy + 'static> Channel<T> {
     pub fn open_fixed(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
         Self::with_builder(node, domain, spec, |name| {
-            configured(node.service_builder(&name).publish_subscribe::<T>(), &spec).open_or_create()
+            configured(node.service_builder(name).publish_subscribe::<T>(), &spec).open_or_create()
         })
     }
 
@@ -319,9 +437,7 @@ impl Frames {
     pub fn open(node: &Node<Svc>, domain: &str, spec: Spec) -> Result<Self> {
         Self::with_builder(node, domain, spec, |name| {
             configured(
-                node.service_builder(&name)
-                    .publish_subscribe::<[u8]>()
-                    .user_header::<FrameHeader>(),
+                node.service_builder(name).publish_subscribe::<[u8]>().user_header::<FrameHeader>(),
                 &spec,
             )
             .open_or_create()
@@ -469,11 +585,11 @@ pub fn capture_commands(node: &Node<Svc>, domain: &str) -> Result<CaptureCommand
 impl<Req: Debug + ZeroCopySend + Copy + 'static> Commands<Req> {
     pub fn open(node: &Node<Svc>, domain: &str, name: &str) -> Result<Self> {
         let full_name = names::service(domain, name);
-        let service = node
-            .service_builder(&service_name(domain, name)?)
-            .request_response::<Req, Reply>()
-            .open_or_create()
-            .with_context(|| format!("opening {full_name}"))?;
+        let service = service_name(domain, name)?;
+        let service = past_unfinished(&full_name, || {
+            node.service_builder(&service).request_response::<Req, Reply>().open_or_create()
+        })
+        .with_context(|| format!("opening {full_name}"))?;
         let requests = open_event(node, domain, name)?;
         let replies = open_event(node, domain, &format!("{name}/reply"))?;
         Ok(Commands { full_name, service, requests, replies })
@@ -637,17 +753,20 @@ mod tests {
     use std::os::unix::fs::PermissionsExt;
     use std::time::{Duration, SystemTime};
 
+    /// A file in a temporary directory with these bytes, mode and age.
+    fn file(dir: &Path, name: &str, bytes: usize, mode: u32, age_s: u64) -> PathBuf {
+        let path = dir.join(name);
+        std::fs::write(&path, vec![0u8; bytes]).unwrap();
+        let f = std::fs::File::options().write(true).open(&path).unwrap();
+        f.set_modified(SystemTime::now() - Duration::from_secs(age_s)).unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+        path
+    }
+
     #[test]
     fn only_an_old_empty_write_only_dynamic_segment_is_removed() {
         let dir = tempfile::tempdir().unwrap();
-        let make = |name: &str, bytes: usize, mode: u32, age_s: u64| {
-            let path = dir.path().join(name);
-            std::fs::write(&path, vec![0u8; bytes]).unwrap();
-            let f = std::fs::File::options().write(true).open(&path).unwrap();
-            f.set_modified(SystemTime::now() - Duration::from_secs(age_s)).unwrap();
-            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
-            path
-        };
+        let make = |name: &str, bytes, mode, age_s| file(dir.path(), name, bytes, mode, age_s);
         let stale = make("iox2_a.dynamic", 0, 0o200, 3600);
         let kept = [
             make("iox2_b.dynamic", 0, 0o200, 0), // being created right now
@@ -656,9 +775,61 @@ mod tests {
             make("other_a.dynamic", 0, 0o200, 3600), // not iceoryx2's
             make("iox2_a.data", 0, 0o200, 3600), // not a dynamic config
         ];
-        let removed = remove_unfinished_segments(dir.path(), Duration::from_secs(10));
+        let removed = remove_unfinished(dir.path(), Unfinished::Dynamic, Duration::from_secs(10));
         assert_eq!(removed, vec![stale.clone()]);
         assert!(!stale.exists());
+        assert!(kept.iter().all(|p| p.exists()));
+    }
+
+    /// A process killed between writing a service's static config and unlocking it leaves
+    /// the config owner-writable; every later open would fail as hanging in creation.
+    #[test]
+    fn a_service_whose_creator_died_before_unlocking_it_opens_again() {
+        let domain = format!("unfinished-{}", std::process::id());
+        let full = names::service(&domain, "probe");
+        let services = PathBuf::from(
+            iceoryx2::config::Config::global_config().global.service_dir().to_string(),
+        );
+        let node = node("unfinished-test").unwrap();
+        let content = {
+            let _event = open_event(&node, &domain, "probe").unwrap();
+            let marker = format!("service_name = \"{full}\"");
+            std::fs::read_dir(&services)
+                .unwrap()
+                .flatten()
+                .map(|e| e.path())
+                .find_map(|p| {
+                    let text = std::fs::read_to_string(&p).ok()?;
+                    text.contains(&marker).then_some((p, text))
+                })
+                .expect("the service's static config")
+        }; // the service is removed with its last port factory
+        let (path, text) = content;
+        assert!(!path.exists());
+        let left = file(&services, path.file_name().unwrap().to_str().unwrap(), 0, 0o600, 60);
+        std::fs::write(&left, text).unwrap();
+        let f = std::fs::File::options().write(true).open(&left).unwrap();
+        f.set_modified(SystemTime::now() - Duration::from_secs(60)).unwrap();
+        let reopened = open_event(&node, &domain, "probe");
+        assert!(reopened.is_ok(), "{:?}", reopened.err());
+        assert!(
+            !left.exists() || std::fs::metadata(&left).unwrap().permissions().mode() & 0o222 == 0
+        );
+    }
+
+    #[test]
+    fn only_an_old_static_config_never_unlocked_is_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let make = |name: &str, bytes, mode, age_s| file(dir.path(), name, bytes, mode, age_s);
+        let stale = make("iox2_a.service", 900, 0o600, 3600);
+        let kept = [
+            make("iox2_b.service", 900, 0o600, 0), // being created right now
+            make("iox2_c.service", 900, 0o400, 3600), // unlocked
+            make("iox2_d.service", 900, 0o444, 3600), // unlocked (iceoryx2's dev permissions)
+            make("iox2_e.dynamic", 900, 0o600, 3600), // not a static config
+        ];
+        let removed = remove_unfinished(dir.path(), Unfinished::Static, Duration::from_secs(10));
+        assert_eq!(removed, vec![stale.clone()]);
         assert!(kept.iter().all(|p| p.exists()));
     }
 }
