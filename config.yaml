@@ -188,12 +188,16 @@ detector:                   # OpenCV 4.6 ArUco (contrib)
   refine_win_cells: 0.5     # cornerSubPix half-window, in marker cells as imaged
   refine_win_max_px: 8
   edge_refinement: true     # then intersect sub-pixel edge lines: no inward corner bias
+  edge_stability_px: null   # a number: refined again from its result, a marker moving more than this (px) is left out
   refine_max_iterations: 50
   refine_min_accuracy: 0.01
   adaptive_thresh_win_min: 3
   adaptive_thresh_win_max: 33
   adaptive_thresh_win_step: 10
   min_marker_perimeter_rate: 0.02
+  search_every: 20          # frames between whole-frame searches at most; between them the markers
+                            # found are tracked from the filter's prior (1: search every frame)
+  guide_max_px: 1.0         # a prior more uncertain than this at a corner (px, 3 sigma) does not guide
 
 natural:                    # natural features (run.mode: natural, or run --mode natural)
   map: data/natural_map.bin # built by `testbed map build` from a fiducial run with recorded frames

@@ -96,6 +96,9 @@ pub struct DetectionStats {
     /// Fiducial path: corners of markers found but left out because their edges could not
     /// be located to sub-pixel (their cornerSubPix corners are biased by up to a pixel).
     pub unrefined: u32,
+    /// Fiducial path: 1 when the whole frame was searched, 0 when its markers were tracked
+    /// from the prior (`testbed_vision::guided`).
+    pub searched_whole: u32,
     /// Landmarks of the map in view from the stage's truth pose (facing, inside the image,
     /// not hidden) and lit by the light...
     pub lit_in_view: u32,

@@ -49,6 +49,11 @@ pub struct TransportArgs {
     /// Busy-poll in the subscriber instead of blocking (removes the wake-up from the figures).
     #[arg(long)]
     pub spin: bool,
+    /// Wait this long (us, spinning on the clock, touching no memory) after each
+    /// acknowledgement before preparing the next frame: idles the subscriber as long as a
+    /// large frame's fill does, without the fill (BENCHMARKS.md, "Transport").
+    #[arg(long, default_value_t = 0)]
+    pub gap_us: u64,
     /// Write transport.json, transport.csv and transport.svg / .png here (must not exist).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -171,13 +176,26 @@ pub fn run(args: &TransportArgs) -> Result<()> {
         std::thread::sleep(Duration::from_millis(5));
     }
     let mut ack = [0u8; 1];
+    let gap = Duration::from_micros(args.gap_us);
+    let idle = |since: std::time::Instant| {
+        while since.elapsed() < gap {
+            std::hint::spin_loop()
+        }
+    };
+    // The publisher's time to write each size's frames (us, mean over the iceoryx2 frames).
+    let mut fills: Vec<(usize, f64)> = Vec::new();
     let bar = indicatif::ProgressBar::new((sizes.len() * 2 * (args.frames + WARM_UP)) as u64);
     let mut seq = 0u64;
+    let mut acked = std::time::Instant::now();
     for &size in &sizes {
+        let mut fill_ns = 0u64;
         for _ in 0..args.frames + WARM_UP {
+            idle(acked);
             let mut sample = sender.publisher.loan_slice_uninit(size)?;
             // The camera writes the frame into shared memory; then it is ready.
+            let filling = monotonic_ns();
             fill(sample.payload_mut(), seq);
+            fill_ns += monotonic_ns() - filling;
             // SAFETY: fill() wrote every byte of the payload.
             let mut sample = unsafe { sample.assume_init() };
             let header = sample.user_header_mut();
@@ -186,11 +204,14 @@ pub fn run(args: &TransportArgs) -> Result<()> {
             sample.send()?;
             sender.notify()?;
             stream.read_exact(&mut ack).context("the subscriber process stopped acknowledging")?;
+            acked = std::time::Instant::now();
             seq += 1;
             bar.inc(1);
         }
+        fills.push((size, fill_ns as f64 * 1e-3 / (args.frames + WARM_UP) as f64));
         let mut frame = vec![0u8; size];
         for _ in 0..args.frames + WARM_UP {
+            idle(acked);
             fill(&mut frame, seq);
             let mut head = [0u8; 24];
             head[..8].copy_from_slice(&seq.to_le_bytes());
@@ -199,6 +220,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
             stream.write_all(&head)?;
             stream.write_all(&frame)?;
             stream.read_exact(&mut ack).context("the subscriber process stopped acknowledging")?;
+            acked = std::time::Instant::now();
             seq += 1;
             bar.inc(1);
         }
@@ -213,7 +235,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     }
     let results: Vec<Latency> =
         serde_json::from_str(&line).context("reading the subscriber's results")?;
-    report(&results, args.spin, args.out.as_deref())
+    report(&results, &fills, args, args.out.as_deref())
 }
 
 pub fn peer(args: &PeerArgs) -> Result<()> {
@@ -315,25 +337,36 @@ fn write_ack(stream: &mut UnixStream) -> std::io::Result<()> {
     }
 }
 
-fn report(results: &[Latency], spin: bool, out: Option<&Path>) -> Result<()> {
+fn report(
+    results: &[Latency],
+    fills: &[(usize, f64)],
+    args: &TransportArgs,
+    out: Option<&Path>,
+) -> Result<()> {
+    let spin = args.spin;
+    let fill_us = |size: usize| fills.iter().find(|f| f.0 == size).map_or(f64::NAN, |f| f.1);
+    if args.gap_us > 0 {
+        println!("each frame prepared {} us after the last acknowledgement", args.gap_us);
+    }
     let find =
         |t: &str, size: usize| results.iter().find(|r| r.transport == t && r.size_bytes == size);
     let mut sizes: Vec<usize> = results.iter().map(|r| r.size_bytes).collect();
     sizes.dedup();
     println!(
-        "{:>8}  {:>22}  {:>22}  {:>14}",
-        "size", "iceoryx2 p50 / p99 us", "socket p50 / p99 us", "socket / iox2"
+        "{:>8}  {:>22}  {:>22}  {:>14}  {:>12}",
+        "size", "iceoryx2 p50 / p99 us", "socket p50 / p99 us", "socket / iox2", "fill (us)"
     );
     for &s in &sizes {
         if let (Some(i), Some(u)) = (find("iceoryx2", s), find("unix socket", s)) {
             println!(
-                "{:>5} KiB  {:>10.1} / {:>9.1}  {:>10.1} / {:>9.1}  {:>13.1}x",
+                "{:>5} KiB  {:>10.1} / {:>9.1}  {:>10.1} / {:>9.1}  {:>13.1}x  {:>12.1}",
                 s / 1024,
                 i.p50_us,
                 i.p99_us,
                 u.p50_us,
                 u.p99_us,
-                u.p50_us / i.p50_us
+                u.p50_us / i.p50_us,
+                fill_us(s)
             );
         }
     }

@@ -1,6 +1,7 @@
 //! `testbed`: the command a person runs. Each subcommand's `--help` explains it.
 
 mod analyze_cmd;
+mod bench_detect;
 mod bench_pipeline;
 mod bench_transport;
 mod cad_cmd;
@@ -149,6 +150,10 @@ enum BenchCommand {
     /// The rendered simulation end to end at the configured resolution, frames back to back
     /// at one station: per-stage times, throughput and pipelining efficiency.
     Pipeline(bench_pipeline::PipelineBenchArgs),
+    /// The fiducial detector on a recorded frames directory: the whole frame searched at
+    /// every frame against the prior-guided path, in one process on the same frames (wall,
+    /// CPU, where the time goes, corner and estimate differences).
+    Detect(bench_detect::DetectBenchArgs),
     /// The subscriber side of `bench transport` (started by it).
     #[command(hide = true)]
     TransportPeer(bench_transport::PeerArgs),
@@ -313,6 +318,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Cad(args) => cad_cmd::run(&config, &args),
         Command::Bench { bench } => match bench {
             BenchCommand::Pipeline(args) => bench_pipeline::run(&cli.config, &config, &args),
+            BenchCommand::Detect(args) => bench_detect::run(&config, &args),
             BenchCommand::Transport(_) | BenchCommand::TransportPeer(_) => {
                 unreachable!("run without a config above")
             }

@@ -3,6 +3,7 @@
 //! reopened once its writer is gone (`run --resume`): the manifest then keeps every
 //! invocation.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
@@ -43,6 +44,10 @@ struct Manifest {
     /// latest one's; notes accumulate).
     #[serde(default)]
     previous: Vec<Invocation>,
+    /// CPU seconds (user and system) each daemon of the latest invocation used, read at the
+    /// end of its sweep (a restarted daemon's since its restart).
+    #[serde(default)]
+    cpu_s: BTreeMap<String, f64>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -56,6 +61,8 @@ struct Invocation {
     ended: Option<String>,
     status: String,
     failures: Vec<String>,
+    #[serde(default)]
+    cpu_s: BTreeMap<String, f64>,
 }
 
 /// What the original invocation of a run was: its command line and where it ran.
@@ -127,6 +134,7 @@ impl RunDir {
                 failures: vec![],
                 notes: vec![],
                 previous: vec![],
+                cpu_s: BTreeMap::new(),
             },
         };
         dir.write_manifest()?;
@@ -191,6 +199,7 @@ impl RunDir {
             ended: m.ended.take(),
             status: std::mem::take(&mut m.status),
             failures: std::mem::take(&mut m.failures),
+            cpu_s: std::mem::take(&mut m.cpu_s),
         });
         m.testbed_version = env!("CARGO_PKG_VERSION").into();
         m.git_revision = git_revision();
@@ -206,6 +215,10 @@ impl RunDir {
 
     pub fn note(&mut self, what: impl Into<String>) {
         self.manifest.notes.push(what.into());
+    }
+
+    pub fn record_cpu(&mut self, seconds: &[(&str, f64)]) {
+        self.manifest.cpu_s = seconds.iter().map(|(n, s)| (n.to_string(), *s)).collect();
     }
 
     pub fn fail(&mut self, what: impl Into<String>) {

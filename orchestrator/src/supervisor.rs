@@ -347,7 +347,27 @@ impl Daemon {
 
 struct Children(Vec<Daemon>);
 
+/// CPU seconds (user and system, all threads) process `pid` has used so far, from
+/// /proc/PID/stat; `None` once it is reaped.
+fn cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name (in parentheses, may hold spaces): state is field 3,
+    // utime 14 and stime 15.
+    let (_, rest) = stat.rsplit_once(')')?;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    // SAFETY: sysconf(3) has no preconditions.
+    let per_s = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    (per_s > 0).then(|| ticks / per_s as f64)
+}
+
 impl Children {
+    /// Each running daemon's name, pid and CPU seconds so far, in start order.
+    fn cpu(&self) -> Vec<(&'static str, u32, f64)> {
+        let pid = |d: &Daemon| d.child.id();
+        self.0.iter().filter_map(|d| Some((d.name, pid(d), cpu_seconds(pid(d))?))).collect()
+    }
+
     fn check(&mut self) -> Result<()> {
         self.0.iter_mut().try_for_each(Daemon::check)
     }
@@ -512,7 +532,8 @@ fn execute(
             ));
         }
         swept.restarts.into_iter().for_each(|n| dir.note(n));
-        summarize(config, dir, &swept.progress, opts)
+        dir.record_cpu(&swept.cpu.seconds);
+        summarize(config, dir, &swept.progress, opts, &swept.cpu.to_markdown())
     });
     if let Err(e) = &result {
         dir.fail(format!("{e:#}"));
@@ -533,6 +554,7 @@ fn summarize(
     dir: &mut RunDir,
     progress: &Progress,
     opts: &PipelineOptions,
+    extra: &str,
 ) -> Result<()> {
     // The summary's assumed face-on noise follows the mode the run used (`--mode` wins).
     let mut ran = config.clone();
@@ -570,7 +592,7 @@ fn summarize(
         &rows,
         &summary,
         config.face_on_sigma_px(),
-        "",
+        extra,
     )?;
     println!("{md}\nwrote {}", dir.path.display());
     Ok(())
@@ -905,6 +927,45 @@ struct Swept {
     progress: Progress,
     retaken: Vec<(u32, u32)>,
     restarts: Vec<String>,
+    cpu: DaemonCpu,
+}
+
+/// What the daemons of one invocation's sweep cost: each one's CPU seconds from the pipeline
+/// ready to the end of the sweep (a restarted daemon's from its restart), and the frames the
+/// invocation requested.
+#[derive(Debug, Default)]
+pub struct DaemonCpu {
+    pub seconds: Vec<(&'static str, f64)>,
+    pub frames: u64,
+}
+
+impl DaemonCpu {
+    /// From each daemon's CPU seconds at the start and at the end (a daemon restarted since
+    /// the start, another process, from its start).
+    fn between(
+        start: &[(&'static str, u32, f64)],
+        end: &[(&'static str, u32, f64)],
+        frames: u64,
+    ) -> Self {
+        let at_start = |pid| start.iter().find(|(_, p, _)| *p == pid).map_or(0.0, |(_, _, s)| *s);
+        let seconds = end.iter().map(|&(name, pid, s)| (name, s - at_start(pid))).collect();
+        DaemonCpu { seconds, frames }
+    }
+
+    /// A line of markdown per daemon: CPU in all and per frame.
+    fn to_markdown(&self) -> String {
+        if self.seconds.is_empty() || self.frames == 0 {
+            return String::new();
+        }
+        let mut md = format!(
+            "\n| CPU over this invocation's {} frames | seconds | per frame (ms) |\n|---|---|---|\n",
+            self.frames
+        );
+        for (name, s) in &self.seconds {
+            md += &format!("| {name} | {s:.2} | {:.2} |\n", s * 1e3 / self.frames as f64);
+        }
+        md
+    }
 }
 
 /// A running sweep: the launched pipeline and the run's bookkeeping.
@@ -956,6 +1017,9 @@ fn sweep(
     );
     let done = schedule.iter().filter(|s| progress.is_done(s.index)).count();
     bar.inc(done as u64 * n as u64);
+    let first_seq = progress.next_seq;
+    // What starting cost (the relief's bake, the map's load) is not the sweep's.
+    let started_cpu = pipeline.children.cpu();
     let mut s = Sweep {
         config,
         opts,
@@ -976,6 +1040,7 @@ fn sweep(
     let disable = StageCommand { kind: STAGE_DISABLE, ..Default::default() };
     let by = Instant::now() + Duration::from_secs(5);
     let _ = ports.call_stage(&mut children, &mut s.progress, disable, by);
+    let cpu = DaemonCpu::between(&started_cpu, &children.cpu(), s.progress.next_seq - first_seq);
     drop(children);
     // Estimates still in our buffer count too (the logger has them as well).
     ports.drain(&mut s.progress)?;
@@ -992,7 +1057,7 @@ fn sweep(
     }
     s.progress.save(&dir.path)?;
     outcome?;
-    Ok(Swept { progress: s.progress, retaken: s.retaken, restarts: s.restarts })
+    Ok(Swept { progress: s.progress, retaken: s.retaken, restarts: s.restarts, cpu })
 }
 
 /// Append the rows of every estimate this invocation received that run.csv lacks (a logger

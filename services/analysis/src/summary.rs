@@ -124,6 +124,9 @@ pub struct Summary {
     /// fraction of every corner found.
     pub unrefined_corners: u64,
     pub unrefined_fraction: f64,
+    /// Fiducial path: frames whose whole image was searched (the rest were tracked from the
+    /// prior).
+    pub searched_whole_frames: usize,
     /// The natural front end's account, when the run went through it.
     pub association: Option<Association>,
     pub steady_state_after: u32,
@@ -319,6 +322,7 @@ pub fn summarize(rows: &[RunRow], p: &SummaryParams) -> Result<Summary, SummaryE
         coasted_frames: rows.iter().filter(|r| r.coasted > 0).count(),
         unrefined_corners: unrefined,
         unrefined_fraction: unrefined as f64 / (unrefined + observed).max(1) as f64,
+        searched_whole_frames: rows.iter().filter(|r| r.searched_whole > 0).count(),
         association: Association::of(rows),
         steady_state_after: p.steady_state_after,
         steady_state_updates: steady.len(),
@@ -475,6 +479,12 @@ impl Summary {
                 "| corners found but left out, their marker's edges unrefined | {} ({}%) |\n",
                 self.unrefined_corners,
                 f(100.0 * self.unrefined_fraction, 1)
+            ));
+        }
+        if self.searched_whole_frames > 0 {
+            s.push_str(&format!(
+                "| frames searched whole, the rest tracked from the prior | {} of {} |\n",
+                self.searched_whole_frames, self.frames
             ));
         }
         if let Some(a) = &self.association {

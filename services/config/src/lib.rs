@@ -136,6 +136,10 @@ pub struct DetectorConfig {
     /// Then refine corners as intersections of sub-pixel edge lines (removes cornerSubPix's
     /// inward bias at convex corners).
     pub edge_refinement: bool,
+    /// The edge refinement is repeated from its own result: a marker whose corners it then
+    /// moves by more than this (px) is left out as unrefined. None: refined once, kept.
+    #[serde(default)]
+    pub edge_stability_px: Option<f64>,
     pub refine_max_iterations: i32,
     pub refine_min_accuracy: f64,
     pub adaptive_thresh_win_min: i32,
@@ -143,6 +147,24 @@ pub struct DetectorConfig {
     pub adaptive_thresh_win_step: i32,
     /// Smallest marker perimeter, as a fraction of the image's larger side.
     pub min_marker_perimeter_rate: f64,
+    /// Prior-guided detection (testbed_vision::guided): between whole-frame searches the
+    /// markers found are tracked from the filter's prior. The whole frame is searched at a
+    /// station's first frame, when a tracked marker is lost, and at least every
+    /// `search_every` frames (1: every frame, no guidance).
+    #[serde(default = "default_search_every")]
+    pub search_every: u32,
+    /// A prior whose predicted corners are more uncertain than this (px, 3 sigma) does not
+    /// guide: cornerSubPix converges from within about half its window.
+    #[serde(default = "default_guide_max_px")]
+    pub guide_max_px: f64,
+}
+
+fn default_search_every() -> u32 {
+    20
+}
+
+fn default_guide_max_px() -> f64 {
+    1.0
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -139,6 +139,10 @@ pub struct RunRow {
     /// files written before it existed: read as 0).
     #[serde(default)]
     pub unrefined: u32,
+    /// Fiducial path: 1 when the whole frame was searched, 0 when tracked from the prior
+    /// (absent from older run.csv files: read as 0).
+    #[serde(default)]
+    pub searched_whole: u32,
     /// Landmarks the stage's truth pose puts in view and lit, and in view but shadowed
     /// (`DetectionStats`; absent from older run.csv files: read as 0).
     #[serde(default)]
@@ -261,6 +265,7 @@ impl RunRow {
             truth_mismatches: 0,
             global_association: 0,
             unrefined: 0,
+            searched_whole: 0,
             lit_in_view: 0,
             shadowed_in_view: 0,
             t_captured_ns: stamps.t_captured_ns,

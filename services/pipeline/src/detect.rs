@@ -5,9 +5,13 @@
 //! Fiducial mode: ArUco, landmark id = marker id * 4 + corner. Natural mode: ORB + KLT against
 //! the natural map. KLT needs the previous frame: its sample is held (the frames service lets a
 //! subscriber borrow two) until the next frame has been tracked, so tracking copies nothing
-//! either. The prior for association is the estimate of the frame before (waited for, see
+//! either.
+//!
+//! Both modes are guided by a prior: the estimate of the frame before (waited for, see
 //! [`PRIOR_WAIT`]) carried to this frame by the filter's own prediction
-//! ([`testbed_estimator::estimator::carry`]).
+//! ([`testbed_estimator::estimator::carry`]). The fiducial detector tracks the markers it
+//! found from it between whole-frame searches (`testbed_vision::guided`); the natural one
+//! associates with it.
 
 use std::time::{Duration, Instant};
 
@@ -19,9 +23,10 @@ use testbed_ipc_types::*;
 use testbed_scene::body::Body;
 use testbed_scene::landmarks::LandmarkMap;
 use testbed_scene::lighting::InView;
-use testbed_vision::aruco::ArucoDetector;
 use testbed_vision::frame::borrow_mono8;
-use testbed_vision::natural::{NaturalTracker, Prior};
+use testbed_vision::guided::{GuidedDetector, Path};
+use testbed_vision::natural::NaturalTracker;
+use testbed_vision::Prior;
 
 use crate::args::DetectArgs;
 use crate::channel::{self, Svc};
@@ -41,12 +46,13 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
     // are connected the supervisor starts sending frames.
     let body = Body::from_config(&config.body)?.with_relief(&config.body, &config.simulator.render);
     let corners = LandmarkMap::from_body(&body);
+    let mut detector = GuidedDetector::new(config, &body)?;
     let in_view = InView::new(config, body);
     let runner = Runner::new(channel::node("detect")?)?;
     let frames = channel::frames(runner.node(), config, domain)?.receiver()?;
+    let mut priors = Priors::new(config, &Detection::Aruco, runner.node(), domain)?;
     let output = channel::observations(runner.node(), config, domain)?.sender()?;
     let _frames = runner.waitset.attach_notification(&frames.listener)?;
-    let mut detector = ArucoDetector::new(config.body.marker_dictionary, &config.detector)?;
     let markers = config.body.placement.count;
     let mut found = Vec::new();
     tracing::info!("detect (aruco) ready on {}", frames.name());
@@ -55,14 +61,16 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
         while let Some(sample) = frames.receive()? {
             let mut header = *sample.user_header();
             header.stamps.detect_in_ns = monotonic_ns();
-            {
+            let prior = priors.for_frame(&header)?;
+            let path = {
                 let (w, h) = (header.width as usize, header.height as usize);
                 let mat = borrow_mono8(sample.payload(), w, h)?;
-                detector.detect(&mat, &mut found)?;
-            } // the Mat header is gone before the sample is released
+                detector.detect(&mat, header.station, prior.as_ref(), &mut found)?
+            }; // the Mat header is gone before the sample is released
             drop(sample);
             let mut batch = ObservationBatch { header, ..ObservationBatch::default() };
             batch.detection.unrefined = 4 * detector.unrefined();
+            batch.detection.searched_whole = matches!(path, Path::Searched(_)) as u32;
             (batch.detection.lit_in_view, batch.detection.shadowed_in_view) =
                 count_in_view(&in_view, &corners, &header);
             for m in found.iter().filter(|m| m.id < markers) {
@@ -72,9 +80,64 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
             }
             batch.header.stamps.detect_out_ns = monotonic_ns();
             output.send(batch)?;
+            priors.sent(header.seq);
         }
         Ok(())
     })
+}
+
+/// The prior of each frame: the estimate of the frame before, waited for, carried to it
+/// exactly as the estimate daemon's filter carries it.
+struct Priors {
+    estimates: channel::Receiver<PoseEstimate>,
+    params: testbed_estimator::mekf::MekfParams,
+    feed_forward: bool,
+    latest: Option<PoseEstimate>,
+    /// The last frame whose observations went to the filter.
+    sent: Option<u64>,
+}
+
+impl Priors {
+    fn new(
+        config: &Config,
+        detection: &Detection,
+        node: &iceoryx2::node::Node<Svc>,
+        domain: &str,
+    ) -> Result<Self> {
+        Ok(Priors {
+            estimates: channel::estimates(node, config, domain)?.receiver()?,
+            params: detection.filter_params(config),
+            feed_forward: config.estimator.stage_feed_forward,
+            latest: None,
+            sent: None,
+        })
+    }
+
+    /// The prior for the frame of `header`: the estimate of the frame sent before it (so that
+    /// a frame's detection does not depend on how fast the filter answered), or after
+    /// [`PRIOR_WAIT`] the latest one (said in the log); none before the first estimate.
+    fn for_frame(&mut self, header: &FrameHeader) -> Result<Option<Prior>> {
+        take_estimates(&self.estimates, &mut self.latest)?;
+        if let Some(seq) = self.sent {
+            if !wait_for_estimate(&self.estimates, &mut self.latest, seq)? {
+                tracing::warn!(
+                    "frame {}: no estimate of frame {seq} after {PRIOR_WAIT:?}; going on from \
+                     the latest",
+                    header.seq
+                );
+            }
+        }
+        let frame = wire::frame_meta(header);
+        Ok(self.latest.filter(|e| e.header.seq < header.seq).map(|e| {
+            let from = wire::frame_meta(&e.header);
+            let b = carry(&self.params, self.feed_forward, &from, &wire::belief(&e), &frame);
+            Prior { pose: b.state.pose(), cov: b.cov }
+        }))
+    }
+
+    fn sent(&mut self, seq: u64) {
+        self.sent = Some(seq);
+    }
 }
 
 /// The map's landmarks in view from the frame's truth, lit and shadowed.
@@ -91,15 +154,9 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
     let in_view = InView::new(config, tracker.body().clone());
     let runner = Runner::new(channel::node("detect")?)?;
     let frames = channel::frames(runner.node(), config, domain)?.receiver()?;
-    let estimates = channel::estimates(runner.node(), config, domain)?.receiver()?;
+    let mut priors = Priors::new(config, detection, runner.node(), domain)?;
     let output = channel::observations(runner.node(), config, domain)?.sender()?;
     let _frames = runner.waitset.attach_notification(&frames.listener)?;
-    // The prior is carried exactly as the estimate daemon's filter carries it.
-    let params = detection.filter_params(config);
-    let feed_forward = config.estimator.stage_feed_forward;
-    let mut latest: Option<PoseEstimate> = None;
-    // The last frame whose observations went to the filter.
-    let mut sent: Option<u64> = None;
     let mut prev: Option<iceoryx2::sample::Sample<Svc, [u8], FrameHeader>> = None;
     tracing::info!(
         "detect (natural, {} landmarks from {}) ready on {}",
@@ -112,29 +169,8 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
         while let Some(sample) = frames.receive()? {
             let mut header = *sample.user_header();
             header.stamps.detect_in_ns = monotonic_ns();
-            // The estimate of the frame before is this one's prior: wait for it, so that an
-            // association does not depend on how fast the filter answered.
-            take_estimates(&estimates, &mut latest)?;
-            if let Some(seq) = sent {
-                if !wait_for_estimate(&estimates, &mut latest, seq)? {
-                    tracing::warn!(
-                        "frame {}: no estimate of frame {seq} after {PRIOR_WAIT:?}; \
-                         associating from the latest",
-                        header.seq
-                    );
-                }
-            }
             let frame = wire::frame_meta(&header);
-            let prior = latest.filter(|e| e.header.seq < header.seq).map(|e| {
-                let b = carry(
-                    &params,
-                    feed_forward,
-                    &wire::frame_meta(&e.header),
-                    &wire::belief(&e),
-                    &frame,
-                );
-                Prior { pose: b.state.pose(), cov: b.cov }
-            });
+            let prior = priors.for_frame(&header)?;
             let shadows = in_view.shadows(&wire::light_of_frame(&header), header.turntable_rad);
             let report = {
                 let (w, h) = (header.width as usize, header.height as usize);
@@ -168,18 +204,19 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
                 truth_mismatches: tracker.truth_mismatches(&frame.stage_pose),
                 global: report.global as u32,
                 unrefined: 0,
+                searched_whole: 0,
                 lit_in_view,
                 shadowed_in_view,
             };
             batch.header.stamps.detect_out_ns = monotonic_ns();
             output.send(batch)?;
-            sent = Some(header.seq);
+            priors.sent(header.seq);
         }
         Ok(())
     })
 }
 
-/// The longest a frame's association waits for the estimate of the frame before it. At
+/// The longest a frame's detection waits for the estimate of the frame before it. At
 /// time-scale 0 the next frame can arrive first (one frame in twenty did), and associating
 /// it from the estimate before that made two runs of the same frames differ. An estimate follows its observations within milliseconds; past this the
 /// filter is not answering, and the frame goes on from the latest estimate (said in the log).

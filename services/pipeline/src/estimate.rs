@@ -12,6 +12,7 @@
 //! landmarks in view is coasted through (see [`Estimator::step`]).
 
 use anyhow::{Context, Result};
+use nalgebra::Vector2;
 use testbed_config::Config;
 use testbed_config::InitialSource;
 use testbed_estimator::estimator::{Belief, Estimator, Model};
@@ -65,11 +66,13 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
             let frame = wire::frame_meta(&header);
             let filter = filter.get_or_insert_with(|| {
                 let seed = args.initial_seed;
-                let initial = initial(config, source, &model, batch, &frame.stage_pose, seed);
+                let pixels: Vec<_> =
+                    batch.observations().iter().map(|o| (o.id, Vector2::new(o.u, o.v))).collect();
+                let at = (batch.header.seq, &frame.stage_pose);
+                let initial = initial(config, source, &model, at, &pixels, seed);
                 Estimator::new(model.clone(), initial)
             });
-            let pixels =
-                batch.observations().iter().map(|o| (o.id, nalgebra::Vector2::new(o.u, o.v)));
+            let pixels = batch.observations().iter().map(|o| (o.id, Vector2::new(o.u, o.v)));
             let predicted = natural.then_some(batch.detection.predicted);
             let estimate = filter.step(&frame, pixels, predicted).context("the filter failed")?;
             let detection = batch.detection;
@@ -85,14 +88,16 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
     })
 }
 
-/// The first frame's prior. PnP keeps the configured 1-sigma: the iterated update refines it
-/// on the same frame, and an optimistic prior from one frame would be overconfident.
-fn initial(
+/// The first frame's prior, at frame `seq` whose stage pose is `nominal`, from its observed
+/// `pixels` (landmark id, pixel) with `source: pnp`. PnP keeps the configured 1-sigma: the
+/// iterated update refines it on the same frame, and an optimistic prior from one frame would
+/// be overconfident.
+pub fn initial(
     config: &Config,
     source: InitialSource,
     model: &Model,
-    batch: &ObservationBatch,
-    nominal: &testbed_scene::geometry::Pose,
+    (seq, nominal): (u64, &testbed_scene::geometry::Pose),
+    pixels: &[(u32, Vector2<f64>)],
     sample_seed: Option<u64>,
 ) -> Belief {
     let configured = Belief::initial(&config.estimator.initial, nominal, sample_seed);
@@ -100,18 +105,15 @@ fn initial(
         return configured;
     }
     let (camera, map) = (&model.camera, &model.map);
-    let points: Vec<_> = batch
-        .observations()
-        .iter()
-        .filter_map(|o| map.get(o.id).map(|l| (l.position, nalgebra::Vector2::new(o.u, o.v))))
-        .collect();
+    let points: Vec<_> =
+        pixels.iter().filter_map(|(id, px)| map.get(*id).map(|l| (l.position, *px))).collect();
     match testbed_vision::pnp::solve(camera, &points) {
         Ok(s) => {
             let d = s.pose.p - nominal.p;
             tracing::info!(
                 "initialized from PnP on frame {}: {} of {} landmarks, {:.2} px RMS, {:.1} mm \
                  from the stage's pose",
-                batch.header.seq,
+                seq,
                 s.inliers,
                 points.len(),
                 s.rms_px,
@@ -121,7 +123,7 @@ fn initial(
             Belief { state, cov: configured.cov }
         }
         Err(e) => {
-            tracing::warn!("frame {}: {e}; initialized from config instead", batch.header.seq);
+            tracing::warn!("frame {seq}: {e}; initialized from config instead");
             configured
         }
     }

@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use testbed_config::Light;
+use testbed_estimator::estimator::FrameMeta;
 use testbed_ipc_types::{FrameHeader, WirePose};
 
 pub const INDEX: &str = "index.csv";
@@ -74,6 +76,23 @@ impl IndexRow {
         WirePose {
             p: [self.true_px, self.true_py, self.true_pz],
             q: [self.true_qw, self.true_qx, self.true_qy, self.true_qz],
+        }
+    }
+
+    /// The frame as the filter sees it: what `wire::frame_meta` reads from the header the
+    /// replay source sends for this row (with the recording's capture time).
+    pub fn frame_meta(&self) -> FrameMeta {
+        FrameMeta {
+            seq: self.seq,
+            station: self.station,
+            t_s: self.captured_ns as f64 * 1e-9,
+            stage_pose: crate::wire::from_wire(&self.truth()),
+            light: Light {
+                level: self.light_level,
+                arm_rad: self.light_arm_rad,
+                elevation_rad: self.light_elevation_rad,
+            },
+            turntable_rad: self.turntable_rad,
         }
     }
 }

@@ -58,6 +58,7 @@ pub fn row(config: &Config, e: &PoseEstimate, t0_ns: u64) -> RunRow {
         truth_mismatches: d.truth_mismatches,
         global_association: d.global,
         unrefined: d.unrefined,
+        searched_whole: d.searched_whole,
         lit_in_view: d.lit_in_view,
         shadowed_in_view: d.shadowed_in_view,
         ..RunRow::new(

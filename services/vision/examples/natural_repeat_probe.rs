@@ -29,7 +29,8 @@ use testbed_scene::rig::Rig;
 use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::markers::marker_bitmaps;
-use testbed_vision::natural::{NaturalTracker, Prior};
+use testbed_vision::natural::NaturalTracker;
+use testbed_vision::Prior;
 
 /// A track this far from its landmark's true projection is a wrong association.
 const OUTLIER_PX: f64 = 5.0;

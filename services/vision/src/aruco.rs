@@ -22,6 +22,30 @@ pub struct DetectedMarker {
     pub corners: [Vector2<f64>; 4],
 }
 
+/// Where one call's time went (ns): OpenCV's candidate search and decoding (`find`),
+/// cornerSubPix, the edge-line refinement, and the guided path's id check.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Phases {
+    pub find_ns: u64,
+    pub subpix_ns: u64,
+    pub edges_ns: u64,
+    pub verify_ns: u64,
+}
+
+impl Phases {
+    pub fn add(&mut self, o: &Phases) {
+        self.find_ns += o.find_ns;
+        self.subpix_ns += o.subpix_ns;
+        self.edges_ns += o.edges_ns;
+        self.verify_ns += o.verify_ns;
+    }
+}
+
+/// Nanoseconds since `t`, for the phase counters.
+pub(crate) fn since(t: std::time::Instant) -> u64 {
+    t.elapsed().as_nanos() as u64
+}
+
 pub struct ArucoDetector {
     dictionary: Ptr<aruco::Dictionary>,
     params: Ptr<aruco::DetectorParameters>,
@@ -31,11 +55,22 @@ pub struct ArucoDetector {
     win_max_px: i32,
     criteria: TermCriteria,
     edge_refinement: bool,
-    unrefined: u32,
+    edge_stability_px: Option<f64>,
+    unrefined: Vec<u32>,
+    phases: Phases,
     quad: Vector<Point2f>,
     corners: Vector<Vector<Point2f>>,
     ids: Vector<i32>,
     rejected: Vector<Vector<Point2f>>,
+}
+
+/// A frame's Mono8 pixels as `edges` reads them.
+pub(crate) fn gray(image: &impl MatTraitConst) -> Result<Gray<'_>, VisionError> {
+    Ok(Gray {
+        bytes: image.data_bytes()?,
+        width: image.cols() as usize,
+        height: image.rows() as usize,
+    })
 }
 
 impl ArucoDetector {
@@ -68,7 +103,9 @@ impl ArucoDetector {
             win_max_px: c.refine_win_max_px,
             criteria,
             edge_refinement: c.edge_refinement,
-            unrefined: 0,
+            edge_stability_px: c.edge_stability_px,
+            unrefined: Vec::new(),
+            phases: Phases::default(),
             quad: Vector::new(),
             corners: Vector::new(),
             ids: Vector::new(),
@@ -76,9 +113,24 @@ impl ArucoDetector {
         })
     }
 
-    /// Markers of the last `detect` left out because their edges could not be refined.
+    /// Markers of the last call left out because their edges could not be refined.
     pub fn unrefined(&self) -> u32 {
-        self.unrefined
+        self.unrefined.len() as u32
+    }
+
+    /// Their ids.
+    pub fn unrefined_ids(&self) -> &[u32] {
+        &self.unrefined
+    }
+
+    /// Where the last call's time went.
+    pub fn phases(&self) -> Phases {
+        self.phases
+    }
+
+    /// Cells across a marker, border included.
+    pub fn cells(&self) -> f64 {
+        self.cells
     }
 
     /// Detect markers in a Mono8 image (typically a borrowed frame, see `frame::borrow_mono8`).
@@ -91,13 +143,9 @@ impl ArucoDetector {
         image: &(impl ToInputArray + MatTraitConst),
         out: &mut Vec<DetectedMarker>,
     ) -> Result<(), VisionError> {
-        let gray = Gray {
-            bytes: image.data_bytes()?,
-            width: image.cols() as usize,
-            height: image.rows() as usize,
-        };
         out.clear();
-        self.unrefined = 0;
+        self.begin();
+        let t = std::time::Instant::now();
         aruco::detect_markers(
             image,
             &self.dictionary,
@@ -106,52 +154,105 @@ impl ArucoDetector {
             &self.params,
             &mut self.rejected,
         )?;
-        for (quad, id) in self.corners.iter().zip(self.ids.iter()) {
-            if quad.len() != 4 || id < 0 {
-                continue;
+        self.phases.find_ns += since(t);
+        let found: Vec<(u32, [Vector2<f64>; 4])> = self
+            .corners
+            .iter()
+            .zip(self.ids.iter())
+            .filter(|(quad, id)| quad.len() == 4 && *id >= 0)
+            .map(|(quad, id)| {
+                let c = |k: usize| quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
+                Ok((id as u32, [c(0)?, c(1)?, c(2)?, c(3)?]))
+            })
+            .collect::<Result<_, VisionError>>()?;
+        for (id, quad) in found {
+            let subpix = self.subpix(image, &quad)?;
+            if let Some(m) = self.finish(image, id, &subpix)? {
+                out.push(m);
             }
-            let sides = (0..4)
-                .map(|k| -> Result<f64, VisionError> {
-                    let (a, b) = (quad.get(k)?, quad.get((k + 1) % 4)?);
-                    Ok(((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt() as f64)
-                })
-                .collect::<Result<Vec<f64>, VisionError>>()?;
-            // cornerSubPix's window from the shortest side: a marker seen obliquely is
-            // foreshortened across it, and a window wider than half a cell there is pulled by
-            // pixels to a data cell's corner (BENCHMARKS.md, "Detection").
-            let side = sides.iter().copied().fold(f64::INFINITY, f64::min);
-            let win =
-                ((self.win_cells * side / self.cells).round() as i32).clamp(2, self.win_max_px);
-            self.quad.clear();
-            for p in quad.iter() {
-                self.quad.push(p);
-            }
-            imgproc::corner_sub_pix(
-                image,
-                &mut self.quad,
-                Size::new(win, win),
-                Size::new(-1, -1),
-                self.criteria,
-            )?;
-            let c = |k: usize| self.quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
-            let corners = [c(0)?, c(1)?, c(2)?, c(3)?];
-            let corners = if self.edge_refinement {
-                // A marker whose edges cannot all be located (a few pixels per cell, seen
-                // obliquely, dimly lit) keeps cornerSubPix's corners, which on such markers are
-                // off by up to a pixel, coherently over the marker and every frame at a
-                // station: far away that is millimetres (BENCHMARKS.md, "Detection"). Not reported.
-                match edges::refine(&gray, &corners, self.cells) {
-                    Some(c) => c,
-                    None => {
-                        self.unrefined += 1;
-                        continue;
-                    }
-                }
-            } else {
-                corners
-            };
-            out.push(DetectedMarker { id: id as u32, corners });
         }
         Ok(())
+    }
+
+    /// Start a call: nothing unrefined, no time spent.
+    pub(crate) fn begin(&mut self) {
+        self.unrefined.clear();
+        self.phases = Phases::default();
+    }
+
+    /// Count marker `id` as found and left out unrefined.
+    pub(crate) fn leave_out(&mut self, id: u32) {
+        self.unrefined.push(id);
+    }
+
+    pub(crate) fn phases_mut(&mut self) -> &mut Phases {
+        &mut self.phases
+    }
+
+    /// cornerSubPix from `quad` (a marker's four corners, OpenCV's order).
+    fn subpix(
+        &mut self,
+        image: &(impl ToInputArray + MatTraitConst),
+        quad: &[Vector2<f64>; 4],
+    ) -> Result<[Vector2<f64>; 4], VisionError> {
+        let t = std::time::Instant::now();
+        // cornerSubPix's window from the shortest side: a marker seen obliquely is
+        // foreshortened across it, and a window wider than half a cell there is pulled by
+        // pixels to a data cell's corner (BENCHMARKS.md, "Detection").
+        let side =
+            (0..4).map(|k| (quad[k] - quad[(k + 1) % 4]).norm()).fold(f64::INFINITY, f64::min);
+        let win = ((self.win_cells * side / self.cells).round() as i32).clamp(2, self.win_max_px);
+        self.quad.clear();
+        for p in quad {
+            self.quad.push(Point2f::new(p.x as f32, p.y as f32));
+        }
+        imgproc::corner_sub_pix(
+            image,
+            &mut self.quad,
+            Size::new(win, win),
+            Size::new(-1, -1),
+            self.criteria,
+        )?;
+        let c = |k: usize| self.quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
+        let corners = [c(0)?, c(1)?, c(2)?, c(3)?];
+        self.phases.subpix_ns += since(t);
+        Ok(corners)
+    }
+
+    /// The marker `id` from its cornerSubPix corners: with edge refinement, its edge lines'
+    /// intersections, or `None` (counted as unrefined) when its edges cannot all be located.
+    pub(crate) fn finish(
+        &mut self,
+        image: &impl MatTraitConst,
+        id: u32,
+        subpix: &[Vector2<f64>; 4],
+    ) -> Result<Option<DetectedMarker>, VisionError> {
+        if !self.edge_refinement {
+            return Ok(Some(DetectedMarker { id, corners: *subpix }));
+        }
+        let t = std::time::Instant::now();
+        // A marker whose edges cannot all be located (a few pixels per cell, seen obliquely,
+        // dimly lit) keeps cornerSubPix's corners, which on such markers are off by up to a
+        // pixel, coherently over the marker and every frame at a station: far away that is
+        // millimetres (BENCHMARKS.md, "Detection"). Not reported. Nor is one whose refinement,
+        // repeated from its own result, moves a corner by more than `edge_stability_px`: its
+        // edges are not where the lines say (a neighbouring cell's edge in the window), its
+        // corners err twice as much as the others', and where they land depends on where the
+        // refinement started (BENCHMARKS.md, "Detection").
+        let pixels = gray(image)?;
+        let refined = edges::refine(&pixels, subpix, self.cells).and_then(|once| {
+            let Some(limit) = self.edge_stability_px else { return Some(once) };
+            let again = edges::refine(&pixels, &once, self.cells)?;
+            let moved = (0..4).map(|k| (again[k] - once[k]).norm()).fold(0.0, f64::max);
+            (moved <= limit).then_some(again)
+        });
+        self.phases.edges_ns += since(t);
+        Ok(match refined {
+            Some(corners) => Some(DetectedMarker { id, corners }),
+            None => {
+                self.unrefined.push(id);
+                None
+            }
+        })
     }
 }

@@ -19,6 +19,10 @@ const MIN_CONTRAST: f64 = 20.0;
 const MAX_MOVE: f64 = 1.5;
 /// Most re-centrings of an edge profile's window (`edge_point`).
 const RECENTRE: usize = 4;
+/// Most points located along one edge: one a pixel up to this many. A line through more does
+/// not locate the edge better (the points' own noise is a few hundredths of a pixel, the
+/// edge's held error a tenth), and a near marker's edges are a hundred pixels long.
+const MAX_POINTS: usize = 32;
 
 /// A Mono8 image, row-major, pixel (0, 0) centred at (0, 0).
 pub struct Gray<'a> {
@@ -29,7 +33,7 @@ pub struct Gray<'a> {
 
 impl Gray<'_> {
     /// Bilinear intensity; `None` outside the image.
-    fn at(&self, p: &Vector2<f64>) -> Option<f64> {
+    pub fn at(&self, p: &Vector2<f64>) -> Option<f64> {
         let (x0, y0) = (p.x.floor(), p.y.floor());
         if x0 < 0.0 || y0 < 0.0 || x0 + 1.0 >= self.width as f64 || y0 + 1.0 >= self.height as f64 {
             return None;
@@ -62,7 +66,7 @@ pub fn refine(img: &Gray, corners: &[Vector2<f64>; 4], cells: f64) -> Option<[Ve
         let across = n.dot(&(a - 0.5 * (corners[(k + 2) % 4] + corners[(k + 3) % 4]))).abs();
         let reach = (0.45 * across / cells).max(1.0);
         let mut pts: Vec<Vector2<f64>> = Vec::with_capacity(64);
-        let count = ((SPAN.1 - SPAN.0) * len).floor().max(4.0) as usize;
+        let count = (((SPAN.1 - SPAN.0) * len).floor().max(4.0) as usize).min(MAX_POINTS);
         for j in 0..count {
             let t = SPAN.0 + (SPAN.1 - SPAN.0) * (j as f64 + 0.5) / count as f64;
             if let Some(p) = edge_point(img, &(a + t * len * d), &n, reach) {
@@ -114,17 +118,17 @@ fn edge_point(img: &Gray, p: &Vector2<f64>, n: &Vector2<f64>, reach: f64) -> Opt
 fn edge_step(img: &Gray, p: &Vector2<f64>, n: &Vector2<f64>, reach: f64) -> Option<Vector2<f64>> {
     let steps = (reach / STEP).ceil() as i32;
     let r = steps as f64 * STEP;
-    let samples: Vec<f64> =
-        (-steps..=steps).map(|i| img.at(&(p + (i as f64 * STEP) * n))).collect::<Option<_>>()?;
-    let (dark, bright) = (samples[0], samples[samples.len() - 1]);
+    let at = |i: i32| img.at(&(p + (i as f64 * STEP) * n));
+    let (dark, bright) = (at(-steps)?, at(steps)?);
     if bright - dark < MIN_CONTRAST {
         return None;
     }
-    let darkness: Vec<f64> =
-        samples.iter().map(|v| ((bright - v) / (bright - dark)).clamp(0.0, 1.0)).collect();
+    let darkness = |v: f64| ((bright - v) / (bright - dark)).clamp(0.0, 1.0);
+    // Every sample lies between the window's ends, which are in the image: no sample is
+    // missing, and nothing needs storing.
+    let sum = (-steps..=steps).filter_map(at).map(darkness).sum::<f64>();
     // Trapezoid rule over the samples.
-    let area =
-        STEP * (darkness.iter().sum::<f64>() - 0.5 * (darkness[0] + darkness[darkness.len() - 1]));
+    let area = STEP * (sum - 0.5 * (darkness(dark) + darkness(bright)));
     Some(p + (area - r) * n)
 }
 

@@ -5,11 +5,20 @@ pub mod aruco;
 pub mod charuco;
 pub mod edges;
 pub mod frame;
+pub mod guided;
 pub mod map_build;
 pub mod markers;
 pub mod natural;
 pub mod pnp;
 pub mod webcam;
+
+/// The filter's belief at a frame before its update (its latest estimate carried to the
+/// frame): what guides detection and association.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prior {
+    pub pose: testbed_scene::geometry::Pose,
+    pub cov: testbed_estimator::mekf::Mat9,
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum VisionError {

@@ -16,7 +16,7 @@ use testbed_config::NaturalConfig;
 use testbed_estimator::association::{
     cast, global_match, guided_match, predict, Cast, Feature, Prediction,
 };
-use testbed_estimator::mekf::{Mat9, Mekf};
+use testbed_estimator::mekf::Mekf;
 use testbed_scene::body::Body;
 use testbed_scene::camera::Camera;
 use testbed_scene::geometry::Pose;
@@ -24,7 +24,7 @@ use testbed_scene::landmarks::LandmarkMap;
 use testbed_scene::lighting::Shadows;
 use testbed_scene::natural_map::{ByLight, Descriptor, NaturalMap};
 
-use crate::VisionError;
+use crate::{Prior, VisionError};
 
 pub struct OrbDetector {
     orb: Ptr<ORB>,
@@ -255,12 +255,6 @@ fn windows(prediction: &Prediction) -> Windows {
 /// Whether `pixel` lies in landmark `id`'s window (a landmark not predicted in view has none).
 fn inside(windows: &Windows, id: u32, pixel: &Vector2<f64>) -> bool {
     windows.get(&id).is_some_and(|(centre, r)| (pixel - centre).norm() <= *r)
-}
-
-/// The prior the tracker is given: the filter's latest estimate carried to this frame.
-pub struct Prior {
-    pub pose: Pose,
-    pub cov: Mat9,
 }
 
 /// The natural-feature front end: KLT carries the previous frame's tracks; when fewer than

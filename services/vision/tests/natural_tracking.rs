@@ -24,7 +24,8 @@ use testbed_sim::scene;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::map_build::MapBuilder;
 use testbed_vision::markers::marker_bitmaps;
-use testbed_vision::natural::{NaturalTracker, Prior};
+use testbed_vision::natural::NaturalTracker;
+use testbed_vision::Prior;
 
 /// The shipped config with a rig built as it believes itself (tracks are checked against the
 /// rig's truth), the body with its relief (the map is cast onto the surface the frames are
