@@ -188,7 +188,6 @@ detector:                   # OpenCV 4.6 ArUco (contrib)
   refine_win_cells: 0.5     # cornerSubPix half-window, in marker cells as imaged
   refine_win_max_px: 8
   edge_refinement: true     # then intersect sub-pixel edge lines: no inward corner bias
-  edge_stability_px: null   # a number: refined again from its result, a marker moving more than this (px) is left out
   refine_max_iterations: 50
   refine_min_accuracy: 0.01
   adaptive_thresh_win_min: 3

@@ -46,6 +46,8 @@ struct Lane {
     found: Vec<DetectedMarker>,
     wall_ms: Vec<f64>,
     cpu_ms: Vec<f64>,
+    /// The wall times of the frames it searched whole.
+    search_ms: Vec<f64>,
     phases: Phases,
     markers: usize,
     unrefined: u64,
@@ -75,6 +77,7 @@ impl Lane {
             found: Vec::new(),
             wall_ms: vec![],
             cpu_ms: vec![],
+            search_ms: vec![],
             phases: Phases::default(),
             markers: 0,
             unrefined: 0,
@@ -110,6 +113,7 @@ impl Lane {
         self.unrefined += self.detector.unrefined() as u64;
         if let DetectPath::Searched(why) = path {
             *self.searches.entry(search_name(why).into()).or_default() += 1;
+            self.search_ms.extend(self.wall_ms.last());
         }
         let observed: Vec<(u32, Vector2<f64>)> = self
             .found
@@ -161,6 +165,9 @@ struct LaneFigures {
     markers_per_frame: f64,
     unrefined_per_frame: f64,
     searched: BTreeMap<String, u32>,
+    /// Wall time of a frame searched whole: median and largest (ms).
+    search_p50_ms: f64,
+    search_max_ms: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -173,6 +180,9 @@ struct StationFigures {
     /// The RMS of the corners used against the truth's projection (px), each path.
     whole_corner_rms_px: f64,
     guided_corner_rms_px: f64,
+    /// The same over the corners of the markers both found.
+    whole_shared_rms_px: f64,
+    guided_shared_rms_px: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -222,18 +232,41 @@ impl Lane {
             markers_per_frame: self.markers as f64 / n,
             unrefined_per_frame: self.unrefined as f64 / n,
             searched: self.searches.clone(),
+            search_p50_ms: quantile(&self.search_ms, 0.5),
+            search_max_ms: quantile(&self.search_ms, 1.0),
         }
     }
 }
 
-/// The largest corner difference of each marker both found, and the markers only one found.
-fn compare(a: &[DetectedMarker], b: &[DetectedMarker], diffs: &mut Vec<f64>) -> (usize, usize) {
+/// The corners of the markers both paths found: how far apart, and each path's squared error
+/// against the truth's projection.
+#[derive(Default)]
+struct Shared {
+    diffs: Vec<f64>,
+    sq: (f64, f64),
+    n: usize,
+}
+
+/// Compare the two paths' markers of one frame (`truth`: a landmark's true pixel); the
+/// markers only the first and only the second found.
+fn compare(
+    a: &[DetectedMarker],
+    b: &[DetectedMarker],
+    truth: impl Fn(u32) -> Option<Vector2<f64>>,
+    shared: &mut Shared,
+) -> (usize, usize) {
     let only = |x: &[DetectedMarker], y: &[DetectedMarker]| {
         x.iter().filter(|m| !y.iter().any(|o| o.id == m.id)).count()
     };
     for m in a {
-        if let Some(o) = b.iter().find(|o| o.id == m.id) {
-            diffs.extend(m.corners.iter().zip(&o.corners).map(|(p, q)| (p - q).norm()));
+        let Some(o) = b.iter().find(|o| o.id == m.id) else { continue };
+        for (k, (p, q)) in m.corners.iter().zip(&o.corners).enumerate() {
+            shared.diffs.push((p - q).norm());
+            if let Some(t) = truth(m.id * 4 + k as u32) {
+                shared.sq.0 += (p - t).norm_squared();
+                shared.sq.1 += (q - t).norm_squared();
+                shared.n += 1;
+            }
         }
     }
     (only(a, b), only(b, a))
@@ -261,7 +294,8 @@ pub fn run(config: &Config, args: &DetectBenchArgs) -> Result<()> {
     whole_config.detector.search_every = 1;
     let mut whole = Lane::new("whole frame", &whole_config, &body)?;
     let mut guided = Lane::new("guided", config, &body)?;
-    let (mut diffs, mut only_whole, mut only_guided, mut estimate_diff) = (vec![], 0, 0, 0.0f64);
+    let (mut only_whole, mut only_guided, mut estimate_diff) = (0, 0, 0.0f64);
+    let mut shared: BTreeMap<u32, Shared> = BTreeMap::new();
     // Per station, each frame's position error of the two paths and the range.
     let mut errors: BTreeMap<u32, Vec<(f64, f64, f64)>> = BTreeMap::new();
     for _ in 0..args.passes.max(1) {
@@ -274,7 +308,13 @@ pub fn run(config: &Config, args: &DetectBenchArgs) -> Result<()> {
             for lane in lanes {
                 lane.step(config, &model, px, row, &frame)?;
             }
-            let (a, b) = compare(&whole.found, &guided.found, &mut diffs);
+            let pose = testbed_pipeline::wire::from_wire(&row.truth());
+            let truth = |id| {
+                let l = model.map.get(id)?;
+                model.camera.observe(&pose, &l.position).map(|o| o.pixel)
+            };
+            let shared = shared.entry(frame.station).or_default();
+            let (a, b) = compare(&whole.found, &guided.found, truth, shared);
             (only_whole, only_guided) = (only_whole + a, only_guided + b);
             let (pw, truth, station) = *whole.positions.last().context("a whole-frame estimate")?;
             let (pg, _, _) = *guided.positions.last().context("a guided estimate")?;
@@ -283,11 +323,17 @@ pub fn run(config: &Config, args: &DetectBenchArgs) -> Result<()> {
             errors.entry(station).or_default().push(e);
         }
     }
+    let shared_rms = |station: u32| {
+        let s = shared.get(&station);
+        let n = s.map_or(1, |s| s.n.max(1)) as f64;
+        s.map_or((f64::NAN, f64::NAN), |s| ((s.sq.0 / n).sqrt(), (s.sq.1 / n).sqrt()))
+    };
     let rms = |lane: &Lane, station: u32| {
         let v = lane.corner_sq.get(&station).map_or(&[][..], Vec::as_slice);
         (v.iter().sum::<f64>() / v.len().max(1) as f64).sqrt()
     };
     let (fw, fg) = (whole.figures(), guided.figures());
+    let diffs: Vec<f64> = shared.values().flat_map(|s| s.diffs.iter().copied()).collect();
     let report = DetectBench {
         frames: rows.len(),
         passes: args.passes.max(1),
@@ -315,6 +361,8 @@ pub fn run(config: &Config, args: &DetectBenchArgs) -> Result<()> {
                     guided_mm: mean(|e| e.1) * 1e3,
                     whole_corner_rms_px: rms(&whole, station),
                     guided_corner_rms_px: rms(&guided, station),
+                    whole_shared_rms_px: shared_rms(station).0,
+                    guided_shared_rms_px: shared_rms(station).1,
                 }
             })
             .collect(),
@@ -351,6 +399,9 @@ fn print(r: &DetectBench, dir: &Path) {
     row("cornerSubPix (ms)", &|l| format!("{:.3}", l.subpix_ms));
     row("edge lines (ms)", &|l| format!("{:.3}", l.edges_ms));
     row("id check (ms)", &|l| format!("{:.3}", l.verify_ms));
+    row("a frame searched whole: wall p50 / max (ms)", &|l| {
+        format!("{:.2} / {:.2}", l.search_p50_ms, l.search_max_ms)
+    });
     row("markers used", &|l| format!("{:.2}", l.markers_per_frame));
     row("markers unrefined", &|l| format!("{:.2}", l.unrefined_per_frame));
     row("frames searched whole", &|l| {
@@ -373,18 +424,20 @@ fn print(r: &DetectBench, dir: &Path) {
     );
     println!(
         "\n| station | camera to body centre (m) | position error, mean over the station's second \
-         half: whole frame / guided (mm) | corners against the truth, RMS: whole frame / guided \
-         (px) |\n|---|---|---|---|"
+         half: whole frame / guided (mm) | corners used against the truth, RMS: whole frame / \
+         guided (px) | those of markers both found (px) |\n|---|---|---|---|---|"
     );
     for s in &r.stations {
         println!(
-            "| {} | {:.3} | {:.4} / {:.4} | {:.4} / {:.4} |",
+            "| {} | {:.3} | {:.4} / {:.4} | {:.4} / {:.4} | {:.4} / {:.4} |",
             s.station,
             s.range_m,
             s.whole_mm,
             s.guided_mm,
             s.whole_corner_rms_px,
-            s.guided_corner_rms_px
+            s.guided_corner_rms_px,
+            s.whole_shared_rms_px,
+            s.guided_shared_rms_px
         );
     }
 }

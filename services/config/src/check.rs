@@ -718,9 +718,6 @@ impl DetectorConfig {
         }
         v.range("adaptive_thresh_win_step", self.adaptive_thresh_win_step, 1.0, 255.0);
         v.range("min_marker_perimeter_rate", self.min_marker_perimeter_rate, 0.001, 4.0);
-        if let Some(px) = self.edge_stability_px {
-            v.range("edge_stability_px", px, 0.001, 10.0);
-        }
         v.range("search_every", self.search_every, 1.0, 1e6);
         v.range("guide_max_px", self.guide_max_px, 0.01, 10.0);
     }

@@ -136,10 +136,6 @@ pub struct DetectorConfig {
     /// Then refine corners as intersections of sub-pixel edge lines (removes cornerSubPix's
     /// inward bias at convex corners).
     pub edge_refinement: bool,
-    /// The edge refinement is repeated from its own result: a marker whose corners it then
-    /// moves by more than this (px) is left out as unrefined. None: refined once, kept.
-    #[serde(default)]
-    pub edge_stability_px: Option<f64>,
     pub refine_max_iterations: i32,
     pub refine_min_accuracy: f64,
     pub adaptive_thresh_win_min: i32,
@@ -150,7 +146,8 @@ pub struct DetectorConfig {
     /// Prior-guided detection (testbed_vision::guided): between whole-frame searches the
     /// markers found are tracked from the filter's prior. The whole frame is searched at a
     /// station's first frame, when a tracked marker is lost, and at least every
-    /// `search_every` frames (1: every frame, no guidance).
+    /// `search_every` frames, within the body's predicted image (1: the whole image at every
+    /// frame, no guidance).
     #[serde(default = "default_search_every")]
     pub search_every: u32,
     /// A prior whose predicted corners are more uncertain than this (px, 3 sigma) does not

@@ -2,7 +2,9 @@
 
 use nalgebra::Vector2;
 use opencv::aruco;
-use opencv::core::{Point2f, Ptr, Size, TermCriteria, TermCriteria_Type, ToInputArray, Vector};
+use opencv::core::{
+    Mat, Point2f, Ptr, Rect, Size, TermCriteria, TermCriteria_Type, ToInputArray, Vector,
+};
 use opencv::imgproc;
 use opencv::prelude::*;
 
@@ -55,7 +57,6 @@ pub struct ArucoDetector {
     win_max_px: i32,
     criteria: TermCriteria,
     edge_refinement: bool,
-    edge_stability_px: Option<f64>,
     unrefined: Vec<u32>,
     phases: Phases,
     quad: Vector<Point2f>,
@@ -103,7 +104,6 @@ impl ArucoDetector {
             win_max_px: c.refine_win_max_px,
             criteria,
             edge_refinement: c.edge_refinement,
-            edge_stability_px: c.edge_stability_px,
             unrefined: Vec::new(),
             phases: Phases::default(),
             quad: Vector::new(),
@@ -143,17 +143,56 @@ impl ArucoDetector {
         image: &(impl ToInputArray + MatTraitConst),
         out: &mut Vec<DetectedMarker>,
     ) -> Result<(), VisionError> {
+        self.detect_in(image, None, out)
+    }
+
+    /// `detect`, with the candidate search restricted to `region` of the image (a view of
+    /// it: nothing is copied). The marker perimeter limits stay the same in pixels.
+    pub fn detect_in(
+        &mut self,
+        image: &(impl ToInputArray + MatTraitConst),
+        region: Option<Rect>,
+        out: &mut Vec<DetectedMarker>,
+    ) -> Result<(), VisionError> {
         out.clear();
         self.begin();
         let t = std::time::Instant::now();
-        aruco::detect_markers(
-            image,
-            &self.dictionary,
-            &mut self.corners,
-            &mut self.ids,
-            &self.params,
-            &mut self.rejected,
-        )?;
+        let offset = match region {
+            None => {
+                aruco::detect_markers(
+                    image,
+                    &self.dictionary,
+                    &mut self.corners,
+                    &mut self.ids,
+                    &self.params,
+                    &mut self.rejected,
+                )?;
+                Vector2::zeros()
+            }
+            Some(r) => {
+                // OpenCV's perimeter limits are rates of the searched image's larger side.
+                let scale = image.cols().max(image.rows()) as f64 / r.width.max(r.height) as f64;
+                let (min, max) = (
+                    self.params.min_marker_perimeter_rate(),
+                    self.params.max_marker_perimeter_rate(),
+                );
+                self.params.set_min_marker_perimeter_rate(min * scale);
+                self.params.set_max_marker_perimeter_rate(max * scale);
+                let view = Mat::roi(image, r)?;
+                let found = aruco::detect_markers(
+                    &view,
+                    &self.dictionary,
+                    &mut self.corners,
+                    &mut self.ids,
+                    &self.params,
+                    &mut self.rejected,
+                );
+                self.params.set_min_marker_perimeter_rate(min);
+                self.params.set_max_marker_perimeter_rate(max);
+                found?;
+                Vector2::new(r.x as f64, r.y as f64)
+            }
+        };
         self.phases.find_ns += since(t);
         let found: Vec<(u32, [Vector2<f64>; 4])> = self
             .corners
@@ -161,7 +200,8 @@ impl ArucoDetector {
             .zip(self.ids.iter())
             .filter(|(quad, id)| quad.len() == 4 && *id >= 0)
             .map(|(quad, id)| {
-                let c = |k: usize| quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64));
+                let c =
+                    |k: usize| quad.get(k).map(|p| Vector2::new(p.x as f64, p.y as f64) + offset);
                 Ok((id as u32, [c(0)?, c(1)?, c(2)?, c(3)?]))
             })
             .collect::<Result<_, VisionError>>()?;
@@ -234,18 +274,8 @@ impl ArucoDetector {
         // A marker whose edges cannot all be located (a few pixels per cell, seen obliquely,
         // dimly lit) keeps cornerSubPix's corners, which on such markers are off by up to a
         // pixel, coherently over the marker and every frame at a station: far away that is
-        // millimetres (BENCHMARKS.md, "Detection"). Not reported. Nor is one whose refinement,
-        // repeated from its own result, moves a corner by more than `edge_stability_px`: its
-        // edges are not where the lines say (a neighbouring cell's edge in the window), its
-        // corners err twice as much as the others', and where they land depends on where the
-        // refinement started (BENCHMARKS.md, "Detection").
-        let pixels = gray(image)?;
-        let refined = edges::refine(&pixels, subpix, self.cells).and_then(|once| {
-            let Some(limit) = self.edge_stability_px else { return Some(once) };
-            let again = edges::refine(&pixels, &once, self.cells)?;
-            let moved = (0..4).map(|k| (again[k] - once[k]).norm()).fold(0.0, f64::max);
-            (moved <= limit).then_some(again)
-        });
+        // millimetres (BENCHMARKS.md, "Detection"). Not reported.
+        let refined = edges::refine(&gray(image)?, subpix, self.cells);
         self.phases.edges_ns += since(t);
         Ok(match refined {
             Some(corners) => Some(DetectedMarker { id, corners }),

@@ -5,16 +5,16 @@
 //! through the homography of its predicted corners, and its corners refined from the
 //! prediction by the edge lines, as the search refines a found marker's after cornerSubPix.
 //!
-//! The whole frame is searched at a station's first frame (the view changed, markers came into
+//! The whole frame is searched (within the body's predicted image, when the prior is one the
+//! frame follows from) at a station's first frame (the view changed, markers came into
 //! it), without a prior, when the prior's corner uncertainty exceeds `detector.guide_max_px`,
 //! when a tracked marker fails its check, when nothing is tracked, and every
-//! `detector.search_every` frames. Both paths end in the same refinement, which lands where
-//! it lands from either start on the markers it keeps (`detector.edge_stability_px`), so a
-//! tracked marker's corners are the ones the search would have given (BENCHMARKS.md,
-//! "Detection").
+//! `detector.search_every` frames. Both paths end in the same edge-line refinement; started
+//! from the prediction it succeeds on more markers than from cornerSubPix's corners, and on
+//! some markers it lands elsewhere than from them (BENCHMARKS.md, "Detection").
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector2, Vector3};
-use opencv::core::ToInputArray;
+use opencv::core::{Rect, ToInputArray};
 use opencv::prelude::*;
 
 use testbed_config::Config;
@@ -51,6 +51,12 @@ pub enum Path {
     Tracked,
 }
 
+/// Around the body's predicted image: its relief, the quiet zone's reach, the threshold's
+/// window.
+const REGION_MARGIN_PX: f64 = 32.0;
+/// A region larger than this fraction of the frame is not worth a view: the whole frame.
+const MAX_REGION_FRACTION: f64 = 0.7;
+
 /// The fewest grey levels between a marker's black and white cells for its id to be read.
 const MIN_CONTRAST: f64 = 20.0;
 /// Sample points per cell side: a 3 x 3 grid over the cell's central half.
@@ -64,6 +70,8 @@ pub struct GuidedDetector {
     /// Each marker's cells, row-major, border included: true where white.
     patterns: Vec<Vec<bool>>,
     side: usize,
+    /// The body's half extents (m): its bounding box bounds where it can be in the image.
+    semi_axes: Vector3<f64>,
     search_every: u32,
     guide_max_px: f64,
     /// The markers the last search found and refined: each must be found again.
@@ -85,6 +93,7 @@ impl GuidedDetector {
             corners: LandmarkMap::from_body(body),
             side: dict.bits() as usize + 2,
             patterns: bitmaps.into_iter().map(|b| b.cells).collect(),
+            semi_axes: body.ellipsoid.semi_axes,
             search_every: config.detector.search_every.max(1),
             guide_max_px: config.detector.guide_max_px,
             tracked: Vec::new(),
@@ -126,13 +135,49 @@ impl GuidedDetector {
             self.since_search += 1;
             return Ok(Path::Tracked);
         };
-        self.detector.detect(image, out)?;
+        // A prior the frame follows from (not one a lost marker just belied) bounds the body's
+        // image: the backdrop around it holds no marker.
+        let trusted = matches!(why, Search::NewStation | Search::Scheduled | Search::PriorTooWide);
+        let (w, h) = (image.cols(), image.rows());
+        let guided = trusted && self.search_every > 1;
+        let region = prior.filter(|_| guided).and_then(|p| self.body_region(p, w, h));
+        self.detector.detect_in(image, region, out)?;
         self.tracked = out.iter().map(|m| m.id).collect();
         self.tracked.sort_unstable();
         self.left_out = self.detector.unrefined_ids().to_vec();
         self.station = Some(station);
         self.since_search = 0;
         Ok(Path::Searched(why))
+    }
+
+    /// The image region the body can cover under `prior`: its bounding box's corners
+    /// projected, with [`REGION_MARGIN_PX`] and three sigmas of the prior around them; `None`
+    /// when that is most of a `w` x `h` frame (or a corner is behind the camera).
+    fn body_region(&self, prior: &Prior, w: i32, h: i32) -> Option<Rect> {
+        let a = self.semi_axes;
+        let (mut lo, mut hi) = (Vector2::repeat(f64::INFINITY), Vector2::repeat(f64::NEG_INFINITY));
+        let mut nearest = f64::INFINITY;
+        for k in 0..8 {
+            let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
+            let corner = Vector3::new(sign(1) * a.x, sign(2) * a.y, sign(4) * a.z);
+            let in_camera = prior.pose.to_camera(&corner);
+            nearest = nearest.min(in_camera.z);
+            let px = self.camera.project(&in_camera)?;
+            lo = lo.inf(&px);
+            hi = hi.sup(&px);
+        }
+        // Three sigmas of the prior, in pixels: its position at the nearest depth, its attitude.
+        let cov = &prior.cov;
+        let largest = |i: usize| {
+            cov.fixed_view::<3, 3>(i, i).into_owned().symmetric_eigenvalues().max().max(0.0).sqrt()
+        };
+        let f = self.camera.fx.max(self.camera.fy);
+        let margin = REGION_MARGIN_PX + 3.0 * f * (largest(0) / nearest.max(1e-3) + largest(6));
+        let (x0, y0) = ((lo.x - margin).floor().max(0.0), (lo.y - margin).floor().max(0.0));
+        let (x1, y1) = ((hi.x + margin).ceil().min(w as f64), (hi.y + margin).ceil().min(h as f64));
+        let area = (x1 - x0).max(0.0) * (y1 - y0).max(0.0);
+        (area < MAX_REGION_FRACTION * (w * h) as f64 && x1 > x0 && y1 > y0)
+            .then(|| Rect::new(x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32))
     }
 
     /// The corners of the tracked markers and then of those left out, predicted from

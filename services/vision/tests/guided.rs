@@ -1,6 +1,6 @@
-//! Prior-guided fiducial detection on rendered frames: a frame tracked from a good prior gives
-//! the corners a whole-frame search gives, and a prior that is wrong or too wide makes the
-//! detector search the whole frame instead of trusting it.
+//! Prior-guided fiducial detection on rendered frames: a frame tracked from a good prior finds
+//! every marker a whole-frame search finds, with corners as close to the truth, and a prior
+//! that is wrong or too wide makes the detector search the whole frame instead of trusting it.
 
 // A test states what it expects with unwrap and expect: a failure is the report.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -11,7 +11,9 @@ use nalgebra::Vector3;
 use testbed_config::Config;
 use testbed_estimator::mekf::Mekf;
 use testbed_scene::body::Body;
+use testbed_scene::camera::Camera;
 use testbed_scene::geometry::Pose;
+use testbed_scene::landmarks::LandmarkMap;
 use testbed_scene::rig::Rig;
 use testbed_sim::render::Renderer;
 use testbed_sim::scene;
@@ -25,6 +27,8 @@ struct Setup {
     config: Config,
     body: Body,
     renderer: Renderer,
+    camera: Camera,
+    map: LandmarkMap,
 }
 
 fn setup() -> Setup {
@@ -33,7 +37,13 @@ fn setup() -> Setup {
     let body = Body::from_config(&config.body).unwrap();
     let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
     let renderer = scene::renderer(&config, &body, markers).unwrap();
-    Setup { config, body, renderer }
+    Setup {
+        camera: Camera::from_config(&config.camera),
+        map: LandmarkMap::from_body(&body),
+        config,
+        body,
+        renderer,
+    }
 }
 
 impl Setup {
@@ -77,16 +87,32 @@ fn compare(a: &[DetectedMarker], b: &[DetectedMarker]) -> (f64, bool) {
             }
         }
     }
-    let ids = |l: &[DetectedMarker]| {
-        let mut v: Vec<u32> = l.iter().map(|m| m.id).collect();
-        v.sort_unstable();
-        v
-    };
     (worst, ids(a) == ids(b))
 }
 
+fn ids(l: &[DetectedMarker]) -> Vec<u32> {
+    let mut v: Vec<u32> = l.iter().map(|m| m.id).collect();
+    v.sort_unstable();
+    v
+}
+
+impl Setup {
+    /// RMS against the truth's projection of the corners of `markers` whose id is in `of`.
+    fn rms(&self, markers: &[DetectedMarker], of: &[u32], truth: &Pose) -> f64 {
+        let (mut sq, mut n) = (0.0, 0);
+        for m in markers.iter().filter(|m| of.contains(&m.id)) {
+            for (k, c) in m.corners.iter().enumerate() {
+                let l = self.map.get(m.id * 4 + k as u32).unwrap();
+                sq += (self.camera.observe(truth, &l.position).unwrap().pixel - c).norm_squared();
+                n += 1;
+            }
+        }
+        (sq / n as f64).sqrt()
+    }
+}
+
 #[test]
-fn a_frame_tracked_from_a_good_prior_gives_the_corners_a_search_gives() {
+fn a_frame_tracked_from_a_good_prior_finds_what_a_search_finds_as_accurately() {
     let mut s = setup();
     for (standoff, tt) in [(0.25, 20.0), (0.4, 0.0), (0.55, 40.0)] {
         let (px, truth) = s.frame(standoff, tt);
@@ -97,9 +123,10 @@ fn a_frame_tracked_from_a_good_prior_gives_the_corners_a_search_gives() {
         assert!(searched.len() >= 3, "{standoff} m: {} markers", searched.len());
         let (second, tracked) = s.detect(&mut detector, &px, Some(&good));
         assert_eq!(second, DetectPath::Tracked, "{standoff} m");
-        let (worst, same) = compare(&searched, &tracked);
-        assert!(same, "{standoff} m: the tracked frame holds other markers");
-        assert!(worst < 0.03, "{standoff} m: corners differ by {worst:.4} px");
+        let both = ids(&searched);
+        assert!(both.iter().all(|id| ids(&tracked).contains(id)), "{standoff} m: a marker lost");
+        let (a, b) = (s.rms(&searched, &both, &truth), s.rms(&tracked, &both, &truth));
+        assert!(b < 1.1 * a + 0.01, "{standoff} m: tracked corners {b:.4} px RMS, searched {a:.4}");
     }
 }
 
