@@ -50,9 +50,12 @@ pub struct TransportArgs {
     #[arg(long)]
     pub spin: bool,
     /// Wait this long (us, spinning on the clock, touching no memory) after each
-    /// acknowledgement before preparing the next frame: idles the subscriber as long as a
-    /// large frame's fill does, without the fill (BENCHMARKS.md, "Transport").
-    #[arg(long, default_value_t = 0)]
+    /// acknowledgement before preparing the next frame. Long enough, and every frame finds the
+    /// subscriber asleep, as frames 100 ms apart do in the pipeline; at 0 a small frame can
+    /// reach it before it has gone to sleep, which a large frame's fill never does, and the
+    /// wake-up (20 us on a VM) then looks like a cost of the frame's size (BENCHMARKS.md,
+    /// "Transport").
+    #[arg(long, default_value_t = 1000)]
     pub gap_us: u64,
     /// Write transport.json, transport.csv and transport.svg / .png here (must not exist).
     #[arg(long)]

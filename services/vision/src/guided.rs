@@ -51,9 +51,12 @@ pub enum Path {
     Tracked,
 }
 
-/// Around the body's predicted image: its relief, the quiet zone's reach, the threshold's
-/// window.
+/// Around the body's predicted image: its relief, the grid's gaps, the quiet zone's reach,
+/// the threshold's window.
 const REGION_MARGIN_PX: f64 = 32.0;
+/// Latitude steps of the grid that samples the body's outline (twice as many in longitude):
+/// 7.5 deg, whose chord misses the outline by under 0.1% of the body's size.
+const REGION_GRID: usize = 24;
 /// A region larger than this fraction of the frame is not worth a view: the whole frame.
 const MAX_REGION_FRACTION: f64 = 0.7;
 
@@ -150,21 +153,29 @@ impl GuidedDetector {
         Ok(Path::Searched(why))
     }
 
-    /// The image region the body can cover under `prior`: its bounding box's corners
-    /// projected, with [`REGION_MARGIN_PX`] and three sigmas of the prior around them; `None`
-    /// when that is most of a `w` x `h` frame (or a corner is behind the camera).
+    /// The image region the body can cover under `prior`: its surface sampled on a latitude
+    /// and longitude grid and projected, with [`REGION_MARGIN_PX`] and three sigmas of the
+    /// prior around it; `None` when that is most of a `w` x `h` frame (or a point is behind
+    /// the camera).
     fn body_region(&self, prior: &Prior, w: i32, h: i32) -> Option<Rect> {
         let a = self.semi_axes;
         let (mut lo, mut hi) = (Vector2::repeat(f64::INFINITY), Vector2::repeat(f64::NEG_INFINITY));
         let mut nearest = f64::INFINITY;
-        for k in 0..8 {
-            let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
-            let corner = Vector3::new(sign(1) * a.x, sign(2) * a.y, sign(4) * a.z);
-            let in_camera = prior.pose.to_camera(&corner);
-            nearest = nearest.min(in_camera.z);
-            let px = self.camera.project(&in_camera)?;
-            lo = lo.inf(&px);
-            hi = hi.sup(&px);
+        for i in 0..=REGION_GRID {
+            let lat = std::f64::consts::PI * (i as f64 / REGION_GRID as f64 - 0.5);
+            for j in 0..2 * REGION_GRID {
+                let lon = std::f64::consts::PI * j as f64 / REGION_GRID as f64;
+                let on_body = Vector3::new(
+                    a.x * lat.cos() * lon.cos(),
+                    a.y * lat.cos() * lon.sin(),
+                    a.z * lat.sin(),
+                );
+                let in_camera = prior.pose.to_camera(&on_body);
+                nearest = nearest.min(in_camera.z);
+                let px = self.camera.project(&in_camera)?;
+                lo = lo.inf(&px);
+                hi = hi.sup(&px);
+            }
         }
         // Three sigmas of the prior, in pixels: its position at the nearest depth, its attitude.
         let cov = &prior.cov;
