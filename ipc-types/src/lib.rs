@@ -395,10 +395,10 @@ mod layout {
         assert_eq!((size_of::<Observation>(), align_of::<Observation>()), (24, 8));
         assert_eq!(offset_of!(Observation, u), 8);
         assert_eq!(offset_of!(ObservationBatch, count), 176);
-        assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (44, 4));
+        assert_eq!((size_of::<DetectionStats>(), align_of::<DetectionStats>()), (48, 4));
         assert_eq!(offset_of!(ObservationBatch, detection), 180);
-        assert_eq!(offset_of!(ObservationBatch, obs), 224);
-        assert_eq!(size_of::<ObservationBatch>(), 224 + 24 * MAX_OBSERVATIONS);
+        assert_eq!(offset_of!(ObservationBatch, obs), 232);
+        assert_eq!(size_of::<ObservationBatch>(), 232 + 24 * MAX_OBSERVATIONS);
     }
 
     #[test]
@@ -408,10 +408,10 @@ mod layout {
         assert_eq!(offset_of!(PoseEstimate, nis), 904);
         assert_eq!(
             (offset_of!(PoseEstimate, detection), offset_of!(PoseEstimate, coasted)),
-            (952, 996)
+            (952, 1000)
         );
-        assert_eq!(offset_of!(PoseEstimate, index), 1000);
-        assert_eq!(size_of::<PoseEstimate>(), 1008);
+        assert_eq!(offset_of!(PoseEstimate, index), 1008);
+        assert_eq!(size_of::<PoseEstimate>(), 1016);
         assert_eq!(
             (
                 size_of::<StageState>(),

@@ -55,7 +55,7 @@ fn sigstop_and_sigcont_of_each_daemon_and_of_the_whole_group_lose_no_row() {
     // manifest says how many, which accounts for every gap in the sequence.
     let all = rows(&out.join("run.csv"));
     for station in [0, 1] {
-        assert_eq!(all.iter().filter(|r| r.station == station).count(), 60);
+        assert_eq!(all.iter().filter(|r| r.station == station).count(), 60, "{m}");
     }
     let seqs: Vec<u64> = all.iter().map(|r| r.frame_seq).collect();
     assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");

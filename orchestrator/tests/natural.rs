@@ -411,5 +411,5 @@ fn a_paused_estimator_is_waited_for_then_passed_and_no_row_is_lost() {
         assert_eq!(rows.iter().filter(|r| r.station == station).count(), 12, "station {station}");
     }
     let log = std::fs::read_to_string(out.join("logs/detect.log")).unwrap();
-    assert!(log.contains("after 500ms; associating from the latest"), "{log}");
+    assert!(log.contains("after 500ms; going on from the latest"), "{log}");
 }

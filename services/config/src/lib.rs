@@ -520,8 +520,8 @@ fn default_restart_inflation() -> f64 {
 /// per axis, is `bias_px_per_m` times the landmark's distance, in pixels at any incidence: a
 /// corner's repeated error is where its marker's edges fall on the pixel grid, which grows
 /// with the distance (the marker is imaged smaller) but not with its obliquity (measured by
-/// incidence: `corner_repeat_probe`; at the pose: `pose_repeat_probe`, BENCHMARKS.md, issue
-/// 15). With `enabled`, these replace `sigma_pixel`: the k-th frame of a landmark at a station
+/// incidence: `corner_repeat_probe`; at the pose: `pose_repeat_probe`, BENCHMARKS.md,
+/// "Consistency"). With `enabled`, these replace `sigma_pixel`: the k-th frame of a landmark at a station
 /// gets the variance that makes the k frames together carry the information of their
 /// correlated model, no more.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -521,14 +521,20 @@ impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySe
         self.wakeups(Some(timeout))
     }
 
+    /// A wait a signal interrupts (SIGCONT after SIGSTOP, SIGCHLD) returns as a spurious
+    /// wake-up: every caller waits in a loop against its own deadline, and a termination is
+    /// seen by the daemon's next WaitSet wait.
     fn wakeups(&self, timeout: Option<std::time::Duration>) -> Result<()> {
         let mut publisher_died = false;
         let on = |e: EventActivation| publisher_died |= e.id == NOTIFIER_DEAD;
-        match timeout {
+        let waited = match timeout {
             None => self.listener.try_wait(on),
             Some(t) => self.listener.timed_wait(on, t),
+        };
+        match waited {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => return Err(e).with_context(|| format!("listening on {}", self.name)),
         }
-        .with_context(|| format!("listening on {}", self.name))?;
         if publisher_died {
             tracing::warn!("a publisher of {} died", self.name);
         }

@@ -1,6 +1,6 @@
-//! Where the far-range bias of a misaligned camera lives (BENCHMARKS.md, "What an aligned rig
-//! hid"): render the shipped body at 0.6 m with the camera's mount rotation set (and believed
-//! exactly: no truth error), detect, and report OpenCV's PnP error per seed with and without
+//! Where the far-range bias of a misaligned camera lives (BENCHMARKS.md, "Detection"): render
+//! the shipped body at 0.6 m with the camera's mount rotation set (and believed exactly: no
+//! truth error), detect, and report OpenCV's PnP error per seed with and without
 //! some markers, and each marker's mean corner residual against the projection from the true
 //! pose.
 //!
