@@ -635,32 +635,35 @@ struct Expect {
 
 impl Services {
     /// What is not connected yet, empty when every daemon's port is: detect and capture on
-    /// frames, estimate on observations, the logger (if any) and the supervisor on estimates,
+    /// frames, estimate on observations, the supervisor, detect and the logger (if any) on
+    /// estimates,
     /// one server per command service. Connections raise no event: callers look every 20 ms.
-    fn unconnected(&self, e: &Expect) -> Vec<String> {
+    fn unconnected(&self, e: &Expect) -> Result<Vec<String>> {
+        // Only live processes' ports: a dead owner's would stand in for a daemon starting.
+        let alive = channel::Alive::now()?;
         let frames = |n: usize| e.frames.then_some(n);
         // What, how many (None: not expected in this pipeline), how many wanted, at least.
         let ports = [
-            ("frame publishers", frames(self.frames.number_of_publishers()), 1, false),
+            ("frame publishers", frames(self.frames.live_publishers(&alive)), 1, false),
             (
                 "frame subscribers",
-                frames(self.frames.number_of_subscribers()),
+                frames(self.frames.live_subscribers(&alive)),
                 e.frame_subscribers,
                 true,
             ),
-            ("observation publishers", Some(self.observations.number_of_publishers()), 1, false),
-            ("observation subscribers", Some(self.observations.number_of_subscribers()), 1, true),
-            ("estimate publishers", Some(self.estimates.number_of_publishers()), 1, false),
+            ("observation publishers", Some(self.observations.live_publishers(&alive)), 1, false),
+            ("observation subscribers", Some(self.observations.live_subscribers(&alive)), 1, true),
+            ("estimate publishers", Some(self.estimates.live_publishers(&alive)), 1, false),
             (
                 "estimate subscribers",
-                Some(self.estimates.number_of_subscribers()),
+                Some(self.estimates.live_subscribers(&alive)),
                 e.estimate_subscribers,
                 true,
             ),
-            ("stage servers", Some(self.stage.number_of_servers()), 1, false),
-            ("capture servers", Some(self.capture.number_of_servers()), 1, false),
+            ("stage servers", Some(self.stage.live_servers(&alive)), 1, false),
+            ("capture servers", Some(self.capture.live_servers(&alive)), 1, false),
         ];
-        ports
+        Ok(ports
             .into_iter()
             .filter_map(|(what, n, want, at_least)| {
                 let n = n?;
@@ -669,7 +672,7 @@ impl Services {
                     format!("{what}: {n}, want {}{want}", if at_least { ">= " } else { "" })
                 })
             })
-            .collect()
+            .collect())
     }
 }
 
@@ -800,10 +803,12 @@ fn launch(
         estimates: services.estimates.receiver()?,
         runner,
     };
+    let frames = matches!(opts.input, Input::Frames { .. });
     let expect = Expect {
-        frames: matches!(opts.input, Input::Frames { .. }),
+        frames,
         frame_subscribers: 1 + opts.record.is_some() as usize,
-        estimate_subscribers: 1 + logger.is_some() as usize,
+        // The supervisor, the detect daemon (its priors) and the logger, those there are.
+        estimate_subscribers: 1 + frames as usize + logger.is_some() as usize,
     };
 
     let mut children = Children(vec![]);
@@ -829,14 +834,15 @@ impl Launched {
         let deadline = Instant::now() + READY_TIMEOUT;
         let (mut last_clean, mut not_cleaned) = (Instant::now(), 0);
         loop {
-            let unconnected = self.services.unconnected(&self.expect);
+            let unconnected = self.services.unconnected(&self.expect)?;
             if unconnected.is_empty() {
                 return Ok(());
             }
             self.children.check()?;
             self.ports.drain(progress)?;
-            // A dead daemon's ports count until they are reclaimed, and one reclaim may have
-            // found its node still being cleaned by another process: look again.
+            // Dead processes' ports are not counted, but they hold their places in the
+            // services until reclaimed, and a reclaim may find its node still being cleaned
+            // by another process: look again.
             if last_clean.elapsed() >= CHILD_CHECK {
                 last_clean = Instant::now();
                 not_cleaned = self.ports.clean_up_dead_peers();

@@ -375,6 +375,49 @@ impl<Payload: Debug + IceoryxSend + ?Sized + 'static, Header: Debug + ZeroCopySe
     pub fn number_of_subscribers(&self) -> usize {
         self.data.dynamic_config().number_of_subscribers()
     }
+
+    /// Publishers of processes alive (see [`Alive`]).
+    pub fn live_publishers(&self, alive: &Alive) -> usize {
+        let mut n = 0;
+        self.data.dynamic_config().list_publishers(|p| alive.count(&p.node_id, &mut n));
+        n
+    }
+
+    /// Subscribers of processes alive (see [`Alive`]).
+    pub fn live_subscribers(&self, alive: &Alive) -> usize {
+        let mut n = 0;
+        self.data.dynamic_config().list_subscribers(|p| alive.count(&p.node_id, &mut n));
+        n
+    }
+}
+
+/// The nodes whose processes are alive, as iceoryx2 tells them apart. A process that died
+/// leaves its ports in every service until its node is cleaned up, which another process may
+/// be in the middle of: counted, a dead owner's publisher stands in for a daemon still
+/// starting.
+pub struct Alive(std::collections::HashSet<iceoryx2::identifiers::UniqueNodeId>);
+
+impl Alive {
+    pub fn now() -> Result<Self> {
+        let mut alive = std::collections::HashSet::new();
+        Node::<Svc>::list(iceoryx2::config::Config::global_config(), |state| {
+            if matches!(state, NodeState::Alive(_)) {
+                alive.insert(*state.node_id());
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| anyhow::anyhow!("listing iceoryx2's nodes: {e:?}"))?;
+        Ok(Alive(alive))
+    }
+
+    fn count(
+        &self,
+        node: &iceoryx2::identifiers::UniqueNodeId,
+        n: &mut usize,
+    ) -> CallbackProgression {
+        *n += self.0.contains(node) as usize;
+        CallbackProgression::Continue
+    }
 }
 
 impl<T: Debug + ZeroCopySend + Copy + 'static> Channel<T> {
@@ -628,6 +671,13 @@ impl<Req: Debug + ZeroCopySend + Copy + 'static> Commands<Req> {
     pub fn number_of_servers(&self) -> usize {
         self.service.dynamic_config().number_of_servers()
     }
+
+    /// Servers of processes alive (see [`Alive`]).
+    pub fn live_servers(&self, alive: &Alive) -> usize {
+        let mut n = 0;
+        self.service.dynamic_config().list_servers(|p| alive.count(&p.node_id, &mut n));
+        n
+    }
 }
 
 pub type ActiveRequest<Req> = iceoryx2::active_request::ActiveRequest<Svc, Req, (), Reply, ()>;
@@ -821,6 +871,49 @@ mod tests {
         assert!(
             !left.exists() || std::fs::metadata(&left).unwrap().permissions().mode() & 0o222 == 0
         );
+    }
+
+    const PROBE: Spec = Spec {
+        name: "probe",
+        delivery: Delivery::Lossless,
+        buffers: 2,
+        history: 0,
+        max_publishers: 2,
+    };
+
+    /// The child half of the test below: publish on its domain's probe until killed.
+    #[test]
+    #[ignore = "run in a child process by a_dead_processs_publisher_does_not_count_as_live"]
+    fn publish_until_killed() {
+        let Ok(domain) = std::env::var("TESTBED_PROBE_DOMAIN") else { return };
+        let node = node("probe-child").unwrap();
+        let _sender = Channel::<u64>::open_fixed(&node, &domain, PROBE).unwrap().sender().unwrap();
+        std::thread::sleep(Duration::from_secs(60));
+    }
+
+    #[test]
+    fn a_dead_processs_publisher_does_not_count_as_live() {
+        let domain = format!("alive-{}", std::process::id());
+        let node = node("alive-test").unwrap();
+        let probe = Channel::<u64>::open_fixed(&node, &domain, PROBE).unwrap();
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "channel::tests::publish_until_killed", "--ignored"])
+            .env("TESTBED_PROBE_DOMAIN", &domain)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let start = std::time::Instant::now();
+        while probe.number_of_publishers() == 0 {
+            assert!(start.elapsed() < Duration::from_secs(30), "the child never published");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(probe.live_publishers(&Alive::now().unwrap()), 1);
+        child.kill().unwrap();
+        child.wait().unwrap();
+        // Until some process reclaims its node, the dead publisher stays in the service.
+        assert_eq!(probe.live_publishers(&Alive::now().unwrap()), 0);
+        node.try_cleanup_dead_nodes();
+        assert_eq!(probe.number_of_publishers(), 0);
     }
 
     #[test]
