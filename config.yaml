@@ -102,7 +102,8 @@ estimator:
   gate: { enabled: true, probability: 0.999 }
   starvation:
     enabled: true
-    min_accepted: 4
+    min_accepted: 8         # two markers: one marker's four coplanar corners admit a second,
+                            # flipped pose that a wide prior cannot rule out
     gate_growth: 1.5
     max_gate_factor: 1000.0
     covariance_inflation: 10.0

@@ -636,8 +636,8 @@ struct Expect {
 impl Services {
     /// What is not connected yet, empty when every daemon's port is: detect and capture on
     /// frames, estimate on observations, the supervisor, detect and the logger (if any) on
-    /// estimates,
-    /// one server per command service. Connections raise no event: callers look every 20 ms.
+    /// estimates, one server per command service. Connections raise no event: callers look
+    /// every 20 ms.
     fn unconnected(&self, e: &Expect) -> Result<Vec<String>> {
         // Only live processes' ports: a dead owner's would stand in for a daemon starting.
         let alive = channel::Alive::now()?;
