@@ -767,6 +767,38 @@ impl Ports {
     }
 }
 
+/// SIGINT, SIGTERM and SIGHUP held (blocked in this thread) until dropped, then delivered.
+/// iceoryx2 zeroes each new shared-memory segment under `SignalHandler::call_and_fetch`,
+/// which first clears the signal its handler recorded: a Ctrl-C while the supervisor created
+/// its ports was forgotten and the run went on. Dropped before any daemon starts (a child
+/// would inherit the mask).
+struct HeldSignals(libc::sigset_t);
+
+impl HeldSignals {
+    fn new() -> Self {
+        // SAFETY: sigset_t is plain data; the calls only read and write the two sets.
+        unsafe {
+            let mut set: libc::sigset_t = std::mem::zeroed();
+            libc::sigemptyset(&mut set);
+            for s in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+                libc::sigaddset(&mut set, s);
+            }
+            let mut before: libc::sigset_t = std::mem::zeroed();
+            libc::pthread_sigmask(libc::SIG_BLOCK, &set, &mut before);
+            HeldSignals(before)
+        }
+    }
+}
+
+impl Drop for HeldSignals {
+    fn drop(&mut self) {
+        // SAFETY: restores the mask `new` read.
+        unsafe {
+            libc::pthread_sigmask(libc::SIG_SETMASK, &self.0, std::ptr::null_mut());
+        }
+    }
+}
+
 /// Create the services, start the daemons (and a logger writing `log_csv`, if given) and wait
 /// until every port is connected.
 fn launch(
@@ -778,6 +810,7 @@ fn launch(
     resume: Option<PathBuf>,
 ) -> Result<Launched> {
     let d = &opts.domain;
+    let held = HeldSignals::new();
     let runner = Runner::new(channel::node("supervisor")?)?;
     let node = runner.node();
     // A previous owner of the domain that died left its services: reclaim them first.
@@ -811,6 +844,7 @@ fn launch(
         estimate_subscribers: 1 + frames as usize + logger.is_some() as usize,
     };
 
+    drop(held); // a Ctrl-C that came meanwhile is delivered now, to iceoryx2's handler
     let mut children = Children(vec![]);
     if let Some(dir) = &opts.record {
         let record = RecordArgs { domain: d.clone(), out: dir.clone() };
