@@ -767,12 +767,15 @@ impl Ports {
     }
 }
 
-/// SIGINT, SIGTERM and SIGHUP held (blocked in this thread) until dropped, then delivered.
-/// iceoryx2 zeroes each new shared-memory segment under `SignalHandler::call_and_fetch`,
-/// which first clears the signal its handler recorded: a Ctrl-C while the supervisor created
-/// its ports was forgotten and the run went on. Dropped before any daemon starts (a child
-/// would inherit the mask).
-struct HeldSignals(libc::sigset_t);
+/// SIGINT, SIGTERM and SIGHUP held (blocked in this thread) while the supervisor creates
+/// shared memory: its services and ports, and its side of each connection as the daemons come
+/// up. iceoryx2 zeroes every new segment under `SignalHandler::call_and_fetch`, which first
+/// clears the signal its handler recorded: a Ctrl-C then was forgotten and the run went on.
+/// Held, a signal waits in the kernel until [`HeldSignals::take`] or the drop delivers it.
+struct HeldSignals {
+    set: libc::sigset_t,
+    before: libc::sigset_t,
+}
 
 impl HeldSignals {
     fn new() -> Self {
@@ -785,8 +788,15 @@ impl HeldSignals {
             }
             let mut before: libc::sigset_t = std::mem::zeroed();
             libc::pthread_sigmask(libc::SIG_BLOCK, &set, &mut before);
-            HeldSignals(before)
+            HeldSignals { set, before }
         }
+    }
+
+    /// Whether one of them has arrived (taken from the kernel: the caller stops).
+    fn take(&self) -> bool {
+        let now = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: waits for none of the held signals longer than zero; no siginfo asked.
+        unsafe { libc::sigtimedwait(&self.set, std::ptr::null_mut(), &now) > 0 }
     }
 }
 
@@ -794,7 +804,7 @@ impl Drop for HeldSignals {
     fn drop(&mut self) {
         // SAFETY: restores the mask `new` read.
         unsafe {
-            libc::pthread_sigmask(libc::SIG_SETMASK, &self.0, std::ptr::null_mut());
+            libc::pthread_sigmask(libc::SIG_SETMASK, &self.before, std::ptr::null_mut());
         }
     }
 }
@@ -844,7 +854,9 @@ fn launch(
         estimate_subscribers: 1 + frames as usize + logger.is_some() as usize,
     };
 
-    drop(held); // a Ctrl-C that came meanwhile is delivered now, to iceoryx2's handler
+    // Delivered now to iceoryx2's handler (its first segment installed it), and seen by the
+    // first wait; the daemons start with no signal held.
+    drop(held);
     let mut children = Children(vec![]);
     if let Some(dir) = &opts.record {
         let record = RecordArgs { domain: d.clone(), out: dir.clone() };
@@ -867,7 +879,16 @@ impl Launched {
     fn await_ready(&mut self, logs: &Path, progress: &mut Progress) -> Result<()> {
         let deadline = Instant::now() + READY_TIMEOUT;
         let (mut last_clean, mut not_cleaned) = (Instant::now(), 0);
+        let interrupted = || anyhow::anyhow!("interrupted (SIGINT or SIGTERM) while starting");
+        // Held while the daemons connect: each connection is a new segment on our side.
+        let held = HeldSignals::new();
+        if testbed_pipeline::runner::termination_requested(self.ports.runner.node()) {
+            return Err(interrupted());
+        }
         loop {
+            if held.take() {
+                return Err(interrupted());
+            }
             let unconnected = self.services.unconnected(&self.expect)?;
             if unconnected.is_empty() {
                 return Ok(());
@@ -891,7 +912,7 @@ impl Launched {
             }
             if !testbed_pipeline::runner::sleep(self.ports.runner.node(), Duration::from_millis(20))
             {
-                bail!("interrupted (SIGINT or SIGTERM) while starting");
+                return Err(interrupted());
             }
         }
     }

@@ -603,8 +603,8 @@ pub struct StarvationConfig {
     pub enabled: bool,
     /// An update accepting fewer landmarks than this counts as empty. Fiducials: 8, two
     /// markers' corners; one marker's four are coplanar and admit a second, flipped pose that
-    /// a wide prior cannot rule out (a run's first update on one marker, lit at grazing
-    /// phase, converged 456 mm and 52 deg off at a 3.5 mm 1-sigma: BENCHMARKS.md,
+    /// a wide prior cannot rule out (a run's first update on one marker, under a light at
+    /// the limb, converged 456 mm and 52 deg off at a 3.5 mm 1-sigma: BENCHMARKS.md,
     /// "Consistency").
     pub min_accepted: u32,
     /// Gate threshold multiplier per consecutive empty update, and its cap.
