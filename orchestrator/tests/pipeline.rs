@@ -128,7 +128,7 @@ fn two_pipelines_with_different_domains_do_not_see_each_other_and_a_late_logger_
     wait_for_lines(&csv_a, 4);
     let late = tmp.path().join("late.csv");
     let mut logger = KillOnDrop(
-        Command::new(env!("CARGO_BIN_EXE_testbed"))
+        testbed()
             .args([
                 "--config",
                 config.to_str().unwrap(),
@@ -211,7 +211,7 @@ fn up_runs_the_pipeline_until_ctrl_c_and_then_disables_the_stage() {
     let config = short_config(tmp.path(), "[0.4]", 1);
     let logs = tmp.path().join("logs");
     let domain = format!("test-up-{}", std::process::id());
-    let mut up = Command::new(env!("CARGO_BIN_EXE_testbed"))
+    let mut up = testbed()
         .args([
             "--config",
             config.to_str().unwrap(),
@@ -257,7 +257,7 @@ fn bench_commands_drive_a_running_stage_daemon() {
     let domain = format!("test-bench-{}", std::process::id());
     let cfg = config.to_str().unwrap();
     let mut daemon = KillOnDrop(
-        Command::new(env!("CARGO_BIN_EXE_testbed"))
+        testbed()
             .args(["--config", cfg, "daemon", "stage", "--domain", &domain, "--time-scale", "0"])
             .stderr(std::process::Stdio::piped())
             .spawn()
@@ -267,7 +267,7 @@ fn bench_commands_drive_a_running_stage_daemon() {
         let mut all = vec!["--config", cfg, "stage"];
         all.extend_from_slice(args);
         all.extend_from_slice(&["--domain", &domain]);
-        Command::new(env!("CARGO_BIN_EXE_testbed")).args(&all).output().unwrap()
+        testbed().args(&all).output().unwrap()
     };
     // The daemon may still be starting: status until it answers.
     let start = std::time::Instant::now();
@@ -331,7 +331,7 @@ fn a_recorded_sweep_replays_through_detect_and_estimate_to_the_same_result() {
             out.to_str().unwrap(),
         ];
         args.extend_from_slice(extra);
-        Command::new(env!("CARGO_BIN_EXE_testbed")).args(&args).output().unwrap()
+        testbed().args(&args).output().unwrap()
     };
     let o = run(&["--record", frames.to_str().unwrap()], &a);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -370,7 +370,7 @@ fn a_recorded_sweep_replays_through_detect_and_estimate_to_the_same_result() {
         "[0.4, 0.3]",
         6,
     );
-    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+    let o = testbed()
         .args([
             "--config",
             more.to_str().unwrap(),
@@ -396,7 +396,7 @@ fn the_direct_simulator_replaces_capture_and_detect_and_agrees_with_the_in_proce
     let config = short_config(tmp.path(), "[0.5, 0.3]", 6);
     let cfg = config.to_str().unwrap();
     let (a, b) = (tmp.path().join("procs"), tmp.path().join("inproc"));
-    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+    let o = testbed()
         .args([
             "--config",
             cfg,
@@ -419,7 +419,7 @@ fn the_direct_simulator_replaces_capture_and_detect_and_agrees_with_the_in_proce
         log.contains(&"direct.log".to_string()) && !log.contains(&"detect.log".to_string()),
         "{log:?}"
     );
-    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+    let o = testbed()
         .args([
             "--config",
             cfg,
@@ -470,7 +470,7 @@ fn pnp_on_the_first_frame_initializes_the_filter() {
     assert!(text.contains("    source: pnp "), "the shipped config changed shape");
     std::fs::write(&config, text).unwrap();
     let out = tmp.path().join("run");
-    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+    let o = testbed()
         .args([
             "--config",
             config.to_str().unwrap(),
@@ -498,7 +498,7 @@ fn pnp_on_the_first_frame_initializes_the_filter() {
     );
     assert!((rows[0].estimate().p - rows[0].truth().p).norm() < 3e-3);
     // The in-process direct run cannot do PnP: it says so.
-    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+    let o = testbed()
         .args([
             "--config",
             config.to_str().unwrap(),
@@ -525,7 +525,7 @@ fn calibrate_noise_measures_the_detector_at_the_parked_stage_and_writes_the_conf
     let logs = tmp.path().join("logs");
     let domain = format!("test-noise-{}", std::process::id());
     let up = KillOnDrop(
-        Command::new(env!("CARGO_BIN_EXE_testbed"))
+        testbed()
             .args([
                 "--config",
                 cfg,
@@ -541,12 +541,7 @@ fn calibrate_noise_measures_the_detector_at_the_parked_stage_and_writes_the_conf
             .spawn()
             .unwrap(),
     );
-    let tb = |args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_testbed"))
-            .args([&["--config", cfg], args].concat())
-            .output()
-            .unwrap()
-    };
+    let tb = |args: &[&str]| testbed().args([&["--config", cfg], args].concat()).output().unwrap();
     let start = std::time::Instant::now();
     // `up` homes the stage; once homed, park it at 0.4 m with the light on.
     while !tb(&["stage", "status", "--domain", &domain]).stdout.starts_with(b"homed true") {
@@ -628,7 +623,7 @@ fn the_rpicam_source_reads_y_planes_into_shared_memory_and_reports_a_dying_camer
     let tmp = tempfile::tempdir().unwrap();
     let config = rpicam_config(tmp.path(), "[]");
     let (frames, out) = (tmp.path().join("frames"), tmp.path().join("run"));
-    let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+    let o = testbed()
         .args([
             "--config",
             config.to_str().unwrap(),
@@ -667,7 +662,7 @@ fn the_rpicam_source_reads_y_planes_into_shared_memory_and_reports_a_dying_camer
         let text = text.replacen("max_restarts: 2 ", &format!("max_restarts: {restarts} "), 1);
         std::fs::write(&config, text).unwrap();
         let out = dir.join("run");
-        let o = Command::new(env!("CARGO_BIN_EXE_testbed"))
+        let o = testbed()
             .args(["--config", config.to_str().unwrap(), "run", "--simulate", "--rpicam"])
             .args(["--time-scale", "0.02", "--out", out.to_str().unwrap()])
             .output()

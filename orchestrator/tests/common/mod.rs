@@ -117,7 +117,7 @@ impl Drop for KillOnDrop {
 }
 
 pub fn spawn_run(config: &Path, out: &Path, domain: &str) -> std::process::Child {
-    Command::new(env!("CARGO_BIN_EXE_testbed"))
+    testbed()
         .args([
             "--config",
             config.to_str().unwrap(),
@@ -172,6 +172,20 @@ pub fn manifest(run: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap()
 }
 
+/// The testbed binary as a person starts it from a terminal: SIGINT and SIGTERM at their
+/// default action. A test run started in the background by a script inherits them ignored,
+/// and an ignored SIGINT stays ignored until iceoryx2 installs its handler, so a test that
+/// stops a run early would test the script, not the run.
 pub fn testbed() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_testbed"))
+    use std::os::unix::process::CommandExt;
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_testbed"));
+    // SAFETY: signal(2) is async-signal-safe, as the code between fork and exec must be.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            libc::signal(libc::SIGTERM, libc::SIG_DFL);
+            Ok(())
+        });
+    }
+    cmd
 }
