@@ -102,8 +102,8 @@ estimator:
   gate: { enabled: true, probability: 0.999 }
   starvation:
     enabled: true
-    min_accepted: 8         # two markers: one marker's four coplanar corners admit a second,
-                            # flipped pose that a wide prior cannot rule out
+    min_accepted: 4         # one marker; from a wide prior its four coplanar corners can
+                            # take their flipped pose (BENCHMARKS.md, "Consistency")
     gate_growth: 1.5
     max_gate_factor: 1000.0
     covariance_inflation: 10.0

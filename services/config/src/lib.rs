@@ -601,11 +601,11 @@ pub struct GateConfig {
 #[serde(deny_unknown_fields)]
 pub struct StarvationConfig {
     pub enabled: bool,
-    /// An update accepting fewer landmarks than this counts as empty. Fiducials: 8, two
-    /// markers' corners; one marker's four are coplanar and admit a second, flipped pose that
-    /// a wide prior cannot rule out (a run's first update on one marker, under a light at
-    /// the limb, converged 456 mm and 52 deg off at a 3.5 mm 1-sigma: BENCHMARKS.md,
-    /// "Consistency").
+    /// An update accepting fewer landmarks than this counts as empty (3 points fix a pose).
+    /// Fiducials: 4, one marker, whose four coplanar corners also admit a flipped pose that a
+    /// wide prior does not rule out (a run's first update on one marker under a light at the
+    /// limb converged 456 mm and 52 deg off at a 3.5 mm 1-sigma); 8 refuses that but starves
+    /// the fiducial survey across the bald patch (BENCHMARKS.md, "Consistency").
     pub min_accepted: u32,
     /// Gate threshold multiplier per consecutive empty update, and its cap.
     pub gate_growth: f64,

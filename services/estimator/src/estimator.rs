@@ -393,32 +393,6 @@ mod tests {
             .collect()
     }
 
-    /// One marker's four corners are coplanar and admit a second, flipped pose: from the
-    /// shipped config's wide first prior they are no update (measured: accepted, a run ended
-    /// 456 mm and 52 deg off at a 3.5 mm 1-sigma). Two markers' corners are one.
-    #[test]
-    fn one_markers_corners_are_no_update_and_two_markers_are() {
-        let (config, model, rig) = setup();
-        let truth = rig.camera_pose(rig.rail_for_standoff(0.6), 0.0);
-        let (x, cov) = Mekf::configured_prior(&config.estimator.initial, &truth);
-        let seen = pixels(&model, &truth);
-        let markers: Vec<u32> = {
-            let mut m: Vec<u32> = seen.iter().map(|(id, _)| id / 4).collect();
-            m.dedup();
-            m
-        };
-        let of = |n: usize| -> Vec<(u32, Vector2<f64>)> {
-            seen.iter().filter(|(id, _)| markers[..n].contains(&(id / 4))).copied().collect()
-        };
-        let mut one = Estimator::new(model.clone(), Belief { state: x, cov });
-        let r = one.step(&frame(0, 0, 0.0, truth), of(1), None).unwrap();
-        assert_eq!((r.report.n_obs, r.report.starvation), (4, 1), "{:?}", r.report);
-        assert_eq!(r.belief.state, x);
-        let mut two = Estimator::new(model, Belief { state: x, cov });
-        let r = two.step(&frame(0, 0, 0.0, truth), of(2), None).unwrap();
-        assert_eq!((r.report.n_accepted, r.report.starvation), (8, 0), "{:?}", r.report);
-    }
-
     #[test]
     fn predict_to_is_the_prediction_the_step_updates_from() {
         let (config, model, rig) = setup();
