@@ -282,12 +282,18 @@ impl Daemon {
             .stdout(out.try_clone()?)
             .stderr(out);
         // If the supervisor dies (even by SIGKILL), the kernel sends each daemon SIGTERM: the
-        // stage disables its drivers and the light, the others exit.
-        // SAFETY: prctl is async-signal-safe and touches only the child's own state.
+        // stage disables its drivers and the light, the others exit. A supervisor that died
+        // before the prctl took effect sends nothing: then the child is not started at all.
+        let supervisor = std::process::id() as libc::pid_t;
+        // SAFETY: prctl and getppid are async-signal-safe and touch only the child's state.
         unsafe {
-            cmd.pre_exec(|| {
+            cmd.pre_exec(move || {
                 if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
                     return Err(std::io::Error::last_os_error());
+                }
+                if libc::getppid() != supervisor {
+                    // No allocation between fork and exec: a plain errno.
+                    return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
                 }
                 Ok(())
             });
