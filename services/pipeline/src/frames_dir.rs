@@ -1,6 +1,6 @@
 //! A directory of frames: Mono8 PNGs and `index.csv`, one row per frame with its stage state
 //! and truth. `testbed record` writes it from a running pipeline; the capture daemon's replay
-//! source reads it back, so any session (rig or simulator, or frames made elsewhere) re-runs
+//! source reads it back, so any recording (rig or simulator, or frames made elsewhere) re-runs
 //! offline through the same detect and estimate daemons.
 
 use std::fs::File;
@@ -24,7 +24,7 @@ pub struct IndexRow {
     pub file: String,
     pub width: u32,
     pub height: u32,
-    /// When it was captured in the recording session (CLOCK_MONOTONIC).
+    /// When it was captured, on the recording machine's CLOCK_MONOTONIC.
     pub captured_ns: u64,
     pub rail_m: f64,
     pub turntable_rad: f64,
