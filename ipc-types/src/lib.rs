@@ -209,6 +209,79 @@ impl Default for PoseEstimate {
     }
 }
 
+/// What became of one landmark on one frame, for a viewer (`ViewedLandmark::status`).
+pub mod landmark_status {
+    /// Observed and used by the update.
+    pub const ACCEPTED: u32 = 0;
+    /// Observed, and left out by the gate (or the whole update starved).
+    pub const GATED: u32 = 1;
+    /// Predicted in view from the prior, and not observed (`u`, `v` are the prediction).
+    pub const MISSED: u32 = 2;
+}
+
+/// One landmark of a frame as the filter saw it: where it was observed (or, `MISSED`,
+/// predicted), where the prior predicted it (NaN where it did not project), and where it is
+/// on the body, so a viewer needs no map.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::ViewedLandmark")]
+pub struct ViewedLandmark {
+    pub id: u32,
+    pub status: u32,
+    pub u: f64,
+    pub v: f64,
+    pub predicted_u: f64,
+    pub predicted_v: f64,
+    /// Body frame (m).
+    pub position: [f64; 3],
+}
+
+/// The estimate daemon's account of a frame's landmarks, on `landmarks/observed` (drop
+/// oldest, published only while something subscribes): observed ones first, in the batch's
+/// order, then the missed ones.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("testbed::LandmarkView")]
+pub struct LandmarkView {
+    pub seq: u64,
+    pub count: u32,
+    /// Missed landmarks left out because the view was full.
+    pub truncated: u32,
+    pub landmarks: [ViewedLandmark; MAX_OBSERVATIONS],
+}
+
+impl Default for LandmarkView {
+    fn default() -> Self {
+        LandmarkView {
+            seq: 0,
+            count: 0,
+            truncated: 0,
+            landmarks: [ViewedLandmark::default(); MAX_OBSERVATIONS],
+        }
+    }
+}
+
+impl LandmarkView {
+    /// Add one; false (and counted in `truncated`) when full.
+    pub fn push(&mut self, l: ViewedLandmark) -> bool {
+        match self.landmarks.get_mut(self.count as usize) {
+            Some(slot) => {
+                *slot = l;
+                self.count += 1;
+                true
+            }
+            None => {
+                self.truncated += 1;
+                false
+            }
+        }
+    }
+
+    pub fn landmarks(&self) -> &[ViewedLandmark] {
+        &self.landmarks[..(self.count as usize).min(MAX_OBSERVATIONS)]
+    }
+}
+
 /// Published by the stage daemon (history 1: a late subscriber gets the current state).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
@@ -337,6 +410,8 @@ pub mod names {
     pub const ESTIMATES: &str = "estimates";
     /// The same estimates for observers attached by hand, bounded (drop oldest).
     pub const ESTIMATES_OBSERVED: &str = "estimates/observed";
+    /// Each frame's landmarks as the filter saw them, for viewers (drop oldest).
+    pub const LANDMARKS_OBSERVED: &str = "landmarks/observed";
     pub const STAGE_STATE: &str = "stage/state";
     pub const STAGE_COMMAND: &str = "stage/command";
     pub const CAPTURE_COMMAND: &str = "capture/command";
@@ -367,6 +442,19 @@ mod layout {
         assert_eq!(b.push(Observation { id: 9999, u: 0.0, v: 0.0 }), Err(BatchFull));
         assert_eq!(b.observations().len(), MAX_OBSERVATIONS);
         assert_eq!(b.observations().last().map(|o| o.id), Some(MAX_OBSERVATIONS as u32 - 1));
+    }
+
+    #[test]
+    fn a_full_landmark_view_counts_what_it_left_out() {
+        let mut v = LandmarkView::default();
+        for id in 0..MAX_OBSERVATIONS as u32 {
+            assert!(v.push(ViewedLandmark { id, ..Default::default() }));
+        }
+        assert!(!v.push(ViewedLandmark::default()));
+        assert_eq!((v.landmarks().len(), v.truncated), (MAX_OBSERVATIONS, 1));
+        assert_eq!(size_of::<ViewedLandmark>(), 64);
+        assert_eq!(offset_of!(ViewedLandmark, position), 40);
+        assert_eq!(offset_of!(LandmarkView, landmarks), 16);
     }
 
     #[test]

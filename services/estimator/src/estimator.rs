@@ -272,6 +272,12 @@ impl Estimator {
         Belief { state: *self.mekf.state(), cov: *self.mekf.covariance() }
     }
 
+    /// Per measurement of the last step (the observed pixels whose id is in the map, in their
+    /// order), whether its update used it ([`Mekf::used`]).
+    pub fn used(&self) -> &[bool] {
+        self.mekf.used()
+    }
+
     /// The prior the filter will update from at `frame` (unchanged before the first frame).
     pub fn predict_to(&self, frame: &FrameMeta) -> Belief {
         match &self.last {

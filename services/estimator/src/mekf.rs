@@ -210,6 +210,8 @@ pub struct Mekf {
     starvation: u32,
     /// Scratch: which measurements the posterior gate dropped in this update.
     excluded: Vec<bool>,
+    /// Which measurements of the last update it used (for a viewer: [`Mekf::used`]).
+    used: Vec<bool>,
 }
 
 /// Refits after the posterior gate drops landmarks, at most this many times per update.
@@ -236,6 +238,8 @@ struct Linearization {
     r_sq_sigma: f64,
     accepted: u32,
     gated: u32,
+    /// Indices of the gated measurements (rarely any: no allocation on a clean frame).
+    gated_at: Vec<usize>,
 }
 
 /// A measurement that passed the gate, with its residual, Jacobian and prior innovation.
@@ -310,7 +314,7 @@ impl System {
 
 impl Mekf {
     pub fn new(params: MekfParams, camera: Camera, x: State, cov: Mat9) -> Self {
-        Mekf { params, camera, x, cov, starvation: 0, excluded: Vec::new() }
+        Mekf { params, camera, x, cov, starvation: 0, excluded: Vec::new(), used: Vec::new() }
     }
 
     /// The prior `estimator.initial` describes: the nominal pose (the stage's commanded pose at
@@ -513,11 +517,13 @@ impl Mekf {
             r_sq_sigma: 0.0,
             accepted: 0,
             gated: 0,
+            gated_at: Vec::new(),
         };
         let mut passed = Vec::with_capacity(ms.len());
-        for (m, &skip) in ms.iter().zip(excluded) {
+        for (i, (m, &skip)) in ms.iter().zip(excluded).enumerate() {
             let Some((r, h)) = (!skip).then(|| self.residual(&r_bc, &x.p, m)).flatten() else {
                 lin.gated += 1;
+                lin.gated_at.push(i);
                 continue;
             };
             let nu = r + h * e6;
@@ -525,6 +531,7 @@ impl Mekf {
                 && mahalanobis2(&nu, &h, &pt6, m.sigma_px * m.sigma_px) > gate
             {
                 lin.gated += 1;
+                lin.gated_at.push(i);
                 continue;
             }
             passed.push(Passed { m, r, h, nu });
@@ -602,6 +609,11 @@ impl Mekf {
         iterations: u32,
     ) -> UpdateReport {
         let lin = &system.lin;
+        self.used.clear();
+        self.used.resize(n_obs, true);
+        for &i in &lin.gated_at {
+            self.used[i] = false;
+        }
         let info9 = embed(&lin.info);
         let a_inv = system.chol.inverse();
         let i_kh = Mat9::identity() - a_inv * info9;
@@ -635,6 +647,8 @@ impl Mekf {
     /// then accepts nothing, nothing ever widens it, and the filter dead-reckons for good.
     /// The covariance floor ([`Mekf::apply_floor`]) is the other half of the cure.
     fn starve(&mut self, n_obs: usize, gate: f64, iterations: u32) -> UpdateReport {
+        self.used.clear();
+        self.used.resize(n_obs, false);
         self.starvation += 1;
         if self.params.starvation_enabled {
             self.cov *= self.params.covariance_inflation;
@@ -654,6 +668,8 @@ impl Mekf {
     /// so neither the covariance nor the gate is inflated: the covariance grows by the process
     /// noise alone, which is what the filter honestly knows. The starvation count is kept.
     pub fn coast(&mut self, n_obs: usize) -> UpdateReport {
+        self.used.clear();
+        self.used.resize(n_obs, false);
         UpdateReport {
             n_obs: n_obs as u32,
             n_gated: n_obs as u32,
@@ -662,6 +678,12 @@ impl Mekf {
             coasted: true,
             ..Default::default()
         }
+    }
+
+    /// Per measurement of the last update (in its order), whether the update used it: false
+    /// for one the gate left out, and for all of a starved or coasted update.
+    pub fn used(&self) -> &[bool] {
+        &self.used
     }
 
     /// Keep each position and attitude variance above the floor: with the starvation
@@ -1051,6 +1073,25 @@ mod tests {
         assert!(
             (w.residual_rms_sigma - r.residual_rms_sigma / 2.0).abs() < 0.02 * r.residual_rms_sigma
         );
+    }
+
+    #[test]
+    fn the_update_says_which_measurements_it_used() {
+        let cam = camera();
+        let (truth, ls) = scene();
+        let mut ms = measure(&cam, &truth, &ls);
+        // Two mis-associations, 40 px off: the gate must leave out exactly those.
+        ms[3].pixel.x += 40.0;
+        ms[17].pixel.y -= 40.0;
+        let start = State { p: truth.p, v: Vector3::zeros(), q: truth.q };
+        let cov = Mekf::initial_covariance(1e-3, 1e-3, 1e-3);
+        let mut f = Mekf::new(MekfParams { gate_enabled: true, ..params() }, cam, start, cov);
+        let r = f.update(&ms).unwrap();
+        let left_out: Vec<usize> = (0..ms.len()).filter(|&i| !f.used()[i]).collect();
+        assert_eq!((left_out, r.n_gated as usize, f.used().len()), (vec![3, 17], 2, ms.len()));
+        // A starved update used none.
+        f.update(&ms[..2]).unwrap();
+        assert_eq!(f.used(), &[false, false]);
     }
 
     #[test]

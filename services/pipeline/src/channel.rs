@@ -32,8 +32,8 @@ use iceoryx2::service::builder::request_response::{
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 use testbed_config::Config;
 use testbed_ipc_types::{
-    names, CaptureCommand, FrameHeader, ObservationBatch, PoseEstimate, Reply, StageCommand,
-    StageState,
+    names, CaptureCommand, FrameHeader, LandmarkView, ObservationBatch, PoseEstimate, Reply,
+    StageCommand, StageState,
 };
 
 pub type Svc = ipc::Service;
@@ -116,6 +116,18 @@ pub mod spec {
             name: names::ESTIMATES_OBSERVED,
             delivery: Delivery::DropOldest,
             buffers: c.ipc.estimate_buffers as usize,
+            history: 0,
+            max_publishers: 2,
+        }
+    }
+
+    /// Each frame's landmarks as the filter saw them, for a viewer: published only while
+    /// something subscribes, and a few deep (64 KiB each; a viewer shows the newest).
+    pub fn observed_landmarks(_: &Config) -> Spec {
+        Spec {
+            name: names::LANDMARKS_OBSERVED,
+            delivery: Delivery::DropOldest,
+            buffers: 4,
             history: 0,
             max_publishers: 2,
         }
@@ -492,6 +504,7 @@ impl Frames {
 pub type Observations = Channel<ObservationBatch>;
 pub type Estimates = Channel<PoseEstimate>;
 pub type StageStates = Channel<StageState>;
+pub type Landmarks = Channel<LandmarkView>;
 
 pub fn frames(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Frames> {
     Frames::open(node, domain, spec::frames(config))
@@ -507,6 +520,10 @@ pub fn estimates(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Esti
 
 pub fn observed_estimates(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Estimates> {
     Channel::open_fixed(node, domain, spec::observed_estimates(config))
+}
+
+pub fn observed_landmarks(node: &Node<Svc>, config: &Config, domain: &str) -> Result<Landmarks> {
+    Channel::open_fixed(node, domain, spec::observed_landmarks(config))
 }
 
 pub fn stage_state(node: &Node<Svc>, config: &Config, domain: &str) -> Result<StageStates> {

@@ -25,6 +25,7 @@ use crate::channel;
 use crate::checkpoint::Checkpoint;
 use crate::natural::Detection;
 use crate::runner::Runner;
+use crate::viewed::{landmark_view, InViewTest};
 use crate::wire;
 
 pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
@@ -40,6 +41,13 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
     let input = channel::observations(runner.node(), config, domain)?.receiver()?;
     let output = channel::estimates(runner.node(), config, domain)?.sender()?;
     let observed = channel::observed_estimates(runner.node(), config, domain)?.sender()?;
+    let viewers = channel::observed_landmarks(runner.node(), config, domain)?;
+    let landmarks = viewers.sender()?;
+    let in_view = InViewTest {
+        ellipsoid: testbed_scene::body::Body::from_config(&config.body)?.ellipsoid,
+        max_incidence_rad: config.simulator.max_incidence_deg.to_radians(),
+        margin_px: config.simulator.edge_margin_px,
+    };
     let mut published = 0u64;
     let _input = runner.waitset.attach_notification(&input.listener)?;
     let mut filter: Option<Estimator> = None;
@@ -74,15 +82,29 @@ pub fn run(config: &Config, args: &EstimateArgs) -> Result<()> {
             });
             let pixels = batch.observations().iter().map(|o| (o.id, Vector2::new(o.u, o.v)));
             let predicted = natural.then_some(batch.detection.predicted);
+            // Only for a viewer: the prior the update starts from, which the view shows.
+            let prior = (viewers.number_of_subscribers() > 0)
+                .then(|| filter.predict_to(&frame).state.pose());
             let estimate = filter.step(&frame, pixels, predicted).context("the filter failed")?;
             let detection = batch.detection;
-            drop(sample);
             header.stamps.estimate_out_ns = monotonic_ns();
             let message = wire::pose_estimate(header, &estimate, detection, published);
             output.send(message)?;
             // The observers' copy: 1 KB, bounded, never waits.
             observed.send(message)?;
             published += 1;
+            if let Some(prior) = prior {
+                let (seq, obs) = (header.seq, batch.observations());
+                landmarks.send(landmark_view(
+                    seq,
+                    filter.model(),
+                    &in_view,
+                    obs,
+                    filter.used(),
+                    &prior,
+                ))?;
+            }
+            drop(sample);
         }
         Ok(())
     })

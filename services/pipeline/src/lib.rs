@@ -21,4 +21,5 @@ pub mod observer;
 pub mod recorder;
 pub mod runner;
 pub mod stage;
+pub mod viewed;
 pub mod wire;
