@@ -25,6 +25,16 @@ pub struct ExportArgs {
     /// Write estimate.tum and truth.tum (timestamp tx ty tz qx qy qz qw) into the run directory.
     #[arg(long)]
     tum: bool,
+    /// Write run.mcap into the run directory: the Foxglove channels of `testbed view` (see
+    /// docs/viewer.md), with the frames if the run recorded them.
+    #[arg(long)]
+    mcap: bool,
+    /// With --mcap: the frames directory (default: the one the run's --record wrote).
+    #[arg(long, value_name = "DIR", requires = "mcap")]
+    frames: Option<PathBuf>,
+    /// With --mcap: average the images over blocks of this many pixels a side.
+    #[arg(long, default_value_t = 2, requires = "mcap")]
+    downsample: usize,
     /// The run directory holding run.csv.
     run_dir: PathBuf,
 }
@@ -102,11 +112,18 @@ pub fn analyze(config: &Path, args: &AnalyzeArgs) -> Result<()> {
 }
 
 /// `testbed export --tum`: the estimate and truth trajectories as evo reads them.
-pub fn export(args: &ExportArgs) -> Result<()> {
-    if !args.tum {
-        bail!("choose a format: --tum");
+pub fn export(current: &Path, args: &ExportArgs) -> Result<()> {
+    if !args.tum && !args.mcap {
+        bail!("choose a format: --tum or --mcap");
     }
     warn_if_aborted(&args.run_dir)?;
+    if args.mcap {
+        let config = run_config(&args.run_dir.join("run.csv"), current)?;
+        crate::view::export_mcap(&config, &args.run_dir, args.frames.as_deref(), args.downsample)?;
+        if !args.tum {
+            return Ok(());
+        }
+    }
     let data = read_run_csv(&args.run_dir.join("run.csv"))?;
     for w in &data.warnings {
         eprintln!("warning: {w}");

@@ -89,6 +89,7 @@ pub fn run(config_path: &Path, config: &Config, args: &PipelineBenchArgs) -> Res
             replay: None,
         },
         record: None,
+        view: None,
         stage: testbed_pipeline::stage::Backend::Sim,
         time_scale: 0.0,
         seed: c.simulator.seed,

@@ -4,6 +4,7 @@ mod analyze_cmd;
 mod bench_detect;
 mod bench_pipeline;
 mod bench_transport;
+mod bench_view;
 mod cad_cmd;
 mod calibrate;
 mod calibrate_rig;
@@ -19,6 +20,7 @@ mod run_dir;
 mod simulate;
 mod stage_cmd;
 mod supervisor;
+mod view;
 
 use std::path::{Path, PathBuf};
 
@@ -120,6 +122,11 @@ enum Command {
     /// max per stage, frames per second and dropped frames; --out writes the distributions
     /// (CSV, JSON) and a figure.
     Profile(profile::ProfileArgs),
+    /// Serve a running pipeline to Foxglove (WebSocket; connect to ws://HOST:8765) and/or
+    /// record it into MCAP: the camera image, the landmarks by what became of each, the
+    /// estimated and true poses in a 3D scene of the rig, error against 3 sigma, NIS, counts
+    /// and latency. Read-only: nothing a client sends reaches the pipeline (docs/viewer.md).
+    View(testbed_pipeline::args::ViewArgs),
     /// Benchmarks that need processes (criterion benches cover the kernels; see BENCHMARKS.md).
     Bench {
         #[command(subcommand)]
@@ -154,6 +161,10 @@ enum BenchCommand {
     /// every frame against the prior-guided path, in one process on the same frames (wall,
     /// CPU, where the time goes, corner and estimate differences).
     Detect(bench_detect::DetectBenchArgs),
+    /// What the Foxglove view costs the pipeline: recorded frames replayed without it and with
+    /// it serving a client subscribed to every channel, alternated; capture to estimate p50
+    /// and p99 of each and their ratio.
+    View(bench_view::ViewBenchArgs),
     /// The subscriber side of `bench transport` (started by it).
     #[command(hide = true)]
     TransportPeer(bench_transport::PeerArgs),
@@ -247,7 +258,7 @@ fn run(cli: Cli) -> Result<()> {
     // own (`--config` only where it has none): they run from any directory.
     match &cli.command {
         Command::Analyze(args) => return analyze_cmd::analyze(&cli.config, args),
-        Command::Export(args) => return analyze_cmd::export(args),
+        Command::Export(args) => return analyze_cmd::export(&cli.config, args),
         Command::Compare(args) => return analyze_cmd::compare(&cli.config, args),
         Command::Bench { bench: BenchCommand::Transport(args) } => {
             return bench_transport::run(args)
@@ -295,6 +306,7 @@ fn run(cli: Cli) -> Result<()> {
                     replay: None,
                 },
                 record: None,
+                view: None,
                 stage: testbed_pipeline::stage::Backend::Sim,
                 time_scale,
                 seed: config.simulator.seed,
@@ -313,12 +325,14 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Stage(args) => stage_cmd::run(&cli.config, &config, &args),
         Command::Profile(args) => profile::run(&config, &args),
+        Command::View(args) => view::run(&config, &args),
         Command::Doctor => doctor::run(&config),
         Command::Calibrate { command } => calibrate::run(&cli.config, &config, &command),
         Command::Cad(args) => cad_cmd::run(&config, &args),
         Command::Bench { bench } => match bench {
             BenchCommand::Pipeline(args) => bench_pipeline::run(&cli.config, &config, &args),
             BenchCommand::Detect(args) => bench_detect::run(&config, &args),
+            BenchCommand::View(args) => bench_view::run(&cli.config, &config, &args),
             BenchCommand::Transport(_) | BenchCommand::TransportPeer(_) => {
                 unreachable!("run without a config above")
             }

@@ -51,6 +51,14 @@ pub struct RunArgs {
     /// Also record every frame into this frames directory (for a later --replay).
     #[arg(long, value_name = "DIR", conflicts_with = "direct")]
     record: Option<PathBuf>,
+    /// Serve the run to Foxglove on ADDR while it runs (`testbed view` as a child; port 0:
+    /// any free port, said in logs/view.log). See docs/viewer.md.
+    #[arg(long, value_name = "ADDR", conflicts_with_all = ["monte_carlo", "in_process"])]
+    view: Option<String>,
+    /// Record the run's Foxglove channels (images, landmark annotations, poses, the scene,
+    /// the time series) into RUN_DIR/run.mcap.
+    #[arg(long, conflicts_with_all = ["monte_carlo", "in_process"])]
+    record_mcap: bool,
     /// The run directory to create; it must not exist.
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -162,6 +170,10 @@ impl RunArgs {
             domain,
             input,
             record: self.record.clone(),
+            view: (self.view.is_some() || self.record_mcap).then(|| crate::supervisor::View {
+                listen: self.view.clone(),
+                record_mcap: self.record_mcap,
+            }),
             stage: if self.simulate { Backend::Sim } else { Backend::Rpi },
             time_scale: if self.simulate { self.time_scale } else { 1.0 },
             seed: self.seed.unwrap_or(config.simulator.seed),

@@ -24,7 +24,7 @@ use testbed_estimator::record::{monotonic_ns, RunWriter};
 use testbed_ipc_types::*;
 use testbed_pipeline::args::{
     to_argv, Backend, CaptureArgs, DaemonCommand, DetectArgs, DetectionArgs, DirectArgs,
-    EstimateArgs, FrameSource, LoggerArgs, RecordArgs, StageArgs,
+    EstimateArgs, FrameSource, LoggerArgs, RecordArgs, StageArgs, ViewArgs,
 };
 use testbed_pipeline::channel::{self, CommandClient, Receiver};
 use testbed_pipeline::checkpoint::Checkpoint;
@@ -148,6 +148,8 @@ pub struct PipelineOptions {
     pub input: Input,
     /// Record every frame into this frames directory (`testbed record` as a child).
     pub record: Option<PathBuf>,
+    /// The Foxglove observer (`testbed view` as a child).
+    pub view: Option<View>,
     /// The stage daemon's backend: the simulated stage, or the rig's (rppal).
     pub stage: Backend,
     /// Simulated stage moves and settling run this much faster than real time.
@@ -158,6 +160,28 @@ pub struct PipelineOptions {
     /// Draw the filter's initial error from its initial covariance with this seed (a Monte
     /// Carlo run) instead of the configured offset.
     pub initial_seed: Option<u64>,
+}
+
+/// What `testbed view` started with a run does.
+#[derive(Debug, Clone, PartialEq)]
+pub struct View {
+    /// Serve the WebSocket protocol on this address.
+    pub listen: Option<String>,
+    /// Record the channels into the run directory's run.mcap.
+    pub record_mcap: bool,
+}
+
+impl View {
+    fn args(&self, domain: &str, run_dir: &Path) -> ViewArgs {
+        ViewArgs {
+            domain: domain.into(),
+            listen: self.listen.clone().unwrap_or_else(|| "0.0.0.0:8765".into()),
+            no_listen: self.listen.is_none(),
+            record_mcap: self.record_mcap.then(|| run_dir.join("run.mcap")),
+            image_hz: 2.0,
+            downsample: 2,
+        }
+    }
 }
 
 impl PipelineOptions {
@@ -486,6 +510,13 @@ pub fn resume(config: &Config, dir: &Path, opts: &PipelineOptions) -> Result<()>
         bail!(
             "{}: the run recorded its frames (--record); a recording cannot be continued, so \
              neither can the run: start a new one",
+            dir.display()
+        );
+    }
+    if opts.view.as_ref().is_some_and(|v| v.record_mcap) {
+        bail!(
+            "{}: the run recorded run.mcap (--record-mcap); a recording cannot be continued, \
+             so neither can the run: start a new one (or resume without --record-mcap)",
             dir.display()
         );
     }
@@ -855,7 +886,7 @@ fn launch(
     let frames = matches!(opts.input, Input::Frames { .. });
     let expect = Expect {
         frames,
-        frame_subscribers: 1 + opts.record.is_some() as usize,
+        frame_subscribers: 1 + opts.record.is_some() as usize + opts.view.is_some() as usize,
         // The supervisor, the detect daemon (its priors) and the logger, those there are.
         estimate_subscribers: 1 + frames as usize + logger.is_some() as usize,
     };
@@ -869,6 +900,12 @@ fn launch(
         let args: Vec<String> =
             std::iter::once("record".to_string()).chain(to_argv(&record)).collect();
         children.0.push(Daemon::start("record", None, config_copy, &args, logs)?);
+    }
+    if let Some(view) = &opts.view {
+        let run_dir = logs.parent().unwrap_or(Path::new("."));
+        let args: Vec<String> =
+            std::iter::once("view".to_string()).chain(to_argv(&view.args(d, run_dir))).collect();
+        children.0.push(Daemon::start("view", None, config_copy, &args, logs)?);
     }
     for daemon in opts.daemons(logger, resume) {
         children.0.push(Daemon::of(daemon, config_copy, logs)?);

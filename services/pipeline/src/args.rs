@@ -190,6 +190,30 @@ pub struct RecordArgs {
     pub out: PathBuf,
 }
 
+/// `testbed view`: the Foxglove observer, a tool a person attaches by hand and the supervisor
+/// starts for `run --view` and `run --record-mcap`.
+#[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewArgs {
+    #[arg(long, value_parser = daemon_domain)]
+    pub domain: String,
+    /// Serve the Foxglove WebSocket protocol on this address (port 0: any free port, printed).
+    /// Every interface by default: see docs/viewer.md for keeping it on loopback.
+    #[arg(long, default_value = "0.0.0.0:8765")]
+    pub listen: String,
+    /// No WebSocket server: only record (with --record-mcap).
+    #[arg(long, requires = "record_mcap")]
+    pub no_listen: bool,
+    /// Also write every channel into this MCAP file (must not exist).
+    #[arg(long, value_name = "FILE")]
+    pub record_mcap: Option<PathBuf>,
+    /// Camera images a second at most (0: none).
+    #[arg(long, default_value_t = 2.0)]
+    pub image_hz: f64,
+    /// Average the image over blocks of this many pixels a side before sending it.
+    #[arg(long, default_value_t = 2)]
+    pub downsample: usize,
+}
+
 /// `testbed daemon <name>`: every daemon of the pipeline.
 #[derive(Subcommand, Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -346,6 +370,21 @@ mod tests {
         let r = RecordArgs { domain, out: "rec/frames".into() };
         let argv = std::iter::once("record".to_string()).chain(to_argv(&r));
         assert_eq!(Record::try_parse_from(argv).unwrap().args, r);
+        #[derive(Parser, Debug)]
+        struct View {
+            #[command(flatten)]
+            args: ViewArgs,
+        }
+        let v = ViewArgs {
+            domain: "x".into(),
+            listen: "127.0.0.1:0".into(),
+            no_listen: true,
+            record_mcap: Some("run/run.mcap".into()),
+            image_hz: 0.5,
+            downsample: 4,
+        };
+        let argv = std::iter::once("view".to_string()).chain(to_argv(&v));
+        assert_eq!(View::try_parse_from(argv).unwrap().args, v);
     }
 
     #[test]
