@@ -120,6 +120,8 @@ pub fn run(config: &Config, args: &ViewArgs) -> Result<()> {
         bail!("{}: already exists; choose another --record-mcap", f.display());
     }
     let domain = &args.domain;
+    // Started with a run, the view comes up beside the daemons: give them time.
+    channel::require_pipeline(config, domain, Duration::from_secs(30))?;
     // Everything slow first (the relief's bake for the shadows, the body's mesh).
     let body = Body::from_config(&config.body)?;
     let scene = Static::new(config, &body);
@@ -155,7 +157,6 @@ pub fn run(config: &Config, args: &ViewArgs) -> Result<()> {
         ),
         None => None,
     };
-    channel::require_pipeline(config, domain, Duration::from_secs(30))?;
     let runner = Runner::new(channel::node("view")?)?;
     let node = runner.node();
     let estimates_channel = channel::observed_estimates(node, config, domain)?;
@@ -166,7 +167,6 @@ pub fn run(config: &Config, args: &ViewArgs) -> Result<()> {
     let _attached = [
         runner.waitset.attach_notification(&estimates.listener)?,
         runner.waitset.attach_notification(&landmarks.listener)?,
-        runner.waitset.attach_notification(&frames.listener)?,
         runner.waitset.attach_notification(&stage.listener)?,
     ];
     let _tick = runner.waitset.attach_interval(Duration::from_millis(200))?;
@@ -190,13 +190,13 @@ pub fn run(config: &Config, args: &ViewArgs) -> Result<()> {
     let mut next_image = Instant::now();
     let mut recent: VecDeque<FrameHeader> = VecDeque::with_capacity(32);
     let (mut t0, mut last_index, mut lost, mut shown) = (None::<u64>, None::<u64>, 0u64, 0u64);
+    let mut estimated = None::<u64>;
     let (mut station, mut begun) = (None::<u32>, 0u32);
     let mut ended = testbed_pipeline::observer::PipelineEnd::new(&estimates_channel);
     loop {
         let woke = runner.wait(Duration::MAX, |_| Ok(()))?;
         estimates.take_wakeups()?;
         landmarks.take_wakeups()?;
-        frames.take_wakeups()?;
         stage.take_wakeups()?;
         while let Some(e) = estimates.receive()? {
             let e = *e.payload();
@@ -213,6 +213,7 @@ pub fn run(config: &Config, args: &ViewArgs) -> Result<()> {
                 recent.pop_front();
             }
             recent.push_back(e.header);
+            estimated = Some(e.header.seq);
             shown += 1;
             push(Item::Row(Box::new(testbed_pipeline::logger::row(config, &e, t0))));
         }
@@ -222,23 +223,23 @@ pub fn run(config: &Config, args: &ViewArgs) -> Result<()> {
             let shadows = in_view.shadows(&wire::light_of_frame(h), h.turntable_rad);
             push(Item::Landmarks(drawn(v, shadows.as_ref()), h.stamps.captured_ns));
         }
-        while let Some(sample) = frames.receive()? {
-            let Some(every) = image_every.filter(|_| topics.wants_image()) else { continue };
-            if Instant::now() < next_image {
-                continue;
+        // The image is taken once the pipeline is done with its frame (its estimate is here):
+        // never beside the detector. Frames are not woken on; the newest is in the queue.
+        let due = image_every.filter(|_| topics.wants_image() && Instant::now() >= next_image);
+        if let (Some(every), Some(seq)) = (due, estimated.take()) {
+            let mut newest = None;
+            while let Some(sample) = frames.receive()? {
+                newest = Some(sample);
             }
-            next_image = Instant::now() + every;
-            let h = *sample.user_header();
-            let t = h.stamps.captured_ns;
-            let img = downsampled(
-                sample.payload(),
-                h.width as usize,
-                h.height as usize,
-                args.downsample,
-                stamp(t),
-            );
-            drop(sample); // held only while downsampled
-            push(Item::Image(img, t));
+            if let Some(sample) = newest.filter(|s| s.user_header().seq <= seq) {
+                next_image = Instant::now() + every;
+                let h = *sample.user_header();
+                let (w, ht) = (h.width as usize, h.height as usize);
+                let t = h.stamps.captured_ns;
+                let img = downsampled(sample.payload(), w, ht, args.downsample, stamp(t));
+                drop(sample); // held only while downsampled
+                push(Item::Image(img, t));
+            }
         }
         if let Some(s) = stage.latest()? {
             push(Item::Stage(stage_figures(&s, begun, stations_total, shown), s.stamp_ns));

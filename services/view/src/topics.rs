@@ -176,3 +176,46 @@ impl Topics {
         self.stage.log(s, t_ns);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every topic and field the committed Foxglove layout names exists: a renamed field
+    /// would leave a panel silently empty.
+    #[test]
+    fn the_committed_layout_names_only_channels_and_fields_that_exist() {
+        let text = include_str!("../../../deploy/foxglove/testbed-layout.json");
+        let layout: serde_json::Value = serde_json::from_str(text).unwrap();
+        let frame = serde_json::to_value(FrameFigures::default()).unwrap();
+        let mut named = 0;
+        let mut check = |s: &str| {
+            if !s.starts_with('/') {
+                return;
+            }
+            let (t, path) = s.split_once('.').unwrap_or((s, ""));
+            assert!(topic::ALL.contains(&t), "{s}: no such topic");
+            if !path.is_empty() {
+                assert_eq!(t, topic::FRAME, "{s}");
+                let mut v = &frame;
+                for key in path.split('.') {
+                    v = v.get(key).unwrap_or_else(|| panic!("{s}: no field {key}"));
+                }
+            }
+            named += 1;
+        };
+        fn walk(v: &serde_json::Value, f: &mut dyn FnMut(&str)) {
+            match v {
+                serde_json::Value::String(s) => f(s),
+                serde_json::Value::Array(a) => a.iter().for_each(|v| walk(v, f)),
+                serde_json::Value::Object(m) => m.iter().for_each(|(k, v)| {
+                    f(k);
+                    walk(v, f)
+                }),
+                _ => {}
+            }
+        }
+        walk(&layout, &mut check);
+        assert!(named > 15, "the layout names only {named} topics and fields");
+    }
+}
