@@ -278,6 +278,9 @@ struct Daemon {
     command: Option<DaemonCommand>,
     child: Child,
     log: PathBuf,
+    /// A watcher whose end does not end the run (a live view that records nothing): when it
+    /// dies the run says so and goes on without it.
+    optional: bool,
 }
 
 impl Daemon {
@@ -323,7 +326,7 @@ impl Daemon {
             });
         }
         let child = cmd.spawn().with_context(|| format!("starting the {name} daemon"))?;
-        Ok(Daemon { name, command, child, log })
+        Ok(Daemon { name, command, child, log, optional: false })
     }
 
     fn of(command: DaemonCommand, config: &Path, logs: &Path) -> Result<Daemon> {
@@ -399,6 +402,17 @@ impl Children {
     }
 
     fn check(&mut self) -> Result<()> {
+        self.0.retain_mut(|d| {
+            let gone = if d.optional { d.child.try_wait().ok().flatten() } else { None };
+            if let Some(status) = &gone {
+                tracing::warn!(
+                    "the {} died ({status}; see {}); the run goes on without it",
+                    d.name,
+                    d.log.display()
+                );
+            }
+            gone.is_none()
+        });
         self.0.iter_mut().try_for_each(Daemon::check)
     }
 
@@ -886,7 +900,11 @@ fn launch(
     let frames = matches!(opts.input, Input::Frames { .. });
     let expect = Expect {
         frames,
-        frame_subscribers: 1 + opts.record.is_some() as usize + opts.view.is_some() as usize,
+        // A recording view must be connected before the first frame; a live one may come and
+        // go (its end does not end the run).
+        frame_subscribers: 1
+            + opts.record.is_some() as usize
+            + opts.view.as_ref().is_some_and(|v| v.record_mcap) as usize,
         // The supervisor, the detect daemon (its priors) and the logger, those there are.
         estimate_subscribers: 1 + frames as usize + logger.is_some() as usize,
     };
@@ -905,7 +923,10 @@ fn launch(
         let run_dir = logs.parent().unwrap_or(Path::new("."));
         let args: Vec<String> =
             std::iter::once("view".to_string()).chain(to_argv(&view.args(d, run_dir))).collect();
-        children.0.push(Daemon::start("view", None, config_copy, &args, logs)?);
+        let mut daemon = Daemon::start("view", None, config_copy, &args, logs)?;
+        // Only a recording must be whole: a view alone may go without failing the run.
+        daemon.optional = !view.record_mcap;
+        children.0.push(daemon);
     }
     for daemon in opts.daemons(logger, resume) {
         children.0.push(Daemon::of(daemon, config_copy, logs)?);

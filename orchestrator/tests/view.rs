@@ -104,6 +104,7 @@ fn a_foxglove_client_sees_the_run_live_cannot_touch_it_and_the_recording_holds_t
             .args(["--config", config.to_str().unwrap(), "run", "--simulate"])
             .args(["--out", run.to_str().unwrap(), "--domain", &domain])
             .args(["--time-scale", "0.1", "--view", "127.0.0.1:0", "--record-mcap"])
+            .args(["--record", dir.path().join("frames").to_str().unwrap()])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::piped())
             .spawn()
@@ -242,7 +243,8 @@ fn a_foxglove_client_sees_the_run_live_cannot_touch_it_and_the_recording_holds_t
         assert_eq!(f["n_accepted"].as_u64(), Some(r.n_accepted as u64));
     }
 
-    // Exported from run.csv alone: refused over the recording, then the same poses.
+    // Exported from run.csv and the frames the run recorded (found from its command):
+    // refused over the recording, then the same poses, an image for every frame.
     let export = |extra: &[&str]| {
         common::testbed().args(["export", "--mcap"]).args(extra).arg(&run).output().unwrap()
     };
@@ -256,5 +258,39 @@ fn a_foxglove_client_sees_the_run_live_cannot_touch_it_and_the_recording_holds_t
     let poses = check_poses(&decode_all::<PoseInFrame>(&exported["/pose/estimate"]), &rows);
     assert_eq!(poses, rows.len());
     assert_eq!(exported["/testbed/frame"].len(), rows.len());
-    assert!(!exported.contains_key("/camera/image"), "no frames were recorded");
+    let images: Vec<RawImage> = decode_all(&exported["/camera/image"]);
+    assert_eq!(images.len(), rows.len());
+    assert!(
+        images
+            .iter()
+            .all(|i| i.width == c.camera.width_px / 2
+                && i.data.len() == (i.width * i.height) as usize)
+    );
+}
+
+/// A live view is a watcher: when it dies the run says so and goes on without it (a recording
+/// one would fail the run, as a frames recording does: a recording with a gap is none).
+#[test]
+fn a_live_view_that_dies_leaves_the_run_going() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = common::short_config(dir.path(), "[0.5, 0.3]", 8);
+    let run = dir.path().join("run");
+    let domain = format!("view-dies-{}", std::process::id());
+    let mut child = KillOnDrop(
+        common::testbed()
+            .args(["--config", config.to_str().unwrap(), "run", "--simulate"])
+            .args(["--out", run.to_str().unwrap(), "--domain", &domain])
+            .args(["--time-scale", "0.1", "--view", "127.0.0.1:0"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    view_port(&run);
+    let pid = *common::pids_of(&format!("view --domain {domain}")).first().expect("a view");
+    common::signal(pid, libc::SIGKILL);
+    let (status, err) = child.finish();
+    assert!(status.success(), "the run failed: {err}");
+    assert!(err.contains("the view died"), "{err}");
+    assert_eq!(rows(&run).len(), 16);
 }
