@@ -203,7 +203,8 @@ natural:                    # natural features (run.mode: natural, or run --mode
   map: data/natural_map.bin # built by `testbed map build` from a fiducial run with recorded frames
   orb: { features: 3000, scale_factor: 1.2, levels: 8, fast_threshold: 12, edge_px: 31, subpixel_win_px: 0 }   # 0: positions from
                             # the pyramid level, corrected for its pixel centres (measured best); > 0 also cornerSubPix at level 0
-  klt: { window_px: 21, levels: 3, max_forward_backward_px: 0.5 }
+  klt: { window_px: 21, levels: 0, max_forward_backward_px: 0.5 }   # levels 0: KLT only runs between frames at rest
+                            # (sub-pixel motion): coarser levels cost a third of its time and moved no station's error (BENCHMARKS)
   association:
     ratio: 0.8              # Lowe's ratio test on Hamming distances
     max_hamming: 64         # of 256 bits

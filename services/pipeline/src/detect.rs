@@ -3,9 +3,9 @@
 //! the sample is released.
 //!
 //! Fiducial mode: ArUco, landmark id = marker id * 4 + corner. Natural mode: ORB + KLT against
-//! the natural map. KLT needs the previous frame: its sample is held (the frames service lets a
-//! subscriber borrow two) until the next frame has been tracked, so tracking copies nothing
-//! either.
+//! the natural map. KLT needs the previous frame's image pyramid, which the tracker
+//! keeps from that frame (OpenCV's flow builds its pyramids from a copy with borders anyway),
+//! so each sample is released as soon as its frame is processed.
 //!
 //! Both modes are guided by a prior: the estimate of the frame before (waited for, see
 //! [`PRIOR_WAIT`]) carried to this frame by the filter's own prediction
@@ -55,6 +55,7 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
     let _frames = runner.waitset.attach_notification(&frames.listener)?;
     let markers = config.body.placement.count;
     let mut found = Vec::new();
+    let mut counted = InViewCount::default();
     tracing::info!("detect (aruco) ready on {}", frames.name());
     runner.run(|_| {
         frames.take_wakeups()?;
@@ -72,7 +73,7 @@ fn run_aruco(config: &Config, domain: &str) -> Result<()> {
             batch.detection.unrefined = 4 * detector.unrefined();
             batch.detection.searched_whole = matches!(path, Path::Searched(_)) as u32;
             (batch.detection.lit_in_view, batch.detection.shadowed_in_view) =
-                count_in_view(&in_view, &corners, &header);
+                counted.get(&header, || count_in_view(&in_view, &corners, &header));
             for m in found.iter().filter(|m| m.id < markers) {
                 for (k, c) in m.corners.iter().enumerate() {
                     batch.push(Observation { id: m.id * 4 + k as u32, u: c.x, v: c.y })?;
@@ -141,6 +142,39 @@ impl Priors {
 }
 
 /// The map's landmarks in view from the frame's truth, lit and shadowed.
+/// The truth's (lit, shadowed) landmarks in view, counted once per stage pose and light
+/// setting: at rest every frame of a station has the same truth, and the count (a shadow march
+/// per landmark in view) was a tenth of the natural detector's time.
+#[derive(Default)]
+struct InViewCount {
+    key: Option<[u64; 10]>,
+    count: (u32, u32),
+}
+
+impl InViewCount {
+    fn get(&mut self, h: &FrameHeader, count: impl FnOnce() -> (u32, u32)) -> (u32, u32) {
+        let (p, q) = (h.truth.p, h.truth.q);
+        let key = [
+            p[0],
+            p[1],
+            p[2],
+            q[0],
+            q[1],
+            q[2],
+            q[3],
+            h.turntable_rad,
+            h.light_arm_rad,
+            h.light_elevation_rad,
+        ]
+        .map(f64::to_bits);
+        if self.key != Some(key) {
+            self.count = count();
+            self.key = Some(key);
+        }
+        self.count
+    }
+}
+
 fn count_in_view(in_view: &InView, map: &LandmarkMap, h: &FrameHeader) -> (u32, u32) {
     let pose = wire::from_wire(&h.truth);
     in_view.count(map, &pose, &wire::light_of_frame(h), h.turntable_rad)
@@ -157,7 +191,8 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
     let mut priors = Priors::new(config, detection, runner.node(), domain)?;
     let output = channel::observations(runner.node(), config, domain)?.sender()?;
     let _frames = runner.waitset.attach_notification(&frames.listener)?;
-    let mut prev: Option<iceoryx2::sample::Sample<Svc, [u8], FrameHeader>> = None;
+    let mut prev_station: Option<u32> = None;
+    let mut counted = InViewCount::default();
     tracing::info!(
         "detect (natural, {} landmarks from {}) ready on {}",
         map.landmarks.len(),
@@ -172,28 +207,27 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
             let frame = wire::frame_meta(&header);
             let prior = priors.for_frame(&header)?;
             let shadows = in_view.shadows(&wire::light_of_frame(&header), header.turntable_rad);
+            // KLT only between frames at rest at one station; a stage move re-associates.
+            let at_rest = prev_station == Some(header.station);
+            prev_station = Some(header.station);
             let report = {
                 let (w, h) = (header.width as usize, header.height as usize);
                 let mat = borrow_mono8(sample.payload(), w, h)?;
-                // KLT only between frames at rest at one station; a stage move re-associates.
-                let prev_mat =
-                    match prev.as_ref().filter(|p| p.user_header().station == header.station) {
-                        Some(p) => Some(borrow_mono8(p.payload(), w, h)?),
-                        None => None,
-                    };
-                tracker.process(prev_mat.as_ref(), &mat, prior.as_ref(), shadows.as_ref())?
-            }; // both Mat headers are gone before either sample is released
-            prev = Some(sample); // the previous frame's sample is released here
+                tracker.process(at_rest, &mat, prior.as_ref(), shadows.as_ref())?
+            }; // the Mat header is gone before the sample is released
+            drop(sample);
             let mut batch = ObservationBatch { header, ..ObservationBatch::default() };
             for t in tracker.tracks() {
                 batch.push(Observation { id: t.id, u: t.pixel.x, v: t.pixel.y })?;
             }
             // In view: of the landmarks this frame's light uses.
-            let (lit_in_view, shadowed_in_view) = tracker
-                .landmarks(shadows.as_ref())
-                .iter()
-                .map(|m| count_in_view(&in_view, m, &header))
-                .fold((0, 0), |(a, b), (c, d)| (a + c, b + d));
+            let (lit_in_view, shadowed_in_view) = counted.get(&header, || {
+                tracker
+                    .landmarks(shadows.as_ref())
+                    .iter()
+                    .map(|m| count_in_view(&in_view, m, &header))
+                    .fold((0, 0), |(a, b), (c, d)| (a + c, b + d))
+            });
             batch.detection = DetectionStats {
                 predicted: report.predicted,
                 searched: report.searched,

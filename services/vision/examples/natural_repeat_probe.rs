@@ -69,7 +69,7 @@ fn main() {
             let before = prev.as_ref().map(|p| borrow_mono8(p, w, h).unwrap());
             let prior = Prior { pose: sc.pose, cov: Mekf::initial_covariance(2e-4, 1e-4, 2e-4) };
             let shadows = in_view.shadows(&light, 0.0);
-            tracker.process(before.as_ref(), &image, Some(&prior), shadows.as_ref()).unwrap();
+            tracker.process(before.is_some(), &image, Some(&prior), shadows.as_ref()).unwrap();
             for t in tracker.tracks() {
                 let l = landmarks.get(t.id).unwrap();
                 let Some(o) = camera.observe(&sc.pose, &l.position) else { continue };

@@ -130,11 +130,21 @@ impl OrbDetector {
     }
 }
 
+/// Pyramidal Lucas-Kanade between consecutive frames. Each frame's pyramid (with its
+/// derivatives, so it serves as either end of the flow) is built once, when the frame
+/// arrives, and kept for the next: the forward and the backward flow of a frame would
+/// otherwise build four pyramids and two sets of derivatives (they are what OpenCV builds
+/// itself, so the flow is the same to the bit: `klt::tests`). Keeping it also means the
+/// previous frame itself is not needed.
 pub struct Klt {
     window: i32,
     levels: i32,
     max_fb: f64,
     criteria: TermCriteria,
+    /// The previous frame's pyramid and the current one's.
+    prev: Vector<Mat>,
+    next: Vector<Mat>,
+    frames: u32,
     from: Vector<Point2f>,
     to: Vector<Point2f>,
     back: Vector<Point2f>,
@@ -154,6 +164,9 @@ impl Klt {
                 30,
                 0.01,
             )?,
+            prev: Vector::new(),
+            next: Vector::new(),
+            frames: 0,
             from: Vector::new(),
             to: Vector::new(),
             back: Vector::new(),
@@ -163,18 +176,44 @@ impl Klt {
         })
     }
 
-    /// Track `points` from `prev` to `next`; `None` where the flow failed or the backward flow
-    /// from the result misses the start by more than `max_forward_backward_px` (a track that
-    /// slid along an edge or jumped to a look-alike).
+    /// A new frame: the current pyramid becomes the previous one, and `image`'s is built (the
+    /// image is copied into it, so it need not outlive this call).
+    pub fn next_frame(&mut self, image: &impl ToInputArray) -> Result<(), VisionError> {
+        std::mem::swap(&mut self.prev, &mut self.next);
+        let win = Size::new(self.window, self.window);
+        // calcOpticalFlowPyrLK's own construction: derivatives, reflected borders, the
+        // derivatives' border constant, the input reused where it can be.
+        video::build_optical_flow_pyramid(
+            image,
+            &mut self.next,
+            win,
+            self.levels,
+            true,
+            opencv::core::BORDER_REFLECT_101,
+            opencv::core::BORDER_CONSTANT,
+            true,
+        )?;
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Whether there is a previous frame to track from.
+    pub fn has_previous(&self) -> bool {
+        self.frames >= 2
+    }
+
+    /// Track `points` from the previous frame to the current one ([`Klt::next_frame`]);
+    /// `None` where the flow failed or the backward flow from the result misses the start by
+    /// more than `max_forward_backward_px` (a track that slid along an edge or jumped to a
+    /// look-alike).
     pub fn track(
         &mut self,
-        prev: &impl ToInputArray,
-        next: &impl ToInputArray,
         points: &[Vector2<f64>],
         out: &mut Vec<Option<Vector2<f64>>>,
     ) -> Result<(), VisionError> {
         out.clear();
-        if points.is_empty() {
+        if points.is_empty() || !self.has_previous() {
+            out.resize(points.len(), None);
             return Ok(());
         }
         self.from.clear();
@@ -183,8 +222,8 @@ impl Klt {
         }
         let win = Size::new(self.window, self.window);
         video::calc_optical_flow_pyr_lk(
-            prev,
-            next,
+            &self.prev,
+            &self.next,
             &self.from,
             &mut self.to,
             &mut self.status,
@@ -196,8 +235,8 @@ impl Klt {
             1e-4,
         )?;
         video::calc_optical_flow_pyr_lk(
-            next,
-            prev,
+            &self.next,
+            &self.prev,
             &self.to,
             &mut self.back,
             &mut self.status_back,
@@ -311,9 +350,9 @@ impl NaturalTracker {
         self.map.for_light(shadows.map(Shadows::setting))
     }
 
-    /// Process one frame. `prev` is the previous frame (the one the tracks are in) when the
-    /// stage has not moved since; without it the tracks are dropped and the frame is
-    /// associated afresh. KLT's translation-only model cannot follow the 1.2x to 1.5x scale
+    /// Process one frame. `at_rest`: the stage has not moved since the previous frame this
+    /// tracker processed (the one the tracks are in), so KLT carries them; otherwise the
+    /// tracks are dropped and the frame is associated afresh. KLT's translation-only model cannot follow the 1.2x to 1.5x scale
     /// change of a station move: carried tracks drifted by pixels and 2 to 5% of them ended on
     /// another feature (rendered sweep), while re-detection with the fed-forward prior finds
     /// them again at once. With `shadows` (the frame's light), only the landmarks surveyed
@@ -321,7 +360,7 @@ impl NaturalTracker {
     /// predicted, so they are neither looked for nor missed.
     pub fn process<I: ToInputArray>(
         &mut self,
-        prev: Option<&I>,
+        at_rest: bool,
         image: &I,
         prior: Option<&Prior>,
         shadows: Option<&Shadows>,
@@ -349,11 +388,13 @@ impl NaturalTracker {
 
         // 1. Carry the tracks by KLT; the prediction drops those that left its window.
         // Tracks dropped for a stage move are re-associated, not lost: count only frames at rest.
-        let before = if prev.is_some() { self.tracks.len() } else { 0 };
-        match prev {
-            Some(prev) if !self.tracks.is_empty() => {
+        self.klt.next_frame(image)?;
+        let at_rest = at_rest && self.klt.has_previous();
+        let before = if at_rest { self.tracks.len() } else { 0 };
+        match at_rest {
+            true if !self.tracks.is_empty() => {
                 let points: Vec<Vector2<f64>> = self.tracks.iter().map(|t| t.pixel).collect();
-                self.klt.track(prev, image, &points, &mut self.flow)?;
+                self.klt.track(&points, &mut self.flow)?;
                 let windows = prediction.as_ref().map(windows);
                 let mut flow = self.flow.iter();
                 self.tracks.retain_mut(|t| {
@@ -480,5 +521,96 @@ impl NaturalTracker {
                 }
             })
             .count() as u32
+    }
+}
+
+#[cfg(test)]
+mod klt {
+    use super::*;
+
+    /// A textured Mono8 image: smooth blobs, shifted by (dx, dy) px.
+    fn texture(w: i32, h: i32, dx: f64, dy: f64) -> Mat {
+        let mut m = Mat::new_rows_cols_with_default(h, w, opencv::core::CV_8UC1, 0.into()).unwrap();
+        for y in 0..h {
+            for x in 0..w {
+                let (u, v) = (x as f64 - dx, y as f64 - dy);
+                let g = 128.0
+                    + 60.0 * (u * 0.21).sin() * (v * 0.17).cos()
+                    + 40.0 * ((u + 2.0 * v) * 0.05).sin();
+                *m.at_2d_mut::<u8>(y, x).unwrap() = g.clamp(0.0, 255.0) as u8;
+            }
+        }
+        m
+    }
+
+    /// The kept pyramids give the flow OpenCV computes from the two images itself, to the bit.
+    #[test]
+    fn flow_from_kept_pyramids_equals_flow_from_the_images() {
+        let c = Config::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
+        )
+        .unwrap();
+        let (a, b) = (texture(320, 240, 0.0, 0.0), texture(320, 240, 1.3, -0.7));
+        let points: Vec<Vector2<f64>> = (0..40)
+            .map(|k| Vector2::new(40.0 + (k % 8) as f64 * 30.0, 40.0 + (k / 8) as f64 * 35.0))
+            .collect();
+        let mut klt = Klt::new(&c.natural).unwrap();
+        let mut kept = Vec::new();
+        klt.next_frame(&a).unwrap();
+        klt.track(&points, &mut kept).unwrap();
+        assert!(kept.iter().all(Option::is_none), "no previous frame: nothing tracked");
+        klt.next_frame(&b).unwrap();
+        klt.track(&points, &mut kept).unwrap();
+
+        // The same two calls on the images, as the flow was computed before the pyramids were kept.
+        let win = Size::new(klt.window, klt.window);
+        let from: Vector<Point2f> =
+            points.iter().map(|p| Point2f::new(p.x as f32, p.y as f32)).collect();
+        let (mut to, mut back) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
+        let (mut st, mut st_back, mut err) =
+            (Vector::<u8>::new(), Vector::<u8>::new(), Vector::<f32>::new());
+        video::calc_optical_flow_pyr_lk(
+            &a,
+            &b,
+            &from,
+            &mut to,
+            &mut st,
+            &mut err,
+            win,
+            klt.levels,
+            klt.criteria,
+            0,
+            1e-4,
+        )
+        .unwrap();
+        video::calc_optical_flow_pyr_lk(
+            &b,
+            &a,
+            &to,
+            &mut back,
+            &mut st_back,
+            &mut err,
+            win,
+            klt.levels,
+            klt.criteria,
+            0,
+            1e-4,
+        )
+        .unwrap();
+        let mut tracked = 0;
+        for (i, k) in kept.iter().enumerate() {
+            let (t, bk, f) = (to.get(i).unwrap(), back.get(i).unwrap(), from.get(i).unwrap());
+            let fb = (((f.x - bk.x).powi(2) + (f.y - bk.y).powi(2)) as f64).sqrt();
+            let ok = st.get(i).unwrap() == 1 && st_back.get(i).unwrap() == 1 && fb <= klt.max_fb;
+            let direct = ok.then(|| Vector2::new(t.x as f64, t.y as f64));
+            assert_eq!(*k, direct, "point {i}");
+            tracked += k.is_some() as usize;
+        }
+        // And the flow is the shift.
+        assert!(tracked > 30, "{tracked} of 40 tracked");
+        for k in kept.iter().flatten().zip(&points) {
+            let d = k.0 - k.1;
+            assert!((d.x - 1.3).abs() < 0.05 && (d.y + 0.7).abs() < 0.05, "{d:?}");
+        }
     }
 }

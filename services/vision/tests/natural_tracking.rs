@@ -113,7 +113,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
             let prev_image =
                 prev.as_ref().filter(|_| f == 1).map(|p| borrow_mono8(p, w, h).unwrap());
             let report = tracker
-                .process(prev_image.as_ref(), &image, (f == 1).then_some(&prior), None)
+                .process(prev_image.is_some(), &image, (f == 1).then_some(&prior), None)
                 .unwrap();
             assert_eq!(report.global, f == 0);
             let residuals: Vec<f64> = tracker
@@ -226,7 +226,7 @@ fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
     let prior = Prior { pose: sc.pose, cov: Mekf::initial_covariance(5e-4, 1e-2, 5e-4) };
     let shadows = in_view.shadows(&lights[0], 0.0);
     assert_eq!(tracker.landmarks(shadows.as_ref()), vec![first]);
-    let report = tracker.process(None, &image, Some(&prior), shadows.as_ref()).unwrap();
+    let report = tracker.process(false, &image, Some(&prior), shadows.as_ref()).unwrap();
     let n = tracker.tracks().len();
     assert!(n >= 50, "{n} tracks");
     assert!(tracker.tracks().iter().all(|t| first.get(t.id).is_some()));
