@@ -102,8 +102,9 @@ estimator:
   gate: { enabled: true, probability: 0.999 }
   starvation:
     enabled: true
-    min_accepted: 4         # one marker; from a wide prior its four coplanar corners can
-                            # take their flipped pose (BENCHMARKS.md, "Consistency")
+    min_accepted: 4         # one marker, once converged
+    min_accepted_wide_prior: 8   # two markers while the prior is wide: one marker's four coplanar
+    wide_prior_attitude_deg: 1.0 # corners admit a flipped pose (BENCHMARKS.md, "Consistency")
     gate_growth: 1.5
     max_gate_factor: 1000.0
     covariance_inflation: 10.0

@@ -447,6 +447,13 @@ impl EstimatorConfig {
         let st = &self.starvation;
         v.at("starvation", |v| {
             v.range("min_accepted", st.min_accepted, 3.0, 1000.0);
+            v.range(
+                "min_accepted_wide_prior",
+                st.min_accepted_wide_prior,
+                st.min_accepted as f64,
+                1000.0,
+            );
+            v.range("wide_prior_attitude_deg", st.wide_prior_attitude_deg, 0.001, 90.0);
             v.range("gate_growth", st.gate_growth, 1.0, 100.0);
             v.range("max_gate_factor", st.max_gate_factor, 1.0, 1.0e6);
             v.range("covariance_inflation", st.covariance_inflation, 1.0, 100.0);

@@ -156,6 +156,14 @@ pub struct DetectorConfig {
     pub guide_max_px: f64,
 }
 
+fn default_min_accepted_wide_prior() -> u32 {
+    8
+}
+
+fn default_wide_prior_attitude_deg() -> f64 {
+    1.0
+}
+
 fn default_search_every() -> u32 {
     20
 }
@@ -607,6 +615,14 @@ pub struct StarvationConfig {
     /// limb converged 456 mm and 52 deg off at a 3.5 mm 1-sigma); 8 refuses that but starves
     /// the fiducial survey across the bald patch (BENCHMARKS.md, "Consistency").
     pub min_accepted: u32,
+    /// While the prior is wide (attitude 1-sigma above `wide_prior_attitude_deg`: a first
+    /// update, a restart, a long starvation) an update needs this many (8: two markers, whose
+    /// corners are not coplanar); once converged, `min_accepted`. (Absent from configs
+    /// written before it: 8 and 1 deg.)
+    #[serde(default = "default_min_accepted_wide_prior")]
+    pub min_accepted_wide_prior: u32,
+    #[serde(default = "default_wide_prior_attitude_deg")]
+    pub wide_prior_attitude_deg: f64,
     /// Gate threshold multiplier per consecutive empty update, and its cap.
     pub gate_growth: f64,
     pub max_gate_factor: f64,

@@ -43,6 +43,12 @@ pub struct MekfParams {
     pub gate_chi2: f64,
     pub starvation_enabled: bool,
     pub min_accepted: u32,
+    /// What an update needs while the prior's attitude 1-sigma exceeds `wide_attitude_rad`.
+    pub min_accepted_wide: u32,
+    pub wide_attitude_rad: f64,
+    /// Starvation inflates the covariance until a position or attitude 1-sigma reaches these
+    /// (m, rad: the initial ones) and no further: beyond, it says nothing more.
+    pub max_sigma: [f64; 2],
     pub gate_growth: f64,
     pub max_gate_factor: f64,
     pub covariance_inflation: f64,
@@ -87,6 +93,9 @@ impl MekfParams {
             gate_chi2: chi2_2dof_quantile(e.gate.probability),
             starvation_enabled: e.starvation.enabled,
             min_accepted: e.starvation.min_accepted,
+            min_accepted_wide: e.starvation.min_accepted_wide_prior,
+            wide_attitude_rad: e.starvation.wide_prior_attitude_deg.to_radians(),
+            max_sigma: [e.initial.sigma_position_m, e.initial.sigma_attitude_deg.to_radians()],
             gate_growth: e.starvation.gate_growth,
             max_gate_factor: e.starvation.max_gate_factor,
             covariance_inflation: e.starvation.covariance_inflation,
@@ -480,7 +489,7 @@ impl Mekf {
         let pt_inv =
             Cholesky::new(pt).ok_or(MekfError::NotPositiveDefinite("prior covariance"))?.inverse();
         let lin = self.linearize(x, &e, &pt, ms, gate, excluded);
-        if lin.accepted < self.params.min_accepted {
+        if lin.accepted < self.min_accepted() {
             return Ok(None);
         }
         let chol = Cholesky::new(pt_inv + embed(&lin.info))
@@ -651,7 +660,7 @@ impl Mekf {
         self.used.resize(n_obs, false);
         self.starvation += 1;
         if self.params.starvation_enabled {
-            self.cov *= self.params.covariance_inflation;
+            self.cov *= self.inflation();
         }
         UpdateReport {
             n_obs: n_obs as u32,
@@ -678,6 +687,31 @@ impl Mekf {
             coasted: true,
             ..Default::default()
         }
+    }
+
+    /// The landmarks an update needs: two markers' worth while the prior's attitude is wide,
+    /// where one marker's four coplanar corners also fit their flipped pose.
+    pub fn min_accepted(&self) -> u32 {
+        let att = (0..3).map(|i| self.cov[(TH + i, TH + i)]).fold(0.0, f64::max).max(0.0).sqrt();
+        match att > self.params.wide_attitude_rad {
+            true => self.params.min_accepted_wide.max(self.params.min_accepted),
+            false => self.params.min_accepted,
+        }
+    }
+
+    /// The starvation's covariance factor: `covariance_inflation`, less where that would take
+    /// a position or attitude 1-sigma past `max_sigma` (never below 1). One factor for the
+    /// whole matrix keeps its correlations.
+    fn inflation(&self) -> f64 {
+        let mut k = self.params.covariance_inflation;
+        let [p, th] = self.params.max_sigma;
+        for (i, max) in (P..P + 3).map(|i| (i, p)).chain((TH..TH + 3).map(|i| (i, th))) {
+            let var = self.cov[(i, i)];
+            if var > 0.0 {
+                k = k.min(max * max / var);
+            }
+        }
+        k.max(1.0)
     }
 
     /// Per measurement of the last update (in its order), whether the update used it: false
@@ -860,6 +894,9 @@ mod tests {
             gate_chi2: chi2_2dof_quantile(0.999),
             starvation_enabled: true,
             min_accepted: 4,
+            min_accepted_wide: 4,
+            wide_attitude_rad: 1.0,
+            max_sigma: [1.0, 1.0],
             gate_growth: 2.0,
             max_gate_factor: 1000.0,
             covariance_inflation: 4.0,
@@ -1092,6 +1129,47 @@ mod tests {
         // A starved update used none.
         f.update(&ms[..2]).unwrap();
         assert_eq!(f.used(), &[false, false]);
+    }
+
+    /// One marker's four corners cannot update a wide prior (they also fit a flipped pose);
+    /// two markers can, and a converged prior needs only one. Starved, the covariance grows
+    /// to the initial 1-sigmas and no further.
+    #[test]
+    fn a_wide_prior_needs_two_markers_and_starvation_stops_at_the_initial_sigma() {
+        let cam = camera();
+        let (truth, ls) = scene();
+        let ms = measure(&cam, &truth, &ls[..8]);
+        let max = [0.1, 10f64.to_radians()];
+        let p = MekfParams {
+            min_accepted_wide: 8,
+            wide_attitude_rad: 1f64.to_radians(),
+            max_sigma: max,
+            covariance_inflation: 10.0,
+            ..params()
+        };
+        let start = State { p: truth.p, v: Vector3::zeros(), q: truth.q };
+        let wide = Mekf::initial_covariance(0.05, 0.005, 5f64.to_radians());
+        let mut one = Mekf::new(p.clone(), cam.clone(), start, wide);
+        assert_eq!(one.min_accepted(), 8);
+        assert_eq!(one.update(&ms[..4]).unwrap().starvation, 1);
+        let mut two = Mekf::new(p.clone(), cam.clone(), start, wide);
+        assert!(two.update(&ms).unwrap().accepted());
+        let tight = Mekf::initial_covariance(1e-4, 1e-4, 1e-4);
+        let mut converged = Mekf::new(p, cam, start, tight);
+        assert_eq!(converged.min_accepted(), 4);
+        assert!(converged.update(&ms[..4]).unwrap().accepted());
+        // Starved for good: the 1-sigmas reach the initial ones (x10 a frame) and stay there.
+        for _ in 0..30 {
+            one.update(&ms[..2]).unwrap();
+        }
+        let c = one.covariance();
+        for (i, max) in
+            [(0, max[0]), (1, max[0]), (2, max[0]), (6, max[1]), (7, max[1]), (8, max[1])]
+        {
+            let sigma = c[(i, i)].sqrt();
+            assert!(sigma <= max * (1.0 + 1e-9), "{i}: {sigma}");
+        }
+        assert!(c[(6, 6)].sqrt() > 0.5 * max[1], "it did grow");
     }
 
     #[test]

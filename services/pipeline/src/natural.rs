@@ -51,6 +51,8 @@ impl Detection {
         if let Detection::Natural(_) = self {
             params.sigma_pixel = config.natural.sigma_px;
             params.min_accepted = config.natural.min_accepted;
+            // Natural landmarks are no coplanar quads: no flipped pose to refuse.
+            params.min_accepted_wide = config.natural.min_accepted;
         }
         params
     }
