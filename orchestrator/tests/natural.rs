@@ -196,6 +196,33 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
             .collect::<Vec<_>>()
     );
 
+    // Turned 25 deg from the one angle the map was surveyed at, ORB still matches tens of
+    // landmarks, and fitted them 32 mm off at a 8 mm 1-sigma: now the run is warned and no
+    // frame is associated, so the filter coasts from its prior and says how little it knows.
+    let turned = tmp.path().join("turned.yaml");
+    std::fs::write(&turned, text.replacen("turntable_deg: [0]", "turntable_deg: [25]", 1)).unwrap();
+    let off = tmp.path().join("turned");
+    let o = natural_run(&turned, &map_path, &off);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("turntable 25 deg: more than 10 deg from every angle"), "{err}");
+    let rows = testbed_analysis::read::read_run_csv(&off.join("run.csv")).unwrap().rows;
+    assert_eq!(rows.len(), 30, "a coasting frame is still a row");
+    for r in &rows {
+        let e = (r.estimate().p - r.truth().p).norm();
+        let s = (r.sig_px.powi(2) + r.sig_py.powi(2) + r.sig_pz.powi(2)).sqrt();
+        assert!(
+            r.n_accepted == 0 && r.predicted == 0 && e < 3.0 * s,
+            "frame {}: {} accepted, {} predicted, {:.1} mm off at sqrt(tr P) {:.1} mm",
+            r.frame_seq,
+            r.n_accepted,
+            r.predicted,
+            e * 1e3,
+            s * 1e3
+        );
+    }
+    assert!(rows.iter().skip(3).all(|r| r.coasted == 1));
+
     // The comparison figure of the two runs.
     let cmp = tmp.path().join("compare");
     let o = testbed(&config, &["compare", &s(&fid), &s(&nat), "--out", &s(&cmp)]);

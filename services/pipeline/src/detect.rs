@@ -210,10 +210,15 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
             // KLT only between frames at rest at one station; a stage move re-associates.
             let at_rest = prev_station == Some(header.station);
             prev_station = Some(header.station);
-            let report = {
+            // Off the map's survey nothing is associated: the filter coasts (predicted 0).
+            let covered = tracker.covers(header.turntable_rad);
+            let report = if covered {
                 let (w, h) = (header.width as usize, header.height as usize);
                 let mat = borrow_mono8(sample.payload(), w, h)?;
                 tracker.process(at_rest, &mat, prior.as_ref(), shadows.as_ref())?
+            } else {
+                tracker.reset();
+                Default::default()
             }; // the Mat header is gone before the sample is released
             drop(sample);
             let mut batch = ObservationBatch { header, ..ObservationBatch::default() };

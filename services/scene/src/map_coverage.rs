@@ -14,9 +14,12 @@ use crate::rig::Rig;
 use testbed_config::Light;
 use testbed_config::RunConfig;
 
-/// A turntable angle within this of a surveyed one is covered: binary descriptors (ORB) still
-/// match over about this much change of viewpoint out of the image plane.
-pub const TURNTABLE_TOLERANCE_DEG: f64 = 20.0;
+/// A turntable angle within this of a surveyed one is covered; beyond it the natural path
+/// associates nothing and coasts. Measured on `make demo`'s map (surveyed at turntable 0 only),
+/// the natural sweep turned by 5 deg stays inside its NEES band, by 10 deg reaches 5 to 7 at
+/// some stations, by 15 to 25 deg is 7 to 32 mm off at NEES 7 to 26: confidently wrong, as
+/// ORB still matches there (BENCHMARKS.md, "Natural path").
+pub const TURNTABLE_TOLERANCE_DEG: f64 = 10.0;
 /// A stand-off within this factor of the survey's range is covered: one level of the
 /// detector's scale pyramid (`orb.scale_factor` ships at 1.2), rounded up.
 pub const STANDOFF_FACTOR: f64 = 1.25;
@@ -110,6 +113,12 @@ fn apart_deg(a: f64, b: f64) -> f64 {
     d.min(360.0 - d)
 }
 
+/// Whether turntable angle `deg` lies within [`TURNTABLE_TOLERANCE_DEG`] of one of
+/// `surveyed` (every angle is, when the survey's angles are not known: an empty list).
+pub fn covers_turntable(surveyed: &[f64], deg: f64) -> bool {
+    surveyed.is_empty() || surveyed.iter().any(|&s| apart_deg(deg, s) <= TURNTABLE_TOLERANCE_DEG)
+}
+
 /// What of `run` lies outside what `survey` saw, one sentence each; empty when covered.
 pub fn warnings(survey: &Survey, run: &RunConfig) -> Vec<String> {
     let mut out = Vec::new();
@@ -118,15 +127,13 @@ pub fn warnings(survey: &Survey, run: &RunConfig) -> Vec<String> {
         .turntable_deg
         .iter()
         .copied()
-        .filter(|&a| {
-            survey.turntable_deg.iter().all(|&s| apart_deg(a, s) > TURNTABLE_TOLERANCE_DEG)
-        })
+        .filter(|&a| !covers_turntable(&survey.turntable_deg, a))
         .collect();
     if !uncovered.is_empty() {
         out.push(format!(
             "turntable {} deg: more than {TURNTABLE_TOLERANCE_DEG} deg from every angle the \
-             map's survey saw ({} deg); landmarks that face the camera there may not be in the \
-             map (survey those angles with a fiducial run and `testbed map build`)",
+             map's survey saw ({} deg); the natural path associates nothing there and coasts \
+             (survey those angles with a fiducial run and `testbed map build`)",
             list(&uncovered),
             list(&survey.turntable_deg)
         ));
@@ -217,8 +224,12 @@ mod tests {
         let survey = Survey::from_config_yaml(&text).unwrap();
         assert_eq!(survey.turntable_deg, vec![160.0, 200.0, 240.0, 280.0]);
         assert_eq!(survey.lights_deg, vec![(40.0, 30.0)]);
-        // Between and beside the surveyed angles, the same stand-offs and light: covered.
-        let inside = run(&[0.6, 0.2], &[145.0, 220.0, 300.0], &[40.0], &[30.0]);
+        // Beside the surveyed angles, the same stand-offs and light: covered; 20 deg between
+        // two surveyed ones is not.
+        let inside = run(&[0.6, 0.2], &[150.0, 208.0, 290.0], &[40.0], &[30.0]);
+        assert!(covers_turntable(&survey.turntable_deg, 290.0));
+        assert!(!covers_turntable(&survey.turntable_deg, 220.0));
+        assert!(covers_turntable(&[], 123.0), "no survey angles known: no refusal");
         assert!(warnings(&survey, &inside).is_empty(), "{:?}", warnings(&survey, &inside));
         // 0 and 60 deg (60 is 100 from 160; 0 is 80 from 280 across 360), 0.1 m, another light.
         let outside = run(&[0.3, 0.1], &[0.0, 60.0, 170.0], &[40.0, 80.0], &[30.0]);

@@ -22,6 +22,7 @@ use testbed_scene::camera::Camera;
 use testbed_scene::geometry::Pose;
 use testbed_scene::landmarks::LandmarkMap;
 use testbed_scene::lighting::Shadows;
+use testbed_scene::map_coverage::{self, Survey};
 use testbed_scene::natural_map::{ByLight, Descriptor, NaturalMap};
 
 use crate::{Prior, VisionError};
@@ -313,6 +314,8 @@ pub struct NaturalTracker {
     tracks: Vec<Track>,
     features: Vec<Feature>,
     flow: Vec<Option<Vector2<f64>>>,
+    /// The turntable angles the map's survey saw (deg; empty: not known).
+    surveyed_turntable_deg: Vec<f64>,
 }
 
 impl NaturalTracker {
@@ -337,7 +340,22 @@ impl NaturalTracker {
             tracks: Vec::new(),
             features: Vec::new(),
             flow: Vec::new(),
+            surveyed_turntable_deg: Survey::from_config_yaml(&map.provenance.config_yaml)
+                .map(|s| s.turntable_deg)
+                .unwrap_or_default(),
         })
+    }
+
+    /// Whether the map covers a frame at this turntable angle
+    /// ([`map_coverage::covers_turntable`]): beyond, its landmarks match well enough to be
+    /// confidently wrong, and the frame is not associated at all.
+    pub fn covers(&self, turntable_rad: f64) -> bool {
+        map_coverage::covers_turntable(&self.surveyed_turntable_deg, turntable_rad.to_degrees())
+    }
+
+    /// Drop every track (a frame that is not associated: the next one starts afresh).
+    pub fn reset(&mut self) {
+        self.tracks.clear();
     }
 
     pub fn tracks(&self) -> &[Track] {
