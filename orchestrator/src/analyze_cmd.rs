@@ -119,7 +119,12 @@ pub fn export(current: &Path, args: &ExportArgs) -> Result<()> {
     warn_if_aborted(&args.run_dir)?;
     if args.mcap {
         let config = run_config(&args.run_dir.join("run.csv"), current)?;
-        crate::view::export_mcap(&config, &args.run_dir, args.frames.as_deref(), args.downsample)?;
+        crate::mcap_export::export(
+            &config,
+            &args.run_dir,
+            args.frames.as_deref(),
+            args.downsample,
+        )?;
         if !args.tum {
             return Ok(());
         }

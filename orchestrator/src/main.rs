@@ -12,6 +12,7 @@ mod diagram;
 mod doctor;
 mod light_arm;
 mod map_cmd;
+mod mcap_export;
 mod owner;
 mod profile;
 mod progress;
