@@ -70,7 +70,8 @@ enum Command {
     /// Compare runs of the same sweep (fiducial against natural): error per station on shared
     /// axes, landmarks accepted, tracks lost, wrong associations (simulator).
     Compare(analyze_cmd::CompareArgs),
-    /// Export a run's estimate and truth trajectories (TUM format, as evo reads it).
+    /// Export a run: its estimate and truth trajectories (TUM, as evo reads it), or its
+    /// Foxglove channels as MCAP.
     Export(analyze_cmd::ExportArgs),
     /// Draw the rig (side elevation and plan view) from config.yaml as SVG.
     Diagram {

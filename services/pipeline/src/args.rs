@@ -194,6 +194,7 @@ pub struct RecordArgs {
 /// starts for `run --view` and `run --record-mcap`.
 #[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ViewArgs {
+    /// The pipeline's domain (a run says it: "pipeline ready on domain ...").
     #[arg(long, value_parser = daemon_domain)]
     pub domain: String,
     /// Serve the Foxglove WebSocket protocol on this address (port 0: any free port, printed).
