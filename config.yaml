@@ -217,6 +217,7 @@ natural:                    # natural features (run.mode: natural, or run --mode
   sigma_px: 1.2             # a natural landmark's pixel noise, face-on: the same surface feature found at
                             # another range and scale lands 0.6 to 1.7 px from its map point (rendered sweep)
   min_accepted: 10          # an update, and a PnP without a prior, need this many (fiducials: starvation.min_accepted)
+  shared_px: 0.0            # an image shift all of a frame's landmarks share, per axis, on top of sigma_px (0: off)
   # Of sigma_px, white_px is new every frame (KLT carries a track between frames at rest to
   # 0.01 px: natural_repeat_probe) and the rest an offset from the map point held for the
   # station; another light than the one a landmark was surveyed under adds light_px_per_deg

@@ -784,6 +784,7 @@ impl NaturalConfig {
             );
         }
         v.positive("sigma_px", self.sigma_px);
+        v.range("shared_px", self.shared_px, 0.0, 100.0);
         v.range("min_accepted", self.min_accepted, 6.0, 1000.0);
         v.range("marker_margin_m", self.marker_margin_m, 0.0, 0.02);
         v.range("max_incidence_deg", self.max_incidence_deg, 1.0, 89.0);

@@ -769,6 +769,10 @@ pub struct NaturalConfig {
     /// What of a natural landmark's error repeats across a station's frames.
     #[serde(default)]
     pub repeat_noise: NaturalRepeatConfig,
+    /// 1-sigma per axis (px) of an image shift all of a frame's landmarks share, on top of
+    /// each one's own `sigma_px`: their errors move together (0: independent, as absent).
+    #[serde(default)]
+    pub shared_px: f64,
 }
 
 /// A natural landmark's error at rest: of `natural.sigma_px` (a first observation's noise,

@@ -64,6 +64,7 @@ fn params() -> MekfParams {
         min_accepted_wide: 4,
         wide_attitude_rad: 1.0,
         max_sigma: [1.0, 1.0],
+        shared_px: 0.0,
         gate_growth: 1.5,
         max_gate_factor: 1000.0,
         covariance_inflation: 10.0,

@@ -46,6 +46,8 @@ pub struct MekfParams {
     /// What an update needs while the prior's attitude 1-sigma exceeds `wide_attitude_rad`.
     pub min_accepted_wide: u32,
     pub wide_attitude_rad: f64,
+    /// 1-sigma per axis (px) of an image shift every landmark of an update shares (0: none).
+    pub shared_px: f64,
     /// Starvation inflates the covariance until a position or attitude 1-sigma reaches these
     /// (m, rad: the initial ones) and no further: beyond, it says nothing more.
     pub max_sigma: [f64; 2],
@@ -96,6 +98,7 @@ impl MekfParams {
             min_accepted_wide: e.starvation.min_accepted_wide_prior,
             wide_attitude_rad: e.starvation.wide_prior_attitude_deg.to_radians(),
             max_sigma: [e.initial.sigma_position_m, e.initial.sigma_attitude_deg.to_radians()],
+            shared_px: 0.0,
             gate_growth: e.starvation.gate_growth,
             max_gate_factor: e.starvation.max_gate_factor,
             covariance_inflation: e.starvation.covariance_inflation,
@@ -298,6 +301,30 @@ impl Linearization {
             self.grad += ht * r;
             self.nu_grad += ht * nu;
             self.nu_sq += nu.norm_squared() * c;
+        }
+    }
+}
+
+impl Linearization {
+    /// The shift all of `passed` share, `shared_px` per axis: with `R = W^-1 + s^2 1 1^T` per
+    /// axis, `R^-1 = W - c (W 1)(W 1)^T`, `c = s^2 / (1 + s^2 1^T W 1)` (Sherman-Morrison), so
+    /// each sum over the landmarks loses its rank-one common part.
+    fn share(&mut self, passed: &[Passed], shared_px: f64) {
+        let s2 = shared_px * shared_px;
+        for axis in 0..2 {
+            let (mut sw, mut sh, mut sr, mut snu) = (0.0, Vec6::zeros(), 0.0, 0.0);
+            for p in passed {
+                let w = 1.0 / (p.m.sigma_px * p.m.sigma_px);
+                sw += w;
+                sh += p.h.row(axis).transpose() * w;
+                sr += w * p.r[axis];
+                snu += w * p.nu[axis];
+            }
+            let c = s2 / (1.0 + s2 * sw);
+            self.info -= sh * sh.transpose() * c;
+            self.grad -= sh * (c * sr);
+            self.nu_grad -= sh * (c * snu);
+            self.nu_sq -= c * snu * snu;
         }
     }
 }
@@ -554,6 +581,9 @@ impl Mekf {
             let (group, next) = rest.split_at(take);
             lin.add(group, weight);
             rest = next;
+        }
+        if self.params.shared_px > 0.0 {
+            lin.share(&passed, self.params.shared_px);
         }
         lin
     }
@@ -897,6 +927,7 @@ mod tests {
             min_accepted_wide: 4,
             wide_attitude_rad: 1.0,
             max_sigma: [1.0, 1.0],
+            shared_px: 0.0,
             gate_growth: 2.0,
             max_gate_factor: 1000.0,
             covariance_inflation: 4.0,
@@ -1045,6 +1076,51 @@ mod tests {
             "{} iterations",
             report.iterations
         );
+    }
+
+    #[test]
+    fn a_shift_every_landmark_shares_weighs_as_its_stacked_noise_covariance_says() {
+        // Forty landmarks each at its own sigma, plus one image shift all share (per axis):
+        // R = diag(sigma_i^2) + s^2 J over the u rows and over the v rows.
+        let cam = camera();
+        let (truth, ls) = scene();
+        let shared = 0.4;
+        let ms: Vec<Measurement> = measure(&cam, &truth, &ls)
+            .into_iter()
+            .enumerate()
+            .map(|(k, m)| Measurement { sigma_px: 0.5 + 0.02 * k as f64, ..m })
+            .collect();
+        let prior = State {
+            p: truth.p + Vector3::new(0.004, -0.003, 0.002),
+            v: Vector3::zeros(),
+            q: truth.q * exp_map(&Vector3::new(0.005, -0.004, 0.003)),
+        };
+        let cov = Mekf::initial_covariance(0.01, 0.01, 0.02);
+        let p = MekfParams { shared_px: shared, ..params() };
+        let mut f = Mekf::new(p, cam.clone(), prior, cov);
+        let report = f.update(&ms).unwrap();
+        let post = *f.state();
+        let n = 2 * ms.len();
+        let mut r = DMatrix::zeros(n, n);
+        for i in 0..n {
+            r[(i, i)] = ms[i / 2].sigma_px.powi(2);
+            for j in 0..n {
+                if i % 2 == j % 2 {
+                    r[(i, j)] += shared * shared;
+                }
+            }
+        }
+        let (p_post, nis) = kalman_form(&cam, &ms, &prior, &cov, &post, r);
+        let got = DMatrix::from_column_slice(9, 9, f.covariance().as_slice());
+        let rel = (&got - &p_post).norm() / p_post.norm();
+        assert!(rel < 1e-9, "covariance differs from the Kalman form by {rel:e}");
+        assert!((report.nis - nis).abs() < 1e-6 * nis.max(1.0), "NIS {} vs {nis}", report.nis);
+        // Without the shared shift: another (smaller) covariance. Here a shift of the image is
+        // nearly the camera's turn-and-slide the 5 cm cap already leaves loose, so little.
+        let mut g = Mekf::new(params(), cam, prior, cov);
+        g.update(&ms).unwrap();
+        assert!(f.covariance().trace() > g.covariance().trace());
+        assert!((f.covariance() - g.covariance()).norm() > 1e-4 * g.covariance().norm());
     }
 
     #[test]

@@ -53,6 +53,7 @@ impl Detection {
             params.min_accepted = config.natural.min_accepted;
             // Natural landmarks are no coplanar quads: no flipped pose to refuse.
             params.min_accepted_wide = config.natural.min_accepted;
+            params.shared_px = config.natural.shared_px;
         }
         params
     }
