@@ -197,8 +197,9 @@ fn a_map_from_a_fiducial_run_carries_a_natural_run_through_the_same_sweep() {
     );
 
     // Turned 25 deg from the one angle the map was surveyed at, ORB still matches tens of
-    // landmarks, and fitted them 32 mm off at a 8 mm 1-sigma: now the run is warned and no
-    // frame is associated, so the filter coasts from its prior and says how little it knows.
+    // landmarks (on `make demo`'s map they were fitted 32 mm off at an 8 mm 1-sigma): the run
+    // is warned and no frame is associated, so the filter coasts from its prior and says how
+    // little it knows.
     let turned = tmp.path().join("turned.yaml");
     std::fs::write(&turned, text.replacen("turntable_deg: [0]", "turntable_deg: [25]", 1)).unwrap();
     let off = tmp.path().join("turned");
