@@ -16,8 +16,7 @@ use testbed_view::topics::{Static, Topics};
 /// still there.
 fn recorded_frames(run_dir: &Path) -> Option<PathBuf> {
     let origin = crate::run_dir::RunDir::origin(run_dir).ok()?;
-    let at = origin.command.iter().position(|a| a == "--record")?;
-    let dir = PathBuf::from(origin.command.get(at + 1)?);
+    let dir = crate::run_args_of(&origin.command).ok()?.recorded()?.to_path_buf();
     let dir = match (&origin.cwd, dir.is_relative()) {
         (Some(cwd), true) => cwd.join(dir),
         _ => dir,

@@ -92,6 +92,11 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
+    /// The frames directory the run recorded into (`--record`), as given.
+    pub fn recorded(&self) -> Option<&Path> {
+        self.record.as_deref()
+    }
+
     /// Whether the run's truth came from a stage (simulated or the rig), whose budget it
     /// then carries; the in-process direct runs take the schedule's poses as exact.
     pub fn through_stage(&self) -> bool {

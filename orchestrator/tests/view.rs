@@ -89,6 +89,21 @@ fn read_mcap(path: &Path) -> BTreeMap<String, Vec<Vec<u8>>> {
     out
 }
 
+/// `testbed run --simulate` into `run` with the view on a free loopback port, and `extra`.
+fn viewed_run(config: &Path, run: &Path, domain: &str, extra: &[&str]) -> KillOnDrop {
+    KillOnDrop(
+        common::testbed()
+            .args(["--config", config.to_str().unwrap(), "run", "--simulate"])
+            .args(["--out", run.to_str().unwrap(), "--domain", domain])
+            .args(["--time-scale", "0.1", "--view", "127.0.0.1:0"])
+            .args(extra)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    )
+}
+
 fn decode_all<T: Decode>(msgs: &[Vec<u8>]) -> Vec<T> {
     msgs.iter().map(|m| T::decode(&m[..]).unwrap_or_else(|e| panic!("{e}"))).collect()
 }
@@ -99,17 +114,9 @@ fn a_foxglove_client_sees_the_run_live_cannot_touch_it_and_the_recording_holds_t
     let config = common::short_config(dir.path(), "[0.5, 0.3]", 8);
     let run = dir.path().join("run");
     let domain = format!("view-{}", std::process::id());
-    let mut child = KillOnDrop(
-        common::testbed()
-            .args(["--config", config.to_str().unwrap(), "run", "--simulate"])
-            .args(["--out", run.to_str().unwrap(), "--domain", &domain])
-            .args(["--time-scale", "0.1", "--view", "127.0.0.1:0", "--record-mcap"])
-            .args(["--record", dir.path().join("frames").to_str().unwrap()])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
+    let frames = dir.path().join("frames");
+    let record = ["--record-mcap", "--record", frames.to_str().unwrap()];
+    let mut child = viewed_run(&config, &run, &domain, &record);
     let port = view_port(&run);
     let stream = TcpStream::connect(("127.0.0.1", port)).unwrap();
     stream.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
@@ -276,16 +283,7 @@ fn a_live_view_that_dies_leaves_the_run_going() {
     let config = common::short_config(dir.path(), "[0.5, 0.3]", 8);
     let run = dir.path().join("run");
     let domain = format!("view-dies-{}", std::process::id());
-    let mut child = KillOnDrop(
-        common::testbed()
-            .args(["--config", config.to_str().unwrap(), "run", "--simulate"])
-            .args(["--out", run.to_str().unwrap(), "--domain", &domain])
-            .args(["--time-scale", "0.1", "--view", "127.0.0.1:0"])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
+    let mut child = viewed_run(&config, &run, &domain, &[]);
     view_port(&run);
     let pid = *common::pids_of(&format!("view --domain {domain}")).first().expect("a view");
     common::signal(pid, libc::SIGKILL);

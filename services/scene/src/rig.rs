@@ -92,9 +92,14 @@ impl Rig {
         (self.rail_zero_m - s) * self.rail_axis + self.mount_offset
     }
 
+    /// The table's rotation `R_k` at a turntable reading (step 3: body -> rig about the pivot).
+    pub fn table_rotation(&self, turntable_rad: f64) -> UnitQuaternion<f64> {
+        axis_angle(&self.turntable_axis, self.table_angle(turntable_rad))
+    }
+
     /// The camera's pose in the body frame (step 4) at a stage reading.
     pub fn camera_pose(&self, rail_m: f64, turntable_rad: f64) -> Pose {
-        let r_k = axis_angle(&self.turntable_axis, self.table_angle(turntable_rad));
+        let r_k = self.table_rotation(turntable_rad);
         let c = self.camera_center_rig(rail_m);
         Pose::new(self.pivot + r_k.inverse() * (c - self.pivot), self.r_cam_rig * r_k)
     }
@@ -124,13 +129,13 @@ impl Rig {
 
     /// Rig -> body transform at a turntable reading (step 3 inverted).
     pub fn rig_to_body(&self, x_rig: &Vector3<f64>, turntable_rad: f64) -> Vector3<f64> {
-        let r_k = axis_angle(&self.turntable_axis, self.table_angle(turntable_rad));
+        let r_k = self.table_rotation(turntable_rad);
         self.pivot + r_k.inverse() * (x_rig - self.pivot)
     }
 
     /// Body -> rig transform at a turntable reading (step 3), for independent checks.
     pub fn body_to_rig(&self, x_body: &Vector3<f64>, turntable_rad: f64) -> Vector3<f64> {
-        let r_k = axis_angle(&self.turntable_axis, self.table_angle(turntable_rad));
+        let r_k = self.table_rotation(turntable_rad);
         self.pivot + r_k * (x_body - self.pivot)
     }
 }

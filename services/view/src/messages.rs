@@ -55,28 +55,6 @@ pub fn pose_in_body(p: &ScenePose, t: Timestamp) -> PoseInFrame {
     PoseInFrame { timestamp: Some(t), frame_id: BODY.into(), pose: Some(camera_in_body(p)) }
 }
 
-/// The estimated and the true pose of a row.
-pub fn row_poses(r: &RunRow) -> (ScenePose, ScenePose) {
-    let pose = |p: [f64; 3], q: [f64; 4]| {
-        ScenePose::new(
-            Vector3::from(p),
-            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3])),
-        )
-    };
-    (
-        pose([r.est_px, r.est_py, r.est_pz], [r.est_qw, r.est_qx, r.est_qy, r.est_qz]),
-        pose([r.true_px, r.true_py, r.true_pz], [r.true_qw, r.true_qx, r.true_qy, r.true_qz]),
-    )
-}
-
-/// The position covariance of a row (body frame, m^2).
-pub fn position_covariance(r: &RunRow) -> Matrix3<f64> {
-    Matrix3::new(
-        r.cov_p_xx, r.cov_p_xy, r.cov_p_xz, r.cov_p_xy, r.cov_p_yy, r.cov_p_yz, r.cov_p_xz,
-        r.cov_p_yz, r.cov_p_zz,
-    )
-}
-
 /// The 3-sigma ellipsoid of a position covariance centred at `at`: a sphere primitive
 /// scaled along the principal axes (its `size` is the diameter along each).
 pub fn covariance_ellipsoid(
@@ -283,7 +261,7 @@ pub struct FrameFigures {
 
 impl FrameFigures {
     pub fn of(r: &RunRow) -> Self {
-        let (est, truth) = row_poses(r);
+        let (est, truth) = (r.estimate(), r.truth());
         let e = (est.p - truth.p) * 1e3;
         let att = (truth.q * est.q.inverse()).angle().to_degrees();
         let s3 = |s: f64| 3.0 * s * 1e3;

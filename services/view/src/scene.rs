@@ -11,7 +11,6 @@ use foxglove::messages::{
 use nalgebra::{UnitQuaternion, Vector3};
 use testbed_config::{Config, Light};
 use testbed_scene::body::Body;
-use testbed_scene::geometry::axis_angle;
 use testbed_scene::rig::Rig;
 
 use crate::messages::{point, quaternion, rgba, BODY, RIG};
@@ -101,7 +100,7 @@ pub fn rig_entity(config: &Config, t: Timestamp) -> SceneEntity {
 /// R_k^-1 (x_rig - pivot)` (as `Rig::camera_pose` puts the camera).
 pub fn rig_transform(config: &Config, turntable_rad: f64, t: Timestamp) -> FrameTransform {
     let rig = Rig::from_config(&config.stage.geometry);
-    let r = axis_angle(&rig.turntable_axis(), rig.table_angle(turntable_rad)).inverse();
+    let r = rig.table_rotation(turntable_rad).inverse();
     let pivot = rig.pivot();
     FrameTransform {
         timestamp: Some(t),

@@ -130,7 +130,7 @@ impl Topics {
     pub fn log_row(&self, r: &RunRow) {
         let t_ns = r.t_captured_ns;
         let t = messages::stamp(t_ns);
-        let (est, truth) = messages::row_poses(r);
+        let (est, truth) = (r.estimate(), r.truth());
         self.estimate.log_with_time(&messages::pose_in_body(&est, t), t_ns);
         self.truth.log_with_time(&messages::pose_in_body(&truth, t), t_ns);
         let turn = r.turntable_deg.to_radians();
@@ -150,9 +150,7 @@ impl Topics {
             elevation_rad: r.light_elevation_deg.to_radians(),
         };
         let mut entities: Vec<_> =
-            messages::covariance_ellipsoid(&est.p, &messages::position_covariance(r), t)
-                .into_iter()
-                .collect();
+            messages::covariance_ellipsoid(&est.p, &r.cov_position(), t).into_iter().collect();
         entities.extend(scene::light_entity(&self.config, &light, turn, t));
         self.estimate_scene.log_with_time(&messages::scene(entities), t_ns);
         self.frame.log(&FrameFigures::of(r), t_ns);

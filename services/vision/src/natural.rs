@@ -138,14 +138,19 @@ impl OrbDetector {
 /// itself, so the flow is the same to the bit: `klt::tests`). Keeping it also means the
 /// previous frame itself is not needed.
 pub struct Klt {
-    window: i32,
-    levels: i32,
-    max_fb: f64,
-    criteria: TermCriteria,
+    flow: Flow,
     /// The previous frame's pyramid and the current one's.
     prev: Vector<Mat>,
     next: Vector<Mat>,
     frames: u32,
+}
+
+/// The forward-backward flow and its scratch, reused every frame.
+struct Flow {
+    window: i32,
+    levels: i32,
+    max_fb: f64,
+    criteria: TermCriteria,
     from: Vector<Point2f>,
     to: Vector<Point2f>,
     back: Vector<Point2f>,
@@ -154,9 +159,9 @@ pub struct Klt {
     err: Vector<f32>,
 }
 
-impl Klt {
-    pub fn new(c: &NaturalConfig) -> Result<Self, VisionError> {
-        Ok(Klt {
+impl Flow {
+    fn new(c: &NaturalConfig) -> Result<Self, VisionError> {
+        Ok(Flow {
             window: c.klt.window_px as i32,
             levels: c.klt.levels as i32,
             max_fb: c.klt.max_forward_backward_px,
@@ -165,9 +170,6 @@ impl Klt {
                 30,
                 0.01,
             )?,
-            prev: Vector::new(),
-            next: Vector::new(),
-            frames: 0,
             from: Vector::new(),
             to: Vector::new(),
             back: Vector::new(),
@@ -177,18 +179,61 @@ impl Klt {
         })
     }
 
+    fn window(&self) -> Size {
+        Size::new(self.window, self.window)
+    }
+
+    /// The flow of `points` from `prev` to `next` (images, or pyramids with derivatives):
+    /// `None` where it failed or the backward flow from the result misses the start by more
+    /// than `max_forward_backward_px` (a track that slid along an edge or jumped to a
+    /// look-alike).
+    fn forward_backward<I: ToInputArray>(
+        &mut self,
+        prev: &I,
+        next: &I,
+        points: &[Vector2<f64>],
+        out: &mut Vec<Option<Vector2<f64>>>,
+    ) -> Result<(), VisionError> {
+        out.clear();
+        self.from.clear();
+        for p in points {
+            self.from.push(Point2f::new(p.x as f32, p.y as f32));
+        }
+        let (win, levels, criteria) = (self.window(), self.levels, self.criteria);
+        let flow =
+            |from: &Vector<Point2f>, a: &I, b: &I, to: &mut _, status: &mut _, err: &mut _| {
+                video::calc_optical_flow_pyr_lk(
+                    a, b, from, to, status, err, win, levels, criteria, 0, 1e-4,
+                )
+            };
+        flow(&self.from, prev, next, &mut self.to, &mut self.status, &mut self.err)?;
+        flow(&self.to, next, prev, &mut self.back, &mut self.status_back, &mut self.err)?;
+        for i in 0..points.len() {
+            let ok = self.status.get(i)? == 1 && self.status_back.get(i)? == 1;
+            let (a, t, b) = (self.from.get(i)?, self.to.get(i)?, self.back.get(i)?);
+            let fb = (((a.x - b.x).powi(2) + (a.y - b.y).powi(2)) as f64).sqrt();
+            out.push((ok && fb <= self.max_fb).then(|| Vector2::new(t.x as f64, t.y as f64)));
+        }
+        Ok(())
+    }
+}
+
+impl Klt {
+    pub fn new(c: &NaturalConfig) -> Result<Self, VisionError> {
+        Ok(Klt { flow: Flow::new(c)?, prev: Vector::new(), next: Vector::new(), frames: 0 })
+    }
+
     /// A new frame: the current pyramid becomes the previous one, and `image`'s is built (the
     /// image is copied into it, so it need not outlive this call).
     pub fn next_frame(&mut self, image: &impl ToInputArray) -> Result<(), VisionError> {
         std::mem::swap(&mut self.prev, &mut self.next);
-        let win = Size::new(self.window, self.window);
         // calcOpticalFlowPyrLK's own construction: derivatives, reflected borders, the
         // derivatives' border constant, the input reused where it can be.
         video::build_optical_flow_pyramid(
             image,
             &mut self.next,
-            win,
-            self.levels,
+            self.flow.window(),
+            self.flow.levels,
             true,
             opencv::core::BORDER_REFLECT_101,
             opencv::core::BORDER_CONSTANT,
@@ -203,58 +248,19 @@ impl Klt {
         self.frames >= 2
     }
 
-    /// Track `points` from the previous frame to the current one ([`Klt::next_frame`]);
-    /// `None` where the flow failed or the backward flow from the result misses the start by
-    /// more than `max_forward_backward_px` (a track that slid along an edge or jumped to a
-    /// look-alike).
+    /// Track `points` from the previous frame to the current one ([`Klt::next_frame`]), as
+    /// [`Flow::forward_backward`] does; all `None` before there is a previous frame.
     pub fn track(
         &mut self,
         points: &[Vector2<f64>],
         out: &mut Vec<Option<Vector2<f64>>>,
     ) -> Result<(), VisionError> {
-        out.clear();
         if points.is_empty() || !self.has_previous() {
+            out.clear();
             out.resize(points.len(), None);
             return Ok(());
         }
-        self.from.clear();
-        for p in points {
-            self.from.push(Point2f::new(p.x as f32, p.y as f32));
-        }
-        let win = Size::new(self.window, self.window);
-        video::calc_optical_flow_pyr_lk(
-            &self.prev,
-            &self.next,
-            &self.from,
-            &mut self.to,
-            &mut self.status,
-            &mut self.err,
-            win,
-            self.levels,
-            self.criteria,
-            0,
-            1e-4,
-        )?;
-        video::calc_optical_flow_pyr_lk(
-            &self.next,
-            &self.prev,
-            &self.to,
-            &mut self.back,
-            &mut self.status_back,
-            &mut self.err,
-            win,
-            self.levels,
-            self.criteria,
-            0,
-            1e-4,
-        )?;
-        for i in 0..points.len() {
-            let ok = self.status.get(i)? == 1 && self.status_back.get(i)? == 1;
-            let (a, t, b) = (self.from.get(i)?, self.to.get(i)?, self.back.get(i)?);
-            let fb = (((a.x - b.x).powi(2) + (a.y - b.y).powi(2)) as f64).sqrt();
-            out.push((ok && fb <= self.max_fb).then(|| Vector2::new(t.x as f64, t.y as f64)));
-        }
-        Ok(())
+        self.flow.forward_backward(&self.prev, &self.next, points, out)
     }
 }
 
@@ -580,54 +586,16 @@ mod klt {
         klt.next_frame(&b).unwrap();
         klt.track(&points, &mut kept).unwrap();
 
-        // The same two calls on the images, as the flow was computed before the pyramids were kept.
-        let win = Size::new(klt.window, klt.window);
-        let from: Vector<Point2f> =
-            points.iter().map(|p| Point2f::new(p.x as f32, p.y as f32)).collect();
-        let (mut to, mut back) = (Vector::<Point2f>::new(), Vector::<Point2f>::new());
-        let (mut st, mut st_back, mut err) =
-            (Vector::<u8>::new(), Vector::<u8>::new(), Vector::<f32>::new());
-        video::calc_optical_flow_pyr_lk(
-            &a,
-            &b,
-            &from,
-            &mut to,
-            &mut st,
-            &mut err,
-            win,
-            klt.levels,
-            klt.criteria,
-            0,
-            1e-4,
-        )
-        .unwrap();
-        video::calc_optical_flow_pyr_lk(
-            &b,
-            &a,
-            &to,
-            &mut back,
-            &mut st_back,
-            &mut err,
-            win,
-            klt.levels,
-            klt.criteria,
-            0,
-            1e-4,
-        )
-        .unwrap();
-        let mut tracked = 0;
-        for (i, k) in kept.iter().enumerate() {
-            let (t, bk, f) = (to.get(i).unwrap(), back.get(i).unwrap(), from.get(i).unwrap());
-            let fb = (((f.x - bk.x).powi(2) + (f.y - bk.y).powi(2)) as f64).sqrt();
-            let ok = st.get(i).unwrap() == 1 && st_back.get(i).unwrap() == 1 && fb <= klt.max_fb;
-            let direct = ok.then(|| Vector2::new(t.x as f64, t.y as f64));
-            assert_eq!(*k, direct, "point {i}");
-            tracked += k.is_some() as usize;
-        }
+        // The same flow on the two images, OpenCV building their pyramids itself (as the
+        // flow was computed before the pyramids were kept).
+        let mut direct = Vec::new();
+        let mut flow = Flow::new(&c.natural).unwrap();
+        flow.forward_backward(&a, &b, &points, &mut direct).unwrap();
+        assert_eq!(kept, direct);
+        let tracked = kept.iter().flatten().count();
         // And the flow is the shift.
         assert!(tracked > 30, "{tracked} of 40 tracked");
-        for k in kept.iter().flatten().zip(&points) {
-            let d = k.0 - k.1;
+        for d in kept.iter().zip(&points).filter_map(|(k, p)| k.map(|k| k - p)) {
             assert!((d.x - 1.3).abs() < 0.05 && (d.y + 0.7).abs() < 0.05, "{d:?}");
         }
     }
