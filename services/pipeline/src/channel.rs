@@ -451,7 +451,8 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Channel<T> {
 }
 
 /// A publish-subscribe service builder with `spec`'s settings, the same for every channel.
-/// Subscribers may borrow two samples: the natural tracker holds the previous frame for KLT.
+/// Subscribers may borrow two samples: the viewer keeps the newest frame it has drained to
+/// while it receives the next.
 fn configured<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend>(
     b: PubSubBuilder<P, H, Svc>,
     spec: &Spec,
