@@ -218,6 +218,8 @@ natural:                    # natural features (run.mode: natural, or run --mode
                             # another range and scale lands 0.6 to 1.7 px from its map point (rendered sweep)
   min_accepted: 10          # an update, and a PnP without a prior, need this many (fiducials: starvation.min_accepted)
   shared_px: 0.0            # an image shift all of a frame's landmarks share, per axis, on top of sigma_px (0: off)
+  direct: { enabled: true, window_px: 13, max_shift_px: 3.0, min_ncc: 0.8 }   # locate each associated landmark by
+                            # aligning its surveyed patch (warped to the prior's view) to the frame; off: at its keypoint
   # Of sigma_px, white_px is new every frame (KLT carries a track between frames at rest to
   # 0.01 px: natural_repeat_probe) and the rest an offset from the map point held for the
   # station; another light than the one a landmark was surveyed under adds light_px_per_deg

@@ -116,6 +116,8 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
     let bar = indicatif::ProgressBar::new(index.len() as u64);
     let mut pixels = vec![0u8; w as usize * h as usize];
     let (mut used, mut skipped) = (0u32, 0u32);
+    // The frames added, in order: read again for the landmarks' patches.
+    let mut added = Vec::new();
     for f in &index {
         bar.inc(1);
         // A frame is used only with a converged, confident fiducial estimate.
@@ -138,6 +140,7 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
             f.station,
             light.as_ref().map(|(setting, at)| (*setting, at)),
         )?;
+        added.push(frames_dir.join(&f.file));
         used += 1;
     }
     bar.finish_and_clear();
@@ -145,7 +148,11 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
         bail!("{}: no frame had a confident estimate (position sigma <= natural.map_build.max_pose_sigma_m = {} m)", args.from.display(), mb.max_pose_sigma_m);
     }
     let counts = builder.counts.clone();
-    let landmarks = builder.finish();
+    let landmarks = builder.finish_with_patches(|k| {
+        let mut pixels = vec![0u8; w as usize * h as usize];
+        read_png_into(&added[k as usize], w, h, &mut pixels)?;
+        anyhow::Ok(pixels)
+    })?;
     if landmarks.is_empty() {
         bail!("no feature was seen in {} frames of {} stations (natural.map_build); record more stations", mb.min_observations, mb.min_stations);
     }

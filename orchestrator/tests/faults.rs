@@ -274,6 +274,7 @@ fn a_damaged_natural_map_is_refused_before_anything_starts() {
                 triangulated: false,
                 surface_offset_m: 0.0,
                 survey_light: None,
+                patches: Vec::new(),
             })
             .collect(),
     };

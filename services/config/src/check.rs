@@ -785,6 +785,16 @@ impl NaturalConfig {
         }
         v.positive("sigma_px", self.sigma_px);
         v.range("shared_px", self.shared_px, 0.0, 100.0);
+        let d = &self.direct;
+        v.at("direct", |v| {
+            // The patch (testbed_scene::natural_map::PATCH_PX, 25) must hold the window warped
+            // to 1.5 times its scale.
+            if !(5..=13).contains(&d.window_px) || d.window_px % 2 == 0 {
+                v.push("window_px", d.window_px, "must be odd, 5 to 13");
+            }
+            v.range("max_shift_px", d.max_shift_px, 0.1, 20.0);
+            v.range("min_ncc", d.min_ncc, -1.0, 1.0);
+        });
         v.range("min_accepted", self.min_accepted, 6.0, 1000.0);
         v.range("marker_margin_m", self.marker_margin_m, 0.0, 0.02);
         v.range("max_incidence_deg", self.max_incidence_deg, 1.0, 89.0);

@@ -773,6 +773,32 @@ pub struct NaturalConfig {
     /// each one's own `sigma_px`: their errors move together (0: independent, as absent).
     #[serde(default)]
     pub shared_px: f64,
+    /// Each associated landmark located by aligning its surveyed patch to the frame.
+    #[serde(default)]
+    pub direct: DirectAlignConfig,
+}
+
+/// Direct alignment of natural landmarks (`testbed_vision::patch`): each associated landmark's
+/// surveyed patch, warped into the prior's view, is aligned to the frame, and the landmark is
+/// observed where it aligns rather than at its keypoint. A landmark that does not align is not
+/// observed. Off (and for a map without patches): the keypoints, as detected and tracked.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DirectAlignConfig {
+    pub enabled: bool,
+    /// The aligned window's side in the frame (px, odd).
+    pub window_px: u32,
+    /// An alignment that moves farther than this from the keypoint (px) is refused.
+    pub max_shift_px: f64,
+    /// And one whose window correlates worse than this with the warped patch.
+    pub min_ncc: f64,
+}
+
+impl Default for DirectAlignConfig {
+    /// Off.
+    fn default() -> Self {
+        DirectAlignConfig { enabled: false, window_px: 13, max_shift_px: 3.0, min_ncc: 0.8 }
+    }
 }
 
 /// A natural landmark's error at rest: of `natural.sigma_px` (a first observation's noise,

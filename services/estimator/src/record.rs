@@ -135,8 +135,9 @@ pub struct RunRow {
     pub new_tracks: u32,
     pub truth_mismatches: u32,
     pub global_association: u32,
-    /// Fiducial path: corners of markers found but left out, unrefined (absent from run.csv
-    /// files written before it existed: read as 0).
+    /// Fiducial path: corners of markers found but left out, unrefined; natural path:
+    /// associated landmarks whose patch did not align (`natural.direct`). Absent from run.csv
+    /// files written before it existed: read as 0.
     #[serde(default)]
     pub unrefined: u32,
     /// Fiducial path: 1 when the whole frame was searched, 0 when tracked from the prior

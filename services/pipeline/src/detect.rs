@@ -242,7 +242,7 @@ fn run_natural(config: &Config, domain: &str, detection: &Detection) -> Result<(
                 new_tracks: report.new,
                 truth_mismatches: tracker.truth_mismatches(&frame.stage_pose),
                 global: report.global as u32,
-                unrefined: 0,
+                unrefined: report.unrefined,
                 searched_whole: 0,
                 lit_in_view,
                 shadowed_in_view,

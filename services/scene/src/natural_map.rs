@@ -12,9 +12,10 @@
 
 use std::path::Path;
 
-use nalgebra::Vector3;
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::geometry::Pose;
 use crate::landmarks::{Landmark, LandmarkMap};
 use crate::lighting::angle;
 use testbed_config::Light;
@@ -28,7 +29,12 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
 
 const MAGIC: &[u8; 8] = b"TBNATMAP";
 /// 3: a CRC-32 of the payload follows the version. 4: each landmark's survey light.
-const FORMAT: u32 = 4;
+/// 5: each landmark's surveyed image patches.
+const FORMAT: u32 = 5;
+
+/// A surveyed patch's side (px, odd): wide enough for an alignment window of up to 13 px to
+/// be warped into it at 1.5 times the survey's scale.
+pub const PATCH_PX: usize = 25;
 /// Magic, format, checksum.
 const HEADER: usize = 16;
 
@@ -54,6 +60,37 @@ pub struct NaturalLandmark {
     pub surface_offset_m: f64,
     /// The light it was surveyed under; `None` when the survey's run did not record it.
     pub survey_light: Option<SurveyLight>,
+    /// How it looked: one patch per survey station that saw it (empty for a map built without
+    /// its frames), for direct alignment (`testbed_vision::patch`).
+    pub patches: Vec<Patch>,
+}
+
+/// The image around a landmark in one survey view: `PATCH_PX` x `PATCH_PX` pixels, row-major,
+/// centred on the landmark's projection from `camera_p`/`camera_q` (sampled there, so the
+/// centre pixel is the landmark itself), the mean over the station's frames that saw it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Patch {
+    /// The survey camera's pose in the body frame, as the survey estimated it: its centre (m)
+    /// and its rotation body -> camera (unit quaternion w, x, y, z).
+    pub camera_p: [f64; 3],
+    pub camera_q: [f64; 4],
+    pub pixels: Vec<u8>,
+}
+
+impl Patch {
+    /// The survey camera's pose.
+    pub fn camera(&self) -> Pose {
+        let [w, x, y, z] = self.camera_q;
+        Pose::new(
+            Vector3::from(self.camera_p),
+            UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+        )
+    }
+
+    pub fn new(camera: &Pose, pixels: Vec<u8>) -> Patch {
+        let q = camera.q.quaternion();
+        Patch { camera_p: camera.p.into(), camera_q: [q.w, q.i, q.j, q.k], pixels }
+    }
 }
 
 /// The light a landmark was surveyed under.
@@ -203,6 +240,16 @@ impl NaturalMap {
                             sl.arm_deg, sl.elevation_deg
                         ),
                     ));
+                }
+            }
+            for (k, patch) in l.patches.iter().enumerate() {
+                let q = patch.camera_q.iter().map(|x| x * x).sum::<f64>();
+                if patch.pixels.len() != PATCH_PX * PATCH_PX {
+                    let n = patch.pixels.len();
+                    return Err(bad(id, format!("patch {k}: {n} pixels, not {PATCH_PX} x {PATCH_PX}")));
+                }
+                if !patch.camera_p.iter().all(|x| x.is_finite()) || !((q - 1.0).abs() <= 1e-6) {
+                    return Err(bad(id, format!("patch {k}: camera pose {:?} {:?} is not finite or not a unit quaternion", patch.camera_p, patch.camera_q)));
                 }
             }
             if !l.surface_offset_m.is_finite() {
@@ -377,6 +424,7 @@ mod tests {
                     triangulated: false,
                     surface_offset_m: 0.0,
                     survey_light: None,
+                    patches: Vec::new(),
                 })
                 .collect(),
         }

@@ -8,7 +8,7 @@
 //! `natural.sigma_px`. Associations off by more than `OUTLIER_PX` (wrong matches) are left out
 //! and counted.
 //!
-//! `cargo run --release -p testbed-vision --example natural_repeat_probe -- MAP [FRAMES]`
+//! `cargo run --release -p testbed-vision --example natural_repeat_probe -- MAP [FRAMES [keypoints]]`
 //! (MAP: a natural map of the shipped body on the aligned rig, `simulator.as_built: null`).
 
 // A probe states what it expects with unwrap and expect: a failure is the report.
@@ -42,6 +42,10 @@ fn main() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml");
     let mut config = Config::load(&path).unwrap();
     config.simulator.as_built = None;
+    // `keypoints`: the landmarks where ORB and KLT put them, not aligned (`natural.direct`).
+    if args.next().as_deref() == Some("keypoints") {
+        config.natural.direct.enabled = false;
+    }
     let body = Body::from_config(&config.body).unwrap();
     let markers = marker_bitmaps(config.body.marker_dictionary, body.pads.len()).unwrap();
     let mut renderer = scene::renderer(&config, &body, markers).unwrap();

@@ -9,6 +9,7 @@ pub mod guided;
 pub mod map_build;
 pub mod markers;
 pub mod natural;
+pub mod patch;
 pub mod pnp;
 pub mod webcam;
 

@@ -15,9 +15,12 @@ use testbed_estimator::association::{cast, Cast, Feature};
 use testbed_scene::body::Body;
 use testbed_scene::camera::Camera;
 use testbed_scene::geometry::Pose;
-use testbed_scene::natural_map::{hamming, Descriptor, NaturalLandmark, SurveyLight};
+use testbed_scene::natural_map::{
+    hamming, Descriptor, NaturalLandmark, Patch, SurveyLight, PATCH_PX,
+};
 
 use crate::natural::OrbDetector;
+use crate::patch::{sample_patch, Gray};
 use crate::VisionError;
 
 struct Obs {
@@ -55,6 +58,8 @@ pub struct MapBuilder {
     /// The surveyed light arm settings (arm, elevation; deg), in the order first seen.
     settings: Vec<(f64, f64)>,
     frames: u32,
+    /// Each added frame's estimated pose, by frame index.
+    poses: Vec<Pose>,
     pub counts: CastCounts,
 }
 
@@ -70,6 +75,7 @@ impl MapBuilder {
             obs: Vec::new(),
             settings: Vec::new(),
             frames: 0,
+            poses: Vec::new(),
             counts: CastCounts::default(),
         })
     }
@@ -134,6 +140,7 @@ impl MapBuilder {
             }
         }
         self.frames += 1;
+        self.poses.push(*estimate);
         Ok(())
     }
 
@@ -154,6 +161,86 @@ impl MapBuilder {
     /// pulled back onto the ellipsoid (or triangulated, with `triangulate`), with the medoid
     /// descriptor.
     pub fn finish(self) -> Vec<NaturalLandmark> {
+        self.clusters().into_iter().map(|(l, _)| l).collect()
+    }
+
+    /// [`MapBuilder::finish`], and each landmark's patches: per station that saw it, the mean
+    /// of the `PATCH_PX`-square samples centred on its projection in every frame there that
+    /// observed it (each from that frame's own estimate; averaging the station's frames takes
+    /// the image noise out of the template, which every later alignment would share).
+    /// `image_of(k)` gives the k-th added frame's pixels again (row-major, the camera's size):
+    /// the frames are read a second time rather than held.
+    pub fn finish_with_patches<E>(
+        self,
+        mut image_of: impl FnMut(u32) -> Result<Vec<u8>, E>,
+    ) -> Result<Vec<NaturalLandmark>, E> {
+        let kept = self.clusters();
+        // Per landmark and station: the frames, the sum of their samples, and the station's
+        // first frame (whose pose the patch keeps).
+        struct Slot {
+            sum: Vec<f64>,
+            frames: u32,
+            first: u32,
+        }
+        let mut slots: Vec<Vec<Slot>> = Vec::with_capacity(kept.len());
+        let mut by_frame: HashMap<u32, Vec<(usize, usize)>> = HashMap::new();
+        for (li, (_, members)) in kept.iter().enumerate() {
+            let mut stations: Vec<(u32, Vec<u32>)> = Vec::new();
+            for &i in members {
+                let o = &self.obs[i];
+                match stations.iter_mut().find(|(s, _)| *s == o.station) {
+                    Some((_, frames)) if !frames.contains(&o.frame) => frames.push(o.frame),
+                    Some(_) => {}
+                    None => stations.push((o.station, vec![o.frame])),
+                }
+            }
+            let mut of_landmark = Vec::new();
+            for (si, (_, frames)) in stations.iter().enumerate() {
+                for &f in frames {
+                    by_frame.entry(f).or_default().push((li, si));
+                }
+                let first = frames.iter().copied().min().unwrap_or(0);
+                of_landmark.push(Slot { sum: vec![0.0; PATCH_PX * PATCH_PX], frames: 0, first });
+            }
+            slots.push(of_landmark);
+        }
+        let (w, h) = (self.camera.width as usize, self.camera.height as usize);
+        let mut frames: Vec<u32> = by_frame.keys().copied().collect();
+        frames.sort_unstable();
+        for f in frames {
+            let pixels = image_of(f)?;
+            let image = Gray { pixels: &pixels, width: w, height: h, stride: w };
+            let pose = &self.poses[f as usize];
+            for &(li, si) in &by_frame[&f] {
+                let x = Vector3::from(kept[li].0.position);
+                let Some(at) = self.camera.project(&pose.to_camera(&x)) else { continue };
+                if let Some(samples) = sample_patch(&image, &at) {
+                    let slot = &mut slots[li][si];
+                    slot.sum.iter_mut().zip(samples).for_each(|(s, v)| *s += v);
+                    slot.frames += 1;
+                }
+            }
+        }
+        Ok(kept
+            .into_iter()
+            .zip(slots)
+            .map(|((mut l, _), slots)| {
+                l.patches = slots
+                    .into_iter()
+                    .filter(|s| s.frames > 0)
+                    .map(|s| {
+                        let n = s.frames as f64;
+                        let pixels = s.sum.iter().map(|v| (v / n).round() as u8).collect();
+                        Patch::new(&self.poses[s.first as usize], pixels)
+                    })
+                    .collect();
+                l
+            })
+            .collect())
+    }
+
+    /// The kept clusters as landmarks (no patches yet), each with its observations.
+    fn clusters(&self) -> Vec<(NaturalLandmark, Vec<usize>)> {
         let mb = &self.config.map_build;
         let r = mb.merge_radius_m;
         let cell = |x: &Vector3<f64>| {
@@ -245,7 +332,7 @@ impl MapBuilder {
                     f64::NAN
                 };
                 let normal = body.normal(&on_surface);
-                Some(NaturalLandmark {
+                let landmark = NaturalLandmark {
                     position: position.into(),
                     normal: normal.into(),
                     triangulated,
@@ -256,7 +343,9 @@ impl MapBuilder {
                     scatter_m: scatter,
                     truth_error_m,
                     survey_light: self.survey_light(&k.members),
-                })
+                    patches: Vec::new(),
+                };
+                Some((landmark, k.members.clone()))
             })
             .collect()
     }

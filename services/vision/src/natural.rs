@@ -23,8 +23,9 @@ use testbed_scene::geometry::Pose;
 use testbed_scene::landmarks::LandmarkMap;
 use testbed_scene::lighting::Shadows;
 use testbed_scene::map_coverage::{self, Survey};
-use testbed_scene::natural_map::{ByLight, Descriptor, NaturalMap};
+use testbed_scene::natural_map::{ByLight, Descriptor, NaturalMap, Patch};
 
+use crate::patch::{self, Gray};
 use crate::{Prior, VisionError};
 
 pub struct OrbDetector {
@@ -289,6 +290,8 @@ pub struct FrameReport {
     pub new: u32,
     /// Whether the frame was associated without a prior (global matching and PnP).
     pub global: bool,
+    /// Associated landmarks left out because their patch did not align (`natural.direct`).
+    pub unrefined: u32,
 }
 
 /// Each predicted landmark's search window: centre and radius (px).
@@ -315,6 +318,8 @@ pub struct NaturalTracker {
     /// near its own.
     map: ByLight,
     descriptors: Vec<Descriptor>,
+    /// Each landmark's surveyed patches, by id (`natural.direct`).
+    patches: Vec<Vec<Patch>>,
     orb: OrbDetector,
     klt: Klt,
     tracks: Vec<Track>,
@@ -341,6 +346,7 @@ impl NaturalTracker {
                 .with_relief(&config.body, &config.simulator.render),
             map: ByLight::new(map),
             descriptors: map.landmarks.iter().map(|l| l.descriptor).collect(),
+            patches: map.landmarks.iter().map(|l| l.patches.clone()).collect(),
             orb: OrbDetector::new(&config.natural)?,
             klt: Klt::new(&config.natural)?,
             tracks: Vec::new(),
@@ -437,12 +443,15 @@ impl NaturalTracker {
 
         // 2. Too few: detect, and associate the keypoints away from the surviving tracks.
         let mut prediction = prediction;
+        let mut view = prior.map(|p| p.pose);
         let mut carried = self.tracks.len();
         if self.tracks.len() < c.redetect_below as usize {
             self.orb.detect(image, None, &mut self.features)?;
             if prediction.is_none() {
                 report.global = true;
-                prediction = self.global_prior(&maps, shadows)?;
+                let global = self.global_prior(&maps, shadows)?;
+                view = global.as_ref().map(|(_, pose)| *pose);
+                prediction = global.map(|(p, _)| p);
                 // Tracks carried without a usable prior were never checked: check them now
                 // against the PnP pose, or drop them if there is none (a few wrong tracks,
                 // fed frame after frame to a filter whose gate widens while it starves, are
@@ -470,6 +479,12 @@ impl NaturalTracker {
             }
         }
         self.tracks.truncate(c.max_tracks as usize);
+        // 3. Where each landmark really is: its patch aligned from the keypoint or track.
+        if let Some(view) = view.filter(|_| self.config.direct.enabled) {
+            let before = self.tracks.len();
+            carried -= self.align(image, &view, carried)?;
+            report.unrefined = (before - self.tracks.len()) as u32;
+        }
         report.new = self.tracks.len().saturating_sub(carried) as u32;
         report.missed = report.searched.saturating_sub(self.tracks.len() as u32);
         if let Some(pr) = &prediction {
@@ -477,6 +492,50 @@ impl NaturalTracker {
             report.not_predicted = pr.not_predicted;
         }
         Ok(report)
+    }
+
+    /// Move each track to where its landmark's nearest surveyed patch, warped into the view
+    /// from `view`, aligns ([`patch::locate`]), and drop those that do not align. A landmark
+    /// without patches keeps its keypoint. Returns how many of the first `carried` tracks
+    /// (those KLT carried) were dropped.
+    fn align<I: ToInputArray>(
+        &mut self,
+        image: &I,
+        view: &Pose,
+        carried: usize,
+    ) -> Result<usize, VisionError> {
+        let input = image.input_array()?;
+        let mat = input.get_mat(-1)?;
+        let image = Gray {
+            pixels: mat.data_bytes()?,
+            width: mat.cols() as usize,
+            height: mat.rows() as usize,
+            stride: mat.step1(0)?,
+        };
+        let (all, patches) = (self.map.all(), &self.patches);
+        let (camera, c) = (&self.camera, &self.config.direct);
+        let (mut k, mut carried_dropped) = (0, 0);
+        self.tracks.retain_mut(|t| {
+            k += 1;
+            let drop = |dropped: &mut usize| {
+                *dropped += (k <= carried) as usize;
+                false
+            };
+            let (Some(l), Some(of)) = (all.get(t.id), patches.get(t.id as usize)) else {
+                return drop(&mut carried_dropped);
+            };
+            if of.is_empty() {
+                return true;
+            }
+            match patch::locate(&image, camera, view, &l.position, &l.normal, of, &t.pixel, c) {
+                Some(a) => {
+                    t.pixel = a.pixel;
+                    true
+                }
+                None => drop(&mut carried_dropped),
+            }
+        });
+        Ok(carried_dropped)
     }
 
     /// No usable prior: match the keypoints against the landmarks of the nearest surveyed
@@ -489,7 +548,7 @@ impl NaturalTracker {
         &self,
         maps: &[&LandmarkMap],
         shadows: Option<&Shadows>,
-    ) -> Result<Option<Prediction>, VisionError> {
+    ) -> Result<Option<(Prediction, Pose)>, VisionError> {
         let c = &self.config;
         let Some(nearest) = maps.first() else { return Ok(None) };
         let matches = global_match(&self.features, nearest, &self.descriptors, &c.association);
@@ -510,7 +569,7 @@ impl NaturalTracker {
         let sigma_th = 0.1f64.to_radians();
         let cov = Mekf::initial_covariance(sigma_p, 0.01, sigma_th);
         let max_inc = c.max_incidence_deg.to_radians();
-        Ok(Some(predict(
+        let prediction = predict(
             &self.camera,
             &self.body.ellipsoid,
             maps.iter().flat_map(|m| m.iter()),
@@ -521,7 +580,8 @@ impl NaturalTracker {
             max_inc,
             c.orb.edge_px as f64,
             shadows,
-        )))
+        );
+        Ok(Some((prediction, solution.pose)))
     }
 
     /// Tracks whose pixel, cast from the true pose onto the body, lands farther than
