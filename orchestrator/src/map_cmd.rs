@@ -17,7 +17,7 @@ use testbed_estimator::record::RunRow;
 use testbed_pipeline::frames_dir::{read_index, read_png_into};
 use testbed_scene::body::Body;
 use testbed_scene::camera::Camera;
-use testbed_scene::natural_map::{ByLight, NaturalMap, Provenance};
+use testbed_scene::natural_map::{ByLight, NaturalMap, PoseCov, Provenance};
 use testbed_scene::rig::Rig;
 use testbed_vision::frame::borrow_mono8;
 use testbed_vision::map_build::MapBuilder;
@@ -136,6 +136,7 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
         builder.add_frame(
             &mat,
             &r.estimate(),
+            &PoseCov { p: r.cov_position(), th: r.cov_attitude() },
             simulated.then_some(&truth),
             f.station,
             light.as_ref().map(|(setting, at)| (*setting, at)),

@@ -15,7 +15,7 @@ use rand_distr::{Distribution, StandardNormal};
 use crate::association::landmark_sigma_px;
 use crate::mekf::{
     at_rest, predict, MarkerNoise, Mat9, Measurement, Mekf, MekfError, MekfParams, State,
-    UpdateReport,
+    UpdateReport, P, TH,
 };
 use testbed_config::InitialConfig;
 use testbed_config::Light;
@@ -23,6 +23,7 @@ use testbed_scene::camera::Camera;
 use testbed_scene::geometry::{exp_map, Pose};
 use testbed_scene::landmarks::LandmarkMap;
 use testbed_scene::map_coverage::SurveyLights;
+use testbed_scene::natural_map::PoseCov;
 use testbed_scene::rig::BodyMotion;
 
 /// What the filter needs to know of a frame besides its landmarks.
@@ -110,6 +111,40 @@ pub struct Model {
     pub repeat: Option<RepeatNoise>,
     /// The light each natural landmark was surveyed under, for the repeat model's light term.
     pub survey_lights: Option<SurveyLights>,
+    /// The survey poses a natural map's landmarks were placed from, with their covariance.
+    pub survey_poses: SurveyPoses,
+}
+
+/// The poses a natural map was surveyed from, as the survey estimated them, each with the
+/// covariance its run reported (`NaturalMap::survey_views`). A landmark's position and its
+/// patch come from them, so every landmark seen from near one view carries that view's pose
+/// error, shared: a natural estimate there repeats the survey's error however many landmarks
+/// agree. The filter cannot learn it (its pixels fit the map exactly), so it is a consider
+/// term: the estimate published adds the nearest view's covariance to the filter's own
+/// (Schmidt: the filter tracks the pose plus the survey's error; the two are independent).
+/// Empty for fiducials, whose landmarks are the body's design.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SurveyPoses(pub Vec<(Pose, PoseCov)>);
+
+impl SurveyPoses {
+    /// The covariance of the survey view whose camera stood nearest `camera` (body frame).
+    pub fn nearest(&self, camera: &Vector3<f64>) -> Option<&PoseCov> {
+        self.0
+            .iter()
+            .min_by(|a, b| (a.0.p - camera).norm().total_cmp(&(b.0.p - camera).norm()))
+            .map(|(_, cov)| cov)
+    }
+
+    /// `belief` with the nearest view's covariance added to its position and attitude blocks.
+    pub fn consider(&self, mut belief: Belief) -> Belief {
+        if let Some(c) = self.nearest(&belief.state.p) {
+            let mut p = belief.cov.fixed_view_mut::<3, 3>(P, P);
+            p += c.p;
+            let mut th = belief.cov.fixed_view_mut::<3, 3>(TH, TH);
+            th += c.th;
+        }
+        belief
+    }
 }
 
 /// A landmark's pixel error at rest (1-sigma per axis): a bias held for the station plus
@@ -353,7 +388,7 @@ impl Estimator {
                 .map_err(|err| EstimatorError::Filter { seq: frame.seq, err })?
         };
         self.last = Some(*frame);
-        Ok(Estimate { belief: self.belief(), report })
+        Ok(Estimate { belief: m.survey_poses.consider(self.belief()), report })
     }
 }
 
@@ -379,6 +414,7 @@ mod tests {
             feed_forward: true,
             repeat: None,
             survey_lights: None,
+            survey_poses: SurveyPoses::default(),
         };
         let rig = Rig::from_config(&config.stage.geometry);
         (config, model, rig)
@@ -576,5 +612,38 @@ mod tests {
         // Ten frames at rest under the other light: what is held does not average away.
         let ten = under(20.0, 12.0, 10);
         assert!(ten > 0.7 * grazing, "{ten} {grazing}");
+    }
+
+    /// The published estimate carries the survey's pose covariance of the nearest survey view,
+    /// on top of the filter's own; the filter's own belief is untouched by it.
+    #[test]
+    fn a_natural_estimate_adds_its_nearest_survey_views_covariance() {
+        let (config, model, rig) = setup();
+        let (near, far) = (rig.rail_for_standoff(0.3), rig.rail_for_standoff(0.6));
+        let (a, b) = (rig.camera_pose(near, 0.0), rig.camera_pose(far, 0.0));
+        let cov = |s: f64| PoseCov {
+            p: nalgebra::Matrix3::identity() * s * s,
+            th: nalgebra::Matrix3::identity() * (s * 0.1).powi(2),
+        };
+        let survey = SurveyPoses(vec![(a, cov(1e-4)), (b, cov(3e-4))]);
+        assert_eq!(survey.nearest(&(a.p + Vector3::new(0.0, 0.0, 0.01))), Some(&cov(1e-4)));
+        assert_eq!(survey.nearest(&b.p), Some(&cov(3e-4)));
+
+        let (_, p0) = Mekf::configured_prior(&config.estimator.initial, &a);
+        let start = Belief { state: State { p: a.p, v: Vector3::zeros(), q: a.q }, cov: p0 };
+        let px = pixels(&model, &a);
+        let plain =
+            Estimator::new(model.clone(), start).step(&frame(0, 0, 0.0, a), px.clone(), None);
+        let with = Model { survey_poses: survey, ..model };
+        let mut filter = Estimator::new(with, start);
+        let considered = filter.step(&frame(0, 0, 0.0, a), px, None).unwrap();
+        let plain = plain.unwrap();
+        assert_eq!(considered.belief.state, plain.belief.state);
+        let added = considered.belief.cov - plain.belief.cov;
+        assert!((added.fixed_view::<3, 3>(P, P) - cov(1e-4).p).norm() < 1e-18);
+        assert!((added.fixed_view::<3, 3>(TH, TH) - cov(1e-4).th).norm() < 1e-18);
+        assert_eq!(added.fixed_view::<3, 3>(crate::mekf::V, crate::mekf::V).norm(), 0.0);
+        // The filter carries on from its own covariance, not the published one.
+        assert_eq!(filter.belief(), plain.belief);
     }
 }

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use nalgebra::Vector3;
 use testbed_config::Config;
 use testbed_config::Mode;
-use testbed_estimator::estimator::{Model, RepeatNoise};
+use testbed_estimator::estimator::{Model, RepeatNoise, SurveyPoses};
 use testbed_estimator::mekf::MekfParams;
 use testbed_scene::body::Body;
 use testbed_scene::camera::Camera;
@@ -61,10 +61,13 @@ impl Detection {
     /// The estimator's model on this path: the body's fiducial corners, or the natural map
     /// with its position error in every landmark's noise and its survey's lights.
     pub fn filter_model(&self, config: &Config) -> Result<Model> {
-        let (map, map_sigma_m, survey_lights) = match self {
-            Detection::Aruco => {
-                (LandmarkMap::from_body(&Body::from_config(&config.body)?), None, None)
-            }
+        let (map, map_sigma_m, survey_lights, survey_poses) = match self {
+            Detection::Aruco => (
+                LandmarkMap::from_body(&Body::from_config(&config.body)?),
+                None,
+                None,
+                SurveyPoses::default(),
+            ),
             Detection::Natural(path) => {
                 let map = load_map(config, path)?;
                 let rig = Rig::from_config(&config.stage.geometry);
@@ -74,7 +77,8 @@ impl Detection {
                     .map(|l| l.survey_light.map(|s| Vector3::from(s.direction)))
                     .collect();
                 let lights = SurveyLights::new(of_landmark, rig, config.light.distance_m);
-                (map.landmark_map(), Some(config.natural.association.map_sigma_m), lights)
+                let poses = SurveyPoses(map.survey_views());
+                (map.landmark_map(), Some(config.natural.association.map_sigma_m), lights, poses)
             }
         };
         Ok(Model {
@@ -88,6 +92,7 @@ impl Detection {
                 Detection::Natural(_) => RepeatNoise::natural(&config.natural),
             },
             survey_lights,
+            survey_poses,
         })
     }
 }

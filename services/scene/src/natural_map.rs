@@ -12,7 +12,7 @@
 
 use std::path::Path;
 
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::Pose;
@@ -74,7 +74,28 @@ pub struct Patch {
     /// and its rotation body -> camera (unit quaternion w, x, y, z).
     pub camera_p: [f64; 3],
     pub camera_q: [f64; 4],
+    /// The survey's covariance of that pose (m^2, rad^2; upper triangles xx xy xz yy yz zz, of
+    /// the position and of the attitude error), as its run reported it: every landmark this
+    /// patch places shares that pose's error, and a natural estimate at this view repeats it.
+    pub cov_p: [f64; 6],
+    pub cov_th: [f64; 6],
     pub pixels: Vec<u8>,
+}
+
+/// A survey camera pose's covariance: position (m^2, body frame) and attitude error (rad^2),
+/// as the filter reports them (their cross term is not in run.csv).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PoseCov {
+    pub p: Matrix3<f64>,
+    pub th: Matrix3<f64>,
+}
+
+fn upper(m: &Matrix3<f64>) -> [f64; 6] {
+    [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(1, 1)], m[(1, 2)], m[(2, 2)]]
+}
+
+fn sym(u: &[f64; 6]) -> Matrix3<f64> {
+    Matrix3::new(u[0], u[1], u[2], u[1], u[3], u[4], u[2], u[4], u[5])
 }
 
 impl Patch {
@@ -87,9 +108,20 @@ impl Patch {
         )
     }
 
-    pub fn new(camera: &Pose, pixels: Vec<u8>) -> Patch {
+    /// The survey's covariance of [`Patch::camera`].
+    pub fn camera_cov(&self) -> PoseCov {
+        PoseCov { p: sym(&self.cov_p), th: sym(&self.cov_th) }
+    }
+
+    pub fn new(camera: &Pose, cov: &PoseCov, pixels: Vec<u8>) -> Patch {
         let q = camera.q.quaternion();
-        Patch { camera_p: camera.p.into(), camera_q: [q.w, q.i, q.j, q.k], pixels }
+        Patch {
+            camera_p: camera.p.into(),
+            camera_q: [q.w, q.i, q.j, q.k],
+            cov_p: upper(&cov.p),
+            cov_th: upper(&cov.th),
+            pixels,
+        }
     }
 }
 
@@ -246,7 +278,16 @@ impl NaturalMap {
                 let q = patch.camera_q.iter().map(|x| x * x).sum::<f64>();
                 if patch.pixels.len() != PATCH_PX * PATCH_PX {
                     let n = patch.pixels.len();
-                    return Err(bad(id, format!("patch {k}: {n} pixels, not {PATCH_PX} x {PATCH_PX}")));
+                    return Err(bad(
+                        id,
+                        format!("patch {k}: {n} pixels, not {PATCH_PX} x {PATCH_PX}"),
+                    ));
+                }
+                let cov = patch.cov_p.iter().chain(&patch.cov_th);
+                let diagonal =
+                    [0, 3, 5].iter().all(|&i| patch.cov_p[i] >= 0.0 && patch.cov_th[i] >= 0.0);
+                if !cov.clone().all(|x| x.is_finite()) || !diagonal {
+                    return Err(bad(id, format!("patch {k}: camera covariance {:?} {:?} is not finite or has a negative variance", patch.cov_p, patch.cov_th)));
                 }
                 if !patch.camera_p.iter().all(|x| x.is_finite()) || !((q - 1.0).abs() <= 1e-6) {
                     return Err(bad(id, format!("patch {k}: camera pose {:?} {:?} is not finite or not a unit quaternion", patch.camera_p, patch.camera_q)));
@@ -289,6 +330,17 @@ impl NaturalMap {
             }),
             _ => Ok(()),
         }
+    }
+
+    /// The survey views the map's patches were taken from, each once, with their covariance.
+    pub fn survey_views(&self) -> Vec<(Pose, PoseCov)> {
+        let mut views: Vec<&Patch> = Vec::new();
+        for p in self.landmarks.iter().flat_map(|l| &l.patches) {
+            if !views.iter().any(|v| v.camera_p == p.camera_p && v.camera_q == p.camera_q) {
+                views.push(p);
+            }
+        }
+        views.iter().map(|p| (p.camera(), p.camera_cov())).collect()
     }
 
     /// The positions and normals, for the filter (id = index).

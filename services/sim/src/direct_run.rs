@@ -96,6 +96,7 @@ pub fn run_direct(
         // (estimator.repeat_noise) is not in this simulator.
         repeat: None,
         survey_lights: None,
+        survey_poses: Default::default(),
     };
     let mut estimator = Estimator::new(model, initial);
     let mut sim = DirectSimulator::new(

@@ -32,6 +32,9 @@ use testbed_vision::markers::marker_bitmaps;
 use testbed_vision::natural::NaturalTracker;
 use testbed_vision::Prior;
 
+/// The oblique scales (1 / cos incidence) the held error is binned by, each bin from its value.
+const SCALE_BINS: [f64; 4] = [1.0, 1.25, 1.6, 2.2];
+
 /// A track this far from its landmark's true projection is a wrong association.
 const OUTLIER_PX: f64 = 5.0;
 
@@ -58,12 +61,13 @@ fn main() {
     let (w, h) = (renderer.width(), renderer.height());
 
     println!("{frames} frames at rest per stand-off, turntable 0; per axis RMS, face-on (px)");
-    println!("| stand-off (m) | landmarks | held (px) | white (px) | held / sigma_px | wrong associations |");
-    println!("|---|---|---|---|---|---|");
+    println!("| stand-off (m) | landmarks | held (px) | white (px) | held / sigma_px | wrong associations | held in px by oblique scale 1, 1.25, 1.6, 2.2 (landmarks) |");
+    println!("|---|---|---|---|---|---|---|");
     for &standoff in &config.run.stations_m {
         let rail = rig.rail_for_standoff(standoff);
         let mut tracker = NaturalTracker::new(&config, &map).unwrap();
         let mut per: BTreeMap<u32, Vec<Vector2<f64>>> = BTreeMap::new();
+        let mut scales: BTreeMap<u32, f64> = BTreeMap::new();
         let (mut prev, mut wrong) = (None::<Vec<u8>>, 0);
         for frame in 0..frames {
             let sc = scene::scene(&config, rail, 0.0, &light, 1, frame);
@@ -84,12 +88,19 @@ fn main() {
                 }
                 let scale = oblique_scale(&l.position, &l.normal, &sc.pose.p);
                 per.entry(t.id).or_default().push(e / scale);
+                scales.insert(t.id, scale);
             }
             prev = Some(px);
         }
         let (mut held, mut white, mut n_held, mut n_white) = (0.0, 0.0, 0usize, 0usize);
-        for errs in per.values().filter(|e| e.len() >= frames as usize / 2) {
+        // The held error in pixels (not divided by the oblique scale), by that scale.
+        let mut by_scale = [(0.0, 0usize); 4];
+        for (id, errs) in per.iter().filter(|(_, e)| e.len() >= frames as usize / 2) {
             let mean = errs.iter().sum::<Vector2<f64>>() / errs.len() as f64;
+            let s = scales[id];
+            let bin = &mut by_scale[SCALE_BINS.iter().take_while(|&&b| s >= b).count().min(4) - 1];
+            bin.0 += (mean * s).norm_squared();
+            bin.1 += 1;
             held += mean.norm_squared();
             white += errs.iter().map(|e| (e - mean).norm_squared()).sum::<f64>();
             n_held += 1;
@@ -98,9 +109,14 @@ fn main() {
         // Per axis: two components per landmark.
         let held = (held / (2 * n_held.max(1)) as f64).sqrt();
         let white = (white / (2 * n_white.max(1)) as f64).sqrt();
+        let by_scale: Vec<String> = by_scale
+            .iter()
+            .map(|(sum, n)| format!("{:.3} ({n})", (sum / (2 * (*n).max(1)) as f64).sqrt()))
+            .collect();
         println!(
-            "| {standoff:.2} | {n_held} | {held:.3} | {white:.3} | {:.2} | {wrong} |",
-            held / config.natural.sigma_px
+            "| {standoff:.2} | {n_held} | {held:.3} | {white:.3} | {:.2} | {wrong} | {} |",
+            held / config.natural.sigma_px,
+            by_scale.join(" / ")
         );
     }
 }

@@ -50,6 +50,7 @@ fn main() {
         feed_forward: false,
         repeat: Some(averaged(repeat)),
         survey_lights: None,
+        survey_poses: Default::default(),
     };
     // The fixed part `calibrate rig` fits beside the slope, which the estimator leaves out.
     let with_fixed = RepeatNoise { bias_px: 0.0558, ..configured };

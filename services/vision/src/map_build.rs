@@ -16,7 +16,7 @@ use testbed_scene::body::Body;
 use testbed_scene::camera::Camera;
 use testbed_scene::geometry::Pose;
 use testbed_scene::natural_map::{
-    hamming, Descriptor, NaturalLandmark, Patch, SurveyLight, PATCH_PX,
+    hamming, Descriptor, NaturalLandmark, Patch, PoseCov, SurveyLight, PATCH_PX,
 };
 
 use crate::natural::OrbDetector;
@@ -58,8 +58,8 @@ pub struct MapBuilder {
     /// The surveyed light arm settings (arm, elevation; deg), in the order first seen.
     settings: Vec<(f64, f64)>,
     frames: u32,
-    /// Each added frame's estimated pose, by frame index.
-    poses: Vec<Pose>,
+    /// Each added frame's estimated pose, its covariance and its station, by frame index.
+    poses: Vec<(Pose, PoseCov, u32)>,
     pub counts: CastCounts,
 }
 
@@ -89,11 +89,14 @@ impl MapBuilder {
 
     /// Detect on one frame and cast its keypoints from `estimate` (and `truth`, where exact).
     /// `light`, where the run recorded it: the arm's setting (arm, elevation; deg, as run.csv
-    /// records it) and where it put the LED panel in the body frame.
+    /// records it) and where it put the LED panel in the body frame. `cov`: the estimate's
+    /// covariance, which the patches keep (zero for an exact pose).
+    #[allow(clippy::too_many_arguments)]
     pub fn add_frame(
         &mut self,
         image: &impl ToInputArray,
         estimate: &Pose,
+        cov: &PoseCov,
         truth: Option<&Pose>,
         station: u32,
         light: Option<((f64, f64), &Vector3<f64>)>,
@@ -140,7 +143,7 @@ impl MapBuilder {
             }
         }
         self.frames += 1;
-        self.poses.push(*estimate);
+        self.poses.push((*estimate, *cov, station));
         Ok(())
     }
 
@@ -167,7 +170,9 @@ impl MapBuilder {
     /// [`MapBuilder::finish`], and each landmark's patches: per station that saw it, the mean
     /// of the `PATCH_PX`-square samples centred on its projection in every frame there that
     /// observed it (each from that frame's own estimate; averaging the station's frames takes
-    /// the image noise out of the template, which every later alignment would share).
+    /// the image noise out of the template, which every later alignment would share). A patch
+    /// keeps the pose and covariance of its station's last frame (the most converged), so all
+    /// of a station's patches name one survey view.
     /// `image_of(k)` gives the k-th added frame's pixels again (row-major, the camera's size):
     /// the frames are read a second time rather than held.
     pub fn finish_with_patches<E>(
@@ -180,7 +185,11 @@ impl MapBuilder {
         struct Slot {
             sum: Vec<f64>,
             frames: u32,
-            first: u32,
+            station: u32,
+        }
+        let mut last_of_station: HashMap<u32, usize> = HashMap::new();
+        for (k, (_, _, station)) in self.poses.iter().enumerate() {
+            last_of_station.insert(*station, k);
         }
         let mut slots: Vec<Vec<Slot>> = Vec::with_capacity(kept.len());
         let mut by_frame: HashMap<u32, Vec<(usize, usize)>> = HashMap::new();
@@ -195,12 +204,12 @@ impl MapBuilder {
                 }
             }
             let mut of_landmark = Vec::new();
-            for (si, (_, frames)) in stations.iter().enumerate() {
+            for (si, (station, frames)) in stations.iter().enumerate() {
                 for &f in frames {
                     by_frame.entry(f).or_default().push((li, si));
                 }
-                let first = frames.iter().copied().min().unwrap_or(0);
-                of_landmark.push(Slot { sum: vec![0.0; PATCH_PX * PATCH_PX], frames: 0, first });
+                let sum = vec![0.0; PATCH_PX * PATCH_PX];
+                of_landmark.push(Slot { sum, frames: 0, station: *station });
             }
             slots.push(of_landmark);
         }
@@ -210,7 +219,7 @@ impl MapBuilder {
         for f in frames {
             let pixels = image_of(f)?;
             let image = Gray { pixels: &pixels, width: w, height: h, stride: w };
-            let pose = &self.poses[f as usize];
+            let pose = &self.poses[f as usize].0;
             for &(li, si) in &by_frame[&f] {
                 let x = Vector3::from(kept[li].0.position);
                 let Some(at) = self.camera.project(&pose.to_camera(&x)) else { continue };
@@ -231,7 +240,8 @@ impl MapBuilder {
                     .map(|s| {
                         let n = s.frames as f64;
                         let pixels = s.sum.iter().map(|v| (v / n).round() as u8).collect();
-                        Patch::new(&self.poses[s.first as usize], pixels)
+                        let (pose, cov, _) = &self.poses[last_of_station[&s.station]];
+                        Patch::new(pose, cov, pixels)
                     })
                     .collect();
                 l

@@ -32,7 +32,10 @@ impl Gray<'_> {
     /// of the border.
     pub fn sample(&self, x: f64, y: f64) -> Option<f64> {
         let (x0, y0) = (x.floor(), y.floor());
-        if !(x0 >= 0.0 && y0 >= 0.0 && x0 + 1.0 < self.width as f64 && y0 + 1.0 < self.height as f64)
+        if !(x0 >= 0.0
+            && y0 >= 0.0
+            && x0 + 1.0 < self.width as f64
+            && y0 + 1.0 < self.height as f64)
         {
             return None;
         }
@@ -98,7 +101,8 @@ impl Template {
     /// (current offsets -> patch offsets); `None` when the window reaches past the patch.
     pub fn warp(patch: &Patch, a: &Matrix2<f64>, window_px: u32) -> Option<Template> {
         let half = (window_px / 2) as i32;
-        let image = Gray { pixels: &patch.pixels, width: PATCH_PX, height: PATCH_PX, stride: PATCH_PX };
+        let image =
+            Gray { pixels: &patch.pixels, width: PATCH_PX, height: PATCH_PX, stride: PATCH_PX };
         let c = (PATCH_PX / 2) as f64;
         // One sample beyond the window on every side, for the central differences.
         let reach = (half + 1) as f64;
@@ -207,13 +211,12 @@ pub fn nearest_patch<'a>(
     n: &Vector3<f64>,
     patches: &'a [Patch],
 ) -> Option<(&'a Patch, Matrix2<f64>)> {
-    patches
-        .iter()
-        .filter_map(|p| Some((p, affine(camera, current, &p.camera(), x, n)?)))
-        .min_by(|a, b| {
+    patches.iter().filter_map(|p| Some((p, affine(camera, current, &p.camera(), x, n)?))).min_by(
+        |a, b| {
             let d = |m: &Matrix2<f64>| (m - Matrix2::identity()).norm();
             d(&a.1).total_cmp(&d(&b.1))
-        })
+        },
+    )
 }
 
 /// Where the landmark at `x` (normal `n`) lies in `image`, aligned from `start` with the view
@@ -261,7 +264,11 @@ mod tests {
     fn patch_of(f: impl Fn(f64, f64) -> f64) -> Patch {
         let c = (PATCH_PX / 2) as f64;
         let pixels = image(PATCH_PX, PATCH_PX, |x, y| f(x - c, y - c));
-        Patch::new(&Pose::new(Vector3::zeros(), nalgebra::UnitQuaternion::identity()), pixels)
+        Patch::new(
+            &Pose::new(Vector3::zeros(), nalgebra::UnitQuaternion::identity()),
+            &Default::default(),
+            pixels,
+        )
     }
 
     /// A template of the texture around (0, 0), found in an image where that point lies at
@@ -322,7 +329,8 @@ mod tests {
             .camera,
         );
         // Cameras on the +z axis looking down -z at the origin (body frame).
-        let look = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        let look =
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
         let far = Pose::new(Vector3::new(0.0, 0.0, 0.6), look);
         let near = Pose::new(Vector3::new(0.0, 0.0, 0.3), look);
         let (x, n) = (Vector3::zeros(), Vector3::z());

@@ -11,7 +11,7 @@ use std::path::Path;
 use testbed_config::Config;
 use testbed_scene::body::Body;
 use testbed_scene::camera::Camera;
-use testbed_scene::natural_map::NaturalLandmark;
+use testbed_scene::natural_map::{NaturalLandmark, PoseCov};
 use testbed_scene::rig::Rig;
 
 use testbed_sim::scene;
@@ -64,8 +64,12 @@ fn triangulation_corrects_a_wrong_body_model() {
             );
             renderer.render(&sc, &mut px).unwrap();
             let image = borrow_mono8(&px, w, h).unwrap();
-            cast_only.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32, None).unwrap();
-            triangulated.add_frame(&image, &sc.pose, Some(&sc.pose), st as u32, None).unwrap();
+            cast_only
+                .add_frame(&image, &sc.pose, &PoseCov::default(), Some(&sc.pose), st as u32, None)
+                .unwrap();
+            triangulated
+                .add_frame(&image, &sc.pose, &PoseCov::default(), Some(&sc.pose), st as u32, None)
+                .unwrap();
         }
     }
     let (a, b) = (cast_only.finish(), triangulated.finish());

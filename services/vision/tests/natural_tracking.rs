@@ -16,7 +16,7 @@ use testbed_config::Light;
 use testbed_estimator::mekf::Mekf;
 use testbed_scene::body::Body;
 use testbed_scene::camera::Camera;
-use testbed_scene::natural_map::{ByLight, NaturalMap, Provenance};
+use testbed_scene::natural_map::{ByLight, NaturalMap, PoseCov, Provenance};
 use testbed_scene::rig::Rig;
 
 use testbed_sim::render::Renderer;
@@ -67,6 +67,7 @@ fn tracks_land_on_their_landmarks_at_every_range() {
     let ranges = [0.6, 0.4, 0.25];
 
     let mut builder = MapBuilder::new(&config.natural, body.clone(), camera.clone()).unwrap();
+    let mut survey = Vec::new();
     for (st, d) in ranges.iter().enumerate() {
         for f in 0..2 {
             let sc = scene::scene(
@@ -82,14 +83,19 @@ fn tracks_land_on_their_landmarks_at_every_range() {
                 .add_frame(
                     &borrow_mono8(&px, w, h).unwrap(),
                     &sc.pose,
+                    &PoseCov::default(),
                     Some(&sc.pose),
                     st as u32,
                     None,
                 )
                 .unwrap();
+            survey.push(px.clone());
         }
     }
-    let map = NaturalMap { provenance: rendered(&config, 6), landmarks: builder.finish() };
+    // With each landmark's patches, read from the survey's frames again.
+    let landmarks = builder.finish_with_patches(|k| Ok::<_, ()>(survey[k as usize].clone()));
+    let map = NaturalMap { provenance: rendered(&config, 6), landmarks: landmarks.unwrap() };
+    assert!(map.landmarks.iter().all(|l| !l.patches.is_empty() && l.patches.len() <= 3));
     assert!(map.landmarks.len() > 300, "{} landmarks", map.landmarks.len());
     let positions = map.landmark_map();
 
@@ -132,16 +138,17 @@ fn tracks_land_on_their_landmarks_at_every_range() {
                 "{d} m, frame {f}: {n} tracks, RMS {rms:.3} px at the true pose, {wrong} wrong"
             );
             assert!(n >= 150, "{d} m: {n} tracks");
-            // On the surface (px x depth / f; the body's near side is 0.08 m in front of its
-            // centre) the offset is about the same at every range. On the bare ellipsoid:
-            // 0.21 mm at 0.6 m (0.49 px), 0.20 mm at 0.25 m (1.38 px). With the relief
-            // (shipped): 0.31 mm at 0.6 m (0.71 px), 0.19 at 0.4 m, 0.25 at 0.25 m (1.72 px),
-            // since a rim's or a shadow's edge is no fixed point of the surface: where ORB
-            // puts it moves with the viewpoint and the scale it is seen at.
-            let on_surface_mm = rms * (d - 0.08) / camera.fx * 1e3;
+            // Each landmark where its patch aligns (`natural.direct`), from a prior the true
+            // pose or (a range's first frame) a PnP on the keypoints: with keypoints, 0.49 px
+            // RMS at 0.6 m on the bare ellipsoid and 0.71 to 1.72 px with the relief (a rim's
+            // or a shadow's edge is no fixed point of the surface: where ORB puts it moves with
+            // the viewpoint and the scale it is seen at).
+            assert!(rms < 0.1, "{d} m: tracks {rms:.3} px RMS from their landmarks");
             assert!(
-                on_surface_mm < 0.35,
-                "{d} m: tracks {rms:.3} px ({on_surface_mm:.3} mm) RMS from their landmarks"
+                report.unrefined < n as u32 / 4,
+                "{d} m: {} of {} associated did not align",
+                report.unrefined,
+                n as u32 + report.unrefined
             );
             assert!(
                 (wrong as f64) < 0.02 * n as f64,
@@ -180,9 +187,13 @@ fn a_survey_keeps_its_lights_apart_and_a_frame_uses_its_own() {
                 let image = borrow_mono8(&px, w, h).unwrap();
                 let st = st as u32;
                 let light = Some((setting, &at(l)));
-                apart.add_frame(&image, &sc.pose, Some(&sc.pose), st, light).unwrap();
+                apart
+                    .add_frame(&image, &sc.pose, &PoseCov::default(), Some(&sc.pose), st, light)
+                    .unwrap();
                 if l == &lights[1] {
-                    alone.add_frame(&image, &sc.pose, Some(&sc.pose), st, None).unwrap();
+                    alone
+                        .add_frame(&image, &sc.pose, &PoseCov::default(), Some(&sc.pose), st, None)
+                        .unwrap();
                 }
             }
         }
