@@ -220,13 +220,15 @@ natural:                    # natural features (run.mode: natural, or run --mode
   shared_px: 0.0            # an image shift all of a frame's landmarks share, per axis, on top of sigma_px (0: off)
   direct: { enabled: true, window_px: 13, max_shift_px: 3.0, min_ncc: 0.8 }   # locate each associated landmark by
                             # aligning its surveyed patch (warped to the prior's view) to the frame; off: at its keypoint
-  # Of sigma_px, white_px is new every frame (KLT carries a track between frames at rest to
-  # 0.01 px: natural_repeat_probe) and the rest an offset from the map point held for the
-  # station; another light than the one a landmark was surveyed under adds light_px_per_deg
-  # per degree between the two, held too (the relief's features move with the light:
-  # light_shift_probe). Examples in services/vision/examples, output in BENCHMARKS.md. Off:
-  # every frame independent.
-  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.07 }
+  # Of sigma_px, white_px is new every frame (natural_repeat_probe: 0.01 px at rest) and the rest
+  # an offset from the map point held for the station. Off the survey, held too and per
+  # landmark: light_px_per_deg per degree between the frame's light and the one the landmark was
+  # surveyed under (the relief's shading moves what aligns), view_px_per_deg per degree between
+  # its view and the nearest survey view (the relief is not the plane a patch is warped by).
+  # Both are effective values: what they move, neighbouring landmarks share, so they are sized
+  # to make runs turned 3 to 10 deg and lit 5 deg off consistent (BENCHMARKS.md, "Natural path").
+  # Off: every frame independent.
+  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.12, view_px_per_deg: 0.2 }
   max_tracks: 800           # at most MAX_OBSERVATIONS (1024), an observation batch
   redetect_below: 400
   marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads

@@ -747,6 +747,7 @@ impl NaturalConfig {
         let rn = &self.repeat_noise;
         v.at("repeat_noise", |v| {
             v.nonnegative("light_px_per_deg", rn.light_px_per_deg);
+            v.nonnegative("view_px_per_deg", rn.view_px_per_deg);
             if !(0.0..self.sigma_px).contains(&rn.white_px) {
                 v.push(
                     "white_px",

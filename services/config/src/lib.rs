@@ -813,13 +813,21 @@ pub struct NaturalRepeatConfig {
     pub enabled: bool,
     pub white_px: f64,
     pub light_px_per_deg: f64,
+    /// Per degree between a landmark's view and its nearest survey view (held too).
+    #[serde(default)]
+    pub view_px_per_deg: f64,
 }
 
 impl Default for NaturalRepeatConfig {
     /// Off; the values measured on rendered frames (BENCHMARKS.md, `natural_repeat_probe`,
     /// `light_shift_probe`).
     fn default() -> Self {
-        NaturalRepeatConfig { enabled: false, white_px: 0.01, light_px_per_deg: 0.07 }
+        NaturalRepeatConfig {
+            enabled: false,
+            white_px: 0.01,
+            light_px_per_deg: 0.07,
+            view_px_per_deg: 0.0,
+        }
     }
 }
 

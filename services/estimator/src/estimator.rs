@@ -135,6 +135,19 @@ impl SurveyPoses {
             .map(|(_, cov)| cov)
     }
 
+    /// The angle at `x` (deg) between the camera at `camera` and the nearest survey camera
+    /// (0 without survey poses).
+    pub fn view_angle_deg(&self, x: &Vector3<f64>, camera: &Vector3<f64>) -> f64 {
+        let to = (camera - x).normalize();
+        self.0
+            .iter()
+            .map(|(v, _)| to.dot(&(v.p - x).normalize()).clamp(-1.0, 1.0).acos())
+            .fold(f64::INFINITY, f64::min)
+            .to_degrees()
+            .min(180.0)
+            * (!self.0.is_empty()) as u8 as f64
+    }
+
     /// `belief` with the nearest view's covariance added to its position and attitude blocks.
     pub fn consider(&self, mut belief: Belief) -> Belief {
         if let Some(c) = self.nearest(&belief.state.p) {
@@ -169,6 +182,10 @@ pub struct RepeatNoise {
     pub bias_px_per_m: f64,
     pub bias_px: f64,
     pub light_px_per_deg: f64,
+    /// Per degree between the landmark's view from the camera and the nearest survey view's:
+    /// the relief in an aligned patch is not the plane it is warped by, and what the view
+    /// changes, neighbouring landmarks share.
+    pub view_px_per_deg: f64,
     pub oblique_bias: bool,
     /// Fiducial corners: the part of the held bias a marker's four corners share (RMS ratio,
     /// 0.5 when independent); `None`: every landmark's bias is its own.
@@ -183,6 +200,7 @@ impl RepeatNoise {
             bias_px_per_m: c.bias_px_per_m,
             bias_px: 0.0,
             light_px_per_deg: 0.0,
+            view_px_per_deg: 0.0,
             oblique_bias: false,
             marker_shared: Some(c.marker_shared),
         })
@@ -197,24 +215,38 @@ impl RepeatNoise {
             bias_px_per_m: 0.0,
             bias_px: (c.sigma_px.powi(2) - r.white_px.powi(2)).max(0.0).sqrt(),
             light_px_per_deg: r.light_px_per_deg,
+            view_px_per_deg: r.view_px_per_deg,
             oblique_bias: true,
             marker_shared: None,
         })
     }
 
     /// The bias of a landmark `depth_m` away (face-on where `oblique_bias`), on a frame whose
-    /// light is `light_deg` from the survey's.
-    pub fn bias(&self, depth_m: f64, light_deg: f64) -> f64 {
-        let parts = [self.bias_px_per_m * depth_m, self.bias_px, self.light_px_per_deg * light_deg];
+    /// light is `off.light_deg` from the survey's, seen `off.view_deg` from its survey view.
+    pub fn bias(&self, depth_m: f64, off: OffSurvey) -> f64 {
+        let parts = [
+            self.bias_px_per_m * depth_m,
+            self.bias_px,
+            self.light_px_per_deg * off.light_deg,
+            self.view_px_per_deg * off.view_deg,
+        ];
         parts.iter().map(|p| p * p).sum::<f64>().sqrt()
     }
 
     /// The held bias and the white noise (1-sigma per axis, px) of a landmark `depth_m` away
     /// seen with the measurement's oblique scale `scale` (1 face-on).
-    pub fn seen(&self, scale: f64, depth_m: f64, light_deg: f64) -> (f64, f64) {
+    pub fn seen(&self, scale: f64, depth_m: f64, off: OffSurvey) -> (f64, f64) {
         let oblique = if self.oblique_bias { scale } else { 1.0 };
-        (oblique * self.bias(depth_m, light_deg), scale * self.white_px)
+        (oblique * self.bias(depth_m, off), scale * self.white_px)
     }
+}
+
+/// How far a natural landmark's frame is from its survey (deg): its light from the light it
+/// was surveyed under, its view from the nearest survey view. Zero for fiducials.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct OffSurvey {
+    pub light_deg: f64,
+    pub view_deg: f64,
 }
 
 /// The 1-sigma to give the `k`-th observation (k >= 1) at one station of a landmark whose
@@ -361,8 +393,11 @@ impl Estimator {
                     let scale = meas.sigma_px / m.params.sigma_pixel;
                     let k = seen.entry(id).or_insert(0);
                     *k += 1;
-                    let light_deg = lights.map_or(0.0, |(s, at)| s.angle_deg(&at, id));
-                    let (bias, white) = r.seen(scale, depth, light_deg);
+                    let off = OffSurvey {
+                        light_deg: lights.map_or(0.0, |(s, at)| s.angle_deg(&at, id)),
+                        view_deg: m.survey_poses.view_angle_deg(&l.position, &c),
+                    };
+                    let (bias, white) = r.seen(scale, depth, off);
                     let bias = bias.hypot(map_px);
                     match r.marker_shared {
                         Some(shared) => {
@@ -492,11 +527,13 @@ mod tests {
             bias_px_per_m: 0.2,
             bias_px: 0.0,
             light_px_per_deg: 0.0,
+            view_px_per_deg: 0.0,
             oblique_bias: false,
             marker_shared: None,
         };
         // Frame 1: bias and white together.
-        let sigma = |k: u32, depth: f64| repeat_sigma(k, r.bias(depth, 0.0), r.white_px);
+        let sigma =
+            |k: u32, depth: f64| repeat_sigma(k, r.bias(depth, OffSurvey::default()), r.white_px);
         assert!((sigma(1, 0.5) - (0.01f64 + 0.09).sqrt()).abs() < 1e-12);
         // The information of k frames adds up to that of their mean: 1 / (b^2 + w^2 / k).
         for k in [2u32, 5, 20] {
@@ -508,14 +545,22 @@ mod tests {
         assert!((sigma(1, 1.0) - (0.04f64 + 0.09).sqrt()).abs() < 1e-12);
         // Without a bias, frames are independent: each keeps the white sigma.
         assert!((repeat_sigma(7, 0.0, 0.3) - 0.3).abs() < 1e-12);
-        // The parts of the bias add in quadrature: depth, a fixed offset, the light's angle.
-        let n = RepeatNoise { bias_px: 0.4, light_px_per_deg: 0.05, ..r };
-        assert!((n.bias(0.5, 20.0) - (0.01f64 + 0.16 + 1.0).sqrt()).abs() < 1e-12);
+        // The parts of the bias add in quadrature: depth, a fixed offset, the light's angle,
+        // the view's.
+        let n = RepeatNoise { bias_px: 0.4, light_px_per_deg: 0.05, view_px_per_deg: 0.1, ..r };
+        let off = OffSurvey { light_deg: 20.0, view_deg: 3.0 };
+        assert!((n.bias(0.5, off) - (0.01f64 + 0.16 + 1.0 + 0.09).sqrt()).abs() < 1e-12);
         // Seen at 60 deg (oblique scale 2): the white noise doubles; a corner's held bias does
         // not, a natural feature's (`oblique_bias`) does.
-        assert_eq!(r.seen(2.0, 0.5, 0.0), (r.bias(0.5, 0.0), 0.6));
+        assert_eq!(
+            r.seen(2.0, 0.5, OffSurvey::default()),
+            (r.bias(0.5, OffSurvey::default()), 0.6)
+        );
         let natural = RepeatNoise { oblique_bias: true, ..r };
-        assert_eq!(natural.seen(2.0, 0.5, 0.0), (2.0 * r.bias(0.5, 0.0), 0.6));
+        assert_eq!(
+            natural.seen(2.0, 0.5, OffSurvey::default()),
+            (2.0 * r.bias(0.5, OffSurvey::default()), 0.6)
+        );
         // A marker whose corners share half their bias (RMS) is four independent corners.
         for k in [1u32, 3] {
             let m = marker_noise(7, k, 0.1, 0.5, 0.3);
@@ -586,7 +631,7 @@ mod tests {
         natural.repeat_noise.enabled = true;
         let repeat = RepeatNoise::natural(&natural).unwrap();
         // A first observation keeps natural.sigma_px: white and held parts together.
-        let first = repeat_sigma(1, repeat.bias(0.3, 0.0), repeat.white_px);
+        let first = repeat_sigma(1, repeat.bias(0.3, OffSurvey::default()), repeat.white_px);
         assert!((first - natural.sigma_px).abs() < 1e-12);
         let d = config.light.distance_m;
         let arm_40_el_30 =

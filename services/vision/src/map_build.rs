@@ -169,10 +169,10 @@ impl MapBuilder {
 
     /// [`MapBuilder::finish`], and each landmark's patches: per station that saw it, the mean
     /// of the `PATCH_PX`-square samples centred on its projection in every frame there that
-    /// observed it (each from that frame's own estimate; averaging the station's frames takes
-    /// the image noise out of the template, which every later alignment would share). A patch
-    /// keeps the pose and covariance of its station's last frame (the most converged), so all
-    /// of a station's patches name one survey view.
+    /// observed it (averaging the station's frames takes the image noise out of the template,
+    /// which every later alignment would share), each sampled from the station's last frame's
+    /// estimate (the most converged), whose pose and covariance the patch keeps: all of a
+    /// station's patches name one survey view.
     /// `image_of(k)` gives the k-th added frame's pixels again (row-major, the camera's size):
     /// the frames are read a second time rather than held.
     pub fn finish_with_patches<E>(
@@ -219,8 +219,11 @@ impl MapBuilder {
         for f in frames {
             let pixels = image_of(f)?;
             let image = Gray { pixels: &pixels, width: w, height: h, stride: w };
-            let pose = &self.poses[f as usize].0;
             for &(li, si) in &by_frame[&f] {
+                // Sampled where the station's reference pose projects it: the stage is at rest
+                // through a station's frames, so the landmark is at the same pixel in each,
+                // and an earlier, less converged estimate would blur the patch off its centre.
+                let pose = &self.poses[last_of_station[&slots[li][si].station]].0;
                 let x = Vector3::from(kept[li].0.position);
                 let Some(at) = self.camera.project(&pose.to_camera(&x)) else { continue };
                 if let Some(samples) = sample_patch(&image, &at) {
