@@ -673,6 +673,16 @@ mod tests {
         let survey = SurveyPoses(vec![(a, cov(1e-4)), (b, cov(3e-4))]);
         assert_eq!(survey.nearest(&(a.p + Vector3::new(0.0, 0.0, 0.01))), Some(&cov(1e-4)));
         assert_eq!(survey.nearest(&b.p), Some(&cov(3e-4)));
+        // Seen from a survey view, a point is 0 deg off it; from that view turned by 5 deg
+        // about the point, 5 deg.
+        let x = Vector3::new(0.0, 0.0, 0.01);
+        assert!(survey.view_angle_deg(&x, &a.p) < 1e-6);
+        let turned =
+            x + nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 5f64.to_radians())
+                * (a.p - x);
+        let off = survey.view_angle_deg(&x, &turned);
+        assert!((off - 5.0).abs() < 1e-9 || (off < 5.0 && off > 4.0), "{off}");
+        assert_eq!(SurveyPoses::default().view_angle_deg(&x, &turned), 0.0);
 
         let (_, p0) = Mekf::configured_prior(&config.estimator.initial, &a);
         let start = Belief { state: State { p: a.p, v: Vector3::zeros(), q: a.q }, cov: p0 };
