@@ -790,7 +790,7 @@ impl NaturalConfig {
         v.at("direct", |v| {
             // The patch (testbed_scene::natural_map::PATCH_PX, 25) must hold the window warped
             // to 1.5 times its scale.
-            if !(5..=13).contains(&d.window_px) || d.window_px % 2 == 0 {
+            if !(5..=13).contains(&d.window_px) || d.window_px.is_multiple_of(2) {
                 v.push("window_px", d.window_px, "must be odd, 5 to 13");
             }
             v.range("max_shift_px", d.max_shift_px, 0.1, 20.0);

@@ -289,7 +289,8 @@ impl NaturalMap {
                 if !cov.clone().all(|x| x.is_finite()) || !diagonal {
                     return Err(bad(id, format!("patch {k}: camera covariance {:?} {:?} is not finite or has a negative variance", patch.cov_p, patch.cov_th)));
                 }
-                if !patch.camera_p.iter().all(|x| x.is_finite()) || !((q - 1.0).abs() <= 1e-6) {
+                let unit = (q - 1.0).abs() <= 1e-6; // false for NaN too
+                if !patch.camera_p.iter().all(|x| x.is_finite()) || !unit {
                     return Err(bad(id, format!("patch {k}: camera pose {:?} {:?} is not finite or not a unit quaternion", patch.camera_p, patch.camera_q)));
                 }
             }
@@ -541,6 +542,28 @@ mod tests {
         m.write(&path).unwrap();
         let e = NaturalMap::read(&path).unwrap_err().to_string();
         assert!(e.contains("landmark 2: normal"), "{e}");
+        // Patches: their size, their pose, their covariance; one that is whole round-trips.
+        let pose = Pose::new(Vector3::new(0.0, 0.0, 0.5), UnitQuaternion::identity());
+        let cov = PoseCov { p: Matrix3::identity() * 1e-8, th: Matrix3::identity() * 1e-9 };
+        let whole = Patch::new(&pose, &cov, vec![7; PATCH_PX * PATCH_PX]);
+        let mut m = map();
+        m.landmarks[0].patches.push(whole.clone());
+        m.write(&path).unwrap();
+        let back = NaturalMap::read(&path).unwrap();
+        assert_eq!(back.landmarks[0].patches, vec![whole.clone()]);
+        assert_eq!(back.survey_views(), vec![(pose, cov)]);
+        let broken = [
+            Patch { pixels: vec![7; 24 * 24], ..whole.clone() },
+            Patch { camera_q: [0.9, 0.0, 0.0, 0.0], ..whole.clone() },
+            Patch { cov_th: [-1e-9, 0.0, 0.0, 1e-9, 0.0, 1e-9], ..whole.clone() },
+        ];
+        for (patch, what) in broken.into_iter().zip(["pixels", "unit quaternion", "negative"]) {
+            let mut m = map();
+            m.landmarks[1].patches = vec![whole.clone(), patch];
+            m.write(&path).unwrap();
+            let e = NaturalMap::read(&path).unwrap_err().to_string();
+            assert!(e.contains("landmark 1: patch 1") && e.contains(what), "{e}");
+        }
     }
 
     #[test]
