@@ -3,6 +3,8 @@
 //! forward-backward check. Association to the map is pure and lives in
 //! `testbed_estimator::association`.
 
+use std::collections::HashMap;
+
 use nalgebra::Vector2;
 use opencv::core::{
     KeyPoint, Mat, Point2f, Ptr, Size, TermCriteria, TermCriteria_Type, ToInputArray, Vector,
@@ -25,7 +27,7 @@ use testbed_scene::lighting::Shadows;
 use testbed_scene::map_coverage::{self, Survey};
 use testbed_scene::natural_map::{ByLight, Descriptor, NaturalMap, Patch};
 
-use crate::patch::{self, Gray};
+use crate::patch::{self, Gray, Template};
 use crate::{Prior, VisionError};
 
 pub struct OrbDetector {
@@ -320,6 +322,9 @@ pub struct NaturalTracker {
     descriptors: Vec<Descriptor>,
     /// Each landmark's surveyed patches, by id (`natural.direct`).
     patches: Vec<Vec<Patch>>,
+    /// The patches warped into this station's view, by id: at rest the view does not move, so
+    /// a landmark's template is warped once a station.
+    templates: HashMap<u32, Option<Template>>,
     orb: OrbDetector,
     klt: Klt,
     tracks: Vec<Track>,
@@ -347,6 +352,7 @@ impl NaturalTracker {
             map: ByLight::new(map),
             descriptors: map.landmarks.iter().map(|l| l.descriptor).collect(),
             patches: map.landmarks.iter().map(|l| l.patches.clone()).collect(),
+            templates: HashMap::new(),
             orb: OrbDetector::new(&config.natural)?,
             klt: Klt::new(&config.natural)?,
             tracks: Vec::new(),
@@ -368,6 +374,7 @@ impl NaturalTracker {
     /// Drop every track (a frame that is not associated: the next one starts afresh).
     pub fn reset(&mut self) {
         self.tracks.clear();
+        self.templates.clear();
     }
 
     pub fn tracks(&self) -> &[Track] {
@@ -436,7 +443,10 @@ impl NaturalTracker {
                     true
                 });
             }
-            _ => self.tracks.clear(),
+            _ => {
+                self.tracks.clear();
+                self.templates.clear();
+            }
         }
         report.lost = (before - self.tracks.len()) as u32;
         report.searched = before as u32;
@@ -495,7 +505,8 @@ impl NaturalTracker {
     }
 
     /// Move each track to where its landmark's nearest surveyed patch, warped into the view
-    /// from `view`, aligns ([`patch::locate`]), and drop those that do not align. A landmark
+    /// from `view` (once a station), aligns ([`patch::align`]), and drop those that do not
+    /// align or correlate below `min_ncc`. A landmark
     /// without patches keeps its keypoint. Returns how many of the first `carried` tracks
     /// (those KLT carried) were dropped.
     fn align<I: ToInputArray>(
@@ -512,7 +523,7 @@ impl NaturalTracker {
             height: mat.rows() as usize,
             stride: mat.step1(0)?,
         };
-        let (all, patches) = (self.map.all(), &self.patches);
+        let (all, patches, templates) = (self.map.all(), &self.patches, &mut self.templates);
         let (camera, c) = (&self.camera, &self.config.direct);
         let (mut k, mut carried_dropped) = (0, 0);
         self.tracks.retain_mut(|t| {
@@ -527,7 +538,12 @@ impl NaturalTracker {
             if of.is_empty() {
                 return true;
             }
-            match patch::locate(&image, camera, view, &l.position, &l.normal, of, &t.pixel, c) {
+            let template = templates.entry(t.id).or_insert_with(|| {
+                let (patch, a) = patch::nearest_patch(camera, view, &l.position, &l.normal, of)?;
+                Template::warp(patch, &a, c.window_px)
+            });
+            let aligned = template.as_ref().and_then(|tp| patch::align(&image, tp, &t.pixel, c));
+            match aligned.filter(|a| a.ncc >= c.min_ncc) {
                 Some(a) => {
                     t.pixel = a.pixel;
                     true

@@ -48,6 +48,40 @@ impl Gray<'_> {
     }
 }
 
+impl Gray<'_> {
+    /// The bilinear samples of the square window of half-side `half` around (x, y), row-major,
+    /// into `out`; `None` when it reaches within a pixel of the border. Every sample of the
+    /// window shares one fractional offset, so the weights are computed once.
+    pub fn window(&self, x: f64, y: f64, half: i32, out: &mut [f64]) -> Option<()> {
+        let (x0, y0) = ((x - half as f64).floor(), (y - half as f64).floor());
+        let side = (2 * half + 1) as usize;
+        let fits = x0 >= 0.0
+            && y0 >= 0.0
+            && x0 as usize + side < self.width
+            && y0 as usize + side < self.height;
+        if !fits || out.len() != side * side {
+            return None;
+        }
+        let (fx, fy) = (x - half as f64 - x0, y - half as f64 - y0);
+        let w = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+        let s = self.stride;
+        for (r, row) in out.chunks_exact_mut(side).enumerate() {
+            let start = (y0 as usize + r) * s + x0 as usize;
+            let (top, bottom) = (
+                &self.pixels[start..start + side + 1],
+                &self.pixels[start + s..start + s + side + 1],
+            );
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = w[0] * top[c] as f64
+                    + w[1] * top[c + 1] as f64
+                    + w[2] * bottom[c] as f64
+                    + w[3] * bottom[c + 1] as f64;
+            }
+        }
+        Some(())
+    }
+}
+
 /// The `PATCH_PX` x `PATCH_PX` samples of `image` centred on `centre` (row-major); `None` when
 /// part of it falls off the image.
 pub fn sample_patch(image: &Gray, centre: &Vector2<f64>) -> Option<Vec<f64>> {
@@ -158,19 +192,13 @@ pub fn align(
     for _ in 0..MAX_ITERATIONS {
         let mut jtj = Matrix4::zeros();
         let mut jtr = Vector4::zeros();
-        let mut k = 0;
-        for dy in -h..=h {
-            for dx in -h..=h {
-                let v = image.sample(u.x + dx as f64, u.y + dy as f64)?;
-                seen[k] = v;
-                let t = template.values[k];
-                let g = template.gradients[k] * gain;
-                let r = v - gain * t - offset;
-                let j = Vector4::new(g.x, g.y, -t, -1.0);
-                jtj += j * j.transpose();
-                jtr += j * r;
-                k += 1;
-            }
+        image.window(u.x, u.y, h, &mut seen)?;
+        for ((&v, &t), g) in seen.iter().zip(&template.values).zip(&template.gradients) {
+            let g = g * gain;
+            let r = v - gain * t - offset;
+            let j = Vector4::new(g.x, g.y, -t, -1.0);
+            jtj += j * j.transpose();
+            jtr += j * r;
         }
         let step = -jtj.cholesky()?.solve(&jtr);
         u += Vector2::new(step[0], step[1]);
@@ -217,25 +245,6 @@ pub fn nearest_patch<'a>(
             d(&a.1).total_cmp(&d(&b.1))
         },
     )
-}
-
-/// Where the landmark at `x` (normal `n`) lies in `image`, aligned from `start` with the view
-/// from `current` (the prior pose) warping its nearest patch; `None` when no patch can be
-/// warped into the window, the alignment fails, or it matches worse than `min_ncc`.
-#[allow(clippy::too_many_arguments)]
-pub fn locate(
-    image: &Gray,
-    camera: &Camera,
-    current: &Pose,
-    x: &Vector3<f64>,
-    n: &Vector3<f64>,
-    patches: &[Patch],
-    start: &Vector2<f64>,
-    c: &DirectAlignConfig,
-) -> Option<Aligned> {
-    let (patch, a) = nearest_patch(camera, current, x, n, patches)?;
-    let template = Template::warp(patch, &a, c.window_px)?;
-    align(image, &template, start, c).filter(|r| r.ncc >= c.min_ncc)
 }
 
 #[cfg(test)]
@@ -305,6 +314,23 @@ mod tests {
         let plain = Template::warp(&patch, &Matrix2::identity(), 13).unwrap();
         let worse = align(&gray, &plain, &start, &config());
         assert!(worse.is_none_or(|w| w.ncc < r.ncc - 0.05), "{worse:?} vs {r:?}");
+    }
+
+    /// A window sampled at once is the pixel-by-pixel interpolation, and stops at the border.
+    #[test]
+    fn a_window_is_its_samples() {
+        let pixels = image(40, 30, texture);
+        let gray = Gray { pixels: &pixels, width: 40, height: 30, stride: 40 };
+        let mut out = vec![0.0; 49];
+        gray.window(20.37, 11.81, 3, &mut out).unwrap();
+        for (k, v) in out.iter().enumerate() {
+            let (dx, dy) = ((k % 7) as f64 - 3.0, (k / 7) as f64 - 3.0);
+            let one = gray.sample(20.37 + dx, 11.81 + dy).unwrap();
+            assert!((v - one).abs() < 1e-9, "{k}: {v} {one}");
+        }
+        assert!(gray.window(36.5, 11.0, 3, &mut out).is_none());
+        assert!(gray.window(3.0, 11.0, 3, &mut out).is_some());
+        assert!(gray.window(2.9, 11.0, 3, &mut out).is_none());
     }
 
     /// A flat window fixes no shift; a window past the patch is refused.
