@@ -638,7 +638,7 @@ mod tests {
             Light { level: 1.0, arm_rad: 40f64.to_radians(), elevation_rad: 30f64.to_radians() };
         let at = rig.light_position_body(&arm_40_el_30, d, 0.0);
         let ids = model.map.iter().map(|l| l.id as usize + 1).max().unwrap();
-        let lights = SurveyLights::new(vec![Some(at); ids], rig.clone(), d);
+        let lights = SurveyLights::new(vec![vec![at]; ids], rig.clone(), d);
         let model = Model { repeat: Some(repeat), survey_lights: lights, ..model };
         let under = |arm: f64, el: f64, frames: u64| {
             let light =

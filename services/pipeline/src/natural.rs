@@ -74,7 +74,18 @@ impl Detection {
                 let of_landmark = map
                     .landmarks
                     .iter()
-                    .map(|l| l.survey_light.map(|s| Vector3::from(s.direction)))
+                    .map(|l| {
+                        // Each survey view's light where the patches keep it, else the mean.
+                        let views: Vec<_> = l.patches.iter().filter_map(|p| p.light).collect();
+                        match views.is_empty() {
+                            true => l
+                                .survey_light
+                                .map(|s| Vector3::from(s.direction))
+                                .into_iter()
+                                .collect(),
+                            false => views.into_iter().map(Vector3::from).collect(),
+                        }
+                    })
                     .collect();
                 let lights = SurveyLights::new(of_landmark, rig, config.light.distance_m);
                 let poses = SurveyPoses(map.survey_views());

@@ -63,29 +63,31 @@ impl Survey {
     }
 }
 
-/// The light each natural landmark was surveyed under (as the map records it: a direction
-/// from the body's centre, body frame), against which a frame's light is measured: the
-/// estimator's light term grows with the angle between the two (the same arm at another
-/// turntable angle can light the body as the survey did).
+/// The lights each natural landmark was surveyed under (as the map records them: directions
+/// from the body's centre, body frame; one per survey view with a patch of it), against which
+/// a frame's light is measured: the estimator's light term grows with the angle to the nearest
+/// of them (the same arm at another turntable angle can light the body as the survey did).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SurveyLights {
     rig: Rig,
     distance_m: f64,
-    /// By landmark id; `None` where the survey did not record the light.
-    of_landmark: Vec<Option<Vector3<f64>>>,
+    /// By landmark id; empty where the survey did not record the light.
+    of_landmark: Vec<Vec<Vector3<f64>>>,
 }
 
 impl SurveyLights {
     /// `None` when no landmark's light was recorded. A frame's light is placed with the run's
     /// rig geometry and light distance: one rig surveys and runs.
     pub fn new(
-        of_landmark: Vec<Option<Vector3<f64>>>,
+        of_landmark: Vec<Vec<Vector3<f64>>>,
         rig: Rig,
         distance_m: f64,
     ) -> Option<SurveyLights> {
-        let of_landmark: Vec<_> =
-            of_landmark.into_iter().map(|d| d.map(|d| d.normalize())).collect();
-        of_landmark.iter().any(Option::is_some).then_some(SurveyLights {
+        let of_landmark: Vec<Vec<_>> = of_landmark
+            .into_iter()
+            .map(|ds| ds.into_iter().map(|d| d.normalize()).collect())
+            .collect();
+        of_landmark.iter().any(|ds| !ds.is_empty()).then_some(SurveyLights {
             rig,
             distance_m,
             of_landmark,
@@ -97,11 +99,12 @@ impl SurveyLights {
         self.rig.light_position_body(light, self.distance_m, turntable_rad)
     }
 
-    /// The angle (deg) between a frame's light (`frame_light`) and landmark `id`'s survey
-    /// light, seen from the body's centre; 0 where that light is not known.
+    /// The angle (deg) between a frame's light (`frame_light`) and the nearest of landmark
+    /// `id`'s survey lights, seen from the body's centre; 0 where none is known.
     pub fn angle_deg(&self, frame_light: &Vector3<f64>, id: u32) -> f64 {
-        match self.of_landmark.get(id as usize).copied().flatten() {
-            Some(s) => angle(frame_light, &s).to_degrees(),
+        let lights = self.of_landmark.get(id as usize).map_or(&[][..], Vec::as_slice);
+        match lights.iter().map(|s| angle(frame_light, s)).reduce(f64::min) {
+            Some(a) => a.to_degrees(),
             None => 0.0,
         }
     }
@@ -265,7 +268,7 @@ mod tests {
         let d = config.light.distance_m;
         let at = |l: &Light, t: f64| rig.light_position_body(l, d, t.to_radians());
         let surveyed =
-            vec![Some(at(&light(40.0, 30.0), 0.0)), Some(at(&light(40.0, 30.0), 90.0)), None];
+            vec![vec![at(&light(40.0, 30.0), 0.0)], vec![at(&light(40.0, 30.0), 90.0)], vec![]];
         let lights = SurveyLights::new(surveyed, rig.clone(), d).unwrap();
         let frame = |arm: f64, el: f64, t: f64| lights.frame_light(&light(arm, el), t.to_radians());
         // Under its own light: 0, whatever the level.
@@ -282,6 +285,10 @@ mod tests {
         assert!(near < 10.0 && far > 60.0, "{near} {far}");
         assert_eq!(lights.angle_deg(&round, 2), 0.0);
         assert_eq!(lights.angle_deg(&round, 7), 0.0);
-        assert_eq!(SurveyLights::new(vec![None, None], rig, 1.0), None);
+        // A landmark surveyed under both is as near the frame as the nearer of the two.
+        let both = vec![vec![at(&light(40.0, 30.0), 0.0), at(&light(40.0, 30.0), 90.0)]];
+        let both = SurveyLights::new(both, rig.clone(), d).unwrap();
+        assert!((both.angle_deg(&round, 0) - near).abs() < 1e-9);
+        assert_eq!(SurveyLights::new(vec![vec![], vec![]], rig, 1.0), None);
     }
 }

@@ -79,6 +79,9 @@ pub struct Patch {
     /// patch places shares that pose's error, and a natural estimate at this view repeats it.
     pub cov_p: [f64; 6],
     pub cov_th: [f64; 6],
+    /// Where the LED panel was in that view as the body saw it (unit direction from the body's
+    /// centre, body frame); `None` when the survey's run did not record its light.
+    pub light: Option<[f64; 3]>,
     pub pixels: Vec<u8>,
 }
 
@@ -113,13 +116,19 @@ impl Patch {
         PoseCov { p: sym(&self.cov_p), th: sym(&self.cov_th) }
     }
 
-    pub fn new(camera: &Pose, cov: &PoseCov, pixels: Vec<u8>) -> Patch {
+    pub fn new(
+        camera: &Pose,
+        cov: &PoseCov,
+        light: Option<&Vector3<f64>>,
+        pixels: Vec<u8>,
+    ) -> Patch {
         let q = camera.q.quaternion();
         Patch {
             camera_p: camera.p.into(),
             camera_q: [q.w, q.i, q.j, q.k],
             cov_p: upper(&cov.p),
             cov_th: upper(&cov.th),
+            light: light.map(|d| d.normalize().into()),
             pixels,
         }
     }
@@ -290,6 +299,13 @@ impl NaturalMap {
                     return Err(bad(id, format!("patch {k}: camera covariance {:?} {:?} is not finite or has a negative variance", patch.cov_p, patch.cov_th)));
                 }
                 let unit = (q - 1.0).abs() <= 1e-6; // false for NaN too
+                let light = patch.light.map_or(1.0, |d| Vector3::from(d).norm());
+                if !((light - 1.0).abs() <= 1e-6) {
+                    return Err(bad(
+                        id,
+                        format!("patch {k}: light {:?} is not a unit vector", patch.light),
+                    ));
+                }
                 if !patch.camera_p.iter().all(|x| x.is_finite()) || !unit {
                     return Err(bad(id, format!("patch {k}: camera pose {:?} {:?} is not finite or not a unit quaternion", patch.camera_p, patch.camera_q)));
                 }
@@ -545,7 +561,7 @@ mod tests {
         // Patches: their size, their pose, their covariance; one that is whole round-trips.
         let pose = Pose::new(Vector3::new(0.0, 0.0, 0.5), UnitQuaternion::identity());
         let cov = PoseCov { p: Matrix3::identity() * 1e-8, th: Matrix3::identity() * 1e-9 };
-        let whole = Patch::new(&pose, &cov, vec![7; PATCH_PX * PATCH_PX]);
+        let whole = Patch::new(&pose, &cov, Some(&Vector3::x()), vec![7; PATCH_PX * PATCH_PX]);
         let mut m = map();
         m.landmarks[0].patches.push(whole.clone());
         m.write(&path).unwrap();
@@ -556,8 +572,10 @@ mod tests {
             Patch { pixels: vec![7; 24 * 24], ..whole.clone() },
             Patch { camera_q: [0.9, 0.0, 0.0, 0.0], ..whole.clone() },
             Patch { cov_th: [-1e-9, 0.0, 0.0, 1e-9, 0.0, 1e-9], ..whole.clone() },
+            Patch { light: Some([0.5, 0.0, 0.0]), ..whole.clone() },
         ];
-        for (patch, what) in broken.into_iter().zip(["pixels", "unit quaternion", "negative"]) {
+        let what = ["pixels", "unit quaternion", "negative", "light"];
+        for (patch, what) in broken.into_iter().zip(what) {
             let mut m = map();
             m.landmarks[1].patches = vec![whole.clone(), patch];
             m.write(&path).unwrap();

@@ -58,8 +58,9 @@ pub struct MapBuilder {
     /// The surveyed light arm settings (arm, elevation; deg), in the order first seen.
     settings: Vec<(f64, f64)>,
     frames: u32,
-    /// Each added frame's estimated pose, its covariance and its station, by frame index.
-    poses: Vec<(Pose, PoseCov, u32)>,
+    /// Each added frame's estimated pose, its covariance, its station and where it put the
+    /// LED panel (body frame), by frame index.
+    poses: Vec<(Pose, PoseCov, u32, Option<Vector3<f64>>)>,
     pub counts: CastCounts,
 }
 
@@ -143,7 +144,7 @@ impl MapBuilder {
             }
         }
         self.frames += 1;
-        self.poses.push((*estimate, *cov, station));
+        self.poses.push((*estimate, *cov, station, light.map(|(_, at)| at)));
         Ok(())
     }
 
@@ -188,7 +189,7 @@ impl MapBuilder {
             station: u32,
         }
         let mut last_of_station: HashMap<u32, usize> = HashMap::new();
-        for (k, (_, _, station)) in self.poses.iter().enumerate() {
+        for (k, (_, _, station, _)) in self.poses.iter().enumerate() {
             last_of_station.insert(*station, k);
         }
         let mut slots: Vec<Vec<Slot>> = Vec::with_capacity(kept.len());
@@ -243,8 +244,8 @@ impl MapBuilder {
                     .map(|s| {
                         let n = s.frames as f64;
                         let pixels = s.sum.iter().map(|v| (v / n).round() as u8).collect();
-                        let (pose, cov, _) = &self.poses[last_of_station[&s.station]];
-                        Patch::new(pose, cov, pixels)
+                        let (pose, cov, _, light) = &self.poses[last_of_station[&s.station]];
+                        Patch::new(pose, cov, light.as_ref(), pixels)
                     })
                     .collect();
                 l
