@@ -22,6 +22,7 @@ use testbed_config::Light;
 use testbed_scene::camera::Camera;
 use testbed_scene::geometry::{exp_map, Pose};
 use testbed_scene::landmarks::LandmarkMap;
+use testbed_scene::lighting::angle;
 use testbed_scene::map_coverage::SurveyLights;
 use testbed_scene::natural_map::PoseCov;
 use testbed_scene::rig::BodyMotion;
@@ -138,14 +139,8 @@ impl SurveyPoses {
     /// The angle at `x` (deg) between the camera at `camera` and the nearest survey camera
     /// (0 without survey poses).
     pub fn view_angle_deg(&self, x: &Vector3<f64>, camera: &Vector3<f64>) -> f64 {
-        let to = (camera - x).normalize();
-        self.0
-            .iter()
-            .map(|(v, _)| to.dot(&(v.p - x).normalize()).clamp(-1.0, 1.0).acos())
-            .fold(f64::INFINITY, f64::min)
-            .to_degrees()
-            .min(180.0)
-            * (!self.0.is_empty()) as u8 as f64
+        let angles = self.0.iter().map(|(v, _)| angle(&(camera - x), &(v.p - x)));
+        angles.reduce(f64::min).map_or(0.0, f64::to_degrees)
     }
 
     /// `belief` with the nearest view's covariance added to its position and attitude blocks.

@@ -506,9 +506,8 @@ impl NaturalTracker {
 
     /// Move each track to where its landmark's nearest surveyed patch, warped into the view
     /// from `view` (once a station), aligns ([`patch::align`]), and drop those that do not
-    /// align or correlate below `min_ncc`. A landmark
-    /// without patches keeps its keypoint. Returns how many of the first `carried` tracks
-    /// (those KLT carried) were dropped.
+    /// align or correlate below `min_ncc`. A landmark without patches keeps its keypoint.
+    /// Returns how many of the first `carried` tracks (those KLT carried) were dropped.
     fn align<I: ToInputArray>(
         &mut self,
         image: &I,

@@ -3,7 +3,7 @@
 //! the image shift with a gain and an offset (Lucas-Kanade with an affine brightness model).
 //! The result is where the landmark itself lies in the frame, to a small part of a pixel,
 //! rather than where ORB placed a keypoint on one of its pyramid levels: that placement moves
-//! with scale and viewpoint between the survey and the run by 0.4 to 0.7 px, the same for
+//! with scale and viewpoint between the survey and the run by 0.4 to 0.8 px, the same for
 //! neighbouring landmarks, and it is what bounded the natural path's precision.
 //!
 //! Written by hand: OpenCV's `findTransformECC` aligns a whole image with one warp and no
@@ -46,9 +46,7 @@ impl Gray<'_> {
         let bottom = p(k + self.stride) * (1.0 - fx) + p(k + self.stride + 1) * fx;
         Some(top * (1.0 - fy) + bottom * fy)
     }
-}
 
-impl Gray<'_> {
     /// The bilinear samples of the square window of half-side `half` around (x, y), row-major,
     /// into `out`; `None` when it reaches within a pixel of the border. Every sample of the
     /// window shares one fractional offset, so the weights are computed once.
