@@ -300,7 +300,8 @@ impl NaturalMap {
                 }
                 let unit = (q - 1.0).abs() <= 1e-6; // false for NaN too
                 let light = patch.light.map_or(1.0, |d| Vector3::from(d).norm());
-                if !((light - 1.0).abs() <= 1e-6) {
+                let unit_light = (light - 1.0).abs() <= 1e-6; // false for NaN too
+                if !unit_light {
                     return Err(bad(
                         id,
                         format!("patch {k}: light {:?} is not a unit vector", patch.light),
