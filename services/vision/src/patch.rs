@@ -274,6 +274,7 @@ mod tests {
         Patch::new(
             &Pose::new(Vector3::zeros(), nalgebra::UnitQuaternion::identity()),
             &Default::default(),
+            None,
             pixels,
         )
     }
