@@ -185,8 +185,18 @@ pub fn build(config: &Config, args: &BuildArgs) -> Result<()> {
         println!("{n} of {} landmarks triangulated (the rest had under {} deg of parallax and stay on the ellipsoid)", map.landmarks.len(), config.natural.map_build.min_parallax_deg);
     }
     print_lights(&map);
+    print_patches(&map);
     print_truth(&map);
     Ok(())
+}
+
+fn print_patches(map: &NaturalMap) {
+    let mut per: Vec<usize> = map.landmarks.iter().map(|l| l.patches.len()).collect();
+    per.sort_unstable();
+    match map.survey_views().len() {
+        0 => println!("no patches: the landmarks are observed at their keypoints (natural.direct does nothing)"),
+        n => println!("patches from {n} survey views: median {} per landmark, {} without", per[per.len() / 2], per.iter().take_while(|&&k| k == 0).count()),
+    }
 }
 
 fn print_lights(map: &NaturalMap) {
@@ -236,6 +246,7 @@ pub fn show(path: &Path) -> Result<()> {
         }
     );
     print_lights(&map);
+    print_patches(&map);
     print_truth(&map);
     Ok(())
 }
