@@ -144,12 +144,22 @@ impl SurveyPoses {
     }
 
     /// `belief` with the nearest view's covariance added to its position and attitude blocks.
-    pub fn consider(&self, mut belief: Belief) -> Belief {
+    pub fn consider(&self, belief: Belief) -> Belief {
+        self.add(belief, 1.0)
+    }
+
+    /// What [`SurveyPoses::consider`] added, taken out (the nearest view is the same: the state
+    /// is); a restart's inflation of the whole covariance keeps what is left positive.
+    pub fn unconsider(&self, belief: Belief) -> Belief {
+        self.add(belief, -1.0)
+    }
+
+    fn add(&self, mut belief: Belief, sign: f64) -> Belief {
         if let Some(c) = self.nearest(&belief.state.p) {
             let mut p = belief.cov.fixed_view_mut::<3, 3>(P, P);
-            p += c.p;
+            p += c.p * sign;
             let mut th = belief.cov.fixed_view_mut::<3, 3>(TH, TH);
-            th += c.th;
+            th += c.th * sign;
         }
         belief
     }
@@ -320,10 +330,13 @@ impl Estimator {
         Estimator { model, mekf, last: None, seen: Default::default(), measurements: Vec::new() }
     }
 
-    /// A filter continuing from `belief` as it stood after frame `last`: the next frame is
-    /// carried from `last` (elapsed time, fed-forward stage move) like any other.
+    /// A filter continuing from `belief`, as it was published after frame `last`: the next
+    /// frame is carried from `last` (elapsed time, fed-forward stage move) like any other. What
+    /// was published carries the survey's consider term; the filter runs on its own
+    /// covariance, so the term is taken out again.
     pub fn resume(model: Model, belief: Belief, last: FrameMeta) -> Self {
-        Estimator { last: Some(last), ..Estimator::new(model, belief) }
+        let own = model.survey_poses.unconsider(belief);
+        Estimator { last: Some(last), ..Estimator::new(model, own) }
     }
 
     pub fn model(&self) -> &Model {
@@ -492,7 +505,20 @@ mod tests {
 
     #[test]
     fn a_filter_resumed_from_its_published_belief_goes_on_as_the_uninterrupted_one() {
-        let (config, model, rig) = setup();
+        let (config, fiducial, rig) = setup();
+        let a = rig.camera_pose(rig.rail_for_standoff(0.5), 0.0);
+        // And a model whose published estimates carry a survey's consider term.
+        let cov = PoseCov {
+            p: nalgebra::Matrix3::identity() * 4e-8,
+            th: nalgebra::Matrix3::identity() * 1e-9,
+        };
+        let surveyed = Model { survey_poses: SurveyPoses(vec![(a, cov)]), ..fiducial.clone() };
+        for model in [fiducial, surveyed] {
+            resumed_goes_on(&config, model, &rig);
+        }
+    }
+
+    fn resumed_goes_on(config: &Config, model: Model, rig: &Rig) {
         let a = rig.camera_pose(rig.rail_for_standoff(0.5), 0.0);
         let b = rig.camera_pose(rig.rail_for_standoff(0.4), 0.0);
         let (x, cov) = Mekf::configured_prior(&config.estimator.initial, &a);
