@@ -212,10 +212,11 @@ natural:                    # natural features (run.mode: natural, or run --mode
     window_sigma: 3.0       # search window: sigmas of the predicted innovation covariance
     min_window_px: 4
     max_window_px: 150      # a wider prior is no prior: match the whole map and solve PnP
-    map_sigma_m: 0.000003   # a map landmark's own position error, apart from its survey pose's (a consider term): enters the pixel noise
+    map_sigma_m: 0.000001   # a landmark's own position error, apart from its survey view's (a consider term): enters the pixel noise
+                            # (the simulated print is its model; on the rig, how far the print may be from it off the surface)
     truth_tolerance_m: 0.002  # simulator: an association off by more than this is counted wrong
   sigma_px: 0.012           # a natural landmark's pixel noise, face-on, aligned (natural.direct): a first update's residuals
-                            # are 0.013 to 0.019 px RMS (0.57 to 0.76 of their sigma); keypoints (direct off): 1.2
+                            # are 0.013 to 0.019 px RMS (0.76 to 0.84 of their sigma); keypoints (direct off): 1.2
   min_accepted: 10          # an update, and a PnP without a prior, need this many (fiducials: starvation.min_accepted)
   shared_px: 0.0            # an image shift all of a frame's landmarks share, per axis, on top of sigma_px (0: off)
   direct: { enabled: true, window_px: 13, max_shift_px: 3.0, min_ncc: 0.8 }   # locate each associated landmark by
