@@ -1078,6 +1078,15 @@ mod tests {
         );
     }
 
+    /// A prior 5 mm and 0.5 deg off `truth`, the Kalman-form tests' starting point.
+    fn offset_prior(truth: &Pose) -> State {
+        State {
+            p: truth.p + Vector3::new(0.004, -0.003, 0.002),
+            v: Vector3::zeros(),
+            q: truth.q * exp_map(&Vector3::new(0.005, -0.004, 0.003)),
+        }
+    }
+
     #[test]
     fn a_shift_every_landmark_shares_weighs_as_its_stacked_noise_covariance_says() {
         // Forty landmarks each at its own sigma, plus one image shift all share (per axis):
@@ -1090,11 +1099,7 @@ mod tests {
             .enumerate()
             .map(|(k, m)| Measurement { sigma_px: 0.5 + 0.02 * k as f64, ..m })
             .collect();
-        let prior = State {
-            p: truth.p + Vector3::new(0.004, -0.003, 0.002),
-            v: Vector3::zeros(),
-            q: truth.q * exp_map(&Vector3::new(0.005, -0.004, 0.003)),
-        };
+        let prior = offset_prior(&truth);
         let cov = Mekf::initial_covariance(0.01, 0.01, 0.02);
         let p = MekfParams { shared_px: shared, ..params() };
         let mut f = Mekf::new(p, cam.clone(), prior, cov);
@@ -1139,11 +1144,7 @@ mod tests {
                 ..m
             })
             .collect();
-        let prior = State {
-            p: truth.p + Vector3::new(0.004, -0.003, 0.002),
-            v: Vector3::zeros(),
-            q: truth.q * exp_map(&Vector3::new(0.005, -0.004, 0.003)),
-        };
+        let prior = offset_prior(&truth);
         let cov = Mekf::initial_covariance(0.01, 0.01, 0.02);
         let mut f = Mekf::new(params(), cam.clone(), prior, cov);
         let report = f.update(&ms).unwrap();

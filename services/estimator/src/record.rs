@@ -7,12 +7,12 @@
 //! Stamps are CLOCK_MONOTONIC nanoseconds; 0 where the stage did not run (no detector on the
 //! direct path).
 
-use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
+use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
 
 use crate::mekf::{Mat9, UpdateReport, Vec9, P, TH};
 use testbed_config::Light;
-use testbed_scene::geometry::Pose;
+use testbed_scene::geometry::{sym3, Pose};
 use testbed_scene::lighting::Illumination;
 
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -290,67 +290,45 @@ impl RunRow {
     }
 
     pub fn truth(&self) -> Pose {
-        pose(
-            self.true_px,
-            self.true_py,
-            self.true_pz,
-            self.true_qw,
-            self.true_qx,
-            self.true_qy,
-            self.true_qz,
+        Pose::from_arrays(
+            [self.true_px, self.true_py, self.true_pz],
+            [self.true_qw, self.true_qx, self.true_qy, self.true_qz],
         )
     }
 
     pub fn estimate(&self) -> Pose {
-        pose(
-            self.est_px,
-            self.est_py,
-            self.est_pz,
-            self.est_qw,
-            self.est_qx,
-            self.est_qy,
-            self.est_qz,
+        Pose::from_arrays(
+            [self.est_px, self.est_py, self.est_pz],
+            [self.est_qw, self.est_qx, self.est_qy, self.est_qz],
         )
     }
 
     pub fn cov_position(&self) -> Matrix3<f64> {
-        sym3(
+        sym3([
             self.cov_p_xx,
             self.cov_p_xy,
             self.cov_p_xz,
             self.cov_p_yy,
             self.cov_p_yz,
             self.cov_p_zz,
-        )
+        ])
     }
 
     pub fn cov_attitude(&self) -> Matrix3<f64> {
-        sym3(
+        sym3([
             self.cov_th_xx,
             self.cov_th_xy,
             self.cov_th_xz,
             self.cov_th_yy,
             self.cov_th_yz,
             self.cov_th_zz,
-        )
+        ])
     }
 
     /// Whether the filter updated on this frame (it did not while starved).
     pub fn updated(&self) -> bool {
         self.starvation == 0
     }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn pose(px: f64, py: f64, pz: f64, qw: f64, qx: f64, qy: f64, qz: f64) -> Pose {
-    Pose::new(
-        Vector3::new(px, py, pz),
-        UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
-    )
-}
-
-fn sym3(xx: f64, xy: f64, xz: f64, yy: f64, yz: f64, zz: f64) -> Matrix3<f64> {
-    Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz)
 }
 
 /// CLOCK_MONOTONIC in nanoseconds: the clock every stamp uses, system-wide, so any process can

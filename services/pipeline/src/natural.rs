@@ -76,14 +76,12 @@ impl Detection {
                     .iter()
                     .map(|l| {
                         // Each survey view's light where the patches keep it, else the mean.
-                        let views: Vec<_> = l.patches.iter().filter_map(|p| p.light).collect();
-                        match views.is_empty() {
-                            true => l
-                                .survey_light
-                                .map(|s| Vector3::from(s.direction))
-                                .into_iter()
-                                .collect(),
-                            false => views.into_iter().map(Vector3::from).collect(),
+                        let views: Vec<Vector3<f64>> =
+                            l.patches.iter().filter_map(|p| p.light).map(Vector3::from).collect();
+                        if views.is_empty() {
+                            l.survey_light.map(|s| Vector3::from(s.direction)).into_iter().collect()
+                        } else {
+                            views
                         }
                     })
                     .collect();

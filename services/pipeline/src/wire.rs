@@ -1,7 +1,7 @@
 //! Conversions between the wire's plain `#[repr(C)]` messages and core's types, in one place:
 //! poses, the row-major covariance, the frame metadata the filter steps on, and stamps.
 
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use testbed_config::Light;
 use testbed_estimator::estimator::{Belief, Estimate, FrameMeta};
 use testbed_estimator::mekf::{Mat9, State};
@@ -9,15 +9,12 @@ use testbed_ipc_types::{DetectionStats, FrameHeader, PoseEstimate, StageState, W
 use testbed_scene::geometry::Pose;
 
 pub fn to_wire(p: &Pose) -> WirePose {
-    let q = p.q.quaternion();
-    WirePose { p: [p.p.x, p.p.y, p.p.z], q: [q.w, q.i, q.j, q.k] }
+    let (p, q) = p.to_arrays();
+    WirePose { p, q }
 }
 
 pub fn from_wire(w: &WirePose) -> Pose {
-    Pose::new(
-        Vector3::from(w.p),
-        UnitQuaternion::from_quaternion(Quaternion::new(w.q[0], w.q[1], w.q[2], w.q[3])),
-    )
+    Pose::from_arrays(w.p, w.q)
 }
 
 /// The light a stage state reports.

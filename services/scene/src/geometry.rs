@@ -4,7 +4,7 @@
 //! error is local and right-multiplied, `q_true = q_nom * exp(dtheta)`, so `dtheta` lives on
 //! the body side of `R`.
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 
 /// Below this angle (rad) the series forms are used: the closed forms divide by the angle.
 const SMALL_ANGLE: f64 = 1e-6;
@@ -12,6 +12,16 @@ const SMALL_ANGLE: f64 = 1e-6;
 /// The cross-product matrix: `skew(a) * b == a.cross(&b)`.
 pub fn skew(a: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
+}
+
+/// The symmetric 3 x 3 matrix whose upper triangle is `[xx, xy, xz, yy, yz, zz]`.
+pub fn sym3([xx, xy, xz, yy, yz, zz]: [f64; 6]) -> Matrix3<f64> {
+    Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz)
+}
+
+/// A 3 x 3 matrix's upper triangle, as [`sym3`] takes it.
+pub fn upper3(m: &Matrix3<f64>) -> [f64; 6] {
+    [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(1, 1)], m[(1, 2)], m[(2, 2)]]
 }
 
 /// Exponential map: the rotation by `|phi|` about `phi / |phi|`.
@@ -65,6 +75,17 @@ pub fn axis_angle(axis: &Vector3<f64>, angle: f64) -> UnitQuaternion<f64> {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// A pose and a symmetric matrix survive their array forms exactly.
+    #[test]
+    fn array_forms_round_trip() {
+        let pose = Pose::new(Vector3::new(0.1, -0.2, 0.5), exp_map(&Vector3::new(0.3, -0.1, 0.2)));
+        let (p, q) = pose.to_arrays();
+        assert_eq!(Pose::from_arrays(p, q), pose);
+        let m = Matrix3::new(4.0, 1.0, 2.0, 1.0, 5.0, 3.0, 2.0, 3.0, 6.0);
+        assert_eq!(upper3(&m), [4.0, 1.0, 2.0, 5.0, 3.0, 6.0]);
+        assert_eq!(sym3(upper3(&m)), m);
+    }
 
     fn vec3(max: f64) -> impl Strategy<Value = Vector3<f64>> {
         (-max..max, -max..max, -max..max).prop_map(|(x, y, z)| Vector3::new(x, y, z))
@@ -137,6 +158,18 @@ pub struct Pose {
 impl Pose {
     pub fn new(p: Vector3<f64>, q: UnitQuaternion<f64>) -> Self {
         Self { p, q }
+    }
+
+    /// From a position and a unit quaternion's (w, x, y, z), as the wire, run.csv and the
+    /// natural map store a pose.
+    pub fn from_arrays(p: [f64; 3], [w, x, y, z]: [f64; 4]) -> Self {
+        Self::new(Vector3::from(p), UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)))
+    }
+
+    /// Its position and its quaternion's (w, x, y, z): [`Pose::from_arrays`] inverted.
+    pub fn to_arrays(&self) -> ([f64; 3], [f64; 4]) {
+        let q = self.q.quaternion();
+        (self.p.into(), [q.w, q.i, q.j, q.k])
     }
 
     /// A body-frame point in camera coordinates.

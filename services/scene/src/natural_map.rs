@@ -12,10 +12,10 @@
 
 use std::path::Path;
 
-use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::Pose;
+use crate::geometry::{sym3, upper3, Pose};
 use crate::landmarks::{Landmark, LandmarkMap};
 use crate::lighting::angle;
 use testbed_config::Light;
@@ -93,27 +93,15 @@ pub struct PoseCov {
     pub th: Matrix3<f64>,
 }
 
-fn upper(m: &Matrix3<f64>) -> [f64; 6] {
-    [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(1, 1)], m[(1, 2)], m[(2, 2)]]
-}
-
-fn sym(u: &[f64; 6]) -> Matrix3<f64> {
-    Matrix3::new(u[0], u[1], u[2], u[1], u[3], u[4], u[2], u[4], u[5])
-}
-
 impl Patch {
     /// The survey camera's pose.
     pub fn camera(&self) -> Pose {
-        let [w, x, y, z] = self.camera_q;
-        Pose::new(
-            Vector3::from(self.camera_p),
-            UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-        )
+        Pose::from_arrays(self.camera_p, self.camera_q)
     }
 
     /// The survey's covariance of [`Patch::camera`].
     pub fn camera_cov(&self) -> PoseCov {
-        PoseCov { p: sym(&self.cov_p), th: sym(&self.cov_th) }
+        PoseCov { p: sym3(self.cov_p), th: sym3(self.cov_th) }
     }
 
     pub fn new(
@@ -122,12 +110,12 @@ impl Patch {
         light: Option<&Vector3<f64>>,
         pixels: Vec<u8>,
     ) -> Patch {
-        let q = camera.q.quaternion();
+        let (camera_p, camera_q) = camera.to_arrays();
         Patch {
-            camera_p: camera.p.into(),
-            camera_q: [q.w, q.i, q.j, q.k],
-            cov_p: upper(&cov.p),
-            cov_th: upper(&cov.th),
+            camera_p,
+            camera_q,
+            cov_p: upper3(&cov.p),
+            cov_th: upper3(&cov.th),
             light: light.map(|d| d.normalize().into()),
             pixels,
         }
@@ -560,7 +548,7 @@ mod tests {
         let e = NaturalMap::read(&path).unwrap_err().to_string();
         assert!(e.contains("landmark 2: normal"), "{e}");
         // Patches: their size, their pose, their covariance; one that is whole round-trips.
-        let pose = Pose::new(Vector3::new(0.0, 0.0, 0.5), UnitQuaternion::identity());
+        let pose = Pose::new(Vector3::new(0.0, 0.0, 0.5), nalgebra::UnitQuaternion::identity());
         let cov = PoseCov { p: Matrix3::identity() * 1e-8, th: Matrix3::identity() * 1e-9 };
         let whole = Patch::new(&pose, &cov, Some(&Vector3::x()), vec![7; PATCH_PX * PATCH_PX]);
         let mut m = map();
