@@ -223,13 +223,14 @@ natural:                    # natural features (run.mode: natural, or run --mode
                             # aligning its surveyed patch (warped to the prior's view) to the frame; off: at its keypoint
   # Of sigma_px, white_px is new every frame (natural_repeat_probe: 0.01 px at rest) and the rest
   # an offset from the map point held for the station. Off the survey, held too and per
-  # landmark: light_px_per_deg per degree between the frame's light and the one the landmark was
-  # surveyed under (the relief's shading moves what aligns), view_px_per_deg per degree between
-  # its view and the nearest survey view (the relief is not the plane a patch is warped by).
-  # Both are effective values: what they move, neighbouring landmarks share, so they are sized
-  # to make runs turned 3 to 10 deg and lit 5 deg off consistent (BENCHMARKS.md, "Natural path").
-  # Off: every frame independent.
-  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.12, view_px_per_deg: 0.2 }
+  # landmark: light_px_per_deg per degree of the frame's light off the survey's lights (the
+  # relief's shading moves what aligns), view_px_per_deg per degree of its view off the survey's
+  # views (the relief is not the plane a patch is warped by); each angle what an interpolation
+  # between the surveyed ones leaves (beyond the last: the angle to the nearest). Both are
+  # effective values: what they move, neighbouring landmarks share, so they are sized on runs
+  # turned and lit off their survey and on the natural Monte Carlos (BENCHMARKS.md, "Natural
+  # path"). Off: every frame independent.
+  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.09, view_px_per_deg: 0.15 }
   max_tracks: 800           # at most MAX_OBSERVATIONS (1024), an observation batch
   redetect_below: 400
   marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads

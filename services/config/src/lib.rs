@@ -803,17 +803,17 @@ impl Default for DirectAlignConfig {
 
 /// A natural landmark's error at rest: of `natural.sigma_px` (a first observation's noise,
 /// face-on), `white_px` is new every frame and the rest is an offset from the map point held
-/// for the station; a light other than the one the landmark was surveyed under adds
-/// `light_px_per_deg` per degree between the two (held too: the features' apparent centroids
-/// moved). Off: every frame counts as
-/// independent, as before.
+/// for the station; a light off the survey's lights adds `light_px_per_deg` per degree (held
+/// too: the features' apparent centroids moved), a view off the survey's views
+/// `view_px_per_deg` per degree, each angle what an interpolation between the surveyed ones
+/// leaves (`testbed_scene::patch_views`). Off: every frame counts as independent.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct NaturalRepeatConfig {
     pub enabled: bool,
     pub white_px: f64,
     pub light_px_per_deg: f64,
-    /// Per degree between a landmark's view and its nearest survey view (held too).
+    /// Per degree of a landmark's view off the survey's views (held too).
     #[serde(default)]
     pub view_px_per_deg: f64,
 }

@@ -22,9 +22,9 @@ use testbed_config::Light;
 use testbed_scene::camera::Camera;
 use testbed_scene::geometry::{exp_map, Pose};
 use testbed_scene::landmarks::LandmarkMap;
-use testbed_scene::lighting::angle;
 use testbed_scene::map_coverage::SurveyLights;
 use testbed_scene::natural_map::PoseCov;
+use testbed_scene::patch_views;
 use testbed_scene::rig::BodyMotion;
 
 /// What the filter needs to know of a frame besides its landmarks.
@@ -136,11 +136,10 @@ impl SurveyPoses {
             .map(|(_, cov)| cov)
     }
 
-    /// The angle at `x` (deg) between the camera at `camera` and the nearest survey camera
-    /// (0 without survey poses).
-    pub fn view_angle_deg(&self, x: &Vector3<f64>, camera: &Vector3<f64>) -> f64 {
-        let angles = self.0.iter().map(|(v, _)| angle(&(camera - x), &(v.p - x)));
-        angles.reduce(f64::min).map_or(0.0, f64::to_degrees)
+    /// What the survey views leave of the view of `x` from `camera` (deg,
+    /// [`patch_views::off_view_deg`]; 0 without survey poses).
+    pub fn off_view_deg(&self, x: &Vector3<f64>, camera: &Vector3<f64>) -> f64 {
+        patch_views::off_view_deg(x, camera, self.0.iter().map(|(v, _)| &v.p))
     }
 
     /// `belief` with the nearest view's covariance added to its position and attitude blocks.
@@ -173,8 +172,8 @@ impl SurveyPoses {
 ///   scale and so stays the same in pixels at any range (`natural.repeat_noise`). A fiducial
 ///   corner has a part like it (`calibrate rig` fits it apart), which cancels in the pose
 ///   (`pose_repeat_probe`): not modelled;
-/// - `light_px_per_deg` per degree between the frame's light and the one the natural landmark
-///   was surveyed under: relief features' apparent centroids move with the light.
+/// - `light_px_per_deg` per degree of the frame's light off the lights the natural landmark's
+///   survey saw ([`OffSurvey`]): relief features' apparent centroids move with the light.
 ///
 /// The white part is face-on and grows with the measurement's obliquity, like `sigma_pixel`;
 /// the bias does too only with `oblique_bias` (natural features). A fiducial corner's does
@@ -187,9 +186,9 @@ pub struct RepeatNoise {
     pub bias_px_per_m: f64,
     pub bias_px: f64,
     pub light_px_per_deg: f64,
-    /// Per degree between the landmark's view from the camera and the nearest survey view's:
-    /// the relief in an aligned patch is not the plane it is warped by, and what the view
-    /// changes, neighbouring landmarks share.
+    /// Per degree of the landmark's view from the camera off the survey's views
+    /// ([`OffSurvey`]): the relief in an aligned patch is not the plane it is warped by, and
+    /// what the view changes, neighbouring landmarks share.
     pub view_px_per_deg: f64,
     pub oblique_bias: bool,
     /// Fiducial corners: the part of the held bias a marker's four corners share (RMS ratio,
@@ -246,8 +245,14 @@ impl RepeatNoise {
     }
 }
 
-/// How far a natural landmark's frame is from its survey (deg): its light from the light it
-/// was surveyed under, its view from the nearest survey view. Zero for fiducials.
+/// How far (m) the prior's camera may move before a landmark's [`OffSurvey`] is found again:
+/// 0.1 to 0.3 deg of view at the stations' ranges.
+const OFF_SURVEY_REUSE_M: f64 = 1e-3;
+
+/// How far a natural landmark's frame is from its survey (deg): its light from the lights it
+/// was surveyed under, its view from the survey's views, each as far as an interpolation
+/// between them leaves it (`patch_views`; beyond the last, the angle to the nearest). Zero
+/// for fiducials.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct OffSurvey {
     pub light_deg: f64,
@@ -318,6 +323,10 @@ pub struct Estimator {
     last: Option<FrameMeta>,
     /// Observations of each landmark at the current station (the repeat-noise model).
     seen: std::collections::HashMap<u32, u32>,
+    /// Each natural landmark's [`OffSurvey`] at the current station, and the camera position
+    /// it was found from: found again only when the prior moved more than
+    /// [`OFF_SURVEY_REUSE_M`] (at rest, once or twice a station).
+    off_survey: std::collections::HashMap<u32, (Vector3<f64>, OffSurvey)>,
     /// Scratch, reused every frame.
     measurements: Vec<Measurement>,
 }
@@ -327,7 +336,14 @@ impl Estimator {
     pub fn new(model: Model, initial: Belief) -> Self {
         let mekf =
             Mekf::new(model.params.clone(), model.camera.clone(), initial.state, initial.cov);
-        Estimator { model, mekf, last: None, seen: Default::default(), measurements: Vec::new() }
+        Estimator {
+            model,
+            mekf,
+            last: None,
+            seen: Default::default(),
+            off_survey: Default::default(),
+            measurements: Vec::new(),
+        }
     }
 
     /// A filter continuing from `belief`, as it was published after frame `last`: the next
@@ -381,12 +397,14 @@ impl Estimator {
         self.mekf.set_prior(prior.state, prior.cov);
         if self.last.is_none_or(|l| l.station != frame.station) {
             self.seen.clear();
+            self.off_survey.clear();
         }
         let m = &self.model;
         let c = prior.state.p;
-        let lights =
+        let light =
             m.survey_lights.as_ref().map(|s| (s, s.frame_light(&frame.light, frame.turntable_rad)));
-        let seen = &mut self.seen;
+        let lights = light.as_ref().map(|(s, at)| (*s, at));
+        let (seen, off_survey) = (&mut self.seen, &mut self.off_survey);
         self.measurements.clear();
         self.measurements.extend(pixels.into_iter().filter_map(|(id, pixel)| {
             let l = m.map.get(id)?;
@@ -401,9 +419,16 @@ impl Estimator {
                     let scale = meas.sigma_px / m.params.sigma_pixel;
                     let k = seen.entry(id).or_insert(0);
                     *k += 1;
-                    let off = OffSurvey {
-                        light_deg: lights.map_or(0.0, |(s, at)| s.angle_deg(&at, id)),
-                        view_deg: m.survey_poses.view_angle_deg(&l.position, &c),
+                    let off = match off_survey.get(&id) {
+                        Some((at, off)) if (at - c).norm() <= OFF_SURVEY_REUSE_M => *off,
+                        _ => {
+                            let off = OffSurvey {
+                                light_deg: lights.map_or(0.0, |(s, at)| s.angle_deg(at, id)),
+                                view_deg: m.survey_poses.off_view_deg(&l.position, &c),
+                            };
+                            off_survey.insert(id, (c, off));
+                            off
+                        }
                     };
                     let (bias, white) = r.seen(scale, depth, off);
                     let bias = bias.hypot(map_px);
@@ -697,13 +722,13 @@ mod tests {
         // Seen from a survey view, a point is 0 deg off it; from that view turned by 5 deg
         // about the point, 5 deg.
         let x = Vector3::new(0.0, 0.0, 0.01);
-        assert!(survey.view_angle_deg(&x, &a.p) < 1e-6);
+        assert!(survey.off_view_deg(&x, &a.p) < 1e-6);
         let turned =
             x + nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 5f64.to_radians())
                 * (a.p - x);
-        let off = survey.view_angle_deg(&x, &turned);
+        let off = survey.off_view_deg(&x, &turned);
         assert!((off - 5.0).abs() < 1e-9 || (off < 5.0 && off > 4.0), "{off}");
-        assert_eq!(SurveyPoses::default().view_angle_deg(&x, &turned), 0.0);
+        assert_eq!(SurveyPoses::default().off_view_deg(&x, &turned), 0.0);
 
         let (_, p0) = Mekf::configured_prior(&config.estimator.initial, &a);
         let start = Belief { state: State { p: a.p, v: Vector3::zeros(), q: a.q }, cov: p0 };

@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use nalgebra::Vector3;
 use testbed_config::Config;
 use testbed_config::Mode;
 use testbed_estimator::estimator::{Model, RepeatNoise, SurveyPoses};
@@ -71,23 +70,11 @@ impl Detection {
             Detection::Natural(path) => {
                 let map = load_map(config, path)?;
                 let rig = Rig::from_config(&config.stage.geometry);
-                let of_landmark = map
-                    .landmarks
-                    .iter()
-                    .map(|l| {
-                        // Each survey view's light where the patches keep it, else the mean.
-                        let views: Vec<Vector3<f64>> =
-                            l.patches.iter().filter_map(|p| p.light).map(Vector3::from).collect();
-                        if views.is_empty() {
-                            l.survey_light.map(|s| Vector3::from(s.direction)).into_iter().collect()
-                        } else {
-                            views
-                        }
-                    })
-                    .collect();
+                let of_landmark = map.survey_lights();
                 let lights = SurveyLights::new(of_landmark, rig, config.light.distance_m);
                 let poses = SurveyPoses(map.survey_views());
-                (map.landmark_map(), Some(config.natural.association.map_sigma_m), lights, poses)
+                let map_sigma_m = Some(config.natural.association.map_sigma_m);
+                (map.landmark_map(), map_sigma_m, lights, poses)
             }
         };
         Ok(Model {

@@ -4,8 +4,8 @@
 //! - `camera`: the pinhole camera with OpenCV's distortion, and its projection's Jacobian.
 //! - `ellipsoid`, `pads`, `relief`, `surface`, `body`: the tri-axial ellipsoid, the marker pads
 //!   on it, the craters and boulders of its relief, its surface maps, and the body they make.
-//! - `landmarks`, `natural_map`, `map_coverage`: the fiducial landmark map, the natural map and
-//!   what its survey covered.
+//! - `landmarks`, `natural_map`, `map_coverage`, `patch_views`: the fiducial landmark map, the
+//!   natural map, what its survey covered and which of its survey views a frame aligns against.
 //! - `lighting`: the light's geometry in the body frame, and what a frame's truth sees lit.
 //! - `rig`, `truth`, `rig_fit`: the camera pose from the stage state, the truth's own
 //!   uncertainty, and the rig calibration's fit.
@@ -22,6 +22,7 @@ pub mod lighting;
 pub mod map_coverage;
 pub mod natural_map;
 pub mod pads;
+pub mod patch_views;
 pub mod relief;
 pub mod rig;
 pub mod rig_fit;

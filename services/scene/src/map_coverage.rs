@@ -8,8 +8,8 @@
 use nalgebra::Vector3;
 use serde_yaml_ng::Value;
 
-use crate::lighting::angle;
 use crate::natural_map::{SurveyLight, LIGHT_LIMIT_DEG};
+use crate::patch_views;
 use crate::rig::Rig;
 use testbed_config::Light;
 use testbed_config::RunConfig;
@@ -63,16 +63,20 @@ impl Survey {
     }
 }
 
-/// The lights each natural landmark was surveyed under (as the map records them: directions
-/// from the body's centre, body frame; one per survey view with a patch of it), against which
-/// a frame's light is measured: the estimator's light term grows with the angle to the nearest
-/// of them (the same arm at another turntable angle can light the body as the survey did).
+/// The lights each natural landmark's survey saw (directions from the body's centre, body
+/// frame: every survey view's under the landmark's light setting, or the one mean light of a
+/// map without patches), against which a frame's light is measured: the estimator's light
+/// term grows with what an interpolation between them leaves ([`patch_views::off_dirs_deg`]:
+/// between two, the residual; beyond, the angle to the nearest; the same arm at another
+/// turntable angle can light the body as the survey did).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SurveyLights {
     rig: Rig,
     distance_m: f64,
-    /// By landmark id; empty where the survey did not record the light.
-    of_landmark: Vec<Vec<Vector3<f64>>>,
+    /// The distinct lists of lights, and each landmark's (by id; `None` where the survey did
+    /// not record the light).
+    lists: Vec<Vec<Vector3<f64>>>,
+    of_landmark: Vec<Option<usize>>,
 }
 
 impl SurveyLights {
@@ -83,15 +87,21 @@ impl SurveyLights {
         rig: Rig,
         distance_m: f64,
     ) -> Option<SurveyLights> {
-        let of_landmark: Vec<Vec<_>> = of_landmark
+        let mut lists: Vec<Vec<Vector3<f64>>> = Vec::new();
+        let of_landmark = of_landmark
             .into_iter()
-            .map(|ds| ds.into_iter().map(|d| d.normalize()).collect())
+            .map(|ds| {
+                let ds: Vec<_> = ds.into_iter().map(|d| d.normalize()).collect();
+                (!ds.is_empty()).then(|| match lists.iter().position(|l| *l == ds) {
+                    Some(i) => i,
+                    None => {
+                        lists.push(ds);
+                        lists.len() - 1
+                    }
+                })
+            })
             .collect();
-        of_landmark.iter().any(|ds| !ds.is_empty()).then_some(SurveyLights {
-            rig,
-            distance_m,
-            of_landmark,
-        })
+        (!lists.is_empty()).then_some(SurveyLights { rig, distance_m, lists, of_landmark })
     }
 
     /// Where `light` at `turntable_rad` puts the LED panel in the body frame.
@@ -99,12 +109,12 @@ impl SurveyLights {
         self.rig.light_position_body(light, self.distance_m, turntable_rad)
     }
 
-    /// The angle (deg) between a frame's light (`frame_light`) and the nearest of landmark
-    /// `id`'s survey lights, seen from the body's centre; 0 where none is known.
+    /// How far (deg) a frame's light (`frame_light`) is from what landmark `id`'s survey
+    /// lights can stand for ([`patch_views::off_dirs_deg`]), seen from the body's centre; 0
+    /// where none is known.
     pub fn angle_deg(&self, frame_light: &Vector3<f64>, id: u32) -> f64 {
-        let lights = self.of_landmark.get(id as usize).map_or(&[][..], Vec::as_slice);
-        match lights.iter().map(|s| angle(frame_light, s)).reduce(f64::min) {
-            Some(a) => a.to_degrees(),
+        match self.of_landmark.get(id as usize).copied().flatten() {
+            Some(i) => patch_views::off_dirs_deg(frame_light, &self.lists[i]),
             None => 0.0,
         }
     }
@@ -285,10 +295,16 @@ mod tests {
         assert!(near < 10.0 && far > 60.0, "{near} {far}");
         assert_eq!(lights.angle_deg(&round, 2), 0.0);
         assert_eq!(lights.angle_deg(&round, 7), 0.0);
-        // A landmark surveyed under both is as near the frame as the nearer of the two.
-        let both = vec![vec![at(&light(40.0, 30.0), 0.0), at(&light(40.0, 30.0), 90.0)]];
-        let both = SurveyLights::new(both, rig.clone(), d).unwrap();
-        assert!((both.angle_deg(&round, 0) - near).abs() < 1e-9);
+        // A landmark surveyed under two is as near the frame as the nearer of the two, or
+        // nearer where the frame's light lies between them (here: the turntable between two
+        // surveyed angles).
+        let both = |a: f64| vec![vec![at(&light(40.0, 30.0), 0.0), at(&light(40.0, 30.0), a)]];
+        let wide = SurveyLights::new(both(90.0), rig.clone(), d).unwrap();
+        assert!(wide.angle_deg(&round, 0) <= near + 1e-9);
+        let both = SurveyLights::new(both(20.0), rig.clone(), d).unwrap();
+        let halfway = lights.frame_light(&light(40.0, 30.0), 10f64.to_radians());
+        let (from_one, from_both) = (lights.angle_deg(&halfway, 0), both.angle_deg(&halfway, 0));
+        assert!(from_one > 5.0 && from_both < 0.6 * from_one, "{from_one} {from_both}");
         assert_eq!(SurveyLights::new(vec![vec![], vec![]], rig, 1.0), None);
     }
 }

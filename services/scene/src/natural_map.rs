@@ -349,6 +349,39 @@ impl NaturalMap {
         views.iter().map(|p| (p.camera(), p.camera_cov())).collect()
     }
 
+    /// By landmark (id = index): the lights every survey view saw under the landmark's light
+    /// setting (unit directions from the body's centre, body frame; `map_coverage::SurveyLights`),
+    /// or its own mean light where the map keeps no patches; empty where the survey did not
+    /// record its light.
+    pub fn survey_lights(&self) -> Vec<Vec<Vector3<f64>>> {
+        let setting = |l: &NaturalLandmark| l.survey_light.map(|s| (s.arm_deg, s.elevation_deg));
+        // The settings in the order first seen, and the distinct lights of each one's views.
+        let (mut settings, mut lights) = (Vec::new(), Vec::<Vec<Vector3<f64>>>::new());
+        for l in &self.landmarks {
+            let Some(key) = setting(l) else { continue };
+            let at = settings.iter().position(|k| *k == key).unwrap_or_else(|| {
+                settings.push(key);
+                lights.push(Vec::new());
+                settings.len() - 1
+            });
+            for d in l.patches.iter().filter_map(|p| p.light).map(Vector3::from) {
+                if !lights[at].contains(&d) {
+                    lights[at].push(d);
+                }
+            }
+        }
+        self.landmarks
+            .iter()
+            .map(|l| {
+                let at = setting(l).and_then(|key| settings.iter().position(|k| *k == key));
+                match at.map(|i| &lights[i]).filter(|v| !v.is_empty()) {
+                    Some(v) => v.clone(),
+                    None => l.survey_light.map(|s| s.direction.into()).into_iter().collect(),
+                }
+            })
+            .collect()
+    }
+
     /// The positions and normals, for the filter (id = index).
     pub fn landmark_map(&self) -> LandmarkMap {
         let landmarks = self
@@ -617,6 +650,45 @@ mod tests {
         m.write(&path).unwrap();
         let e = NaturalMap::read(&path).unwrap_err().to_string();
         assert!(e.contains("landmark 1: survey_light.direction"), "{e}");
+    }
+
+    /// A landmark's lights are every survey view's under its own setting, whichever views saw
+    /// it; without patches, its own mean light; none where it was not recorded.
+    #[test]
+    fn each_landmark_is_given_the_lights_of_its_settings_survey_views() {
+        let mut m = map();
+        m.landmarks.push(m.landmarks[0].clone());
+        let tag = |arm: f64| {
+            Some(SurveyLight { arm_deg: arm, elevation_deg: 30.0, direction: [1.0, 0.0, 0.0] })
+        };
+        let patch = |light: [f64; 3]| {
+            let identity = Pose::new(Vector3::zeros(), nalgebra::UnitQuaternion::identity());
+            Patch::new(
+                &identity,
+                &PoseCov::default(),
+                Some(&light.into()),
+                vec![0; PATCH_PX * PATCH_PX],
+            )
+        };
+        let (a, b, c) = ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]);
+        // Landmarks 0 and 1 under arm 40, seen in views lit from a and b; 3 under arm 60, lit
+        // from c; 2 not recorded.
+        m.landmarks[0].survey_light = tag(40.0);
+        m.landmarks[0].patches = vec![patch(a)];
+        m.landmarks[1].survey_light = tag(40.0);
+        m.landmarks[1].patches = vec![patch(b), patch(a)];
+        m.landmarks[3].survey_light = tag(60.0);
+        m.landmarks[3].patches = vec![patch(c)];
+        let lights = m.survey_lights();
+        let v = |d: [f64; 3]| Vector3::from(d);
+        assert_eq!(lights[0], vec![v(a), v(b)]);
+        assert_eq!(lights[1], vec![v(a), v(b)]);
+        assert!(lights[2].is_empty());
+        assert_eq!(lights[3], vec![v(c)]);
+        // Without patches: the landmark's own mean light.
+        m.landmarks[3].patches.clear();
+        m.landmarks[3].survey_light = Some(SurveyLight { direction: b, ..tag(60.0).unwrap() });
+        assert_eq!(m.survey_lights()[3], vec![v(b)]);
     }
 
     #[test]

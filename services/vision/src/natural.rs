@@ -26,6 +26,7 @@ use testbed_scene::landmarks::LandmarkMap;
 use testbed_scene::lighting::Shadows;
 use testbed_scene::map_coverage::{self, Survey};
 use testbed_scene::natural_map::{ByLight, Descriptor, NaturalMap, Patch};
+use testbed_scene::patch_views;
 
 use crate::patch::{self, Gray, Template};
 use crate::{Prior, VisionError};
@@ -538,8 +539,9 @@ impl NaturalTracker {
                 return true;
             }
             let template = templates.entry(t.id).or_insert_with(|| {
-                let (patch, a) = patch::nearest_patch(camera, view, &l.position, &l.normal, of)?;
-                Template::warp(patch, &a, c.window_px)
+                let views: Vec<Pose> = of.iter().map(Patch::camera).collect();
+                let parts = patch_views::blend(camera, view, &l.position, &l.normal, &views)?;
+                Template::blend(of, &parts, c.window_px)
             });
             let aligned = template.as_ref().and_then(|tp| patch::align(&image, tp, &t.pixel, c));
             match aligned.filter(|a| a.ncc >= c.min_ncc) {

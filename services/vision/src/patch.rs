@@ -10,12 +10,11 @@
 //! brightness offset, and its KLT cannot take a template from another image warped by an
 //! affine map; this is 13 x 13 samples a landmark and a 4 x 4 solve an iteration.
 
-use nalgebra::{Matrix2, Matrix4, Vector2, Vector3, Vector4};
+use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
 
 use testbed_config::DirectAlignConfig;
-use testbed_scene::camera::Camera;
-use testbed_scene::geometry::Pose;
 use testbed_scene::natural_map::{Patch, PATCH_PX};
+use testbed_scene::patch_views::Part;
 
 /// A borrowed Mono8 image.
 #[derive(Debug, Clone, Copy)]
@@ -93,32 +92,6 @@ pub fn sample_patch(image: &Gray, centre: &Vector2<f64>) -> Option<Vec<f64>> {
     Some(out)
 }
 
-/// The linear map from pixel offsets around the landmark `x` (normal `n`, body frame) in the
-/// view from `current` to pixel offsets around it in the view from `reference`, through the
-/// plane tangent there (the local homography, by central differences of half a pixel).
-pub fn affine(
-    camera: &Camera,
-    current: &Pose,
-    reference: &Pose,
-    x: &Vector3<f64>,
-    n: &Vector3<f64>,
-) -> Option<Matrix2<f64>> {
-    let at = camera.project(&current.to_camera(x))?;
-    let onto_reference = |pixel: Vector2<f64>| {
-        let dir = current.q.inverse() * camera.ray(&pixel)?;
-        let t = n.dot(&(x - current.p)) / n.dot(&dir);
-        (t > 0.0).then_some(())?;
-        camera.project(&reference.to_camera(&(current.p + t * dir)))
-    };
-    let mut a = Matrix2::zeros();
-    for k in 0..2 {
-        let mut e = Vector2::zeros();
-        e[k] = 0.5;
-        a.set_column(k, &(onto_reference(at + e)? - onto_reference(at - e)?));
-    }
-    Some(a)
-}
-
 /// A patch warped into the current view: the samples of an alignment window and their
 /// gradients, in the current image's pixel offsets from the landmark.
 #[derive(Debug, Clone)]
@@ -161,6 +134,27 @@ impl Template {
             }
         }
         Some(Template { half, values, gradients })
+    }
+
+    /// The blend of a landmark's patches (`testbed_scene::patch_views::blend`), each warped
+    /// into the current view and weighted; a part whose patch the window reaches past is left
+    /// out and the others weighed up. `None` when the first (the nearest) cannot be warped.
+    pub fn blend(patches: &[Patch], parts: &[Part], window_px: u32) -> Option<Template> {
+        let warped =
+            |p: &Part| Some((p.weight, Template::warp(patches.get(p.view)?, &p.warp, window_px)?));
+        let (first, rest) = parts.split_first()?;
+        let mut blend = vec![warped(first)?];
+        blend.extend(rest.iter().filter_map(warped));
+        let total: f64 = blend.iter().map(|(w, _)| w).sum();
+        let mut blend = blend.into_iter().map(|(w, t)| (w / total, t));
+        let (w, mut out) = blend.next()?;
+        out.values.iter_mut().for_each(|v| *v *= w);
+        out.gradients.iter_mut().for_each(|g| *g *= w);
+        for (w, t) in blend {
+            out.values.iter_mut().zip(&t.values).for_each(|(o, v)| *o += w * v);
+            out.gradients.iter_mut().zip(&t.gradients).for_each(|(o, g)| *o += w * g);
+        }
+        Some(out)
     }
 }
 
@@ -228,26 +222,11 @@ fn ncc(a: &[f64], b: &[f64]) -> f64 {
     ab / (aa * bb).sqrt().max(1e-12)
 }
 
-/// A landmark's patch nearest the current view: the one whose warp is nearest the identity
-/// (scale, foreshortening and rotation), with that warp.
-pub fn nearest_patch<'a>(
-    camera: &Camera,
-    current: &Pose,
-    x: &Vector3<f64>,
-    n: &Vector3<f64>,
-    patches: &'a [Patch],
-) -> Option<(&'a Patch, Matrix2<f64>)> {
-    patches.iter().filter_map(|p| Some((p, affine(camera, current, &p.camera(), x, n)?))).min_by(
-        |a, b| {
-            let d = |m: &Matrix2<f64>| (m - Matrix2::identity()).norm();
-            d(&a.1).total_cmp(&d(&b.1))
-        },
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
+    use testbed_scene::geometry::Pose;
 
     fn config() -> DirectAlignConfig {
         DirectAlignConfig { enabled: true, window_px: 13, max_shift_px: 3.0, min_ncc: 0.8 }
@@ -315,6 +294,31 @@ mod tests {
         assert!(worse.is_none_or(|w| w.ncc < r.ncc - 0.05), "{worse:?} vs {r:?}");
     }
 
+    /// Two patches whose features sit 0.3 px either side of the landmark, blended half and
+    /// half, align on the landmark; either alone is its 0.3 px off.
+    #[test]
+    fn a_blend_of_two_views_cancels_what_each_moves() {
+        let (px, py) = (40.37, 31.81);
+        let pixels = image(96, 64, |x, y| texture(x - px, y - py));
+        let gray = Gray { pixels: &pixels, width: 96, height: 64, stride: 96 };
+        let patches = [patch_of(|x, y| texture(x - 0.3, y)), patch_of(|x, y| texture(x + 0.3, y))];
+        let part = |view, weight| Part { view, weight, warp: Matrix2::identity() };
+        let start = Vector2::new(41.0, 31.0);
+        let at = |parts: &[Part]| {
+            let t = Template::blend(&patches, parts, 13).unwrap();
+            align(&gray, &t, &start, &config()).unwrap().pixel
+        };
+        let both = at(&[part(0, 0.5), part(1, 0.5)]);
+        assert!((both - Vector2::new(px, py)).norm() < 0.03, "{both:?}");
+        let one = at(&[part(0, 1.0)]);
+        assert!((one - Vector2::new(px - 0.3, py)).norm() < 0.03, "{one:?}");
+        // A part that cannot be warped is left out; without the nearest, no template.
+        let past = Part { warp: Matrix2::identity() * 2.0, ..part(1, 0.5) };
+        assert!((at(&[part(0, 0.5), past]) - one).norm() < 1e-9);
+        assert!(Template::blend(&patches, &[part(2, 1.0)], 13).is_none());
+        assert!(Template::blend(&patches, &[past, part(0, 0.5)], 13).is_none());
+    }
+
     /// A window sampled at once is the pixel-by-pixel interpolation, and stops at the border.
     #[test]
     fn a_window_is_its_samples() {
@@ -340,28 +344,5 @@ mod tests {
         let t = Template::warp(&patch_of(|_, _| 90.0), &Matrix2::identity(), 13).unwrap();
         assert!(align(&gray, &t, &Vector2::new(30.0, 30.0), &config()).is_none());
         assert!(Template::warp(&patch_of(texture), &(Matrix2::identity() * 2.0), 13).is_none());
-    }
-
-    /// The tangent plane's map between two views of a point: the identity from the same pose,
-    /// twice the scale from half the distance.
-    #[test]
-    fn the_affine_map_follows_distance() {
-        let camera = Camera::from_config(
-            &testbed_config::Config::load(
-                &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config.yaml"),
-            )
-            .unwrap()
-            .camera,
-        );
-        // Cameras on the +z axis looking down -z at the origin (body frame).
-        let look =
-            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
-        let far = Pose::new(Vector3::new(0.0, 0.0, 0.6), look);
-        let near = Pose::new(Vector3::new(0.0, 0.0, 0.3), look);
-        let (x, n) = (Vector3::zeros(), Vector3::z());
-        let same = affine(&camera, &far, &far, &x, &n).unwrap();
-        assert!((same - Matrix2::identity()).norm() < 1e-6, "{same}");
-        let closer = affine(&camera, &far, &near, &x, &n).unwrap();
-        assert!((closer - Matrix2::identity() * 2.0).norm() < 0.02, "{closer}");
     }
 }
