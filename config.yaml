@@ -225,7 +225,8 @@ natural:                    # natural features (run.mode: natural, or run --mode
   # an offset from the map point held for the station. Off the survey, held too and per
   # landmark: light_px_per_deg per degree of the frame's light off the survey's lights (the
   # relief's shading moves what aligns), view_px_per_deg per degree of its view off the survey's
-  # views (the relief is not the plane a patch is warped by); each angle what an interpolation
+  # views at 0.4 m, as 0.4 m / depth elsewhere (the relief is not the plane a patch is warped
+  # by, and what it moves is a length at the landmark); each angle what an interpolation
   # between the surveyed ones leaves (beyond the last: the angle to the nearest). Both are
   # effective values: what they move, neighbouring landmarks share, so they are sized on runs
   # turned and lit off their survey and on the natural Monte Carlos (BENCHMARKS.md, "Natural

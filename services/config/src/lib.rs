@@ -813,7 +813,8 @@ pub struct NaturalRepeatConfig {
     pub enabled: bool,
     pub white_px: f64,
     pub light_px_per_deg: f64,
-    /// Per degree of a landmark's view off the survey's views (held too).
+    /// Per degree of a landmark's view off the survey's views, at 0.4 m depth and as 0.4 m /
+    /// depth elsewhere (held too).
     #[serde(default)]
     pub view_px_per_deg: f64,
 }

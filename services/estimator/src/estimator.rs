@@ -187,8 +187,9 @@ pub struct RepeatNoise {
     pub bias_px: f64,
     pub light_px_per_deg: f64,
     /// Per degree of the landmark's view from the camera off the survey's views
-    /// ([`OffSurvey`]): the relief in an aligned patch is not the plane it is warped by, and
-    /// what the view changes, neighbouring landmarks share.
+    /// ([`OffSurvey`]), at [`VIEW_REFERENCE_M`]: the relief in an aligned patch is not the
+    /// plane it is warped by, and what the view changes, neighbouring landmarks share. What
+    /// the relief moves is a length at the landmark, so in pixels it scales as 1 / depth.
     pub view_px_per_deg: f64,
     pub oblique_bias: bool,
     /// Fiducial corners: the part of the held bias a marker's four corners share (RMS ratio,
@@ -232,7 +233,7 @@ impl RepeatNoise {
             self.bias_px_per_m * depth_m,
             self.bias_px,
             self.light_px_per_deg * off.light_deg,
-            self.view_px_per_deg * off.view_deg,
+            self.view_px_per_deg * off.view_deg * (VIEW_REFERENCE_M / depth_m.max(0.05)),
         ];
         parts.iter().map(|p| p * p).sum::<f64>().sqrt()
     }
@@ -244,6 +245,11 @@ impl RepeatNoise {
         (oblique * self.bias(depth_m, off), scale * self.white_px)
     }
 }
+
+/// The depth (m) at which `view_px_per_deg` is given: the middle of the sweep's stations. Over
+/// the natural Monte Carlos a view term the same in pixels at every depth was cautious at 0.6 m
+/// and optimistic at 0.2 m (BENCHMARKS.md, "Natural path").
+pub const VIEW_REFERENCE_M: f64 = 0.4;
 
 /// How far (m) the prior's camera may move before a landmark's [`OffSurvey`] is found again:
 /// 0.1 to 0.3 deg of view at the stations' ranges.
@@ -592,10 +598,14 @@ mod tests {
         // Without a bias, frames are independent: each keeps the white sigma.
         assert!((repeat_sigma(7, 0.0, 0.3) - 0.3).abs() < 1e-12);
         // The parts of the bias add in quadrature: depth, a fixed offset, the light's angle,
-        // the view's.
+        // the view's (given at 0.4 m, in pixels as 1 / depth: 0.3 px there, 0.24 at 0.5 m).
         let n = RepeatNoise { bias_px: 0.4, light_px_per_deg: 0.05, view_px_per_deg: 0.1, ..r };
         let off = OffSurvey { light_deg: 20.0, view_deg: 3.0 };
-        assert!((n.bias(0.5, off) - (0.01f64 + 0.16 + 1.0 + 0.09).sqrt()).abs() < 1e-12);
+        let view = 0.3 * VIEW_REFERENCE_M / 0.5;
+        assert!((n.bias(0.5, off) - (0.01f64 + 0.16 + 1.0 + view * view).sqrt()).abs() < 1e-12);
+        let only_view =
+            RepeatNoise { bias_px_per_m: 0.0, bias_px: 0.0, light_px_per_deg: 0.0, ..n };
+        assert!((only_view.bias(0.2, off) - 2.0 * only_view.bias(0.4, off)).abs() < 1e-12);
         // Seen at 60 deg (oblique scale 2): the white noise doubles; a corner's held bias does
         // not, a natural feature's (`oblique_bias`) does.
         assert_eq!(
