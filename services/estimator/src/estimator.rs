@@ -407,9 +407,8 @@ impl Estimator {
         }
         let m = &self.model;
         let c = prior.state.p;
-        let light =
+        let lights =
             m.survey_lights.as_ref().map(|s| (s, s.frame_light(&frame.light, frame.turntable_rad)));
-        let lights = light.as_ref().map(|(s, at)| (*s, at));
         let (seen, off_survey) = (&mut self.seen, &mut self.off_survey);
         self.measurements.clear();
         self.measurements.extend(pixels.into_iter().filter_map(|(id, pixel)| {
@@ -429,7 +428,7 @@ impl Estimator {
                         Some((at, off)) if (at - c).norm() <= OFF_SURVEY_REUSE_M => *off,
                         _ => {
                             let off = OffSurvey {
-                                light_deg: lights.map_or(0.0, |(s, at)| s.angle_deg(at, id)),
+                                light_deg: lights.map_or(0.0, |(s, at)| s.angle_deg(&at, id)),
                                 view_deg: m.survey_poses.off_view_deg(&l.position, &c),
                             };
                             off_survey.insert(id, (c, off));

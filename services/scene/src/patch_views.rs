@@ -84,11 +84,10 @@ pub fn blend(
     let (d, d1) = (dir(&current.p), dir(&views[first].p));
     let beyond = warps
         .iter()
-        .filter(|(i, _)| between(&d, &d1, &dir(&views[*i].p)).is_some())
-        .min_by(nearest);
+        .filter_map(|&(i, w)| Some((i, w, between(&d, &d1, &dir(&views[i].p))?)))
+        .min_by(|a, b| off_identity(&a.1).total_cmp(&off_identity(&b.1)));
     Some(match beyond {
-        Some(&(second, w2)) => {
-            let t = between(&d, &d1, &dir(&views[second].p)).unwrap_or(0.0);
+        Some((second, w2, t)) => {
             vec![
                 Part { view: first, weight: 1.0 - t, warp },
                 Part { view: second, weight: t, warp: w2 },
@@ -126,11 +125,12 @@ pub fn off_dirs_deg(d: &Vector3<f64>, dirs: &[Vector3<f64>]) -> f64 {
     let dirs: Vec<Vector3<f64>> = dirs.iter().map(|v| v.normalize()).collect();
     let by_angle = |a: &&Vector3<f64>, b: &&Vector3<f64>| angle(&d, a).total_cmp(&angle(&d, b));
     let Some(d1) = dirs.iter().min_by(by_angle) else { return 0.0 };
-    match dirs.iter().filter(|d2| between(&d, d1, d2).is_some()).min_by(by_angle) {
-        Some(d2) => {
-            let t = between(&d, d1, d2).unwrap_or(0.0);
-            off_deg(&d, &[(*d1, 1.0 - t), (*d2, t)])
-        }
+    let beyond = dirs
+        .iter()
+        .filter_map(|d2| Some((d2, between(&d, d1, d2)?)))
+        .min_by(|a, b| angle(&d, a.0).total_cmp(&angle(&d, b.0)));
+    match beyond {
+        Some((d2, t)) => off_deg(&d, &[(*d1, 1.0 - t), (*d2, t)]),
         None => off_deg(&d, &[(*d1, 1.0)]),
     }
 }
