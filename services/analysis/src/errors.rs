@@ -20,6 +20,11 @@ pub struct RowError {
     /// The same against `P + P_truth`; NaN without a truth model.
     pub nees_position_truth: f64,
     pub nees_attitude_truth: f64,
+    /// Per axis of the estimated camera (x across, y down, z along the line of sight), the
+    /// 1-dof NEES of position then attitude, each against its variance on that axis. The
+    /// 3-dof NEES can lie inside its band with one direction optimistic and the others
+    /// cautious; these cannot.
+    pub nees_camera_axes: [f64; 6],
 }
 
 /// What the truth of a run's rows is uncertain by: the stage's budget (its 1-sigmas by what
@@ -45,12 +50,22 @@ fn nees(e: &Vector3<f64>, p: Matrix3<f64>) -> f64 {
     p.cholesky().map_or(f64::NAN, |c| e.dot(&c.solve(e)))
 }
 
+/// `e^2 / var` per axis of the frame `r` turns `e` and `p` into (`r e`, `r p r^T`).
+fn axes_nees(e: &Vector3<f64>, p: &Matrix3<f64>, r: &Matrix3<f64>) -> [f64; 3] {
+    let (e, p) = (r * e, r * p * r.transpose());
+    std::array::from_fn(|i| e[i] * e[i] / p[(i, i)])
+}
+
 impl RowError {
     pub fn of(row: &RunRow, truth: Option<&TruthUncertainty>) -> Self {
         let (est, true_pose) = (row.estimate(), row.truth());
         let position = est.p - true_pose.p;
         let attitude = local_error(&est.q, &true_pose.q);
         let (p, a) = (row.cov_position(), row.cov_attitude());
+        // Body to camera; the attitude error is in the body frame (`q_true = q_est exp(e)`).
+        let to_camera = est.q.to_rotation_matrix().into_inner();
+        let [px, py, pz] = axes_nees(&position, &p, &to_camera);
+        let [ax, ay, az] = axes_nees(&attitude, &a, &to_camera);
         let (nees_position_truth, nees_attitude_truth) = match truth.map(|t| t.at(row)) {
             Some(t) => (nees(&position, p + t.position), nees(&attitude, a + t.attitude)),
             None => (f64::NAN, f64::NAN),
@@ -62,6 +77,7 @@ impl RowError {
             nees_attitude: nees(&attitude, a),
             nees_position_truth,
             nees_attitude_truth,
+            nees_camera_axes: [px, py, pz, ax, ay, az],
         }
     }
 

@@ -2,7 +2,8 @@
 //! chi-square bounds for the number of runs (Bar-Shalom, Li, Kirubarajan, sec. 5.4).
 //!
 //! At update k with N runs, `N * ANEES_k ~ chi2(3N)` for a consistent filter (3 dof for
-//! position, 3 for attitude), and `sum_i NIS_ik ~ chi2(sum_i dof_ik)`.
+//! position, 3 for attitude), and `sum_i NIS_ik ~ chi2(sum_i dof_ik)`. Per axis of the camera
+//! the same with 1 dof: `N * ANEES_k ~ chi2(N)`.
 
 use serde::Serialize;
 use testbed_estimator::record::RunRow;
@@ -45,7 +46,21 @@ pub struct Consistency {
     pub anees_attitude_truth: Option<Series>,
     /// Average NIS per degree of freedom.
     pub anis: Series,
+    /// Per camera axis ([`CAMERA_AXES`]), the 1-dof ANEES of position then attitude.
+    pub anees_camera_axes: Vec<Series>,
 }
+
+/// The camera's axes the per-axis ANEES is taken along, position then attitude (OpenCV's
+/// camera frame: x right, y down, z along the line of sight; a rotation about y turns the
+/// view across, about z rolls it).
+pub const CAMERA_AXES: [&str; 6] = [
+    "position x (across)",
+    "position y (down)",
+    "position z (range)",
+    "attitude x (tilt)",
+    "attitude y (pan)",
+    "attitude z (roll)",
+];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConsistencyError {
@@ -79,8 +94,10 @@ pub fn consistency(
         anees_position_truth: truth.map(|_| empty()),
         anees_attitude_truth: truth.map(|_| empty()),
         anis: empty(),
+        anees_camera_axes: vec![empty(); CAMERA_AXES.len()],
     };
     let (lo, hi) = chi2::interval(3.0 * n, 0.95, n);
+    let (lo1, hi1) = chi2::interval(n, 0.95, n);
     for k in 0..want {
         let errs: Vec<RowError> = runs.iter().map(|r| RowError::of(&r[k], truth)).collect();
         let mean = |f: fn(&RowError) -> f64| errs.iter().map(f).sum::<f64>() / n;
@@ -95,6 +112,11 @@ pub fn consistency(
                 series.lower.push(lo);
                 series.upper.push(hi);
             }
+        }
+        for (i, series) in out.anees_camera_axes.iter_mut().enumerate() {
+            series.value.push(errs.iter().map(|e| e.nees_camera_axes[i]).sum::<f64>() / n);
+            series.lower.push(lo1);
+            series.upper.push(hi1);
         }
         let nis: f64 = runs.iter().map(|r| r[k].nis).sum();
         let dof: f64 = runs.iter().map(|r| r[k].nis_dof as f64).sum();
@@ -175,6 +197,20 @@ pub struct StationBand {
     /// band by construction. Without the repeat model both read alike.
     pub anis_first: Band,
     pub position_error_mm: crate::summary::MeanStd,
+    /// Per camera axis ([`CAMERA_AXES`]), 1 dof each.
+    pub anees_camera_axes: Vec<Band>,
+}
+
+impl StationBand {
+    /// The camera axes ([`CAMERA_AXES`]) whose ANEES is outside its bounds, with the verdict.
+    pub fn axes_outside(&self) -> Vec<(&'static str, &'static str)> {
+        CAMERA_AXES
+            .iter()
+            .zip(&self.anees_camera_axes)
+            .filter(|(_, b)| b.verdict() != "inside")
+            .map(|(name, b)| (*name, b.verdict()))
+            .collect()
+    }
 }
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -249,6 +285,11 @@ impl Report {
         self.stations.iter().all(|s| {
             s.anees_position.verdict() == "inside" && s.anees_attitude.verdict() == "inside"
         })
+    }
+
+    /// Whether every station's ANEES along each camera axis lies inside its bounds.
+    pub fn consistent_per_axis_at_every_station(&self) -> bool {
+        self.stations.iter().all(|s| s.axes_outside().is_empty())
     }
 
     /// The same against `P + P_truth`; `None` without a truth model.
@@ -355,6 +396,7 @@ impl Report {
                 yes(b)
             ));
         }
+        s += &self.axes_markdown();
         s.push_str(
             "\nWhere the filter models errors that repeat at rest, a station's first update is the \
              one whose innovations its NIS tests; each later frame is given the information its \
@@ -362,6 +404,40 @@ impl Report {
              its band by design.\n",
         );
         s
+    }
+}
+
+impl Report {
+    /// The per-station ANEES along each camera axis, and which lie outside.
+    fn axes_markdown(&self) -> String {
+        let Some(first) = self.stations.first() else { return String::new() };
+        let bounds =
+            first.anees_camera_axes.first().map_or((f64::NAN, f64::NAN), |b| (b.lower, b.upper));
+        let mut s = format!(
+            "\n## Per station and camera axis (1 dof each, 95% bounds [{:.2}, {:.2}])\n\n\
+             A 3-dof ANEES inside its band can hide one direction optimistic and the others \
+             cautious (the weakest direction of a pose from a surface far off: across the view \
+             against pan).\n\n| station | range (m) |",
+            bounds.0, bounds.1
+        );
+        for name in CAMERA_AXES {
+            s += &format!(" {name} |");
+        }
+        s += "\n|---|---|";
+        s += &"---|".repeat(CAMERA_AXES.len());
+        s += "\n";
+        for st in &self.stations {
+            s += &format!("| {} | {:.3} |", st.station, st.range_m);
+            for b in &st.anees_camera_axes {
+                s += &match b.verdict() {
+                    "inside" => format!(" {:.2} |", b.mean),
+                    v => format!(" **{:.2}** ({v}) |", b.mean),
+                };
+            }
+            s += "\n";
+        }
+        let yes = if self.consistent_per_axis_at_every_station() { "yes" } else { "no" };
+        s + &format!("\nEvery station inside its bounds along every camera axis: {yes}.\n")
     }
 }
 
@@ -406,13 +482,18 @@ fn stations(runs: &[Vec<RunRow>], c: &Consistency, from: usize) -> Vec<StationBa
                         .filter(|&&k| r[k].updated())
                         .map(|&k| (r[k].estimate().p - r[k].truth().p).norm() * 1e3)
                 })),
+                anees_camera_axes: c
+                    .anees_camera_axes
+                    .iter()
+                    .map(|s| Band::over(s, &idx))
+                    .collect(),
             })
         })
         .collect()
 }
 
 /// The per-update series as CSV: update, ANEES position and attitude with their bounds, ANIS
-/// per dof with its bounds.
+/// per dof with its bounds, then the 1-dof ANEES per camera axis with its bounds.
 pub fn write_consistency_csv(path: &std::path::Path, c: &Consistency) -> Result<(), csv::Error> {
     let mut w = csv::Writer::from_path(path)?;
     w.write_record([
@@ -424,9 +505,18 @@ pub fn write_consistency_csv(path: &std::path::Path, c: &Consistency) -> Result<
         "anis_per_dof",
         "anis_lower",
         "anis_upper",
+        "anees_position_cam_x",
+        "anees_position_cam_y",
+        "anees_position_cam_z",
+        "anees_attitude_cam_x",
+        "anees_attitude_cam_y",
+        "anees_attitude_cam_z",
+        "axis_lower",
+        "axis_upper",
     ])?;
     for k in 0..c.anis.value.len() {
-        w.write_record([
+        let axes = &c.anees_camera_axes;
+        let mut record = vec![
             k.to_string(),
             c.anees_position.value[k].to_string(),
             c.anees_attitude.value[k].to_string(),
@@ -435,7 +525,10 @@ pub fn write_consistency_csv(path: &std::path::Path, c: &Consistency) -> Result<
             c.anis.value[k].to_string(),
             c.anis.lower[k].to_string(),
             c.anis.upper[k].to_string(),
-        ])?;
+        ];
+        record.extend(axes.iter().map(|s| s.value[k].to_string()));
+        record.extend([axes[0].lower[k].to_string(), axes[0].upper[k].to_string()]);
+        w.write_record(record)?;
     }
     w.flush()?;
     Ok(())
@@ -484,5 +577,49 @@ mod tests {
         assert_eq!(st.anis.verdict(), "below");
         let md = report.to_markdown();
         assert!(md.contains("| 0.950 (inside) | [0.763, 1.268] |"), "{md}");
+    }
+
+    #[test]
+    fn an_error_along_one_camera_axis_is_found_where_the_3_dof_anees_passes() {
+        // 20 runs, 1 mm 1-sigma on every axis, each 1.73 mm off along one body axis: NEES 3
+        // (inside the 3-dof band), all of it along one axis.
+        let off = 3f64.sqrt() * 1e-3;
+        let runs_with = |q: nalgebra::UnitQuaternion<f64>| -> Vec<Vec<RunRow>> {
+            let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+            let r = RunRow {
+                est_px: off,
+                est_qw: w,
+                est_qx: x,
+                est_qy: y,
+                est_qz: z,
+                true_qw: w,
+                true_qx: x,
+                true_qy: y,
+                true_qz: z,
+                ..row(0, 40.0, 40)
+            };
+            vec![vec![r.clone(), r]; 20]
+        };
+        let axes = |q| {
+            let runs = runs_with(q);
+            let c = consistency(&runs, None).unwrap();
+            Report::new(&runs, &c, 1, 0, "rendered")
+        };
+        let report = axes(nalgebra::UnitQuaternion::identity());
+        let st = &report.stations[0];
+        assert!((st.anees_position.mean - 3.0).abs() < 1e-9);
+        assert_eq!(st.anees_position.verdict(), "inside");
+        let outside = st.axes_outside();
+        assert!(outside.contains(&("position x (across)", "above")), "{outside:?}");
+        assert!(outside.contains(&("position y (down)", "below")), "{outside:?}");
+        assert!(!report.consistent_per_axis_at_every_station());
+        assert!(report.to_markdown().contains("| **3.00** (above) |"));
+        // The camera turned a quarter about the body's z: that body x error lies along its y.
+        let turned = axes(nalgebra::UnitQuaternion::from_axis_angle(
+            &nalgebra::Vector3::z_axis(),
+            std::f64::consts::FRAC_PI_2,
+        ));
+        let c = &turned.stations[0].anees_camera_axes;
+        assert!((c[1].mean - 3.0).abs() < 1e-9 && c[0].mean < 1e-9, "{c:?}");
     }
 }
