@@ -227,11 +227,15 @@ natural:                    # natural features (run.mode: natural, or run --mode
   # relief's shading moves what aligns), view_px_per_deg per degree of its view off the survey's
   # views at 0.4 m, as 0.4 m / depth elsewhere (the relief is not the plane a patch is warped
   # by, and what it moves is a length at the landmark); each angle what an interpolation
-  # between the surveyed ones leaves (beyond the last: the angle to the nearest). Both are
-  # effective values: what they move, neighbouring landmarks share, so they are sized on runs
-  # turned and lit off their survey and on the natural Monte Carlos (BENCHMARKS.md, "Natural
-  # path"). Off: every frame independent.
-  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.09, view_px_per_deg: 0.15 }
+  # between the surveyed ones leaves (beyond the last: the angle to the nearest). What a
+  # frame's landmarks share off the survey is a pose error, added to the estimate as a consider
+  # term: turn_mrad_per_deg of apparent turn about the body's vertical through the surface in
+  # view (across the view against pan) and range_um_per_deg of range, per degree of the frame's
+  # view and light off the survey, at 0.4 m (as sqrt(depth) and depth^2 elsewhere). All four
+  # are sized on runs turned and lit off their survey and on the natural Monte Carlos, per
+  # camera axis (BENCHMARKS.md, "Natural path"). Off: every frame independent.
+  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.045, view_px_per_deg: 0.075,
+                  turn_mrad_per_deg: 0.18, range_um_per_deg: 50 }
   max_tracks: 800           # at most MAX_OBSERVATIONS (1024), an observation batch
   redetect_below: 400
   marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads

@@ -748,6 +748,8 @@ impl NaturalConfig {
         v.at("repeat_noise", |v| {
             v.nonnegative("light_px_per_deg", rn.light_px_per_deg);
             v.nonnegative("view_px_per_deg", rn.view_px_per_deg);
+            v.nonnegative("turn_mrad_per_deg", rn.turn_mrad_per_deg);
+            v.nonnegative("range_um_per_deg", rn.range_um_per_deg);
             if !(0.0..self.sigma_px).contains(&rn.white_px) {
                 v.push(
                     "white_px",

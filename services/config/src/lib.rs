@@ -806,7 +806,11 @@ impl Default for DirectAlignConfig {
 /// for the station; a light off the survey's lights adds `light_px_per_deg` per degree (held
 /// too: the features' apparent centroids moved), a view off the survey's views
 /// `view_px_per_deg` per degree, each angle what an interpolation between the surveyed ones
-/// leaves (`testbed_scene::patch_views`). Off: every frame counts as independent.
+/// leaves (`testbed_scene::patch_views`). What a frame's landmarks share off the survey is a
+/// pose error, not a pixel one: `turn_mrad_per_deg` of apparent turn about the body's vertical
+/// through the surface in view and `range_um_per_deg` of range, per degree of the frame's view
+/// and light off the survey (`testbed_estimator::shared_off_survey`). Off: every frame counts
+/// as independent.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct NaturalRepeatConfig {
@@ -817,6 +821,12 @@ pub struct NaturalRepeatConfig {
     /// depth elsewhere (held too).
     #[serde(default)]
     pub view_px_per_deg: f64,
+    /// At 0.4 m depth, as the square root of the depth elsewhere.
+    #[serde(default)]
+    pub turn_mrad_per_deg: f64,
+    /// At 0.4 m depth, as the depth squared elsewhere.
+    #[serde(default)]
+    pub range_um_per_deg: f64,
 }
 
 impl Default for NaturalRepeatConfig {
@@ -828,6 +838,8 @@ impl Default for NaturalRepeatConfig {
             white_px: 0.01,
             light_px_per_deg: 0.07,
             view_px_per_deg: 0.0,
+            turn_mrad_per_deg: 0.0,
+            range_um_per_deg: 0.0,
         }
     }
 }

@@ -17,6 +17,7 @@ use crate::mekf::{
     at_rest, predict, MarkerNoise, Mat9, Measurement, Mekf, MekfError, MekfParams, State,
     UpdateReport, P, TH,
 };
+use crate::shared_off_survey::{self, SharedOffSurvey};
 use testbed_config::InitialConfig;
 use testbed_config::Light;
 use testbed_scene::camera::Camera;
@@ -114,6 +115,24 @@ pub struct Model {
     pub survey_lights: Option<SurveyLights>,
     /// The survey poses a natural map's landmarks were placed from, with their covariance.
     pub survey_poses: SurveyPoses,
+    /// What a frame's natural landmarks share off the map's survey, as a pose error.
+    pub shared_off_survey: Option<SharedOffSurvey>,
+}
+
+impl Model {
+    /// The consider covariance of what a frame's landmarks share off the map's survey
+    /// ([`SharedOffSurvey`]), the camera at `camera`: by the view of the surface it centres on
+    /// and the frame's light, each as far from the survey's as an interpolation between them
+    /// leaves. `None` without the term, or with nothing of the map facing the camera.
+    pub fn shared_off_survey(&self, camera: &Vector3<f64>, frame: &FrameMeta) -> Option<Mat9> {
+        let shared = self.shared_off_survey?;
+        let pivot = shared_off_survey::pivot(&self.map, camera)?;
+        let view_deg = self.survey_poses.off_view_deg(&pivot, camera);
+        let light_deg = self.survey_lights.as_ref().map_or(0.0, |s| {
+            s.nearest_setting_deg(&s.frame_light(&frame.light, frame.turntable_rad))
+        });
+        Some(shared.covariance(camera, &pivot, view_deg.hypot(light_deg)))
+    }
 }
 
 /// The poses a natural map was surveyed from, as the survey estimated them, each with the
@@ -333,6 +352,9 @@ pub struct Estimator {
     /// it was found from: found again only when the prior moved more than
     /// [`OFF_SURVEY_REUSE_M`] (at rest, once or twice a station).
     off_survey: std::collections::HashMap<u32, (Vector3<f64>, OffSurvey)>,
+    /// [`Model::shared_off_survey`] at the current station and the camera position it was
+    /// found from, found again like `off_survey`.
+    shared: Option<(Vector3<f64>, Mat9)>,
     /// Scratch, reused every frame.
     measurements: Vec<Measurement>,
 }
@@ -348,16 +370,20 @@ impl Estimator {
             last: None,
             seen: Default::default(),
             off_survey: Default::default(),
+            shared: None,
             measurements: Vec::new(),
         }
     }
 
     /// A filter continuing from `belief`, as it was published after frame `last`: the next
     /// frame is carried from `last` (elapsed time, fed-forward stage move) like any other. What
-    /// was published carries the survey's consider term; the filter runs on its own
-    /// covariance, so the term is taken out again.
+    /// was published carries the survey's consider terms; the filter runs on its own
+    /// covariance, so they are taken out again.
     pub fn resume(model: Model, belief: Belief, last: FrameMeta) -> Self {
-        let own = model.survey_poses.unconsider(belief);
+        let mut own = model.survey_poses.unconsider(belief);
+        if let Some(shared) = model.shared_off_survey(&belief.state.p, &last) {
+            own.cov -= shared;
+        }
         Estimator { last: Some(last), ..Estimator::new(model, own) }
     }
 
@@ -404,6 +430,7 @@ impl Estimator {
         if self.last.is_none_or(|l| l.station != frame.station) {
             self.seen.clear();
             self.off_survey.clear();
+            self.shared = None;
         }
         let m = &self.model;
         let c = prior.state.p;
@@ -461,7 +488,28 @@ impl Estimator {
                 .map_err(|err| EstimatorError::Filter { seq: frame.seq, err })?
         };
         self.last = Some(*frame);
-        Ok(Estimate { belief: m.survey_poses.consider(self.belief()), report })
+        Ok(Estimate { belief: self.published(frame), report })
+    }
+
+    /// The filter's belief with the survey's consider terms: its poses' error and what the
+    /// frame's landmarks share off it (kept for the station while the camera stays within
+    /// `OFF_SURVEY_REUSE_M`; the same as [`Estimator::resume`] takes out).
+    fn published(&mut self, frame: &FrameMeta) -> Belief {
+        let own = self.belief();
+        let camera = own.state.p;
+        let shared = match self.shared {
+            Some((at, cov)) if (at - camera).norm() <= OFF_SURVEY_REUSE_M => Some(cov),
+            _ => {
+                let cov = self.model.shared_off_survey(&camera, frame);
+                self.shared = cov.map(|c| (camera, c));
+                cov
+            }
+        };
+        let mut published = self.model.survey_poses.consider(own);
+        if let Some(cov) = shared {
+            published.cov += cov;
+        }
+        published
     }
 }
 
@@ -488,6 +536,7 @@ mod tests {
             repeat: None,
             survey_lights: None,
             survey_poses: SurveyPoses::default(),
+            shared_off_survey: None,
         };
         let rig = Rig::from_config(&config.stage.geometry);
         (config, model, rig)
@@ -543,7 +592,21 @@ mod tests {
             th: nalgebra::Matrix3::identity() * 1e-9,
         };
         let surveyed = Model { survey_poses: SurveyPoses(vec![(a, cov)]), ..fiducial.clone() };
-        for model in [fiducial, surveyed] {
+        // And one surveyed 6 deg off its view, whose estimates carry the shared off-survey term.
+        let turned = rig.camera_pose(rig.rail_for_standoff(0.5), 0.1);
+        let shared = SharedOffSurvey { turn_rad_per_deg: 3e-4, range_m_per_deg: 5e-5 };
+        let off = Model {
+            survey_poses: SurveyPoses(vec![(turned, cov)]),
+            shared_off_survey: Some(shared),
+            ..fiducial.clone()
+        };
+        let f0 = frame(0, 0, 0.0, a);
+        let term = off.shared_off_survey(&a.p, &f0).unwrap();
+        // 5.7 deg of the view off, 0.3 mrad a degree at 0.4 m: 2.0 mrad at 0.5 m of stand-off
+        // (0.53 m from the facing corners' centroid, as the square root of the depth).
+        let turn = term.fixed_view::<3, 3>(TH, TH).norm().sqrt();
+        assert!((1.9e-3..2.1e-3).contains(&turn), "{turn}");
+        for model in [fiducial, surveyed, off] {
             resumed_goes_on(&config, model, &rig);
         }
     }

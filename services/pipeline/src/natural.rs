@@ -8,6 +8,7 @@ use testbed_config::Config;
 use testbed_config::Mode;
 use testbed_estimator::estimator::{Model, RepeatNoise, SurveyPoses};
 use testbed_estimator::mekf::MekfParams;
+use testbed_estimator::shared_off_survey::SharedOffSurvey;
 use testbed_scene::body::Body;
 use testbed_scene::camera::Camera;
 use testbed_scene::landmarks::LandmarkMap;
@@ -89,6 +90,10 @@ impl Detection {
             },
             survey_lights,
             survey_poses,
+            shared_off_survey: match self {
+                Detection::Aruco => None,
+                Detection::Natural(_) => SharedOffSurvey::natural(&config.natural),
+            },
         })
     }
 }

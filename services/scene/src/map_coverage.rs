@@ -87,17 +87,21 @@ impl SurveyLights {
         rig: Rig,
         distance_m: f64,
     ) -> Option<SurveyLights> {
+        // Each distinct list once, found by its bits (a map without patches gives every
+        // landmark a light of its own: a search through the lists would be quadratic).
         let mut lists: Vec<Vec<Vector3<f64>>> = Vec::new();
+        let mut index: std::collections::HashMap<Vec<[u64; 3]>, usize> = Default::default();
         let of_landmark = of_landmark
             .into_iter()
             .map(|ds| {
                 let ds: Vec<_> = ds.into_iter().map(|d| d.normalize()).collect();
-                (!ds.is_empty()).then(|| match lists.iter().position(|l| *l == ds) {
-                    Some(i) => i,
-                    None => {
+                let key =
+                    ds.iter().map(|d| [d.x.to_bits(), d.y.to_bits(), d.z.to_bits()]).collect();
+                (!ds.is_empty()).then(|| {
+                    *index.entry(key).or_insert_with(|| {
                         lists.push(ds);
                         lists.len() - 1
-                    }
+                    })
                 })
             })
             .collect();
@@ -117,6 +121,15 @@ impl SurveyLights {
             Some(i) => patch_views::off_dirs_deg(frame_light, &self.lists[i]),
             None => 0.0,
         }
+    }
+
+    /// How far (deg) a frame's light is from the nearest of the survey's light settings, as
+    /// [`SurveyLights::angle_deg`] measures it: the frame's, not one landmark's.
+    pub fn nearest_setting_deg(&self, frame_light: &Vector3<f64>) -> f64 {
+        self.lists
+            .iter()
+            .map(|l| patch_views::off_dirs_deg(frame_light, l))
+            .fold(f64::INFINITY, f64::min)
     }
 }
 

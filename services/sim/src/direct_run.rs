@@ -97,6 +97,7 @@ pub fn run_direct(
         repeat: None,
         survey_lights: None,
         survey_poses: Default::default(),
+        shared_off_survey: None,
     };
     let mut estimator = Estimator::new(model, initial);
     let mut sim = DirectSimulator::new(

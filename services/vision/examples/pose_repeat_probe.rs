@@ -51,6 +51,7 @@ fn main() {
         repeat: Some(averaged(repeat)),
         survey_lights: None,
         survey_poses: Default::default(),
+        shared_off_survey: None,
     };
     // The fixed part `calibrate rig` fits beside the slope, which the estimator leaves out.
     let with_fixed = RepeatNoise { bias_px: 0.0558, ..configured };
