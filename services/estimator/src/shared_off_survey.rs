@@ -13,7 +13,7 @@
 use nalgebra::Vector3;
 
 use crate::estimator::VIEW_REFERENCE_M;
-use crate::mekf::{Mat9, P, TH};
+use crate::mekf::{Mat9, Vec9, P, TH};
 use testbed_scene::landmarks::LandmarkMap;
 
 /// The shared term's sizes, per degree off the survey at [`VIEW_REFERENCE_M`]
@@ -36,12 +36,12 @@ impl SharedOffSurvey {
     /// From `natural.repeat_noise`; `None` when the repeat model is off or both sizes are 0.
     pub fn natural(c: &testbed_config::NaturalConfig) -> Option<Self> {
         let r = &c.repeat_noise;
-        (r.enabled && (r.turn_mrad_per_deg > 0.0 || r.range_um_per_deg > 0.0)).then(|| {
+        (r.enabled && (r.turn_mrad_per_deg > 0.0 || r.range_um_per_deg > 0.0)).then_some(
             SharedOffSurvey {
                 turn_rad_per_deg: r.turn_mrad_per_deg * 1e-3,
                 range_m_per_deg: r.range_um_per_deg * 1e-6,
-            }
-        })
+            },
+        )
     }
 
     /// The consider covariance, in the filter's error state, of a camera at `camera` (body
@@ -53,15 +53,12 @@ impl SharedOffSurvey {
         let turn = self.turn_rad_per_deg * off_deg * s.sqrt();
         let range = self.range_m_per_deg * off_deg * s * s;
         let (dp, dth) = turn_direction(camera, pivot);
-        let along = to_camera / depth;
-        let mut c = Mat9::zeros();
-        c.fixed_view_mut::<3, 3>(P, P).copy_from(&(dp * dp.transpose() * turn.powi(2)));
-        c.fixed_view_mut::<3, 3>(P, TH).copy_from(&(dp * dth.transpose() * turn.powi(2)));
-        c.fixed_view_mut::<3, 3>(TH, P).copy_from(&(dth * dp.transpose() * turn.powi(2)));
-        c.fixed_view_mut::<3, 3>(TH, TH).copy_from(&(dth * dth.transpose() * turn.powi(2)));
-        let mut pp = c.fixed_view_mut::<3, 3>(P, P);
-        pp += along * along.transpose() * range.powi(2);
-        c
+        let mut turned = Vec9::zeros();
+        turned.fixed_rows_mut::<3>(P).copy_from(&dp);
+        turned.fixed_rows_mut::<3>(TH).copy_from(&dth);
+        let mut ranged = Vec9::zeros();
+        ranged.fixed_rows_mut::<3>(P).copy_from(&(to_camera / depth));
+        turned * turned.transpose() * turn.powi(2) + ranged * ranged.transpose() * range.powi(2)
     }
 }
 
