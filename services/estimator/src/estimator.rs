@@ -352,9 +352,6 @@ pub struct Estimator {
     /// it was found from: found again only when the prior moved more than
     /// [`OFF_SURVEY_REUSE_M`] (at rest, once or twice a station).
     off_survey: std::collections::HashMap<u32, (Vector3<f64>, OffSurvey)>,
-    /// [`Model::shared_off_survey`] at the current station and the camera position it was
-    /// found from, found again like `off_survey`.
-    shared: Option<(Vector3<f64>, Mat9)>,
     /// Scratch, reused every frame.
     measurements: Vec<Measurement>,
 }
@@ -370,7 +367,6 @@ impl Estimator {
             last: None,
             seen: Default::default(),
             off_survey: Default::default(),
-            shared: None,
             measurements: Vec::new(),
         }
     }
@@ -430,7 +426,6 @@ impl Estimator {
         if self.last.is_none_or(|l| l.station != frame.station) {
             self.seen.clear();
             self.off_survey.clear();
-            self.shared = None;
         }
         let m = &self.model;
         let c = prior.state.p;
@@ -492,22 +487,14 @@ impl Estimator {
     }
 
     /// The filter's belief with the survey's consider terms: its poses' error and what the
-    /// frame's landmarks share off it (kept for the station while the camera stays within
-    /// `OFF_SURVEY_REUSE_M`; the same as [`Estimator::resume`] takes out).
-    fn published(&mut self, frame: &FrameMeta) -> Belief {
+    /// frame's landmarks share off it, each a function of the camera's position and the frame
+    /// (a pass over the map's landmarks and the survey's views), so [`Estimator::resume`]
+    /// takes out exactly what was added.
+    fn published(&self, frame: &FrameMeta) -> Belief {
         let own = self.belief();
-        let camera = own.state.p;
-        let shared = match self.shared {
-            Some((at, cov)) if (at - camera).norm() <= OFF_SURVEY_REUSE_M => Some(cov),
-            _ => {
-                let cov = self.model.shared_off_survey(&camera, frame);
-                self.shared = cov.map(|c| (camera, c));
-                cov
-            }
-        };
         let mut published = self.model.survey_poses.consider(own);
-        if let Some(cov) = shared {
-            published.cov += cov;
+        if let Some(shared) = self.model.shared_off_survey(&own.state.p, frame) {
+            published.cov += shared;
         }
         published
     }
