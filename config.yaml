@@ -234,8 +234,7 @@ natural:                    # natural features (run.mode: natural, or run --mode
   # view and light off the survey, at 0.4 m (as sqrt(depth) and depth^2 elsewhere). All four
   # are sized on runs turned and lit off their survey and on the natural Monte Carlos, per
   # camera axis (BENCHMARKS.md, "Natural path"). Off: every frame independent.
-  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.045, view_px_per_deg: 0.075,
-                  turn_mrad_per_deg: 0.18, range_um_per_deg: 50 }
+  repeat_noise: { enabled: true, white_px: 0.01, light_px_per_deg: 0.045, view_px_per_deg: 0.075, turn_mrad_per_deg: 0.18, range_um_per_deg: 50 }
   max_tracks: 800           # at most MAX_OBSERVATIONS (1024), an observation batch
   redetect_below: 400
   marker_margin_m: 0.001    # the fiducials are not natural features: ignore keypoints on pads
