@@ -4,11 +4,11 @@
 //! errs along two directions of the pose, measured per camera axis over the natural Monte
 //! Carlos (BENCHMARKS.md, "Natural path"): an apparent turn of the body about its vertical
 //! through the surface in view (across the view and pan, locked: correlation -0.99 to -1.00),
-//! and, beyond the survey, the range. Independent per-landmark terms cannot say that: they cover every
-//! direction alike, too little along those two and several times too much along the rest.
-//! So the per-landmark terms (`RepeatNoise`) keep what is each landmark's own, and this
-//! term, added to the estimate published like the survey poses' (Schmidt: the filter cannot
-//! learn it from pixels that fit the map), carries what the frame shares.
+//! and, beyond the survey, the range. Independent per-landmark terms cannot say that: they
+//! cover every direction alike, too little along those two and several times too much along
+//! the rest. So the per-landmark terms (`RepeatNoise`) keep what is each landmark's own, and
+//! this term, added to the estimate published like the survey poses' (Schmidt: the filter
+//! cannot learn it from pixels that fit the map), carries what the frame shares.
 
 use nalgebra::Vector3;
 
