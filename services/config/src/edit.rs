@@ -295,4 +295,30 @@ mod shipped {
         assert!((1..=12).contains(&gone), "{gone} lines removed");
         assert!(after.contains("  as_built: null"), "{after}");
     }
+
+    /// Every key the shipped file spells out, at every depth, down to an inline mapping's
+    /// entries (a value spread over lines would be out of `config set`'s reach).
+    #[test]
+    fn every_key_of_the_shipped_config_can_be_set() {
+        let (_tmp, _path, shipped) = shipped_copy();
+        let yaml: serde_yaml_ng::Value = serde_yaml_ng::from_str(&shipped).unwrap();
+        fn paths(v: &serde_yaml_ng::Value, at: String, out: &mut Vec<String>) {
+            if let serde_yaml_ng::Value::Mapping(m) = v {
+                for (k, v) in m {
+                    let key = k.as_str().unwrap().to_string();
+                    let path = if at.is_empty() { key } else { format!("{at}.{key}") };
+                    paths(v, path.clone(), out);
+                    out.push(path);
+                }
+            }
+        }
+        let mut all = Vec::new();
+        paths(&yaml, String::new(), &mut all);
+        assert!(all.len() > 200, "{} keys", all.len());
+        let unreachable: Vec<&String> = all
+            .iter()
+            .filter(|k| with_values(&shipped, &[(k.as_str(), "0".to_string())]).is_err())
+            .collect();
+        assert!(unreachable.is_empty(), "config set cannot reach {unreachable:?}");
+    }
 }
