@@ -405,9 +405,7 @@ impl Report {
         );
         s
     }
-}
 
-impl Report {
     /// The per-station ANEES along each camera axis, and which lie outside.
     fn axes_markdown(&self) -> String {
         let Some(first) = self.stations.first() else { return String::new() };

@@ -18,7 +18,7 @@ use testbed_scene::landmarks::LandmarkMap;
 
 /// The shared term's sizes, per degree off the survey at [`VIEW_REFERENCE_M`]
 /// (`natural.repeat_noise.turn_mrad_per_deg`, `range_um_per_deg`).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SharedOffSurvey {
     /// Of the apparent turn (rad per degree), as the square root of the depth elsewhere.
     pub turn_rad_per_deg: f64,
