@@ -92,7 +92,8 @@ estimator:
   # a marker.
   repeat_noise: { enabled: true, white_px: 0.027, bias_px_per_m: 0.088, marker_shared: 0.24 }
   # Frames are taken with the stage settled: between two of one station the camera has not
-  # moved (a zero-velocity update, to within what a settled stage's vibration leaves).
+  # moved (the pose carried without process noise, and a zero-velocity update to within what
+  # a settled stage's vibration leaves).
   at_rest: { enabled: true, velocity_sigma_mps: 1.0e-5 }
   process_noise:
     accel_psd: 1.0e-9       # m^2/s^3, constant-velocity model

@@ -124,10 +124,10 @@ impl Model {
     /// ([`SharedOffSurvey`]), the camera at `camera`: by the view of the surface it centres on
     /// and the frame's light, each as far from the survey's as an interpolation between them
     /// leaves. `None` without the term, or with nothing of the map facing the camera.
-    pub fn shared_off_survey(&self, camera: &Vector3<f64>, frame: &FrameMeta) -> Option<Mat9> {
+    pub fn shared_off_survey(&self, camera: &Pose, frame: &FrameMeta) -> Option<Mat9> {
         let shared = self.shared_off_survey?;
-        let pivot = shared_off_survey::pivot(&self.map, camera)?;
-        let view_deg = self.survey_poses.off_view_deg(&pivot, camera);
+        let pivot = shared_off_survey::pivot(&self.map, &camera.p)?;
+        let view_deg = self.survey_poses.off_view_deg(&pivot, &camera.p);
         let light_deg = self.survey_lights.as_ref().map_or(0.0, |s| {
             s.nearest_setting_deg(&s.frame_light(&frame.light, frame.turntable_rad))
         });
@@ -327,11 +327,15 @@ pub fn carry(
     belief: &Belief,
     to: &FrameMeta,
 ) -> Belief {
-    let dt = (to.t_s - from.t_s).max(0.0);
+    let rest_sigma = params.at_rest_sigma_mps.filter(|_| from.station == to.station);
+    // Between two frames of one station the settled stage has not moved: nothing to
+    // integrate and no process noise, which a pose held by biased landmarks (whose later
+    // frames add little) would otherwise let grow all through the station.
+    let dt = if rest_sigma.is_some() { 0.0 } else { (to.t_s - from.t_s).max(0.0) };
     let motion = (feed_forward && from.station != to.station)
         .then(|| BodyMotion::between(&from.stage_pose, &to.stage_pose));
     let (state, cov) = predict(params, &belief.state, &belief.cov, dt, motion.as_ref());
-    match params.at_rest_sigma_mps.filter(|_| from.station == to.station) {
+    match rest_sigma {
         Some(sigma) => {
             let (state, cov) = at_rest(&state, &cov, sigma);
             Belief { state, cov }
@@ -377,7 +381,7 @@ impl Estimator {
     /// covariance, so they are taken out again.
     pub fn resume(model: Model, belief: Belief, last: FrameMeta) -> Self {
         let mut own = model.survey_poses.unconsider(belief);
-        if let Some(shared) = model.shared_off_survey(&belief.state.p, &last) {
+        if let Some(shared) = model.shared_off_survey(&belief.state.pose(), &last) {
             own.cov -= shared;
         }
         Estimator { last: Some(last), ..Estimator::new(model, own) }
@@ -493,7 +497,7 @@ impl Estimator {
     fn published(&self, frame: &FrameMeta) -> Belief {
         let own = self.belief();
         let mut published = self.model.survey_poses.consider(own);
-        if let Some(shared) = self.model.shared_off_survey(&own.state.p, frame) {
+        if let Some(shared) = self.model.shared_off_survey(&own.state.pose(), frame) {
             published.cov += shared;
         }
         published
@@ -588,7 +592,7 @@ mod tests {
             ..fiducial.clone()
         };
         let f0 = frame(0, 0, 0.0, a);
-        let term = off.shared_off_survey(&a.p, &f0).unwrap();
+        let term = off.shared_off_survey(&a, &f0).unwrap();
         // 5.7 deg of the view off, 0.3 mrad a degree at 0.4 m: 2.0 mrad at 0.5 m of stand-off
         // (0.53 m from the facing corners' centroid, as the square root of the depth).
         let turn = term.fixed_view::<3, 3>(TH, TH).norm().sqrt();
