@@ -574,6 +574,31 @@ mod tests {
     }
 
     #[test]
+    fn at_rest_the_pose_is_carried_unchanged_and_between_stations_it_grows() {
+        let (config, model, rig) = setup();
+        let a = rig.camera_pose(rig.rail_for_standoff(0.3), 0.0);
+        let (x, cov) = Mekf::configured_prior(&config.estimator.initial, &a);
+        let belief =
+            Belief { state: State { v: Vector3::new(1e-4, 0.0, 0.0), ..x }, cov: cov * 1e-6 };
+        let (params, ff) = (&model.params, model.feed_forward);
+        let pose_block = |c: &Mat9| c.fixed_view::<3, 3>(P, P).into_owned();
+        let att_block = |c: &Mat9| c.fixed_view::<3, 3>(TH, TH).into_owned();
+        // Two frames of one station, 2 s apart: the pose neither moves with the velocity nor
+        // gains process noise; the zero-velocity update pins the velocity.
+        let held = carry(params, ff, &frame(0, 0, 0.0, a), &belief, &frame(1, 0, 2.0, a));
+        assert_eq!(held.state.p, belief.state.p);
+        assert_eq!(held.state.q, belief.state.q);
+        assert!((pose_block(&held.cov) - pose_block(&belief.cov)).amax() < 1e-18);
+        assert_eq!(att_block(&held.cov), att_block(&belief.cov));
+        assert!(held.state.v.norm() < belief.state.v.norm());
+        // Between stations the same 2 s propagate: the covariance grows.
+        let b = rig.camera_pose(rig.rail_for_standoff(0.2), 0.0);
+        let moved = carry(params, ff, &frame(0, 0, 0.0, a), &belief, &frame(1, 1, 2.0, b));
+        assert!(pose_block(&moved.cov).trace() > pose_block(&belief.cov).trace());
+        assert!(att_block(&moved.cov).trace() > att_block(&belief.cov).trace());
+    }
+
+    #[test]
     fn a_filter_resumed_from_its_published_belief_goes_on_as_the_uninterrupted_one() {
         let (config, fiducial, rig) = setup();
         let a = rig.camera_pose(rig.rail_for_standoff(0.5), 0.0);

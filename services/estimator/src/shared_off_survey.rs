@@ -4,7 +4,7 @@
 //! errs along two directions of the pose, measured per camera axis over the natural Monte
 //! Carlos (BENCHMARKS.md, "Natural path"): an apparent turn of the body about its vertical
 //! through the surface in view (across the view and pan, locked: correlation -0.99 to -1.00),
-//! and, beyond the survey, the range along the line of sight. Independent per-landmark terms cannot say that: they
+//! and the range along the optical axis. Independent per-landmark terms cannot say that: they
 //! cover every direction alike, too little along those two and several times too much along
 //! the rest. So the per-landmark terms (`RepeatNoise`) keep what is each landmark's own, and
 //! this term, added to the estimate published like the survey poses' (Schmidt: the filter
@@ -52,7 +52,7 @@ impl SharedOffSurvey {
         let s = depth / VIEW_REFERENCE_M;
         let turn = self.turn_rad_per_deg * off_deg * s.sqrt();
         let range = self.range_m_per_deg * off_deg * s * s;
-        let turned = orbit(camera, pivot, &turntable_axis());
+        let turned = orbit(&camera.p, pivot, &turntable_axis());
         // Along the optical axis, not towards the pivot: near the body the surface facing the
         // camera centres well off its axis, and the range error is the camera's own.
         let mut ranged = Vec9::zeros();
@@ -65,9 +65,9 @@ impl SharedOffSurvey {
 /// through `pivot`: what the body turned the other way about it looks like. The camera moves
 /// along `axis x (camera - pivot)` and its attitude turns by `-axis` (`q' = q exp(-b axis)`
 /// keeps the pivot where it was in the image).
-fn orbit(camera: &Pose, pivot: &Vector3<f64>, axis: &Vector3<f64>) -> Vec9 {
+fn orbit(camera: &Vector3<f64>, pivot: &Vector3<f64>, axis: &Vector3<f64>) -> Vec9 {
     let mut d = Vec9::zeros();
-    d.fixed_rows_mut::<3>(P).copy_from(&axis.cross(&(camera.p - pivot)));
+    d.fixed_rows_mut::<3>(P).copy_from(&axis.cross(&(camera - pivot)));
     d.fixed_rows_mut::<3>(TH).copy_from(&-axis);
     d
 }
@@ -107,7 +107,7 @@ mod tests {
             // The pivot stays where it was in the image.
             let (a, o) = (camera.to_camera(&pivot), orbited.to_camera(&pivot));
             assert!((a - o).norm() < 1e-12, "{a} {o}");
-            let d = orbit(&camera, &pivot, &axis);
+            let d = orbit(&camera.p, &pivot, &axis);
             let numeric_p = (orbited.p - camera.p) / b;
             let numeric_th = local_error(&camera.q, &orbited.q) / b;
             assert!((numeric_p - d.fixed_rows::<3>(P)).norm() < 1e-6, "{numeric_p} {d}");
